@@ -1,0 +1,30 @@
+# Two commands for a new user: `make demo` and `make test`. Both create .venv on first use.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+PKGS := $(wildcard ros2_ws/src/*/setup.py)
+export AMENT_PREFIX_PATH := $(abspath $(VENV))
+export PYTHONUNBUFFERED := 1
+
+.PHONY: demo test venv clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt $(PKGS)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	$(PY) -m pip install -q --no-deps $(foreach p,$(dir $(PKGS)),-e $(p))
+	grep -q AMENT_PREFIX_PATH $(VENV)/bin/activate || echo 'export AMENT_PREFIX_PATH="$$VIRTUAL_ENV"' >> $(VENV)/bin/activate
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) scripts/demo.py
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+clean:
+	rm -rf $(VENV) ros2_ws/build ros2_ws/install ros2_ws/log .cache

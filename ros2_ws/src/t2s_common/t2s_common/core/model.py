@@ -1,0 +1,128 @@
+"""Planar (x-z) quadrotor: named indices, true parameters and the nominal dynamics.
+
+State ``x = [x, vx, z, vz, phi, vphi]`` (m, m/s, m, m/s, rad, rad/s), input ``u = [T1, T2]``
+(left/right thrust, N). Dynamics (safe-control-gym convention, SPEC §1)::
+
+    ddx   = sin(phi) (T1 + T2) / m + a_w(t)
+    ddz   = cos(phi) (T1 + T2) / m - g
+    ddphi = (T2 - T1) d / Iyy,     d = L / sqrt(2)
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+NX = 6
+NU = 2
+
+
+class StateIdx(IntEnum):
+    """Index of each state component."""
+
+    X = 0
+    VX = 1
+    Z = 2
+    VZ = 3
+    PHI = 4
+    VPHI = 5
+
+
+class InputIdx(IntEnum):
+    """Index of each input component."""
+
+    T1 = 0
+    T2 = 1
+
+
+#: State components whose derivatives are accelerations (where a residual acts), in residual order.
+VEL_IDX: tuple[int, int, int] = (StateIdx.VX, StateIdx.VZ, StateIdx.VPHI)
+#: Position components used by the tracking error metric.
+POS_IDX: tuple[int, int] = (StateIdx.X, StateIdx.Z)
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Physical parameters of the planar quadrotor (true plant, SPEC §1)."""
+
+    mass_kg: float = 0.027
+    """Mass m."""
+    iyy_kgm2: float = 1.4e-5
+    """Pitch moment of inertia."""
+    arm_length_m: float = 0.0397
+    """Arm length L (X configuration)."""
+    gravity_mps2: float = 9.81
+    """Gravitational acceleration g."""
+    thrust_min_n: float = 0.0563
+    """Lower bound of each side's thrust."""
+    thrust_max_n: float = 0.2967
+    """Upper bound of each side's thrust."""
+
+    def __post_init__(self) -> None:
+        for name in ('mass_kg', 'iyy_kgm2', 'arm_length_m', 'gravity_mps2'):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f'PlantParams.{name} must be > 0, got {getattr(self, name)!r}')
+        if not 0.0 <= self.thrust_min_n < self.thrust_max_n:
+            raise ValueError(
+                f'PlantParams thrust bounds must satisfy 0 <= thrust_min_n < thrust_max_n, got '
+                f'{self.thrust_min_n!r} and {self.thrust_max_n!r}')
+
+    @property
+    def moment_arm_m(self) -> float:
+        """Moment arm of each side's thrust, d = L / sqrt(2)."""
+        return self.arm_length_m / math.sqrt(2.0)
+
+    @property
+    def hover_thrust_n(self) -> float:
+        """Thrust per side that holds the nominal mass in hover, m g / 2."""
+        return 0.5 * self.mass_kg * self.gravity_mps2
+
+    @property
+    def u_min(self) -> np.ndarray:
+        """Lower input bound, shape (2,)."""
+        return np.full(NU, self.thrust_min_n)
+
+    @property
+    def u_max(self) -> np.ndarray:
+        """Upper input bound, shape (2,)."""
+        return np.full(NU, self.thrust_max_n)
+
+
+def accelerations(x: np.ndarray, u: np.ndarray, params: PlantParams, a_w: float = 0.0,
+                  mass_kg: float | None = None) -> np.ndarray:
+    """Nominal accelerations [ddx, ddz, ddphi] (shape (3,)) at state ``x`` (6,) and input ``u`` (2,).
+
+    ``a_w`` (m/s^2) is an extra x-acceleration, ``mass_kg`` overrides the mass (payload).
+    """
+    m = params.mass_kg if mass_kg is None else mass_kg
+    phi = x[StateIdx.PHI]
+    thrust = u[InputIdx.T1] + u[InputIdx.T2]
+    return np.array([
+        math.sin(phi) * thrust / m + a_w,
+        math.cos(phi) * thrust / m - params.gravity_mps2,
+        (u[InputIdx.T2] - u[InputIdx.T1]) * params.moment_arm_m / params.iyy_kgm2,
+    ])
+
+
+def dynamics(x: np.ndarray, u: np.ndarray, params: PlantParams, a_w: float = 0.0,
+             mass_kg: float | None = None) -> np.ndarray:
+    """Continuous-time state derivative dx/dt, shape (6,). See :func:`accelerations`."""
+    acc = accelerations(x, u, params, a_w, mass_kg)
+    dx = np.empty(NX)
+    dx[StateIdx.X] = x[StateIdx.VX]
+    dx[StateIdx.Z] = x[StateIdx.VZ]
+    dx[StateIdx.PHI] = x[StateIdx.VPHI]
+    dx[list(VEL_IDX)] = acc
+    return dx
+
+
+def rk4_step(x: np.ndarray, u: np.ndarray, dt_s: float, params: PlantParams, a_w: float = 0.0,
+             mass_kg: float | None = None) -> np.ndarray:
+    """One explicit RK4 step of :func:`dynamics` over ``dt_s`` with zero-order-hold input, shape (6,)."""
+    k1 = dynamics(x, u, params, a_w, mass_kg)
+    k2 = dynamics(x + 0.5 * dt_s * k1, u, params, a_w, mass_kg)
+    k3 = dynamics(x + 0.5 * dt_s * k2, u, params, a_w, mass_kg)
+    k4 = dynamics(x + dt_s * k3, u, params, a_w, mass_kg)
+    return x + dt_s / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)

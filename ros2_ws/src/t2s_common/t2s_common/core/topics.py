@@ -1,0 +1,22 @@
+"""Topic names and message types of the stack (ROS-free constants; QoS lives in t2s_common.ros.qos).
+
+See docs/interfaces.md for the field-by-field layout of every message.
+"""
+from __future__ import annotations
+
+NAMESPACE = '/t2s'
+
+CLOCK = '/clock'                                   # rosgraph_msgs/msg/Clock, once per control step
+STATE = NAMESPACE + '/state'                       # nav_msgs/msg/Odometry
+CMD = NAMESPACE + '/cmd'                           # sensor_msgs/msg/JointState (effort = [T1, T2])
+DISTURBANCE = NAMESPACE + '/disturbance'           # geometry_msgs/msg/Vector3Stamped
+SIM_STATUS = NAMESPACE + '/sim/status'             # diagnostic_msgs/msg/DiagnosticArray
+REFERENCE = NAMESPACE + '/reference'               # geometry_msgs/msg/PointStamped
+MPC_DIAGNOSTICS = NAMESPACE + '/mpc/diagnostics'   # diagnostic_msgs/msg/DiagnosticArray
+WEIGHTS_FAST = NAMESPACE + '/learner/weights/fast'  # std_msgs/msg/Float32MultiArray
+WEIGHTS_SLOW = NAMESPACE + '/learner/weights/slow'  # std_msgs/msg/Float32MultiArray
+LEARNER_DIAGNOSTICS = NAMESPACE + '/learner/diagnostics'  # diagnostic_msgs/msg/DiagnosticArray
+
+#: Frame ids.
+WORLD_FRAME = 'world'
+BODY_FRAME = 'base_link'
