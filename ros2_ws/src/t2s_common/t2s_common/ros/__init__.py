@@ -1,0 +1,1 @@
+"""Thin rclpy adapters shared by the nodes: QoS profiles, message conversions, parameters."""

@@ -1,0 +1,180 @@
+"""Message <-> array conversions, one place per message type (docs/interfaces.md)."""
+from __future__ import annotations
+
+import array
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped, Vector3Stamped
+from nav_msgs.msg import Odometry
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+from t2s_common.core import topics
+from t2s_common.core.model import NU, NX, InputIdx, StateIdx
+
+COMMAND_NAMES = ('T1', 'T2')
+
+
+def ns_to_time(stamp_ns: int) -> Time:
+    """Integer nanoseconds -> builtin_interfaces/Time."""
+    return Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
+
+
+def time_to_ns(stamp: Time) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def clock_msg(stamp_ns: int) -> Clock:
+    """/clock message at ``stamp_ns``."""
+    return Clock(clock=ns_to_time(stamp_ns))
+
+
+def state_to_msg(x: np.ndarray, stamp_ns: int) -> Odometry:
+    """State (6,) -> nav_msgs/Odometry (pitch as a rotation about +y)."""
+    msg = Odometry()
+    msg.header.stamp = ns_to_time(stamp_ns)
+    msg.header.frame_id = topics.WORLD_FRAME
+    msg.child_frame_id = topics.BODY_FRAME
+    msg.pose.pose.position.x = float(x[StateIdx.X])
+    msg.pose.pose.position.z = float(x[StateIdx.Z])
+    half = 0.5 * float(x[StateIdx.PHI])
+    msg.pose.pose.orientation.y = math.sin(half)
+    msg.pose.pose.orientation.w = math.cos(half)
+    msg.twist.twist.linear.x = float(x[StateIdx.VX])
+    msg.twist.twist.linear.z = float(x[StateIdx.VZ])
+    msg.twist.twist.angular.y = float(x[StateIdx.VPHI])
+    return msg
+
+
+def msg_to_state(msg: Odometry) -> tuple[np.ndarray, int]:
+    """nav_msgs/Odometry -> (state (6,), stamp_ns). Raises ValueError on a malformed message."""
+    if msg.header.frame_id != topics.WORLD_FRAME:
+        raise ValueError(f'state frame_id {msg.header.frame_id!r} is not {topics.WORLD_FRAME!r}')
+    q = msg.pose.pose.orientation
+    x = np.empty(NX)
+    x[StateIdx.X] = msg.pose.pose.position.x
+    x[StateIdx.Z] = msg.pose.pose.position.z
+    x[StateIdx.PHI] = 2.0 * math.atan2(q.y, q.w)
+    x[StateIdx.VX] = msg.twist.twist.linear.x
+    x[StateIdx.VZ] = msg.twist.twist.linear.z
+    x[StateIdx.VPHI] = msg.twist.twist.angular.y
+    if not np.all(np.isfinite(x)) or not math.isfinite(q.x + q.y + q.z + q.w):
+        raise ValueError('state contains NaN or Inf')
+    return x, time_to_ns(msg.header.stamp)
+
+
+def command_to_msg(u: np.ndarray, stamp_ns: int) -> JointState:
+    """Thrust command (2,) -> sensor_msgs/JointState (effort = [T1, T2], N)."""
+    msg = JointState()
+    msg.header.stamp = ns_to_time(stamp_ns)
+    msg.name = list(COMMAND_NAMES)
+    msg.effort = [float(u[InputIdx.T1]), float(u[InputIdx.T2])]
+    return msg
+
+
+def msg_to_command(msg: JointState) -> tuple[np.ndarray, int]:
+    """sensor_msgs/JointState -> (u (2,), stamp_ns). Raises ValueError if wrong-sized or non-finite."""
+    effort = np.asarray(msg.effort, dtype=float)
+    if effort.shape != (NU,):
+        raise ValueError(f'command has {effort.size} efforts, expected {NU}')
+    if msg.name and list(msg.name) != list(COMMAND_NAMES):
+        raise ValueError(f'command names {list(msg.name)} are not {list(COMMAND_NAMES)}')
+    if not np.all(np.isfinite(effort)):
+        raise ValueError('command contains NaN or Inf')
+    return effort, time_to_ns(msg.header.stamp)
+
+
+def point_msg(x: float, z: float, stamp_ns: int) -> PointStamped:
+    """Position reference (x, 0, z) at ``stamp_ns``."""
+    msg = PointStamped()
+    msg.header.stamp = ns_to_time(stamp_ns)
+    msg.header.frame_id = topics.WORLD_FRAME
+    msg.point.x = float(x)
+    msg.point.z = float(z)
+    return msg
+
+
+def disturbance_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -> Vector3Stamped:
+    """Applied disturbance of the step starting at ``stamp_ns`` (x total, y deterministic, z mass)."""
+    msg = Vector3Stamped()
+    msg.header.stamp = ns_to_time(stamp_ns)
+    msg.header.frame_id = topics.WORLD_FRAME
+    msg.vector.x = float(a_w)
+    msg.vector.y = float(a_w_det)
+    msg.vector.z = float(mass_kg)
+    return msg
+
+
+def diagnostics_msg(name: str, values: dict, stamp_ns: int, level: int = 0,
+                    message: str = '') -> DiagnosticArray:
+    """One-status DiagnosticArray with ``values`` as key/value strings."""
+    status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
+                              hardware_id='t2s')
+    status.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+    msg = DiagnosticArray(status=[status])
+    msg.header.stamp = ns_to_time(stamp_ns)
+    return msg
+
+
+def diagnostics_to_dict(msg: DiagnosticArray) -> dict[str, str]:
+    """Key/values of the first status of a DiagnosticArray."""
+    if not msg.status:
+        return {}
+    return {kv.key: kv.value for kv in msg.status[0].values}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def weights_to_msg(label: str, tensors: list[tuple[str, tuple[int, ...]]],
+                   data: np.ndarray) -> Float32MultiArray:
+    """Weight set -> Float32MultiArray: dim[0] the header label, dim[1:] one entry per tensor."""
+    msg = Float32MultiArray()
+    data = np.asarray(data, dtype=np.float32).ravel()
+    dims = [MultiArrayDimension(label=label, size=int(data.size), stride=int(data.size))]
+    offset = 0
+    for name, shape in tensors:
+        count = int(np.prod(shape))
+        dims.append(MultiArrayDimension(label=f'{name}:{"x".join(str(s) for s in shape)}',
+                                        size=count, stride=offset))
+        offset += count
+    msg.layout.dim = dims
+    msg.layout.data_offset = 0
+    msg.data = array.array('f', data.tobytes())
+    return msg
+
+
+def msg_to_weights(msg: Float32MultiArray) -> tuple[str, list[tuple[str, tuple[int, ...]]], np.ndarray]:
+    """Float32MultiArray -> (header label, tensors [(name, shape)], data float32). ValueError if malformed."""
+    dims = list(msg.layout.dim)
+    if not dims:
+        raise ValueError('weight message has no layout header')
+    data = np.frombuffer(bytes(msg.data), dtype=np.float32) if isinstance(msg.data, array.array) \
+        else np.asarray(msg.data, dtype=np.float32)
+    if dims[0].size != data.size:
+        raise ValueError(f'weight message header says {dims[0].size} values, data has {data.size}')
+    tensors = []
+    offset = 0
+    for d in dims[1:]:
+        name, _, shape_txt = d.label.rpartition(':')
+        try:
+            shape = tuple(int(s) for s in shape_txt.split('x'))
+        except ValueError:
+            raise ValueError(f'weight tensor label {d.label!r} has no shape') from None
+        if int(np.prod(shape)) != d.size or d.stride != offset:
+            raise ValueError(f'weight tensor {d.label!r}: size/offset {d.size}/{d.stride} inconsistent')
+        tensors.append((name, shape))
+        offset += d.size
+    if offset != data.size:
+        raise ValueError(f'weight tensors cover {offset} values, data has {data.size}')
+    return dims[0].label, tensors, data

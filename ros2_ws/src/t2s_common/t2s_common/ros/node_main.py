@@ -1,0 +1,39 @@
+"""The one ``main()`` pattern every node uses (ros2/examples style)."""
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+from t2s_common.ros.params import ParameterError
+
+#: Exit status of a node that refused to start because of a parameter.
+EXIT_BAD_PARAMETER = 2
+
+
+def run_node(factory: Callable[[], 'rclpy.node.Node'], args: list[str] | None = None) -> int:
+    """Initialise rclpy, build the node, spin until shutdown; returns the process exit status."""
+    rclpy.init(args=args)
+    node = None
+    status = 0
+    try:
+        node = factory()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not getattr(node, 'finished', False):
+            executor.spin_once(timeout_sec=0.1)
+    except ParameterError as exc:
+        print(f'[FATAL] refusing to start: {exc}', file=sys.stderr, flush=True)
+        status = EXIT_BAD_PARAMETER
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, 'close', None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status

@@ -1,0 +1,84 @@
+"""Declaring node parameters from one table: default, description and a range check per name.
+
+A node lists its parameters as :class:`ParamSpec` rows; :func:`declare` declares all of them with
+their descriptions, reads the values (defaults overridden by ``--params-file`` / ``-p``), validates
+each and raises :class:`ParameterError` naming the offending parameter. The same table is what the
+tests compare with the node's ``config/<node>.yaml``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+
+
+class ParameterError(ValueError):
+    """A parameter value that a node refuses to start with."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One node parameter."""
+
+    name: str
+    default: Any
+    description: str
+    check: Callable[[Any], str | None] | None = None
+    """Returns None if the value is acceptable, else the reason it is not."""
+
+
+def one_of(*choices: str) -> Callable[[Any], str | None]:
+    """Check: value is one of ``choices``."""
+    return lambda v: None if v in choices else f'must be one of {", ".join(choices)}'
+
+
+def positive(v: Any) -> str | None:
+    """Check: a finite number > 0."""
+    return None if isinstance(v, (int, float)) and math.isfinite(v) and v > 0 else 'must be > 0'
+
+
+def non_negative(v: Any) -> str | None:
+    """Check: a finite number >= 0."""
+    return None if isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 else 'must be >= 0'
+
+
+def nan_or(check: Callable[[Any], str | None]) -> Callable[[Any], str | None]:
+    """Check: NaN (meaning "the protocol's default") or passes ``check``."""
+    return lambda v: None if isinstance(v, float) and math.isnan(v) else check(v)
+
+
+def declare(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
+    """Declare ``specs`` on ``node``, validate and return {name: value}; runtime changes are refused."""
+    values = {}
+    for spec in specs:
+        param = node.declare_parameter(
+            spec.name, spec.default,
+            ParameterDescriptor(description=spec.description, read_only=False))
+        values[spec.name] = param.value
+    validate(specs, values)
+    node.add_on_set_parameters_callback(_refuse_changes)
+    return values
+
+
+def validate(specs: Sequence[ParamSpec], values: dict[str, Any]) -> None:
+    """Raise :class:`ParameterError` for the first value its spec's check rejects."""
+    for spec in specs:
+        if spec.check is not None:
+            reason = spec.check(values[spec.name])
+            if reason:
+                raise ParameterError(f'parameter {spec.name!r} = {values[spec.name]!r} {reason}')
+
+
+def defaults(specs: Sequence[ParamSpec]) -> dict[str, Any]:
+    """{name: default} of a parameter table (what config/<node>.yaml must contain)."""
+    return {s.name: s.default for s in specs}
+
+
+def _refuse_changes(params) -> SetParametersResult:
+    names = ', '.join(p.name for p in params if p.name != 'use_sim_time')
+    if not names:
+        return SetParametersResult(successful=True)
+    return SetParametersResult(successful=False,
+                               reason=f'parameters are read at start-up; restart to change {names}')

@@ -1,0 +1,256 @@
+"""Simulator node: publishes the quadrotor state and /clock, applies thrust commands.
+
+Modes (parameter ``mode``):
+
+* ``lockstep`` - the simulator is the clock. It publishes state k and waits for the command whose
+  stamp equals state k's, then steps. While waiting it re-publishes state k every
+  ``resend_period_s`` (a subscriber that matched late still gets it). If no valid command arrives
+  within ``command_timeout_s`` (wall time) it applies the failsafe command (hover thrust of the
+  nominal mass on both sides) for that step and counts a timeout; after ``max_timeouts`` timeouts in
+  a row the episode ends with reason ``controller_timeout``. Same seed -> same numbers, every run.
+* ``realtime`` - physics paced by the wall clock at the control rate; the latest valid command is
+  held (zero-order hold). A command for state k that has not arrived when step k is taken counts as
+  late; after ``hold_steps`` steps without any new command the failsafe command is applied.
+
+Bad commands: non-finite or wrong-sized -> rejected with a log line, the last valid command is kept;
+out of range -> clipped to the thrust bounds and counted (``clipped`` in the status).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Vector3Stamped
+from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+
+from t2s_common.core import topics
+from t2s_common.core.disturbance import (DISTURBANCE_KINDS, PROTOCOLS, Disturbance,
+                                         make_disturbance_config)
+from t2s_common.core.model import PlantParams
+from t2s_common.ros import conversions as conv
+from t2s_common.ros.node_main import run_node
+from t2s_common.ros.params import ParamSpec, declare, nan_or, non_negative, one_of, positive
+from t2s_common.ros.qos import LATCHED, STREAM
+from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
+
+NAN = float('nan')
+
+PARAMS = (
+    ParamSpec('mode', 'lockstep', 'lockstep (simulator is the clock) or realtime (wall-clock paced)',
+              one_of('lockstep', 'realtime')),
+    ParamSpec('duration_s', 20.0, 'episode length in seconds of sim time', positive),
+    ParamSpec('physics_rate_hz', 250.0, 'PyBullet step rate (an integer multiple of the control rate)',
+              positive),
+    ParamSpec('control_rate_hz', 50.0, 'rate of states and commands', positive),
+    ParamSpec('seed', 42, 'episode seed: initial state and disturbance noise', non_negative),
+    ParamSpec('disturbance', 'periodic', 'disturbance kind: ' + ', '.join(DISTURBANCE_KINDS),
+              one_of(*DISTURBANCE_KINDS)),
+    ParamSpec('protocol', 'scaled', 'disturbance magnitudes: scaled (x100, default) or paper',
+              one_of(*PROTOCOLS)),
+    ParamSpec('amplitude', NAN, 'disturbance amplitude A (m/s^2); NaN = protocol default',
+              nan_or(non_negative)),
+    ParamSpec('period_s', NAN, 'disturbance period T (s); NaN = protocol default', nan_or(positive)),
+    ParamSpec('slope', NAN, 'linear slope kappa (m/s^3); NaN = protocol default', nan_or(lambda v: None)),
+    ParamSpec('noise_std', NAN, 'disturbance noise sigma (m/s^2); NaN = protocol default',
+              nan_or(non_negative)),
+    ParamSpec('wait_subscribers', 1, 'state subscribers to wait for before step 0', non_negative),
+    ParamSpec('startup_timeout_s', 60.0, 'give up waiting for subscribers after this long (wall s)',
+              positive),
+    ParamSpec('command_timeout_s', 2.0, 'lockstep: wall time to wait for a command before failsafe',
+              positive),
+    ParamSpec('resend_period_s', 0.2, 'lockstep: re-publish the waiting state this often (wall s)',
+              positive),
+    ParamSpec('max_timeouts', 5, 'lockstep: consecutive timeouts that end the episode', positive),
+    ParamSpec('hold_steps', 5, 'realtime: steps to hold the last command before failsafe', positive),
+)
+
+
+class SimNode(Node):
+    """Thin adapter around :class:`t2s_sim.simulator.Simulator`."""
+
+    def __init__(self) -> None:
+        super().__init__('sim_node')
+        p = declare(self, PARAMS)
+        self.p = p
+        self.plant = PlantParams()
+        overrides = {k: (None if np.isnan(p[k]) else p[k])
+                     for k in ('amplitude', 'period_s', 'slope', 'noise_std')}
+        dist_cfg = make_disturbance_config(p['disturbance'], p['protocol'], **overrides)
+        self.rng = np.random.default_rng(int(p['seed']))
+        x0 = sample_initial_state(self.rng)
+        self.sim_cfg = SimConfig(physics_rate_hz=p['physics_rate_hz'],
+                                 control_rate_hz=p['control_rate_hz'], duration_s=p['duration_s'])
+        self.sim = Simulator(self.sim_cfg, self.plant, Disturbance(dist_cfg, self.rng))
+        self.sim.reset(x0)
+        self.period_ns = int(round(1e9 / p['control_rate_hz']))
+        self.n_steps = int(round(p['duration_s'] * p['control_rate_hz']))
+        self.failsafe_u = np.full(2, self.plant.hover_thrust_n)
+        self.last_u = self.failsafe_u.copy()
+        self.counts = {'clipped': 0, 'rejected': 0, 'timeouts': 0, 'late': 0, 'failsafe': 0}
+        self.consecutive_timeouts = 0
+        self.steps_without_command = 0
+        self.command_for_step: int | None = None  # realtime: step the latest command answers
+        self.pending_u: np.ndarray | None = None  # lockstep: the command answering the current state
+        self.started = False
+        self.done = False
+        self.reason = ''
+        self.finished = False
+        self.wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.t_wait_start = 0.0
+        self.t_last_publish = 0.0
+        self.t_startup = time.monotonic()
+
+        self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, STREAM)
+        self.pub_state = self.create_publisher(Odometry, topics.STATE, STREAM)
+        self.pub_dist = self.create_publisher(Vector3Stamped, topics.DISTURBANCE, STREAM)
+        self.pub_status = self.create_publisher(DiagnosticArray, topics.SIM_STATUS, LATCHED)
+        self.sub_cmd = self.create_subscription(JointState, topics.CMD, self._on_command, STREAM)
+        self.get_logger().info(
+            f'{p["mode"]} episode: seed {p["seed"]}, {p["disturbance"]} ({p["protocol"]}), '
+            f'{self.n_steps} steps, physics {p["physics_rate_hz"]:g} Hz, x0 {np.round(x0, 4).tolist()}')
+        self._publish_status()
+        self.startup_timer = self.create_timer(0.02, self._wait_for_subscribers, clock=self.wall)
+
+    # ----------------------------------------------------------------------------------- start
+    def _wait_for_subscribers(self) -> None:
+        have = self.pub_state.get_subscription_count()
+        if have >= self.p['wait_subscribers']:
+            self.startup_timer.cancel()
+            self.started = True
+            self.get_logger().info(f'{have} state subscriber(s) matched; starting the episode')
+            self._publish_step()
+            if self.p['mode'] == 'lockstep':
+                self.create_timer(0.01, self._lockstep_watchdog, clock=self.wall)
+            else:
+                self.create_timer(1.0 / self.p['control_rate_hz'], self._realtime_tick,
+                                  clock=self.wall)
+        elif time.monotonic() - self.t_startup > self.p['startup_timeout_s']:
+            self.startup_timer.cancel()
+            self._finish(f'startup_timeout: {have} of {self.p["wait_subscribers"]} state '
+                         f'subscribers after {self.p["startup_timeout_s"]} s')
+
+    # ------------------------------------------------------------------------------ commands
+    def _on_command(self, msg: JointState) -> None:
+        try:
+            u, stamp_ns = conv.msg_to_command(msg)
+        except ValueError as exc:
+            self.counts['rejected'] += 1
+            self.get_logger().warning(f'rejected command ({exc}); keeping the last valid command',
+                                      throttle_duration_sec=1.0)
+            return
+        step = self._stamp_step(stamp_ns)
+        if not self.started or self.done or step is None:
+            return
+        if self.p['mode'] == 'lockstep':
+            if step == self.sim.step_index and self.pending_u is None:
+                self.pending_u = u
+                self._lockstep_advance()
+        else:
+            if step <= self.sim.step_index:
+                self.last_u = u
+                self.command_for_step = step
+                self.steps_without_command = 0
+
+    def _stamp_step(self, stamp_ns: int) -> int | None:
+        step, rem = divmod(stamp_ns, self.period_ns)
+        return int(step) if rem == 0 else None
+
+    # ------------------------------------------------------------------------------ stepping
+    def _apply(self, u: np.ndarray) -> None:
+        result = self.sim.step(u)
+        if result.clipped:
+            self.counts['clipped'] += 1
+            self.get_logger().warning(
+                f'command {np.round(u, 4).tolist()} N out of [{self.plant.thrust_min_n}, '
+                f'{self.plant.thrust_max_n}] N: clipped to {np.round(result.applied_u, 4).tolist()}',
+                throttle_duration_sec=1.0)
+        self.pub_dist.publish(conv.disturbance_msg(result.a_w, result.a_w_deterministic,
+                                                   result.mass_kg, result.step * self.period_ns))
+        if self.sim.step_index >= self.n_steps:
+            self.done = True
+            self.reason = 'duration_reached'
+        self._publish_step()
+        if self.done:
+            self._finish(self.reason)
+        elif self.sim.step_index % 50 == 0:
+            self._publish_status()
+
+    def _publish_step(self) -> None:
+        stamp = self.sim.step_index * self.period_ns
+        self.pub_clock.publish(conv.clock_msg(stamp))
+        self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
+        self.t_wait_start = self.t_last_publish = time.monotonic()
+
+    def _lockstep_advance(self) -> None:
+        u, self.pending_u = self.pending_u, None
+        self.consecutive_timeouts = 0
+        self._apply(u)
+
+    def _lockstep_watchdog(self) -> None:
+        if self.done:
+            return
+        now = time.monotonic()
+        if now - self.t_wait_start > self.p['command_timeout_s']:
+            self.counts['timeouts'] += 1
+            self.counts['failsafe'] += 1
+            self.consecutive_timeouts += 1
+            self.get_logger().error(
+                f'no command for step {self.sim.step_index} within {self.p["command_timeout_s"]} s: '
+                f'applying the failsafe (hover thrust) [{self.consecutive_timeouts} in a row]')
+            if self.consecutive_timeouts >= self.p['max_timeouts']:
+                self.done = True
+                self.reason = 'controller_timeout'
+                self._finish(self.reason)
+                return
+            self._apply(self.failsafe_u)
+        elif now - self.t_last_publish > self.p['resend_period_s']:
+            stamp = self.sim.step_index * self.period_ns
+            self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
+            self.t_last_publish = now
+
+    def _realtime_tick(self) -> None:
+        if self.done:
+            return
+        if self.command_for_step != self.sim.step_index:
+            self.counts['late'] += 1
+            self.steps_without_command += 1
+        u = self.last_u
+        if self.steps_without_command > self.p['hold_steps']:
+            if self.steps_without_command == self.p['hold_steps'] + 1:
+                self.get_logger().error(f'no command for {self.p["hold_steps"]} steps: failsafe')
+            self.counts['failsafe'] += 1
+            u = self.failsafe_u
+        self._apply(u)
+
+    # ------------------------------------------------------------------------------- status
+    def _publish_status(self, message: str = '') -> None:
+        values = {'step': self.sim.step_index, 'mode': self.p['mode'], 'done': self.done,
+                  'reason': self.reason, **self.counts}
+        stamp = self.sim.step_index * self.period_ns
+        self.pub_status.publish(conv.diagnostics_msg('t2s_sim', values, stamp, message=message))
+
+    def _finish(self, reason: str) -> None:
+        self.done = True
+        self.reason = reason
+        self._publish_status(message=f'episode ended: {reason}')
+        level = self.get_logger().info if reason == 'duration_reached' else self.get_logger().error
+        level(f'episode ended after {self.sim.step_index} steps: {reason}; counts {self.counts}')
+
+    def close(self) -> None:
+        """Release the PyBullet client."""
+        self.sim.close()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run t2s_sim sim_node``."""
+    return run_node(SimNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
