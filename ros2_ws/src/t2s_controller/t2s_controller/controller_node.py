@@ -1,0 +1,204 @@
+"""Controller node: answers every state with one real-time-iteration MPC step.
+
+The node is event-driven on ``/t2s/state`` (50 Hz of sim time; the simulator sets the rate). Per
+state k it publishes the command (stamped with state k's stamp), the position reference of step k
+and the solve diagnostics.
+
+* Weights (learned methods) arrive on the two transient-local weight topics, are validated by
+  :meth:`Controller.offer` (size, layout, finite values, architecture, method, newer version) and
+  applied at the next solve; a bad one is logged and ignored, the last good weights stay in use.
+* Lockstep: before solving step k the node waits (bounded by ``weight_timeout_s`` of wall time) until
+  the updates due at k (Algorithm 1) have arrived; realtime: it never waits and reports the age of
+  its weights.
+* Invalid states (NaN/Inf, wrong frame, stamps going backwards) are logged, counted and not solved
+  on: the node publishes nothing for them (the simulator's timeout/failsafe covers a real loss). A
+  repeated stamp gets the cached command again. A failed or non-finite solve publishes the safe
+  command (hover thrust) and the next step starts cold.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray
+
+from t2s_common.core import topics
+from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS, make_disturbance_config
+from t2s_common.core.methods import METHODS, load_method
+from t2s_common.core.model import PlantParams, StateIdx
+from t2s_common.core.reference import TASKS
+from t2s_common.core.residual import WeightSet, parse_header
+from t2s_common.ros import conversions as conv
+from t2s_common.ros.node_main import run_node
+from t2s_common.ros.params import ParamSpec, declare, nan_or, non_negative, one_of, positive
+from t2s_common.ros.qos import LATCHED, STREAM
+from t2s_controller.controller import Controller
+from t2s_controller.mpc import MpcConfig
+
+NAN = float('nan')
+
+
+def _int_at_least(lo: int):
+    return lambda v: None if isinstance(v, int) and v >= lo else f'must be an integer >= {lo}'
+
+
+PARAMS = (
+    ParamSpec('method', 'nominal', 'method: ' + ', '.join(METHODS), one_of(*METHODS)),
+    ParamSpec('task', 'stabilization', 'reference: ' + ', '.join(TASKS), one_of(*TASKS)),
+    ParamSpec('mode', 'lockstep', 'lockstep (wait for due weight updates) or realtime (never wait)',
+              one_of('lockstep', 'realtime')),
+    ParamSpec('duration_s', 20.0, 'episode length (s); states at or after it are not answered',
+              positive),
+    ParamSpec('control_rate_hz', 50.0, 'rate of the states this node answers', positive),
+    ParamSpec('horizon_steps', 20, 'MPC shooting intervals N', _int_at_least(1)),
+    ParamSpec('horizon_s', 1.0, 'MPC prediction horizon t_p (s)', positive),
+    ParamSpec('qp_solver', 'daqp', 'CasADi conic plugin of the condensed QP',
+              one_of('daqp', 'qpoases', 'osqp', 'hpipm')),
+    ParamSpec('init_iterations', 10, 'Gauss-Newton iterations of a cold start', _int_at_least(1)),
+    ParamSpec('weight_timeout_s', 5.0, 'lockstep: longest wall-time wait for a due weight update',
+              positive),
+    ParamSpec('disturbance', 'periodic', 'true disturbance (oracle only): '
+              + ', '.join(DISTURBANCE_KINDS), one_of(*DISTURBANCE_KINDS)),
+    ParamSpec('protocol', 'scaled', 'true disturbance protocol (oracle only)', one_of(*PROTOCOLS)),
+    ParamSpec('amplitude', NAN, 'true amplitude (oracle only); NaN = protocol default',
+              nan_or(non_negative)),
+    ParamSpec('period_s', NAN, 'true period (oracle only); NaN = protocol default', nan_or(positive)),
+    ParamSpec('slope', NAN, 'true slope (oracle only); NaN = protocol default', nan_or(lambda v: None)),
+)
+
+
+class ControllerNode(Node):
+    """Thin adapter around :class:`t2s_controller.controller.Controller`."""
+
+    def __init__(self) -> None:
+        super().__init__('controller_node')
+        p = declare(self, PARAMS)
+        self.p = p
+        plant = PlantParams()
+        method = load_method(p['method'])
+        truth = None
+        if method.oracle:
+            truth = make_disturbance_config(
+                p['disturbance'], p['protocol'],
+                **{k: (None if np.isnan(p[k]) else p[k]) for k in ('amplitude', 'period_s', 'slope')})
+        mpc_cfg = MpcConfig(horizon_steps=p['horizon_steps'], horizon_s=p['horizon_s'],
+                            qp_solver=p['qp_solver'], init_iterations=p['init_iterations'],
+                            control_period_s=1.0 / p['control_rate_hz'])
+        t0 = time.perf_counter()
+        self.core = Controller(mpc_cfg, plant, method, p['task'], p['duration_s'], truth)
+        self.get_logger().info(f'{method.name} MPC built in {time.perf_counter() - t0:.2f} s '
+                               f'(N={mpc_cfg.horizon_steps}, t_p={mpc_cfg.horizon_s} s, '
+                               f'{self.core.mpc.n_params} runtime weights, QP {mpc_cfg.qp_solver})')
+        self.period_ns = int(round(1e9 / p['control_rate_hz']))
+        self.n_steps = int(round(p['duration_s'] * p['control_rate_hz']))
+        self.lockstep = p['mode'] == 'lockstep'
+        self.pending: tuple[np.ndarray, int, int] | None = None  # (x, stamp_ns, step)
+        self.pending_since = 0.0
+        self.last_stamp = -1
+        self.last_cmd: JointState | None = None
+        self.counts = {'rejected_states': 0, 'rejected_weights': 0, 'safe_commands': 0,
+                       'weight_timeouts': 0, 'solves': 0}
+        self.last_weight_arrival = None
+
+        self.pub_cmd = self.create_publisher(JointState, topics.CMD, STREAM)
+        self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
+        if self.core.learns:
+            for topic in (topics.WEIGHTS_FAST, topics.WEIGHTS_SLOW):
+                self.create_subscription(Float32MultiArray, topic, self._on_weights, LATCHED)
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(0.005, self._try_solve, clock=wall)
+        # Subscribe to states last: a matched state subscription means the solver is built.
+        self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
+
+    # ------------------------------------------------------------------------------ inputs
+    def _on_state(self, msg: Odometry) -> None:
+        try:
+            x, stamp_ns = conv.msg_to_state(msg)
+        except ValueError as exc:
+            self._reject_state(str(exc))
+            return
+        if stamp_ns == self.last_stamp and self.last_cmd is not None:
+            self.pub_cmd.publish(self.last_cmd)  # the simulator re-sent a state we answered
+            return
+        if stamp_ns <= self.last_stamp or (self.pending is not None and stamp_ns <= self.pending[1]):
+            self._reject_state(f'stamp {stamp_ns} ns is not newer than {self.last_stamp} ns')
+            return
+        step, rem = divmod(stamp_ns, self.period_ns)
+        if rem != 0:
+            self._reject_state(f'stamp {stamp_ns} ns is not on the {self.period_ns} ns control grid')
+            return
+        if step >= self.n_steps:
+            return  # the final state of the episode: nothing to answer
+        self.pending = (x, stamp_ns, int(step))
+        self.pending_since = time.monotonic()
+        self._try_solve()
+
+    def _reject_state(self, reason: str) -> None:
+        self.counts['rejected_states'] += 1
+        self.get_logger().warning(f'ignoring state: {reason}', throttle_duration_sec=1.0)
+
+    def _on_weights(self, msg: Float32MultiArray) -> None:
+        try:
+            label, tensors, data = conv.msg_to_weights(msg)
+            header = parse_header(label)
+            ws = WeightSet(set_name=header['set'], version=header['version'], step=header['step'],
+                           method=header['method'], arch=header['arch'], tensors=tensors, data=data)
+            reason = self.core.offer(ws)
+        except (ValueError, KeyError, TypeError) as exc:
+            reason = f'malformed weight message: {exc}'
+        if reason is not None:
+            self.counts['rejected_weights'] += 1
+            self.get_logger().warning(f'rejected weight update: {reason}; keeping the last good weights')
+            return
+        self.last_weight_arrival = time.monotonic()
+        self._try_solve()
+
+    # ------------------------------------------------------------------------------- solve
+    def _try_solve(self) -> None:
+        if self.pending is None:
+            return
+        x, stamp_ns, step = self.pending
+        if self.lockstep and not self.core.ready(step):
+            waited = time.monotonic() - self.pending_since
+            if waited < self.p['weight_timeout_s']:
+                return
+            self.counts['weight_timeouts'] += 1
+            self.get_logger().error(f'step {step}: due weight update did not arrive within '
+                                    f'{self.p["weight_timeout_s"]} s; solving with the last weights '
+                                    '(the learner may have stopped)')
+        self.pending = None
+        result, applied = self.core.solve(x, stamp_ns * 1e-9)
+        self.counts['solves'] += 1
+        if result.status != 0:
+            self.counts['safe_commands'] += 1
+            self.get_logger().error(f'step {step}: MPC failed (status {result.status}, '
+                                    f'{result.qp_status}); publishing the safe command')
+        cmd = conv.command_to_msg(result.u, stamp_ns)
+        self.pub_cmd.publish(cmd)
+        self.last_cmd = cmd
+        self.last_stamp = stamp_ns
+        ref = self.core.reference.state(stamp_ns * 1e-9)
+        self.pub_ref.publish(conv.point_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
+        values = {'step': step, 'solve_ms': result.solve_ms, 'status': result.status,
+                  'qp_status': result.qp_status, **{f'{k}_version': v for k, v in
+                                                   self.core.versions.items()},
+                  'weights_age_steps': self.core.weights_age_steps(step),
+                  'applied': ','.join(f'{a.set_name}:{a.version}' for a in applied), **self.counts}
+        self.pub_diag.publish(conv.diagnostics_msg('t2s_controller', values, stamp_ns,
+                                                   level=0 if result.status == 0 else 2))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run t2s_controller controller_node``."""
+    return run_node(ControllerNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,153 @@
+"""Learner node: turns (state k, command k, state k+1) into samples and publishes weight updates.
+
+* Pairs the state and command of every control step by stamp; once state k+1 has arrived, sample k
+  goes into the buffer (:meth:`Learner.add_transition`) and the updates due after it
+  (:meth:`Learner.update`, the method's schedule) run immediately; each touched set is published on
+  its own transient-local topic (version, step trained through, tensor layout: docs/interfaces.md).
+* The initial network (version 0 of both sets) is published at start-up, so a controller that
+  (re)starts gets the current weights. Versions only grow: a restarted learner is given a
+  ``version_offset`` above the versions already in use, else the controller rejects its updates as
+  stale.
+* Invalid states or commands (NaN/Inf, wrong size) are logged, counted and skipped; a sample whose
+  state or command never arrived is skipped (the next complete one is used).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray
+
+from t2s_common.core import topics
+from t2s_common.core.methods import METHODS, load_method
+from t2s_common.core.model import PlantParams
+from t2s_common.core.residual import WeightSet
+from t2s_common.ros import conversions as conv
+from t2s_common.ros.node_main import run_node
+from t2s_common.ros.params import ParameterError, ParamSpec, declare, non_negative, one_of, positive
+from t2s_common.ros.qos import LATCHED, STREAM
+from t2s_learner.learner import Learner, LearnerConfig
+
+LEARNED = tuple(m for m in METHODS if m not in ('nominal', 'oracle'))
+
+PARAMS = (
+    ParamSpec('method', 't2s', 'learned method: ' + ', '.join(LEARNED), one_of(*LEARNED)),
+    ParamSpec('seed', 42, 'episode seed: network initialisation and batch sampling', non_negative),
+    ParamSpec('control_rate_hz', 50.0, 'rate of states and commands (finite-difference step)',
+              positive),
+    ParamSpec('buffer_capacity', 5000, 'samples kept (the latest)', positive),
+    ParamSpec('torch_threads', 1, 'torch intra-op threads', positive),
+    ParamSpec('version_offset', 0, 'added to every published version (a restarted learner starts '
+              'above the versions already in use)', non_negative),
+)
+
+
+class LearnerNode(Node):
+    """Thin adapter around :class:`t2s_learner.learner.Learner`."""
+
+    def __init__(self) -> None:
+        super().__init__('learner_node')
+        p = declare(self, PARAMS)
+        method = load_method(p['method'])
+        if method.network is None:
+            raise ParameterError(f'parameter \'method\' = {p["method"]!r} has nothing to learn')
+        torch.set_num_threads(int(p['torch_threads']))
+        self.dt_s = 1.0 / p['control_rate_hz']
+        self.period_ns = int(round(1e9 / p['control_rate_hz']))
+        self.core = Learner(LearnerConfig(method=method, dt_s=self.dt_s,
+                                          buffer_capacity=int(p['buffer_capacity']),
+                                          seed=int(p['seed'])), PlantParams())
+        self.version_offset = int(p['version_offset'])
+        self.states: dict[int, np.ndarray] = {}
+        self.commands: dict[int, np.ndarray] = {}
+        self.next_sample = 0
+        self.counts = {'samples': 0, 'rejected': 0, 'updates': 0}
+        self.pub = {'fast': self.create_publisher(Float32MultiArray, topics.WEIGHTS_FAST, LATCHED),
+                    'slow': self.create_publisher(Float32MultiArray, topics.WEIGHTS_SLOW, LATCHED)}
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.LEARNER_DIAGNOSTICS, STREAM)
+        for ws in self.core.initial_weight_sets():
+            self._publish_weights(ws)
+        self.get_logger().info(f'{method.name}: {method.network.n_params} weights, schedules '
+                               f'{[(s.sets, s.every_steps) for s in method.schedules]}; '
+                               'initial weights published')
+        self.create_subscription(JointState, topics.CMD, self._on_command, STREAM)
+        self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
+
+    def _step_of(self, stamp_ns: int) -> int | None:
+        step, rem = divmod(stamp_ns, self.period_ns)
+        return int(step) if rem == 0 and step >= 0 else None
+
+    def _on_state(self, msg: Odometry) -> None:
+        try:
+            x, stamp = conv.msg_to_state(msg)
+        except ValueError as exc:
+            self._reject(f'state: {exc}')
+            return
+        step = self._step_of(stamp)
+        if step is None:
+            self._reject(f'state stamp {stamp} ns off the control grid')
+            return
+        self.states.setdefault(step, x)
+        self._consume()
+
+    def _on_command(self, msg: JointState) -> None:
+        try:
+            u, stamp = conv.msg_to_command(msg)
+        except ValueError as exc:
+            self._reject(f'command: {exc}')
+            return
+        step = self._step_of(stamp)
+        if step is None:
+            self._reject(f'command stamp {stamp} ns off the control grid')
+            return
+        self.commands.setdefault(step, u)
+        self._consume()
+
+    def _reject(self, reason: str) -> None:
+        self.counts['rejected'] += 1
+        self.get_logger().warning(f'ignoring {reason}', throttle_duration_sec=1.0)
+
+    def _consume(self) -> None:
+        """Insert every complete sample in order and run the updates due after each."""
+        while True:
+            k = self.next_sample
+            if k not in self.states or k not in self.commands or k + 1 not in self.states:
+                # A gap (a lost message): skip ahead once a later sample is complete.
+                later = [s for s in self.states if s > k and s + 1 in self.states and s in self.commands]
+                if not later:
+                    return
+                self.get_logger().warning(f'sample {k} incomplete; resuming at {min(later)}')
+                self.next_sample = min(later)
+                continue
+            x, u, x_next = self.states.pop(k), self.commands.pop(k), self.states[k + 1]
+            i = self.core.add_transition(x, u, x_next, k * self.dt_s)
+            self.counts['samples'] += 1
+            self.next_sample = k + 1
+            for upd in self.core.update(i):
+                self.counts['updates'] += 1
+                for ws in upd.weight_sets:
+                    self._publish_weights(ws)
+                    values = {'set': ws.set_name, 'version': ws.version, 'step': ws.step,
+                              'loss': upd.loss_after, 'loss_before': upd.loss_before,
+                              'compute_ms': upd.compute_ms, 'batch': upd.batch_size,
+                              'samples': len(self.core.buffer), **self.counts}
+                    self.pub_diag.publish(conv.diagnostics_msg(
+                        't2s_learner', values, (k + 1) * self.period_ns))
+
+    def _publish_weights(self, ws: WeightSet) -> None:
+        label = ws.header_label(version=ws.version + self.version_offset)
+        self.pub[ws.set_name].publish(conv.weights_to_msg(label, ws.tensors, ws.data))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run t2s_learner learner_node``."""
+    return run_node(LearnerNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

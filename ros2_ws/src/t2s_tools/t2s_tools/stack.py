@@ -1,0 +1,146 @@
+"""Starting and stopping the stack's nodes as child processes on a private ROS domain.
+
+Used by ``scripts/run_stack.py`` and the experiment runner. Nothing here imports rclpy; the episode
+monitor that needs it lives in :mod:`t2s_tools.monitor`.
+"""
+from __future__ import annotations
+
+import fcntl
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+#: Repository root (scripts/ lives here) when running from a source checkout.
+REPO_ROOT = Path(__file__).resolve().parents[4]
+SCRIPTS = REPO_ROOT / 'scripts'
+#: ROS domain ids handed out to private stacks (localhost-only discovery on top).
+DOMAIN_RANGE = (1, 101)
+_LOCK_DIR = Path(os.environ.get('T2S_DOMAIN_LOCK_DIR', '/tmp/t2s_domains'))
+
+
+@contextmanager
+def private_domain(domain_id: int | None = None) -> Iterator[int]:
+    """Reserve a ROS domain id for this process (a lock file per id) for the ``with`` block."""
+    _LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    candidates = [domain_id] if domain_id is not None else random.sample(
+        range(DOMAIN_RANGE[0], DOMAIN_RANGE[1] + 1), DOMAIN_RANGE[1] - DOMAIN_RANGE[0] + 1)
+    for cand in candidates:
+        fh = open(_LOCK_DIR / f'{cand}.lock', 'w')  # noqa: SIM115 - held for the block
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            if domain_id is not None:  # asked for explicitly: share it (another tool joins)
+                yield domain_id
+                return
+            continue
+        try:
+            yield cand
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            fh.close()
+        return
+    raise RuntimeError('no free ROS domain id')
+
+
+def ros_env(domain_id: int) -> dict[str, str]:
+    """Environment of a child process on ``domain_id`` with localhost-only discovery."""
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    env['PYTHONUNBUFFERED'] = '1'
+    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    return env
+
+
+def ros_args(params: dict[str, object], params_file: Path | None = None) -> list[str]:
+    """``--ros-args [--params-file F] -p name:=value ...`` for ``params``."""
+    out = ['--ros-args']
+    if params_file is not None:
+        out += ['--params-file', str(params_file)]
+    for name, value in params.items():
+        out += ['-p', f'{name}:={_param_text(value)}']
+    return out
+
+
+def _param_text(value: object) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, float):
+        return repr(value) if value == value else '.nan'
+    return str(value)
+
+
+@dataclass
+class Child:
+    """A node process started by :class:`Stack`."""
+
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+
+
+@dataclass
+class Stack:
+    """The node processes of one run; stop them with :meth:`stop` (also on errors)."""
+
+    domain_id: int
+    log_dir: Path
+    children: list[Child] = field(default_factory=list)
+
+    def start(self, name: str, script: str, args: list[str]) -> Child:
+        """Start ``scripts/<script>`` with ``args``; stdout and stderr go to ``<log_dir>/<name>.log``."""
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log_path = self.log_dir / f'{name}.log'
+        log = open(log_path, 'w')  # noqa: SIM115 - handed to the child
+        proc = subprocess.Popen([sys.executable, str(SCRIPTS / script), *args],
+                                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=ros_env(self.domain_id), start_new_session=True)
+        log.close()
+        child = Child(name, proc, log_path)
+        self.children.append(child)
+        return child
+
+    def dead(self) -> list[Child]:
+        """Children that have exited."""
+        return [c for c in self.children if c.proc.poll() is not None]
+
+    def stop(self, timeout_s: float = 5.0, last: tuple[str, ...] = ('recorder',)) -> dict[str, int]:
+        """SIGINT every child (those named in ``last`` after the others), wait, SIGKILL stragglers.
+
+        Returns {name: exit status} (negative: killed by that signal).
+        """
+        order = [c for c in self.children if c.name not in last] + \
+                [c for c in self.children if c.name in last]
+        first = [c for c in order if c.name not in last]
+        for group in (first, [c for c in order if c.name in last]):
+            for c in group:
+                if c.proc.poll() is None:
+                    try:
+                        c.proc.send_signal(signal.SIGINT)
+                    except ProcessLookupError:
+                        pass
+            deadline = time.monotonic() + timeout_s
+            for c in group:
+                try:
+                    c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    c.proc.kill()
+                    c.proc.wait()
+        return {c.name: c.proc.returncode for c in self.children}
+
+    def tail(self, name: str, lines: int = 20) -> str:
+        """Last ``lines`` lines of a child's log."""
+        for c in self.children:
+            if c.name == name and c.log_path.exists():
+                return '\n'.join(c.log_path.read_text(errors='replace').splitlines()[-lines:])
+        return ''
