@@ -1,0 +1,331 @@
+"""PyBullet planar-quadrotor plant (SPEC §1), free of ROS.
+
+The body is a PyBullet multibody with a fixed, massless base and three joints in series:
+
+    base --prismatic x--> slider_x --prismatic z--> slider_z --revolute y--> quadrotor
+
+The two sliders have zero mass and inertia, so the x and z joints carry exactly the quadrotor's
+mass ``m`` and the pitch joint (on the quadrotor's centre of mass) exactly its ``Iyy``; the joint
+coordinates are the state ``[x, z, phi]`` and their rates ``[vx, vz, vphi]`` (world frame). There
+are no collision shapes, no damping, no friction and no joint motors.
+
+Forces, re-applied at every physics substep (PyBullet clears them after each step):
+
+* thrust along the body z axis at the rotors, in the body frame: ``T1`` at ``+d`` and ``T2`` at
+  ``-d`` along the body x axis (``d = L / sqrt(2)``). A positive pitch joint angle is a right-hand
+  rotation about +y, which tilts the body z axis toward +x, so ``ddx = sin(phi) (T1 + T2) / m``;
+  the rotor that gives ``ddphi = (T2 - T1) d / Iyy`` (the convention of ``model.py``) is then the
+  one on the body's -x side, i.e. ``T2`` at ``-d``. (Seen from +y, +x is on the left, so T1 is the
+  left and T2 the right rotor in that view.)
+* gravity ``-g`` along world z (PyBullet gravity on the true mass);
+* the disturbance as a world-frame force ``m_true a_w`` along x through the centre of mass.
+
+Control inputs and ``a_w`` are held constant over a control step (zero-order hold); ``a_w`` is
+drawn once per control step at the step's start time.
+
+PyBullet integrates with semi-implicit (symplectic) Euler, ``v += a dt; q += v dt``: the body
+follows that scheme applied to ``model.accelerations`` to round-off (~1e-15). Against the exact
+solution (``model.rk4_step`` at the physics rate), velocities are exact while the acceleration is
+constant, and positions run ahead by ``a dt_phys t / 2`` along the acceleration: 3.9e-4 m in free
+fall over one 20 ms control step at 250 Hz. Raising physics_rate_hz shrinks it proportionally.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from t2s_common.core.disturbance import Disturbance
+from t2s_common.core.model import NU, NX, PlantParams, StateIdx
+
+#: Lower bounds of the initial state [x, vx, z, vz, phi, vphi] (SPEC §1).
+INITIAL_STATE_LOW: np.ndarray = np.array([-1.0, -0.1, 0.5, -0.1, -0.2, -0.1])
+#: Upper bounds of the initial state [x, vx, z, vz, phi, vphi] (SPEC §1).
+INITIAL_STATE_HIGH: np.ndarray = np.array([1.0, 0.1, 1.5, 0.1, 0.2, 0.1])
+
+#: PyBullet link (and joint) index of each generalized coordinate; the quadrotor is the last link.
+_JOINT_X, _JOINT_Z, _JOINT_PHI = 0, 1, 2
+_JOINTS = [_JOINT_X, _JOINT_Z, _JOINT_PHI]
+_BODY_LINK = _JOINT_PHI
+#: State indices of (position, velocity) of each joint, in joint order.
+_JOINT_STATE_IDX = ((StateIdx.X, StateIdx.VX), (StateIdx.Z, StateIdx.VZ),
+                    (StateIdx.PHI, StateIdx.VPHI))
+#: Roll and yaw inertia of the visual body (kg m^2); they do not enter the planar dynamics.
+_IXX_KGM2 = 1.4e-5
+_IZZ_KGM2 = 2.17e-5
+
+
+def sample_initial_state(rng: np.random.Generator) -> np.ndarray:
+    """Uniform initial state of SPEC §1, shape (6,), drawn in the order x, vx, z, vz, phi, vphi."""
+    return rng.uniform(INITIAL_STATE_LOW, INITIAL_STATE_HIGH)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Timing of the simulator."""
+
+    physics_rate_hz: float = 250.0
+    """PyBullet step rate; an integer multiple of control_rate_hz."""
+    control_rate_hz: float = 50.0
+    """Rate of :meth:`Simulator.step`; input and a_w are held over one control period."""
+    duration_s: float = 20.0
+    """Episode length; :attr:`Simulator.done` after duration_s * control_rate_hz steps."""
+    gui: bool = False
+    """Open the PyBullet GUI instead of a headless (DIRECT) client."""
+
+    def __post_init__(self) -> None:
+        for name in ('physics_rate_hz', 'control_rate_hz', 'duration_s'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f'SimConfig.{name} must be finite and > 0, got {value!r}')
+        ratio = self.physics_rate_hz / self.control_rate_hz
+        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
+            raise ValueError(
+                'SimConfig.physics_rate_hz must be an integer multiple of control_rate_hz, got '
+                f'{self.physics_rate_hz!r} and {self.control_rate_hz!r}')
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control step."""
+        return int(round(self.physics_rate_hz / self.control_rate_hz))
+
+    @property
+    def physics_dt_s(self) -> float:
+        """Physics step, s."""
+        return 1.0 / self.physics_rate_hz
+
+    @property
+    def control_dt_s(self) -> float:
+        """Control period, s."""
+        return 1.0 / self.control_rate_hz
+
+    @property
+    def n_steps(self) -> int:
+        """Control steps per episode, the smallest k with k >= duration_s * control_rate_hz."""
+        steps = self.duration_s * self.control_rate_hz
+        return max(1, int(math.ceil(steps - 1e-9 * steps)))
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """Outcome of one :meth:`Simulator.step`."""
+
+    state: np.ndarray
+    """State [x, vx, z, vz, phi, vphi] at the end of the step, shape (6,)."""
+    applied_u: np.ndarray
+    """Thrusts [T1, T2] actually applied (after clipping), N, shape (2,)."""
+    clipped: bool
+    """Whether any component of the command was outside the thrust bounds."""
+    a_w: float
+    """Disturbance acceleration applied over the step (deterministic + noise), m/s^2."""
+    a_w_deterministic: float
+    """Deterministic part of a_w, m/s^2."""
+    mass_kg: float
+    """True mass of the plant over the step, kg."""
+    t_s: float
+    """Time at the start of the step, s."""
+    step: int
+    """Index k of the step (t_s = k / control_rate_hz)."""
+
+
+class Simulator:
+    """The planar quadrotor in a private PyBullet client; one verb, :meth:`step`.
+
+    Args:
+        config: timing.
+        plant: true physical parameters (mass, inertia, arm, gravity, thrust bounds).
+        disturbance: the seeded disturbance; :meth:`step` draws one sample from it per step.
+    """
+
+    def __init__(self, config: SimConfig, plant: PlantParams, disturbance: Disturbance) -> None:
+        self._config = config
+        self._plant = plant
+        self._disturbance = disturbance
+        self._client = p.connect(p.GUI if config.gui else p.DIRECT)
+        if self._client < 0:
+            raise RuntimeError('could not connect to PyBullet')
+        self._closed = False
+        cid = self._client
+        try:
+            p.setGravity(0.0, 0.0, -plant.gravity_mps2, physicsClientId=cid)
+            p.setPhysicsEngineParameter(fixedTimeStep=config.physics_dt_s, numSubSteps=0,
+                                        deterministicOverlappingPairs=1, physicsClientId=cid)
+            self._body = self._build_body()
+            self._mass_kg = plant.mass_kg
+            # Body-frame rotor positions of T1 and T2 (see the module docstring for the sign).
+            self._rotor_pos_m = ((plant.moment_arm_m, 0.0, 0.0), (-plant.moment_arm_m, 0.0, 0.0))
+            self._step_index = 0
+            self.reset(np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
+        except Exception:
+            self.close()
+            raise
+
+    def _build_body(self) -> int:
+        cid = self._client
+        visual = -1
+        if self._config.gui:
+            arm = self._plant.arm_length_m
+            visual = p.createVisualShape(p.GEOM_BOX, halfExtents=[arm, arm, 0.01],
+                                         rgbaColor=[0.2, 0.4, 0.9, 1.0], physicsClientId=cid)
+        n = len(_JOINTS)
+        body = p.createMultiBody(
+            baseMass=0.0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=-1,
+            basePosition=[0.0, 0.0, 0.0], baseOrientation=[0.0, 0.0, 0.0, 1.0],
+            linkMasses=[0.0, 0.0, self._plant.mass_kg],
+            linkCollisionShapeIndices=[-1] * n,
+            linkVisualShapeIndices=[-1, -1, visual],
+            linkPositions=[[0.0, 0.0, 0.0]] * n,
+            linkOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
+            linkInertialFramePositions=[[0.0, 0.0, 0.0]] * n,
+            linkInertialFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
+            linkParentIndices=[0, 1, 2],
+            linkJointTypes=[p.JOINT_PRISMATIC, p.JOINT_PRISMATIC, p.JOINT_REVOLUTE],
+            linkJointAxis=[[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]],
+            physicsClientId=cid)
+        p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0,
+                         activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=cid)
+        for link in _JOINTS:
+            p.changeDynamics(body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                             lateralFriction=0.0, maxJointVelocity=1e6, physicsClientId=cid)
+        # Joints start with velocity motors that would hold them: switch them off.
+        p.setJointMotorControlArray(body, _JOINTS, p.VELOCITY_CONTROL, targetVelocities=[0.0] * n,
+                                    forces=[0.0] * n, physicsClientId=cid)
+        return body
+
+    # ----------------------------------------------------------------------------- properties
+    @property
+    def config(self) -> SimConfig:
+        """Timing of this simulator."""
+        return self._config
+
+    @property
+    def plant(self) -> PlantParams:
+        """True parameters (nominal mass; see :attr:`mass_kg` for the current one)."""
+        return self._plant
+
+    @property
+    def disturbance(self) -> Disturbance:
+        """The disturbance applied to the plant."""
+        return self._disturbance
+
+    @property
+    def t_s(self) -> float:
+        """Current time (start of the next step), s."""
+        return self._step_index / self._config.control_rate_hz
+
+    @property
+    def step_index(self) -> int:
+        """Index of the next step (number of steps since :meth:`reset`)."""
+        return self._step_index
+
+    @property
+    def done(self) -> bool:
+        """Whether the episode's duration_s * control_rate_hz steps have been run."""
+        return self._step_index >= self._config.n_steps
+
+    @property
+    def mass_kg(self) -> float:
+        """Current true mass of the body, kg."""
+        return self._mass_kg
+
+    @property
+    def physics_client_id(self) -> int:
+        """Id of this simulator's PyBullet client."""
+        return self._client
+
+    # ----------------------------------------------------------------------------- verbs
+    def reset(self, x0: np.ndarray) -> None:
+        """Put the body at state ``x0`` (6,) and restart time and the step count at 0.
+
+        The true mass is set back to its value at t = 0. Until the first :meth:`reset` the body
+        sits at ``[0, 0, 1, 0, 0, 0]``.
+
+        Raises:
+            ValueError: ``x0`` of the wrong size or not finite.
+        """
+        x = np.asarray(x0, dtype=float).reshape(-1)
+        if x.size != NX or not np.all(np.isfinite(x)):
+            raise ValueError(f'x0 must be {NX} finite values, got {x0!r}')
+        for joint, (i_pos, i_vel) in zip(_JOINTS, _JOINT_STATE_IDX):
+            p.resetJointState(self._body, joint, targetValue=float(x[i_pos]),
+                              targetVelocity=float(x[i_vel]), physicsClientId=self._client)
+        self._step_index = 0
+        self._set_mass(self._plant.mass_kg * self._disturbance.mass_factor(0.0))
+
+    def state(self) -> np.ndarray:
+        """Current state [x, vx, z, vz, phi, vphi] read from PyBullet, shape (6,)."""
+        joints = p.getJointStates(self._body, _JOINTS, physicsClientId=self._client)
+        x = np.empty(NX)
+        for (pos, vel, _, _), (i_pos, i_vel) in zip(joints, _JOINT_STATE_IDX):
+            x[i_pos] = pos
+            x[i_vel] = vel
+        return x
+
+    def step(self, u: np.ndarray) -> StepResult:
+        """Apply thrusts ``u = [T1, T2]`` (N) for one control period and advance time.
+
+        The command is clipped to [thrust_min_n, thrust_max_n] per side; ``a_w`` is sampled once at
+        the step's start time and, like the command, held over all physics substeps.
+
+        Raises:
+            ValueError: ``u`` not of size 2 or not finite (nothing is applied).
+        """
+        cmd = np.asarray(u, dtype=float).reshape(-1)
+        if cmd.size != NU or not np.all(np.isfinite(cmd)):
+            raise ValueError(f'u must be {NU} finite thrusts, got {u!r}')
+        applied = np.clip(cmd, self._plant.thrust_min_n, self._plant.thrust_max_n)
+        clipped = bool(np.any(applied != cmd))
+
+        k = self._step_index
+        t_s = self.t_s
+        mass_kg = self._plant.mass_kg * self._disturbance.mass_factor(t_s)
+        if mass_kg != self._mass_kg:
+            self._set_mass(mass_kg)
+        a_w_det = self._disturbance.deterministic(t_s)
+        a_w = self._disturbance.sample(t_s)
+        force_x_n = mass_kg * a_w
+
+        cid, body = self._client, self._body
+        thrust_1 = [0.0, 0.0, float(applied[0])]
+        thrust_2 = [0.0, 0.0, float(applied[1])]
+        for _ in range(self._config.substeps):
+            # applyExternalForce maps LINK_FRAME forces (and WORLD_FRAME positions) with the link's
+            # cached world transform, which stepSimulation leaves at the pose of the *start* of
+            # the step it took; recompute it so the forces act at the current pose.
+            com_world = p.getLinkState(body, _BODY_LINK, computeForwardKinematics=1,
+                                       physicsClientId=cid)[0]
+            p.applyExternalForce(body, _BODY_LINK, thrust_1, self._rotor_pos_m[0], p.LINK_FRAME,
+                                 physicsClientId=cid)
+            p.applyExternalForce(body, _BODY_LINK, thrust_2, self._rotor_pos_m[1], p.LINK_FRAME,
+                                 physicsClientId=cid)
+            if force_x_n != 0.0:  # through the centre of mass: no torque
+                p.applyExternalForce(body, _BODY_LINK, [force_x_n, 0.0, 0.0], com_world,
+                                     p.WORLD_FRAME, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+        self._step_index = k + 1
+        return StepResult(state=self.state(), applied_u=applied, clipped=clipped, a_w=a_w,
+                          a_w_deterministic=a_w_det, mass_kg=mass_kg, t_s=t_s, step=k)
+
+    def close(self) -> None:
+        """Disconnect the PyBullet client (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            p.disconnect(physicsClientId=self._client)
+
+    def __enter__(self) -> Simulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _set_mass(self, mass_kg: float) -> None:
+        """Set the body's mass; its inertia stays the plant's (PyBullet zeroes it on a mass change,
+        so it is set again after)."""
+        cid = self._client
+        p.changeDynamics(self._body, _BODY_LINK, mass=mass_kg, physicsClientId=cid)
+        p.changeDynamics(self._body, _BODY_LINK,
+                         localInertiaDiagonal=[_IXX_KGM2, self._plant.iyy_kgm2, _IZZ_KGM2],
+                         physicsClientId=cid)
+        self._mass_kg = mass_kg
