@@ -68,7 +68,10 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
             'duration_s': float(args.duration), 'horizon_s': float(args.horizon_s),
             'disturbance': args.disturbance, 'protocol': args.protocol, **dist}
     learner = {'method': args.method, 'seed': int(args.seed)}
-    for table, values in ((SIM_PARAMS, sim), (CONTROLLER_PARAMS, ctrl), (LEARNER_PARAMS, learner)):
+    checks = [(SIM_PARAMS, sim), (CONTROLLER_PARAMS, ctrl)]
+    if load_method(args.method).network is not None:
+        checks.append((LEARNER_PARAMS, learner))
+    for table, values in checks:
         validate(table, {**defaults(table), **values})
     return {'sim': sim, 'controller': ctrl, 'learner': learner}
 
@@ -81,7 +84,12 @@ def run(args: argparse.Namespace) -> dict:
     from t2s_tools.monitor import EpisodeMonitor
     from t2s_tools.stack import REPO_ROOT, Stack, private_domain, ros_args
 
+    from t2s_common.core.config import config_dir
+
     params = node_params(args)
+    pfile = {name: config_dir(pkg, __import__(pkg).__file__) / f'{name}_node.yaml'
+             for name, pkg in (('sim', 't2s_sim'), ('controller', 't2s_controller'),
+                               ('learner', 't2s_learner'))}
     learns = load_method(args.method).network is not None
     stamp = time.strftime('%Y%m%d-%H%M%S')
     log_dir = Path(args.log_dir or REPO_ROOT / 'runs' / f'{stamp}-{args.method}-{args.seed}')
@@ -102,11 +110,13 @@ def run(args: argparse.Namespace) -> dict:
                 record.parent.mkdir(parents=True, exist_ok=True)
                 stack.start('recorder', 'record.py', ['-o', str(record)])
                 n_subs += 1
-            stack.start('controller', 'controller_node.py', ros_args(params['controller']))
+            stack.start('controller', 'controller_node.py',
+                        ros_args(params['controller'], pfile['controller']))
             if learns:
-                stack.start('learner', 'learner_node.py', ros_args(params['learner']))
+                stack.start('learner', 'learner_node.py',
+                            ros_args(params['learner'], pfile['learner']))
             stack.start('sim', 'sim_node.py',
-                        ros_args({**params['sim'], 'wait_subscribers': n_subs}))
+                        ros_args({**params['sim'], 'wait_subscribers': n_subs}, pfile['sim']))
             deadline = t_start + args.timeout
             while not monitor.done:
                 executor.spin_once(timeout_sec=0.05)

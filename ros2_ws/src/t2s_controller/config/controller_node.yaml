@@ -1,0 +1,34 @@
+# Parameters of controller_node (defaults; override with --ros-args -p name:=value).
+# Declared with these defaults and descriptions in t2s_controller/controller_node.py (a test keeps them equal).
+controller_node:
+  ros__parameters:
+    # method: nominal, neural, t2s_no_time, t2s_one_scale, t2s, oracle
+    method: 'nominal'
+    # reference: stabilization, circle, figure8
+    task: 'stabilization'
+    # lockstep (wait for due weight updates) or realtime (never wait)
+    mode: 'lockstep'
+    # episode length (s); states at or after it are not answered
+    duration_s: 20.0
+    # rate of the states this node answers
+    control_rate_hz: 50.0
+    # MPC shooting intervals N
+    horizon_steps: 20
+    # MPC prediction horizon t_p (s)
+    horizon_s: 1.0
+    # CasADi conic plugin of the condensed QP
+    qp_solver: 'daqp'
+    # Gauss-Newton iterations of a cold start
+    init_iterations: 10
+    # lockstep: longest wall-time wait for a due weight update
+    weight_timeout_s: 5.0
+    # true disturbance (oracle only): none, linear, periodic, polynomial, linear_step, payload
+    disturbance: 'periodic'
+    # true disturbance protocol (oracle only)
+    protocol: 'scaled'
+    # true amplitude (oracle only); NaN = protocol default
+    amplitude: .nan
+    # true period (oracle only); NaN = protocol default
+    period_s: .nan
+    # true slope (oracle only); NaN = protocol default
+    slope: .nan

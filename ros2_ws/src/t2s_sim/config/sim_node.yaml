@@ -1,0 +1,38 @@
+# Parameters of sim_node (defaults; override with --ros-args -p name:=value).
+# Declared with these defaults and descriptions in t2s_sim/sim_node.py (a test keeps them equal).
+sim_node:
+  ros__parameters:
+    # lockstep (simulator is the clock) or realtime (wall-clock paced)
+    mode: 'lockstep'
+    # episode length in seconds of sim time
+    duration_s: 20.0
+    # PyBullet step rate (an integer multiple of the control rate)
+    physics_rate_hz: 250.0
+    # rate of states and commands
+    control_rate_hz: 50.0
+    # episode seed: initial state and disturbance noise
+    seed: 42
+    # disturbance kind: none, linear, periodic, polynomial, linear_step, payload
+    disturbance: 'periodic'
+    # disturbance magnitudes: scaled (x100, default) or paper
+    protocol: 'scaled'
+    # disturbance amplitude A (m/s^2); NaN = protocol default
+    amplitude: .nan
+    # disturbance period T (s); NaN = protocol default
+    period_s: .nan
+    # linear slope kappa (m/s^3); NaN = protocol default
+    slope: .nan
+    # disturbance noise sigma (m/s^2); NaN = protocol default
+    noise_std: .nan
+    # state subscribers to wait for before step 0
+    wait_subscribers: 1
+    # give up waiting for subscribers after this long (wall s)
+    startup_timeout_s: 60.0
+    # lockstep: wall time to wait for a command before failsafe
+    command_timeout_s: 2.0
+    # lockstep: re-publish the waiting state this often (wall s)
+    resend_period_s: 0.2
+    # lockstep: consecutive timeouts that end the episode
+    max_timeouts: 5
+    # realtime: steps to hold the last command before failsafe
+    hold_steps: 5
