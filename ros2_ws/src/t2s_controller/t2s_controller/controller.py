@@ -18,7 +18,7 @@ from t2s_common.core.methods import MethodConfig, required_versions
 from t2s_common.core.model import PlantParams
 from t2s_common.core.reference import Reference
 from t2s_common.core.residual import (SET_NAMES, WeightSet, casadi_residual_jac_map,
-                                      time_embedding, validate_weight_set)
+                                      time_embedding_batch, validate_weight_set)
 from t2s_controller.mpc import Mpc, MpcConfig, MpcResult
 
 
@@ -66,7 +66,7 @@ class Controller:
             embed = spec.embed_dim
             self.mpc = Mpc(mpc_config, plant, self.reference.horizon,
                            residual=casadi_residual_jac_map(spec, mpc_config.horizon_steps),
-                           embedding=lambda t: time_embedding(t, embed),
+                           embedding=lambda t: time_embedding_batch(t, embed),
                            n_params=spec.n_params, stage_params=stage_params)
             self._slices = spec.set_slices()
         self.versions = {name: -1 for name in SET_NAMES} if spec is not None else {}

@@ -33,7 +33,6 @@ from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS, make_distu
 from t2s_common.core.methods import METHODS, load_method
 from t2s_common.core.model import PlantParams, StateIdx
 from t2s_common.core.reference import TASKS
-from t2s_common.core.residual import WeightSet, parse_header
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import ParamSpec, declare, nan_or, non_negative, one_of, positive
@@ -146,11 +145,7 @@ class ControllerNode(Node):
 
     def _on_weights(self, msg: Float32MultiArray) -> None:
         try:
-            label, tensors, data = conv.msg_to_weights(msg)
-            header = parse_header(label)
-            ws = WeightSet(set_name=header['set'], version=header['version'], step=header['step'],
-                           method=header['method'], arch=header['arch'], tensors=tensors, data=data)
-            reason = self.core.offer(ws)
+            reason = self.core.offer(conv.msg_to_weights(msg))
         except (ValueError, KeyError, TypeError) as exc:
             reason = f'malformed weight message: {exc}'
         if reason is not None:

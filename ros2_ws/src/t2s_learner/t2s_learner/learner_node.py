@@ -13,7 +13,7 @@
 """
 from __future__ import annotations
 
-import time
+import dataclasses
 
 import numpy as np
 import torch
@@ -140,8 +140,9 @@ class LearnerNode(Node):
                         't2s_learner', values, (k + 1) * self.period_ns))
 
     def _publish_weights(self, ws: WeightSet) -> None:
-        label = ws.header_label(version=ws.version + self.version_offset)
-        self.pub[ws.set_name].publish(conv.weights_to_msg(label, ws.tensors, ws.data))
+        if self.version_offset:
+            ws = dataclasses.replace(ws, version=ws.version + self.version_offset)
+        self.pub[ws.set_name].publish(conv.weights_to_msg(ws))
 
 
 def main(args: list[str] | None = None) -> int:

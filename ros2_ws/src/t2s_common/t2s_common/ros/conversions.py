@@ -15,6 +15,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from t2s_common.core import topics
 from t2s_common.core.model import NU, NX, InputIdx, StateIdx
+from t2s_common.core.residual import WeightSet
 
 COMMAND_NAMES = ('T1', 'T2')
 
@@ -136,45 +137,20 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def weights_to_msg(label: str, tensors: list[tuple[str, tuple[int, ...]]],
-                   data: np.ndarray) -> Float32MultiArray:
-    """Weight set -> Float32MultiArray: dim[0] the header label, dim[1:] one entry per tensor."""
+def weights_to_msg(ws: WeightSet) -> Float32MultiArray:
+    """Weight set -> Float32MultiArray (layout: docs/interfaces.md, :meth:`WeightSet.layout_dims`)."""
     msg = Float32MultiArray()
-    data = np.asarray(data, dtype=np.float32).ravel()
-    dims = [MultiArrayDimension(label=label, size=int(data.size), stride=int(data.size))]
-    offset = 0
-    for name, shape in tensors:
-        count = int(np.prod(shape))
-        dims.append(MultiArrayDimension(label=f'{name}:{"x".join(str(s) for s in shape)}',
-                                        size=count, stride=offset))
-        offset += count
-    msg.layout.dim = dims
+    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
+                      for label, size, stride in ws.layout_dims()]
     msg.layout.data_offset = 0
-    msg.data = array.array('f', data.tobytes())
+    msg.data = array.array('f', np.ascontiguousarray(ws.data, dtype=np.float32).tobytes())
     return msg
 
 
-def msg_to_weights(msg: Float32MultiArray) -> tuple[str, list[tuple[str, tuple[int, ...]]], np.ndarray]:
-    """Float32MultiArray -> (header label, tensors [(name, shape)], data float32). ValueError if malformed."""
-    dims = list(msg.layout.dim)
-    if not dims:
-        raise ValueError('weight message has no layout header')
+def msg_to_weights(msg: Float32MultiArray) -> WeightSet:
+    """Float32MultiArray -> WeightSet. Raises ValueError if the layout is malformed."""
+    if msg.layout.data_offset != 0:
+        raise ValueError(f'weight message data_offset {msg.layout.data_offset} is not 0')
     data = np.frombuffer(bytes(msg.data), dtype=np.float32) if isinstance(msg.data, array.array) \
         else np.asarray(msg.data, dtype=np.float32)
-    if dims[0].size != data.size:
-        raise ValueError(f'weight message header says {dims[0].size} values, data has {data.size}')
-    tensors = []
-    offset = 0
-    for d in dims[1:]:
-        name, _, shape_txt = d.label.rpartition(':')
-        try:
-            shape = tuple(int(s) for s in shape_txt.split('x'))
-        except ValueError:
-            raise ValueError(f'weight tensor label {d.label!r} has no shape') from None
-        if int(np.prod(shape)) != d.size or d.stride != offset:
-            raise ValueError(f'weight tensor {d.label!r}: size/offset {d.size}/{d.stride} inconsistent')
-        tensors.append((name, shape))
-        offset += d.size
-    if offset != data.size:
-        raise ValueError(f'weight tensors cover {offset} values, data has {data.size}')
-    return dims[0].label, tensors, data
+    return WeightSet.from_layout([(d.label, d.size, d.stride) for d in msg.layout.dim], data)
