@@ -1,0 +1,281 @@
+"""The six methods of SPEC §5 as named parameter sets (``config/methods.yaml``), and the lockstep
+update timing of Algorithm 1.
+
+Lockstep semantics: sample i = (x_i, u_i, x_{i+1}) exists once state i+1 has been observed. After
+sample i is inserted, each schedule (in order: fast before slow) with ``i % every_steps == 0`` runs
+on samples 0..i; its result is used by the controller from control step i+1 on. Each parameter set
+('fast', 'slow') has its own version counter, 0 for the initial weights; an update touching both
+sets increments both.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+from t2s_common.core.residual import SET_NAMES, NetworkSpec
+
+#: Method names, in the order of SPEC §5.
+METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
+#: Batch selection modes of an update.
+BATCH_MODES: tuple[str, str] = ('latest', 'uniform')
+METHODS_FILE = 'methods.yaml'
+
+
+@dataclass(frozen=True)
+class UpdateSchedule:
+    """One periodic learner update (a row of Algorithm 1)."""
+
+    sets: tuple[str, ...]
+    """Parameter sets trained: ('fast',), ('slow',) or ('fast', 'slow') for all parameters."""
+    every_steps: int
+    """Period in control steps: runs after sample i when ``i % every_steps == 0``."""
+    batch_size: int
+    """Batch size B (capped by the number of samples in the buffer)."""
+    batch_mode: str
+    """'latest' (the newest B samples) or 'uniform' (uniform without replacement over the buffer)."""
+    lr: float
+    """Adam learning rate."""
+    iterations: int
+    """Adam steps per update, all on the same batch."""
+
+    def __post_init__(self) -> None:
+        sets = (self.sets,) if isinstance(self.sets, str) else tuple(self.sets)
+        if not sets or len(set(sets)) != len(sets) or any(s not in SET_NAMES for s in sets):
+            raise ValueError(f'UpdateSchedule.sets must be distinct names from {SET_NAMES}, got {self.sets!r}')
+        object.__setattr__(self, 'sets', tuple(s for s in SET_NAMES if s in sets))  # canonical order
+        for name in ('every_steps', 'batch_size', 'iterations'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f'UpdateSchedule.{name} must be an integer >= 1, got {value!r}')
+        if self.batch_mode not in BATCH_MODES:
+            raise ValueError(f'UpdateSchedule.batch_mode must be one of {BATCH_MODES}, got {self.batch_mode!r}')
+        try:
+            lr = float(self.lr)
+        except (TypeError, ValueError):
+            lr = math.nan
+        if isinstance(self.lr, bool) or not (math.isfinite(lr) and lr > 0.0):
+            raise ValueError(f'UpdateSchedule.lr must be a finite number > 0, got {self.lr!r}')
+        object.__setattr__(self, 'lr', lr)
+
+    @property
+    def key(self) -> str:
+        """Selector of this schedule in overrides: 'fast', 'slow' or 'fast+slow'."""
+        return '+'.join(self.sets)
+
+    def is_due(self, sample_index: int) -> bool:
+        """Whether this update runs right after sample ``sample_index`` was inserted."""
+        return sample_index >= 0 and sample_index % self.every_steps == 0
+
+    def count_before(self, step: int) -> int:
+        """Number of these updates usable at control step ``step`` (those after samples 0..step-1)."""
+        return 0 if step <= 0 else (step - 1) // self.every_steps + 1
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """A named method: residual network (if any), update schedules, oracle flag."""
+
+    name: str
+    """Method name (a key of methods.yaml)."""
+    network: NetworkSpec | None
+    """Residual network, or None for no residual (nominal, oracle)."""
+    schedules: tuple[UpdateSchedule, ...]
+    """Learner updates, applied in this order when several are due after the same sample."""
+    oracle: bool
+    """The MPC model includes the true deterministic disturbance (and mass); SPEC §5 item 6."""
+    zero_output_init: bool
+    """Zero the output layer at initialisation (initial residual exactly 0)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, 'schedules', tuple(self.schedules))
+        object.__setattr__(self, 'oracle', bool(self.oracle))
+        object.__setattr__(self, 'zero_output_init', bool(self.zero_output_init))
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f'MethodConfig.name must be a non-empty string, got {self.name!r}')
+        if self.schedules and self.network is None:
+            raise ValueError(f'method {self.name!r} has update schedules but no network')
+        keys = [s.key for s in self.schedules]
+        if len(set(keys)) != len(keys):
+            raise ValueError(f'method {self.name!r} has two schedules for the same sets: {keys}')
+
+    @property
+    def learns(self) -> bool:
+        """Whether the method has a network that is trained online."""
+        return self.network is not None and bool(self.schedules)
+
+    def due_schedules(self, sample_index: int) -> list[UpdateSchedule]:
+        """The schedules that run after sample ``sample_index``, in order."""
+        return [s for s in self.schedules if s.is_due(sample_index)]
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading
+# ----------------------------------------------------------------------------------------------
+def config_dir() -> Path:
+    """Directory holding methods.yaml: the package source tree (source or editable install), else
+    the colcon share directory."""
+    source = Path(__file__).resolve().parents[2] / 'config'
+    if (source / METHODS_FILE).is_file():
+        return source
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        share = Path(get_package_share_directory('t2s_common')) / 'config'
+        if (share / METHODS_FILE).is_file():
+            return share
+    except Exception:  # ament_index missing or package not installed: report below
+        pass
+    raise FileNotFoundError(f'{METHODS_FILE} not found next to the package ({source}) nor in the '
+                            't2s_common share directory')
+
+
+def _read_methods(path: str | Path | None) -> dict[str, Any]:
+    path = Path(path) if path is not None else config_dir() / METHODS_FILE
+    with open(path, encoding='utf-8') as f:
+        doc = yaml.safe_load(f)
+    if not isinstance(doc, dict) or not isinstance(doc.get('methods'), dict):
+        raise ValueError(f'{path}: expected a mapping with a "methods" mapping')
+    return doc['methods']
+
+
+def _expand_dotted(overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """{'a.b': 1, 'a': {'c': 2}} -> {'a': {'b': 1, 'c': 2}}."""
+    out: dict[str, Any] = {}
+    for key, value in overrides.items():
+        parts = str(key).split('.')
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f'override {key!r} conflicts with another override')
+        if isinstance(value, Mapping):
+            value = _expand_dotted(value)
+            existing = node.get(parts[-1])
+            if isinstance(existing, dict):
+                existing.update(value)
+                continue
+        node[parts[-1]] = value
+    return out
+
+
+def _check_keys(where: str, given: Mapping[str, Any], allowed: tuple[str, ...]) -> None:
+    unknown = sorted(set(given) - set(allowed))
+    if unknown:
+        raise ValueError(f'{where}: unknown key(s) {unknown}; allowed: {list(allowed)}')
+
+
+_METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init')
+_NETWORK_KEYS = ('hidden', 'use_time', 'embed_dim', 'n_out')
+_SCHEDULE_KEYS = ('sets', 'every_steps', 'batch_size', 'batch_mode', 'lr', 'iterations')
+
+
+def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    raw = copy.deepcopy(raw)
+    ov = _expand_dotted(overrides)
+    _check_keys(f'overrides of method {name!r}', ov, _METHOD_KEYS)
+    for key in ('oracle', 'zero_output_init'):
+        if key in ov:
+            raw[key] = ov[key]
+    if 'network' in ov:
+        if ov['network'] is None or raw.get('network') is None:
+            raw['network'] = ov['network']
+        else:
+            _check_keys(f'network overrides of method {name!r}', ov['network'], _NETWORK_KEYS)
+            raw['network'] = {**raw['network'], **ov['network']}
+    if 'schedules' in ov:
+        sched = ov['schedules']
+        if isinstance(sched, (list, tuple)):
+            raw['schedules'] = list(sched)
+        elif isinstance(sched, Mapping):
+            current = [dict(s) for s in raw.get('schedules') or []]
+            keys = ['+'.join(s for s in SET_NAMES if s in c.get('sets', ())) for c in current]
+            for sel, patch in sched.items():
+                sel_s = str(sel)
+                if sel_s.isdigit() and int(sel_s) < len(current):
+                    idx = int(sel_s)
+                elif sel_s in keys:
+                    idx = keys.index(sel_s)
+                else:
+                    raise ValueError(f'method {name!r} has no schedule {sel!r}; select by index '
+                                     f'0..{len(current) - 1} or by sets {keys}')
+                if not isinstance(patch, Mapping):
+                    raise ValueError(f'override of schedule {sel!r} of method {name!r} must be a mapping')
+                _check_keys(f'schedule {sel!r} overrides of method {name!r}', patch, _SCHEDULE_KEYS)
+                current[idx].update(patch)
+            raw['schedules'] = current
+        else:
+            raise ValueError(f'schedules override of method {name!r} must be a list or a mapping')
+    return raw
+
+
+def method_from_dict(name: str, raw: Mapping[str, Any]) -> MethodConfig:
+    """Build a :class:`MethodConfig` from one ``methods.<name>`` mapping of methods.yaml."""
+    _check_keys(f'method {name!r}', raw, _METHOD_KEYS)
+    net_raw = raw.get('network')
+    network = None
+    if net_raw is not None:
+        if not isinstance(net_raw, Mapping):
+            raise ValueError(f'network of method {name!r} must be a mapping or null')
+        _check_keys(f'network of method {name!r}', net_raw, _NETWORK_KEYS)
+        try:
+            network = NetworkSpec(**net_raw)
+        except TypeError as err:
+            raise ValueError(f'network of method {name!r}: {err}') from None
+    schedules = []
+    for k, s in enumerate(raw.get('schedules') or []):
+        if not isinstance(s, Mapping):
+            raise ValueError(f'schedule {k} of method {name!r} must be a mapping')
+        _check_keys(f'schedule {k} of method {name!r}', s, _SCHEDULE_KEYS)
+        missing = sorted(set(_SCHEDULE_KEYS) - set(s))
+        if missing:
+            raise ValueError(f'schedule {k} of method {name!r} misses {missing}')
+        schedules.append(UpdateSchedule(**s))
+    return MethodConfig(name=name, network=network, schedules=tuple(schedules),
+                        oracle=raw.get('oracle', False), zero_output_init=raw.get('zero_output_init', False))
+
+
+def load_method(name: str, overrides: Mapping[str, Any] | None = None,
+                path: str | Path | None = None) -> MethodConfig:
+    """Load method ``name`` from methods.yaml, with optional layered overrides.
+
+    Args:
+        name: one of :data:`METHODS` (or another method defined in the file at ``path``).
+        overrides: nested or dotted keys over the YAML entry, e.g. ``{'network.hidden': [32, 32]}``,
+            ``{'schedules': {'fast': {'lr': 1e-3}, 'slow': {'lr': 1e-2}}}`` (schedules selected by
+            their sets 'fast' / 'slow' / 'fast+slow' or by index; a list replaces all schedules).
+        path: methods.yaml to read instead of the package's.
+
+    Raises:
+        ValueError: unknown method, unknown override key, or invalid value.
+    """
+    methods = _read_methods(path)
+    if name not in methods:
+        raise ValueError(f'unknown method {name!r}; known methods: {sorted(methods)}')
+    raw = methods[name] or {}
+    if overrides:
+        raw = _apply_overrides(name, raw, overrides)
+    return method_from_dict(name, raw)
+
+
+def required_versions(method: MethodConfig | str, step: int) -> dict[str, int]:
+    """Version of each weight set the controller must be using at control step ``step`` (>= 0).
+
+    Under the lockstep semantics the updates after samples 0..step-1 have arrived. Methods
+    without a network have no weight sets and give ``{}``.
+    """
+    if isinstance(method, str):
+        method = load_method(method)
+    if isinstance(step, bool) or int(step) != step or step < 0:
+        raise ValueError(f'control step must be an integer >= 0, got {step!r}')
+    if method.network is None:
+        return {}
+    versions = {s: 0 for s in SET_NAMES}
+    for schedule in method.schedules:
+        n = schedule.count_before(int(step))
+        for s in schedule.sets:
+            versions[s] += n
+    return versions

@@ -1,0 +1,322 @@
+"""Learner core (ROS-free): training samples, the data buffer and the scheduled residual updates.
+
+One verb: after inserting sample i with :meth:`Learner.add_transition`, :meth:`Learner.update` runs
+the schedules due after sample i (Algorithm 1, see :mod:`t2s_common.core.methods`) and returns the
+new weight sets to publish. The learner node and the ROS-free reference loop call the same code.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from t2s_common.core.methods import MethodConfig, UpdateSchedule
+from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams, accelerations
+from t2s_common.core.residual import (
+    SET_NAMES, NetworkSpec, WeightSet, flatten_params, make_torch_module, network_input, time_embedding)
+
+N_TARGET = len(VEL_IDX)
+
+
+def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: float,
+                  plant: PlantParams) -> np.ndarray:
+    """Residual target (3,): measured minus nominal acceleration of [vx, vz, vphi].
+
+    Measured = (v_{i+1} - v_i) / dt_s; nominal = :func:`accelerations` at (x_i, u_i) with the
+    nominal mass and no disturbance. Units m/s^2, m/s^2, rad/s^2.
+    """
+    vel = list(VEL_IDX)
+    measured = (np.asarray(x_next, dtype=float)[vel] - np.asarray(x_i, dtype=float)[vel]) / dt_s
+    return measured - accelerations(np.asarray(x_i, dtype=float), np.asarray(u_i, dtype=float), plant)
+
+
+def make_sample(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, t_i: float, dt_s: float,
+                plant: PlantParams, embed_dim: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """Training sample of the transition (x_i, u_i) -> x_next observed at time ``t_i`` (s).
+
+    Returns:
+        ``(features, target)``: features ``[x_i (6), u_i (2), psi(t_i) (embed_dim)]`` and the
+        target of :func:`sample_target` (3,). A network without time uses only the first 8
+        features (the buffer stores t_i, the embedding is rebuilt per network).
+    """
+    features = np.concatenate([np.asarray(x_i, dtype=float), np.asarray(u_i, dtype=float),
+                               time_embedding(t_i, embed_dim)])
+    return features, sample_target(x_i, u_i, x_next, dt_s, plant)
+
+
+# ----------------------------------------------------------------------------------------------
+# Buffer
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Batch:
+    """Samples taken from a :class:`SampleBuffer` (row j is one sample)."""
+
+    indices: np.ndarray
+    """Global sample indices i, shape (n,)."""
+    x: np.ndarray
+    """States x_i, shape (n, 6)."""
+    u: np.ndarray
+    """Inputs u_i, shape (n, 2)."""
+    t_s: np.ndarray
+    """Sample times t_i (s), shape (n,)."""
+    target: np.ndarray
+    """Residual targets, shape (n, 3)."""
+
+    def __len__(self) -> int:
+        return int(self.indices.size)
+
+
+class SampleBuffer:
+    """Ring buffer of the latest ``capacity`` samples (x, u, t, target) in preallocated arrays."""
+
+    def __init__(self, capacity: int = 5000) -> None:
+        if isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1:
+            raise ValueError(f'buffer capacity must be an integer >= 1, got {capacity!r}')
+        self._capacity = int(capacity)
+        self._x = np.zeros((self._capacity, NX))
+        self._u = np.zeros((self._capacity, NU))
+        self._t = np.zeros(self._capacity)
+        self._target = np.zeros((self._capacity, N_TARGET))
+        self._n_added = 0
+
+    @property
+    def capacity(self) -> int:
+        """Maximum number of samples kept."""
+        return self._capacity
+
+    @property
+    def n_added(self) -> int:
+        """Number of samples ever added (the next sample's global index)."""
+        return self._n_added
+
+    def __len__(self) -> int:
+        return min(self._n_added, self._capacity)
+
+    def add(self, x: np.ndarray, u: np.ndarray, t_s: float, target: np.ndarray) -> int:
+        """Store one sample, overwriting the oldest when full; returns its global index."""
+        k = self._n_added % self._capacity
+        self._x[k] = x
+        self._u[k] = u
+        self._t[k] = t_s
+        self._target[k] = target
+        self._n_added += 1
+        return self._n_added - 1
+
+    def get(self, indices: np.ndarray) -> Batch:
+        """Samples with the given global indices (each must still be in the buffer)."""
+        indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+        first = self._n_added - len(self)
+        if indices.size and (indices.min() < first or indices.max() >= self._n_added):
+            raise IndexError(f'sample indices must be in [{first}, {self._n_added}), '
+                             f'got [{indices.min()}, {indices.max()}]')
+        k = indices % self._capacity
+        return Batch(indices, self._x[k].copy(), self._u[k].copy(), self._t[k].copy(), self._target[k].copy())
+
+    def latest(self, n: int) -> Batch:
+        """The newest ``min(n, len)`` samples, oldest first."""
+        n = min(int(n), len(self))
+        return self.get(np.arange(self._n_added - n, self._n_added))
+
+    def sample_uniform(self, n: int, rng: np.random.Generator) -> Batch:
+        """``min(n, len)`` distinct samples drawn uniformly without replacement (in draw order)."""
+        n = min(int(n), len(self))
+        offsets = rng.choice(len(self), size=n, replace=False)
+        return self.get(self._n_added - len(self) + offsets)
+
+
+# ----------------------------------------------------------------------------------------------
+# Learner
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LearnerConfig:
+    """Settings of the online learner."""
+
+    method: MethodConfig
+    """Method (network and update schedules); must have a network."""
+    dt_s: float = 0.02
+    """Control period (s): the time between x_i and x_{i+1}."""
+    buffer_capacity: int = 5000
+    """Number of latest samples kept."""
+    seed: int = 0
+    """Seed of the network initialisation and of the uniform batch draws."""
+    torch_threads: int = 1
+    """``torch.set_num_threads`` of the process."""
+
+    def __post_init__(self) -> None:
+        if self.method.network is None:
+            raise ValueError(f'method {self.method.name!r} has no residual network: nothing to learn')
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0.0):
+            raise ValueError(f'LearnerConfig.dt_s must be > 0, got {self.dt_s!r}')
+        if int(self.torch_threads) != self.torch_threads or self.torch_threads < 1:
+            raise ValueError(f'LearnerConfig.torch_threads must be an integer >= 1, got {self.torch_threads!r}')
+
+
+@dataclass(frozen=True)
+class WeightUpdate:
+    """Result of one scheduled update."""
+
+    schedule: UpdateSchedule
+    """The schedule that ran."""
+    sample_index: int
+    """Index i of the newest sample trained on (samples 0..i were available)."""
+    weight_sets: tuple[WeightSet, ...]
+    """New weight set of each parameter set the update touched (step = sample_index)."""
+    loss_before: float
+    """Batch loss before the first Adam step (mean over samples of the squared error norm)."""
+    loss_after: float
+    """Batch loss after the last Adam step."""
+    compute_ms: float
+    """Wall time of the update (batch, training, weight extraction), ms."""
+    batch_size: int
+    """Number of samples in the batch."""
+
+
+def _loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Paper eq. (loss): mean over the batch of the squared 2-norm of the residual error."""
+    return (pred - target).square().sum(dim=1).mean()
+
+
+class Learner:
+    """Data buffer, residual network and the scheduled Adam updates of one method.
+
+    Each schedule has its own Adam optimizer over exactly the parameters of its sets (fast = output
+    layer, slow = hidden layers), created once so its moment estimates persist across updates.
+    """
+
+    def __init__(self, config: LearnerConfig, plant: PlantParams | None = None) -> None:
+        self._config = config
+        self._plant = plant if plant is not None else PlantParams()
+        self._method = config.method
+        self._spec: NetworkSpec = config.method.network
+        torch.set_num_threads(int(config.torch_threads))
+        torch.use_deterministic_algorithms(True)
+        torch.manual_seed(config.seed)
+        self._torch_gen = torch.Generator().manual_seed(config.seed)
+        self._rng = np.random.default_rng(config.seed)
+        self._buffer = SampleBuffer(config.buffer_capacity)
+        self._module = make_torch_module(self._spec, zero_output=self._method.zero_output_init,
+                                         generator=self._torch_gen)
+        named = dict(self._module.named_parameters())
+        self._schedule_names: list[set[str]] = []
+        self._optimizers: list[torch.optim.Adam] = []
+        for schedule in self._method.schedules:
+            names = [n for s in schedule.sets for n in self._spec.set_names(s)]
+            self._schedule_names.append(set(names))
+            # fused: one kernel per step (~20 % faster than the per-tensor loop here), deterministic on CPU.
+            self._optimizers.append(torch.optim.Adam([named[n] for n in names], lr=schedule.lr, fused=True))
+        self._versions = {s: 0 for s in SET_NAMES}
+
+    # --- accessors ---------------------------------------------------------------------------
+    @property
+    def config(self) -> LearnerConfig:
+        return self._config
+
+    @property
+    def spec(self) -> NetworkSpec:
+        return self._spec
+
+    @property
+    def module(self) -> torch.nn.Module:
+        """The torch network (treat as read-only outside the learner)."""
+        return self._module
+
+    @property
+    def buffer(self) -> SampleBuffer:
+        return self._buffer
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples added so far (the next sample's index)."""
+        return self._buffer.n_added
+
+    @property
+    def versions(self) -> dict[str, int]:
+        """Current version of each parameter set."""
+        return dict(self._versions)
+
+    def flat_params(self) -> np.ndarray:
+        """All parameters as the flat float32 vector theta (n_params,)."""
+        return flatten_params(self._module, self._spec)
+
+    def predict(self, x: np.ndarray, u: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
+        """Current residual at (n, 6) states, (n, 2) inputs, (n,) times: shape (n, 3) (or (3,))."""
+        inp = torch.from_numpy(network_input(x, u, t_s, self._spec).astype(np.float32))
+        with torch.no_grad():
+            return self._module(inp).numpy().astype(float)
+
+    # --- verbs -------------------------------------------------------------------------------
+    def initial_weight_sets(self) -> list[WeightSet]:
+        """Version-0 weight sets (step -1) of both sets, fast first."""
+        flat = self.flat_params()
+        return [WeightSet.from_params(self._spec, s, flat, 0, -1, self._method.name) for s in SET_NAMES]
+
+    def add_transition(self, x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, t_i: float) -> int:
+        """Insert sample (x_i (6,), u_i (2,), x_{i+1} (6,)) observed at t_i (s); returns its index i.
+
+        Raises:
+            ValueError: on wrong shapes or non-finite values (nothing is inserted).
+        """
+        x_i = np.asarray(x_i, dtype=float).reshape(-1)
+        u_i = np.asarray(u_i, dtype=float).reshape(-1)
+        x_next = np.asarray(x_next, dtype=float).reshape(-1)
+        if x_i.size != NX or x_next.size != NX or u_i.size != NU:
+            raise ValueError(f'transition needs x_i ({NX},), u_i ({NU},), x_next ({NX},); '
+                             f'got {x_i.size}, {u_i.size}, {x_next.size}')
+        target = sample_target(x_i, u_i, x_next, self._config.dt_s, self._plant)
+        if not (np.all(np.isfinite(x_i)) and np.all(np.isfinite(u_i)) and np.all(np.isfinite(target))
+                and math.isfinite(t_i)):
+            raise ValueError('transition has non-finite values; not inserted')
+        return self._buffer.add(x_i, u_i, float(t_i), target)
+
+    def update(self, i: int) -> list[WeightUpdate]:
+        """Run the schedules due after sample ``i`` (which must be the newest sample), in order.
+
+        Returns one :class:`WeightUpdate` per schedule that ran (empty if none was due).
+        """
+        if i != self._buffer.n_added - 1:
+            raise ValueError(f'update({i}) must follow the insertion of sample {i}; the newest sample '
+                             f'is {self._buffer.n_added - 1}')
+        return [self._run(k, schedule, i) for k, schedule in enumerate(self._method.schedules)
+                if schedule.is_due(i)]
+
+    # --- internals ---------------------------------------------------------------------------
+    def _run(self, k: int, schedule: UpdateSchedule, i: int) -> WeightUpdate:
+        t0 = time.perf_counter()
+        if schedule.batch_mode == 'latest':
+            batch = self._buffer.latest(schedule.batch_size)
+        else:
+            batch = self._buffer.sample_uniform(schedule.batch_size, self._rng)
+        inp = torch.from_numpy(network_input(batch.x, batch.u, batch.t_s, self._spec).astype(np.float32))
+        target = torch.from_numpy(batch.target.astype(np.float32))
+        trained = self._schedule_names[k]
+        for name, p in self._module.named_parameters():
+            p.requires_grad_(name in trained)
+        model: torch.nn.Module = self._module
+        if 'slow' not in schedule.sets:
+            # The hidden layers are frozen during this update: compute their output once.
+            with torch.no_grad():
+                inp = self._module[:-1](inp)
+            model = self._module[-1]
+        optimizer = self._optimizers[k]
+        loss_before = math.nan
+        for it in range(schedule.iterations):
+            optimizer.zero_grad(set_to_none=True)
+            loss = _loss(model(inp), target)
+            if it == 0:
+                loss_before = float(loss.detach())
+            loss.backward()
+            optimizer.step()
+        with torch.no_grad():
+            loss_after = float(_loss(model(inp), target))
+        for p in self._module.parameters():
+            p.requires_grad_(True)
+        flat = self.flat_params()
+        sets = []
+        for s in schedule.sets:
+            self._versions[s] += 1
+            sets.append(WeightSet.from_params(self._spec, s, flat, self._versions[s], i, self._method.name))
+        compute_ms = (time.perf_counter() - t0) * 1e3
+        return WeightUpdate(schedule, i, tuple(sets), loss_before, loss_after, compute_ms, len(batch))

@@ -1,0 +1,122 @@
+"""Method parameter sets (methods.yaml) and the lockstep update timing (no ROS)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from t2s_common.core.methods import (
+    METHODS, MethodConfig, UpdateSchedule, config_dir, load_method, required_versions)
+from t2s_common.core.residual import NetworkSpec
+
+# SPEC §5, written out independently of the YAML.
+T2S_FAST = UpdateSchedule(sets=('fast',), every_steps=10, batch_size=32, batch_mode='latest', lr=1e-2, iterations=10)
+T2S_SLOW = UpdateSchedule(sets=('slow',), every_steps=25, batch_size=128, batch_mode='uniform', lr=1e-3, iterations=20)
+ALL_PARAMS = UpdateSchedule(sets=('fast', 'slow'), every_steps=25, batch_size=32, batch_mode='latest', lr=1e-3,
+                            iterations=20)
+SPEC_METHODS = {
+    'nominal': (None, (), False),
+    'neural': (NetworkSpec((64, 64, 64), use_time=False), (ALL_PARAMS,), False),
+    't2s_no_time': (NetworkSpec((64, 64), use_time=False), (T2S_FAST, T2S_SLOW), False),
+    't2s_one_scale': (NetworkSpec((64, 64), use_time=True), (ALL_PARAMS,), False),
+    't2s': (NetworkSpec((64, 64), use_time=True), (T2S_FAST, T2S_SLOW), False),
+    'oracle': (None, (), True),
+}
+
+
+def test_method_names():
+    assert METHODS == ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
+    doc = yaml.safe_load((config_dir() / 'methods.yaml').read_text())
+    assert tuple(doc['methods']) == METHODS
+
+
+@pytest.mark.parametrize('name', METHODS)
+def test_every_method_loads_with_the_spec_values(name):
+    method = load_method(name)
+    network, schedules, oracle = SPEC_METHODS[name]
+    assert isinstance(method, MethodConfig)
+    assert method.name == name
+    assert method.network == network
+    assert method.schedules == schedules
+    assert method.oracle is oracle
+    assert method.learns == bool(schedules)
+
+
+def test_network_sizes():
+    assert load_method('t2s').network.n_params == 6979                       # 40-64-64-3
+    assert load_method('t2s_no_time').network.n_params == 6979 - 32 * 64     # 8-64-64-3
+    assert load_method('neural').network.n_params == 8 * 64 + 64 + 2 * (64 * 64 + 64) + 64 * 3 + 3
+
+
+def test_config_dir_is_the_package_config():
+    assert config_dir() == Path(__file__).resolve().parents[1] / 'ros2_ws/src/t2s_common/config'
+
+
+def test_unknown_method_raises():
+    with pytest.raises(ValueError, match='unknown method'):
+        load_method('t2s_fancy')
+
+
+def test_overrides_nested_dotted_and_invalid():
+    swapped = load_method('t2s', {'schedules': {'fast': {'lr': 1e-3}, 'slow': {'lr': 1e-2}}})
+    assert [s.lr for s in swapped.schedules] == [1e-3, 1e-2]
+    dotted = load_method('t2s', {'schedules.fast.lr': 1e-3, 'schedules.slow.lr': 1e-2, 'network.hidden': [32, 32]})
+    assert dotted.schedules == swapped.schedules and dotted.network.hidden == (32, 32)
+    assert load_method('neural', {'schedules': {0: {'every_steps': 5}}}).schedules[0].every_steps == 5
+    assert load_method('neural', {'schedules.fast+slow.batch_size': 64}).schedules[0].batch_size == 64
+    assert load_method('t2s', {'zero_output_init': False}).zero_output_init is False
+    assert load_method('t2s').schedules == (T2S_FAST, T2S_SLOW)  # the file is not modified by overrides
+    for bad in ({'network.width': 3}, {'schedules.middle.lr': 1.0}, {'schedules.fast.lr': -1.0},
+                {'schedules.fast.batch_mode': 'random'}, {'learning_rate': 1.0}, {'schedules.slow.sets': ['mid']}):
+        with pytest.raises(ValueError):
+            load_method('t2s', bad)
+    with pytest.raises(ValueError, match='no network'):
+        load_method('nominal', {'schedules': [dict(sets=['fast'], every_steps=1, batch_size=1,
+                                                   batch_mode='latest', lr=1.0, iterations=1)]})
+
+
+def _simulate_versions(method: MethodConfig, n_steps: int) -> list[dict[str, int]]:
+    """Algorithm 1 in lockstep, literally: versions in use at each control step 0..n_steps."""
+    versions = {'fast': 0, 'slow': 0}
+    in_use = [dict(versions)]            # step 0: initial weights
+    for i in range(n_steps):             # sample i exists after state i+1 is observed
+        for schedule in method.schedules:
+            if i % schedule.every_steps == 0:
+                for s in schedule.sets:
+                    versions[s] += 1
+        in_use.append(dict(versions))    # used from step i+1 on
+    return in_use
+
+
+@pytest.mark.parametrize('name', METHODS)
+def test_required_versions_follow_algorithm_1(name):
+    method = load_method(name)
+    expected = _simulate_versions(method, 1000)
+    for step in range(1001):
+        assert required_versions(method, step) == ({} if method.network is None else expected[step])
+
+
+def test_required_version_counts():
+    assert required_versions('t2s', 1000) == {'fast': 100, 'slow': 40}
+    assert required_versions('t2s_no_time', 1000) == {'fast': 100, 'slow': 40}
+    assert required_versions('neural', 1000) == {'fast': 40, 'slow': 40}
+    assert required_versions('t2s_one_scale', 1000) == {'fast': 40, 'slow': 40}
+    assert required_versions('nominal', 1000) == {} and required_versions('oracle', 1000) == {}
+    assert required_versions('t2s', 0) == {'fast': 0, 'slow': 0}
+    assert required_versions('t2s', 1) == {'fast': 1, 'slow': 1}     # the update after sample 0
+    assert required_versions('t2s', 10) == {'fast': 1, 'slow': 1}
+    assert required_versions('t2s', 11) == {'fast': 2, 'slow': 1}
+    assert required_versions('t2s', 26) == {'fast': 3, 'slow': 2}
+    with pytest.raises(ValueError):
+        required_versions('t2s', -1)
+
+
+def test_schedule_validation():
+    with pytest.raises(ValueError):
+        UpdateSchedule(sets=(), every_steps=1, batch_size=1, batch_mode='latest', lr=1.0, iterations=1)
+    with pytest.raises(ValueError):
+        UpdateSchedule(sets=('fast',), every_steps=0, batch_size=1, batch_mode='latest', lr=1.0, iterations=1)
+    s = UpdateSchedule(sets=('slow', 'fast'), every_steps=25, batch_size=1, batch_mode='latest', lr=1, iterations=1)
+    assert s.sets == ('fast', 'slow') and s.key == 'fast+slow' and isinstance(s.lr, float)
+    assert [i for i in range(100) if s.is_due(i)] == [0, 25, 50, 75]
