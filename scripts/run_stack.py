@@ -106,17 +106,20 @@ def run(args: argparse.Namespace) -> dict:
         statuses = {}
         try:
             n_subs = 2 + int(learns)  # controller, monitor, learner
+            n_applied = int(learns)
             if record is not None:
                 record.parent.mkdir(parents=True, exist_ok=True)
                 stack.start('recorder', 'record.py', ['-o', str(record)])
                 n_subs += 1
+                n_applied += 1
             stack.start('controller', 'controller_node.py',
                         ros_args(params['controller'], pfile['controller']))
             if learns:
                 stack.start('learner', 'learner_node.py',
                             ros_args(params['learner'], pfile['learner']))
             stack.start('sim', 'sim_node.py',
-                        ros_args({**params['sim'], 'wait_subscribers': n_subs}, pfile['sim']))
+                        ros_args({**params['sim'], 'wait_subscribers': n_subs,
+                                  'wait_applied_subscribers': n_applied}, pfile['sim']))
             deadline = t_start + args.timeout
             while not monitor.done:
                 executor.spin_once(timeout_sec=0.05)

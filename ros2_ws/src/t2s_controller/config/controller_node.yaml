@@ -21,7 +21,7 @@ controller_node:
     # Gauss-Newton iterations of a cold start
     init_iterations: 10
     # lockstep: longest wall-time wait for a due weight update
-    weight_timeout_s: 5.0
+    weight_timeout_s: 1.0
     # true disturbance (oracle only): none, linear, periodic, polynomial, linear_step, payload
     disturbance: 'periodic'
     # true disturbance protocol (oracle only)

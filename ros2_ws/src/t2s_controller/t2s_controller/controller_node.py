@@ -4,6 +4,8 @@ The node is event-driven on ``/t2s/state`` (50 Hz of sim time; the simulator set
 state k it publishes the command (stamped with state k's stamp), the position reference of step k
 and the solve diagnostics.
 
+* Learned methods subscribe to the states only once the initial weights (version 0 of both sets)
+  have arrived, so a simulator waiting for its state subscribers starts with a ready controller.
 * Weights (learned methods) arrive on the two transient-local weight topics, are validated by
   :meth:`Controller.offer` (size, layout, finite values, architecture, method, newer version) and
   applied at the next solve; a bad one is logged and ignored, the last good weights stay in use.
@@ -60,7 +62,7 @@ PARAMS = (
     ParamSpec('qp_solver', 'daqp', 'CasADi conic plugin of the condensed QP',
               one_of('daqp', 'qpoases', 'osqp', 'hpipm')),
     ParamSpec('init_iterations', 10, 'Gauss-Newton iterations of a cold start', _int_at_least(1)),
-    ParamSpec('weight_timeout_s', 5.0, 'lockstep: longest wall-time wait for a due weight update',
+    ParamSpec('weight_timeout_s', 1.0, 'lockstep: longest wall-time wait for a due weight update',
               positive),
     ParamSpec('disturbance', 'periodic', 'true disturbance (oracle only): '
               + ', '.join(DISTURBANCE_KINDS), one_of(*DISTURBANCE_KINDS)),
@@ -113,8 +115,17 @@ class ControllerNode(Node):
                 self.create_subscription(Float32MultiArray, topic, self._on_weights, LATCHED)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.005, self._try_solve, clock=wall)
-        # Subscribe to states last: a matched state subscription means the solver is built.
-        self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
+        # Subscribe to states last: a matched state subscription means the solver is built and
+        # (learned methods) the initial weights have arrived.
+        self.sub_state = None
+        if not self.core.learns:
+            self._subscribe_states()
+        else:
+            self.get_logger().info('waiting for the initial weights before taking states')
+
+    def _subscribe_states(self) -> None:
+        if self.sub_state is None:
+            self.sub_state = self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
 
     # ------------------------------------------------------------------------------ inputs
     def _on_state(self, msg: Odometry) -> None:
@@ -126,7 +137,9 @@ class ControllerNode(Node):
         if stamp_ns == self.last_stamp and self.last_cmd is not None:
             self.pub_cmd.publish(self.last_cmd)  # the simulator re-sent a state we answered
             return
-        if stamp_ns <= self.last_stamp or (self.pending is not None and stamp_ns <= self.pending[1]):
+        if self.pending is not None and stamp_ns == self.pending[1]:
+            return  # re-sent while we wait for its weights
+        if stamp_ns <= self.last_stamp or (self.pending is not None and stamp_ns < self.pending[1]):
             self._reject_state(f'stamp {stamp_ns} ns is not newer than {self.last_stamp} ns')
             return
         step, rem = divmod(stamp_ns, self.period_ns)
@@ -153,6 +166,9 @@ class ControllerNode(Node):
             self.get_logger().warning(f'rejected weight update: {reason}; keeping the last good weights')
             return
         self.last_weight_arrival = time.monotonic()
+        if self.sub_state is None and self.core.ready(0):
+            self.get_logger().info('initial weights received; taking states')
+            self._subscribe_states()
         self._try_solve()
 
     # ------------------------------------------------------------------------------- solve

@@ -271,16 +271,21 @@ class Learner:
             raise ValueError('transition has non-finite values; not inserted')
         return self._buffer.add(x_i, u_i, float(t_i), target)
 
-    def update(self, i: int) -> list[WeightUpdate]:
+    def update(self, i: int, step: int | None = None) -> list[WeightUpdate]:
         """Run the schedules due after sample ``i`` (which must be the newest sample), in order.
+
+        ``step`` is the control step the sample belongs to (default ``i``). Schedules are due on the
+        control step, so that a lost message (a sample never formed) does not shift the schedule
+        against the controller's :func:`~t2s_common.core.methods.required_versions`.
 
         Returns one :class:`WeightUpdate` per schedule that ran (empty if none was due).
         """
         if i != self._buffer.n_added - 1:
             raise ValueError(f'update({i}) must follow the insertion of sample {i}; the newest sample '
                              f'is {self._buffer.n_added - 1}')
-        return [self._run(k, schedule, i) for k, schedule in enumerate(self._method.schedules)
-                if schedule.is_due(i)]
+        step = i if step is None else int(step)
+        return [self._run(k, schedule, step) for k, schedule in enumerate(self._method.schedules)
+                if schedule.is_due(step)]
 
     # --- internals ---------------------------------------------------------------------------
     def _run(self, k: int, schedule: UpdateSchedule, i: int) -> WeightUpdate:

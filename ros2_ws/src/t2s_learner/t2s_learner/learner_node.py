@@ -1,6 +1,6 @@
 """Learner node: turns (state k, command k, state k+1) into samples and publishes weight updates.
 
-* Pairs the state and command of every control step by stamp; once state k+1 has arrived, sample k
+* Pairs the state and the applied command (``/t2s/sim/applied_cmd``) of every step by stamp; once state k+1 has arrived, sample k
   goes into the buffer (:meth:`Learner.add_transition`) and the updates due after it
   (:meth:`Learner.update`, the method's schedule) run immediately; each touched set is published on
   its own transient-local topic (version, step trained through, tensor layout: docs/interfaces.md).
@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
@@ -30,7 +29,7 @@ from t2s_common.core.residual import WeightSet
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import ParameterError, ParamSpec, declare, non_negative, one_of, positive
-from t2s_common.ros.qos import LATCHED, STREAM
+from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
 from t2s_learner.learner import Learner, LearnerConfig
 
 LEARNED = tuple(m for m in METHODS if m not in ('nominal', 'oracle'))
@@ -56,12 +55,12 @@ class LearnerNode(Node):
         method = load_method(p['method'])
         if method.network is None:
             raise ParameterError(f'parameter \'method\' = {p["method"]!r} has nothing to learn')
-        torch.set_num_threads(int(p['torch_threads']))
         self.dt_s = 1.0 / p['control_rate_hz']
         self.period_ns = int(round(1e9 / p['control_rate_hz']))
         self.core = Learner(LearnerConfig(method=method, dt_s=self.dt_s,
                                           buffer_capacity=int(p['buffer_capacity']),
-                                          seed=int(p['seed'])), PlantParams())
+                                          seed=int(p['seed']),
+                                          torch_threads=int(p['torch_threads'])), PlantParams())
         self.version_offset = int(p['version_offset'])
         self.states: dict[int, np.ndarray] = {}
         self.commands: dict[int, np.ndarray] = {}
@@ -75,8 +74,8 @@ class LearnerNode(Node):
         self.get_logger().info(f'{method.name}: {method.network.n_params} weights, schedules '
                                f'{[(s.sets, s.every_steps) for s in method.schedules]}; '
                                'initial weights published')
-        self.create_subscription(JointState, topics.CMD, self._on_command, STREAM)
-        self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
+        self.create_subscription(JointState, topics.APPLIED_CMD, self._on_command, BUFFERED)
+        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
 
     def _step_of(self, stamp_ns: int) -> int | None:
         step, rem = divmod(stamp_ns, self.period_ns)
@@ -128,7 +127,7 @@ class LearnerNode(Node):
             i = self.core.add_transition(x, u, x_next, k * self.dt_s)
             self.counts['samples'] += 1
             self.next_sample = k + 1
-            for upd in self.core.update(i):
+            for upd in self.core.update(i, step=k):
                 self.counts['updates'] += 1
                 for ws in upd.weight_sets:
                     self._publish_weights(ws)

@@ -12,6 +12,9 @@ Modes (parameter ``mode``):
   held (zero-order hold). A command for state k that has not arrived when step k is taken counts as
   late; after ``hold_steps`` steps without any new command the failsafe command is applied.
 
+After every step the command actually applied (after clipping or failsafe) is published on
+``/t2s/sim/applied_cmd`` with the stamp of the step it was applied over: the learner trains on it.
+
 Bad commands: non-finite or wrong-sized -> rejected with a log line, the last valid command is kept;
 out of range -> clipped to the thrust bounds and counted (``clipped`` in the status).
 """
@@ -60,6 +63,8 @@ PARAMS = (
     ParamSpec('noise_std', NAN, 'disturbance noise sigma (m/s^2); NaN = protocol default',
               nan_or(non_negative)),
     ParamSpec('wait_subscribers', 1, 'state subscribers to wait for before step 0', non_negative),
+    ParamSpec('wait_applied_subscribers', 0, 'applied-command subscribers (learner, recorder) to '
+              'wait for before step 0', non_negative),
     ParamSpec('startup_timeout_s', 60.0, 'give up waiting for subscribers after this long (wall s)',
               positive),
     ParamSpec('command_timeout_s', 2.0, 'lockstep: wall time to wait for a command before failsafe',
@@ -109,6 +114,7 @@ class SimNode(Node):
         self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, STREAM)
         self.pub_state = self.create_publisher(Odometry, topics.STATE, STREAM)
         self.pub_dist = self.create_publisher(Vector3Stamped, topics.DISTURBANCE, STREAM)
+        self.pub_applied = self.create_publisher(JointState, topics.APPLIED_CMD, STREAM)
         self.pub_status = self.create_publisher(DiagnosticArray, topics.SIM_STATUS, LATCHED)
         self.sub_cmd = self.create_subscription(JointState, topics.CMD, self._on_command, STREAM)
         self.get_logger().info(
@@ -120,7 +126,8 @@ class SimNode(Node):
     # ----------------------------------------------------------------------------------- start
     def _wait_for_subscribers(self) -> None:
         have = self.pub_state.get_subscription_count()
-        if have >= self.p['wait_subscribers']:
+        have_applied = self.pub_applied.get_subscription_count()
+        if have >= self.p['wait_subscribers'] and have_applied >= self.p['wait_applied_subscribers']:
             self.startup_timer.cancel()
             self.started = True
             self.get_logger().info(f'{have} state subscriber(s) matched; starting the episode')
@@ -170,8 +177,10 @@ class SimNode(Node):
                 f'command {np.round(u, 4).tolist()} N out of [{self.plant.thrust_min_n}, '
                 f'{self.plant.thrust_max_n}] N: clipped to {np.round(result.applied_u, 4).tolist()}',
                 throttle_duration_sec=1.0)
+        stamp = result.step * self.period_ns
+        self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp))
         self.pub_dist.publish(conv.disturbance_msg(result.a_w, result.a_w_deterministic,
-                                                   result.mass_kg, result.step * self.period_ns))
+                                                   result.mass_kg, stamp))
         if self.sim.step_index >= self.n_steps:
             self.done = True
             self.reason = 'duration_reached'

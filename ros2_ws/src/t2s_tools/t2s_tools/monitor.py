@@ -18,7 +18,7 @@ from rclpy.node import Node
 from t2s_common.core import topics
 from t2s_common.core.reference import mean_error
 from t2s_common.ros import conversions as conv
-from t2s_common.ros.qos import LATCHED, STREAM
+from t2s_common.ros.qos import BUFFERED, LATCHED
 
 
 class EpisodeMonitor(Node):
@@ -33,12 +33,12 @@ class EpisodeMonitor(Node):
         self.status: dict[str, str] = {}
         self.first_state_wall: float | None = None
         self.done_wall: float | None = None
-        self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
-        self.create_subscription(PointStamped, topics.REFERENCE, self._on_ref, STREAM)
+        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
+        self.create_subscription(PointStamped, topics.REFERENCE, self._on_ref, BUFFERED)
         self.create_subscription(DiagnosticArray, topics.MPC_DIAGNOSTICS,
-                                 lambda m: self.mpc.append(conv.diagnostics_to_dict(m)), STREAM)
+                                 lambda m: self.mpc.append(conv.diagnostics_to_dict(m)), BUFFERED)
         self.create_subscription(DiagnosticArray, topics.LEARNER_DIAGNOSTICS,
-                                 lambda m: self.learner.append(conv.diagnostics_to_dict(m)), STREAM)
+                                 lambda m: self.learner.append(conv.diagnostics_to_dict(m)), BUFFERED)
         self.create_subscription(DiagnosticArray, topics.SIM_STATUS, self._on_status, LATCHED)
 
     def _on_state(self, msg: Odometry) -> None:
