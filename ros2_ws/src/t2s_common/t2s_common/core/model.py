@@ -126,3 +126,22 @@ def rk4_step(x: np.ndarray, u: np.ndarray, dt_s: float, params: PlantParams, a_w
     k3 = dynamics(x + 0.5 * dt_s * k2, u, params, a_w, mass_kg)
     k4 = dynamics(x + dt_s * k3, u, params, a_w, mass_kg)
     return x + dt_s / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def pitch_to_quaternion(phi_rad: float) -> tuple[float, float, float, float]:
+    """Rotation of ``phi_rad`` about +y as a unit quaternion (x, y, z, w)."""
+    half = 0.5 * float(phi_rad)
+    return 0.0, math.sin(half), 0.0, math.cos(half)
+
+
+def quaternion_to_pitch(qy: float, qw: float) -> float:
+    """Pitch angle (rad) of a rotation about +y given its quaternion's y and w components."""
+    return 2.0 * math.atan2(qy, qw)
+
+
+def as_transmitted(x: np.ndarray) -> np.ndarray:
+    """The state as a receiver of the state message sees it (pitch through the quaternion), (6,)."""
+    out = np.array(x, dtype=float)
+    _, qy, _, qw = pitch_to_quaternion(out[StateIdx.PHI])
+    out[StateIdx.PHI] = quaternion_to_pitch(qy, qw)
+    return out

@@ -14,7 +14,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from t2s_common.core import topics
-from t2s_common.core.model import NU, NX, InputIdx, StateIdx
+from t2s_common.core.model import (NU, NX, InputIdx, StateIdx, pitch_to_quaternion,
+                                   quaternion_to_pitch)
 from t2s_common.core.residual import WeightSet
 
 COMMAND_NAMES = ('T1', 'T2')
@@ -43,9 +44,8 @@ def state_to_msg(x: np.ndarray, stamp_ns: int) -> Odometry:
     msg.child_frame_id = topics.BODY_FRAME
     msg.pose.pose.position.x = float(x[StateIdx.X])
     msg.pose.pose.position.z = float(x[StateIdx.Z])
-    half = 0.5 * float(x[StateIdx.PHI])
-    msg.pose.pose.orientation.y = math.sin(half)
-    msg.pose.pose.orientation.w = math.cos(half)
+    _, msg.pose.pose.orientation.y, _, msg.pose.pose.orientation.w = pitch_to_quaternion(
+        x[StateIdx.PHI])
     msg.twist.twist.linear.x = float(x[StateIdx.VX])
     msg.twist.twist.linear.z = float(x[StateIdx.VZ])
     msg.twist.twist.angular.y = float(x[StateIdx.VPHI])
@@ -60,7 +60,7 @@ def msg_to_state(msg: Odometry) -> tuple[np.ndarray, int]:
     x = np.empty(NX)
     x[StateIdx.X] = msg.pose.pose.position.x
     x[StateIdx.Z] = msg.pose.pose.position.z
-    x[StateIdx.PHI] = 2.0 * math.atan2(q.y, q.w)
+    x[StateIdx.PHI] = quaternion_to_pitch(q.y, q.w)
     x[StateIdx.VX] = msg.twist.twist.linear.x
     x[StateIdx.VZ] = msg.twist.twist.linear.z
     x[StateIdx.VPHI] = msg.twist.twist.angular.y
