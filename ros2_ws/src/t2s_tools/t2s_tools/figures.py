@@ -1,0 +1,104 @@
+"""Figures of the experiment (paper Fig. 3b, 4/5, 6) from recorded logs, headless matplotlib."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use('Agg')
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from t2s_common.core.disturbance import Disturbance, make_disturbance_config  # noqa: E402
+from t2s_common.core.model import StateIdx  # noqa: E402
+from t2s_tools.experiments import LEARNED_AND_NOMINAL  # noqa: E402
+from t2s_tools.logread import episode_from_log  # noqa: E402
+
+
+def _log(out: Path, key: str) -> Path | None:
+    path = out / 'logs' / f'{key}.mcap'
+    return path if path.exists() else None
+
+
+def make_figures(out: Path, results: dict[str, dict], seeds: list[int],
+                 protocol: str = 'scaled') -> list[Path]:
+    """Write the figures that the available logs allow; returns their paths."""
+    fig_dir = out / 'figures'
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    seed = seeds[0]
+    paths = [disturbance_profiles(fig_dir / 'disturbances.png')]
+    # Fig. 4/5: per-step error of the five methods (+ oracle) under linear and periodic.
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
+    drawn = False
+    for ax, dist in zip(axes, ('linear', 'periodic')):
+        for method in LEARNED_AND_NOMINAL + ('oracle',):
+            log = _log(out, f'{protocol}-stabilization-{dist}-{method}-s{seed}')
+            if log is None:
+                continue
+            ep = episode_from_log(log)
+            m = ep.paired
+            ax.plot(ep.stamps_s[m], ep.errors[m], lw=1.0,
+                    ls='--' if method == 'oracle' else '-', label=f'{method} ({ep.mean_error:.4f})')
+            drawn = True
+        ax.set_title(f'stabilization, {dist} ({protocol}), seed {seed}')
+        ax.set_xlabel('t (s)')
+        ax.set_yscale('log')
+        ax.grid(True, which='both', alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel('position error e(t) (m)')
+    if drawn:
+        fig.tight_layout()
+        paths.append(fig_dir / 'error_over_time.png')
+        fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    # Fig. 6: x-z paths on circle and figure8.
+    fig, axes = plt.subplots(2, 2, figsize=(11, 10))
+    drawn = False
+    for row, dist in enumerate(('linear', 'periodic')):
+        for col, task in enumerate(('circle', 'figure8')):
+            ax = axes[row, col]
+            ref_done = False
+            for method in ('nominal', 'neural', 't2s'):
+                log = _log(out, f'{protocol}-{task}-{dist}-{method}-s{seed}')
+                if log is None:
+                    continue
+                ep = episode_from_log(log)
+                m = ep.paired
+                if not ref_done:
+                    ax.plot(ep.references[m, 0], ep.references[m, 1], 'k--', lw=1.0,
+                            label='reference')
+                    ref_done = True
+                ax.plot(ep.states[m, StateIdx.X], ep.states[m, StateIdx.Z], lw=1.0,
+                        label=f'{method} ({ep.mean_error:.4f})')
+                drawn = True
+            ax.set_title(f'{task}, {dist} ({protocol}), seed {seed}')
+            ax.set_xlabel('x (m)')
+            ax.set_ylabel('z (m)')
+            ax.set_aspect('equal', adjustable='datalim')
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=8)
+    if drawn:
+        fig.tight_layout()
+        paths.append(fig_dir / 'tracking_paths.png')
+        fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def disturbance_profiles(path: Path, duration_s: float = 20.0) -> Path:
+    """Deterministic a_w(t) of every disturbance under both protocols (paper Fig. 3b)."""
+    t = np.linspace(0.0, duration_s, 1001)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    for ax, protocol in zip(axes, ('paper', 'scaled')):
+        for kind in ('linear', 'periodic', 'polynomial', 'linear_step'):
+            dist = Disturbance(make_disturbance_config(kind, protocol), np.random.default_rng(0))
+            ax.plot(t, dist.deterministic_array(t), label=kind)
+        ax.set_title(f'a_w(t), {protocol} protocol (noise σ = 5e-4 not shown)')
+        ax.set_xlabel('t (s)')
+        ax.set_ylabel('a_w (m/s²)')
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
