@@ -1,0 +1,211 @@
+"""rclpy recorder: subscribes to the graph's topics and writes rosbag2-layout MCAP.
+
+Every ``scan_period_s`` the node lists the graph's topics, and for each new wanted topic that has
+publishers it subscribes with ``raw=True`` (bytes as received), a QoS compatible with all
+publishers (reliable/transient-local when they all are, so latched messages arrive) and depth
+>= 100. ``log_time`` is the middleware's receive timestamp, ``publish_time`` the publisher's
+source timestamp (both from the ``MessageInfo`` rclpy passes to two-argument callbacks).
+
+SIGINT and SIGTERM end the recording: pending messages are taken, the file is finished, and the
+per-topic counts are printed (plus one JSON line with ``--json``).
+
+Usage: ``recorder_node [-o OUT.mcap] [--all | --topics T ...] [--duration S] [--json]``.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import importlib
+import signal
+import sys
+import threading
+import time
+from datetime import datetime
+from typing import Any
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from t2s_tools.mcap_writer import qos_profile_dict
+from t2s_tools.recorder import RecorderSettings, RecordSession, request_for_offers
+
+
+def import_message_type(type_name: str) -> type:
+    """``pkg/msg/Type`` -> the generated Python message class."""
+    pkg, kind, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+def _duration_ns(d: Any) -> int | None:
+    ns = getattr(d, 'nanoseconds', None)
+    return None if ns is None else int(ns)
+
+
+def qos_to_dict(qos: QoSProfile) -> dict[str, Any]:
+    """rclpy QoS profile (as reported by the graph) -> rosbag2 offered-QoS dict."""
+    return qos_profile_dict(
+        history=qos.history.name.lower(),
+        depth=qos.depth,
+        reliability=qos.reliability.name.lower(),
+        durability=qos.durability.name.lower(),
+        deadline_ns=_duration_ns(qos.deadline),
+        lifespan_ns=_duration_ns(qos.lifespan),
+        liveliness=qos.liveliness.name.lower(),
+        liveliness_lease_duration_ns=_duration_ns(qos.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=qos.avoid_ros_namespace_conventions,
+    )
+
+
+class RecorderNode(Node):
+    """Discovers topics, subscribes raw, hands every message to a :class:`RecordSession`."""
+
+    def __init__(self, settings: RecorderSettings) -> None:
+        super().__init__('t2s_recorder', start_parameter_services=False)
+        self.settings = settings
+        self.session = RecordSession(settings)
+        self._subs: dict[str, Any] = {}
+        self.received = 0
+        self.create_timer(settings.scan_period_s, self.scan)
+        self.create_timer(0.1, self._tick)
+        self.get_logger().info(f'recording to {self.session.writer.path}')
+        self.scan()
+
+    def scan(self) -> None:
+        """Subscribe to wanted topics that appeared since the last scan."""
+        graph = dict(self.get_topic_names_and_types())
+        for topic, type_name in self.session.plan(graph):
+            infos = self.get_publishers_info_by_topic(topic)
+            if not infos:
+                continue  # only subscribers so far: wait for a publisher to learn its QoS
+            try:
+                msg_type = import_message_type(type_name)
+            except (ImportError, AttributeError, ValueError) as exc:
+                self.session.skipped[topic] = f'cannot import {type_name}: {exc}'
+                self.get_logger().warning(f'not recording {topic}: {self.session.skipped[topic]}')
+                continue
+            offers = [qos_to_dict(i.qos_profile) for i in infos]
+            req = request_for_offers(offers, self.settings.depth)
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=req.depth,
+                reliability=(ReliabilityPolicy.RELIABLE if req.reliability == 'reliable'
+                             else ReliabilityPolicy.BEST_EFFORT),
+                durability=(DurabilityPolicy.TRANSIENT_LOCAL if req.durability == 'transient_local'
+                            else DurabilityPolicy.VOLATILE))
+            type_hash = str(infos[0].topic_type_hash)
+            self.session.add_topic(topic, type_name, offers,
+                                   type_hash if type_hash.startswith('RIHS') else '')
+            self._subs[topic] = self.create_subscription(
+                msg_type, topic, functools.partial(self._on_message, topic), qos, raw=True)
+            self.get_logger().info(
+                f'subscribed {topic} [{type_name}] {req.reliability}/{req.durability} '
+                f'depth {req.depth} ({len(infos)} publisher(s))')
+
+    def _on_message(self, topic: str, data: bytes, info: dict) -> None:
+        now = time.time_ns()
+        recv = int(info.get('received_timestamp') or 0) or now
+        sent = int(info.get('source_timestamp') or 0) or recv
+        seq = int(info.get('publication_sequence_number') or 0)
+        self.session.on_message(topic, data, recv, sent, seq)
+        self.received += 1
+
+    def _tick(self) -> None:
+        self.session.tick()
+
+    def finish(self) -> dict[str, int]:
+        """Close the file; return messages per topic."""
+        return self.session.close()
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog='recorder_node', description=__doc__.split('\n')[0])
+    parser.add_argument('-o', '--output', default=None,
+                        help='output .mcap file (default t2s_<date>_<time>.mcap)')
+    sel = parser.add_mutually_exclusive_group()
+    sel.add_argument('--all', action='store_true', help='record every topic (default)')
+    sel.add_argument('--topics', nargs='+', default=[], metavar='TOPIC',
+                     help='record only these topics (subscribed when they appear)')
+    parser.add_argument('--exclude', default='', metavar='REGEX',
+                        help='with --all: topics matching this regex are not recorded')
+    parser.add_argument('--include-hidden', action='store_true', help='also record hidden topics')
+    parser.add_argument('--duration', type=float, default=0.0, metavar='S',
+                        help='stop after S seconds (default: until SIGINT/SIGTERM)')
+    parser.add_argument('--scan-period', type=float, default=0.25, metavar='S',
+                        help='graph re-scan period (default 0.25 s)')
+    parser.add_argument('--chunk-size', type=int, default=None, metavar='BYTES')
+    parser.add_argument('--flush-interval', type=float, default=None, metavar='S',
+                        help='close a chunk at the latest S seconds after its first message')
+    parser.add_argument('--depth', type=int, default=100, help='subscription depth (>= 100)')
+    parser.add_argument('--domain-id', type=int, default=None, help='ROS domain id')
+    parser.add_argument('--json', action='store_true', help='also print the counts as JSON')
+    return parser.parse_args(argv)
+
+
+def settings_from_args(args: argparse.Namespace) -> RecorderSettings:
+    extra = {}
+    if args.chunk_size is not None:
+        extra['chunk_size'] = args.chunk_size
+    if args.flush_interval is not None:
+        extra['flush_interval_s'] = args.flush_interval
+    output = args.output or datetime.now().strftime('t2s_%Y%m%d_%H%M%S.mcap')
+    return RecorderSettings(output=output, topics=tuple(args.topics), exclude=args.exclude,
+                            duration_s=args.duration, scan_period_s=args.scan_period,
+                            depth=args.depth, include_hidden=args.include_hidden, **extra)
+
+
+def _drain(executor: SingleThreadedExecutor, node: RecorderNode, max_s: float = 1.0) -> None:
+    """Take what is already queued: spin until nothing new arrives for ~0.1 s (at most max_s)."""
+    deadline = time.monotonic() + max_s
+    quiet_since = time.monotonic()
+    last = node.received
+    while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.1:
+        executor.spin_once(timeout_sec=0.02)
+        if node.received != last:
+            last = node.received
+            quiet_since = time.monotonic()
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = rclpy.utilities.remove_ros_args(sys.argv)[1:]
+    args = parse_args(argv)
+    settings = settings_from_args(args)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+
+    rclpy.init(args=sys.argv, domain_id=args.domain_id,
+               signal_handler_options=SignalHandlerOptions.NO)
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = RecorderNode(settings)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    end = time.monotonic() + settings.duration_s if settings.duration_s > 0 else None
+    counts: dict[str, int] = {}
+    try:
+        while not stop.is_set() and rclpy.ok():
+            if end is not None and time.monotonic() >= end:
+                break
+            executor.spin_once(timeout_sec=0.05)
+        if rclpy.ok():
+            _drain(executor, node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        counts = node.finish()
+        executor.remove_node(node)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    print(node.session.report(counts), flush=True)
+    if args.json:
+        print(node.session.report(counts, as_json=True), flush=True)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
