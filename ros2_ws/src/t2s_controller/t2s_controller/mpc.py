@@ -14,14 +14,31 @@ deterministic disturbance and mass at ``tau_k``.
 Real-time iteration: at every call one Gauss-Newton SQP step — linearise the dynamics along the
 shifted previous solution (the residual's Jacobian enters by the chain rule
 ``A_k = dF/dx + dF/dr dr/dx``), condense the states out, and solve the 2N-variable box-constrained QP
-with a CasADi conic plugin (daqp by default). The network weights ``theta`` are a runtime input of the
-compiled functions: :meth:`Mpc.set_weights` only copies numbers.
+with a CasADi conic plugin (daqp by default).
+
+Implementation (docs/performance.md): linearisation *and* condensing are one CasADi function
+(:func:`qp_data_function`; inputs x0, xbar, ubar, p, xref, psi, theta; outputs the QP's H, g, bounds
+and the affine map ``dX = phi + G du`` that recovers the states). The Hessian is condensed by the
+backward recursion ``P_k = Q + A_k^T P_{k+1} A_k`` (``H_ij = G_{j+1,i}^T P_{j+1} B_j``), the gradient
+by the adjoint ``lambda_k = Q e_k + A_k^T lambda_{k+1}``. That function and the cold-start rollout are
+code-generated, compiled with the C compiler into a shared library cached under :func:`cache_dir`
+(keyed by a hash of the generated source and the compiler command), and loaded; if compiling fails
+the uncompiled functions are used. Every function (and the QP) is called through CasADi's buffer
+interface on preallocated numpy arrays, so a step converts nothing. The network weights ``theta``
+are one such array, a runtime input shared by all stages: :meth:`Mpc.set_weights` only copies
+numbers into it.
 """
 from __future__ import annotations
 
-import math
+import hashlib
+import logging
+import os
+import shlex
+import subprocess
+import tempfile
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import casadi as ca
@@ -31,10 +48,16 @@ from t2s_common.core.model import NU, NX, VEL_IDX, InputIdx, PlantParams, StateI
 
 #: Per-stage plant parameters p_k = [a_w (m/s^2), mass (kg)].
 NP_STAGE = 2
+#: Number of residual outputs (the accelerations of VEL_IDX).
+NR = len(VEL_IDX)
 #: Status codes of :class:`MpcResult`.
 STATUS_OK = 0
 STATUS_QP_FAILED = 1
 STATUS_NONFINITE = 2
+#: Environment variable that overrides :func:`cache_dir`.
+CACHE_ENV = 'T2S_CACHE_DIR'
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -55,6 +78,14 @@ class MpcConfig:
     """Gauss-Newton iterations on the first call (cold start); later calls do one (RTI)."""
     control_period_s: float = 0.02
     """Time between two calls (s); the warm start is shifted by this much (linear interpolation)."""
+    compile: bool = True
+    """Compile the per-step CasADi functions to a cached shared library (False: CasADi's virtual
+    machine; same numbers, about twice as slow)."""
+    compiler: str = 'gcc'
+    """C compiler command used when ``compile`` is set."""
+    compile_flags: tuple[str, ...] = ('-O3', '-ffp-contract=off')
+    """Compiler flags. No fast-math and no FMA contraction, so that the compiled functions compute
+    exactly what the virtual machine computes (tests/test_mpc_equivalence.py checks it)."""
 
     def __post_init__(self) -> None:
         if self.horizon_steps < 1:
@@ -69,6 +100,7 @@ class MpcConfig:
             raise ValueError(f'MpcConfig.control_period_s must be > 0, got {self.control_period_s}')
         if self.init_iterations < 1:
             raise ValueError(f'MpcConfig.init_iterations must be >= 1, got {self.init_iterations}')
+        object.__setattr__(self, 'compile_flags', tuple(self.compile_flags))
 
     @property
     def dt_s(self) -> float:
@@ -94,13 +126,34 @@ class MpcResult:
     """Planned inputs, shape (N, 2)."""
 
 
+@dataclass(frozen=True)
+class BuildInfo:
+    """How the MPC's functions were built (reported at node start-up and by the benchmarks)."""
+
+    build_s: float
+    """Wall time of the constructor (graph construction, code generation, compile or load), s."""
+    compiled: bool
+    """Whether the step functions run from a compiled shared library."""
+    cache_hit: bool
+    """Whether that library was already in the cache (no compiler run)."""
+    compile_s: float
+    """Wall time of the compiler run (0 on a cache hit or without compiling), s."""
+    library: str
+    """Path of the shared library ('' when uncompiled)."""
+    error: str = ''
+    """Why compiling failed, if it did."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Model
+# ------------------------------------------------------------------------------------------------
 def continuous_dynamics_sx(plant: PlantParams) -> ca.Function:
     """CasADi ``f(x[6], u[2], p[2], r[3]) -> xdot[6]``: nominal dynamics with a_w = p[0], mass = p[1],
     plus the residual r on [ddx, ddz, ddphi]."""
     x = ca.SX.sym('x', NX)
     u = ca.SX.sym('u', NU)
     p = ca.SX.sym('p', NP_STAGE)
-    r = ca.SX.sym('r', len(VEL_IDX))
+    r = ca.SX.sym('r', NR)
     thrust = u[InputIdx.T1] + u[InputIdx.T2]
     phi = x[StateIdx.PHI]
     acc = [
@@ -117,26 +170,265 @@ def continuous_dynamics_sx(plant: PlantParams) -> ca.Function:
     return ca.Function('f', [x, u, p, r], [ca.vertcat(*xdot)], ['x', 'u', 'p', 'r'], ['xdot'])
 
 
-def stage_linearisation(plant: PlantParams, dt_s: float) -> ca.Function:
-    """CasADi ``lin(x, u, p, r) -> (F[6], Fx[6x6], Fu[6x2], Fr[6x3])`` of one RK4 interval."""
+def _rk4_sx(plant: PlantParams, dt_s: float):
+    """SX symbols (x, u, p, r) and one explicit RK4 step x_next of the model over dt_s."""
     f = continuous_dynamics_sx(plant)
     x = ca.SX.sym('x', NX)
     u = ca.SX.sym('u', NU)
     p = ca.SX.sym('p', NP_STAGE)
-    r = ca.SX.sym('r', len(VEL_IDX))
+    r = ca.SX.sym('r', NR)
     k1 = f(x, u, p, r)
     k2 = f(x + 0.5 * dt_s * k1, u, p, r)
     k3 = f(x + 0.5 * dt_s * k2, u, p, r)
     k4 = f(x + dt_s * k3, u, p, r)
-    xn = x + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x, u, p, r, x + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def stage_linearisation(plant: PlantParams, dt_s: float) -> ca.Function:
+    """CasADi ``lin(x, u, p, r) -> (F[6], Fx[6x6], Fu[6x2], Fr[6x3])`` of one RK4 interval."""
+    x, u, p, r, xn = _rk4_sx(plant, dt_s)
     return ca.Function('lin', [x, u, p, r],
                        [xn, ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(xn, r)],
                        ['x', 'u', 'p', 'r'], ['F', 'Fx', 'Fu', 'Fr'])
 
 
+def stage_chain(plant: PlantParams, dt_s: float) -> ca.Function:
+    """CasADi ``stage(x, u, p, r, J[3x8]) -> (F[6], A[6x6], B[6x2])`` of one RK4 interval with the
+    residual's Jacobian ``J = dr/d[x, u]`` chained in: ``A = Fx + Fr J_x``, ``B = Fu + Fr J_u``."""
+    x, u, p, r, xn = _rk4_sx(plant, dt_s)
+    jac = ca.SX.sym('J', NR, NX + NU)
+    fr = ca.jacobian(xn, r)
+    a = ca.jacobian(xn, x) + ca.mtimes(fr, jac[:, :NX])
+    b = ca.jacobian(xn, u) + ca.mtimes(fr, jac[:, NX:])
+    return ca.Function('t2s_stage', [x, u, p, r, jac], [xn, ca.densify(a), ca.densify(b)],
+                       ['x', 'u', 'p', 'r', 'J'], ['F', 'A', 'B'])
+
+
+def stage_step(plant: PlantParams, dt_s: float) -> ca.Function:
+    """CasADi ``step(x, u, p, r) -> F[6]``: one RK4 interval of the model (no derivatives)."""
+    x, u, p, r, xn = _rk4_sx(plant, dt_s)
+    return ca.Function('t2s_step', [x, u, p, r], [xn], ['x', 'u', 'p', 'r'], ['F'])
+
+
+# ------------------------------------------------------------------------------------------------
+# Linearisation + condensing, cold-start rollout
+# ------------------------------------------------------------------------------------------------
 ResidualJacFn = Callable[..., tuple]
 
 
+def qp_data_function(config: MpcConfig, plant: PlantParams,
+                     residual: ca.Function | None = None) -> ca.Function:
+    """One Gauss-Newton step's condensed QP as one CasADi function.
+
+    ``(x0[6], xbar[6 x N+1], ubar[2 x N], p[2 x N], xref[6 x N+1] [, psi[d x N], theta[n]])
+    -> (h[2N x 2N], g[2N], lbx[2N], ubx[2N], gmat[6(N+1) x 2N], phi[6 x N+1])``
+
+    The QP is ``min 1/2 du' h du + g' du, lbx <= du <= ubx`` in the input deviations ``du`` from
+    ``ubar`` (stage k in entries 2k, 2k+1); the state deviations are ``dX = phi + gmat du`` (stage k
+    in rows 6k..6k+5). ``psi`` and ``theta`` (the residual's inputs) exist only with a residual.
+    """
+    n, dt = config.horizon_steps, config.dt_s
+    nv = NU * n
+    x0 = ca.MX.sym('x0', NX)
+    xbar = ca.MX.sym('xbar', NX, n + 1)
+    ubar = ca.MX.sym('ubar', NU, n)
+    p = ca.MX.sym('p', NP_STAGE, n)
+    xref = ca.MX.sym('xref', NX, n + 1)
+    inputs = [x0, xbar, ubar, p, xref]
+    xs = xbar[:, :n]
+    if residual is None:
+        r = ca.MX.zeros(NR, n)
+        jac = ca.MX.zeros(NR, (NX + NU) * n)
+    else:
+        psi = ca.MX.sym('psi', residual.size1_in(2), n)
+        theta = ca.MX.sym('theta', residual.size1_in(3))
+        inputs += [psi, theta]
+        r, jac = residual(xs, ubar, psi, theta)
+    f, a_all, b_all = stage_chain(plant, dt).map(n, 'serial')(xs, ubar, p, r, jac)
+    defect = f - xbar[:, 1:]
+    a = [a_all[:, NX * k:NX * (k + 1)] for k in range(n)]
+    b = [b_all[:, NU * k:NU * (k + 1)] for k in range(n)]
+    q = ca.DM(config.q_diag)
+    q_mat = ca.diag(q)
+    r_vec = ca.DM(np.tile(config.r_diag, n))
+
+    # Forward: phi_{k+1} = A_k phi_k + d_k, G_{k+1} = [A_k G_k, B_k] (6 x 2(k+1)).
+    phi = [x0 - xbar[:, 0]]
+    gk = [ca.MX(NX, 0)]
+    for k in range(n):
+        phi.append(ca.mtimes(a[k], phi[k]) + defect[:, k])
+        gk.append(ca.horzcat(ca.mtimes(a[k], gk[k]), b[k]) if k else b[k])
+    err = [xbar[:, k] + phi[k] - xref[:, k] for k in range(n + 1)]
+
+    # Backward: P_N = Q, P_k = Q + A_k' P_{k+1} A_k; lambda_N = Q e_N, lambda_k = Q e_k + A_k' lambda_{k+1}.
+    # Block column j of the upper triangle of G'QG is G_{j+1}' P_{j+1} B_j, gradient block j is
+    # B_j' lambda_{j+1}.
+    p_next = q_mat
+    lam = q * err[n]
+    cols = [None] * n
+    grad = [None] * n
+    for j in range(n - 1, -1, -1):
+        col = ca.mtimes(gk[j + 1].T, ca.mtimes(p_next, b[j]))
+        cols[j] = ca.vertcat(col, ca.MX(nv - NU * (j + 1), NU)) if j < n - 1 else col
+        grad[j] = ca.mtimes(b[j].T, lam)
+        if j:
+            p_next = q_mat + ca.mtimes(a[j].T, ca.mtimes(p_next, a[j]))
+            lam = q * err[j] + ca.mtimes(a[j].T, lam)
+    upper = ca.horzcat(*cols)
+    half = ca.triu(upper) + ca.triu(upper, False).T
+    h = ca.densify(2.0 * half + ca.diag(2.0 * r_vec))
+    g = 2.0 * ca.vertcat(*grad) + 2.0 * (r_vec * ca.vec(ubar))
+    lbx = ca.DM(np.tile(plant.u_min, n)) - ca.vec(ubar)
+    ubx = ca.DM(np.tile(plant.u_max, n)) - ca.vec(ubar)
+    gmat = ca.densify(ca.vertcat(ca.MX(NX, nv), *[
+        ca.horzcat(gk[k], ca.MX(NX, nv - NU * k)) if k < n else gk[k] for k in range(1, n + 1)]))
+    names = ['x0', 'xbar', 'ubar', 'p', 'xref'] + (['psi', 'theta'] if residual is not None else [])
+    return ca.Function('t2s_mpc_qp_data', inputs,
+                       [h, g, lbx, ubx, gmat, ca.densify(ca.horzcat(*phi))],
+                       names, ['h', 'g', 'lbx', 'ubx', 'gmat', 'phi'])
+
+
+def rollout_function(config: MpcConfig, plant: PlantParams,
+                     residual: ca.Function | None = None) -> ca.Function:
+    """Forward simulation of the model (the cold start's initial guess) as one CasADi function.
+
+    ``(x0[6], ubar[2 x N], p[2 x N] [, psi[d x N], theta[n]]) -> xbar[6 x N+1]``. With a residual the
+    stages are evaluated as N sweeps of the batched network (stage k uses sweep k's column k).
+    """
+    n = config.horizon_steps
+    step = stage_step(plant, config.dt_s)
+    x0 = ca.MX.sym('x0', NX)
+    ubar = ca.MX.sym('ubar', NU, n)
+    p = ca.MX.sym('p', NP_STAGE, n)
+    inputs = [x0, ubar, p]
+    names = ['x0', 'ubar', 'p']
+    if residual is not None:
+        psi = ca.MX.sym('psi', residual.size1_in(2), n)
+        theta = ca.MX.sym('theta', residual.size1_in(3))
+        inputs += [psi, theta]
+        names += ['psi', 'theta']
+    xs = [x0]
+    for k in range(n):
+        if residual is None:
+            r_k = ca.MX.zeros(NR, 1)
+        else:
+            sweep = ca.horzcat(*xs, ca.repmat(xs[-1], 1, n - len(xs))) if len(xs) < n \
+                else ca.horzcat(*xs[:n])
+            r_k = _residual_only(residual, [sweep, ubar, psi, theta])[:, k]
+        xs.append(step(xs[k], ubar[:, k], p[:, k], r_k))
+    return ca.Function('t2s_mpc_rollout', inputs, [ca.horzcat(*xs)], names, ['xbar'])
+
+
+def _residual_only(residual: ca.Function, args: list) -> ca.MX:
+    """R of ``residual(args)``, inlined where possible so that the unused Jacobian is pruned."""
+    try:
+        return residual.call(args, True, False)[0]
+    except RuntimeError:
+        return residual.call(args)[0]
+
+
+# ------------------------------------------------------------------------------------------------
+# Compiled-function cache
+# ------------------------------------------------------------------------------------------------
+def cache_dir() -> Path:
+    """Directory of the compiled MPC libraries: ``$T2S_CACHE_DIR`` or ``~/.cache/t2s_mpc``."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env) if env else Path.home() / '.cache' / 't2s_mpc'
+
+
+def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str, ...],
+                   directory: Path | None = None) -> tuple[list[ca.Function], bool, float, Path]:
+    """Code-generate ``functions`` into one C file, compile it into ``<dir>/<hash>.so`` unless that
+    exists, and load them from it.
+
+    The hash covers the generated source, the compiler command and the CasADi version, so a changed
+    model, horizon, weight layout or flag builds a new library; concurrent builders of the same
+    library are safe (compile to a temporary name, atomic rename).
+
+    Returns:
+        (loaded functions in order, cache hit, compiler wall time s, library path).
+
+    Raises:
+        RuntimeError / OSError / subprocess errors when generating, compiling or loading fails.
+    """
+    directory = directory or cache_dir()
+    gen = ca.CodeGenerator('t2s_mpc.c', {'with_header': False})
+    for fn in functions:
+        gen.add(fn)
+    source = _vectorisable_mtimes(gen.dump())
+    cmd = [*shlex.split(compiler), *flags, '-fPIC', '-shared']
+    digest = hashlib.sha256('\0'.join([ca.__version__, *cmd, source]).encode()).hexdigest()[:24]
+    lib = directory / f't2s_mpc_{digest}.so'
+    hit = lib.exists()
+    compile_s = 0.0
+    if not hit:
+        directory.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory(dir=directory) as tmp:
+            src = Path(tmp) / f't2s_mpc_{digest}.c'
+            src.write_text(source)
+            out = Path(tmp) / lib.name
+            proc = subprocess.run([*cmd, str(src), '-o', str(out), '-lm'], capture_output=True,
+                                  text=True, check=False)
+            if proc.returncode != 0:
+                raise RuntimeError(f'{shlex.join(cmd)} failed ({proc.returncode}): '
+                                   f'{proc.stderr.strip()[-2000:]}')
+            os.replace(out, lib)
+        compile_s = time.perf_counter() - t0
+    return [ca.external(fn.name(), str(lib)) for fn in functions], hit, compile_s, lib
+
+
+#: CasADi's generated dense product z += x y (x: nrow_x x ncol_x, column-major) in dot-product order:
+#: the innermost loop is a dependent sum, which the compiler may not vectorise without reassociating.
+_MTIMES_DENSE_DOT = """    for (i=0; i<ncol_y; ++i) {
+      for (j=0; j<nrow_x; ++j) {
+        for (k=0; k<ncol_x; ++k) {
+          z[j + i*nrow_x] += x[j + k*nrow_x] * y[k + i*ncol_x];
+        }
+      }
+    }"""
+#: The same product in axpy order: every z entry still sums its k terms in increasing k (the same
+#: roundings, bit for bit), but the innermost loop runs down independent rows and vectorises.
+_MTIMES_DENSE_AXPY = """    for (i=0; i<ncol_y; ++i) {
+      for (k=0; k<ncol_x; ++k) {
+        const casadi_real y_ki = y[k + i*ncol_x];
+        for (j=0; j<nrow_x; ++j) {
+          z[j + i*nrow_x] += x[j + k*nrow_x] * y_ki;
+        }
+      }
+    }"""
+
+
+def _vectorisable_mtimes(source: str) -> str:
+    """Generated C with the dense matrix product in axpy loop order (about 2x faster for the
+    network's products at -O3, identical results). Unchanged if CasADi generates something else."""
+    return source.replace(_MTIMES_DENSE_DOT, _MTIMES_DENSE_AXPY)
+
+
+class _Bound:
+    """A CasADi function called through its buffer interface on fixed numpy arrays."""
+
+    def __init__(self, fn: ca.Function, args: dict[str, np.ndarray],
+                 results: dict[str, np.ndarray]) -> None:
+        self.fn = fn
+        self.buffer, self.trigger = fn.buffer()
+        self._keep = (args, results)  # the buffer holds raw pointers into these arrays
+        for name, arr in args.items():
+            self.buffer.set_arg(fn.index_in(name), _checked(fn, arr, fn.nnz_in(name), name))
+        for name, arr in results.items():
+            self.buffer.set_res(fn.index_out(name), _checked(fn, arr, fn.nnz_out(name), name))
+
+
+def _checked(fn: ca.Function, arr: np.ndarray, nnz: int, name: str) -> memoryview:
+    if arr.dtype != np.float64 or not arr.flags.c_contiguous or arr.size != nnz:
+        raise ValueError(f'{fn.name()}.{name}: need a contiguous float64 array of {nnz} values, '
+                         f'got {arr.dtype} {arr.shape}')
+    return memoryview(arr.reshape(-1))
+
+
+# ------------------------------------------------------------------------------------------------
+# MPC
+# ------------------------------------------------------------------------------------------------
 class Mpc:
     """Real-time-iteration MPC; build once, call :meth:`solve` every control step.
 
@@ -158,6 +450,7 @@ class Mpc:
                  embedding: Callable[[np.ndarray], np.ndarray] | None = None,
                  n_params: int = 0,
                  stage_params: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        t_build = time.perf_counter()
         self.config = config
         self.plant = plant
         self._reference = reference
@@ -169,21 +462,71 @@ class Mpc:
         self._dt = config.dt_s
         if residual is not None and (embedding is None or n_params <= 0):
             raise ValueError('Mpc: a residual needs its time embedding and n_params > 0')
-        self._lin = stage_linearisation(plant, self._dt).map(n, 'serial')
-        self._theta = ca.DM.zeros(n_params, 1) if residual is not None else None
-        self._q = np.asarray(config.q_diag, dtype=float)
-        self._r = np.asarray(config.r_diag, dtype=float)
+        if residual is not None and residual.size1_in(3) != n_params:
+            raise ValueError(f'Mpc: the residual takes {residual.size1_in(3)} weights, '
+                             f'n_params is {n_params}')
         self._u_min = plant.u_min
         self._u_max = plant.u_max
+        self._u_safe = np.clip(np.full(NU, plant.hover_thrust_n), self._u_min, self._u_max)
         nv = NU * n
+        self._tau_offsets = self._dt * np.arange(n + 1)
+
+        # Arrays the functions read and write in place (numpy row-major == CasADi column-major of
+        # the transposed shape: xbar (N+1, 6) is CasADi's 6 x (N+1)).
+        self._x0 = np.zeros(NX)
+        self._xbar = np.zeros((n + 1, NX))
+        self._ubar = np.zeros((n, NU))
+        self._p = np.tile([0.0, plant.mass_kg], (n, 1))
+        self._xref = np.zeros((n + 1, NX))
+        self._warm = False
+        sizes = {'h': nv * nv, 'g': nv, 'lbx': nv, 'ubx': nv, 'gmat': NX * (n + 1) * nv,
+                 'phi': NX * (n + 1)}
+        self._qp_data = np.zeros(sum(sizes.values()))  # one block: one finiteness check
+        views, offset = {}, 0
+        for name, size in sizes.items():
+            views[name] = self._qp_data[offset:offset + size]
+            offset += size
+        self._gmat_t = views['gmat'].reshape(nv, NX * (n + 1))  # column-major G = row-major G'
+        self._phi = views['phi'].reshape(n + 1, NX)
+        self._du = np.zeros(nv)
+        args = {'x0': self._x0, 'xbar': self._xbar, 'ubar': self._ubar, 'p': self._p,
+                'xref': self._xref}
+        roll_args = {'x0': self._x0, 'ubar': self._ubar, 'p': self._p}
+        if residual is not None:
+            self._psi = np.zeros((n, residual.size1_in(2)))
+            self._theta = np.zeros(n_params)
+            args.update(psi=self._psi, theta=self._theta)
+            roll_args.update(psi=self._psi, theta=self._theta)
+        else:
+            self._psi = self._theta = None
+
+        functions = [qp_data_function(config, plant, residual),
+                     rollout_function(config, plant, residual)]
+        compiled, hit, compile_s, lib, error = False, False, 0.0, '', ''
+        if config.compile:
+            try:
+                functions, hit, compile_s, path = compile_cached(
+                    functions, config.compiler, config.compile_flags)
+                compiled, lib = True, str(path)
+            except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+                error = str(exc)
+                _log.warning('Mpc: compiling the step functions failed, using the uncompiled '
+                             'CasADi functions (about twice as slow): %s', error)
+        self._qp_data_fn, self._rollout_fn = functions
+        self._f_qp_data = _Bound(self._qp_data_fn, args, views)
+        self._f_rollout = _Bound(self._rollout_fn, roll_args, {'xbar': self._xbar})
+        self._qp_views = {name: views[name] for name in ('h', 'g', 'lbx', 'ubx')}
         self._qp = ca.conic('qp', config.qp_solver,
                             {'h': ca.Sparsity.dense(nv, nv), 'a': ca.Sparsity(0, nv)},
                             _qp_options(config.qp_solver))
-        self._default_p = np.tile([0.0, plant.mass_kg], (n, 1)).T.copy()  # (2, N)
-        self._u_safe = np.clip(np.full(NU, plant.hover_thrust_n), self._u_min, self._u_max)
-        self._xbar: np.ndarray | None = None  # (N+1, 6)
-        self._ubar: np.ndarray | None = None  # (N, 2)
-        self._zero_r = np.zeros((len(VEL_IDX), n))
+        self._f_qp = _Bound(self._qp, self._qp_views, {'x': self._du})
+
+        # Warm-start shift (constant interpolation weights).
+        s = config.control_period_s / self._dt
+        self._shift_x = _interp_weights(np.minimum(np.arange(n + 1, dtype=float) + s, n), n + 1)
+        self._shift_u = _interp_weights(np.minimum(np.arange(n, dtype=float) + s, n - 1), n)
+        self.build_info = BuildInfo(build_s=time.perf_counter() - t_build, compiled=compiled,
+                                    cache_hit=hit, compile_s=compile_s, library=lib, error=error)
 
     # ----------------------------------------------------------------------------------------
     @property
@@ -200,7 +543,7 @@ class Mpc:
         """Copy ``theta`` (float, shape (k,)) into the weight vector at ``start`` (no rebuild)."""
         if self._theta is None:
             raise ValueError('Mpc.set_weights: this MPC has no residual')
-        theta = np.asarray(theta, dtype=float).ravel()
+        theta = np.asarray(theta).ravel()
         if start < 0 or start + theta.size > self._theta.shape[0]:
             raise ValueError(f'Mpc.set_weights: {theta.size} values at {start} do not fit '
                              f'{self._theta.shape[0]} weights')
@@ -210,32 +553,32 @@ class Mpc:
 
     def weights(self) -> np.ndarray:
         """Current weight vector, shape (n_params,)."""
-        return np.zeros(0) if self._theta is None else np.asarray(self._theta).ravel().copy()
+        return np.zeros(0) if self._theta is None else self._theta.copy()
 
     def reset(self) -> None:
         """Forget the warm start (next solve is a cold start)."""
-        self._xbar = None
-        self._ubar = None
+        self._warm = False
 
     # ----------------------------------------------------------------------------------------
     def solve(self, x0: np.ndarray, t_s: float) -> MpcResult:
         """One RTI step from state ``x0`` (6,) at time ``t_s`` (s); returns the command to apply."""
         t_start = time.perf_counter()
         n, dt = self._n, self._dt
-        x0 = np.asarray(x0, dtype=float).reshape(NX)
-        tau = t_s + dt * np.arange(n + 1)
-        xref = np.asarray(self._reference(t_s, dt, n + 1), dtype=float)  # (N+1, 6)
-        p = (self._default_p if self._stage_params is None
-             else np.asarray(self._stage_params(tau[:n]), dtype=float).T)
-        psi = None if self._residual is None else np.asarray(self._embedding(tau[:n])).T
-        cold = self._xbar is None
+        self._x0[:] = np.asarray(x0, dtype=float).reshape(NX)
+        tau = t_s + self._tau_offsets
+        self._xref[:] = self._reference(t_s, dt, n + 1)
+        if self._stage_params is not None:
+            self._p[:] = self._stage_params(tau[:n])
+        if self._psi is not None:
+            self._psi[:] = self._embedding(tau[:n])
+        cold = not self._warm
         if cold:
-            self._ubar = np.tile(self._u_safe, (n, 1))
-            self._xbar = self._rollout(x0, self._ubar, p, psi)
+            self._ubar[:] = self._u_safe
+            self._f_rollout.trigger()
         iterations = self.config.init_iterations if cold else 1
         status, qp_status = STATUS_OK, ''
         for _ in range(iterations):
-            status, qp_status = self._gauss_newton_step(x0, xref, p, psi)
+            status, qp_status = self._gauss_newton_step()
             if status != STATUS_OK:
                 break
         if status != STATUS_OK:
@@ -244,84 +587,41 @@ class Mpc:
             x_pred = np.full((n + 1, NX), np.nan)
             u_plan = np.tile(u, (n, 1))
         else:
-            u = np.clip(self._ubar[0].copy(), self._u_min, self._u_max)
+            u = np.clip(self._ubar[0], self._u_min, self._u_max)
             x_pred = self._xbar.copy()
             u_plan = self._ubar.copy()
             self._shift()
+            self._warm = True
         return MpcResult(u=u, status=status, qp_status=qp_status,
                          solve_ms=(time.perf_counter() - t_start) * 1e3,
                          x_pred=x_pred, u_plan=u_plan)
 
     # ----------------------------------------------------------------------------------------
-    def _linearise(self, xbar: np.ndarray, ubar: np.ndarray, p: np.ndarray,
-                   psi: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Discrete model and its Jacobians along (xbar[:N], ubar): F (N,6), A (N,6,6), B (N,6,2)."""
-        n = self._n
-        xs = xbar[:n].T
-        us = ubar.T
-        if self._residual is None:
-            r, jac = self._zero_r, None
-        else:
-            r_dm, j_dm = self._residual(xs, us, psi, self._theta)
-            r, jac = r_dm.full(), _blocks(j_dm, NX + NU, n)  # (N, 3, 8)
-        f_dm, fx_dm, fu_dm, fr_dm = self._lin(xs, us, p, r)
-        f = f_dm.full().T
-        a = _blocks(fx_dm, NX, n)
-        b = _blocks(fu_dm, NU, n)
-        if jac is not None:
-            chain = _blocks(fr_dm, 3, n) @ jac  # (N, 6, 8)
-            a = a + chain[:, :, :NX]
-            b = b + chain[:, :, NX:]
-        return f, a, b
-
-    def _rollout(self, x0: np.ndarray, ubar: np.ndarray, p: np.ndarray,
-                 psi: np.ndarray | None) -> np.ndarray:
-        """Forward simulation of the model from x0 under ubar, shape (N+1, 6) (cold start)."""
-        xbar = np.tile(x0, (self._n + 1, 1))
-        # The model is causal: N sweeps of the mapped step make every stage exact.
-        for k in range(self._n):
-            f, _, _ = self._linearise(xbar, ubar, p, psi)
-            xbar[k + 1] = f[k]
-        return xbar
-
-    def _gauss_newton_step(self, x0: np.ndarray, xref: np.ndarray, p: np.ndarray,
-                           psi: np.ndarray | None) -> tuple[int, str]:
-        n = self._n
-        xbar, ubar = self._xbar, self._ubar
-        f, a, b = self._linearise(xbar, ubar, p, psi)
-        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+    def _gauss_newton_step(self) -> tuple[int, str]:
+        """Linearise + condense (one call), solve the QP, update xbar and ubar in place."""
+        self._f_qp_data.trigger()
+        if not np.isfinite(self._qp_data).all():
             return STATUS_NONFINITE, 'nonfinite_linearisation'
-        defect = f - xbar[1:]  # (N, 6)
-        # Condensing: dX = G du + phi, dX stacked dx_0..dx_N.
-        nv = NU * n
-        g_mat = np.zeros((n + 1, NX, nv))
-        phi = np.zeros((n + 1, NX))
-        phi[0] = x0 - xbar[0]
-        for k in range(n):
-            g_mat[k + 1, :, :NU * k] = a[k] @ g_mat[k, :, :NU * k]
-            g_mat[k + 1, :, NU * k:NU * (k + 1)] = b[k]
-            phi[k + 1] = a[k] @ phi[k] + defect[k]
-        gq = g_mat * self._q[None, :, None]  # Q G per stage
-        h = 2.0 * np.einsum('kiv,kiw->vw', gq, g_mat)
-        h[np.diag_indices(nv)] += 2.0 * np.tile(self._r, n)
-        resid = xbar + phi - xref  # (N+1, 6)
-        grad = 2.0 * np.einsum('kiv,ki->v', gq, resid) + 2.0 * (np.tile(self._r, n) * ubar.ravel())
-        lbx = np.tile(self._u_min, n) - ubar.ravel()
-        ubx = np.tile(self._u_max, n) - ubar.ravel()
         try:
-            sol = self._qp(h=h, g=grad, lbx=lbx, ubx=ubx)
-            stats = self._qp.stats()
+            if self._qp is self._f_qp.fn:
+                self._f_qp.trigger()
+                stats = self._f_qp.buffer.stats()
+            else:  # a solver swapped in after construction (tests): the generic call
+                v = self._qp_views
+                self._du[:] = np.asarray(self._qp(h=v['h'].reshape(self._du.size, -1), g=v['g'],
+                                                  lbx=v['lbx'], ubx=v['ubx'])['x']).ravel()
+                stats = self._qp.stats()
         except RuntimeError as exc:  # plugin error
             return STATUS_QP_FAILED, f'exception: {exc}'
         qp_status = str(stats.get('return_status', ''))
         if not stats.get('success', False):
             return STATUS_QP_FAILED, qp_status
-        du = sol['x'].full().ravel()
-        if not np.all(np.isfinite(du)):
+        du = self._du
+        if not np.isfinite(du).all():
             return STATUS_NONFINITE, qp_status
-        dx = phi + g_mat @ du
-        self._xbar = xbar + dx
-        self._ubar = np.clip(ubar + du.reshape(n, NU), self._u_min, self._u_max)
+        self._xbar += (self._phi.ravel() + du @ self._gmat_t).reshape(self._n + 1, NX)
+        self._ubar += du.reshape(self._n, NU)
+        np.clip(self._ubar, self._u_min, self._u_max, out=self._ubar)
         return STATUS_OK, qp_status
 
     def _shift(self) -> None:
@@ -330,24 +630,19 @@ class Mpc:
         Stage k of the next problem starts at ``k dt + control_period`` of this one: states and
         inputs are interpolated linearly between stages, the last stage is held.
         """
-        s = self.config.control_period_s / self._dt
-        grid_x = np.arange(self._n + 1, dtype=float)
-        grid_u = np.arange(self._n, dtype=float)
-        self._xbar = _interp_rows(self._xbar, np.minimum(grid_x + s, self._n))
-        self._ubar = _interp_rows(self._ubar, np.minimum(grid_u + s, self._n - 1))
+        self._xbar[:] = _interp_rows(self._xbar, *self._shift_x)
+        self._ubar[:] = _interp_rows(self._ubar, *self._shift_u)
 
 
-def _blocks(mat: ca.DM, cols: int, n: int) -> np.ndarray:
-    """Split a mapped output [M_0 | M_1 | ... | M_{n-1}] (rows x cols*n) into shape (n, rows, cols)."""
-    full = mat.full()
-    return full.reshape(full.shape[0], cols, n, order='F').transpose(2, 0, 1)
-
-
-def _interp_rows(values: np.ndarray, at: np.ndarray) -> np.ndarray:
-    """Rows of ``values`` (m, k) linearly interpolated at fractional row indices ``at``."""
+def _interp_weights(at: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row indices (lo, hi) and weight w (k, 1) that interpolate ``rows`` rows at fractional ``at``."""
     lo = np.floor(at).astype(int)
-    hi = np.minimum(lo + 1, values.shape[0] - 1)
-    w = (at - lo)[:, None]
+    hi = np.minimum(lo + 1, rows - 1)
+    return lo, hi, (at - lo)[:, None]
+
+
+def _interp_rows(values: np.ndarray, lo: np.ndarray, hi: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Rows of ``values`` (m, k) linearly interpolated with :func:`_interp_weights`."""
     return (1.0 - w) * values[lo] + w * values[hi]
 
 
