@@ -105,21 +105,21 @@ def run(args: argparse.Namespace) -> dict:
         executor.add_node(monitor)
         statuses = {}
         try:
-            n_subs = 2 + int(learns)  # controller, monitor, learner
-            n_applied = int(learns)
+            # Start-up handshake: every node takes its inputs only once its outputs have their
+            # subscribers (the monitor, the recorder, the next node), so all see step 0.
+            rec = int(record is not None)
             if record is not None:
                 record.parent.mkdir(parents=True, exist_ok=True)
                 stack.start('recorder', 'record.py', ['-o', str(record)])
-                n_subs += 1
-                n_applied += 1
-            stack.start('controller', 'controller_node.py',
-                        ros_args(params['controller'], pfile['controller']))
+            stack.start('controller', 'controller_node.py', ros_args(
+                {**params['controller'], 'wait_output_subscribers': 1 + rec}, pfile['controller']))
             if learns:
-                stack.start('learner', 'learner_node.py',
-                            ros_args(params['learner'], pfile['learner']))
-            stack.start('sim', 'sim_node.py',
-                        ros_args({**params['sim'], 'wait_subscribers': n_subs,
-                                  'wait_applied_subscribers': n_applied}, pfile['sim']))
+                stack.start('learner', 'learner_node.py', ros_args(
+                    {**params['learner'], 'wait_output_subscribers': 1 + rec}, pfile['learner']))
+            stack.start('sim', 'sim_node.py', ros_args(
+                {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl, monitor
+                 'wait_applied_subscribers': int(learns) + rec, 'wait_output_subscribers': rec},
+                pfile['sim']))
             deadline = t_start + args.timeout
             while not monitor.done:
                 executor.spin_once(timeout_sec=0.05)
@@ -144,6 +144,13 @@ def run(args: argparse.Namespace) -> dict:
                             if monitor.done and monitor.first_state_wall else None)
             monitor.destroy_node()
             rclpy.try_shutdown()
+    if record is not None and record.exists():
+        # The recorded log is the authority: analyze.py recomputes exactly this number.
+        from t2s_tools.logread import episode_from_log
+        logged = episode_from_log(record)
+        summary['monitor_mean_error'] = summary['mean_error']
+        summary['mean_error'] = logged.mean_error
+        summary['steps'] = logged.n_steps
     summary = {'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
                'protocol': args.protocol, 'seed': args.seed, 'mode': args.mode, **summary,
                'wall_s': episode_wall, 'total_wall_s': time.monotonic() - t_start,

@@ -1,5 +1,5 @@
 # Parameters of controller_node (defaults; override with --ros-args -p name:=value).
-# Declared with these defaults and descriptions in t2s_controller/controller_node.py (a test keeps them equal).
+# Generated from PARAMS in t2s_controller/controller_node.py by scripts/update_node_configs.py.
 controller_node:
   ros__parameters:
     # method: nominal, neural, t2s_no_time, t2s_one_scale, t2s, oracle
@@ -22,6 +22,8 @@ controller_node:
     init_iterations: 10
     # lockstep: longest wall-time wait for a due weight update
     weight_timeout_s: 1.0
+    # take states only once each output topic (command, reference, diagnostics) has this many subscribers (lockstep start-up handshake)
+    wait_output_subscribers: 0
     # true disturbance (oracle only): none, linear, periodic, polynomial, linear_step, payload
     disturbance: 'periodic'
     # true disturbance protocol (oracle only)

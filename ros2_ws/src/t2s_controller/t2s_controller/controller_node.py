@@ -4,8 +4,10 @@ The node is event-driven on ``/t2s/state`` (50 Hz of sim time; the simulator set
 state k it publishes the command (stamped with state k's stamp), the position reference of step k
 and the solve diagnostics.
 
-* Learned methods subscribe to the states only once the initial weights (version 0 of both sets)
-  have arrived, so a simulator waiting for its state subscribers starts with a ready controller.
+* Start-up handshake: the node subscribes to the states only once each of its output topics has
+  ``wait_output_subscribers`` matched subscribers and (learned methods) the initial weights
+  (version 0 of both sets) have arrived, so a simulator waiting for its state subscribers starts an
+  episode that the recorder and monitor see from its first step.
 * Weights (learned methods) arrive on the two transient-local weight topics, are validated by
   :meth:`Controller.offer` (size, layout, finite values, architecture, method, newer version) and
   applied at the next solve; a bad one is logged and ignored, the last good weights stay in use.
@@ -64,6 +66,9 @@ PARAMS = (
     ParamSpec('init_iterations', 10, 'Gauss-Newton iterations of a cold start', _int_at_least(1)),
     ParamSpec('weight_timeout_s', 1.0, 'lockstep: longest wall-time wait for a due weight update',
               positive),
+    ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (command, '
+              'reference, diagnostics) has this many subscribers (lockstep start-up handshake)',
+              non_negative),
     ParamSpec('disturbance', 'periodic', 'true disturbance (oracle only): '
               + ', '.join(DISTURBANCE_KINDS), one_of(*DISTURBANCE_KINDS)),
     ParamSpec('protocol', 'scaled', 'true disturbance protocol (oracle only)', one_of(*PROTOCOLS)),
@@ -118,14 +123,23 @@ class ControllerNode(Node):
         # Subscribe to states last: a matched state subscription means the solver is built and
         # (learned methods) the initial weights have arrived.
         self.sub_state = None
-        if not self.core.learns:
-            self._subscribe_states()
-        else:
+        self.startup_timer = self.create_timer(0.01, self._subscribe_states, clock=wall)
+        if self.core.learns:
             self.get_logger().info('waiting for the initial weights before taking states')
 
     def _subscribe_states(self) -> None:
-        if self.sub_state is None:
-            self.sub_state = self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
+        """Take states once the outputs are matched and (learned methods) initial weights are in."""
+        if self.sub_state is not None:
+            return
+        need = self.p['wait_output_subscribers']
+        if any(pub.get_subscription_count() < need
+               for pub in (self.pub_cmd, self.pub_ref, self.pub_diag)):
+            return
+        if not self.core.ready(0):
+            return
+        self.startup_timer.cancel()
+        self.sub_state = self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
+        self.get_logger().info('ready: taking states')
 
     # ------------------------------------------------------------------------------ inputs
     def _on_state(self, msg: Odometry) -> None:
@@ -166,9 +180,7 @@ class ControllerNode(Node):
             self.get_logger().warning(f'rejected weight update: {reason}; keeping the last good weights')
             return
         self.last_weight_arrival = time.monotonic()
-        if self.sub_state is None and self.core.ready(0):
-            self.get_logger().info('initial weights received; taking states')
-            self._subscribe_states()
+        self._subscribe_states()
         self._try_solve()
 
     # ------------------------------------------------------------------------------- solve

@@ -1,5 +1,5 @@
 # Parameters of learner_node (defaults; override with --ros-args -p name:=value).
-# Declared with these defaults and descriptions in t2s_learner/learner_node.py (a test keeps them equal).
+# Generated from PARAMS in t2s_learner/learner_node.py by scripts/update_node_configs.py.
 learner_node:
   ros__parameters:
     # learned method: neural, t2s_no_time, t2s_one_scale, t2s
@@ -12,5 +12,7 @@ learner_node:
     buffer_capacity: 5000
     # torch intra-op threads
     torch_threads: 1
+    # take states only once each output topic (weights, diagnostics) has this many subscribers (lockstep start-up handshake)
+    wait_output_subscribers: 0
     # added to every published version (a restarted learner starts above the versions already in use)
     version_offset: 0

@@ -18,6 +18,7 @@ import dataclasses
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
@@ -41,6 +42,8 @@ PARAMS = (
               positive),
     ParamSpec('buffer_capacity', 5000, 'samples kept (the latest)', positive),
     ParamSpec('torch_threads', 1, 'torch intra-op threads', positive),
+    ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (weights, '
+              'diagnostics) has this many subscribers (lockstep start-up handshake)', non_negative),
     ParamSpec('version_offset', 0, 'added to every published version (a restarted learner starts '
               'above the versions already in use)', non_negative),
 )
@@ -74,8 +77,21 @@ class LearnerNode(Node):
         self.get_logger().info(f'{method.name}: {method.network.n_params} weights, schedules '
                                f'{[(s.sets, s.every_steps) for s in method.schedules]}; '
                                'initial weights published')
+        self.need_subscribers = int(p['wait_output_subscribers'])
+        self.subscribed = False
+        self.startup_timer = self.create_timer(
+            0.01, self._subscribe_inputs, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _subscribe_inputs(self) -> None:
+        """Take states and commands once every output topic has its subscribers."""
+        if self.subscribed or any(pub.get_subscription_count() < self.need_subscribers
+                                  for pub in (*self.pub.values(), self.pub_diag)):
+            return
+        self.startup_timer.cancel()
+        self.subscribed = True
         self.create_subscription(JointState, topics.APPLIED_CMD, self._on_command, BUFFERED)
         self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
+        self.get_logger().info('ready: taking states and commands')
 
     def _step_of(self, stamp_ns: int) -> int | None:
         step, rem = divmod(stamp_ns, self.period_ns)

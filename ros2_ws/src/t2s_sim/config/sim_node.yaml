@@ -1,5 +1,5 @@
 # Parameters of sim_node (defaults; override with --ros-args -p name:=value).
-# Declared with these defaults and descriptions in t2s_sim/sim_node.py (a test keeps them equal).
+# Generated from PARAMS in t2s_sim/sim_node.py by scripts/update_node_configs.py.
 sim_node:
   ros__parameters:
     # lockstep (simulator is the clock) or realtime (wall-clock paced)
@@ -26,6 +26,10 @@ sim_node:
     noise_std: .nan
     # state subscribers to wait for before step 0
     wait_subscribers: 1
+    # applied-command subscribers (learner, recorder) to wait for before step 0
+    wait_applied_subscribers: 0
+    # /clock and disturbance subscribers (recorder) to wait for before step 0
+    wait_output_subscribers: 0
     # give up waiting for subscribers after this long (wall s)
     startup_timeout_s: 60.0
     # lockstep: wall time to wait for a command before failsafe

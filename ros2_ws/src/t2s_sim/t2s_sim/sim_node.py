@@ -65,6 +65,8 @@ PARAMS = (
     ParamSpec('wait_subscribers', 1, 'state subscribers to wait for before step 0', non_negative),
     ParamSpec('wait_applied_subscribers', 0, 'applied-command subscribers (learner, recorder) to '
               'wait for before step 0', non_negative),
+    ParamSpec('wait_output_subscribers', 0, '/clock and disturbance subscribers (recorder) to wait '
+              'for before step 0', non_negative),
     ParamSpec('startup_timeout_s', 60.0, 'give up waiting for subscribers after this long (wall s)',
               positive),
     ParamSpec('command_timeout_s', 2.0, 'lockstep: wall time to wait for a command before failsafe',
@@ -127,7 +129,9 @@ class SimNode(Node):
     def _wait_for_subscribers(self) -> None:
         have = self.pub_state.get_subscription_count()
         have_applied = self.pub_applied.get_subscription_count()
-        if have >= self.p['wait_subscribers'] and have_applied >= self.p['wait_applied_subscribers']:
+        outputs = min(self.pub_clock.get_subscription_count(), self.pub_dist.get_subscription_count())
+        if (have >= self.p['wait_subscribers'] and have_applied >= self.p['wait_applied_subscribers']
+                and outputs >= self.p['wait_output_subscribers']):
             self.startup_timer.cancel()
             self.started = True
             self.get_logger().info(f'{have} state subscriber(s) matched; starting the episode')
