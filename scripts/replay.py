@@ -118,9 +118,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--wait-subscribers', type=float, default=0.0, metavar='S',
                         help='first wait up to S s until every topic has a subscriber')
     parser.add_argument('--json', action='store_true', help='print counts as one JSON line')
+    parser.add_argument('--reproduce', action='store_true',
+                        help='no publishing: feed the recorded states and weights to a fresh '
+                             'controller and compare its commands with the recorded ones')
+    parser.add_argument('--tolerance', type=float, default=1e-9,
+                        help='--reproduce: largest accepted command difference (N)')
     args = parser.parse_args(argv)
     if args.rate <= 0:
         parser.error('--rate must be > 0')
+    if args.reproduce:
+        return reproduce_main(args)
 
     infos = topic_infos(args.log)
     stop = threading.Event()
@@ -155,6 +162,24 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps({'log': args.log, 'messages': counts, 'total': total}, sort_keys=True))
     return 0
+
+
+def reproduce_main(args: argparse.Namespace) -> int:
+    """``--reproduce``: exit 0 if the fresh controller reproduces every recorded command."""
+    from t2s_tools.reproduce import reproduce
+
+    res = reproduce(args.log, tol_n=args.tolerance)
+    verdict = 'reproduced' if res.ok(args.tolerance) else 'MISMATCH'
+    print(f'{verdict}: {res.steps} steps of {res.method}, max |du| = {res.max_abs_diff_n:.3e} N, '
+          f'{res.weight_sets_applied} weight sets applied'
+          + ('' if res.first_mismatch_step is None else f', first mismatch at step {res.first_mismatch_step}'))
+    if args.json:
+        print(json.dumps({'log': args.log, 'steps': res.steps, 'method': res.method,
+                          'max_abs_diff_n': res.max_abs_diff_n,
+                          'first_mismatch_step': res.first_mismatch_step,
+                          'weight_sets_applied': res.weight_sets_applied,
+                          'ok': res.ok(args.tolerance)}))
+    return 0 if res.ok(args.tolerance) else 1
 
 
 if __name__ == '__main__':

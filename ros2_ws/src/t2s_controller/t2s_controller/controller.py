@@ -9,12 +9,14 @@ Algorithm 1: see :func:`t2s_common.core.methods.required_versions`).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any, Mapping
 
 import numpy as np
 
-from t2s_common.core.disturbance import Disturbance, DisturbanceConfig
-from t2s_common.core.methods import MethodConfig, required_versions
+from t2s_common.core.disturbance import Disturbance, DisturbanceConfig, make_disturbance_config
+from t2s_common.core.methods import MethodConfig, load_method, required_versions
 from t2s_common.core.model import PlantParams
 from t2s_common.core.reference import Reference
 from t2s_common.core.residual import (SET_NAMES, WeightSet, casadi_residual_jac_map,
@@ -131,3 +133,24 @@ class Controller:
         """Apply queued weights, then one MPC step from state ``x`` (6,) at time ``t_s``."""
         applied = self.apply_queued()
         return self.mpc.solve(x, t_s), applied
+
+
+def controller_from_params(params: Mapping[str, Any]) -> Controller:
+    """Build the :class:`Controller` the controller node builds from its parameters.
+
+    ``params`` has the node's parameter names (controller_node.PARAMS); NaN or None disturbance
+    parameters mean the protocol's default. Used by the node and by ``replay.py --reproduce``.
+    """
+    method = load_method(params['method'])
+    truth = None
+    if method.oracle:
+        overrides = {k: params.get(k) for k in ('amplitude', 'period_s', 'slope')}
+        overrides = {k: (None if v is None or (isinstance(v, float) and math.isnan(v)) else v)
+                     for k, v in overrides.items()}
+        truth = make_disturbance_config(params['disturbance'], params['protocol'], **overrides)
+    mpc_cfg = MpcConfig(horizon_steps=int(params['horizon_steps']),
+                        horizon_s=float(params['horizon_s']), qp_solver=params['qp_solver'],
+                        init_iterations=int(params['init_iterations']),
+                        control_period_s=1.0 / float(params['control_rate_hz']))
+    return Controller(mpc_cfg, PlantParams(), method, params['task'], float(params['duration_s']),
+                      truth)

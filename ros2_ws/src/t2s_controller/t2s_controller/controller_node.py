@@ -21,6 +21,7 @@ and the solve diagnostics.
 """
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -30,19 +31,18 @@ from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32MultiArray
+from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
-from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS, make_disturbance_config
-from t2s_common.core.methods import METHODS, load_method
-from t2s_common.core.model import PlantParams, StateIdx
+from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS
+from t2s_common.core.methods import METHODS
+from t2s_common.core.model import StateIdx
 from t2s_common.core.reference import TASKS
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import ParamSpec, declare, nan_or, non_negative, one_of, positive
 from t2s_common.ros.qos import LATCHED, STREAM
-from t2s_controller.controller import Controller
-from t2s_controller.mpc import MpcConfig
+from t2s_controller.controller import controller_from_params
 
 NAN = float('nan')
 
@@ -86,18 +86,9 @@ class ControllerNode(Node):
         super().__init__('controller_node')
         p = declare(self, PARAMS)
         self.p = p
-        plant = PlantParams()
-        method = load_method(p['method'])
-        truth = None
-        if method.oracle:
-            truth = make_disturbance_config(
-                p['disturbance'], p['protocol'],
-                **{k: (None if np.isnan(p[k]) else p[k]) for k in ('amplitude', 'period_s', 'slope')})
-        mpc_cfg = MpcConfig(horizon_steps=p['horizon_steps'], horizon_s=p['horizon_s'],
-                            qp_solver=p['qp_solver'], init_iterations=p['init_iterations'],
-                            control_period_s=1.0 / p['control_rate_hz'])
         t0 = time.perf_counter()
-        self.core = Controller(mpc_cfg, plant, method, p['task'], p['duration_s'], truth)
+        self.core = controller_from_params(p)
+        method, mpc_cfg = self.core.method, self.core.mpc.config
         self.get_logger().info(f'{method.name} MPC built in {time.perf_counter() - t0:.2f} s '
                                f'(N={mpc_cfg.horizon_steps}, t_p={mpc_cfg.horizon_s} s, '
                                f'{self.core.mpc.n_params} runtime weights, QP {mpc_cfg.qp_solver})')
@@ -115,6 +106,9 @@ class ControllerNode(Node):
         self.pub_cmd = self.create_publisher(JointState, topics.CMD, STREAM)
         self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
+        self.pub_config = self.create_publisher(String, topics.MPC_CONFIG, LATCHED)
+        self.pub_config.publish(String(data=json.dumps(
+            {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in p.items()})))
         if self.core.learns:
             for topic in (topics.WEIGHTS_FAST, topics.WEIGHTS_SLOW):
                 self.create_subscription(Float32MultiArray, topic, self._on_weights, LATCHED)

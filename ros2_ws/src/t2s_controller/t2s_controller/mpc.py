@@ -307,6 +307,7 @@ def rollout_function(config: MpcConfig, plant: PlantParams,
         theta = ca.MX.sym('theta', residual.size1_in(3))
         inputs += [psi, theta]
         names += ['psi', 'theta']
+        r_only = _residual_only(residual)
     xs = [x0]
     for k in range(n):
         if residual is None:
@@ -314,17 +315,20 @@ def rollout_function(config: MpcConfig, plant: PlantParams,
         else:
             sweep = ca.horzcat(*xs, ca.repmat(xs[-1], 1, n - len(xs))) if len(xs) < n \
                 else ca.horzcat(*xs[:n])
-            r_k = _residual_only(residual, [sweep, ubar, psi, theta])[:, k]
+            r_k = r_only(sweep, ubar, psi, theta)[:, k]
         xs.append(step(xs[k], ubar[:, k], p[:, k], r_k))
     return ca.Function('t2s_mpc_rollout', inputs, [ca.horzcat(*xs)], names, ['xbar'])
 
 
-def _residual_only(residual: ca.Function, args: list) -> ca.MX:
-    """R of ``residual(args)``, inlined where possible so that the unused Jacobian is pruned."""
+def _residual_only(residual: ca.Function) -> ca.Function:
+    """``(X, U, PSI, theta) -> R`` of ``residual``: inlined where possible, so that the unused
+    Jacobian is pruned; called (not inlined) by the rollout, so its code exists once."""
+    args = [ca.MX.sym(residual.name_in(i), residual.sparsity_in(i)) for i in range(4)]
     try:
-        return residual.call(args, True, False)[0]
+        r = residual.call(args, True, False)[0]
     except RuntimeError:
-        return residual.call(args)[0]
+        r = residual.call(args)[0]
+    return ca.Function('t2s_residual_forward', args, [r])
 
 
 # ------------------------------------------------------------------------------------------------

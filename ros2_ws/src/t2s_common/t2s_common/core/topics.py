@@ -13,6 +13,7 @@ APPLIED_CMD = NAMESPACE + '/sim/applied_cmd'       # sensor_msgs/msg/JointState,
 DISTURBANCE = NAMESPACE + '/disturbance'           # geometry_msgs/msg/Vector3Stamped
 SIM_STATUS = NAMESPACE + '/sim/status'             # diagnostic_msgs/msg/DiagnosticArray
 REFERENCE = NAMESPACE + '/reference'               # geometry_msgs/msg/PointStamped
+MPC_CONFIG = NAMESPACE + '/mpc/config'             # std_msgs/msg/String (JSON of the parameters)
 MPC_DIAGNOSTICS = NAMESPACE + '/mpc/diagnostics'   # diagnostic_msgs/msg/DiagnosticArray
 WEIGHTS_FAST = NAMESPACE + '/learner/weights/fast'  # std_msgs/msg/Float32MultiArray
 WEIGHTS_SLOW = NAMESPACE + '/learner/weights/slow'  # std_msgs/msg/Float32MultiArray

@@ -1,0 +1,77 @@
+"""A recorded 20 s t2s run through the real nodes: the log is a standard rosbag2 MCAP file that an
+independent reader decodes whole, analyze.py recomputes the run's ē exactly, every state and command
+of the lockstep episode is in it, and a fresh controller reproduces the recorded commands."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+@pytest.fixture(scope='module')
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp('rec')
+    log = out / 'run.mcap'
+    env = dict(os.environ, AMENT_PREFIX_PATH=os.environ.get('AMENT_PREFIX_PATH', sys.prefix))
+    proc = subprocess.run([PY, str(REPO / 'scripts/run_stack.py'), '--method', 't2s', '--task',
+                           'stabilization', '--disturbance', 'periodic', '--seed', '42', '--json',
+                           '--record', str(log), '--log-dir', str(out / 'nodes')],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    summary = json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith('{')][-1])
+    return log, summary
+
+
+def test_summary_counts(recorded):
+    _, summary = recorded
+    assert summary['steps'] == 1000
+    assert summary['fast_updates'] == 100 and summary['slow_updates'] == 40
+    assert summary['mean_error'] == summary['monitor_mean_error']
+
+
+def test_rosbags_reads_every_message(recorded):
+    from rosbags.highlevel import AnyReader
+
+    log, _ = recorded
+    counts: dict[str, int] = {}
+    with AnyReader([log]) as reader:
+        assert reader.connections
+        for conn, _t, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            assert msg is not None
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    assert counts['/t2s/state'] == 1001  # states 0..1000 (the last one is after the final step)
+    assert counts['/t2s/cmd'] == 1000
+    assert counts['/t2s/sim/applied_cmd'] == 1000
+    assert counts['/t2s/reference'] == 1000
+    assert counts['/clock'] == 1001
+    assert counts['/t2s/learner/weights/fast'] == 101  # version 0 + 100 updates
+    assert counts['/t2s/learner/weights/slow'] == 41
+
+
+def test_analyze_reproduces_mean_error(recorded):
+    log, summary = recorded
+    proc = subprocess.run([PY, str(REPO / 'scripts/analyze.py'), str(log), '--json'],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith('{')][-1])
+    assert result['mean_error_m'] == summary['mean_error']
+    assert result['n_steps'] == 1000
+
+
+def test_fresh_controller_reproduces_commands(recorded):
+    log, _ = recorded
+    proc = subprocess.run([PY, str(REPO / 'scripts/replay.py'), '--reproduce', str(log), '--json'],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    result = json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith('{')][-1])
+    assert result['steps'] == 1000 and result['ok']
+    assert result['max_abs_diff_n'] == 0.0
+    assert result['weight_sets_applied'] == 142
