@@ -276,3 +276,75 @@ def test_benchmark_update_times(capsys):
         print(f'\n[learner, 1 torch thread, median] t2s fast (B={fast_b}, 10 it) {fast_ms:.2f} ms, '
               f't2s slow (B={slow_b}, 20 it) {slow_ms:.2f} ms, neural (B={neural_b}, 20 it) {neural_ms:.2f} ms')
     assert fast_b == 32 and slow_b == 128
+
+
+# ----------------------------------------------------------------------------------------------
+# Target mode and input normalisation (docs/learning_investigation.md)
+def test_rk4_target_is_exact_for_a_constant_disturbance_on_a_rotating_trajectory():
+    """The 'rk4' target removes the finite difference's discretisation artefact: on the nominal
+    plant + constant a_w (integrated by the same RK4), it recovers a_w to rounding while
+    'finite_difference' is off by ~(T/m) vphi dt/2."""
+    from t2s_learner.learner import sample_target
+    a_w = 0.3
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.1, 0.5])
+    u = np.array([0.130, 0.134])
+    x_next = rk4_step(x, u, DT, PLANT, a_w=a_w)
+    fd = sample_target(x, u, x_next, DT, PLANT, 'finite_difference')
+    rk = sample_target(x, u, x_next, DT, PLANT, 'rk4')
+    np.testing.assert_allclose(rk, [a_w, 0.0, 0.0], atol=1e-9)
+    assert abs(fd[0] - a_w) > 1e-2
+    with pytest.raises(ValueError):
+        sample_target(x, u, x_next, DT, PLANT, 'euler')
+
+
+def test_learner_config_defaults_and_validation():
+    cfg = LearnerConfig(method=load_method('t2s'))
+    assert cfg.target == 'rk4' and cfg.normalize_inputs is True
+    with pytest.raises(ValueError):
+        LearnerConfig(method=load_method('t2s'), target='bogus')
+
+
+def test_learner_uses_the_configured_target():
+    from t2s_learner.learner import sample_target
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.1, 0.5])
+    u = np.array([0.130, 0.134])
+    x_next = rk4_step(x, u, DT, PLANT, a_w=0.3)
+    for mode in ('rk4', 'finite_difference'):
+        learner = Learner(LearnerConfig(method=load_method('t2s'), dt_s=DT, target=mode), PLANT)
+        learner.add_transition(x, u, x_next, 0.0)
+        np.testing.assert_array_equal(learner.buffer.latest(1).target[0],
+                                      sample_target(x, u, x_next, DT, PLANT, mode))
+
+
+@pytest.mark.parametrize('method', ('t2s', 'neural', 't2s_no_time'))
+def test_normalised_training_publishes_raw_coordinate_weights(method):
+    """With normalize_inputs the published theta (folded layer 1) evaluated by the controller's
+    CasADi network on raw inputs equals the learner's prediction, after training."""
+    from t2s_common.core.residual import casadi_residual, time_embedding
+    learner = Learner(LearnerConfig(method=load_method(method), dt_s=DT, seed=3), PLANT)
+    for x, u, x_next, t in _synthetic_transitions(60, seed=2):
+        learner.update(learner.add_transition(x, u, x_next, t))
+    theta = learner.flat_params()
+    f = casadi_residual(learner.spec)
+    rng = np.random.default_rng(9)
+    for _ in range(5):
+        x = rng.uniform(-0.2, 0.2, size=6) + np.array([0, 0, 1, 0, 0, 0])
+        u = PLANT.hover_thrust_n + rng.normal(0.0, 5e-3, size=2)
+        t = float(rng.uniform(0, 20))
+        r_ca = np.asarray(f(x, u, time_embedding(t, learner.spec.embed_dim), theta)).ravel()
+        r_torch = learner.predict(x[None], u[None], np.array([t]))[0]
+        np.testing.assert_allclose(r_ca, r_torch, rtol=1e-4, atol=1e-5)
+    # The fast set is untouched by the folding; the slow set is the folded layer 1 (+ layer 2).
+    fast_sl = learner.spec.set_slices()['fast']
+    raw = __import__('t2s_common.core.residual', fromlist=['flatten_params']).flatten_params(
+        learner.module, learner.spec)
+    np.testing.assert_array_equal(theta[fast_sl], raw[fast_sl])
+
+
+def test_normalisation_makes_thrust_visible():
+    """The thrust enters layer 1 scaled by half the thrust range (not raw ~0.13 N)."""
+    from t2s_learner.learner import input_normalisation
+    off, scale = input_normalisation(PLANT, 40)
+    assert off[6] == off[7] == PLANT.hover_thrust_n
+    np.testing.assert_allclose(scale[6:8], 0.5 * (PLANT.thrust_max_n - PLANT.thrust_min_n))
+    assert np.all(scale[8:] == 1.0) and np.all(off[8:] == 0.0) and off[StateIdx.Z] == 1.0

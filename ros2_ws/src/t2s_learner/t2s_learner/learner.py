@@ -14,27 +14,61 @@ import numpy as np
 import torch
 
 from t2s_common.core.methods import MethodConfig, UpdateSchedule
-from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams, accelerations
+from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams, StateIdx, accelerations, rk4_step
 from t2s_common.core.residual import (
     SET_NAMES, NetworkSpec, WeightSet, flatten_params, make_torch_module, network_input, time_embedding)
 
 N_TARGET = len(VEL_IDX)
+#: Residual target definitions (:attr:`LearnerConfig.target`).
+TARGET_MODES: tuple[str, str] = ('finite_difference', 'rk4')
 
 
 def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: float,
-                  plant: PlantParams) -> np.ndarray:
-    """Residual target (3,): measured minus nominal acceleration of [vx, vz, vphi].
+                  plant: PlantParams, mode: str = 'finite_difference') -> np.ndarray:
+    """Residual target (3,) of [vx, vz, vphi] (m/s^2, m/s^2, rad/s^2).
 
-    Measured = (v_{i+1} - v_i) / dt_s; nominal = :func:`accelerations` at (x_i, u_i) with the
-    nominal mass and no disturbance. Units m/s^2, m/s^2, rad/s^2.
+    ``mode='finite_difference'`` (SPEC §5, literal): (v_{i+1} - v_i) / dt_s minus the nominal
+    acceleration :func:`accelerations` at (x_i, u_i) (nominal mass, no disturbance).
+
+    ``mode='rk4'``: (v_{i+1} - Phi(x_i, u_i)_v) / dt_s, Phi = one RK4 step of the nominal dynamics
+    over dt_s with the held input - the constant acceleration that, added to the nominal model over
+    the interval, reproduces the observed velocity. The finite difference also contains the change
+    of the nominal acceleration over the interval (e.g. (T/m) cos(phi) vphi dt/2, ~0.1 m/s^2 in the
+    initial transient), which the MPC's own RK4 model already integrates; the network would learn
+    that artefact as a spurious state-dependent residual (docs/learning_investigation.md). Both
+    coincide when the nominal acceleration is constant over the interval.
     """
     vel = list(VEL_IDX)
-    measured = (np.asarray(x_next, dtype=float)[vel] - np.asarray(x_i, dtype=float)[vel]) / dt_s
-    return measured - accelerations(np.asarray(x_i, dtype=float), np.asarray(u_i, dtype=float), plant)
+    x_i = np.asarray(x_i, dtype=float)
+    u_i = np.asarray(u_i, dtype=float)
+    x_next = np.asarray(x_next, dtype=float)
+    if mode == 'finite_difference':
+        return (x_next[vel] - x_i[vel]) / dt_s - accelerations(x_i, u_i, plant)
+    if mode == 'rk4':
+        return (x_next[vel] - rk4_step(x_i, u_i, dt_s, plant)[vel]) / dt_s
+    raise ValueError(f'target mode must be one of {TARGET_MODES}, got {mode!r}')
+
+
+def input_normalisation(plant: PlantParams, input_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed affine input map of :attr:`LearnerConfig.normalize_inputs`: ``(offset, scale)``, each
+    (input_dim,), normalised input = (input - offset) / scale.
+
+    z is centred on 1 m (the hover height of every task), each thrust on the hover thrust and scaled by
+    half the thrust range, so that [x, u] reach the first layer with magnitudes comparable to psi's
+    (raw thrust varies by ~1e-3 N around 0.13 N and is invisible next to the 32 unit-size psi
+    inputs). Everything else (and psi) is left as is.
+    """
+    offset = np.zeros(input_dim)
+    scale = np.ones(input_dim)
+    offset[StateIdx.Z] = 1.0
+    offset[NX:NX + NU] = plant.hover_thrust_n
+    scale[NX:NX + NU] = 0.5 * (plant.thrust_max_n - plant.thrust_min_n)
+    return offset, scale
 
 
 def make_sample(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, t_i: float, dt_s: float,
-                plant: PlantParams, embed_dim: int = 32) -> tuple[np.ndarray, np.ndarray]:
+                plant: PlantParams, embed_dim: int = 32,
+                mode: str = 'finite_difference') -> tuple[np.ndarray, np.ndarray]:
     """Training sample of the transition (x_i, u_i) -> x_next observed at time ``t_i`` (s).
 
     Returns:
@@ -44,7 +78,7 @@ def make_sample(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, t_i: float
     """
     features = np.concatenate([np.asarray(x_i, dtype=float), np.asarray(u_i, dtype=float),
                                time_embedding(t_i, embed_dim)])
-    return features, sample_target(x_i, u_i, x_next, dt_s, plant)
+    return features, sample_target(x_i, u_i, x_next, dt_s, plant, mode)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -144,6 +178,14 @@ class LearnerConfig:
     """Seed of the network initialisation and of the uniform batch draws."""
     torch_threads: int = 1
     """``torch.set_num_threads`` of the process."""
+    target: str = 'rk4'
+    """Residual target of :func:`sample_target`: 'rk4' (default; a deliberate deviation from the
+    SPEC's literal finite difference, 'finite_difference', see docs/learning_investigation.md)."""
+    normalize_inputs: bool = True
+    """Train on inputs mapped by :func:`input_normalisation` (default). The published weights are
+    folded back into layer 1 (W1 / scale, b1 - W1 (offset / scale)), so they act on raw inputs
+    exactly like the controller's network expects: the weight layout, arch hash and the controller
+    are unchanged. False: train on raw inputs (the previous behaviour)."""
 
     def __post_init__(self) -> None:
         if self.method.network is None:
@@ -152,6 +194,9 @@ class LearnerConfig:
             raise ValueError(f'LearnerConfig.dt_s must be > 0, got {self.dt_s!r}')
         if int(self.torch_threads) != self.torch_threads or self.torch_threads < 1:
             raise ValueError(f'LearnerConfig.torch_threads must be an integer >= 1, got {self.torch_threads!r}')
+        if self.target not in TARGET_MODES:
+            raise ValueError(f'LearnerConfig.target must be one of {TARGET_MODES}, got {self.target!r}')
+        object.__setattr__(self, 'normalize_inputs', bool(self.normalize_inputs))
 
 
 @dataclass(frozen=True)
@@ -208,6 +253,17 @@ class Learner:
             # fused: one kernel per step (~20 % faster than the per-tensor loop here), deterministic on CPU.
             self._optimizers.append(torch.optim.Adam([named[n] for n in names], lr=schedule.lr, fused=True))
         self._versions = {s: 0 for s in SET_NAMES}
+        if config.normalize_inputs:
+            self._in_offset, self._in_scale = input_normalisation(self._plant, self._spec.input_dim)
+        else:
+            self._in_offset = self._in_scale = None
+
+    def _input(self, x: np.ndarray, u: np.ndarray, t_s) -> torch.Tensor:
+        """Network input rows as the torch module sees them (normalised if configured), float32."""
+        inp = network_input(x, u, t_s, self._spec)
+        if self._in_offset is not None:
+            inp = (inp - self._in_offset) / self._in_scale
+        return torch.from_numpy(np.ascontiguousarray(inp, dtype=np.float32))
 
     # --- accessors ---------------------------------------------------------------------------
     @property
@@ -220,7 +276,9 @@ class Learner:
 
     @property
     def module(self) -> torch.nn.Module:
-        """The torch network (treat as read-only outside the learner)."""
+        """The torch network (treat as read-only outside the learner). With
+        ``normalize_inputs`` it acts on normalised inputs; :meth:`flat_params` and :meth:`predict`
+        are in raw input coordinates."""
         return self._module
 
     @property
@@ -238,14 +296,23 @@ class Learner:
         return dict(self._versions)
 
     def flat_params(self) -> np.ndarray:
-        """All parameters as the flat float32 vector theta (n_params,)."""
-        return flatten_params(self._module, self._spec)
+        """All parameters as the flat float32 vector theta (n_params,) of the network on raw inputs
+        (the input normalisation, if any, folded into layer 1)."""
+        flat = flatten_params(self._module, self._spec)
+        if self._in_offset is None:
+            return flat
+        n_in, n_out = self._spec.layer_dims[0]
+        w = flat[:n_in * n_out].astype(np.float64).reshape(n_out, n_in)
+        b = flat[n_in * n_out:n_in * n_out + n_out].astype(np.float64)
+        out = flat.copy()
+        out[:n_in * n_out] = (w / self._in_scale[None, :]).reshape(-1)
+        out[n_in * n_out:n_in * n_out + n_out] = b - w @ (self._in_offset / self._in_scale)
+        return out
 
     def predict(self, x: np.ndarray, u: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
         """Current residual at (n, 6) states, (n, 2) inputs, (n,) times: shape (n, 3) (or (3,))."""
-        inp = torch.from_numpy(network_input(x, u, t_s, self._spec).astype(np.float32))
         with torch.no_grad():
-            return self._module(inp).numpy().astype(float)
+            return self._module(self._input(x, u, t_s)).numpy().astype(float)
 
     # --- verbs -------------------------------------------------------------------------------
     def initial_weight_sets(self) -> list[WeightSet]:
@@ -265,7 +332,7 @@ class Learner:
         if x_i.size != NX or x_next.size != NX or u_i.size != NU:
             raise ValueError(f'transition needs x_i ({NX},), u_i ({NU},), x_next ({NX},); '
                              f'got {x_i.size}, {u_i.size}, {x_next.size}')
-        target = sample_target(x_i, u_i, x_next, self._config.dt_s, self._plant)
+        target = sample_target(x_i, u_i, x_next, self._config.dt_s, self._plant, self._config.target)
         if not (np.all(np.isfinite(x_i)) and np.all(np.isfinite(u_i)) and np.all(np.isfinite(target))
                 and math.isfinite(t_i)):
             raise ValueError('transition has non-finite values; not inserted')
@@ -294,7 +361,7 @@ class Learner:
             batch = self._buffer.latest(schedule.batch_size)
         else:
             batch = self._buffer.sample_uniform(schedule.batch_size, self._rng)
-        inp = torch.from_numpy(network_input(batch.x, batch.u, batch.t_s, self._spec).astype(np.float32))
+        inp = self._input(batch.x, batch.u, batch.t_s)
         target = torch.from_numpy(batch.target.astype(np.float32))
         trained = self._schedule_names[k]
         for name, p in self._module.named_parameters():
