@@ -192,6 +192,7 @@ class ControllerNode(Node):
                                     '(the learner may have stopped)')
         self.pending = None
         result, applied = self.core.solve(x, stamp_ns * 1e-9)
+        solved_wall_ns = time.time_ns()  # bench_update.py: publish -> applied latency
         self.counts['solves'] += 1
         if result.status != 0:
             self.counts['safe_commands'] += 1
@@ -207,7 +208,8 @@ class ControllerNode(Node):
                   'qp_status': result.qp_status, **{f'{k}_version': v for k, v in
                                                    self.core.versions.items()},
                   'weights_age_steps': self.core.weights_age_steps(step),
-                  'applied': ','.join(f'{a.set_name}:{a.version}' for a in applied), **self.counts}
+                  'applied': ','.join(f'{a.set_name}:{a.version}' for a in applied), **self.counts,
+                  **({'apply_wall_ns': solved_wall_ns} if applied else {})}
         self.pub_diag.publish(conv.diagnostics_msg('t2s_controller', values, stamp_ns,
                                                    level=0 if result.status == 0 else 2))
 

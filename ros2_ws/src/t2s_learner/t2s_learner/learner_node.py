@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -146,8 +147,10 @@ class LearnerNode(Node):
             for upd in self.core.update(i, step=k):
                 self.counts['updates'] += 1
                 for ws in upd.weight_sets:
+                    publish_wall_ns = time.time_ns()  # bench_update.py: publish -> applied latency
                     self._publish_weights(ws)
                     values = {'set': ws.set_name, 'version': ws.version, 'step': ws.step,
+                              'publish_wall_ns': publish_wall_ns,
                               'loss': upd.loss_after, 'loss_before': upd.loss_before,
                               'compute_ms': upd.compute_ms, 'batch': upd.batch_size,
                               'samples': len(self.core.buffer), **self.counts}

@@ -1,0 +1,217 @@
+#!/usr/bin/env python3
+"""Benchmark of the three nodes in lockstep (issue 6, target 3): realtime factor of a t2s and a
+nominal episode through ``scripts/run_stack.py``.
+
+realtime_factor = episode duration (sim s) / episode wall (first state seen -> end-of-episode
+status). Start-up (process start, imports, solver build, discovery, handshake) and shut-down are
+reported separately. Each method runs ``--repeat`` times; the JSON gives the median and every run.
+
+The run is instrumented from the outside only (this process hosts the episode monitor): the
+monitor also stamps the wall time at which it sees every state, so the per-step wall times can be
+split into steps with a fast update, a slow update and none (the learner's compute is on the
+lockstep critical path).
+
+Also the home of :func:`instrumented_run`, used by bench_update.py and bench_realtime.py.
+
+Last line with ``--json``: ``{"t2s": {"realtime_factor", "wall_s", ...}, "nominal": {...}, "machine": {...}}``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+
+import run_stack  # noqa: E402
+from bench_mpc import machine_info  # noqa: E402
+from t2s_common.core.methods import load_method, required_versions  # noqa: E402
+
+
+def _proc_status(pid: int) -> dict[str, int]:
+    """VmRSS / VmHWM (kB) of a live process from /proc."""
+    out = {}
+    try:
+        with open(f'/proc/{pid}/status') as fh:
+            for line in fh:
+                if line.startswith(('VmRSS:', 'VmHWM:')):
+                    key, value = line.split(':', 1)
+                    out[key] = int(value.split()[0])
+    except OSError:
+        pass
+    return out
+
+
+def instrumented_run(argv: list[str], cmd_times: bool = False,
+                     rss_period_s: float | None = None) -> dict:
+    """``run_stack.run(parse_args(argv))`` with the monitor's data, wall stamps and memory captured.
+
+    Returns ``{'summary': run_stack's summary, 'mpc': [controller diagnostics dicts],
+    'learner': [learner diagnostics dicts], 'state_wall': {stamp_ns: monotonic s},
+    'cmd_wall': {stamp_ns: monotonic s} (if ``cmd_times``), 'rss': {node: {'peak_mb', 'last_mb',
+    'samples': [(t_s, mb)]}}, 'startup_s', 'shutdown_s'}``.
+    """
+    import t2s_tools.monitor as monitor_mod
+    import t2s_tools.stack as stack_mod
+    from sensor_msgs.msg import JointState
+
+    from t2s_common.core import topics
+    from t2s_common.ros import conversions as conv
+    from t2s_common.ros.qos import BUFFERED
+
+    captured: dict = {'state_wall': {}, 'cmd_wall': {}}
+    children: list = []
+    rss: dict[str, dict] = {}
+    stop_sampling = threading.Event()
+    base = monitor_mod.EpisodeMonitor
+
+    class TimedMonitor(base):
+        def __init__(self, *a, **kw) -> None:
+            super().__init__(*a, **kw)
+            if cmd_times:
+                self.create_subscription(JointState, topics.CMD, self._on_cmd, BUFFERED)
+
+        def _on_state(self, msg) -> None:
+            captured['state_wall'].setdefault(conv.time_to_ns(msg.header.stamp), time.monotonic())
+            super()._on_state(msg)
+
+        def _on_cmd(self, msg) -> None:
+            captured['cmd_wall'].setdefault(conv.time_to_ns(msg.header.stamp), time.monotonic())
+
+        def summary(self) -> dict:
+            captured.update(mpc=list(self.mpc), learner=list(self.learner),
+                            first_state_wall=self.first_state_wall, done_wall=self.done_wall)
+            return super().summary()
+
+    def sample(final: bool = False) -> None:
+        now = time.monotonic()
+        for child in children:
+            st = _proc_status(child.proc.pid)
+            if not st:
+                continue
+            entry = rss.setdefault(child.name, {'peak_mb': 0.0, 'samples': []})
+            entry['peak_mb'] = max(entry['peak_mb'], st.get('VmHWM', 0) / 1024.0)
+            entry['last_mb'] = st.get('VmRSS', 0) / 1024.0
+            if not final:
+                entry['samples'].append((now - t_call, entry['last_mb']))
+
+    def sampler() -> None:
+        while not stop_sampling.wait(rss_period_s):
+            sample()
+
+    orig_start, orig_stop = stack_mod.Stack.start, stack_mod.Stack.stop
+
+    def start(self, *a, **kw):
+        child = orig_start(self, *a, **kw)
+        children.append(child)
+        return child
+
+    def stop(self, *a, **kw):
+        captured['stop_wall'] = time.monotonic()
+        sample(final=True)  # VmHWM of every node before it exits
+        return orig_stop(self, *a, **kw)
+
+    monitor_mod.EpisodeMonitor = TimedMonitor
+    stack_mod.Stack.start, stack_mod.Stack.stop = start, stop
+    t_call = time.monotonic()
+    thread = None
+    if rss_period_s:
+        thread = threading.Thread(target=sampler, daemon=True)
+        thread.start()
+    try:
+        summary = run_stack.run(run_stack.parse_args(argv))
+    finally:
+        stop_sampling.set()
+        monitor_mod.EpisodeMonitor = base
+        stack_mod.Stack.start, stack_mod.Stack.stop = orig_start, orig_stop
+    t_end = time.monotonic()
+    first = captured.get('first_state_wall')
+    captured.update(summary=summary, rss=rss,
+                    startup_s=(first - t_call) if first else None,
+                    shutdown_s=t_end - captured.get('stop_wall', t_end))
+    return captured
+
+
+def step_walls(run: dict, method_name: str, period_ns: int = 20_000_000) -> dict:
+    """Wall time per lockstep step (state k seen -> state k+1 seen), split by the updates due."""
+    walls = run['state_wall']
+    stamps = sorted(walls)
+    dt = {s: (walls[b] - walls[s]) * 1e3 for s, b in zip(stamps, stamps[1:])}
+    method = load_method(method_name)
+    groups: dict[str, list[float]] = {'none': [], 'fast': [], 'slow': [], 'fast+slow': []}
+    for s, ms in dt.items():
+        k = s // period_ns
+        if method.network is None:
+            groups['none'].append(ms)
+            continue
+        # The update trained through sample k - 1 runs once state k is out and must arrive
+        # before the controller answers state k: it lies in the interval state k -> state k + 1.
+        before = required_versions(method, k - 1) if k else {}
+        after = required_versions(method, k)
+        due = [name for name in ('fast', 'slow') if after.get(name, 0) > before.get(name, 0)]
+        groups['+'.join(due) if due else 'none'].append(ms)
+    return {name: {'n': len(v), 'median_ms': float(np.median(v)), 'total_s': float(np.sum(v)) / 1e3}
+            for name, v in groups.items() if v}
+
+
+def run_once(method: str, duration_s: float, seed: int) -> dict:
+    run = instrumented_run(['--method', method, '--duration', str(duration_s), '--seed', str(seed),
+                            '--no-record'])
+    s = run['summary']
+    if s.get('reason') != 'duration_reached':
+        raise RuntimeError(f'{method} episode did not finish: {s.get("reason")!r}')
+    learner_ms = [float(d['compute_ms']) for d in run['learner'] if 'compute_ms' in d]
+    return {'realtime_factor': duration_s / s['wall_s'], 'wall_s': s['wall_s'],
+            'startup_s': run['startup_s'], 'shutdown_s': run['shutdown_s'],
+            'total_wall_s': s['total_wall_s'], 'mean_error': s['mean_error'], 'steps': s['steps'],
+            'solve_ms_median': s['solve_ms_median'], 'solve_ms_p99': s['solve_ms_p99'],
+            'fast_updates': s['fast_updates'], 'slow_updates': s['slow_updates'],
+            'learner_compute_s': float(np.sum(learner_ms)) / 1e3,
+            'mpc_total_s': float(np.sum([float(d['solve_ms']) for d in run['mpc']
+                                         if 'solve_ms' in d])) / 1e3,
+            'step_wall': step_walls(run, method),
+            'weight_timeouts': s.get('weight_timeouts'), 'sim_timeouts': s.get('sim_timeouts')}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument('--duration', type=float, default=20.0, help='episode length (sim s)')
+    ap.add_argument('--seed', type=int, default=42)
+    ap.add_argument('--repeat', type=int, default=3, help='episodes per method (median reported)')
+    ap.add_argument('--methods', nargs='+', default=['t2s', 'nominal'])
+    ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
+    args = ap.parse_args(argv)
+    out: dict = {'machine': machine_info(), 'duration_s': args.duration}
+    for method in args.methods:
+        runs = [run_once(method, args.duration, args.seed) for _ in range(args.repeat)]
+        med = {key: float(np.median([r[key] for r in runs]))
+               for key in ('realtime_factor', 'wall_s', 'startup_s', 'shutdown_s', 'total_wall_s',
+                           'learner_compute_s', 'mpc_total_s')}
+        out[method] = {**med, 'mean_error': runs[0]['mean_error'],
+                       'mean_error_identical': len({r['mean_error'] for r in runs}) == 1,
+                       'runs': runs}
+        print(f"{method}: realtime factor {med['realtime_factor']:.2f}x (episode wall "
+              f"{med['wall_s']:.2f} s, median of {args.repeat}; "
+              f"{[round(r['wall_s'], 2) for r in runs]}), start-up {med['startup_s']:.2f} s, "
+              f"shut-down {med['shutdown_s']:.2f} s; in the episode: MPC {med['mpc_total_s']:.2f} s, "
+              f"learner {med['learner_compute_s']:.2f} s; mean error {runs[0]['mean_error']!r}")
+        for name, g in runs[0]['step_wall'].items():
+            print(f"    steps with update {name:9s}: {g['n']:4d}, median {g['median_ms']:.2f} ms, "
+                  f"total {g['total_s']:.2f} s")
+    out['machine']['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
+    print(f"load average {out['machine']['loadavg']} -> {out['machine']['loadavg_end']} on "
+          f"{out['machine']['cores']} x {out['machine']['cpu']}")
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
