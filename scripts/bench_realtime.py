@@ -1,0 +1,115 @@
+#!/usr/bin/env python3
+"""Benchmark of realtime mode (issue 6, targets 4 and 5): a t2s episode at 50 Hz of wall time with
+the learner training alongside.
+
+* Deadline misses: the simulator's ``late`` count (a step taken before the command answering its
+  state had arrived), plus the same seen from outside - a command for state k that the monitor
+  receives after state k + 1, or never.
+* Jitter of the control period: the wall intervals between consecutive states as the monitor
+  receives them, minus the nominal period (this includes the transport to the monitor, so it bounds
+  the simulator's own jitter from above); p99 of the absolute deviation.
+* Latency state k -> command k as seen by the monitor, with a histogram.
+* Memory: peak resident size (VmHWM) of every node, and VmRSS sampled every ``--rss-period`` s, with
+  its growth over the second half of the run.
+
+Last line with ``--json``: ``{"deadline_misses", "jitter_p99_ms", "peak_rss_mb": {node: MB},
+"latency_ms": {...}, "rss_growth_mb": {node: MB}, ...}``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+
+from bench_mpc import machine_info, stats_ms  # noqa: E402
+from bench_stack import instrumented_run  # noqa: E402
+
+PERIOD_NS = 20_000_000
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument('--duration', type=float, default=60.0, help='episode length (s of wall time)')
+    ap.add_argument('--method', default='t2s')
+    ap.add_argument('--task', default='stabilization')
+    ap.add_argument('--seed', type=int, default=42)
+    ap.add_argument('--rss-period', type=float, default=5.0, help='RSS sampling period (s)')
+    ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
+    args = ap.parse_args(argv)
+    out: dict = {'machine': machine_info(), 'method': args.method, 'duration_s': args.duration}
+
+    run = instrumented_run(['--method', args.method, '--task', args.task, '--seed', str(args.seed),
+                            '--mode', 'realtime', '--duration', str(args.duration), '--no-record',
+                            '--timeout', str(args.duration + 300.0)],
+                           cmd_times=True, rss_period_s=args.rss_period)
+    s = run['summary']
+    states, cmds = run['state_wall'], run['cmd_wall']
+    stamps = sorted(states)
+    n_steps = int(round(args.duration * 1e9 / PERIOD_NS))
+    intervals = np.diff([states[k] for k in stamps]) * 1e3
+    jitter = np.abs(intervals - PERIOD_NS * 1e-6)
+    latency, late_seen, missing = [], 0, 0
+    for a, b in zip(stamps, stamps[1:]):
+        if a // PERIOD_NS >= n_steps:
+            break
+        if a not in cmds:
+            missing += 1
+            continue
+        latency.append((cmds[a] - states[a]) * 1e3)
+        if cmds[a] > states[b]:
+            late_seen += 1
+    edges = [0, 1, 2, 3, 5, 10, 15, 20, 1e9]
+    counts, _ = np.histogram(latency, bins=edges)
+    rss = run['rss']
+    growth = {}
+    for name, entry in rss.items():
+        samples = entry.get('samples', [])
+        half = [mb for t, mb in samples if t >= samples[-1][0] / 2] if samples else []
+        growth[name] = (half[-1] - half[0]) if len(half) >= 2 else None
+
+    out.update({
+        'deadline_misses': int(s.get('sim_late', -1)),
+        'deadline_misses_seen_by_monitor': late_seen,
+        'commands_not_seen': missing,
+        'jitter_p99_ms': float(np.percentile(jitter, 99)),
+        'jitter_max_ms': float(jitter.max()),
+        'period_ms': stats_ms(intervals),
+        'latency_ms': {**stats_ms(np.array(latency)),
+                       'histogram': {(f'<{e:g}' if e < 1e9 else f'>={edges[-2]:g}'): int(c)
+                                     for e, c in zip(edges[1:], counts)}},
+        'peak_rss_mb': {name: round(entry['peak_mb'], 1) for name, entry in rss.items()},
+        'rss_mb_last': {name: round(entry.get('last_mb', 0.0), 1) for name, entry in rss.items()},
+        'rss_growth_mb_second_half': growth,
+        'rss_samples': {name: [(round(t, 1), round(mb, 1)) for t, mb in entry.get('samples', [])]
+                        for name, entry in rss.items()},
+        'steps': s['steps'], 'mean_error': s['mean_error'], 'fast_updates': s['fast_updates'],
+        'slow_updates': s['slow_updates'], 'sim_failsafe': s.get('sim_failsafe'),
+        'solve_ms_median': s['solve_ms_median'], 'solve_ms_p99': s['solve_ms_p99'],
+        'startup_s': run['startup_s'],
+    })
+    out['machine']['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
+    print(f"realtime {args.method} {args.duration:g} s: {out['steps']} steps, deadline misses "
+          f"{out['deadline_misses']} (sim), {late_seen} seen by the monitor, {missing} commands "
+          f"not seen; period p99 jitter {out['jitter_p99_ms']:.2f} ms (max "
+          f"{out['jitter_max_ms']:.2f} ms)")
+    lat = out['latency_ms']
+    print(f"state -> command latency: median {lat['median_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, "
+          f"max {lat['max_ms']:.2f} ms; histogram {lat['histogram']}")
+    print(f"peak RSS (MB): {out['peak_rss_mb']}; growth over the second half (MB): {growth}")
+    print(f"updates applied fast {out['fast_updates']} slow {out['slow_updates']}, mean error "
+          f"{out['mean_error']:.5f}; load average {out['machine']['loadavg']} -> "
+          f"{out['machine']['loadavg_end']}")
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
