@@ -2,6 +2,11 @@
 """Run one episode through the real nodes: simulator, controller, learner (learned methods only),
 recorder; wait for the end, stop everything, print one summary line (JSON with ``--json``).
 
+The arguments are validated with the nodes' own parameter tables before anything is spawned
+(exit status 2 naming the parameter). Ctrl-C (SIGINT) or SIGTERM stops every node - the recorder
+last, so its log is finished - and exits with status 130; a node that dies ends the run with its
+log's tail.
+
 Example::
 
     python scripts/run_stack.py --method t2s --task stabilization --disturbance periodic --seed 42 --json
@@ -41,6 +46,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument('--noise-std', type=float, default=None, help='disturbance noise sigma (m/s^2)')
     ap.add_argument('--physics-rate', type=float, default=250.0, help='PyBullet rate (Hz)')
     ap.add_argument('--horizon-s', type=float, default=1.0, help='MPC horizon t_p (s)')
+    ap.add_argument('--thrust-min', type=float, default=None,
+                    help='lower thrust bound per side (N), plant and model (default 0.0563)')
+    ap.add_argument('--thrust-max', type=float, default=None,
+                    help='upper thrust bound per side (N), plant and model (default 0.2967)')
     ap.add_argument('--domain-id', type=int, default=None,
                     help='ROS domain (default: a free private one)')
     ap.add_argument('--record', default=None, help='MCAP log path (default: <log-dir>/run.mcap)')
@@ -57,6 +66,8 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     from t2s_learner.learner_node import PARAMS as LEARNER_PARAMS
     from t2s_sim.sim_node import PARAMS as SIM_PARAMS
 
+    from t2s_common.ros.params import plant_params
+
     dist = {'amplitude': NAN if args.A is None else float(args.A),
             'period_s': NAN if args.period is None else float(args.period),
             'slope': NAN if args.slope is None else float(args.slope)}
@@ -67,19 +78,26 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     ctrl = {'method': args.method, 'task': args.task, 'mode': args.mode,
             'duration_s': float(args.duration), 'horizon_s': float(args.horizon_s),
             'disturbance': args.disturbance, 'protocol': args.protocol, **dist}
+    bounds = {name: float(value) for name, value in (('thrust_min_n', args.thrust_min),
+                                                      ('thrust_max_n', args.thrust_max))
+              if value is not None}
+    sim.update(bounds)
+    ctrl.update(bounds)
     learner = {'method': args.method, 'seed': int(args.seed)}
     checks = [(SIM_PARAMS, sim), (CONTROLLER_PARAMS, ctrl)]
     if load_method(args.method).network is not None:
         checks.append((LEARNER_PARAMS, learner))
     for table, values in checks:
         validate(table, {**defaults(table), **values})
+    for table, values in checks[:2]:  # what the sim and controller build their plant from
+        plant_params({**defaults(table), **values})
     return {'sim': sim, 'controller': ctrl, 'learner': learner}
 
 
 def run(args: argparse.Namespace) -> dict:
     """Start the stack, wait for the episode to end, stop it; returns the summary."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from t2s_tools.monitor import EpisodeMonitor
     from t2s_tools.stack import REPO_ROOT, Stack, private_domain, ros_args
@@ -104,6 +122,7 @@ def run(args: argparse.Namespace) -> dict:
         executor = SingleThreadedExecutor()
         executor.add_node(monitor)
         statuses = {}
+        interrupted = False
         try:
             # Start-up handshake: every node takes its inputs only once its outputs have their
             # subscribers (the monitor, the recorder, the next node), so all see step 0.
@@ -137,8 +156,14 @@ def run(args: argparse.Namespace) -> dict:
                 executor.spin_once(timeout_sec=0.02)
             for _ in range(20):
                 executor.spin_once(timeout_sec=0.01)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            interrupted = True
+            raise
         finally:
-            statuses = stack.stop()
+            statuses = stack.stop()  # recorder last: its log is finished
+            if interrupted:
+                print(f'run_stack.py: interrupted; stopped every node (exit codes {statuses}); '
+                      f'logs in {log_dir}', file=sys.stderr, flush=True)
             summary = monitor.summary()
             episode_wall = (monitor.done_wall - monitor.first_state_wall
                             if monitor.done and monitor.first_state_wall else None)
@@ -166,7 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     except ParameterError as exc:
         print(f'run_stack.py: invalid argument: {exc}', file=sys.stderr)
         return 2
-    summary = run(args)
+    from rclpy.executors import ExternalShutdownException
+    try:
+        summary = run(args)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 130  # run() stopped every node and said so
     if args.json:
         print(json.dumps(summary))
     else:
@@ -176,7 +205,11 @@ def main(argv: list[str] | None = None) -> int:
               f"mean error {err:.5f} m, wall {summary['wall_s'] or math.nan:.2f} s, "
               f"updates fast {summary['fast_updates']} slow {summary['slow_updates']}, "
               f"log {summary['log']}")
-    return 0 if summary['reason'] == 'duration_reached' else 1
+    complete = summary['steps'] == int(round(args.duration * 50.0))
+    if not complete:
+        print(f"run_stack.py: only {summary['steps']} of {int(round(args.duration * 50.0))} steps "
+              'were observed', file=sys.stderr)
+    return 0 if summary['reason'] == 'duration_reached' and complete else 1
 
 
 if __name__ == '__main__':

@@ -230,10 +230,7 @@ def test_run_stack_refuses_an_invalid_argument_and_spawns_nothing(tmp_path, args
     ('controller_node.py', 'method', 'bogus'),
     ('sim_node.py', 'duration_s', '-1.0'),
     ('learner_node.py', 'method', 'nominal'),
-    pytest.param('sim_node.py', 'duration_s', '2', marks=pytest.mark.xfail(
-        strict=True, reason='BUG t2s_common/ros/params.py declare() / node_main.run_node: a '
-        'wrongly typed -p (integer for a double) raises rclpy InvalidParameterTypeException, '
-        'which run_node does not catch: traceback and exit 1 instead of 2')),
+    ('sim_node.py', 'duration_s', '2'),  # an integer for a double: wrong type
 ])
 def test_a_node_with_a_bad_parameter_exits_with_status_2_naming_it(script, param, value):
     with private_domain() as domain:

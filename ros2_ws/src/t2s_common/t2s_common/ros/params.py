@@ -12,6 +12,9 @@ from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import InvalidParameterTypeException
+
+from t2s_common.core.model import PlantParams
 
 
 class ParameterError(ValueError):
@@ -53,9 +56,14 @@ def declare(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
     """Declare ``specs`` on ``node``, validate and return {name: value}; runtime changes are refused."""
     values = {}
     for spec in specs:
-        param = node.declare_parameter(
-            spec.name, spec.default,
-            ParameterDescriptor(description=spec.description, read_only=False))
+        try:
+            param = node.declare_parameter(
+                spec.name, spec.default,
+                ParameterDescriptor(description=spec.description, read_only=False))
+        except InvalidParameterTypeException as exc:
+            raise ParameterError(f'parameter {spec.name!r} has the wrong type: expected '
+                                 f'{type(spec.default).__name__} like the default '
+                                 f'{spec.default!r} ({exc})') from None
         values[spec.name] = param.value
     validate(specs, values)
     node.add_on_set_parameters_callback(_refuse_changes)
@@ -69,6 +77,30 @@ def validate(specs: Sequence[ParamSpec], values: dict[str, Any]) -> None:
             reason = spec.check(values[spec.name])
             if reason:
                 raise ParameterError(f'parameter {spec.name!r} = {values[spec.name]!r} {reason}')
+
+
+def thrust_bound_specs(what: str) -> tuple[ParamSpec, ParamSpec]:
+    """``thrust_min_n`` / ``thrust_max_n`` rows (defaults: :class:`PlantParams`); ``what`` says
+    whose bounds they are (the plant's, the model's)."""
+    nominal = PlantParams()
+    return (ParamSpec('thrust_min_n', nominal.thrust_min_n, f'lower bound of each side\'s thrust '
+                      f'(N), {what}', non_negative),
+            ParamSpec('thrust_max_n', nominal.thrust_max_n, f'upper bound of each side\'s thrust '
+                      f'(N), {what}', positive))
+
+
+def plant_params(values: dict[str, Any]) -> PlantParams:
+    """The :class:`PlantParams` of a node's ``thrust_min_n``/``thrust_max_n`` parameters.
+
+    Raises :class:`ParameterError` naming both when the bounds are inconsistent (what
+    ``PlantParams.__post_init__`` refuses: not 0 <= thrust_min_n < thrust_max_n).
+    """
+    lo, hi = values['thrust_min_n'], values['thrust_max_n']
+    try:
+        return PlantParams(thrust_min_n=float(lo), thrust_max_n=float(hi))
+    except ValueError as exc:
+        raise ParameterError(f'parameter \'thrust_min_n\' = {lo!r} must be below parameter '
+                             f'\'thrust_max_n\' = {hi!r} ({exc})') from None
 
 
 def defaults(specs: Sequence[ParamSpec]) -> dict[str, Any]:
