@@ -22,6 +22,12 @@ controller_node:
     init_iterations: 10
     # lockstep: longest wall-time wait for a due weight update
     weight_timeout_s: 1.0
+    # resynchronise on states rejected for their stamp order after this long without an admitted one (wall s; below the sim's command_timeout_s)
+    resync_after_s: 0.5
+    # lower bound of each side's thrust (N), the MPC model's input bounds
+    thrust_min_n: 0.0563
+    # upper bound of each side's thrust (N), the MPC model's input bounds
+    thrust_max_n: 0.2967
     # take states only once each output topic (command, reference, diagnostics) has this many subscribers (lockstep start-up handshake)
     wait_output_subscribers: 0
     # true disturbance (oracle only): none, linear, periodic, polynomial, linear_step, payload

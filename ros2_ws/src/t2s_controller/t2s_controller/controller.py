@@ -5,7 +5,12 @@ reference loop. It owns the :class:`~t2s_controller.mpc.Mpc` built for the metho
 ``nominal``; the true stage disturbance for ``oracle``; the method's network otherwise), checks and
 queues weight updates (:meth:`offer`), applies the queued ones before a solve (:meth:`solve`) and
 says whether the updates due at a control step have arrived (:meth:`ready`, lockstep semantics of
-Algorithm 1: see :func:`t2s_common.core.methods.required_versions`).
+Algorithm 1: see :func:`t2s_common.core.methods.required_versions`) and whether to wait for them
+(:meth:`must_wait`: not once the updates have stopped).
+
+:class:`StateGate` decides which received states the controller solves on (control grid, stamp
+order, duplicates, episode end), with the resynchronisation that lets it recover from a spurious
+stamp or a restarted simulator.
 """
 from __future__ import annotations
 
@@ -74,6 +79,9 @@ class Controller:
         self.versions = {name: -1 for name in SET_NAMES} if spec is not None else {}
         self.trained_through = {name: -2 for name in SET_NAMES} if spec is not None else {}
         self._queued: dict[str, WeightSet] = {}
+        self.updates_stopped = False
+        """Set by :meth:`stop_waiting` when a due update did not come (the learner stopped); cleared
+        by the next accepted update."""
 
     # ------------------------------------------------------------------------------ weights
     @property
@@ -91,10 +99,13 @@ class Controller:
             return str(exc)
         newest = max(self.versions[ws.set_name],
                      self._queued[ws.set_name].version if ws.set_name in self._queued else -1)
-        if ws.version <= newest:
-            return (f'{ws.set_name} version {ws.version} is not newer than {newest} '
-                    '(stale or repeated update)')
+        if ws.version == newest:
+            return (f'{ws.set_name} version {ws.version} is not newer than {newest}: a repeated '
+                    'update')
+        if ws.version < newest:
+            return f'{ws.set_name} version {ws.version} is not newer than {newest}: a stale update'
         self._queued[ws.set_name] = ws
+        self.updates_stopped = False
         return None
 
     def ready(self, step: int) -> bool:
@@ -107,6 +118,15 @@ class Controller:
             if have < version:
                 return False
         return True
+
+    def must_wait(self, step: int) -> bool:
+        """Whether a lockstep solve of ``step`` has to wait for due updates (not once they stopped)."""
+        return self.learns and not self.updates_stopped and not self.ready(step)
+
+    def stop_waiting(self) -> None:
+        """A due update did not arrive in time: fly on the current weights, wait for none until an
+        update is accepted again (:meth:`offer`)."""
+        self.updates_stopped = True
 
     def apply_queued(self) -> list[AppliedUpdate]:
         """Copy the queued weight sets into the MPC (numbers only, no rebuild)."""
@@ -134,13 +154,115 @@ class Controller:
         applied = self.apply_queued()
         return self.mpc.solve(x, t_s), applied
 
+    def reset(self) -> None:
+        """Forget the MPC's warm start (the next solve is a cold start), e.g. after a time jump."""
+        self.mpc.reset()
 
-def controller_from_params(params: Mapping[str, Any]) -> Controller:
+
+@dataclass(frozen=True)
+class StateVerdict:
+    """What to do with one received state (:meth:`StateGate.admit`)."""
+
+    action: str
+    """``solve`` it, ``resend`` the command already computed for this stamp, ``ignore`` it quietly
+    (re-sent while its solve waits, or the episode's final state) or ``reject`` it."""
+    step: int = -1
+    """Control step of the stamp (``solve``)."""
+    reason: str = ''
+    """Why it is rejected (``reject``), or that a ``solve`` resynchronised the time base."""
+    resync: bool = False
+    """``solve`` after a resynchronisation: the time base moved, start the MPC cold."""
+
+
+class StateGate:
+    """Which received states to solve on: control grid, stamp order, duplicates, episode end.
+
+    A state is solved on if its stamp is on the control grid, newer than the latest admitted state
+    and, in lockstep, at most one step ahead of it (the simulator publishes its states one step at a
+    time; while a state waits for its weights nothing newer is admitted). The same stamp again is a
+    re-send: identical -> the cached command is re-sent, different -> rejected as a duplicate. A state
+    at the episode's end is ignored, beyond it rejected.
+
+    Recovery: if states keep being rejected for their order (older, or too far ahead) and none has
+    been admitted for ``resync_after_s``, the next such state is admitted and the time base follows
+    it (``resync``) - a spurious stamp or a restarted simulator costs one ``resync_after_s``, which
+    must stay below the simulator's ``command_timeout_s``.
+
+    Args:
+        period_ns: control period (stamps are multiples of it).
+        n_steps: steps of the episode (states 0..n_steps-1 are answered).
+        lockstep: apply the one-step-at-a-time rule.
+        resync_after_s: see above.
+    """
+
+    def __init__(self, period_ns: int, n_steps: int, lockstep: bool, resync_after_s: float) -> None:
+        self.period_ns = int(period_ns)
+        self.n_steps = int(n_steps)
+        self.lockstep = lockstep
+        self.resync_after_s = float(resync_after_s)
+        self.latest_stamp = -1
+        """Stamp of the newest admitted state (-1: none yet)."""
+        self._latest_x: np.ndarray | None = None
+        self._answered = False
+        self._t_admitted = 0.0
+
+    def admit(self, x: np.ndarray, stamp_ns: int, now_s: float) -> StateVerdict:
+        """Verdict on state ``x`` (6,) stamped ``stamp_ns``, received at ``now_s`` (monotonic s)."""
+        step, rem = divmod(int(stamp_ns), self.period_ns)
+        if stamp_ns < 0 or rem != 0:
+            return StateVerdict('reject', reason=f'stamp {stamp_ns} ns is not on the '
+                                f'{self.period_ns} ns control grid')
+        if stamp_ns == self.latest_stamp:
+            if not np.array_equal(x, self._latest_x):
+                return StateVerdict('reject', reason=f'stamp {stamp_ns} ns repeated with a '
+                                    'different state (duplicate)')
+            return StateVerdict('resend' if self._answered else 'ignore', step)
+        if step == self.n_steps:
+            return StateVerdict('ignore', step)  # the final state: nothing to answer
+        if step > self.n_steps:
+            return StateVerdict('reject', reason=f'step {step} is beyond the episode '
+                                f'({self.n_steps} steps)')
+        reason = ''
+        if self.latest_stamp >= 0:
+            latest = self.latest_stamp // self.period_ns
+            if stamp_ns < self.latest_stamp:
+                reason = f'stamp {stamp_ns} ns is older than the latest state ({self.latest_stamp} ns)'
+            elif self.lockstep and not self._answered:
+                reason = f'step {step} arrived while step {latest} waits for its weight updates'
+            elif self.lockstep and step > latest + 1:
+                reason = (f'step {step} jumps {step - latest} steps ahead of the latest state '
+                          f'(step {latest}); lockstep states come one step at a time')
+        resync = False
+        if reason:
+            if now_s - self._t_admitted < self.resync_after_s:
+                return StateVerdict('reject', reason=reason)
+            resync = True
+            reason = (f'resynchronising: no state admitted for {now_s - self._t_admitted:.2f} s '
+                      f'while states were rejected ({reason})')
+        self.latest_stamp = int(stamp_ns)
+        self._latest_x = np.array(x, dtype=float)
+        self._answered = False
+        self._t_admitted = now_s
+        return StateVerdict('solve', int(step), reason, resync)
+
+    def answered(self) -> None:
+        """The latest admitted state has been answered (its command exists)."""
+        self._answered = True
+
+
+def controller_from_params(params: Mapping[str, Any],
+                           plant: PlantParams | None = None) -> Controller:
     """Build the :class:`Controller` the controller node builds from its parameters.
 
     ``params`` has the node's parameter names (controller_node.PARAMS); NaN or None disturbance
-    parameters mean the protocol's default. Used by the node and by ``replay.py --reproduce``.
+    parameters mean the protocol's default. ``plant`` (default: the nominal plant with the thrust
+    bounds ``thrust_min_n``/``thrust_max_n`` of ``params`` where given) is the model's plant. Used by
+    the node and by ``replay.py --reproduce``.
     """
+    if plant is None:
+        nominal = PlantParams()
+        plant = PlantParams(thrust_min_n=float(params.get('thrust_min_n', nominal.thrust_min_n)),
+                            thrust_max_n=float(params.get('thrust_max_n', nominal.thrust_max_n)))
     method = load_method(params['method'])
     truth = None
     if method.oracle:
@@ -152,5 +274,4 @@ def controller_from_params(params: Mapping[str, Any]) -> Controller:
                         horizon_s=float(params['horizon_s']), qp_solver=params['qp_solver'],
                         init_iterations=int(params['init_iterations']),
                         control_period_s=1.0 / float(params['control_rate_hz']))
-    return Controller(mpc_cfg, PlantParams(), method, params['task'], float(params['duration_s']),
-                      truth)
+    return Controller(mpc_cfg, plant, method, params['task'], float(params['duration_s']), truth)

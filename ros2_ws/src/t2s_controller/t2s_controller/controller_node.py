@@ -12,11 +12,16 @@ and the solve diagnostics.
   :meth:`Controller.offer` (size, layout, finite values, architecture, method, newer version) and
   applied at the next solve; a bad one is logged and ignored, the last good weights stay in use.
 * Lockstep: before solving step k the node waits (bounded by ``weight_timeout_s`` of wall time) until
-  the updates due at k (Algorithm 1) have arrived; realtime: it never waits and reports the age of
+  the updates due at k (Algorithm 1) have arrived. If they do not come, it logs that the updates
+  stopped, counts a ``weight_timeouts`` and flies on its last good weights without waiting again
+  until an update is accepted (a restarted learner); realtime: it never waits and reports the age of
   its weights.
-* Invalid states (NaN/Inf, wrong frame, stamps going backwards) are logged, counted and not solved
-  on: the node publishes nothing for them (the simulator's timeout/failsafe covers a real loss). A
-  repeated stamp gets the cached command again. A failed or non-finite solve publishes the safe
+* Invalid states (NaN/Inf, wrong frame, off the control grid, stamps going backwards, a repeated
+  stamp with a different state, in lockstep a jump of more than one step) are logged, counted
+  (``rejected_states``) and not solved on: the node publishes nothing for them (the simulator's
+  timeout/failsafe covers a real loss). A re-sent state gets the cached command again. If states
+  keep being rejected for their order for ``resync_after_s``, the node resynchronises on them
+  (:class:`~t2s_controller.controller.StateGate`). A failed or non-finite solve publishes the safe
   command (hover thrust) and the next step starts cold.
 """
 from __future__ import annotations
@@ -35,14 +40,16 @@ from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
 from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS
-from t2s_common.core.methods import METHODS
+from t2s_common.core.methods import METHODS, required_versions
 from t2s_common.core.model import StateIdx
 from t2s_common.core.reference import TASKS
 from t2s_common.ros import conversions as conv
+from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.node_main import run_node
-from t2s_common.ros.params import ParamSpec, declare, nan_or, non_negative, one_of, positive
+from t2s_common.ros.params import (ParamSpec, declare, nan_or, non_negative, one_of, plant_params,
+                                   positive, thrust_bound_specs)
 from t2s_common.ros.qos import LATCHED, STREAM
-from t2s_controller.controller import controller_from_params
+from t2s_controller.controller import StateGate, controller_from_params
 
 NAN = float('nan')
 
@@ -66,6 +73,10 @@ PARAMS = (
     ParamSpec('init_iterations', 10, 'Gauss-Newton iterations of a cold start', _int_at_least(1)),
     ParamSpec('weight_timeout_s', 1.0, 'lockstep: longest wall-time wait for a due weight update',
               positive),
+    ParamSpec('resync_after_s', 0.5, 'resynchronise on states rejected for their stamp order after '
+              'this long without an admitted one (wall s; below the sim\'s command_timeout_s)',
+              positive),
+    *thrust_bound_specs('the MPC model\'s input bounds'),
     ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (command, '
               'reference, diagnostics) has this many subscribers (lockstep start-up handshake)',
               non_negative),
@@ -87,7 +98,7 @@ class ControllerNode(Node):
         p = declare(self, PARAMS)
         self.p = p
         t0 = time.perf_counter()
-        self.core = controller_from_params(p)
+        self.core = controller_from_params(p, plant_params(p))
         method, mpc_cfg = self.core.method, self.core.mpc.config
         self.get_logger().info(f'{method.name} MPC built in {time.perf_counter() - t0:.2f} s '
                                f'(N={mpc_cfg.horizon_steps}, t_p={mpc_cfg.horizon_s} s, '
@@ -95,12 +106,13 @@ class ControllerNode(Node):
         self.period_ns = int(round(1e9 / p['control_rate_hz']))
         self.n_steps = int(round(p['duration_s'] * p['control_rate_hz']))
         self.lockstep = p['mode'] == 'lockstep'
+        self.gate = StateGate(self.period_ns, self.n_steps, self.lockstep, p['resync_after_s'])
         self.pending: tuple[np.ndarray, int, int] | None = None  # (x, stamp_ns, step)
         self.pending_since = 0.0
-        self.last_stamp = -1
         self.last_cmd: JointState | None = None
+        self.faults = FaultLog(self.get_logger())
         self.counts = {'rejected_states': 0, 'rejected_weights': 0, 'safe_commands': 0,
-                       'weight_timeouts': 0, 'solves': 0}
+                       'weight_timeouts': 0, 'resyncs': 0, 'solves': 0}
         self.last_weight_arrival = None
 
         self.pub_cmd = self.create_publisher(JointState, topics.CMD, STREAM)
@@ -110,8 +122,9 @@ class ControllerNode(Node):
         self.pub_config.publish(String(data=json.dumps(
             {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in p.items()})))
         if self.core.learns:
-            for topic in (topics.WEIGHTS_FAST, topics.WEIGHTS_SLOW):
-                self.create_subscription(Float32MultiArray, topic, self._on_weights, LATCHED)
+            for set_name, topic in (('fast', topics.WEIGHTS_FAST), ('slow', topics.WEIGHTS_SLOW)):
+                self.create_subscription(Float32MultiArray, topic,
+                                         lambda msg, s=set_name: self._on_weights(msg, s), LATCHED)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.005, self._try_solve, clock=wall)
         # Subscribe to states last: a matched state subscription means the solver is built and
@@ -142,37 +155,40 @@ class ControllerNode(Node):
         except ValueError as exc:
             self._reject_state(str(exc))
             return
-        if stamp_ns == self.last_stamp and self.last_cmd is not None:
+        now = time.monotonic()
+        verdict = self.gate.admit(x, stamp_ns, now)
+        if verdict.action == 'resend':
             self.pub_cmd.publish(self.last_cmd)  # the simulator re-sent a state we answered
-            return
-        if self.pending is not None and stamp_ns == self.pending[1]:
-            return  # re-sent while we wait for its weights
-        if stamp_ns <= self.last_stamp or (self.pending is not None and stamp_ns < self.pending[1]):
-            self._reject_state(f'stamp {stamp_ns} ns is not newer than {self.last_stamp} ns')
-            return
-        step, rem = divmod(stamp_ns, self.period_ns)
-        if rem != 0:
-            self._reject_state(f'stamp {stamp_ns} ns is not on the {self.period_ns} ns control grid')
-            return
-        if step >= self.n_steps:
-            return  # the final state of the episode: nothing to answer
-        self.pending = (x, stamp_ns, int(step))
-        self.pending_since = time.monotonic()
-        self._try_solve()
+        elif verdict.action == 'reject':
+            self._reject_state(verdict.reason)
+        elif verdict.action == 'solve':
+            if verdict.resync:
+                self.counts['resyncs'] += 1
+                self.core.reset()
+                self.get_logger().warning(f'step {verdict.step}: {verdict.reason}; cold start')
+            self.pending = (x, stamp_ns, verdict.step)
+            self.pending_since = now
+            self._try_solve()
 
     def _reject_state(self, reason: str) -> None:
         self.counts['rejected_states'] += 1
-        self.get_logger().warning(f'ignoring state: {reason}', throttle_duration_sec=1.0)
+        self.faults.report(f'ignoring state: {reason}')
 
-    def _on_weights(self, msg: Float32MultiArray) -> None:
+    def _on_weights(self, msg: Float32MultiArray, set_name: str) -> None:
+        was_stopped = self.core.updates_stopped
         try:
-            reason = self.core.offer(conv.msg_to_weights(msg))
+            ws = conv.msg_to_weights(msg)
+            reason = (self.core.offer(ws) if ws.set_name == set_name else
+                      f'a {ws.set_name} set on the {set_name} weights topic')
         except (ValueError, KeyError, TypeError) as exc:
             reason = f'malformed weight message: {exc}'
         if reason is not None:
             self.counts['rejected_weights'] += 1
-            self.get_logger().warning(f'rejected weight update: {reason}; keeping the last good weights')
+            self.faults.report(f'rejected weight update: {reason}; keeping the last good weights')
             return
+        if was_stopped:
+            self.get_logger().info(f'weight updates resumed: {ws.set_name} version {ws.version} '
+                                   f'(trained through step {ws.step})')
         self.last_weight_arrival = time.monotonic()
         self._subscribe_states()
         self._try_solve()
@@ -182,32 +198,38 @@ class ControllerNode(Node):
         if self.pending is None:
             return
         x, stamp_ns, step = self.pending
-        if self.lockstep and not self.core.ready(step):
+        if self.lockstep and self.core.must_wait(step):
             waited = time.monotonic() - self.pending_since
             if waited < self.p['weight_timeout_s']:
                 return
             self.counts['weight_timeouts'] += 1
-            self.get_logger().error(f'step {step}: due weight update did not arrive within '
-                                    f'{self.p["weight_timeout_s"]} s; solving with the last weights '
-                                    '(the learner may have stopped)')
+            self.core.stop_waiting()
+            due = required_versions(self.core.method, step)
+            self.get_logger().error(
+                f'step {step}: the weight updates due (versions {due}) did not arrive within '
+                f'{self.p["weight_timeout_s"]} s: updates stopped (the learner may have died); flying '
+                f'on the last good weights {self.core.versions}, not waiting again until an update '
+                'arrives')
         self.pending = None
         result, applied = self.core.solve(x, stamp_ns * 1e-9)
         solved_wall_ns = time.time_ns()  # bench_update.py: publish -> applied latency
         self.counts['solves'] += 1
         if result.status != 0:
             self.counts['safe_commands'] += 1
-            self.get_logger().error(f'step {step}: MPC failed (status {result.status}, '
-                                    f'{result.qp_status}); publishing the safe command')
+            self.faults.report(f'step {step}: MPC failed (status {result.status}, '
+                               f'{result.qp_status}); publishing the safe command, the next step '
+                               'starts cold', level='error')
         cmd = conv.command_to_msg(result.u, stamp_ns)
         self.pub_cmd.publish(cmd)
         self.last_cmd = cmd
-        self.last_stamp = stamp_ns
+        self.gate.answered()
         ref = self.core.reference.state(stamp_ns * 1e-9)
         self.pub_ref.publish(conv.point_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
         values = {'step': step, 'solve_ms': result.solve_ms, 'status': result.status,
                   'qp_status': result.qp_status, **{f'{k}_version': v for k, v in
                                                    self.core.versions.items()},
                   'weights_age_steps': self.core.weights_age_steps(step),
+                  'updates_stopped': self.core.updates_stopped,
                   'applied': ','.join(f'{a.set_name}:{a.version}' for a in applied), **self.counts,
                   **({'apply_wall_ns': solved_wall_ns} if applied else {})}
         self.pub_diag.publish(conv.diagnostics_msg('t2s_controller', values, stamp_ns,
