@@ -40,3 +40,7 @@ sim_node:
     max_timeouts: 5
     # realtime: steps to hold the last command before failsafe
     hold_steps: 5
+    # lower bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)
+    thrust_min_n: 0.0563
+    # upper bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)
+    thrust_max_n: 0.2967

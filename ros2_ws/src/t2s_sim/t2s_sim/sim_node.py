@@ -6,17 +6,20 @@ Modes (parameter ``mode``):
   stamp equals state k's, then steps. While waiting it re-publishes state k every
   ``resend_period_s`` (a subscriber that matched late still gets it). If no valid command arrives
   within ``command_timeout_s`` (wall time) it applies the failsafe command (hover thrust of the
-  nominal mass on both sides) for that step and counts a timeout; after ``max_timeouts`` timeouts in
-  a row the episode ends with reason ``controller_timeout``. Same seed -> same numbers, every run.
-* ``realtime`` - physics paced by the wall clock at the control rate; the latest valid command is
-  held (zero-order hold). A command for state k that has not arrived when step k is taken counts as
-  late; after ``hold_steps`` steps without any new command the failsafe command is applied.
+  nominal mass on both sides, within the thrust bounds) for that step, counts a timeout, logs it and
+  publishes its status; after ``max_timeouts`` timeouts in a row the episode ends with reason
+  ``controller_timeout``. Same seed -> same numbers, every run.
+* ``realtime`` - physics paced by the wall clock at the control rate; the newest valid command is
+  held (zero-order hold; an older one than that held is ignored). A command for state k that has not
+  arrived when step k is taken counts as late; after ``hold_steps`` steps without any new command the
+  failsafe command is applied (logged, status published) until commands come again (logged).
 
 After every step the command actually applied (after clipping or failsafe) is published on
 ``/t2s/sim/applied_cmd`` with the stamp of the step it was applied over: the learner trains on it.
 
-Bad commands: non-finite or wrong-sized -> rejected with a log line, the last valid command is kept;
-out of range -> clipped to the thrust bounds and counted (``clipped`` in the status).
+Bad commands: non-finite, wrong-sized, wrongly named or stamped off the control grid -> rejected
+with a log line and counted (``rejected``), the last valid command is kept; out of range -> clipped
+to the thrust bounds (``thrust_min_n``, ``thrust_max_n``) and counted (``clipped``).
 """
 from __future__ import annotations
 
@@ -35,10 +38,11 @@ from sensor_msgs.msg import JointState
 from t2s_common.core import topics
 from t2s_common.core.disturbance import (DISTURBANCE_KINDS, PROTOCOLS, Disturbance,
                                          make_disturbance_config)
-from t2s_common.core.model import PlantParams
 from t2s_common.ros import conversions as conv
+from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.node_main import run_node
-from t2s_common.ros.params import ParamSpec, declare, nan_or, non_negative, one_of, positive
+from t2s_common.ros.params import (ParamSpec, declare, nan_or, non_negative, one_of, plant_params,
+                                   positive, thrust_bound_specs)
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
 
@@ -75,6 +79,7 @@ PARAMS = (
               positive),
     ParamSpec('max_timeouts', 5, 'lockstep: consecutive timeouts that end the episode', positive),
     ParamSpec('hold_steps', 5, 'realtime: steps to hold the last command before failsafe', positive),
+    *thrust_bound_specs('the plant\'s actuator limits (commands are clipped to them)'),
 )
 
 
@@ -85,7 +90,7 @@ class SimNode(Node):
         super().__init__('sim_node')
         p = declare(self, PARAMS)
         self.p = p
-        self.plant = PlantParams()
+        self.plant = plant_params(p)
         overrides = {k: (None if np.isnan(p[k]) else p[k])
                      for k in ('amplitude', 'period_s', 'slope', 'noise_std')}
         dist_cfg = make_disturbance_config(p['disturbance'], p['protocol'], **overrides)
@@ -97,7 +102,8 @@ class SimNode(Node):
         self.sim.reset(x0)
         self.period_ns = int(round(1e9 / p['control_rate_hz']))
         self.n_steps = int(round(p['duration_s'] * p['control_rate_hz']))
-        self.failsafe_u = np.full(2, self.plant.hover_thrust_n)
+        self.failsafe_u = np.clip(np.full(2, self.plant.hover_thrust_n), self.plant.u_min,
+                                  self.plant.u_max)
         self.last_u = self.failsafe_u.copy()
         self.counts = {'clipped': 0, 'rejected': 0, 'timeouts': 0, 'late': 0, 'failsafe': 0}
         self.consecutive_timeouts = 0
@@ -112,6 +118,7 @@ class SimNode(Node):
         self.t_wait_start = 0.0
         self.t_last_publish = 0.0
         self.t_startup = time.monotonic()
+        self.faults = FaultLog(self.get_logger())
 
         self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, STREAM)
         self.pub_state = self.create_publisher(Odometry, topics.STATE, STREAM)
@@ -151,36 +158,42 @@ class SimNode(Node):
         try:
             u, stamp_ns = conv.msg_to_command(msg)
         except ValueError as exc:
-            self.counts['rejected'] += 1
-            self.get_logger().warning(f'rejected command ({exc}); keeping the last valid command',
-                                      throttle_duration_sec=1.0)
+            self._reject(str(exc))
             return
         step = self._stamp_step(stamp_ns)
-        if not self.started or self.done or step is None:
+        if step is None:
+            self._reject(f'stamp {stamp_ns} ns is not on the {self.period_ns} ns control grid')
+            return
+        if not self.started or self.done:
             return
         if self.p['mode'] == 'lockstep':
             if step == self.sim.step_index and self.pending_u is None:
                 self.pending_u = u
                 self._lockstep_advance()
-        else:
-            if step <= self.sim.step_index:
-                self.last_u = u
-                self.command_for_step = step
-                self.steps_without_command = 0
+        elif self.command_for_step is None or self.command_for_step < step <= self.sim.step_index:
+            if self.steps_without_command > self.p['hold_steps']:
+                self.get_logger().info(f'commands resumed at step {step} after '
+                                       f'{self.steps_without_command} steps without one')
+            self.last_u = u
+            self.command_for_step = step
+            self.steps_without_command = 0
+
+    def _reject(self, reason: str) -> None:
+        self.counts['rejected'] += 1
+        self.faults.report(f'rejected command ({reason}); keeping the last valid command')
 
     def _stamp_step(self, stamp_ns: int) -> int | None:
         step, rem = divmod(stamp_ns, self.period_ns)
-        return int(step) if rem == 0 else None
+        return int(step) if rem == 0 and step >= 0 else None
 
     # ------------------------------------------------------------------------------ stepping
     def _apply(self, u: np.ndarray) -> None:
         result = self.sim.step(u)
         if result.clipped:
             self.counts['clipped'] += 1
-            self.get_logger().warning(
+            self.faults.report(
                 f'command {np.round(u, 4).tolist()} N out of [{self.plant.thrust_min_n}, '
-                f'{self.plant.thrust_max_n}] N: clipped to {np.round(result.applied_u, 4).tolist()}',
-                throttle_duration_sec=1.0)
+                f'{self.plant.thrust_max_n}] N: clipped to {np.round(result.applied_u, 4).tolist()}')
         stamp = result.step * self.period_ns
         self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp))
         self.pub_dist.publish(conv.disturbance_msg(result.a_w, result.a_w_deterministic,
@@ -221,6 +234,7 @@ class SimNode(Node):
                 self.reason = 'controller_timeout'
                 self._finish(self.reason)
                 return
+            self._publish_status(message=f'no command for step {self.sim.step_index}: failsafe')
             self._apply(self.failsafe_u)
         elif now - self.t_last_publish > self.p['resend_period_s']:
             stamp = self.sim.step_index * self.period_ns
@@ -235,10 +249,13 @@ class SimNode(Node):
             self.steps_without_command += 1
         u = self.last_u
         if self.steps_without_command > self.p['hold_steps']:
-            if self.steps_without_command == self.p['hold_steps'] + 1:
-                self.get_logger().error(f'no command for {self.p["hold_steps"]} steps: failsafe')
             self.counts['failsafe'] += 1
             u = self.failsafe_u
+            if self.steps_without_command == self.p['hold_steps'] + 1:
+                self.get_logger().error(
+                    f'no new command for {self.p["hold_steps"]} steps (held the last one): applying '
+                    f'the failsafe (hover thrust) from step {self.sim.step_index}')
+                self._publish_status(message='no command: failsafe')
         self._apply(u)
 
     # ------------------------------------------------------------------------------- status
