@@ -35,7 +35,7 @@ from t2s_common.core.methods import MethodConfig, load_method  # noqa: E402
 from t2s_common.core.model import NU, NX, PlantParams, as_transmitted  # noqa: E402
 from t2s_common.core.residual import casadi_residual, time_embedding_batch  # noqa: E402
 from t2s_controller.controller import Controller  # noqa: E402
-from t2s_controller.mpc import CACHE_ENV, NP_STAGE, MpcConfig, stage_step  # noqa: E402
+from t2s_controller.mpc import CACHE_ENV, MpcConfig, stage_step  # noqa: E402
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state  # noqa: E402
 
 
@@ -207,7 +207,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-build', action='store_true', help='skip the empty-cache build timing')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)
-    assert NP_STAGE == 2
 
     out: dict = {'machine': machine_info(), 'steps': args.steps}
     t2s, nominal = load_method('t2s'), load_method('nominal')

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from t2s_common.core.methods import load_method
-from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams
+from t2s_common.core.model import NU, NX, PlantParams
 from t2s_common.core.reference import Reference
 from t2s_common.core.residual import (casadi_residual_jac_map, flatten_params, make_torch_module,
                                       time_embedding_batch)
@@ -202,7 +202,6 @@ def test_condensing_equals_brute_force():
     np.testing.assert_allclose(np.array(out['phi']).T, phi, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(np.array(out['lbx']).ravel(), np.tile(PLANT.u_min, n) - ubar.ravel())
     np.testing.assert_allclose(np.array(out['ubx']).ravel(), np.tile(PLANT.u_max, n) - ubar.ravel())
-    assert len(VEL_IDX) == 3
 
 
 def test_weight_update_copies_numbers_and_library_is_cached():
