@@ -21,7 +21,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from t2s_common.core.disturbance import Disturbance, DisturbanceConfig, make_disturbance_config
-from t2s_common.core.methods import MethodConfig, load_method, required_versions
+from t2s_common.core.methods import MethodConfig, load_method, required_steps, required_versions
 from t2s_common.core.model import PlantParams
 from t2s_common.core.reference import Reference
 from t2s_common.core.residual import (SET_NAMES, WeightSet, casadi_residual_jac_map,
@@ -109,13 +109,21 @@ class Controller:
         return None
 
     def ready(self, step: int) -> bool:
-        """Whether every update due before control ``step`` is applied or queued (lockstep)."""
+        """Whether every update due before control ``step`` is applied or queued (lockstep).
+
+        A set is ready when its newest version has the count of updates due (Algorithm 1), or - a
+        learner that skipped an update after a lost sample - was trained on the data the due update
+        would have been trained on.
+        """
         if not self.learns:
             return True
-        need = required_versions(self.method, step)
-        for name, version in need.items():
-            have = self._queued[name].version if name in self._queued else self.versions[name]
-            if have < version:
+        need_version = required_versions(self.method, step)
+        need_step = required_steps(self.method, step)
+        for name in need_version:
+            newest = self._queued.get(name)
+            version = newest.version if newest is not None else self.versions[name]
+            trained = newest.step if newest is not None else self.trained_through[name]
+            if version < need_version[name] and (version < 0 or trained < need_step[name]):
                 return False
         return True
 
@@ -179,14 +187,15 @@ class StateGate:
 
     A state is solved on if its stamp is on the control grid, newer than the latest admitted state
     and, in lockstep, at most one step ahead of it (the simulator publishes its states one step at a
-    time; while a state waits for its weights nothing newer is admitted). The same stamp again is a
-    re-send: identical -> the cached command is re-sent, different -> rejected as a duplicate. A state
-    at the episode's end is ignored, beyond it rejected.
+    time). While the latest state waits for its weights (lockstep, bounded by the weight timeout)
+    no other is admitted. The same stamp again is a re-send: identical -> the cached command is
+    re-sent, different -> rejected as a duplicate. A state at the episode's end is ignored, beyond
+    it rejected.
 
-    Recovery: if states keep being rejected for their order (older, or too far ahead) and none has
-    been admitted for ``resync_after_s``, the next such state is admitted and the time base follows
-    it (``resync``) - a spurious stamp or a restarted simulator costs one ``resync_after_s``, which
-    must stay below the simulator's ``command_timeout_s``.
+    Recovery: if states keep being rejected for their order (older, a duplicate, too far ahead) and
+    none has been admitted or answered for ``resync_after_s``, the next such state is admitted and the time base
+    follows it (``resync``) - a spurious stamp or a restarted simulator costs one
+    ``resync_after_s``, which must stay below the simulator's ``command_timeout_s``.
 
     Args:
         period_ns: control period (stamps are multiples of it).
@@ -212,23 +221,25 @@ class StateGate:
         if stamp_ns < 0 or rem != 0:
             return StateVerdict('reject', reason=f'stamp {stamp_ns} ns is not on the '
                                 f'{self.period_ns} ns control grid')
-        if stamp_ns == self.latest_stamp:
-            if not np.array_equal(x, self._latest_x):
-                return StateVerdict('reject', reason=f'stamp {stamp_ns} ns repeated with a '
-                                    'different state (duplicate)')
+        same = stamp_ns == self.latest_stamp
+        if same and np.array_equal(x, self._latest_x):
             return StateVerdict('resend' if self._answered else 'ignore', step)
-        if step == self.n_steps:
+        if step == self.n_steps and not same:
             return StateVerdict('ignore', step)  # the final state: nothing to answer
         if step > self.n_steps:
             return StateVerdict('reject', reason=f'step {step} is beyond the episode '
                                 f'({self.n_steps} steps)')
+        latest = self.latest_stamp // self.period_ns
+        if self.latest_stamp >= 0 and not self._answered:
+            # Bounded by the weight timeout; then it is answered and the rules below apply.
+            return StateVerdict('reject', reason=f'step {step} arrived while step {latest} '
+                                'waits for its weight updates')
         reason = ''
-        if self.latest_stamp >= 0:
-            latest = self.latest_stamp // self.period_ns
+        if same:
+            reason = f'stamp {stamp_ns} ns repeated with a different state (duplicate)'
+        elif self.latest_stamp >= 0:
             if stamp_ns < self.latest_stamp:
                 reason = f'stamp {stamp_ns} ns is older than the latest state ({self.latest_stamp} ns)'
-            elif self.lockstep and not self._answered:
-                reason = f'step {step} arrived while step {latest} waits for its weight updates'
             elif self.lockstep and step > latest + 1:
                 reason = (f'step {step} jumps {step - latest} steps ahead of the latest state '
                           f'(step {latest}); lockstep states come one step at a time')
@@ -245,9 +256,11 @@ class StateGate:
         self._t_admitted = now_s
         return StateVerdict('solve', int(step), reason, resync)
 
-    def answered(self) -> None:
-        """The latest admitted state has been answered (its command exists)."""
+    def answered(self, now_s: float) -> None:
+        """The latest admitted state has been answered (its command exists) at ``now_s``; the
+        resynchronisation clock counts from here."""
         self._answered = True
+        self._t_admitted = now_s
 
 
 def controller_from_params(params: Mapping[str, Any],

@@ -222,7 +222,7 @@ class ControllerNode(Node):
         cmd = conv.command_to_msg(result.u, stamp_ns)
         self.pub_cmd.publish(cmd)
         self.last_cmd = cmd
-        self.gate.answered()
+        self.gate.answered(time.monotonic())
         ref = self.core.reference.state(stamp_ns * 1e-9)
         self.pub_ref.publish(conv.point_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
         values = {'step': step, 'solve_ms': result.solve_ms, 'status': result.status,

@@ -75,6 +75,11 @@ class UpdateSchedule:
         """Number of these updates usable at control step ``step`` (those after samples 0..step-1)."""
         return 0 if step <= 0 else (step - 1) // self.every_steps + 1
 
+    def last_before(self, step: int) -> int:
+        """Sample after which the newest of these updates usable at control step ``step`` ran
+        (-1: none yet)."""
+        return -1 if step <= 0 else ((step - 1) // self.every_steps) * self.every_steps
+
 
 @dataclass(frozen=True)
 class MethodConfig:
@@ -279,3 +284,19 @@ def required_versions(method: MethodConfig | str, step: int) -> dict[str, int]:
         for s in schedule.sets:
             versions[s] += n
     return versions
+
+
+def required_steps(method: MethodConfig | str, step: int) -> dict[str, int]:
+    """Newest sample each weight set must have been trained through at control step ``step``
+    (-1: the initial network), the lockstep semantics of :func:`required_versions` by data rather
+    than by count - what a learner that missed an update (a lost sample) still satisfies."""
+    if isinstance(method, str):
+        method = load_method(method)
+    required_versions(method, step)  # the same argument checks
+    if method.network is None:
+        return {}
+    steps = {s: -1 for s in SET_NAMES}
+    for schedule in method.schedules:
+        for s in schedule.sets:
+            steps[s] = max(steps[s], schedule.last_before(int(step)))
+    return steps
