@@ -14,5 +14,7 @@ learner_node:
     torch_threads: 1
     # take states only once each output topic (weights, diagnostics) has this many subscribers (lockstep start-up handshake)
     wait_output_subscribers: 0
+    # skip an incomplete sample after this long (wall s) once a later one is complete
+    gap_timeout_s: 0.5
     # added to every published version (a restarted learner starts above the versions already in use)
     version_offset: 0

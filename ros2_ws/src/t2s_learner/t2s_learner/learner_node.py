@@ -8,8 +8,11 @@
   (re)starts gets the current weights. Versions only grow: a restarted learner is given a
   ``version_offset`` above the versions already in use, else the controller rejects its updates as
   stale.
-* Invalid states or commands (NaN/Inf, wrong size) are logged, counted and skipped; a sample whose
-  state or command never arrived is skipped (the next complete one is used).
+* Invalid states or commands (NaN/Inf, wrong size, off the control grid, older than the next
+  sample) and samples the core refuses (non-finite target) are logged, counted (``rejected``) and
+  skipped; a sample whose state or command has not arrived after ``gap_timeout_s`` while a later
+  one is complete is skipped (a lost message; the next complete sample is used). Waiting first
+  keeps a stray message stamped ahead from making the learner skip the samples still coming.
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ from t2s_common.core.methods import METHODS, load_method
 from t2s_common.core.model import PlantParams
 from t2s_common.core.residual import WeightSet
 from t2s_common.ros import conversions as conv
+from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import ParameterError, ParamSpec, declare, non_negative, one_of, positive
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
@@ -45,6 +49,8 @@ PARAMS = (
     ParamSpec('torch_threads', 1, 'torch intra-op threads', positive),
     ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (weights, '
               'diagnostics) has this many subscribers (lockstep start-up handshake)', non_negative),
+    ParamSpec('gap_timeout_s', 0.5, 'skip an incomplete sample after this long (wall s) once a '
+              'later one is complete', positive),
     ParamSpec('version_offset', 0, 'added to every published version (a restarted learner starts '
               'above the versions already in use)', non_negative),
 )
@@ -70,6 +76,9 @@ class LearnerNode(Node):
         self.commands: dict[int, np.ndarray] = {}
         self.next_sample = 0
         self.counts = {'samples': 0, 'rejected': 0, 'updates': 0}
+        self.faults = FaultLog(self.get_logger())
+        self.gap_timeout_s = float(p['gap_timeout_s'])
+        self.incomplete: tuple[int, float] | None = None  # (sample, since when, monotonic s)
         self.pub = {'fast': self.create_publisher(Float32MultiArray, topics.WEIGHTS_FAST, LATCHED),
                     'slow': self.create_publisher(Float32MultiArray, topics.WEIGHTS_SLOW, LATCHED)}
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.LEARNER_DIAGNOSTICS, STREAM)
@@ -92,6 +101,7 @@ class LearnerNode(Node):
         self.subscribed = True
         self.create_subscription(JointState, topics.APPLIED_CMD, self._on_command, BUFFERED)
         self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
+        self.create_timer(0.05, self._consume, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info('ready: taking states and commands')
 
     def _step_of(self, stamp_ns: int) -> int | None:
@@ -108,6 +118,9 @@ class LearnerNode(Node):
         if step is None:
             self._reject(f'state stamp {stamp} ns off the control grid')
             return
+        if step < self.next_sample:
+            self._reject(f'state of step {step}: its samples are done (next is {self.next_sample})')
+            return
         self.states.setdefault(step, x)
         self._consume()
 
@@ -121,29 +134,43 @@ class LearnerNode(Node):
         if step is None:
             self._reject(f'command stamp {stamp} ns off the control grid')
             return
+        if step < self.next_sample:
+            self._reject(f'command of step {step}: its sample is done (next is {self.next_sample})')
+            return
         self.commands.setdefault(step, u)
         self._consume()
 
     def _reject(self, reason: str) -> None:
         self.counts['rejected'] += 1
-        self.get_logger().warning(f'ignoring {reason}', throttle_duration_sec=1.0)
+        self.faults.report(f'ignoring {reason}')
 
     def _consume(self) -> None:
         """Insert every complete sample in order and run the updates due after each."""
         while True:
             k = self.next_sample
             if k not in self.states or k not in self.commands or k + 1 not in self.states:
-                # A gap (a lost message): skip ahead once a later sample is complete.
+                # A gap (a lost message): skip ahead once a later sample is complete and this one
+                # has stayed incomplete for gap_timeout_s.
                 later = [s for s in self.states if s > k and s + 1 in self.states and s in self.commands]
                 if not later:
                     return
-                self.get_logger().warning(f'sample {k} incomplete; resuming at {min(later)}')
-                self.next_sample = min(later)
+                now = time.monotonic()
+                if self.incomplete is None or self.incomplete[0] != k:
+                    self.incomplete = (k, now)
+                if now - self.incomplete[1] < self.gap_timeout_s:
+                    return
+                self.faults.report(f'sample {k} incomplete for {self.gap_timeout_s} s; resuming at '
+                                   f'{min(later)}')
+                self._skip_to(min(later))
                 continue
             x, u, x_next = self.states.pop(k), self.commands.pop(k), self.states[k + 1]
-            i = self.core.add_transition(x, u, x_next, k * self.dt_s)
-            self.counts['samples'] += 1
             self.next_sample = k + 1
+            try:
+                i = self.core.add_transition(x, u, x_next, k * self.dt_s)
+            except ValueError as exc:  # e.g. a finite but absurd state: the target overflows
+                self._reject(f'sample {k}: {exc}')
+                continue
+            self.counts['samples'] += 1
             for upd in self.core.update(i, step=k):
                 self.counts['updates'] += 1
                 for ws in upd.weight_sets:
@@ -156,6 +183,13 @@ class LearnerNode(Node):
                               'samples': len(self.core.buffer), **self.counts}
                     self.pub_diag.publish(conv.diagnostics_msg(
                         't2s_learner', values, (k + 1) * self.period_ns))
+
+    def _skip_to(self, k: int) -> None:
+        """Continue at sample ``k``; forget what is older."""
+        self.next_sample = k
+        for pending in (self.states, self.commands):
+            for old in [s for s in pending if s < k]:
+                del pending[old]
 
     def _publish_weights(self, ws: WeightSet) -> None:
         if self.version_offset:
