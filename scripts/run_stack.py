@@ -160,15 +160,20 @@ def run(args: argparse.Namespace) -> dict:
             interrupted = True
             raise
         finally:
-            statuses = stack.stop()  # recorder last: its log is finished
-            if interrupted:
-                print(f'run_stack.py: interrupted; stopped every node (exit codes {statuses}); '
-                      f'logs in {log_dir}', file=sys.stderr, flush=True)
+            try:
+                statuses = stack.stop()  # recorder last: its log is finished
+            except KeyboardInterrupt:    # a second Ctrl-C: stop() stopped everything first
+                statuses = {c.name: c.proc.returncode for c in stack.children}
+                interrupted = True
             summary = monitor.summary()
             episode_wall = (monitor.done_wall - monitor.first_state_wall
                             if monitor.done and monitor.first_state_wall else None)
             monitor.destroy_node()
             rclpy.try_shutdown()
+            if interrupted:
+                print(f'run_stack.py: interrupted; stopped every node (exit codes {statuses}); '
+                      f'logs in {log_dir}', file=sys.stderr, flush=True)
+                raise KeyboardInterrupt
     if record is not None and record.exists():
         # The recorded log is the authority: analyze.py recomputes exactly this number.
         from t2s_tools.logread import episode_from_log
@@ -195,7 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = run(args)
     except (KeyboardInterrupt, ExternalShutdownException):
-        return 130  # run() stopped every node and said so
+        print('run_stack.py: interrupted; every node was stopped', file=sys.stderr, flush=True)
+        return 130
     if args.json:
         print(json.dumps(summary))
     else:

@@ -117,26 +117,44 @@ class Stack:
     def stop(self, timeout_s: float = 5.0, last: tuple[str, ...] = ('recorder',)) -> dict[str, int]:
         """SIGINT every child (those named in ``last`` after the others), wait, SIGKILL stragglers.
 
+        The children run in their own sessions, so a terminal's Ctrl-C reaches only this process:
+        this is what stops them. A KeyboardInterrupt while stopping (a second Ctrl-C) does not cut
+        it short: the stopping goes on and the interrupt is raised once every child is gone.
+
         Returns {name: exit status} (negative: killed by that signal).
         """
-        order = [c for c in self.children if c.name not in last] + \
-                [c for c in self.children if c.name in last]
-        first = [c for c in order if c.name not in last]
-        for group in (first, [c for c in order if c.name in last]):
-            for c in group:
+        groups = ([c for c in self.children if c.name not in last],
+                  [c for c in self.children if c.name in last])
+        signalled: dict[int, float] = {}  # id(child) -> wait deadline (monotonic s)
+        interrupt: KeyboardInterrupt | None = None
+        while True:
+            try:
+                for group in groups:
+                    self._stop_group(group, signalled, timeout_s)
+                break
+            except KeyboardInterrupt as exc:
+                interrupt = exc
+        if interrupt is not None:
+            raise interrupt
+        return {c.name: c.proc.returncode for c in self.children}
+
+    @staticmethod
+    def _stop_group(group: list[Child], signalled: dict[int, float], timeout_s: float) -> None:
+        """SIGINT the children of ``group`` not signalled yet, wait for all, SIGKILL stragglers."""
+        for c in group:
+            if id(c) not in signalled:
+                signalled[id(c)] = time.monotonic() + timeout_s
                 if c.proc.poll() is None:
                     try:
                         c.proc.send_signal(signal.SIGINT)
                     except ProcessLookupError:
                         pass
-            deadline = time.monotonic() + timeout_s
-            for c in group:
-                try:
-                    c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    c.proc.kill()
-                    c.proc.wait()
-        return {c.name: c.proc.returncode for c in self.children}
+        for c in group:
+            try:
+                c.proc.wait(timeout=max(0.0, signalled[id(c)] - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                c.proc.kill()
+                c.proc.wait()
 
     def tail(self, name: str, lines: int = 20) -> str:
         """Last ``lines`` lines of a child's log."""
