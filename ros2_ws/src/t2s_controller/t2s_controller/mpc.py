@@ -33,6 +33,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import platform
 import shlex
 import subprocess
 import tempfile
@@ -345,9 +346,10 @@ def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str
     """Code-generate ``functions`` into one C file, compile it into ``<dir>/<hash>.so`` unless that
     exists, and load them from it.
 
-    The hash covers the generated source, the compiler command and the CasADi version, so a changed
-    model, horizon, weight layout or flag builds a new library; concurrent builders of the same
-    library are safe (compile to a temporary name, atomic rename).
+    The hash covers the generated source, the compiler command, the CasADi version and the platform,
+    so a changed model, horizon, weight layout or flag builds a new library; concurrent builders of
+    the same library are safe (compile to a temporary name, atomic rename). A cached library that
+    does not load is rebuilt once.
 
     Returns:
         (loaded functions in order, cache hit, compiler wall time s, library path).
@@ -361,25 +363,29 @@ def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str
         gen.add(fn)
     source = _vectorisable_mtimes(gen.dump())
     cmd = [*shlex.split(compiler), *flags, '-fPIC', '-shared']
-    digest = hashlib.sha256('\0'.join([ca.__version__, *cmd, source]).encode()).hexdigest()[:24]
+    key = [ca.__version__, platform.system(), platform.machine(), *cmd, source]
+    digest = hashlib.sha256('\0'.join(key).encode()).hexdigest()[:24]
     lib = directory / f't2s_mpc_{digest}.so'
     hit = lib.exists()
-    compile_s = 0.0
-    if not hit:
-        directory.mkdir(parents=True, exist_ok=True)
-        t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory(dir=directory) as tmp:
-            src = Path(tmp) / f't2s_mpc_{digest}.c'
-            src.write_text(source)
-            out = Path(tmp) / lib.name
-            proc = subprocess.run([*cmd, str(src), '-o', str(out), '-lm'], capture_output=True,
-                                  text=True, check=False)
-            if proc.returncode != 0:
-                raise RuntimeError(f'{shlex.join(cmd)} failed ({proc.returncode}): '
-                                   f'{proc.stderr.strip()[-2000:]}')
-            os.replace(out, lib)
-        compile_s = time.perf_counter() - t0
-    return [ca.external(fn.name(), str(lib)) for fn in functions], hit, compile_s, lib
+    if hit:
+        try:
+            return [ca.external(fn.name(), str(lib)) for fn in functions], True, 0.0, lib
+        except RuntimeError:
+            _log.warning('Mpc: cached library %s does not load; rebuilding it', lib)
+    directory.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        src = Path(tmp) / f't2s_mpc_{digest}.c'
+        src.write_text(source)
+        out = Path(tmp) / lib.name
+        proc = subprocess.run([*cmd, str(src), '-o', str(out), '-lm'], capture_output=True,
+                              text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(f'{shlex.join(cmd)} failed ({proc.returncode}): '
+                               f'{proc.stderr.strip()[-2000:]}')
+        os.replace(out, lib)
+    compile_s = time.perf_counter() - t0
+    return [ca.external(fn.name(), str(lib)) for fn in functions], False, compile_s, lib
 
 
 #: CasADi's generated dense product z += x y (x: nrow_x x ncol_x, column-major) in dot-product order:
