@@ -97,7 +97,8 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
 def run(args: argparse.Namespace) -> dict:
     """Start the stack, wait for the episode to end, stop it; returns the summary."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.experimental import EventsExecutor
 
     from t2s_tools.monitor import EpisodeMonitor
     from t2s_tools.stack import REPO_ROOT, Stack, private_domain, ros_args
@@ -119,7 +120,7 @@ def run(args: argparse.Namespace) -> dict:
         stack = Stack(domain, log_dir)
         rclpy.init()
         monitor = EpisodeMonitor()
-        executor = SingleThreadedExecutor()
+        executor = EventsExecutor()
         executor.add_node(monitor)
         statuses = {}
         interrupted = False

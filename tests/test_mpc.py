@@ -109,8 +109,6 @@ def test_config_rejects_invalid_values_naming_the_field(kwargs, field):
         MpcConfig(**kwargs)
 
 
-@pytest.mark.xfail(strict=True, reason='BUG mpc.py MpcConfig.__post_init__: min() of a tuple with a '
-                   'NaN passes the q_diag/r_diag checks, so NaN weights are accepted')
 @pytest.mark.parametrize('kwargs', [{'q_diag': (math.nan,) * NX}, {'r_diag': (math.nan, math.nan)}])
 def test_config_rejects_nan_weights(kwargs):
     with pytest.raises(ValueError):

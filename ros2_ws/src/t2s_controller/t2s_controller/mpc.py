@@ -30,6 +30,8 @@ numbers into it.
 """
 from __future__ import annotations
 
+import math
+
 import hashlib
 import logging
 import os
@@ -93,9 +95,9 @@ class MpcConfig:
             raise ValueError(f'MpcConfig.horizon_steps must be >= 1, got {self.horizon_steps}')
         if not self.horizon_s > 0.0:
             raise ValueError(f'MpcConfig.horizon_s must be > 0, got {self.horizon_s}')
-        if len(self.q_diag) != NX or min(self.q_diag) < 0.0:
+        if len(self.q_diag) != NX or not all(math.isfinite(q) and q >= 0.0 for q in self.q_diag):
             raise ValueError(f'MpcConfig.q_diag must be {NX} non-negative values, got {self.q_diag}')
-        if len(self.r_diag) != NU or min(self.r_diag) <= 0.0:
+        if len(self.r_diag) != NU or not all(math.isfinite(r) and r > 0.0 for r in self.r_diag):
             raise ValueError(f'MpcConfig.r_diag must be {NU} positive values, got {self.r_diag}')
         if not self.control_period_s > 0.0:
             raise ValueError(f'MpcConfig.control_period_s must be > 0, got {self.control_period_s}')

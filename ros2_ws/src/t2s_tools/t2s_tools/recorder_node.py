@@ -24,7 +24,7 @@ from datetime import datetime
 from typing import Any
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -137,7 +137,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument('--chunk-size', type=int, default=None, metavar='BYTES')
     parser.add_argument('--flush-interval', type=float, default=None, metavar='S',
                         help='close a chunk at the latest S seconds after its first message')
-    parser.add_argument('--depth', type=int, default=100, help='subscription depth (>= 100)')
+    parser.add_argument('--depth', type=int, default=1000,
+                        help='subscription depth (>= 100); 1000 holds a whole lockstep burst')
     parser.add_argument('--domain-id', type=int, default=None, help='ROS domain id')
     parser.add_argument('--json', action='store_true', help='also print the counts as JSON')
     return parser.parse_args(argv)
@@ -155,7 +156,7 @@ def settings_from_args(args: argparse.Namespace) -> RecorderSettings:
                             depth=args.depth, include_hidden=args.include_hidden, **extra)
 
 
-def _drain(executor: SingleThreadedExecutor, node: RecorderNode, max_s: float = 1.0) -> None:
+def _drain(executor: Executor, node: RecorderNode, max_s: float = 1.0) -> None:
     """Take what is already queued: spin until nothing new arrives for ~0.1 s (at most max_s)."""
     deadline = time.monotonic() + max_s
     quiet_since = time.monotonic()
@@ -181,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     node = RecorderNode(settings)
+    # Not the EventsExecutor: it fails on raw subscriptions with message info (rclpy 7.1).
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     end = time.monotonic() + settings.duration_s if settings.duration_s > 0 else None

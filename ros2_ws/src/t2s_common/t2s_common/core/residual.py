@@ -23,7 +23,6 @@ from typing import Iterable, Sequence
 
 import casadi as ca
 import numpy as np
-import torch
 
 from t2s_common.core.model import NU, NX
 
@@ -187,7 +186,8 @@ def network_input(x: np.ndarray, u: np.ndarray, t_s: np.ndarray | float, spec: N
 
 
 # ----------------------------------------------------------------------------------------------
-# PyTorch side
+# PyTorch side (torch is imported inside these functions: the controller and the simulator use
+# this module without paying torch's ~2 s import)
 # ----------------------------------------------------------------------------------------------
 def make_torch_module(spec: NetworkSpec, zero_output: bool = False,
                       generator: torch.Generator | None = None) -> torch.nn.Sequential:
@@ -202,6 +202,8 @@ def make_torch_module(spec: NetworkSpec, zero_output: bool = False,
         generator: torch RNG for the initialisation (PyTorch's default ``nn.Linear`` scheme:
             kaiming-uniform weights, uniform(+-1/sqrt(fan_in)) biases). ``None`` uses the global RNG.
     """
+    import torch  # only the learner needs torch: the controller and simulator never import it
+
     modules: OrderedDict[str, torch.nn.Module] = OrderedDict()
     for k, (n_in, n_out) in enumerate(spec.layer_dims, start=1):
         layer = torch.nn.Linear(n_in, n_out, dtype=torch.float32)
@@ -256,6 +258,8 @@ def load_flat_params(module: torch.nn.Module, spec: NetworkSpec, flat: np.ndarra
     if flat.size != expected:
         raise ValueError(f'flat parameter vector has {flat.size} entries, expected {expected}')
     offset = 0
+    import torch
+
     with torch.no_grad():
         for _, p in tensors:
             n = p.numel()

@@ -5,7 +5,8 @@ import sys
 from typing import Callable
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 
 from t2s_common.ros.params import ParameterError
 
@@ -20,7 +21,9 @@ def run_node(factory: Callable[[], 'rclpy.node.Node'], args: list[str] | None = 
     status = 0
     try:
         node = factory()
-        executor = SingleThreadedExecutor()
+        # The C++ events executor: about half the per-callback overhead of SingleThreadedExecutor
+        # (docs/performance.md, P1).
+        executor = EventsExecutor()
         executor.add_node(node)
         while rclpy.ok() and not getattr(node, 'finished', False):
             executor.spin_once(timeout_sec=0.1)
