@@ -1,0 +1,294 @@
+"""Dying nodes, interrupted runs and neighbouring stacks (issue 7), with the real node processes.
+
+* learner killed mid-episode -> the controller flies on its last good weights and reports that the
+  updates stopped; a restarted learner (``version_offset``) is followed again;
+* controller killed -> lockstep: the simulator times out into its failsafe, reports it, and a
+  restarted controller (transient-local weights) takes over; realtime: the simulator holds the last
+  command, then applies the failsafe, reports it, and a restarted controller takes over;
+* ``run_stack.py`` interrupted (SIGINT to it alone, twice) -> every child stops, the log is finished;
+* two stacks on one machine at once -> each flies its own episode (the ROS-free reference loop's
+  mean error, bit for bit).
+
+Recorder SIGINT/SIGTERM/SIGKILL are tests/test_recorder.py's
+(``test_sigint_gives_complete_file_with_exact_counts``,
+``test_sigterm_finishes_and_sigkill_loses_at_most_the_last_second``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from nav_msgs.msg import Odometry
+from sensor_msgs.msg import JointState
+
+from fault_support import PERIOD_NS, Harness, Watch
+from t2s_common.core import topics
+from t2s_common.core.disturbance import make_disturbance_config
+from t2s_common.core.methods import load_method
+from t2s_common.core.model import PlantParams
+from t2s_common.ros import conversions as conv
+from t2s_common.ros.qos import BUFFERED
+from t2s_tools.logread import iter_log_messages
+from t2s_tools.reference_loop import run_episode
+from t2s_tools.stack import SCRIPTS
+
+HOVER = PlantParams().hover_thrust_n
+
+
+@pytest.fixture
+def harness(tmp_path):
+    h = Harness(tmp_path / 'logs')
+    try:
+        yield h
+    finally:
+        h.close()
+
+
+def lockstep_stack(h: Harness, duration_s: float, sim: dict | None = None,
+                   controller: dict | None = None) -> Watch:
+    """sim + t2s controller + learner in lockstep, watched by the test node (which the sim waits
+    for: its state subscription is the gate, created once the watch has matched the others)."""
+    watch = Watch.on(h.node)
+    h.start('controller', 'controller_node.py', {'method': 't2s', 'mode': 'lockstep',
+                                                 'duration_s': duration_s, **(controller or {})})
+    h.start('learner', 'learner_node.py', {'method': 't2s'})
+    subs = {s.topic_name: s for s in h.node.subscriptions}
+    h.wait_matched(subs[topics.MPC_DIAGNOSTICS], timeout_s=120.0)
+    h.wait_matched(subs[topics.LEARNER_DIAGNOSTICS], timeout_s=120.0)
+    h.start('sim', 'sim_node.py', {'mode': 'lockstep', 'duration_s': duration_s,
+                                   'wait_subscribers': 3, 'wait_applied_subscribers': 1,
+                                   **(sim or {})})
+    h.wait_matched(subs[topics.SIM_STATUS], timeout_s=120.0)
+    gate = h.node.create_subscription(Odometry, topics.STATE, lambda _: None, BUFFERED)
+    h.wait_matched(gate)
+    return watch
+
+
+# ------------------------------------------------------------------------------ learner dies
+def test_learner_killed_controller_flies_on_and_a_restarted_learner_is_followed(harness):
+    h = harness
+    watch = lockstep_stack(h, duration_s=300.0, controller={'weight_timeout_s': 0.5})
+    h.wait_for(lambda: watch.mpc_step() >= 60, 120.0, 'step 60')
+    h.kill('learner')
+    h.wait_for(lambda: watch.mpc and watch.mpc[-1]['updates_stopped'] == 'true', 20.0,
+               'the controller to report that the updates stopped')
+    stopped_at = len(watch.mpc)
+    versions = (watch.mpc[-1]['fast_version'], watch.mpc[-1]['slow_version'])
+    assert int(watch.mpc[-1]['weight_timeouts']) == 1
+    assert 'updates stopped (the learner may have died); flying on the last good weights' \
+        in h.log('controller')
+    h.wait_for(lambda: len(watch.mpc) > stopped_at + 100, 20.0, '100 more steps without a learner')
+    flown = watch.mpc[stopped_at:]
+    assert {(d['fast_version'], d['slow_version']) for d in flown} == {versions}  # last good ones
+    assert all(d['status'] == '0' for d in flown)
+    assert int(flown[-1]['weight_timeouts']) == 1            # reported once, no more waiting
+    assert int(flown[-1]['weights_age_steps']) > 100
+
+    # A restarted learner starts above the versions in use; the controller follows it again.
+    h.start('learner2', 'learner_node.py', {'method': 't2s', 'version_offset': 1000})
+    h.wait_for(lambda: int(watch.mpc[-1]['fast_version']) > 1000
+               and int(watch.mpc[-1]['slow_version']) > 1000, 60.0,
+               'updates of the restarted learner in use')
+    assert watch.mpc[-1]['updates_stopped'] == 'false'
+    assert 'weight updates resumed' in h.log('controller')
+    assert watch.count('timeouts') == 0 and watch.status.get('done') == 'false'
+
+
+# ------------------------------------------------------------------------------ controller dies
+def test_controller_killed_lockstep_sim_fails_safe_and_a_restarted_controller_takes_over(harness):
+    h = harness
+    duration_s, n_steps = 4.0, 200
+    applied: dict[int, np.ndarray] = {}
+    h.node.create_subscription(JointState, topics.APPLIED_CMD, lambda m: applied.setdefault(
+        conv.time_to_ns(m.header.stamp) // PERIOD_NS, np.array(m.effort)), BUFFERED)
+    watch = lockstep_stack(h, duration_s, sim={'command_timeout_s': 0.5, 'max_timeouts': 60,
+                                               'wait_applied_subscribers': 2})
+    h.wait_for(lambda: watch.mpc_step() >= 60, 120.0, 'step 60')
+    h.kill('controller')
+    h.wait_for(lambda: watch.count('timeouts') >= 2, 20.0, 'two timeouts in the sim status')
+    status = watch.status
+    assert status['done'] == 'false' and int(status['failsafe']) >= 2
+    assert 'applying the failsafe (hover thrust)' in h.log('sim')
+    h.wait_for(lambda: sum(1 for k, u in list(applied.items())
+                           if k > 60 and np.array_equal(u, [HOVER, HOVER])) >= 2, 10.0,
+               'two failsafe commands applied')             # (the status goes out just before)
+
+    n_before = len(watch.mpc)
+    h.start('controller2', 'controller_node.py', {'method': 't2s', 'mode': 'lockstep',
+                                                  'duration_s': duration_s})
+    h.wait_for(lambda: watch.done, 120.0, 'the end of the episode')
+    assert watch.status['reason'] == 'duration_reached'
+    assert watch.status['step'] == str(n_steps)
+    first = watch.mpc[n_before]
+    # It got the latest (transient-local) weights, not the initial ones, and flew to the end.
+    assert int(first['fast_version']) >= 6 and int(first['slow_version']) >= 3, first
+    assert int(first['step']) > 60
+    h.wait_for(lambda: watch.mpc_step() == n_steps - 1, 10.0, 'the last diagnostics')
+    assert all(d['status'] == '0' for d in watch.mpc[n_before:])
+    timeouts = int(watch.status['timeouts'])
+    assert timeouts >= 2 and int(watch.status['failsafe']) == timeouts
+    h.wait_for(lambda: len(applied) == n_steps, 10.0, 'every applied command')
+    assert sorted(applied) == list(range(n_steps))
+
+
+def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_takes_over(harness):
+    h = harness
+    duration_s, hold = 9.0, 5
+    applied: dict[int, np.ndarray] = {}
+    commands: dict[int, np.ndarray] = {}
+    h.node.create_subscription(JointState, topics.APPLIED_CMD, lambda m: applied.setdefault(
+        conv.time_to_ns(m.header.stamp) // PERIOD_NS, np.array(m.effort)), BUFFERED)
+    h.node.create_subscription(JointState, topics.CMD, lambda m: commands.setdefault(
+        conv.time_to_ns(m.header.stamp) // PERIOD_NS, np.array(m.effort)), BUFFERED)
+    watch = Watch.on(h.node)
+    params = {'method': 'nominal', 'mode': 'realtime', 'duration_s': duration_s}
+    h.start('controller', 'controller_node.py', params)
+    for sub in h.node.subscriptions:
+        if sub.topic_name in (topics.CMD, topics.MPC_DIAGNOSTICS):
+            h.wait_matched(sub, 120.0)
+    h.start('sim', 'sim_node.py', {'mode': 'realtime', 'duration_s': duration_s,
+                                   'wait_subscribers': 1, 'wait_applied_subscribers': 1,
+                                   'hold_steps': hold})
+    h.wait_for(lambda: watch.mpc_step() >= 50, 60.0, 'step 50')
+    h.kill('controller')
+    h.wait_for(lambda: watch.count('failsafe') >= 1, 10.0, 'the failsafe in the sim status')
+    last = max(commands)                                   # (everything in flight is in by now)
+    assert 'held the last one): applying the failsafe (hover thrust)' in h.log('sim')
+    h.wait_for(lambda: max(applied) > last + hold + 5, 10.0, 'steps under the failsafe')
+    held = [k for k in range(last + 1, last + hold + 4) if np.array_equal(applied[k], commands[last])]
+    assert hold - 1 <= len(held) <= hold + 1, (len(held), hold)  # the hold (± one tick of jitter)
+    first_failsafe = last + 1 + len(held)
+    assert np.array_equal(applied[first_failsafe], [HOVER, HOVER])
+    assert all(np.array_equal(applied[k], [HOVER, HOVER])
+               for k in range(first_failsafe, max(applied) + 1))
+
+    h.start('controller2', 'controller_node.py', params)
+    h.wait_for_log('sim', 'commands resumed at step', timeout_s=60.0)
+    resumed = max(applied)
+    h.wait_for(lambda: watch.done, 30.0, 'the end of the episode')
+    assert watch.status['reason'] == 'duration_reached'
+    late = [k for k in range(resumed + 5, max(applied) + 1)
+            if np.array_equal(applied[k], [HOVER, HOVER])]
+    assert not late, late                                     # the new controller flies it
+    assert int(watch.status['failsafe']) >= 10
+
+
+# ------------------------------------------------------------------------------ run_stack Ctrl-C
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in Path('/proc').iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / 'stat').read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(')', 1)[1].split()[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f'/proc/{pid}/stat').read_text()
+    except OSError:
+        return False
+    return stat.rsplit(')', 1)[1].split()[0] != 'Z'
+
+
+def _wait(condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f'timed out after {timeout_s} s waiting for {what}')
+        time.sleep(0.05)
+
+
+def test_run_stack_on_ctrl_c_stops_every_child_and_finishes_the_log(tmp_path):
+    log_dir = tmp_path / 'run'
+    proc = subprocess.Popen([sys.executable, str(SCRIPTS / 'run_stack.py'), '--method', 't2s',
+                             '--duration', '600', '--log-dir', str(log_dir), '--json'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL)
+    children: list[int] = []
+    try:
+        _wait(lambda: 'starting the episode' in _read(log_dir / 'sim.log') or proc.poll() is not None,
+              120.0, 'the episode to start')
+        assert proc.poll() is None, proc.communicate()
+        children = _children(proc.pid)
+        assert len(children) == 4, children                 # recorder, controller, learner, sim
+        mcap = log_dir / 'run.mcap'
+        _wait(lambda: mcap.exists() and mcap.stat().st_size > 1_000_000, 60.0,
+              'a megabyte of recording')
+        proc.send_signal(signal.SIGINT)                     # a terminal's Ctrl-C reaches only it
+        _wait(lambda: not all(_alive(c) for c in children), 30.0, 'the first child to stop')
+        proc.send_signal(signal.SIGINT)                     # impatient second Ctrl-C while stopping
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        for pid in children + [proc.pid]:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.wait()
+    assert proc.returncode == 130, stderr
+    assert 'interrupted; every node was stopped' in stderr and stdout.strip() == ''
+    _wait(lambda: not any(_alive(c) for c in children), 10.0, 'every child to be gone')
+    for name in ('sim', 'controller', 'learner'):
+        assert 'Traceback' not in _read(log_dir / f'{name}.log'), name
+    assert 'recorded' in _read(log_dir / 'recorder.log')   # the recorder's closing report
+    path = log_dir / 'run.mcap'
+    with open(path, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None       # a finished file
+    n_states = sum(1 for _ in iter_log_messages(path, topics.STATE))
+    assert n_states == summary.statistics.channel_message_counts[
+        next(c.id for c in summary.channels.values() if c.topic == topics.STATE)] > 50
+
+
+def _read(path: Path) -> str:
+    return path.read_text(errors='replace') if path.exists() else ''
+
+
+# ------------------------------------------------------------------------------ two stacks
+def test_two_stacks_at_once_do_not_cross_talk(tmp_path):
+    runs = {'t2s': ('t2s', 42, 'periodic'), 'nominal': ('nominal', 7, 'linear')}
+    duration_s = 2.0
+    procs = {}
+    try:
+        for name, (method, seed, dist) in runs.items():
+            procs[name] = subprocess.Popen(
+                [sys.executable, str(SCRIPTS / 'run_stack.py'), '--method', method, '--seed',
+                 str(seed), '--disturbance', dist, '--duration', str(duration_s), '--json',
+                 '--log-dir', str(tmp_path / name)], stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+        outputs = {name: p.communicate(timeout=240) for name, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)                # run_stack stops its children
+                try:
+                    p.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    summaries = {}
+    for name, p in procs.items():
+        assert p.returncode == 0, outputs[name][1][-3000:]
+        summaries[name] = json.loads(outputs[name][0].strip().splitlines()[-1])
+    assert summaries['t2s']['domain_id'] != summaries['nominal']['domain_id']
+    for name, (method, seed, dist) in runs.items():
+        s = summaries[name]
+        assert s['reason'] == 'duration_reached' and s['steps'] == 100, s
+        assert s.get('rejected_states', 0) == 0 and s['sim_timeouts'] == 0, s
+        assert s['sim_rejected'] == 0, s
+        ref = run_episode(load_method(method), 'stabilization', make_disturbance_config(dist, 'scaled'),
+                          seed, duration_s=duration_s)
+        assert abs(s['mean_error'] - ref.mean_error) <= 1e-9, (name, s['mean_error'], ref.mean_error)
+    assert summaries['t2s']['fast_updates'] > 0 and summaries['nominal']['fast_updates'] == 0
