@@ -15,8 +15,10 @@ Recorder SIGINT/SIGTERM/SIGKILL are tests/test_recorder.py's
 """
 from __future__ import annotations
 
+import ast
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -239,6 +241,8 @@ def test_run_stack_on_ctrl_c_stops_every_child_and_finishes_the_log(tmp_path):
             proc.wait()
     assert proc.returncode == 130, stderr
     assert 'interrupted; every node was stopped' in stderr and stdout.strip() == ''
+    codes = ast.literal_eval(re.search(r'exit codes (\{.*?\})', stderr).group(1))
+    assert codes == {'recorder': 0, 'controller': 0, 'learner': 0, 'sim': 0}, stderr  # clean exits
     _wait(lambda: not any(_alive(c) for c in children), 10.0, 'every child to be gone')
     for name in ('sim', 'controller', 'learner'):
         assert 'Traceback' not in _read(log_dir / f'{name}.log'), name
