@@ -170,3 +170,40 @@ def test_installed_sim_node_starts_and_publishes(install, tmp_path):
     assert done['reason'] == 'duration_reached'
     assert done['step'] == '5' and done['timeouts'] == '5' and done['failsafe'] == '5'
     assert proc.returncode == 0, log_text   # SIGINT is a clean shutdown
+
+
+def test_installed_sim_and_controller_fly_an_episode_together(install, tmp_path):
+    """The colcon-installed executables talk to each other: 1 s of lockstep, no timeouts."""
+    sim_exe = install / 't2s_sim' / 'lib' / 't2s_sim' / 'sim_node'
+    ctrl_exe = install / 't2s_controller' / 'lib' / 't2s_controller' / 'controller_node'
+    logs = {name: tmp_path / f'{name}.log' for name in ('sim', 'controller')}
+    procs = {}
+    with private_domain() as domain:
+        env = install_env(install, ros_env(domain))
+        try:
+            for name, exe, args in (
+                    ('controller', ctrl_exe, ['-p', 'duration_s:=1.0']),
+                    ('sim', sim_exe, ['-p', 'duration_s:=1.0', '-p', 'wait_subscribers:=1'])):
+                with open(logs[name], 'w') as log:
+                    procs[name] = subprocess.Popen(
+                        [str(exe), '--ros-args', *args], stdout=log, stderr=subprocess.STDOUT,
+                        stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+            deadline = time.monotonic() + 120.0
+            while 'episode ended' not in logs['sim'].read_text():
+                for name, proc in procs.items():
+                    assert proc.poll() is None, f'{name} exited:\n{logs[name].read_text()}'
+                assert time.monotonic() < deadline, logs['sim'].read_text()
+                time.sleep(0.1)  # polling a log file for a condition, with a deadline
+        finally:
+            for proc in procs.values():
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGINT)
+                    try:
+                        proc.wait(timeout=10)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                        proc.wait()
+    sim_log = logs['sim'].read_text()
+    assert 'episode ended after 50 steps: duration_reached' in sim_log, sim_log
+    assert "'timeouts': 0" in sim_log and "'failsafe': 0" in sim_log, sim_log
+    assert 'MPC built' in logs['controller'].read_text()
