@@ -46,6 +46,15 @@ def stats_ms(values_ms: np.ndarray) -> dict:
             'mean_ms': float(v.mean()), 'max_ms': float(v.max()), 'n': int(v.size)}
 
 
+def report_end(out: dict, as_json: bool) -> None:
+    """Close a benchmark's output: the load average at the end, and the JSON line if asked."""
+    out['machine']['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
+    print(f"load average {out['machine']['loadavg']} -> {out['machine']['loadavg_end']} on "
+          f"{out['machine']['cores']} x {out['machine']['cpu']}")
+    if as_json:
+        print(json.dumps(out))
+
+
 def machine_info() -> dict:
     """CPU model, core count and load average (the figures are only comparable with these)."""
     model = platform.processor()
@@ -244,7 +253,6 @@ def main(argv: list[str] | None = None) -> int:
     out['naive'] = {**stats_ms(np.array([s_['ms'] for s_ in solves])), 'kind': args.naive_kind,
                     'build_s': naive_build_s, 'solves': solves}
     out['speedup_vs_naive'] = out['naive']['median_ms'] / out['residual']['median_ms']
-    out['machine']['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
 
     r, nm, nv = out['residual'], out['nominal'], out['naive']
     print(f"residual (t2s, {r['n']} steps, {r['updates_applied']} updates applied): median "
@@ -263,10 +271,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"build {m}: empty cache {b['cold_cache']['build_s']:.2f} s (compiler "
                   f"{b['cold_cache']['compile_s']:.2f} s), cached {b['cached']['build_s']:.2f} s, "
                   f"uncompiled {b['uncompiled']['build_s']:.2f} s")
-    print(f"load average {out['machine']['loadavg']} -> {out['machine']['loadavg_end']} "
-          f"on {out['machine']['cores']} x {out['machine']['cpu']}")
-    if args.json:
-        print(json.dumps(out))
+    report_end(out, args.json)
     return 0
 
 

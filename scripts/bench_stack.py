@@ -18,7 +18,6 @@ Last line with ``--json``: ``{"t2s": {"realtime_factor", "wall_s", ...}, "nomina
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import threading
@@ -31,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 import run_stack  # noqa: E402
-from bench_mpc import machine_info  # noqa: E402
+from bench_mpc import machine_info, report_end  # noqa: E402
 from t2s_common.core.methods import load_method, required_versions  # noqa: E402
 
 
@@ -205,11 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, g in runs[0]['step_wall'].items():
             print(f"    steps with update {name:9s}: {g['n']:4d}, median {g['median_ms']:.2f} ms, "
                   f"total {g['total_s']:.2f} s")
-    out['machine']['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
-    print(f"load average {out['machine']['loadavg']} -> {out['machine']['loadavg_end']} on "
-          f"{out['machine']['cores']} x {out['machine']['cpu']}")
-    if args.json:
-        print(json.dumps(out))
+    report_end(out, args.json)
     return 0
 
 

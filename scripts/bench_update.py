@@ -18,7 +18,6 @@ Last line with ``--json``: ``{"fast": {"median_ms", "p99_ms"}, "slow": {...},
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -29,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 
-from bench_mpc import machine_info, stats_ms  # noqa: E402
+from bench_mpc import machine_info, report_end, stats_ms  # noqa: E402
 from bench_stack import instrumented_run  # noqa: E402
 from t2s_common.core.disturbance import make_disturbance_config  # noqa: E402
 from t2s_common.core.methods import load_method  # noqa: E402
@@ -126,11 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     worst = max(latency.values(), key=lambda v: v['p99_ms']) if latency else {}
     out['apply_latency'] = {**{k: worst[k] for k in ('median_ms', 'p99_ms', 'max_ms', 'n')
                                if k in worst}, **latency}
-    out['machine']['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
-    print(f"load average {out['machine']['loadavg']} -> {out['machine']['loadavg_end']} on "
-          f"{out['machine']['cores']} x {out['machine']['cpu']}")
-    if args.json:
-        print(json.dumps(out))
+    report_end(out, args.json)
     return 0
 
 

@@ -19,12 +19,15 @@ import hashlib
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 import casadi as ca
 import numpy as np
 
 from t2s_common.core.model import NU, NX
+
+if TYPE_CHECKING:  # torch is imported lazily (see the PyTorch section)
+    import torch
 
 #: Names of the two parameter sets, in the order they appear in a weight message pair.
 SET_NAMES: tuple[str, str] = ('fast', 'slow')
