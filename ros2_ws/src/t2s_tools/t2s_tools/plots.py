@@ -24,7 +24,8 @@ def plot_comparison(episodes: Mapping[str, Episode], out: str | Path, title: str
         ax_e.plot(ep.stamps_s[m], ep.errors[m], lw=1.2, label=f'{label} (ē = {ep.mean_error:.4f} m)')
         ax_p.plot(ep.states[m, StateIdx.X], ep.states[m, StateIdx.Z], lw=1.2, label=label)
         if not ref_drawn:
-            ax_p.plot(ep.references[m, 0], ep.references[m, 1], 'k--', lw=1.0, label='reference')
+            ax_p.plot(ep.references[m, 0], ep.references[m, 1], 'k--', lw=1.0, marker='+', ms=14,
+                      markevery=[0], label='reference')  # the marker shows a fixed set-point
             ref_drawn = True
     ax_e.set_xlabel('t (s)')
     ax_e.set_ylabel('position error e(t) (m)')
