@@ -30,6 +30,8 @@ TABLES = ('1', '2', '3', 'payload')
 #: Periodic sweep of Table 3 under the paper protocol; ×100 under scaled.
 TABLE3_PERIODIC = ((0.001, 2.0), (0.001, 4.0), (0.003, 2.0), (0.003, 4.0), (0.005, 2.0), (0.005, 4.0))
 PROTOCOL_SCALE = {'paper': 1.0, 'scaled': 100.0}
+#: The captured share is reported only where the oracle improves on nominal by more than this.
+MIN_GAIN_FRACTION = 0.02
 
 
 @dataclass(frozen=True)
@@ -177,9 +179,10 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
             cells.append(Cell(protocol, cond.label, method, errs, have, missing, mean, std,
                               paper[0] if paper else None, paper[1] if paper else None, None))
         nom, orc = means.get('nominal', math.nan), means.get('oracle', math.nan)
+        gain = nom - orc
         for cell in cells[-len(TABLE_METHODS[table]):]:
-            gain = nom - orc
-            if math.isfinite(cell.mean) and math.isfinite(gain) and abs(gain) > 0:
+            # A share of a gain within seed noise says nothing: only where the oracle gains > 2 %.
+            if math.isfinite(cell.mean) and math.isfinite(gain) and gain > MIN_GAIN_FRACTION * nom:
                 cell.captured_share = (nom - cell.mean) / gain
     return cells
 
@@ -214,7 +217,8 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
             row.append(ours)
         lines.append('| ' + ' | '.join(row) + ' |')
     note = ('\nCells: our ē mean ± std over seeds (share of the attainable gain, nominal→oracle, '
-            'captured) / the paper\'s value. The paper reports its values at the paper protocol\'s '
-            'magnitudes; they are shown beside both protocols for reference.\n')
+            'captured; only where the oracle gains > 2 % over nominal) / the paper\'s value. '
+            'The paper reports its values at the paper protocol\'s magnitudes; they are shown '
+            'beside both protocols for reference.\n')
     return f'### Table {table}\n\n' + '\n'.join(lines) + '\n' + note
 

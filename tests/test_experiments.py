@@ -1,0 +1,70 @@
+"""The experiment definitions (ROS-free): episode lists, paper values, aggregation into cells."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from t2s_tools.experiments import (TABLE_METHODS, EpisodeSpec, aggregate, conditions, episodes,
+                                   markdown_table, paper_value)
+
+
+def test_episode_counts_per_table():
+    seeds = list(range(42, 52))
+    assert len(episodes(['1'], ['scaled'], seeds)) == 6 * 2 * 10
+    assert len(episodes(['2'], ['paper'], seeds)) == 4 * 4 * 10
+    assert len(episodes(['3'], ['scaled'], seeds)) == 4 * 8 * 10
+    assert len(episodes(['payload'], ['paper'], seeds)) == 0  # payload exists only under scaled
+    assert len(episodes(['payload'], ['scaled'], seeds)) == 6 * 2 * 10
+
+
+def test_table3_sweep_is_scaled_by_100_under_the_scaled_protocol():
+    paper = [(c.amplitude, c.period_s) for c in conditions('3', 'paper')[:6]]
+    scaled = [(c.amplitude, c.period_s) for c in conditions('3', 'scaled')[:6]]
+    assert paper[0] == (0.001, 2.0) and scaled[0] == (0.1, 2.0)
+    assert [a * 100 for a, _ in paper] == pytest.approx([a for a, _ in scaled])
+    spec = EpisodeSpec('3', 'scaled', 't2s', conditions('3', 'scaled')[2], 42)
+    assert spec.run_stack_args()[-4:] == ['--A', '0.3', '--period', '2.0']
+
+
+def test_paper_values_are_the_spec_numbers():
+    assert paper_value('1', 0, 't2s') == (0.0151, 0.0059)
+    assert paper_value('1', 1, 'nominal') == (0.0376, 0.0056)
+    assert paper_value('2', 3, 't2s') == (0.0280, None)
+    assert paper_value('3', 7, 'neural') == (0.0266, None)
+    assert paper_value('1', 0, 'oracle') is None
+
+
+def _results(values: dict[str, float], protocol='scaled', seeds=(42, 43)):
+    cond = conditions('1', protocol)[0]
+    return {EpisodeSpec('1', protocol, m, cond, s).key: {'mean_error': v + 0.001 * (s - 42)}
+            for m, v in values.items() for s in seeds}
+
+
+def test_aggregate_mean_and_captured_share():
+    values = {'nominal': 0.030, 'neural': 0.025, 't2s_no_time': 0.024, 't2s_one_scale': 0.023,
+              't2s': 0.020, 'oracle': 0.010}
+    cells = [c for c in aggregate('1', 'scaled', _results(values), [42, 43])
+             if c.condition == 'stabilization/linear']
+    by = {c.method: c for c in cells}
+    assert by['t2s'].mean == pytest.approx(0.0205)
+    assert by['t2s'].captured_share == pytest.approx(0.5)
+    assert by['t2s'].paper_mean == 0.0151
+    assert '0.0205 ± 0.0005 (50 %) / paper 0.0151' in markdown_table('1', cells)
+
+
+def test_a_missing_seed_makes_the_cell_incomplete_not_a_smaller_mean():
+    values = {m: 0.02 for m in TABLE_METHODS['1']}
+    results = _results(values)
+    del results[EpisodeSpec('1', 'scaled', 't2s', conditions('1', 'scaled')[0], 43).key]
+    cell = next(c for c in aggregate('1', 'scaled', results, [42, 43])
+                if c.method == 't2s' and c.condition == 'stabilization/linear')
+    assert math.isnan(cell.mean) and cell.missing_seeds == [43] and cell.seeds == [42]
+    assert 'incomplete (missing seeds [43])' in markdown_table('1', [cell])
+
+
+def test_no_captured_share_where_the_oracle_gain_is_within_noise():
+    values = {'nominal': 0.0175, 'neural': 0.0176, 't2s_no_time': 0.0175, 't2s_one_scale': 0.0174,
+              't2s': 0.0176, 'oracle': 0.0174}
+    cells = aggregate('1', 'paper', _results(values, 'paper'), [42, 43])
+    assert all(c.captured_share is None for c in cells if c.condition == 'stabilization/linear')
