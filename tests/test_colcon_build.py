@@ -73,6 +73,17 @@ def install_env(install: Path, base_env: dict[str, str] | None = None) -> dict[s
     return env
 
 
+def stop(proc: subprocess.Popen) -> None:
+    """SIGINT a node process (a clean shutdown), SIGKILL it if it does not exit within 10 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 # ------------------------------------------------------------------------------ layout
 @pytest.mark.parametrize('package, exe', sorted(EXECUTABLES.items()))
 def test_node_executables_are_installed_where_ros2_run_looks(install, package, exe):
@@ -155,13 +166,7 @@ def test_installed_sim_node_starts_and_publishes(install, tmp_path):
                 assert proc.poll() is None, f'sim_node exited {proc.returncode}:\n{log_path.read_text()}'
                 assert time.monotonic() < deadline, f'no end of episode:\n{log_path.read_text()}'
         finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+            stop(proc)
             node.destroy_node()
             rclpy.try_shutdown()
     log_text = log_path.read_text()
@@ -196,13 +201,7 @@ def test_installed_sim_and_controller_fly_an_episode_together(install, tmp_path)
                 time.sleep(0.1)  # polling a log file for a condition, with a deadline
         finally:
             for proc in procs.values():
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGINT)
-                    try:
-                        proc.wait(timeout=10)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
-                        proc.wait()
+                stop(proc)
     sim_log = logs['sim'].read_text()
     assert 'episode ended after 50 steps: duration_reached' in sim_log, sim_log
     assert "'timeouts': 0" in sim_log and "'failsafe': 0" in sim_log, sim_log

@@ -17,7 +17,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from nav_msgs.msg import Odometry
@@ -42,14 +41,6 @@ from t2s_tools.stack import SCRIPTS, private_domain, ros_args, ros_env
 PLANT = PlantParams()
 HOVER = PLANT.hover_thrust_n
 
-
-@pytest.fixture
-def harness(tmp_path):
-    h = Harness(tmp_path / 'logs')
-    try:
-        yield h
-    finally:
-        h.close()
 
 
 def state_msg(x, step: float, frame: str = topics.WORLD_FRAME) -> Odometry:

@@ -45,14 +45,6 @@ from t2s_tools.stack import SCRIPTS
 HOVER = PlantParams().hover_thrust_n
 
 
-@pytest.fixture
-def harness(tmp_path):
-    h = Harness(tmp_path / 'logs')
-    try:
-        yield h
-    finally:
-        h.close()
-
 
 def lockstep_stack(h: Harness, duration_s: float, sim: dict | None = None,
                    controller: dict | None = None) -> Watch:
