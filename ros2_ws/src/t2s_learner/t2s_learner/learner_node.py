@@ -109,35 +109,26 @@ class LearnerNode(Node):
         return int(step) if rem == 0 and step >= 0 else None
 
     def _on_state(self, msg: Odometry) -> None:
-        try:
-            x, stamp = conv.msg_to_state(msg)
-        except ValueError as exc:
-            self._reject(f'state: {exc}')
-            return
-        step = self._step_of(stamp)
-        if step is None:
-            self._reject(f'state stamp {stamp} ns off the control grid')
-            return
-        if step < self.next_sample:
-            self._reject(f'state of step {step}: its samples are done (next is {self.next_sample})')
-            return
-        self.states.setdefault(step, x)
-        self._consume()
+        self._take('state', conv.msg_to_state, msg, self.states)
 
     def _on_command(self, msg: JointState) -> None:
+        self._take('command', conv.msg_to_command, msg, self.commands)
+
+    def _take(self, kind: str, parse, msg, store: dict[int, np.ndarray]) -> None:
+        """Parse a state or command, check its stamp, keep the first one per step, consume."""
         try:
-            u, stamp = conv.msg_to_command(msg)
+            value, stamp = parse(msg)
         except ValueError as exc:
-            self._reject(f'command: {exc}')
+            self._reject(f'{kind}: {exc}')
             return
         step = self._step_of(stamp)
         if step is None:
-            self._reject(f'command stamp {stamp} ns off the control grid')
+            self._reject(f'{kind} stamp {stamp} ns off the control grid')
             return
         if step < self.next_sample:
-            self._reject(f'command of step {step}: its sample is done (next is {self.next_sample})')
+            self._reject(f'{kind} of step {step}: its sample is done (next is {self.next_sample})')
             return
-        self.commands.setdefault(step, u)
+        store.setdefault(step, value)
         self._consume()
 
     def _reject(self, reason: str) -> None:
