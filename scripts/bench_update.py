@@ -4,7 +4,7 @@ and the latency from the learner publishing an update to the controller solving 
 
 * (a), (b) Update cost: the t2s :class:`~t2s_learner.learner.Learner` (torch, one thread, seed 42)
   replays the transitions of a real closed-loop episode (the ROS-free reference loop, seed 42,
-  stabilization, periodic disturbance) on its schedule - 100 fast and 40 slow updates per replay -
+  stabilization, periodic disturbance) on its schedule - 200 fast and 40 slow updates per replay -
   and each update's ``compute_ms`` (batch, Adam iterations, weight extraction) is collected.
 * (c) Apply latency, from real runs of the three nodes (``run_stack.py``, no recording): the
   learner's diagnostics carry ``publish_wall_ns`` (wall clock just before the weight message is

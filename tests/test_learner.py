@@ -121,6 +121,31 @@ def test_buffer_uniform_without_replacement():
     assert sorted(small.sample_uniform(128, rng).indices) == [0, 1, 2, 3]
 
 
+def test_buffer_uniform_with_a_recent_share():
+    buffer = SampleBuffer(capacity=50)
+    _fill(buffer, 120)                    # holds samples 70..119
+    rng = np.random.default_rng(1)
+    counts = np.zeros(120)
+    for _ in range(400):
+        batch = buffer.sample_uniform(20, rng, recent_fraction=0.25)
+        np.testing.assert_array_equal(batch.indices[:5], np.arange(115, 120))  # the newest 5, in order
+        rest = batch.indices[5:]
+        assert len(np.unique(rest)) == 15 and rest.min() >= 70 and rest.max() <= 114
+        np.testing.assert_array_equal(batch.x[:, 0], batch.indices)
+        counts[rest] += 1
+    # Each older sample is drawn with probability 15/45: 133 expected of 400, sd ~9.
+    assert counts[70:115].min() > 90 and counts[70:115].max() < 180
+    # Fewer samples than the batch: every sample once, the newest share first.
+    small = SampleBuffer(capacity=10)
+    _fill(small, 8)
+    batch = small.sample_uniform(128, rng, recent_fraction=0.25)
+    assert list(batch.indices[:2]) == [6, 7] and sorted(batch.indices) == list(range(8))
+    # recent_fraction 0 is exactly the plain uniform draw (same generator state, same batch).
+    a = buffer.sample_uniform(20, np.random.default_rng(5))
+    b = buffer.sample_uniform(20, np.random.default_rng(5), recent_fraction=0.0)
+    np.testing.assert_array_equal(a.indices, b.indices)
+
+
 # ----------------------------------------------------------------------------------------------
 def test_learner_requires_a_network_and_lockstep_calls():
     with pytest.raises(ValueError, match='no residual network'):
@@ -147,7 +172,8 @@ def test_initial_weight_sets():
 
 
 def test_only_the_scheduled_set_changes():
-    learner = _learner('t2s')
+    # The SPEC's t_f = 10, so that steps with only one of the two updates exist.
+    learner = _learner('t2s', schedules={'fast': {'every_steps': 10}})
     spec = learner.spec
     fast_sl, slow_sl = spec.set_slices()['fast'], spec.set_slices()['slow']
     seen = {}
@@ -235,7 +261,7 @@ def test_determinism_same_seed_bit_identical():
     assert not np.array_equal(flat_a, flat_c)
 
 
-@pytest.mark.parametrize('method, expected', [('t2s', {('fast',): 100, ('slow',): 40}),
+@pytest.mark.parametrize('method, expected', [('t2s', {('fast',): 200, ('slow',): 40}),
                                               ('neural', {('fast', 'slow'): 40})])
 def test_update_counts_over_1000_samples(method, expected):
     learner = _learner(method)

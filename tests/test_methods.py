@@ -1,6 +1,7 @@
 """Method parameter sets (methods.yaml) and the lockstep update timing (no ROS)."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -11,8 +12,13 @@ from t2s_common.core.methods import (
 from t2s_common.core.residual import NetworkSpec
 
 # SPEC §5, written out independently of the YAML.
-T2S_FAST = UpdateSchedule(sets=('fast',), every_steps=10, batch_size=32, batch_mode='latest', lr=1e-2, iterations=10)
-T2S_SLOW = UpdateSchedule(sets=('slow',), every_steps=25, batch_size=128, batch_mode='uniform', lr=1e-3, iterations=20)
+T2S_FAST_SPEC = UpdateSchedule(sets=('fast',), every_steps=10, batch_size=32, batch_mode='latest', lr=1e-2,
+                               iterations=10)
+T2S_SLOW_SPEC = UpdateSchedule(sets=('slow',), every_steps=25, batch_size=128, batch_mode='uniform', lr=1e-3,
+                               iterations=20)
+# The adopted deviation (docs/learning_investigation.md): exactly three numbers differ from the SPEC.
+T2S_FAST = dataclasses.replace(T2S_FAST_SPEC, every_steps=5, iterations=20)
+T2S_SLOW = dataclasses.replace(T2S_SLOW_SPEC, recent_fraction=0.25)
 ALL_PARAMS = UpdateSchedule(sets=('fast', 'slow'), every_steps=25, batch_size=32, batch_mode='latest', lr=1e-3,
                             iterations=20)
 SPEC_METHODS = {
@@ -98,16 +104,19 @@ def test_required_versions_follow_algorithm_1(name):
 
 
 def test_required_version_counts():
-    assert required_versions('t2s', 1000) == {'fast': 100, 'slow': 40}
-    assert required_versions('t2s_no_time', 1000) == {'fast': 100, 'slow': 40}
+    assert required_versions('t2s', 1000) == {'fast': 200, 'slow': 40}         # t_f = 5 (adopted)
+    assert required_versions('t2s_no_time', 1000) == {'fast': 200, 'slow': 40}
     assert required_versions('neural', 1000) == {'fast': 40, 'slow': 40}
     assert required_versions('t2s_one_scale', 1000) == {'fast': 40, 'slow': 40}
     assert required_versions('nominal', 1000) == {} and required_versions('oracle', 1000) == {}
     assert required_versions('t2s', 0) == {'fast': 0, 'slow': 0}
     assert required_versions('t2s', 1) == {'fast': 1, 'slow': 1}     # the update after sample 0
-    assert required_versions('t2s', 10) == {'fast': 1, 'slow': 1}
-    assert required_versions('t2s', 11) == {'fast': 2, 'slow': 1}
-    assert required_versions('t2s', 26) == {'fast': 3, 'slow': 2}
+    assert required_versions('t2s', 5) == {'fast': 1, 'slow': 1}
+    assert required_versions('t2s', 6) == {'fast': 2, 'slow': 1}     # after sample 5
+    assert required_versions('t2s', 26) == {'fast': 6, 'slow': 2}
+    spec = load_method('t2s', {'schedules': {'fast': {'every_steps': 10}}})
+    assert required_versions(spec, 10) == {'fast': 1, 'slow': 1}
+    assert required_versions(spec, 11) == {'fast': 2, 'slow': 1}
     with pytest.raises(ValueError):
         required_versions('t2s', -1)
 
@@ -120,3 +129,19 @@ def test_schedule_validation():
     s = UpdateSchedule(sets=('slow', 'fast'), every_steps=25, batch_size=1, batch_mode='latest', lr=1, iterations=1)
     assert s.sets == ('fast', 'slow') and s.key == 'fast+slow' and isinstance(s.lr, float)
     assert [i for i in range(100) if s.is_due(i)] == [0, 25, 50, 75]
+
+
+def test_recent_fraction_is_validated_and_only_for_uniform_batches():
+    base = dict(sets=('slow',), every_steps=25, batch_size=128, lr=1e-3, iterations=20)
+    assert UpdateSchedule(batch_mode='uniform', **base).recent_fraction == 0.0
+    assert UpdateSchedule(batch_mode='uniform', recent_fraction=0.5, **base).recent_fraction == 0.5
+    for bad in (-0.1, 1.0, float('nan'), True, 'a'):
+        with pytest.raises(ValueError, match='recent_fraction'):
+            UpdateSchedule(batch_mode='uniform', recent_fraction=bad, **base)
+    with pytest.raises(ValueError, match="uniform' only"):
+        UpdateSchedule(batch_mode='latest', recent_fraction=0.25, **base)
+    # Optional in the YAML and in overrides.
+    assert load_method('t2s', {'schedules': {'slow': {'recent_fraction': 0.0}}}).schedules[1] == T2S_SLOW_SPEC
+    assert load_method('t2s', {'schedules': {'fast': {'every_steps': 10, 'iterations': 10},
+                                             'slow': {'recent_fraction': 0.0}}}).schedules == (
+        T2S_FAST_SPEC, T2S_SLOW_SPEC)

@@ -32,7 +32,7 @@ def recorded(tmp_path_factory):
 def test_summary_counts(recorded):
     _, summary = recorded
     assert summary['steps'] == 1000
-    assert summary['fast_updates'] == 100 and summary['slow_updates'] == 40
+    assert summary['fast_updates'] == 200 and summary['slow_updates'] == 40
     assert summary['mean_error'] == summary['monitor_mean_error']
 
 
@@ -52,7 +52,7 @@ def test_rosbags_reads_every_message(recorded):
     assert counts['/t2s/sim/applied_cmd'] == 1000
     assert counts['/t2s/reference'] == 1000
     assert counts['/clock'] == 1001
-    assert counts['/t2s/learner/weights/fast'] == 101  # version 0 + 100 updates
+    assert counts['/t2s/learner/weights/fast'] == 201  # version 0 + 200 updates (t_f = 5)
     assert counts['/t2s/learner/weights/slow'] == 41
 
 

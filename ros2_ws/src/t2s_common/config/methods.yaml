@@ -12,13 +12,20 @@
 #   batch_mode:  latest (the newest B samples) | uniform (B samples drawn uniformly without replacement)
 #   lr:          Adam learning rate (the paper's values; the reference code swapped fast/slow)
 #   iterations:  Adam steps per update on the same batch
+#   recent_fraction: (uniform only, optional, default 0) share of the batch that is the newest
+#                samples; the rest is drawn uniformly without replacement from the older ones
+#
+# The T2S schedules deviate from SPEC §5 in three numbers, for every method that uses them and every
+# condition (docs/learning_investigation.md): the fast update runs every 5 steps (SPEC: 10) with 20
+# Adam iterations (SPEC: 10), and a quarter of the slow batch is the newest samples (SPEC: all
+# uniform). SPEC literal: t2s_fast {every_steps: 10, iterations: 10}, t2s_slow {recent_fraction: 0}.
 # oracle:           the MPC model gets the true deterministic disturbance (and mass); no learning
 # zero_output_init: zero the output layer so the initial residual is exactly 0 (the MPC starts as
 #                   nominal). Not fixed by the paper; our choice.
 
 schedule_templates:  # shared by several methods below (YAML anchors); not methods themselves
-  t2s_fast: &t2s_fast {sets: [fast], every_steps: 10, batch_size: 32, batch_mode: latest, lr: 1.0e-2, iterations: 10}
-  t2s_slow: &t2s_slow {sets: [slow], every_steps: 25, batch_size: 128, batch_mode: uniform, lr: 1.0e-3, iterations: 20}
+  t2s_fast: &t2s_fast {sets: [fast], every_steps: 5, batch_size: 32, batch_mode: latest, lr: 1.0e-2, iterations: 20}
+  t2s_slow: &t2s_slow {sets: [slow], every_steps: 25, batch_size: 128, batch_mode: uniform, recent_fraction: 0.25, lr: 1.0e-3, iterations: 20}
   all_params: &all_params {sets: [fast, slow], every_steps: 25, batch_size: 32, batch_mode: latest, lr: 1.0e-3, iterations: 20}
 
 methods:

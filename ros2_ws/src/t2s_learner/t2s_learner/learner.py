@@ -154,11 +154,21 @@ class SampleBuffer:
         n = min(int(n), len(self))
         return self.get(np.arange(self._n_added - n, self._n_added))
 
-    def sample_uniform(self, n: int, rng: np.random.Generator) -> Batch:
-        """``min(n, len)`` distinct samples drawn uniformly without replacement (in draw order)."""
+    def sample_uniform(self, n: int, rng: np.random.Generator, recent_fraction: float = 0.0) -> Batch:
+        """``min(n, len)`` distinct samples drawn uniformly without replacement (in draw order).
+
+        With ``recent_fraction`` > 0, the first ``int(n * recent_fraction)`` rows are the newest
+        samples (oldest first) and the rest are drawn uniformly without replacement from the older
+        ones.
+        """
         n = min(int(n), len(self))
-        offsets = rng.choice(len(self), size=n, replace=False)
-        return self.get(self._n_added - len(self) + offsets)
+        k = int(n * float(recent_fraction))
+        older = len(self) - k
+        offsets = rng.choice(older, size=min(n - k, older), replace=False)
+        first = self._n_added - len(self)
+        if k == 0:
+            return self.get(first + offsets)
+        return self.get(np.concatenate([np.arange(self._n_added - k, self._n_added), first + offsets]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -360,7 +370,7 @@ class Learner:
         if schedule.batch_mode == 'latest':
             batch = self._buffer.latest(schedule.batch_size)
         else:
-            batch = self._buffer.sample_uniform(schedule.batch_size, self._rng)
+            batch = self._buffer.sample_uniform(schedule.batch_size, self._rng, schedule.recent_fraction)
         inp = self._input(batch.x, batch.u, batch.t_s)
         target = torch.from_numpy(batch.target.astype(np.float32))
         trained = self._schedule_names[k]

@@ -42,6 +42,9 @@ class UpdateSchedule:
     """Adam learning rate."""
     iterations: int
     """Adam steps per update, all on the same batch."""
+    recent_fraction: float = 0.0
+    """'uniform' only: share of the batch that is the newest samples, the rest drawn uniformly
+    without replacement from the older ones (0: plain uniform; see docs/learning_investigation.md)."""
 
     def __post_init__(self) -> None:
         sets = (self.sets,) if isinstance(self.sets, str) else tuple(self.sets)
@@ -61,6 +64,15 @@ class UpdateSchedule:
         if isinstance(self.lr, bool) or not (math.isfinite(lr) and lr > 0.0):
             raise ValueError(f'UpdateSchedule.lr must be a finite number > 0, got {self.lr!r}')
         object.__setattr__(self, 'lr', lr)
+        try:
+            frac = float(self.recent_fraction)
+        except (TypeError, ValueError):
+            frac = math.nan
+        if isinstance(self.recent_fraction, bool) or not 0.0 <= frac < 1.0:
+            raise ValueError(f'UpdateSchedule.recent_fraction must be in [0, 1), got {self.recent_fraction!r}')
+        if frac > 0.0 and self.batch_mode != 'uniform':
+            raise ValueError("UpdateSchedule.recent_fraction applies to batch_mode 'uniform' only")
+        object.__setattr__(self, 'recent_fraction', frac)
 
     @property
     def key(self) -> str:
@@ -176,6 +188,8 @@ def _check_keys(where: str, given: Mapping[str, Any], allowed: tuple[str, ...]) 
 _METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init')
 _NETWORK_KEYS = ('hidden', 'use_time', 'embed_dim', 'n_out')
 _SCHEDULE_KEYS = ('sets', 'every_steps', 'batch_size', 'batch_mode', 'lr', 'iterations')
+#: Schedule keys that may be omitted (the field's default applies).
+_OPTIONAL_SCHEDULE_KEYS = ('recent_fraction',)
 
 
 def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
@@ -209,7 +223,8 @@ def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any
                                      f'0..{len(current) - 1} or by sets {keys}')
                 if not isinstance(patch, Mapping):
                     raise ValueError(f'override of schedule {sel!r} of method {name!r} must be a mapping')
-                _check_keys(f'schedule {sel!r} overrides of method {name!r}', patch, _SCHEDULE_KEYS)
+                _check_keys(f'schedule {sel!r} overrides of method {name!r}', patch,
+                    _SCHEDULE_KEYS + _OPTIONAL_SCHEDULE_KEYS)
                 current[idx].update(patch)
             raw['schedules'] = current
         else:
@@ -234,7 +249,7 @@ def method_from_dict(name: str, raw: Mapping[str, Any]) -> MethodConfig:
     for k, s in enumerate(raw.get('schedules') or []):
         if not isinstance(s, Mapping):
             raise ValueError(f'schedule {k} of method {name!r} must be a mapping')
-        _check_keys(f'schedule {k} of method {name!r}', s, _SCHEDULE_KEYS)
+        _check_keys(f'schedule {k} of method {name!r}', s, _SCHEDULE_KEYS + _OPTIONAL_SCHEDULE_KEYS)
         missing = sorted(set(_SCHEDULE_KEYS) - set(s))
         if missing:
             raise ValueError(f'schedule {k} of method {name!r} misses {missing}')
