@@ -7,9 +7,17 @@ The arguments are validated with the nodes' own parameter tables before anything
 last, so its log is finished - and exits with status 130; a node that dies ends the run with its
 log's tail.
 
+``--seeds 42-44`` (or ``42,43,44``) runs those episodes one after the other on ONE set of node
+processes started in serve mode (docs/performance.md, "Serve mode"): each episode gets fresh
+nodes, its own log (``--record`` may contain ``{seed}``; default ``<log-dir>/run-s{seed}.mcap``)
+and its own summary line (plus ``episode_index``). A node that dies or an episode that times out
+fails the remaining episodes of the batch (a line each with ``"reason": "batch_failed"``), every
+node is stopped and the exit status is 1.
+
 Example::
 
     python scripts/run_stack.py --method t2s --task stabilization --disturbance periodic --seed 42 --json
+    python scripts/run_stack.py --method t2s --seeds 42-44 --json
 """
 from __future__ import annotations
 
@@ -38,6 +46,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument('--disturbance', default='periodic', choices=DISTURBANCE_KINDS)
     ap.add_argument('--protocol', default='scaled', choices=PROTOCOLS)
     ap.add_argument('--seed', type=int, default=42)
+    ap.add_argument('--seeds', default=None,
+                    help='several episodes on one set of node processes, e.g. 42-44 or 42,43,47')
     ap.add_argument('--duration', type=float, default=20.0, help='episode length (s)')
     ap.add_argument('--mode', default='lockstep', choices=('lockstep', 'realtime'))
     ap.add_argument('--A', type=float, default=None, help='disturbance amplitude (m/s^2)')
@@ -52,12 +62,28 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help='upper thrust bound per side (N), plant and model (default 0.2967)')
     ap.add_argument('--domain-id', type=int, default=None,
                     help='ROS domain (default: a free private one)')
-    ap.add_argument('--record', default=None, help='MCAP log path (default: <log-dir>/run.mcap)')
+    ap.add_argument('--record', default=None,
+                    help='MCAP log path (default: <log-dir>/run.mcap); with --seeds it may '
+                         'contain {seed} (default <log-dir>/run-s{seed}.mcap)')
     ap.add_argument('--no-record', action='store_true', help='do not record an MCAP log')
     ap.add_argument('--log-dir', default=None, help='node logs (default: runs/<timestamp>-<method>)')
     ap.add_argument('--timeout', type=float, default=600.0, help='give up after this long (wall s)')
     ap.add_argument('--json', action='store_true', help='print the summary as one JSON object')
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    if args.seeds is not None:
+        from t2s_tools.experiments import parse_seeds
+        try:
+            args.seeds = parse_seeds(args.seeds)
+        except ValueError:
+            ap.error(f'--seeds {args.seeds!r}: expected e.g. 42-44 or 42,43,47')
+        if not args.seeds:
+            ap.error('--seeds: no seed given')
+        if len(set(args.seeds)) != len(args.seeds):
+            ap.error('--seeds: a seed is repeated')
+        if args.record and len(args.seeds) > 1 and '{seed}' not in args.record:
+            ap.error('--record with several --seeds must contain {seed}')
+        args.seed = args.seeds[0]
+    return args
 
 
 def node_params(args: argparse.Namespace) -> dict[str, dict]:
@@ -190,28 +216,228 @@ def run(args: argparse.Namespace) -> dict:
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    try:
-        node_params(args)
-    except ParameterError as exc:
-        print(f'run_stack.py: invalid argument: {exc}', file=sys.stderr)
-        return 2
+#: Wall time a served node may take to end its episode and acknowledge (the recorder finishes its
+#: file in that time).
+ACK_TIMEOUT_S = 60.0
+#: The stack's topics: between two served episodes none may have a publisher or subscriber left.
+STACK_TOPICS = ('CLOCK', 'STATE', 'CMD', 'APPLIED_CMD', 'DISTURBANCE', 'SIM_STATUS', 'REFERENCE',
+                'MPC_CONFIG', 'MPC_DIAGNOSTICS', 'WEIGHTS_FAST', 'WEIGHTS_SLOW',
+                'LEARNER_DIAGNOSTICS')
+
+
+def run_batch(args: argparse.Namespace, emit) -> int:
+    """Run the episodes of ``args.seeds`` on one set of node processes in serve mode.
+
+    ``emit(summary)`` is called once per episode, in order, as soon as its log is analysed; after a
+    failure, once per remaining episode with ``reason`` ``batch_failed`` and the ``error``.
+    Returns the exit status: 0 if every episode ran its full duration, else 1 (130: interrupted).
+    """
+    import rclpy
     from rclpy.executors import ExternalShutdownException
+
+    from t2s_tools.stack import REPO_ROOT, NodeFailure, Stack, private_domain, ros_args
+
+    from t2s_common.core.config import config_dir
+
+    seeds = list(args.seeds)
+    params = {seed: node_params(argparse.Namespace(**{**vars(args), 'seed': seed}))
+              for seed in seeds}
+    pfile = {name: config_dir(pkg, __import__(pkg).__file__) / f'{name}_node.yaml'
+             for name, pkg in (('sim', 't2s_sim'), ('controller', 't2s_controller'),
+                               ('learner', 't2s_learner'))}
+    learns = load_method(args.method).network is not None
+    stamp = time.strftime('%Y%m%d-%H%M%S')
+    log_dir = Path(args.log_dir or REPO_ROOT / 'runs' /
+                   f'{stamp}-{args.method}-{seeds[0]}-{seeds[-1]}')
+    record = None if args.no_record else (args.record or str(log_dir / 'run-s{seed}.mcap'))
+    rec = int(record is not None)
+    names = ['sim', 'controller', *(['learner'] if learns else [])]
+    status = 0
+    index = 0
+    with private_domain(args.domain_id) as domain:
+        os.environ['ROS_DOMAIN_ID'] = str(domain)
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        stack = Stack(domain, log_dir)
+        rclpy.init()
+        graph = rclpy.create_node('t2s_run_stack')  # no topics of its own: sees the others' only
+        try:
+            child = {}
+            if record is not None:
+                child['recorder'] = stack.start('recorder', 'record.py', [], serve=True)
+            for name in names[1:] + names[:1]:  # the simulator last, as in a single run
+                child[name] = stack.start(name, f'{name}_node.py', ros_args({}, pfile[name]),
+                                          serve=True)
+            for index, seed in enumerate(seeds):
+                t_start = time.monotonic()
+                log = None if record is None else Path(record.format(seed=seed))
+                summary, acks = _served_episode(args, stack, child, params[seed], log, learns,
+                                                rec, graph)
+                summary = _summarise(args, seed, summary, log, t_start, domain, log_dir, acks)
+                summary['episode_index'] = index
+                emit(summary)
+                if not (summary['reason'] == 'duration_reached' and
+                        summary['steps'] == int(round(args.duration * 50.0))):
+                    status = 1
+            index = len(seeds)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            stack.stop()
+            print(f'run_stack.py: interrupted; stopped every node; logs in {log_dir}',
+                  file=sys.stderr, flush=True)
+            status = 130
+        except (NodeFailure, RuntimeError, TimeoutError) as exc:
+            status = 1
+            stack.stop()
+            error = f'episode seed {seeds[index]} (index {index}) failed: {exc}'
+            print(f'run_stack.py: {error}; stopped every node; episodes not completed: '
+                  f'seeds {seeds[index:]}', file=sys.stderr, flush=True)
+            for i, seed in enumerate(seeds[index:], start=index):
+                emit({'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
+                      'protocol': args.protocol, 'seed': seed, 'mode': args.mode,
+                      'episode_index': i, 'steps': 0, 'mean_error': NAN, 'reason': 'batch_failed',
+                      'error': error, 'domain_id': domain, 'log_dir': str(log_dir),
+                      'exit_codes': {c.name: c.proc.returncode for c in stack.children}})
+        finally:
+            stack.stop()  # recorder last; a no-op for those already stopped
+            graph.destroy_node()
+            rclpy.try_shutdown()
+    return status
+
+
+def _served_episode(args, stack, child, params, log, learns, rec, graph):
+    """One episode on the served nodes; returns (monitor summary + wall, {node: ack status})."""
+    from t2s_tools.monitor import EpisodeMonitor
+
+    from rclpy.experimental import EventsExecutor
+
+    monitor = EpisodeMonitor()
+    executor = EventsExecutor()  # one per episode: its shutdown() releases the monitor's handles
+    executor.add_node(monitor)
     try:
-        summary = run(args)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        print('run_stack.py: interrupted; every node was stopped', file=sys.stderr, flush=True)
-        return 130
-    if args.json:
-        print(json.dumps(summary))
+        if log is not None:
+            log.parent.mkdir(parents=True, exist_ok=True)
+            child['recorder'].send({'output': str(log)})
+        child['controller'].send({'params': {**params['controller'],
+                                             'wait_output_subscribers': 1 + rec}})
+        if learns:
+            child['learner'].send({'params': {**params['learner'],
+                                              'wait_output_subscribers': 1 + rec}})
+        child['sim'].send({'params': {
+            **params['sim'], 'wait_subscribers': 2 + int(learns) + rec,
+            'wait_applied_subscribers': int(learns) + rec, 'wait_output_subscribers': rec}})
+        _wait_for_done(args, stack, executor, monitor)
+        summary = monitor.summary()
+        summary['wall_s'] = (monitor.done_wall - monitor.first_state_wall
+                             if monitor.done and monitor.first_state_wall else None)
+    finally:
+        executor.shutdown()
+        monitor.destroy_node()
+    acks = {}
+    ending = [n for n in ('sim', 'controller', 'learner') if n in child]
+    for name in ending:
+        child[name].send({'end': True})
+    for name in [*ending, 'recorder']:
+        if name == 'recorder':
+            if 'recorder' not in child:
+                break
+            child[name].send({'end': True})  # only now: every other node's output is in
+        acks[name] = int(child[name].reply(ACK_TIMEOUT_S).get('status', -1))
+    bad = {n: s for n, s in acks.items() if s != 0}
+    if bad:
+        raise RuntimeError(f'node(s) ended their episode with a non-zero status: {bad}')
+    _wait_graph_clear(graph, stack)
+    return summary, acks
+
+
+def _wait_for_done(args, stack, executor, monitor) -> None:
+    """Spin the monitor until the simulator reports the end (as a single run does)."""
+    deadline = time.monotonic() + args.timeout
+    while not monitor.done:
+        executor.spin_once(timeout_sec=0.05)
+        dead = stack.dead()
+        if dead:
+            names = ', '.join(f'{c.name} (exit {c.proc.returncode})' for c in dead)
+            raise RuntimeError(f'node(s) died: {names}\n' +
+                               '\n'.join(stack.tail(c.name) for c in dead))
+        if time.monotonic() > deadline:
+            raise TimeoutError(f'episode did not finish within {args.timeout} s')
+    # The last reference/diagnostics may trail the end-of-episode status a little.
+    settle = time.monotonic() + 2.0
+    n_expected = int(round(args.duration * 50.0))
+    while time.monotonic() < settle and len(monitor.refs) < n_expected:
+        executor.spin_once(timeout_sec=0.02)
+    for _ in range(20):
+        executor.spin_once(timeout_sec=0.01)
+
+
+def _wait_graph_clear(graph, stack, timeout_s: float = 10.0) -> None:
+    """Wait until no publisher or subscriber of the last episode is left in the graph.
+
+    The next episode's start-up handshake counts matched subscribers: one of the last episode's
+    that a node still believes in would let it start before its real reader is there.
+    """
+    from t2s_common.core import topics
+
+    names = [getattr(topics, t) for t in STACK_TOPICS]
+    deadline = time.monotonic() + timeout_s
+    while any(graph.count_publishers(t) or graph.count_subscribers(t) for t in names):
+        if stack.dead() or time.monotonic() > deadline:
+            left = {t: (graph.count_publishers(t), graph.count_subscribers(t)) for t in names
+                    if graph.count_publishers(t) or graph.count_subscribers(t)}
+            raise TimeoutError(f'the last episode\'s endpoints are still in the graph after '
+                               f'{timeout_s} s: {left}')
+        time.sleep(0.01)
+
+
+def _summarise(args, seed, summary, log, t_start, domain, log_dir, exit_codes) -> dict:
+    """The summary line of one episode (the keys of a single run's)."""
+    episode_wall = summary.pop('wall_s', None)
+    if log is not None and log.exists():
+        from t2s_tools.logread import episode_from_log
+        logged = episode_from_log(log)
+        summary['monitor_mean_error'] = summary['mean_error']
+        summary['mean_error'] = logged.mean_error
+        summary['steps'] = logged.n_steps
+    return {'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
+            'protocol': args.protocol, 'seed': seed, 'mode': args.mode, **summary,
+            'wall_s': episode_wall, 'total_wall_s': time.monotonic() - t_start,
+            'domain_id': domain, 'log': str(log) if log else None,
+            'log_dir': str(log_dir), 'exit_codes': exit_codes}
+
+
+def print_summary(summary: dict, as_json: bool) -> None:
+    """One summary line: JSON, or the human-readable form."""
+    if as_json:
+        print(json.dumps(summary), flush=True)
+    elif summary.get('reason') == 'batch_failed':
+        print(f"{summary['method']} {summary['task']} {summary['disturbance']} "
+              f"({summary['protocol']}) seed {summary['seed']}: not run ({summary['error']})",
+              flush=True)
     else:
         err = summary['mean_error']
         print(f"{summary['method']} {summary['task']} {summary['disturbance']} "
               f"({summary['protocol']}) seed {summary['seed']}: {summary['steps']} steps, "
               f"mean error {err:.5f} m, wall {summary['wall_s'] or math.nan:.2f} s, "
               f"updates fast {summary['fast_updates']} slow {summary['slow_updates']}, "
-              f"log {summary['log']}")
+              f"log {summary['log']}", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        for seed in args.seeds or [args.seed]:
+            node_params(argparse.Namespace(**{**vars(args), 'seed': seed}))
+    except ParameterError as exc:
+        print(f'run_stack.py: invalid argument: {exc}', file=sys.stderr)
+        return 2
+    from rclpy.executors import ExternalShutdownException
+    if args.seeds is not None:
+        return run_batch(args, lambda summary: print_summary(summary, args.json))
+    try:
+        summary = run(args)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print('run_stack.py: interrupted; every node was stopped', file=sys.stderr, flush=True)
+        return 130
+    print_summary(summary, args.json)
     complete = summary['steps'] == int(round(args.duration * 50.0))
     if not complete:
         print(f"run_stack.py: only {summary['steps']} of {int(round(args.duration * 50.0))} steps "

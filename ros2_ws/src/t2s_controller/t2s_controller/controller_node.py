@@ -35,6 +35,7 @@ from geometry_msgs.msg import PointStamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
@@ -93,8 +94,9 @@ PARAMS = (
 class ControllerNode(Node):
     """Thin adapter around :class:`t2s_controller.controller.Controller`."""
 
-    def __init__(self) -> None:
-        super().__init__('controller_node')
+    def __init__(self, parameter_overrides: list[Parameter] | None = None) -> None:
+        """``parameter_overrides`` replace the command line's values (serve mode: one episode's)."""
+        super().__init__('controller_node', parameter_overrides=parameter_overrides)
         p = declare(self, PARAMS)
         self.p = p
         t0 = time.perf_counter()

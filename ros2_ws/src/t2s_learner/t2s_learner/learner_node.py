@@ -24,6 +24,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 
@@ -59,8 +60,9 @@ PARAMS = (
 class LearnerNode(Node):
     """Thin adapter around :class:`t2s_learner.learner.Learner`."""
 
-    def __init__(self) -> None:
-        super().__init__('learner_node')
+    def __init__(self, parameter_overrides: list[Parameter] | None = None) -> None:
+        """``parameter_overrides`` replace the command line's values (serve mode: one episode's)."""
+        super().__init__('learner_node', parameter_overrides=parameter_overrides)
         p = declare(self, PARAMS)
         method = load_method(p['method'])
         if method.network is None:

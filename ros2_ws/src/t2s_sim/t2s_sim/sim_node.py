@@ -31,6 +31,7 @@ from geometry_msgs.msg import Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
@@ -85,8 +86,9 @@ PARAMS = (
 class SimNode(Node):
     """Thin adapter around :class:`t2s_sim.simulator.Simulator`."""
 
-    def __init__(self) -> None:
-        super().__init__('sim_node')
+    def __init__(self, parameter_overrides: list[Parameter] | None = None) -> None:
+        """``parameter_overrides`` replace the command line's values (serve mode: one episode's)."""
+        super().__init__('sim_node', parameter_overrides=parameter_overrides)
         p = declare(self, PARAMS)
         self.p = p
         self.plant = plant_params(p)

@@ -65,9 +65,20 @@ class EpisodeSpec:
     @property
     def key(self) -> str:
         """File-name-safe unique id."""
+        return self.key_template.format(seed=self.seed)
+
+    @property
+    def key_template(self) -> str:
+        """:attr:`key` with ``{seed}`` for the seed: the same for every seed of a group."""
         c = self.condition
         extra = '' if c.amplitude is None else f'-A{c.amplitude:g}-T{c.period_s:g}'
-        return f'{self.protocol}-{c.task}-{c.disturbance}{extra}-{self.method}-s{self.seed}'
+        return f'{self.protocol}-{c.task}-{c.disturbance}{extra}-{self.method}-s{{seed}}'
+
+    @property
+    def group(self) -> tuple:
+        """Everything but the seed: episodes with the same group can share one set of node
+        processes (``run_stack.py --seeds``)."""
+        return (self.protocol, self.method, self.condition)
 
     def run_stack_args(self) -> list[str]:
         """Arguments of scripts/run_stack.py for this episode."""
@@ -77,6 +88,18 @@ class EpisodeSpec:
         if c.amplitude is not None:
             args += ['--A', repr(c.amplitude), '--period', repr(c.period_s)]
         return args
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``42-51`` or ``42,43,47`` (or a mix, ``42-44,47``) -> list of ints."""
+    out = []
+    for part in text.split(','):
+        if '-' in part:
+            lo, hi = part.split('-')
+            out += list(range(int(lo), int(hi) + 1))
+        elif part:
+            out.append(int(part))
+    return out
 
 
 def conditions(table: str, protocol: str) -> list[Condition]:

@@ -6,11 +6,14 @@ monitor that needs it lives in :mod:`t2s_tools.monitor`.
 from __future__ import annotations
 
 import fcntl
+import json
 import os
+import queue
 import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -80,6 +83,10 @@ def _param_text(value: object) -> str:
     return str(value)
 
 
+class NodeFailure(RuntimeError):
+    """A served node died or did not answer in time."""
+
+
 @dataclass
 class Child:
     """A node process started by :class:`Stack`."""
@@ -87,6 +94,41 @@ class Child:
     name: str
     proc: subprocess.Popen
     log_path: Path
+    replies: queue.Queue | None = None
+    """Serve mode: the JSON lines the child wrote on stdout (``None`` once it closed stdout)."""
+
+    def send(self, request: dict) -> None:
+        """Serve mode: write one request line to the child's stdin."""
+        try:
+            self.proc.stdin.write(json.dumps(request) + '\n')
+            self.proc.stdin.flush()
+        except (BrokenPipeError, ValueError, OSError) as exc:
+            raise NodeFailure(f'{self.name}: cannot write to it ({exc}); exit '
+                              f'{self.proc.poll()}') from None
+
+    def reply(self, timeout_s: float) -> dict:
+        """Serve mode: the next acknowledgement line; raises :class:`NodeFailure` if the child
+        exits or says nothing within ``timeout_s``."""
+        try:
+            line = self.replies.get(timeout=timeout_s)
+        except queue.Empty:
+            raise NodeFailure(f'{self.name}: no acknowledgement within {timeout_s} s') from None
+        if line is None:
+            self.proc.wait(timeout=5.0)
+            raise NodeFailure(f'{self.name} exited (status {self.proc.returncode}) instead of '
+                              'acknowledging')
+        return line
+
+
+def _read_replies(stream, replies: queue.Queue) -> None:
+    """Serve mode: JSON object lines from a child's stdout into ``replies``; ``None`` at EOF."""
+    for line in stream:
+        if line.startswith('{'):
+            try:
+                replies.put(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+    replies.put(None)
 
 
 @dataclass
@@ -97,16 +139,27 @@ class Stack:
     log_dir: Path
     children: list[Child] = field(default_factory=list)
 
-    def start(self, name: str, script: str, args: list[str]) -> Child:
-        """Start ``scripts/<script>`` with ``args``; stdout and stderr go to ``<log_dir>/<name>.log``."""
+    def start(self, name: str, script: str, args: list[str], serve: bool = False) -> Child:
+        """Start ``scripts/<script>`` with ``args``; stdout and stderr go to ``<log_dir>/<name>.log``.
+
+        ``serve``: start it in serve mode (``--serve`` first in ``args``) with its stdin and stdout
+        as pipes (:meth:`Child.send`, :meth:`Child.reply`); only stderr goes to the log.
+        """
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f'{name}.log'
         log = open(log_path, 'w')  # noqa: SIM115 - handed to the child
-        proc = subprocess.Popen([sys.executable, str(SCRIPTS / script), *args],
-                                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        pipe = subprocess.PIPE if serve else None
+        proc = subprocess.Popen([sys.executable, str(SCRIPTS / script),
+                                 *(['--serve'] if serve else []), *args],
+                                stdout=pipe or log, stderr=subprocess.STDOUT if not serve else log,
+                                stdin=pipe or subprocess.DEVNULL, text=serve, bufsize=1 if serve else -1,
                                 env=ros_env(self.domain_id), start_new_session=True)
         log.close()
         child = Child(name, proc, log_path)
+        if serve:
+            child.replies = queue.Queue()
+            threading.Thread(target=_read_replies, args=(proc.stdout, child.replies),
+                             name=f'{name}-replies', daemon=True).start()
         self.children.append(child)
         return child
 
@@ -155,6 +208,11 @@ class Stack:
             except subprocess.TimeoutExpired:
                 c.proc.kill()
                 c.proc.wait()
+            if c.proc.stdin is not None:
+                try:
+                    c.proc.stdin.close()
+                except OSError:  # a served child that died with unread requests
+                    pass
 
     def tail(self, name: str, lines: int = 20) -> str:
         """Last ``lines`` lines of a child's log."""

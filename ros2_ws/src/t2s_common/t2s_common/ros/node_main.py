@@ -1,54 +1,208 @@
-"""The one ``main()`` pattern every node uses (ros2/examples style)."""
+"""The one ``main()`` pattern every node uses (ros2/examples style), and its serve mode.
+
+Serve mode (``--serve`` on the command line, stripped before rclpy sees the arguments) runs many
+episodes in one process: rclpy is initialised once, then every episode is one JSON line on stdin
+(docs/interfaces.md, "Serve mode"):
+
+* ``{"params": {"seed": 43, ...}}`` builds a fresh node with those parameter overrides (on top of
+  the command line's ``--ros-args``) and spins it with a fresh executor;
+* ``{"end": true}`` ends it: the node's ``close()`` (if any), ``destroy_node()``, then one JSON
+  acknowledgement line on stdout, ``{"ended": true, "status": 0}``.
+
+EOF on stdin, SIGINT or SIGTERM end the process cleanly (exit 0). Without ``--serve`` nothing
+changes: one node, spun until shutdown.
+"""
 from __future__ import annotations
 
+import json
+import queue
 import signal
 import sys
 import threading
-from typing import Callable
+from typing import Any, Callable, Iterable
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
+from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 
 from t2s_common.ros.params import ParameterError
 
 #: Exit status of a node that refused to start because of a parameter.
 EXIT_BAD_PARAMETER = 2
+#: Command-line flag of serve mode (several episodes per process, driven through stdin).
+SERVE_FLAG = '--serve'
 
 
-def run_node(factory: Callable[[], 'rclpy.node.Node'], args: list[str] | None = None) -> int:
+def split_serve_flag(args: Iterable[str]) -> tuple[list[str], bool]:
+    """``args`` without ``--serve`` (only before ``--ros-args``), and whether it was there."""
+    args = list(args)
+    cut = args.index('--ros-args') if '--ros-args' in args else len(args)
+    head = [a for a in args[:cut] if a != SERVE_FLAG]
+    return head + args[cut:], len(head) != cut
+
+
+def run_node(factory: Callable[..., 'rclpy.node.Node'], args: list[str] | None = None) -> int:
     """Initialise rclpy, build the node, spin until shutdown; returns the process exit status.
 
     SIGINT and SIGTERM only ask the loop to stop (it does within one ``spin_once``): an exception
     raised inside a callback that the C++ executor is running would come out of ``spin_once`` as
     an unrelated RuntimeError and kill the node with a traceback instead of a clean exit 0.
+
+    With ``--serve`` in ``args`` (default ``sys.argv``) the process serves episodes instead
+    (module docstring); ``factory`` must then accept ``parameter_overrides`` (a list of
+    :class:`rclpy.parameter.Parameter`).
     """
+    args, serve = split_serve_flag(sys.argv if args is None else args)
     stop = threading.Event()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if serve:
+            return _serve(factory, stop)
+        return _run_episode(factory, stop, None)
+    finally:
+        rclpy.try_shutdown()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _run_episode(factory: Callable[..., 'rclpy.node.Node'], stop: threading.Event,
+                 requests: 'EpisodeRequests | None',
+                 overrides: list[Parameter] | None = None) -> int:
+    """Build one node, spin it until stop / shutdown / ``finished`` / (serve) an end request.
+
+    Returns 0, or :data:`EXIT_BAD_PARAMETER` if the node refused a parameter.
+    """
     node = None
+    executor = None
     status = 0
     try:
-        node = factory()
+        node = factory() if requests is None else factory(parameter_overrides=overrides)
         # The C++ events executor: about half the per-callback overhead of SingleThreadedExecutor
         # (docs/performance.md, P1).
         executor = EventsExecutor()
         executor.add_node(node)
         while rclpy.ok() and not stop.is_set() and not getattr(node, 'finished', False):
-            executor.spin_once(timeout_sec=0.1)
+            executor.spin_once(timeout_sec=0.1 if requests is None else 0.02)
+            if requests is not None and requests.end_requested():
+                break
     except ParameterError as exc:
         print(f'[FATAL] refusing to start: {exc}', file=sys.stderr, flush=True)
         status = EXIT_BAD_PARAMETER
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if executor is not None:
+            # Releases the node's handles: the events executor holds them, and destroy_node()
+            # alone would leave its subscriptions and publishers in the graph (rclpy 7.1) - for a
+            # served node, into the next episode's start-up handshake.
+            executor.shutdown()
         if node is not None:
             close = getattr(node, 'close', None)
             if close is not None:
                 close()
             node.destroy_node()
-        rclpy.try_shutdown()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
     return status
+
+
+def _serve(factory: Callable[..., 'rclpy.node.Node'], stop: threading.Event) -> int:
+    """Serve episodes from stdin until EOF or a signal; exit status 0, or 2 for a bad parameter."""
+    requests = EpisodeRequests(stop)
+    while True:
+        request = requests.next_episode()
+        if request is None:
+            return 0
+        overrides = [Parameter(name, value=value)
+                     for name, value in request.get('params', {}).items()]
+        status = _run_episode(factory, stop, requests, overrides)
+        if status != 0:  # the node refused a parameter: the process ends like a single run would
+            return status
+        if not requests.wait_for_end():
+            return 0
+        requests.ack(status=status)
+
+
+class EpisodeRequests:
+    """The stdin side of serve mode: a reader thread turns JSON lines into requests.
+
+    ``None`` in the queue means EOF. A line that is not a JSON object is reported on stderr and
+    ignored.
+    """
+
+    def __init__(self, stop: threading.Event, stream=None) -> None:
+        self.stop = stop
+        self._queue: queue.Queue[dict[str, Any] | None] = queue.Queue()
+        self._pending_end = False
+        self._eof = False
+        self._stream = sys.stdin if stream is None else stream
+        threading.Thread(target=self._read, name='serve-stdin', daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self._stream:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                request = json.loads(line)
+            except json.JSONDecodeError as exc:
+                request = exc
+            if not isinstance(request, dict):
+                print(f'[serve] ignoring a request that is not a JSON object: {line!r}',
+                      file=sys.stderr, flush=True)
+                continue
+            self._queue.put(request)
+        self._queue.put(None)
+
+    def _get(self, timeout_s: float | None) -> dict[str, Any] | None | bool:
+        """The next request, ``None`` at EOF, ``False`` if none within ``timeout_s``."""
+        if self._eof:
+            return None
+        try:
+            request = self._queue.get(timeout=timeout_s) if timeout_s else self._queue.get_nowait()
+        except queue.Empty:
+            return False
+        if request is None:
+            self._eof = True
+        return request
+
+    def next_episode(self) -> dict[str, Any] | None:
+        """Block until an episode request (``params``/``output``); ``None`` at EOF or on a signal."""
+        while not self.stop.is_set():
+            request = self._get(0.1)
+            if request is None:
+                return None
+            if request is False:
+                continue
+            if request.get('end'):  # no episode running: acknowledge, nothing to end
+                self.ack(status=0)
+                continue
+            return request
+        return None
+
+    def end_requested(self) -> bool:
+        """Whether the parent asked to end the running episode (or closed stdin); never blocks."""
+        if not self._pending_end:
+            request = self._get(0)
+            if request is None or (request is not False and request.get('end')):
+                self._pending_end = True
+            elif request is not False:
+                print(f'[serve] ignoring {request!r} while an episode runs (send "end" first)',
+                      file=sys.stderr, flush=True)
+        return self._pending_end
+
+    def wait_for_end(self) -> bool:
+        """Block until the end request of the episode that just ran; False at EOF / on a signal."""
+        while not self._pending_end and not self.stop.is_set():
+            self.end_requested()
+            if not self._pending_end:
+                self.stop.wait(0.02)
+        self._pending_end = False
+        return not self._eof and not self.stop.is_set()
+
+    @staticmethod
+    def ack(**fields: Any) -> None:
+        """Write one acknowledgement line on stdout."""
+        sys.stdout.write(json.dumps({'ended': True, **fields}) + '\n')
+        sys.stdout.flush()
