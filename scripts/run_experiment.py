@@ -4,11 +4,15 @@
     python scripts/run_experiment.py --table all --jobs 2            # both protocols, seeds 42-51
     python scripts/run_experiment.py --table 1 --protocol scaled --seeds 42-44
 
-Each episode runs ``scripts/run_stack.py`` on its own private ROS domain, recorded to
-``<out>/logs/<key>.mcap``; its ē is recomputed from the log with the analysis code
-(:func:`t2s_tools.logread.episode_from_log`) and stored in ``<out>/episodes/<key>.json``. A rerun
-skips episodes whose log and result exist (``--force`` redoes them); a failed episode is retried
-once and otherwise reported and shown as incomplete in its cell - never dropped from a mean.
+The episodes that differ only in their seed (same method, task, disturbance, protocol, A, T) form a
+group; each group runs through one ``scripts/run_stack.py --seeds ...`` call - one set of node
+processes in serve mode on its own private ROS domain (``--jobs N``: N groups at a time). Every
+episode is recorded to ``<out>/logs/<key>.mcap``; its ē is recomputed from the log with the analysis
+code (:func:`t2s_tools.logread.episode_from_log`) and stored in ``<out>/episodes/<key>.json``. A
+rerun skips episodes whose log and result exist (``--force`` redoes them); only the missing seeds go
+into a group. An episode that a group run lost or failed is retried once on its own (a single-episode
+``run_stack.py --seed``) and otherwise reported and shown as incomplete in its cell - never dropped
+from a mean.
 Writes ``<out>/table{1,2,3,payload}.json`` and ``.md`` (paper values beside ours) and the figures.
 """
 from __future__ import annotations
@@ -25,58 +29,173 @@ from pathlib import Path
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
-from t2s_tools.experiments import TABLES, EpisodeSpec, aggregate, episodes, markdown_table  # noqa: E402
+from t2s_tools.experiments import (TABLES, EpisodeSpec, aggregate, episodes,  # noqa: E402
+                                   markdown_table, parse_seeds)
 
 SCRIPTS = Path(__file__).resolve().parent
+#: Steps of a complete episode (20 s at 50 Hz).
+FULL_STEPS = 1000
 
 
-def parse_seeds(text: str) -> list[int]:
-    """``42-51`` or ``42,43,47`` -> list of ints."""
-    out = []
-    for part in text.split(','):
-        if '-' in part:
-            lo, hi = part.split('-')
-            out += list(range(int(lo), int(hi) + 1))
-        elif part:
-            out.append(int(part))
-    return out
+def _paths(out: Path, spec: EpisodeSpec) -> tuple[Path, Path]:
+    """(MCAP log, result JSON) of an episode."""
+    return out / 'logs' / f'{spec.key}.mcap', out / 'episodes' / f'{spec.key}.json'
 
 
-def run_episode(spec: EpisodeSpec, out: Path, force: bool, timeout_s: float) -> dict:
-    """Run (or reuse) one episode; returns its result dict (``ok`` False on failure)."""
-    from t2s_tools.logread import episode_from_log
-
-    log = out / 'logs' / f'{spec.key}.mcap'
-    res_path = out / 'episodes' / f'{spec.key}.json'
+def _reuse(out: Path, spec: EpisodeSpec, force: bool) -> dict | None:
+    """The stored result of an episode whose log and result exist (unless ``force``)."""
+    log, res_path = _paths(out, spec)
     if not force and log.exists() and res_path.exists():
         return {**json.loads(res_path.read_text()), 'skipped': True}
+    return None
+
+
+def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int) -> dict:
+    """The result dict of a run_stack summary line, ē recomputed from the log."""
+    from t2s_tools.logread import episode_from_log
+
+    episode = episode_from_log(log)
+    return {'key': spec.key, 'table': spec.table, 'protocol': spec.protocol,
+            'method': spec.method, 'task': spec.condition.task,
+            'disturbance': spec.condition.disturbance,
+            'amplitude': spec.condition.amplitude, 'period_s': spec.condition.period_s,
+            'seed': spec.seed, 'mean_error': episode.mean_error,
+            'steps': episode.n_steps, 'run_stack_mean_error': summary['mean_error'],
+            'fast_updates': summary['fast_updates'],
+            'slow_updates': summary['slow_updates'], 'wall_s': summary['wall_s'],
+            'attempts': attempt, 'ok': episode.n_steps == FULL_STEPS}
+
+
+def run_episode(spec: EpisodeSpec, out: Path, force: bool, timeout_s: float,
+                attempts: tuple[int, ...] = (1, 2)) -> dict:
+    """Run (or reuse) one episode on its own node processes, trying ``attempts``; returns its
+    result dict (``ok`` False on failure)."""
+    reused = _reuse(out, spec, force)
+    if reused is not None:
+        return reused
+    log, res_path = _paths(out, spec)
     res_path.parent.mkdir(parents=True, exist_ok=True)
     error = ''
-    for attempt in (1, 2):
+    for attempt in attempts:
         cmd = [sys.executable, str(SCRIPTS / 'run_stack.py'), *spec.run_stack_args(), '--json',
                '--record', str(log), '--log-dir', str(out / 'node_logs' / spec.key),
                '--timeout', str(timeout_s)]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s + 60)
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('{')]
         if proc.returncode == 0 and lines:
-            summary = json.loads(lines[-1])
-            episode = episode_from_log(log)
-            result = {'key': spec.key, 'table': spec.table, 'protocol': spec.protocol,
-                      'method': spec.method, 'task': spec.condition.task,
-                      'disturbance': spec.condition.disturbance,
-                      'amplitude': spec.condition.amplitude, 'period_s': spec.condition.period_s,
-                      'seed': spec.seed, 'mean_error': episode.mean_error,
-                      'steps': episode.n_steps, 'run_stack_mean_error': summary['mean_error'],
-                      'fast_updates': summary['fast_updates'],
-                      'slow_updates': summary['slow_updates'], 'wall_s': summary['wall_s'],
-                      'attempts': attempt, 'ok': episode.n_steps == 1000}
+            result = episode_result(spec, json.loads(lines[-1]), log, attempt)
             if result['ok']:
                 res_path.write_text(json.dumps(result, indent=1))
                 return result
-            error = f'{episode.n_steps} steps in the log'
+            error = f'{result["steps"]} steps in the log'
         else:
             error = (proc.stderr or proc.stdout)[-2000:]
     return {'key': spec.key, 'ok': False, 'error': error, 'mean_error': float('nan')}
+
+
+def groups(specs) -> list[list[EpisodeSpec]]:
+    """``specs`` grouped by everything but the seed (first-seen order; seeds ascending)."""
+    by: dict[tuple, list[EpisodeSpec]] = {}
+    for spec in specs:
+        by.setdefault(spec.group, []).append(spec)
+    return [sorted(g, key=lambda s: s.seed) for g in by.values()]
+
+
+def _stream_lines(cmd: list[str], stderr_path: Path, timeout_s: float):
+    """Run ``cmd``, yield its stdout lines as they come; kill it after ``timeout_s``.
+
+    Returns (as the generator's value) the exit status and the tail of its stderr.
+    """
+    stderr_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(stderr_path, 'w') as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
+        timer = threading.Timer(timeout_s, proc.kill)
+        timer.start()
+        try:
+            for line in proc.stdout:
+                yield line
+            proc.wait()
+        finally:
+            timer.cancel()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return proc.returncode, stderr_path.read_text(errors='replace')[-2000:]
+
+
+def run_group(specs: list[EpisodeSpec], out: Path, force: bool, timeout_s: float, report,
+              stream=_stream_lines, single=run_episode) -> None:
+    """Run the episodes of one group (same :attr:`EpisodeSpec.group`) through one
+    ``run_stack.py --seeds`` call; ``report(spec, result)`` once per episode as its line arrives.
+
+    Episodes with a stored result are reported as skipped and not run; an episode the group run
+    lost (no line, a failed line, an incomplete log, the run died) is retried once on its own with
+    ``single`` (attempt 2) - never dropped.
+    """
+    pending = []
+    for spec in specs:
+        reused = _reuse(out, spec, force)
+        if reused is not None:
+            report(spec, reused)
+        else:
+            pending.append(spec)
+    if len(pending) <= 1:  # nothing to share: the single-episode path
+        for spec in pending:
+            report(spec, single(spec, out, True, timeout_s))
+        return
+    first = pending[0]
+    by_seed = {s.seed: s for s in pending}
+    seeds = ','.join(str(s) for s in by_seed)
+    name = first.key_template.format(seed=f'{pending[0].seed}-{pending[-1].seed}')
+    args = first.run_stack_args()
+    i = args.index('--seed')
+    args[i:i + 2] = ['--seeds', seeds]
+    cmd = [sys.executable, str(SCRIPTS / 'run_stack.py'), *args, '--json',
+           '--record', str(out / 'logs' / f'{first.key_template}.mcap'),
+           '--log-dir', str(out / 'node_logs' / name), '--timeout', str(timeout_s)]
+    (out / 'episodes').mkdir(parents=True, exist_ok=True)
+    errors: dict[int, str] = {}
+    lines = stream(cmd, out / 'node_logs' / name / 'run_stack.stderr',
+                   timeout_s * len(pending) + 120)
+    try:
+        while True:
+            line = next(lines)
+            if not line.startswith('{'):
+                continue
+            summary = json.loads(line)
+            spec = by_seed.pop(summary.get('seed'), None)
+            if spec is None:
+                continue
+            result = None
+            if summary.get('reason') != 'batch_failed':
+                log, res_path = _paths(out, spec)
+                try:
+                    result = episode_result(spec, summary, log, 1)
+                except Exception as exc:  # noqa: BLE001 - an unreadable log: retried below
+                    errors[spec.seed] = f'log unreadable: {exc!r}'
+                else:
+                    if result['ok']:
+                        res_path.write_text(json.dumps(result, indent=1))
+                        report(spec, result)
+                        continue
+                    errors[spec.seed] = f'{result["steps"]} steps in the log'
+            else:
+                errors[spec.seed] = summary.get('error', 'batch failed')
+            by_seed[spec.seed] = spec  # retried below
+    except StopIteration as stop:
+        status, tail = stop.value or (None, '')
+        if by_seed and status not in (None, 0):
+            for seed in by_seed:
+                errors.setdefault(seed, f'group run exited {status}: {tail}')
+    except Exception as exc:  # noqa: BLE001 - the group run itself failed: retry its episodes
+        for seed in by_seed:
+            errors.setdefault(seed, f'group run failed: {exc!r}')
+    for spec in sorted(by_seed.values(), key=lambda s: s.seed):
+        result = single(spec, out, True, timeout_s, attempts=(2,))
+        if not result.get('ok'):
+            result['error'] = (f'in the group run: {errors.get(spec.seed, "no summary line")}; '
+                               f'retried alone: {result.get("error", "")}')
+        report(spec, result)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,27 +226,33 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     lock = threading.Lock()
     done = 0
+
+    def report(spec: EpisodeSpec, res: dict) -> None:
+        nonlocal done
+        with lock:
+            done += 1
+            results[spec.key] = res
+            if not res.get('ok'):
+                failed.append(res)
+            elapsed = time.monotonic() - t0
+            eta = elapsed / done * (len(unique) - done)
+            bar = '#' * int(30 * done / len(unique))
+            status = 'skip' if res.get('skipped') else ('ok' if res.get('ok') else 'FAILED')
+            print(f'\r[{bar:<30}] {done}/{len(unique)} ETA {eta / 60:5.1f} min  '
+                  f'{spec.key} {status} ē={res.get("mean_error", float("nan")):.4f}',
+                  file=sys.stderr, flush=True)
+
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        futures = {pool.submit(run_episode, s, out, args.force, args.timeout): s
-                   for s in unique.values()}
+        futures = {pool.submit(run_group, g, out, args.force, args.timeout, report): g
+                   for g in groups(unique.values())}
         for fut in as_completed(futures):
-            spec = futures[fut]
             try:
-                res = fut.result()
+                fut.result()
             except Exception as exc:  # noqa: BLE001 - reported, never dropped silently
-                res = {'key': spec.key, 'ok': False, 'error': repr(exc), 'mean_error': float('nan')}
-            with lock:
-                done += 1
-                results[spec.key] = res
-                if not res.get('ok'):
-                    failed.append(res)
-                elapsed = time.monotonic() - t0
-                eta = elapsed / done * (len(unique) - done)
-                bar = '#' * int(30 * done / len(unique))
-                status = 'skip' if res.get('skipped') else ('ok' if res.get('ok') else 'FAILED')
-                print(f'\r[{bar:<30}] {done}/{len(unique)} ETA {eta / 60:5.1f} min  '
-                      f'{spec.key} {status} ē={res.get("mean_error", float("nan")):.4f}',
-                      file=sys.stderr, flush=True)
+                for spec in futures[fut]:
+                    if spec.key not in results:
+                        report(spec, {'key': spec.key, 'ok': False, 'error': repr(exc),
+                                      'mean_error': float('nan')})
     print(file=sys.stderr)
     for table in tables:
         cells = [c for p in protocols for c in aggregate(table, p, results, seeds)]
