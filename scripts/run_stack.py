@@ -268,6 +268,8 @@ def run_batch(args: argparse.Namespace, emit) -> int:
                 child[name] = stack.start(name, f'{name}_node.py', ros_args({}, pfile[name]),
                                           serve=True)
             for index, seed in enumerate(seeds):
+                if not rclpy.ok():  # SIGTERM: rclpy's handler shut the context down
+                    raise ExternalShutdownException()
                 t_start = time.monotonic()
                 log = None if record is None else Path(record.format(seed=seed))
                 summary, acks = _served_episode(args, stack, child, params[seed], log, learns,
@@ -279,12 +281,14 @@ def run_batch(args: argparse.Namespace, emit) -> int:
                         summary['steps'] == int(round(args.duration * 50.0))):
                     status = 1
             index = len(seeds)
+            if not rclpy.ok():
+                raise ExternalShutdownException()
         except (KeyboardInterrupt, ExternalShutdownException):
             stack.stop()
             print(f'run_stack.py: interrupted; stopped every node; logs in {log_dir}',
                   file=sys.stderr, flush=True)
             status = 130
-        except (NodeFailure, RuntimeError, TimeoutError) as exc:
+        except (NodeFailure, RuntimeError, TimeoutError, OSError, ValueError) as exc:
             status = 1
             stack.stop()
             error = f'episode seed {seeds[index]} (index {index}) failed: {exc}'

@@ -148,11 +148,13 @@ class Stack:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f'{name}.log'
         log = open(log_path, 'w')  # noqa: SIM115 - handed to the child
-        pipe = subprocess.PIPE if serve else None
+        if serve:
+            streams = {'stdin': subprocess.PIPE, 'stdout': subprocess.PIPE, 'stderr': log,
+                       'text': True, 'bufsize': 1}
+        else:
+            streams = {'stdin': subprocess.DEVNULL, 'stdout': log, 'stderr': subprocess.STDOUT}
         proc = subprocess.Popen([sys.executable, str(SCRIPTS / script),
-                                 *(['--serve'] if serve else []), *args],
-                                stdout=pipe or log, stderr=subprocess.STDOUT if not serve else log,
-                                stdin=pipe or subprocess.DEVNULL, text=serve, bufsize=1 if serve else -1,
+                                 *(['--serve'] if serve else []), *args], **streams,
                                 env=ros_env(self.domain_id), start_new_session=True)
         log.close()
         child = Child(name, proc, log_path)
