@@ -114,9 +114,12 @@ class Child:
         except queue.Empty:
             raise NodeFailure(f'{self.name}: no acknowledgement within {timeout_s} s') from None
         if line is None:
-            self.proc.wait(timeout=5.0)
-            raise NodeFailure(f'{self.name} exited (status {self.proc.returncode}) instead of '
-                              'acknowledging')
+            try:
+                self.proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                pass
+            raise NodeFailure(f'{self.name} closed its stdout (exit status {self.proc.poll()}) '
+                              'instead of acknowledging')
         return line
 
 
