@@ -4,6 +4,7 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+import time
 from typing import Callable
 
 import rclpy
@@ -15,6 +16,36 @@ from t2s_common.ros.params import ParameterError
 
 #: Exit status of a node that refused to start because of a parameter.
 EXIT_BAD_PARAMETER = 2
+
+
+#: How long a stopping node waits for its reliable subscribers to acknowledge what it published (s).
+#: Below :meth:`t2s_tools.stack.Stack.stop`'s 5 s before SIGKILL.
+FLUSH_TIMEOUT_S = 3.0
+
+
+def flush_publishers(node: 'rclpy.node.Node', timeout_s: float = FLUSH_TIMEOUT_S) -> list[str]:
+    """Wait (at most ``timeout_s`` in all) until every reliable subscriber has acknowledged every
+    message ``node`` published; returns the topics still unacknowledged (logged as a warning).
+
+    A writer's unacknowledged samples die with its process, so a reader that lags (a recorder on a
+    loaded machine) would lose the end of the stream if the writer exited at once.
+    """
+    from rclpy.duration import Duration
+
+    deadline = time.monotonic() + timeout_s
+    pending = []
+    for pub in list(node.publishers):
+        remaining = max(0.0, deadline - time.monotonic())
+        try:
+            acked = pub.wait_for_all_acked(Duration(nanoseconds=int(remaining * 1e9)))
+        except Exception:  # noqa: BLE001 - a publisher in a broken state must not block the exit
+            acked = False
+        if not acked:
+            pending.append(pub.topic_name)
+    if pending:
+        node.get_logger().warning(f'stopping with unacknowledged messages after {timeout_s:.1f} s on '
+                                  f'{", ".join(pending)}: a subscriber did not receive them')
+    return pending
 
 
 def run_node(factory: Callable[[], 'rclpy.node.Node'], args: list[str] | None = None) -> int:
@@ -47,6 +78,7 @@ def run_node(factory: Callable[[], 'rclpy.node.Node'], args: list[str] | None = 
             close = getattr(node, 'close', None)
             if close is not None:
                 close()
+            flush_publishers(node)
             node.destroy_node()
         rclpy.try_shutdown()
         for s, handler in previous.items():
