@@ -68,3 +68,44 @@ def test_no_captured_share_where_the_oracle_gain_is_within_noise():
               't2s': 0.0176, 'oracle': 0.0174}
     cells = aggregate('1', 'paper', _results(values, 'paper'), [42, 43])
     assert all(c.captured_share is None for c in cells if c.condition == 'stabilization/linear')
+
+
+def _cells(protocol: str, condition: str, means: dict[str, float]):
+    from t2s_tools.experiments import Cell
+
+    return [Cell(protocol, condition, m, [v], [42], [] if math.isfinite(v) else [42], v, 0.0,
+                 None, None, None) for m, v in means.items()]
+
+
+def test_claims_table1_scaled_hold_and_fail():
+    from t2s_tools.experiments import check_claims
+
+    good = {'nominal': 0.030, 'neural': 0.018, 't2s_no_time': 0.017, 't2s_one_scale': 0.0175,
+            't2s': 0.016, 'oracle': 0.015}
+    by = {c.claim: c for c in check_claims('1', _cells('scaled', 'stabilization/linear', good))}
+    assert all(c.holds is True for c in by.values()), by
+    assert 'share 0.93' in by['t2s captures >= 50% of the gain'].detail
+    bad = dict(good, t2s=0.0225, t2s_one_scale=0.031)
+    by = {c.claim: c for c in check_claims('1', _cells('scaled', 'stabilization/linear', bad))}
+    assert by['t2s lowest of the five'].holds is False            # neural/no_time lower
+    assert by['t2s_one_scale better than nominal'].holds is False
+    assert by['t2s captures >= 50% of the gain'].holds is True    # (0.030-0.0225)/0.015 = 0.5
+    missing = dict(good, oracle=math.nan)
+    by = {c.claim: c for c in check_claims('1', _cells('scaled', 'stabilization/linear', missing))}
+    assert by['t2s captures >= 50% of the gain'].holds is None     # undecidable, not 'holds'
+    assert by['t2s lowest of the five'].holds is True              # does not need the oracle
+
+
+def test_claims_other_tables_and_paper_protocol():
+    from t2s_tools.experiments import check_claims, claims_markdown
+
+    cells = _cells('scaled', 'circle/linear', {'nominal': 0.03, 'neural': 0.0141, 't2s': 0.0142,
+                                                'oracle': 0.013})
+    (c,) = check_claims('2', cells)
+    assert c.claim == 't2s beats nominal and neural' and c.holds is False
+    paper = _cells('paper', 'circle/linear', {'nominal': 0.0150, 'neural': 0.0151, 't2s': 0.0158,
+                                               'oracle': 0.0149})
+    (c,) = check_claims('2', paper)
+    assert c.holds is False and 't2s +5.3 %' in c.detail and 'oracle gains 0.7 %' in c.detail
+    text = claims_markdown(check_claims('2', cells + paper))
+    assert text.count('**fails**') == 2 and '0 hold, 2 fail' in text

@@ -222,3 +222,97 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
             'beside both protocols for reference.\n')
     return f'### Table {table}\n\n' + '\n'.join(lines) + '\n' + note
 
+
+
+# ----------------------------------------------------------------------------------------------
+# The claims of issue 5, checked on the aggregated cells
+# ----------------------------------------------------------------------------------------------
+#: Paper protocol: a learned method may be at most this much worse than nominal in any cell.
+MAX_HARM_FRACTION = 0.05
+#: Scaled protocol, Table 1: the share of the attainable gain t2s must capture.
+MIN_T2S_SHARE = 0.5
+
+
+@dataclass
+class Claim:
+    """One checked statement: which claim, where, whether it holds, and the numbers behind it."""
+
+    claim: str
+    table: str
+    protocol: str
+    condition: str
+    holds: bool | None
+    """None: not decidable (a cell is incomplete or missing)."""
+    detail: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _means(cells: Iterable[Cell]) -> dict[tuple[str, str], dict[str, float]]:
+    out: dict[tuple[str, str], dict[str, float]] = {}
+    for c in cells:
+        out.setdefault((c.protocol, c.condition), {})[c.method] = c.mean
+    return out
+
+
+def check_claims(table: str, cells: list[Cell]) -> list[Claim]:
+    """The issue-5 claims for one table's cells (both protocols, whatever is present).
+
+    Scaled, Table 1: t2s lowest of the five learned-or-nominal methods; t2s_no_time and
+    t2s_one_scale better than nominal; t2s captures >= MIN_T2S_SHARE of the nominal->oracle gain.
+    Scaled, Tables 2, 3, payload: t2s beats nominal and neural (captured share reported).
+    Paper protocol, every table: no learned method more than MAX_HARM_FRACTION worse than nominal;
+    the oracle's gain over nominal is reported.
+    """
+    out = []
+    for (protocol, cond), m in _means(cells).items():
+        def claim(name: str, holds: bool | None, detail: str) -> None:
+            out.append(Claim(name, table, protocol, cond, holds, detail))
+
+        def have(*names: str) -> bool:
+            return all(math.isfinite(m.get(n, math.nan)) for n in names)
+
+        nom, orc, t2s = m.get('nominal', math.nan), m.get('oracle', math.nan), m.get('t2s', math.nan)
+        share = (nom - t2s) / (nom - orc) if math.isfinite(nom - orc) and nom != orc else math.nan
+        gain_txt = (f'oracle gains {100 * (nom - orc) / nom:.1f} % over nominal'
+                    if math.isfinite(nom - orc) else 'oracle incomplete')
+        if protocol == 'scaled':
+            if table == '1':
+                rivals = {k: v for k, v in m.items() if k in LEARNED_AND_NOMINAL and k != 't2s'}
+                best_rival = min(rivals, key=rivals.get) if rivals else None
+                claim('t2s lowest of the five',
+                      t2s < min(rivals.values()) if have('t2s', *rivals) and rivals else None,
+                      f't2s {t2s:.5f}, best other {best_rival} {rivals.get(best_rival, math.nan):.5f}')
+                for name in ('t2s_no_time', 't2s_one_scale'):
+                    v = m.get(name, math.nan)
+                    claim(f'{name} better than nominal', v < nom if have(name, 'nominal') else None,
+                          f'{name} {v:.5f}, nominal {nom:.5f}')
+                claim(f't2s captures >= {MIN_T2S_SHARE:.0%} of the gain',
+                      share >= MIN_T2S_SHARE if have('nominal', 'oracle', 't2s') else None,
+                      f'share {share:.2f} ({gain_txt})')
+            else:
+                neural = m.get('neural', math.nan)
+                claim('t2s beats nominal and neural',
+                      t2s < min(nom, neural) if have('t2s', 'nominal', 'neural') else None,
+                      f't2s {t2s:.5f}, neural {neural:.5f}, nominal {nom:.5f}; t2s share '
+                      f'{share:.2f} ({gain_txt})')
+        else:
+            learned = {k: v for k, v in m.items() if k not in ('nominal', 'oracle')}
+            worst = max(learned, key=lambda k: learned[k]) if learned else None
+            harm = (learned[worst] - nom) / nom if worst else math.nan
+            claim(f'no learned method > {MAX_HARM_FRACTION:.0%} worse than nominal',
+                  harm <= MAX_HARM_FRACTION if have('nominal', *learned) and learned else None,
+                  f'worst {worst} {100 * harm:+.1f} % vs nominal {nom:.5f}; {gain_txt}')
+    return out
+
+
+def claims_markdown(claims: list[Claim]) -> str:
+    """One Markdown table of claim outcomes."""
+    mark = {True: 'holds', False: '**fails**', None: 'incomplete'}
+    lines = ['| table | protocol | condition | claim | outcome | numbers |', '|---|---|---|---|---|---|']
+    for c in claims:
+        lines.append(f'| {c.table} | {c.protocol} | {c.condition} | {c.claim} | {mark[c.holds]} | {c.detail} |')
+    held = sum(c.holds is True for c in claims)
+    failed = sum(c.holds is False for c in claims)
+    return '\n'.join(lines) + f'\n\n{held} hold, {failed} fail, {len(claims) - held - failed} incomplete.\n'
