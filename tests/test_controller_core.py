@@ -138,10 +138,10 @@ def test_methods_without_a_network_reject_every_update(method, spec):
 
 
 # ------------------------------------------------------------------------------ readiness
-# Algorithm 1 for t2s (fast every 10, slow every 25 samples; sample i is used from step i + 1):
-# at step s the fast version is the number of multiples of 10 in 0..s-1, the slow one of 25.
-T2S_REQUIRED = {0: {'fast': 0, 'slow': 0}, 1: {'fast': 1, 'slow': 1}, 10: {'fast': 1, 'slow': 1},
-                11: {'fast': 2, 'slow': 1}, 26: {'fast': 3, 'slow': 2}}
+# Algorithm 1 for t2s (fast every 5, slow every 25 samples; sample i is used from step i + 1):
+# at step s the fast version is the number of multiples of 5 in 0..s-1, the slow one of 25.
+T2S_REQUIRED = {0: {'fast': 0, 'slow': 0}, 1: {'fast': 1, 'slow': 1}, 5: {'fast': 1, 'slow': 1},
+                6: {'fast': 2, 'slow': 1}, 11: {'fast': 3, 'slow': 1}, 26: {'fast': 6, 'slow': 2}}
 
 
 @pytest.mark.parametrize('step', sorted(T2S_REQUIRED))
@@ -159,7 +159,8 @@ def test_ready_follows_the_lockstep_schedule(ctrl, spec):
     ctrl.apply_queued()
     assert ctrl.ready(0) and not ctrl.ready(1)
     # Feed the updates in the learner's order and check every step of interest.
-    updates = {0: ['fast', 'slow'], 10: ['fast'], 20: ['fast'], 25: ['slow']}
+    updates = {i: [s.sets[0] for s in ctrl.method.schedules if s.is_due(i)] for i in range(26)}
+    assert updates[0] == ['fast', 'slow'] and updates[5] == ['fast'] and updates[25] == ['fast', 'slow']
     version = {'fast': 0, 'slow': 0}
     for sample in range(26):
         for name in updates.get(sample, []):
@@ -171,7 +172,7 @@ def test_ready_follows_the_lockstep_schedule(ctrl, spec):
             assert ctrl.ready(sample + 1), sample + 1
             assert version == T2S_REQUIRED[sample + 1]
         ctrl.solve(X, sample * 0.02)                            # applies what is queued
-    assert ctrl.versions == {'fast': 3, 'slow': 2}
+    assert ctrl.versions == {'fast': 6, 'slow': 2}
     assert not ctrl.ready(31)                                 # sample 30's fast update is due
 
 

@@ -162,14 +162,14 @@ def test_ready_by_data_after_a_missed_update_and_by_version_after_a_restart():
     assert core.ready(0) and not core.ready(1)
     for s in ('fast', 'slow'):
         assert core.offer(WeightSet.from_params(spec, s, theta, 1, 0, 't2s')) is None
-    assert core.ready(11) is False                                  # needs the update after 10
-    # The update after sample 10 was never run (sample 10 lost); the next one, trained through
-    # sample 12, arrives with the learner's count: version 2.
-    assert core.offer(WeightSet.from_params(spec, 'fast', theta, 2, 12, 't2s')) is None
-    assert required_versions('t2s', 21) == {'fast': 3, 'slow': 1}
-    assert core.ready(13) and not core.ready(21)
-    assert core.offer(WeightSet.from_params(spec, 'fast', theta, 3, 20, 't2s')) is None
-    assert core.ready(21)
+    assert core.ready(6) is False                                   # needs the update after 5
+    # The update after sample 5 was never run (sample 5 lost); the next one, trained through
+    # sample 7, arrives with the learner's count: version 2.
+    assert core.offer(WeightSet.from_params(spec, 'fast', theta, 2, 7, 't2s')) is None
+    assert required_versions('t2s', 11) == {'fast': 3, 'slow': 1}
+    assert core.ready(8) and not core.ready(11)
+    assert core.offer(WeightSet.from_params(spec, 'fast', theta, 3, 10, 't2s')) is None
+    assert core.ready(11)
     # updates stopped: no waiting until an update is accepted again
     assert core.must_wait(31)
     core.stop_waiting()

@@ -407,7 +407,7 @@ def test_golden_methods_differ(golden_now):
     """The stored regression distinguishes the methods (so a mix-up of methods would show)."""
     errs = [golden_now[m]['mean_error'] for m in GOLDEN_METHODS]
     assert len(set(errs)) == len(errs)
-    assert golden_now['t2s']['updates'] == {'fast': 10, 'slow': 4}
+    assert golden_now['t2s']['updates'] == {'fast': 20, 'slow': 4}   # t_f = 5
 
 
 def _write_golden() -> None:

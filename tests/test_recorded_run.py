@@ -74,4 +74,4 @@ def test_fresh_controller_reproduces_commands(recorded):
     result = json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith('{')][-1])
     assert result['steps'] == 1000 and result['ok']
     assert result['max_abs_diff_n'] == 0.0
-    assert result['weight_sets_applied'] == 142
+    assert result['weight_sets_applied'] == 242      # 2 initial + 200 fast + 40 slow

@@ -194,7 +194,7 @@ def test_three_node_t2s_run_matches_the_reference_loop(t2s_runs):
     assert abs(summary['mean_error'] - reference.mean_error) <= 1e-6
     # Updates applied while answering steps 0..149 (Algorithm 1): the versions due at step 149.
     due = required_versions(load_method('t2s'), T2S_STEPS - 1)
-    assert due == {'fast': 15, 'slow': 6}
+    assert due == {'fast': 30, 'slow': 6}            # t_f = 5, t_s = 25
     assert (summary['fast_updates'], summary['slow_updates']) == (due['fast'], due['slow'])
     assert reference.updates == due
     assert summary['fast_update_ms_median'] > 0 and summary['slow_update_ms_median'] > 0
