@@ -172,7 +172,7 @@ class Stack:
         """Children that have exited."""
         return [c for c in self.children if c.proc.poll() is not None]
 
-    def stop(self, timeout_s: float = 5.0, last: tuple[str, ...] = ('recorder',)) -> dict[str, int]:
+    def stop(self, timeout_s: float = 15.0, last: tuple[str, ...] = ('recorder',)) -> dict[str, int]:
         """SIGINT every child (those named in ``last`` after the others), wait, SIGKILL stragglers.
 
         The children run in their own sessions, so a terminal's Ctrl-C reaches only this process:

@@ -45,8 +45,10 @@ def split_serve_flag(args: Iterable[str]) -> tuple[list[str], bool]:
 
 
 #: How long a stopping node waits for its reliable subscribers to acknowledge what it published (s).
-#: Below :meth:`t2s_tools.stack.Stack.stop`'s 5 s before SIGKILL.
-FLUSH_TIMEOUT_S = 3.0
+#: A reader that was not scheduled for a while catches up only after the writer's next DDS
+#: heartbeat (Fast DDS: every 3 s), so a few seconds are not enough. Below the 15 s
+#: :meth:`t2s_tools.stack.Stack.stop` waits before SIGKILL.
+FLUSH_TIMEOUT_S = 10.0
 
 
 def flush_publishers(node: 'rclpy.node.Node', timeout_s: float = FLUSH_TIMEOUT_S) -> list[str]:
@@ -125,16 +127,17 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'], stop: threading.Even
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if node is not None:
+            close = getattr(node, 'close', None)
+            if close is not None:
+                close()
+            flush_publishers(node)   # before the executor shutdown, which releases the publishers
         if executor is not None:
             # Releases the node's handles: the events executor holds them, and destroy_node()
             # alone would leave its subscriptions and publishers in the graph (rclpy 7.1) - for a
             # served node, into the next episode's start-up handshake.
             executor.shutdown()
         if node is not None:
-            close = getattr(node, 'close', None)
-            if close is not None:
-                close()
-            flush_publishers(node)
             node.destroy_node()
     return status
 
