@@ -166,23 +166,7 @@ def run(args: argparse.Namespace) -> dict:
                 {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl, monitor
                  'wait_applied_subscribers': int(learns) + rec, 'wait_output_subscribers': rec},
                 pfile['sim']))
-            deadline = t_start + args.timeout
-            while not monitor.done:
-                executor.spin_once(timeout_sec=0.05)
-                dead = stack.dead()
-                if dead:
-                    names = ', '.join(f'{c.name} (exit {c.proc.returncode})' for c in dead)
-                    raise RuntimeError(f'node(s) died: {names}\n' +
-                                       '\n'.join(stack.tail(c.name) for c in dead))
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f'episode did not finish within {args.timeout} s')
-            # The last reference/diagnostics may trail the end-of-episode status a little.
-            settle = time.monotonic() + 2.0
-            n_expected = int(round(args.duration * 50.0))
-            while time.monotonic() < settle and len(monitor.refs) < n_expected:
-                executor.spin_once(timeout_sec=0.02)
-            for _ in range(20):
-                executor.spin_once(timeout_sec=0.01)
+            _wait_for_done(args, stack, executor, monitor, deadline=t_start + args.timeout)
         except (KeyboardInterrupt, ExternalShutdownException):
             interrupted = True
             raise
@@ -352,9 +336,13 @@ def _served_episode(args, stack, child, params, log, learns, rec, graph):
     return summary, acks
 
 
-def _wait_for_done(args, stack, executor, monitor) -> None:
-    """Spin the monitor until the simulator reports the end (as a single run does)."""
-    deadline = time.monotonic() + args.timeout
+def _wait_for_done(args, stack, executor, monitor, deadline: float | None = None) -> None:
+    """Spin the monitor until the simulator reports the end, then let trailing messages in.
+
+    ``deadline`` (monotonic s) defaults to ``args.timeout`` from now; a node that died or the
+    deadline passing raise.
+    """
+    deadline = time.monotonic() + args.timeout if deadline is None else deadline
     while not monitor.done:
         executor.spin_once(timeout_sec=0.05)
         dead = stack.dead()
