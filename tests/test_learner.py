@@ -298,9 +298,11 @@ def test_benchmark_update_times(capsys):
     slow_ms, slow_b = _median_ms(learner, ('slow',), data)
     learner = _learner('neural')
     neural_ms, neural_b = _median_ms(learner, ('fast', 'slow'), data)
+    its = {s.key: s.iterations for m in ('t2s', 'neural') for s in load_method(m).schedules}
     with capsys.disabled():
-        print(f'\n[learner, 1 torch thread, median] t2s fast (B={fast_b}, 10 it) {fast_ms:.2f} ms, '
-              f't2s slow (B={slow_b}, 20 it) {slow_ms:.2f} ms, neural (B={neural_b}, 20 it) {neural_ms:.2f} ms')
+        print(f"\n[learner, 1 torch thread, median] t2s fast (B={fast_b}, {its['fast']} it) {fast_ms:.2f} ms, "
+              f"t2s slow (B={slow_b}, {its['slow']} it) {slow_ms:.2f} ms, "
+              f"neural (B={neural_b}, {its['fast+slow']} it) {neural_ms:.2f} ms")
     assert fast_b == 32 and slow_b == 128
 
 
