@@ -41,17 +41,26 @@ def test_rosbags_reads_every_message(recorded):
 
     log, _ = recorded
     counts: dict[str, int] = {}
+    stamps: dict[str, set[int]] = {}
     with AnyReader([log]) as reader:
         assert reader.connections
         for conn, _t, raw in reader.messages():
             msg = reader.deserialize(raw, conn.msgtype)
             assert msg is not None
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
-    assert counts['/t2s/state'] == 1001  # states 0..1000 (the last one is after the final step)
-    assert counts['/t2s/cmd'] == 1000
-    assert counts['/t2s/sim/applied_cmd'] == 1000
-    assert counts['/t2s/reference'] == 1000
-    assert counts['/clock'] == 1001
+            stamp = msg.clock if conn.topic == '/clock' else getattr(msg, 'header', None)
+            stamp = getattr(stamp, 'stamp', stamp)
+            if stamp is not None:
+                stamps.setdefault(conn.topic, set()).add(stamp.sec * 10**9 + stamp.nanosec)
+    grid = {k * 20_000_000 for k in range(1001)}
+    # Every step exactly once by stamp; on a loaded machine the simulator may re-send a waiting
+    # state (resend_period_s) and the controller answer it again from its cache: extra copies only.
+    assert stamps['/t2s/state'] == grid                 # states 0..1000 (the last after the final step)
+    assert stamps['/clock'] == grid
+    for topic in ('/t2s/cmd', '/t2s/reference'):
+        assert stamps[topic] == grid - {20_000_000_000}, topic
+        assert 1000 <= counts[topic] <= 1000 + counts['/t2s/state'] - 1001, topic  # at most one per copy
+    assert counts['/t2s/sim/applied_cmd'] == 1000       # applied once per step, never re-sent
     assert counts['/t2s/learner/weights/fast'] == 201  # version 0 + 200 updates (t_f = 5)
     assert counts['/t2s/learner/weights/slow'] == 41
 

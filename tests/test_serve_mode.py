@@ -174,8 +174,10 @@ def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
         episode = episode_from_log(log)
         assert episode.n_steps == n and episode.mean_error == b['mean_error']
         counts = {name: info.message_count for name, info in topic_infos(log).items()}
-        assert counts['/t2s/state'] == n + 1 and counts['/t2s/cmd'] == n
-        assert counts['/clock'] == n + 1 and counts['/t2s/reference'] == n
+        # On a loaded machine the simulator may re-send a waiting state (resend_period_s) and
+        # the controller answer it again from its cache: more messages, never other steps.
+        assert counts['/t2s/state'] >= n + 1 and counts['/t2s/cmd'] >= n
+        assert counts['/clock'] >= n + 1 and counts['/t2s/reference'] >= n
         assert list(episode.stamps_ns) == [k * 20_000_000 for k in range(n + 1)]
     # Different seeds are different episodes (the test can tell them apart).
     assert len({b['mean_error'] for b in batch}) == len(seeds)
