@@ -157,15 +157,12 @@ def run(args: argparse.Namespace) -> dict:
             if record is not None:
                 record.parent.mkdir(parents=True, exist_ok=True)
                 stack.start('recorder', 'record.py', ['-o', str(record)])
-            stack.start('controller', 'controller_node.py', ros_args(
-                {**params['controller'], 'wait_output_subscribers': 1 + rec}, pfile['controller']))
+            episode = _handshake_params(params, learns, rec)
+            stack.start('controller', 'controller_node.py', ros_args(episode['controller'],
+                                                                     pfile['controller']))
             if learns:
-                stack.start('learner', 'learner_node.py', ros_args(
-                    {**params['learner'], 'wait_output_subscribers': 1 + rec}, pfile['learner']))
-            stack.start('sim', 'sim_node.py', ros_args(
-                {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl, monitor
-                 'wait_applied_subscribers': int(learns) + rec, 'wait_output_subscribers': rec},
-                pfile['sim']))
+                stack.start('learner', 'learner_node.py', ros_args(episode['learner'], pfile['learner']))
+            stack.start('sim', 'sim_node.py', ros_args(episode['sim'], pfile['sim']))
             _wait_for_done(args, stack, executor, monitor, deadline=t_start + args.timeout)
         except (KeyboardInterrupt, ExternalShutdownException):
             interrupted = True
@@ -291,6 +288,17 @@ def run_batch(args: argparse.Namespace, emit) -> int:
     return status
 
 
+def _handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[str, dict]:
+    """Each node's parameters with the start-up handshake counts: a node takes its inputs only once
+    its outputs have their subscribers (the monitor, the recorder if ``rec``, the next node)."""
+    return {
+        'controller': {**params['controller'], 'wait_output_subscribers': 1 + rec},
+        'learner': {**params['learner'], 'wait_output_subscribers': 1 + rec},
+        'sim': {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl, monitor
+                'wait_applied_subscribers': int(learns) + rec, 'wait_output_subscribers': rec},
+    }
+
+
 def _served_episode(args, stack, child, params, log, learns, rec, graph):
     """One episode on the served nodes; returns (monitor summary + wall, {node: ack status})."""
     from t2s_tools.monitor import EpisodeMonitor
@@ -304,14 +312,11 @@ def _served_episode(args, stack, child, params, log, learns, rec, graph):
         if log is not None:
             log.parent.mkdir(parents=True, exist_ok=True)
             child['recorder'].send({'output': str(log)})
-        child['controller'].send({'params': {**params['controller'],
-                                             'wait_output_subscribers': 1 + rec}})
+        episode = _handshake_params(params, learns, rec)
+        child['controller'].send({'params': episode['controller']})
         if learns:
-            child['learner'].send({'params': {**params['learner'],
-                                              'wait_output_subscribers': 1 + rec}})
-        child['sim'].send({'params': {
-            **params['sim'], 'wait_subscribers': 2 + int(learns) + rec,
-            'wait_applied_subscribers': int(learns) + rec, 'wait_output_subscribers': rec}})
+            child['learner'].send({'params': episode['learner']})
+        child['sim'].send({'params': episode['sim']})
         _wait_for_done(args, stack, executor, monitor)
         summary = monitor.summary()
         summary['wall_s'] = (monitor.done_wall - monitor.first_state_wall
