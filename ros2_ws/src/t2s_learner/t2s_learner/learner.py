@@ -234,6 +234,54 @@ def _loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).square().sum(dim=1).mean()
 
 
+class FusedAdam:
+    """Adam (torch defaults: betas (0.9, 0.999), eps 1e-8, no weight decay) through torch's fused
+    CPU kernel, called directly.
+
+    The arithmetic is exactly that of ``torch.optim.Adam(params, lr, fused=True)`` - the same
+    kernel on the same state, so the parameters are bit-identical (tested against it in
+    tests/test_learner_fast_path.py) - without that class's per-step Python work (profiler
+    records, state grouping, grad-mode switches): about 120 us a step here, more than the step.
+    """
+
+    BETAS = (0.9, 0.999)
+    EPS = 1e-8
+
+    def __init__(self, params: list[torch.Tensor], lr: float) -> None:
+        self.params = list(params)
+        self.lr = float(lr)
+        self.exp_avg = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p, memory_format=torch.preserve_format)
+                           for p in self.params]
+        self.steps = [torch.zeros((), dtype=torch.float32) for _ in self.params]
+
+    def step(self, grads: list[torch.Tensor]) -> None:
+        """One Adam step with ``grads`` (one per parameter, same shapes), in place."""
+        with torch.no_grad():
+            torch._foreach_add_(self.steps, 1)
+            torch._fused_adam_(self.params, grads, self.exp_avg, self.exp_avg_sq, [], self.steps,
+                               amsgrad=False, lr=self.lr, beta1=self.BETAS[0], beta2=self.BETAS[1],
+                               weight_decay=0.0, eps=self.EPS, maximize=False, grad_scale=None,
+                               found_inf=None)
+
+
+def _output_layer_grads(layer: torch.nn.Linear, h: torch.Tensor, target: torch.Tensor,
+                        inv_batch: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """Loss of :func:`_loss` for ``layer(h)`` and its gradients [d/dW (n_out, n_in), d/db (n_out,)]
+    in closed form, with exactly the operations (and so the rounding) of autograd's backward pass:
+    d loss / d pred = (1/B) * (2 * diff), dW = (d pred)^T h, db = sum over the batch.
+
+    Args:
+        h: (B, n_in) output of the frozen hidden layers; target: (B, n_out); inv_batch: 1/B as a
+            float32 scalar tensor.
+    """
+    with torch.no_grad():
+        diff = torch.nn.functional.linear(h, layer.weight, layer.bias) - target
+        loss = diff.square().sum(dim=1).mean()
+        g = inv_batch * (2.0 * diff)
+        return [torch.mm(g.t(), h), g.sum(0)], loss
+
+
 class Learner:
     """Data buffer, residual network and the scheduled Adam updates of one method.
 
@@ -256,12 +304,17 @@ class Learner:
                                          generator=self._torch_gen)
         named = dict(self._module.named_parameters())
         self._schedule_names: list[set[str]] = []
-        self._optimizers: list[torch.optim.Adam] = []
+        self._optimizers: list[FusedAdam] = []
         for schedule in self._method.schedules:
             names = [n for s in schedule.sets for n in self._spec.set_names(s)]
             self._schedule_names.append(set(names))
-            # fused: one kernel per step (~20 % faster than the per-tensor loop here), deterministic on CPU.
-            self._optimizers.append(torch.optim.Adam([named[n] for n in names], lr=schedule.lr, fused=True))
+            # fused: one kernel per step (~20 % faster than the per-tensor loop), deterministic on CPU.
+            self._optimizers.append(FusedAdam([named[n] for n in names], lr=schedule.lr))
+        last = f'layer{self._spec.n_layers}'
+        #: Per schedule: it trains exactly the output layer (weight, bias), so its gradient has a
+        #: closed form (:func:`_output_layer_grads`).
+        self._closed_form = [self._optimizers[k].params == [named[f'{last}.weight'], named[f'{last}.bias']]
+                             for k in range(len(self._optimizers))]
         self._versions = {s: 0 for s in SET_NAMES}
         if config.normalize_inputs:
             self._in_offset, self._in_scale = input_normalisation(self._plant, self._spec.input_dim)
@@ -373,28 +426,38 @@ class Learner:
             batch = self._buffer.sample_uniform(schedule.batch_size, self._rng, schedule.recent_fraction)
         inp = self._input(batch.x, batch.u, batch.t_s)
         target = torch.from_numpy(batch.target.astype(np.float32))
-        trained = self._schedule_names[k]
-        for name, p in self._module.named_parameters():
-            p.requires_grad_(name in trained)
+        optimizer = self._optimizers[k]
+        loss_before = math.nan
         model: torch.nn.Module = self._module
-        if 'slow' not in schedule.sets:
-            # The hidden layers are frozen during this update: compute their output once.
+        if self._closed_form[k]:
+            # The hidden layers are frozen during this update: compute their output once, and the
+            # output layer's gradient in closed form (no autograd graph: ~2x faster, same bits).
             with torch.no_grad():
                 inp = self._module[:-1](inp)
             model = self._module[-1]
-        optimizer = self._optimizers[k]
-        loss_before = math.nan
-        for it in range(schedule.iterations):
-            optimizer.zero_grad(set_to_none=True)
-            loss = _loss(model(inp), target)
-            if it == 0:
-                loss_before = float(loss.detach())
-            loss.backward()
-            optimizer.step()
+            inv_batch = torch.tensor(1.0 / inp.shape[0], dtype=torch.float32)
+            for it in range(schedule.iterations):
+                grads, loss = _output_layer_grads(model, inp, target, inv_batch)
+                if it == 0:
+                    loss_before = float(loss)
+                optimizer.step(grads)
+        else:
+            trained = self._schedule_names[k]
+            for name, p in self._module.named_parameters():
+                p.requires_grad_(name in trained)
+            if 'slow' not in schedule.sets:
+                with torch.no_grad():
+                    inp = self._module[:-1](inp)
+                model = self._module[-1]
+            for it in range(schedule.iterations):
+                loss = _loss(model(inp), target)
+                if it == 0:
+                    loss_before = float(loss.detach())
+                optimizer.step(list(torch.autograd.grad(loss, optimizer.params)))
+            for p in self._module.parameters():
+                p.requires_grad_(True)
         with torch.no_grad():
             loss_after = float(_loss(model(inp), target))
-        for p in self._module.parameters():
-            p.requires_grad_(True)
         flat = self.flat_params()
         sets = []
         for s in schedule.sets:
