@@ -5,9 +5,12 @@ the learner training alongside.
 * Deadline misses: the simulator's ``late`` count (a step taken before the command answering its
   state had arrived), plus the same seen from outside - a command for state k that the monitor
   receives after state k + 1, or never.
-* Jitter of the control period: the wall intervals between consecutive states as the monitor
-  receives them, minus the nominal period (this includes the transport to the monitor, so it bounds
-  the simulator's own jitter from above); p99 of the absolute deviation.
+* Jitter of the control period: the deviation of the simulator's tick intervals from the nominal
+  period, p99 and max, measured by the simulator itself (its final status) - the period the plant
+  sees. Also the same from outside: the intervals between consecutive states as the monitor
+  receives them (transport and the monitor's own scheduling on top: an upper bound).
+* Scheduling (``--scheduling``, default ``pinned-fifo``): the simulator and the controller on CPU 0
+  under SCHED_FIFO, the learner on CPU 1 (node parameters ``cpu_mask``, ``realtime_priority``).
 * Latency state k -> command k as seen by the monitor, with a histogram.
 * Memory: peak resident size (VmHWM) of every node, and VmRSS sampled every ``--rss-period`` s, with
   its growth over the second half of the run.
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -32,6 +36,14 @@ from bench_mpc import machine_info, stats_ms  # noqa: E402
 from bench_stack import instrumented_run  # noqa: E402
 
 PERIOD_NS = 20_000_000
+#: ``--scheduling`` choices: the node parameters (t2s_common.ros.scheduling) each one sets. The
+#: control loop (simulator, controller) shares CPU 0 and the learner trains on CPU 1.
+SCHEDULING = {
+    'pinned-fifo': ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'learner.cpu_mask=2',
+                    'sim.realtime_priority=50', 'controller.realtime_priority=49'),
+    'pinned': ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'learner.cpu_mask=2'),
+    'none': (),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,13 +53,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--task', default='stabilization')
     ap.add_argument('--seed', type=int, default=42)
     ap.add_argument('--rss-period', type=float, default=5.0, help='RSS sampling period (s)')
+    ap.add_argument('--scheduling', default='pinned-fifo', choices=tuple(SCHEDULING),
+                    help='pinned-fifo (default): simulator and controller on CPU 0 under '
+                         'SCHED_FIFO, the learner on CPU 1; pinned: the same CPUs, normal policy; '
+                         'none: the nodes as they start by default')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)
-    out: dict = {'machine': machine_info(), 'method': args.method, 'duration_s': args.duration}
+    out: dict = {'machine': machine_info(), 'method': args.method, 'duration_s': args.duration,
+                 'scheduling': args.scheduling}
+    node_args = [a for item in SCHEDULING[args.scheduling] for a in ('--node-param', item)]
 
     run = instrumented_run(['--method', args.method, '--task', args.task, '--seed', str(args.seed),
                             '--mode', 'realtime', '--duration', str(args.duration), '--no-record',
-                            '--timeout', str(args.duration + 300.0)],
+                            '--timeout', str(args.duration + 300.0), *node_args],
                            cmd_times=True, rss_period_s=args.rss_period)
     s = run['summary']
     states, cmds = run['state_wall'], run['cmd_wall']
@@ -78,9 +96,14 @@ def main(argv: list[str] | None = None) -> int:
         'deadline_misses': int(s.get('sim_late', -1)),
         'deadline_misses_seen_by_monitor': late_seen,
         'commands_not_seen': missing,
-        'jitter_p99_ms': float(np.percentile(jitter, 99)),
-        'jitter_max_ms': float(jitter.max()),
-        'period_ms': stats_ms(intervals),
+        # The control period as the plant sees it: the simulator's own tick times.
+        'jitter_p99_ms': s.get('sim_period_jitter_p99_us', math.nan) * 1e-3,
+        'jitter_max_ms': s.get('sim_period_jitter_max_us', math.nan) * 1e-3,
+        # The same intervals as the monitor (another process) receives the states: transport and
+        # the monitor's own scheduling on top, an upper bound.
+        'jitter_at_monitor_p99_ms': float(np.percentile(jitter, 99)),
+        'jitter_at_monitor_max_ms': float(jitter.max()),
+        'period_ms_at_monitor': stats_ms(intervals),
         'latency_ms': {**stats_ms(np.array(latency)),
                        'histogram': {(f'<{e:g}' if e < 1e9 else f'>={edges[-2]:g}'): int(c)
                                      for e, c in zip(edges[1:], counts)}},
@@ -97,8 +120,10 @@ def main(argv: list[str] | None = None) -> int:
     out['machine']['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
     print(f"realtime {args.method} {args.duration:g} s: {out['steps']} steps, deadline misses "
           f"{out['deadline_misses']} (sim), {late_seen} seen by the monitor, {missing} commands "
-          f"not seen; period p99 jitter {out['jitter_p99_ms']:.2f} ms (max "
-          f"{out['jitter_max_ms']:.2f} ms)")
+          f"not seen; period p99 jitter {out['jitter_p99_ms']:.3f} ms (max "
+          f"{out['jitter_max_ms']:.3f} ms) at the simulator, {out['jitter_at_monitor_p99_ms']:.2f} "
+          f"ms (max {out['jitter_at_monitor_max_ms']:.2f} ms) at the monitor; scheduling "
+          f"{args.scheduling}")
     lat = out['latency_ms']
     print(f"state -> command latency: median {lat['median_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, "
           f"max {lat['max_ms']:.2f} ms; histogram {lat['histogram']}")

@@ -69,7 +69,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument('--log-dir', default=None, help='node logs (default: runs/<timestamp>-<method>)')
     ap.add_argument('--timeout', type=float, default=600.0, help='give up after this long (wall s)')
     ap.add_argument('--json', action='store_true', help='print the summary as one JSON object')
+    ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
+                    help='set one node parameter (NODE: sim, controller, learner; VALUE in YAML, '
+                         'e.g. sim.realtime_priority=50 or learner.cpu_mask=2); repeatable')
     args = ap.parse_args(argv)
+    try:
+        args.node_param = parse_node_params(args.node_param)
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.seeds is not None:
         from t2s_tools.experiments import parse_seeds
         try:
@@ -84,6 +91,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             ap.error('--record with several --seeds must contain {seed}')
         args.seed = args.seeds[0]
     return args
+
+
+def parse_node_params(items: list[str]) -> dict[str, dict]:
+    """``['sim.cpu_mask=1', ...]`` -> ``{'sim': {'cpu_mask': 1}, ...}`` (values parsed as YAML)."""
+    import yaml
+
+    out: dict[str, dict] = {'sim': {}, 'controller': {}, 'learner': {}}
+    for item in items:
+        key, sep, text = item.partition('=')
+        node, dot, name = key.partition('.')
+        if not (sep and dot and name) or node not in out:
+            raise ValueError(f'--node-param {item!r}: expected NODE.NAME=VALUE with NODE one of '
+                             f'{", ".join(out)}')
+        out[node][name] = yaml.safe_load(text)
+    return out
 
 
 def node_params(args: argparse.Namespace) -> dict[str, dict]:
@@ -110,9 +132,17 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     sim.update(bounds)
     ctrl.update(bounds)
     learner = {'method': args.method, 'seed': int(args.seed)}
+    extra = getattr(args, 'node_param', None) or {}
+    for name, values in (('sim', sim), ('controller', ctrl), ('learner', learner)):
+        values.update(extra.get(name, {}))
     checks = [(SIM_PARAMS, sim), (CONTROLLER_PARAMS, ctrl)]
     if load_method(args.method).network is not None:
         checks.append((LEARNER_PARAMS, learner))
+    tables = {'sim': SIM_PARAMS, 'controller': CONTROLLER_PARAMS, 'learner': LEARNER_PARAMS}
+    for name, values in extra.items():
+        unknown = sorted(set(values) - {spec.name for spec in tables[name]})
+        if unknown:
+            raise ParameterError(f'--node-param: {name} has no parameter {", ".join(unknown)}')
     for table, values in checks:
         validate(table, {**defaults(table), **values})
     for table, values in checks[:2]:  # what the sim and controller build their plant from

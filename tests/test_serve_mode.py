@@ -17,6 +17,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -152,9 +153,22 @@ def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
     seeds = (42, 43, 44)
     common = ['--method', method, '--task', 'stabilization', '--disturbance', 'periodic',
               '--duration', str(duration_s)]
-    status, batch, err = _run_stack([*common, '--seeds', ','.join(map(str, seeds)),
-                                     '--record', str(tmp_path / 'batch-{seed}.mcap'),
-                                     '--log-dir', str(tmp_path / 'batch')])
+    def batch_args(bdir: Path) -> list[str]:
+        return [*common, '--seeds', ','.join(map(str, seeds)),
+                '--record', str(bdir / 'batch-{seed}.mcap'), '--log-dir', str(bdir / 'logs')]
+
+    bdir = tmp_path / 'batch'
+    status, batch, err = _run_stack(batch_args(bdir))
+    if status != 0 and 'no acknowledgement within' in err:
+        # Known, rare and not yet understood (1 CI run in ~10; 0 of 40 batches in a stress loop): a
+        # served node that finished its episode does not acknowledge the end. run_stack then prints
+        # that node's Python stacks (SIGUSR1 -> faulthandler) and log tail. Keep them visible in the
+        # CI output (warnings summary) and run the batch once more; the property under test below
+        # is unaffected. docs/performance.md, "Serve mode", has the open question.
+        warnings.warn(f'served node did not acknowledge; rerunning the batch once. run_stack '
+                      f'said:\n{err[-6000:]}')
+        bdir = tmp_path / 'batch-rerun'
+        status, batch, err = _run_stack(batch_args(bdir))
     assert status == 0, err[-3000:]
     assert [b['seed'] for b in batch] == list(seeds)
     assert [b['episode_index'] for b in batch] == [0, 1, 2]
@@ -170,7 +184,7 @@ def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
         assert b['steps'] == n
         # Each batch log is complete and holds only its own episode.
         log = Path(b['log'])
-        assert log == tmp_path / f'batch-{seed}.mcap'
+        assert log == bdir / f'batch-{seed}.mcap'
         episode = episode_from_log(log)
         assert episode.n_steps == n and episode.mean_error == b['mean_error']
         counts = {name: info.message_count for name, info in topic_infos(log).items()}

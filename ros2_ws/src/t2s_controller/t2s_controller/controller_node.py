@@ -50,6 +50,7 @@ from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import (ParamSpec, declare, nan_or, non_negative, one_of, plant_params,
                                    positive, thrust_bound_specs)
 from t2s_common.ros.qos import LATCHED, STREAM
+from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
 from t2s_controller.controller import StateGate, controller_from_params
 
 NAN = float('nan')
@@ -88,6 +89,7 @@ PARAMS = (
               nan_or(non_negative)),
     ParamSpec('period_s', NAN, 'true period (oracle only); NaN = protocol default', nan_or(positive)),
     ParamSpec('slope', NAN, 'true slope (oracle only); NaN = protocol default', nan_or(lambda v: None)),
+    *SCHEDULING_PARAMS,
 )
 
 
@@ -98,6 +100,7 @@ class ControllerNode(Node):
         """``parameter_overrides`` replace the command line's values (serve mode: one episode's)."""
         super().__init__('controller_node', parameter_overrides=parameter_overrides)
         p = declare(self, PARAMS)
+        apply_node_scheduling(self, p)
         self.p = p
         t0 = time.perf_counter()
         self.core = controller_from_params(p, plant_params(p))

@@ -18,3 +18,7 @@ learner_node:
     gap_timeout_s: 0.5
     # added to every published version (a restarted learner starts above the versions already in use)
     version_offset: 0
+    # CPUs this process may run on, as a taskset bit mask (1 = CPU 0, 2 = CPU 1, 3 = both); 0 = any
+    cpu_mask: 0
+    # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)
+    realtime_priority: 0

@@ -37,6 +37,7 @@ from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import ParameterError, ParamSpec, declare, non_negative, one_of, positive
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
+from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
 from t2s_learner.learner import Learner, LearnerConfig
 
 LEARNED = tuple(m for m in METHODS if m not in ('nominal', 'oracle'))
@@ -54,6 +55,7 @@ PARAMS = (
               'later one is complete', positive),
     ParamSpec('version_offset', 0, 'added to every published version (a restarted learner starts '
               'above the versions already in use)', non_negative),
+    *SCHEDULING_PARAMS,
 )
 
 
@@ -64,6 +66,7 @@ class LearnerNode(Node):
         """``parameter_overrides`` replace the command line's values (serve mode: one episode's)."""
         super().__init__('learner_node', parameter_overrides=parameter_overrides)
         p = declare(self, PARAMS)
+        apply_node_scheduling(self, p)
         method = load_method(p['method'])
         if method.network is None:
             raise ParameterError(f'parameter \'method\' = {p["method"]!r} has nothing to learn')

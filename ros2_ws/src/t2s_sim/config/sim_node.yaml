@@ -44,3 +44,7 @@ sim_node:
     thrust_min_n: 0.0563
     # upper bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)
     thrust_max_n: 0.2967
+    # CPUs this process may run on, as a taskset bit mask (1 = CPU 0, 2 = CPU 1, 3 = both); 0 = any
+    cpu_mask: 0
+    # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)
+    realtime_priority: 0

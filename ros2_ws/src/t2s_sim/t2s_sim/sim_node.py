@@ -44,6 +44,7 @@ from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import (ParamSpec, declare, nan_or, non_negative, one_of, plant_params,
                                    positive, thrust_bound_specs)
 from t2s_common.ros.qos import LATCHED, STREAM
+from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
 
 NAN = float('nan')
@@ -80,6 +81,7 @@ PARAMS = (
     ParamSpec('max_timeouts', 5, 'lockstep: consecutive timeouts that end the episode', positive),
     ParamSpec('hold_steps', 5, 'realtime: steps to hold the last command before failsafe', positive),
     *thrust_bound_specs('the plant\'s actuator limits (commands are clipped to them)'),
+    *SCHEDULING_PARAMS,
 )
 
 
@@ -90,6 +92,7 @@ class SimNode(Node):
         """``parameter_overrides`` replace the command line's values (serve mode: one episode's)."""
         super().__init__('sim_node', parameter_overrides=parameter_overrides)
         p = declare(self, PARAMS)
+        apply_node_scheduling(self, p)
         self.p = p
         self.plant = plant_params(p)
         overrides = {k: (None if np.isnan(p[k]) else p[k])
@@ -110,6 +113,9 @@ class SimNode(Node):
         self.consecutive_timeouts = 0
         self.steps_without_command = 0
         self.command_for_step: int | None = None  # realtime: step the latest command answers
+        # realtime: wall time (monotonic ns) of every tick; the period jitter in the final status
+        self.tick_ns = np.zeros(self.n_steps + 1 if p['mode'] == 'realtime' else 0, dtype=np.int64)
+        self.n_ticks = 0
         self.pending_u: np.ndarray | None = None  # lockstep: the command answering the current state
         self.started = False
         self.done = False
@@ -245,6 +251,9 @@ class SimNode(Node):
     def _realtime_tick(self) -> None:
         if self.done:
             return
+        if self.n_ticks < self.tick_ns.size:
+            self.tick_ns[self.n_ticks] = time.monotonic_ns()
+            self.n_ticks += 1
         if self.command_for_step != self.sim.step_index:
             self.counts['late'] += 1
             self.steps_without_command += 1
@@ -260,9 +269,20 @@ class SimNode(Node):
         self._apply(u)
 
     # ------------------------------------------------------------------------------- status
+    def period_jitter_us(self) -> dict[str, float]:
+        """Realtime: the deviation of the tick intervals from the control period, as the
+        simulator took its steps (us): ``{'period_jitter_p99_us', 'period_jitter_max_us'}``
+        (empty before two ticks, and in lockstep)."""
+        if self.n_ticks < 2:
+            return {}
+        dev = np.abs(np.diff(self.tick_ns[:self.n_ticks]) - self.period_ns) * 1e-3
+        return {'period_jitter_p99_us': round(float(np.percentile(dev, 99)), 1),
+                'period_jitter_max_us': round(float(dev.max()), 1)}
+
     def _publish_status(self, message: str = '') -> None:
         values = {'step': self.sim.step_index, 'mode': self.p['mode'], 'done': self.done,
-                  'reason': self.reason, **self.counts}
+                  'reason': self.reason, **self.counts,
+                  **(self.period_jitter_us() if self.done else {})}
         stamp = self.sim.step_index * self.period_ns
         self.pub_status.publish(conv.diagnostics_msg('t2s_sim', values, stamp, message=message))
 

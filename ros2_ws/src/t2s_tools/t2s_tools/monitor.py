@@ -102,4 +102,7 @@ class EpisodeMonitor(Node):
         for key in ('clipped', 'rejected', 'timeouts', 'late', 'failsafe'):
             if key in self.status:
                 out[f'sim_{key}'] = int(self.status[key])
+        for key in ('period_jitter_p99_us', 'period_jitter_max_us'):  # realtime, final status only
+            if key in self.status:
+                out[f'sim_{key}'] = float(self.status[key])
         return out

@@ -112,7 +112,8 @@ class Child:
         try:
             line = self.replies.get(timeout=timeout_s)
         except queue.Empty:
-            raise NodeFailure(f'{self.name}: no acknowledgement within {timeout_s} s') from None
+            raise NodeFailure(f'{self.name}: no acknowledgement within {timeout_s} s; its Python '
+                              f'stacks and last log lines:\n{self.stacks_and_tail()}') from None
         if line is None:
             try:
                 self.proc.wait(timeout=5.0)
@@ -121,6 +122,19 @@ class Child:
             raise NodeFailure(f'{self.name} closed its stdout (exit status {self.proc.poll()}) '
                               'instead of acknowledging')
         return line
+
+    def stacks_and_tail(self, lines: int = 60, wait_s: float = 2.0) -> str:
+        """Ask a live child for its Python stacks (SIGUSR1: ``faulthandler``, registered by
+        :func:`t2s_common.ros.node_main.run_node`, writes them to its log), then the log's tail."""
+        if self.proc.poll() is None:
+            try:
+                os.kill(self.proc.pid, signal.SIGUSR1)
+                time.sleep(wait_s)
+            except OSError:
+                pass
+        if not self.log_path.exists():
+            return '(no log)'
+        return '\n'.join(self.log_path.read_text(errors='replace').splitlines()[-lines:])
 
 
 def _read_replies(stream, replies: queue.Queue) -> None:

@@ -14,6 +14,7 @@ changes: one node, spun until shutdown.
 """
 from __future__ import annotations
 
+import faulthandler
 import json
 import queue
 import signal
@@ -49,6 +50,9 @@ def split_serve_flag(args: Iterable[str]) -> tuple[list[str], bool]:
 #: heartbeat (Fast DDS: every 3 s), so a few seconds are not enough. Below the 15 s
 #: :meth:`t2s_tools.stack.Stack.stop` waits before SIGKILL.
 FLUSH_TIMEOUT_S = 10.0
+#: A node whose end (close, flush, executor shutdown, destroy) takes longer than this writes every
+#: thread's Python stack to its log, and again every as long (s).
+END_WATCHDOG_S = 20.0
 
 
 def flush_publishers(node: 'rclpy.node.Node', timeout_s: float = FLUSH_TIMEOUT_S) -> list[str]:
@@ -88,6 +92,9 @@ def run_node(factory: Callable[..., 'rclpy.node.Node'], args: list[str] | None =
     :class:`rclpy.parameter.Parameter`).
     """
     args, serve = split_serve_flag(sys.argv if args is None else args)
+    # SIGUSR1 prints every thread's Python stack to stderr (the node's log) and the node goes on:
+    # how a supervisor (t2s_tools.stack) finds out where a node that stopped answering is stuck.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = threading.Event()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -127,6 +134,9 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'], stop: threading.Even
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # Ending takes a few seconds at most (FLUSH_TIMEOUT_S); if it takes far longer, the stacks
+        # go to the log while we wait (no exit: the supervisor decides).
+        faulthandler.dump_traceback_later(END_WATCHDOG_S, repeat=True)
         if node is not None:
             close = getattr(node, 'close', None)
             if close is not None:
@@ -139,6 +149,7 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'], stop: threading.Even
             executor.shutdown()
         if node is not None:
             node.destroy_node()
+        faulthandler.cancel_dump_traceback_later()
     return status
 
 

@@ -1,0 +1,104 @@
+"""CPU pinning and real-time scheduling of a node process (realtime mode, issue 6 target 4).
+
+Two parameters every node declares (:data:`SCHEDULING_PARAMS`):
+
+* ``cpu_mask``: the CPUs the process may run on, as a ``taskset`` bit mask (``1`` = CPU 0,
+  ``2`` = CPU 1, ``3`` = both); ``0`` (default) leaves the affinity alone. The realtime benchmark puts the simulator and the
+  controller on CPU 0 and the learner on CPU 1, so that training never preempts the control loop.
+* ``realtime_priority``: ``0`` (default) keeps the normal time-sharing policy; ``1``–``99`` runs the
+  process under ``SCHED_FIFO`` with that priority, so a control-loop wake-up preempts any normal
+  process at once (Linux caps a real-time class at 95 % of each second by default, so a runaway
+  node cannot lock the machine).
+
+The CPU mask applies to every thread the process has when the node starts (rclpy's and the DDS
+threads); the real-time policy only to the thread that builds and spins the node, the one that runs
+the callbacks. Both are inherited by the threads that thread starts later. (All threads under
+SCHED_FIFO on one CPU starved the stack's start-up in a trial: discovery never completed.) Without the permission (no ``CAP_SYS_NICE``, no
+``RLIMIT_RTPRIO``), or on a system without these calls, the node logs a warning and runs with
+the normal policy: realtime mode still works, with the jitter of an unprivileged process.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Callable
+
+from t2s_common.ros.params import ParamSpec, non_negative
+
+
+def cpus_of_mask(mask: int) -> set[int]:
+    """CPU set of a ``taskset``-style bit mask: ``1`` -> {0}, ``2`` -> {1}, ``3`` -> {0, 1}; ``0`` -> {}."""
+    if not isinstance(mask, int) or mask < 0:
+        raise ValueError(f'bad CPU mask {mask!r}')
+    return {bit for bit in range(mask.bit_length()) if mask >> bit & 1}
+
+
+SCHEDULING_PARAMS = (
+    ParamSpec('cpu_mask', 0, 'CPUs this process may run on, as a taskset bit mask (1 = CPU 0, '
+              '2 = CPU 1, 3 = both); 0 = any', non_negative),
+    ParamSpec('realtime_priority', 0, 'SCHED_FIFO priority 1-99 for this process; 0 = normal '
+              'scheduling (needs CAP_SYS_NICE, else a warning)',
+              lambda v: None if isinstance(v, int) and 0 <= v <= 99 else 'must be 0..99'),
+)
+
+
+def _threads() -> list[int]:
+    """Thread ids of this process (the calls below act on one thread each)."""
+    try:
+        return [int(t) for t in os.listdir('/proc/self/task')]
+    except OSError:
+        return [0]
+
+
+def apply_scheduling(values: dict[str, Any], log: Callable[[str, str], None]) -> dict[str, Any]:
+    """Apply ``cpu_mask`` and ``realtime_priority`` from a node's parameter ``values`` to all of
+    this process's threads; ``log(level, text)`` with level 'info' or 'warning'.
+
+    Returns what is in force: ``{'cpus': sorted list or None, 'policy': 'fifo' | 'other',
+    'priority': int}``.
+    """
+    cpus = cpus_of_mask(int(values.get('cpu_mask', 0)))
+    priority = int(values.get('realtime_priority', 0))
+    state: dict[str, Any] = {'cpus': None, 'policy': 'other', 'priority': 0}
+    if cpus:
+        try:
+            available = os.sched_getaffinity(0)
+            if not cpus <= available:
+                raise OSError(f'CPUs {sorted(cpus - available)} are not available '
+                              f'(this process may use {sorted(available)})')
+            for tid in _threads():
+                os.sched_setaffinity(tid, cpus)
+            state['cpus'] = sorted(cpus)
+        except (OSError, AttributeError) as exc:
+            log('warning', f'cpu_mask {values["cpu_mask"]} (CPUs {sorted(cpus)}) not applied ({exc}); '
+                'running on any CPU')
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # this thread only
+            state.update(policy='fifo', priority=priority)
+        except (OSError, AttributeError) as exc:
+            log('warning', f'realtime_priority {priority} not applied ({exc}); running with the '
+                'normal scheduling policy')
+    if state['cpus'] is not None or state['policy'] == 'fifo':
+        log('info', f'scheduling: CPUs {state["cpus"] or "any"}, policy {state["policy"]}'
+            f'{f" priority {priority}" if state["policy"] == "fifo" else ""} '
+            f'({len(_threads())} threads)')
+    return state
+
+
+def apply_node_scheduling(node, values: dict[str, Any]) -> dict[str, Any]:
+    """:func:`apply_scheduling` with the node's logger (called right after ``declare``)."""
+    logger = node.get_logger()
+    return apply_scheduling(values, lambda level, text: getattr(logger, level)(text))
+
+
+def proc_threads_scheduling(pid: int) -> list[tuple[int, set[int], int]]:
+    """(tid, allowed CPUs, SCHED policy) of every thread of process ``pid`` (for tests/benchmarks)."""
+    out = []
+    for tid_dir in sorted(Path(f'/proc/{pid}/task').iterdir()):
+        tid = int(tid_dir.name)
+        try:
+            out.append((tid, os.sched_getaffinity(tid), os.sched_getscheduler(tid)))
+        except OSError:
+            continue
+    return out

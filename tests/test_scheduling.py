@@ -1,0 +1,94 @@
+"""CPU pinning and SCHED_FIFO of node processes (t2s_common.ros.scheduling, realtime mode).
+
+Each case runs in a child process: pinning the test process itself would slow the rest of the suite.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from t2s_common.ros.params import ParameterError, validate
+from t2s_common.ros.scheduling import SCHEDULING_PARAMS, cpus_of_mask
+
+CHILD = textwrap.dedent('''
+    import json, os, sys, threading, time
+    from t2s_common.ros.scheduling import apply_scheduling, proc_threads_scheduling
+    stop = threading.Event()
+    before = threading.Thread(target=stop.wait)  # a thread that exists before (like DDS's)
+    before.start()
+    logs = []
+    state = apply_scheduling(json.loads(sys.argv[1]), lambda level, text: logs.append([level, text]))
+    after = []
+    t = threading.Thread(target=lambda: after.append((sorted(os.sched_getaffinity(0)),
+                                                      os.sched_getscheduler(0))))
+    t.start(); t.join()  # a thread started later inherits
+    threads = [(sorted(c), p) for _, c, p in proc_threads_scheduling(os.getpid())]
+    stop.set()
+    print(json.dumps({'state': state, 'logs': logs, 'threads': threads, 'after': after[0]}))
+''')
+
+
+def _child(values: dict) -> dict:
+    out = subprocess.run([sys.executable, '-c', CHILD, json.dumps(values)], capture_output=True,
+                         text=True, timeout=60, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_cpu_mask_is_a_taskset_mask():
+    assert cpus_of_mask(0) == set()
+    assert cpus_of_mask(1) == {0}
+    assert cpus_of_mask(2) == {1}
+    assert cpus_of_mask(0b1011) == {0, 1, 3}
+    with pytest.raises(ValueError):
+        cpus_of_mask(-1)
+
+
+def test_parameters_are_checked():
+    good = {'cpu_mask': 3, 'realtime_priority': 50}
+    validate(SCHEDULING_PARAMS, good)
+    for bad in ({**good, 'cpu_mask': -2}, {**good, 'realtime_priority': 100},
+                {**good, 'realtime_priority': -1}):
+        with pytest.raises(ParameterError):
+            validate(SCHEDULING_PARAMS, bad)
+
+
+def test_defaults_change_nothing():
+    out = _child({'cpu_mask': 0, 'realtime_priority': 0})
+    assert out['state'] == {'cpus': None, 'policy': 'other', 'priority': 0}
+    assert out['logs'] == []
+    assert all(policy == os.SCHED_OTHER for _, policy in out['threads'])
+
+
+def test_pinning_applies_to_every_thread_and_is_inherited():
+    cpu = min(os.sched_getaffinity(0))
+    out = _child({'cpu_mask': 1 << cpu, 'realtime_priority': 0})
+    assert out['state']['cpus'] == [cpu]
+    assert len(out['threads']) >= 2
+    assert all(cpus == [cpu] for cpus, _ in out['threads'])
+    assert out['after'][0] == [cpu]
+    assert out['logs'][-1][0] == 'info' and f'CPUs [{cpu}]' in out['logs'][-1][1]
+
+
+def test_unavailable_cpu_is_a_warning_not_a_failure():
+    out = _child({'cpu_mask': 1 << 63, 'realtime_priority': 0})
+    assert out['state']['cpus'] is None
+    assert out['logs'][0][0] == 'warning' and 'not applied' in out['logs'][0][1]
+    assert all(len(cpus) == len(os.sched_getaffinity(0)) for cpus, _ in out['threads'])
+
+
+def test_realtime_priority_is_fifo_on_the_calling_thread_or_a_warning():
+    out = _child({'cpu_mask': 0, 'realtime_priority': 1})
+    if out['state']['policy'] == 'fifo':  # permitted here (root or CAP_SYS_NICE)
+        policies = sorted(policy for _, policy in out['threads'])
+        # the main thread, and the one it started afterwards; the thread from before keeps its own
+        assert policies.count(os.SCHED_FIFO) == 1 + (len(policies) == 3)
+        assert os.SCHED_OTHER in policies
+        assert out['after'][1] == os.SCHED_FIFO
+    else:
+        assert out['logs'][0][0] == 'warning' and 'not applied' in out['logs'][0][1]
+        assert all(policy == os.SCHED_OTHER for _, policy in out['threads'])
