@@ -10,7 +10,7 @@ the learner training alongside.
   sees. Also the same from outside: the intervals between consecutive states as the monitor
   receives them (transport and the monitor's own scheduling on top: an upper bound).
 * Scheduling (``--scheduling``, default ``pinned-fifo``): the simulator and the controller on CPU 0
-  under SCHED_FIFO, the learner on CPU 1 (node parameters ``cpu_mask``, ``realtime_priority``).
+  under SCHED_FIFO with locked memory, the learner on CPU 1 (node parameters ``cpu_mask``, ``realtime_priority``).
 * Latency state k -> command k as seen by the monitor, with a histogram.
 * Memory: peak resident size (VmHWM) of every node, and VmRSS sampled every ``--rss-period`` s, with
   its growth over the second half of the run.
@@ -40,7 +40,8 @@ PERIOD_NS = 20_000_000
 #: control loop (simulator, controller) shares CPU 0 and the learner trains on CPU 1.
 SCHEDULING = {
     'pinned-fifo': ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'learner.cpu_mask=2',
-                    'sim.realtime_priority=50', 'controller.realtime_priority=49'),
+                    'sim.realtime_priority=50', 'controller.realtime_priority=49',
+                    'sim.lock_memory=true', 'controller.lock_memory=true'),
     'pinned': ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'learner.cpu_mask=2'),
     'none': (),
 }
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--rss-period', type=float, default=5.0, help='RSS sampling period (s)')
     ap.add_argument('--scheduling', default='pinned-fifo', choices=tuple(SCHEDULING),
                     help='pinned-fifo (default): simulator and controller on CPU 0 under '
-                         'SCHED_FIFO, the learner on CPU 1; pinned: the same CPUs, normal policy; '
+                         'SCHED_FIFO with locked memory, the learner on CPU 1; pinned: the same CPUs, normal policy; '
                          'none: the nodes as they start by default')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)

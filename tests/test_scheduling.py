@@ -29,7 +29,9 @@ CHILD = textwrap.dedent('''
     t.start(); t.join()  # a thread started later inherits
     threads = [(sorted(c), p) for _, c, p in proc_threads_scheduling(os.getpid())]
     stop.set()
-    print(json.dumps({'state': state, 'logs': logs, 'threads': threads, 'after': after[0]}))
+    locked_kb = [int(line.split()[1]) for line in open('/proc/self/status') if line.startswith('VmLck')]
+    print(json.dumps({'state': state, 'logs': logs, 'threads': threads, 'after': after[0],
+                      'locked_kb': locked_kb[0]}))
 ''')
 
 
@@ -59,8 +61,8 @@ def test_parameters_are_checked():
 
 def test_defaults_change_nothing():
     out = _child({'cpu_mask': 0, 'realtime_priority': 0})
-    assert out['state'] == {'cpus': None, 'policy': 'other', 'priority': 0}
-    assert out['logs'] == []
+    assert out['state'] == {'cpus': None, 'policy': 'other', 'priority': 0, 'memory_locked': False}
+    assert out['logs'] == [] and out['locked_kb'] == 0
     assert all(policy == os.SCHED_OTHER for _, policy in out['threads'])
 
 
@@ -92,3 +94,13 @@ def test_realtime_priority_is_fifo_on_the_calling_thread_or_a_warning():
     else:
         assert out['logs'][0][0] == 'warning' and 'not applied' in out['logs'][0][1]
         assert all(policy == os.SCHED_OTHER for _, policy in out['threads'])
+
+
+def test_lock_memory_locks_the_pages_or_warns():
+    out = _child({'cpu_mask': 0, 'realtime_priority': 0, 'lock_memory': True})
+    if out['state']['memory_locked']:
+        assert out['locked_kb'] > 1000  # the interpreter and its libraries at least
+        assert 'memory locked' in out['logs'][-1][1]
+    else:
+        assert out['logs'][0][0] == 'warning' and 'lock_memory' in out['logs'][0][1]
+        assert out['locked_kb'] == 0

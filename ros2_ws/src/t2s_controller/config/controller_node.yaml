@@ -44,3 +44,5 @@ controller_node:
     cpu_mask: 0
     # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)
     realtime_priority: 0
+    # mlockall the process (current and future pages): no page fault stalls on reclaimed pages (needs CAP_IPC_LOCK, else a warning)
+    lock_memory: false

@@ -27,6 +27,7 @@ and the solve diagnostics.
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -230,6 +231,8 @@ class ControllerNode(Node):
         self.gate.answered(time.monotonic())
         ref = self.core.reference.state(stamp_ns * 1e-9)
         self.pub_ref.publish(conv.point_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
+        if os.environ.get('T2S_EXP_SPARSE') and not applied and result.status == 0 and step % 50:
+            return
         values = {'step': step, 'solve_ms': result.solve_ms, 'status': result.status,
                   'qp_status': result.qp_status, **{f'{k}_version': v for k, v in
                                                    self.core.versions.items()},

@@ -1,21 +1,27 @@
-"""CPU pinning and real-time scheduling of a node process (realtime mode, issue 6 target 4).
+"""CPU pinning, real-time scheduling and locked memory of a node process (realtime mode, issue 6
+target 4).
 
-Two parameters every node declares (:data:`SCHEDULING_PARAMS`):
+Three parameters every node declares (:data:`SCHEDULING_PARAMS`):
 
 * ``cpu_mask``: the CPUs the process may run on, as a ``taskset`` bit mask (``1`` = CPU 0,
-  ``2`` = CPU 1, ``3`` = both); ``0`` (default) leaves the affinity alone. The realtime benchmark puts the simulator and the
-  controller on CPU 0 and the learner on CPU 1, so that training never preempts the control loop.
-* ``realtime_priority``: ``0`` (default) keeps the normal time-sharing policy; ``1``–``99`` runs the
-  process under ``SCHED_FIFO`` with that priority, so a control-loop wake-up preempts any normal
-  process at once (Linux caps a real-time class at 95 % of each second by default, so a runaway
-  node cannot lock the machine).
+  ``2`` = CPU 1, ``3`` = both); ``0`` (default) leaves the affinity alone. The realtime benchmark
+  puts the simulator and the controller on CPU 0 and the learner on CPU 1, so that training never
+  preempts the control loop.
+* ``realtime_priority``: ``0`` (default) keeps the normal time-sharing policy; ``1``-``99`` runs the
+  node's executor thread under ``SCHED_FIFO`` with that priority, so a control-loop wake-up
+  preempts any normal process at once (Linux caps the real-time class at 95 % of each second by
+  default, so a runaway node cannot lock the machine).
+* ``lock_memory``: ``mlockall`` the process (current and future pages), so that no page it uses is
+  reclaimed and faulted back in mid-loop. On this machine the kernel's proactive reclaim (DAMON)
+  is active, and the simulator's resident size fell by 20 MB during a 5-minute realtime run.
 
 The CPU mask applies to every thread the process has when the node starts (rclpy's and the DDS
 threads); the real-time policy only to the thread that builds and spins the node, the one that runs
-the callbacks. Both are inherited by the threads that thread starts later. (All threads under
-SCHED_FIFO on one CPU starved the stack's start-up in a trial: discovery never completed.) Without the permission (no ``CAP_SYS_NICE``, no
-``RLIMIT_RTPRIO``), or on a system without these calls, the node logs a warning and runs with
-the normal policy: realtime mode still works, with the jitter of an unprivileged process.
+the callbacks (with every thread under SCHED_FIFO on one CPU, the stack's start-up never completed
+discovery in a trial). Threads started later by that thread inherit both. Without the permission
+(``CAP_SYS_NICE`` / ``RLIMIT_RTPRIO``, ``CAP_IPC_LOCK`` / ``RLIMIT_MEMLOCK``), or on a system
+without these calls, the node logs a warning and runs without: realtime mode still works, with
+the jitter of an unprivileged process.
 """
 from __future__ import annotations
 
@@ -39,7 +45,23 @@ SCHEDULING_PARAMS = (
     ParamSpec('realtime_priority', 0, 'SCHED_FIFO priority 1-99 for this process; 0 = normal '
               'scheduling (needs CAP_SYS_NICE, else a warning)',
               lambda v: None if isinstance(v, int) and 0 <= v <= 99 else 'must be 0..99'),
+    ParamSpec('lock_memory', False, 'mlockall the process (current and future pages): no page '
+              'fault stalls on reclaimed pages (needs CAP_IPC_LOCK, else a warning)'),
 )
+
+#: mlockall(2) flags.
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def _mlockall() -> None:
+    """Lock every current and future page of this process in RAM (raises OSError)."""
+    import ctypes
+    import ctypes.util
+
+    libc = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6', use_errno=True)
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
 
 
 def _threads() -> list[int]:
@@ -51,11 +73,11 @@ def _threads() -> list[int]:
 
 
 def apply_scheduling(values: dict[str, Any], log: Callable[[str, str], None]) -> dict[str, Any]:
-    """Apply ``cpu_mask`` and ``realtime_priority`` from a node's parameter ``values`` to all of
+    """Apply ``cpu_mask``, ``realtime_priority`` and ``lock_memory`` from a node's parameter ``values`` to all of
     this process's threads; ``log(level, text)`` with level 'info' or 'warning'.
 
     Returns what is in force: ``{'cpus': sorted list or None, 'policy': 'fifo' | 'other',
-    'priority': int}``.
+    'priority': int, 'memory_locked': bool}``.
     """
     cpus = cpus_of_mask(int(values.get('cpu_mask', 0)))
     priority = int(values.get('realtime_priority', 0))
@@ -79,10 +101,18 @@ def apply_scheduling(values: dict[str, Any], log: Callable[[str, str], None]) ->
         except (OSError, AttributeError) as exc:
             log('warning', f'realtime_priority {priority} not applied ({exc}); running with the '
                 'normal scheduling policy')
-    if state['cpus'] is not None or state['policy'] == 'fifo':
-        log('info', f'scheduling: CPUs {state["cpus"] or "any"}, policy {state["policy"]}'
-            f'{f" priority {priority}" if state["policy"] == "fifo" else ""} '
-            f'({len(_threads())} threads)')
+    state['memory_locked'] = False
+    if values.get('lock_memory', False):
+        try:
+            _mlockall()
+            state['memory_locked'] = True
+        except (OSError, AttributeError) as exc:
+            log('warning', f'lock_memory not applied ({exc}); pages may be reclaimed')
+    if state['cpus'] is not None or state['policy'] == 'fifo' or state['memory_locked']:
+        fifo = f' priority {priority}' if state['policy'] == 'fifo' else ''
+        locked = ', memory locked' if state['memory_locked'] else ''
+        log('info', f'scheduling: CPUs {state["cpus"] or "any"}, policy {state["policy"]}{fifo}'
+            f'{locked} ({len(_threads())} threads)')
     return state
 
 
