@@ -160,9 +160,10 @@ def step_walls(run: dict, method_name: str, period_ns: int = 20_000_000) -> dict
             for name, v in groups.items() if v}
 
 
-def run_once(method: str, duration_s: float, seed: int) -> dict:
+def run_once(method: str, duration_s: float, seed: int, node_params: list[str] = ()) -> dict:
+    extra = [a for item in node_params for a in ('--node-param', item)]
     run = instrumented_run(['--method', method, '--duration', str(duration_s), '--seed', str(seed),
-                            '--no-record'])
+                            '--no-record', *extra])
     s = run['summary']
     if s.get('reason') != 'duration_reached':
         raise RuntimeError(f'{method} episode did not finish: {s.get("reason")!r}')
@@ -185,11 +186,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--seed', type=int, default=42)
     ap.add_argument('--repeat', type=int, default=3, help='episodes per method (median reported)')
     ap.add_argument('--methods', nargs='+', default=['t2s', 'nominal'])
+    ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
+                    help="passed to run_stack.py (e.g. sim.cpu_mask=1); repeatable")
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)
-    out: dict = {'machine': machine_info(), 'duration_s': args.duration}
+    out: dict = {'machine': machine_info(), 'duration_s': args.duration,
+                 'node_params': args.node_param}
     for method in args.methods:
-        runs = [run_once(method, args.duration, args.seed) for _ in range(args.repeat)]
+        runs = [run_once(method, args.duration, args.seed, args.node_param)
+                for _ in range(args.repeat)]
         med = {key: float(np.median([r[key] for r in runs]))
                for key in ('realtime_factor', 'wall_s', 'startup_s', 'shutdown_s', 'total_wall_s',
                            'learner_compute_s', 'mpc_total_s')}

@@ -203,6 +203,19 @@ def test_apply_queued_changes_only_the_slice_of_that_set(ctrl, spec, set_name):
     assert ctrl.apply_queued() == []                          # applied once
 
 
+def test_resolve_applies_what_arrived_since_the_solve(ctrl, spec):
+    initialised(ctrl, spec)
+    assert ctrl.resolve() is None                     # nothing solved yet
+    first, _ = ctrl.solve(X, 0.02)
+    assert ctrl.resolve() is None                     # nothing queued: nothing to do
+    offer_ok(ctrl, weight_set(spec, 'fast', 1, 0, seed=14))
+    result, applied = ctrl.resolve()
+    assert applied == [AppliedUpdate('fast', 1, 0)] and result.status == 0
+    assert ctrl.versions['fast'] == 1
+    assert not np.array_equal(result.u, first.u)      # the new weights are in the command
+    assert ctrl.resolve() is None                     # applied once
+
+
 def test_solve_applies_the_queue_first_and_reports_it(ctrl, spec):
     initialised(ctrl, spec)
     offer_ok(ctrl, weight_set(spec, 'fast', 1, 0, seed=12))

@@ -426,3 +426,49 @@ if __name__ == '__main__':
     else:
         print(__doc__)
         raise SystemExit(2)
+
+
+# ------------------------------------------------------------------------------ re-solve
+def test_resolve_needs_a_successful_solve_and_nothing_since_reset():
+    mpc, spec = residual_mpc()
+    assert not mpc.can_resolve and mpc.resolve() is None
+    x0 = np.array([0.3, 0.1, 0.8, 0.0, 0.1, 0.0])
+    mpc.solve(x0, 0.0)
+    assert mpc.can_resolve
+    mpc.reset()
+    assert mpc.resolve() is None
+    assert mpc.solve(np.full(NX, np.nan), 0.0).status == STATUS_NONFINITE
+    assert mpc.resolve() is None  # a failed solve has nothing to re-solve
+
+
+def test_resolve_with_new_weights_moves_the_plan_to_the_new_model():
+    """Solve with weights A, then weights B arrive: re-solving the same state brings the command
+    towards the plan of B (what a converged solve with B gives), and the next solve warm-starts
+    from the re-solved plan, exactly like a Gauss-Newton iteration more."""
+    c = 0.4
+    x0 = np.array([0.3, 0.1, 0.8, 0.0, 0.1, 0.0])
+    config = MpcConfig(init_iterations=30)
+    mpc, spec = residual_mpc(config)
+    first = mpc.solve(x0, 0.0)                       # weights A: zero residual
+    theta_b = constant_output_theta(spec, np.array([c, 0.0, 0.0]))
+    mpc.set_weights(theta_b)
+    again = mpc.resolve()
+    assert again.status == STATUS_OK
+    target, _ = residual_mpc(config)
+    target.set_weights(theta_b)
+    u_b = target.solve(x0, 0.0).u                    # converged with B from a cold start
+    gap = np.linalg.norm(first.u - u_b)
+    assert gap > 1e-3                                # the new model does ask for another command
+    assert np.linalg.norm(again.u - u_b) < 0.7 * gap
+    # Re-solving on (no new weights: Gauss-Newton iterations on one problem) converges to B's plan.
+    for _ in range(20):
+        same = mpc.resolve()
+    assert np.linalg.norm(same.u - u_b) < 1e-6
+    # The next solve continues from the last re-solve: equal to a twin that was re-solved as often.
+    twin, _ = residual_mpc(config)
+    twin.solve(x0, 0.0)
+    twin.set_weights(theta_b)
+    for _ in range(21):
+        twin.resolve()
+    x1 = rk4_step(x0, same.u, DT_S, PLANT)
+    np.testing.assert_array_equal(mpc.solve(x1, DT_S).u, twin.solve(x1, DT_S).u)

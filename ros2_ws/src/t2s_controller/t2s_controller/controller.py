@@ -162,6 +162,19 @@ class Controller:
         applied = self.apply_queued()
         return self.mpc.solve(x, t_s), applied
 
+    def resolve(self) -> tuple[MpcResult, list[AppliedUpdate]] | None:
+        """Apply queued weights and re-solve the last :meth:`solve`'s problem with them
+        (:meth:`Mpc.resolve`); ``None`` if nothing is queued or there is nothing to re-solve.
+
+        Realtime mode: an update that arrives after the state it was trained on reaches the command
+        at once instead of one control period later.
+        """
+        if not self._queued or not self.mpc.can_resolve:
+            return None
+        applied = self.apply_queued()
+        result = self.mpc.resolve()
+        return (result, applied) if result is not None else None
+
     def reset(self) -> None:
         """Forget the MPC's warm start (the next solve is a cold start), e.g. after a time jump."""
         self.mpc.reset()

@@ -27,7 +27,6 @@ and the solve diagnostics.
 from __future__ import annotations
 
 import json
-import os
 import time
 
 import numpy as np
@@ -116,9 +115,10 @@ class ControllerNode(Node):
         self.pending: tuple[np.ndarray, int, int] | None = None  # (x, stamp_ns, step)
         self.pending_since = 0.0
         self.last_cmd: JointState | None = None
+        self.answered: tuple[int, int] | None = None  # (stamp_ns, step) of the last solve
         self.faults = FaultLog(self.get_logger())
         self.counts = {'rejected_states': 0, 'rejected_weights': 0, 'safe_commands': 0,
-                       'weight_timeouts': 0, 'resyncs': 0, 'solves': 0}
+                       'weight_timeouts': 0, 'resyncs': 0, 'solves': 0, 'resolves': 0}
         self.last_weight_arrival = None
 
         self.pub_cmd = self.create_publisher(JointState, topics.CMD, STREAM)
@@ -198,6 +198,13 @@ class ControllerNode(Node):
         self.last_weight_arrival = time.monotonic()
         self._subscribe_states()
         self._try_solve()
+        if not self.lockstep and self.pending is None and self.answered is not None:
+            # Realtime: the state this update was trained through has been answered already;
+            # re-solve it with the new weights now rather than at the next state, one period later.
+            out = self.core.resolve()
+            if out is not None:
+                self.counts['resolves'] += 1
+                self._publish_result(*out, *self.answered, time.time_ns(), resolved=True)
 
     # ------------------------------------------------------------------------------- solve
     def _try_solve(self) -> None:
@@ -220,6 +227,13 @@ class ControllerNode(Node):
         result, applied = self.core.solve(x, stamp_ns * 1e-9)
         solved_wall_ns = time.time_ns()  # bench_update.py: publish -> applied latency
         self.counts['solves'] += 1
+        self.answered = (stamp_ns, step)
+        self._publish_result(result, applied, stamp_ns, step, solved_wall_ns)
+
+    def _publish_result(self, result, applied, stamp_ns: int, step: int, solved_wall_ns: int,
+                        resolved: bool = False) -> None:
+        """Publish the command, reference (not again for a re-solve) and diagnostics of one solve
+        of ``step``; ``resolved``: a re-solve with newly arrived weights (realtime)."""
         if result.status != 0:
             self.counts['safe_commands'] += 1
             self.faults.report(f'step {step}: MPC failed (status {result.status}, '
@@ -229,11 +243,11 @@ class ControllerNode(Node):
         self.pub_cmd.publish(cmd)
         self.last_cmd = cmd
         self.gate.answered(time.monotonic())
-        ref = self.core.reference.state(stamp_ns * 1e-9)
-        self.pub_ref.publish(conv.point_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
-        if os.environ.get('T2S_EXP_SPARSE') and not applied and result.status == 0 and step % 50:
-            return
-        values = {'step': step, 'solve_ms': result.solve_ms, 'status': result.status,
+        if not resolved:
+            ref = self.core.reference.state(stamp_ns * 1e-9)
+            self.pub_ref.publish(conv.point_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
+        values = {'step': step, 'resolved': resolved, 'solve_ms': result.solve_ms,
+                  'status': result.status,
                   'qp_status': result.qp_status, **{f'{k}_version': v for k, v in
                                                    self.core.versions.items()},
                   'weights_age_steps': self.core.weights_age_steps(step),

@@ -567,9 +567,15 @@ class Mpc:
         """Current weight vector, shape (n_params,)."""
         return np.zeros(0) if self._theta is None else self._theta.copy()
 
+    @property
+    def can_resolve(self) -> bool:
+        """Whether :meth:`resolve` has a problem to re-solve (a successful solve, no reset since)."""
+        return getattr(self, '_resolvable', False)
+
     def reset(self) -> None:
         """Forget the warm start (next solve is a cold start)."""
         self._warm = False
+        self._resolvable = False
 
     # ----------------------------------------------------------------------------------------
     def solve(self, x0: np.ndarray, t_s: float) -> MpcResult:
@@ -604,6 +610,39 @@ class Mpc:
             u_plan = self._ubar.copy()
             self._shift()
             self._warm = True
+        self._resolvable = status == STATUS_OK
+        self._x_pred_last, self._u_plan_last = x_pred, u_plan
+        return MpcResult(u=u, status=status, qp_status=qp_status,
+                         solve_ms=(time.perf_counter() - t_start) * 1e3,
+                         x_pred=x_pred, u_plan=u_plan)
+
+    def resolve(self) -> MpcResult | None:
+        """One more Gauss-Newton step on the problem of the last :meth:`solve` (same state, time
+        and reference), from that solve's solution, e.g. with weights that arrived since; the
+        warm start for the next :meth:`solve` is then shifted from this solution instead.
+
+        Returns ``None`` (and changes nothing) if there is nothing to re-solve: no solve yet, the
+        last one failed, or :meth:`reset` since. A failing re-solve resets like a failing solve.
+        """
+        if not self.can_resolve:
+            return None
+        t_start = time.perf_counter()
+        x_pred, u_plan = self._x_pred_last, self._u_plan_last
+        self._xbar[:] = x_pred
+        self._ubar[:] = u_plan
+        status, qp_status = self._gauss_newton_step()
+        if status != STATUS_OK:
+            self.reset()
+            u = self.safe_command
+            x_pred = np.full((self._n + 1, NX), np.nan)
+            u_plan = np.tile(u, (self._n, 1))
+        else:
+            u = np.clip(self._ubar[0], self._u_min, self._u_max)
+            x_pred = self._xbar.copy()
+            u_plan = self._ubar.copy()
+            self._shift()
+        self._resolvable = status == STATUS_OK
+        self._x_pred_last, self._u_plan_last = x_pred, u_plan
         return MpcResult(u=u, status=status, qp_status=qp_status,
                          solve_ms=(time.perf_counter() - t_start) * 1e3,
                          x_pred=x_pred, u_plan=u_plan)

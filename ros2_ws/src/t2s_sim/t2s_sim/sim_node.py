@@ -177,7 +177,9 @@ class SimNode(Node):
             if step == self.sim.step_index and self.pending_u is None:
                 self.pending_u = u
                 self._lockstep_advance()
-        elif self.command_for_step is None or self.command_for_step < step <= self.sim.step_index:
+        elif self.command_for_step is None or self.command_for_step <= step <= self.sim.step_index:
+            # the newest command for the newest answered state wins (the controller re-solves a
+            # state when weights arrive after it)
             if self.steps_without_command > self.p['hold_steps']:
                 self.get_logger().info(f'commands resumed at step {step} after '
                                        f'{self.steps_without_command} steps without one')
