@@ -29,6 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
 
 TRIVIAL_NODE = textwrap.dedent('''
+    import os
     import sys
     from rclpy.node import Node
     from t2s_common.ros.node_main import run_node
@@ -45,6 +46,10 @@ TRIVIAL_NODE = textwrap.dedent('''
 
         def close(self):
             print(f'closed seed={self.seed}', file=sys.stderr, flush=True)
+            # What a C/C++ library does: write to file descriptor 1, no newline, right before the
+            # acknowledgement. It must go to the log, not into the reply line.
+            os.write(1, b'library noise, no newline ')
+            print('python print to stdout', flush=True)
 
     raise SystemExit(run_node(Trivial, sys.argv))
 ''')
@@ -108,6 +113,7 @@ def test_run_node_serves_episodes_from_stdin(tmp_path):
     assert 'built seed=45 tag=over' in err
     assert err.index('closed seed=43') < err.index('built seed=44')
     assert proc.stdout.read() == ''  # nothing but the acks on stdout
+    assert err.count('library noise, no newline python print to stdout') == 3  # in the log
 
 
 def test_run_node_serve_exits_cleanly_on_sigterm(tmp_path):

@@ -140,9 +140,10 @@ class Child:
 def _read_replies(stream, replies: queue.Queue) -> None:
     """Serve mode: JSON object lines from a child's stdout into ``replies``; ``None`` at EOF."""
     for line in stream:
-        if line.startswith('{'):
+        start = line.find('{"ended"')  # tolerate anything printed before it on the same line
+        if start >= 0:
             try:
-                replies.put(json.loads(line))
+                replies.put(json.loads(line[start:]))
             except json.JSONDecodeError:
                 pass
     replies.put(None)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import faulthandler
 import json
+import os
 import queue
 import signal
 import sys
@@ -96,11 +97,13 @@ def run_node(factory: Callable[..., 'rclpy.node.Node'], args: list[str] | None =
     # how a supervisor (t2s_tools.stack) finds out where a node that stopped answering is stuck.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = threading.Event()
+    # Serve mode: take stdout over for the acknowledgements before rclpy / DDS can print to it.
+    requests = EpisodeRequests(stop) if serve else None
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        if serve:
-            return _serve(factory, stop)
+        if requests is not None:
+            return _serve(factory, requests)
         return _run_episode(factory, stop, None)
     finally:
         rclpy.try_shutdown()
@@ -153,9 +156,9 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'], stop: threading.Even
     return status
 
 
-def _serve(factory: Callable[..., 'rclpy.node.Node'], stop: threading.Event) -> int:
+def _serve(factory: Callable[..., 'rclpy.node.Node'], requests: 'EpisodeRequests') -> int:
     """Serve episodes from stdin until EOF or a signal; exit status 0, or 2 for a bad parameter."""
-    requests = EpisodeRequests(stop)
+    stop = requests.stop
     while True:
         request = requests.next_episode()
         if request is None:
@@ -177,12 +180,13 @@ class EpisodeRequests:
     ignored.
     """
 
-    def __init__(self, stop: threading.Event, stream=None) -> None:
+    def __init__(self, stop: threading.Event, stream=None, out=None) -> None:
         self.stop = stop
         self._queue: queue.Queue[dict[str, Any] | None] = queue.Queue()
         self._pending_end = False
         self._eof = False
         self._stream = sys.stdin if stream is None else stream
+        self._out = _take_over_stdout() if out is None else out
         threading.Thread(target=self._read, name='serve-stdin', daemon=True).start()
 
     def _read(self) -> None:
@@ -247,8 +251,21 @@ class EpisodeRequests:
         self._pending_end = False
         return not self._eof and not self.stop.is_set()
 
-    @staticmethod
-    def ack(**fields: Any) -> None:
-        """Write one acknowledgement line on stdout."""
-        sys.stdout.write(json.dumps({'ended': True, **fields}) + '\n')
-        sys.stdout.flush()
+    def ack(self, **fields: Any) -> None:
+        """Write one acknowledgement line to the parent (the process's original stdout)."""
+        self._out.write(json.dumps({'ended': True, **fields}) + '\n')
+        self._out.flush()
+
+
+def _take_over_stdout():
+    """The process's stdout as a private line-buffered stream for the acknowledgements; file
+    descriptor 1 itself (what C and C++ libraries print to: Fast DDS, CasADi, PyBullet) now goes to
+    stderr, the node's log.
+
+    Otherwise a library's output could land in the reply pipe and share a line with an
+    acknowledgement, which the parent would then not recognise.
+    """
+    sys.stdout.flush()
+    out = os.fdopen(os.dup(1), 'w', buffering=1)
+    os.dup2(2, 1)
+    return out
