@@ -11,9 +11,14 @@ monitor also stamps the wall time at which it sees every state, so the per-step 
 split into steps with a fast update, a slow update and none (the learner's compute is on the
 lockstep critical path).
 
+Two layouts (``--layout``, default both): ``composed``, the three nodes in one process
+(``run_stack.py --composed``, t2s_tools/composed.py: intra-process delivery, one executor), and
+``processes``, one process per node. The numbers (ē, update counts) are the same in both.
+
 Also the home of :func:`instrumented_run`, used by bench_update.py and bench_realtime.py.
 
-Last line with ``--json``: ``{"t2s": {"realtime_factor", "wall_s", ...}, "nominal": {...}, "machine": {...}}``.
+Last line with ``--json``: ``{"t2s": {"realtime_factor", "wall_s", ...}, "nominal": {...},
+"layout": "composed", "processes": {"t2s": {...}, "nominal": {...}}, "machine": {...}}``.
 """
 from __future__ import annotations
 
@@ -160,10 +165,11 @@ def step_walls(run: dict, method_name: str, period_ns: int = 20_000_000) -> dict
             for name, v in groups.items() if v}
 
 
-def run_once(method: str, duration_s: float, seed: int, node_params: list[str] = ()) -> dict:
+def run_once(method: str, duration_s: float, seed: int, node_params: list[str] = (),
+             composed: bool = False) -> dict:
     extra = [a for item in node_params for a in ('--node-param', item)]
     run = instrumented_run(['--method', method, '--duration', str(duration_s), '--seed', str(seed),
-                            '--no-record', *extra])
+                            '--no-record', *extra, *(['--composed'] if composed else [])])
     s = run['summary']
     if s.get('reason') != 'duration_reached':
         raise RuntimeError(f'{method} episode did not finish: {s.get("reason")!r}')
@@ -189,26 +195,35 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
                     help="passed to run_stack.py (e.g. sim.cpu_mask=1); repeatable")
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
+    ap.add_argument('--layout', default='both', choices=('composed', 'processes', 'both'),
+                    help='composed: the three nodes in one process (run_stack.py --composed); '
+                         'processes: one process per node; both (default): the composed figures '
+                         'at the top level, the per-process ones under "processes"')
     args = ap.parse_args(argv)
     out: dict = {'machine': machine_info(), 'duration_s': args.duration,
                  'node_params': args.node_param}
-    for method in args.methods:
-        runs = [run_once(method, args.duration, args.seed, args.node_param)
-                for _ in range(args.repeat)]
-        med = {key: float(np.median([r[key] for r in runs]))
-               for key in ('realtime_factor', 'wall_s', 'startup_s', 'shutdown_s', 'total_wall_s',
-                           'learner_compute_s', 'mpc_total_s')}
-        out[method] = {**med, 'mean_error': runs[0]['mean_error'],
-                       'mean_error_identical': len({r['mean_error'] for r in runs}) == 1,
-                       'runs': runs}
-        print(f"{method}: realtime factor {med['realtime_factor']:.2f}x (episode wall "
-              f"{med['wall_s']:.2f} s, median of {args.repeat}; "
-              f"{[round(r['wall_s'], 2) for r in runs]}), start-up {med['startup_s']:.2f} s, "
-              f"shut-down {med['shutdown_s']:.2f} s; in the episode: MPC {med['mpc_total_s']:.2f} s, "
-              f"learner {med['learner_compute_s']:.2f} s; mean error {runs[0]['mean_error']!r}")
-        for name, g in runs[0]['step_wall'].items():
-            print(f"    steps with update {name:9s}: {g['n']:4d}, median {g['median_ms']:.2f} ms, "
-                  f"total {g['total_s']:.2f} s")
+    layouts = {'composed': [True], 'processes': [False], 'both': [True, False]}[args.layout]
+    for composed in layouts:
+        target = out if composed or args.layout == 'processes' else out.setdefault('processes', {})
+        target['layout'] = 'composed' if composed else 'processes'
+        for method in args.methods:
+            runs = [run_once(method, args.duration, args.seed, args.node_param, composed)
+                    for _ in range(args.repeat)]
+            med = {key: float(np.median([r[key] for r in runs]))
+                   for key in ('realtime_factor', 'wall_s', 'startup_s', 'shutdown_s',
+                               'total_wall_s', 'learner_compute_s', 'mpc_total_s')}
+            target[method] = {**med, 'mean_error': runs[0]['mean_error'],
+                              'mean_error_identical': len({r['mean_error'] for r in runs}) == 1,
+                              'runs': runs}
+            print(f"{method} ({target['layout']}): realtime factor {med['realtime_factor']:.2f}x "
+                  f"(episode wall {med['wall_s']:.2f} s, median of {args.repeat}; "
+                  f"{[round(r['wall_s'], 2) for r in runs]}), start-up {med['startup_s']:.2f} s, "
+                  f"shut-down {med['shutdown_s']:.2f} s; in the episode: MPC "
+                  f"{med['mpc_total_s']:.2f} s, learner {med['learner_compute_s']:.2f} s; mean "
+                  f"error {runs[0]['mean_error']!r}")
+            for name, g in runs[0]['step_wall'].items():
+                print(f"    steps with update {name:9s}: {g['n']:4d}, median {g['median_ms']:.2f} "
+                      f"ms, total {g['total_s']:.2f} s")
     report_end(out, args.json)
     return 0
 

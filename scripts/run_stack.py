@@ -69,6 +69,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument('--log-dir', default=None, help='node logs (default: runs/<timestamp>-<method>)')
     ap.add_argument('--timeout', type=float, default=600.0, help='give up after this long (wall s)')
     ap.add_argument('--json', action='store_true', help='print the summary as one JSON object')
+    ap.add_argument('--composed', action='store_true',
+                    help='run the simulator, controller and learner nodes in one process '
+                         '(composition: intra-process delivery, one executor; single episodes)')
     ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
                     help='set one node parameter (NODE: sim, controller, learner; VALUE in YAML, '
                          'e.g. sim.realtime_priority=50 or learner.cpu_mask=2); repeatable')
@@ -90,6 +93,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if args.record and len(args.seeds) > 1 and '{seed}' not in args.record:
             ap.error('--record with several --seeds must contain {seed}')
         args.seed = args.seeds[0]
+        if args.composed:
+            ap.error('--composed runs single episodes (--seed), not --seeds batches')
     return args
 
 
@@ -188,11 +193,15 @@ def run(args: argparse.Namespace) -> dict:
                 record.parent.mkdir(parents=True, exist_ok=True)
                 stack.start('recorder', 'record.py', ['-o', str(record)])
             episode = _handshake_params(params, learns, rec)
-            stack.start('controller', 'controller_node.py', ros_args(episode['controller'],
-                                                                     pfile['controller']))
-            if learns:
-                stack.start('learner', 'learner_node.py', ros_args(episode['learner'], pfile['learner']))
-            stack.start('sim', 'sim_node.py', ros_args(episode['sim'], pfile['sim']))
+            if args.composed:
+                _start_composed(stack, episode, pfile, learns, log_dir)
+            else:
+                stack.start('controller', 'controller_node.py', ros_args(episode['controller'],
+                                                                         pfile['controller']))
+                if learns:
+                    stack.start('learner', 'learner_node.py',
+                                ros_args(episode['learner'], pfile['learner']))
+                stack.start('sim', 'sim_node.py', ros_args(episode['sim'], pfile['sim']))
             _wait_for_done(args, stack, executor, monitor, deadline=t_start + args.timeout)
         except (KeyboardInterrupt, ExternalShutdownException):
             interrupted = True
@@ -316,6 +325,21 @@ def run_batch(args: argparse.Namespace, emit) -> int:
             graph.destroy_node()
             rclpy.try_shutdown()
     return status
+
+
+def _start_composed(stack, episode: dict[str, dict], pfile: dict[str, Path], learns: bool,
+                    log_dir: Path) -> None:
+    """``--composed``: the controller, learner and simulator nodes in one process
+    (t2s_tools.composed), each with its defaults file and this run's values from one params file."""
+    import yaml
+
+    names = ['controller', *(['learner'] if learns else []), 'sim']
+    run_file = log_dir / 'composed_params.yaml'
+    log_dir.mkdir(parents=True, exist_ok=True)
+    run_file.write_text(yaml.safe_dump({f'{n}_node': {'ros__parameters': episode[n]} for n in names}))
+    files = [a for n in names for a in ('--params-file', str(pfile[n]))]
+    stack.start('composed', 'composed.py', ['--nodes', ','.join(names), '--ros-args', *files,
+                                            '--params-file', str(run_file)])
 
 
 def _handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[str, dict]:

@@ -206,3 +206,12 @@ def test_installed_sim_and_controller_fly_an_episode_together(install, tmp_path)
     assert 'episode ended after 50 steps: duration_reached' in sim_log, sim_log
     assert "'timeouts': 0" in sim_log and "'failsafe': 0" in sim_log, sim_log
     assert 'MPC built' in logs['controller'].read_text()
+
+
+def test_the_composed_container_is_installed(install):
+    """`ros2 run t2s_tools composed --nodes controller,learner,sim` (t2s_tools/composed.py)."""
+    exe = install / 't2s_tools' / 'lib' / 't2s_tools' / 'composed'
+    assert exe.is_file() and os.access(exe, os.X_OK)
+    proc = subprocess.run([str(exe), '--nodes', 'planner'], env=install_env(install),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and 'unknown node' in proc.stderr  # it is t2s_tools.composed

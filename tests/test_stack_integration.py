@@ -242,3 +242,54 @@ def test_a_node_with_a_bad_parameter_exits_with_status_2_naming_it(script, param
     assert proc.returncode == 2, output
     fatal = [line for line in output.splitlines() if 'refusing to start' in line]
     assert fatal and f"parameter '{param}'" in fatal[0], output
+
+
+# ------------------------------------------------------------------------------ composition
+def test_composed_run_is_the_same_episode_in_one_process(t2s_runs, tmp_path):
+    """run_stack --composed: the simulator, controller and learner nodes in one process give the
+    separate processes' episode exactly (ē, update counts), and the log records all of it."""
+    from t2s_tools.logread import episode_from_log
+
+    log = tmp_path / 'composed.mcap'
+    summary = run_stack_in_process([
+        '--method', 't2s', '--task', 'stabilization', '--disturbance', 'periodic',
+        '--protocol', 'scaled', '--seed', str(SEED), '--duration', str(T2S_DURATION_S),
+        '--composed', '--record', str(log), '--log-dir', str(tmp_path / 'logs'),
+        '--timeout', '180'])
+    assert summary['exit_codes'] == {'recorder': 0, 'composed': 0}
+    assert summary['reason'] == 'duration_reached' and summary['steps'] == T2S_STEPS
+    assert summary['mean_error'] == t2s_runs[0]['mean_error']
+    assert (summary['fast_updates'], summary['slow_updates']) == \
+        (t2s_runs[0]['fast_updates'], t2s_runs[0]['slow_updates'])
+    episode = episode_from_log(log)
+    assert episode.n_steps == T2S_STEPS and episode.mean_error == summary['mean_error']
+    node_log = (tmp_path / 'logs' / 'composed.log').read_text()
+    for node in ('sim_node', 'controller_node', 'learner_node'):
+        assert f'[{node}]' in node_log
+
+
+def test_composed_refuses_batches_and_unknown_nodes():
+    from t2s_tools.composed import split_nodes_flag
+
+    assert split_nodes_flag(['x.py', '--nodes', 'sim,controller', '--ros-args', '-p', 'a:=1']) == (
+        ['x.py', '--ros-args', '-p', 'a:=1'], ['controller', 'sim'])
+    with pytest.raises(ValueError):
+        split_nodes_flag(['x.py', '--nodes', 'sim,planner'])
+    proc = subprocess.run([sys.executable, str(SCRIPTS / 'run_stack.py'), '--composed',
+                           '--seeds', '42-43'], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and '--composed runs single episodes' in proc.stderr
+
+
+def test_node_param_reaches_the_node_and_a_typo_is_refused(tmp_path):
+    run_stack = _load_run_stack()
+    args = run_stack.parse_args(['--method', 't2s', '--node-param', 'learner.cpu_mask=2',
+                                 '--node-param', 'sim.realtime_priority=0'])
+    params = run_stack.node_params(args)
+    assert params['learner']['cpu_mask'] == 2 and params['sim']['realtime_priority'] == 0
+    proc = subprocess.run([sys.executable, str(SCRIPTS / 'run_stack.py'), '--node-param',
+                           'sim.cpu_maks=1', '--log-dir', str(tmp_path / 'logs')],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and 'sim has no parameter cpu_maks' in proc.stderr
+    assert not (tmp_path / 'logs').exists()
+    with pytest.raises(SystemExit):
+        run_stack.parse_args(['--node-param', 'planner.x=1'])

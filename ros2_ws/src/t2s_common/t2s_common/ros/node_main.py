@@ -81,7 +81,8 @@ def flush_publishers(node: 'rclpy.node.Node', timeout_s: float = FLUSH_TIMEOUT_S
     return pending
 
 
-def run_node(factory: Callable[..., 'rclpy.node.Node'], args: list[str] | None = None) -> int:
+def run_node(factory: Callable[..., 'rclpy.node.Node'] | list[Callable[..., 'rclpy.node.Node']],
+             args: list[str] | None = None) -> int:
     """Initialise rclpy, build the node, spin until shutdown; returns the process exit status.
 
     SIGINT and SIGTERM only ask the loop to stop (it does within one ``spin_once``): an exception
@@ -101,33 +102,49 @@ def run_node(factory: Callable[..., 'rclpy.node.Node'], args: list[str] | None =
     requests = EpisodeRequests(stop) if serve else None
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    profile_dir = os.environ.get('T2S_PROFILE_DIR')  # docs/performance.md, "Profiling the nodes"
+    profiler = None
+    if profile_dir:
+        import cProfile
+        profiler = cProfile.Profile()
+        profiler.enable()
     try:
         if requests is not None:
             return _serve(factory, requests)
         return _run_episode(factory, stop, None)
     finally:
+        if profiler is not None:
+            profiler.disable()
+            os.makedirs(profile_dir, exist_ok=True)
+            name = os.path.splitext(os.path.basename(args[0] if args else 'node'))[0]
+            profiler.dump_stats(os.path.join(profile_dir, f'{name}-{os.getpid()}.prof'))
         rclpy.try_shutdown()
         for s, handler in previous.items():
             signal.signal(s, handler)
 
 
-def _run_episode(factory: Callable[..., 'rclpy.node.Node'], stop: threading.Event,
-                 requests: 'EpisodeRequests | None',
+def _run_episode(factory: Callable[..., 'rclpy.node.Node'] | list[Callable[..., 'rclpy.node.Node']],
+                 stop: threading.Event, requests: 'EpisodeRequests | None',
                  overrides: list[Parameter] | None = None) -> int:
-    """Build one node, spin it until stop / shutdown / ``finished`` / (serve) an end request.
+    """Build the node (or the nodes of a list of factories, in order, on one executor), spin
+    until stop / shutdown / a node is ``finished`` / (serve) an end request.
 
-    Returns 0, or :data:`EXIT_BAD_PARAMETER` if the node refused a parameter.
+    Returns 0, or :data:`EXIT_BAD_PARAMETER` if a node refused a parameter.
     """
-    node = None
+    factories = factory if isinstance(factory, list) else [factory]
+    nodes: list = []
     executor = None
     status = 0
     try:
-        node = factory() if requests is None else factory(parameter_overrides=overrides)
+        for make in factories:
+            nodes.append(make() if requests is None else make(parameter_overrides=overrides))
         # The C++ events executor: about half the per-callback overhead of SingleThreadedExecutor
         # (docs/performance.md, P1).
         executor = EventsExecutor()
-        executor.add_node(node)
-        while rclpy.ok() and not stop.is_set() and not getattr(node, 'finished', False):
+        for node in nodes:
+            executor.add_node(node)
+        while (rclpy.ok() and not stop.is_set()
+               and not any(getattr(node, 'finished', False) for node in nodes)):
             executor.spin_once(timeout_sec=0.1 if requests is None else 0.02)
             if requests is not None and requests.end_requested():
                 break
@@ -140,17 +157,18 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'], stop: threading.Even
         # Ending takes a few seconds at most (FLUSH_TIMEOUT_S); if it takes far longer, the stacks
         # go to the log while we wait (no exit: the supervisor decides).
         faulthandler.dump_traceback_later(END_WATCHDOG_S, repeat=True)
-        if node is not None:
+        for node in nodes:
             close = getattr(node, 'close', None)
             if close is not None:
                 close()
+        for node in nodes:
             flush_publishers(node)   # before the executor shutdown, which releases the publishers
         if executor is not None:
             # Releases the node's handles: the events executor holds them, and destroy_node()
             # alone would leave its subscriptions and publishers in the graph (rclpy 7.1) - for a
             # served node, into the next episode's start-up handshake.
             executor.shutdown()
-        if node is not None:
+        for node in nodes:
             node.destroy_node()
         faulthandler.cancel_dump_traceback_later()
     return status
