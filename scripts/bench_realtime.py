@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 
-from bench_mpc import machine_info, stats_ms  # noqa: E402
+from bench_mpc import machine_end, machine_info, stats_ms  # noqa: E402
 from bench_stack import instrumented_run  # noqa: E402
 
 PERIOD_NS = 20_000_000
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         'solve_ms_median': s['solve_ms_median'], 'solve_ms_p99': s['solve_ms_p99'],
         'startup_s': run['startup_s'],
     })
-    out['machine']['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
+    machine_end(out['machine'])
     print(f"realtime {args.method} {args.duration:g} s: {out['steps']} steps, deadline misses "
           f"{out['deadline_misses']} (sim), {late_seen} seen by the monitor, {missing} commands "
           f"not seen; period p99 jitter {out['jitter_p99_ms']:.3f} ms (max "
