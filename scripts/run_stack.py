@@ -69,6 +69,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument('--log-dir', default=None, help='node logs (default: runs/<timestamp>-<method>)')
     ap.add_argument('--timeout', type=float, default=600.0, help='give up after this long (wall s)')
     ap.add_argument('--json', action='store_true', help='print the summary as one JSON object')
+    ap.add_argument('--ack-timeout', type=float, default=30.0,
+                    help='--seeds: how long a served node may take to acknowledge the end of an '
+                         'episode before it is replaced by a fresh process (wall s)')
     ap.add_argument('--composed', action='store_true',
                     help='run the simulator, controller and learner nodes in one process '
                          '(composition: intra-process delivery, one executor; single episodes)')
@@ -236,8 +239,8 @@ def run(args: argparse.Namespace) -> dict:
     return summary
 
 
-#: Wall time a served node may take to end its episode and acknowledge (the recorder finishes its
-#: file in that time).
+#: Wall time the served recorder may take to finish its file and acknowledge (the nodes:
+#: ``--ack-timeout``).
 ACK_TIMEOUT_S = 60.0
 #: The stack's topics: between two served episodes none may have a publisher or subscriber left.
 STACK_TOPICS = ('CLOCK', 'STATE', 'CMD', 'APPLIED_CMD', 'DISTURBANCE', 'SIM_STATUS', 'REFERENCE',
@@ -356,6 +359,7 @@ def _handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[s
 def _served_episode(args, stack, child, params, log, learns, rec, graph):
     """One episode on the served nodes; returns (monitor summary + wall, {node: ack status})."""
     from t2s_tools.monitor import EpisodeMonitor
+    from t2s_tools.stack import NodeFailure
 
     from rclpy.experimental import EventsExecutor
 
@@ -387,7 +391,23 @@ def _served_episode(args, stack, child, params, log, learns, rec, graph):
             if 'recorder' not in child:
                 break
             child[name].send({'end': True})  # only now: every other node's output is in
-        acks[name] = int(child[name].reply(ACK_TIMEOUT_S).get('status', -1))
+        try:
+            reply = child[name].reply(ACK_TIMEOUT_S if name == 'recorder' else args.ack_timeout)
+        except NodeFailure as exc:
+            # Alive but silent after its episode ended (the monitor saw the end, so its data are
+            # complete): a node stuck in its teardown (node_main._destroy_nodes). Replace it.
+            if name == 'recorder' or child[name].proc.poll() is not None:
+                raise
+            print(f'run_stack.py: {exc}\nrun_stack.py: its episode is complete; killing it and '
+                  'starting a fresh process for it', file=sys.stderr, flush=True)
+            child[name] = stack.restart(child[name], timeout_s=0.0)
+            acks[name] = 0
+            continue
+        acks[name] = int(reply.get('status', -1))
+        if reply.get('restart'):  # its episode is complete, but the process cannot serve another
+            print(f'run_stack.py: {name} cannot serve another episode (its node did not destroy); '
+                  'starting a fresh process for it', file=sys.stderr, flush=True)
+            child[name] = stack.restart(child[name])
     bad = {n: s for n, s in acks.items() if s != 0}
     if bad:
         raise RuntimeError(f'node(s) ended their episode with a non-zero status: {bad}')

@@ -139,11 +139,12 @@ def test_run_node_serve_exits_cleanly_on_sigterm(tmp_path):
 
 
 # --------------------------------------------------------------------------- run_stack batches
-def _run_stack(args: list[str], timeout_s: float = 600.0) -> tuple[int, list[dict], str]:
+def _run_stack(args: list[str], timeout_s: float = 600.0,
+               env: dict[str, str] | None = None) -> tuple[int, list[dict], str]:
     proc = subprocess.run([PY, str(SCRIPTS / 'run_stack.py'), *args, '--json'],
                           capture_output=True, text=True, timeout=timeout_s,
                           env=dict(os.environ, AMENT_PREFIX_PATH=os.environ.get(
-                              'AMENT_PREFIX_PATH', sys.prefix)))
+                              'AMENT_PREFIX_PATH', sys.prefix), **(env or {})))
     lines = [json.loads(ln) for ln in proc.stdout.splitlines() if ln.startswith('{')]
     return proc.returncode, lines, proc.stderr
 
@@ -159,22 +160,19 @@ def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
     seeds = (42, 43, 44)
     common = ['--method', method, '--task', 'stabilization', '--disturbance', 'periodic',
               '--duration', str(duration_s)]
+
     def batch_args(bdir: Path) -> list[str]:
         return [*common, '--seeds', ','.join(map(str, seeds)),
                 '--record', str(bdir / 'batch-{seed}.mcap'), '--log-dir', str(bdir / 'logs')]
 
     bdir = tmp_path / 'batch'
     status, batch, err = _run_stack(batch_args(bdir))
-    if status != 0 and 'no acknowledgement within' in err:
-        # Known, rare and not yet understood (1 CI run in ~10; 0 of 40 batches in a stress loop): a
-        # served node that finished its episode does not acknowledge the end. run_stack then prints
-        # that node's Python stacks (SIGUSR1 -> faulthandler) and log tail. Keep them visible in the
-        # CI output (warnings summary) and run the batch once more; the property under test below
-        # is unaffected. docs/performance.md, "Serve mode", has the open question.
-        warnings.warn(f'served node did not acknowledge; rerunning the batch once. run_stack '
-                      f'said:\n{err[-6000:]}')
-        bdir = tmp_path / 'batch-rerun'
-        status, batch, err = _run_stack(batch_args(bdir))
+    if 'no acknowledgement within' in err or 'cannot serve another episode' in err:
+        # Known, rare (about 1 CI run in 5): rclpy/Fast DDS hangs in destroy_node() after the
+        # episode; run_stack replaces that node's process and the batch goes on (tested below).
+        # Keep run_stack's report (with the node's Python stacks) visible in the CI output.
+        warnings.warn(f'a served node was replaced after its teardown hung; run_stack said:\n'
+                      f'{err[-6000:]}')
     assert status == 0, err[-3000:]
     assert [b['seed'] for b in batch] == list(seeds)
     assert [b['episode_index'] for b in batch] == [0, 1, 2]
@@ -254,3 +252,35 @@ def test_node_killed_mid_batch_fails_the_rest_and_leaves_no_process(tmp_path):
     assert all(r['reason'] == 'batch_failed' and 'learner' in r['error'] for r in rest), rest
     assert 'episodes not completed: seeds [43, 44]' in err
     assert not [p for p in children if _alive(p)], 'orphan node processes'
+
+
+@pytest.mark.parametrize('where', ['thread', 'main'])
+def test_a_node_whose_destruction_hangs_is_replaced_and_the_batch_goes_on(tmp_path, where):
+    """rclpy/Fast DDS can hang in destroy_node (seen in CI): the node acknowledges with
+    ``restart``, exits, and run_stack starts a fresh process for the next episode; the batch's
+    numbers are those of a batch without the hang. Injected with T2S_TEST_HANG_DESTROY_AT_EPISODE
+    (every served node of the stack hangs after its second episode). ``main``: the hang blocks the
+    whole process (no acknowledgement); run_stack replaces it after ``--ack-timeout``."""
+    seeds = '42,43,44'
+    common = ['--method', 'nominal', '--task', 'stabilization', '--disturbance', 'periodic',
+              '--duration', '2.0', '--seeds', seeds, '--no-record']
+    status, clean, err = _run_stack([*common, '--log-dir', str(tmp_path / 'clean')])
+    assert status == 0, err[-3000:]
+    # thread: the node gives up on the destruction after DESTROY_TIMEOUT_S (10 s) and asks to be
+    # replaced, within the acknowledgement timeout; main: it never answers.
+    inject, ack_timeout = ('1', '25') if where == 'thread' else ('1:main', '8')
+    status, hung, err = _run_stack([*common, '--log-dir', str(tmp_path / 'hung'), '--ack-timeout',
+                                    ack_timeout], env={'T2S_TEST_HANG_DESTROY_AT_EPISODE': inject})
+    assert status == 0, err[-3000:]
+    assert [h['mean_error'] for h in hung] == [c['mean_error'] for c in clean]
+    assert all(h['steps'] == 100 and h['reason'] == 'duration_reached' for h in hung)
+    for name in ('sim', 'controller'):
+        old_log = (tmp_path / 'hung' / f'{name}.log.1').read_text()
+        if where == 'thread':
+            assert f'{name} cannot serve another episode' in err
+            assert 'destroying the node did not end' in old_log
+        else:
+            assert f'{name}: no acknowledgement within 8.0 s' in err
+            assert 'killing it and starting a fresh process' in err
+            assert 'destroy' in old_log  # its stacks, written on SIGUSR1, show where it hung
+        assert 'destroying the node did not end' not in (tmp_path / 'hung' / f'{name}.log').read_text()

@@ -96,6 +96,8 @@ class Child:
     log_path: Path
     replies: queue.Queue | None = None
     """Serve mode: the JSON lines the child wrote on stdout (``None`` once it closed stdout)."""
+    command: tuple[str, tuple[str, ...], bool] = ('', (), False)
+    """(script, args, serve) it was started with (:meth:`Stack.restart`)."""
 
     def send(self, request: dict) -> None:
         """Serve mode: write one request line to the child's stdin."""
@@ -175,13 +177,35 @@ class Stack:
                                  *(['--serve'] if serve else []), *args], **streams,
                                 env=ros_env(self.domain_id), start_new_session=True)
         log.close()
-        child = Child(name, proc, log_path)
+        child = Child(name, proc, log_path, command=(script, tuple(args), serve))
         if serve:
             child.replies = queue.Queue()
             threading.Thread(target=_read_replies, args=(proc.stdout, child.replies),
                              name=f'{name}-replies', daemon=True).start()
         self.children.append(child)
         return child
+
+    def restart(self, child: Child, timeout_s: float = 10.0) -> Child:
+        """Replace ``child`` by a fresh process started the same way (serve mode: a node that
+        asked for it, see node_main._destroy_nodes). The old one gets ``timeout_s`` to exit, then
+        SIGKILL. Its log is kept as ``<name>.log.<n>``."""
+        try:
+            child.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            child.proc.kill()
+            child.proc.wait()
+        if child.proc.stdin is not None:
+            try:
+                child.proc.stdin.close()
+            except OSError:
+                pass
+        self.children.remove(child)
+        n = 1
+        while child.log_path.with_name(f'{child.log_path.name}.{n}').exists():
+            n += 1
+        child.log_path.rename(child.log_path.with_name(f'{child.log_path.name}.{n}'))
+        script, args, serve = child.command
+        return self.start(child.name, script, list(args), serve=serve)
 
     def dead(self) -> list[Child]:
         """Children that have exited."""

@@ -54,6 +54,10 @@ FLUSH_TIMEOUT_S = 10.0
 #: A node whose end (close, flush, executor shutdown, destroy) takes longer than this writes every
 #: thread's Python stack to its log, and again every as long (s).
 END_WATCHDOG_S = 20.0
+#: How long ``destroy_node()`` may take before the process gives up on it (s, :func:`_destroy_nodes`).
+DESTROY_TIMEOUT_S = 10.0
+#: :func:`_run_episode`'s status when the episode ended but destroying its node hung.
+STATUS_HUNG = -1
 
 
 def flush_publishers(node: 'rclpy.node.Node', timeout_s: float = FLUSH_TIMEOUT_S) -> list[str]:
@@ -111,7 +115,11 @@ def run_node(factory: Callable[..., 'rclpy.node.Node'] | list[Callable[..., 'rcl
     try:
         if requests is not None:
             return _serve(factory, requests)
-        return _run_episode(factory, stop, None)
+        status = _run_episode(factory, stop, None)
+        if status == STATUS_HUNG:  # the episode is complete; rclpy's shutdown would hang as well
+            sys.stderr.flush()
+            os._exit(0)
+        return status
     finally:
         if profiler is not None:
             profiler.disable()
@@ -168,10 +176,50 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'] | list[Callable[..., 
             # alone would leave its subscriptions and publishers in the graph (rclpy 7.1) - for a
             # served node, into the next episode's start-up handshake.
             executor.shutdown()
-        for node in nodes:
-            node.destroy_node()
+        if not _destroy_nodes(nodes, DESTROY_TIMEOUT_S, requests):
+            status = STATUS_HUNG if status == 0 else status
         faulthandler.cancel_dump_traceback_later()
     return status
+
+
+def _destroy_nodes(nodes: list, timeout_s: float, requests: 'EpisodeRequests | None') -> bool:
+    """``destroy_node()`` each node in a helper thread; False if that did not end within
+    ``timeout_s`` (logged with the stacks).
+
+    rclpy 7.1 with Fast DDS was seen (CI, serve mode, about one batch in 30) to hang for good in
+    ``Node.destroy_when_not_in_use()``, after every publisher and subscription of the node was
+    destroyed. The episode's data are complete by then; the process is not reusable.
+    """
+    # Fault injection for the tests (tests/test_serve_mode.py), what CI saw: the endpoints are
+    # destroyed, then the destruction never returns - in a helper thread ('<index>'), or in the
+    # main thread ('<index>:main', as if the hang held the GIL: no acknowledgement at all).
+    inject = os.environ.get('T2S_TEST_HANG_DESTROY_AT_EPISODE', '')
+    hang = requests is not None and inject.split(':')[0] == str(requests.episode_index)
+
+    def destroy() -> None:
+        if hang:
+            for node in nodes:
+                for pub in list(node.publishers):
+                    node.destroy_publisher(pub)
+                for sub in list(node.subscriptions):
+                    node.destroy_subscription(sub)
+            threading.Event().wait()
+        for node in nodes:
+            node.destroy_node()
+
+    if hang and inject.endswith(':main'):
+        destroy()
+
+    worker = threading.Thread(target=destroy, name='destroy-node', daemon=True)
+    worker.start()
+    worker.join(timeout_s)
+    if worker.is_alive():
+        print(f'[ERROR] destroying the node did not end within {timeout_s:.0f} s (a known rclpy/Fast '
+              'DDS hang); its data are complete; this process must be replaced', file=sys.stderr,
+              flush=True)
+        faulthandler.dump_traceback(all_threads=True)
+        return False
+    return True
 
 
 def _serve(factory: Callable[..., 'rclpy.node.Node'], requests: 'EpisodeRequests') -> int:
@@ -184,6 +232,12 @@ def _serve(factory: Callable[..., 'rclpy.node.Node'], requests: 'EpisodeRequests
         overrides = [Parameter(name, value=value)
                      for name, value in request.get('params', {}).items()]
         status = _run_episode(factory, stop, requests, overrides)
+        requests.episode_index += 1
+        if status == STATUS_HUNG:  # ended its episode, but cannot serve another: ask for a new one
+            if requests.wait_for_end():
+                requests.ack(status=0, restart=True)
+            sys.stderr.flush()
+            os._exit(0)  # rclpy's shutdown would wait on the hung destruction
         if status != 0:  # the node refused a parameter: the process ends like a single run would
             return status
         if not requests.wait_for_end():
@@ -205,6 +259,8 @@ class EpisodeRequests:
         self._eof = False
         self._stream = sys.stdin if stream is None else stream
         self._out = _take_over_stdout() if out is None else out
+        self.episode_index = 0
+        """Episodes served so far (0 during the first)."""
         threading.Thread(target=self._read, name='serve-stdin', daemon=True).start()
 
     def _read(self) -> None:
