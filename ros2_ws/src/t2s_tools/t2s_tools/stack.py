@@ -139,6 +139,20 @@ class Child:
         return '\n'.join(self.log_path.read_text(errors='replace').splitlines()[-lines:])
 
 
+def _reap(child: Child, timeout_s: float) -> None:
+    """Wait up to ``timeout_s`` for ``child`` to exit, SIGKILL it if it has not, close its stdin."""
+    try:
+        child.proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        child.proc.kill()
+        child.proc.wait()
+    if child.proc.stdin is not None:
+        try:
+            child.proc.stdin.close()
+        except OSError:  # a served child that died with unread requests
+            pass
+
+
 def _read_replies(stream, replies: queue.Queue) -> None:
     """Serve mode: JSON object lines from a child's stdout into ``replies``; ``None`` at EOF."""
     for line in stream:
@@ -189,16 +203,7 @@ class Stack:
         """Replace ``child`` by a fresh process started the same way (serve mode: a node that
         asked for it, see node_main._destroy_nodes). The old one gets ``timeout_s`` to exit, then
         SIGKILL. Its log is kept as ``<name>.log.<n>``."""
-        try:
-            child.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            child.proc.kill()
-            child.proc.wait()
-        if child.proc.stdin is not None:
-            try:
-                child.proc.stdin.close()
-            except OSError:
-                pass
+        _reap(child, timeout_s)
         self.children.remove(child)
         n = 1
         while child.log_path.with_name(f'{child.log_path.name}.{n}').exists():
@@ -247,16 +252,7 @@ class Stack:
                     except ProcessLookupError:
                         pass
         for c in group:
-            try:
-                c.proc.wait(timeout=max(0.0, signalled[id(c)] - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                c.proc.kill()
-                c.proc.wait()
-            if c.proc.stdin is not None:
-                try:
-                    c.proc.stdin.close()
-                except OSError:  # a served child that died with unread requests
-                    pass
+            _reap(c, max(0.0, signalled[id(c)] - time.monotonic()))
 
     def tail(self, name: str, lines: int = 20) -> str:
         """Last ``lines`` lines of a child's log."""
