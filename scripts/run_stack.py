@@ -143,10 +143,10 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     extra = getattr(args, 'node_param', None) or {}
     for name, values in (('sim', sim), ('controller', ctrl), ('learner', learner)):
         values.update(extra.get(name, {}))
-    checks = [(SIM_PARAMS, sim), (CONTROLLER_PARAMS, ctrl)]
-    if load_method(args.method).network is not None:
-        checks.append((LEARNER_PARAMS, learner))
     tables = {'sim': SIM_PARAMS, 'controller': CONTROLLER_PARAMS, 'learner': LEARNER_PARAMS}
+    checks = [(tables['sim'], sim), (tables['controller'], ctrl)]
+    if load_method(args.method).network is not None:
+        checks.append((tables['learner'], learner))
     for name, values in extra.items():
         unknown = sorted(set(values) - {spec.name for spec in tables[name]})
         if unknown:

@@ -491,6 +491,8 @@ class Mpc:
         self._p = np.tile([0.0, plant.mass_kg], (n, 1))
         self._xref = np.zeros((n + 1, NX))
         self._warm = False
+        self._resolvable = False  # a successful solve to re-solve (resolve)
+        self._x_pred_last = self._u_plan_last = None
         sizes = {'h': nv * nv, 'g': nv, 'lbx': nv, 'ubx': nv, 'gmat': NX * (n + 1) * nv,
                  'phi': NX * (n + 1)}
         self._qp_data = np.zeros(sum(sizes.values()))  # one block: one finiteness check
@@ -570,7 +572,7 @@ class Mpc:
     @property
     def can_resolve(self) -> bool:
         """Whether :meth:`resolve` has a problem to re-solve (a successful solve, no reset since)."""
-        return getattr(self, '_resolvable', False)
+        return self._resolvable
 
     def reset(self) -> None:
         """Forget the warm start (next solve is a cold start)."""
@@ -599,22 +601,7 @@ class Mpc:
             status, qp_status = self._gauss_newton_step()
             if status != STATUS_OK:
                 break
-        if status != STATUS_OK:
-            self.reset()
-            u = self.safe_command
-            x_pred = np.full((n + 1, NX), np.nan)
-            u_plan = np.tile(u, (n, 1))
-        else:
-            u = np.clip(self._ubar[0], self._u_min, self._u_max)
-            x_pred = self._xbar.copy()
-            u_plan = self._ubar.copy()
-            self._shift()
-            self._warm = True
-        self._resolvable = status == STATUS_OK
-        self._x_pred_last, self._u_plan_last = x_pred, u_plan
-        return MpcResult(u=u, status=status, qp_status=qp_status,
-                         solve_ms=(time.perf_counter() - t_start) * 1e3,
-                         x_pred=x_pred, u_plan=u_plan)
+        return self._result(status, qp_status, t_start)
 
     def resolve(self) -> MpcResult | None:
         """One more Gauss-Newton step on the problem of the last :meth:`solve` (same state, time
@@ -627,20 +614,26 @@ class Mpc:
         if not self.can_resolve:
             return None
         t_start = time.perf_counter()
-        x_pred, u_plan = self._x_pred_last, self._u_plan_last
-        self._xbar[:] = x_pred
-        self._ubar[:] = u_plan
+        self._xbar[:] = self._x_pred_last
+        self._ubar[:] = self._u_plan_last
         status, qp_status = self._gauss_newton_step()
+        return self._result(status, qp_status, t_start)
+
+    def _result(self, status: int, qp_status: str, t_start: float) -> MpcResult:
+        """End a solve or re-solve: on failure reset and answer the safe command, else the first
+        planned input (clipped), keep the solution for :meth:`resolve` and shift the warm start."""
+        n = self._n
         if status != STATUS_OK:
             self.reset()
             u = self.safe_command
-            x_pred = np.full((self._n + 1, NX), np.nan)
-            u_plan = np.tile(u, (self._n, 1))
+            x_pred = np.full((n + 1, NX), np.nan)
+            u_plan = np.tile(u, (n, 1))
         else:
             u = np.clip(self._ubar[0], self._u_min, self._u_max)
             x_pred = self._xbar.copy()
             u_plan = self._ubar.copy()
             self._shift()
+            self._warm = True
         self._resolvable = status == STATUS_OK
         self._x_pred_last, self._u_plan_last = x_pred, u_plan
         return MpcResult(u=u, status=status, qp_status=qp_status,

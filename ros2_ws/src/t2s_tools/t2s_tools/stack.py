@@ -134,8 +134,12 @@ class Child:
                 time.sleep(wait_s)
             except OSError:
                 pass
+        return self.tail(lines) if self.log_path.exists() else '(no log)'
+
+    def tail(self, lines: int = 20) -> str:
+        """Last ``lines`` lines of its log ('' if there is none)."""
         if not self.log_path.exists():
-            return '(no log)'
+            return ''
         return '\n'.join(self.log_path.read_text(errors='replace').splitlines()[-lines:])
 
 
@@ -258,5 +262,5 @@ class Stack:
         """Last ``lines`` lines of a child's log."""
         for c in self.children:
             if c.name == name and c.log_path.exists():
-                return '\n'.join(c.log_path.read_text(errors='replace').splitlines()[-lines:])
+                return c.tail(lines)
         return ''
