@@ -58,11 +58,18 @@ def main(argv: list[str] | None = None) -> int:
                     help='pinned-fifo (default): simulator and controller on CPU 0 under '
                          'SCHED_FIFO with locked memory, the learner on CPU 1; pinned: the same CPUs, normal policy; '
                          'none: the nodes as they start by default')
+    ap.add_argument('--no-gc-freeze', action='store_true',
+                    help='run the nodes with gc_freeze:=false (the collector scans the whole heap: '
+                         'the 20-65 ms full-collection pauses come back)')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)
     out: dict = {'machine': machine_info(), 'method': args.method, 'duration_s': args.duration,
                  'scheduling': args.scheduling}
-    node_args = [a for item in SCHEDULING[args.scheduling] for a in ('--node-param', item)]
+    items = SCHEDULING[args.scheduling] + (
+        tuple(f'{node}.gc_freeze=false' for node in ('sim', 'controller', 'learner'))
+        if args.no_gc_freeze else ())
+    out['gc_freeze'] = not args.no_gc_freeze
+    node_args = [a for item in items for a in ('--node-param', item)]
 
     run = instrumented_run(['--method', args.method, '--task', args.task, '--seed', str(args.seed),
                             '--mode', 'realtime', '--duration', str(args.duration), '--no-record',
@@ -95,11 +102,17 @@ def main(argv: list[str] | None = None) -> int:
 
     out.update({
         'deadline_misses': int(s.get('sim_late', -1)),
+        # ... of which at a tick that was itself > 2 ms behind: the simulator, the loop's
+        # highest-priority thread, was not running either (a stall of the CPU).
+        'deadline_misses_while_stalled': int(s.get('sim_late_while_stalled', -1)),
+        'rephased_ticks': int(s.get('sim_rephased', -1)),
         'deadline_misses_seen_by_monitor': late_seen,
         'commands_not_seen': missing,
         # The control period as the plant sees it: the simulator's own tick times.
         'jitter_p99_ms': s.get('sim_period_jitter_p99_us', math.nan) * 1e-3,
         'jitter_max_ms': s.get('sim_period_jitter_max_us', math.nan) * 1e-3,
+        # The simulator process's garbage-collection pauses (gc_control), from its final status.
+        'sim_gc': {key: s.get(f'sim_gc_{key}') for key in ('full_collections', 'max_ms', 'long_pauses')},
         # The same intervals as the monitor (another process) receives the states: transport and
         # the monitor's own scheduling on top, an upper bound.
         'jitter_at_monitor_p99_ms': float(np.percentile(jitter, 99)),
@@ -120,11 +133,13 @@ def main(argv: list[str] | None = None) -> int:
     })
     machine_end(out['machine'])
     print(f"realtime {args.method} {args.duration:g} s: {out['steps']} steps, deadline misses "
-          f"{out['deadline_misses']} (sim), {late_seen} seen by the monitor, {missing} commands "
+          f"{out['deadline_misses']} (sim; {out['deadline_misses_while_stalled']} while the simulator "
+          f"itself was stalled, {out['rephased_ticks']} ticks rephased), {late_seen} seen by the "
+          f"monitor, {missing} commands "
           f"not seen; period p99 jitter {out['jitter_p99_ms']:.3f} ms (max "
           f"{out['jitter_max_ms']:.3f} ms) at the simulator, {out['jitter_at_monitor_p99_ms']:.2f} "
           f"ms (max {out['jitter_at_monitor_max_ms']:.2f} ms) at the monitor; scheduling "
-          f"{args.scheduling}")
+          f"{args.scheduling}, gc_freeze {out['gc_freeze']}; simulator gc {out['sim_gc']}")
     lat = out['latency_ms']
     print(f"state -> command latency: median {lat['median_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, "
           f"max {lat['max_ms']:.2f} ms; histogram {lat['histogram']}")

@@ -51,6 +51,7 @@ from t2s_common.ros.params import (ParamSpec, declare, nan_or, non_negative, one
                                    positive, thrust_bound_specs)
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
+from t2s_common.ros.trace import EventTrace
 from t2s_controller.controller import StateGate, controller_from_params
 
 NAN = float('nan')
@@ -117,6 +118,7 @@ class ControllerNode(Node):
         self.last_cmd: JointState | None = None
         self.answered: tuple[int, int] | None = None  # (stamp_ns, step) of the last solve
         self.faults = FaultLog(self.get_logger())
+        self.trace = EventTrace('controller')   # T2S_TRACE_DIR: states in, solves, commands out
         self.counts = {'rejected_states': 0, 'rejected_weights': 0, 'safe_commands': 0,
                        'weight_timeouts': 0, 'resyncs': 0, 'solves': 0, 'resolves': 0}
         self.last_weight_arrival = None
@@ -162,6 +164,7 @@ class ControllerNode(Node):
             self._reject_state(str(exc))
             return
         now = time.monotonic()
+        self.trace.mark('state_in', stamp_ns // self.period_ns)
         verdict = self.gate.admit(x, stamp_ns, now)
         if verdict.action == 'resend':
             self.pub_cmd.publish(self.last_cmd)  # the simulator re-sent a state we answered
@@ -192,6 +195,7 @@ class ControllerNode(Node):
             self.counts['rejected_weights'] += 1
             self.faults.report(f'rejected weight update: {reason}; keeping the last good weights')
             return
+        self.trace.mark(f'{ws.set_name}_in', ws.step)
         if was_stopped:
             self.get_logger().info(f'weight updates resumed: {ws.set_name} version {ws.version} '
                                    f'(trained through step {ws.step})')
@@ -240,7 +244,9 @@ class ControllerNode(Node):
                                f'{result.qp_status}); publishing the safe command, the next step '
                                'starts cold', level='error')
         cmd = conv.command_to_msg(result.u, stamp_ns)
+        self.trace.mark('resolved' if resolved else 'solved', step)
         self.pub_cmd.publish(cmd)
+        self.trace.mark('cmd_out', step)
         self.last_cmd = cmd
         self.gate.answered(time.monotonic())
         if not resolved:
@@ -256,6 +262,10 @@ class ControllerNode(Node):
                   **({'apply_wall_ns': solved_wall_ns} if applied else {})}
         self.pub_diag.publish(conv.diagnostics_msg('t2s_controller', values, stamp_ns,
                                                    level=0 if result.status == 0 else 2))
+
+    def close(self) -> None:
+        """End of the episode: write the event trace (if ``T2S_TRACE_DIR``)."""
+        self.trace.write()
 
 
 def main(args: list[str] | None = None) -> int:

@@ -13,6 +13,12 @@ Modes (parameter ``mode``):
   held (zero-order hold; an older one than that held is ignored). A command for state k that has not
   arrived when step k is taken counts as late; after ``hold_steps`` steps without any new command the
   failsafe command is applied (logged, status published) until commands come again (logged).
+  A tick that comes ``rephase_after_s`` or more after its due time (the process did not run: a
+  stall of the machine) restarts the period from itself (counted as ``rephased``): the controller
+  gets a full period for the state that tick publishes, instead of the rest of a period on the old
+  phase. A late command at a tick that was itself more than :data:`STALL_S` behind is also
+  counted as ``late_while_stalled``: the simulator, the highest-priority thread of the loop, was
+  not running either.
 
 After every step the command actually applied (after clipping or failsafe) is published on
 ``/t2s/sim/applied_cmd`` with the stamp of the step it was applied over: the learner trains on it.
@@ -44,6 +50,12 @@ from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import (ParamSpec, declare, nan_or, non_negative, one_of, plant_params,
                                    positive, thrust_bound_specs)
 from t2s_common.ros.qos import LATCHED, STREAM
+from t2s_common.ros import gc_control
+from t2s_common.ros.trace import EventTrace
+
+#: Realtime: a tick more than this behind its due time (s) is a stall of the simulator itself
+#: (the issue's period-jitter bound).
+STALL_S = 0.002
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
 
@@ -80,6 +92,10 @@ PARAMS = (
               positive),
     ParamSpec('max_timeouts', 5, 'lockstep: consecutive timeouts that end the episode', positive),
     ParamSpec('hold_steps', 5, 'realtime: steps to hold the last command before failsafe', positive),
+    ParamSpec('rephase_after_s', 0.005, 'realtime: a tick at least this late (wall s) restarts the '
+              'control period from itself, so the state it publishes still gets a full period '
+              'before the next tick; 0 = phase-locked ticks (after a stall the next tick comes '
+              'early, on the old phase)', non_negative),
     *thrust_bound_specs('the plant\'s actuator limits (commands are clipped to them)'),
     *SCHEDULING_PARAMS,
 )
@@ -110,6 +126,10 @@ class SimNode(Node):
                                   self.plant.u_max)
         self.last_u = self.failsafe_u.copy()
         self.counts = {'clipped': 0, 'rejected': 0, 'timeouts': 0, 'late': 0, 'failsafe': 0}
+        if p['mode'] == 'realtime':
+            self.counts.update(late_while_stalled=0, rephased=0)
+        self.tick_timer = None
+        self.next_due_ns = 0   # realtime: monotonic ns the next tick is due (0 before the first)
         self.consecutive_timeouts = 0
         self.steps_without_command = 0
         self.command_for_step: int | None = None  # realtime: step the latest command answers
@@ -126,6 +146,7 @@ class SimNode(Node):
         self.t_last_publish = 0.0
         self.t_startup = time.monotonic()
         self.faults = FaultLog(self.get_logger())
+        self.trace = EventTrace('sim')   # T2S_TRACE_DIR: ticks, states out, commands in
 
         self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, STREAM)
         self.pub_state = self.create_publisher(Odometry, topics.STATE, STREAM)
@@ -153,8 +174,8 @@ class SimNode(Node):
             if self.p['mode'] == 'lockstep':
                 self.create_timer(0.01, self._lockstep_watchdog, clock=self.wall)
             else:
-                self.create_timer(1.0 / self.p['control_rate_hz'], self._realtime_tick,
-                                  clock=self.wall)
+                self.tick_timer = self.create_timer(1.0 / self.p['control_rate_hz'],
+                                                    self._realtime_tick, clock=self.wall)
         elif time.monotonic() - self.t_startup > self.p['startup_timeout_s']:
             self.startup_timer.cancel()
             self._finish(f'startup_timeout: {have} of {self.p["wait_subscribers"]} state '
@@ -171,6 +192,7 @@ class SimNode(Node):
         if step is None:
             self._reject(f'stamp {stamp_ns} ns is not on the {self.period_ns} ns control grid')
             return
+        self.trace.mark('cmd_in', step)
         if not self.started or self.done:
             return
         if self.p['mode'] == 'lockstep':
@@ -221,6 +243,7 @@ class SimNode(Node):
         self.pub_clock.publish(conv.clock_msg(stamp))
         self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
         self.t_wait_start = self.t_last_publish = time.monotonic()
+        self.trace.mark('state_out', self.sim.step_index)
 
     def _lockstep_advance(self) -> None:
         u, self.pending_u = self.pending_u, None
@@ -253,11 +276,18 @@ class SimNode(Node):
     def _realtime_tick(self) -> None:
         if self.done:
             return
+        now_ns = time.monotonic_ns()
         if self.n_ticks < self.tick_ns.size:
-            self.tick_ns[self.n_ticks] = time.monotonic_ns()
+            self.tick_ns[self.n_ticks] = now_ns
             self.n_ticks += 1
+        self.trace.mark('tick', self.sim.step_index)
+        behind_ns = now_ns - self.next_due_ns if self.next_due_ns else 0
+        self._schedule_next_tick(now_ns, behind_ns)
         if self.command_for_step != self.sim.step_index:
             self.counts['late'] += 1
+            if behind_ns > STALL_S * 1e9:
+                self.counts['late_while_stalled'] += 1
+            self.trace.mark('late', self.sim.step_index)
             self.steps_without_command += 1
         u = self.last_u
         if self.steps_without_command > self.p['hold_steps']:
@@ -270,6 +300,22 @@ class SimNode(Node):
                 self._publish_status(message='no command: failsafe')
         self._apply(u)
 
+    def _schedule_next_tick(self, now_ns: int, behind_ns: int) -> None:
+        """Realtime: when the next tick is due; a tick ``behind_ns`` late by ``rephase_after_s`` or
+        more restarts the period from ``now_ns`` (the timer's own phase would give the next state
+        only the rest of a period)."""
+        rephase_ns = self.p['rephase_after_s'] * 1e9
+        if not self.next_due_ns:
+            self.next_due_ns = now_ns + self.period_ns
+        elif rephase_ns > 0 and behind_ns >= rephase_ns:
+            self.tick_timer.reset()
+            self.counts['rephased'] += 1
+            self.next_due_ns = now_ns + self.period_ns
+        else:   # the timer keeps its phase and skips the periods it missed
+            self.next_due_ns += self.period_ns
+            if self.next_due_ns <= now_ns:
+                self.next_due_ns += ((now_ns - self.next_due_ns) // self.period_ns + 1) * self.period_ns
+
     # ------------------------------------------------------------------------------- status
     def period_jitter_us(self) -> dict[str, float]:
         """Realtime: the deviation of the tick intervals from the control period, as the
@@ -281,10 +327,16 @@ class SimNode(Node):
         return {'period_jitter_p99_us': round(float(np.percentile(dev, 99)), 1),
                 'period_jitter_max_us': round(float(dev.max()), 1)}
 
+    def _final_figures(self) -> dict[str, float]:
+        """The final status's extra figures: the period jitter (realtime) and this process's
+        garbage-collection pauses over the episode (``gc_control.GcPauses.summary``)."""
+        pauses = gc_control.process_pauses()
+        return {**self.period_jitter_us(), **(pauses.summary() if pauses is not None else {})}
+
     def _publish_status(self, message: str = '') -> None:
         values = {'step': self.sim.step_index, 'mode': self.p['mode'], 'done': self.done,
                   'reason': self.reason, **self.counts,
-                  **(self.period_jitter_us() if self.done else {})}
+                  **(self._final_figures() if self.done else {})}
         stamp = self.sim.step_index * self.period_ns
         self.pub_status.publish(conv.diagnostics_msg('t2s_sim', values, stamp, message=message))
 
@@ -296,8 +348,9 @@ class SimNode(Node):
         level(f'episode ended after {self.sim.step_index} steps: {reason}; counts {self.counts}')
 
     def close(self) -> None:
-        """Release the PyBullet client."""
+        """Release the PyBullet client; write the event trace (if ``T2S_TRACE_DIR``)."""
         self.sim.close()
+        self.trace.write()
 
 
 def main(args: list[str] | None = None) -> int:

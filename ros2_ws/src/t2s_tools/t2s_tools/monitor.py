@@ -99,10 +99,12 @@ class EpisodeMonitor(Node):
             for key in ('rejected_states', 'rejected_weights', 'safe_commands', 'weight_timeouts'):
                 if key in last:
                     out[key] = int(last[key])
-        for key in ('clipped', 'rejected', 'timeouts', 'late', 'failsafe'):
+        for key in ('clipped', 'rejected', 'timeouts', 'late', 'failsafe', 'late_while_stalled',
+                    'rephased'):
             if key in self.status:
                 out[f'sim_{key}'] = int(self.status[key])
-        for key in ('period_jitter_p99_us', 'period_jitter_max_us'):  # realtime, final status only
+        for key in ('period_jitter_p99_us', 'period_jitter_max_us',   # realtime, final status only
+                    'gc_full_collections', 'gc_max_ms', 'gc_long_pauses'):
             if key in self.status:
                 out[f'sim_{key}'] = float(self.status[key])
         return out

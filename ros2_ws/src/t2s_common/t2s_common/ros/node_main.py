@@ -27,9 +27,11 @@ from typing import Any, Callable, Iterable
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
+from rclpy.logging import get_logger
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 
+from t2s_common.ros import gc_control
 from t2s_common.ros.params import ParameterError
 
 #: Exit status of a node that refused to start because of a parameter.
@@ -143,9 +145,17 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'] | list[Callable[..., 
     nodes: list = []
     executor = None
     status = 0
+    frozen = False
+    pauses = None
     try:
         for make in factories:
             nodes.append(make() if requests is None else make(parameter_overrides=overrides))
+        # Everything built so far lives for the episode: out of the collector's sight
+        # (gc_control; a full collection of it would pause the loop for 20-65 ms).
+        if all(getattr(node, 'p', {}).get('gc_freeze', True) for node in nodes):
+            frozen = gc_control.freeze_heap() >= 0
+        pauses = gc_control.GcPauses(get_logger('gc').warning).install()
+        gc_control.set_process_pauses(pauses)
         # The C++ events executor: about half the per-callback overhead of SingleThreadedExecutor
         # (docs/performance.md, P1).
         executor = EventsExecutor()
@@ -154,6 +164,7 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'] | list[Callable[..., 
         while (rclpy.ok() and not stop.is_set()
                and not any(getattr(node, 'finished', False) for node in nodes)):
             executor.spin_once(timeout_sec=0.1 if requests is None else 0.02)
+            pauses.poll()
             if requests is not None and requests.end_requested():
                 break
     except ParameterError as exc:
@@ -179,6 +190,12 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'] | list[Callable[..., 
         if not _destroy_nodes(nodes, DESTROY_TIMEOUT_S, requests):
             status = STATUS_HUNG if status == 0 else status
         faulthandler.cancel_dump_traceback_later()
+        if pauses is not None:
+            pauses.remove()
+            gc_control.set_process_pauses(None)
+            get_logger('gc').info(f'over the episode: {pauses.summary()}')
+        if frozen:   # a served process: this episode's objects become collectable again
+            gc_control.thaw_heap()
     return status
 
 

@@ -1,7 +1,7 @@
 """CPU pinning, real-time scheduling and locked memory of a node process (realtime mode, issue 6
 target 4).
 
-Three parameters every node declares (:data:`SCHEDULING_PARAMS`):
+Four parameters every node declares (:data:`SCHEDULING_PARAMS`):
 
 * ``cpu_mask``: the CPUs the process may run on, as a ``taskset`` bit mask (``1`` = CPU 0,
   ``2`` = CPU 1, ``3`` = both); ``0`` (default) leaves the affinity alone. The realtime benchmark
@@ -14,6 +14,10 @@ Three parameters every node declares (:data:`SCHEDULING_PARAMS`):
 * ``lock_memory``: ``mlockall`` the process (current and future pages), so that no page it uses is
   reclaimed and faulted back in mid-loop. On this machine the kernel's proactive reclaim (DAMON)
   is active, and the simulator's resident size fell by 20 MB during a 5-minute realtime run.
+
+* ``gc_freeze``: ``true`` (default) freezes the Python heap once the node is built
+  (:mod:`t2s_common.ros.gc_control`), so the cyclic collector's rare full collections do not
+  pause the loop for tens of milliseconds. Applied by ``node_main``, not here.
 
 The CPU mask applies to every thread the process has when the node starts (rclpy's and the DDS
 threads); the real-time policy only to the thread that builds and spins the node, the one that runs
@@ -47,6 +51,8 @@ SCHEDULING_PARAMS = (
               lambda v: None if isinstance(v, int) and 0 <= v <= 99 else 'must be 0..99'),
     ParamSpec('lock_memory', False, 'mlockall the process (current and future pages): no page '
               'fault stalls on reclaimed pages (needs CAP_IPC_LOCK, else a warning)'),
+    ParamSpec('gc_freeze', True, 'after the node is built, freeze the Python heap out of the '
+              'garbage collector (gc.freeze): no 20-65 ms full-collection pauses mid-episode'),
 )
 
 #: mlockall(2) flags.
