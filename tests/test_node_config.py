@@ -113,7 +113,7 @@ BAD_VALUES = {
         'command_timeout_s': -2.0,
         'resend_period_s': 0.0, 'max_timeouts': 0, 'hold_steps': 0, 'slope': None,
         'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -1, 'realtime_priority': 100,
-        'lock_memory': None,
+        'lock_memory': None, 'gc_freeze': None, 'rephase_after_s': -0.005,
     },
     'controller_node': {
         'method': 'bogus', 'task': 'loop', 'mode': 'async', 'duration_s': -20.0,
@@ -122,17 +122,17 @@ BAD_VALUES = {
         'disturbance': 'wind', 'protocol': 'x',
         'amplitude': -1.0, 'period_s': -2.0, 'slope': None,
         'resync_after_s': 0.0, 'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -4,
-        'realtime_priority': -1, 'lock_memory': None,
+        'realtime_priority': -1, 'lock_memory': None, 'gc_freeze': None,
     },
     'learner_node': {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,
         'torch_threads': 0, 'wait_output_subscribers': -1, 'version_offset': -1,
         'gap_timeout_s': 0.0, 'cpu_mask': -2, 'realtime_priority': 1000,
-        'lock_memory': None,
+        'lock_memory': None, 'gc_freeze': None,
     },
 }
 #: Parameters whose check accepts every number (listed with None above): documented, not forgotten.
-UNCHECKED = {'slope', 'lock_memory'}
+UNCHECKED = {'slope', 'lock_memory', 'gc_freeze'}
 
 
 @pytest.mark.parametrize('node', list(NODES))

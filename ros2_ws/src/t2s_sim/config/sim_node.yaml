@@ -40,6 +40,8 @@ sim_node:
     max_timeouts: 5
     # realtime: steps to hold the last command before failsafe
     hold_steps: 5
+    # realtime: a tick at least this late (wall s) restarts the control period from itself, so the state it publishes still gets a full period before the next tick; 0 = phase-locked ticks (after a stall the next tick comes early, on the old phase)
+    rephase_after_s: 0.005
     # lower bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)
     thrust_min_n: 0.0563
     # upper bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)
@@ -50,3 +52,5 @@ sim_node:
     realtime_priority: 0
     # mlockall the process (current and future pages): no page fault stalls on reclaimed pages (needs CAP_IPC_LOCK, else a warning)
     lock_memory: false
+    # after the node is built, freeze the Python heap out of the garbage collector (gc.freeze): no 20-65 ms full-collection pauses mid-episode
+    gc_freeze: true

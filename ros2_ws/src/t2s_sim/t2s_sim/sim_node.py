@@ -58,6 +58,7 @@ from t2s_common.ros.trace import EventTrace
 STALL_S = 0.002
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
+from t2s_sim.tick_clock import TickClock
 
 NAN = float('nan')
 
@@ -129,7 +130,7 @@ class SimNode(Node):
         if p['mode'] == 'realtime':
             self.counts.update(late_while_stalled=0, rephased=0)
         self.tick_timer = None
-        self.next_due_ns = 0   # realtime: monotonic ns the next tick is due (0 before the first)
+        self.tick_clock = TickClock(self.period_ns, int(round(p['rephase_after_s'] * 1e9)))
         self.consecutive_timeouts = 0
         self.steps_without_command = 0
         self.command_for_step: int | None = None  # realtime: step the latest command answers
@@ -281,8 +282,10 @@ class SimNode(Node):
             self.tick_ns[self.n_ticks] = now_ns
             self.n_ticks += 1
         self.trace.mark('tick', self.sim.step_index)
-        behind_ns = now_ns - self.next_due_ns if self.next_due_ns else 0
-        self._schedule_next_tick(now_ns, behind_ns)
+        behind_ns, rephase = self.tick_clock.tick(now_ns)
+        if rephase:   # a stall: the state of this tick gets a full period
+            self.tick_timer.reset()
+            self.counts['rephased'] += 1
         if self.command_for_step != self.sim.step_index:
             self.counts['late'] += 1
             if behind_ns > STALL_S * 1e9:
@@ -299,22 +302,6 @@ class SimNode(Node):
                     f'the failsafe (hover thrust) from step {self.sim.step_index}')
                 self._publish_status(message='no command: failsafe')
         self._apply(u)
-
-    def _schedule_next_tick(self, now_ns: int, behind_ns: int) -> None:
-        """Realtime: when the next tick is due; a tick ``behind_ns`` late by ``rephase_after_s`` or
-        more restarts the period from ``now_ns`` (the timer's own phase would give the next state
-        only the rest of a period)."""
-        rephase_ns = self.p['rephase_after_s'] * 1e9
-        if not self.next_due_ns:
-            self.next_due_ns = now_ns + self.period_ns
-        elif rephase_ns > 0 and behind_ns >= rephase_ns:
-            self.tick_timer.reset()
-            self.counts['rephased'] += 1
-            self.next_due_ns = now_ns + self.period_ns
-        else:   # the timer keeps its phase and skips the periods it missed
-            self.next_due_ns += self.period_ns
-            if self.next_due_ns <= now_ns:
-                self.next_due_ns += ((now_ns - self.next_due_ns) // self.period_ns + 1) * self.period_ns
 
     # ------------------------------------------------------------------------------- status
     def period_jitter_us(self) -> dict[str, float]:
