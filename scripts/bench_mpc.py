@@ -18,9 +18,7 @@ Prints a summary, and with ``--json`` one JSON line (last line):
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -38,55 +36,10 @@ from t2s_controller.controller import Controller  # noqa: E402
 from t2s_controller.mpc import CACHE_ENV, MpcConfig, stage_step  # noqa: E402
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state  # noqa: E402
 
-
-def stats_ms(values_ms: np.ndarray) -> dict:
-    """Median, p99, mean and max of a sample of times (ms)."""
-    v = np.asarray(values_ms, dtype=float)
-    return {'median_ms': float(np.median(v)), 'p99_ms': float(np.percentile(v, 99)),
-            'mean_ms': float(v.mean()), 'max_ms': float(v.max()), 'n': int(v.size)}
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 
 
-def steal_s() -> float | None:
-    """CPU time the hypervisor took from this virtual machine since boot, all CPUs (s; the
-    ``steal`` column of /proc/stat), or None where there is no such figure."""
-    try:
-        with open('/proc/stat') as fh:
-            fields = fh.readline().split()
-        return int(fields[8]) / os.sysconf('SC_CLK_TCK')
-    except (OSError, IndexError, ValueError):
-        return None
-
-
-def machine_end(machine: dict) -> None:
-    """Add the load average at the end and the CPU time stolen by the hypervisor during the run
-    (``steal_s``, over all CPUs; a noisy neighbour slows every figure) to ``machine``."""
-    machine['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
-    now = steal_s()
-    if now is not None and machine.get('steal_s_at_start') is not None:
-        machine['steal_s'] = round(now - machine.pop('steal_s_at_start'), 2)
-
-
-def report_end(out: dict, as_json: bool) -> None:
-    """Close a benchmark's output: the load average at the end, and the JSON line if asked."""
-    machine_end(out['machine'])
-    print(f"load average {out['machine']['loadavg']} -> {out['machine']['loadavg_end']} on "
-          f"{out['machine']['cores']} x {out['machine']['cpu']}; CPU time stolen by the "
-          f"hypervisor during the run: {out['machine'].get('steal_s')} s")
-    if as_json:
-        print(json.dumps(out))
-
-
-def machine_info() -> dict:
-    """CPU model, core count and load average (the figures are only comparable with these)."""
-    model = platform.processor()
-    try:
-        with open('/proc/cpuinfo') as fh:
-            model = next(line.split(':', 1)[1].strip() for line in fh if line.startswith('model name'))
-    except (OSError, StopIteration):
-        pass
-    return {'cpu': model, 'cores': os.cpu_count(), 'loadavg': [round(x, 2) for x in os.getloadavg()],
-            'python': platform.python_version(), 'casadi': ca.__version__,
-            'steal_s_at_start': steal_s()}
 
 
 def closed_loop(method: MethodConfig, steps: int, seed: int, task: str = 'stabilization',

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 
-from bench_mpc import machine_end, machine_info, stats_ms  # noqa: E402
+from bench_machine import machine_end, machine_info, stats_ms  # noqa: E402
 from bench_stack import instrumented_run  # noqa: E402
 
 PERIOD_NS = 20_000_000

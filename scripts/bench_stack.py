@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 import run_stack  # noqa: E402
-from bench_mpc import machine_info, report_end  # noqa: E402
+from bench_machine import machine_info, report_end  # noqa: E402
 from t2s_common.core.methods import load_method, required_versions  # noqa: E402
 
 
