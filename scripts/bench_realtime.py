@@ -102,10 +102,11 @@ def main(argv: list[str] | None = None) -> int:
 
     out.update({
         'deadline_misses': int(s.get('sim_late', -1)),
-        # ... of which at a tick that was itself > 2 ms behind: the simulator, the loop's
-        # highest-priority thread, was not running either (a stall of the CPU).
+        # ... of which while the simulator, the loop's highest-priority thread, was stalled too:
+        # its tick > 2 ms behind, or the state published < 18 ms before the tick (sim_node).
         'deadline_misses_while_stalled': int(s.get('sim_late_while_stalled', -1)),
         'rephased_ticks': int(s.get('sim_rephased', -1)),
+        'early_ticks_skipped': int(s.get('sim_early_ticks', -1)),
         'deadline_misses_seen_by_monitor': late_seen,
         'commands_not_seen': missing,
         # The control period as the plant sees it: the simulator's own tick times.

@@ -177,10 +177,12 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
 
 def test_a_stall_of_the_machine_restarts_the_realtime_period(harness):
     """SIGSTOP of the simulator and the controller together stands for a stall of their CPU (the
-    hypervisor not running it): the simulator's next tick is late, restarts the period from
-    itself (``rephased``), and the episode goes on; the stall shows in the period jitter."""
+    hypervisor not running it): the simulator's next tick is late, and when the old phase leaves
+    the state it publishes less than 15 ms (``rephase_after_s`` 5 ms: 3 stalls in 4 on average)
+    the period restarts from it (``rephased``); the episode goes on; the stall shows in the
+    period jitter. (8 stalls: fewer than 2 rephased ones has a chance of ~4e-4.)"""
     h = harness
-    duration_s, stall_s, stalls = 6.0, 0.08, 3
+    duration_s, stall_s, stalls = 8.0, 0.08, 8
     watch = Watch.on(h.node)
     h.start('controller', 'controller_node.py', {'method': 'nominal', 'mode': 'realtime',
                                                  'duration_s': duration_s})
@@ -191,7 +193,7 @@ def test_a_stall_of_the_machine_restarts_the_realtime_period(harness):
                                    'wait_subscribers': 1})
     pids = [h.child('sim').proc.pid, h.child('controller').proc.pid]
     for k in range(stalls):
-        h.wait_for(lambda: watch.mpc_step() >= 50 * (k + 1), 60.0, f'step {50 * (k + 1)}')
+        h.wait_for(lambda: watch.mpc_step() >= 40 * (k + 1), 60.0, f'step {40 * (k + 1)}')
         for pid in pids:
             os.kill(pid, signal.SIGSTOP)
         time.sleep(stall_s)
@@ -199,7 +201,7 @@ def test_a_stall_of_the_machine_restarts_the_realtime_period(harness):
             os.kill(pid, signal.SIGCONT)
     h.wait_for(lambda: watch.done, 60.0, 'the end of the episode')
     assert watch.status['reason'] == 'duration_reached'
-    assert int(watch.status['rephased']) >= stalls, watch.status
+    assert int(watch.status['rephased']) >= 2, watch.status
     assert float(watch.status['period_jitter_max_us']) >= 0.5 * stall_s * 1e6, watch.status
     assert int(watch.status['late_while_stalled']) <= int(watch.status['late'])
 

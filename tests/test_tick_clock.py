@@ -1,38 +1,61 @@
 """The realtime simulator's tick schedule (t2s_sim.tick_clock): phase kept, restarted after a stall."""
-from t2s_sim.tick_clock import TickClock
+from t2s_sim.tick_clock import Tick, TickClock
 
 P = 20_000_000
+MS = 1_000_000
 
 
-def test_on_time_ticks_keep_the_phase_and_are_not_behind():
-    c = TickClock(P, rephase_ns=5_000_000)
-    assert c.tick(1_000) == (0, False)
+def test_on_time_ticks_keep_the_phase():
+    c = TickClock(P, rephase_ns=5 * MS)
+    assert c.tick(1_000) == Tick(False, 0, 0)
     for k in range(1, 5):
-        behind, rephase = c.tick(1_000 + k * P + 300_000)   # 0.3 ms of wake-up jitter
-        assert (behind, rephase) == (300_000, False)
+        assert not c.published(1_000 + (k - 1) * P + MS)          # 1 ms to step and publish
+        tick = c.tick(1_000 + k * P + 300_000)                   # 0.3 ms of wake-up jitter
+        assert tick == Tick(False, 300_000, P - MS + 300_000)
     assert c.next_due_ns == 1_000 + 5 * P
 
 
-def test_a_stalled_tick_restarts_the_period_from_itself():
-    c = TickClock(P, rephase_ns=5_000_000)
+def test_a_state_published_after_a_stall_gets_a_full_period():
+    c = TickClock(P, rephase_ns=5 * MS)
     c.tick(0)
-    now = P + 63_000_000           # a 63 ms stall
-    assert c.tick(now) == (63_000_000, True)
-    assert c.next_due_ns == now + P   # the state of this tick gets a full period
-    assert c.tick(now + P) == (0, False)
+    c.published(MS)
+    tick = c.tick(P + 75 * MS)                       # a 75 ms stall before the tick
+    assert tick.behind_ns == 75 * MS and not tick.early
+    assert c.next_due_ns == 5 * P                    # the old phase: 5 ms away
+    assert c.published(P + 76 * MS)                  # the state would get only 4 ms
+    assert c.next_due_ns == P + 76 * MS + P
+    assert c.tick(5 * P).early                       # the stale wake-up on the old phase
+    tick = c.tick(P + 76 * MS + P)
+    assert tick == Tick(False, 0, P)
 
 
-def test_lateness_below_the_threshold_keeps_the_phase():
-    c = TickClock(P, rephase_ns=5_000_000)
+def test_after_a_stall_the_old_phase_is_kept_when_it_leaves_enough_of_a_period():
+    c = TickClock(P, rephase_ns=5 * MS)
     c.tick(0)
-    assert c.tick(P + 4_999_999) == (4_999_999, False)
-    assert c.next_due_ns == 2 * P
+    c.tick(P + 63 * MS)                              # next due on the old phase: 5P
+    assert not c.published(P + 64 * MS)              # 16 ms left
+    assert c.next_due_ns == 5 * P
+
+
+def test_a_stall_inside_the_tick_restarts_the_period_too():
+    c = TickClock(P, rephase_ns=5 * MS)
+    c.tick(0)
+    assert c.published(22 * MS)                      # stepping took 22 ms: past the due time
+    assert c.next_due_ns == 22 * MS + P
+
+
+def test_a_small_loss_keeps_the_phase():
+    c = TickClock(P, rephase_ns=5 * MS)
+    c.tick(0)
+    assert not c.published(4 * MS)                   # 16 ms left: within the 5 ms allowance
+    assert c.next_due_ns == P
 
 
 def test_without_rephasing_the_missed_periods_are_skipped_on_the_old_phase():
     c = TickClock(P, rephase_ns=0)
     c.tick(0)
-    assert c.tick(P + 63_000_000) == (63_000_000, False)
-    # due times 2P, 3P, 4P have passed: the next one is 5P, only 17 ms after this late tick
+    assert c.tick(P + 63 * MS) == Tick(False, 63 * MS, 0)
+    assert not c.published(P + 64 * MS)
+    # due times 2P, 3P, 4P have passed: the next one is 5P, only 16 ms after that state
     assert c.next_due_ns == 5 * P
-    assert c.tick(5 * P) == (0, False)
+    assert c.tick(5 * P) == Tick(False, 0, 16 * MS)

@@ -13,12 +13,13 @@ Modes (parameter ``mode``):
   held (zero-order hold; an older one than that held is ignored). A command for state k that has not
   arrived when step k is taken counts as late; after ``hold_steps`` steps without any new command the
   failsafe command is applied (logged, status published) until commands come again (logged).
-  A tick that comes ``rephase_after_s`` or more after its due time (the process did not run: a
-  stall of the machine) restarts the period from itself (counted as ``rephased``): the controller
-  gets a full period for the state that tick publishes, instead of the rest of a period on the old
-  phase. A late command at a tick that was itself more than :data:`STALL_S` behind is also
-  counted as ``late_while_stalled``: the simulator, the highest-priority thread of the loop, was
-  not running either.
+  A state published with more than ``rephase_after_s`` of its period lost (the process did not
+  run on time: a stall of the machine) restarts the period from its publication (counted as
+  ``rephased``; the timer's stale wake-up on the old phase is skipped, ``early_ticks``): the
+  controller gets a full period for that state, instead of the rest of a period on the old phase
+  (``t2s_sim.tick_clock``). A late command is also counted as ``late_while_stalled`` when the
+  simulator itself, the loop's highest-priority thread, was stalled: its tick more than
+  :data:`STALL_S` behind, or the state published less than a period minus :data:`STALL_S` before.
 
 After every step the command actually applied (after clipping or failsafe) is published on
 ``/t2s/sim/applied_cmd`` with the stamp of the step it was applied over: the learner trains on it.
@@ -93,10 +94,10 @@ PARAMS = (
               positive),
     ParamSpec('max_timeouts', 5, 'lockstep: consecutive timeouts that end the episode', positive),
     ParamSpec('hold_steps', 5, 'realtime: steps to hold the last command before failsafe', positive),
-    ParamSpec('rephase_after_s', 0.005, 'realtime: a tick at least this late (wall s) restarts the '
-              'control period from itself, so the state it publishes still gets a full period '
-              'before the next tick; 0 = phase-locked ticks (after a stall the next tick comes '
-              'early, on the old phase)', non_negative),
+    ParamSpec('rephase_after_s', 0.005, 'realtime: a state published with more than this (wall s) '
+              'of its period lost (a stall) restarts the control period from its publication, so '
+              'the controller still gets a full period for it; 0 = phase-locked ticks (after a '
+              'stall the next tick comes early, on the old phase)', non_negative),
     *thrust_bound_specs('the plant\'s actuator limits (commands are clipped to them)'),
     *SCHEDULING_PARAMS,
 )
@@ -128,7 +129,7 @@ class SimNode(Node):
         self.last_u = self.failsafe_u.copy()
         self.counts = {'clipped': 0, 'rejected': 0, 'timeouts': 0, 'late': 0, 'failsafe': 0}
         if p['mode'] == 'realtime':
-            self.counts.update(late_while_stalled=0, rephased=0)
+            self.counts.update(late_while_stalled=0, rephased=0, early_ticks=0)
         self.tick_timer = None
         self.tick_clock = TickClock(self.period_ns, int(round(p['rephase_after_s'] * 1e9)))
         self.consecutive_timeouts = 0
@@ -245,6 +246,9 @@ class SimNode(Node):
         self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
         self.t_wait_start = self.t_last_publish = time.monotonic()
         self.trace.mark('state_out', self.sim.step_index)
+        if self.tick_clock.published(time.monotonic_ns()) and self.tick_timer is not None:
+            self.tick_timer.reset()   # a stall: this state still gets a full period
+            self.counts['rephased'] += 1
 
     def _lockstep_advance(self) -> None:
         u, self.pending_u = self.pending_u, None
@@ -278,17 +282,18 @@ class SimNode(Node):
         if self.done:
             return
         now_ns = time.monotonic_ns()
+        tick = self.tick_clock.tick(now_ns)
+        if tick.early:   # the old phase of a timer that was just reset
+            self.counts['early_ticks'] += 1
+            return
         if self.n_ticks < self.tick_ns.size:
             self.tick_ns[self.n_ticks] = now_ns
             self.n_ticks += 1
         self.trace.mark('tick', self.sim.step_index)
-        behind_ns, rephase = self.tick_clock.tick(now_ns)
-        if rephase:   # a stall: the state of this tick gets a full period
-            self.tick_timer.reset()
-            self.counts['rephased'] += 1
         if self.command_for_step != self.sim.step_index:
             self.counts['late'] += 1
-            if behind_ns > STALL_S * 1e9:
+            if (tick.behind_ns > STALL_S * 1e9
+                    or tick.window_ns < self.period_ns - STALL_S * 1e9):
                 self.counts['late_while_stalled'] += 1
             self.trace.mark('late', self.sim.step_index)
             self.steps_without_command += 1

@@ -4,38 +4,68 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
+@dataclass(frozen=True)
+class Tick:
+    """What :meth:`TickClock.tick` makes of one timer callback.
+
+    Attributes:
+        early: the tick came before its due time (by more than a quarter period): a stale
+            wake-up of a timer that was just reset; the caller takes no step.
+        behind_ns: how far after its due time the tick came (ns; negative if early).
+        window_ns: time since the state this tick's step answers was published (ns; 0 before
+            the first publish): the time the controller had.
+    """
+
+    early: bool
+    behind_ns: int
+    window_ns: int
+
+
 @dataclass
 class TickClock:
-    """The due times of a periodic tick that restarts its period after a stalled tick.
+    """The due times of the realtime simulator's ticks.
 
-    A periodic timer keeps its phase: after a stall it fires once, late, and then on the old
-    phase, so the state that late tick publishes gets only the rest of a period before the next
-    tick takes a step with (or without) its command. ``TickClock`` follows that phase, except
-    that a tick ``rephase_ns`` or more behind restarts the period from itself (the caller resets
-    its timer then).
+    A periodic timer keeps its phase: after a stall it fires once, late, then on the old phase,
+    so the state published by the late tick gets only the rest of a period before the next tick
+    steps with (or without) its command. ``TickClock`` follows that phase, except that a state
+    published with less than ``period_ns - rephase_ns`` left before the next due time restarts
+    the period from its publication (:meth:`published` says so; the caller resets its timer).
+    A timer's stale wake-up on the old phase is then :attr:`Tick.early` and skipped.
 
     Attributes:
         period_ns: the control period (ns).
-        rephase_ns: lateness (ns) from which a tick restarts the period; 0 = never.
+        rephase_ns: how much of a period a state may lose before the period restarts (ns);
+            0 = never (phase-locked ticks).
         next_due_ns: when the next tick is due (monotonic ns; 0 before the first tick).
+        published_ns: when the last state was published (monotonic ns; 0 before).
     """
 
     period_ns: int
     rephase_ns: int = 0
     next_due_ns: int = 0
+    published_ns: int = 0
 
-    def tick(self, now_ns: int) -> tuple[int, bool]:
-        """A tick taken at ``now_ns``: returns (how far behind its due time it is in ns, whether it
-        restarts the period - the caller must then reset its timer to fire one period from now)."""
+    def tick(self, now_ns: int) -> Tick:
+        """A timer callback at ``now_ns``: early (skip it) or a step, and how late it is."""
+        window = now_ns - self.published_ns if self.published_ns else 0
         if not self.next_due_ns:
             self.next_due_ns = now_ns + self.period_ns
-            return 0, False
-        behind_ns = now_ns - self.next_due_ns
-        if self.rephase_ns > 0 and behind_ns >= self.rephase_ns:
-            self.next_due_ns = now_ns + self.period_ns
-            return behind_ns, True
-        # the timer keeps its phase and skips the periods it missed
+            return Tick(False, 0, window)
+        behind = now_ns - self.next_due_ns
+        if behind < -(self.period_ns // 4):
+            return Tick(True, behind, window)
+        # the phase is kept; periods that passed without a tick are skipped
         self.next_due_ns += self.period_ns
         if self.next_due_ns <= now_ns:
             self.next_due_ns += ((now_ns - self.next_due_ns) // self.period_ns + 1) * self.period_ns
-        return behind_ns, False
+        return Tick(False, behind, window)
+
+    def published(self, now_ns: int) -> bool:
+        """The state of the next step was published at ``now_ns``; returns whether that restarts
+        the period (the caller must reset its timer to fire one period from now)."""
+        self.published_ns = now_ns
+        if (self.rephase_ns > 0 and self.next_due_ns
+                and self.next_due_ns - now_ns < self.period_ns - self.rephase_ns):
+            self.next_due_ns = now_ns + self.period_ns
+            return True
+        return False
