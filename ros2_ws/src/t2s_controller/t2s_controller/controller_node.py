@@ -115,7 +115,7 @@ class ControllerNode(Node):
         self.gate = StateGate(self.period_ns, self.n_steps, self.lockstep, p['resync_after_s'])
         self.pending: tuple[np.ndarray, int, int] | None = None  # (x, stamp_ns, step)
         self.pending_since = 0.0
-        self.last_cmd: JointState | None = None
+        self.last_cmd: bytes | None = None   # serialized JointState (conversions.command_to_wire)
         self.answered: tuple[int, int] | None = None  # (stamp_ns, step) of the last solve
         self.faults = FaultLog(self.get_logger())
         self.trace = EventTrace('controller')   # T2S_TRACE_DIR: states in, solves, commands out
@@ -153,13 +153,15 @@ class ControllerNode(Node):
         if not self.core.ready(0):
             return
         self.startup_timer.cancel()
-        self.sub_state = self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
+        # raw: the serialized states, decoded without rclpy's message objects (conversions)
+        self.sub_state = self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM,
+                                                  raw=True)
         self.get_logger().info('ready: taking states')
 
     # ------------------------------------------------------------------------------ inputs
-    def _on_state(self, msg: Odometry) -> None:
+    def _on_state(self, data: bytes) -> None:
         try:
-            x, stamp_ns = conv.msg_to_state(msg)
+            x, stamp_ns = conv.wire_to_state(data)
         except ValueError as exc:
             self._reject_state(str(exc))
             return
@@ -243,7 +245,7 @@ class ControllerNode(Node):
             self.faults.report(f'step {step}: MPC failed (status {result.status}, '
                                f'{result.qp_status}); publishing the safe command, the next step '
                                'starts cold', level='error')
-        cmd = conv.command_to_msg(result.u, stamp_ns)
+        cmd = conv.command_to_wire(result.u, stamp_ns)
         self.trace.mark('resolved' if resolved else 'solved', step)
         self.pub_cmd.publish(cmd)
         self.trace.mark('cmd_out', step)
@@ -251,7 +253,7 @@ class ControllerNode(Node):
         self.gate.answered(time.monotonic())
         if not resolved:
             ref = self.core.reference.state(stamp_ns * 1e-9)
-            self.pub_ref.publish(conv.point_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
+            self.pub_ref.publish(conv.point_to_wire(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
         values = {'step': step, 'resolved': resolved, 'solve_ms': result.solve_ms,
                   'status': result.status,
                   'qp_status': result.qp_status, **{f'{k}_version': v for k, v in
@@ -260,8 +262,8 @@ class ControllerNode(Node):
                   'updates_stopped': self.core.updates_stopped,
                   'applied': ','.join(f'{a.set_name}:{a.version}' for a in applied), **self.counts,
                   **({'apply_wall_ns': solved_wall_ns} if applied else {})}
-        self.pub_diag.publish(conv.diagnostics_msg('t2s_controller', values, stamp_ns,
-                                                   level=0 if result.status == 0 else 2))
+        self.pub_diag.publish(conv.diagnostics_to_wire('t2s_controller', values, stamp_ns,
+                                                       level=0 if result.status == 0 else 2))
 
     def close(self) -> None:
         """End of the episode: write the event trace (if ``T2S_TRACE_DIR``)."""

@@ -104,8 +104,10 @@ class LearnerNode(Node):
             return
         self.startup_timer.cancel()
         self.subscribed = True
-        self.create_subscription(JointState, topics.APPLIED_CMD, self._on_command, BUFFERED)
-        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
+        # raw: the serialized messages, decoded without rclpy's message objects (conversions)
+        self.create_subscription(JointState, topics.APPLIED_CMD, self._on_command, BUFFERED,
+                                 raw=True)
+        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED, raw=True)
         self.create_timer(0.05, self._consume, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info('ready: taking states and commands')
 
@@ -113,11 +115,11 @@ class LearnerNode(Node):
         step, rem = divmod(stamp_ns, self.period_ns)
         return int(step) if rem == 0 and step >= 0 else None
 
-    def _on_state(self, msg: Odometry) -> None:
-        self._take('state', conv.msg_to_state, msg, self.states)
+    def _on_state(self, data: bytes) -> None:
+        self._take('state', conv.wire_to_state, data, self.states)
 
-    def _on_command(self, msg: JointState) -> None:
-        self._take('command', conv.msg_to_command, msg, self.commands)
+    def _on_command(self, data: bytes) -> None:
+        self._take('command', conv.wire_to_command, data, self.commands)
 
     def _take(self, kind: str, parse, msg, store: dict[int, np.ndarray]) -> None:
         """Parse a state or command, check its stamp, keep the first one per step, consume."""

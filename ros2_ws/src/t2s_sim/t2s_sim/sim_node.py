@@ -155,7 +155,9 @@ class SimNode(Node):
         self.pub_dist = self.create_publisher(Vector3Stamped, topics.DISTURBANCE, STREAM)
         self.pub_applied = self.create_publisher(JointState, topics.APPLIED_CMD, STREAM)
         self.pub_status = self.create_publisher(DiagnosticArray, topics.SIM_STATUS, LATCHED)
-        self.sub_cmd = self.create_subscription(JointState, topics.CMD, self._on_command, STREAM)
+        # raw: the serialized commands, decoded without rclpy's message objects (conversions)
+        self.sub_cmd = self.create_subscription(JointState, topics.CMD, self._on_command, STREAM,
+                                                raw=True)
         self.get_logger().info(
             f'{p["mode"]} episode: seed {p["seed"]}, {p["disturbance"]} ({p["protocol"]}), '
             f'{self.n_steps} steps, physics {p["physics_rate_hz"]:g} Hz, x0 {np.round(x0, 4).tolist()}')
@@ -184,9 +186,9 @@ class SimNode(Node):
                          f'subscribers after {self.p["startup_timeout_s"]} s')
 
     # ------------------------------------------------------------------------------ commands
-    def _on_command(self, msg: JointState) -> None:
+    def _on_command(self, data: bytes) -> None:
         try:
-            u, stamp_ns = conv.msg_to_command(msg)
+            u, stamp_ns = conv.wire_to_command(data)
         except ValueError as exc:
             self._reject(str(exc))
             return
@@ -228,9 +230,9 @@ class SimNode(Node):
                 f'command {np.round(u, 4).tolist()} N out of [{self.plant.thrust_min_n}, '
                 f'{self.plant.thrust_max_n}] N: clipped to {np.round(result.applied_u, 4).tolist()}')
         stamp = result.step * self.period_ns
-        self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp))
-        self.pub_dist.publish(conv.disturbance_msg(result.a_w, result.a_w_deterministic,
-                                                   result.mass_kg, stamp))
+        self.pub_applied.publish(conv.command_to_wire(result.applied_u, stamp))
+        self.pub_dist.publish(conv.disturbance_to_wire(result.a_w, result.a_w_deterministic,
+                                                       result.mass_kg, stamp))
         if self.sim.step_index >= self.n_steps:
             self.done = True
             self.reason = 'duration_reached'
@@ -242,8 +244,8 @@ class SimNode(Node):
 
     def _publish_step(self) -> None:
         stamp = self.sim.step_index * self.period_ns
-        self.pub_clock.publish(conv.clock_msg(stamp))
-        self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
+        self.pub_clock.publish(conv.clock_to_wire(stamp))
+        self.pub_state.publish(conv.state_to_wire(self.sim.state(), stamp))
         self.t_wait_start = self.t_last_publish = time.monotonic()
         self.trace.mark('state_out', self.sim.step_index)
         if self.tick_clock.published(time.monotonic_ns()) and self.tick_timer is not None:
@@ -275,7 +277,7 @@ class SimNode(Node):
             self._apply(self.failsafe_u)
         elif now - self.t_last_publish > self.p['resend_period_s']:
             stamp = self.sim.step_index * self.period_ns
-            self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
+            self.pub_state.publish(conv.state_to_wire(self.sim.state(), stamp))
             self.t_last_publish = now
 
     def _realtime_tick(self) -> None:

@@ -1,7 +1,15 @@
-"""Message <-> array conversions, one place per message type (docs/interfaces.md)."""
+"""Message <-> array conversions, one place per message type (docs/interfaces.md).
+
+The per-step messages also have a serialized form (``*_to_wire`` / ``wire_to_*``, bytes for
+``Publisher.publish`` and raw subscriptions; :mod:`t2s_common.ros.wire`): the same bytes rclpy
+would write, without building the message objects. ``wire_to_*`` of bytes in any other layout
+falls back to rclpy's deserialization and the message conversion, so they accept and refuse
+exactly what ``msg_to_*`` does.
+"""
 from __future__ import annotations
 
 import array
+import functools
 import math
 
 import numpy as np
@@ -11,12 +19,14 @@ from geometry_msgs.msg import PointStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from t2s_common.core import topics
 from t2s_common.core.model import (NU, NX, InputIdx, StateIdx, pitch_to_quaternion,
                                    quaternion_to_pitch)
 from t2s_common.core.residual import WeightSet
+from t2s_common.ros.wire import FixedWire, encode_diagnostics
 
 COMMAND_NAMES = ('T1', 'T2')
 
@@ -57,16 +67,22 @@ def msg_to_state(msg: Odometry) -> tuple[np.ndarray, int]:
     if msg.header.frame_id != topics.WORLD_FRAME:
         raise ValueError(f'state frame_id {msg.header.frame_id!r} is not {topics.WORLD_FRAME!r}')
     q = msg.pose.pose.orientation
+    p, v, w = msg.pose.pose.position, msg.twist.twist.linear, msg.twist.twist.angular
+    return _state(p.x, p.z, q.x, q.y, q.z, q.w, v.x, v.z, w.y), time_to_ns(msg.header.stamp)
+
+
+def _state(px: float, pz: float, qx: float, qy: float, qz: float, qw: float, vx: float, vz: float,
+           wy: float) -> np.ndarray:
     x = np.empty(NX)
-    x[StateIdx.X] = msg.pose.pose.position.x
-    x[StateIdx.Z] = msg.pose.pose.position.z
-    x[StateIdx.PHI] = quaternion_to_pitch(q.y, q.w)
-    x[StateIdx.VX] = msg.twist.twist.linear.x
-    x[StateIdx.VZ] = msg.twist.twist.linear.z
-    x[StateIdx.VPHI] = msg.twist.twist.angular.y
-    if not np.all(np.isfinite(x)) or not math.isfinite(q.x + q.y + q.z + q.w):
+    x[StateIdx.X] = px
+    x[StateIdx.Z] = pz
+    x[StateIdx.PHI] = quaternion_to_pitch(qy, qw)
+    x[StateIdx.VX] = vx
+    x[StateIdx.VZ] = vz
+    x[StateIdx.VPHI] = wy
+    if not np.all(np.isfinite(x)) or not math.isfinite(qx + qy + qz + qw):
         raise ValueError('state contains NaN or Inf')
-    return x, time_to_ns(msg.header.stamp)
+    return x
 
 
 def command_to_msg(u: np.ndarray, stamp_ns: int) -> JointState:
@@ -154,3 +170,110 @@ def msg_to_weights(msg: Float32MultiArray) -> WeightSet:
     data = np.frombuffer(bytes(msg.data), dtype=np.float32) if isinstance(msg.data, array.array) \
         else np.asarray(msg.data, dtype=np.float32)
     return WeightSet.from_layout([(d.label, d.size, d.stride) for d in msg.layout.dim], data)
+
+
+# ------------------------------------------------------------------------------ serialized forms
+_STAMP = (('header.stamp.sec', 'i'), ('header.stamp.nanosec', 'I'))
+
+
+def _split_ns(stamp_ns: int) -> tuple[int, int]:
+    return int(stamp_ns // 1_000_000_000), int(stamp_ns % 1_000_000_000)
+
+
+@functools.cache
+def _state_wire() -> FixedWire:
+    return FixedWire(state_to_msg(np.zeros(NX), 0), _STAMP + (
+        ('pose.pose.position.x', 'd'), ('pose.pose.position.z', 'd'),
+        ('pose.pose.orientation.y', 'd'), ('pose.pose.orientation.w', 'd'),
+        ('twist.twist.linear.x', 'd'), ('twist.twist.linear.z', 'd'),
+        ('twist.twist.angular.y', 'd')))
+
+
+@functools.cache
+def _command_wire() -> FixedWire:
+    return FixedWire(command_to_msg(np.zeros(NU), 0), _STAMP + (('effort[0]', 'd'),
+                                                                ('effort[1]', 'd')))
+
+
+@functools.cache
+def _point_wire() -> FixedWire:
+    return FixedWire(point_msg(0.0, 0.0, 0), _STAMP + (('point.x', 'd'), ('point.z', 'd')))
+
+
+@functools.cache
+def _disturbance_wire() -> FixedWire:
+    return FixedWire(disturbance_msg(0.0, 0.0, 0.0, 0), _STAMP + (
+        ('vector.x', 'd'), ('vector.y', 'd'), ('vector.z', 'd')))
+
+
+@functools.cache
+def _clock_wire() -> FixedWire:
+    return FixedWire(clock_msg(0), (('clock.sec', 'i'), ('clock.nanosec', 'I')))
+
+
+def state_to_wire(x: np.ndarray, stamp_ns: int) -> bytes:
+    """:func:`state_to_msg`, serialized."""
+    _, qy, _, qw = pitch_to_quaternion(x[StateIdx.PHI])
+    return _state_wire().encode(*_split_ns(stamp_ns), float(x[StateIdx.X]), float(x[StateIdx.Z]),
+                                float(qy), float(qw), float(x[StateIdx.VX]),
+                                float(x[StateIdx.VZ]), float(x[StateIdx.VPHI]))
+
+
+def wire_to_state(data: bytes) -> tuple[np.ndarray, int]:
+    """:func:`msg_to_state` of a serialized Odometry (raises ValueError as it does)."""
+    fields = _state_wire().decode(data)
+    if fields is None:
+        return msg_to_state(_deserialize(data, Odometry))
+    sec, nsec, px, pz, qy, qw, vx, vz, wy = fields
+    return _state(px, pz, 0.0, qy, 0.0, qw, vx, vz, wy), sec * 1_000_000_000 + nsec
+
+
+def command_to_wire(u: np.ndarray, stamp_ns: int) -> bytes:
+    """:func:`command_to_msg`, serialized."""
+    return _command_wire().encode(*_split_ns(stamp_ns), float(u[InputIdx.T1]),
+                                  float(u[InputIdx.T2]))
+
+
+def wire_to_command(data: bytes) -> tuple[np.ndarray, int]:
+    """:func:`msg_to_command` of a serialized JointState (raises ValueError as it does)."""
+    fields = _command_wire().decode(data)
+    if fields is None:
+        return msg_to_command(_deserialize(data, JointState))
+    sec, nsec, t1, t2 = fields
+    effort = np.empty(NU)
+    effort[InputIdx.T1], effort[InputIdx.T2] = t1, t2
+    if not np.all(np.isfinite(effort)):
+        raise ValueError('command contains NaN or Inf')
+    return effort, sec * 1_000_000_000 + nsec
+
+
+def point_to_wire(x: float, z: float, stamp_ns: int) -> bytes:
+    """:func:`point_msg`, serialized."""
+    return _point_wire().encode(*_split_ns(stamp_ns), float(x), float(z))
+
+
+def disturbance_to_wire(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -> bytes:
+    """:func:`disturbance_msg`, serialized."""
+    return _disturbance_wire().encode(*_split_ns(stamp_ns), float(a_w), float(a_w_det),
+                                      float(mass_kg))
+
+
+def clock_to_wire(stamp_ns: int) -> bytes:
+    """:func:`clock_msg`, serialized."""
+    return _clock_wire().encode(*_split_ns(stamp_ns))
+
+
+def diagnostics_to_wire(name: str, values: dict, stamp_ns: int, level: int = 0,
+                        message: str = '') -> bytes:
+    """:func:`diagnostics_msg`, serialized."""
+    return encode_diagnostics(name, {str(k): _fmt(v) for k, v in values.items()},
+                              *_split_ns(stamp_ns), level=level, message=message,
+                              hardware_id='t2s')
+
+
+def _deserialize(data: bytes, msg_type):
+    """rclpy's deserialization; bytes it cannot read are a ValueError like any malformed message."""
+    try:
+        return deserialize_message(data, msg_type)
+    except Exception as exc:  # rclpy raises a bare RuntimeError / _rclpy.RCLError
+        raise ValueError(f'undecodable {msg_type.__name__} ({len(data)} bytes): {exc}') from exc
