@@ -10,14 +10,16 @@ recorder, ``ros2 topic echo``) receives the usual message, since the bytes are t
 * :class:`FixedWire`: a message type whose per-step fields are fixed-size numbers (the strings and
   sequence lengths stay those of a template). The field offsets are not written down: they are
   found by serializing the template with rclpy with two different values in each field, so the
-  layout is rclpy's own. :meth:`FixedWire.decode` returns None for bytes that are not of the
+  layout is rclpy's own. Alignment padding (:func:`padding_positions`), which rmw_fastrtps leaves
+  uninitialised, is written as zeros and ignored when reading. :meth:`FixedWire.decode` returns None for bytes that are not of the
   template's layout (another frame id, a non-zero covariance, a wrong-sized effort...): the caller
   then deserializes them with rclpy and converts them as before, so bad input is judged exactly as
   for a typed subscription.
 * :func:`encode_diagnostics`: a one-status ``diagnostic_msgs/DiagnosticArray`` (strings of any
   length), written field by field in CDR.
 
-``tests/test_wire.py`` checks every encoder byte for byte against ``rclpy.serialization``.
+``tests/test_wire.py`` checks every encoder byte for byte against ``rclpy.serialization`` (the
+padding aside) and that rclpy reads back the same message.
 """
 from __future__ import annotations
 
@@ -32,6 +34,61 @@ from rclpy.serialization import deserialize_message, serialize_message
 CDR_LE = b'\x00\x01\x00\x00'
 _INDEX = re.compile(r'^(\w+)\[(\d+)\]$')
 _SENTINEL_BYTES = (b'\x11', b'\x22')
+
+
+#: Sizes of the CDR primitives (rosidl type names as ``get_fields_and_field_types`` gives them).
+_PRIMITIVE_SIZES = {'boolean': 1, 'octet': 1, 'char': 1, 'uint8': 1, 'int8': 1, 'int16': 2,
+                    'uint16': 2, 'int32': 4, 'uint32': 4, 'float': 4, 'int64': 8, 'uint64': 8,
+                    'double': 8}
+_ARRAY = re.compile(r'^(.+)\[(\d+)\]$')
+_SEQUENCE = re.compile(r'^sequence<(.+?)(?:, \d+)?>$')
+
+
+def padding_positions(msg: Any) -> set[int]:
+    """Positions (in the serialized bytes, encapsulation header included) of the alignment padding
+    CDR puts in ``msg``. rmw_fastrtps leaves these bytes uninitialised, so two serializations of
+    one message may differ there and nowhere else; they carry no data."""
+    pads: set[int] = set()
+    pos = [0]   # offset from the end of the encapsulation header
+
+    def align(n: int) -> None:
+        gap = -pos[0] % n
+        pads.update(range(4 + pos[0], 4 + pos[0] + gap))
+        pos[0] += gap
+
+    def walk(value: Any, typename: str) -> None:
+        m = _SEQUENCE.match(typename)
+        a = _ARRAY.match(typename) if m is None else None
+        if m or a:
+            items = list(value)
+            if m:
+                align(4)
+                pos[0] += 4
+            for item in items:
+                walk(item, (m or a).group(1))
+        elif typename in ('string', 'wstring'):
+            if typename == 'wstring':
+                raise ValueError('wstring is not supported')
+            align(4)
+            pos[0] += 4 + len(value.encode('utf-8')) + 1
+        elif typename in _PRIMITIVE_SIZES:
+            size = _PRIMITIVE_SIZES[typename]
+            align(size)
+            pos[0] += size
+        else:   # a nested message
+            for name, sub in value.get_fields_and_field_types().items():
+                walk(getattr(value, name), sub)
+
+    walk(msg, 'message')
+    return pads
+
+
+def without_padding(data: bytes, pads: set[int]) -> bytes:
+    """``data`` with the bytes at ``pads`` set to zero (to compare serializations)."""
+    buf = bytearray(data)
+    for i in pads:
+        buf[i] = 0
+    return bytes(buf)
 
 
 def _get(msg: Any, path: str) -> Any:
@@ -73,7 +130,8 @@ class FixedWire:
     def __init__(self, template: Any, fields: Sequence[tuple[str, str]]) -> None:
         self.msg_type = type(template)
         self.fields = tuple(fields)
-        self._base = serialize_message(template)
+        pads = padding_positions(template)
+        self._base = without_padding(serialize_message(template), pads)
         if self._base[:4] != CDR_LE:
             raise ValueError(f'{self.msg_type.__name__}: not little-endian CDR '
                              f'({self._base[:4].hex()})')
@@ -83,11 +141,15 @@ class FixedWire:
             images = []
             for byte in _SENTINEL_BYTES:
                 msg = deserialize_message(self._base, self.msg_type)
-                _set(msg, path, struct.unpack('<' + code, byte * size)[0])
-                images.append(serialize_message(msg))
+                try:
+                    _set(msg, path, struct.unpack('<' + code, byte * size)[0])
+                    images.append(serialize_message(msg))
+                except (AssertionError, TypeError, ValueError, AttributeError, IndexError) as exc:
+                    raise ValueError(f'{self.msg_type.__name__}.{path} cannot hold a {code!r} '
+                                     f'number: {exc}') from exc
             if any(len(image) != len(self._base) for image in images):
                 raise ValueError(f'{self.msg_type.__name__}.{path}: changes the message length')
-            diff = [i for i, (a, b) in enumerate(zip(*images)) if a != b]
+            diff = [i for i, (a, b) in enumerate(zip(*images)) if a != b and i not in pads]
             if not diff or diff != list(range(diff[0], diff[0] + size)):
                 raise ValueError(f'{self.msg_type.__name__}.{path}: not one {size}-byte number')
             offsets.append(diff[0])
@@ -115,8 +177,9 @@ class FixedWire:
                       for off, run_fmt, members in self._runs]
         self._struct = struct.Struct(fmt)
         self._inverse = sorted(range(len(order)), key=order.__getitem__)
-        # the bytes outside the fields must equal the template's for decode's fast path
-        covered = set()
+        # the bytes outside the fields and the padding must equal the template's for decode's
+        # fast path
+        covered = set(pads)
         for off, size in zip(offsets, sizes):
             covered.update(range(off, off + size))
         self._constant: list[tuple[int, int]] = []
