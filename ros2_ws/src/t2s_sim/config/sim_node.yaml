@@ -40,7 +40,7 @@ sim_node:
     max_timeouts: 5
     # realtime: steps to hold the last command before failsafe
     hold_steps: 5
-    # realtime: a tick at least this late (wall s) restarts the control period from itself, so the state it publishes still gets a full period before the next tick; 0 = phase-locked ticks (after a stall the next tick comes early, on the old phase)
+    # realtime: a state published with more than this (wall s) of its period lost (a stall) restarts the control period from its publication, so the controller still gets a full period for it; 0 = phase-locked ticks (after a stall the next tick comes early, on the old phase)
     rephase_after_s: 0.005
     # lower bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)
     thrust_min_n: 0.0563
