@@ -10,7 +10,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 
 from t2s_common.ros import conversions as conv
-from t2s_common.ros.wire import FixedWire, encode_diagnostics, padding_positions, without_padding
+from t2s_common.ros.wire import (FixedWire, cdr_layout, encode_diagnostics, padding_positions,
+                                  without_padding)
 
 RNG = np.random.default_rng(7)
 STAMPS = [0, 20_000_000, 3_020_000_000, 2**31 * 1_000_000_000 - 20_000_000]
@@ -18,9 +19,11 @@ STAMPS = [0, 20_000_000, 3_020_000_000, 2**31 * 1_000_000_000 - 20_000_000]
 
 def same(wire: bytes, msg) -> bool:
     """``wire`` is rclpy's serialization of ``msg`` byte for byte, except in the alignment padding
-    (uninitialised in rclpy's), and rclpy reads ``msg`` back from it."""
-    pads = padding_positions(msg)
-    return (without_padding(wire, pads) == without_padding(serialize_message(msg), pads)
+    (uninitialised in rclpy's) and what rclpy's buffer may have beyond the message's CDR size, and
+    rclpy reads ``msg`` back from it."""
+    size, pads = cdr_layout(msg)
+    return (len(wire) == size
+            and without_padding(wire, pads) == without_padding(serialize_message(msg)[:size], pads)
             and deserialize_message(wire, type(msg)) == msg)
 
 
@@ -132,3 +135,18 @@ def test_decoding_ignores_the_padding_of_the_sender():
     assert conv._state_wire().decode(bytes(wire)) is not None    # the fast path still
     assert np.array_equal(conv.wire_to_state(bytes(wire))[0], np.arange(6.0))
     assert msg.point.x == 1.0
+
+
+def test_the_stack_messages_have_their_exact_cdr_size():
+    # data: stamp 8 + '' 5 -> 13, pad to 16, names 4 + 'T1' 7 + pad 1 + 'T2' 7 -> 35, pad to 36,
+    # position and velocity counts -> 44, effort count -> 48 (8-aligned), two doubles -> 64; + 4
+    assert len(conv.command_to_wire(np.zeros(2), 0)) == 68
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
+    for wire, name in ((conv.command_to_wire(np.array([1.0, 2.0]), 20_000_000), 'sensor_msgs/msg/JointState'),
+                       (conv.state_to_wire(np.arange(6.0), 0), 'nav_msgs/msg/Odometry'),
+                       (conv.point_to_wire(1.0, 2.0, 0), 'geometry_msgs/msg/PointStamped'),
+                       (conv.disturbance_to_wire(1.0, 2.0, 3.0, 0), 'geometry_msgs/msg/Vector3Stamped'),
+                       (conv.clock_to_wire(5), 'rosgraph_msgs/msg/Clock'),
+                       (conv.diagnostics_to_wire('n', {'a': 1}, 0), 'diagnostic_msgs/msg/DiagnosticArray')):
+        store.deserialize_cdr(wire, name)   # rosbags checks the size exactly

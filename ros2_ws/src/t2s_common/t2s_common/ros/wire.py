@@ -44,10 +44,15 @@ _ARRAY = re.compile(r'^(.+)\[(\d+)\]$')
 _SEQUENCE = re.compile(r'^sequence<(.+?)(?:, \d+)?>$')
 
 
-def padding_positions(msg: Any) -> set[int]:
-    """Positions (in the serialized bytes, encapsulation header included) of the alignment padding
-    CDR puts in ``msg``. rmw_fastrtps leaves these bytes uninitialised, so two serializations of
-    one message may differ there and nowhere else; they carry no data."""
+def cdr_layout(msg: Any) -> tuple[int, set[int]]:
+    """(size, padding) of the CDR serialization of ``msg``: its length in bytes and the positions
+    of its alignment padding, both counting the 4-byte encapsulation header.
+
+    rmw_fastrtps leaves the padding uninitialised, so two serializations of one message may
+    differ there and nowhere else; it carries no data. ``rclpy.serialization.serialize_message``
+    may also return a buffer longer than the message (a JointState: 8 bytes more, uninitialised);
+    readers that check the size (rosbags) refuse such a record, so the stack's own messages are
+    cut to ``size``."""
     pads: set[int] = set()
     pos = [0]   # offset from the end of the encapsulation header
 
@@ -80,7 +85,12 @@ def padding_positions(msg: Any) -> set[int]:
                 walk(getattr(value, name), sub)
 
     walk(msg, 'message')
-    return pads
+    return 4 + pos[0], pads
+
+
+def padding_positions(msg: Any) -> set[int]:
+    """The padding positions of :func:`cdr_layout`."""
+    return cdr_layout(msg)[1]
 
 
 def without_padding(data: bytes, pads: set[int]) -> bytes:
@@ -130,8 +140,8 @@ class FixedWire:
     def __init__(self, template: Any, fields: Sequence[tuple[str, str]]) -> None:
         self.msg_type = type(template)
         self.fields = tuple(fields)
-        pads = padding_positions(template)
-        self._base = without_padding(serialize_message(template), pads)
+        cdr_size, pads = cdr_layout(template)
+        self._base = without_padding(serialize_message(template)[:cdr_size], pads)
         if self._base[:4] != CDR_LE:
             raise ValueError(f'{self.msg_type.__name__}: not little-endian CDR '
                              f'({self._base[:4].hex()})')
@@ -143,7 +153,7 @@ class FixedWire:
                 msg = deserialize_message(self._base, self.msg_type)
                 try:
                     _set(msg, path, struct.unpack('<' + code, byte * size)[0])
-                    images.append(serialize_message(msg))
+                    images.append(serialize_message(msg)[:cdr_size])
                 except (AssertionError, TypeError, ValueError, AttributeError, IndexError) as exc:
                     raise ValueError(f'{self.msg_type.__name__}.{path} cannot hold a {code!r} '
                                      f'number: {exc}') from exc
