@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
                          'none: the nodes as they start by default')
     ap.add_argument('--no-gc-freeze', action='store_true',
                     help='run the nodes with gc_freeze:=false (the collector scans the whole heap: '
-                         'the 20-65 ms full-collection pauses come back)')
+                         '50-65 ms full collections become possible again)')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)
     out: dict = {'machine': machine_info(), 'method': args.method, 'duration_s': args.duration,

@@ -52,5 +52,5 @@ sim_node:
     realtime_priority: 0
     # mlockall the process (current and future pages): no page fault stalls on reclaimed pages (needs CAP_IPC_LOCK, else a warning)
     lock_memory: false
-    # after the node is built, freeze the Python heap out of the garbage collector (gc.freeze): no 20-65 ms full-collection pauses mid-episode
+    # after the node is built, freeze the Python heap out of the garbage collector (gc.freeze): collections then scan only what the episode allocates
     gc_freeze: true

@@ -46,22 +46,21 @@ from t2s_common.core import topics
 from t2s_common.core.disturbance import (DISTURBANCE_KINDS, PROTOCOLS, Disturbance,
                                          make_disturbance_config)
 from t2s_common.ros import conversions as conv
+from t2s_common.ros import gc_control
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import (ParamSpec, declare, nan_or, non_negative, one_of, plant_params,
                                    positive, thrust_bound_specs)
 from t2s_common.ros.qos import LATCHED, STREAM
-from t2s_common.ros import gc_control
-from t2s_common.ros.trace import EventTrace
-
-#: Realtime: a tick more than this behind its due time (s) is a stall of the simulator itself
-#: (the issue's period-jitter bound).
-STALL_S = 0.002
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
+from t2s_common.ros.trace import EventTrace
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
 from t2s_sim.tick_clock import TickClock
 
 NAN = float('nan')
+#: Realtime: a tick more than this behind its due time (s) is a stall of the simulator itself
+#: (the issue's period-jitter bound).
+STALL_S = 0.002
 
 PARAMS = (
     ParamSpec('mode', 'lockstep', 'lockstep (simulator is the clock) or realtime (wall-clock paced)',

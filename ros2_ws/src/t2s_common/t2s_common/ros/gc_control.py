@@ -1,11 +1,13 @@
 """Python's cyclic garbage collector in a node process (issue 6, realtime target).
 
-A node process holds ~60 000-180 000 long-lived objects once rclpy, NumPy, CasADi, PyBullet and
-torch are imported and the node is built. CPython 3.11 runs a full (generation 2) collection
-whenever the objects that survived younger collections grow by a quarter of that long-lived heap,
-and a full collection walks all of it: 20-65 ms on this machine, one to three control periods,
-on the thread that runs the callbacks. Such pauses come every minute or two, which is exactly
-the pattern of the few deadline misses a 5-minute realtime run showed (docs/performance.md).
+A node process holds ~180 000 long-lived objects once rclpy, NumPy, CasADi, PyBullet and torch
+are imported and the node is built. CPython 3.11 runs a full (generation 2) collection whenever
+the objects that survived younger collections grow by a quarter of that long-lived heap, and a
+full collection walks all of it: 54-65 ms on this machine, about three control periods, on the
+thread that runs the callbacks. The nodes allocate few container objects per step (a 90-s
+realtime run had 5-9 collections per process, none of them full, the longest 1.6 ms:
+docs/performance.md), so this is a guard against a change that would start them, and a way to
+see it if one does.
 
 Two tools:
 
@@ -14,7 +16,8 @@ Two tools:
   before it spins (``node_main``), so later collections only look at objects made during the
   episode. Garbage among frozen objects is never reclaimed; a served process therefore calls
   :func:`thaw_heap` after each episode, so that one episode's leftovers are collected before the
-  next freeze. Enabled by the ``gc_freeze`` parameter every node declares (default true).
+  next freeze. Enabled by the ``gc_freeze`` parameter every node declares (default true); with
+  several nodes in one process, only if every one of them wants it.
 * :class:`GcPauses` times every collection with ``gc.callbacks`` and logs those over a threshold,
   so that a pause is a log line with its generation and length, not a mystery stall. Its
   :meth:`GcPauses.summary` goes into the node's final status.

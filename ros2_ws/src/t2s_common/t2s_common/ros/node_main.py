@@ -151,9 +151,10 @@ def _run_episode(factory: Callable[..., 'rclpy.node.Node'] | list[Callable[..., 
         for make in factories:
             nodes.append(make() if requests is None else make(parameter_overrides=overrides))
         # Everything built so far lives for the episode: out of the collector's sight
-        # (gc_control; a full collection of it would pause the loop for 20-65 ms).
+        # (gc_control; a full collection of it would pause the loop for 50-65 ms).
         if all(getattr(node, 'p', {}).get('gc_freeze', True) for node in nodes):
-            frozen = gc_control.freeze_heap() >= 0
+            gc_control.freeze_heap()
+            frozen = True
         pauses = gc_control.GcPauses(get_logger('gc').warning).install()
         gc_control.set_process_pauses(pauses)
         # The C++ events executor: about half the per-callback overhead of SingleThreadedExecutor

@@ -52,7 +52,7 @@ SCHEDULING_PARAMS = (
     ParamSpec('lock_memory', False, 'mlockall the process (current and future pages): no page '
               'fault stalls on reclaimed pages (needs CAP_IPC_LOCK, else a warning)'),
     ParamSpec('gc_freeze', True, 'after the node is built, freeze the Python heap out of the '
-              'garbage collector (gc.freeze): no 20-65 ms full-collection pauses mid-episode'),
+              'garbage collector (gc.freeze): collections then scan only what the episode allocates'),
 )
 
 #: mlockall(2) flags.

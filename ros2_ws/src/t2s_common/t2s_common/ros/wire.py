@@ -10,16 +10,17 @@ recorder, ``ros2 topic echo``) receives the usual message, since the bytes are t
 * :class:`FixedWire`: a message type whose per-step fields are fixed-size numbers (the strings and
   sequence lengths stay those of a template). The field offsets are not written down: they are
   found by serializing the template with rclpy with two different values in each field, so the
-  layout is rclpy's own. Alignment padding (:func:`padding_positions`), which rmw_fastrtps leaves
-  uninitialised, is written as zeros and ignored when reading. :meth:`FixedWire.decode` returns None for bytes that are not of the
-  template's layout (another frame id, a non-zero covariance, a wrong-sized effort...): the caller
-  then deserializes them with rclpy and converts them as before, so bad input is judged exactly as
-  for a typed subscription.
+  layout is rclpy's own. The alignment padding (:func:`cdr_layout`), which rmw_fastrtps leaves
+  uninitialised, is written as zeros and ignored when reading, and a message is cut to its exact
+  CDR size. :meth:`FixedWire.decode` returns None for bytes that are not of the template's layout
+  (another frame id, a non-zero covariance, a wrong-sized effort...): the caller then deserializes
+  them with rclpy and converts them as before, so bad input is judged exactly as for a typed
+  subscription.
 * :func:`encode_diagnostics`: a one-status ``diagnostic_msgs/DiagnosticArray`` (strings of any
   length), written field by field in CDR.
 
 ``tests/test_wire.py`` checks every encoder byte for byte against ``rclpy.serialization`` (the
-padding aside) and that rclpy reads back the same message.
+padding aside) and that rclpy and rosbags read back the same message.
 """
 from __future__ import annotations
 
@@ -99,14 +100,6 @@ def without_padding(data: bytes, pads: set[int]) -> bytes:
     for i in pads:
         buf[i] = 0
     return bytes(buf)
-
-
-def _get(msg: Any, path: str) -> Any:
-    obj = msg
-    for part in path.split('.'):
-        m = _INDEX.match(part)
-        obj = getattr(obj, m.group(1))[int(m.group(2))] if m else getattr(obj, part)
-    return obj
 
 
 def _set(msg: Any, path: str, value: Any) -> None:
