@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from geometry_msgs.msg import PointStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 
@@ -116,8 +117,12 @@ def test_controller_killed_lockstep_sim_fails_safe_and_a_restarted_controller_ta
                'two failsafe commands applied')             # (the status goes out just before)
 
     n_before = len(watch.mpc)
+    # The rest of the episode takes well under a second: the new controller takes states only once
+    # this node hears its diagnostics (and references), or they could all go out before discovery.
+    h.node.create_subscription(PointStamped, topics.REFERENCE, lambda _: None, BUFFERED)
     h.start('controller2', 'controller_node.py', {'method': 't2s', 'mode': 'lockstep',
-                                                  'duration_s': duration_s})
+                                                  'duration_s': duration_s,
+                                                  'wait_output_subscribers': 1})
     h.wait_for(lambda: watch.done, 120.0, 'the end of the episode')
     assert watch.status['reason'] == 'duration_reached'
     assert watch.status['step'] == str(n_steps)
