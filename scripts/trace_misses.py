@@ -17,6 +17,7 @@ with one line: ``{"late": n, "misses": [{"step", "window_ms", "tick_behind_ms", 
 from __future__ import annotations
 
 import argparse
+import bisect
 import glob
 import json
 import os
@@ -49,8 +50,8 @@ def misses(events: list[tuple[int, str, str, int]]) -> list[dict]:
         published = first.get(('sim', 'state_out', step))
         taken = first.get(('controller', 'state_in', step))
         answered = first.get(('controller', 'cmd_out', step))
-        up_to = [x for x in ticks if x <= t]        # ... this step's tick, and the one before
-        due = up_to[-2] + PERIOD_NS if len(up_to) >= 2 else None
+        n = bisect.bisect_right(ticks, t)            # ticks[n - 1]: this step's tick
+        due = ticks[n - 2] + PERIOD_NS if n >= 2 else None
         out.append({
             'step': step,
             'window_ms': None if published is None else round((t - published) * 1e-6, 3),

@@ -31,14 +31,25 @@ from t2s_common.ros.wire import FixedWire, encode_diagnostics
 COMMAND_NAMES = ('T1', 'T2')
 
 
+def split_ns(stamp_ns: int) -> tuple[int, int]:
+    """Integer nanoseconds -> (sec, nanosec) as a builtin_interfaces/Time holds them."""
+    return int(stamp_ns // 1_000_000_000), int(stamp_ns % 1_000_000_000)
+
+
+def join_ns(sec: int, nanosec: int) -> int:
+    """(sec, nanosec) -> integer nanoseconds."""
+    return int(sec) * 1_000_000_000 + int(nanosec)
+
+
 def ns_to_time(stamp_ns: int) -> Time:
     """Integer nanoseconds -> builtin_interfaces/Time."""
-    return Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
+    sec, nanosec = split_ns(stamp_ns)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 def time_to_ns(stamp: Time) -> int:
     """builtin_interfaces/Time -> integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return join_ns(stamp.sec, stamp.nanosec)
 
 
 def clock_msg(stamp_ns: int) -> Clock:
@@ -101,9 +112,13 @@ def msg_to_command(msg: JointState) -> tuple[np.ndarray, int]:
         raise ValueError(f'command has {effort.size} efforts, expected {NU}')
     if msg.name and list(msg.name) != list(COMMAND_NAMES):
         raise ValueError(f'command names {list(msg.name)} are not {list(COMMAND_NAMES)}')
+    return _finite_command(effort), time_to_ns(msg.header.stamp)
+
+
+def _finite_command(effort: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(effort)):
         raise ValueError('command contains NaN or Inf')
-    return effort, time_to_ns(msg.header.stamp)
+    return effort
 
 
 def point_msg(x: float, z: float, stamp_ns: int) -> PointStamped:
@@ -176,10 +191,6 @@ def msg_to_weights(msg: Float32MultiArray) -> WeightSet:
 _STAMP = (('header.stamp.sec', 'i'), ('header.stamp.nanosec', 'I'))
 
 
-def _split_ns(stamp_ns: int) -> tuple[int, int]:
-    return int(stamp_ns // 1_000_000_000), int(stamp_ns % 1_000_000_000)
-
-
 @functools.cache
 def _state_wire() -> FixedWire:
     return FixedWire(state_to_msg(np.zeros(NX), 0), _STAMP + (
@@ -214,7 +225,7 @@ def _clock_wire() -> FixedWire:
 def state_to_wire(x: np.ndarray, stamp_ns: int) -> bytes:
     """:func:`state_to_msg`, serialized."""
     _, qy, _, qw = pitch_to_quaternion(x[StateIdx.PHI])
-    return _state_wire().encode(*_split_ns(stamp_ns), float(x[StateIdx.X]), float(x[StateIdx.Z]),
+    return _state_wire().encode(*split_ns(stamp_ns), float(x[StateIdx.X]), float(x[StateIdx.Z]),
                                 float(qy), float(qw), float(x[StateIdx.VX]),
                                 float(x[StateIdx.VZ]), float(x[StateIdx.VPHI]))
 
@@ -225,12 +236,12 @@ def wire_to_state(data: bytes) -> tuple[np.ndarray, int]:
     if fields is None:
         return msg_to_state(_deserialize(data, Odometry))
     sec, nsec, px, pz, qy, qw, vx, vz, wy = fields
-    return _state(px, pz, 0.0, qy, 0.0, qw, vx, vz, wy), sec * 1_000_000_000 + nsec
+    return _state(px, pz, 0.0, qy, 0.0, qw, vx, vz, wy), join_ns(sec, nsec)
 
 
 def command_to_wire(u: np.ndarray, stamp_ns: int) -> bytes:
     """:func:`command_to_msg`, serialized."""
-    return _command_wire().encode(*_split_ns(stamp_ns), float(u[InputIdx.T1]),
+    return _command_wire().encode(*split_ns(stamp_ns), float(u[InputIdx.T1]),
                                   float(u[InputIdx.T2]))
 
 
@@ -242,32 +253,30 @@ def wire_to_command(data: bytes) -> tuple[np.ndarray, int]:
     sec, nsec, t1, t2 = fields
     effort = np.empty(NU)
     effort[InputIdx.T1], effort[InputIdx.T2] = t1, t2
-    if not np.all(np.isfinite(effort)):
-        raise ValueError('command contains NaN or Inf')
-    return effort, sec * 1_000_000_000 + nsec
+    return _finite_command(effort), join_ns(sec, nsec)
 
 
 def point_to_wire(x: float, z: float, stamp_ns: int) -> bytes:
     """:func:`point_msg`, serialized."""
-    return _point_wire().encode(*_split_ns(stamp_ns), float(x), float(z))
+    return _point_wire().encode(*split_ns(stamp_ns), float(x), float(z))
 
 
 def disturbance_to_wire(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -> bytes:
     """:func:`disturbance_msg`, serialized."""
-    return _disturbance_wire().encode(*_split_ns(stamp_ns), float(a_w), float(a_w_det),
+    return _disturbance_wire().encode(*split_ns(stamp_ns), float(a_w), float(a_w_det),
                                       float(mass_kg))
 
 
 def clock_to_wire(stamp_ns: int) -> bytes:
     """:func:`clock_msg`, serialized."""
-    return _clock_wire().encode(*_split_ns(stamp_ns))
+    return _clock_wire().encode(*split_ns(stamp_ns))
 
 
 def diagnostics_to_wire(name: str, values: dict, stamp_ns: int, level: int = 0,
                         message: str = '') -> bytes:
     """:func:`diagnostics_msg`, serialized."""
     return encode_diagnostics(name, {str(k): _fmt(v) for k, v in values.items()},
-                              *_split_ns(stamp_ns), level=level, message=message,
+                              *split_ns(stamp_ns), level=level, message=message,
                               hardware_id='t2s')
 
 
