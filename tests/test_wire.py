@@ -10,8 +10,12 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 
 from t2s_common.ros import conversions as conv
-from t2s_common.ros.wire import (FixedWire, cdr_layout, encode_diagnostics, padding_positions,
-                                  without_padding)
+from t2s_common.ros.cdr import cdr_layout, without_padding
+from t2s_common.ros.wire import FixedWire, encode_diagnostics
+
+
+def padding_positions(msg) -> set[int]:
+    return cdr_layout(msg)[1]
 
 RNG = np.random.default_rng(7)
 STAMPS = [0, 20_000_000, 3_020_000_000, 2**31 * 1_000_000_000 - 20_000_000]

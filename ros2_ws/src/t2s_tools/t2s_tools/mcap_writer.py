@@ -18,7 +18,6 @@ killed writer loses at most the open chunk: <= ``flush_interval_s`` (0.5 s) plus
 from __future__ import annotations
 
 import os
-import re
 import time
 import zlib
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from mcap.writer import CompressionType, Writer
 
+from t2s_common.ros.cdr import cdr_serialized_size  # noqa: F401 (exported: synthetic logs)
 from t2s_tools import msgdefs
 
 ROS_DISTRO = 'jazzy'
@@ -372,74 +372,6 @@ class BagWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-# ------------------------------------------------------------------------------------------------
-# Exact CDR length of a message (for synthetic logs)
-# ------------------------------------------------------------------------------------------------
-#: Size in bytes (= CDR alignment) of the primitive IDL types named by
-#: ``get_fields_and_field_types()``.
-_CDR_PRIMITIVE_SIZE = {
-    'boolean': 1, 'octet': 1, 'char': 1, 'int8': 1, 'uint8': 1,
-    'int16': 2, 'uint16': 2, 'wchar': 2,
-    'int32': 4, 'uint32': 4, 'float': 4,
-    'int64': 8, 'uint64': 8, 'double': 8,
-}
-_FIXED_ARRAY = re.compile(r'^(?P<inner>.+)\[(?P<n>\d+)\]$')
-
-
-def _align(offset: int, size: int) -> int:
-    return (offset + size - 1) // size * size
-
-
-def _cdr_value_end(typ: str, value: Any, off: int) -> int:
-    typ = typ.strip()
-    if typ.startswith('sequence<'):
-        inner = typ[len('sequence<'):-1].split(',')[0].strip()
-        off = _align(off, 4) + 4
-        return _cdr_items_end(inner, value, off)
-    fixed = _FIXED_ARRAY.match(typ)
-    if fixed:
-        return _cdr_items_end(fixed['inner'], value, off)
-    if typ.startswith('string'):
-        return _align(off, 4) + 4 + len(value.encode('utf-8')) + 1
-    if typ.startswith('wstring'):
-        raise NotImplementedError('wstring fields are not supported')
-    size = _CDR_PRIMITIVE_SIZE.get(typ)
-    if size is not None:
-        return _align(off, size) + size
-    return _cdr_struct_end(value, off)
-
-
-def _cdr_items_end(inner: str, items: Any, off: int) -> int:
-    size = _CDR_PRIMITIVE_SIZE.get(inner)
-    n = len(items)
-    if size is not None:
-        return _align(off, size) + size * n if n else off
-    for item in items:
-        off = _cdr_value_end(inner, item, off)
-    return off
-
-
-def _cdr_struct_end(msg: Any, off: int) -> int:
-    fields = msg.get_fields_and_field_types()
-    if not fields:  # rosidl adds one uint8 to empty structures
-        return off + 1
-    for name, typ in fields.items():
-        off = _cdr_value_end(typ, getattr(msg, name), off)
-    return off
-
-
-def cdr_serialized_size(msg: Any) -> int:
-    """Exact XCDR1 length (incl. the 4-byte encapsulation header) of a generated ROS message.
-
-    ``rclpy.serialization.serialize_message`` with rmw_fastrtps returns Fast-CDR's *estimated*
-    (upper bound) length, so its result can end in up to ~8 uninitialised bytes; messages taken
-    from the middleware are exact. Strict readers (``rosbags``) reject the trailing bytes, so
-    synthetic logs should write ``serialize_message(msg)[:cdr_serialized_size(msg)]``.
-    Pure Python over ``get_fields_and_field_types()``; no ROS import.
-    """
-    return 4 + _cdr_struct_end(msg, 0)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -10,9 +10,9 @@ recorder, ``ros2 topic echo``) receives the usual message, since the bytes are t
 * :class:`FixedWire`: a message type whose per-step fields are fixed-size numbers (the strings and
   sequence lengths stay those of a template). The field offsets are not written down: they are
   found by serializing the template with rclpy with two different values in each field, so the
-  layout is rclpy's own. The alignment padding (:func:`cdr_layout`), which rmw_fastrtps leaves
-  uninitialised, is written as zeros and ignored when reading, and a message is cut to its exact
-  CDR size. :meth:`FixedWire.decode` returns None for bytes that are not of the template's layout
+  layout is rclpy's own. The alignment padding (:func:`t2s_common.ros.cdr.cdr_layout`), which
+  rmw_fastrtps leaves uninitialised, is written as zeros and ignored when reading, and a message
+  is cut to its exact CDR size. :meth:`FixedWire.decode` returns None for bytes that are not of the template's layout
   (another frame id, a non-zero covariance, a wrong-sized effort...): the caller then deserializes
   them with rclpy and converts them as before, so bad input is judged exactly as for a typed
   subscription.
@@ -31,75 +31,12 @@ from typing import Any, Sequence
 
 from rclpy.serialization import deserialize_message, serialize_message
 
+from t2s_common.ros.cdr import cdr_layout, without_padding
+
 #: CDR encapsulation header of little-endian plain CDR (what rmw_fastrtps writes on x86/ARM).
 CDR_LE = b'\x00\x01\x00\x00'
-_INDEX = re.compile(r'^(\w+)\[(\d+)\]$')
+_INDEX = re.compile(r'^(\w+)\[(\d+)\]$')   # a path part such as 'effort[1]'
 _SENTINEL_BYTES = (b'\x11', b'\x22')
-
-
-#: Sizes of the CDR primitives (rosidl type names as ``get_fields_and_field_types`` gives them).
-_PRIMITIVE_SIZES = {'boolean': 1, 'octet': 1, 'char': 1, 'uint8': 1, 'int8': 1, 'int16': 2,
-                    'uint16': 2, 'int32': 4, 'uint32': 4, 'float': 4, 'int64': 8, 'uint64': 8,
-                    'double': 8}
-_ARRAY = re.compile(r'^(.+)\[(\d+)\]$')
-_SEQUENCE = re.compile(r'^sequence<(.+?)(?:, \d+)?>$')
-
-
-def cdr_layout(msg: Any) -> tuple[int, set[int]]:
-    """(size, padding) of the CDR serialization of ``msg``: its length in bytes and the positions
-    of its alignment padding, both counting the 4-byte encapsulation header.
-
-    rmw_fastrtps leaves the padding uninitialised, so two serializations of one message may
-    differ there and nowhere else; it carries no data. ``rclpy.serialization.serialize_message``
-    may also return a buffer longer than the message (a JointState: 8 bytes more, uninitialised);
-    readers that check the size (rosbags) refuse such a record, so the stack's own messages are
-    cut to ``size``."""
-    pads: set[int] = set()
-    pos = [0]   # offset from the end of the encapsulation header
-
-    def align(n: int) -> None:
-        gap = -pos[0] % n
-        pads.update(range(4 + pos[0], 4 + pos[0] + gap))
-        pos[0] += gap
-
-    def walk(value: Any, typename: str) -> None:
-        m = _SEQUENCE.match(typename)
-        a = _ARRAY.match(typename) if m is None else None
-        if m or a:
-            items = list(value)
-            if m:
-                align(4)
-                pos[0] += 4
-            for item in items:
-                walk(item, (m or a).group(1))
-        elif typename in ('string', 'wstring'):
-            if typename == 'wstring':
-                raise ValueError('wstring is not supported')
-            align(4)
-            pos[0] += 4 + len(value.encode('utf-8')) + 1
-        elif typename in _PRIMITIVE_SIZES:
-            size = _PRIMITIVE_SIZES[typename]
-            align(size)
-            pos[0] += size
-        else:   # a nested message
-            for name, sub in value.get_fields_and_field_types().items():
-                walk(getattr(value, name), sub)
-
-    walk(msg, 'message')
-    return 4 + pos[0], pads
-
-
-def padding_positions(msg: Any) -> set[int]:
-    """The padding positions of :func:`cdr_layout`."""
-    return cdr_layout(msg)[1]
-
-
-def without_padding(data: bytes, pads: set[int]) -> bytes:
-    """``data`` with the bytes at ``pads`` set to zero (to compare serializations)."""
-    buf = bytearray(data)
-    for i in pads:
-        buf[i] = 0
-    return bytes(buf)
 
 
 def _set(msg: Any, path: str, value: Any) -> None:
@@ -138,9 +75,9 @@ class FixedWire:
         if self._base[:4] != CDR_LE:
             raise ValueError(f'{self.msg_type.__name__}: not little-endian CDR '
                              f'({self._base[:4].hex()})')
+        sizes = [struct.calcsize('<' + code) for _, code in self.fields]
         offsets = []
-        for path, code in self.fields:
-            size = struct.calcsize('<' + code)
+        for (path, code), size in zip(self.fields, sizes):
             images = []
             for byte in _SENTINEL_BYTES:
                 msg = deserialize_message(self._base, self.msg_type)
@@ -157,27 +94,25 @@ class FixedWire:
                 raise ValueError(f'{self.msg_type.__name__}.{path}: not one {size}-byte number')
             offsets.append(diff[0])
         order = sorted(range(len(offsets)), key=offsets.__getitem__)
-        sizes = [struct.calcsize('<' + code) for _, code in self.fields]
         # decode: one struct over the whole span ('x' skips); encode: one struct per run of
         # adjacent fields (packing 'x' would write zeros over the template's bytes)
         fmt, cursor = '<', offsets[order[0]]
         self._start = cursor
-        self._runs: list = []
+        runs: list[list[int]] = []
         for i in order:
             gap = offsets[i] - cursor
             if gap < 0:
                 raise ValueError(f'{self.msg_type.__name__}: fields {self.fields} overlap')
             fmt += ('x' * gap) + self.fields[i][1]
-            if gap or not self._runs:
-                self._runs.append((offsets[i], '<', []))
-            off, run_fmt, members = self._runs[-1]
-            self._runs[-1] = (off, run_fmt + self.fields[i][1], members + [i])
+            if gap or not runs:
+                runs.append([])
+            runs[-1].append(i)
             cursor = offsets[i] + sizes[i]
         # itemgetter of one index returns the value itself: wrap it in a tuple
-        self._runs = [(off, struct.Struct(run_fmt).pack_into,
-                       itemgetter(*members) if len(members) > 1 else
-                       (lambda values, k=members[0]: (values[k],)))
-                      for off, run_fmt, members in self._runs]
+        self._runs = [(offsets[run[0]],
+                       struct.Struct('<' + ''.join(self.fields[i][1] for i in run)).pack_into,
+                       itemgetter(*run) if len(run) > 1 else (lambda values, k=run[0]: (values[k],)))
+                      for run in runs]
         self._struct = struct.Struct(fmt)
         self._inverse = sorted(range(len(order)), key=order.__getitem__)
         # the bytes outside the fields and the padding must equal the template's for decode's
