@@ -74,7 +74,7 @@ class Controller:
             self.mpc = Mpc(mpc_config, plant, self.reference.horizon,
                            residual=casadi_residual_jac_map(spec, mpc_config.horizon_steps),
                            embedding=lambda t: time_embedding_batch(t, embed),
-                           n_params=spec.n_params, stage_params=stage_params)
+                           n_params=spec.n_params, stage_params=stage_params, network=spec)
             self._slices = spec.set_slices()
         self.versions = {name: -1 for name in SET_NAMES} if spec is not None else {}
         self.trained_through = {name: -2 for name in SET_NAMES} if spec is not None else {}

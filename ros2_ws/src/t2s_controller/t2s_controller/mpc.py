@@ -48,6 +48,8 @@ import casadi as ca
 import numpy as np
 
 from t2s_common.core.model import NU, NX, VEL_IDX, InputIdx, PlantParams, StateIdx
+from t2s_common.core.residual import NetworkSpec
+from t2s_controller.kernels import Condensing, qp_data_source
 
 #: Per-stage plant parameters p_k = [a_w (m/s^2), mass (kg)].
 NP_STAGE = 2
@@ -57,6 +59,11 @@ NR = len(VEL_IDX)
 STATUS_OK = 0
 STATUS_QP_FAILED = 1
 STATUS_NONFINITE = 2
+#: :attr:`MpcResult.qp_status` of a solved QP (CasADi's unified status; the plugin's own status is
+#: read only when the QP fails, which spares reading the solver statistics at every step).
+QP_SOLVED = 'SOLVER_RET_SUCCESS'
+#: Part of CasADi's message when a conic plugin did not solve the QP (option error_on_fail).
+_ERROR_ON_FAIL = 'error_on_fail'
 #: Environment variable that overrides :func:`cache_dir`.
 CACHE_ENV = 'T2S_CACHE_DIR'
 
@@ -120,7 +127,7 @@ class MpcResult:
     status: int
     """0 ok, 1 QP failed, 2 non-finite linearisation or solution."""
     qp_status: str
-    """The QP plugin's return status."""
+    """:data:`QP_SOLVED`, or why the step failed (the QP plugin's return status, an exception)."""
     solve_ms: float
     """Wall time of the whole step (linearise, condense, QP), ms."""
     x_pred: np.ndarray = field(repr=False)
@@ -291,6 +298,17 @@ def qp_data_function(config: MpcConfig, plant: PlantParams,
                        names, ['h', 'g', 'lbx', 'ubx', 'gmat', 'phi'])
 
 
+def stages_function(config: MpcConfig, plant: PlantParams) -> ca.Function:
+    """:func:`stage_chain` of every stage, ``(x[6 x N], u[2 x N], p[2 x N], r[3 x N], J[3 x 8N])
+    -> (F[6 x N], A[6 x 6N], B[6 x 2N])`` (stage k in column k, columns 6k.., columns 2k..): the part
+    of the compiled QP-data function that CasADi generates (:mod:`t2s_controller.kernels`)."""
+    n = config.horizon_steps
+    args = [ca.MX.sym('x', NX, n), ca.MX.sym('u', NU, n), ca.MX.sym('p', NP_STAGE, n),
+            ca.MX.sym('r', NR, n), ca.MX.sym('J', NR, (NX + NU) * n)]
+    outs = stage_chain(plant, config.dt_s).map(n, 'serial')(*args)
+    return ca.Function('t2s_mpc_stages', args, list(outs), ['x', 'u', 'p', 'r', 'J'], ['F', 'A', 'B'])
+
+
 def rollout_function(config: MpcConfig, plant: PlantParams,
                      residual: ca.Function | None = None) -> ca.Function:
     """Forward simulation of the model (the cold start's initial guess) as one CasADi function.
@@ -323,6 +341,42 @@ def rollout_function(config: MpcConfig, plant: PlantParams,
     return ca.Function('t2s_mpc_rollout', inputs, [ca.horzcat(*xs)], names, ['xbar'])
 
 
+def update_function(config: MpcConfig, plant: PlantParams) -> ca.Function:
+    """The end of a Gauss-Newton step as one CasADi function: apply the QP's step and shift.
+
+    ``(xbar[6 x N+1], ubar[2 x N], phi[6 x N+1], gdu[6 x N+1], du[2N])
+    -> (x_pred[6 x N+1], u_plan[2 x N], x_next[6 x N+1], u_next[2 x N])``
+
+    ``gdu = gmat du`` is the caller's (numpy's matrix-vector product, as before this function
+    existed, so that the closed loop stays bit-identical); ``x_pred = xbar + (phi + gdu)`` and ``u_plan = clip(ubar + du, u_min, u_max)`` are the new
+    iterate; ``x_next`` and ``u_next`` are it shifted by one control period for the next problem's
+    warm start: stage k of the next problem starts at ``k dt + control_period`` of this one, states
+    and inputs are interpolated linearly between stages, the last stage is held.
+    """
+    n = config.horizon_steps
+    xbar = ca.MX.sym('xbar', NX, n + 1)
+    ubar = ca.MX.sym('ubar', NU, n)
+    phi = ca.MX.sym('phi', NX, n + 1)
+    gdu = ca.MX.sym('gdu', NX, n + 1)
+    du = ca.MX.sym('du', NU * n)
+    x_pred = xbar + (phi + gdu)
+    u_plan = ca.fmin(ca.fmax(ubar + ca.reshape(du, NU, n), ca.repmat(ca.DM(plant.u_min), 1, n)),
+                     ca.repmat(ca.DM(plant.u_max), 1, n))
+    s = config.control_period_s / config.dt_s
+
+    def shifted(values: ca.MX, columns: int) -> ca.MX:
+        lo, hi, w = _interp_weights(np.minimum(np.arange(columns, dtype=float) + s, columns - 1),
+                                    columns)
+        w = w.ravel()
+        return (values[:, lo.tolist()] * ca.repmat(ca.DM(1.0 - w).T, values.shape[0], 1)
+                + values[:, hi.tolist()] * ca.repmat(ca.DM(w).T, values.shape[0], 1))
+
+    return ca.Function('t2s_mpc_update', [xbar, ubar, phi, gdu, du],
+                       [x_pred, u_plan, shifted(x_pred, n + 1), shifted(u_plan, n)],
+                       ['xbar', 'ubar', 'phi', 'gdu', 'du'],
+                       ['x_pred', 'u_plan', 'x_next', 'u_next'])
+
+
 def _residual_only(residual: ca.Function) -> ca.Function:
     """``(X, U, PSI, theta) -> R`` of ``residual``: inlined where possible, so that the unused
     Jacobian is pruned; called (not inlined) by the rollout, so its code exists once."""
@@ -344,9 +398,14 @@ def cache_dir() -> Path:
 
 
 def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str, ...],
-                   directory: Path | None = None) -> tuple[list[ca.Function], bool, float, Path]:
+                   directory: Path | None = None, extra_source: str = '',
+                   load: list[str] | None = None) -> tuple[list[ca.Function], bool, float, Path]:
     """Code-generate ``functions`` into one C file, compile it into ``<dir>/<hash>.so`` unless that
     exists, and load them from it.
+
+    ``extra_source`` is appended to the generated C (hand-written functions in CasADi's external
+    API that call the generated ones, :mod:`t2s_controller.kernels`); ``load`` names the
+    functions to load (default: ``functions``' names).
 
     The hash covers the generated source, the compiler command, the CasADi version and the platform,
     so a changed model, horizon, weight layout or flag builds a new library; concurrent builders of
@@ -363,7 +422,8 @@ def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str
     gen = ca.CodeGenerator('t2s_mpc.c', {'with_header': False})
     for fn in functions:
         gen.add(fn)
-    source = _vectorisable_mtimes(gen.dump())
+    source = _vectorisable_mtimes(gen.dump()) + extra_source
+    names = [fn.name() for fn in functions] if load is None else list(load)
     cmd = [*shlex.split(compiler), *flags, '-fPIC', '-shared']
     key = [ca.__version__, platform.system(), platform.machine(), *cmd, source]
     digest = hashlib.sha256('\0'.join(key).encode()).hexdigest()[:24]
@@ -371,7 +431,7 @@ def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str
     hit = lib.exists()
     if hit:
         try:
-            return [ca.external(fn.name(), str(lib)) for fn in functions], True, 0.0, lib
+            return [ca.external(name, str(lib)) for name in names], True, 0.0, lib
         except RuntimeError:
             _log.warning('Mpc: cached library %s does not load; rebuilding it', lib)
     directory.mkdir(parents=True, exist_ok=True)
@@ -387,7 +447,7 @@ def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str
                                f'{proc.stderr.strip()[-2000:]}')
         os.replace(out, lib)
     compile_s = time.perf_counter() - t0
-    return [ca.external(fn.name(), str(lib)) for fn in functions], False, compile_s, lib
+    return [ca.external(name, str(lib)) for name in names], False, compile_s, lib
 
 
 #: CasADi's generated dense product z += x y (x: nrow_x x ncol_x, column-major) in dot-product order:
@@ -438,6 +498,23 @@ def _checked(fn: ca.Function, arr: np.ndarray, nnz: int, name: str) -> memoryvie
     return memoryview(arr.reshape(-1))
 
 
+def _compile_step_functions(config: MpcConfig, plant: PlantParams, functions: list[ca.Function],
+                            residual: ca.Function | None, network: NetworkSpec | None
+                            ) -> tuple[list[ca.Function], bool, float, Path]:
+    """Compile ``[qp_data, *others]`` (see :func:`compile_cached`). The QP data come from the
+    hand-written C of :mod:`t2s_controller.kernels` (same inputs, outputs and numbers as the graph),
+    unless the residual is a CasADi function of unknown architecture: then the graph is compiled."""
+    if residual is not None and network is None:
+        return compile_cached(functions, config.compiler, config.compile_flags)
+    graph, *others = functions
+    stages = stages_function(config, plant)
+    cond = Condensing(n=config.horizon_steps, q_diag=config.q_diag, r_diag=config.r_diag,
+                      u_min=tuple(plant.u_min), u_max=tuple(plant.u_max))
+    extra = qp_data_source(graph, stages, cond, network)
+    return compile_cached([stages, *others], config.compiler, config.compile_flags,
+                          extra_source=extra, load=[graph.name(), *(fn.name() for fn in others)])
+
+
 # ------------------------------------------------------------------------------------------------
 # MPC
 # ------------------------------------------------------------------------------------------------
@@ -454,6 +531,12 @@ class Mpc:
         n_params: length of theta.
         stage_params: ``None`` (nominal: a_w = 0, mass = plant mass) or a callable
             ``(tau (N,)) -> (N, 2)`` of [a_w, mass] per stage (the oracle).
+        network: the architecture of ``residual`` when it is the MLP of
+            :func:`~t2s_common.core.residual.casadi_residual_jac_map` (weights in its layout). With
+            ``config.compile``, the residual and its Jacobian then run in the hand-written C of
+            :mod:`t2s_controller.kernels` (the same numbers, several times faster than the graph);
+            ``residual`` still defines the uncompiled path and the cold-start rollout. Without it,
+            a compiled MPC with a residual compiles the residual's graph.
     """
 
     def __init__(self, config: MpcConfig, plant: PlantParams,
@@ -461,7 +544,8 @@ class Mpc:
                  residual: ca.Function | None = None,
                  embedding: Callable[[np.ndarray], np.ndarray] | None = None,
                  n_params: int = 0,
-                 stage_params: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+                 stage_params: Callable[[np.ndarray], np.ndarray] | None = None,
+                 network: NetworkSpec | None = None) -> None:
         t_build = time.perf_counter()
         self.config = config
         self.plant = plant
@@ -477,6 +561,11 @@ class Mpc:
         if residual is not None and residual.size1_in(3) != n_params:
             raise ValueError(f'Mpc: the residual takes {residual.size1_in(3)} weights, '
                              f'n_params is {n_params}')
+        if network is not None and (residual is None or network.n_params != n_params
+                                    or network.embed_dim != residual.size1_in(2)
+                                    or network.n_out != NR):
+            raise ValueError(f'Mpc: network {network} does not match the residual '
+                             f'({n_params} weights)')
         self._u_min = plant.u_min
         self._u_max = plant.u_max
         self._u_safe = np.clip(np.full(NU, plant.hover_thrust_n), self._u_min, self._u_max)
@@ -515,30 +604,34 @@ class Mpc:
             self._psi = self._theta = None
 
         functions = [qp_data_function(config, plant, residual),
-                     rollout_function(config, plant, residual)]
+                     rollout_function(config, plant, residual), update_function(config, plant)]
         compiled, hit, compile_s, lib, error = False, False, 0.0, '', ''
         if config.compile:
             try:
-                functions, hit, compile_s, path = compile_cached(
-                    functions, config.compiler, config.compile_flags)
+                functions, hit, compile_s, path = _compile_step_functions(
+                    config, plant, functions, residual, network)
                 compiled, lib = True, str(path)
             except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
                 error = str(exc)
                 _log.warning('Mpc: compiling the step functions failed, using the uncompiled '
                              'CasADi functions (about twice as slow): %s', error)
-        self._qp_data_fn, self._rollout_fn = functions
+        self._qp_data_fn, self._rollout_fn, update_fn = functions
         self._f_qp_data = _Bound(self._qp_data_fn, args, views)
         self._f_rollout = _Bound(self._rollout_fn, roll_args, {'xbar': self._xbar})
+        # The step's end: x_pred, u_plan (the new iterate) and their shift (the next warm start).
+        self._x_pred, self._x_next = np.zeros((n + 1, NX)), np.zeros((n + 1, NX))
+        self._u_plan, self._u_next = np.zeros((n, NU)), np.zeros((n, NU))
+        self._gdu = np.zeros(NX * (n + 1))
+        self._f_update = _Bound(update_fn, {'xbar': self._xbar, 'ubar': self._ubar,
+                                            'phi': self._phi, 'gdu': self._gdu, 'du': self._du},
+                                {'x_pred': self._x_pred, 'u_plan': self._u_plan,
+                                 'x_next': self._x_next, 'u_next': self._u_next})
         self._qp_views = {name: views[name] for name in ('h', 'g', 'lbx', 'ubx')}
         self._qp = ca.conic('qp', config.qp_solver,
                             {'h': ca.Sparsity.dense(nv, nv), 'a': ca.Sparsity(0, nv)},
                             _qp_options(config.qp_solver))
         self._f_qp = _Bound(self._qp, self._qp_views, {'x': self._du})
 
-        # Warm-start shift (constant interpolation weights).
-        s = config.control_period_s / self._dt
-        self._shift_x = _interp_weights(np.minimum(np.arange(n + 1, dtype=float) + s, n), n + 1)
-        self._shift_u = _interp_weights(np.minimum(np.arange(n, dtype=float) + s, n - 1), n)
         self.build_info = BuildInfo(build_s=time.perf_counter() - t_build, compiled=compiled,
                                     cache_hit=hit, compile_s=compile_s, library=lib, error=error)
 
@@ -621,7 +714,7 @@ class Mpc:
 
     def _result(self, status: int, qp_status: str, t_start: float) -> MpcResult:
         """End a solve or re-solve: on failure reset and answer the safe command, else the first
-        planned input (clipped), keep the solution for :meth:`resolve` and shift the warm start."""
+        planned input, keep the solution for :meth:`resolve` and shift the warm start."""
         n = self._n
         if status != STATUS_OK:
             self.reset()
@@ -629,10 +722,11 @@ class Mpc:
             x_pred = np.full((n + 1, NX), np.nan)
             u_plan = np.tile(u, (n, 1))
         else:
-            u = np.clip(self._ubar[0], self._u_min, self._u_max)
             x_pred = self._xbar.copy()
             u_plan = self._ubar.copy()
-            self._shift()
+            u = u_plan[0].copy()  # within the bounds: the update clips every planned input
+            self._xbar[:] = self._x_next
+            self._ubar[:] = self._u_next
             self._warm = True
         self._resolvable = status == STATUS_OK
         self._x_pred_last, self._u_plan_last = x_pred, u_plan
@@ -642,40 +736,38 @@ class Mpc:
 
     # ----------------------------------------------------------------------------------------
     def _gauss_newton_step(self) -> tuple[int, str]:
-        """Linearise + condense (one call), solve the QP, update xbar and ubar in place."""
+        """Linearise + condense (one call), solve the QP, update xbar and ubar in place (one call,
+        which also prepares the shifted warm start in x_next, u_next)."""
         self._f_qp_data.trigger()
         if not np.isfinite(self._qp_data).all():
             return STATUS_NONFINITE, 'nonfinite_linearisation'
-        try:
-            if self._qp is self._f_qp.fn:
+        if self._qp is self._f_qp.fn:
+            try:
                 self._f_qp.trigger()
-                stats = self._f_qp.buffer.stats()
-            else:  # a solver swapped in after construction (tests): the generic call
-                v = self._qp_views
+            except RuntimeError as exc:
+                if _ERROR_ON_FAIL not in str(exc):  # plugin error
+                    return STATUS_QP_FAILED, f'exception: {exc}'
+                # The plugin reported a failure (error_on_fail): its own status says which.
+                return STATUS_QP_FAILED, str(self._f_qp.buffer.stats().get('return_status', ''))
+            qp_status = QP_SOLVED
+        else:  # a solver swapped in after construction (tests): the generic call
+            v = self._qp_views
+            try:
                 self._du[:] = np.asarray(self._qp(h=v['h'].reshape(self._du.size, -1), g=v['g'],
                                                   lbx=v['lbx'], ubx=v['ubx'])['x']).ravel()
-                stats = self._qp.stats()
-        except RuntimeError as exc:  # plugin error
-            return STATUS_QP_FAILED, f'exception: {exc}'
-        qp_status = str(stats.get('return_status', ''))
-        if not stats.get('success', False):
-            return STATUS_QP_FAILED, qp_status
-        du = self._du
-        if not np.isfinite(du).all():
+            except RuntimeError as exc:  # plugin error
+                return STATUS_QP_FAILED, f'exception: {exc}'
+            stats = self._qp.stats()
+            qp_status = str(stats.get('return_status', ''))
+            if not stats.get('success', False):
+                return STATUS_QP_FAILED, qp_status
+        if not np.isfinite(self._du).all():
             return STATUS_NONFINITE, qp_status
-        self._xbar += (self._phi.ravel() + du @ self._gmat_t).reshape(self._n + 1, NX)
-        self._ubar += du.reshape(self._n, NU)
-        np.clip(self._ubar, self._u_min, self._u_max, out=self._ubar)
+        np.matmul(self._du, self._gmat_t, out=self._gdu)
+        self._f_update.trigger()
+        self._xbar[:] = self._x_pred
+        self._ubar[:] = self._u_plan
         return STATUS_OK, qp_status
-
-    def _shift(self) -> None:
-        """Shift the trajectory by one control period for the next warm start.
-
-        Stage k of the next problem starts at ``k dt + control_period`` of this one: states and
-        inputs are interpolated linearly between stages, the last stage is held.
-        """
-        self._xbar[:] = _interp_rows(self._xbar, *self._shift_x)
-        self._ubar[:] = _interp_rows(self._ubar, *self._shift_u)
 
 
 def _interp_weights(at: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -685,14 +777,10 @@ def _interp_weights(at: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray, 
     return lo, hi, (at - lo)[:, None]
 
 
-def _interp_rows(values: np.ndarray, lo: np.ndarray, hi: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Rows of ``values`` (m, k) linearly interpolated with :func:`_interp_weights`."""
-    return (1.0 - w) * values[lo] + w * values[hi]
-
-
 def _qp_options(plugin: str) -> dict:
+    """Quiet, and raising when the QP is not solved (so that success needs no statistics)."""
     if plugin == 'qpoases':
-        return {'printLevel': 'none', 'error_on_fail': False}
+        return {'printLevel': 'none', 'error_on_fail': True}
     if plugin == 'osqp':
-        return {'osqp': {'verbose': False}, 'error_on_fail': False}
-    return {'error_on_fail': False}
+        return {'osqp': {'verbose': False}, 'error_on_fail': True}
+    return {'error_on_fail': True}
