@@ -55,7 +55,7 @@ def residual_mpc(config: MpcConfig | None = None, plant: PlantParams = PLANT):
     mpc = Mpc(config, plant, stabilization().horizon,
               residual=casadi_residual_jac_map(spec, config.horizon_steps),
               embedding=lambda t: time_embedding_batch(t, spec.embed_dim),
-              n_params=spec.n_params)
+              n_params=spec.n_params, network=spec)
     return mpc, spec
 
 

@@ -114,7 +114,8 @@ def _make_mpc(case: str, **cfg) -> Mpc:
             [A_W_AMP * np.sin(A_W_RATE * tau), np.full(tau.size, PLANT.mass_kg * MASS_FACTOR)]))
     mpc = Mpc(config, PLANT, ref.horizon,
               residual=casadi_residual_jac_map(SPEC, config.horizon_steps),
-              embedding=lambda t: time_embedding_batch(t, SPEC.embed_dim), n_params=SPEC.n_params)
+              embedding=lambda t: time_embedding_batch(t, SPEC.embed_dim), n_params=SPEC.n_params,
+              network=SPEC)
     mpc.set_weights(_initial_theta().astype(np.float32))
     return mpc
 

@@ -16,15 +16,19 @@ shifted previous solution (the residual's Jacobian enters by the chain rule
 ``A_k = dF/dx + dF/dr dr/dx``), condense the states out, and solve the 2N-variable box-constrained QP
 with a CasADi conic plugin (daqp by default).
 
-Implementation (docs/performance.md): linearisation *and* condensing are one CasADi function
+Implementation (docs/performance.md): linearisation *and* condensing are one function
 (:func:`qp_data_function`; inputs x0, xbar, ubar, p, xref, psi, theta; outputs the QP's H, g, bounds
 and the affine map ``dX = phi + G du`` that recovers the states). The Hessian is condensed by the
 backward recursion ``P_k = Q + A_k^T P_{k+1} A_k`` (``H_ij = G_{j+1,i}^T P_{j+1} B_j``), the gradient
-by the adjoint ``lambda_k = Q e_k + A_k^T lambda_{k+1}``. That function and the cold-start rollout are
-code-generated, compiled with the C compiler into a shared library cached under :func:`cache_dir`
-(keyed by a hash of the generated source and the compiler command), and loaded; if compiling fails
-the uncompiled functions are used. Every function (and the QP) is called through CasADi's buffer
-interface on preallocated numpy arrays, so a step converts nothing. The network weights ``theta``
+by the adjoint ``lambda_k = Q e_k + A_k^T lambda_{k+1}``. As a CasADi graph it is the reference and
+the uncompiled path. Compiled, it is the hand-written C of :mod:`t2s_controller.kernels` (the
+residual network over the stages, the CasADi-generated stage linearisation, the condensing loops),
+which gives the graph's numbers bit for bit; with the cold-start rollout and :func:`update_function`
+(apply the QP's step, clip, shift the warm start) it is compiled with the C compiler into one shared
+library cached under :func:`cache_dir` (keyed by a hash of the source and the compiler command) and
+loaded; if compiling fails the uncompiled functions are used. Every function (and the QP) is called
+through CasADi's buffer interface on preallocated numpy arrays, so a step converts nothing; the QP
+runs with ``error_on_fail`` so that a solved one needs no statistics. The network weights ``theta``
 are one such array, a runtime input shared by all stages: :meth:`Mpc.set_weights` only copies
 numbers into it.
 """
@@ -89,8 +93,8 @@ class MpcConfig:
     control_period_s: float = 0.02
     """Time between two calls (s); the warm start is shifted by this much (linear interpolation)."""
     compile: bool = True
-    """Compile the per-step CasADi functions to a cached shared library (False: CasADi's virtual
-    machine; same numbers, about twice as slow)."""
+    """Compile the per-step functions to a cached shared library (False: CasADi's virtual machine
+    on the graphs; the same numbers, several times slower)."""
     compiler: str = 'gcc'
     """C compiler command used when ``compile`` is set."""
     compile_flags: tuple[str, ...] = ('-O3', '-ffp-contract=off')
@@ -614,7 +618,7 @@ class Mpc:
             except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
                 error = str(exc)
                 _log.warning('Mpc: compiling the step functions failed, using the uncompiled '
-                             'CasADi functions (about twice as slow): %s', error)
+                             'CasADi functions (several times slower): %s', error)
         self._qp_data_fn, self._rollout_fn, update_fn = functions
         self._f_qp_data = _Bound(self._qp_data_fn, args, views)
         self._f_rollout = _Bound(self._rollout_fn, roll_args, {'xbar': self._xbar})
