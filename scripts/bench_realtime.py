@@ -61,14 +61,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-gc-freeze', action='store_true',
                     help='run the nodes with gc_freeze:=false (the collector scans the whole heap: '
                          '50-65 ms full collections become possible again)')
+    ap.add_argument('--stall-grace', type=float, default=None, metavar='S',
+                    help="the simulator's stall_grace_s (default: its parameter file's; 0: a tick "
+                         'after a stall of the simulator steps at once, without a delayed command)')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)
     out: dict = {'machine': machine_info(), 'method': args.method, 'duration_s': args.duration,
                  'scheduling': args.scheduling}
     items = SCHEDULING[args.scheduling] + (
         tuple(f'{node}.gc_freeze=false' for node in ('sim', 'controller', 'learner'))
-        if args.no_gc_freeze else ())
+        if args.no_gc_freeze else ()) + (
+        (f'sim.stall_grace_s={args.stall_grace}',) if args.stall_grace is not None else ())
     out['gc_freeze'] = not args.no_gc_freeze
+    out['stall_grace_s'] = args.stall_grace
     node_args = [a for item in items for a in ('--node-param', item)]
 
     run = instrumented_run(['--method', args.method, '--task', args.task, '--seed', str(args.seed),
@@ -107,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         'deadline_misses_while_stalled': int(s.get('sim_late_while_stalled', -1)),
         'rephased_ticks': int(s.get('sim_rephased', -1)),
         'early_ticks_skipped': int(s.get('sim_early_ticks', -1)),
+        # Ticks after a stall of the simulator that waited (stall_grace_s) for the command the
+        # stall had delayed, instead of stepping without it (a miss).
+        'stall_waits': int(s.get('sim_stall_waits', -1)),
         'deadline_misses_seen_by_monitor': late_seen,
         'commands_not_seen': missing,
         # The control period as the plant sees it: the simulator's own tick times.
@@ -135,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     machine_end(out['machine'])
     print(f"realtime {args.method} {args.duration:g} s: {out['steps']} steps, deadline misses "
           f"{out['deadline_misses']} (sim; {out['deadline_misses_while_stalled']} while the simulator "
-          f"itself was stalled, {out['rephased_ticks']} ticks rephased), {late_seen} seen by the "
+          f"itself was stalled, {out['rephased_ticks']} ticks rephased, {out['stall_waits']} "
+          f"waited for their command after a stall), {late_seen} seen by the "
           f"monitor, {missing} commands "
           f"not seen; period p99 jitter {out['jitter_p99_ms']:.3f} ms (max "
           f"{out['jitter_max_ms']:.3f} ms) at the simulator, {out['jitter_at_monitor_p99_ms']:.2f} "

@@ -38,7 +38,7 @@ from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method
 from t2s_common.core.model import PlantParams
 from t2s_common.ros import conversions as conv
-from t2s_common.ros.qos import BUFFERED
+from t2s_common.ros.qos import BUFFERED, STREAM
 from t2s_tools.logread import iter_log_messages
 from t2s_tools.reference_loop import run_episode
 from t2s_tools.stack import SCRIPTS
@@ -209,6 +209,57 @@ def test_a_stall_of_the_machine_restarts_the_realtime_period(harness):
     assert int(watch.status['rephased']) >= 2, watch.status
     assert float(watch.status['period_jitter_max_us']) >= 0.5 * stall_s * 1e6, watch.status
     assert int(watch.status['late_while_stalled']) <= int(watch.status['late'])
+
+
+def _stalled_sim_episode(h: Harness, grace_s: float, stall_steps: tuple[int, ...],
+                         stall_s: float = 0.03) -> dict:
+    """A realtime episode whose controller is the test node: it answers every state at once with
+    hover thrust, except that for the states of ``stall_steps`` it first stops the simulator
+    (SIGSTOP) for ``stall_s`` past that state's tick, as a stall of their shared CPU would, and
+    answers 1 ms after the simulator runs again. Returns the simulator's final status."""
+    duration_s = 0.02 * (max(stall_steps) + 30)
+    watch = Watch.on(h.node)
+    pub = h.node.create_publisher(JointState, topics.CMD, STREAM)
+    answered: list[int] = []
+
+    def on_state(msg: Odometry) -> None:
+        stamp = conv.time_to_ns(msg.header.stamp)
+        step = stamp // PERIOD_NS
+        if step in answered:
+            return
+        answered.append(step)
+        if step in stall_steps:
+            pid = h.child('sim').proc.pid
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(stall_s)
+            os.kill(pid, signal.SIGCONT)
+            time.sleep(0.001)
+        pub.publish(conv.command_to_msg(np.array([HOVER, HOVER]), stamp))
+
+    h.node.create_subscription(Odometry, topics.STATE, on_state, STREAM)
+    h.start('sim', 'sim_node.py', {'mode': 'realtime', 'duration_s': duration_s,
+                                   'wait_subscribers': 1, 'stall_grace_s': grace_s})
+    h.wait_matched(pub, 120.0)
+    h.wait_for(lambda: watch.done, 60.0 + duration_s, 'the end of the episode')
+    assert watch.status['reason'] == 'duration_reached'
+    return watch.status
+
+
+@pytest.mark.parametrize('grace_s', [0.0, 0.02])
+def test_after_a_stall_of_the_simulator_it_waits_for_the_command_the_stall_delayed(harness, grace_s):
+    """The stall hits between a state and its command, and covers the next tick: the controller
+    lost its window with the simulator. With ``stall_grace_s`` the late tick waits for the command
+    (``stall_waits``) and steps with it; with 0 it steps without it (``late``, while stalled)."""
+    stalls = (40, 70, 100, 130)
+    status = _stalled_sim_episode(harness, grace_s, stalls)
+    if grace_s:
+        assert int(status['stall_waits']) >= len(stalls), status
+        assert int(status['late']) == 0, status
+    else:
+        assert int(status['stall_waits']) == 0, status
+        assert int(status['late']) >= len(stalls), status
+        assert int(status['late_while_stalled']) >= len(stalls), status
+    assert int(status['failsafe']) == 0, status
 
 
 # ------------------------------------------------------------------------------ run_stack Ctrl-C

@@ -42,6 +42,8 @@ sim_node:
     hold_steps: 5
     # realtime: a state published with more than this (wall s) of its period lost (a stall) restarts the control period from its publication, so the controller still gets a full period for it; 0 = phase-locked ticks (after a stall the next tick comes early, on the old phase)
     rephase_after_s: 0.005
+    # realtime: when the simulator itself was stalled (its tick more than 2 ms late) and the command is missing, wait this long (wall s) for it before stepping without it: the controller lost its window in the same stall; 0 = step at once
+    stall_grace_s: 0.005
     # lower bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)
     thrust_min_n: 0.0563
     # upper bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)

@@ -17,9 +17,13 @@ Modes (parameter ``mode``):
   run on time: a stall of the machine) restarts the period from its publication (counted as
   ``rephased``; the timer's stale wake-up on the old phase is skipped, ``early_ticks``): the
   controller gets a full period for that state, instead of the rest of a period on the old phase
-  (``t2s_sim.tick_clock``). A late command is also counted as ``late_while_stalled`` when the
-  simulator itself, the loop's highest-priority thread, was stalled: its tick more than
-  :data:`STALL_S` behind, or the state published less than a period minus :data:`STALL_S` before.
+  (``t2s_sim.tick_clock``). When the simulator itself, the loop's highest-priority thread, was
+  stalled (its tick more than :data:`STALL_S` behind) and the command is missing, the controller
+  lost its window in the same stall: the tick waits up to ``stall_grace_s`` for that command and
+  steps when it comes (counted as ``stall_waits``; the timer's ticks in the meantime are not new
+  steps), or without it when the wait ends. A late command is also counted as
+  ``late_while_stalled`` when the simulator was stalled: its tick more than :data:`STALL_S` behind,
+  or the state published less than a period minus :data:`STALL_S` before.
 
 After every step the command actually applied (after clipping or failsafe) is published on
 ``/t2s/sim/applied_cmd`` with the stamp of the step it was applied over: the learner trains on it.
@@ -55,7 +59,7 @@ from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
 from t2s_common.ros.trace import EventTrace
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
-from t2s_sim.tick_clock import TickClock
+from t2s_sim.tick_clock import Tick, TickClock
 
 NAN = float('nan')
 #: Realtime: a tick more than this behind its due time (s) is a stall of the simulator itself
@@ -97,6 +101,10 @@ PARAMS = (
               'of its period lost (a stall) restarts the control period from its publication, so '
               'the controller still gets a full period for it; 0 = phase-locked ticks (after a '
               'stall the next tick comes early, on the old phase)', non_negative),
+    ParamSpec('stall_grace_s', 0.005, 'realtime: when the simulator itself was stalled (its tick '
+              'more than 2 ms late) and the command is missing, wait this long (wall s) for it '
+              'before stepping without it: the controller lost its window in the same stall; '
+              '0 = step at once', non_negative),
     *thrust_bound_specs('the plant\'s actuator limits (commands are clipped to them)'),
     *SCHEDULING_PARAMS,
 )
@@ -128,8 +136,11 @@ class SimNode(Node):
         self.last_u = self.failsafe_u.copy()
         self.counts = {'clipped': 0, 'rejected': 0, 'timeouts': 0, 'late': 0, 'failsafe': 0}
         if p['mode'] == 'realtime':
-            self.counts.update(late_while_stalled=0, rephased=0, early_ticks=0)
+            self.counts.update(late_while_stalled=0, rephased=0, early_ticks=0, stall_waits=0)
         self.tick_timer = None
+        # realtime: a tick after a stall of the simulator waiting for its command (stall_grace_s)
+        self.grace_timer = None
+        self.grace_tick: Tick | None = None
         self.tick_clock = TickClock(self.period_ns, int(round(p['rephase_after_s'] * 1e9)))
         self.consecutive_timeouts = 0
         self.steps_without_command = 0
@@ -179,6 +190,10 @@ class SimNode(Node):
             else:
                 self.tick_timer = self.create_timer(1.0 / self.p['control_rate_hz'],
                                                     self._realtime_tick, clock=self.wall)
+                if self.p['stall_grace_s'] > 0:
+                    self.grace_timer = self.create_timer(self.p['stall_grace_s'],
+                                                         self._grace_expired, clock=self.wall)
+                    self.grace_timer.cancel()
         elif time.monotonic() - self.t_startup > self.p['startup_timeout_s']:
             self.startup_timer.cancel()
             self._finish(f'startup_timeout: {have} of {self.p["wait_subscribers"]} state '
@@ -211,6 +226,8 @@ class SimNode(Node):
             self.last_u = u
             self.command_for_step = step
             self.steps_without_command = 0
+            if self.grace_tick is not None and step == self.sim.step_index:
+                self._end_grace()   # the command the stalled tick waits for
 
     def _reject(self, reason: str) -> None:
         self.counts['rejected'] += 1
@@ -280,7 +297,7 @@ class SimNode(Node):
             self.t_last_publish = now
 
     def _realtime_tick(self) -> None:
-        if self.done:
+        if self.done or self.grace_tick is not None:  # (a stalled tick still waits: not a new one)
             return
         now_ns = time.monotonic_ns()
         tick = self.tick_clock.tick(now_ns)
@@ -291,6 +308,30 @@ class SimNode(Node):
             self.tick_ns[self.n_ticks] = now_ns
             self.n_ticks += 1
         self.trace.mark('tick', self.sim.step_index)
+        if (self.command_for_step != self.sim.step_index and self.grace_timer is not None
+                and tick.behind_ns > STALL_S * 1e9):
+            # The simulator itself was stalled, so the controller most likely was too: give it
+            # stall_grace_s to answer (the command ends the wait, _on_command) before stepping.
+            self.grace_tick = tick
+            self.counts['stall_waits'] += 1
+            self.trace.mark('stall_wait', self.sim.step_index)
+            self.grace_timer.reset()
+            return
+        self._realtime_step(tick)
+
+    def _grace_expired(self) -> None:
+        if self.grace_tick is not None:
+            self._end_grace()
+
+    def _end_grace(self) -> None:
+        """The tick that waited after a stall steps: with its command, or (expired) without."""
+        tick, self.grace_tick = self.grace_tick, None
+        self.grace_timer.cancel()
+        if not self.done:
+            self._realtime_step(tick)
+
+    def _realtime_step(self, tick: Tick) -> None:
+        """Step with the newest command, counting a late one; the failsafe after hold_steps."""
         if self.command_for_step != self.sim.step_index:
             self.counts['late'] += 1
             if (tick.behind_ns > STALL_S * 1e9
