@@ -102,7 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     growth = {}
     for name, entry in rss.items():
         samples = entry.get('samples', [])
-        half = [mb for t, mb in samples if t >= samples[-1][0] / 2] if samples else []
+        # over the second half of the episode (sample times count from the launch; the samples
+        # after the episode's end show the teardown)
+        end = run['startup_s'] + args.duration
+        half = [mb for t, mb in samples if end - args.duration / 2 <= t <= end]
         growth[name] = (half[-1] - half[0]) if len(half) >= 2 else None
 
     out.update({

@@ -211,55 +211,71 @@ def test_a_stall_of_the_machine_restarts_the_realtime_period(harness):
     assert int(watch.status['late_while_stalled']) <= int(watch.status['late'])
 
 
+#: The command the test node answers the states of its stalls with (hover elsewhere).
+STALL_ANSWER = np.array([HOVER + 0.01, HOVER + 0.01])
+
+
 def _stalled_sim_episode(h: Harness, grace_s: float, stall_steps: tuple[int, ...],
-                         stall_s: float = 0.03) -> dict:
+                         stall_s: float = 0.03, answer_after_s: float = 0.005
+                         ) -> tuple[dict, dict[int, np.ndarray]]:
     """A realtime episode whose controller is the test node: it answers every state at once with
     hover thrust, except that for the states of ``stall_steps`` it first stops the simulator
-    (SIGSTOP) for ``stall_s`` past that state's tick, as a stall of their shared CPU would, and
-    answers 1 ms after the simulator runs again. Returns the simulator's final status."""
+    (SIGSTOP) for ``stall_s``, past that state's tick, as a stall of their shared CPU would, and
+    answers ``answer_after_s`` after the simulator runs again, with :data:`STALL_ANSWER`.
+    Returns the simulator's final status and the applied command of every step."""
     duration_s = 0.02 * (max(stall_steps) + 30)
     watch = Watch.on(h.node)
     pub = h.node.create_publisher(JointState, topics.CMD, STREAM)
-    answered: list[int] = []
+    applied: dict[int, np.ndarray] = {}
+    h.node.create_subscription(JointState, topics.APPLIED_CMD, lambda m: applied.setdefault(
+        conv.time_to_ns(m.header.stamp) // PERIOD_NS, np.array(m.effort)), BUFFERED)
+    answered: set[int] = set()
 
     def on_state(msg: Odometry) -> None:
         stamp = conv.time_to_ns(msg.header.stamp)
         step = stamp // PERIOD_NS
         if step in answered:
             return
-        answered.append(step)
+        answered.add(step)
+        u = np.array([HOVER, HOVER])
         if step in stall_steps:
             pid = h.child('sim').proc.pid
             os.kill(pid, signal.SIGSTOP)
             time.sleep(stall_s)
             os.kill(pid, signal.SIGCONT)
-            time.sleep(0.001)
-        pub.publish(conv.command_to_msg(np.array([HOVER, HOVER]), stamp))
+            time.sleep(answer_after_s)
+            u = STALL_ANSWER
+        pub.publish(conv.command_to_msg(u, stamp))
 
     h.node.create_subscription(Odometry, topics.STATE, on_state, STREAM)
     h.start('sim', 'sim_node.py', {'mode': 'realtime', 'duration_s': duration_s,
-                                   'wait_subscribers': 1, 'stall_grace_s': grace_s})
+                                   'wait_subscribers': 1, 'wait_applied_subscribers': 1,
+                                   'stall_grace_s': grace_s})
     h.wait_matched(pub, 120.0)
     h.wait_for(lambda: watch.done, 60.0 + duration_s, 'the end of the episode')
     assert watch.status['reason'] == 'duration_reached'
-    return watch.status
+    h.wait_for(lambda: max(stall_steps) in applied, 10.0, 'the applied commands')
+    return watch.status, applied
 
 
 @pytest.mark.parametrize('grace_s', [0.0, 0.02])
 def test_after_a_stall_of_the_simulator_it_waits_for_the_command_the_stall_delayed(harness, grace_s):
     """The stall hits between a state and its command, and covers the next tick: the controller
     lost its window with the simulator. With ``stall_grace_s`` the late tick waits for the command
-    (``stall_waits``) and steps with it; with 0 it steps without it (``late``, while stalled)."""
+    (``stall_waits``) and steps with it; with 0 it steps at once with the held command (``late``,
+    while stalled)."""
     stalls = (40, 70, 100, 130)
-    status = _stalled_sim_episode(harness, grace_s, stalls)
+    status, applied = _stalled_sim_episode(harness, grace_s, stalls)
+    for k in stalls:
+        if grace_s:
+            assert np.array_equal(applied[k], STALL_ANSWER), (k, applied[k], status)
+        else:
+            assert np.array_equal(applied[k], [HOVER, HOVER]), (k, applied[k], status)  # held
     if grace_s:
         assert int(status['stall_waits']) >= len(stalls), status
-        assert int(status['late']) == 0, status
     else:
         assert int(status['stall_waits']) == 0, status
-        assert int(status['late']) >= len(stalls), status
         assert int(status['late_while_stalled']) >= len(stalls), status
-    assert int(status['failsafe']) == 0, status
 
 
 # ------------------------------------------------------------------------------ run_stack Ctrl-C

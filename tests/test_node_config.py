@@ -113,7 +113,7 @@ BAD_VALUES = {
         'command_timeout_s': -2.0,
         'resend_period_s': 0.0, 'max_timeouts': 0, 'hold_steps': 0, 'slope': None,
         'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -1, 'realtime_priority': 100,
-        'lock_memory': None, 'gc_freeze': None, 'rephase_after_s': -0.005,
+        'lock_memory': None, 'gc_freeze': None, 'rephase_after_s': -0.005, 'stall_grace_s': -0.01,
     },
     'controller_node': {
         'method': 'bogus', 'task': 'loop', 'mode': 'async', 'duration_s': -20.0,

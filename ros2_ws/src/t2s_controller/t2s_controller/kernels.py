@@ -235,6 +235,20 @@ static const casadi_real {p}_r[2] = {{{_c_reals(c.r_diag)}}};
 static const casadi_real {p}_umin[2] = {{{_c_reals(c.u_min)}}};
 static const casadi_real {p}_umax[2] = {{{_c_reals(c.u_max)}}};
 
+/* out (6 x ncol) = a (6 x 6) b (6 x ncol), column-major; each sum from 0 in increasing order. */
+static void {p}_mul6(const casadi_real* a, const casadi_real* b, casadi_int ncol,
+                     casadi_real* out) {{
+  casadi_int i, l, m;
+  casadi_real acc;
+  for (l=0; l<ncol; ++l) {{
+    for (i=0; i<6; ++i) {{
+      acc = 0.;
+      for (m=0; m<6; ++m) acc += a[i + 6*m]*b[m + 6*l];
+      out[i + 6*l] = acc;
+    }}
+  }}
+}}
+
 static void {p}(const casadi_real* x0, const casadi_real* xbar, const casadi_real* ubar,
                 const casadi_real* xref, const casadi_real* f, const casadi_real* a,
                 const casadi_real* b, casadi_real* h, casadi_real* g, casadi_real* lbx,
@@ -274,13 +288,7 @@ static void {p}(const casadi_real* x0, const casadi_real* xbar, const casadi_rea
   for (j={n - 1}; j>=0; --j) {{
     const casadi_real* aj = a + 36*j;
     const casadi_real* bj = b + 12*j;
-    for (l=0; l<2; ++l) {{
-      for (i=0; i<6; ++i) {{
-        acc = 0.;
-        for (m=0; m<6; ++m) acc += pm[i + 6*m]*bj[m + 6*l];
-        pb[i + 6*l] = acc;
-      }}
-    }}
+    {p}_mul6(pm, bj, 2, pb);
     for (l=0; l<2; ++l) {{
       cc = 2*j + l;
       for (c=0; c<2*(j+1); ++c) {{
@@ -298,13 +306,7 @@ static void {p}(const casadi_real* x0, const casadi_real* xbar, const casadi_rea
       g[cc] = 2.*acc + 2.*({p}_r[l]*ubar[cc]);
     }}
     if (j) {{
-      for (m=0; m<6; ++m) {{
-        for (i=0; i<6; ++i) {{
-          acc = 0.;
-          for (t=0; t<6; ++t) acc += pm[i + 6*t]*aj[t + 6*m];
-          pa[i + 6*m] = acc;
-        }}
-      }}
+      {p}_mul6(pm, aj, 6, pa);
       for (m=0; m<6; ++m) {{
         for (i=0; i<6; ++i) {{
           acc = 0.;
