@@ -66,15 +66,14 @@ def network_source(spec: NetworkSpec, n_stages: int, prefix: str = 't2s_net') ->
     widest = _widest(spec)
     coefs = '\n'.join(f'    const casadi_real c{i} = g[{i}*ldg + unit];' for i in range(spec.n_out))
     updates = '\n'.join(f'      gn[{i}*ncol + m] += c{i}*wk[m];' for i in range(spec.n_out))
-    ints = lambda values: ', '.join(str(int(v)) for v in values)  # noqa: E731
     p = prefix
     return f'''
 /* ---- {p}: residual MLP {spec.layer_dims} (ReLU hidden, linear output) over {n_stages} stages ---- */
 #define {p.upper()}_S {n_stages}
 #define {p.upper()}_NL {n_l}
-static const casadi_int {p}_in[{n_l}] = {{{ints(n_in for n_in, _ in dims)}}};
-static const casadi_int {p}_out[{n_l}] = {{{ints(n_out for _, n_out in dims)}}};
-static const casadi_int {p}_off[{n_l}] = {{{ints(offsets)}}};  /* W_l (out x in, row-major), then b_l */
+static const casadi_int {p}_in[{n_l}] = {{{_c_ints(n_in for n_in, _ in dims)}}};
+static const casadi_int {p}_out[{n_l}] = {{{_c_ints(n_out for _, n_out in dims)}}};
+static const casadi_int {p}_off[{n_l}] = {{{_c_ints(offsets)}}};  /* W_l (out x in, row-major), then b_l */
 
 #if defined(__GNUC__) && __GNUC__ >= 6 && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
 #define {p.upper()}_CLONES __attribute__((target_clones({_CLONES})))

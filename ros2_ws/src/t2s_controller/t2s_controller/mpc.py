@@ -241,7 +241,7 @@ def qp_data_function(config: MpcConfig, plant: PlantParams,
     ``ubar`` (stage k in entries 2k, 2k+1); the state deviations are ``dX = phi + gmat du`` (stage k
     in rows 6k..6k+5). ``psi`` and ``theta`` (the residual's inputs) exist only with a residual.
     """
-    n, dt = config.horizon_steps, config.dt_s
+    n = config.horizon_steps
     nv = NU * n
     x0 = ca.MX.sym('x0', NX)
     xbar = ca.MX.sym('xbar', NX, n + 1)
@@ -258,7 +258,7 @@ def qp_data_function(config: MpcConfig, plant: PlantParams,
         theta = ca.MX.sym('theta', residual.size1_in(3))
         inputs += [psi, theta]
         r, jac = residual(xs, ubar, psi, theta)
-    f, a_all, b_all = stage_chain(plant, dt).map(n, 'serial')(xs, ubar, p, r, jac)
+    f, a_all, b_all = stages_function(config, plant)(xs, ubar, p, r, jac)
     defect = f - xbar[:, 1:]
     a = [a_all[:, NX * k:NX * (k + 1)] for k in range(n)]
     b = [b_all[:, NU * k:NU * (k + 1)] for k in range(n)]
