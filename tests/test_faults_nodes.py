@@ -182,23 +182,32 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
 
 def test_a_stall_of_the_machine_restarts_the_realtime_period(harness):
     """SIGSTOP of the simulator and the controller together stands for a stall of their CPU (the
-    hypervisor not running it): the simulator's next tick is late, and when the old phase leaves
-    the state it publishes less than 15 ms (``rephase_after_s`` 5 ms: 3 stalls in 4 on average)
-    the period restarts from it (``rephased``); the episode goes on; the stall shows in the
-    period jitter. (8 stalls: fewer than 2 rephased ones has a chance of ~4e-4.)"""
+    hypervisor not running it). Each stall starts ``stop_after_s`` after a state arrives here and
+    lasts 4.4 periods, so the simulator's next tick is about 10 ms late: the state it publishes
+    then has lost more than ``rephase_after_s`` (5 ms) of its period on the old phase, and the
+    period restarts from it (``rephased``); the episode goes on; the stall shows in the period
+    jitter. (Where a stall starts is set from the state's arrival, not left to chance: the
+    controller's diagnostics, which come a few ms after the tick, put the end of a 4-period stall
+    right at the 5 ms threshold, and CI once saw 1 rephased tick in 8.)"""
     h = harness
-    duration_s, stall_s, stalls = 8.0, 0.08, 8
+    duration_s, stall_s, stop_after_s, stalls = 8.0, 0.088, 0.002, 8
     watch = Watch.on(h.node)
+    arrivals: list[float] = []
+    h.node.create_subscription(Odometry, topics.STATE,
+                               lambda _: arrivals.append(time.monotonic()), STREAM)
     h.start('controller', 'controller_node.py', {'method': 'nominal', 'mode': 'realtime',
                                                  'duration_s': duration_s})
     for sub in h.node.subscriptions:
         if sub.topic_name == topics.MPC_DIAGNOSTICS:
             h.wait_matched(sub, 120.0)
     h.start('sim', 'sim_node.py', {'mode': 'realtime', 'duration_s': duration_s,
-                                   'wait_subscribers': 1})
+                                   'wait_subscribers': 2})   # the controller and this node
     pids = [h.child('sim').proc.pid, h.child('controller').proc.pid]
     for k in range(stalls):
         h.wait_for(lambda: watch.mpc_step() >= 40 * (k + 1), 60.0, f'step {40 * (k + 1)}')
+        seen = len(arrivals)
+        h.wait_for(lambda: len(arrivals) > seen, 10.0, 'the next state')
+        time.sleep(max(0.0, arrivals[-1] + stop_after_s - time.monotonic()))
         for pid in pids:
             os.kill(pid, signal.SIGSTOP)
         time.sleep(stall_s)
@@ -206,7 +215,7 @@ def test_a_stall_of_the_machine_restarts_the_realtime_period(harness):
             os.kill(pid, signal.SIGCONT)
     h.wait_for(lambda: watch.done, 60.0, 'the end of the episode')
     assert watch.status['reason'] == 'duration_reached'
-    assert int(watch.status['rephased']) >= 2, watch.status
+    assert int(watch.status['rephased']) >= stalls // 2, watch.status
     assert float(watch.status['period_jitter_max_us']) >= 0.5 * stall_s * 1e6, watch.status
     assert int(watch.status['late_while_stalled']) <= int(watch.status['late'])
 
