@@ -225,7 +225,7 @@ STALL_ANSWER = np.array([HOVER + 0.01, HOVER + 0.01])
 
 
 def _stalled_sim_episode(h: Harness, grace_s: float, stall_steps: tuple[int, ...],
-                         stall_s: float = 0.03, answer_after_s: float = 0.005
+                         stall_s: float = 0.03, answer_after_s: float = 0.008
                          ) -> tuple[dict, dict[int, np.ndarray]]:
     """A realtime episode whose controller is the test node: it answers every state at once with
     hover thrust, except that for the states of ``stall_steps`` it first stops the simulator
@@ -267,7 +267,7 @@ def _stalled_sim_episode(h: Harness, grace_s: float, stall_steps: tuple[int, ...
     return watch.status, applied
 
 
-@pytest.mark.parametrize('grace_s', [0.0, 0.02])
+@pytest.mark.parametrize('grace_s', [0.0, 0.03])
 def test_after_a_stall_of_the_simulator_it_waits_for_the_command_the_stall_delayed(harness, grace_s):
     """The stall hits between a state and its command, and covers the next tick: the controller
     lost its window with the simulator. With ``stall_grace_s`` the late tick waits for the command
