@@ -2,7 +2,8 @@
 
 Closed loops here run the MPC against the ideal plant ``t2s_common.core.model.rk4_step`` (same
 model as the MPC's), except the golden regression, which runs the ROS-free reference loop
-(PyBullet plant) and compares with ``tests/golden/closed_loop.json``.
+(PyBullet plant) in a child process under ``t2s_tools.portable.PORTABLE_ENV`` (the same bits on
+every x86-64 machine) and compares with ``tests/golden/closed_loop.json``.
 
 Regenerate the golden file (only after a change that is *meant* to alter the closed loop, and say
 so in the commit message)::
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 import sys
 from pathlib import Path
 
@@ -370,8 +372,10 @@ def test_time_embedded_residual_uses_each_stage_time_like_the_oracle():
 
 
 # ------------------------------------------------------------------------------ golden regression
-def compute_golden() -> dict:
-    """The closed-loop figures stored in tests/golden/closed_loop.json (ROS-free reference loop)."""
+def _golden_here() -> dict:
+    """The golden figures computed in this process, with the CPU paths its libraries took."""
+    import torch
+    from numpy._core._multiarray_umath import __cpu_features__
     from t2s_tools.reference_loop import run_episode
     s = GOLDEN_SETTINGS
     out = {}
@@ -383,7 +387,24 @@ def compute_golden() -> dict:
                      'first_commands': result.commands[:s['n_commands']].tolist(),
                      'steps': int(result.commands.shape[0]),
                      'updates': dict(result.updates)}
-    return out
+    numerics = {'torch_cpu_capability': torch.backends.cpu.get_cpu_capability(),
+                'numpy_x86_v3': bool(__cpu_features__.get('X86_V3', False)),
+                'numpy_x86_v4': bool(__cpu_features__.get('X86_V4', False))}
+    return {'results': out, 'numerics': numerics}
+
+
+def compute_golden() -> dict:
+    """The closed-loop figures stored in tests/golden/closed_loop.json (ROS-free reference loop),
+    computed in a child process under ``t2s_tools.portable.PORTABLE_ENV``: the same bits on every
+    x86-64 machine (in this process the CPU's own kernels would change the last bits, and the
+    learner amplifies them: 0.8 % in t2s's mean error between an AVX2 and an AVX-512 machine).
+    Returns ``{'results': {method: figures}, 'numerics': the child's CPU paths}``."""
+    from t2s_tools.portable import portable_env
+    proc = subprocess.run([sys.executable, __file__, '--print-golden'], env=portable_env(),
+                          capture_output=True, text=True, timeout=900)
+    if proc.returncode != 0:
+        raise RuntimeError(f'golden child failed ({proc.returncode}):\n{proc.stderr[-3000:]}')
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 @pytest.fixture(scope='module')
@@ -391,12 +412,18 @@ def golden_now() -> dict:
     return compute_golden()
 
 
+def test_golden_runs_on_the_portable_cpu_paths(golden_now):
+    """The child really ran torch's and NumPy's baseline kernels (an ignored variable would show)."""
+    assert golden_now['numerics'] == {'torch_cpu_capability': 'DEFAULT',
+                                      'numpy_x86_v3': False, 'numpy_x86_v4': False}
+
+
 @pytest.mark.parametrize('method', GOLDEN_METHODS)
 def test_golden_closed_loop(method, golden_now):
     # Regenerate: .venv/bin/python tests/test_mpc.py --regenerate-golden (see the module docstring).
     stored = json.loads(GOLDEN.read_text())
     assert stored['settings'] == GOLDEN_SETTINGS
-    want, got = stored['results'][method], golden_now[method]
+    want, got = stored['results'][method], golden_now['results'][method]
     assert got['steps'] == want['steps'] == 100
     assert got['updates'] == want['updates']
     np.testing.assert_allclose(got['mean_error'], want['mean_error'], rtol=1e-9, atol=0)
@@ -405,17 +432,28 @@ def test_golden_closed_loop(method, golden_now):
 
 def test_golden_methods_differ(golden_now):
     """The stored regression distinguishes the methods (so a mix-up of methods would show)."""
-    errs = [golden_now[m]['mean_error'] for m in GOLDEN_METHODS]
+    errs = [golden_now['results'][m]['mean_error'] for m in GOLDEN_METHODS]
     assert len(set(errs)) == len(errs)
-    assert golden_now['t2s']['updates'] == {'fast': 20, 'slow': 4}   # t_f = 5
+    assert golden_now['results']['t2s']['updates'] == {'fast': 20, 'slow': 4}   # t_f = 5
+
+
+def test_the_portable_environment_is_printed_for_the_shell():
+    """``env $(python -m t2s_tools.portable) command`` gets exactly PORTABLE_ENV."""
+    from t2s_tools.portable import PORTABLE_ENV
+    out = subprocess.run([sys.executable, '-m', 't2s_tools.portable'], capture_output=True,
+                         text=True, check=True, timeout=60).stdout
+    assert dict(line.split('=', 1) for line in out.splitlines()) == PORTABLE_ENV
+    assert all(' ' not in v for v in PORTABLE_ENV.values())   # one word each for $(...)
 
 
 def _write_golden() -> None:
     GOLDEN.parent.mkdir(parents=True, exist_ok=True)
     doc = {'comment': 'Closed-loop regression of tests/test_mpc.py::test_golden_closed_loop: '
-                      't2s_tools.reference_loop.run_episode per method with these settings. '
-                      'Regenerate with: .venv/bin/python tests/test_mpc.py --regenerate-golden',
-           'settings': GOLDEN_SETTINGS, 'results': compute_golden()}
+                      't2s_tools.reference_loop.run_episode per method with these settings, '
+                      'computed under t2s_tools.portable.PORTABLE_ENV (the same on every x86-64 '
+                      'machine). Regenerate with: .venv/bin/python tests/test_mpc.py '
+                      '--regenerate-golden',
+           'settings': GOLDEN_SETTINGS, 'results': compute_golden()['results']}
     GOLDEN.write_text(json.dumps(doc, indent=2) + '\n')
     print(f'wrote {GOLDEN}')
 
@@ -423,6 +461,8 @@ def _write_golden() -> None:
 if __name__ == '__main__':
     if sys.argv[1:] == ['--regenerate-golden']:
         _write_golden()
+    elif sys.argv[1:] == ['--print-golden']:
+        print(json.dumps(_golden_here()))
     else:
         print(__doc__)
         raise SystemExit(2)
