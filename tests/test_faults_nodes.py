@@ -87,12 +87,15 @@ def test_learner_killed_controller_flies_on_and_a_restarted_learner_is_followed(
     assert int(flown[-1]['weight_timeouts']) == 1            # reported once, no more waiting
     assert int(flown[-1]['weights_age_steps']) > 100
 
-    # A restarted learner starts above the versions in use; the controller follows it again.
+    # A restarted learner starts above the versions in use; the controller follows it again. It
+    # joins a stack that ran on without waiting and may lag at first (on a loaded machine its
+    # first updates came more than weight_timeout_s late, and the controller flew on again each
+    # time until the next one came): in the end its updates are in use and awaited.
     h.start('learner2', 'learner_node.py', {'method': 't2s', 'version_offset': 1000})
     h.wait_for(lambda: int(watch.mpc[-1]['fast_version']) > 1000
-               and int(watch.mpc[-1]['slow_version']) > 1000, 60.0,
-               'updates of the restarted learner in use')
-    assert watch.mpc[-1]['updates_stopped'] == 'false'
+               and int(watch.mpc[-1]['slow_version']) > 1000
+               and watch.mpc[-1]['updates_stopped'] == 'false', 60.0,
+               'updates of the restarted learner in use and awaited')
     assert 'weight updates resumed' in h.log('controller')
     assert watch.count('timeouts') == 0 and watch.status.get('done') == 'false'
 
