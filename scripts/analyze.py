@@ -23,7 +23,7 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 import numpy as np  # noqa: E402
 
 from t2s_common.core.model import StateIdx  # noqa: E402
-from t2s_tools.logread import Episode, episode_from_log  # noqa: E402
+from t2s_tools.bag.reader import Episode, episode_from_log  # noqa: E402
 
 
 def _finite(values: np.ndarray) -> np.ndarray:

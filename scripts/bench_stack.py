@@ -12,7 +12,7 @@ split into steps with a fast update, a slow update and none (the learner's compu
 lockstep critical path).
 
 Two layouts (``--layout``, default both): ``composed``, the three nodes in one process
-(``run_stack.py --composed``, t2s_tools/composed.py: intra-process delivery, one executor), and
+(``run_stack.py --composed``, t2s_tools/nodes/composed.py: intra-process delivery, one executor), and
 ``processes``, one process per node. The numbers (ē, update counts) are the same in both.
 
 Also the home of :func:`instrumented_run`, used by bench_update.py and bench_realtime.py.
@@ -62,8 +62,8 @@ def instrumented_run(argv: list[str], cmd_times: bool = False,
     'cmd_wall': {stamp_ns: monotonic s} (if ``cmd_times``), 'rss': {node: {'peak_mb', 'last_mb',
     'samples': [(t_s, mb)]}}, 'startup_s', 'shutdown_s'}``.
     """
-    import t2s_tools.monitor as monitor_mod
-    import t2s_tools.stack as stack_mod
+    import t2s_tools.nodes.monitor as monitor_mod
+    import t2s_tools.stack.processes as stack_mod
     from sensor_msgs.msg import JointState
 
     from t2s_common.core import topics

@@ -38,7 +38,7 @@ from t2s_common.core.model import PlantParams  # noqa: E402
 def update_costs(method_name: str, seed: int, replays: int) -> dict[str, list[float]]:
     """compute_ms of every update of ``replays`` replays of one reference-loop episode."""
     from t2s_learner.learner import Learner, LearnerConfig
-    from t2s_tools.reference_loop import run_episode
+    from t2s_tools.experiments.reference_loop import run_episode
 
     method = load_method(method_name)
     episode = run_episode(method, 'stabilization', make_disturbance_config('periodic', 'scaled'),

@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from t2s_tools.experiments import TABLES, Cell, check_claims, claims_markdown
+from t2s_tools.experiments.tables import TABLES, Cell, check_claims, claims_markdown
 
 
 def main(argv: list[str] | None = None) -> int:

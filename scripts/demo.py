@@ -12,9 +12,9 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
 import run_stack  # noqa: E402  (scripts/ is on sys.path when run as a script)
 
-from t2s_tools.logread import episode_from_log  # noqa: E402
-from t2s_tools.plots import plot_comparison  # noqa: E402
-from t2s_tools.stack import REPO_ROOT  # noqa: E402
+from t2s_tools.bag.reader import episode_from_log  # noqa: E402
+from t2s_tools.figures.episode import plot_comparison  # noqa: E402
+from t2s_tools.stack.processes import REPO_ROOT  # noqa: E402
 
 
 def main() -> int:

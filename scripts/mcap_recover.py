@@ -13,7 +13,7 @@ import sys
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
-from t2s_tools.mcap_writer import recover  # noqa: E402
+from t2s_tools.bag.writer import recover  # noqa: E402
 
 
 def main(argv=None) -> int:

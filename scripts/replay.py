@@ -12,7 +12,7 @@ publisher, keep-last depth 1 for transient-local topics (the latest latched valu
 weights) and 100 otherwise.
 
 The pieces are separate for re-use (e.g. a ``--reproduce`` mode that feeds a controller):
-``t2s_tools.logread.iter_log_messages`` yields the raw messages, :func:`make_publishers` builds
+``t2s_tools.bag.reader.iter_log_messages`` yields the raw messages, :func:`make_publishers` builds
 publishers from the log's topics, :func:`play` paces and publishes.
 """
 from __future__ import annotations
@@ -35,8 +35,8 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,  # noqa: E40
                        ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions  # noqa: E402
 
-from t2s_tools.logread import RawMessage, TopicInfo, iter_log_messages, topic_infos  # noqa: E402
-from t2s_tools.recorder_node import import_message_type  # noqa: E402
+from t2s_tools.bag.reader import RawMessage, TopicInfo, iter_log_messages, topic_infos  # noqa: E402
+from t2s_tools.nodes.recorder_node import import_message_type  # noqa: E402
 
 #: Publisher depth of volatile topics on replay.
 VOLATILE_DEPTH = 100
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def reproduce_main(args: argparse.Namespace) -> int:
     """``--reproduce``: exit 0 if the fresh controller reproduces every recorded command."""
-    from t2s_tools.reproduce import reproduce
+    from t2s_tools.experiments.reproduce import reproduce
 
     res = reproduce(args.log, tol_n=args.tolerance)
     verdict = 'reproduced' if res.ok(args.tolerance) else 'MISMATCH'

@@ -8,7 +8,7 @@ The episodes that differ only in their seed (same method, task, disturbance, pro
 group; each group runs through one ``scripts/run_stack.py --seeds ...`` call - one set of node
 processes in serve mode on its own private ROS domain (``--jobs N``: N groups at a time). Every
 episode is recorded to ``<out>/logs/<key>.mcap``; its ē is recomputed from the log with the analysis
-code (:func:`t2s_tools.logread.episode_from_log`) and stored in ``<out>/episodes/<key>.json``. A
+code (:func:`t2s_tools.bag.reader.episode_from_log`) and stored in ``<out>/episodes/<key>.json``. A
 rerun skips episodes whose log and result exist (``--force`` redoes them); only the missing seeds go
 into a group. An episode that a group run lost or failed is retried once on its own (a single-episode
 ``run_stack.py --seed``) and otherwise reported and shown as incomplete in its cell - never dropped
@@ -29,7 +29,7 @@ from pathlib import Path
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
-from t2s_tools.experiments import (TABLES, EpisodeSpec, aggregate, episodes,  # noqa: E402
+from t2s_tools.experiments.tables import (TABLES, EpisodeSpec, aggregate, episodes,  # noqa: E402
                                    markdown_table, parse_seeds)
 
 SCRIPTS = Path(__file__).resolve().parent
@@ -52,7 +52,7 @@ def _reuse(out: Path, spec: EpisodeSpec, force: bool) -> dict | None:
 
 def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int) -> dict:
     """The result dict of a run_stack summary line, ē recomputed from the log."""
-    from t2s_tools.logread import episode_from_log
+    from t2s_tools.bag.reader import episode_from_log
 
     episode = episode_from_log(log)
     return {'key': spec.key, 'table': spec.table, 'protocol': spec.protocol,
@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         (out / f'table{table}.md').write_text(markdown_table(table, cells))
         print(markdown_table(table, cells))
     if not args.no_figures:
-        from t2s_tools.figures import make_figures
+        from t2s_tools.figures.experiment import make_figures
         for path in make_figures(out, results, seeds):
             print(f'figure: {path}')
     for res in failed:

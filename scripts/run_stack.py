@@ -84,7 +84,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     except ValueError as exc:
         ap.error(str(exc))
     if args.seeds is not None:
-        from t2s_tools.experiments import parse_seeds
+        from t2s_tools.experiments.tables import parse_seeds
         try:
             args.seeds = parse_seeds(args.seeds)
         except ValueError:
@@ -164,8 +164,8 @@ def run(args: argparse.Namespace) -> dict:
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
 
-    from t2s_tools.monitor import EpisodeMonitor
-    from t2s_tools.stack import REPO_ROOT, Stack, private_domain, ros_args
+    from t2s_tools.nodes.monitor import EpisodeMonitor
+    from t2s_tools.stack.processes import REPO_ROOT, Stack, private_domain, ros_args
 
     from t2s_common.core.config import config_dir
 
@@ -226,7 +226,7 @@ def run(args: argparse.Namespace) -> dict:
                 raise KeyboardInterrupt
     if record is not None and record.exists():
         # The recorded log is the authority: analyze.py recomputes exactly this number.
-        from t2s_tools.logread import episode_from_log
+        from t2s_tools.bag.reader import episode_from_log
         logged = episode_from_log(record)
         summary['monitor_mean_error'] = summary['mean_error']
         summary['mean_error'] = logged.mean_error
@@ -258,7 +258,7 @@ def run_batch(args: argparse.Namespace, emit) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from t2s_tools.stack import REPO_ROOT, NodeFailure, Stack, private_domain, ros_args
+    from t2s_tools.stack.processes import REPO_ROOT, NodeFailure, Stack, private_domain, ros_args
 
     from t2s_common.core.config import config_dir
 
@@ -333,7 +333,7 @@ def run_batch(args: argparse.Namespace, emit) -> int:
 def _start_composed(stack, episode: dict[str, dict], pfile: dict[str, Path], learns: bool,
                     log_dir: Path) -> None:
     """``--composed``: the controller, learner and simulator nodes in one process
-    (t2s_tools.composed), each with its defaults file and this run's values from one params file."""
+    (t2s_tools.nodes.composed), each with its defaults file and this run's values from one params file."""
     import yaml
 
     names = ['controller', *(['learner'] if learns else []), 'sim']
@@ -358,8 +358,8 @@ def _handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[s
 
 def _served_episode(args, stack, child, params, log, learns, rec, graph):
     """One episode on the served nodes; returns (monitor summary + wall, {node: ack status})."""
-    from t2s_tools.monitor import EpisodeMonitor
-    from t2s_tools.stack import NodeFailure
+    from t2s_tools.nodes.monitor import EpisodeMonitor
+    from t2s_tools.stack.processes import NodeFailure
 
     from rclpy.experimental import EventsExecutor
 
@@ -463,7 +463,7 @@ def _summarise(args, seed, summary, log, t_start, domain, log_dir, exit_codes) -
     """The summary line of one episode (the keys of a single run's)."""
     episode_wall = summary.pop('wall_s', None)
     if log is not None and log.exists():
-        from t2s_tools.logread import episode_from_log
+        from t2s_tools.bag.reader import episode_from_log
         logged = episode_from_log(log)
         summary['monitor_mean_error'] = summary['mean_error']
         summary['mean_error'] = logged.mean_error

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Try a learner configuration quickly: ROS-free reference-loop episodes, ē per condition.
 
-The reference loop (:func:`t2s_tools.reference_loop.run_episode`) runs the same cores as the three
+The reference loop (:func:`t2s_tools.experiments.reference_loop.run_episode`) runs the same cores as the three
 nodes and gives the same ē as a lockstep run of the stack, in about a second per episode instead
 of ten. This is how docs/learning_investigation.md compared schedules; it is a screening tool: the
 tables themselves come from ``run_experiment.py`` through the stack.
@@ -72,7 +72,7 @@ def run_one(job: tuple[str, dict, str, str, int, str, float]) -> dict:
     """One reference-loop episode; returns its row."""
     name, overrides, task, disturbance, seed, protocol, duration_s = job
     from t2s_common.core.disturbance import make_disturbance_config
-    from t2s_tools.reference_loop import run_episode
+    from t2s_tools.experiments.reference_loop import run_episode
 
     method, partial = _method(name, overrides)
     result = run_episode(method, task, make_disturbance_config(disturbance, protocol), seed,

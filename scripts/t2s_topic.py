@@ -32,7 +32,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,  # noqa: E40
                        ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions  # noqa: E402
 
-from t2s_tools.recorder_node import import_message_type, qos_to_dict  # noqa: E402
+from t2s_tools.nodes.recorder_node import import_message_type, qos_to_dict  # noqa: E402
 
 try:  # full ROS installs have it; the pip wheels used here may not
     from rosidl_runtime_py import message_to_yaml as _message_to_yaml  # type: ignore

@@ -27,7 +27,7 @@ from t2s_common.core import topics
 from t2s_common.core.config import config_dir
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.qos import BUFFERED, LATCHED
-from t2s_tools.stack import Child, Stack, private_domain, ros_args
+from t2s_tools.stack.processes import Child, Stack, private_domain, ros_args
 
 #: node script -> (package, node name) of its parameter file.
 NODE_FILES = {'sim_node.py': ('t2s_sim', 'sim_node'),

@@ -27,7 +27,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from t2s_common.core import topics  # noqa: E402
 from t2s_common.ros.conversions import diagnostics_to_dict  # noqa: E402
 from t2s_common.ros.qos import LATCHED  # noqa: E402
-from t2s_tools.stack import private_domain, ros_env  # noqa: E402
+from t2s_tools.stack.processes import private_domain, ros_env  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SRC = REPO / 'ros2_ws' / 'src'
@@ -209,9 +209,9 @@ def test_installed_sim_and_controller_fly_an_episode_together(install, tmp_path)
 
 
 def test_the_composed_container_is_installed(install):
-    """`ros2 run t2s_tools composed --nodes controller,learner,sim` (t2s_tools/composed.py)."""
+    """`ros2 run t2s_tools composed --nodes controller,learner,sim` (t2s_tools/nodes/composed.py)."""
     exe = install / 't2s_tools' / 'lib' / 't2s_tools' / 'composed'
     assert exe.is_file() and os.access(exe, os.X_OK)
     proc = subprocess.run([str(exe), '--nodes', 'planner'], env=install_env(install),
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and 'unknown node' in proc.stderr  # it is t2s_tools.composed
+    assert proc.returncode == 2 and 'unknown node' in proc.stderr  # it is t2s_tools.nodes.composed

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from t2s_tools.experiments import EpisodeSpec, conditions, episodes, parse_seeds
-from t2s_tools.stack import SCRIPTS
+from t2s_tools.experiments.tables import EpisodeSpec, conditions, episodes, parse_seeds
+from t2s_tools.stack.processes import SCRIPTS
 
 
 def _load_run_experiment():

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from t2s_tools.experiments import (TABLE_METHODS, EpisodeSpec, aggregate, conditions, episodes,
+from t2s_tools.experiments.tables import (TABLE_METHODS, EpisodeSpec, aggregate, conditions, episodes,
                                    markdown_table, paper_value)
 
 
@@ -71,14 +71,14 @@ def test_no_captured_share_where_the_oracle_gain_is_within_noise():
 
 
 def _cells(protocol: str, condition: str, means: dict[str, float]):
-    from t2s_tools.experiments import Cell
+    from t2s_tools.experiments.tables import Cell
 
     return [Cell(protocol, condition, m, [v], [42], [] if math.isfinite(v) else [42], v, 0.0,
                  None, None, None) for m, v in means.items()]
 
 
 def test_claims_table1_scaled_hold_and_fail():
-    from t2s_tools.experiments import check_claims
+    from t2s_tools.experiments.tables import check_claims
 
     good = {'nominal': 0.030, 'neural': 0.018, 't2s_no_time': 0.017, 't2s_one_scale': 0.0175,
             't2s': 0.016, 'oracle': 0.015}
@@ -97,7 +97,7 @@ def test_claims_table1_scaled_hold_and_fail():
 
 
 def test_claims_other_tables_and_paper_protocol():
-    from t2s_tools.experiments import check_claims, claims_markdown
+    from t2s_tools.experiments.tables import check_claims, claims_markdown
 
     cells = _cells('scaled', 'circle/linear', {'nominal': 0.03, 'neural': 0.0141, 't2s': 0.0142,
                                                 'oracle': 0.013})

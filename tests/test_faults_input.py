@@ -35,8 +35,8 @@ from t2s_common.ros.params import defaults
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
 from t2s_controller.controller import StateGate, StateVerdict, controller_from_params
 from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
-from t2s_tools.logread import iter_log_messages, topic_infos
-from t2s_tools.stack import SCRIPTS, private_domain, ros_args, ros_env
+from t2s_tools.bag.reader import iter_log_messages, topic_infos
+from t2s_tools.stack.processes import SCRIPTS, private_domain, ros_args, ros_env
 
 PLANT = PlantParams()
 HOVER = PLANT.hover_thrust_n

@@ -39,9 +39,9 @@ from t2s_common.core.methods import load_method
 from t2s_common.core.model import PlantParams
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.qos import BUFFERED, STREAM
-from t2s_tools.logread import iter_log_messages
-from t2s_tools.reference_loop import run_episode
-from t2s_tools.stack import SCRIPTS
+from t2s_tools.bag.reader import iter_log_messages
+from t2s_tools.experiments.reference_loop import run_episode
+from t2s_tools.stack.processes import SCRIPTS
 
 HOVER = PlantParams().hover_thrust_n
 

@@ -31,9 +31,9 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension  # noqa: E402
 
 from t2s_common.core import topics as T  # noqa: E402
-from t2s_tools import msgdefs  # noqa: E402
-from t2s_tools.logread import episode_from_log, iter_log_messages, read_messages  # noqa: E402
-from t2s_tools.mcap_writer import (BagWriter, cdr_serialized_size,  # noqa: E402
+from t2s_tools.bag import msgdefs  # noqa: E402
+from t2s_tools.bag.reader import episode_from_log, iter_log_messages, read_messages  # noqa: E402
+from t2s_tools.bag.writer import (BagWriter, cdr_serialized_size,  # noqa: E402
                                    parse_qos_profiles, qos_profile_dict, qos_profiles_yaml,
                                    recover)
 

@@ -376,7 +376,7 @@ def _golden_here() -> dict:
     """The golden figures computed in this process, with the CPU paths its libraries took."""
     import torch
     from numpy._core._multiarray_umath import __cpu_features__
-    from t2s_tools.reference_loop import run_episode
+    from t2s_tools.experiments.reference_loop import run_episode
     s = GOLDEN_SETTINGS
     out = {}
     for name in GOLDEN_METHODS:
@@ -449,7 +449,7 @@ def test_the_portable_environment_is_printed_for_the_shell():
 def _write_golden() -> None:
     GOLDEN.parent.mkdir(parents=True, exist_ok=True)
     doc = {'comment': 'Closed-loop regression of tests/test_mpc.py::test_golden_closed_loop: '
-                      't2s_tools.reference_loop.run_episode per method with these settings, '
+                      't2s_tools.experiments.reference_loop.run_episode per method with these settings, '
                       'computed under t2s_tools.portable.PORTABLE_ENV (the same on every x86-64 '
                       'machine). Regenerate with: .venv/bin/python tests/test_mpc.py '
                       '--regenerate-golden',

@@ -37,7 +37,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension  # noqa: E402
 
 from t2s_common.core import topics as T  # noqa: E402
-from t2s_tools.logread import iter_log_messages, topic_infos  # noqa: E402
+from t2s_tools.bag.reader import iter_log_messages, topic_infos  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)

@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 
 from t2s_common.ros.node_main import split_serve_flag
-from t2s_tools.stack import SCRIPTS, private_domain, ros_env
+from t2s_tools.stack.processes import SCRIPTS, private_domain, ros_env
 
 REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -155,7 +155,7 @@ KEYS = ('mean_error', 'monitor_mean_error', 'steps', 'fast_updates', 'slow_updat
 @pytest.mark.parametrize('method,duration_s', [('t2s', 3.0), ('nominal', 2.0)])
 def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
     """The key property: episodes on reused processes are exactly the episodes run alone."""
-    from t2s_tools.logread import episode_from_log, topic_infos
+    from t2s_tools.bag.reader import episode_from_log, topic_infos
 
     seeds = (42, 43, 44)
     common = ['--method', method, '--task', 'stabilization', '--disturbance', 'periodic',

@@ -25,9 +25,9 @@ from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method, required_versions
 from t2s_common.core.reference import tracking_error
 from t2s_common.ros.qos import STREAM
-from t2s_tools.monitor import EpisodeMonitor
-from t2s_tools.reference_loop import run_episode
-from t2s_tools.stack import SCRIPTS, Stack, private_domain, ros_args, ros_env
+from t2s_tools.nodes.monitor import EpisodeMonitor
+from t2s_tools.experiments.reference_loop import run_episode
+from t2s_tools.stack.processes import SCRIPTS, Stack, private_domain, ros_args, ros_env
 
 SEED = 42
 T2S_DURATION_S = 3.0
@@ -248,7 +248,7 @@ def test_a_node_with_a_bad_parameter_exits_with_status_2_naming_it(script, param
 def test_composed_run_is_the_same_episode_in_one_process(t2s_runs, tmp_path):
     """run_stack --composed: the simulator, controller and learner nodes in one process give the
     separate processes' episode exactly (ē, update counts), and the log records all of it."""
-    from t2s_tools.logread import episode_from_log
+    from t2s_tools.bag.reader import episode_from_log
 
     log = tmp_path / 'composed.mcap'
     summary = run_stack_in_process([
@@ -269,7 +269,7 @@ def test_composed_run_is_the_same_episode_in_one_process(t2s_runs, tmp_path):
 
 
 def test_composed_refuses_batches_and_unknown_nodes():
-    from t2s_tools.composed import split_nodes_flag
+    from t2s_tools.nodes.composed import split_nodes_flag
 
     assert split_nodes_flag(['x.py', '--nodes', 'sim,controller', '--ros-args', '-p', 'a:=1']) == (
         ['x.py', '--ros-args', '-p', 'a:=1'], ['controller', 'sim'])

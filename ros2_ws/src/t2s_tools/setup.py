@@ -21,8 +21,8 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'recorder_node = t2s_tools.recorder_node:main',
-            'composed = t2s_tools.composed:main',
+            'recorder_node = t2s_tools.nodes.recorder_node:main',
+            'composed = t2s_tools.nodes.composed:main',
         ],
     },
 )

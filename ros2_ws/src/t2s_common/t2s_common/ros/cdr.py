@@ -5,7 +5,7 @@ bound) length, so its result can end in up to ~8 uninitialised bytes (a JointSta
 leaves the alignment padding inside the message uninitialised as well; messages taken from the
 middleware are exact. Strict readers (``rosbags``) reject the trailing bytes, so whoever writes
 serialized messages cuts them to :func:`cdr_serialized_size` (synthetic logs in
-``t2s_tools.mcap_writer``, the per-step wire forms in :mod:`t2s_common.ros.wire`), and compares
+``t2s_tools.bag.writer``, the per-step wire forms in :mod:`t2s_common.ros.wire`), and compares
 them without the padding of :func:`cdr_layout`.
 
 Pure Python over ``get_fields_and_field_types()``; no ROS import.

@@ -51,7 +51,7 @@ def split_serve_flag(args: Iterable[str]) -> tuple[list[str], bool]:
 #: How long a stopping node waits for its reliable subscribers to acknowledge what it published (s).
 #: A reader that was not scheduled for a while catches up only after the writer's next DDS
 #: heartbeat (Fast DDS: every 3 s), so a few seconds are not enough. Below the 15 s
-#: :meth:`t2s_tools.stack.Stack.stop` waits before SIGKILL.
+#: :meth:`t2s_tools.stack.processes.Stack.stop` waits before SIGKILL.
 FLUSH_TIMEOUT_S = 10.0
 #: A node whose end (close, flush, executor shutdown, destroy) takes longer than this writes every
 #: thread's Python stack to its log, and again every as long (s).
@@ -101,7 +101,7 @@ def run_node(factory: Callable[..., 'rclpy.node.Node'] | list[Callable[..., 'rcl
     """
     args, serve = split_serve_flag(sys.argv if args is None else args)
     # SIGUSR1 prints every thread's Python stack to stderr (the node's log) and the node goes on:
-    # how a supervisor (t2s_tools.stack) finds out where a node that stopped answering is stuck.
+    # how a supervisor (t2s_tools.stack.processes) finds out where a node that stopped answering is stuck.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = threading.Event()
     # Serve mode: take stdout over for the acknowledgements before rclpy / DDS can print to it.

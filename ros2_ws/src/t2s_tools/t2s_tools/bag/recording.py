@@ -1,7 +1,7 @@
 """Recorder logic without ROS: settings, topic selection, QoS choice and the recording session.
 
-The rclpy adapter is :mod:`t2s_tools.recorder_node`; it feeds graph snapshots and received
-messages into :class:`RecordSession`, which owns the :class:`~t2s_tools.mcap_writer.BagWriter`.
+The rclpy adapter is :mod:`t2s_tools.nodes.recorder_node`; it feeds graph snapshots and received
+messages into :class:`RecordSession`, which owns the :class:`~t2s_tools.bag.writer.BagWriter`.
 """
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
-from t2s_tools.mcap_writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_INTERVAL_S, BagWriter
+from t2s_tools.bag.writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_INTERVAL_S, BagWriter
 
 #: Minimum history depth of a reliable subscription (50 Hz must never overflow it).
 MIN_RELIABLE_DEPTH = 100

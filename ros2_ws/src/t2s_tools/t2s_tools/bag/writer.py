@@ -2,7 +2,7 @@
 
 Layout (what ``ros2 bag record -s mcap`` writes in Jazzy): header profile ``ros2``; one schema per
 message type named ``pkg/msg/Type`` with encoding ``ros2msg`` and the concatenated definition of
-:func:`t2s_tools.msgdefs.schema_text`; one channel per topic with message encoding ``cdr`` and
+:func:`t2s_tools.bag.msgdefs.schema_text`; one channel per topic with message encoding ``cdr`` and
 channel metadata ``offered_qos_profiles`` (the YAML sequence rosbag2 serialises, version-9 enum
 strings) plus ``topic_type_hash`` when known; messages with ``log_time`` = receive time and
 ``publish_time`` = send time in integer nanoseconds; on close a ``rosbag2`` metadata record
@@ -31,13 +31,13 @@ from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from mcap.writer import CompressionType, Writer
 
 from t2s_common.ros.cdr import cdr_serialized_size  # noqa: F401 (exported: synthetic logs)
-from t2s_tools import msgdefs
+from t2s_tools.bag import msgdefs
 
 ROS_DISTRO = 'jazzy'
 PROFILE = 'ros2'
 SCHEMA_ENCODING = 'ros2msg'
 MESSAGE_ENCODING = 'cdr'
-LIBRARY = 't2s_tools.mcap_writer'
+LIBRARY = 't2s_tools.bag.writer'
 #: rosbag2 metadata version written into ``serialized_metadata`` (Jazzy).
 BAG_METADATA_VERSION = 9
 

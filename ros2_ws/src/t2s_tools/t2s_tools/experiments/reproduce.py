@@ -16,7 +16,7 @@ import numpy as np
 
 from t2s_common.core import topics as T
 from t2s_common.core.residual import WeightSet
-from t2s_tools.logread import odometry_to_state, read_messages, stamp_ns
+from t2s_tools.bag.reader import odometry_to_state, read_messages, stamp_ns
 
 
 @dataclass(frozen=True)

@@ -37,8 +37,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from t2s_tools.mcap_writer import qos_profile_dict
-from t2s_tools.recorder import RecorderSettings, RecordSession, request_for_offers
+from t2s_tools.bag.writer import qos_profile_dict
+from t2s_tools.bag.recording import RecorderSettings, RecordSession, request_for_offers
 
 
 def import_message_type(type_name: str) -> type:

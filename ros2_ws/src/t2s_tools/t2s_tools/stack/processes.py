@@ -1,7 +1,7 @@
 """Starting and stopping the stack's nodes as child processes on a private ROS domain.
 
 Used by ``scripts/run_stack.py`` and the experiment runner. Nothing here imports rclpy; the episode
-monitor that needs it lives in :mod:`t2s_tools.monitor`.
+monitor that needs it lives in :mod:`t2s_tools.nodes.monitor`.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Iterator
 
 #: Repository root (scripts/ lives here) when running from a source checkout.
-REPO_ROOT = Path(__file__).resolve().parents[4]
+REPO_ROOT = Path(__file__).resolve().parents[5]
 SCRIPTS = REPO_ROOT / 'scripts'
 #: ROS domain ids handed out to private stacks (localhost-only discovery on top).
 DOMAIN_RANGE = (1, 101)

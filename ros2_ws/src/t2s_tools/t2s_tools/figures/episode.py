@@ -10,7 +10,7 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 
 from t2s_common.core.model import StateIdx  # noqa: E402
-from t2s_tools.logread import Episode  # noqa: E402
+from t2s_tools.bag.reader import Episode  # noqa: E402
 
 
 def plot_comparison(episodes: Mapping[str, Episode], out: str | Path, title: str = '') -> Path:

@@ -18,7 +18,7 @@ from mcap_ros2.decoder import DecoderFactory
 from t2s_common.core import topics as T
 from t2s_common.core.model import NX, StateIdx, quaternion_to_pitch
 from t2s_common.core.reference import mean_error, tracking_error
-from t2s_tools.mcap_writer import parse_qos_profiles
+from t2s_tools.bag.writer import parse_qos_profiles
 
 PathLike = str | os.PathLike
 

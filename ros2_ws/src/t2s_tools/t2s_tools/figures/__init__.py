@@ -1,0 +1,1 @@
+"""Headless matplotlib figures of episodes and experiments."""

@@ -1,0 +1,1 @@
+"""The rclpy tools: recorder node, episode monitor, composed process."""

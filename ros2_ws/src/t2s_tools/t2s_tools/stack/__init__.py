@@ -1,0 +1,1 @@
+"""Running the stack: node processes on a private ROS domain."""
