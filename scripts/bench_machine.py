@@ -29,7 +29,8 @@ def stats_ms(values_ms: np.ndarray) -> dict:
 
 def steal_s() -> float | None:
     """CPU time the hypervisor took from this virtual machine since boot, all CPUs (s; the
-    ``steal`` column of /proc/stat), or None where there is no such figure."""
+    ``steal`` column of /proc/stat), or None where there is no such figure.
+    """
     try:
         with open('/proc/stat') as fh:
             fields = fh.readline().split()
@@ -40,7 +41,8 @@ def steal_s() -> float | None:
 
 def machine_end(machine: dict) -> None:
     """Add the load average at the end and the CPU time stolen by the hypervisor during the run
-    (``steal_s``, over all CPUs; a noisy neighbour slows every figure) to ``machine``."""
+    (``steal_s``, over all CPUs; a noisy neighbour slows every figure) to ``machine``.
+    """
     machine['loadavg_end'] = [round(x, 2) for x in os.getloadavg()]
     now = steal_s()
     if now is not None and machine.get('steal_s_at_start') is not None:

@@ -40,12 +40,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 
 
-
-
 def closed_loop(method: MethodConfig, steps: int, seed: int, task: str = 'stabilization',
                 disturbance: str = 'periodic', snapshot_steps: tuple[int, ...] = ()) -> dict:
     """Run ``steps`` closed-loop steps; returns per-step controller times (wall and CPU), the first
-    call, and at ``snapshot_steps`` the state, time, weights and RTI command (for the naive solver)."""
+    call, and at ``snapshot_steps`` the state, time, weights and RTI command (for the naive solver).
+    """
     plant = PlantParams()
     dt_s = 0.02
     duration_s = steps * dt_s

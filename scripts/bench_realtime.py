@@ -31,7 +31,6 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-
 from bench_machine import machine_end, machine_info, stats_ms  # noqa: E402
 from bench_stack import instrumented_run  # noqa: E402
 

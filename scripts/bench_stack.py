@@ -33,9 +33,9 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-
 import run_stack  # noqa: E402
 from bench_machine import machine_info, report_end  # noqa: E402
+
 from t2s_common.core.methods import load_method, required_versions  # noqa: E402
 
 
@@ -62,10 +62,10 @@ def instrumented_run(argv: list[str], cmd_times: bool = False,
     'cmd_wall': {stamp_ns: monotonic s} (if ``cmd_times``), 'rss': {node: {'peak_mb', 'last_mb',
     'samples': [(t_s, mb)]}}, 'startup_s', 'shutdown_s'}``.
     """
-    import t2s_tools.nodes.monitor as monitor_mod
-    import t2s_tools.stack.processes as stack_mod
     from sensor_msgs.msg import JointState
 
+    import t2s_tools.nodes.monitor as monitor_mod
+    import t2s_tools.stack.processes as stack_mod
     from t2s_common.core import topics
     from t2s_common.ros import conversions as conv
     from t2s_common.ros.qos import BUFFERED

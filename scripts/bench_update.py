@@ -27,9 +27,9 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 from bench_stack import instrumented_run  # noqa: E402
+
 from t2s_common.core.disturbance import make_disturbance_config  # noqa: E402
 from t2s_common.core.methods import load_method  # noqa: E402
 from t2s_common.core.model import PlantParams  # noqa: E402

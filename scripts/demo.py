@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """`make demo`: fly nominal and t2s on stabilization with the periodic disturbance (seed 42, scaled
 protocol) through the real nodes, print both mean errors and the improvement, say where the logs
-and the comparison plot were written."""
+and the comparison plot were written.
+"""
 from __future__ import annotations
 
 import os

@@ -31,8 +31,7 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 import rclpy  # noqa: E402
 from rclpy.duration import Duration  # noqa: E402
 from rclpy.node import Node  # noqa: E402
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,  # noqa: E402
-                       ReliabilityPolicy)
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.signals import SignalHandlerOptions  # noqa: E402
 
 from t2s_tools.bag.reader import RawMessage, TopicInfo, iter_log_messages, topic_infos  # noqa: E402

@@ -29,8 +29,7 @@ from pathlib import Path
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
-from t2s_tools.experiments.tables import (TABLES, EpisodeSpec, aggregate, episodes,  # noqa: E402
-                                   markdown_table, parse_seeds)
+from t2s_tools.experiments.tables import TABLES, EpisodeSpec, aggregate, episodes, markdown_table, parse_seeds  # noqa: E402
 
 SCRIPTS = Path(__file__).resolve().parent
 #: Steps of a complete episode (20 s at 50 Hz).
@@ -69,7 +68,8 @@ def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int) ->
 def run_episode(spec: EpisodeSpec, out: Path, force: bool, timeout_s: float,
                 attempts: tuple[int, ...] = (1, 2)) -> dict:
     """Run (or reuse) one episode on its own node processes, trying ``attempts``; returns its
-    result dict (``ok`` False on failure)."""
+    result dict (``ok`` False on failure).
+    """
     reused = _reuse(out, spec, force)
     if reused is not None:
         return reused

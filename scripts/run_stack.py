@@ -118,11 +118,10 @@ def parse_node_params(items: list[str]) -> dict[str, dict]:
 
 def node_params(args: argparse.Namespace) -> dict[str, dict]:
     """Parameters of each node for this run (validated against the nodes' own tables)."""
+    from t2s_common.ros.params import plant_params
     from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
     from t2s_learner.learner_node import PARAMS as LEARNER_PARAMS
     from t2s_sim.sim_node import PARAMS as SIM_PARAMS
-
-    from t2s_common.ros.params import plant_params
 
     dist = {'amplitude': NAN if args.A is None else float(args.A),
             'period_s': NAN if args.period is None else float(args.period),
@@ -164,10 +163,9 @@ def run(args: argparse.Namespace) -> dict:
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
 
+    from t2s_common.core.config import config_dir
     from t2s_tools.nodes.monitor import EpisodeMonitor
     from t2s_tools.stack.processes import REPO_ROOT, Stack, private_domain, ros_args
-
-    from t2s_common.core.config import config_dir
 
     params = node_params(args)
     pfile = {name: config_dir(pkg, __import__(pkg).__file__) / f'{name}_node.yaml'
@@ -258,9 +256,8 @@ def run_batch(args: argparse.Namespace, emit) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from t2s_tools.stack.processes import REPO_ROOT, NodeFailure, Stack, private_domain, ros_args
-
     from t2s_common.core.config import config_dir
+    from t2s_tools.stack.processes import REPO_ROOT, NodeFailure, Stack, private_domain, ros_args
 
     seeds = list(args.seeds)
     params = {seed: node_params(argparse.Namespace(**{**vars(args), 'seed': seed}))
@@ -333,7 +330,8 @@ def run_batch(args: argparse.Namespace, emit) -> int:
 def _start_composed(stack, episode: dict[str, dict], pfile: dict[str, Path], learns: bool,
                     log_dir: Path) -> None:
     """``--composed``: the controller, learner and simulator nodes in one process
-    (t2s_tools.nodes.composed), each with its defaults file and this run's values from one params file."""
+    (t2s_tools.nodes.composed), each with its defaults file and this run's values from one params file.
+    """
     import yaml
 
     names = ['controller', *(['learner'] if learns else []), 'sim']
@@ -347,7 +345,8 @@ def _start_composed(stack, episode: dict[str, dict], pfile: dict[str, Path], lea
 
 def _handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[str, dict]:
     """Each node's parameters with the start-up handshake counts: a node takes its inputs only once
-    its outputs have their subscribers (the monitor, the recorder if ``rec``, the next node)."""
+    its outputs have their subscribers (the monitor, the recorder if ``rec``, the next node).
+    """
     return {
         'controller': {**params['controller'], 'wait_output_subscribers': 1 + rec},
         'learner': {**params['learner'], 'wait_output_subscribers': 1 + rec},
@@ -358,10 +357,10 @@ def _handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[s
 
 def _served_episode(args, stack, child, params, log, learns, rec, graph):
     """One episode on the served nodes; returns (monitor summary + wall, {node: ack status})."""
+    from rclpy.experimental import EventsExecutor
+
     from t2s_tools.nodes.monitor import EpisodeMonitor
     from t2s_tools.stack.processes import NodeFailure
-
-    from rclpy.experimental import EventsExecutor
 
     monitor = EpisodeMonitor()
     executor = EventsExecutor()  # one per episode: its shutdown() releases the monitor's handles

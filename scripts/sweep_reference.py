@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Try a learner configuration quickly: ROS-free reference-loop episodes, ē per condition.
+r"""Try a learner configuration quickly: ROS-free reference-loop episodes, ē per condition.
 
 The reference loop (:func:`t2s_tools.experiments.reference_loop.run_episode`) runs the same cores as the three
 nodes and gives the same ē as a lockstep run of the stack, in about a second per episode instead
@@ -7,7 +7,7 @@ of ten. This is how docs/learning_investigation.md compared schedules; it is a s
 tables themselves come from ``run_experiment.py`` through the stack.
 
     python scripts/sweep_reference.py --methods t2s neural --seeds 42 43 44
-    python scripts/sweep_reference.py --methods t2s --set schedules.fast.every_steps=10 \\
+    python scripts/sweep_reference.py --methods t2s --set schedules.fast.every_steps=10 \
         --set schedules.fast.iterations=10 --set schedules.slow.recent_fraction=0  # SPEC schedule
 
 ``--set KEY=VALUE`` is a dotted method override (:func:`t2s_common.core.methods.load_method`; the

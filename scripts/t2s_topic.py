@@ -28,8 +28,7 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
 import rclpy  # noqa: E402
 from rclpy.node import Node  # noqa: E402
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,  # noqa: E402
-                       ReliabilityPolicy)
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.signals import SignalHandlerOptions  # noqa: E402
 
 from t2s_tools.nodes.recorder_node import import_message_type, qos_to_dict  # noqa: E402
@@ -135,7 +134,8 @@ def _graph_signature(node: Node) -> tuple:
 def wait_for_graph(node: Node, timeout_s: float, topic: str | None = None,
                    settle_s: float = 1.0) -> dict[str, list[str]]:
     """Graph topics after discovery: until ``topic`` has a publisher, or the graph (topics and
-    endpoint counts) has been stable for ``settle_s`` with another node present, or timeout."""
+    endpoint counts) has been stable for ``settle_s`` with another node present, or timeout.
+    """
     end = time.monotonic() + timeout_s
     last: tuple = ()
     stable_since = time.monotonic()

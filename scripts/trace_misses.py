@@ -38,7 +38,8 @@ def load(directory: str) -> list[tuple[int, str, str, int]]:
 
 def misses(events: list[tuple[int, str, str, int]]) -> list[dict]:
     """One record per late step: the window the controller had, the tick's own lateness, whether
-    the controller had taken the state before the tick, and when its command finally came."""
+    the controller had taken the state before the tick, and when its command finally came.
+    """
     first: dict[tuple[str, str, int], int] = {}
     for t, node, event, step in events:
         first.setdefault((node, event, step), t)

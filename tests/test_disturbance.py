@@ -8,8 +8,13 @@ import numpy as np
 import pytest
 
 from t2s_common.core.disturbance import (
-    DISTURBANCE_KINDS, NOISE_STD_MPS2, PROTOCOLS, Disturbance, DisturbanceConfig,
-    make_disturbance_config)
+    DISTURBANCE_KINDS,
+    NOISE_STD_MPS2,
+    PROTOCOLS,
+    Disturbance,
+    DisturbanceConfig,
+    make_disturbance_config,
+)
 
 TIMES_S = np.array([0.0, 0.37, 1.0, 2.5, 9.99, 10.0, 13.1, 20.0])
 DETERMINISTIC_KINDS = ('linear', 'periodic', 'polynomial', 'linear_step')

@@ -5,8 +5,15 @@ import math
 
 import pytest
 
-from t2s_tools.experiments.tables import (TABLE_METHODS, EpisodeSpec, aggregate, conditions, episodes,
-                                   markdown_table, paper_value)
+from t2s_tools.experiments.tables import (
+    TABLE_METHODS,
+    EpisodeSpec,
+    aggregate,
+    conditions,
+    episodes,
+    markdown_table,
+    paper_value,
+)
 
 
 def test_episode_counts_per_table():

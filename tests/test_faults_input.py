@@ -18,13 +18,13 @@ import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from fault_support import PERIOD_NS, Harness, Watch
 from geometry_msgs.msg import PointStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 
-from fault_support import PERIOD_NS, Harness, Watch
 from t2s_common.core import topics
 from t2s_common.core.methods import load_method, required_versions
 from t2s_common.core.model import PlantParams, as_transmitted

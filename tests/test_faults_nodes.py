@@ -27,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
+from fault_support import PERIOD_NS, Harness, Watch
 from geometry_msgs.msg import PointStamped
+from mcap.reader import make_reader
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 
-from fault_support import PERIOD_NS, Harness, Watch
 from t2s_common.core import topics
 from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method

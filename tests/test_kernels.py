@@ -8,10 +8,18 @@ import pytest
 
 from t2s_common.core.model import NU, NX, PlantParams
 from t2s_common.core.reference import Reference
-from t2s_common.core.residual import (NetworkSpec, casadi_residual_jac_map, time_embedding_batch)
+from t2s_common.core.residual import NetworkSpec, casadi_residual_jac_map, time_embedding_batch
 from t2s_controller.kernels import Condensing, condensing_source, network_source
-from t2s_controller.mpc import (QP_SOLVED, STATUS_OK, STATUS_QP_FAILED, Mpc, MpcConfig,
-                                _compile_step_functions, qp_data_function, rollout_function)
+from t2s_controller.mpc import (
+    QP_SOLVED,
+    STATUS_OK,
+    STATUS_QP_FAILED,
+    Mpc,
+    MpcConfig,
+    _compile_step_functions,
+    qp_data_function,
+    rollout_function,
+)
 
 PLANT = PlantParams()
 T2S = NetworkSpec(hidden=(64, 64), use_time=True)

@@ -33,9 +33,14 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension  # noqa: E402
 from t2s_common.core import topics as T  # noqa: E402
 from t2s_tools.bag import msgdefs  # noqa: E402
 from t2s_tools.bag.reader import episode_from_log, iter_log_messages, read_messages  # noqa: E402
-from t2s_tools.bag.writer import (BagWriter, cdr_serialized_size,  # noqa: E402
-                                   parse_qos_profiles, qos_profile_dict, qos_profiles_yaml,
-                                   recover)
+from t2s_tools.bag.writer import (  # noqa: E402
+    BagWriter,
+    cdr_serialized_size,
+    parse_qos_profiles,
+    qos_profile_dict,
+    qos_profiles_yaml,
+    recover,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SEP = '=' * 80
@@ -210,8 +215,8 @@ def test_qos_yaml_roundtrip_and_rosbag2_spelling():
 
 
 def test_exact_cdr_size_matches_what_the_middleware_would_send():
-    from rclpy.serialization import deserialize_message
     from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+    from rclpy.serialization import deserialize_message
     from std_msgs.msg import Empty, String
     msgs = [Empty(), String(data='abcd'), JointState(name=['T1', 'T2'], effort=[0.1, 0.2]),
             JointState(position=[1.0]), ParameterDescriptor(floating_point_range=[

@@ -8,7 +8,13 @@ import pytest
 import yaml
 
 from t2s_common.core.methods import (
-    METHODS, MethodConfig, UpdateSchedule, config_dir, load_method, required_versions)
+    METHODS,
+    MethodConfig,
+    UpdateSchedule,
+    config_dir,
+    load_method,
+    required_versions,
+)
 from t2s_common.core.residual import NetworkSpec
 
 # SPEC §5, written out independently of the YAML.

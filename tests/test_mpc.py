@@ -26,8 +26,8 @@ from t2s_common.core.disturbance import Disturbance, DisturbanceConfig, make_dis
 from t2s_common.core.methods import load_method
 from t2s_common.core.model import NX, VEL_IDX, PlantParams, StateIdx, dynamics, rk4_step
 from t2s_common.core.reference import Reference, tracking_error
-from t2s_common.core.residual import (N_XU, casadi_residual_jac_map, time_embedding_batch)
-from t2s_controller.mpc import (STATUS_NONFINITE, STATUS_OK, STATUS_QP_FAILED, Mpc, MpcConfig)
+from t2s_common.core.residual import N_XU, casadi_residual_jac_map, time_embedding_batch
+from t2s_controller.mpc import STATUS_NONFINITE, STATUS_OK, STATUS_QP_FAILED, Mpc, MpcConfig
 
 PLANT = PlantParams()
 DT_S = 0.02  # control period of the closed loops (50 Hz)
@@ -340,7 +340,7 @@ def test_time_embedded_residual_uses_each_stage_time_like_the_oracle():
     off = tensor_offsets(spec)
     theta = np.zeros(spec.n_params)
     shift = 2.0  # psi_1 + 2 > 0, so both ReLUs pass it through
-    w1, (h1, n_in) = off['layer1.weight'][0], off['layer1.weight'][1]
+    w1, (_, n_in) = off['layer1.weight'][0], off['layer1.weight'][1]
     theta[w1 + 0 * n_in + N_XU] = 1.0                    # hidden1[0] = psi_1 + shift
     theta[off['layer1.bias'][0] + 0] = shift
     w2, (_, h1_width) = off['layer2.weight'][0], off['layer2.weight'][1]
@@ -376,6 +376,7 @@ def _golden_here() -> dict:
     """The golden figures computed in this process, with the CPU paths its libraries took."""
     import torch
     from numpy._core._multiarray_umath import __cpu_features__
+
     from t2s_tools.experiments.reference_loop import run_episode
     s = GOLDEN_SETTINGS
     out = {}

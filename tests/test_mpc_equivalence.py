@@ -18,10 +18,20 @@ import torch
 from t2s_common.core.methods import load_method
 from t2s_common.core.model import NU, NX, PlantParams
 from t2s_common.core.reference import Reference
-from t2s_common.core.residual import (casadi_residual_jac_map, flatten_params, make_torch_module,
-                                      time_embedding_batch)
-from t2s_controller.mpc import (STATUS_NONFINITE, STATUS_OK, Mpc, MpcConfig, qp_data_function,
-                                stage_linearisation)
+from t2s_common.core.residual import (
+    casadi_residual_jac_map,
+    flatten_params,
+    make_torch_module,
+    time_embedding_batch,
+)
+from t2s_controller.mpc import (
+    STATUS_NONFINITE,
+    STATUS_OK,
+    Mpc,
+    MpcConfig,
+    qp_data_function,
+    stage_linearisation,
+)
 
 PLANT = PlantParams()
 SPEC = load_method('t2s').network

@@ -12,10 +12,24 @@ import torch
 
 from t2s_common.core.methods import load_method
 from t2s_common.core.residual import (
-    NetworkSpec, WeightSet, casadi_residual, casadi_residual_jac, casadi_residual_jac_map,
-    casadi_time_embedding, encode_header, flatten_params, insert_weight_set, load_flat_params,
-    make_torch_module, network_input, parse_header, parse_tensor_label, time_embedding,
-    time_embedding_batch, validate_weight_set)
+    NetworkSpec,
+    WeightSet,
+    casadi_residual,
+    casadi_residual_jac,
+    casadi_residual_jac_map,
+    casadi_time_embedding,
+    encode_header,
+    flatten_params,
+    insert_weight_set,
+    load_flat_params,
+    make_torch_module,
+    network_input,
+    parse_header,
+    parse_tensor_label,
+    time_embedding,
+    time_embedding_batch,
+    validate_weight_set,
+)
 
 LEARNING_METHODS = ('neural', 't2s_no_time', 't2s_one_scale', 't2s')
 KINDS = ('SX', 'MX')

@@ -16,7 +16,13 @@ import pytest
 from t2s_common.core.disturbance import Disturbance, make_disturbance_config
 from t2s_common.core.model import VEL_IDX, PlantParams, StateIdx, accelerations, rk4_step
 from t2s_sim.simulator import (
-    INITIAL_STATE_HIGH, INITIAL_STATE_LOW, SimConfig, Simulator, StepResult, sample_initial_state)
+    INITIAL_STATE_HIGH,
+    INITIAL_STATE_LOW,
+    SimConfig,
+    Simulator,
+    StepResult,
+    sample_initial_state,
+)
 
 PLANT = PlantParams()
 CONFIG = SimConfig()

@@ -25,8 +25,8 @@ from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method, required_versions
 from t2s_common.core.reference import tracking_error
 from t2s_common.ros.qos import STREAM
-from t2s_tools.nodes.monitor import EpisodeMonitor
 from t2s_tools.experiments.reference_loop import run_episode
+from t2s_tools.nodes.monitor import EpisodeMonitor
 from t2s_tools.stack.processes import SCRIPTS, Stack, private_domain, ros_args, ros_env
 
 SEED = 42

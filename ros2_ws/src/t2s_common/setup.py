@@ -17,11 +17,12 @@ setup(
     zip_safe=True,
     maintainer='T2S-MPC developers',
     maintainer_email='dev@t2s-mpc.invalid',
-    description='Shared ROS-free core of the T2S-MPC stack: plant model, disturbances, references, residual network, method sets, ROS adapters.',
+    description=('Shared ROS-free core of the T2S-MPC stack: plant model, disturbances, references, '
+                 'residual network, method sets, ROS adapters.'),
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            
+
         ],
     },
 )

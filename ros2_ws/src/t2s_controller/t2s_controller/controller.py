@@ -24,8 +24,13 @@ from t2s_common.core.disturbance import Disturbance, DisturbanceConfig, make_dis
 from t2s_common.core.methods import MethodConfig, load_method, required_steps, required_versions
 from t2s_common.core.model import PlantParams
 from t2s_common.core.reference import Reference
-from t2s_common.core.residual import (SET_NAMES, WeightSet, casadi_residual_jac_map,
-                                      time_embedding_batch, validate_weight_set)
+from t2s_common.core.residual import (
+    SET_NAMES,
+    WeightSet,
+    casadi_residual_jac_map,
+    time_embedding_batch,
+    validate_weight_set,
+)
 from t2s_controller.mpc import Mpc, MpcConfig, MpcResult
 
 
@@ -133,7 +138,8 @@ class Controller:
 
     def stop_waiting(self) -> None:
         """A due update did not arrive in time: fly on the current weights, wait for none until an
-        update is accepted again (:meth:`offer`)."""
+        update is accepted again (:meth:`offer`).
+        """
         self.updates_stopped = True
 
     def apply_queued(self) -> list[AppliedUpdate]:
@@ -271,7 +277,8 @@ class StateGate:
 
     def answered(self, now_s: float) -> None:
         """The latest admitted state has been answered (its command exists) at ``now_s``; the
-        resynchronisation clock counts from here."""
+        resynchronisation clock counts from here.
+        """
         self._answered = True
         self._t_admitted = now_s
 

@@ -47,8 +47,16 @@ from t2s_common.core.reference import TASKS
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.node_main import run_node
-from t2s_common.ros.params import (ParamSpec, declare, nan_or, non_negative, one_of, plant_params,
-                                   positive, thrust_bound_specs)
+from t2s_common.ros.params import (
+    ParamSpec,
+    declare,
+    nan_or,
+    non_negative,
+    one_of,
+    plant_params,
+    positive,
+    thrust_bound_specs,
+)
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
 from t2s_common.ros.trace import EventTrace
@@ -239,7 +247,8 @@ class ControllerNode(Node):
     def _publish_result(self, result, applied, stamp_ns: int, step: int, solved_wall_ns: int,
                         resolved: bool = False) -> None:
         """Publish the command, reference (not again for a re-solve) and diagnostics of one solve
-        of ``step``; ``resolved``: a re-solve with newly arrived weights (realtime)."""
+        of ``step``; ``resolved``: a re-solve with newly arrived weights (realtime).
+        """
         if result.status != 0:
             self.counts['safe_commands'] += 1
             self.faults.report(f'step {step}: MPC failed (status {result.status}, '

@@ -172,7 +172,8 @@ static void {p}(const casadi_real* xbar, const casadi_real* ubar, const casadi_r
 
 def network_work(spec: NetworkSpec, n_stages: int) -> int:
     """Scratch doubles of the kernel: every layer's input and output for all stages, and two
-    back-propagation blocks (n_out x widest hidden layer)."""
+    back-propagation blocks (n_out x widest hidden layer).
+    """
     dims = spec.layer_dims
     return (sum(n_in for n_in, _ in dims) + spec.n_out) * n_stages + 2 * spec.n_out * _widest(spec)
 

@@ -34,10 +34,9 @@ numbers into it.
 """
 from __future__ import annotations
 
-import math
-
 import hashlib
 import logging
+import math
 import os
 import platform
 import shlex
@@ -163,7 +162,8 @@ class BuildInfo:
 # ------------------------------------------------------------------------------------------------
 def continuous_dynamics_sx(plant: PlantParams) -> ca.Function:
     """CasADi ``f(x[6], u[2], p[2], r[3]) -> xdot[6]``: nominal dynamics with a_w = p[0], mass = p[1],
-    plus the residual r on [ddx, ddz, ddphi]."""
+    plus the residual r on [ddx, ddz, ddphi].
+    """
     x = ca.SX.sym('x', NX)
     u = ca.SX.sym('u', NU)
     p = ca.SX.sym('p', NP_STAGE)
@@ -208,7 +208,8 @@ def stage_linearisation(plant: PlantParams, dt_s: float) -> ca.Function:
 
 def stage_chain(plant: PlantParams, dt_s: float) -> ca.Function:
     """CasADi ``stage(x, u, p, r, J[3x8]) -> (F[6], A[6x6], B[6x2])`` of one RK4 interval with the
-    residual's Jacobian ``J = dr/d[x, u]`` chained in: ``A = Fx + Fr J_x``, ``B = Fu + Fr J_u``."""
+    residual's Jacobian ``J = dr/d[x, u]`` chained in: ``A = Fx + Fr J_x``, ``B = Fu + Fr J_u``.
+    """
     x, u, p, r, xn = _rk4_sx(plant, dt_s)
     jac = ca.SX.sym('J', NR, NX + NU)
     fr = ca.jacobian(xn, r)
@@ -305,7 +306,8 @@ def qp_data_function(config: MpcConfig, plant: PlantParams,
 def stages_function(config: MpcConfig, plant: PlantParams) -> ca.Function:
     """:func:`stage_chain` of every stage, ``(x[6 x N], u[2 x N], p[2 x N], r[3 x N], J[3 x 8N])
     -> (F[6 x N], A[6 x 6N], B[6 x 2N])`` (stage k in column k, columns 6k.., columns 2k..): the part
-    of the compiled QP-data function that CasADi generates (:mod:`t2s_controller.kernels`)."""
+    of the compiled QP-data function that CasADi generates (:mod:`t2s_controller.kernels`).
+    """
     n = config.horizon_steps
     args = [ca.MX.sym('x', NX, n), ca.MX.sym('u', NU, n), ca.MX.sym('p', NP_STAGE, n),
             ca.MX.sym('r', NR, n), ca.MX.sym('J', NR, (NX + NU) * n)]
@@ -352,7 +354,8 @@ def update_function(config: MpcConfig, plant: PlantParams) -> ca.Function:
     -> (x_pred[6 x N+1], u_plan[2 x N], x_next[6 x N+1], u_next[2 x N])``
 
     ``gdu = gmat du`` is the caller's (numpy's matrix-vector product, as before this function
-    existed, so that the closed loop stays bit-identical); ``x_pred = xbar + (phi + gdu)`` and ``u_plan = clip(ubar + du, u_min, u_max)`` are the new
+    existed, so that the closed loop stays bit-identical); ``x_pred = xbar + (phi + gdu)`` and
+    ``u_plan = clip(ubar + du, u_min, u_max)`` are the new
     iterate; ``x_next`` and ``u_next`` are it shifted by one control period for the next problem's
     warm start: stage k of the next problem starts at ``k dt + control_period`` of this one, states
     and inputs are interpolated linearly between stages, the last stage is held.
@@ -383,7 +386,8 @@ def update_function(config: MpcConfig, plant: PlantParams) -> ca.Function:
 
 def _residual_only(residual: ca.Function) -> ca.Function:
     """``(X, U, PSI, theta) -> R`` of ``residual``: inlined where possible, so that the unused
-    Jacobian is pruned; called (not inlined) by the rollout, so its code exists once."""
+    Jacobian is pruned; called (not inlined) by the rollout, so its code exists once.
+    """
     args = [ca.MX.sym(residual.name_in(i), residual.sparsity_in(i)) for i in range(4)]
     try:
         r = residual.call(args, True, False)[0]
@@ -477,7 +481,8 @@ _MTIMES_DENSE_AXPY = """    for (i=0; i<ncol_y; ++i) {
 
 def _vectorisable_mtimes(source: str) -> str:
     """Generated C with the dense matrix product in axpy loop order (about 2x faster for the
-    network's products at -O3, identical results). Unchanged if CasADi generates something else."""
+    network's products at -O3, identical results). Unchanged if CasADi generates something else.
+    """
     return source.replace(_MTIMES_DENSE_DOT, _MTIMES_DENSE_AXPY)
 
 
@@ -507,7 +512,8 @@ def _compile_step_functions(config: MpcConfig, plant: PlantParams, functions: li
                             ) -> tuple[list[ca.Function], bool, float, Path]:
     """Compile ``[qp_data, *others]`` (see :func:`compile_cached`). The QP data come from the
     hand-written C of :mod:`t2s_controller.kernels` (same inputs, outputs and numbers as the graph),
-    unless the residual is a CasADi function of unknown architecture: then the graph is compiled."""
+    unless the residual is a CasADi function of unknown architecture: then the graph is compiled.
+    """
     if residual is not None and network is None:
         return compile_cached(functions, config.compiler, config.compile_flags)
     graph, *others = functions
@@ -718,7 +724,8 @@ class Mpc:
 
     def _result(self, status: int, qp_status: str, t_start: float) -> MpcResult:
         """End a solve or re-solve: on failure reset and answer the safe command, else the first
-        planned input, keep the solution for :meth:`resolve` and shift the warm start."""
+        planned input, keep the solution for :meth:`resolve` and shift the warm start.
+        """
         n = self._n
         if status != STATUS_OK:
             self.reset()
@@ -741,7 +748,8 @@ class Mpc:
     # ----------------------------------------------------------------------------------------
     def _gauss_newton_step(self) -> tuple[int, str]:
         """Linearise + condense (one call), solve the QP, update xbar and ubar in place (one call,
-        which also prepares the shifted warm start in x_next, u_next)."""
+        which also prepares the shifted warm start in x_next, u_next).
+        """
         self._f_qp_data.trigger()
         if not np.isfinite(self._qp_data).all():
             return STATUS_NONFINITE, 'nonfinite_linearisation'

@@ -16,7 +16,14 @@ import torch
 from t2s_common.core.methods import MethodConfig, UpdateSchedule
 from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams, StateIdx, accelerations, rk4_step
 from t2s_common.core.residual import (
-    SET_NAMES, NetworkSpec, WeightSet, flatten_params, make_torch_module, network_input, time_embedding)
+    SET_NAMES,
+    NetworkSpec,
+    WeightSet,
+    flatten_params,
+    make_torch_module,
+    network_input,
+    time_embedding,
+)
 
 N_TARGET = len(VEL_IDX)
 #: Residual target definitions (:attr:`LearnerConfig.target`).
@@ -341,7 +348,8 @@ class Learner:
     def module(self) -> torch.nn.Module:
         """The torch network (treat as read-only outside the learner). With
         ``normalize_inputs`` it acts on normalised inputs; :meth:`flat_params` and :meth:`predict`
-        are in raw input coordinates."""
+        are in raw input coordinates.
+        """
         return self._module
 
     @property
@@ -360,7 +368,8 @@ class Learner:
 
     def flat_params(self) -> np.ndarray:
         """All parameters as the flat float32 vector theta (n_params,) of the network on raw inputs
-        (the input normalisation, if any, folded into layer 1)."""
+        (the input normalisation, if any, folded into layer 1).
+        """
         flat = flatten_params(self._module, self._spec)
         if self._in_offset is None:
             return flat

@@ -1,6 +1,7 @@
 """Learner node: turns (state k, command k, state k+1) into samples and publishes weight updates.
 
-* Pairs the state and the applied command (``/t2s/sim/applied_cmd``) of every step by stamp; once state k+1 has arrived, sample k
+* Pairs the state and the applied command (``/t2s/sim/applied_cmd``) of every step by stamp; once
+  state k+1 has arrived, sample k
   goes into the buffer (:meth:`Learner.add_transition`) and the updates due after it
   (:meth:`Learner.update`, the method's schedule) run immediately; each touched set is published on
   its own transient-local topic (version, step trained through, tensor layout: docs/interfaces.md).

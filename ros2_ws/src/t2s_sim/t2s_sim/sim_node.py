@@ -47,14 +47,21 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
 from t2s_common.core import topics
-from t2s_common.core.disturbance import (DISTURBANCE_KINDS, PROTOCOLS, Disturbance,
-                                         make_disturbance_config)
+from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS, Disturbance, make_disturbance_config
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import gc_control
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.node_main import run_node
-from t2s_common.ros.params import (ParamSpec, declare, nan_or, non_negative, one_of, plant_params,
-                                   positive, thrust_bound_specs)
+from t2s_common.ros.params import (
+    ParamSpec,
+    declare,
+    nan_or,
+    non_negative,
+    one_of,
+    plant_params,
+    positive,
+    thrust_bound_specs,
+)
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
 from t2s_common.ros.trace import EventTrace
@@ -354,7 +361,8 @@ class SimNode(Node):
     def period_jitter_us(self) -> dict[str, float]:
         """Realtime: the deviation of the tick intervals from the control period, as the
         simulator took its steps (us): ``{'period_jitter_p99_us', 'period_jitter_max_us'}``
-        (empty before two ticks, and in lockstep)."""
+        (empty before two ticks, and in lockstep).
+        """
         if self.n_ticks < 2:
             return {}
         dev = np.abs(np.diff(self.tick_ns[:self.n_ticks]) - self.period_ns) * 1e-3
@@ -363,7 +371,8 @@ class SimNode(Node):
 
     def _final_figures(self) -> dict[str, float]:
         """The final status's extra figures: the period jitter (realtime) and this process's
-        garbage-collection pauses over the episode (``gc_control.GcPauses.summary``)."""
+        garbage-collection pauses over the episode (``gc_control.GcPauses.summary``).
+        """
         pauses = gc_control.process_pauses()
         return {**self.period_jitter_us(), **(pauses.summary() if pauses is not None else {})}
 

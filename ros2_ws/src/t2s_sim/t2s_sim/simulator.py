@@ -322,7 +322,8 @@ class Simulator:
 
     def _set_mass(self, mass_kg: float) -> None:
         """Set the body's mass; its inertia stays the plant's (PyBullet zeroes it on a mass change,
-        so it is set again after)."""
+        so it is set again after).
+        """
         cid = self._client
         p.changeDynamics(self._body, _BODY_LINK, mass=mass_kg, physicsClientId=cid)
         p.changeDynamics(self._body, _BODY_LINK,

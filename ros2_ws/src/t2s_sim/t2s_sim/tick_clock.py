@@ -62,7 +62,8 @@ class TickClock:
 
     def published(self, now_ns: int) -> bool:
         """The state of the next step was published at ``now_ns``; returns whether that restarts
-        the period (the caller must reset its timer to fire one period from now)."""
+        the period (the caller must reset its timer to fire one period from now).
+        """
         self.published_ns = now_ns
         if (self.rephase_ns > 0 and self.next_due_ns
                 and self.next_due_ns - now_ns < self.period_ns - self.rephase_ns):

@@ -189,7 +189,8 @@ class Disturbance:
 
     def mass_factor(self, t_s: float) -> float:
         """Factor on the plant's true mass at ``t_s``: payload_mass_factor under 'payload' from
-        payload_time_s on, else 1.0."""
+        payload_time_s on, else 1.0.
+        """
         c = self._config
         if c.kind == 'payload' and t_s >= c.payload_time_s:
             return c.payload_mass_factor

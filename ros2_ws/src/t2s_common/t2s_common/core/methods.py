@@ -89,7 +89,8 @@ class UpdateSchedule:
 
     def last_before(self, step: int) -> int:
         """Sample after which the newest of these updates usable at control step ``step`` ran
-        (-1: none yet)."""
+        (-1: none yet).
+        """
         return -1 if step <= 0 else ((step - 1) // self.every_steps) * self.every_steps
 
 
@@ -135,7 +136,8 @@ class MethodConfig:
 # ----------------------------------------------------------------------------------------------
 def config_dir() -> Path:
     """Directory holding methods.yaml: the package source tree (source or editable install), else
-    the colcon share directory."""
+    the colcon share directory.
+    """
     source = Path(__file__).resolve().parents[2] / 'config'
     if (source / METHODS_FILE).is_file():
         return source
@@ -304,7 +306,8 @@ def required_versions(method: MethodConfig | str, step: int) -> dict[str, int]:
 def required_steps(method: MethodConfig | str, step: int) -> dict[str, int]:
     """Newest sample each weight set must have been trained through at control step ``step``
     (-1: the initial network), the lockstep semantics of :func:`required_versions` by data rather
-    than by count - what a learner that missed an update (a lost sample) still satisfies."""
+    than by count - what a learner that missed an update (a lost sample) still satisfies.
+    """
     if isinstance(method, str):
         method = load_method(method)
     required_versions(method, step)  # the same argument checks

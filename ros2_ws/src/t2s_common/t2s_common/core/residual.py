@@ -86,7 +86,8 @@ class NetworkSpec:
 
     def param_layout(self) -> list[tuple[str, tuple[int, ...]]]:
         """``(name, shape)`` of every tensor in flat-vector order: ``layer1.weight (out, in)``,
-        ``layer1.bias (out,)``, ..., last layer."""
+        ``layer1.bias (out,)``, ..., last layer.
+        """
         layout: list[tuple[str, tuple[int, ...]]] = []
         for k, (n_in, n_out) in enumerate(self.layer_dims, start=1):
             layout.append((f'layer{k}.weight', (n_out, n_in)))
@@ -242,7 +243,8 @@ def _torch_tensors(module: torch.nn.Module, spec: NetworkSpec,
 
 def flatten_params(module: torch.nn.Module, spec: NetworkSpec, set_name: str | None = None) -> np.ndarray:
     """Parameters of ``module`` as a flat float32 vector in layout order, shape (n_params,)
-    (or only the tensors of ``set_name``)."""
+    (or only the tensors of ``set_name``).
+    """
     names = None if set_name is None else spec.set_names(set_name)
     tensors = _torch_tensors(module, spec, names)
     return np.concatenate([p.detach().cpu().reshape(-1).numpy() for _, p in tensors]).astype(np.float32)
@@ -535,7 +537,8 @@ class WeightSet:
 
     def layout_dims(self) -> list[tuple[str, int, int]]:
         """``(label, size, stride)`` of every ``layout.dim`` entry: the header (size = stride =
-        number of floats), then one per tensor (size = element count, stride = offset in data)."""
+        number of floats), then one per tensor (size = element count, stride = offset in data).
+        """
         dims = [(self.header, int(self.data.size), int(self.data.size))]
         offset = 0
         for name, shape in self.tensors:

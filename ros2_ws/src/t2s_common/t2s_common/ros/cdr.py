@@ -73,14 +73,16 @@ def _struct_end(msg: Any, off: int, pads: set[int] | None) -> int:
 
 def cdr_serialized_size(msg: Any) -> int:
     """Exact XCDR1 length (incl. the 4-byte encapsulation header) of a generated ROS message:
-    write ``serialize_message(msg)[:cdr_serialized_size(msg)]``."""
+    write ``serialize_message(msg)[:cdr_serialized_size(msg)]``.
+    """
     return 4 + _struct_end(msg, 0, None)
 
 
 def cdr_layout(msg: Any) -> tuple[int, set[int]]:
     """(:func:`cdr_serialized_size`, the positions of the alignment padding) of ``msg``, both
     counting the encapsulation header. The padding carries no data and is left uninitialised by
-    rmw_fastrtps: two serializations of one message may differ there and nowhere else."""
+    rmw_fastrtps: two serializations of one message may differ there and nowhere else.
+    """
     pads: set[int] = set()
     return 4 + _struct_end(msg, 0, pads), pads
 

@@ -17,14 +17,13 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from t2s_common.core import topics
-from t2s_common.core.model import (NU, NX, InputIdx, StateIdx, pitch_to_quaternion,
-                                   quaternion_to_pitch)
+from t2s_common.core.model import NU, NX, InputIdx, StateIdx, pitch_to_quaternion, quaternion_to_pitch
 from t2s_common.core.residual import WeightSet
 from t2s_common.ros.wire import FixedWire, encode_diagnostics
 

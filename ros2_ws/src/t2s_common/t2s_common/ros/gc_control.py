@@ -104,7 +104,8 @@ class GcPauses:
 
     def summary(self) -> dict[str, float | int]:
         """``{'gc_collections', 'gc_full_collections', 'gc_max_ms', 'gc_full_max_ms', 'gc_total_ms',
-        'gc_long_pauses'}`` since install (ms rounded to 0.01)."""
+        'gc_long_pauses'}`` since install (ms rounded to 0.01).
+        """
         self.poll()
         return {'gc_collections': int(sum(self.collections)),
                 'gc_full_collections': int(self.collections[2]),

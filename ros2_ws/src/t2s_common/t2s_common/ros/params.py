@@ -81,7 +81,8 @@ def validate(specs: Sequence[ParamSpec], values: dict[str, Any]) -> None:
 
 def thrust_bound_specs(what: str) -> tuple[ParamSpec, ParamSpec]:
     """``thrust_min_n`` / ``thrust_max_n`` rows (defaults: :class:`PlantParams`); ``what`` says
-    whose bounds they are (the plant's, the model's)."""
+    whose bounds they are (the plant's, the model's).
+    """
     nominal = PlantParams()
     return (ParamSpec('thrust_min_n', nominal.thrust_min_n, f'lower bound of each side\'s thrust '
                       f'(N), {what}', non_negative),

@@ -140,7 +140,8 @@ class FixedWire:
 
     def decode(self, data: bytes) -> tuple | None:
         """The fields' values (order of ``fields``) of serialized ``data``, or None if ``data`` is
-        not of the template's layout (then deserialize it with rclpy)."""
+        not of the template's layout (then deserialize it with rclpy).
+        """
         if len(data) != len(self._base):
             return None
         for (a, b), const in zip(self._constant, self._constant_bytes):

@@ -77,7 +77,8 @@ class EpisodeSpec:
     @property
     def group(self) -> tuple:
         """Everything but the seed: episodes with the same group can share one set of node
-        processes (``run_stack.py --seeds``)."""
+        processes (``run_stack.py --seeds``).
+        """
         return (self.protocol, self.method, self.condition)
 
     def run_stack_args(self) -> list[str]:

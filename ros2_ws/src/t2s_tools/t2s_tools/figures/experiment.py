@@ -11,8 +11,8 @@ import numpy as np  # noqa: E402
 
 from t2s_common.core.disturbance import Disturbance, make_disturbance_config  # noqa: E402
 from t2s_common.core.model import StateIdx  # noqa: E402
-from t2s_tools.experiments.tables import LEARNED_AND_NOMINAL  # noqa: E402
 from t2s_tools.bag.reader import episode_from_log  # noqa: E402
+from t2s_tools.experiments.tables import LEARNED_AND_NOMINAL  # noqa: E402
 
 
 def _log(out: Path, key: str) -> Path | None:

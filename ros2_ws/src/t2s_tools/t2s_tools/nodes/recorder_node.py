@@ -37,8 +37,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from t2s_tools.bag.writer import qos_profile_dict
 from t2s_tools.bag.recording import RecorderSettings, RecordSession, request_for_offers
+from t2s_tools.bag.writer import qos_profile_dict
 
 
 def import_message_type(type_name: str) -> type:
@@ -208,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
 def _record(settings: RecorderSettings, stop: threading.Event,
             end_requested) -> tuple[RecorderNode, dict[str, int]]:
     """Record one file until ``stop``, shutdown, ``settings.duration_s`` or ``end_requested()``;
-    returns the node (destroyed) and the messages per topic."""
+    returns the node (destroyed) and the messages per topic.
+    """
     node = RecorderNode(settings)
     # Not the EventsExecutor: it fails on raw subscriptions with message info (rclpy 7.1).
     executor = SingleThreadedExecutor()

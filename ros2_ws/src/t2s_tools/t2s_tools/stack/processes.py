@@ -110,7 +110,8 @@ class Child:
 
     def reply(self, timeout_s: float) -> dict:
         """Serve mode: the next acknowledgement line; raises :class:`NodeFailure` if the child
-        exits or says nothing within ``timeout_s``."""
+        exits or says nothing within ``timeout_s``.
+        """
         try:
             line = self.replies.get(timeout=timeout_s)
         except queue.Empty:
@@ -127,7 +128,8 @@ class Child:
 
     def stacks_and_tail(self, lines: int = 60, wait_s: float = 2.0) -> str:
         """Ask a live child for its Python stacks (SIGUSR1: ``faulthandler``, registered by
-        :func:`t2s_common.ros.node_main.run_node`, writes them to its log), then the log's tail."""
+        :func:`t2s_common.ros.node_main.run_node`, writes them to its log), then the log's tail.
+        """
         if self.proc.poll() is None:
             try:
                 os.kill(self.proc.pid, signal.SIGUSR1)
@@ -206,7 +208,8 @@ class Stack:
     def restart(self, child: Child, timeout_s: float = 10.0) -> Child:
         """Replace ``child`` by a fresh process started the same way (serve mode: a node that
         asked for it, see node_main._destroy_nodes). The old one gets ``timeout_s`` to exit, then
-        SIGKILL. Its log is kept as ``<name>.log.<n>``."""
+        SIGKILL. Its log is kept as ``<name>.log.<n>``.
+        """
         _reap(child, timeout_s)
         self.children.remove(child)
         n = 1
