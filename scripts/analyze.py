@@ -51,7 +51,7 @@ def summarize(ep: Episode) -> dict[str, Any]:
     solve = _finite(ep.mpc.get('solve_ms', np.array([])))
     losses = _losses_by_set(ep)
     return {
-        'mean_error_m': ep.mean_error,
+        'mean_error': ep.mean_error,
         'n_steps': ep.n_steps,
         'n_states': int(ep.states.shape[0]),
         'n_commands': int(ep.commands.shape[0]),
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     s = summary['solve_ms']
     print(f'log: {args.log}')
-    print(f'ē = {summary["mean_error_m"]!r} m over {summary["n_steps"]} steps '
+    print(f'ē = {summary["mean_error"]!r} m over {summary["n_steps"]} steps '
           f'({summary["n_states"]} states, {summary["n_commands"]} commands)')
     print(f'solve time: median {_fmt(s["median"], " ms")}, p99 {_fmt(s["p99"], " ms")}, '
           f'max {_fmt(s["max"], " ms")} ({s["count"]} solves)')

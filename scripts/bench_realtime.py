@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Benchmark of realtime mode (issue 6, targets 4 and 5): a t2s episode at 50 Hz of wall time with
+"""Benchmark of realtime mode (deadline misses, jitter, memory): a t2s episode at 50 Hz of wall time with
 the learner training alongside.
 
 * Deadline misses: the simulator's ``late`` count (a step taken before the command answering its

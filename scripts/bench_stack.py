@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Benchmark of the three nodes in lockstep (issue 6, target 3): realtime factor of a t2s and a
+"""Benchmark of the three nodes in lockstep: realtime factor of a t2s and a
 nominal episode through ``scripts/run_stack.py``.
 
 realtime_factor = episode duration (sim s) / episode wall (first state seen -> end-of-episode

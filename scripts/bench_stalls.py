@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""How long this machine stops running a top-priority thread, with nothing of the stack running
-(issue 6, target 4: the floor under the realtime benchmark's deadline misses).
+"""How long the machine stops running a top-priority thread, with nothing of the stack running:
+the floor under the realtime benchmark's deadline misses.
 
 On each CPU a process pinned to it, under SCHED_FIFO (``--priority``, default 90: above every node
 of the stack), sleeps 1 ms at a time and records every wake-up that comes more than

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Check the issue-5 claims on the tables run_experiment.py wrote (no ROS, reads JSON only).
+"""Check the paper's claims, cell by cell, on the tables run_experiment.py wrote (no ROS, reads JSON only).
 
     python scripts/check_claims.py                 # results/table*.json -> results/claims.{md,json}
     python scripts/check_claims.py --out results --json
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f'check_claims.py: no table*.json in {out}', file=sys.stderr)
         return 2
     text = claims_markdown(claims)
-    (out / 'claims.md').write_text('### Claims (issue 5)\n\n' + text)
+    (out / 'claims.md').write_text('### Claims\n\n' + text)
     (out / 'claims.json').write_text(json.dumps([c.to_dict() for c in claims], indent=1))
     print(text)
     if args.json:

@@ -1,4 +1,4 @@
-"""Disturbances a_w(t) of SPEC §2: formulas under both protocols, noise, payload, validation."""
+"""Disturbances a_w(t): formulas under both protocols, noise, payload, validation."""
 from __future__ import annotations
 
 import dataclasses
@@ -26,7 +26,7 @@ def _dist(kind: str, protocol: str = 'paper', seed: int = 0, **overrides) -> Dis
 
 
 def _paper_formula(kind: str, t: float) -> float:
-    """SPEC §2 formulas with the paper's magnitudes, written out independently of the module."""
+    """The formulas with the paper's magnitudes, written out independently of the module."""
     if kind == 'linear':
         return 1e-4 * t
     if kind == 'periodic':

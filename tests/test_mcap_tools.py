@@ -416,7 +416,7 @@ def test_episode_from_log_mean_error_matches_direct_computation(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
-    assert summary['mean_error_m'] == ep.mean_error and summary['n_steps'] == n
+    assert summary['mean_error'] == ep.mean_error and summary['n_steps'] == n
     solve = [2 + k % 7 + 0.5 for k in range(n)]
     assert summary['solve_ms']['median'] == float(np.median(solve))
     assert summary['solve_ms']['p99'] == float(np.percentile(solve, 99))

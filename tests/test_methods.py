@@ -17,17 +17,17 @@ from t2s_common.core.methods import (
 )
 from t2s_common.core.residual import NetworkSpec
 
-# SPEC §5, written out independently of the YAML.
-T2S_FAST_SPEC = UpdateSchedule(sets=('fast',), every_steps=10, batch_size=32, batch_mode='latest', lr=1e-2,
+# The paper's schedules, written out independently of the YAML.
+T2S_FAST_PAPER = UpdateSchedule(sets=('fast',), every_steps=10, batch_size=32, batch_mode='latest', lr=1e-2,
                                iterations=10)
-T2S_SLOW_SPEC = UpdateSchedule(sets=('slow',), every_steps=25, batch_size=128, batch_mode='uniform', lr=1e-3,
+T2S_SLOW_PAPER = UpdateSchedule(sets=('slow',), every_steps=25, batch_size=128, batch_mode='uniform', lr=1e-3,
                                iterations=20)
-# The adopted deviation (docs/learning_investigation.md): exactly three numbers differ from the SPEC.
-T2S_FAST = dataclasses.replace(T2S_FAST_SPEC, every_steps=5, iterations=20)
-T2S_SLOW = dataclasses.replace(T2S_SLOW_SPEC, recent_fraction=0.25)
+# The adopted deviation (docs/learning_investigation.md): exactly three numbers differ from the paper.
+T2S_FAST = dataclasses.replace(T2S_FAST_PAPER, every_steps=5, iterations=20)
+T2S_SLOW = dataclasses.replace(T2S_SLOW_PAPER, recent_fraction=0.25)
 ALL_PARAMS = UpdateSchedule(sets=('fast', 'slow'), every_steps=25, batch_size=32, batch_mode='latest', lr=1e-3,
                             iterations=20)
-SPEC_METHODS = {
+EXPECTED_METHODS = {
     'nominal': (None, (), False),
     'neural': (NetworkSpec((64, 64, 64), use_time=False), (ALL_PARAMS,), False),
     't2s_no_time': (NetworkSpec((64, 64), use_time=False), (T2S_FAST, T2S_SLOW), False),
@@ -46,7 +46,7 @@ def test_method_names():
 @pytest.mark.parametrize('name', METHODS)
 def test_every_method_loads_with_the_spec_values(name):
     method = load_method(name)
-    network, schedules, oracle = SPEC_METHODS[name]
+    network, schedules, oracle = EXPECTED_METHODS[name]
     assert isinstance(method, MethodConfig)
     assert method.name == name
     assert method.network == network
@@ -147,7 +147,7 @@ def test_recent_fraction_is_validated_and_only_for_uniform_batches():
     with pytest.raises(ValueError, match="uniform' only"):
         UpdateSchedule(batch_mode='latest', recent_fraction=0.25, **base)
     # Optional in the YAML and in overrides.
-    assert load_method('t2s', {'schedules': {'slow': {'recent_fraction': 0.0}}}).schedules[1] == T2S_SLOW_SPEC
+    assert load_method('t2s', {'schedules': {'slow': {'recent_fraction': 0.0}}}).schedules[1] == T2S_SLOW_PAPER
     assert load_method('t2s', {'schedules': {'fast': {'every_steps': 10, 'iterations': 10},
                                              'slow': {'recent_fraction': 0.0}}}).schedules == (
-        T2S_FAST_SPEC, T2S_SLOW_SPEC)
+        T2S_FAST_PAPER, T2S_SLOW_PAPER)

@@ -71,7 +71,7 @@ def test_analyze_reproduces_mean_error(recorded):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     result = json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith('{')][-1])
-    assert result['mean_error_m'] == summary['mean_error']
+    assert result['mean_error'] == summary['mean_error']
     assert result['n_steps'] == 1000
 
 

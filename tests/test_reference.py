@@ -1,4 +1,4 @@
-"""Task references and the tracking error metric of SPEC §3."""
+"""Task references and the tracking error metric."""
 from __future__ import annotations
 
 import math

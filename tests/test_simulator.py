@@ -1,4 +1,4 @@
-"""PyBullet plant of SPEC §1 against the analytic model of ``model.py`` (no ROS).
+"""PyBullet plant against the analytic model of ``model.py`` (no ROS).
 
 PyBullet integrates with semi-implicit (symplectic) Euler: ``v += a dt; q += v dt``. So the body is
 checked against that integration of :func:`model.accelerations` at the physics rate to round-off

@@ -1,4 +1,4 @@
-# Method parameter sets of the T2S-MPC stack (SPEC §5, paper §5.2). Loaded by
+# Method parameter sets of the T2S-MPC stack (docs/design.md, "The six methods"). Loaded by
 # t2s_common.core.methods.load_method(name, overrides); every value can be overridden there.
 #
 # network:    null (no residual) or {hidden: [widths], use_time: bool, embed_dim: d}
@@ -15,10 +15,10 @@
 #   recent_fraction: (uniform only, optional, default 0) share of the batch that is the newest
 #                samples; the rest is drawn uniformly without replacement from the older ones
 #
-# The T2S schedules deviate from SPEC §5 in three numbers, for every method that uses them and every
-# condition (docs/learning_investigation.md): the fast update runs every 5 steps (SPEC: 10) with 20
-# Adam iterations (SPEC: 10), and a quarter of the slow batch is the newest samples (SPEC: all
-# uniform). SPEC literal: t2s_fast {every_steps: 10, iterations: 10}, t2s_slow {recent_fraction: 0}.
+# The T2S schedules deviate from the paper in three numbers, for every method that uses them and every
+# condition (docs/learning_investigation.md): the fast update runs every 5 steps (paper: 10) with 20
+# Adam iterations (paper: 10), and a quarter of the slow batch is the newest samples (paper: all
+# uniform). The paper's schedule: t2s_fast {every_steps: 10, iterations: 10}, t2s_slow {recent_fraction: 0}.
 # oracle:           the MPC model gets the true deterministic disturbance (and mass); no learning
 # zero_output_init: zero the output layer so the initial residual is exactly 0 (the MPC starts as
 #                   nominal). Not fixed by the paper; our choice.

@@ -1,4 +1,4 @@
-"""PyBullet planar-quadrotor plant (SPEC §1), free of ROS.
+"""PyBullet planar-quadrotor plant, free of ROS (the plant of docs/design.md).
 
 The body is a PyBullet multibody with a fixed, massless base and three joints in series:
 
@@ -40,9 +40,9 @@ import pybullet as p
 from t2s_common.core.disturbance import Disturbance
 from t2s_common.core.model import NU, NX, PlantParams, StateIdx
 
-#: Lower bounds of the initial state [x, vx, z, vz, phi, vphi] (SPEC §1).
+#: Lower bounds of the initial state [x, vx, z, vz, phi, vphi].
 INITIAL_STATE_LOW: np.ndarray = np.array([-1.0, -0.1, 0.5, -0.1, -0.2, -0.1])
-#: Upper bounds of the initial state [x, vx, z, vz, phi, vphi] (SPEC §1).
+#: Upper bounds of the initial state [x, vx, z, vz, phi, vphi].
 INITIAL_STATE_HIGH: np.ndarray = np.array([1.0, 0.1, 1.5, 0.1, 0.2, 0.1])
 
 #: PyBullet link (and joint) index of each generalized coordinate; the quadrotor is the last link.
@@ -58,7 +58,7 @@ _IZZ_KGM2 = 2.17e-5
 
 
 def sample_initial_state(rng: np.random.Generator) -> np.ndarray:
-    """Uniform initial state of SPEC §1, shape (6,), drawn in the order x, vx, z, vz, phi, vphi."""
+    """Uniform initial state in the box above, shape (6,), drawn in the order x, vx, z, vz, phi, vphi."""
     return rng.uniform(INITIAL_STATE_LOW, INITIAL_STATE_HIGH)
 
 

@@ -1,4 +1,4 @@
-"""Time-varying x-acceleration disturbances a_w(t) (SPEC §2) and the payload mass switch.
+"""Time-varying x-acceleration disturbances a_w(t) and the payload mass switch (docs/design.md).
 
 Every disturbance is a deterministic part plus Gaussian noise ``N(0, noise_std^2)`` drawn from a
 seeded :class:`numpy.random.Generator` handed in by the caller (one per episode, never global).
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-#: Names of the disturbance kinds, in the order of SPEC §2 (plus the ideal plant and payload).
+#: Names of the disturbance kinds, the ideal plant first and payload last.
 DISTURBANCE_KINDS: tuple[str, ...] = (
     'none', 'linear', 'periodic', 'polynomial', 'linear_step', 'payload')
 #: Named parameter sets of the disturbance magnitudes.
@@ -82,7 +82,7 @@ class DisturbanceConfig:
                 f'{self.payload_mass_factor!r}')
 
 
-# Defaults of each kind under the `paper` protocol (SPEC §2). 'none' is the ideal plant: no noise.
+# Defaults of each kind under the `paper` protocol (the paper's magnitudes). 'none' is the ideal plant: no noise.
 _PAPER_DEFAULTS: dict[str, dict[str, float]] = {
     'none': {},
     'linear': {'slope': 1e-4, 'noise_std': NOISE_STD_MPS2},
@@ -94,7 +94,7 @@ _PAPER_DEFAULTS: dict[str, dict[str, float]] = {
     'payload': {'payload_time_s': 10.0, 'payload_mass_factor': 1.2, 'noise_std': NOISE_STD_MPS2},
 }
 # `scaled`: every deterministic part (slope, amplitude, drift_rate) x100, written out so the values
-# are exactly those of SPEC §2 rather than float products; noise and timing unchanged.
+# are exact decimals rather than float products; noise and timing unchanged.
 _SCALED_DEFAULTS: dict[str, dict[str, float]] = {
     'none': {},
     'linear': {'slope': 0.01, 'noise_std': NOISE_STD_MPS2},

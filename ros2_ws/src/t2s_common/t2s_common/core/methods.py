@@ -1,4 +1,4 @@
-"""The six methods of SPEC §5 as named parameter sets (``config/methods.yaml``), and the lockstep
+"""The six methods (docs/design.md) as named parameter sets (``config/methods.yaml``), and the lockstep
 update timing of Algorithm 1.
 
 Lockstep semantics: sample i = (x_i, u_i, x_{i+1}) exists once state i+1 has been observed. After
@@ -19,7 +19,7 @@ import yaml
 
 from t2s_common.core.residual import SET_NAMES, NetworkSpec
 
-#: Method names, in the order of SPEC §5.
+#: Method names: the five of the paper, then the oracle.
 METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
 #: Batch selection modes of an update.
 BATCH_MODES: tuple[str, str] = ('latest', 'uniform')
@@ -105,7 +105,7 @@ class MethodConfig:
     schedules: tuple[UpdateSchedule, ...]
     """Learner updates, applied in this order when several are due after the same sample."""
     oracle: bool
-    """The MPC model includes the true deterministic disturbance (and mass); SPEC §5 item 6."""
+    """The MPC model includes the true deterministic disturbance (and mass): the bound on what a residual can give."""
     zero_output_init: bool
     """Zero the output layer at initialisation (initial residual exactly 0)."""
 

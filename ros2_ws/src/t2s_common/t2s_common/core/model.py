@@ -1,7 +1,7 @@
 """Planar (x-z) quadrotor: named indices, true parameters and the nominal dynamics.
 
 State ``x = [x, vx, z, vz, phi, vphi]`` (m, m/s, m, m/s, rad, rad/s), input ``u = [T1, T2]``
-(left/right thrust, N). Dynamics (safe-control-gym convention, SPEC §1)::
+(left/right thrust, N). Dynamics (safe-control-gym convention; docs/design.md)::
 
     ddx   = sin(phi) (T1 + T2) / m + a_w(t)
     ddz   = cos(phi) (T1 + T2) / m - g
@@ -45,7 +45,7 @@ POS_IDX: tuple[int, int] = (StateIdx.X, StateIdx.Z)
 
 @dataclass(frozen=True)
 class PlantParams:
-    """Physical parameters of the planar quadrotor (true plant, SPEC §1)."""
+    """Physical parameters of the planar quadrotor (true plant)."""
 
     mass_kg: float = 0.027
     """Mass m."""

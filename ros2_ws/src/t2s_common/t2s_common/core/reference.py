@@ -1,4 +1,4 @@
-"""Task references (SPEC §3) and the tracking error metric.
+"""Task references and the tracking error metric (docs/design.md).
 
 Each task gives a full state reference ``[x, vx, z, vz, phi, vphi]`` with analytic velocities and
 zero attitude, with ``omega = 2 pi / duration_s``::
@@ -123,5 +123,5 @@ def tracking_error(states: np.ndarray, refs: np.ndarray) -> np.ndarray:
 
 
 def mean_error(states: np.ndarray, refs: np.ndarray) -> float:
-    """Mean of :func:`tracking_error` over the rows (the metric e-bar of SPEC §3)."""
+    """Mean of :func:`tracking_error` over the rows (the metric e-bar)."""
     return float(np.mean(tracking_error(states, refs)))

@@ -1,7 +1,7 @@
 """Residual network shared by the learner (PyTorch) and the controller (CasADi), and weight-set layout.
 
 The residual r_theta(x, u, psi(t)) is an MLP with ReLU hidden layers and a linear output layer
-(SPEC §5). Its input is ``[x (6), u (2), psi (embed_dim)]`` (``psi`` only if the network uses time);
+(docs/design.md). Its input is ``[x (6), u (2), psi (embed_dim)]`` (``psi`` only if the network uses time);
 its output is the continuous-time acceleration residual ``[ddx, ddz, ddphi]`` (m/s^2, m/s^2,
 rad/s^2), added to the nominal accelerations at :data:`t2s_common.core.model.VEL_IDX`.
 

@@ -1,4 +1,4 @@
-"""Python's cyclic garbage collector in a node process (issue 6, realtime target).
+"""Python's cyclic garbage collector in a node process (realtime mode: no long collection pauses).
 
 A node process holds ~180 000 long-lived objects once rclpy, NumPy, CasADi, PyBullet and torch
 are imported and the node is built. CPython 3.11 runs a full (generation 2) collection whenever

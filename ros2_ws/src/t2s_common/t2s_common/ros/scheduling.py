@@ -1,5 +1,4 @@
-"""CPU pinning, real-time scheduling and locked memory of a node process (realtime mode, issue 6
-target 4).
+"""CPU pinning, real-time scheduling and locked memory of a node process (realtime mode).
 
 Four parameters every node declares (:data:`SCHEDULING_PARAMS`):
 
