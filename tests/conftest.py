@@ -1,7 +1,23 @@
-"""Fixtures shared by the test modules."""
+"""Fixtures and markers shared by the test modules.
+
+Two tiers: a test (or module) that starts processes or ROS nodes carries ``pytest.mark.nodes``;
+every other test is marked ``unit`` here, and ``make test-fast`` runs those (``-m unit``).
+"""
 from __future__ import annotations
 
 import pytest
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line('markers', 'nodes: starts processes or ROS nodes (run by make test and CI)')
+    config.addinivalue_line('markers', 'unit: starts no process; set on every test not marked nodes '
+                                       '(make test-fast)')
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.get_closest_marker('nodes') is None:
+            item.add_marker(pytest.mark.unit)
 
 
 @pytest.fixture

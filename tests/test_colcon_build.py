@@ -20,6 +20,8 @@ import pytest
 
 pytest.importorskip('colcon_core', reason='colcon (colcon-common-extensions) is not installed')
 
+pytestmark = pytest.mark.nodes
+
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402

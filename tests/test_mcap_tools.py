@@ -6,6 +6,7 @@ files are read back with ``mcap_ros2`` and with the independent ``rosbags`` pack
 from __future__ import annotations
 
 import array
+import json
 import math
 import os
 import subprocess
@@ -32,6 +33,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension  # noqa: E402
 
 from t2s_common.core import topics as T  # noqa: E402
 from t2s_tools.bag import msgdefs  # noqa: E402
+from t2s_tools.bag.analysis import summarize  # noqa: E402
 from t2s_tools.bag.reader import episode_from_log, iter_log_messages, read_messages  # noqa: E402
 from t2s_tools.bag.writer import (  # noqa: E402
     BagWriter,
@@ -41,6 +43,7 @@ from t2s_tools.bag.writer import (  # noqa: E402
     qos_profiles_yaml,
     recover,
 )
+from t2s_tools.figures.run import plot_run  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SEP = '=' * 80
@@ -349,14 +352,27 @@ def test_recover_truncated_file_keeps_all_complete_chunks(tmp_path):
     result = recover(broken, out)
     assert result['complete'] and result['messages'] == len(messages)
 
-    # the script
-    part = tmp_path / 'cli_in.mcap'
-    part.write_bytes(live[:cases[1][0]])
+
+@pytest.mark.nodes
+def test_recover_script_reports_what_it_kept(tmp_path):
+    messages = synthetic_messages(60, np.random.default_rng(5))
+    live = tmp_path / 'live.mcap'
+    writer = BagWriter(live, chunk_size=4 * 1024)
+    kept = 0  # messages in the closed chunks
+    for i, (topic, msg, t) in enumerate(messages):
+        before = writer.chunks_written
+        writer.write(topic, type_name_of(msg), cdr(msg), t, t)
+        if writer.chunks_written != before:
+            kept = i + 1
+    part = tmp_path / 'cut.mcap'
+    part.write_bytes(live.read_bytes())  # closed chunks only, no summary: what a SIGKILL leaves
+    writer.close()
+    assert kept > 0
     proc = subprocess.run([sys.executable, str(REPO / 'scripts' / 'mcap_recover.py'), str(part),
                            str(tmp_path / 'cli_out.mcap'), '--json'],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
-    assert f'"messages": {cases[1][1]}' in proc.stdout
+    assert f'"messages": {kept}' in proc.stdout
 
 
 # ------------------------------------------------------------------------------------------------
@@ -409,15 +425,11 @@ def test_episode_from_log_mean_error_matches_direct_computation(tmp_path):
     decoded = read_messages(path, [T.REFERENCE])
     assert len(decoded[T.REFERENCE]) == n
 
-    # the analysis script reproduces the same ē
-    import json
-    proc = subprocess.run([sys.executable, str(REPO / 'scripts' / 'analyze.py'), str(path),
-                           '--json', '--plot', str(tmp_path / 'plot.png')],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
-    summary = json.loads(proc.stdout)
+    # the summary of analyze.py reproduces the same ē, under run_stack.py's key
+    summary = summarize(ep)
     assert summary['mean_error'] == ep.mean_error and summary['n_steps'] == n
     solve = [2 + k % 7 + 0.5 for k in range(n)]
     assert summary['solve_ms']['median'] == float(np.median(solve))
     assert summary['solve_ms']['p99'] == float(np.percentile(solve, 99))
-    assert (tmp_path / 'plot.png').stat().st_size > 10_000
+    assert json.loads(json.dumps(summary)) == summary  # JSON-serialisable as it is
+    assert plot_run(ep, tmp_path / 'plot.png').stat().st_size > 10_000

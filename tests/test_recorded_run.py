@@ -14,6 +14,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
 
+pytestmark = pytest.mark.nodes
+
 
 @pytest.fixture(scope='module')
 def recorded(tmp_path_factory):

@@ -59,6 +59,7 @@ def test_parameters_are_checked():
             validate(SCHEDULING_PARAMS, bad)
 
 
+@pytest.mark.nodes
 def test_defaults_change_nothing():
     out = _child({'cpu_mask': 0, 'realtime_priority': 0})
     assert out['state'] == {'cpus': None, 'policy': 'other', 'priority': 0, 'memory_locked': False}
@@ -66,6 +67,7 @@ def test_defaults_change_nothing():
     assert all(policy == os.SCHED_OTHER for _, policy in out['threads'])
 
 
+@pytest.mark.nodes
 def test_pinning_applies_to_every_thread_and_is_inherited():
     cpu = min(os.sched_getaffinity(0))
     out = _child({'cpu_mask': 1 << cpu, 'realtime_priority': 0})
@@ -76,6 +78,7 @@ def test_pinning_applies_to_every_thread_and_is_inherited():
     assert out['logs'][-1][0] == 'info' and f'CPUs [{cpu}]' in out['logs'][-1][1]
 
 
+@pytest.mark.nodes
 def test_unavailable_cpu_is_a_warning_not_a_failure():
     out = _child({'cpu_mask': 1 << 63, 'realtime_priority': 0})
     assert out['state']['cpus'] is None
@@ -83,6 +86,7 @@ def test_unavailable_cpu_is_a_warning_not_a_failure():
     assert all(len(cpus) == len(os.sched_getaffinity(0)) for cpus, _ in out['threads'])
 
 
+@pytest.mark.nodes
 def test_realtime_priority_is_fifo_on_the_calling_thread_or_a_warning():
     out = _child({'cpu_mask': 0, 'realtime_priority': 1})
     if out['state']['policy'] == 'fifo':  # permitted here (root or CAP_SYS_NICE)
@@ -96,6 +100,7 @@ def test_realtime_priority_is_fifo_on_the_calling_thread_or_a_warning():
         assert all(policy == os.SCHED_OTHER for _, policy in out['threads'])
 
 
+@pytest.mark.nodes
 def test_lock_memory_locks_the_pages_or_warns():
     out = _child({'cpu_mask': 0, 'realtime_priority': 0, 'lock_memory': True})
     if out['state']['memory_locked']:

@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from t2s_common.ros.trace import EventTrace
 
 SCRIPT = Path(__file__).resolve().parents[1] / 'scripts' / 'trace_misses.py'
@@ -23,6 +25,7 @@ def _write(directory: Path, node: str, events: list) -> None:
     assert Path(trace.write()).exists()
 
 
+@pytest.mark.nodes
 def test_a_miss_after_a_stall_is_explained(tmp_path):
     # step 1 goes fine; state 2 is published at 41 ms, the controller only takes it at 75 ms:
     # the tick at 61 ms (1 ms behind) finds no command
@@ -42,6 +45,7 @@ def test_a_miss_after_a_stall_is_explained(tmp_path):
     assert '--- late step 2' in out.stdout
 
 
+@pytest.mark.nodes
 def test_no_trace_is_an_error(tmp_path):
     out = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path)], capture_output=True,
                          text=True, timeout=60)

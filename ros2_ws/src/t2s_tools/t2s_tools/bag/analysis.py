@@ -1,0 +1,58 @@
+"""The summary of one recorded run (ROS-free): tracking error, solve times, learner updates.
+
+:func:`summarize` turns an :class:`~t2s_tools.bag.reader.Episode` into JSON-serialisable numbers,
+named as in ``run_stack.py --json`` where both report a figure (``mean_error`` in metres).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from t2s_tools.bag.reader import Episode
+
+
+def _finite(values: np.ndarray) -> np.ndarray:
+    values = np.asarray(values, dtype=float)
+    return values[np.isfinite(values)]
+
+
+def losses_by_set(ep: Episode) -> dict[str, dict[str, np.ndarray]]:
+    """``{set: {'step': (k,) sample steps, 'loss': (k,) losses}}`` from the learner diagnostics."""
+    learner = ep.learner
+    if 'loss' not in learner:
+        return {}
+    loss = np.asarray(learner['loss'], dtype=float)
+    sets = learner.get('set', np.array(['all'] * loss.size, dtype=object))
+    step = np.asarray(learner.get('step', np.arange(loss.size)), dtype=float)
+    out = {}
+    for name in sorted({str(s) for s in sets}):
+        mask = np.array([str(s) == name for s in sets])
+        out[name] = {'step': step[mask], 'loss': loss[mask]}
+    return out
+
+
+def summarize(ep: Episode) -> dict[str, Any]:
+    """ē, step and message counts, solve-time statistics (ms), updates and losses per set."""
+    solve = _finite(ep.mpc.get('solve_ms', np.array([])))
+    losses = losses_by_set(ep)
+    return {
+        'mean_error': ep.mean_error,
+        'n_steps': ep.n_steps,
+        'n_states': int(ep.states.shape[0]),
+        'n_commands': int(ep.commands.shape[0]),
+        'solve_ms': {
+            'count': int(solve.size),
+            'median': float(np.median(solve)) if solve.size else None,
+            'p99': float(np.percentile(solve, 99)) if solve.size else None,
+            'max': float(solve.max()) if solve.size else None,
+        },
+        'weight_messages': dict(ep.weight_counts),
+        'updates': {name: int(d['loss'].size) for name, d in losses.items()},
+        'losses': {name: {
+            'first': float(d['loss'][0]) if d['loss'].size else None,
+            'last': float(d['loss'][-1]) if d['loss'].size else None,
+            'mean': float(np.nanmean(d['loss'])) if d['loss'].size else None,
+        } for name, d in losses.items()},
+        'topic_counts': dict(ep.topic_counts),
+    }
