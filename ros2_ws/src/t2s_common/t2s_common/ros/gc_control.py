@@ -3,11 +3,10 @@
 A node process holds ~180 000 long-lived objects once rclpy, NumPy, CasADi, PyBullet and torch
 are imported and the node is built. CPython 3.11 runs a full (generation 2) collection whenever
 the objects that survived younger collections grow by a quarter of that long-lived heap, and a
-full collection walks all of it: 54-65 ms on this machine, about three control periods, on the
+full collection walks all of it: 54-65 ms on a 2-core VM, about three control periods, on the
 thread that runs the callbacks. The nodes allocate few container objects per step (a 90-s
-realtime run had 5-9 collections per process, none of them full, the longest 1.6 ms:
-docs/performance.md), so this is a guard against a change that would start them, and a way to
-see it if one does.
+realtime run had 5-9 collections per process, none of them full, the longest 1.6 ms), so this is
+a guard against a change that would start them, and a way to see it if one does.
 
 Two tools:
 
