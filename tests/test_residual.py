@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import copy
-import math
-import timeit
 
 import casadi as ca
 import numpy as np
@@ -295,27 +293,3 @@ def test_validate_weight_set_checks_method_and_network():
     with pytest.raises(ValueError, match='arch'):
         validate_weight_set(good, NetworkSpec((64, 64), use_time=False))
 
-
-def _time_us(fn, number: int) -> float:
-    return min(timeit.repeat(fn, number=number, repeat=5)) / number * 1e6
-
-
-def test_benchmark_casadi_eval(capsys):
-    """Prints the evaluation time of the residual+Jacobian functions with DM arguments (no assert)."""
-    spec = _spec('t2s')
-    rng = np.random.default_rng(11)
-    theta = ca.DM(flatten_params(_random_net(spec, 12), spec).astype(float))
-    x, u, t, psi = _random_inputs(spec, rng, 20)
-    one = [ca.DM(x[0]), ca.DM(u[0]), ca.DM(psi[0]), theta]
-    many = [ca.DM(x.T), ca.DM(u.T), ca.DM(psi.T), theta]
-    lines = []
-    for kind in KINDS:
-        f, fj = casadi_residual(spec, kind), casadi_residual_jac(spec, kind)
-        lines.append(f'{kind}: residual {_time_us(lambda: f(*one), 300):.1f} us, '
-                     f'residual+jac {_time_us(lambda: fj(*one), 300):.1f} us')
-        for impl in ('map', 'batched'):
-            fm = casadi_residual_jac_map(spec, 20, kind, impl)
-            lines.append(f'{kind}: 20-stage {impl} {_time_us(lambda: fm(*many), 30):.1f} us')
-    with capsys.disabled():
-        print('\n[casadi t2s residual, DM args, min of 5]\n  ' + '\n  '.join(lines))
-    assert math.isfinite(float(fj(*one)[0][0]))
