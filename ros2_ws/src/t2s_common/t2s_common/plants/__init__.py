@@ -1,0 +1,130 @@
+"""Plant contract: what the MPC, the learner, the simulator and the tools need to know of a vehicle.
+
+A plant is one module exposing an object that satisfies :class:`Plant`. Everything vehicle-
+specific lives there: dimensions and named indices, the nominal continuous dynamics as a CasADi
+function, input bounds and the hover input, which state derivatives a learned residual corrects,
+the task references and the initial-state distribution. Code outside the plant modules asks the
+plant, never branches on its name.
+
+The nominal dynamics have one signature for every plant::
+
+    f(x[nx], u[nu], p[np], r[nr]) -> xdot[nx]
+
+``p`` are per-stage plant parameters (their nominal value is :meth:`Plant.nominal_stage_params`;
+the ``oracle`` method replaces it with the true disturbance), ``r`` is the residual, added to
+``xdot`` at :attr:`Plant.residual_idx` (so ``nr = len(residual_idx)``). :func:`discretize` turns
+``f`` into one explicit RK4 interval followed by :meth:`Plant.project`, which puts the state back
+on its manifold (the unit quaternion of the 3D plant; the identity for the planar one).
+
+Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` and ``quad3d``.
+"""
+from __future__ import annotations
+
+from enum import IntEnum
+from typing import Protocol, runtime_checkable
+
+import casadi as ca
+import numpy as np
+
+#: Names of the registered plants; ``planar`` is the default of the stack.
+PLANTS: tuple[str, ...] = ('planar', 'quad3d')
+
+
+@runtime_checkable
+class TaskReference(Protocol):
+    """State reference of one task of a plant."""
+
+    task: str
+
+    def states(self, t_s: np.ndarray) -> np.ndarray:
+        """Reference states at the times ``t_s`` (n,), shape (n, nx)."""
+
+    def horizon(self, t0_s: float, dt_s: float, n: int) -> np.ndarray:
+        """References at ``t0_s + k dt_s``, k = 0 .. n-1, shape (n, nx)."""
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """The description of one vehicle (see the module docstring)."""
+
+    name: str
+    """Registry name (``planar``, ``quad3d``)."""
+    nx: int
+    """State dimension."""
+    nu: int
+    """Input dimension."""
+    n_stage_params: int
+    """Size of the per-stage parameter vector ``p`` of the dynamics."""
+    state_idx: type[IntEnum]
+    """Named state indices."""
+    input_idx: type[IntEnum]
+    """Named input indices."""
+    residual_idx: tuple[int, ...]
+    """State indices whose derivatives the residual corrects (residual output order)."""
+    position_idx: tuple[int, ...]
+    """State indices of the position used by the tracking error."""
+    tasks: tuple[str, ...]
+    """Names of the tasks of :meth:`reference`."""
+    u_min: np.ndarray
+    """Lower input bound, shape (nu,)."""
+    u_max: np.ndarray
+    """Upper input bound, shape (nu,)."""
+    u_hover: np.ndarray
+    """Input that holds the nominal vehicle at rest, shape (nu,)."""
+
+    def dynamics(self) -> ca.Function:
+        """CasADi ``f(x, u, p, r) -> xdot`` of the nominal model (SX, built on each call)."""
+
+    def project(self, x: ca.SX) -> ca.SX:
+        """The state put back on its manifold after an integration step (symbolic, (nx,))."""
+
+    def nominal_stage_params(self) -> np.ndarray:
+        """``p`` of the nominal model (no disturbance), shape (n_stage_params,)."""
+
+    def reference(self, task: str) -> TaskReference:
+        """The state reference of ``task``."""
+
+    def sample_initial_state(self, rng: np.random.Generator, task: str) -> np.ndarray:
+        """Initial state of an episode of ``task`` drawn from ``rng``, shape (nx,)."""
+
+    def tracking_error(self, states: np.ndarray, refs: np.ndarray) -> np.ndarray:
+        """Euclidean position error per row of states (n, nx) and refs (n, nx), shape (n,)."""
+
+
+def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+    """SX symbols ``(x, u, p, r)`` and one RK4 interval of ``plant.dynamics()`` over ``dt_s``,
+    followed by :meth:`Plant.project`; the input, ``p`` and ``r`` are held over the interval.
+    """
+    if not dt_s > 0.0:
+        raise ValueError(f'dt_s must be > 0, got {dt_s!r}')
+    f = plant.dynamics()
+    x = ca.SX.sym('x', plant.nx)
+    u = ca.SX.sym('u', plant.nu)
+    p = ca.SX.sym('p', plant.n_stage_params)
+    r = ca.SX.sym('r', len(plant.residual_idx))
+    k1 = f(x, u, p, r)
+    k2 = f(x + 0.5 * dt_s * k1, u, p, r)
+    k3 = f(x + 0.5 * dt_s * k2, u, p, r)
+    k4 = f(x + dt_s * k3, u, p, r)
+    return x, u, p, r, plant.project(x + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))
+
+
+def discretize(plant: Plant, dt_s: float) -> ca.Function:
+    """CasADi ``F(x, u, p, r) -> x_next``: one RK4 interval of ``dt_s`` (see :func:`rk4_expression`)."""
+    x, u, p, r, xn = rk4_expression(plant, dt_s)
+    return ca.Function(f'{plant.name}_rk4', [x, u, p, r], [xn], ['x', 'u', 'p', 'r'], ['x_next'])
+
+
+def get_plant(name: str) -> Plant:
+    """The registered plant ``name`` with its default parameters.
+
+    Raises:
+        ValueError: ``name`` not in :data:`PLANTS`.
+    """
+    if name == 'planar':
+        from t2s_common.plants.planar import PlanarPlant
+        return PlanarPlant()
+    if name == 'quad3d':
+        from t2s_common.plants.quad3d import Quad3dPlant
+        return Quad3dPlant()
+    raise ValueError(f'plant must be one of {PLANTS}, got {name!r}')

@@ -1,0 +1,98 @@
+"""The planar (x-z) quadrotor of :mod:`t2s_common.core.model` as a :class:`t2s_common.plants.Plant`.
+
+The physics, the indices, the references and the initial-state box are those of the core modules;
+this module only states them through the plant contract. The CasADi dynamics are the formulas of
+:func:`t2s_common.core.model.accelerations` with the per-stage parameters ``p = [a_w (m/s^2),
+mass (kg)]`` (nominal value ``[0, m]``) and the residual on [ddx, ddz, ddphi].
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import casadi as ca
+import numpy as np
+
+from t2s_common.core import reference as planar_reference
+from t2s_common.core.model import NU, NX, POS_IDX, VEL_IDX, InputIdx, PlantParams, StateIdx
+
+#: Per-stage parameters p = [a_w, mass].
+NP_STAGE = 2
+#: Lower and upper bounds of the uniform initial state [x, vx, z, vz, phi, vphi], the same for
+#: every task.
+INITIAL_STATE_LOW: np.ndarray = np.array([-1.0, -0.1, 0.5, -0.1, -0.2, -0.1])
+INITIAL_STATE_HIGH: np.ndarray = np.array([1.0, 0.1, 1.5, 0.1, 0.2, 0.1])
+
+
+def continuous_dynamics(params: PlantParams) -> ca.Function:
+    """CasADi ``f(x[6], u[2], p[2], r[3]) -> xdot[6]`` of the planar quadrotor."""
+    x = ca.SX.sym('x', NX)
+    u = ca.SX.sym('u', NU)
+    p = ca.SX.sym('p', NP_STAGE)
+    r = ca.SX.sym('r', len(VEL_IDX))
+    thrust = u[InputIdx.T1] + u[InputIdx.T2]
+    phi = x[StateIdx.PHI]
+    acc = [
+        ca.sin(phi) * thrust / p[1] + p[0],
+        ca.cos(phi) * thrust / p[1] - params.gravity_mps2,
+        (u[InputIdx.T2] - u[InputIdx.T1]) * params.moment_arm_m / params.iyy_kgm2,
+    ]
+    xdot = [None] * NX
+    xdot[StateIdx.X] = x[StateIdx.VX]
+    xdot[StateIdx.Z] = x[StateIdx.VZ]
+    xdot[StateIdx.PHI] = x[StateIdx.VPHI]
+    for i, idx in enumerate(VEL_IDX):
+        xdot[idx] = acc[i] + r[i]
+    return ca.Function('planar_f', [x, u, p, r], [ca.vertcat(*xdot)], ['x', 'u', 'p', 'r'], ['xdot'])
+
+
+@dataclass(frozen=True)
+class PlanarPlant:
+    """The planar quadrotor as a :class:`t2s_common.plants.Plant`."""
+
+    params: PlantParams = field(default_factory=PlantParams)
+    """Physical parameters of the nominal model."""
+    duration_s: float = 20.0
+    """Episode length; the tracking tasks run one lap in it."""
+
+    name: str = field(default='planar', init=False)
+    nx: int = field(default=NX, init=False)
+    nu: int = field(default=NU, init=False)
+    n_stage_params: int = field(default=NP_STAGE, init=False)
+    state_idx: type[IntEnum] = field(default=StateIdx, init=False)
+    input_idx: type[IntEnum] = field(default=InputIdx, init=False)
+    residual_idx: tuple[int, ...] = field(default=tuple(int(i) for i in VEL_IDX), init=False)
+    position_idx: tuple[int, ...] = field(default=tuple(int(i) for i in POS_IDX), init=False)
+    tasks: tuple[str, ...] = field(default=planar_reference.TASKS, init=False)
+
+    @property
+    def u_min(self) -> np.ndarray:
+        return self.params.u_min
+
+    @property
+    def u_max(self) -> np.ndarray:
+        return self.params.u_max
+
+    @property
+    def u_hover(self) -> np.ndarray:
+        return np.full(NU, self.params.hover_thrust_n)
+
+    def dynamics(self) -> ca.Function:
+        return continuous_dynamics(self.params)
+
+    def project(self, x: ca.SX) -> ca.SX:
+        return x
+
+    def nominal_stage_params(self) -> np.ndarray:
+        return np.array([0.0, self.params.mass_kg])
+
+    def reference(self, task: str) -> planar_reference.Reference:
+        return planar_reference.Reference(task, self.duration_s)
+
+    def sample_initial_state(self, rng: np.random.Generator, task: str) -> np.ndarray:
+        if task not in self.tasks:
+            raise ValueError(f'task must be one of {self.tasks}, got {task!r}')
+        return rng.uniform(INITIAL_STATE_LOW, INITIAL_STATE_HIGH)
+
+    def tracking_error(self, states: np.ndarray, refs: np.ndarray) -> np.ndarray:
+        return planar_reference.tracking_error(states, refs)

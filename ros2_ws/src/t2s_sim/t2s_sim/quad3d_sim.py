@@ -1,0 +1,313 @@
+"""PyBullet 3D quadrotor under the real-time wind protocol, free of ROS.
+
+The vehicle is a single free rigid body (a PyBullet multibody base, box collision shape of the
+frame's size, no other bodies, so no contacts) with the Crazyflie's mass and diagonal inertia about
+its centre of mass, no damping and gravity along world -z. Its state is the plant state of
+:mod:`t2s_common.plants.quad3d`: PyBullet's base position, orientation (reordered to [w, x, y, z],
+sign w >= 0), world-frame linear velocity and the world angular velocity rotated into the body.
+
+At every physics substep (500 Hz under a 50 Hz control step; the command is held, zero-order
+hold) the simulator reads the pose and velocity and applies, in world coordinates computed from
+that pose (forces with ``WORLD_FRAME`` at the rotors' world positions, so PyBullet adds their
+moment about the centre of mass; the yaw reaction torque with ``applyExternalTorque`` in
+``WORLD_FRAME``):
+
+* each rotor's thrust along body z plus its rotor drag, at the rotor;
+* the sum of the rotors' reaction torques ``s_i kappa T_i`` about body z.
+
+The effects (:mod:`t2s_sim.quad3d_effects`) decide the thrusts (motor lag, gain error, noise), the
+wind at each rotor (Dryden turbulence about a ramped mean, scaled across the vehicle by the
+spatial gradient) and the drag; the sensor delays and perturbs the state the controller gets.
+Each effect has its own generator, spawned from the episode's, so switching one off leaves the
+others' random streams unchanged.
+
+:meth:`Quad3dSimulator.step` returns the true state at the end of the step, the measured state,
+the thrusts and the true wind force (world frame) and torque (body frame) averaged over the
+step's substeps: the disturbance the nominal model lacks, as an oracle would be given it.
+
+PyBullet integrates with semi-implicit Euler at the physics step; against the nominal RK4 model
+at the control period the body agrees to O(a dt_phys t) in position (see the tests).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from t2s_common.plants import rotations
+from t2s_common.plants.quad3d import NU, NX, POS, QUAT, RATE, VEL, YAW_SIGNS, Quad3dParams, hover_state
+from t2s_sim.quad3d_effects import (
+    DrydenWind,
+    Motors,
+    Quad3dEffectsConfig,
+    RotorDrag,
+    Sensor,
+    rotor_winds,
+)
+from t2s_sim.simulator import SimConfig
+
+#: Timing of the protocol: 500 Hz physics, 50 Hz control, 20 s episodes.
+QUAD3D_SIM_CONFIG: SimConfig = SimConfig(physics_rate_hz=500.0, control_rate_hz=50.0, duration_s=20.0)
+#: Half height of the collision box, m.
+_FRAME_HALF_HEIGHT_M = 0.01
+
+
+@dataclass(frozen=True)
+class Quad3dStepResult:
+    """Outcome of one :meth:`Quad3dSimulator.step`."""
+
+    state: np.ndarray
+    """True state at the end of the step, shape (13,)."""
+    measured_state: np.ndarray
+    """What the sensor reports at the end of the step (delayed, noisy), shape (13,)."""
+    applied_u: np.ndarray
+    """Commanded thrusts after clipping to the bounds, N, shape (4,)."""
+    clipped: bool
+    """Whether any commanded thrust was outside the bounds."""
+    rotor_thrusts_n: np.ndarray
+    """Thrusts the rotors delivered, mean over the step (after lag, gain and noise), N, (4,)."""
+    wind_force_n: np.ndarray
+    """Aerodynamic (rotor drag) force on the body, world frame, mean over the step, N, (3,)."""
+    wind_torque_nm: np.ndarray
+    """Its torque about the centre of mass, body frame, mean over the step, N m, (3,)."""
+    wind_velocity_mps: np.ndarray
+    """Wind at the centre of mass at the step's start, world frame, m/s, (3,)."""
+    t_s: float
+    """Time at the start of the step, s."""
+    step: int
+    """Index k of the step (t_s = k / control_rate_hz)."""
+
+
+class Quad3dSimulator:
+    """The 3D quadrotor in a private PyBullet client; one verb, :meth:`step`.
+
+    Args:
+        config: timing (:data:`QUAD3D_SIM_CONFIG` for the protocol).
+        params: true physical parameters.
+        effects: the protocol's effects and their switches.
+        rng: the episode's generator; each effect gets a child generator spawned from it.
+    """
+
+    def __init__(self, config: SimConfig, params: Quad3dParams, effects: Quad3dEffectsConfig,
+                 rng: np.random.Generator) -> None:
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f'rng must be a numpy.random.Generator, got {type(rng).__name__}')
+        self._config = config
+        self._params = params
+        self._effects = effects
+        self._rotor_pos = params.rotor_positions_m
+        self._yaw_coeff = params.yaw_torque_coeff_m * np.asarray(YAW_SIGNS)
+        self._drag = RotorDrag(effects.drag, self._rotor_pos)
+        self._client = p.connect(p.GUI if config.gui else p.DIRECT)
+        if self._client < 0:
+            raise RuntimeError('could not connect to PyBullet')
+        self._closed = False
+        try:
+            cid = self._client
+            p.setGravity(0.0, 0.0, -params.gravity_mps2, physicsClientId=cid)
+            p.setPhysicsEngineParameter(fixedTimeStep=config.physics_dt_s, numSubSteps=0,
+                                        deterministicOverlappingPairs=1, physicsClientId=cid)
+            self._body = self._build_body()
+            self._step_index = 0
+            self._seed_effects(rng)
+            self.reset(hover_state())
+        except Exception:
+            self.close()
+            raise
+
+    def _build_body(self) -> int:
+        cid, prm = self._client, self._params
+        half = [prm.arm_length_m, prm.arm_length_m, _FRAME_HALF_HEIGHT_M]
+        collision = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+        visual = -1
+        if self._config.gui:
+            visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.2, 0.4, 0.9, 1.0],
+                                         physicsClientId=cid)
+        body = p.createMultiBody(baseMass=prm.mass_kg, baseCollisionShapeIndex=collision,
+                                 baseVisualShapeIndex=visual, basePosition=[0.0, 0.0, 1.0],
+                                 baseOrientation=[0.0, 0.0, 0.0, 1.0], physicsClientId=cid)
+        p.changeDynamics(body, -1, localInertiaDiagonal=list(prm.inertia_diag), linearDamping=0.0,
+                         angularDamping=0.0, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING,
+                         physicsClientId=cid)
+        return body
+
+    def _seed_effects(self, rng: np.random.Generator) -> None:
+        wind_rng, motor_rng, sensor_rng = rng.spawn(3)
+        e, c = self._effects, self._config
+        self._wind = DrydenWind(e.wind, wind_rng, c.physics_dt_s)
+        self._motors = Motors(e.motors, motor_rng, c.physics_dt_s, self._params.u_hover)
+        self._sensor = Sensor(e.sensor, sensor_rng, c.control_dt_s)
+
+    # ----------------------------------------------------------------------------- properties
+    @property
+    def config(self) -> SimConfig:
+        """Timing of this simulator."""
+        return self._config
+
+    @property
+    def params(self) -> Quad3dParams:
+        """True physical parameters."""
+        return self._params
+
+    @property
+    def effects(self) -> Quad3dEffectsConfig:
+        """The effects and their switches."""
+        return self._effects
+
+    @property
+    def motor_gains(self) -> np.ndarray:
+        """This episode's per-rotor gains 1 + e_i, shape (4,)."""
+        return self._motors.gain.copy()
+
+    @property
+    def wind(self) -> DrydenWind:
+        """The wind model (its mean and sigma as functions of time)."""
+        return self._wind
+
+    @property
+    def t_s(self) -> float:
+        """Current time (start of the next step), s."""
+        return self._step_index / self._config.control_rate_hz
+
+    @property
+    def step_index(self) -> int:
+        """Index of the next step (number of steps since :meth:`reset`)."""
+        return self._step_index
+
+    @property
+    def done(self) -> bool:
+        """Whether the episode's steps have been run."""
+        return self._step_index >= self._config.n_steps
+
+    @property
+    def physics_client_id(self) -> int:
+        """Id of this simulator's PyBullet client."""
+        return self._client
+
+    # ----------------------------------------------------------------------------- verbs
+    def reset(self, x0: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Put the body at state ``x0`` (13,), restart time at 0; return the first measurement.
+
+        The motors start at the hover thrust, the wind filters from a fresh stationary draw.
+        With ``rng`` every effect is re-seeded from it (a new episode: new gains, new streams);
+        without, the effects' streams go on.
+
+        Raises:
+            ValueError: ``x0`` of the wrong size, not finite, or with a zero quaternion.
+        """
+        x = np.asarray(x0, dtype=float).reshape(-1)
+        if x.size != NX or not np.all(np.isfinite(x)):
+            raise ValueError(f'x0 must be {NX} finite values, got {x0!r}')
+        x = x.copy()
+        x[QUAT] = rotations.normalize(x[QUAT])
+        if rng is not None:
+            self._seed_effects(rng)
+        rot = rotations.to_rotation_matrix(x[QUAT])
+        cid = self._client
+        p.resetBasePositionAndOrientation(self._body, list(x[POS]),
+                                          list(rotations.xyzw_from_wxyz(x[QUAT])), physicsClientId=cid)
+        p.resetBaseVelocity(self._body, list(x[VEL]), list(rot @ x[RATE]), physicsClientId=cid)
+        self._step_index = 0
+        self._motors.reset(self._params.u_hover)
+        self._wind.reset()
+        self._measured = self._sensor.reset(self.state())
+        return self._measured.copy()
+
+    def state(self) -> np.ndarray:
+        """True state read from PyBullet, shape (13,)."""
+        pos, quat_xyzw, vel, ang_world = self._read()
+        x = np.empty(NX)
+        x[POS] = pos
+        q = rotations.normalize(rotations.wxyz_from_xyzw(np.asarray(quat_xyzw)))
+        x[QUAT] = q
+        x[VEL] = vel
+        x[RATE] = rotations.to_rotation_matrix(q).T @ ang_world
+        return x
+
+    def measured_state(self) -> np.ndarray:
+        """The sensor's latest report (after :meth:`reset` or the last :meth:`step`), shape (13,)."""
+        return self._measured.copy()
+
+    def step(self, u: np.ndarray) -> Quad3dStepResult:
+        """Apply thrust commands ``u = [T1, T2, T3, T4]`` (N) for one control period.
+
+        The command is clipped to the thrust bounds and held over the physics substeps.
+
+        Raises:
+            ValueError: ``u`` not of size 4 or not finite (nothing is applied).
+        """
+        cmd = np.asarray(u, dtype=float).reshape(-1)
+        if cmd.size != NU or not np.all(np.isfinite(cmd)):
+            raise ValueError(f'u must be {NU} finite thrusts, got {u!r}')
+        prm = self._params
+        applied = np.clip(cmd, prm.thrust_min_n, prm.thrust_max_n)
+        clipped = bool(np.any(applied != cmd))
+
+        k = self._step_index
+        t0 = self.t_s
+        cfg, eff = self._config, self._effects
+        dt = cfg.physics_dt_s
+        wind_on = eff.wind.active
+        drag_on = eff.drag.enabled
+        cid, body = self._client, self._body
+        thrust_sum = np.zeros(NU)
+        force_sum = np.zeros(3)
+        torque_sum = np.zeros(3)
+        wind_start = np.zeros(3)
+        no_wind = np.zeros((NU, 3))
+        forces_body = np.zeros((NU, 3))
+        for j in range(cfg.substeps):
+            pos, quat_xyzw, vel, ang_world = self._read()
+            rot = np.reshape(p.getMatrixFromQuaternion(quat_xyzw, physicsClientId=cid), (3, 3))
+            thrusts = self._motors.step(applied)
+            forces_body[:] = 0.0
+            forces_body[:, 2] = thrusts
+            if wind_on:
+                wind_c = self._wind.sample(t0 + j * dt)
+                if j == 0:
+                    wind_start = wind_c
+            if drag_on:
+                winds = rotor_winds(wind_c, rot, self._rotor_pos, eff.wind) if wind_on else no_wind
+                drag = self._drag.forces(thrusts, vel, rot.T @ ang_world, rot, winds)
+                forces_body += drag
+                f_w, t_b = self._drag.wrench(drag, rot)
+                force_sum += f_w
+                torque_sum += t_b
+            forces_world = (forces_body @ rot.T).tolist()
+            rotor_world = (pos + self._rotor_pos @ rot.T).tolist()
+            for i in range(NU):
+                p.applyExternalForce(body, -1, forces_world[i], rotor_world[i], p.WORLD_FRAME,
+                                     physicsClientId=cid)
+            yaw_world = rot[:, 2] * float(self._yaw_coeff @ thrusts)
+            p.applyExternalTorque(body, -1, yaw_world.tolist(), p.WORLD_FRAME, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+            thrust_sum += thrusts
+        n = cfg.substeps
+        self._step_index = k + 1
+        x_true = self.state()
+        self._measured = self._sensor.measure(x_true)
+        return Quad3dStepResult(
+            state=x_true, measured_state=self._measured.copy(), applied_u=applied, clipped=clipped,
+            rotor_thrusts_n=thrust_sum / n, wind_force_n=force_sum / n, wind_torque_nm=torque_sum / n,
+            wind_velocity_mps=np.asarray(wind_start, dtype=float), t_s=t0, step=k)
+
+    def close(self) -> None:
+        """Disconnect the PyBullet client (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            p.disconnect(physicsClientId=self._client)
+
+    def __enter__(self) -> Quad3dSimulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _read(self) -> tuple[np.ndarray, tuple[float, ...], np.ndarray, np.ndarray]:
+        """Base position (world), orientation [x, y, z, w], linear and angular velocity (world)."""
+        cid = self._client
+        pos, quat = p.getBasePositionAndOrientation(self._body, physicsClientId=cid)
+        vel, ang = p.getBaseVelocity(self._body, physicsClientId=cid)
+        return np.array(pos), quat, np.array(vel), np.array(ang)
+
