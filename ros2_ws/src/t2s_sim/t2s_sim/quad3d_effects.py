@@ -568,9 +568,9 @@ class Sensor:
         if self._config.noise:
             y[POS] += n[0:3]
             y[VEL] += n[3:6]
-            y[QUAT] = rotations.multiply(x[QUAT], rotations.from_rotation_vector(n[6:9]))
+            y[QUAT] = rotations.normalize(
+                rotations.multiply(x[QUAT], rotations.from_rotation_vector(n[6:9])))
             y[RATE] += n[9:12]
-        y[QUAT] = rotations.normalize(y[QUAT])
         return y
 
 

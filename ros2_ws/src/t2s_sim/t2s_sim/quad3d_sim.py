@@ -111,7 +111,8 @@ class Quad3dSimulator:
             self._body = self._build_body()
             self._step_index = 0
             self._seed_effects(rng)
-            self.reset(hover_state())
+            self._place(hover_state())
+            self._measured = hover_state()
         except Exception:
             self.close()
             raise
@@ -135,6 +136,8 @@ class Quad3dSimulator:
     def _seed_effects(self, rng: np.random.Generator) -> None:
         wind_rng, motor_rng, sensor_rng = rng.spawn(3)
         e, c = self._effects, self._config
+        # The wind filters start from a stationary draw; the first reset keeps it.
+        self._fresh_streams = True
         self._wind = DrydenWind(e.wind, wind_rng, c.physics_dt_s)
         self._motors = Motors(e.motors, motor_rng, c.physics_dt_s, self._params.u_hover)
         self._sensor = Sensor(e.sensor, sensor_rng, c.control_dt_s)
@@ -189,9 +192,10 @@ class Quad3dSimulator:
     def reset(self, x0: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Put the body at state ``x0`` (13,), restart time at 0; return the first measurement.
 
-        The motors start at the hover thrust, the wind filters from a fresh stationary draw.
-        With ``rng`` every effect is re-seeded from it (a new episode: new gains, new streams);
-        without, the effects' streams go on.
+        The motors start at the hover thrust. With ``rng`` every effect is re-seeded from it (a
+        new episode: new gains, new streams), so a simulator built with a generator seeded s and
+        reset once runs exactly as any simulator reset with a generator seeded s; without, the
+        effects' streams go on and the wind filters restart from a new stationary draw.
 
         Raises:
             ValueError: ``x0`` of the wrong size, not finite, or with a zero quaternion.
@@ -203,16 +207,22 @@ class Quad3dSimulator:
         x[QUAT] = rotations.normalize(x[QUAT])
         if rng is not None:
             self._seed_effects(rng)
+        if not self._fresh_streams:
+            self._wind.reset()
+        self._fresh_streams = False
+        self._place(x)
+        self._step_index = 0
+        self._motors.reset(self._params.u_hover)
+        self._measured = self._sensor.reset(self.state())
+        return self._measured.copy()
+
+    def _place(self, x: np.ndarray) -> None:
+        """Set the body's pose and velocity to the state ``x`` (13,), unit quaternion."""
         rot = rotations.to_rotation_matrix(x[QUAT])
         cid = self._client
         p.resetBasePositionAndOrientation(self._body, list(x[POS]),
                                           list(rotations.xyzw_from_wxyz(x[QUAT])), physicsClientId=cid)
         p.resetBaseVelocity(self._body, list(x[VEL]), list(rot @ x[RATE]), physicsClientId=cid)
-        self._step_index = 0
-        self._motors.reset(self._params.u_hover)
-        self._wind.reset()
-        self._measured = self._sensor.reset(self.state())
-        return self._measured.copy()
 
     def state(self) -> np.ndarray:
         """True state read from PyBullet, shape (13,)."""
