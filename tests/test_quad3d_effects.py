@@ -139,11 +139,11 @@ def test_drag_opposes_the_relative_airflow() -> None:
     thrusts = PARAMS.u_hover
     omega = rotor_speeds_radps(thrusts, 3.16e-10)
     # Flying at +x through still air: every rotor is pushed back along -x by c_xy omega v.
-    f = drag.forces(thrusts, np.array([2.0, 0.0, 0.0]), np.zeros(3), np.eye(3), np.zeros((4, 3)))
+    f = drag.forces(omega, np.array([2.0, 0.0, 0.0]), np.zeros(3), np.eye(3), np.zeros((4, 3)))
     np.testing.assert_allclose(f, np.outer(-9.1785e-7 * omega * 2.0, [1.0, 0.0, 0.0]), rtol=1e-15)
     # Hovering in a wind along +y and down: pushed along the wind, axial coefficient on z.
     wind = np.tile([0.0, 1.5, -0.5], (4, 1))
-    f = drag.forces(thrusts, np.zeros(3), np.zeros(3), np.eye(3), wind)
+    f = drag.forces(omega, np.zeros(3), np.zeros(3), np.eye(3), wind)
     np.testing.assert_allclose(f[:, 1], 9.1785e-7 * omega * 1.5, rtol=1e-15)
     np.testing.assert_allclose(f[:, 2], -10.311e-7 * omega * 0.5, rtol=1e-15)
     # Any state: the force has a negative dot product with the body-frame relative velocity.
@@ -151,11 +151,11 @@ def test_drag_opposes_the_relative_airflow() -> None:
     for _ in range(20):
         rot = rotations.to_rotation_matrix(rotations.normalize(rng.normal(size=4)))
         v, rate, wind = rng.normal(size=3), rng.normal(size=3), rng.normal(size=(4, 3))
-        f = drag.forces(thrusts, v, rate, rot, wind)
+        f = drag.forces(omega, v, rate, rot, wind)
         v_rel = (v - wind) @ rot + np.cross(rate, ROTORS)
         assert np.all(np.einsum('ij,ij->i', f, v_rel) < 0.0)
     # Spinning about z at rest, each rotor's drag opposes its own tangential motion: a torque -z.
-    f = drag.forces(thrusts, np.zeros(3), np.array([0.0, 0.0, 5.0]), np.eye(3), np.zeros((4, 3)))
+    f = drag.forces(omega, np.zeros(3), np.array([0.0, 0.0, 5.0]), np.eye(3), np.zeros((4, 3)))
     force, torque = drag.wrench(f, np.eye(3))
     np.testing.assert_allclose(force, 0.0, atol=1e-20)
     assert torque[2] == pytest.approx(-4 * 9.1785e-7 * omega[0] * 5.0 * PARAMS.arm_length_m ** 2, rel=1e-12)
@@ -166,8 +166,9 @@ def test_gradient_wind_makes_a_yaw_torque() -> None:
     (-d, +d) 1 - 8d, so tau_z = d (F1 - F3) > 0 (forces along +x at y = -d and y = +d)."""
     drag = RotorDrag(DragConfig(), ROTORS)
     thrusts = PARAMS.u_hover
+    omega = rotor_speeds_radps(thrusts, 3.16e-10)
     winds = rotor_winds(np.array([1.0, 0.0, 0.0]), np.eye(3), ROTORS, make_wind_config('mwi'))
-    f = drag.forces(thrusts, np.zeros(3), np.zeros(3), np.eye(3), winds)
+    f = drag.forces(omega, np.zeros(3), np.zeros(3), np.eye(3), winds)
     force, torque = drag.wrench(f, np.eye(3))
     c_omega = 9.1785e-7 * rotor_speeds_radps(thrusts, 3.16e-10)[0]
     assert force[0] == pytest.approx(4.0 * c_omega, rel=1e-12)
@@ -280,3 +281,19 @@ def test_make_effects_config_switches() -> None:
     full = make_effects_config()
     assert full.drag.enabled and full.motors.lag and full.motors.gain_error and full.motors.noise
     assert full.sensor.delay_steps == 1 and full.sensor.noise and full.wind.scenario == 'none'
+
+
+def test_blocks_equal_single_steps() -> None:
+    """The simulator draws a control step's wind and motor thrusts as one block: the same random
+    streams and the same numbers (to round-off) as step-by-step sampling."""
+    cfg = make_wind_config('combined')
+    one, block = (DrydenWind(cfg, np.random.default_rng(9), 0.002) for _ in range(2))
+    singles = np.array([one.sample(3.0 + 0.002 * j) for j in range(25)])
+    blocks = np.vstack([block.sample_block(3.0, 10), block.sample_block(3.02, 10), block.sample_block(3.04, 5)])
+    np.testing.assert_allclose(blocks, singles, rtol=1e-12, atol=1e-14)
+    m1, m2 = (Motors(MotorConfig(), np.random.default_rng(2), 0.002, PARAMS.u_hover) for _ in range(2))
+    cmd = np.array([0.05, 0.08, 0.1, 0.12])
+    singles = np.array([m1.step(cmd) for _ in range(20)])
+    blocks = np.vstack([m2.step_block(cmd, 10), m2.step_block(cmd, 10)])
+    np.testing.assert_allclose(blocks, singles, rtol=1e-13)
+    np.testing.assert_allclose(m2.thrust_n, m1.thrust_n, rtol=1e-13)

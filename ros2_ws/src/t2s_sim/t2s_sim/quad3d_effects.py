@@ -199,6 +199,7 @@ class DrydenWind:
         self._sigma0 = np.asarray(config.sigma_start_mps)
         self._dsigma = np.asarray(config.sigma_end_mps) - self._sigma0
         self._states: list[np.ndarray] = []
+        self._block_cache: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]] = {}
         self.reset()
 
     @staticmethod
@@ -239,10 +240,6 @@ class DrydenWind:
         self._states = [chol_p @ self._rng.standard_normal(chol_p.shape[0])
                         for _, _, _, chol_p in self._channels]
 
-    def _ramp(self, t_s: float) -> float:
-        c = min(max(t_s / self._config.ramp_s, 0.0), 1.0)
-        return c * c * (3.0 - 2.0 * c)
-
     def mean(self, t_s: np.ndarray) -> np.ndarray:
         """Mean wind (m/s) at the times ``t_s``, shape ``t_s.shape + (3,)``."""
         s = smoothstep(np.asarray(t_s, dtype=float) / self._config.ramp_s)[..., None]
@@ -257,18 +254,62 @@ class DrydenWind:
         """The current unit-variance turbulence y per axis, shape (3,)."""
         return np.array([c @ z for (_, _, c, _), z in zip(self._channels, self._states)])
 
+    def _block_maps(self, n: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """Per channel, the linear maps of n filter steps: outputs ``y = Phi z0 + Gamma xi`` and
+        end state ``z_n = A^n z0 + Lambda xi`` (xi the channel's n noise vectors, step-major).
+        """
+        if n not in self._block_cache:
+            maps = []
+            for ad, chol_q, c, _ in self._channels:
+                dim = ad.shape[0]
+                powers = [np.eye(dim)]
+                for _ in range(n):
+                    powers.append(ad @ powers[-1])
+                phi = np.array([c @ powers[j] for j in range(n)])
+                gamma = np.zeros((n, n * dim))
+                lam = np.zeros((dim, n * dim))
+                for i in range(n):
+                    for j in range(i + 1, n):
+                        gamma[j, i * dim:(i + 1) * dim] = c @ powers[j - 1 - i] @ chol_q
+                    lam[:, i * dim:(i + 1) * dim] = powers[n - 1 - i] @ chol_q
+                maps.append((phi, gamma, powers[n], lam))
+            self._block_cache[n] = maps
+        return self._block_cache[n]
+
+    def sample_block(self, t0_s: float, n: int) -> np.ndarray:
+        """Winds (m/s, world frame) at ``t0_s + j dt_s``, j = 0 .. n-1, shape (n, 3); the filters
+        then stand at ``t0_s + n dt_s``. Draws 5 normals per sample (x, then y's 2, then z's 2).
+        """
+        s = smoothstep((t0_s + self._dt_s * np.arange(n)) / self._config.ramp_s)[:, None]
+        xi = self._rng.standard_normal((n, 5))
+        y = np.empty((n, 3))
+        cols = ((0, 1), (1, 3), (3, 5))
+        for axis, ((phi, gamma, a_n, lam), (lo, hi)) in enumerate(zip(self._block_maps(n), cols)):
+            noise = xi[:, lo:hi].reshape(-1)
+            z0 = self._states[axis]
+            y[:, axis] = phi @ z0 + gamma @ noise
+            self._states[axis] = a_n @ z0 + lam @ noise
+        return self._mean0 + s * self._dmean + (self._sigma0 + s * self._dsigma) * y
+
     def sample(self, t_s: float) -> np.ndarray:
         """Wind (m/s, world frame) at ``t_s``, shape (3,); then advance the filters by ``dt_s``.
 
         Successive calls are ``dt_s`` apart in time (the caller's contract).
         """
-        s = self._ramp(float(t_s))
-        w = self._mean0 + s * self._dmean + (self._sigma0 + s * self._dsigma) * self.unit_turbulence()
-        xi = self._rng.standard_normal(5)
-        (a0, q0, _, _), (a1, q1, _, _), (a2, q2, _, _) = self._channels
-        z0, z1, z2 = self._states
-        self._states = [a0 @ z0 + q0 @ xi[0:1], a1 @ z1 + q1 @ xi[1:3], a2 @ z2 + q2 @ xi[3:5]]
-        return w
+        return self.sample_block(t_s, 1)[0]
+
+
+def rotor_wind_scales(rot: np.ndarray, rotor_positions_m: np.ndarray, config: WindConfig) -> np.ndarray:
+    """Scale ``max(floor, 1 + (R r_i) . g)`` of the centre's wind at each rotor, shape (4,).
+
+    Args:
+        rot: body-to-world rotation, (3, 3).
+        rotor_positions_m: rotor positions in the body frame, (4, 3).
+        config: gradient and floor.
+    """
+    # (R r_i) . g = r_i . (R^T g)
+    return np.maximum(config.gradient_floor,
+                      1.0 + rotor_positions_m @ (rot.T @ np.asarray(config.gradient_per_m)))
 
 
 def rotor_winds(wind_centre_mps: np.ndarray, rot: np.ndarray, rotor_positions_m: np.ndarray,
@@ -281,8 +322,7 @@ def rotor_winds(wind_centre_mps: np.ndarray, rot: np.ndarray, rotor_positions_m:
         rotor_positions_m: rotor positions in the body frame, (4, 3).
         config: gradient and floor.
     """
-    offsets = rotor_positions_m @ rot.T
-    scale = np.maximum(config.gradient_floor, 1.0 + offsets @ np.asarray(config.gradient_per_m))
+    scale = rotor_wind_scales(rot, rotor_positions_m, config)
     return scale[:, None] * np.asarray(wind_centre_mps)[None, :]
 
 
@@ -339,33 +379,35 @@ class RotorDrag:
         self._minus_skew_stack = -np.vstack(skews)   # (12, 3): rows of (omega x r_i) = -S(r_i) omega
         self._skew_row = np.hstack(skews)            # (3, 12): sum_i r_i x F_i
         self._coeff = np.array([config.c_xy, config.c_xy, config.c_z])
+        self._sum_rows = np.tile(np.eye(3), 4)       # (3, 12): sum_i F_i
 
     @property
     def config(self) -> DragConfig:
         """The coefficients."""
         return self._config
 
-    def forces(self, thrusts_n: np.ndarray, velocity_world_mps: np.ndarray,
+    def forces(self, rotor_speeds: np.ndarray, velocity_world_mps: np.ndarray,
                rate_body_radps: np.ndarray, rot: np.ndarray, winds_world_mps: np.ndarray) -> np.ndarray:
         """Drag force on each rotor, body frame (N), shape (4, 3).
 
         Args:
-            thrusts_n: the rotors' thrusts, (4,).
+            rotor_speeds: the rotors' speeds (rad/s, :func:`rotor_speeds_radps`), (4,).
             velocity_world_mps: velocity of the centre of mass, world frame, (3,).
             rate_body_radps: body rates, (3,).
             rot: body-to-world rotation, (3, 3).
-            winds_world_mps: wind at each rotor, world frame, (4, 3).
+            winds_world_mps: wind at each rotor, world frame, (4, 3) (or (3,) for the same wind at
+                every rotor).
         """
-        omega = rotor_speeds_radps(thrusts_n, self._config.thrust_coeff_n_per_rpm2)
-        v_rel = (np.asarray(velocity_world_mps)[None, :] - winds_world_mps) @ rot \
-            + (self._minus_skew_stack @ np.asarray(rate_body_radps)).reshape(4, 3)
-        return -(omega[:, None] * self._coeff[None, :]) * v_rel
+        v_rel = (velocity_world_mps - winds_world_mps) @ rot \
+            + (self._minus_skew_stack @ rate_body_radps).reshape(4, 3)
+        return -(rotor_speeds[:, None] * self._coeff) * v_rel
 
     def wrench(self, forces_body_n: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Total force (world frame, N) and torque about the centre of mass (body frame, N m) of the
         per-rotor body-frame forces (4, 3), each of shape (3,).
         """
-        return rot @ forces_body_n.sum(axis=0), self._skew_row @ forces_body_n.reshape(-1)
+        flat = forces_body_n.reshape(-1)
+        return rot @ (self._sum_rows @ flat), self._skew_row @ flat
 
 
 # ------------------------------------------------------------------------------------------------
@@ -375,10 +417,10 @@ class OrnsteinUhlenbeck:
     """Exactly discretised OU noise, stationary standard deviation ``std`` per component.
 
     Args:
-        std: stationary standard deviation of each component, (n,).
+        std: stationary standard deviation of each component, (k,).
         time_constant_s: correlation time tau (> 0).
         dt_s: step of :meth:`advance` (> 0).
-        rng: generator; the constructor draws n normals, each :meth:`advance` n more.
+        rng: generator; the constructor draws k normals (k components), each step k more.
     """
 
     def __init__(self, std: np.ndarray, time_constant_s: float, dt_s: float,
@@ -390,11 +432,26 @@ class OrnsteinUhlenbeck:
         self._b = math.sqrt(1.0 - self._a * self._a)
         self._rng = rng
         self.value = self._std * rng.standard_normal(self._std.size)
+        self._block_cache: dict[int, np.ndarray] = {}
 
     def advance(self) -> np.ndarray:
-        """Move one step on and return the new value, shape (n,)."""
-        self.value = self._a * self.value + self._b * self._std * self._rng.standard_normal(self._std.size)
-        return self.value
+        """Move one step on and return the new value, shape (k,)."""
+        return self.block(1)[1]
+
+    def block(self, n: int) -> np.ndarray:
+        """The current value and the next n, shape (n + 1, k); the process then stands at the
+        last. Draws n k normals, step-major (as n calls of :meth:`advance`).
+        """
+        if n not in self._block_cache:
+            j = np.arange(n + 1)
+            expo = j[:, None] - j[None, :]
+            self._block_cache[n] = np.where(expo >= 0, self._a ** np.maximum(expo, 0), 0.0)
+        drive = np.empty((n + 1, self._std.size))
+        drive[0] = self.value
+        drive[1:] = self._b * self._std * self._rng.standard_normal((n, self._std.size))
+        values = self._block_cache[n] @ drive
+        self.value = values[-1].copy()
+        return values
 
 
 # ------------------------------------------------------------------------------------------------
@@ -435,7 +492,7 @@ class Motors:
     Args:
         config: the motor parameters.
         rng: this effect's generator: the constructor draws 4 uniforms (gains) and 4 normals
-            (noise start), each :meth:`step` 4 normals, whatever is switched on.
+            (noise start), then 4 normals per physics step, whatever is switched on.
         dt_s: the physics step, s.
         thrust0_n: the rotors' thrust at the start, (4,).
     """
@@ -470,21 +527,26 @@ class Motors:
         self._thrust = np.asarray(thrust_n, dtype=float).copy()
 
     def step(self, command_n: np.ndarray) -> np.ndarray:
-        """Thrust (N) delivered over one physics step for the command ``command_n`` (4,), (4,).
+        """Thrust (N) delivered over one physics step for the command ``command_n`` (4,), (4,)."""
+        return self.step_block(command_n, 1)[0]
 
-        With the lag, it is the mean of the exact first-order response over the step, and the
-        state moves to the response's end value.
+    def step_block(self, command_n: np.ndarray, n: int) -> np.ndarray:
+        """Thrusts (N) delivered over n physics steps of the held command ``command_n`` (4,),
+        shape (n, 4).
+
+        With the lag, each is the mean of the exact first-order response over its step, and the
+        state moves to the response's value at the end of the n steps.
         """
         target = self.gain * np.asarray(command_n, dtype=float)
         if self._config.lag:
             gap = self._thrust - target
-            delivered = target + self._mean_gap * gap
-            self._thrust = target + self._a * gap
+            decay = self._a ** np.arange(n + 1)
+            delivered = target + (self._mean_gap * decay[:n, None]) * gap
+            self._thrust = target + decay[n] * gap
         else:
-            delivered = target
+            delivered = np.tile(target, (n, 1))
             self._thrust = target
-        noise = self._noise.value
-        self._noise.advance()
+        noise = self._noise.block(n)[:n]
         if self._config.noise:
             delivered = delivered * (1.0 + noise)
         return delivered
@@ -608,5 +670,6 @@ IDEAL_EFFECTS: Quad3dEffectsConfig = make_effects_config(
 __all__ = [
     'DragConfig', 'DrydenWind', 'IDEAL_EFFECTS', 'MotorConfig', 'Motors', 'OrnsteinUhlenbeck',
     'Quad3dEffectsConfig', 'RotorDrag', 'Sensor', 'SensorConfig', 'WIND_SCENARIOS', 'WindConfig',
-    'make_effects_config', 'make_wind_config', 'rotor_speeds_radps', 'rotor_winds', 'smoothstep',
+    'make_effects_config', 'make_wind_config', 'rotor_speeds_radps', 'rotor_wind_scales', 'rotor_winds',
+    'smoothstep',
 ]

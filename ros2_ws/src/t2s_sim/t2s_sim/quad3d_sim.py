@@ -43,7 +43,8 @@ from t2s_sim.quad3d_effects import (
     Quad3dEffectsConfig,
     RotorDrag,
     Sensor,
-    rotor_winds,
+    rotor_speeds_radps,
+    rotor_wind_scales,
 )
 from t2s_sim.simulator import SimConfig
 
@@ -257,29 +258,27 @@ class Quad3dSimulator:
         k = self._step_index
         t0 = self.t_s
         cfg, eff = self._config, self._effects
-        dt = cfg.physics_dt_s
         wind_on = eff.wind.active
         drag_on = eff.drag.enabled
         cid, body = self._client, self._body
-        thrust_sum = np.zeros(NU)
         force_sum = np.zeros(3)
         torque_sum = np.zeros(3)
-        wind_start = np.zeros(3)
-        no_wind = np.zeros((NU, 3))
+        n = cfg.substeps
+        thrust_block = self._motors.step_block(applied, n)
+        wind_block = self._wind.sample_block(t0, n) if wind_on else np.zeros((n, 3))
+        speed_block = rotor_speeds_radps(thrust_block, eff.drag.thrust_coeff_n_per_rpm2)
         forces_body = np.zeros((NU, 3))
-        for j in range(cfg.substeps):
+        for j in range(n):
             pos, quat_xyzw, vel, ang_world = self._read()
-            rot = np.reshape(p.getMatrixFromQuaternion(quat_xyzw, physicsClientId=cid), (3, 3))
-            thrusts = self._motors.step(applied)
+            rot = np.array(p.getMatrixFromQuaternion(quat_xyzw, physicsClientId=cid)).reshape(3, 3)
+            thrusts = thrust_block[j]
             forces_body[:] = 0.0
             forces_body[:, 2] = thrusts
-            if wind_on:
-                wind_c = self._wind.sample(t0 + j * dt)
-                if j == 0:
-                    wind_start = wind_c
             if drag_on:
-                winds = rotor_winds(wind_c, rot, self._rotor_pos, eff.wind) if wind_on else no_wind
-                drag = self._drag.forces(thrusts, vel, rot.T @ ang_world, rot, winds)
+                winds = wind_block[j]
+                if wind_on:
+                    winds = rotor_wind_scales(rot, self._rotor_pos, eff.wind)[:, None] * winds
+                drag = self._drag.forces(speed_block[j], vel, ang_world @ rot, rot, winds)
                 forces_body += drag
                 f_w, t_b = self._drag.wrench(drag, rot)
                 force_sum += f_w
@@ -292,15 +291,13 @@ class Quad3dSimulator:
             yaw_world = rot[:, 2] * float(self._yaw_coeff @ thrusts)
             p.applyExternalTorque(body, -1, yaw_world.tolist(), p.WORLD_FRAME, physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
-            thrust_sum += thrusts
-        n = cfg.substeps
         self._step_index = k + 1
         x_true = self.state()
         self._measured = self._sensor.measure(x_true)
         return Quad3dStepResult(
             state=x_true, measured_state=self._measured.copy(), applied_u=applied, clipped=clipped,
-            rotor_thrusts_n=thrust_sum / n, wind_force_n=force_sum / n, wind_torque_nm=torque_sum / n,
-            wind_velocity_mps=np.asarray(wind_start, dtype=float), t_s=t0, step=k)
+            rotor_thrusts_n=thrust_block.mean(axis=0), wind_force_n=force_sum / n, wind_torque_nm=torque_sum / n,
+            wind_velocity_mps=wind_block[0].copy(), t_s=t0, step=k)
 
     def close(self) -> None:
         """Disconnect the PyBullet client (idempotent)."""
