@@ -76,14 +76,14 @@ def test_ramps_are_smoothsteps_over_the_episode() -> None:
 def test_wind_mean_and_sigma_at_the_ramps_ends(t_s: float) -> None:
     """Sampled at a fixed time, the wind is stationary with the mean and sigma of that time.
 
-    10000 samples 0.1 s apart (1000 s; the filters are discretised exactly, so the step size does
+    4000 samples 0.25 s apart (1000 s; the filters are discretised exactly, so the step size does
     not change the statistics). Standard errors for the slowest channel (x: first order, rate
     a = V / L = 1.5 1/s): the sample mean's is sigma sqrt(2 / (a T)) = 0.037 sigma, the sample
     std's relative one sqrt(1 / (a T)) = 0.026; the tolerances, 0.15 sigma and 10 %, are ~4 of
     them, and the start and end sigmas of the ramp differ by a factor 2.
     """
-    wind = DrydenWind(make_wind_config('combined'), np.random.default_rng(12), 0.1)
-    w = np.array([wind.sample(t_s) for _ in range(10000)])
+    wind = DrydenWind(make_wind_config('combined'), np.random.default_rng(12), 0.25)
+    w = np.array([wind.sample(t_s) for _ in range(4000)])
     mean, sigma = wind.mean(t_s), wind.sigma(t_s)
     np.testing.assert_allclose(w.mean(axis=0), mean, atol=0.15 * sigma.max())
     np.testing.assert_allclose(w.std(axis=0, ddof=1), sigma, rtol=0.1)
