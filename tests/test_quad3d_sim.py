@@ -262,3 +262,23 @@ def test_closed_loop_hover_under_the_protocol_without_wind() -> None:
     assert errs[0] > 0.05 and np.max(errs[100:]) < 0.05 and np.mean(errs[200:]) < 0.02
     # Level on average (its yaw is a PD: the motors' gain errors leave a yaw offset, not checked).
     assert np.mean(tilts[200:]) < 0.08
+
+
+def test_delay_is_compensated_by_predicting_with_the_applied_command() -> None:
+    """With ideal motors, no drag and a noiseless one-step-late sensor, one RK4 interval of the
+    nominal model over the control period from the measured state with the command applied since
+    recovers the true state, up to PyBullet's Euler error (1.2e-4 here); the stale measurement itself
+    is 3e-2 to 7e-2 off (in the body rates)."""
+    effects = make_effects_config('none', rotor_drag=False, motor_lag=False, motor_gain_error=False,
+                                  thrust_noise=False, measurement_noise=False)
+    predict = discretize(PLANT, DT_CTRL)
+    with _sim(effects) as s:
+        s.reset(_moving_state())
+        u = HOVER + np.array([0.002, -0.001, 0.0, 0.001])
+        s.step(u)
+        for k in range(5):
+            u_next = HOVER + 0.001 * np.array([np.sin(k), 0.0, -np.sin(k), 0.0])
+            res = s.step(u_next)
+            predicted = np.array(predict(res.measured_state, u_next, Z6, Z6)).ravel()
+            assert np.max(np.abs(predicted - res.state)) < 5e-4
+            assert np.max(np.abs(res.measured_state - res.state)) > 2e-2
