@@ -9,7 +9,8 @@ Wind (:class:`DrydenWind`). Turbulence of Dryden type about a mean, per world ax
 
 ``y`` is a unit-variance stationary coloured noise: first order on x, ``1 / (1 + T s)``, second
 order on y and z, ``(1 + sqrt(3) T s) / (1 + T s)^2``, with ``T = L / V`` per axis (length scales
-``L = (1.0, 0.75, 0.5) m``, advection speed ``V = 1.5 m/s``). The filters are discretised exactly
+``L = (1.0, 0.75, 0.5) m``, advection speed ``V = 1.5 m/s``): a time series at the vehicle, the
+same wherever it flies (frozen turbulence carried past it at V). The filters are discretised exactly
 at the physics step: ``z_{k+1} = A_d z_k + chol(Q_d) xi_k`` with ``A_d = exp(A dt)`` and
 ``Q_d = P - A_d P A_d^T`` (``P`` the stationary covariance), and start from a stationary draw,
 so ``y`` has unit variance at every step whatever the step size. ``mean`` and ``sigma`` move from
@@ -27,8 +28,9 @@ sides of the vehicle feel different flow and the drag makes a torque.
 
 Rotor drag (:class:`RotorDrag`). Each rotor feels, in the body frame,
 ``F_i = -diag(c_xy, c_xy, c_z) omega_i v_rel_i`` with ``c_xy = 9.1785e-7``, ``c_z = 1.0311e-6``
-N/(rad/s m/s), ``omega_i`` its speed (rad/s, from ``T_i = k_f rpm^2``) and ``v_rel_i`` its velocity
-relative to the local air: vehicle velocity plus ``body rate x rotor position`` minus the local wind.
+N/(rad/s m/s), ``omega_i`` its speed (rad/s, from ``T_i = k_f rpm^2`` with the vehicle's k_f) and
+``v_rel_i`` its velocity relative to the local air: vehicle velocity plus ``body rate x rotor
+position`` minus the local wind.
 
 Motors (:class:`Motors`). The thrust follows the command through a first-order lag (25 ms), times
 a per-rotor gain ``1 + e_i`` with ``e_i`` uniform in [-5 %, 5 %] drawn once per episode, times
@@ -339,14 +341,10 @@ class DragConfig:
     """In-plane drag coefficient, N / (rad/s * m/s)."""
     c_z: float = 10.311e-7
     """Axial drag coefficient, N / (rad/s * m/s)."""
-    thrust_coeff_n_per_rpm2: float = 3.16e-10
-    """k_f, to get each rotor's speed from its thrust."""
 
     def __post_init__(self) -> None:
         _check_scalar('DragConfig', 'c_xy', self.c_xy, non_negative=True)
         _check_scalar('DragConfig', 'c_z', self.c_z, non_negative=True)
-        _check_scalar('DragConfig', 'thrust_coeff_n_per_rpm2', self.thrust_coeff_n_per_rpm2,
-                      positive=True)
 
 
 def rotor_speeds_radps(thrusts_n: np.ndarray, thrust_coeff_n_per_rpm2: float) -> np.ndarray:

@@ -266,7 +266,7 @@ class Quad3dSimulator:
         n = cfg.substeps
         thrust_block = self._motors.step_block(applied, n)
         wind_block = self._wind.sample_block(t0, n) if wind_on else np.zeros((n, 3))
-        speed_block = rotor_speeds_radps(thrust_block, eff.drag.thrust_coeff_n_per_rpm2)
+        speed_block = rotor_speeds_radps(thrust_block, prm.thrust_coeff_n_per_rpm2)
         forces_body = np.zeros((NU, 3))
         for j in range(n):
             pos, quat_xyzw, vel, ang_world = self._read()
