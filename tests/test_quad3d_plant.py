@@ -328,3 +328,32 @@ def test_initial_state_near_the_reference_start() -> None:
         assert len({tuple(x) for x in xs}) == 100
     zero = sample_initial_state(np.random.default_rng(1), hover_state(), InitialStateSpread(0, 0, 0, 0))
     np.testing.assert_array_equal(zero, hover_state())
+
+
+def test_linearisation_for_the_mpc() -> None:
+    """The RK4 interval's Jacobians (through the normalisation) match central differences, and at
+    hover the pair (A, B) is controllable on the 12-dimensional tangent space: the only direction
+    no input reaches is the quaternion's norm, which the projection removes."""
+    x, u, p, r, xn = rk4_expression(PLANT, 0.05)
+    jac = ca.Function('lin', [x, u, p, r], [ca.jacobian(xn, x), ca.jacobian(xn, u)])
+    step = discretize(PLANT, 0.05)
+    x0 = hover_state()
+    x0[QUAT] = rotations.from_euler_zyx(0.2, -0.1, 0.4)
+    x0[VEL], x0[RATE] = [0.3, -0.2, 0.1], [0.4, 0.2, -0.3]
+    u0 = PLANT.u_hover + np.array([0.004, -0.003, 0.002, 0.0])
+    a_mat, b_mat = (np.array(m) for m in jac(x0, u0, Z6, Z6))
+    def f(xx: np.ndarray, uu: np.ndarray) -> np.ndarray:
+        return np.array(step(xx, uu, Z6, Z6)).ravel()
+
+    h = 1e-6
+    fd_a = np.column_stack([(f(x0 + h * e, u0) - f(x0 - h * e, u0)) / (2 * h) for e in np.eye(NX)])
+    fd_b = np.column_stack([(f(x0, u0 + 1e-7 * e) - f(x0, u0 - 1e-7 * e)) / 2e-7 for e in np.eye(NU)])
+    np.testing.assert_allclose(a_mat, fd_a, atol=1e-7)
+    np.testing.assert_allclose(b_mat, fd_b, rtol=1e-6, atol=1e-8)
+    a_h, b_h = (np.array(m) for m in jac(hover_state(), PLANT.u_hover, Z6, Z6))
+    ctrb = np.hstack([np.linalg.matrix_power(a_h, k) @ b_h for k in range(NX)])
+    assert np.linalg.matrix_rank(ctrb, tol=1e-9 * np.abs(ctrb).max()) == 12
+    # a normalised vector's derivative is orthogonal to it: q_next^T dq_next/d(x, u) = 0
+    q_next = np.array(step(x0, u0, Z6, Z6)).ravel()[QUAT]
+    np.testing.assert_allclose(q_next @ a_mat[QUAT], 0.0, atol=1e-12)
+    np.testing.assert_allclose(q_next @ b_mat[QUAT], 0.0, atol=1e-12)
