@@ -63,6 +63,8 @@ def test_registered_plants_satisfy_the_contract(name: str) -> None:
         assert x0.shape == (plant.nx,) and np.all(np.isfinite(x0))
         err = plant.tracking_error(ref.horizon(0.0, 0.1, 4), ref.horizon(0.0, 0.1, 4))
         np.testing.assert_array_equal(err, np.zeros(4))
+        np.testing.assert_array_equal(plant.attitude_error(ref.horizon(0.0, 0.1, 4), ref.horizon(0.0, 0.1, 4)),
+                                      np.zeros(4))
     with pytest.raises(ValueError, match='plant must be one of'):
         get_plant('hexacopter')
 
@@ -99,6 +101,17 @@ def test_planar_initial_state_is_the_simulators() -> None:
     np.testing.assert_array_equal(INITIAL_STATE_HIGH, simulator.INITIAL_STATE_HIGH)
     got = PlanarPlant().sample_initial_state(np.random.default_rng(42), 'circle')
     np.testing.assert_array_equal(got, simulator.sample_initial_state(np.random.default_rng(42)))
+
+
+def test_attitude_errors_agree_between_plants() -> None:
+    """A pitch of 0.3 rad against level: 0.3 rad for both plants (and 2 pi - 0.3 wraps to 0.3)."""
+    planar = PlanarPlant()
+    xp = np.zeros((2, 6))
+    xp[:, 4] = [0.3, 2 * math.pi - 0.3]
+    np.testing.assert_allclose(planar.attitude_error(xp, np.zeros((2, 6))), [0.3, 0.3], rtol=1e-12)
+    x3 = hover_state()
+    x3[QUAT] = rotations.from_rotation_vector(np.array([0.0, 0.3, 0.0]))
+    assert PLANT.attitude_error(x3, hover_state())[0] == pytest.approx(0.3, rel=1e-12)
 
 
 def test_discretize_validates_dt() -> None:

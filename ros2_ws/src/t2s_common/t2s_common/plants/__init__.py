@@ -90,6 +90,9 @@ class Plant(Protocol):
     def tracking_error(self, states: np.ndarray, refs: np.ndarray) -> np.ndarray:
         """Euclidean position error per row of states (n, nx) and refs (n, nx), shape (n,)."""
 
+    def attitude_error(self, states: np.ndarray, refs: np.ndarray) -> np.ndarray:
+        """Geodesic angle on SO(3) between the attitudes of states and refs (n, nx), rad, (n,)."""
+
 
 def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     """SX symbols ``(x, u, p, r)`` and one RK4 interval of ``plant.dynamics()`` over ``dt_s``,

@@ -96,3 +96,13 @@ class PlanarPlant:
 
     def tracking_error(self, states: np.ndarray, refs: np.ndarray) -> np.ndarray:
         return planar_reference.tracking_error(states, refs)
+
+    def attitude_error(self, states: np.ndarray, refs: np.ndarray) -> np.ndarray:
+        """``|phi - phi_ref|`` wrapped to [0, pi]: the geodesic angle of two rotations about y."""
+        x = np.atleast_2d(np.asarray(states, dtype=float))
+        r = np.atleast_2d(np.asarray(refs, dtype=float))
+        if x.shape[1:] != (NX,) or r.shape != x.shape:
+            raise ValueError(f'states and refs must both have shape (n, {NX}), got '
+                             f'{np.shape(states)} and {np.shape(refs)}')
+        diff = x[:, StateIdx.PHI] - r[:, StateIdx.PHI]
+        return np.abs(np.arctan2(np.sin(diff), np.cos(diff)))
