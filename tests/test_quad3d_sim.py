@@ -282,3 +282,11 @@ def test_delay_is_compensated_by_predicting_with_the_applied_command() -> None:
             predicted = np.array(predict(res.measured_state, u_next, Z6, Z6)).ravel()
             assert np.max(np.abs(predicted - res.state)) < 5e-4
             assert np.max(np.abs(res.measured_state - res.state)) > 2e-2
+
+
+def test_step_before_any_reset_starts_from_hover() -> None:
+    with _sim(make_effects_config('none', measurement_noise=False)) as s:
+        np.testing.assert_array_equal(s.measured_state(), hover_state())
+        res = s.step(HOVER)
+        np.testing.assert_array_equal(res.measured_state, hover_state())
+        assert res.step == 0

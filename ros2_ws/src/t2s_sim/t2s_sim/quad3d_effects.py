@@ -610,11 +610,15 @@ class Sensor:
 
         Until ``delay_steps`` steps have passed, the delayed state is ``x0``.
         """
+        self.prime(x0)
+        return self._noisy(self._queue[0])
+
+    def prime(self, x0: np.ndarray) -> None:
+        """Fill the delay line with ``x0`` (13,) without measuring (no random draw)."""
         x = np.asarray(x0, dtype=float)
         self._queue.clear()
         for _ in range(self._config.delay_steps + 1):
             self._queue.append(x.copy())
-        return self._noisy(self._queue[0])
 
     def measure(self, x_true: np.ndarray) -> np.ndarray:
         """Record the true state of this control instant and return the measured one (13,)."""

@@ -113,6 +113,7 @@ class Quad3dSimulator:
             self._step_index = 0
             self._seed_effects(rng)
             self._place(hover_state())
+            self._sensor.prime(hover_state())
             self._measured = hover_state()
         except Exception:
             self.close()
