@@ -1,14 +1,11 @@
-"""The learner's fast path (issue 6, target 2) changes the cost of an update, never its numbers.
+"""The learner's closed-form output-layer gradient changes the cost of an update, never its numbers.
 
-* :class:`~t2s_learner.learner.FusedAdam` (torch's fused Adam kernel called directly) gives
-  parameters bit-identical to ``torch.optim.Adam(fused=True)``, on the output layer and on a full
-  MLP with autograd gradients, over many updates that keep the moment estimates.
-* The closed-form output-layer gradient (:func:`~t2s_learner.learner._output_layer_grads`) is
-  bit-identical to autograd's, and so is a whole :class:`~t2s_learner.learner.Learner` replay with
-  and without it (t2s: fast and slow schedules).
+* :func:`~t2s_learner.learner._output_layer_grads` is bit-identical to autograd's gradient, and so
+  are the parameters after many ``torch.optim.Adam`` steps that keep the moment estimates.
+* A whole :class:`~t2s_learner.learner.Learner` replay is bit-identical with and without it (t2s:
+  fast and slow schedules).
 
-Bit-identical matters: the committed results (results/, docs/results.md) were produced before this
-path existed, and must stay reproducible.
+Bit-identical matters: the committed results (results/, docs/results.md) must stay reproducible.
 """
 from __future__ import annotations
 
@@ -18,11 +15,17 @@ import torch
 
 from t2s_common.core.methods import load_method
 from t2s_common.core.model import PlantParams
-from t2s_learner.learner import FusedAdam, Learner, LearnerConfig, _loss, _output_layer_grads
+from t2s_learner.learner import Learner, LearnerConfig, _loss, _output_layer_grads
 
 
-def _reference_adam(params, lr):
-    return torch.optim.Adam(params, lr=lr, fused=True)
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """One intra-op thread, as the learner runs (on a loaded machine two threads make every small
+    op wait for the other)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _data(gen, batch, n_in, n_out):
@@ -30,20 +33,21 @@ def _data(gen, batch, n_in, n_out):
     return h, 0.1 * torch.randn(batch, n_out, generator=gen)
 
 
-def test_fused_adam_with_closed_form_grads_matches_torch_adam_with_autograd():
+def test_closed_form_grads_match_autograd_through_many_adam_steps():
     torch.manual_seed(0)
     ours = torch.nn.Linear(64, 3)
     ref = torch.nn.Linear(64, 3)
     ref.load_state_dict(ours.state_dict())
-    opt = FusedAdam([ours.weight, ours.bias], lr=3e-3)
-    ref_opt = _reference_adam(ref.parameters(), lr=3e-3)
+    opt = torch.optim.Adam([ours.weight, ours.bias], lr=3e-3, fused=True)
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=3e-3, fused=True)
     gen = torch.Generator().manual_seed(1)
     for update in range(60):
         h, target = _data(gen, 32, 64, 3)
         inv = torch.tensor(1.0 / 32, dtype=torch.float32)
         for it in range(20):
             grads, loss = _output_layer_grads(ours, h, target, inv)
-            opt.step(grads)
+            ours.weight.grad, ours.bias.grad = grads
+            opt.step()
             ref_opt.zero_grad(set_to_none=True)
             ref_loss = _loss(ref(h), target)
             ref_loss.backward()
@@ -53,26 +57,6 @@ def test_fused_adam_with_closed_form_grads_matches_torch_adam_with_autograd():
             ref_opt.step()
         assert torch.equal(ours.weight, ref.weight) and torch.equal(ours.bias, ref.bias), update
     assert not torch.equal(ours.weight, torch.nn.Linear(64, 3).weight)  # it did train
-
-
-def test_fused_adam_on_a_full_mlp_matches_torch_adam():
-    def mlp():
-        torch.manual_seed(5)
-        return torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.ReLU(), torch.nn.Linear(16, 3))
-
-    ours, ref = mlp(), mlp()
-    opt = FusedAdam(list(ours.parameters()), lr=1e-3)
-    ref_opt = _reference_adam(ref.parameters(), lr=1e-3)
-    gen = torch.Generator().manual_seed(2)
-    for _ in range(40):
-        x, target = _data(gen, 128, 8, 3)
-        for _ in range(5):
-            opt.step(list(torch.autograd.grad(_loss(ours(x), target), opt.params)))
-            ref_opt.zero_grad(set_to_none=True)
-            _loss(ref(x), target).backward()
-            ref_opt.step()
-    for a, b in zip(ours.parameters(), ref.parameters()):
-        assert torch.equal(a, b)
 
 
 def _replay(method_name: str, closed_form: bool, steps: int = 260) -> tuple[np.ndarray, list]:

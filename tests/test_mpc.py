@@ -28,8 +28,10 @@ from t2s_common.core.model import NX, VEL_IDX, PlantParams, StateIdx, dynamics, 
 from t2s_common.core.reference import Reference, tracking_error
 from t2s_common.core.residual import N_XU, casadi_residual_jac_map, time_embedding_batch
 from t2s_controller.mpc import STATUS_NONFINITE, STATUS_OK, STATUS_QP_FAILED, Mpc, MpcConfig
+from t2s_controller.planar import planar_model
 
 PLANT = PlantParams()
+MODEL = planar_model(PLANT)
 DT_S = 0.02  # control period of the closed loops (50 Hz)
 GOLDEN = Path(__file__).resolve().parent / 'golden' / 'closed_loop.json'
 GOLDEN_METHODS = ('nominal', 't2s', 'oracle')
@@ -42,7 +44,7 @@ def stabilization() -> Reference:
 
 
 def nominal_mpc(config: MpcConfig | None = None, plant: PlantParams = PLANT) -> Mpc:
-    return Mpc(config or MpcConfig(), plant, stabilization().horizon)
+    return Mpc(config or MpcConfig(), planar_model(plant), stabilization().horizon)
 
 
 def constant_stage_params(a_w: float, mass_kg: float = PLANT.mass_kg):
@@ -54,10 +56,10 @@ def residual_mpc(config: MpcConfig | None = None, plant: PlantParams = PLANT):
     """MPC with the t2s network (time-embedded) as residual; all weights 0 until set."""
     config = config or MpcConfig()
     spec = load_method('t2s').network
-    mpc = Mpc(config, plant, stabilization().horizon,
+    mpc = Mpc(config, planar_model(plant), stabilization().horizon,
               residual=casadi_residual_jac_map(spec, config.horizon_steps),
               embedding=lambda t: time_embedding_batch(t, spec.embed_dim),
-              n_params=spec.n_params, network=spec)
+              n_params=spec.n_params)
     return mpc, spec
 
 
@@ -98,9 +100,9 @@ def closed_loop(mpc: Mpc, x0: np.ndarray, n_steps: int, a_w: float = 0.0):
     ({'horizon_s': 0.0}, 'horizon_s'),
     ({'horizon_s': -1.0}, 'horizon_s'),
     ({'horizon_s': math.nan}, 'horizon_s'),
-    ({'q_diag': (1.0,) * 5}, 'q_diag'),
+    ({'q_diag': ()}, 'q_diag'),
     ({'q_diag': (1.0, 1.0, 1.0, 1.0, 1.0, -0.1)}, 'q_diag'),
-    ({'r_diag': (0.1,)}, 'r_diag'),
+    ({'r_diag': ()}, 'r_diag'),
     ({'r_diag': (0.1, 0.0)}, 'r_diag'),
     ({'r_diag': (0.1, -0.1)}, 'r_diag'),
     ({'control_period_s': 0.0}, 'control_period_s'),
@@ -208,7 +210,7 @@ def test_forced_qp_failure_is_reported_with_the_safe_command(raise_error):
 def test_oracle_beats_nominal_under_a_constant_disturbance():
     a_w = 0.5  # m/s^2 along x, unknown to the nominal model
     x0 = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])        # start at the hover point
-    oracle = Mpc(MpcConfig(), PLANT, stabilization().horizon,
+    oracle = Mpc(MpcConfig(), MODEL, stabilization().horizon,
                  stage_params=constant_stage_params(a_w))
     errors = {}
     for name, mpc in (('nominal', nominal_mpc()), ('oracle', oracle)):
@@ -278,7 +280,7 @@ def test_constant_residual_on_ddx_plans_like_the_oracle_with_that_disturbance():
     c = 0.4  # m/s^2
     mpc, spec = residual_mpc()
     mpc.set_weights(constant_output_theta(spec, np.array([c, 0.0, 0.0])))
-    oracle = Mpc(MpcConfig(), PLANT, stabilization().horizon, stage_params=constant_stage_params(c))
+    oracle = Mpc(MpcConfig(), MODEL, stabilization().horizon, stage_params=constant_stage_params(c))
     x0 = np.array([0.3, 0.1, 0.8, 0.0, 0.1, 0.0])
     _compare_plans(mpc, oracle, x0, a_w=c)
     # ... and it is not the nominal plan (the residual does act).
@@ -351,7 +353,7 @@ def test_time_embedded_residual_uses_each_stage_time_like_the_oracle():
     mpc.set_weights(theta)
     truth = Disturbance(DisturbanceConfig(kind='periodic', amplitude=a, period_s=2.0),
                         np.random.default_rng(0))
-    oracle = Mpc(MpcConfig(), PLANT, stabilization().horizon,
+    oracle = Mpc(MpcConfig(), MODEL, stabilization().horizon,
                  stage_params=lambda tau: np.column_stack(
                      [truth.deterministic_array(tau), np.full(len(tau), PLANT.mass_kg)]))
     x = np.array([0.3, 0.1, 0.8, 0.0, 0.1, 0.0])
@@ -362,7 +364,7 @@ def test_time_embedded_residual_uses_each_stage_time_like_the_oracle():
         np.testing.assert_allclose(ra.x_pred, rb.x_pred, rtol=0, atol=1e-9)
         x = rk4_step(x, ra.u, DT_S, PLANT, a_w=truth.deterministic(t))
     # A residual frozen at the first stage's time would plan differently.
-    frozen = Mpc(MpcConfig(), PLANT, stabilization().horizon,
+    frozen = Mpc(MpcConfig(), MODEL, stabilization().horizon,
                  stage_params=lambda tau: np.column_stack(
                      [np.full(len(tau), truth.deterministic(tau[0])), np.full(len(tau), PLANT.mass_kg)]))
     mpc.reset()

@@ -32,6 +32,7 @@ from t2s_common.core.residual import (
     validate_weight_set,
 )
 from t2s_controller.mpc import Mpc, MpcConfig, MpcResult
+from t2s_controller.planar import planar_model
 
 
 @dataclass(frozen=True)
@@ -72,14 +73,15 @@ class Controller:
                 mass = plant.mass_kg * np.array([truth.mass_factor(t) for t in tau])
                 return np.column_stack([truth.deterministic_array(tau), mass])
         if spec is None:
-            self.mpc = Mpc(mpc_config, plant, self.reference.horizon, stage_params=stage_params)
+            self.mpc = Mpc(mpc_config, planar_model(plant), self.reference.horizon,
+                           stage_params=stage_params)
             self._slices = {}
         else:
             embed = spec.embed_dim
-            self.mpc = Mpc(mpc_config, plant, self.reference.horizon,
+            self.mpc = Mpc(mpc_config, planar_model(plant), self.reference.horizon,
                            residual=casadi_residual_jac_map(spec, mpc_config.horizon_steps),
                            embedding=lambda t: time_embedding_batch(t, embed),
-                           n_params=spec.n_params, stage_params=stage_params, network=spec)
+                           n_params=spec.n_params, stage_params=stage_params)
             self._slices = spec.set_slices()
         self.versions = {name: -1 for name in SET_NAMES} if spec is not None else {}
         self.trained_through = {name: -2 for name in SET_NAMES} if spec is not None else {}

@@ -1,39 +1,38 @@
-"""Real-time-iteration MPC of the planar quadrotor with an optional learned residual (ROS-free).
+"""Real-time-iteration MPC with an optional learned residual, generic in the plant (ROS-free).
 
-Problem (SPEC §4), horizon ``N`` intervals of ``dt = t_p / N``, multiple shooting with explicit RK4::
+Problem, horizon ``N`` intervals of ``dt = t_p / N``, multiple shooting with explicit RK4::
 
     min  sum_{k=0}^{N} |x_k - xref_k|_Q^2 + sum_{k=0}^{N-1} |u_k|_R^2
     s.t. x_0 = x(t),  x_{k+1} = F(x_k, u_k; p_k, r_k),  u_min <= u_k <= u_max
 
-``F`` is one RK4 step of the nominal dynamics plus, on [ddx, ddz, ddphi], the stage's residual
-``r_k = r_theta(x_k, u_k, psi(tau_k))`` (``tau_k = t + k dt``) held over the interval — the same
-zero-order hold over which the learner's finite-difference target is defined. ``p_k = [a_w, mass]``
-are per-stage plant parameters: ``[0, m]`` for every method but the oracle, which gets the true
-deterministic disturbance and mass at ``tau_k``.
+``F`` is one RK4 step of the model's continuous dynamics ``f(x, u, p, r)`` (:class:`MpcModel`;
+the planar quadrotor's is :func:`t2s_controller.planar.planar_model`) with the stage's residual
+``r_k = r_theta(x_k, u_k, psi(tau_k))`` (``tau_k = t + k dt``) held over the interval, the same
+zero-order hold over which the learner's finite-difference target is defined. ``p_k`` are per-stage
+plant parameters (the model's nominal ones, or the oracle's true values at ``tau_k``).
 
-Real-time iteration: at every call one Gauss-Newton SQP step — linearise the dynamics along the
+Real-time iteration: at every call one Gauss-Newton SQP step. Linearise the dynamics along the
 shifted previous solution (the residual's Jacobian enters by the chain rule
-``A_k = dF/dx + dF/dr dr/dx``), condense the states out, and solve the 2N-variable box-constrained QP
-with a CasADi conic plugin (daqp by default).
+``A_k = dF/dx + dF/dr dr/dx``), condense the states out, and solve the ``nu N``-variable
+box-constrained QP with a CasADi conic plugin (daqp by default).
 
-Implementation (docs/performance.md): linearisation *and* condensing are one function
-(:func:`qp_data_function`; inputs x0, xbar, ubar, p, xref, psi, theta; outputs the QP's H, g, bounds
-and the affine map ``dX = phi + G du`` that recovers the states). The Hessian is condensed by the
-backward recursion ``P_k = Q + A_k^T P_{k+1} A_k`` (``H_ij = G_{j+1,i}^T P_{j+1} B_j``), the gradient
-by the adjoint ``lambda_k = Q e_k + A_k^T lambda_{k+1}``. As a CasADi graph it is the reference and
-the uncompiled path. Compiled, it is the hand-written C of :mod:`t2s_controller.kernels` (the
-residual network over the stages, the CasADi-generated stage linearisation, the condensing loops),
-which gives the graph's numbers bit for bit; with the cold-start rollout and :func:`update_function`
-(apply the QP's step, clip, shift the warm start) it is compiled with the C compiler into one shared
-library cached under :func:`cache_dir` (keyed by a hash of the source and the compiler command) and
-loaded; if compiling fails the uncompiled functions are used. Every function (and the QP) is called
-through CasADi's buffer interface on preallocated numpy arrays, so a step converts nothing; the QP
-runs with ``error_on_fail`` so that a solved one needs no statistics. The network weights ``theta``
-are one such array, a runtime input shared by all stages: :meth:`Mpc.set_weights` only copies
-numbers into it.
+Implementation: linearisation and condensing are one CasADi graph (:func:`qp_data_function`:
+inputs x0, xbar, ubar, p, xref [, psi, theta]; outputs the QP's H, g, bounds and the affine map
+``dX = phi + G du`` that recovers the states). The Hessian is condensed by the backward recursion
+``P_k = Q + A_k^T P_{k+1} A_k`` (``H_ij = G_{j+1,i}^T P_{j+1} B_j``), the gradient by the adjoint
+``lambda_k = Q e_k + A_k^T lambda_{k+1}``. With the cold-start rollout and :func:`update_function`
+(apply the QP's step, clip, shift the warm start) it is turned into C by CasADi's code generator,
+compiled into one shared library cached under :func:`cache_dir` (keyed by a hash of the generated
+source and the compiler command) and loaded with ``casadi.external``; if compiling fails the
+graphs run in CasADi's virtual machine (the same numbers, several times slower). Every function
+(and the QP) is called through CasADi's buffer interface on preallocated numpy arrays, so a step
+converts nothing; the QP runs with ``error_on_fail`` so that a solved one needs no statistics. The
+network weights ``theta`` are one such array, a runtime input shared by all stages:
+:meth:`Mpc.set_weights` only copies numbers into it.
 """
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import logging
 import math
@@ -50,14 +49,6 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from t2s_common.core.model import NU, NX, VEL_IDX, InputIdx, PlantParams, StateIdx
-from t2s_common.core.residual import NetworkSpec
-from t2s_controller.kernels import Condensing, qp_data_source
-
-#: Per-stage plant parameters p_k = [a_w (m/s^2), mass (kg)].
-NP_STAGE = 2
-#: Number of residual outputs (the accelerations of VEL_IDX).
-NR = len(VEL_IDX)
 #: Status codes of :class:`MpcResult`.
 STATUS_OK = 0
 STATUS_QP_FAILED = 1
@@ -75,16 +66,19 @@ _log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class MpcConfig:
-    """Settings of the MPC (SPEC §4)."""
+    """Settings of the MPC. The weight defaults are the planar quadrotor's; their lengths are
+    checked against the model by :class:`Mpc`.
+    """
 
     horizon_steps: int = 20
     """Number of shooting intervals N."""
     horizon_s: float = 1.0
     """Prediction horizon t_p (s); interval dt = t_p / N."""
     q_diag: tuple[float, ...] = (5.0, 0.1, 5.0, 0.1, 0.1, 0.1)
-    """Diagonal of the state weight Q (stage and terminal), order x, vx, z, vz, phi, vphi."""
+    """Diagonal of the state weight Q (stage and terminal), in the model's state order (planar:
+    x, vx, z, vz, phi, vphi)."""
     r_diag: tuple[float, ...] = (0.1, 0.1)
-    """Diagonal of the input weight R, order T1, T2."""
+    """Diagonal of the input weight R, in the model's input order (planar: T1, T2)."""
     qp_solver: str = 'daqp'
     """CasADi conic plugin for the condensed QP (daqp, qpoases, osqp, ...)."""
     init_iterations: int = 10
@@ -97,22 +91,24 @@ class MpcConfig:
     compiler: str = 'gcc'
     """C compiler command used when ``compile`` is set."""
     compile_flags: tuple[str, ...] = ('-O3', '-ffp-contract=off')
-    """Compiler flags. No fast-math and no FMA contraction, so that the compiled functions compute
-    exactly what the virtual machine computes (tests/test_mpc_equivalence.py checks it)."""
+    """Compiler flags. No fast-math and no FMA contraction: the compiled functions compute the
+    operations of the virtual machine, in its order."""
 
     def __post_init__(self) -> None:
         if self.horizon_steps < 1:
             raise ValueError(f'MpcConfig.horizon_steps must be >= 1, got {self.horizon_steps}')
         if not self.horizon_s > 0.0:
             raise ValueError(f'MpcConfig.horizon_s must be > 0, got {self.horizon_s}')
-        if len(self.q_diag) != NX or not all(math.isfinite(q) and q >= 0.0 for q in self.q_diag):
-            raise ValueError(f'MpcConfig.q_diag must be {NX} non-negative values, got {self.q_diag}')
-        if len(self.r_diag) != NU or not all(math.isfinite(r) and r > 0.0 for r in self.r_diag):
-            raise ValueError(f'MpcConfig.r_diag must be {NU} positive values, got {self.r_diag}')
+        if not self.q_diag or not all(math.isfinite(q) and q >= 0.0 for q in self.q_diag):
+            raise ValueError(f'MpcConfig.q_diag must be non-negative values, got {self.q_diag}')
+        if not self.r_diag or not all(math.isfinite(r) and r > 0.0 for r in self.r_diag):
+            raise ValueError(f'MpcConfig.r_diag must be positive values, got {self.r_diag}')
         if not self.control_period_s > 0.0:
             raise ValueError(f'MpcConfig.control_period_s must be > 0, got {self.control_period_s}')
         if self.init_iterations < 1:
             raise ValueError(f'MpcConfig.init_iterations must be >= 1, got {self.init_iterations}')
+        object.__setattr__(self, 'q_diag', tuple(float(q) for q in self.q_diag))
+        object.__setattr__(self, 'r_diag', tuple(float(r) for r in self.r_diag))
         object.__setattr__(self, 'compile_flags', tuple(self.compile_flags))
 
     @property
@@ -121,12 +117,70 @@ class MpcConfig:
         return self.horizon_s / self.horizon_steps
 
 
+@dataclass(frozen=True, eq=False)
+class MpcModel:
+    """What the MPC knows of a plant: its continuous dynamics and input bounds.
+
+    ``dynamics`` is a CasADi ``f(x[nx], u[nu], p[np], r[nr]) -> xdot[nx]`` (SX, so that the stage
+    functions expand to scalar code): ``p`` the per-stage plant parameters, ``r`` the residual's
+    outputs (``nr`` = the residual network's output size; where they enter is the model's choice).
+    """
+
+    dynamics: ca.Function
+    """``f(x, u, p, r) -> xdot``."""
+    u_min: np.ndarray
+    """Lower input bounds, shape (nu,)."""
+    u_max: np.ndarray
+    """Upper input bounds, shape (nu,)."""
+    u_safe: np.ndarray
+    """Command when a solve fails, and the cold start's inputs, shape (nu,), within the bounds."""
+    stage_params: np.ndarray
+    """Nominal per-stage parameters p, shape (np,)."""
+
+    def __post_init__(self) -> None:
+        f = self.dynamics
+        if f.n_in() != 4 or f.n_out() != 1 or any(f.size2_in(i) != 1 for i in range(4)) \
+                or f.size_out(0) != (f.size1_in(0), 1):
+            raise ValueError(f'MpcModel.dynamics must be f(x, u, p, r) -> xdot (column vectors, '
+                             f'xdot like x), got {f}')
+        for name, size in (('u_min', self.nu), ('u_max', self.nu), ('u_safe', self.nu),
+                           ('stage_params', self.n_stage_params)):
+            value = np.array(getattr(self, name), dtype=float).reshape(-1)
+            if value.size != size or not np.all(np.isfinite(value)):
+                raise ValueError(f'MpcModel.{name} must be {size} finite values, got {value}')
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        if not (np.all(self.u_min < self.u_max) and np.all(self.u_min <= self.u_safe)
+                and np.all(self.u_safe <= self.u_max)):
+            raise ValueError('MpcModel: need u_min < u_max and u_safe within them')
+
+    @property
+    def nx(self) -> int:
+        """Number of states."""
+        return self.dynamics.size1_in(0)
+
+    @property
+    def nu(self) -> int:
+        """Number of inputs."""
+        return self.dynamics.size1_in(1)
+
+    @property
+    def n_stage_params(self) -> int:
+        """Number of per-stage parameters."""
+        return self.dynamics.size1_in(2)
+
+    @property
+    def n_residual(self) -> int:
+        """Number of residual outputs the dynamics take."""
+        return self.dynamics.size1_in(3)
+
+
 @dataclass(frozen=True)
 class MpcResult:
     """Outcome of one :meth:`Mpc.solve`."""
 
     u: np.ndarray
-    """Command to apply, shape (2,) [T1, T2] in N (the safe command when ``status != 0``)."""
+    """Command to apply, shape (nu,) (the safe command when ``status != 0``)."""
     status: int
     """0 ok, 1 QP failed, 2 non-finite linearisation or solution."""
     qp_status: str
@@ -134,9 +188,9 @@ class MpcResult:
     solve_ms: float
     """Wall time of the whole step (linearise, condense, QP), ms."""
     x_pred: np.ndarray = field(repr=False)
-    """Predicted state trajectory, shape (N+1, 6)."""
+    """Predicted state trajectory, shape (N+1, nx)."""
     u_plan: np.ndarray = field(repr=False)
-    """Planned inputs, shape (N, 2)."""
+    """Planned inputs, shape (N, nu)."""
 
 
 @dataclass(frozen=True)
@@ -158,39 +212,15 @@ class BuildInfo:
 
 
 # ------------------------------------------------------------------------------------------------
-# Model
+# Stage functions
 # ------------------------------------------------------------------------------------------------
-def continuous_dynamics_sx(plant: PlantParams) -> ca.Function:
-    """CasADi ``f(x[6], u[2], p[2], r[3]) -> xdot[6]``: nominal dynamics with a_w = p[0], mass = p[1],
-    plus the residual r on [ddx, ddz, ddphi].
-    """
-    x = ca.SX.sym('x', NX)
-    u = ca.SX.sym('u', NU)
-    p = ca.SX.sym('p', NP_STAGE)
-    r = ca.SX.sym('r', NR)
-    thrust = u[InputIdx.T1] + u[InputIdx.T2]
-    phi = x[StateIdx.PHI]
-    acc = [
-        ca.sin(phi) * thrust / p[1] + p[0],
-        ca.cos(phi) * thrust / p[1] - plant.gravity_mps2,
-        (u[InputIdx.T2] - u[InputIdx.T1]) * plant.moment_arm_m / plant.iyy_kgm2,
-    ]
-    xdot = [None] * NX
-    xdot[StateIdx.X] = x[StateIdx.VX]
-    xdot[StateIdx.Z] = x[StateIdx.VZ]
-    xdot[StateIdx.PHI] = x[StateIdx.VPHI]
-    for i, idx in enumerate(VEL_IDX):
-        xdot[idx] = acc[i] + r[i]
-    return ca.Function('f', [x, u, p, r], [ca.vertcat(*xdot)], ['x', 'u', 'p', 'r'], ['xdot'])
-
-
-def _rk4_sx(plant: PlantParams, dt_s: float):
+def _rk4_sx(model: MpcModel, dt_s: float):
     """SX symbols (x, u, p, r) and one explicit RK4 step x_next of the model over dt_s."""
-    f = continuous_dynamics_sx(plant)
-    x = ca.SX.sym('x', NX)
-    u = ca.SX.sym('u', NU)
-    p = ca.SX.sym('p', NP_STAGE)
-    r = ca.SX.sym('r', NR)
+    f = model.dynamics
+    x = ca.SX.sym('x', model.nx)
+    u = ca.SX.sym('u', model.nu)
+    p = ca.SX.sym('p', model.n_stage_params)
+    r = ca.SX.sym('r', model.n_residual)
     k1 = f(x, u, p, r)
     k2 = f(x + 0.5 * dt_s * k1, u, p, r)
     k3 = f(x + 0.5 * dt_s * k2, u, p, r)
@@ -198,78 +228,107 @@ def _rk4_sx(plant: PlantParams, dt_s: float):
     return x, u, p, r, x + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def stage_linearisation(plant: PlantParams, dt_s: float) -> ca.Function:
-    """CasADi ``lin(x, u, p, r) -> (F[6], Fx[6x6], Fu[6x2], Fr[6x3])`` of one RK4 interval."""
-    x, u, p, r, xn = _rk4_sx(plant, dt_s)
+def stage_linearisation(model: MpcModel, dt_s: float) -> ca.Function:
+    """CasADi ``lin(x, u, p, r) -> (F[nx], Fx[nx x nx], Fu[nx x nu], Fr[nx x nr])`` of one RK4
+    interval.
+    """
+    x, u, p, r, xn = _rk4_sx(model, dt_s)
     return ca.Function('lin', [x, u, p, r],
                        [xn, ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(xn, r)],
                        ['x', 'u', 'p', 'r'], ['F', 'Fx', 'Fu', 'Fr'])
 
 
-def stage_chain(plant: PlantParams, dt_s: float) -> ca.Function:
-    """CasADi ``stage(x, u, p, r, J[3x8]) -> (F[6], A[6x6], B[6x2])`` of one RK4 interval with the
-    residual's Jacobian ``J = dr/d[x, u]`` chained in: ``A = Fx + Fr J_x``, ``B = Fu + Fr J_u``.
+def stage_chain(model: MpcModel, dt_s: float) -> ca.Function:
+    """CasADi ``stage(x, u, p, r, J[nr x (nx+nu)]) -> (F[nx], A[nx x nx], B[nx x nu])`` of one RK4
+    interval with the residual's Jacobian ``J = dr/d[x, u]`` chained in: ``A = Fx + Fr J_x``,
+    ``B = Fu + Fr J_u``.
     """
-    x, u, p, r, xn = _rk4_sx(plant, dt_s)
-    jac = ca.SX.sym('J', NR, NX + NU)
+    x, u, p, r, xn = _rk4_sx(model, dt_s)
+    jac = ca.SX.sym('J', model.n_residual, model.nx + model.nu)
     fr = ca.jacobian(xn, r)
-    a = ca.jacobian(xn, x) + ca.mtimes(fr, jac[:, :NX])
-    b = ca.jacobian(xn, u) + ca.mtimes(fr, jac[:, NX:])
+    a = ca.jacobian(xn, x) + ca.mtimes(fr, jac[:, :model.nx])
+    b = ca.jacobian(xn, u) + ca.mtimes(fr, jac[:, model.nx:])
     return ca.Function('t2s_stage', [x, u, p, r, jac], [xn, ca.densify(a), ca.densify(b)],
                        ['x', 'u', 'p', 'r', 'J'], ['F', 'A', 'B'])
 
 
-def stage_step(plant: PlantParams, dt_s: float) -> ca.Function:
-    """CasADi ``step(x, u, p, r) -> F[6]``: one RK4 interval of the model (no derivatives)."""
-    x, u, p, r, xn = _rk4_sx(plant, dt_s)
+def stage_step(model: MpcModel, dt_s: float) -> ca.Function:
+    """CasADi ``step(x, u, p, r) -> F[nx]``: one RK4 interval of the model (no derivatives)."""
+    x, u, p, r, xn = _rk4_sx(model, dt_s)
     return ca.Function('t2s_step', [x, u, p, r], [xn], ['x', 'u', 'p', 'r'], ['F'])
 
 
-# ------------------------------------------------------------------------------------------------
-# Linearisation + condensing, cold-start rollout
-# ------------------------------------------------------------------------------------------------
-ResidualJacFn = Callable[..., tuple]
+def stages_function(config: MpcConfig, model: MpcModel) -> ca.Function:
+    """:func:`stage_chain` of every stage, ``(x[nx x N], u[nu x N], p[np x N], r[nr x N],
+    J[nr x (nx+nu)N]) -> (F[nx x N], A[nx x nx N], B[nx x nu N])`` (stage k in column k, in
+    columns nx k.., in columns nu k..).
+    """
+    n, nx, nu, nr = config.horizon_steps, model.nx, model.nu, model.n_residual
+    args = [ca.MX.sym('x', nx, n), ca.MX.sym('u', nu, n),
+            ca.MX.sym('p', model.n_stage_params, n), ca.MX.sym('r', nr, n),
+            ca.MX.sym('J', nr, (nx + nu) * n)]
+    outs = stage_chain(model, config.dt_s).map(n, 'serial')(*args)
+    return ca.Function('t2s_mpc_stages', args, list(outs), ['x', 'u', 'p', 'r', 'J'],
+                       ['F', 'A', 'B'])
 
 
-def qp_data_function(config: MpcConfig, plant: PlantParams,
+# ------------------------------------------------------------------------------------------------
+# Linearisation + condensing, cold-start rollout, update
+# ------------------------------------------------------------------------------------------------
+def _check_residual(model: MpcModel, residual: ca.Function, n: int) -> None:
+    """``residual`` must be ``(X[nx x N], U[nu x N], PSI[d x N], theta[n]) -> (R[nr x N],
+    J[nr x (nx+nu)N])``.
+    """
+    nx, nu, nr = model.nx, model.nu, model.n_residual
+    ok = (residual.n_in() == 4 and residual.n_out() == 2
+          and residual.size_in(0) == (nx, n) and residual.size_in(1) == (nu, n)
+          and residual.size2_in(2) == n and residual.size2_in(3) == 1
+          and residual.size_out(0) == (nr, n) and residual.size_out(1) == (nr, (nx + nu) * n))
+    if not ok:
+        raise ValueError(f'Mpc: the residual {residual} is not (X[{nx}x{n}], U[{nu}x{n}], '
+                         f'PSI[d x {n}], theta) -> (R[{nr}x{n}], J[{nr}x{(nx + nu) * n}])')
+
+
+def qp_data_function(config: MpcConfig, model: MpcModel,
                      residual: ca.Function | None = None) -> ca.Function:
     """One Gauss-Newton step's condensed QP as one CasADi function.
 
-    ``(x0[6], xbar[6 x N+1], ubar[2 x N], p[2 x N], xref[6 x N+1] [, psi[d x N], theta[n]])
-    -> (h[2N x 2N], g[2N], lbx[2N], ubx[2N], gmat[6(N+1) x 2N], phi[6 x N+1])``
+    ``(x0[nx], xbar[nx x N+1], ubar[nu x N], p[np x N], xref[nx x N+1] [, psi[d x N], theta[n]])
+    -> (h[nv x nv], g[nv], lbx[nv], ubx[nv], gmat[nx(N+1) x nv], phi[nx x N+1])``, ``nv = nu N``.
 
     The QP is ``min 1/2 du' h du + g' du, lbx <= du <= ubx`` in the input deviations ``du`` from
-    ``ubar`` (stage k in entries 2k, 2k+1); the state deviations are ``dX = phi + gmat du`` (stage k
-    in rows 6k..6k+5). ``psi`` and ``theta`` (the residual's inputs) exist only with a residual.
+    ``ubar`` (stage k in entries nu k..); the state deviations are ``dX = phi + gmat du`` (stage k
+    in rows nx k..). ``psi`` and ``theta`` (the residual's inputs) exist only with a residual.
     """
-    n = config.horizon_steps
-    nv = NU * n
-    x0 = ca.MX.sym('x0', NX)
-    xbar = ca.MX.sym('xbar', NX, n + 1)
-    ubar = ca.MX.sym('ubar', NU, n)
-    p = ca.MX.sym('p', NP_STAGE, n)
-    xref = ca.MX.sym('xref', NX, n + 1)
+    n, nx, nu, nr = config.horizon_steps, model.nx, model.nu, model.n_residual
+    nv = nu * n
+    x0 = ca.MX.sym('x0', nx)
+    xbar = ca.MX.sym('xbar', nx, n + 1)
+    ubar = ca.MX.sym('ubar', nu, n)
+    p = ca.MX.sym('p', model.n_stage_params, n)
+    xref = ca.MX.sym('xref', nx, n + 1)
     inputs = [x0, xbar, ubar, p, xref]
     xs = xbar[:, :n]
     if residual is None:
-        r = ca.MX.zeros(NR, n)
-        jac = ca.MX.zeros(NR, (NX + NU) * n)
+        r = ca.MX.zeros(nr, n)
+        jac = ca.MX.zeros(nr, (nx + nu) * n)
     else:
+        _check_residual(model, residual, n)
         psi = ca.MX.sym('psi', residual.size1_in(2), n)
         theta = ca.MX.sym('theta', residual.size1_in(3))
         inputs += [psi, theta]
         r, jac = residual(xs, ubar, psi, theta)
-    f, a_all, b_all = stages_function(config, plant)(xs, ubar, p, r, jac)
+    f, a_all, b_all = stages_function(config, model)(xs, ubar, p, r, jac)
     defect = f - xbar[:, 1:]
-    a = [a_all[:, NX * k:NX * (k + 1)] for k in range(n)]
-    b = [b_all[:, NU * k:NU * (k + 1)] for k in range(n)]
+    a = [a_all[:, nx * k:nx * (k + 1)] for k in range(n)]
+    b = [b_all[:, nu * k:nu * (k + 1)] for k in range(n)]
     q = ca.DM(config.q_diag)
     q_mat = ca.diag(q)
     r_vec = ca.DM(np.tile(config.r_diag, n))
 
-    # Forward: phi_{k+1} = A_k phi_k + d_k, G_{k+1} = [A_k G_k, B_k] (6 x 2(k+1)).
+    # Forward: phi_{k+1} = A_k phi_k + d_k, G_{k+1} = [A_k G_k, B_k] (nx x nu(k+1)).
     phi = [x0 - xbar[:, 0]]
-    gk = [ca.MX(NX, 0)]
+    gk = [ca.MX(nx, 0)]
     for k in range(n):
         phi.append(ca.mtimes(a[k], phi[k]) + defect[:, k])
         gk.append(ca.horzcat(ca.mtimes(a[k], gk[k]), b[k]) if k else b[k])
@@ -284,7 +343,7 @@ def qp_data_function(config: MpcConfig, plant: PlantParams,
     grad = [None] * n
     for j in range(n - 1, -1, -1):
         col = ca.mtimes(gk[j + 1].T, ca.mtimes(p_next, b[j]))
-        cols[j] = ca.vertcat(col, ca.MX(nv - NU * (j + 1), NU)) if j < n - 1 else col
+        cols[j] = ca.vertcat(col, ca.MX(nv - nu * (j + 1), nu)) if j < n - 1 else col
         grad[j] = ca.mtimes(b[j].T, lam)
         if j:
             p_next = q_mat + ca.mtimes(a[j].T, ca.mtimes(p_next, a[j]))
@@ -293,43 +352,33 @@ def qp_data_function(config: MpcConfig, plant: PlantParams,
     half = ca.triu(upper) + ca.triu(upper, False).T
     h = ca.densify(2.0 * half + ca.diag(2.0 * r_vec))
     g = 2.0 * ca.vertcat(*grad) + 2.0 * (r_vec * ca.vec(ubar))
-    lbx = ca.DM(np.tile(plant.u_min, n)) - ca.vec(ubar)
-    ubx = ca.DM(np.tile(plant.u_max, n)) - ca.vec(ubar)
-    gmat = ca.densify(ca.vertcat(ca.MX(NX, nv), *[
-        ca.horzcat(gk[k], ca.MX(NX, nv - NU * k)) if k < n else gk[k] for k in range(1, n + 1)]))
+    lbx = ca.DM(np.tile(model.u_min, n)) - ca.vec(ubar)
+    ubx = ca.DM(np.tile(model.u_max, n)) - ca.vec(ubar)
+    gmat = ca.densify(ca.vertcat(ca.MX(nx, nv), *[
+        ca.horzcat(gk[k], ca.MX(nx, nv - nu * k)) if k < n else gk[k] for k in range(1, n + 1)]))
     names = ['x0', 'xbar', 'ubar', 'p', 'xref'] + (['psi', 'theta'] if residual is not None else [])
     return ca.Function('t2s_mpc_qp_data', inputs,
                        [h, g, lbx, ubx, gmat, ca.densify(ca.horzcat(*phi))],
                        names, ['h', 'g', 'lbx', 'ubx', 'gmat', 'phi'])
 
 
-def stages_function(config: MpcConfig, plant: PlantParams) -> ca.Function:
-    """:func:`stage_chain` of every stage, ``(x[6 x N], u[2 x N], p[2 x N], r[3 x N], J[3 x 8N])
-    -> (F[6 x N], A[6 x 6N], B[6 x 2N])`` (stage k in column k, columns 6k.., columns 2k..): the part
-    of the compiled QP-data function that CasADi generates (:mod:`t2s_controller.kernels`).
-    """
-    n = config.horizon_steps
-    args = [ca.MX.sym('x', NX, n), ca.MX.sym('u', NU, n), ca.MX.sym('p', NP_STAGE, n),
-            ca.MX.sym('r', NR, n), ca.MX.sym('J', NR, (NX + NU) * n)]
-    outs = stage_chain(plant, config.dt_s).map(n, 'serial')(*args)
-    return ca.Function('t2s_mpc_stages', args, list(outs), ['x', 'u', 'p', 'r', 'J'], ['F', 'A', 'B'])
-
-
-def rollout_function(config: MpcConfig, plant: PlantParams,
+def rollout_function(config: MpcConfig, model: MpcModel,
                      residual: ca.Function | None = None) -> ca.Function:
     """Forward simulation of the model (the cold start's initial guess) as one CasADi function.
 
-    ``(x0[6], ubar[2 x N], p[2 x N] [, psi[d x N], theta[n]]) -> xbar[6 x N+1]``. With a residual the
-    stages are evaluated as N sweeps of the batched network (stage k uses sweep k's column k).
+    ``(x0[nx], ubar[nu x N], p[np x N] [, psi[d x N], theta[n]]) -> xbar[nx x N+1]``. With a
+    residual the stages are evaluated as N sweeps of the batched network (stage k uses sweep k's
+    column k).
     """
-    n = config.horizon_steps
-    step = stage_step(plant, config.dt_s)
-    x0 = ca.MX.sym('x0', NX)
-    ubar = ca.MX.sym('ubar', NU, n)
-    p = ca.MX.sym('p', NP_STAGE, n)
+    n, nu = config.horizon_steps, model.nu
+    step = stage_step(model, config.dt_s)
+    x0 = ca.MX.sym('x0', model.nx)
+    ubar = ca.MX.sym('ubar', nu, n)
+    p = ca.MX.sym('p', model.n_stage_params, n)
     inputs = [x0, ubar, p]
     names = ['x0', 'ubar', 'p']
     if residual is not None:
+        _check_residual(model, residual, n)
         psi = ca.MX.sym('psi', residual.size1_in(2), n)
         theta = ca.MX.sym('theta', residual.size1_in(3))
         inputs += [psi, theta]
@@ -338,7 +387,7 @@ def rollout_function(config: MpcConfig, plant: PlantParams,
     xs = [x0]
     for k in range(n):
         if residual is None:
-            r_k = ca.MX.zeros(NR, 1)
+            r_k = ca.MX.zeros(model.n_residual, 1)
         else:
             sweep = ca.horzcat(*xs, ca.repmat(xs[-1], 1, n - len(xs))) if len(xs) < n \
                 else ca.horzcat(*xs[:n])
@@ -347,28 +396,27 @@ def rollout_function(config: MpcConfig, plant: PlantParams,
     return ca.Function('t2s_mpc_rollout', inputs, [ca.horzcat(*xs)], names, ['xbar'])
 
 
-def update_function(config: MpcConfig, plant: PlantParams) -> ca.Function:
+def update_function(config: MpcConfig, model: MpcModel) -> ca.Function:
     """The end of a Gauss-Newton step as one CasADi function: apply the QP's step and shift.
 
-    ``(xbar[6 x N+1], ubar[2 x N], phi[6 x N+1], gdu[6 x N+1], du[2N])
-    -> (x_pred[6 x N+1], u_plan[2 x N], x_next[6 x N+1], u_next[2 x N])``
+    ``(xbar[nx x N+1], ubar[nu x N], phi[nx x N+1], gdu[nx x N+1], du[nu N])
+    -> (x_pred[nx x N+1], u_plan[nu x N], x_next[nx x N+1], u_next[nu x N])``
 
-    ``gdu = gmat du`` is the caller's (numpy's matrix-vector product, as before this function
-    existed, so that the closed loop stays bit-identical); ``x_pred = xbar + (phi + gdu)`` and
-    ``u_plan = clip(ubar + du, u_min, u_max)`` are the new
-    iterate; ``x_next`` and ``u_next`` are it shifted by one control period for the next problem's
-    warm start: stage k of the next problem starts at ``k dt + control_period`` of this one, states
-    and inputs are interpolated linearly between stages, the last stage is held.
+    ``gdu = gmat du`` is the caller's (numpy's matrix-vector product); ``x_pred = xbar + (phi + gdu)``
+    and ``u_plan = clip(ubar + du, u_min, u_max)`` are the new iterate; ``x_next`` and ``u_next``
+    are it shifted by one control period for the next problem's warm start: stage k of the next
+    problem starts at ``k dt + control_period`` of this one, states and inputs are interpolated
+    linearly between stages, the last stage is held.
     """
-    n = config.horizon_steps
-    xbar = ca.MX.sym('xbar', NX, n + 1)
-    ubar = ca.MX.sym('ubar', NU, n)
-    phi = ca.MX.sym('phi', NX, n + 1)
-    gdu = ca.MX.sym('gdu', NX, n + 1)
-    du = ca.MX.sym('du', NU * n)
+    n, nx, nu = config.horizon_steps, model.nx, model.nu
+    xbar = ca.MX.sym('xbar', nx, n + 1)
+    ubar = ca.MX.sym('ubar', nu, n)
+    phi = ca.MX.sym('phi', nx, n + 1)
+    gdu = ca.MX.sym('gdu', nx, n + 1)
+    du = ca.MX.sym('du', nu * n)
     x_pred = xbar + (phi + gdu)
-    u_plan = ca.fmin(ca.fmax(ubar + ca.reshape(du, NU, n), ca.repmat(ca.DM(plant.u_min), 1, n)),
-                     ca.repmat(ca.DM(plant.u_max), 1, n))
+    u_plan = ca.fmin(ca.fmax(ubar + ca.reshape(du, nu, n), ca.repmat(ca.DM(model.u_min), 1, n)),
+                     ca.repmat(ca.DM(model.u_max), 1, n))
     s = config.control_period_s / config.dt_s
 
     def shifted(values: ca.MX, columns: int) -> ca.MX:
@@ -406,14 +454,11 @@ def cache_dir() -> Path:
 
 
 def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str, ...],
-                   directory: Path | None = None, extra_source: str = '',
-                   load: list[str] | None = None) -> tuple[list[ca.Function], bool, float, Path]:
-    """Code-generate ``functions`` into one C file, compile it into ``<dir>/<hash>.so`` unless that
-    exists, and load them from it.
-
-    ``extra_source`` is appended to the generated C (hand-written functions in CasADi's external
-    API that call the generated ones, :mod:`t2s_controller.kernels`); ``load`` names the
-    functions to load (default: ``functions``' names).
+                   directory: Path | None = None) -> tuple[list[ca.Function], bool, float, Path]:
+    """Code-generate ``functions`` into one C file (CasADi's ``CodeGenerator``), compile it into
+    ``<dir>/t2s_mpc_<hash>.so`` unless that exists, and load them from it (``casadi.external``).
+    Products that use CasADi's 'classic' BLAS plugin call the OpenBLAS that CasADi ships
+    (:func:`_blas_link_args`).
 
     The hash covers the generated source, the compiler command, the CasADi version and the platform,
     so a changed model, horizon, weight layout or flag builds a new library; concurrent builders of
@@ -430,14 +475,14 @@ def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str
     gen = ca.CodeGenerator('t2s_mpc.c', {'with_header': False})
     for fn in functions:
         gen.add(fn)
-    source = _vectorisable_mtimes(gen.dump()) + extra_source
-    names = [fn.name() for fn in functions] if load is None else list(load)
+    source = gen.dump()
+    libs = _blas_link_args(source)
+    names = [fn.name() for fn in functions]
     cmd = [*shlex.split(compiler), *flags, '-fPIC', '-shared']
-    key = [ca.__version__, platform.system(), platform.machine(), *cmd, source]
+    key = [ca.__version__, platform.system(), platform.machine(), *cmd, *libs, source]
     digest = hashlib.sha256('\0'.join(key).encode()).hexdigest()[:24]
     lib = directory / f't2s_mpc_{digest}.so'
-    hit = lib.exists()
-    if hit:
+    if lib.exists():
         try:
             return [ca.external(name, str(lib)) for name in names], True, 0.0, lib
         except RuntimeError:
@@ -448,7 +493,7 @@ def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str
         src = Path(tmp) / f't2s_mpc_{digest}.c'
         src.write_text(source)
         out = Path(tmp) / lib.name
-        proc = subprocess.run([*cmd, str(src), '-o', str(out), '-lm'], capture_output=True,
+        proc = subprocess.run([*cmd, str(src), '-o', str(out), *libs, '-lm'], capture_output=True,
                               text=True, check=False)
         if proc.returncode != 0:
             raise RuntimeError(f'{shlex.join(cmd)} failed ({proc.returncode}): '
@@ -458,32 +503,25 @@ def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str
     return [ca.external(name, str(lib)) for name in names], False, compile_s, lib
 
 
-#: CasADi's generated dense product z += x y (x: nrow_x x ncol_x, column-major) in dot-product order:
-#: the innermost loop is a dependent sum, which the compiler may not vectorise without reassociating.
-_MTIMES_DENSE_DOT = """    for (i=0; i<ncol_y; ++i) {
-      for (j=0; j<nrow_x; ++j) {
-        for (k=0; k<ncol_x; ++k) {
-          z[j + i*nrow_x] += x[j + k*nrow_x] * y[k + i*ncol_x];
-        }
-      }
-    }"""
-#: The same product in axpy order: every z entry still sums its k terms in increasing k (the same
-#: roundings, bit for bit), but the innermost loop runs down independent rows and vectorises.
-_MTIMES_DENSE_AXPY = """    for (i=0; i<ncol_y; ++i) {
-      for (k=0; k<ncol_x; ++k) {
-        const casadi_real y_ki = y[k + i*ncol_x];
-        for (j=0; j<nrow_x; ++j) {
-          z[j + i*nrow_x] += x[j + k*nrow_x] * y_ki;
-        }
-      }
-    }"""
+#: The OpenBLAS that CasADi ships (its 'classic' BLAS plugin uses it), in the casadi package.
+_CASADI_OPENBLAS = 'libcasadi-tp-openblas.so.0'
+#: What generated C that calls BLAS through the 'classic' plugin contains.
+_CLASSIC_BLAS_CALL = 'CASADI_BLAS_DGEMM('
 
 
-def _vectorisable_mtimes(source: str) -> str:
-    """Generated C with the dense matrix product in axpy loop order (about 2x faster for the
-    network's products at -O3, identical results). Unchanged if CasADi generates something else.
+def _blas_link_args(source: str) -> tuple[str, ...]:
+    """Linker arguments for generated C that calls dgemm (CasADi's OpenBLAS, found at run time
+    through the rpath), and that library set to one thread (small products on a loaded machine:
+    no thread hand-off). Empty when the source calls no BLAS.
     """
-    return source.replace(_MTIMES_DENSE_DOT, _MTIMES_DENSE_AXPY)
+    if _CLASSIC_BLAS_CALL not in source:
+        return ()
+    pkg = Path(ca.__file__).resolve().parent
+    lib = pkg / _CASADI_OPENBLAS
+    if not lib.exists():
+        raise RuntimeError(f'the generated code calls BLAS, but {lib} does not exist')
+    ctypes.CDLL(str(lib)).openblas_set_num_threads(1)
+    return (f'-L{pkg}', f'-l:{lib.name}', f'-Wl,-rpath,{pkg}')
 
 
 class _Bound:
@@ -507,24 +545,6 @@ def _checked(fn: ca.Function, arr: np.ndarray, nnz: int, name: str) -> memoryvie
     return memoryview(arr.reshape(-1))
 
 
-def _compile_step_functions(config: MpcConfig, plant: PlantParams, functions: list[ca.Function],
-                            residual: ca.Function | None, network: NetworkSpec | None
-                            ) -> tuple[list[ca.Function], bool, float, Path]:
-    """Compile ``[qp_data, *others]`` (see :func:`compile_cached`). The QP data come from the
-    hand-written C of :mod:`t2s_controller.kernels` (same inputs, outputs and numbers as the graph),
-    unless the residual is a CasADi function of unknown architecture: then the graph is compiled.
-    """
-    if residual is not None and network is None:
-        return compile_cached(functions, config.compiler, config.compile_flags)
-    graph, *others = functions
-    stages = stages_function(config, plant)
-    cond = Condensing(n=config.horizon_steps, q_diag=config.q_diag, r_diag=config.r_diag,
-                      u_min=tuple(plant.u_min), u_max=tuple(plant.u_max))
-    extra = qp_data_source(graph, stages, cond, network)
-    return compile_cached([stages, *others], config.compiler, config.compile_flags,
-                          extra_source=extra, load=[graph.name(), *(fn.name() for fn in others)])
-
-
 # ------------------------------------------------------------------------------------------------
 # MPC
 # ------------------------------------------------------------------------------------------------
@@ -532,75 +552,66 @@ class Mpc:
     """Real-time-iteration MPC; build once, call :meth:`solve` every control step.
 
     Args:
-        config: MPC settings.
-        plant: nominal plant parameters (the model's mass, inertia, bounds).
-        reference: callable ``(t0_s, dt_s, n) -> (n, 6)`` full-state reference at ``t0 + k dt``.
+        config: MPC settings (``q_diag`` of nx values, ``r_diag`` of nu values).
+        model: the plant as the MPC sees it (e.g. :func:`t2s_controller.planar.planar_model`).
+        reference: callable ``(t0_s, dt_s, n) -> (n, nx)`` full-state reference at ``t0 + k dt``.
         residual: ``None`` (no residual) or a CasADi function
-            ``(X[6xN], U[2xN], PSI[dxN], theta[n]) -> (R[3xN], J[3x8N])`` with theta shared by stages.
+            ``(X[nx x N], U[nu x N], PSI[d x N], theta[n]) -> (R[nr x N], J[nr x (nx+nu)N])``
+            (``nr = model.n_residual``) with theta shared by stages.
         embedding: callable ``(t (N,)) -> (N, d)``, the time embedding used by ``residual``.
         n_params: length of theta.
-        stage_params: ``None`` (nominal: a_w = 0, mass = plant mass) or a callable
-            ``(tau (N,)) -> (N, 2)`` of [a_w, mass] per stage (the oracle).
-        network: the architecture of ``residual`` when it is the MLP of
-            :func:`~t2s_common.core.residual.casadi_residual_jac_map` (weights in its layout). With
-            ``config.compile``, the residual and its Jacobian then run in the hand-written C of
-            :mod:`t2s_controller.kernels` (the same numbers, several times faster than the graph);
-            ``residual`` still defines the uncompiled path and the cold-start rollout. Without it,
-            a compiled MPC with a residual compiles the residual's graph.
+        stage_params: ``None`` (the model's nominal parameters at every stage) or a callable
+            ``(tau (N,)) -> (N, np)`` of the parameters per stage time (the oracle).
     """
 
-    def __init__(self, config: MpcConfig, plant: PlantParams,
+    def __init__(self, config: MpcConfig, model: MpcModel,
                  reference: Callable[[float, float, int], np.ndarray],
                  residual: ca.Function | None = None,
                  embedding: Callable[[np.ndarray], np.ndarray] | None = None,
                  n_params: int = 0,
-                 stage_params: Callable[[np.ndarray], np.ndarray] | None = None,
-                 network: NetworkSpec | None = None) -> None:
+                 stage_params: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         t_build = time.perf_counter()
         self.config = config
-        self.plant = plant
+        self.model = model
         self._reference = reference
         self._residual = residual
         self._embedding = embedding
         self._stage_params = stage_params
         n = config.horizon_steps
-        self._n = n
+        nx, nu = model.nx, model.nu
+        self._n, self._nx, self._nu = n, nx, nu
         self._dt = config.dt_s
+        if len(config.q_diag) != nx or len(config.r_diag) != nu:
+            raise ValueError(f'Mpc: q_diag needs {nx} values and r_diag {nu} (the model), got '
+                             f'{len(config.q_diag)} and {len(config.r_diag)}')
         if residual is not None and (embedding is None or n_params <= 0):
             raise ValueError('Mpc: a residual needs its time embedding and n_params > 0')
         if residual is not None and residual.size1_in(3) != n_params:
             raise ValueError(f'Mpc: the residual takes {residual.size1_in(3)} weights, '
                              f'n_params is {n_params}')
-        if network is not None and (residual is None or network.n_params != n_params
-                                    or network.embed_dim != residual.size1_in(2)
-                                    or network.n_out != NR):
-            raise ValueError(f'Mpc: network {network} does not match the residual '
-                             f'({n_params} weights)')
-        self._u_min = plant.u_min
-        self._u_max = plant.u_max
-        self._u_safe = np.clip(np.full(NU, plant.hover_thrust_n), self._u_min, self._u_max)
-        nv = NU * n
+        self._u_safe = np.array(model.u_safe)
+        nv = nu * n
         self._tau_offsets = self._dt * np.arange(n + 1)
 
         # Arrays the functions read and write in place (numpy row-major == CasADi column-major of
-        # the transposed shape: xbar (N+1, 6) is CasADi's 6 x (N+1)).
-        self._x0 = np.zeros(NX)
-        self._xbar = np.zeros((n + 1, NX))
-        self._ubar = np.zeros((n, NU))
-        self._p = np.tile([0.0, plant.mass_kg], (n, 1))
-        self._xref = np.zeros((n + 1, NX))
+        # the transposed shape: xbar (N+1, nx) is CasADi's nx x (N+1)).
+        self._x0 = np.zeros(nx)
+        self._xbar = np.zeros((n + 1, nx))
+        self._ubar = np.zeros((n, nu))
+        self._p = np.tile(model.stage_params, (n, 1))
+        self._xref = np.zeros((n + 1, nx))
         self._warm = False
         self._resolvable = False  # a successful solve to re-solve (resolve)
         self._x_pred_last = self._u_plan_last = None
-        sizes = {'h': nv * nv, 'g': nv, 'lbx': nv, 'ubx': nv, 'gmat': NX * (n + 1) * nv,
-                 'phi': NX * (n + 1)}
+        sizes = {'h': nv * nv, 'g': nv, 'lbx': nv, 'ubx': nv, 'gmat': nx * (n + 1) * nv,
+                 'phi': nx * (n + 1)}
         self._qp_data = np.zeros(sum(sizes.values()))  # one block: one finiteness check
         views, offset = {}, 0
         for name, size in sizes.items():
             views[name] = self._qp_data[offset:offset + size]
             offset += size
-        self._gmat_t = views['gmat'].reshape(nv, NX * (n + 1))  # column-major G = row-major G'
-        self._phi = views['phi'].reshape(n + 1, NX)
+        self._gmat_t = views['gmat'].reshape(nv, nx * (n + 1))  # column-major G = row-major G'
+        self._phi = views['phi'].reshape(n + 1, nx)
         self._du = np.zeros(nv)
         args = {'x0': self._x0, 'xbar': self._xbar, 'ubar': self._ubar, 'p': self._p,
                 'xref': self._xref}
@@ -613,13 +624,13 @@ class Mpc:
         else:
             self._psi = self._theta = None
 
-        functions = [qp_data_function(config, plant, residual),
-                     rollout_function(config, plant, residual), update_function(config, plant)]
+        functions = [qp_data_function(config, model, residual),
+                     rollout_function(config, model, residual), update_function(config, model)]
         compiled, hit, compile_s, lib, error = False, False, 0.0, '', ''
         if config.compile:
             try:
-                functions, hit, compile_s, path = _compile_step_functions(
-                    config, plant, functions, residual, network)
+                functions, hit, compile_s, path = compile_cached(
+                    functions, config.compiler, config.compile_flags)
                 compiled, lib = True, str(path)
             except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
                 error = str(exc)
@@ -629,9 +640,9 @@ class Mpc:
         self._f_qp_data = _Bound(self._qp_data_fn, args, views)
         self._f_rollout = _Bound(self._rollout_fn, roll_args, {'xbar': self._xbar})
         # The step's end: x_pred, u_plan (the new iterate) and their shift (the next warm start).
-        self._x_pred, self._x_next = np.zeros((n + 1, NX)), np.zeros((n + 1, NX))
-        self._u_plan, self._u_next = np.zeros((n, NU)), np.zeros((n, NU))
-        self._gdu = np.zeros(NX * (n + 1))
+        self._x_pred, self._x_next = np.zeros((n + 1, nx)), np.zeros((n + 1, nx))
+        self._u_plan, self._u_next = np.zeros((n, nu)), np.zeros((n, nu))
+        self._gdu = np.zeros(nx * (n + 1))
         self._f_update = _Bound(update_fn, {'xbar': self._xbar, 'ubar': self._ubar,
                                             'phi': self._phi, 'gdu': self._gdu, 'du': self._du},
                                 {'x_pred': self._x_pred, 'u_plan': self._u_plan,
@@ -648,7 +659,7 @@ class Mpc:
     # ----------------------------------------------------------------------------------------
     @property
     def safe_command(self) -> np.ndarray:
-        """Command published when a solve fails: hover thrust on both sides, shape (2,)."""
+        """Command published when a solve fails (the model's ``u_safe``), shape (nu,)."""
         return self._u_safe.copy()
 
     @property
@@ -684,10 +695,10 @@ class Mpc:
 
     # ----------------------------------------------------------------------------------------
     def solve(self, x0: np.ndarray, t_s: float) -> MpcResult:
-        """One RTI step from state ``x0`` (6,) at time ``t_s`` (s); returns the command to apply."""
+        """One RTI step from state ``x0`` (nx,) at time ``t_s`` (s); returns the command to apply."""
         t_start = time.perf_counter()
         n, dt = self._n, self._dt
-        self._x0[:] = np.asarray(x0, dtype=float).reshape(NX)
+        self._x0[:] = np.asarray(x0, dtype=float).reshape(self._nx)
         tau = t_s + self._tau_offsets
         self._xref[:] = self._reference(t_s, dt, n + 1)
         if self._stage_params is not None:
@@ -730,7 +741,7 @@ class Mpc:
         if status != STATUS_OK:
             self.reset()
             u = self.safe_command
-            x_pred = np.full((n + 1, NX), np.nan)
+            x_pred = np.full((n + 1, self._nx), np.nan)
             u_plan = np.tile(u, (n, 1))
         else:
             x_pred = self._xbar.copy()

@@ -312,16 +312,28 @@ def _inputs(spec: NetworkSpec, kind: str, n: int = 1):
     return x, u, psi, theta, z0
 
 
+#: CasADi BLAS plugin of the network's dense products: 'classic' is the OpenBLAS that CasADi ships
+#: (in the virtual machine and in generated C, linked by :func:`t2s_controller.mpc.compile_cached`),
+#: about 3x faster than the reference triple loop for the batched stages. Its kernels (CORE2 build,
+#: no FMA) sum every product in the reference loop's order: the same numbers.
+BLAS = 'classic'
+
+
+def _mm(a, b):
+    """``a @ b`` with the :data:`BLAS` plugin (MX; SX ignores it)."""
+    return ca.mtimes(a, b, BLAS)
+
+
 def _forward(layers, z0, n: int = 1):
     """Residual (n_out x n) and the hidden pre-activations (h_k x n) of a batch of columns ``z0``."""
     pre = []
     z = z0
     for w, b in layers[:-1]:
-        a = ca.mtimes(w, z) + (b if n == 1 else ca.repmat(b, 1, n))
+        a = _mm(w, z) + (b if n == 1 else ca.repmat(b, 1, n))
         pre.append(a)
         z = ca.fmax(a, 0)
     w, b = layers[-1]
-    r = ca.mtimes(w, z) + (b if n == 1 else ca.repmat(b, 1, n))
+    r = _mm(w, z) + (b if n == 1 else ca.repmat(b, 1, n))
     return r, pre
 
 
@@ -333,7 +345,7 @@ def _jacobian_xu(layers, pre):
         d = pre[k] > 0                               # relu'(a_k) as 0/1, (h_k x 1)
         g = g * ca.repmat(d.T, n_rows, 1)            # G D_k
         w = layers[k][0]
-        g = ca.mtimes(g, w[:, :N_XU] if k == 0 else w)
+        g = _mm(g, w[:, :N_XU] if k == 0 else w)
     return g
 
 
@@ -373,7 +385,7 @@ def _batched_jac(spec: NetworkSpec, kind: str, n: int) -> ca.Function:
         d_t = (pre[k] > 0).T                                # (n x h_k), row = stage
         g = g * d_t[rows, :]
         w = layers[k][0]
-        g = ca.mtimes(g, w[:, :N_XU] if k == 0 else w)      # (n_out n x ...)
+        g = _mm(g, w[:, :N_XU] if k == 0 else w)      # (n_out n x ...)
     # g is vertcat(J_0..J_{n-1}) (n_out n x 8); reorder to horzcat(J_0..J_{n-1}) (n_out x 8n).
     g = ca.reshape(g, n_out, N_XU * n)                      # column j = stage (j % n), input (j // n)
     perm = [stage + n * col for stage in range(n) for col in range(N_XU)]
