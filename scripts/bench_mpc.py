@@ -1,19 +1,26 @@
 #!/usr/bin/env python3
-"""Benchmark of the MPC step (issue 6, target 1): the real-time-iteration step with the t2s residual
-and with the nominal model in a closed loop, against a naive nlpsol/IPOPT formulation.
+"""Benchmark of the MPC step: the real-time-iteration step with the t2s residual and with the
+nominal model in a closed loop, against the same problem built with do-mpc.
 
 * Closed loop: the PyBullet plant, the method's :class:`~t2s_controller.controller.Controller` and,
-  for t2s, the :class:`~t2s_learner.learner.Learner` on its schedule (a fast update every 10 steps,
-  a slow one every 25), exactly as in the reference loop. Timed per step: ``Controller.solve``
-  (apply the queued weights + one RTI step), wall clock.
+  for t2s, the :class:`~t2s_learner.learner.Learner` on its schedule, exactly as in the reference
+  loop. Timed per step: ``Controller.solve`` (apply the queued weights + one RTI step), wall clock.
 * Build: the MPC built in an empty cache (code generation + C compiler), then again (cached
-  library), and the first call (cold start: rollout + ``init_iterations`` Gauss-Newton steps).
-* Naive: the same OCP (multiple shooting, RK4, the residual network in every stage with theta as a
-  parameter) as an NLP solved to convergence by IPOPT with the exact Hessian through the network.
+  library), and uncompiled.
+* do-mpc (``pip install --no-deps do-mpc==5.1.2 scipy pandas``; skipped with a message if it is
+  missing): the same optimal control problem - horizon, weights, input bounds, the RK4 interval as
+  a discrete-time model, nominal or nominal + the residual network as CasADi expressions with its
+  weights as a parameter and the time embedding and reference as time-varying parameters - built
+  with ``do_mpc.controller.MPC`` and solved to convergence by its default IPOPT. Timed:
+  ``MPC.make_step`` at states of the closed loop (steps 0, 10, 50, N/2, N-2): once from do-mpc's
+  initial guess (the state everywhere, hover thrust: ``cold``), and once at the next step's state
+  from its own previous solution (``warm``, how do-mpc runs in a loop). ``speedup_vs_do_mpc`` is
+  do-mpc's warm median over the RTI step's median.
 
 Prints a summary, and with ``--json`` one JSON line (last line):
-``{"residual": {"median_ms", "p99_ms", ...}, "nominal": {...}, "naive": {"median_ms", ...},
-"speedup_vs_naive", "build": {...}, "machine": {...}}``.
+``{"residual": {"median_ms", "p99_ms", ...}, "nominal": {...}, "do_mpc": {"residual": {...},
+"nominal": {...}} (or {"skipped": reason}), "speedup_vs_do_mpc": {"residual", "nominal"},
+"build": {...}, "machine": {...}}``.
 """
 from __future__ import annotations
 
@@ -25,15 +32,15 @@ import time
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
-import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 from t2s_common.core.disturbance import Disturbance, make_disturbance_config  # noqa: E402
 from t2s_common.core.methods import MethodConfig, load_method  # noqa: E402
-from t2s_common.core.model import NU, NX, PlantParams, as_transmitted  # noqa: E402
-from t2s_common.core.residual import casadi_residual, time_embedding_batch  # noqa: E402
+from t2s_common.core.model import PlantParams, as_transmitted  # noqa: E402
+from t2s_common.core.residual import casadi_residual, time_embedding  # noqa: E402
 from t2s_controller.controller import Controller  # noqa: E402
 from t2s_controller.mpc import CACHE_ENV, MpcConfig, stage_step  # noqa: E402
+from t2s_controller.planar import planar_model  # noqa: E402
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -43,7 +50,7 @@ from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 def closed_loop(method: MethodConfig, steps: int, seed: int, task: str = 'stabilization',
                 disturbance: str = 'periodic', snapshot_steps: tuple[int, ...] = ()) -> dict:
     """Run ``steps`` closed-loop steps; returns per-step controller times (wall and CPU), the first
-    call, and at ``snapshot_steps`` the state, time, weights and RTI command (for the naive solver).
+    call, and at ``snapshot_steps`` the state, time, weights and RTI command (for do-mpc).
     """
     plant = PlantParams()
     dt_s = 0.02
@@ -128,65 +135,110 @@ def build_times(method: MethodConfig) -> dict:
     return out
 
 
-def naive_solver(method: MethodConfig, config: MpcConfig, plant: PlantParams, kind: str = 'SX'):
-    """nlpsol/IPOPT on the full multiple-shooting OCP with the exact Hessian through the network.
+#: How to install do-mpc for this benchmark without touching the pinned packages.
+DO_MPC_INSTALL = 'pip install --no-deps do-mpc==5.1.2 scipy pandas'
 
-    ``kind`` 'SX': everything expanded into scalar expressions (the textbook formulation);
-    'MX': the network kept as matrix operations.
 
-    Returns ``solve(x0, t_s, theta, xref) -> (u0, stats)``.
+def do_mpc_controller(method: MethodConfig, config: MpcConfig, plant: PlantParams, reference):
+    """The MPC problem of :class:`~t2s_controller.mpc.Mpc` built with do-mpc.
+
+    Discrete-time model ``x+ = F(x, u)`` (the MPC's RK4 interval, nominal stage parameters), with
+    the residual network (SX expressions of :func:`~t2s_common.core.residual.casadi_residual`)
+    for a learning method: weights ``theta`` a parameter (one scenario), the time embedding and the
+    reference time-varying parameters. Stage cost ``|x - xref|_Q^2 + |u|_R^2``, terminal cost
+    ``|x_N - xref_N|_Q^2``, input bounds; do-mpc's default IPOPT, output suppressed.
+
+    Returns ``solve(x, t_s, theta, cold) -> (u0, stats)`` or raises ``ImportError``.
     """
-    spec = method.network
-    n, dt = config.horizon_steps, config.dt_s
-    sym = {'SX': ca.SX, 'MX': ca.MX}[kind]
-    res = casadi_residual(spec, kind)
-    step = stage_step(plant, dt)
-    xs = sym.sym('X', NX, n + 1)
-    us = sym.sym('U', NU, n)
-    x0 = sym.sym('x0', NX)
-    theta = sym.sym('theta', spec.n_params)
-    psi = sym.sym('psi', spec.embed_dim, n)
-    xref = sym.sym('xref', NX, n + 1)
-    p_stage = ca.DM([0.0, plant.mass_kg])
-    q, r = ca.diag(ca.DM(config.q_diag)), ca.diag(ca.DM(config.r_diag))
-    cost = 0
-    g = [xs[:, 0] - x0]
-    for k in range(n):
-        e = xs[:, k] - xref[:, k]
-        cost += ca.mtimes([e.T, q, e]) + ca.mtimes([us[:, k].T, r, us[:, k]])
-        r_k = res(xs[:, k], us[:, k], psi[:, k], theta)
-        g.append(step(xs[:, k], us[:, k], p_stage, r_k) - xs[:, k + 1])
-    e = xs[:, n] - xref[:, n]
-    cost += ca.mtimes([e.T, q, e])
-    w = ca.vertcat(ca.vec(xs), ca.vec(us))
-    par = ca.vertcat(x0, theta, ca.vec(psi), ca.vec(xref))
-    solver = ca.nlpsol('naive', 'ipopt', {'x': w, 'p': par, 'f': cost, 'g': ca.vertcat(*g)},
-                       {'ipopt.print_level': 0, 'print_time': False, 'ipopt.sb': 'yes',
-                        'ipopt.hessian_approximation': 'exact'})
-    nx_w = NX * (n + 1)
-    lbw = np.concatenate([np.full(nx_w, -np.inf), np.tile(plant.u_min, n)])
-    ubw = np.concatenate([np.full(nx_w, np.inf), np.tile(plant.u_max, n)])
+    import do_mpc
 
-    def solve(x_now: np.ndarray, t_s: float, theta_now: np.ndarray, ref: np.ndarray):
-        tau = t_s + dt * np.arange(n)
-        psi_now = time_embedding_batch(tau, spec.embed_dim).T
-        w0 = np.concatenate([np.tile(x_now, n + 1), np.full(NU * n, plant.hover_thrust_n)])
-        p_now = np.concatenate([x_now, theta_now, psi_now.ravel(order='F'), ref.T.ravel(order='F')])
-        sol = solver(x0=w0, p=p_now, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
-        st = solver.stats()
-        return np.array(sol['x']).ravel()[nx_w:nx_w + NU], st
+    spec = method.network
+    model_mpc = planar_model(plant)
+    nx, nu = model_mpc.nx, model_mpc.nu
+    n, dt = config.horizon_steps, config.dt_s
+    model = do_mpc.model.Model('discrete')
+    x = model.set_variable('_x', 'x', shape=(nx, 1))
+    u = model.set_variable('_u', 'u', shape=(nu, 1))
+    xref = model.set_variable('_tvp', 'xref', shape=(nx, 1))
+    if spec is not None:
+        psi = model.set_variable('_tvp', 'psi', shape=(spec.embed_dim, 1))
+        theta = model.set_variable('_p', 'theta', shape=(spec.n_params, 1))
+        r = casadi_residual(spec, 'SX')(x[:, 0], u[:, 0], psi, theta)
+    else:
+        r = np.zeros(model_mpc.n_residual)
+    model.set_rhs('x', stage_step(model_mpc, dt)(x, u, model_mpc.stage_params, r))
+    model.setup()
+    mpc = do_mpc.controller.MPC(model)
+    mpc.set_param(n_horizon=n, t_step=dt, store_full_solution=False)
+    mpc.settings.supress_ipopt_output()
+    q, rr = np.diag(config.q_diag), np.diag(config.r_diag)
+    e = x - xref
+    mpc.set_objective(mterm=e.T @ q @ e, lterm=e.T @ q @ e + u.T @ rr @ u)
+    mpc.bounds['lower', '_u', 'u'] = model_mpc.u_min
+    mpc.bounds['upper', '_u', 'u'] = model_mpc.u_max
+    now = {'t_s': 0.0, 'theta': np.zeros(spec.n_params if spec is not None else 0)}
+    tvp = mpc.get_tvp_template()
+
+    def tvp_fun(_t):
+        ref = reference(now['t_s'], dt, n + 1)
+        for k in range(n + 1):
+            tvp['_tvp', k, 'xref'] = ref[k]
+            if spec is not None:
+                tvp['_tvp', k, 'psi'] = time_embedding(now['t_s'] + k * dt, spec.embed_dim)
+        return tvp
+
+    mpc.set_tvp_fun(tvp_fun)
+    if spec is not None:
+        p_template = mpc.get_p_template(1)
+
+        def p_fun(_t):
+            p_template['_p', 0] = now['theta']
+            return p_template
+
+        mpc.set_p_fun(p_fun)
+    mpc.setup()
+
+    def solve(x_now: np.ndarray, t_s: float, theta_now: np.ndarray, cold: bool):
+        now['t_s'], now['theta'] = t_s, theta_now
+        if cold:
+            mpc.x0 = x_now
+            mpc.u0 = model_mpc.u_safe
+            mpc.set_initial_guess()
+        u0 = mpc.make_step(x_now).ravel()
+        return u0, mpc.solver_stats
 
     return solve
+
+
+def time_do_mpc(method: MethodConfig, loop: dict, config: MpcConfig, reference) -> dict:
+    """do-mpc's ``make_step`` at the loop's snapshot pairs (cold at step k, warm at k + 1)."""
+    t0 = time.perf_counter()
+    solve = do_mpc_controller(method, config, PlantParams(), reference)
+    build_s = time.perf_counter() - t0
+    snaps = {s_['step']: s_ for s_ in loop['snapshots']}
+    solves = []
+    for k in sorted(snaps):
+        if k + 1 not in snaps or k - 1 in snaps:
+            continue
+        for step, cold in ((k, True), (k + 1, False)):
+            s_ = snaps[step]
+            t0 = time.perf_counter()
+            u0, st = solve(s_['x'], s_['t_s'], s_['theta'], cold)
+            solves.append({'step': step, 'cold': cold, 'ms': (time.perf_counter() - t0) * 1e3,
+                           'iterations': int(st.get('iter_count', -1)),
+                           'status': str(st.get('return_status', '')), 'u0_do_mpc': u0.tolist(),
+                           'u0_rti': s_['u_rti'].tolist()})
+    out = {'build_s': build_s, 'solves': solves}
+    for label, cold in (('cold', True), ('warm', False)):
+        out[label] = stats_ms(np.array([s_['ms'] for s_ in solves if s_['cold'] == cold]))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument('--steps', type=int, default=1000, help='closed-loop steps per method (>= 1000)')
     ap.add_argument('--seed', type=int, default=42)
-    ap.add_argument('--naive-solves', type=int, default=5,
-                    help='IPOPT solves to time (closed-loop states at steps 0, 10, 50, N/2, N-1)')
-    ap.add_argument('--naive-kind', default='SX', choices=('SX', 'MX'),
-                    help='symbols of the naive NLP (SX: fully expanded, the textbook way)')
+    ap.add_argument('--no-do-mpc', action='store_true', help='skip the do-mpc comparison')
     ap.add_argument('--no-build', action='store_true', help='skip the empty-cache build timing')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)
@@ -197,10 +249,10 @@ def main(argv: list[str] | None = None) -> int:
         out['build'] = {'t2s': build_times(t2s), 'nominal': build_times(nominal)}
 
     loops = {}
-    snap = tuple(sorted({0, 10, 50, args.steps // 2, args.steps - 1}))
+    snap = tuple(sorted({k for s_ in (0, 10, 50, args.steps // 2, args.steps - 2)
+                         for k in (s_, s_ + 1) if 0 <= k < args.steps}))
     for name, method in (('residual', t2s), ('nominal', nominal)):
-        loop = closed_loop(method, args.steps, args.seed,
-                           snapshot_steps=snap if name == 'residual' else ())
+        loop = closed_loop(method, args.steps, args.seed, snapshot_steps=snap)
         loops[name] = loop
         out[name] = {**stats_ms(loop['wall_ms']), 'cpu': stats_ms(loop['cpu_ms']),
                      'mpc_only': stats_ms(loop['mpc_ms']),
@@ -208,35 +260,38 @@ def main(argv: list[str] | None = None) -> int:
                      'updates_applied': loop['updates_applied'],
                      'compiled': loop['controller'].mpc.build_info.compiled}
 
-    # Naive: the same OCP at states of the residual closed loop (the transient at the start and the
-    # later hover), with the weights in use there, each solved from a cold initial guess.
-    ctrl = loops['residual']['controller']
-    cfg = ctrl.mpc.config
-    t0 = time.perf_counter()
-    solve = naive_solver(t2s, cfg, PlantParams(), args.naive_kind)
-    naive_build_s = time.perf_counter() - t0
-    solves = []
-    for snapshot in loops['residual']['snapshots'][:max(1, args.naive_solves)]:
-        ref = ctrl.reference.horizon(snapshot['t_s'], cfg.dt_s, cfg.horizon_steps + 1)
-        t0 = time.perf_counter()
-        u0, st = solve(snapshot['x'], snapshot['t_s'], snapshot['theta'], ref)
-        solves.append({'step': snapshot['step'], 'ms': (time.perf_counter() - t0) * 1e3,
-                       'iterations': int(st.get('iter_count', -1)),
-                       'status': str(st.get('return_status', '')), 'u0_naive': u0.tolist(),
-                       'u0_rti': snapshot['u_rti'].tolist()})
-    out['naive'] = {**stats_ms(np.array([s_['ms'] for s_ in solves])), 'kind': args.naive_kind,
-                    'build_s': naive_build_s, 'solves': solves}
-    out['speedup_vs_naive'] = out['naive']['median_ms'] / out['residual']['median_ms']
+    # do-mpc: the same problem at states of each closed loop (the transient at the start and the
+    # later hover), with the weights in use there.
+    out['do_mpc'] = {}
+    try:
+        import do_mpc  # noqa: F401
+    except ImportError:
+        reason = f'do-mpc is not installed ({DO_MPC_INSTALL})'
+        out['do_mpc'] = {'skipped': reason}
+        print(f'do-mpc comparison skipped: {reason}')
+    if args.no_do_mpc:
+        out['do_mpc'] = {'skipped': '--no-do-mpc'}
+    if 'skipped' not in out['do_mpc']:
+        out['speedup_vs_do_mpc'] = {}
+        for name, method in (('residual', t2s), ('nominal', nominal)):
+            ctrl = loops[name]['controller']
+            d = time_do_mpc(method, loops[name], ctrl.mpc.config, ctrl.reference.horizon)
+            out['do_mpc'][name] = d
+            out['speedup_vs_do_mpc'][name] = d['warm']['median_ms'] / out[name]['median_ms']
 
-    r, nm, nv = out['residual'], out['nominal'], out['naive']
+    r, nm = out['residual'], out['nominal']
     print(f"residual (t2s, {r['n']} steps, {r['updates_applied']} updates applied): median "
           f"{r['median_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, first call {r['first_call_ms']:.1f} ms")
     print(f"nominal: median {nm['median_ms']:.3f} ms, p99 {nm['p99_ms']:.3f} ms, first call "
           f"{nm['first_call_ms']:.1f} ms")
-    print(f"naive nlpsol/IPOPT ({nv['kind']}, exact Hessian, built in {nv['build_s']:.1f} s): median "
-          f"{nv['median_ms']:.0f} ms over steps {[s_['step'] for s_ in nv['solves']]} (ms "
-          f"{[round(s_['ms']) for s_ in nv['solves']]}, iterations "
-          f"{[s_['iterations'] for s_ in nv['solves']]}) -> speedup {out['speedup_vs_naive']:.0f}x")
+    for name, d in out['do_mpc'].items():
+        if name == 'skipped':
+            continue
+        print(f"do-mpc {name} (MPC.make_step, IPOPT to convergence, built in {d['build_s']:.1f} s): "
+              f"warm median {d['warm']['median_ms']:.1f} ms, cold median "
+              f"{d['cold']['median_ms']:.1f} ms at steps {[s_['step'] for s_ in d['solves']]} "
+              f"(iterations {[s_['iterations'] for s_ in d['solves']]}) -> speedup "
+              f"{out['speedup_vs_do_mpc'][name]:.0f}x")
     print(f"CPU time per step (excludes preemption by other load): residual median "
           f"{r['cpu']['median_ms']:.3f} ms p99 {r['cpu']['p99_ms']:.3f} ms; nominal median "
           f"{nm['cpu']['median_ms']:.3f} ms p99 {nm['cpu']['p99_ms']:.3f} ms")

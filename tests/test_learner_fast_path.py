@@ -1,7 +1,9 @@
-"""The learner's closed-form output-layer gradient changes the cost of an update, never its numbers.
+"""The learner's fast path changes the cost of an update, never its numbers.
 
+* :class:`~t2s_learner.learner.Adam` (torch's functional Adam, fused kernel) gives parameters
+  bit-identical to ``torch.optim.Adam(fused=True)``, on a full MLP with autograd gradients.
 * :func:`~t2s_learner.learner._output_layer_grads` is bit-identical to autograd's gradient, and so
-  are the parameters after many ``torch.optim.Adam`` steps that keep the moment estimates.
+  are the parameters after many Adam steps that keep the moment estimates.
 * A whole :class:`~t2s_learner.learner.Learner` replay is bit-identical with and without it (t2s:
   fast and slow schedules).
 
@@ -15,7 +17,7 @@ import torch
 
 from t2s_common.core.methods import load_method
 from t2s_common.core.model import PlantParams
-from t2s_learner.learner import Learner, LearnerConfig, _loss, _output_layer_grads
+from t2s_learner.learner import Adam, Learner, LearnerConfig, _loss, _output_layer_grads
 
 
 @pytest.fixture(autouse=True)
@@ -38,7 +40,7 @@ def test_closed_form_grads_match_autograd_through_many_adam_steps():
     ours = torch.nn.Linear(64, 3)
     ref = torch.nn.Linear(64, 3)
     ref.load_state_dict(ours.state_dict())
-    opt = torch.optim.Adam([ours.weight, ours.bias], lr=3e-3, fused=True)
+    opt = Adam([ours.weight, ours.bias], lr=3e-3)
     ref_opt = torch.optim.Adam(ref.parameters(), lr=3e-3, fused=True)
     gen = torch.Generator().manual_seed(1)
     for update in range(60):
@@ -46,8 +48,7 @@ def test_closed_form_grads_match_autograd_through_many_adam_steps():
         inv = torch.tensor(1.0 / 32, dtype=torch.float32)
         for it in range(20):
             grads, loss = _output_layer_grads(ours, h, target, inv)
-            ours.weight.grad, ours.bias.grad = grads
-            opt.step()
+            opt.step(grads)
             ref_opt.zero_grad(set_to_none=True)
             ref_loss = _loss(ref(h), target)
             ref_loss.backward()
@@ -57,6 +58,27 @@ def test_closed_form_grads_match_autograd_through_many_adam_steps():
             ref_opt.step()
         assert torch.equal(ours.weight, ref.weight) and torch.equal(ours.bias, ref.bias), update
     assert not torch.equal(ours.weight, torch.nn.Linear(64, 3).weight)  # it did train
+
+
+def test_adam_on_a_full_mlp_matches_torch_adam():
+    def mlp():
+        torch.manual_seed(5)
+        return torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.ReLU(), torch.nn.Linear(16, 3))
+
+    ours, ref = mlp(), mlp()
+    opt = Adam(list(ours.parameters()), lr=1e-3)
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-3, fused=True)
+    gen = torch.Generator().manual_seed(2)
+    for _ in range(40):
+        x, target = _data(gen, 128, 8, 3)
+        for _ in range(5):
+            opt.step(list(torch.autograd.grad(_loss(ours(x), target), opt.params)))
+            ref_opt.zero_grad(set_to_none=True)
+            _loss(ref(x), target).backward()
+            ref_opt.step()
+    for a, b in zip(ours.parameters(), ref.parameters()):
+        assert torch.equal(a, b)
+    assert not torch.equal(ours[0].weight, mlp()[0].weight)  # it did train
 
 
 def _replay(method_name: str, closed_form: bool, steps: int = 260) -> tuple[np.ndarray, list]:

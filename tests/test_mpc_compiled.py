@@ -325,3 +325,16 @@ def test_weights_of_the_wrong_length_for_the_model_are_rejected():
         Mpc(MpcConfig(horizon_steps=5, horizon_s=0.25), MODEL,
             Reference('stabilization', 20.0).horizon,
             residual=casadi_residual_jac_map(T2S, 4), embedding=lambda t: t, n_params=T2S.n_params)
+
+
+def test_a_model_with_inconsistent_sizes_is_rejected():
+    x, u, p, r = (ca.SX.sym(name, size) for name, size in (('x', 3), ('u', 1), ('p', 1), ('r', 2)))
+    f = ca.Function('f', [x, u, p, r], [x + u + p[0] + r[0]])
+    ok = {'u_min': [-1.0], 'u_max': [1.0], 'u_safe': [0.0], 'stage_params': [0.0]}
+    assert MpcModel(dynamics=f, **ok).nx == 3
+    for field, value in (('u_min', [-1.0, -1.0]), ('u_safe', [2.0]), ('stage_params', [0.0, 1.0]),
+                         ('u_max', [np.nan])):
+        with pytest.raises(ValueError):
+            MpcModel(dynamics=f, **{**ok, field: value})
+    with pytest.raises(ValueError, match='dynamics'):
+        MpcModel(dynamics=ca.Function('g', [x, u, p, r], [ca.vertcat(x, u)]), **ok)

@@ -20,7 +20,8 @@ Implementation: linearisation and condensing are one CasADi graph (:func:`qp_dat
 inputs x0, xbar, ubar, p, xref [, psi, theta]; outputs the QP's H, g, bounds and the affine map
 ``dX = phi + G du`` that recovers the states). The Hessian is condensed by the backward recursion
 ``P_k = Q + A_k^T P_{k+1} A_k`` (``H_ij = G_{j+1,i}^T P_{j+1} B_j``), the gradient by the adjoint
-``lambda_k = Q e_k + A_k^T lambda_{k+1}``. With the cold-start rollout and :func:`update_function`
+``lambda_k = Q e_k + A_k^T lambda_{k+1}``. The residual network's dense products use CasADi's
+'classic' BLAS plugin (:data:`t2s_common.core.residual.BLAS`). With the cold-start rollout and :func:`update_function`
 (apply the QP's step, clip, shift the warm start) it is turned into C by CasADi's code generator,
 compiled into one shared library cached under :func:`cache_dir` (keyed by a hash of the generated
 source and the compiler command) and loaded with ``casadi.external``; if compiling fails the

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch.optim.adam import adam as functional_adam
 
 from t2s_common.core.methods import MethodConfig, UpdateSchedule
 from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams, StateIdx, accelerations, rk4_step
@@ -241,20 +242,33 @@ def _loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).square().sum(dim=1).mean()
 
 
-def _adam(params: list[torch.Tensor], lr: float) -> torch.optim.Adam:
-    """torch's Adam (defaults: betas (0.9, 0.999), eps 1e-8, no weight decay) with its fused CPU
-    kernel: one kernel per step for all tensors, deterministic on CPU (faster here than
-    ``foreach``, see scripts/bench_update.py).
+class Adam:
+    """Adam with torch's defaults (betas (0.9, 0.999), eps 1e-8, no weight decay) through torch's
+    functional optimizer API (:func:`torch.optim.adam.adam`, fused CPU kernel), holding its state.
+
+    The same kernel on the same state as ``torch.optim.Adam(params, lr, fused=True)``, so the same
+    parameters bit for bit (tests/test_learner_fast_path.py), without that class's per-step Python
+    work (profiler record, parameter grouping, grad-mode switch): about 30 us a step against 86 us
+    here, which over the 20 steps of a fast update is most of its cost.
     """
-    return torch.optim.Adam(params, lr=lr, fused=True)
 
+    BETAS = (0.9, 0.999)
+    EPS = 1e-8
 
-def _adam_step(optimizer: torch.optim.Adam, params: list[torch.Tensor],
-               grads: list[torch.Tensor]) -> None:
-    """One step of ``optimizer`` with ``grads`` (one per parameter, same shapes)."""
-    for p, g in zip(params, grads):
-        p.grad = g
-    optimizer.step()
+    def __init__(self, params: list[torch.Tensor], lr: float) -> None:
+        self.params = list(params)
+        self.lr = float(lr)
+        self.exp_avg = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p, memory_format=torch.preserve_format)
+                           for p in self.params]
+        self.steps = [torch.zeros((), dtype=torch.float32) for _ in self.params]
+
+    def step(self, grads: list[torch.Tensor]) -> None:
+        """One Adam step with ``grads`` (one per parameter, same shapes), in place."""
+        with torch.no_grad():
+            functional_adam(self.params, grads, self.exp_avg, self.exp_avg_sq, [], self.steps,
+                            fused=True, amsgrad=False, beta1=self.BETAS[0], beta2=self.BETAS[1],
+                            lr=self.lr, weight_decay=0.0, eps=self.EPS, maximize=False)
 
 
 def _output_layer_grads(layer: torch.nn.Linear, h: torch.Tensor, target: torch.Tensor,
@@ -296,19 +310,18 @@ class Learner:
                                          generator=self._torch_gen)
         named = dict(self._module.named_parameters())
         self._schedule_names: list[set[str]] = []
-        self._params: list[list[torch.Tensor]] = []
-        self._optimizers: list[torch.optim.Adam] = []
+        self._optimizers: list[Adam] = []
         for schedule in self._method.schedules:
             names = [n for s in schedule.sets for n in self._spec.set_names(s)]
             self._schedule_names.append(set(names))
-            self._params.append([named[n] for n in names])
-            self._optimizers.append(_adam(self._params[-1], schedule.lr))
+            self._optimizers.append(Adam([named[n] for n in names], lr=schedule.lr))
         last = f'layer{self._spec.n_layers}'
         #: Per schedule: it trains exactly the output layer (weight, bias), so its gradient has a
         #: closed form (:func:`_output_layer_grads`).
         output_layer = [named[f'{last}.weight'], named[f'{last}.bias']]
-        self._closed_form = [len(params) == 2 and all(a is b for a, b in zip(params, output_layer))
-                             for params in self._params]
+        self._closed_form = [len(opt.params) == 2
+                             and all(a is b for a, b in zip(opt.params, output_layer))
+                             for opt in self._optimizers]
         self._versions = {s: 0 for s in SET_NAMES}
         if config.normalize_inputs:
             self._in_offset, self._in_scale = input_normalisation(self._plant, self._spec.input_dim)
@@ -422,7 +435,7 @@ class Learner:
             batch = self._buffer.sample_uniform(schedule.batch_size, self._rng, schedule.recent_fraction)
         inp = self._input(batch.x, batch.u, batch.t_s)
         target = torch.from_numpy(batch.target.astype(np.float32))
-        optimizer, params = self._optimizers[k], self._params[k]
+        optimizer = self._optimizers[k]
         loss_before = math.nan
         model: torch.nn.Module = self._module
         if self._closed_form[k]:
@@ -436,7 +449,7 @@ class Learner:
                 grads, loss = _output_layer_grads(model, inp, target, inv_batch)
                 if it == 0:
                     loss_before = float(loss)
-                _adam_step(optimizer, params, grads)
+                optimizer.step(grads)
         else:
             trained = self._schedule_names[k]
             for name, p in self._module.named_parameters():
@@ -449,7 +462,7 @@ class Learner:
                 loss = _loss(model(inp), target)
                 if it == 0:
                     loss_before = float(loss.detach())
-                _adam_step(optimizer, params, list(torch.autograd.grad(loss, params)))
+                optimizer.step(list(torch.autograd.grad(loss, optimizer.params)))
             for p in self._module.parameters():
                 p.requires_grad_(True)
         with torch.no_grad():

@@ -15,7 +15,9 @@ before the process imports NumPy or torch, so it is for child processes, or for 
 It costs speed (generic kernels, one thread), so the nodes do not use it. The golden closed-loop
 test (``tests/test_mpc.py``) computes its figures under it. Checked here: bit-identical results
 natively on an AMD EPYC (AVX2) and under ``qemu-x86_64 -cpu Skylake-Server`` (Intel, AVX2).
-Still machine-dependent, and left alone: glibc's ``sin``/``exp`` pick their FMA variant on CPUs
+The MPC's network products run in the OpenBLAS that CasADi ships, a CORE2 build (no runtime
+dispatch, no FMA): the same code on every machine without a variable. Still machine-dependent, and
+left alone: glibc's ``sin``/``exp`` pick their FMA variant on CPUs
 with FMA (every x86-64 CPU since 2013), and an older CPU gets other last bits.
 """
 from __future__ import annotations
