@@ -147,15 +147,11 @@ def test_library_is_cached_per_problem(tmp_path, monkeypatch):
     assert second.build_info.cache_hit and second.build_info.compile_s == 0.0
     assert second.build_info.library == first.build_info.library
     assert [p.name for p in tmp_path.iterdir()] == [os.path.basename(first.build_info.library)]
-    # Another horizon, other weights or another plant is another library.
-    others = [Mpc(MpcConfig(horizon_steps=5, horizon_s=0.25), MODEL,
-                  Reference('stabilization', 20.0).horizon),
-              Mpc(MpcConfig(horizon_steps=4, horizon_s=0.2, q_diag=(1.0,) * 6), MODEL,
-                  Reference('stabilization', 20.0).horizon),
-              Mpc(config, planar_model(PlantParams(iyy_kgm2=2e-5)),
-                  Reference('stabilization', 20.0).horizon)]
-    libraries = {first.build_info.library, *(m.build_info.library for m in others)}
-    assert len(libraries) == 4 and not any(m.build_info.cache_hit for m in others)
+    # Another plant is another library (its constants are in the generated code).
+    other = Mpc(config, planar_model(PlantParams(iyy_kgm2=2e-5)),
+                Reference('stabilization', 20.0).horizon)
+    assert other.build_info.library != first.build_info.library
+    assert not other.build_info.cache_hit
 
 
 def test_a_weight_update_copies_numbers_into_the_compiled_step():
