@@ -1,14 +1,13 @@
-"""The learner's fast path (issue 6, target 2) changes the cost of an update, never its numbers.
+"""The learner's fast path changes the cost of an update, never its numbers.
 
-* :class:`~t2s_learner.learner.FusedAdam` (torch's fused Adam kernel called directly) gives
-  parameters bit-identical to ``torch.optim.Adam(fused=True)``, on the output layer and on a full
-  MLP with autograd gradients, over many updates that keep the moment estimates.
-* The closed-form output-layer gradient (:func:`~t2s_learner.learner._output_layer_grads`) is
-  bit-identical to autograd's, and so is a whole :class:`~t2s_learner.learner.Learner` replay with
-  and without it (t2s: fast and slow schedules).
+* :class:`~t2s_learner.learner.Adam` (torch's functional Adam, fused kernel) gives parameters
+  bit-identical to ``torch.optim.Adam(fused=True)``, on a full MLP with autograd gradients.
+* :func:`~t2s_learner.learner._output_layer_grads` is bit-identical to autograd's gradient, and so
+  are the parameters after many Adam steps that keep the moment estimates.
+* A whole :class:`~t2s_learner.learner.Learner` replay is bit-identical with and without it (t2s:
+  fast and slow schedules).
 
-Bit-identical matters: the committed results (results/, docs/results.md) were produced before this
-path existed, and must stay reproducible.
+Bit-identical matters: the committed results (results/, docs/results.md) must stay reproducible.
 """
 from __future__ import annotations
 
@@ -18,11 +17,17 @@ import torch
 
 from t2s_common.core.methods import load_method
 from t2s_common.core.model import PlantParams
-from t2s_learner.learner import FusedAdam, Learner, LearnerConfig, _loss, _output_layer_grads
+from t2s_learner.learner import Adam, Learner, LearnerConfig, _loss, _output_layer_grads
 
 
-def _reference_adam(params, lr):
-    return torch.optim.Adam(params, lr=lr, fused=True)
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """One intra-op thread, as the learner runs (on a loaded machine two threads make every small
+    op wait for the other)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _data(gen, batch, n_in, n_out):
@@ -30,13 +35,13 @@ def _data(gen, batch, n_in, n_out):
     return h, 0.1 * torch.randn(batch, n_out, generator=gen)
 
 
-def test_fused_adam_with_closed_form_grads_matches_torch_adam_with_autograd():
+def test_closed_form_grads_match_autograd_through_many_adam_steps():
     torch.manual_seed(0)
     ours = torch.nn.Linear(64, 3)
     ref = torch.nn.Linear(64, 3)
     ref.load_state_dict(ours.state_dict())
-    opt = FusedAdam([ours.weight, ours.bias], lr=3e-3)
-    ref_opt = _reference_adam(ref.parameters(), lr=3e-3)
+    opt = Adam([ours.weight, ours.bias], lr=3e-3)
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=3e-3, fused=True)
     gen = torch.Generator().manual_seed(1)
     for update in range(60):
         h, target = _data(gen, 32, 64, 3)
@@ -55,14 +60,14 @@ def test_fused_adam_with_closed_form_grads_matches_torch_adam_with_autograd():
     assert not torch.equal(ours.weight, torch.nn.Linear(64, 3).weight)  # it did train
 
 
-def test_fused_adam_on_a_full_mlp_matches_torch_adam():
+def test_adam_on_a_full_mlp_matches_torch_adam():
     def mlp():
         torch.manual_seed(5)
         return torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.ReLU(), torch.nn.Linear(16, 3))
 
     ours, ref = mlp(), mlp()
-    opt = FusedAdam(list(ours.parameters()), lr=1e-3)
-    ref_opt = _reference_adam(ref.parameters(), lr=1e-3)
+    opt = Adam(list(ours.parameters()), lr=1e-3)
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-3, fused=True)
     gen = torch.Generator().manual_seed(2)
     for _ in range(40):
         x, target = _data(gen, 128, 8, 3)
@@ -73,6 +78,7 @@ def test_fused_adam_on_a_full_mlp_matches_torch_adam():
             ref_opt.step()
     for a, b in zip(ours.parameters(), ref.parameters()):
         assert torch.equal(a, b)
+    assert not torch.equal(ours[0].weight, mlp()[0].weight)  # it did train
 
 
 def _replay(method_name: str, closed_form: bool, steps: int = 260) -> tuple[np.ndarray, list]:

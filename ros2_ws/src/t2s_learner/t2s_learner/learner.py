@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch.optim.adam import adam as functional_adam
 
 from t2s_common.core.methods import MethodConfig, UpdateSchedule
 from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams, StateIdx, accelerations, rk4_step
@@ -241,14 +242,14 @@ def _loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).square().sum(dim=1).mean()
 
 
-class FusedAdam:
-    """Adam (torch defaults: betas (0.9, 0.999), eps 1e-8, no weight decay) through torch's fused
-    CPU kernel, called directly.
+class Adam:
+    """Adam with torch's defaults (betas (0.9, 0.999), eps 1e-8, no weight decay) through torch's
+    functional optimizer API (:func:`torch.optim.adam.adam`, fused CPU kernel), holding its state.
 
-    The arithmetic is exactly that of ``torch.optim.Adam(params, lr, fused=True)`` - the same
-    kernel on the same state, so the parameters are bit-identical (tested against it in
-    tests/test_learner_fast_path.py) - without that class's per-step Python work (profiler
-    records, state grouping, grad-mode switches): about 120 us a step here, more than the step.
+    The same kernel on the same state as ``torch.optim.Adam(params, lr, fused=True)``, so the same
+    parameters bit for bit (tests/test_learner_fast_path.py), without that class's per-step Python
+    work (profiler record, parameter grouping, grad-mode switch): about 30 us a step against 86 us
+    here, which over the 20 steps of a fast update is most of its cost.
     """
 
     BETAS = (0.9, 0.999)
@@ -265,11 +266,9 @@ class FusedAdam:
     def step(self, grads: list[torch.Tensor]) -> None:
         """One Adam step with ``grads`` (one per parameter, same shapes), in place."""
         with torch.no_grad():
-            torch._foreach_add_(self.steps, 1)
-            torch._fused_adam_(self.params, grads, self.exp_avg, self.exp_avg_sq, [], self.steps,
-                               amsgrad=False, lr=self.lr, beta1=self.BETAS[0], beta2=self.BETAS[1],
-                               weight_decay=0.0, eps=self.EPS, maximize=False, grad_scale=None,
-                               found_inf=None)
+            functional_adam(self.params, grads, self.exp_avg, self.exp_avg_sq, [], self.steps,
+                            fused=True, amsgrad=False, beta1=self.BETAS[0], beta2=self.BETAS[1],
+                            lr=self.lr, weight_decay=0.0, eps=self.EPS, maximize=False)
 
 
 def _output_layer_grads(layer: torch.nn.Linear, h: torch.Tensor, target: torch.Tensor,
@@ -311,17 +310,18 @@ class Learner:
                                          generator=self._torch_gen)
         named = dict(self._module.named_parameters())
         self._schedule_names: list[set[str]] = []
-        self._optimizers: list[FusedAdam] = []
+        self._optimizers: list[Adam] = []
         for schedule in self._method.schedules:
             names = [n for s in schedule.sets for n in self._spec.set_names(s)]
             self._schedule_names.append(set(names))
-            # fused: one kernel per step (~20 % faster than the per-tensor loop), deterministic on CPU.
-            self._optimizers.append(FusedAdam([named[n] for n in names], lr=schedule.lr))
+            self._optimizers.append(Adam([named[n] for n in names], lr=schedule.lr))
         last = f'layer{self._spec.n_layers}'
         #: Per schedule: it trains exactly the output layer (weight, bias), so its gradient has a
         #: closed form (:func:`_output_layer_grads`).
-        self._closed_form = [self._optimizers[k].params == [named[f'{last}.weight'], named[f'{last}.bias']]
-                             for k in range(len(self._optimizers))]
+        output_layer = [named[f'{last}.weight'], named[f'{last}.bias']]
+        self._closed_form = [len(opt.params) == 2
+                             and all(a is b for a, b in zip(opt.params, output_layer))
+                             for opt in self._optimizers]
         self._versions = {s: 0 for s in SET_NAMES}
         if config.normalize_inputs:
             self._in_offset, self._in_scale = input_normalisation(self._plant, self._spec.input_dim)
