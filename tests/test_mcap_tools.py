@@ -6,6 +6,7 @@ files are read back with ``mcap_ros2`` and with the independent ``rosbags`` pack
 from __future__ import annotations
 
 import array
+import functools
 import math
 import os
 import subprocess
@@ -21,6 +22,7 @@ from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402
 from geometry_msgs.msg import PointStamped, Vector3Stamped  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
+from mcap_ros2._dynamic import serialize_dynamic  # noqa: E402
 from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
@@ -35,7 +37,6 @@ from t2s_tools.bag import msgdefs  # noqa: E402
 from t2s_tools.bag.reader import episode_from_log, iter_log_messages, read_messages  # noqa: E402
 from t2s_tools.bag.writer import (  # noqa: E402
     BagWriter,
-    cdr_serialized_size,
     parse_qos_profiles,
     qos_profile_dict,
     qos_profiles_yaml,
@@ -55,9 +56,35 @@ def stamp(k: int) -> Time:
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
+@functools.cache
+def _encoder(type_name: str):
+    return serialize_dynamic(type_name, msgdefs.schema_text(type_name))[type_name]
+
+
+class _ByteFieldsAsInts:
+    """An rclpy message seen as mcap_ros2's encoder wants it: ``byte`` fields as ints, arrays as
+    lists."""
+
+    def __init__(self, msg) -> None:
+        self._msg = msg
+
+    def __getattr__(self, name: str):
+        value = getattr(self._msg, name)
+        if isinstance(value, bytes) and len(value) == 1:
+            return value[0]
+        if hasattr(value, 'get_fields_and_field_types'):
+            return _ByteFieldsAsInts(value)
+        if isinstance(value, (np.ndarray, array.array)):
+            return value.tolist()
+        if isinstance(value, list):
+            return [_ByteFieldsAsInts(v) if hasattr(v, 'get_fields_and_field_types') else v
+                    for v in value]
+        return value
+
+
 def cdr(msg) -> bytes:
-    """Exact CDR bytes: serialize_message() may append estimated-size slack (see mcap_writer)."""
-    return serialize_message(msg)[:cdr_serialized_size(msg)]
+    """Exact CDR bytes (mcap_ros2's encoder; serialize_message() may append slack)."""
+    return _encoder(type_name_of(msg))(_ByteFieldsAsInts(msg))
 
 
 def type_name_of(msg) -> str:
@@ -214,23 +241,22 @@ def test_qos_yaml_roundtrip_and_rosbag2_spelling():
     assert parse_qos_profiles(legacy)[0]['reliability'] == 'best_effort'
 
 
-def test_exact_cdr_size_matches_what_the_middleware_would_send():
+def test_synthetic_cdr_is_exact_and_reads_back_as_the_message():
     from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
     from rclpy.serialization import deserialize_message
+    from rosbags.typesys import Stores, get_typestore
     from std_msgs.msg import Empty, String
     msgs = [Empty(), String(data='abcd'), JointState(name=['T1', 'T2'], effort=[0.1, 0.2]),
             JointState(position=[1.0]), ParameterDescriptor(floating_point_range=[
                 FloatingPointRange(from_value=-1.0, to_value=1.0)])]
     msgs += [m for _, m, _ in synthetic_messages(2, np.random.default_rng(0))]
-    from rosbags.typesys import Stores, get_typestore
     store = get_typestore(Stores.ROS2_HUMBLE)
     for msg in msgs:
-        raw = serialize_message(msg)
-        exact = raw[:cdr_serialized_size(msg)]
-        assert len(raw) - 8 <= len(exact) <= len(raw)
+        exact = cdr(msg)
+        assert len(serialize_message(msg)) - 8 <= len(exact) <= len(serialize_message(msg))
         assert deserialize_message(exact, type(msg)) == msg
         store.deserialize_cdr(exact, type_name_of(msg))  # strict: raises on a size mismatch
-    assert cdr_serialized_size(JointState(name=['T1', 'T2'], effort=[0.1, 0.2])) == 68
+    assert len(cdr(JointState(name=['T1', 'T2'], effort=[0.1, 0.2]))) == 68
 
 
 # ------------------------------------------------------------------------------------------------

@@ -165,7 +165,7 @@ def test_stamp_conversions():
     assert (t.sec, t.nanosec) == (1234, 567_890_123)
     assert conv.time_to_ns(t) == 1_234_567_890_123
     assert conv.time_to_ns(conv.ns_to_time(0)) == 0
-    assert conv.time_to_ns(conv.clock_msg(20_000_000).clock) == 20_000_000
+    assert conv.time_to_ns(conv.clock_to_msg(20_000_000).clock) == 20_000_000
 
 
 def test_state_round_trip_through_odometry():
@@ -308,7 +308,7 @@ def test_weights_reject_a_malformed_layout(spec):
 def test_diagnostics_round_trip():
     values = {'step': 12, 'solve_ms': 1.25, 'done': True, 'ok': False, 'reason': 'duration_reached',
               'qp_status': ''}
-    msg = conv.diagnostics_msg('t2s_sim', values, 240_000_000, level=2, message='episode ended')
+    msg = conv.diagnostics_to_msg('t2s_sim', values, 240_000_000, level=2, message='episode ended')
     msg = deserialize_message(serialize_message(msg), DiagnosticArray)
     assert len(msg.status) == 1
     status = msg.status[0]
@@ -317,16 +317,16 @@ def test_diagnostics_round_trip():
     assert conv.diagnostics_to_dict(msg) == {'step': '12', 'solve_ms': '1.25', 'done': 'true',
                                              'ok': 'false', 'reason': 'duration_reached',
                                              'qp_status': ''}
-    assert float(conv.diagnostics_to_dict(conv.diagnostics_msg('x', {'v': 0.1 + 0.2}, 0))['v']) \
+    assert float(conv.diagnostics_to_dict(conv.diagnostics_to_msg('x', {'v': 0.1 + 0.2}, 0))['v']) \
         == 0.1 + 0.2                                          # floats survive exactly
     assert conv.diagnostics_to_dict(DiagnosticArray()) == {}
 
 
 def test_reference_and_disturbance_messages():
-    p = conv.point_msg(0.5, 1.25, 60_000_000)
+    p = conv.point_to_msg(0.5, 1.25, 60_000_000)
     assert (p.point.x, p.point.y, p.point.z) == (0.5, 0.0, 1.25)
     assert p.header.frame_id == 'world' and conv.time_to_ns(p.header.stamp) == 60_000_000
-    d = conv.disturbance_msg(0.31, 0.3, 0.027, 80_000_000)
+    d = conv.disturbance_to_msg(0.31, 0.3, 0.027, 80_000_000)
     assert (d.vector.x, d.vector.y, d.vector.z) == (0.31, 0.3, 0.027)
     assert conv.time_to_ns(d.header.stamp) == 80_000_000
     assert isinstance(conv.ns_to_time(5), Time)

@@ -4,14 +4,14 @@ controller_node:
   ros__parameters:
     # method: nominal, neural, t2s_no_time, t2s_one_scale, t2s, oracle
     method: 'nominal'
-    # reference: stabilization, circle, figure8
-    task: 'stabilization'
-    # lockstep (wait for due weight updates) or realtime (never wait)
-    mode: 'lockstep'
-    # episode length (s); states at or after it are not answered
-    duration_s: 20.0
-    # rate of the states this node answers
-    control_rate_hz: 50.0
+    # reference: stabilization, circle, figure8; empty = the episode's
+    task: ''
+    # lockstep (wait for due weight updates) or realtime (never wait); empty = the episode's
+    mode: ''
+    # episode length (s); states at or after it are not answered; NaN = the episode's
+    duration_s: .nan
+    # rate of the states this node answers; NaN = the episode's
+    control_rate_hz: .nan
     # MPC shooting intervals N
     horizon_steps: 20
     # MPC prediction horizon t_p (s)
@@ -30,15 +30,15 @@ controller_node:
     thrust_max_n: 0.2967
     # take states only once each output topic (command, reference, diagnostics) has this many subscribers (lockstep start-up handshake)
     wait_output_subscribers: 0
-    # true disturbance (oracle only): none, linear, periodic, polynomial, linear_step, payload
-    disturbance: 'periodic'
-    # true disturbance protocol (oracle only)
-    protocol: 'scaled'
-    # true amplitude (oracle only); NaN = protocol default
+    # true disturbance (oracle only): none, linear, periodic, polynomial, linear_step, payload; empty = the episode's (with its amplitude, period and slope)
+    disturbance: ''
+    # true disturbance protocol (oracle only); empty = the episode's
+    protocol: ''
+    # true amplitude (oracle, disturbance set); NaN = protocol default
     amplitude: .nan
-    # true period (oracle only); NaN = protocol default
+    # true period (oracle, disturbance set); NaN = protocol default
     period_s: .nan
-    # true slope (oracle only); NaN = protocol default
+    # true slope (oracle, disturbance set); NaN = protocol default
     slope: .nan
     # CPUs this process may run on, as a taskset bit mask (1 = CPU 0, 2 = CPU 1, 3 = both); 0 = any
     cpu_mask: 0
@@ -48,3 +48,5 @@ controller_node:
     lock_memory: false
     # after the node is built, freeze the Python heap out of the garbage collector (gc.freeze): collections then scan only what the episode allocates
     gc_freeze: true
+    # configure and activate at start-up (false: wait for lifecycle transitions, e.g. from run_stack.py)
+    autostart: true

@@ -34,22 +34,20 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
 from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS
-from t2s_common.core.methods import METHODS, required_versions
+from t2s_common.core.methods import METHODS, load_method, required_versions
 from t2s_common.core.model import StateIdx
 from t2s_common.core.reference import TASKS
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.faultlog import FaultLog
+from t2s_common.ros.managed import AUTOSTART, ManagedNode, follows, msg_to_episode
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import (
     ParamSpec,
-    declare,
     nan_or,
     non_negative,
     one_of,
@@ -58,7 +56,7 @@ from t2s_common.ros.params import (
     thrust_bound_specs,
 )
 from t2s_common.ros.qos import LATCHED, STREAM
-from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
+from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_common.ros.trace import EventTrace
 from t2s_controller.controller import StateGate, controller_from_params
 
@@ -69,14 +67,26 @@ def _int_at_least(lo: int):
     return lambda v: None if isinstance(v, int) and v >= lo else f'must be an integer >= {lo}'
 
 
+def _or_follow(check):
+    """Check: '' / NaN ("as the episode says") or passes ``check``."""
+    return lambda v: None if follows(v) else check(v)
+
+
+#: Parameters that follow the episode announced by the simulator unless set ('' / NaN).
+FOLLOWED = ('task', 'mode', 'duration_s', 'control_rate_hz', 'disturbance', 'protocol')
+#: Follow the episode together with ``disturbance``; NaN otherwise means the protocol's default.
+DISTURBANCE_DETAIL = ('amplitude', 'period_s', 'slope')
+
 PARAMS = (
     ParamSpec('method', 'nominal', 'method: ' + ', '.join(METHODS), one_of(*METHODS)),
-    ParamSpec('task', 'stabilization', 'reference: ' + ', '.join(TASKS), one_of(*TASKS)),
-    ParamSpec('mode', 'lockstep', 'lockstep (wait for due weight updates) or realtime (never wait)',
-              one_of('lockstep', 'realtime')),
-    ParamSpec('duration_s', 20.0, 'episode length (s); states at or after it are not answered',
-              positive),
-    ParamSpec('control_rate_hz', 50.0, 'rate of the states this node answers', positive),
+    ParamSpec('task', '', 'reference: ' + ', '.join(TASKS) + '; empty = the episode\'s',
+              _or_follow(one_of(*TASKS))),
+    ParamSpec('mode', '', 'lockstep (wait for due weight updates) or realtime (never wait); '
+              'empty = the episode\'s', _or_follow(one_of('lockstep', 'realtime'))),
+    ParamSpec('duration_s', NAN, 'episode length (s); states at or after it are not answered; '
+              'NaN = the episode\'s', _or_follow(positive)),
+    ParamSpec('control_rate_hz', NAN, 'rate of the states this node answers; NaN = the episode\'s',
+              _or_follow(positive)),
     ParamSpec('horizon_steps', 20, 'MPC shooting intervals N', _int_at_least(1)),
     ParamSpec('horizon_s', 1.0, 'MPC prediction horizon t_p (s)', positive),
     ParamSpec('qp_solver', 'daqp', 'CasADi conic plugin of the condensed QP',
@@ -91,68 +101,149 @@ PARAMS = (
     ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (command, '
               'reference, diagnostics) has this many subscribers (lockstep start-up handshake)',
               non_negative),
-    ParamSpec('disturbance', 'periodic', 'true disturbance (oracle only): '
-              + ', '.join(DISTURBANCE_KINDS), one_of(*DISTURBANCE_KINDS)),
-    ParamSpec('protocol', 'scaled', 'true disturbance protocol (oracle only)', one_of(*PROTOCOLS)),
-    ParamSpec('amplitude', NAN, 'true amplitude (oracle only); NaN = protocol default',
+    ParamSpec('disturbance', '', 'true disturbance (oracle only): ' + ', '.join(DISTURBANCE_KINDS)
+              + '; empty = the episode\'s (with its amplitude, period and slope)',
+              _or_follow(one_of(*DISTURBANCE_KINDS))),
+    ParamSpec('protocol', '', 'true disturbance protocol (oracle only); empty = the episode\'s',
+              _or_follow(one_of(*PROTOCOLS))),
+    ParamSpec('amplitude', NAN, 'true amplitude (oracle, disturbance set); NaN = protocol default',
               nan_or(non_negative)),
-    ParamSpec('period_s', NAN, 'true period (oracle only); NaN = protocol default', nan_or(positive)),
-    ParamSpec('slope', NAN, 'true slope (oracle only); NaN = protocol default', nan_or(lambda v: None)),
+    ParamSpec('period_s', NAN, 'true period (oracle, disturbance set); NaN = protocol default',
+              nan_or(positive)),
+    ParamSpec('slope', NAN, 'true slope (oracle, disturbance set); NaN = protocol default',
+              nan_or(lambda v: None)),
     *SCHEDULING_PARAMS,
+    AUTOSTART,
 )
 
 
-class ControllerNode(Node):
-    """Thin adapter around :class:`t2s_controller.controller.Controller`."""
+def episode_params(p: dict, episode: dict) -> dict:
+    """The controller's parameters ``p`` with the followed ones (:data:`FOLLOWED`, left '' / NaN)
+    taken from the announced ``episode``.
+    """
+    out = dict(p)
+    for key in FOLLOWED:
+        if follows(p[key]):
+            out[key] = episode[key]
+    if follows(p['disturbance']):
+        out.update({key: episode[key] for key in DISTURBANCE_DETAIL})
+    return out
 
-    def __init__(self, parameter_overrides: list[Parameter] | None = None) -> None:
-        """``parameter_overrides`` replace the command line's values (serve mode: one episode's)."""
-        super().__init__('controller_node', parameter_overrides=parameter_overrides)
-        p = declare(self, PARAMS)
-        apply_node_scheduling(self, p)
-        self.p = p
-        t0 = time.perf_counter()
-        self.core = controller_from_params(p, plant_params(p))
-        method, mpc_cfg = self.core.method, self.core.mpc.config
-        self.get_logger().info(f'{method.name} MPC built in {time.perf_counter() - t0:.2f} s '
-                               f'(N={mpc_cfg.horizon_steps}, t_p={mpc_cfg.horizon_s} s, '
-                               f'{self.core.mpc.n_params} runtime weights, QP {mpc_cfg.qp_solver})')
-        self.period_ns = int(round(1e9 / p['control_rate_hz']))
-        self.n_steps = int(round(p['duration_s'] * p['control_rate_hz']))
-        self.lockstep = p['mode'] == 'lockstep'
-        self.gate = StateGate(self.period_ns, self.n_steps, self.lockstep, p['resync_after_s'])
+
+class ControllerNode(ManagedNode):
+    """Thin adapter around :class:`t2s_controller.controller.Controller`; one episode per
+    lifecycle cycle.
+
+    configure: the parameters and the publishers; the MPC is built (from the compile cache) as
+    soon as the episode is known too (the simulator's announcement, followed unless a parameter
+    overrides it). activate: take weights, and states once ready; deactivate: stop taking them;
+    cleanup: free the MPC and the publishers.
+    """
+
+    def __init__(self) -> None:
+        super().__init__('controller_node', PARAMS)
+        self.core = None
+        self.trace = None
+        self.episode: dict | None = None
+        self.built_for: dict | None = None   # the parameters the core was built with
+        self.inputs: list = []   # subscriptions and timers of the active node
+        self.sub_state = None
+        self.create_subscription(String, topics.EPISODE, self._on_episode, LATCHED)
+
+    def configure(self, p: dict) -> None:
+        self.learns = load_method(p['method']).network is not None
+        self.plant = plant_params(p)
         self.pending: tuple[np.ndarray, int, int] | None = None  # (x, stamp_ns, step)
         self.pending_since = 0.0
-        self.last_cmd: bytes | None = None   # serialized JointState (conversions.command_to_wire)
+        self.last_cmd: JointState | None = None
         self.answered: tuple[int, int] | None = None  # (stamp_ns, step) of the last solve
         self.faults = FaultLog(self.get_logger())
         self.trace = EventTrace('controller')   # T2S_TRACE_DIR: states in, solves, commands out
         self.counts = {'rejected_states': 0, 'rejected_weights': 0, 'safe_commands': 0,
                        'weight_timeouts': 0, 'resyncs': 0, 'solves': 0, 'resolves': 0}
         self.last_weight_arrival = None
-
+        self.early_weights: dict[str, Float32MultiArray] = {}
         self.pub_cmd = self.create_publisher(JointState, topics.CMD, STREAM)
         self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
         self.pub_config = self.create_publisher(String, topics.MPC_CONFIG, LATCHED)
+        if self.episode is not None:
+            self._build()
+        else:
+            self.get_logger().info(f'waiting for the episode on {topics.EPISODE}')
+
+    def _on_episode(self, msg: String) -> None:
+        try:
+            episode = msg_to_episode(msg)
+        except ValueError as exc:
+            self.get_logger().error(f'ignoring the episode announcement: {exc}')
+            return
+        self.episode = episode
+        if self.configured and episode_params(self.p, episode) != self.built_for:
+            self._build()
+
+    def _build(self) -> None:
+        """Build the core for the parameters with the episode's values (the MPC: compile cache)."""
+        q = episode_params(self.p, self.episode)
+        if self.core is not None:
+            self.get_logger().info('a new episode was announced: rebuilding the MPC')
+        t0 = time.perf_counter()
+        self.core = controller_from_params(q, self.plant)
+        self.built_for = q
+        method, mpc_cfg = self.core.method, self.core.mpc.config
+        self.get_logger().info(f'{method.name} MPC built in {time.perf_counter() - t0:.2f} s '
+                               f'(N={mpc_cfg.horizon_steps}, t_p={mpc_cfg.horizon_s} s, '
+                               f'{self.core.mpc.n_params} runtime weights, QP {mpc_cfg.qp_solver}); '
+                               f'{q["mode"]} episode, {q["task"]}, {q["duration_s"]:g} s')
+        self.period_ns = int(round(1e9 / q['control_rate_hz']))
+        self.n_steps = int(round(q['duration_s'] * q['control_rate_hz']))
+        self.lockstep = q['mode'] == 'lockstep'
+        self.gate = StateGate(self.period_ns, self.n_steps, self.lockstep, q['resync_after_s'])
         self.pub_config.publish(String(data=json.dumps(
-            {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in p.items()})))
-        if self.core.learns:
+            {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in q.items()})))
+        early, self.early_weights = self.early_weights, {}
+        for set_name, msg in early.items():
+            self._on_weights(msg, set_name)
+
+    def activate(self) -> None:
+        if self.learns:
             for set_name, topic in (('fast', topics.WEIGHTS_FAST), ('slow', topics.WEIGHTS_SLOW)):
-                self.create_subscription(Float32MultiArray, topic,
-                                         lambda msg, s=set_name: self._on_weights(msg, s), LATCHED)
+                self.inputs.append(self.create_subscription(
+                    Float32MultiArray, topic, lambda msg, s=set_name: self._on_weights(msg, s),
+                    LATCHED))
+            self.get_logger().info('waiting for the initial weights before taking states')
         wall = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(0.005, self._try_solve, clock=wall)
+        self.inputs.append(self.create_timer(0.005, self._try_solve, clock=wall))
         # Subscribe to states last: a matched state subscription means the solver is built and
         # (learned methods) the initial weights have arrived.
-        self.sub_state = None
         self.startup_timer = self.create_timer(0.01, self._subscribe_states, clock=wall)
-        if self.core.learns:
-            self.get_logger().info('waiting for the initial weights before taking states')
+        self.inputs.append(self.startup_timer)
+
+    def deactivate(self) -> None:
+        for entity in self.inputs:
+            if entity in self.timers:
+                self.destroy_timer(entity)
+            else:
+                self.destroy_subscription(entity)
+        self.inputs = []
+        self.sub_state = None
+        self.pending = None
+
+    def cleanup(self) -> None:
+        """Free the MPC and the publishers; write the event trace (if ``T2S_TRACE_DIR``)."""
+        if self.trace is not None:
+            self.trace.write()
+            self.trace = None
+        for pub in list(self.publishers):
+            if pub.topic_name.startswith(topics.NAMESPACE):
+                self.destroy_publisher(pub)
+        self.core = self.built_for = self.episode = None
 
     def _subscribe_states(self) -> None:
-        """Take states once the outputs are matched and (learned methods) initial weights are in."""
-        if self.sub_state is not None:
+        """Take states once the outputs are matched, the MPC is built and (learned methods) the
+        initial weights are in.
+        """
+        if self.sub_state is not None or self.core is None or not self.active:
             return
         need = self.p['wait_output_subscribers']
         if any(pub.get_subscription_count() < need
@@ -161,15 +252,14 @@ class ControllerNode(Node):
         if not self.core.ready(0):
             return
         self.startup_timer.cancel()
-        # raw: the serialized states, decoded without rclpy's message objects (conversions)
-        self.sub_state = self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM,
-                                                  raw=True)
+        self.sub_state = self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
+        self.inputs.append(self.sub_state)
         self.get_logger().info('ready: taking states')
 
     # ------------------------------------------------------------------------------ inputs
-    def _on_state(self, data: bytes) -> None:
+    def _on_state(self, msg: Odometry) -> None:
         try:
-            x, stamp_ns = conv.wire_to_state(data)
+            x, stamp_ns = conv.msg_to_state(msg)
         except ValueError as exc:
             self._reject_state(str(exc))
             return
@@ -194,6 +284,9 @@ class ControllerNode(Node):
         self.faults.report(f'ignoring state: {reason}')
 
     def _on_weights(self, msg: Float32MultiArray, set_name: str) -> None:
+        if self.core is None:   # the episode is not known yet: offered once the MPC is built
+            self.early_weights[set_name] = msg
+            return
         was_stopped = self.core.updates_stopped
         try:
             ws = conv.msg_to_weights(msg)
@@ -254,7 +347,7 @@ class ControllerNode(Node):
             self.faults.report(f'step {step}: MPC failed (status {result.status}, '
                                f'{result.qp_status}); publishing the safe command, the next step '
                                'starts cold', level='error')
-        cmd = conv.command_to_wire(result.u, stamp_ns)
+        cmd = conv.command_to_msg(result.u, stamp_ns)
         self.trace.mark('resolved' if resolved else 'solved', step)
         self.pub_cmd.publish(cmd)
         self.trace.mark('cmd_out', step)
@@ -262,7 +355,7 @@ class ControllerNode(Node):
         self.gate.answered(time.monotonic())
         if not resolved:
             ref = self.core.reference.state(stamp_ns * 1e-9)
-            self.pub_ref.publish(conv.point_to_wire(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
+            self.pub_ref.publish(conv.point_to_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
         values = {'step': step, 'resolved': resolved, 'solve_ms': result.solve_ms,
                   'status': result.status,
                   'qp_status': result.qp_status, **{f'{k}_version': v for k, v in
@@ -271,12 +364,8 @@ class ControllerNode(Node):
                   'updates_stopped': self.core.updates_stopped,
                   'applied': ','.join(f'{a.set_name}:{a.version}' for a in applied), **self.counts,
                   **({'apply_wall_ns': solved_wall_ns} if applied else {})}
-        self.pub_diag.publish(conv.diagnostics_to_wire('t2s_controller', values, stamp_ns,
-                                                       level=0 if result.status == 0 else 2))
-
-    def close(self) -> None:
-        """End of the episode: write the event trace (if ``T2S_TRACE_DIR``)."""
-        self.trace.write()
+        self.pub_diag.publish(conv.diagnostics_to_msg('t2s_controller', values, stamp_ns,
+                                                      level=0 if result.status == 0 else 2))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -4,10 +4,10 @@ learner_node:
   ros__parameters:
     # learned method: neural, t2s_no_time, t2s_one_scale, t2s
     method: 't2s'
-    # episode seed: network initialisation and batch sampling
-    seed: 42
-    # rate of states and commands (finite-difference step)
-    control_rate_hz: 50.0
+    # seed of the network initialisation and batch sampling; -1 = the episode's
+    seed: -1
+    # rate of states and commands (finite-difference step); NaN = the episode's
+    control_rate_hz: .nan
     # samples kept (the latest)
     buffer_capacity: 5000
     # torch intra-op threads
@@ -26,3 +26,5 @@ learner_node:
     lock_memory: false
     # after the node is built, freeze the Python heap out of the garbage collector (gc.freeze): collections then scan only what the episode allocates
     gc_freeze: true
+    # configure and activate at start-up (false: wait for lifecycle transitions, e.g. from run_stack.py)
+    autostart: true

@@ -24,10 +24,8 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32MultiArray
+from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
 from t2s_common.core.methods import METHODS, load_method
@@ -35,19 +33,22 @@ from t2s_common.core.model import PlantParams
 from t2s_common.core.residual import WeightSet
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.faultlog import FaultLog
+from t2s_common.ros.managed import AUTOSTART, ManagedNode, follows, msg_to_episode
 from t2s_common.ros.node_main import run_node
-from t2s_common.ros.params import ParameterError, ParamSpec, declare, non_negative, one_of, positive
+from t2s_common.ros.params import ParameterError, ParamSpec, non_negative, one_of, positive
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
-from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
+from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_learner.learner import Learner, LearnerConfig
 
+NAN = float('nan')
 LEARNED = tuple(m for m in METHODS if m not in ('nominal', 'oracle'))
 
 PARAMS = (
     ParamSpec('method', 't2s', 'learned method: ' + ', '.join(LEARNED), one_of(*LEARNED)),
-    ParamSpec('seed', 42, 'episode seed: network initialisation and batch sampling', non_negative),
-    ParamSpec('control_rate_hz', 50.0, 'rate of states and commands (finite-difference step)',
-              positive),
+    ParamSpec('seed', -1, 'seed of the network initialisation and batch sampling; -1 = the '
+              'episode\'s', lambda v: None if v == -1 else non_negative(v)),
+    ParamSpec('control_rate_hz', NAN, 'rate of states and commands (finite-difference step); '
+              'NaN = the episode\'s', lambda v: None if follows(v) else positive(v)),
     ParamSpec('buffer_capacity', 5000, 'samples kept (the latest)', positive),
     ParamSpec('torch_threads', 1, 'torch intra-op threads', positive),
     ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (weights, '
@@ -57,26 +58,29 @@ PARAMS = (
     ParamSpec('version_offset', 0, 'added to every published version (a restarted learner starts '
               'above the versions already in use)', non_negative),
     *SCHEDULING_PARAMS,
+    AUTOSTART,
 )
 
 
-class LearnerNode(Node):
-    """Thin adapter around :class:`t2s_learner.learner.Learner`."""
+class LearnerNode(ManagedNode):
+    """Thin adapter around :class:`t2s_learner.learner.Learner`; one episode per lifecycle cycle.
 
-    def __init__(self, parameter_overrides: list[Parameter] | None = None) -> None:
-        """``parameter_overrides`` replace the command line's values (serve mode: one episode's)."""
-        super().__init__('learner_node', parameter_overrides=parameter_overrides)
-        p = declare(self, PARAMS)
-        apply_node_scheduling(self, p)
-        method = load_method(p['method'])
-        if method.network is None:
+    configure: the parameters and the publishers; the network is built (and version 0 published)
+    as soon as the episode is known too (its seed and rate, unless set). activate: take states
+    and commands once the outputs are matched; deactivate: stop; cleanup: free the network.
+    """
+
+    def __init__(self) -> None:
+        super().__init__('learner_node', PARAMS)
+        self.core = None
+        self.episode: dict | None = None
+        self.inputs: list = []
+        self.create_subscription(String, topics.EPISODE, self._on_episode, LATCHED)
+
+    def configure(self, p: dict) -> None:
+        self.method = load_method(p['method'])
+        if self.method.network is None:
             raise ParameterError(f'parameter \'method\' = {p["method"]!r} has nothing to learn')
-        self.dt_s = 1.0 / p['control_rate_hz']
-        self.period_ns = int(round(1e9 / p['control_rate_hz']))
-        self.core = Learner(LearnerConfig(method=method, dt_s=self.dt_s,
-                                          buffer_capacity=int(p['buffer_capacity']),
-                                          seed=int(p['seed']),
-                                          torch_threads=int(p['torch_threads'])), PlantParams())
         self.version_offset = int(p['version_offset'])
         self.states: dict[int, np.ndarray] = {}
         self.commands: dict[int, np.ndarray] = {}
@@ -88,39 +92,85 @@ class LearnerNode(Node):
         self.pub = {'fast': self.create_publisher(Float32MultiArray, topics.WEIGHTS_FAST, LATCHED),
                     'slow': self.create_publisher(Float32MultiArray, topics.WEIGHTS_SLOW, LATCHED)}
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.LEARNER_DIAGNOSTICS, STREAM)
+        self.need_subscribers = int(p['wait_output_subscribers'])
+        if self.episode is not None or not (follows(p['seed']) or follows(p['control_rate_hz'])):
+            self._build()
+        else:
+            self.get_logger().info(f'waiting for the episode on {topics.EPISODE}')
+
+    def _on_episode(self, msg: String) -> None:
+        try:
+            self.episode = msg_to_episode(msg)
+        except ValueError as exc:
+            self.get_logger().error(f'ignoring the episode announcement: {exc}')
+            return
+        if self.configured and self.core is None:
+            self._build()
+
+    def _build(self) -> None:
+        """The network of this episode (its seed), version 0 of both sets published."""
+        p, ep = self.p, self.episode or {}
+        seed = ep['seed'] if follows(p['seed']) else p['seed']
+        rate = ep['control_rate_hz'] if follows(p['control_rate_hz']) else p['control_rate_hz']
+        self.dt_s = 1.0 / rate
+        self.period_ns = int(round(1e9 / rate))
+        self.core = Learner(LearnerConfig(method=self.method, dt_s=self.dt_s,
+                                          buffer_capacity=int(p['buffer_capacity']),
+                                          seed=int(seed), torch_threads=int(p['torch_threads'])),
+                            PlantParams())
         for ws in self.core.initial_weight_sets():
             self._publish_weights(ws)
-        self.get_logger().info(f'{method.name}: {method.network.n_params} weights, schedules '
-                               f'{[(s.sets, s.every_steps) for s in method.schedules]}; '
+        method = self.method
+        self.get_logger().info(f'{method.name}: seed {seed}, {method.network.n_params} weights, '
+                               f'schedules {[(s.sets, s.every_steps) for s in method.schedules]}; '
                                'initial weights published')
-        self.need_subscribers = int(p['wait_output_subscribers'])
+
+    def activate(self) -> None:
         self.subscribed = False
         self.startup_timer = self.create_timer(
             0.01, self._subscribe_inputs, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.inputs.append(self.startup_timer)
+
+    def deactivate(self) -> None:
+        for entity in self.inputs:
+            if entity in self.timers:
+                self.destroy_timer(entity)
+            else:
+                self.destroy_subscription(entity)
+        self.inputs = []
+
+    def cleanup(self) -> None:
+        """Free the network and the publishers."""
+        for pub in list(self.publishers):
+            if pub.topic_name.startswith(topics.NAMESPACE):
+                self.destroy_publisher(pub)
+        self.core = self.episode = None
 
     def _subscribe_inputs(self) -> None:
-        """Take states and commands once every output topic has its subscribers."""
-        if self.subscribed or any(pub.get_subscription_count() < self.need_subscribers
-                                  for pub in (*self.pub.values(), self.pub_diag)):
+        """Take states and commands once the network is built and every output topic has its
+        subscribers.
+        """
+        if self.subscribed or self.core is None or any(
+                pub.get_subscription_count() < self.need_subscribers
+                for pub in (*self.pub.values(), self.pub_diag)):
             return
         self.startup_timer.cancel()
         self.subscribed = True
-        # raw: the serialized messages, decoded without rclpy's message objects (conversions)
-        self.create_subscription(JointState, topics.APPLIED_CMD, self._on_command, BUFFERED,
-                                 raw=True)
-        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED, raw=True)
-        self.create_timer(0.05, self._consume, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.inputs += [
+            self.create_subscription(JointState, topics.APPLIED_CMD, self._on_command, BUFFERED),
+            self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED),
+            self.create_timer(0.05, self._consume, clock=Clock(clock_type=ClockType.STEADY_TIME))]
         self.get_logger().info('ready: taking states and commands')
+
+    def _on_state(self, msg: Odometry) -> None:
+        self._take('state', conv.msg_to_state, msg, self.states)
+
+    def _on_command(self, msg: JointState) -> None:
+        self._take('command', conv.msg_to_command, msg, self.commands)
 
     def _step_of(self, stamp_ns: int) -> int | None:
         step, rem = divmod(stamp_ns, self.period_ns)
         return int(step) if rem == 0 and step >= 0 else None
-
-    def _on_state(self, data: bytes) -> None:
-        self._take('state', conv.wire_to_state, data, self.states)
-
-    def _on_command(self, data: bytes) -> None:
-        self._take('command', conv.wire_to_command, data, self.commands)
 
     def _take(self, kind: str, parse, msg, store: dict[int, np.ndarray]) -> None:
         """Parse a state or command, check its stamp, keep the first one per step, consume."""
@@ -180,7 +230,7 @@ class LearnerNode(Node):
                               'loss': upd.loss_after, 'loss_before': upd.loss_before,
                               'compute_ms': upd.compute_ms, 'batch': upd.batch_size,
                               'samples': len(self.core.buffer), **self.counts}
-                    self.pub_diag.publish(conv.diagnostics_msg(
+                    self.pub_diag.publish(conv.diagnostics_to_msg(
                         't2s_learner', values, (k + 1) * self.period_ns))
 
     def _skip_to(self, k: int) -> None:

@@ -12,6 +12,8 @@ sim_node:
     control_rate_hz: 50.0
     # episode seed: initial state and disturbance noise
     seed: 42
+    # reference the controller tracks: stabilization, circle, figure8
+    task: 'stabilization'
     # disturbance kind: none, linear, periodic, polynomial, linear_step, payload
     disturbance: 'periodic'
     # disturbance magnitudes: scaled (x100, default) or paper
@@ -56,3 +58,5 @@ sim_node:
     lock_memory: false
     # after the node is built, freeze the Python heap out of the garbage collector (gc.freeze): collections then scan only what the episode allocates
     gc_freeze: true
+    # configure and activate at start-up (false: wait for lifecycle transitions, e.g. from run_stack.py)
+    autostart: true

@@ -41,20 +41,20 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 
 from t2s_common.core import topics
 from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS, Disturbance, make_disturbance_config
+from t2s_common.core.reference import TASKS
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import gc_control
 from t2s_common.ros.faultlog import FaultLog
+from t2s_common.ros.managed import AUTOSTART, ManagedNode, episode_to_msg
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import (
     ParamSpec,
-    declare,
     nan_or,
     non_negative,
     one_of,
@@ -63,7 +63,7 @@ from t2s_common.ros.params import (
     thrust_bound_specs,
 )
 from t2s_common.ros.qos import LATCHED, STREAM
-from t2s_common.ros.scheduling import SCHEDULING_PARAMS, apply_node_scheduling
+from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_common.ros.trace import EventTrace
 from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
 from t2s_sim.tick_clock import Tick, TickClock
@@ -81,6 +81,8 @@ PARAMS = (
               positive),
     ParamSpec('control_rate_hz', 50.0, 'rate of states and commands', positive),
     ParamSpec('seed', 42, 'episode seed: initial state and disturbance noise', non_negative),
+    ParamSpec('task', 'stabilization', 'reference the controller tracks: ' + ', '.join(TASKS),
+              one_of(*TASKS)),
     ParamSpec('disturbance', 'periodic', 'disturbance kind: ' + ', '.join(DISTURBANCE_KINDS),
               one_of(*DISTURBANCE_KINDS)),
     ParamSpec('protocol', 'scaled', 'disturbance magnitudes: scaled (x100, default) or paper',
@@ -114,18 +116,26 @@ PARAMS = (
               '0 = step at once', non_negative),
     *thrust_bound_specs('the plant\'s actuator limits (commands are clipped to them)'),
     *SCHEDULING_PARAMS,
+    AUTOSTART,
 )
 
 
-class SimNode(Node):
-    """Thin adapter around :class:`t2s_sim.simulator.Simulator`."""
+class SimNode(ManagedNode):
+    """Thin adapter around :class:`t2s_sim.simulator.Simulator`; one episode per lifecycle cycle.
 
-    def __init__(self, parameter_overrides: list[Parameter] | None = None) -> None:
-        """``parameter_overrides`` replace the command line's values (serve mode: one episode's)."""
-        super().__init__('sim_node', parameter_overrides=parameter_overrides)
-        p = declare(self, PARAMS)
-        apply_node_scheduling(self, p)
-        self.p = p
+    configure: the PyBullet world, the initial state and the disturbance of the episode, its
+    publishers, and the announcement of the episode on ``/t2s/episode``; activate: take commands,
+    wait for the state subscribers, step 0; deactivate: stop; cleanup: free the world.
+    """
+
+    def __init__(self) -> None:
+        super().__init__('sim_node', PARAMS)
+        self.sim = None
+        self.trace = None
+        self.sub_cmd = None
+        self.timers_: list = []
+
+    def configure(self, p: dict) -> None:
         self.plant = plant_params(p)
         overrides = {k: (None if np.isnan(p[k]) else p[k])
                      for k in ('amplitude', 'period_s', 'slope', 'noise_std')}
@@ -159,11 +169,9 @@ class SimNode(Node):
         self.started = False
         self.done = False
         self.reason = ''
-        self.finished = False
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.t_wait_start = 0.0
         self.t_last_publish = 0.0
-        self.t_startup = time.monotonic()
         self.faults = FaultLog(self.get_logger())
         self.trace = EventTrace('sim')   # T2S_TRACE_DIR: ticks, states out, commands in
 
@@ -172,14 +180,48 @@ class SimNode(Node):
         self.pub_dist = self.create_publisher(Vector3Stamped, topics.DISTURBANCE, STREAM)
         self.pub_applied = self.create_publisher(JointState, topics.APPLIED_CMD, STREAM)
         self.pub_status = self.create_publisher(DiagnosticArray, topics.SIM_STATUS, LATCHED)
-        # raw: the serialized commands, decoded without rclpy's message objects (conversions)
-        self.sub_cmd = self.create_subscription(JointState, topics.CMD, self._on_command, STREAM,
-                                                raw=True)
+        self.pub_episode = self.create_publisher(String, topics.EPISODE, LATCHED)
+        self.pub_episode.publish(episode_to_msg(p))
         self.get_logger().info(
-            f'{p["mode"]} episode: seed {p["seed"]}, {p["disturbance"]} ({p["protocol"]}), '
-            f'{self.n_steps} steps, physics {p["physics_rate_hz"]:g} Hz, x0 {np.round(x0, 4).tolist()}')
+            f'{p["mode"]} episode: seed {p["seed"]}, {p["task"]}, {p["disturbance"]} '
+            f'({p["protocol"]}), {self.n_steps} steps, physics {p["physics_rate_hz"]:g} Hz, '
+            f'x0 {np.round(x0, 4).tolist()}')
         self._publish_status()
-        self.startup_timer = self.create_timer(0.02, self._wait_for_subscribers, clock=self.wall)
+
+    def activate(self) -> None:
+        self.sub_cmd = self.create_subscription(JointState, topics.CMD, self._on_command, STREAM)
+        self.t_startup = time.monotonic()
+        self.startup_timer = self._timer(0.02, self._wait_for_subscribers)
+
+    def deactivate(self) -> None:
+        for timer in self.timers_:
+            self.destroy_timer(timer)
+        self.timers_ = []
+        self.tick_timer = self.grace_timer = None
+        if self.sub_cmd is not None:
+            self.destroy_subscription(self.sub_cmd)
+            self.sub_cmd = None
+        if self.sim is not None and not self.done:
+            self._finish('deactivated')
+
+    def cleanup(self) -> None:
+        """Release the PyBullet client and the publishers; write the event trace (if
+        ``T2S_TRACE_DIR``).
+        """
+        if self.sim is not None:
+            self.sim.close()
+            self.sim = None
+        if self.trace is not None:
+            self.trace.write()
+            self.trace = None
+        for pub in list(self.publishers):
+            if pub.topic_name.startswith(topics.NAMESPACE) or pub.topic_name == topics.CLOCK:
+                self.destroy_publisher(pub)
+
+    def _timer(self, period_s: float, callback):
+        timer = self.create_timer(period_s, callback, clock=self.wall)
+        self.timers_.append(timer)
+        return timer
 
     # ----------------------------------------------------------------------------------- start
     def _wait_for_subscribers(self) -> None:
@@ -193,13 +235,11 @@ class SimNode(Node):
             self.get_logger().info(f'{have} state subscriber(s) matched; starting the episode')
             self._publish_step()
             if self.p['mode'] == 'lockstep':
-                self.create_timer(0.01, self._lockstep_watchdog, clock=self.wall)
+                self._timer(0.01, self._lockstep_watchdog)
             else:
-                self.tick_timer = self.create_timer(1.0 / self.p['control_rate_hz'],
-                                                    self._realtime_tick, clock=self.wall)
+                self.tick_timer = self._timer(1.0 / self.p['control_rate_hz'], self._realtime_tick)
                 if self.p['stall_grace_s'] > 0:
-                    self.grace_timer = self.create_timer(self.p['stall_grace_s'],
-                                                         self._grace_expired, clock=self.wall)
+                    self.grace_timer = self._timer(self.p['stall_grace_s'], self._grace_expired)
                     self.grace_timer.cancel()
         elif time.monotonic() - self.t_startup > self.p['startup_timeout_s']:
             self.startup_timer.cancel()
@@ -207,9 +247,9 @@ class SimNode(Node):
                          f'subscribers after {self.p["startup_timeout_s"]} s')
 
     # ------------------------------------------------------------------------------ commands
-    def _on_command(self, data: bytes) -> None:
+    def _on_command(self, msg: JointState) -> None:
         try:
-            u, stamp_ns = conv.wire_to_command(data)
+            u, stamp_ns = conv.msg_to_command(msg)
         except ValueError as exc:
             self._reject(str(exc))
             return
@@ -253,9 +293,9 @@ class SimNode(Node):
                 f'command {np.round(u, 4).tolist()} N out of [{self.plant.thrust_min_n}, '
                 f'{self.plant.thrust_max_n}] N: clipped to {np.round(result.applied_u, 4).tolist()}')
         stamp = result.step * self.period_ns
-        self.pub_applied.publish(conv.command_to_wire(result.applied_u, stamp))
-        self.pub_dist.publish(conv.disturbance_to_wire(result.a_w, result.a_w_deterministic,
-                                                       result.mass_kg, stamp))
+        self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp))
+        self.pub_dist.publish(conv.disturbance_to_msg(result.a_w, result.a_w_deterministic,
+                                                      result.mass_kg, stamp))
         if self.sim.step_index >= self.n_steps:
             self.done = True
             self.reason = 'duration_reached'
@@ -267,8 +307,8 @@ class SimNode(Node):
 
     def _publish_step(self) -> None:
         stamp = self.sim.step_index * self.period_ns
-        self.pub_clock.publish(conv.clock_to_wire(stamp))
-        self.pub_state.publish(conv.state_to_wire(self.sim.state(), stamp))
+        self.pub_clock.publish(conv.clock_to_msg(stamp))
+        self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
         self.t_wait_start = self.t_last_publish = time.monotonic()
         self.trace.mark('state_out', self.sim.step_index)
         if self.tick_clock.published(time.monotonic_ns()) and self.tick_timer is not None:
@@ -300,7 +340,7 @@ class SimNode(Node):
             self._apply(self.failsafe_u)
         elif now - self.t_last_publish > self.p['resend_period_s']:
             stamp = self.sim.step_index * self.period_ns
-            self.pub_state.publish(conv.state_to_wire(self.sim.state(), stamp))
+            self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
             self.t_last_publish = now
 
     def _realtime_tick(self) -> None:
@@ -381,7 +421,7 @@ class SimNode(Node):
                   'reason': self.reason, **self.counts,
                   **(self._final_figures() if self.done else {})}
         stamp = self.sim.step_index * self.period_ns
-        self.pub_status.publish(conv.diagnostics_msg('t2s_sim', values, stamp, message=message))
+        self.pub_status.publish(conv.diagnostics_to_msg('t2s_sim', values, stamp, message=message))
 
     def _finish(self, reason: str) -> None:
         self.done = True
@@ -389,11 +429,6 @@ class SimNode(Node):
         self._publish_status(message=f'episode ended: {reason}')
         level = self.get_logger().info if reason == 'duration_reached' else self.get_logger().error
         level(f'episode ended after {self.sim.step_index} steps: {reason}; counts {self.counts}')
-
-    def close(self) -> None:
-        """Release the PyBullet client; write the event trace (if ``T2S_TRACE_DIR``)."""
-        self.sim.close()
-        self.trace.write()
 
 
 def main(args: list[str] | None = None) -> int:

@@ -12,6 +12,7 @@ CMD = NAMESPACE + '/cmd'                           # sensor_msgs/msg/JointState 
 APPLIED_CMD = NAMESPACE + '/sim/applied_cmd'       # sensor_msgs/msg/JointState, as applied by the sim
 DISTURBANCE = NAMESPACE + '/disturbance'           # geometry_msgs/msg/Vector3Stamped
 SIM_STATUS = NAMESPACE + '/sim/status'             # diagnostic_msgs/msg/DiagnosticArray
+EPISODE = NAMESPACE + '/episode'                   # std_msgs/msg/String (JSON), transient-local
 REFERENCE = NAMESPACE + '/reference'               # geometry_msgs/msg/PointStamped
 MPC_CONFIG = NAMESPACE + '/mpc/config'             # std_msgs/msg/String (JSON of the parameters)
 MPC_DIAGNOSTICS = NAMESPACE + '/mpc/diagnostics'   # diagnostic_msgs/msg/DiagnosticArray

@@ -1,15 +1,9 @@
-"""Message <-> array conversions, one place per message type (docs/interfaces.md).
-
-The per-step messages also have a serialized form (``*_to_wire`` / ``wire_to_*``, bytes for
-``Publisher.publish`` and raw subscriptions; :mod:`t2s_common.ros.wire`): the same bytes rclpy
-would write, without building the message objects. ``wire_to_*`` of bytes in any other layout
-falls back to rclpy's deserialization and the message conversion, so they accept and refuse
-exactly what ``msg_to_*`` does.
+"""Message <-> array conversions: one function per message type and direction (``*_to_msg``,
+``msg_to_*``; layouts in docs/interfaces.md). ``msg_to_*`` raise ValueError on a malformed message.
 """
 from __future__ import annotations
 
 import array
-import functools
 import math
 
 import numpy as np
@@ -17,7 +11,6 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
-from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
@@ -25,7 +18,6 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 from t2s_common.core import topics
 from t2s_common.core.model import NU, NX, InputIdx, StateIdx, pitch_to_quaternion, quaternion_to_pitch
 from t2s_common.core.residual import WeightSet
-from t2s_common.ros.wire import FixedWire, encode_diagnostics
 
 COMMAND_NAMES = ('T1', 'T2')
 
@@ -51,7 +43,7 @@ def time_to_ns(stamp: Time) -> int:
     return join_ns(stamp.sec, stamp.nanosec)
 
 
-def clock_msg(stamp_ns: int) -> Clock:
+def clock_to_msg(stamp_ns: int) -> Clock:
     """/clock message at ``stamp_ns``."""
     return Clock(clock=ns_to_time(stamp_ns))
 
@@ -120,7 +112,7 @@ def _finite_command(effort: np.ndarray) -> np.ndarray:
     return effort
 
 
-def point_msg(x: float, z: float, stamp_ns: int) -> PointStamped:
+def point_to_msg(x: float, z: float, stamp_ns: int) -> PointStamped:
     """Position reference (x, 0, z) at ``stamp_ns``."""
     msg = PointStamped()
     msg.header.stamp = ns_to_time(stamp_ns)
@@ -130,7 +122,7 @@ def point_msg(x: float, z: float, stamp_ns: int) -> PointStamped:
     return msg
 
 
-def disturbance_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -> Vector3Stamped:
+def disturbance_to_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -> Vector3Stamped:
     """Applied disturbance of the step starting at ``stamp_ns`` (x total, y deterministic, z mass)."""
     msg = Vector3Stamped()
     msg.header.stamp = ns_to_time(stamp_ns)
@@ -141,7 +133,7 @@ def disturbance_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -
     return msg
 
 
-def diagnostics_msg(name: str, values: dict, stamp_ns: int, level: int = 0,
+def diagnostics_to_msg(name: str, values: dict, stamp_ns: int, level: int = 0,
                     message: str = '') -> DiagnosticArray:
     """One-status DiagnosticArray with ``values`` as key/value strings."""
     status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
@@ -184,104 +176,3 @@ def msg_to_weights(msg: Float32MultiArray) -> WeightSet:
     data = np.frombuffer(bytes(msg.data), dtype=np.float32) if isinstance(msg.data, array.array) \
         else np.asarray(msg.data, dtype=np.float32)
     return WeightSet.from_layout([(d.label, d.size, d.stride) for d in msg.layout.dim], data)
-
-
-# ------------------------------------------------------------------------------ serialized forms
-_STAMP = (('header.stamp.sec', 'i'), ('header.stamp.nanosec', 'I'))
-
-
-@functools.cache
-def _state_wire() -> FixedWire:
-    return FixedWire(state_to_msg(np.zeros(NX), 0), _STAMP + (
-        ('pose.pose.position.x', 'd'), ('pose.pose.position.z', 'd'),
-        ('pose.pose.orientation.y', 'd'), ('pose.pose.orientation.w', 'd'),
-        ('twist.twist.linear.x', 'd'), ('twist.twist.linear.z', 'd'),
-        ('twist.twist.angular.y', 'd')))
-
-
-@functools.cache
-def _command_wire() -> FixedWire:
-    return FixedWire(command_to_msg(np.zeros(NU), 0), _STAMP + (('effort[0]', 'd'),
-                                                                ('effort[1]', 'd')))
-
-
-@functools.cache
-def _point_wire() -> FixedWire:
-    return FixedWire(point_msg(0.0, 0.0, 0), _STAMP + (('point.x', 'd'), ('point.z', 'd')))
-
-
-@functools.cache
-def _disturbance_wire() -> FixedWire:
-    return FixedWire(disturbance_msg(0.0, 0.0, 0.0, 0), _STAMP + (
-        ('vector.x', 'd'), ('vector.y', 'd'), ('vector.z', 'd')))
-
-
-@functools.cache
-def _clock_wire() -> FixedWire:
-    return FixedWire(clock_msg(0), (('clock.sec', 'i'), ('clock.nanosec', 'I')))
-
-
-def state_to_wire(x: np.ndarray, stamp_ns: int) -> bytes:
-    """:func:`state_to_msg`, serialized."""
-    _, qy, _, qw = pitch_to_quaternion(x[StateIdx.PHI])
-    return _state_wire().encode(*split_ns(stamp_ns), float(x[StateIdx.X]), float(x[StateIdx.Z]),
-                                float(qy), float(qw), float(x[StateIdx.VX]),
-                                float(x[StateIdx.VZ]), float(x[StateIdx.VPHI]))
-
-
-def wire_to_state(data: bytes) -> tuple[np.ndarray, int]:
-    """:func:`msg_to_state` of a serialized Odometry (raises ValueError as it does)."""
-    fields = _state_wire().decode(data)
-    if fields is None:
-        return msg_to_state(_deserialize(data, Odometry))
-    sec, nsec, px, pz, qy, qw, vx, vz, wy = fields
-    return _state(px, pz, 0.0, qy, 0.0, qw, vx, vz, wy), join_ns(sec, nsec)
-
-
-def command_to_wire(u: np.ndarray, stamp_ns: int) -> bytes:
-    """:func:`command_to_msg`, serialized."""
-    return _command_wire().encode(*split_ns(stamp_ns), float(u[InputIdx.T1]),
-                                  float(u[InputIdx.T2]))
-
-
-def wire_to_command(data: bytes) -> tuple[np.ndarray, int]:
-    """:func:`msg_to_command` of a serialized JointState (raises ValueError as it does)."""
-    fields = _command_wire().decode(data)
-    if fields is None:
-        return msg_to_command(_deserialize(data, JointState))
-    sec, nsec, t1, t2 = fields
-    effort = np.empty(NU)
-    effort[InputIdx.T1], effort[InputIdx.T2] = t1, t2
-    return _finite_command(effort), join_ns(sec, nsec)
-
-
-def point_to_wire(x: float, z: float, stamp_ns: int) -> bytes:
-    """:func:`point_msg`, serialized."""
-    return _point_wire().encode(*split_ns(stamp_ns), float(x), float(z))
-
-
-def disturbance_to_wire(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -> bytes:
-    """:func:`disturbance_msg`, serialized."""
-    return _disturbance_wire().encode(*split_ns(stamp_ns), float(a_w), float(a_w_det),
-                                      float(mass_kg))
-
-
-def clock_to_wire(stamp_ns: int) -> bytes:
-    """:func:`clock_msg`, serialized."""
-    return _clock_wire().encode(*split_ns(stamp_ns))
-
-
-def diagnostics_to_wire(name: str, values: dict, stamp_ns: int, level: int = 0,
-                        message: str = '') -> bytes:
-    """:func:`diagnostics_msg`, serialized."""
-    return encode_diagnostics(name, {str(k): _fmt(v) for k, v in values.items()},
-                              *split_ns(stamp_ns), level=level, message=message,
-                              hardware_id='t2s')
-
-
-def _deserialize(data: bytes, msg_type):
-    """rclpy's deserialization; bytes it cannot read are a ValueError like any malformed message."""
-    try:
-        return deserialize_message(data, msg_type)
-    except Exception as exc:  # rclpy raises a bare RuntimeError / _rclpy.RCLError
-        raise ValueError(f'undecodable {msg_type.__name__} ({len(data)} bytes): {exc}') from exc

@@ -1,8 +1,9 @@
 """Declaring node parameters from one table: default, description and a range check per name.
 
 A node lists its parameters as :class:`ParamSpec` rows; :func:`declare` declares all of them with
-their descriptions, reads the values (defaults overridden by ``--params-file`` / ``-p``), validates
-each and raises :class:`ParameterError` naming the offending parameter. The same table is what the
+their descriptions, :func:`read` reads the values (defaults overridden by ``--params-file`` /
+``-p`` / the parameter services), validates each and raises :class:`ParameterError` naming the
+offending parameter. The same table is what the
 tests compare with the node's ``config/<node>.yaml``.
 """
 from __future__ import annotations
@@ -11,7 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException
 
 from t2s_common.core.model import PlantParams
@@ -52,21 +53,24 @@ def nan_or(check: Callable[[Any], str | None]) -> Callable[[Any], str | None]:
     return lambda v: None if isinstance(v, float) and math.isnan(v) else check(v)
 
 
-def declare(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
-    """Declare ``specs`` on ``node``, validate and return {name: value}; runtime changes are refused."""
-    values = {}
+def declare(node, specs: Sequence[ParamSpec]) -> None:
+    """Declare ``specs`` on ``node`` with their descriptions (values from ``--params-file`` / ``-p``
+    replace the defaults); a value of the wrong type raises :class:`ParameterError` naming it.
+    """
     for spec in specs:
         try:
-            param = node.declare_parameter(
-                spec.name, spec.default,
-                ParameterDescriptor(description=spec.description, read_only=False))
+            node.declare_parameter(spec.name, spec.default,
+                                   ParameterDescriptor(description=spec.description))
         except InvalidParameterTypeException as exc:
             raise ParameterError(f'parameter {spec.name!r} has the wrong type: expected '
                                  f'{type(spec.default).__name__} like the default '
                                  f'{spec.default!r} ({exc})') from None
-        values[spec.name] = param.value
+
+
+def read(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
+    """The current values of ``specs`` on ``node``, validated: {name: value}."""
+    values = {spec.name: node.get_parameter(spec.name).value for spec in specs}
     validate(specs, values)
-    node.add_on_set_parameters_callback(_refuse_changes)
     return values
 
 
@@ -107,11 +111,3 @@ def plant_params(values: dict[str, Any]) -> PlantParams:
 def defaults(specs: Sequence[ParamSpec]) -> dict[str, Any]:
     """{name: default} of a parameter table (what config/<node>.yaml must contain)."""
     return {s.name: s.default for s in specs}
-
-
-def _refuse_changes(params) -> SetParametersResult:
-    names = ', '.join(p.name for p in params if p.name != 'use_sim_time')
-    if not names:
-        return SetParametersResult(successful=True)
-    return SetParametersResult(successful=False,
-                               reason=f'parameters are read at start-up; restart to change {names}')

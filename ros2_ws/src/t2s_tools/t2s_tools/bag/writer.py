@@ -30,7 +30,6 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from mcap.writer import CompressionType, Writer
 
-from t2s_common.ros.cdr import cdr_serialized_size  # noqa: F401 (exported: synthetic logs)
 from t2s_tools.bag import msgdefs
 
 ROS_DISTRO = 'jazzy'
@@ -486,7 +485,7 @@ def recover(broken_path: str | os.PathLike, out_path: str | os.PathLike,
 
 
 __all__ = [
-    'BagWriter', 'DEFAULT_CHUNK_SIZE', 'DEFAULT_FLUSH_INTERVAL_S', 'cdr_serialized_size',
+    'BagWriter', 'DEFAULT_CHUNK_SIZE', 'DEFAULT_FLUSH_INTERVAL_S',
     'duration_to_yaml',
     'parse_qos_profiles', 'qos_profile_dict', 'qos_profiles_yaml', 'recover',
 ]

@@ -26,13 +26,7 @@ class EpisodeMonitor(Node):
 
     def __init__(self, name: str = 't2s_monitor') -> None:
         super().__init__(name)
-        self.states: dict[int, np.ndarray] = {}
-        self.refs: dict[int, np.ndarray] = {}
-        self.mpc: list[dict[str, str]] = []
-        self.learner: list[dict[str, str]] = []
-        self.status: dict[str, str] = {}
-        self.first_state_wall: float | None = None
-        self.done_wall: float | None = None
+        self.reset()
         self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
         self.create_subscription(PointStamped, topics.REFERENCE, self._on_ref, BUFFERED)
         self.create_subscription(DiagnosticArray, topics.MPC_DIAGNOSTICS,
@@ -40,6 +34,16 @@ class EpisodeMonitor(Node):
         self.create_subscription(DiagnosticArray, topics.LEARNER_DIAGNOSTICS,
                                  lambda m: self.learner.append(conv.diagnostics_to_dict(m)), BUFFERED)
         self.create_subscription(DiagnosticArray, topics.SIM_STATUS, self._on_status, LATCHED)
+
+    def reset(self) -> None:
+        """Forget the last episode (the runner calls it before the next one)."""
+        self.states: dict[int, np.ndarray] = {}
+        self.refs: dict[int, np.ndarray] = {}
+        self.mpc: list[dict[str, str]] = []
+        self.learner: list[dict[str, str]] = []
+        self.status: dict[str, str] = {}
+        self.first_state_wall: float | None = None
+        self.done_wall: float | None = None
 
     def _on_state(self, msg: Odometry) -> None:
         try:

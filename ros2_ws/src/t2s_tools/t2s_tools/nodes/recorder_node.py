@@ -9,19 +9,14 @@ source timestamp (both from the ``MessageInfo`` rclpy passes to two-argument cal
 SIGINT and SIGTERM end the recording: pending messages are taken, the file is finished, and the
 per-topic counts are printed (plus one JSON line with ``--json``).
 
-With ``--serve`` the process records many episodes, one file each, driven through stdin like the
-other nodes' serve mode (:mod:`t2s_common.ros.node_main`): ``{"output": "ep.mcap"}`` starts a fresh
-recorder node writing that file, ``{"end": true}`` takes what is pending, finishes the file
-(summary, index) and acknowledges on stdout with the counts:
-``{"ended": true, "status": 0, "output": "ep.mcap", "counts": {...}}``. The executor stays the
-SingleThreadedExecutor in both modes.
+The episode runner starts one recorder process per episode. The executor is the
+SingleThreadedExecutor.
 
-Usage: ``recorder_node [-o OUT.mcap] [--all | --topics T ...] [--duration S] [--json] [--serve]``.
+Usage: ``recorder_node [-o OUT.mcap] [--all | --topics T ...] [--duration S] [--json]``.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import importlib
 import signal
@@ -149,8 +144,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help='subscription depth (>= 100); 1000 holds a whole lockstep burst')
     parser.add_argument('--domain-id', type=int, default=None, help='ROS domain id')
     parser.add_argument('--json', action='store_true', help='also print the counts as JSON')
-    parser.add_argument('--serve', action='store_true',
-                        help='record one file per episode, driven by JSON lines on stdin')
     return parser.parse_args(argv)
 
 
@@ -192,9 +185,7 @@ def main(argv: list[str] | None = None) -> int:
                signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        if args.serve:
-            return _serve(settings, stop)
-        node, counts = _record(settings, stop, lambda: False)
+        node, counts = _record(settings, stop)
     finally:
         rclpy.try_shutdown()
         for s, handler in previous.items():
@@ -205,9 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _record(settings: RecorderSettings, stop: threading.Event,
-            end_requested) -> tuple[RecorderNode, dict[str, int]]:
-    """Record one file until ``stop``, shutdown, ``settings.duration_s`` or ``end_requested()``;
+def _record(settings: RecorderSettings,
+            stop: threading.Event) -> tuple[RecorderNode, dict[str, int]]:
+    """Record one file until ``stop``, shutdown or ``settings.duration_s``;
     returns the node (destroyed) and the messages per topic.
     """
     node = RecorderNode(settings)
@@ -217,7 +208,7 @@ def _record(settings: RecorderSettings, stop: threading.Event,
     end = time.monotonic() + settings.duration_s if settings.duration_s > 0 else None
     counts: dict[str, int] = {}
     try:
-        while not stop.is_set() and rclpy.ok() and not end_requested():
+        while not stop.is_set() and rclpy.ok():
             if end is not None and time.monotonic() >= end:
                 break
             executor.spin_once(timeout_sec=0.05)
@@ -231,24 +222,6 @@ def _record(settings: RecorderSettings, stop: threading.Event,
         executor.shutdown()
         node.destroy_node()
     return node, counts
-
-
-def _serve(settings: RecorderSettings, stop: threading.Event) -> int:
-    """One file per episode request (``{"output": path}``) until EOF or a signal."""
-    from t2s_common.ros.node_main import EpisodeRequests
-
-    requests = EpisodeRequests(stop)
-    while True:
-        request = requests.next_episode()
-        if request is None:
-            return 0
-        output = str(request.get('output') or settings.output)
-        node, counts = _record(dataclasses.replace(settings, output=output), stop,
-                               requests.end_requested)
-        print(node.session.report(counts), file=sys.stderr, flush=True)
-        if not requests.wait_for_end():
-            return 0
-        requests.ack(status=0, output=output, counts=counts)
 
 
 if __name__ == '__main__':

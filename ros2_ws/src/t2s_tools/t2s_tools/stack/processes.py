@@ -1,19 +1,16 @@
 """Starting and stopping the stack's nodes as child processes on a private ROS domain.
 
-Used by ``scripts/run_stack.py`` and the experiment runner. Nothing here imports rclpy; the episode
-monitor that needs it lives in :mod:`t2s_tools.nodes.monitor`.
+Used by the episode runner (:mod:`t2s_tools.stack.runner`) and the tests. Nothing here imports
+rclpy; the episode monitor that needs it lives in :mod:`t2s_tools.nodes.monitor`.
 """
 from __future__ import annotations
 
 import fcntl
-import json
 import os
-import queue
 import random
 import signal
 import subprocess
 import sys
-import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -84,7 +81,7 @@ def _param_text(value: object) -> str:
 
 
 class NodeFailure(RuntimeError):
-    """A served node died or did not answer in time."""
+    """A node process died."""
 
 
 @dataclass
@@ -94,37 +91,6 @@ class Child:
     name: str
     proc: subprocess.Popen
     log_path: Path
-    replies: queue.Queue | None = None
-    """Serve mode: the JSON lines the child wrote on stdout (``None`` once it closed stdout)."""
-    command: tuple[str, tuple[str, ...], bool] = ('', (), False)
-    """(script, args, serve) it was started with (:meth:`Stack.restart`)."""
-
-    def send(self, request: dict) -> None:
-        """Serve mode: write one request line to the child's stdin."""
-        try:
-            self.proc.stdin.write(json.dumps(request) + '\n')
-            self.proc.stdin.flush()
-        except (BrokenPipeError, ValueError, OSError) as exc:
-            raise NodeFailure(f'{self.name}: cannot write to it ({exc}); exit '
-                              f'{self.proc.poll()}') from None
-
-    def reply(self, timeout_s: float) -> dict:
-        """Serve mode: the next acknowledgement line; raises :class:`NodeFailure` if the child
-        exits or says nothing within ``timeout_s``.
-        """
-        try:
-            line = self.replies.get(timeout=timeout_s)
-        except queue.Empty:
-            raise NodeFailure(f'{self.name}: no acknowledgement within {timeout_s} s; its Python '
-                              f'stacks and last log lines:\n{self.stacks_and_tail()}') from None
-        if line is None:
-            try:
-                self.proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                pass
-            raise NodeFailure(f'{self.name} closed its stdout (exit status {self.proc.poll()}) '
-                              'instead of acknowledging')
-        return line
 
     def stacks_and_tail(self, lines: int = 60, wait_s: float = 2.0) -> str:
         """Ask a live child for its Python stacks (SIGUSR1: ``faulthandler``, registered by
@@ -146,29 +112,12 @@ class Child:
 
 
 def _reap(child: Child, timeout_s: float) -> None:
-    """Wait up to ``timeout_s`` for ``child`` to exit, SIGKILL it if it has not, close its stdin."""
+    """Wait up to ``timeout_s`` for ``child`` to exit, SIGKILL it if it has not."""
     try:
         child.proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
         child.proc.kill()
         child.proc.wait()
-    if child.proc.stdin is not None:
-        try:
-            child.proc.stdin.close()
-        except OSError:  # a served child that died with unread requests
-            pass
-
-
-def _read_replies(stream, replies: queue.Queue) -> None:
-    """Serve mode: JSON object lines from a child's stdout into ``replies``; ``None`` at EOF."""
-    for line in stream:
-        start = line.find('{"ended"')  # tolerate anything printed before it on the same line
-        if start >= 0:
-            try:
-                replies.put(json.loads(line[start:]))
-            except json.JSONDecodeError:
-                pass
-    replies.put(None)
 
 
 @dataclass
@@ -179,45 +128,30 @@ class Stack:
     log_dir: Path
     children: list[Child] = field(default_factory=list)
 
-    def start(self, name: str, script: str, args: list[str], serve: bool = False) -> Child:
-        """Start ``scripts/<script>`` with ``args``; stdout and stderr go to ``<log_dir>/<name>.log``.
-
-        ``serve``: start it in serve mode (``--serve`` first in ``args``) with its stdin and stdout
-        as pipes (:meth:`Child.send`, :meth:`Child.reply`); only stderr goes to the log.
+    def start(self, name: str, script: str, args: list[str], log_name: str | None = None) -> Child:
+        """Start ``scripts/<script>`` with ``args``; stdout and stderr go to
+        ``<log_dir>/<log_name or name>.log``.
         """
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        log_path = self.log_dir / f'{name}.log'
-        log = open(log_path, 'w')  # noqa: SIM115 - handed to the child
-        if serve:
-            streams = {'stdin': subprocess.PIPE, 'stdout': subprocess.PIPE, 'stderr': log,
-                       'text': True, 'bufsize': 1}
-        else:
-            streams = {'stdin': subprocess.DEVNULL, 'stdout': log, 'stderr': subprocess.STDOUT}
-        proc = subprocess.Popen([sys.executable, str(SCRIPTS / script),
-                                 *(['--serve'] if serve else []), *args], **streams,
-                                env=ros_env(self.domain_id), start_new_session=True)
-        log.close()
-        child = Child(name, proc, log_path, command=(script, tuple(args), serve))
-        if serve:
-            child.replies = queue.Queue()
-            threading.Thread(target=_read_replies, args=(proc.stdout, child.replies),
-                             name=f'{name}-replies', daemon=True).start()
+        log_path = self.log_dir / f'{log_name or name}.log'
+        with open(log_path, 'w') as log:
+            proc = subprocess.Popen([sys.executable, str(SCRIPTS / script), *args],
+                                    stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                    env=ros_env(self.domain_id), start_new_session=True)
+        child = Child(name, proc, log_path)
         self.children.append(child)
         return child
 
-    def restart(self, child: Child, timeout_s: float = 10.0) -> Child:
-        """Replace ``child`` by a fresh process started the same way (serve mode: a node that
-        asked for it, see node_main._destroy_nodes). The old one gets ``timeout_s`` to exit, then
-        SIGKILL. Its log is kept as ``<name>.log.<n>``.
-        """
+    def stop_child(self, child: Child, timeout_s: float = 15.0) -> int:
+        """SIGINT one child, wait (SIGKILL after ``timeout_s``) and forget it; its exit status."""
+        if child.proc.poll() is None:
+            try:
+                child.proc.send_signal(signal.SIGINT)
+            except ProcessLookupError:
+                pass
         _reap(child, timeout_s)
         self.children.remove(child)
-        n = 1
-        while child.log_path.with_name(f'{child.log_path.name}.{n}').exists():
-            n += 1
-        child.log_path.rename(child.log_path.with_name(f'{child.log_path.name}.{n}'))
-        script, args, serve = child.command
-        return self.start(child.name, script, list(args), serve=serve)
+        return child.proc.returncode
 
     def dead(self) -> list[Child]:
         """Children that have exited."""

@@ -1,0 +1,597 @@
+"""The episode runner behind ``scripts/run_stack.py``: the real nodes, driven through their
+lifecycle services, one or several episodes on one set of node processes.
+
+The node processes (simulator, controller, learner for learned methods; or one composed process)
+start once with ``autostart:=false`` on a private ROS domain. Each episode then is:
+
+1. a fresh recorder process writing the episode's MCAP log (unless ``--no-record``);
+2. the episode's parameters through each node's standard ``set_parameters`` service;
+3. ``configure`` (simulator first: it announces the episode on ``/t2s/episode``, which the
+   controller and learner follow), then ``activate`` (controller, learner, simulator last) through
+   ``/<node>/change_state``; the start-up handshake makes every node take its inputs only once
+   its outputs have their subscribers, so the monitor and the recorder see step 0;
+4. the end, read from the simulator's status topic (``done``);
+5. ``deactivate``, the recorder stopped (its log finished), ``cleanup``, and a wait until no
+   endpoint of the episode is left in the graph.
+
+A failed transition, a node that dies or an episode that times out raises (:func:`run`) or
+fails the rest of the batch (:func:`run_batch`: a ``batch_failed`` line per remaining episode,
+every node stopped, exit status 1). Ctrl-C (SIGINT) or SIGTERM stops every node - the recorder
+last, so its log is finished.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS
+from t2s_common.core.methods import METHODS, load_method
+from t2s_common.core.reference import TASKS
+from t2s_common.ros.params import ParameterError, defaults, validate
+
+NAN = float('nan')
+#: Node processes, in start order, and their ROS node names.
+NODE_NAMES = {'controller': 'controller_node', 'learner': 'learner_node', 'sim': 'sim_node'}
+#: The stack's topics: between two episodes none may have a publisher (or a subscriber other than
+#: the runner's monitor) left.
+STACK_TOPICS = ('CLOCK', 'STATE', 'CMD', 'APPLIED_CMD', 'DISTURBANCE', 'SIM_STATUS', 'REFERENCE',
+                'MPC_CONFIG', 'MPC_DIAGNOSTICS', 'WEIGHTS_FAST', 'WEIGHTS_SLOW',
+                'LEARNER_DIAGNOSTICS', 'EPISODE')
+#: Wall time the recorder may take to finish its file after SIGINT (s).
+RECORDER_STOP_S = 60.0
+#: Wall time a transition other than configure may take (s); configure gets ``--timeout``
+#: (a cold compile cache builds the MPC library first).
+TRANSITION_TIMEOUT_S = 60.0
+
+
+def _parser(description: str) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=description,
+                                 formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument('--method', default='nominal', choices=METHODS)
+    ap.add_argument('--task', default='stabilization', choices=TASKS)
+    ap.add_argument('--disturbance', default='periodic', choices=DISTURBANCE_KINDS)
+    ap.add_argument('--protocol', default='scaled', choices=PROTOCOLS)
+    ap.add_argument('--seed', type=int, default=42)
+    ap.add_argument('--seeds', default=None,
+                    help='several episodes on one set of node processes, e.g. 42-44 or 42,43,47')
+    ap.add_argument('--duration', type=float, default=20.0, help='episode length (s)')
+    ap.add_argument('--mode', default='lockstep', choices=('lockstep', 'realtime'))
+    ap.add_argument('--A', type=float, default=None, help='disturbance amplitude (m/s^2)')
+    ap.add_argument('--period', type=float, default=None, help='disturbance period (s)')
+    ap.add_argument('--slope', type=float, default=None, help='linear slope (m/s^3)')
+    ap.add_argument('--noise-std', type=float, default=None, help='disturbance noise sigma (m/s^2)')
+    ap.add_argument('--physics-rate', type=float, default=250.0, help='PyBullet rate (Hz)')
+    ap.add_argument('--horizon-s', type=float, default=1.0, help='MPC horizon t_p (s)')
+    ap.add_argument('--thrust-min', type=float, default=None,
+                    help='lower thrust bound per side (N), plant and model (default 0.0563)')
+    ap.add_argument('--thrust-max', type=float, default=None,
+                    help='upper thrust bound per side (N), plant and model (default 0.2967)')
+    ap.add_argument('--domain-id', type=int, default=None,
+                    help='ROS domain (default: a free private one)')
+    ap.add_argument('--record', default=None,
+                    help='MCAP log path (default: <log-dir>/run.mcap); with --seeds it may '
+                         'contain {seed} (default <log-dir>/run-s{seed}.mcap)')
+    ap.add_argument('--no-record', action='store_true', help='do not record an MCAP log')
+    ap.add_argument('--log-dir', default=None, help='node logs (default: runs/<timestamp>-<method>)')
+    ap.add_argument('--timeout', type=float, default=600.0,
+                    help='give up on an episode after this long (wall s)')
+    ap.add_argument('--json', action='store_true', help='print the summary as one JSON object')
+    ap.add_argument('--composed', action='store_true',
+                    help='run the simulator, controller and learner nodes in one process '
+                         '(composition: intra-process delivery, one executor)')
+    ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
+                    help='set one node parameter (NODE: sim, controller, learner; VALUE in YAML, '
+                         'e.g. sim.realtime_priority=50 or learner.cpu_mask=2); repeatable')
+    return ap
+
+
+def parse_args(argv: list[str] | None = None,
+               description: str | None = None) -> argparse.Namespace:
+    """The command line of ``run_stack.py`` (``description``: its help text)."""
+    ap = _parser(description or __doc__)
+    args = ap.parse_args(argv)
+    try:
+        args.node_param = parse_node_params(args.node_param)
+    except ValueError as exc:
+        ap.error(str(exc))
+    if args.seeds is not None:
+        from t2s_tools.experiments.tables import parse_seeds
+        try:
+            args.seeds = parse_seeds(args.seeds)
+        except ValueError:
+            ap.error(f'--seeds {args.seeds!r}: expected e.g. 42-44 or 42,43,47')
+        if not args.seeds:
+            ap.error('--seeds: no seed given')
+        if len(set(args.seeds)) != len(args.seeds):
+            ap.error('--seeds: a seed is repeated')
+        if args.record and len(args.seeds) > 1 and '{seed}' not in args.record:
+            ap.error('--record with several --seeds must contain {seed}')
+        args.seed = args.seeds[0]
+    return args
+
+
+def parse_node_params(items: list[str]) -> dict[str, dict]:
+    """``['sim.cpu_mask=1', ...]`` -> ``{'sim': {'cpu_mask': 1}, ...}`` (values parsed as YAML)."""
+    import yaml
+
+    out: dict[str, dict] = {'sim': {}, 'controller': {}, 'learner': {}}
+    for item in items:
+        key, sep, text = item.partition('=')
+        node, dot, name = key.partition('.')
+        if not (sep and dot and name) or node not in out:
+            raise ValueError(f'--node-param {item!r}: expected NODE.NAME=VALUE with NODE one of '
+                             f'{", ".join(out)}')
+        out[node][name] = yaml.safe_load(text)
+    return out
+
+
+def param_tables() -> dict[str, tuple]:
+    """The nodes' parameter tables."""
+    from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
+    from t2s_learner.learner_node import PARAMS as LEARNER_PARAMS
+    from t2s_sim.sim_node import PARAMS as SIM_PARAMS
+    return {'sim': SIM_PARAMS, 'controller': CONTROLLER_PARAMS, 'learner': LEARNER_PARAMS}
+
+
+def node_params(args: argparse.Namespace) -> dict[str, dict]:
+    """Parameters of each node for this episode (validated against the nodes' own tables).
+
+    The episode (mode, length, seed, task, disturbance) goes to the simulator only; the controller
+    and learner follow its announcement. Raises :class:`ParameterError` naming a bad value.
+    """
+    from t2s_common.ros.params import plant_params
+
+    sim = {'mode': args.mode, 'duration_s': float(args.duration), 'seed': int(args.seed),
+           'task': args.task, 'physics_rate_hz': float(args.physics_rate),
+           'disturbance': args.disturbance, 'protocol': args.protocol,
+           'amplitude': NAN if args.A is None else float(args.A),
+           'period_s': NAN if args.period is None else float(args.period),
+           'slope': NAN if args.slope is None else float(args.slope),
+           'noise_std': NAN if args.noise_std is None else float(args.noise_std)}
+    ctrl = {'method': args.method, 'horizon_s': float(args.horizon_s)}
+    bounds = {name: float(value) for name, value in (('thrust_min_n', args.thrust_min),
+                                                      ('thrust_max_n', args.thrust_max))
+              if value is not None}
+    sim.update(bounds)
+    ctrl.update(bounds)
+    learner = {'method': args.method}
+    tables = param_tables()
+    extra = getattr(args, 'node_param', None) or {}
+    for name, values in extra.items():
+        unknown = sorted(set(values) - {spec.name for spec in tables[name]})
+        if unknown:
+            raise ParameterError(f'--node-param: {name} has no parameter {", ".join(unknown)}')
+    out = {'sim': sim, 'controller': ctrl, 'learner': learner}
+    for name, values in out.items():
+        values.update(extra.get(name, {}))
+        kinds = {spec.name: type(spec.default) for spec in tables[name]}
+        for key, value in values.items():  # 500 for a float parameter: 500.0
+            if kinds.get(key) is float and isinstance(value, int) and not isinstance(value, bool):
+                values[key] = float(value)
+    checks = ['sim', 'controller'] + (['learner'] if _learns(args.method) else [])
+    for name in checks:
+        validate(tables[name], {**defaults(tables[name]), **out[name]})
+    for name in ('sim', 'controller'):  # what the sim and controller build their plant from
+        plant_params({**defaults(tables[name]), **out[name]})
+    return out
+
+
+def _learns(method: str) -> bool:
+    return load_method(method).network is not None
+
+
+def handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[str, dict]:
+    """Each node's parameters with the start-up handshake counts: a node takes its inputs only once
+    its outputs have their subscribers (the monitor, the recorder if ``rec``, the next node).
+    """
+    return {
+        'controller': {**params['controller'], 'wait_output_subscribers': 1 + rec},
+        'learner': {**params['learner'], 'wait_output_subscribers': 1 + rec},
+        'sim': {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl, monitor
+                'wait_applied_subscribers': int(learns) + rec, 'wait_output_subscribers': rec},
+    }
+
+
+class TransitionFailed(RuntimeError):
+    """A lifecycle transition or a parameter change was refused by a node."""
+
+
+class EpisodeRunner:
+    """The node processes of a run and the episodes on them (a context manager).
+
+    ``with EpisodeRunner(args) as runner: summary = runner.episode(seed)``.
+    """
+
+    def __init__(self, args: argparse.Namespace, seeds: list[int]) -> None:
+        from t2s_tools.stack.processes import REPO_ROOT
+
+        self.args = args
+        self.seeds = list(seeds)
+        self.learns = _learns(args.method)
+        self.names = ['controller', *(['learner'] if self.learns else []), 'sim']
+        stamp = time.strftime('%Y%m%d-%H%M%S')
+        span = f'{seeds[0]}' if len(seeds) == 1 else f'{seeds[0]}-{seeds[-1]}'
+        self.log_dir = Path(args.log_dir or REPO_ROOT / 'runs' / f'{stamp}-{args.method}-{span}')
+        if args.no_record:
+            self.record = None
+        elif args.seeds is None:
+            self.record = args.record or str(self.log_dir / 'run.mcap')
+        else:
+            self.record = args.record or str(self.log_dir / 'run-s{seed}.mcap')
+        self.params = {seed: node_params(argparse.Namespace(**{**vars(args), 'seed': seed}))
+                       for seed in seeds}
+        self.index = 0
+        self.stopped: dict[str, int] = {}   # exit status of the last recorder
+
+    # ------------------------------------------------------------------------------ set-up
+    def __enter__(self) -> 'EpisodeRunner':
+        import rclpy
+        from rclpy.experimental import EventsExecutor
+
+        import t2s_tools.nodes.monitor as monitor_mod
+        from t2s_tools.stack.processes import Stack, private_domain
+
+        self._domain_cm = private_domain(self.args.domain_id)
+        self.domain = self._domain_cm.__enter__()
+        os.environ['ROS_DOMAIN_ID'] = str(self.domain)
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        self.stack = Stack(self.domain, self.log_dir)
+        rclpy.init()
+        self.monitor = monitor_mod.EpisodeMonitor()   # looked up now: bench_stack.py extends it
+        self.graph = rclpy.create_node('t2s_run_stack')
+        self.executor = EventsExecutor()
+        self.executor.add_node(self.monitor)
+        self.executor.add_node(self.graph)
+        self.recorder = None
+        try:
+            self._start_nodes()
+            self.clients = {name: LifecycleClient(self, NODE_NAMES[name]) for name in self.names}
+            for client in self.clients.values():
+                client.wait_ready(TRANSITION_TIMEOUT_S)
+        except BaseException:
+            self.__exit__(*sys.exc_info())
+            raise
+        return self
+
+    def _start_nodes(self) -> None:
+        from t2s_tools.stack.processes import ros_args
+
+        pfile = _param_files()
+        off = {'autostart': False}
+        if self.args.composed:
+            import yaml
+
+            run_file = self.log_dir / 'composed_params.yaml'
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            run_file.write_text(yaml.safe_dump(
+                {NODE_NAMES[n]: {'ros__parameters': off} for n in self.names}))
+            files = [a for n in self.names for a in ('--params-file', str(pfile[n]))]
+            self.stack.start('composed', 'composed.py', ['--nodes', ','.join(self.names),
+                                                         '--ros-args', *files,
+                                                         '--params-file', str(run_file)])
+        else:
+            for name in self.names:
+                self.stack.start(name, f'{name}_node.py', ros_args(off, pfile[name]))
+
+    def __exit__(self, *exc) -> None:
+        import rclpy
+
+        try:
+            self.exit_codes = {**self.stopped, **self.stack.stop()}   # the recorder last
+        except KeyboardInterrupt:   # a second Ctrl-C: stop() stopped everything first
+            self.exit_codes = {c.name: c.proc.returncode for c in self.stack.children}
+            raise
+        finally:
+            self.executor.shutdown()
+            self.monitor.destroy_node()
+            self.graph.destroy_node()
+            rclpy.try_shutdown()
+            self._domain_cm.__exit__(None, None, None)
+
+    # ------------------------------------------------------------------------------ episodes
+    def episode(self, seed: int) -> dict:
+        """Run the episode of ``seed``; returns its summary (the keys of ``run_stack.py --json``)."""
+        t_start = time.monotonic()
+        params = handshake_params(self.params[seed], self.learns, int(self.record is not None))
+        log = None if self.record is None else Path(self.record.format(seed=seed))
+        self.monitor.reset()
+        if log is not None:
+            log.parent.mkdir(parents=True, exist_ok=True)
+            self.recorder = self.stack.start(
+                'recorder', 'record.py', ['-o', str(log)],
+                log_name='recorder' if self.args.seeds is None else f'recorder-s{seed}')
+        for name in self.names:
+            self.clients[name].set_parameters(params[name])
+        configure = self.args.timeout
+        self.clients['sim'].change('configure', configure)
+        pending = [self.clients[n].change_async('configure') for n in self.names if n != 'sim']
+        for client, future in pending:
+            client.finish(future, 'configure', configure)
+        for name in self.names:   # the simulator last: it starts the episode
+            self.clients[name].change('activate', TRANSITION_TIMEOUT_S)
+        self._wait_for_done(deadline=t_start + self.args.timeout)
+        summary = self.monitor.summary()
+        wall = (self.monitor.done_wall - self.monitor.first_state_wall
+                if self.monitor.done and self.monitor.first_state_wall else None)
+        for name in reversed(self.names):
+            self.clients[name].change('deactivate', TRANSITION_TIMEOUT_S)
+        self._stop_recorder()
+        for name in reversed(self.names):
+            self.clients[name].change('cleanup', TRANSITION_TIMEOUT_S)
+        self._wait_graph_clear()
+        if log is not None and log.exists():
+            # The recorded log is the authority: analyze.py recomputes exactly this number.
+            from t2s_tools.bag.reader import episode_from_log
+            logged = episode_from_log(log)
+            summary['monitor_mean_error'] = summary['mean_error']
+            summary['mean_error'] = logged.mean_error
+            summary['steps'] = logged.n_steps
+        args = self.args
+        self.index += 1
+        return {'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
+                'protocol': args.protocol, 'seed': seed, 'mode': args.mode, **summary,
+                'wall_s': wall, 'total_wall_s': time.monotonic() - t_start,
+                'domain_id': self.domain, 'log': str(log) if log else None,
+                'log_dir': str(self.log_dir),
+                'exit_codes': {**self.stopped,
+                               **{c.name: c.proc.returncode for c in self.stack.children}}}
+
+    def spin(self, timeout_s: float = 0.05) -> None:
+        """Spin the monitor and the clients once; raise :class:`NodeFailure` if a node died."""
+        from t2s_tools.stack.processes import NodeFailure
+
+        self.executor.spin_once(timeout_sec=timeout_s)
+        dead = [c for c in self.stack.dead() if c is not self.recorder or c.proc.returncode]
+        if dead:
+            names = ', '.join(f'{c.name} (exit {c.proc.returncode})' for c in dead)
+            raise NodeFailure(f'node(s) died: {names}\n' +
+                              '\n'.join(c.tail() for c in dead))
+
+    def _wait_for_done(self, deadline: float) -> None:
+        """Spin until the simulator reports the end, then let trailing messages in."""
+        while not self.monitor.done:
+            self.spin()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'episode did not finish within {self.args.timeout} s')
+        # The last reference/diagnostics may trail the end-of-episode status a little.
+        settle = time.monotonic() + 2.0
+        n_expected = int(round(self.args.duration * 50.0))
+        while time.monotonic() < settle and len(self.monitor.refs) < n_expected:
+            self.spin(0.02)
+        for _ in range(20):
+            self.spin(0.01)
+
+    def _stop_recorder(self) -> None:
+        """SIGINT the episode's recorder and wait until it has finished its log."""
+        from t2s_tools.stack.processes import NodeFailure
+
+        rec, self.recorder = self.recorder, None
+        if rec is None:
+            return
+        self.stopped['recorder'] = self.stack.stop_child(rec, RECORDER_STOP_S)
+        if rec.proc.returncode != 0:
+            raise NodeFailure(f'the recorder exited with status {rec.proc.returncode}:\n'
+                              f'{rec.tail()}')
+
+    def _wait_graph_clear(self, timeout_s: float = 10.0) -> None:
+        """Wait until no endpoint of the last episode is left in the graph (the next episode's
+        start-up handshake counts matched subscribers).
+        """
+        from t2s_common.core import topics
+
+        own: dict[str, int] = {}
+        for sub in self.monitor.subscriptions:
+            own[sub.topic_name] = own.get(sub.topic_name, 0) + 1
+        names = [getattr(topics, t) for t in STACK_TOPICS]
+
+        def left() -> dict[str, tuple[int, int]]:
+            out = {}
+            for t in names:
+                pubs = self.graph.count_publishers(t)
+                subs = 0 if t == topics.EPISODE else self.graph.count_subscribers(t) - own.get(t, 0)
+                if pubs or subs:
+                    out[t] = (pubs, subs)
+            return out
+
+        deadline = time.monotonic() + timeout_s
+        while left():
+            self.spin(0.01)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'the last episode\'s endpoints are still in the graph after '
+                                   f'{timeout_s} s: {left()}')
+
+
+class LifecycleClient:
+    """The standard services of one managed node: parameters, ``change_state``, ``get_state``."""
+
+    def __init__(self, runner: EpisodeRunner, node_name: str) -> None:
+        from lifecycle_msgs.srv import ChangeState, GetState
+        from rcl_interfaces.srv import SetParameters
+
+        self.runner = runner
+        self.name = node_name
+        node = runner.graph
+        self.change_client = node.create_client(ChangeState, f'/{node_name}/change_state')
+        self.state_client = node.create_client(GetState, f'/{node_name}/get_state')
+        self.params_client = node.create_client(SetParameters, f'/{node_name}/set_parameters')
+
+    def wait_ready(self, timeout_s: float) -> None:
+        """Wait until the node's services are there."""
+        deadline = time.monotonic() + timeout_s
+        clients = (self.change_client, self.state_client, self.params_client)
+        while not all(c.service_is_ready() for c in clients):
+            self.runner.spin()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'{self.name}: its lifecycle services did not appear within '
+                                   f'{timeout_s} s')
+
+    def _call(self, client, request, timeout_s: float, what: str):
+        return self._result(client.call_async(request), timeout_s, what)
+
+    def _result(self, future, timeout_s: float, what: str):
+        deadline = time.monotonic() + timeout_s
+        while not future.done():
+            self.runner.spin(0.02)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'{self.name}: no answer to {what} within {timeout_s} s')
+        return future.result()
+
+    def set_parameters(self, values: dict) -> None:
+        """Set parameters (the node must be unconfigured); raises :class:`TransitionFailed`."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        request = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg()
+                                                    for k, v in values.items()])
+        response = self._call(self.params_client, request, TRANSITION_TIMEOUT_S, 'set_parameters')
+        refused = [f'{k}: {r.reason}' for k, r in zip(values, response.results) if not r.successful]
+        if refused:
+            raise TransitionFailed(f'{self.name} refused parameters: {"; ".join(refused)}')
+
+    def change_async(self, transition: str):
+        """Request a transition by label (configure, activate, deactivate, cleanup)."""
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+
+        tid = getattr(Transition, f'TRANSITION_{transition.upper()}')
+        return self, self.change_client.call_async(
+            ChangeState.Request(transition=Transition(id=tid)))
+
+    def finish(self, future, transition: str, timeout_s: float) -> None:
+        """Wait for a requested transition; raises :class:`TransitionFailed` if it failed."""
+        if not self._result(future, timeout_s, transition).success:
+            state = self.state()
+            raise TransitionFailed(f'{self.name}: {transition} failed (now {state}); its log:\n'
+                                   f'{self._log_tail()}')
+
+    def change(self, transition: str, timeout_s: float) -> None:
+        """Run a transition and wait for it."""
+        _, future = self.change_async(transition)
+        self.finish(future, transition, timeout_s)
+
+    def state(self) -> str:
+        """The node's lifecycle state label (``unconfigured``, ``inactive``, ``active``...)."""
+        from lifecycle_msgs.srv import GetState
+
+        return self._call(self.state_client, GetState.Request(), TRANSITION_TIMEOUT_S,
+                          'get_state').current_state.label
+
+    def _log_tail(self) -> str:
+        child = 'composed' if self.runner.args.composed else self.name.removesuffix('_node')
+        return self.runner.stack.tail(child, 20)
+
+
+def _param_files() -> dict[str, Path]:
+    from t2s_common.core.config import config_dir
+
+    return {name: config_dir(pkg, __import__(pkg).__file__) / f'{name}_node.yaml'
+            for name, pkg in (('sim', 't2s_sim'), ('controller', 't2s_controller'),
+                              ('learner', 't2s_learner'))}
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Run the single episode of ``args.seed``; returns its summary (``exit_codes``: every
+    process's exit status once stopped). Raises on a failure; KeyboardInterrupt on Ctrl-C.
+    """
+    from rclpy.executors import ExternalShutdownException
+
+    runner = EpisodeRunner(args, [args.seed])
+    try:
+        with runner:
+            summary = runner.episode(args.seed)
+    except ExternalShutdownException:   # SIGTERM / SIGINT through rclpy's handler
+        raise KeyboardInterrupt from None
+    summary['exit_codes'] = runner.exit_codes
+    return summary
+
+
+def run_batch(args: argparse.Namespace, emit) -> int:
+    """Run the episodes of ``args.seeds`` on one set of node processes.
+
+    ``emit(summary)`` is called once per episode, in order, as soon as its log is analysed (plus
+    ``episode_index``); after a failure, once per remaining episode with ``reason``
+    ``batch_failed`` and the ``error``. Returns the exit status: 0 if every episode ran its full
+    duration, else 1 (130: interrupted).
+    """
+    from rclpy.executors import ExternalShutdownException
+
+    from t2s_tools.stack.processes import NodeFailure
+
+    seeds = list(args.seeds)
+    status = 0
+    runner = EpisodeRunner(args, seeds)
+    index = 0
+    try:
+        with runner:
+            for index, seed in enumerate(seeds):
+                summary = runner.episode(seed)
+                summary['episode_index'] = index
+                emit(summary)
+                if not (summary['reason'] == 'duration_reached' and
+                        summary['steps'] == int(round(args.duration * 50.0))):
+                    status = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print(f'run_stack.py: interrupted; stopped every node; logs in {runner.log_dir}',
+              file=sys.stderr, flush=True)
+        return 130
+    except (NodeFailure, TransitionFailed, RuntimeError, TimeoutError, OSError, ValueError) as exc:
+        error = f'episode seed {seeds[index]} (index {index}) failed: {exc}'
+        print(f'run_stack.py: {error}; stopped every node; episodes not completed: '
+              f'seeds {seeds[index:]}', file=sys.stderr, flush=True)
+        for i, seed in enumerate(seeds[index:], start=index):
+            emit({'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
+                  'protocol': args.protocol, 'seed': seed, 'mode': args.mode,
+                  'episode_index': i, 'steps': 0, 'mean_error': NAN, 'reason': 'batch_failed',
+                  'error': error, 'domain_id': getattr(runner, 'domain', None),
+                  'log_dir': str(runner.log_dir),
+                  'exit_codes': getattr(runner, 'exit_codes', {})})
+        return 1
+    return status
+
+
+def print_summary(summary: dict, as_json: bool) -> None:
+    """One summary line: JSON, or the human-readable form."""
+    if as_json:
+        print(json.dumps(summary), flush=True)
+    elif summary.get('reason') == 'batch_failed':
+        print(f"{summary['method']} {summary['task']} {summary['disturbance']} "
+              f"({summary['protocol']}) seed {summary['seed']}: not run ({summary['error']})",
+              flush=True)
+    else:
+        err = summary['mean_error']
+        print(f"{summary['method']} {summary['task']} {summary['disturbance']} "
+              f"({summary['protocol']}) seed {summary['seed']}: {summary['steps']} steps, "
+              f"mean error {err:.5f} m, wall {summary['wall_s'] or math.nan:.2f} s, "
+              f"updates fast {summary['fast_updates']} slow {summary['slow_updates']}, "
+              f"log {summary['log']}", flush=True)
+
+
+def main(argv: list[str] | None = None, description: str | None = None) -> int:
+    """``run_stack.py``: exit status 0 if every episode ran its full duration, 1 if not, 2 for
+    an invalid argument (nothing spawned), 130 when interrupted.
+    """
+    args = parse_args(argv, description)
+    try:
+        for seed in args.seeds or [args.seed]:
+            node_params(argparse.Namespace(**{**vars(args), 'seed': seed}))
+    except ParameterError as exc:
+        print(f'run_stack.py: invalid argument: {exc}', file=sys.stderr)
+        return 2
+    if args.seeds is not None:
+        return run_batch(args, lambda summary: print_summary(summary, args.json))
+    try:
+        summary = run(args)
+    except KeyboardInterrupt:
+        print('run_stack.py: interrupted; every node was stopped', file=sys.stderr, flush=True)
+        return 130
+    print_summary(summary, args.json)
+    n_steps = int(round(args.duration * 50.0))
+    if summary['steps'] != n_steps:
+        print(f"run_stack.py: only {summary['steps']} of {n_steps} steps were observed",
+              file=sys.stderr)
+    return 0 if summary['reason'] == 'duration_reached' and summary['steps'] == n_steps else 1
