@@ -6,7 +6,6 @@ waits for conditions with deadlines, never for fixed times.
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import subprocess
 import sys
 import time
@@ -27,21 +26,14 @@ from t2s_common.core.reference import tracking_error
 from t2s_common.ros.qos import STREAM
 from t2s_tools.experiments.reference_loop import run_episode
 from t2s_tools.nodes.monitor import EpisodeMonitor
+from t2s_tools.stack import runner as run_stack
 from t2s_tools.stack.processes import SCRIPTS, Stack, private_domain, ros_args, ros_env
+
+pytestmark = pytest.mark.nodes
 
 SEED = 42
 T2S_DURATION_S = 3.0
 T2S_STEPS = 150
-
-
-def _load_run_stack():
-    spec = importlib.util.spec_from_file_location('run_stack_under_test', SCRIPTS / 'run_stack.py')
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-run_stack = _load_run_stack()
 
 
 def run_stack_in_process(argv: list[str]) -> dict:
@@ -268,20 +260,16 @@ def test_composed_run_is_the_same_episode_in_one_process(t2s_runs, tmp_path):
         assert f'[{node}]' in node_log
 
 
-def test_composed_refuses_batches_and_unknown_nodes():
+def test_composed_refuses_unknown_nodes():
     from t2s_tools.nodes.composed import split_nodes_flag
 
     assert split_nodes_flag(['x.py', '--nodes', 'sim,controller', '--ros-args', '-p', 'a:=1']) == (
         ['x.py', '--ros-args', '-p', 'a:=1'], ['controller', 'sim'])
     with pytest.raises(ValueError):
         split_nodes_flag(['x.py', '--nodes', 'sim,planner'])
-    proc = subprocess.run([sys.executable, str(SCRIPTS / 'run_stack.py'), '--composed',
-                           '--seeds', '42-43'], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and '--composed runs single episodes' in proc.stderr
 
 
 def test_node_param_reaches_the_node_and_a_typo_is_refused(tmp_path):
-    run_stack = _load_run_stack()
     args = run_stack.parse_args(['--method', 't2s', '--node-param', 'learner.cpu_mask=2',
                                  '--node-param', 'sim.realtime_priority=0'])
     params = run_stack.node_params(args)

@@ -12,9 +12,9 @@ see it if one does.
 Two tools:
 
 * :func:`freeze_heap` collects once and then moves every object alive into the permanent
-  generation (``gc.freeze``) which collections never scan. A node calls it after it is built and
-  before it spins (``node_main``), so later collections only look at objects made during the
-  episode. Garbage among frozen objects is never reclaimed; a served process therefore calls
+  generation (``gc.freeze``) which collections never scan. A node calls it at the end of its
+  configure transition (``managed``), so later collections only look at objects made during the
+  episode. Garbage among frozen objects is never reclaimed; a node process therefore calls
   :func:`thaw_heap` after each episode, so that one episode's leftovers are collected before the
   next freeze. Enabled by the ``gc_freeze`` parameter every node declares (default true); with
   several nodes in one process, only if every one of them wants it.
@@ -119,11 +119,11 @@ _PROCESS_PAUSES: GcPauses | None = None
 
 
 def set_process_pauses(pauses: GcPauses | None) -> None:
-    """Make ``pauses`` the instance :func:`process_pauses` returns (``node_main`` does, per episode)."""
+    """Make ``pauses`` the instance :func:`process_pauses` returns (``managed`` does, per episode)."""
     global _PROCESS_PAUSES
     _PROCESS_PAUSES = pauses
 
 
 def process_pauses() -> GcPauses | None:
-    """The episode's :class:`GcPauses` of this process, or None outside ``node_main``."""
+    """The episode's :class:`GcPauses` of this process, or None outside a configured node."""
     return _PROCESS_PAUSES

@@ -105,6 +105,8 @@ class ManagedNode(LifecycleNode):
         self.specs = tuple(specs)
         declare(self, self.specs)
         self.p: dict[str, Any] = {}
+        self.configure_error = ''
+        """Why the last configure failed ('' if it did not)."""
         self.configured = False
         self.active = False
         self._owns_pauses = False
@@ -125,20 +127,19 @@ class ManagedNode(LifecycleNode):
 
     # ------------------------------------------------------------------------------ transitions
     def on_configure(self, state: State) -> TransitionCallbackReturn:
+        self.configure_error = ''
         try:
             p = read(self, self.specs)
-        except ParameterError as exc:
-            self.get_logger().error(f'configure refused: {exc}; staying unconfigured')
-            return FAILURE
-        try:
             apply_node_scheduling(self, p)
             self.p = p
             self.configure(p)
         except ParameterError as exc:
+            self.configure_error = str(exc)
             self.get_logger().error(f'configure refused: {exc}; staying unconfigured')
             self._release()
             return FAILURE
-        except Exception:  # noqa: BLE001 - reported, the node stays usable
+        except Exception as exc:  # noqa: BLE001 - reported, the node stays usable
+            self.configure_error = repr(exc)
             self.get_logger().error(f'configure failed:\n{traceback.format_exc()}staying '
                                     'unconfigured')
             self._release()

@@ -97,8 +97,7 @@ def run_node(factory: Callable[[], 'rclpy.node.Node'] | list[Callable[[], 'rclpy
 def _autostart(node) -> bool:
     """Configure and activate ``node``; False (logged) if a transition failed."""
     if node.trigger_configure() != SUCCESS:
-        print(f'[FATAL] refusing to start: {node.get_name()} could not be configured (see the '
-              'error above)', file=sys.stderr, flush=True)
+        print(f'[FATAL] refusing to start: {node.configure_error}', file=sys.stderr, flush=True)
         return False
     if node.trigger_activate() != SUCCESS:
         print(f'[FATAL] {node.get_name()} could not be activated (see the error above)',

@@ -278,15 +278,23 @@ class EpisodeRunner:
             for name in self.names:
                 self.stack.start(name, f'{name}_node.py', ros_args(off, pfile[name]))
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, exc, tb) -> None:
         import rclpy
+        from rclpy.executors import ExternalShutdownException
 
+        interrupted = exc_type is not None and issubclass(
+            exc_type, (KeyboardInterrupt, ExternalShutdownException))
         try:
             self.exit_codes = {**self.stopped, **self.stack.stop()}   # the recorder last
         except KeyboardInterrupt:   # a second Ctrl-C: stop() stopped everything first
-            self.exit_codes = {c.name: c.proc.returncode for c in self.stack.children}
+            self.exit_codes = {**self.stopped,
+                               **{c.name: c.proc.returncode for c in self.stack.children}}
+            interrupted = True
             raise
         finally:
+            if interrupted:
+                print(f'run_stack.py: interrupted; stopped every node (exit codes '
+                      f'{self.exit_codes}); logs in {self.log_dir}', file=sys.stderr, flush=True)
             self.executor.shutdown()
             self.monitor.destroy_node()
             self.graph.destroy_node()
