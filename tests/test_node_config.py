@@ -107,13 +107,14 @@ def test_every_parameter_has_a_description_and_a_valid_default(node):
 BAD_VALUES = {
     'sim_node': {
         'mode': 'paused', 'duration_s': 0.0, 'physics_rate_hz': -250.0, 'control_rate_hz': 0.0,
-        'seed': -1, 'disturbance': 'wind', 'protocol': 'huge', 'amplitude': -0.3,
+        'seed': -1, 'task': 'loop', 'disturbance': 'wind', 'protocol': 'huge', 'amplitude': -0.3,
         'period_s': 0.0, 'noise_std': -1e-3, 'wait_subscribers': -1,
         'wait_applied_subscribers': -1, 'wait_output_subscribers': -1, 'startup_timeout_s': 0.0,
         'command_timeout_s': -2.0,
         'resend_period_s': 0.0, 'max_timeouts': 0, 'hold_steps': 0, 'slope': None,
         'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -1, 'realtime_priority': 100,
         'lock_memory': None, 'gc_freeze': None, 'rephase_after_s': -0.005, 'stall_grace_s': -0.01,
+        'autostart': None,
     },
     'controller_node': {
         'method': 'bogus', 'task': 'loop', 'mode': 'async', 'duration_s': -20.0,
@@ -122,17 +123,17 @@ BAD_VALUES = {
         'disturbance': 'wind', 'protocol': 'x',
         'amplitude': -1.0, 'period_s': -2.0, 'slope': None,
         'resync_after_s': 0.0, 'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -4,
-        'realtime_priority': -1, 'lock_memory': None, 'gc_freeze': None,
+        'realtime_priority': -1, 'lock_memory': None, 'gc_freeze': None, 'autostart': None,
     },
     'learner_node': {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,
         'torch_threads': 0, 'wait_output_subscribers': -1, 'version_offset': -1,
         'gap_timeout_s': 0.0, 'cpu_mask': -2, 'realtime_priority': 1000,
-        'lock_memory': None, 'gc_freeze': None,
+        'lock_memory': None, 'gc_freeze': None, 'autostart': None,
     },
 }
 #: Parameters whose check accepts every number (listed with None above): documented, not forgotten.
-UNCHECKED = {'slope', 'lock_memory', 'gc_freeze'}
+UNCHECKED = {'slope', 'lock_memory', 'gc_freeze', 'autostart'}
 
 
 @pytest.mark.parametrize('node', list(NODES))
@@ -330,3 +331,28 @@ def test_reference_and_disturbance_messages():
     assert (d.vector.x, d.vector.y, d.vector.z) == (0.31, 0.3, 0.027)
     assert conv.time_to_ns(d.header.stamp) == 80_000_000
     assert isinstance(conv.ns_to_time(5), Time)
+
+
+# ------------------------------------------------------------------------------ the episode
+def test_the_episode_announcement_round_trips_and_is_followed_unless_overridden():
+    from t2s_common.ros.managed import EPISODE_KEYS, episode_to_msg, follows, msg_to_episode
+    from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
+    from t2s_controller.controller_node import episode_params
+    from t2s_sim.sim_node import PARAMS as SIM_PARAMS
+
+    sim = {**defaults(SIM_PARAMS), 'duration_s': 60.0, 'task': 'circle', 'seed': 7,
+           'disturbance': 'linear', 'slope': 0.5}
+    episode = msg_to_episode(episode_to_msg(sim))
+    assert set(episode) == set(EPISODE_KEYS)
+    assert episode['duration_s'] == 60.0 and episode['seed'] == 7 and math.isnan(episode['amplitude'])
+    ctrl = defaults(CONTROLLER_PARAMS)
+    followed = episode_params(ctrl, episode)
+    assert (followed['duration_s'], followed['task'], followed['mode'], followed['disturbance'],
+            followed['slope'], followed['control_rate_hz']) == (60.0, 'circle', 'lockstep',
+                                                                'linear', 0.5, 50.0)
+    overridden = episode_params({**ctrl, 'task': 'figure8', 'disturbance': 'periodic'}, episode)
+    assert overridden['task'] == 'figure8' and overridden['duration_s'] == 60.0
+    assert overridden['disturbance'] == 'periodic' and math.isnan(overridden['slope'])
+    assert follows('') and follows(-1) and follows(float('nan')) and not follows(0)
+    with pytest.raises(ValueError, match='without'):
+        msg_to_episode(type(episode_to_msg(sim))(data='{"seed": 1}'))

@@ -269,7 +269,7 @@ class EpisodeRunner:
             run_file = self.log_dir / 'composed_params.yaml'
             self.log_dir.mkdir(parents=True, exist_ok=True)
             run_file.write_text(yaml.safe_dump(
-                {NODE_NAMES[n]: {'ros__parameters': off} for n in self.names}))
+                {NODE_NAMES[n]: {'ros__parameters': dict(off)} for n in self.names}))
             files = [a for n in self.names for a in ('--params-file', str(pfile[n]))]
             self.stack.start('composed', 'composed.py', ['--nodes', ','.join(self.names),
                                                          '--ros-args', *files,
