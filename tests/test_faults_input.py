@@ -17,13 +17,14 @@ import sys
 import time
 
 import numpy as np
+import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from fault_support import PERIOD_NS, Harness, Watch
 from geometry_msgs.msg import PointStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32MultiArray
+from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
 from t2s_common.core.methods import load_method, required_versions
@@ -31,15 +32,20 @@ from t2s_common.core.model import PlantParams, as_transmitted
 from t2s_common.core.residual import WeightSet
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.faultlog import FaultLog
+from t2s_common.ros.managed import episode_to_msg
 from t2s_common.ros.params import defaults
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
 from t2s_controller.controller import StateGate, StateVerdict, controller_from_params
 from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
+from t2s_controller.controller_node import episode_params
+from t2s_sim.sim_node import PARAMS as SIM_PARAMS
 from t2s_tools.bag.reader import iter_log_messages, topic_infos
 from t2s_tools.stack.processes import SCRIPTS, private_domain, ros_args, ros_env
 
 PLANT = PlantParams()
 HOVER = PLANT.hover_thrust_n
+#: The episode the fake simulator announces (the simulator's defaults, 2 s).
+EPISODE = {**defaults(SIM_PARAMS), 'duration_s': 2.0}
 
 
 
@@ -55,6 +61,8 @@ class FakeSim:
     def __init__(self, h: Harness) -> None:
         self.h = h
         self.pub = h.node.create_publisher(Odometry, topics.STATE, STREAM)
+        self.pub_episode = h.node.create_publisher(String, topics.EPISODE, LATCHED)
+        self.pub_episode.publish(episode_to_msg(EPISODE))   # as the simulator announces it
         self.cmds: list[tuple[int, np.ndarray]] = []
         self.diags: list[dict] = []
         self.subs = [
@@ -94,8 +102,9 @@ def controller_params(**overrides) -> dict:
 
 
 def expected_core(**params):
-    """The controller core the node builds from the same parameters."""
-    return controller_from_params({**defaults(CONTROLLER_PARAMS), **controller_params(**params)})
+    """The controller core the node builds from the same parameters and episode."""
+    return controller_from_params(episode_params(
+        {**defaults(CONTROLLER_PARAMS), **controller_params(**params)}, EPISODE))
 
 
 # ------------------------------------------------------------------------------ the rules, ROS-free
@@ -180,6 +189,7 @@ def test_ready_by_data_after_a_missed_update_and_by_version_after_a_restart():
 
 
 # ------------------------------------------------------------------------------ bad states
+@pytest.mark.nodes
 def test_controller_does_not_solve_on_bad_states_and_recovers(harness):
     """NaN/Inf, wrong frame, off-grid, older, duplicated, jumping and out-of-episode stamps are
     rejected (logged, counted, nothing published, no solve); a re-sent state gets the cached
@@ -263,6 +273,7 @@ def weights_msg(ws: WeightSet) -> Float32MultiArray:
     return conv.weights_to_msg(ws)
 
 
+@pytest.mark.nodes
 def test_controller_rejects_bad_weight_updates_and_keeps_the_last_good_ones(harness):
     """Wrong size, wrong layout, NaN, repeated and stale versions, another method, another network
     and a set on the other set's topic are rejected (logged with the reason, counted); the weights
@@ -352,6 +363,7 @@ def test_controller_rejects_bad_weight_updates_and_keeps_the_last_good_ones(harn
 
 
 # ------------------------------------------------------------------------------ bad commands
+@pytest.mark.nodes
 def test_sim_rejects_or_clips_bad_commands_and_keeps_stepping(harness):
     """Non-finite, wrong-sized, wrongly named and off-grid commands are rejected (logged, counted
     ``rejected``), out-of-range ones clipped (``clipped``); with no valid command the step times out
@@ -440,6 +452,7 @@ NODE_BAD_PARAMETERS = [
 ]
 
 
+@pytest.mark.nodes
 def test_nodes_refuse_to_start_with_a_bad_parameter_naming_it(tmp_path):
     """Negative horizon, unknown method or disturbance, inverted thrust bounds: exit status 2 and a
     fatal line naming the parameter (the nodes start concurrently, each on the same private
@@ -479,6 +492,7 @@ RUN_STACK_BAD_ARGUMENTS = [
 ]
 
 
+@pytest.mark.nodes
 def test_run_stack_validates_like_the_nodes_before_spawning_anything(tmp_path):
     """The same four faults given to run_stack.py: exit status 2 naming the argument, no summary,
     no log directory (nothing was started)."""
@@ -605,6 +619,7 @@ class Fuzzer:
         return msg
 
 
+@pytest.mark.nodes
 def test_fuzz_every_subscribed_topic_during_a_lockstep_episode(harness, tmp_path):
     """Randomly corrupted states, commands, applied commands and weight sets on every topic a node
     subscribes to, all through a lockstep t2s episode with the recorder: no node dies, every node

@@ -43,6 +43,8 @@ from t2s_tools.bag.reader import iter_log_messages
 from t2s_tools.experiments.reference_loop import run_episode
 from t2s_tools.stack.processes import SCRIPTS
 
+pytestmark = pytest.mark.nodes
+
 HOVER = PlantParams().hover_thrust_n
 
 

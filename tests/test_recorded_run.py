@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.nodes
+
 REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
 

@@ -57,6 +57,7 @@ from t2s_common.ros.params import (
     plant_params,
     positive,
     thrust_bound_specs,
+    validate,
 )
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
@@ -170,7 +171,9 @@ class ControllerNode(ManagedNode):
         self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
         self.pub_config = self.create_publisher(String, topics.MPC_CONFIG, LATCHED)
-        if self.episode is not None:
+        if self.episode is not None and any(follows(p[k]) for k in FOLLOWED):
+            validate(PARAMS, episode_params(p, self.episode))   # an announcement before configure
+        if self.episode is not None or not any(follows(p[k]) for k in FOLLOWED):
             self._build()
         else:
             self.get_logger().info(f'waiting for the episode on {topics.EPISODE}')
@@ -178,7 +181,9 @@ class ControllerNode(ManagedNode):
     def _on_episode(self, msg: String) -> None:
         try:
             episode = msg_to_episode(msg)
-        except ValueError as exc:
+            if self.configured:
+                validate(PARAMS, episode_params(self.p, episode))
+        except (ValueError, TypeError) as exc:
             self.get_logger().error(f'ignoring the episode announcement: {exc}')
             return
         self.episode = episode
@@ -187,7 +192,7 @@ class ControllerNode(ManagedNode):
 
     def _build(self) -> None:
         """Build the core for the parameters with the episode's values (the MPC: compile cache)."""
-        q = episode_params(self.p, self.episode)
+        q = episode_params(self.p, self.episode) if self.episode is not None else dict(self.p)
         if self.core is not None:
             self.get_logger().info('a new episode was announced: rebuilding the MPC')
         t0 = time.perf_counter()

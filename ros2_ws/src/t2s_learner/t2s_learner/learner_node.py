@@ -100,8 +100,12 @@ class LearnerNode(ManagedNode):
 
     def _on_episode(self, msg: String) -> None:
         try:
-            self.episode = msg_to_episode(msg)
-        except ValueError as exc:
+            episode = msg_to_episode(msg)
+            if not (isinstance(episode['seed'], int) and episode['seed'] >= 0
+                    and positive(episode['control_rate_hz']) is None):
+                raise ValueError(f'seed {episode["seed"]!r}, rate {episode["control_rate_hz"]!r}')
+            self.episode = episode
+        except (ValueError, TypeError) as exc:
             self.get_logger().error(f'ignoring the episode announcement: {exc}')
             return
         if self.configured and self.core is None:

@@ -61,7 +61,9 @@ def episode_to_msg(episode: dict[str, Any]) -> String:
 def msg_to_episode(msg: String) -> dict[str, Any]:
     """The announcement's episode (null back to NaN); raises ValueError if a key is missing."""
     data = json.loads(msg.data)
-    if not isinstance(data, dict) or not set(EPISODE_KEYS) <= set(data):
+    if not isinstance(data, dict):
+        raise ValueError(f'episode announcement is not a JSON object: {msg.data[:80]!r}')
+    if not set(EPISODE_KEYS) <= set(data):
         raise ValueError(f'episode announcement without {sorted(set(EPISODE_KEYS) - set(data))}')
     return {k: (math.nan if data[k] is None else data[k]) for k in EPISODE_KEYS}
 
