@@ -356,3 +356,20 @@ def test_the_episode_announcement_round_trips_and_is_followed_unless_overridden(
     assert follows('') and follows(-1) and follows(float('nan')) and not follows(0)
     with pytest.raises(ValueError, match='without'):
         msg_to_episode(type(episode_to_msg(sim))(data='{"seed": 1}'))
+
+
+def test_a_refilled_message_equals_a_new_one():
+    x, y = np.arange(6.0) * 0.1, np.arange(6.0)[::-1] * 0.2
+    for build in (lambda v, t, m=None: conv.state_to_msg(v, t, m),
+                  lambda v, t, m=None: conv.command_to_msg(v[:2], t, m),
+                  lambda v, t, m=None: conv.point_to_msg(v[0], v[1], t, m),
+                  lambda v, t, m=None: conv.disturbance_to_msg(v[0], v[1], v[2], t, m),
+                  lambda v, t, m=None: conv.clock_to_msg(t, m),
+                  lambda v, t, m=None: conv.diagnostics_to_msg('n', {'a': v[0], 'b': 'x'}, t,
+                                                               msg=m)):
+        reused = build(x, 20_000_000)
+        assert build(y, 1_020_000_000, reused) is reused
+        assert reused == build(y, 1_020_000_000)
+    diag = conv.diagnostics_to_msg('n', {'a': 1}, 0)
+    other = conv.diagnostics_to_msg('n', {'a': 1, 'b': 2}, 0, msg=diag)   # other keys: a new one
+    assert other is not diag and conv.diagnostics_to_dict(other) == {'a': '1', 'b': '2'}

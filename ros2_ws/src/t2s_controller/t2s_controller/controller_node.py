@@ -171,6 +171,10 @@ class ControllerNode(ManagedNode):
         self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
         self.pub_config = self.create_publisher(String, topics.MPC_CONFIG, LATCHED)
+        # one message per per-step publisher, refilled every solve (conversions)
+        self.msg_cmd = conv.command_to_msg(np.zeros(2), 0)
+        self.msg_ref = conv.point_to_msg(0.0, 0.0, 0)
+        self.msg_diag: DiagnosticArray | None = None
         if self.episode is not None and any(follows(p[k]) for k in FOLLOWED):
             validate(PARAMS, episode_params(p, self.episode))   # an announcement before configure
         if self.episode is not None or not any(follows(p[k]) for k in FOLLOWED):
@@ -355,7 +359,7 @@ class ControllerNode(ManagedNode):
             self.faults.report(f'step {step}: MPC failed (status {result.status}, '
                                f'{result.qp_status}); publishing the safe command, the next step '
                                'starts cold', level='error')
-        cmd = conv.command_to_msg(result.u, stamp_ns)
+        cmd = conv.command_to_msg(result.u, stamp_ns, self.msg_cmd)
         self.trace.mark('resolved' if resolved else 'solved', step)
         self.pub_cmd.publish(cmd)
         self.trace.mark('cmd_out', step)
@@ -363,7 +367,8 @@ class ControllerNode(ManagedNode):
         self.gate.answered(time.monotonic())
         if not resolved:
             ref = self.core.reference.state(stamp_ns * 1e-9)
-            self.pub_ref.publish(conv.point_to_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns))
+            self.pub_ref.publish(conv.point_to_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns,
+                                                   self.msg_ref))
         values = {'step': step, 'resolved': resolved, 'solve_ms': result.solve_ms,
                   'status': result.status,
                   'qp_status': result.qp_status, **{f'{k}_version': v for k, v in
@@ -372,8 +377,10 @@ class ControllerNode(ManagedNode):
                   'updates_stopped': self.core.updates_stopped,
                   'applied': ','.join(f'{a.set_name}:{a.version}' for a in applied), **self.counts,
                   **({'apply_wall_ns': solved_wall_ns} if applied else {})}
-        self.pub_diag.publish(conv.diagnostics_to_msg('t2s_controller', values, stamp_ns,
-                                                      level=0 if result.status == 0 else 2))
+        self.msg_diag = conv.diagnostics_to_msg('t2s_controller', values, stamp_ns,
+                                                level=0 if result.status == 0 else 2,
+                                                msg=self.msg_diag)
+        self.pub_diag.publish(self.msg_diag)
 
 
 def main(args: list[str] | None = None) -> int:

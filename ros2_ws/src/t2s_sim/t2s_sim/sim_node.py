@@ -181,6 +181,10 @@ class SimNode(ManagedNode):
         self.pub_applied = self.create_publisher(JointState, topics.APPLIED_CMD, STREAM)
         self.pub_status = self.create_publisher(DiagnosticArray, topics.SIM_STATUS, LATCHED)
         self.pub_episode = self.create_publisher(String, topics.EPISODE, LATCHED)
+        # one message per per-step publisher, refilled every step (conversions)
+        self.msgs = {'clock': conv.clock_to_msg(0), 'state': conv.state_to_msg(np.zeros(6), 0),
+                     'applied': conv.command_to_msg(np.zeros(2), 0),
+                     'dist': conv.disturbance_to_msg(0.0, 0.0, 0.0, 0)}
         self.pub_episode.publish(episode_to_msg(p))
         self.get_logger().info(
             f'{p["mode"]} episode: seed {p["seed"]}, {p["task"]}, {p["disturbance"]} '
@@ -293,9 +297,10 @@ class SimNode(ManagedNode):
                 f'command {np.round(u, 4).tolist()} N out of [{self.plant.thrust_min_n}, '
                 f'{self.plant.thrust_max_n}] N: clipped to {np.round(result.applied_u, 4).tolist()}')
         stamp = result.step * self.period_ns
-        self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp))
+        m = self.msgs
+        self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp, m['applied']))
         self.pub_dist.publish(conv.disturbance_to_msg(result.a_w, result.a_w_deterministic,
-                                                      result.mass_kg, stamp))
+                                                      result.mass_kg, stamp, m['dist']))
         if self.sim.step_index >= self.n_steps:
             self.done = True
             self.reason = 'duration_reached'
@@ -307,8 +312,8 @@ class SimNode(ManagedNode):
 
     def _publish_step(self) -> None:
         stamp = self.sim.step_index * self.period_ns
-        self.pub_clock.publish(conv.clock_to_msg(stamp))
-        self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
+        self.pub_clock.publish(conv.clock_to_msg(stamp, self.msgs['clock']))
+        self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp, self.msgs['state']))
         self.t_wait_start = self.t_last_publish = time.monotonic()
         self.trace.mark('state_out', self.sim.step_index)
         if self.tick_clock.published(time.monotonic_ns()) and self.tick_timer is not None:
@@ -340,7 +345,7 @@ class SimNode(ManagedNode):
             self._apply(self.failsafe_u)
         elif now - self.t_last_publish > self.p['resend_period_s']:
             stamp = self.sim.step_index * self.period_ns
-            self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp))
+            self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp, self.msgs['state']))
             self.t_last_publish = now
 
     def _realtime_tick(self) -> None:

@@ -1,5 +1,9 @@
 """Message <-> array conversions: one function per message type and direction (``*_to_msg``,
 ``msg_to_*``; layouts in docs/interfaces.md). ``msg_to_*`` raise ValueError on a malformed message.
+
+The per-step ``*_to_msg`` take an optional ``msg`` to fill instead of building a new message: rclpy
+serializes a message when it is published, so a node keeps one per publisher and refills it
+(building a fresh Odometry costs several times filling one).
 """
 from __future__ import annotations
 
@@ -43,17 +47,24 @@ def time_to_ns(stamp: Time) -> int:
     return join_ns(stamp.sec, stamp.nanosec)
 
 
-def clock_to_msg(stamp_ns: int) -> Clock:
-    """/clock message at ``stamp_ns``."""
-    return Clock(clock=ns_to_time(stamp_ns))
+def _set_stamp(stamp: Time, stamp_ns: int) -> None:
+    stamp.sec, stamp.nanosec = split_ns(stamp_ns)
 
 
-def state_to_msg(x: np.ndarray, stamp_ns: int) -> Odometry:
+def clock_to_msg(stamp_ns: int, msg: Clock | None = None) -> Clock:
+    """/clock message at ``stamp_ns`` (``msg``: see the module docstring)."""
+    msg = Clock() if msg is None else msg
+    _set_stamp(msg.clock, stamp_ns)
+    return msg
+
+
+def state_to_msg(x: np.ndarray, stamp_ns: int, msg: Odometry | None = None) -> Odometry:
     """State (6,) -> nav_msgs/Odometry (pitch as a rotation about +y)."""
-    msg = Odometry()
-    msg.header.stamp = ns_to_time(stamp_ns)
-    msg.header.frame_id = topics.WORLD_FRAME
-    msg.child_frame_id = topics.BODY_FRAME
+    if msg is None:
+        msg = Odometry()
+        msg.header.frame_id = topics.WORLD_FRAME
+        msg.child_frame_id = topics.BODY_FRAME
+    _set_stamp(msg.header.stamp, stamp_ns)
     msg.pose.pose.position.x = float(x[StateIdx.X])
     msg.pose.pose.position.z = float(x[StateIdx.Z])
     _, msg.pose.pose.orientation.y, _, msg.pose.pose.orientation.w = pitch_to_quaternion(
@@ -87,11 +98,12 @@ def _state(px: float, pz: float, qx: float, qy: float, qz: float, qw: float, vx:
     return x
 
 
-def command_to_msg(u: np.ndarray, stamp_ns: int) -> JointState:
+def command_to_msg(u: np.ndarray, stamp_ns: int, msg: JointState | None = None) -> JointState:
     """Thrust command (2,) -> sensor_msgs/JointState (effort = [T1, T2], N)."""
-    msg = JointState()
-    msg.header.stamp = ns_to_time(stamp_ns)
-    msg.name = list(COMMAND_NAMES)
+    if msg is None:
+        msg = JointState()
+        msg.name = list(COMMAND_NAMES)
+    _set_stamp(msg.header.stamp, stamp_ns)
     msg.effort = [float(u[InputIdx.T1]), float(u[InputIdx.T2])]
     return msg
 
@@ -112,21 +124,25 @@ def _finite_command(effort: np.ndarray) -> np.ndarray:
     return effort
 
 
-def point_to_msg(x: float, z: float, stamp_ns: int) -> PointStamped:
+def point_to_msg(x: float, z: float, stamp_ns: int,
+                 msg: PointStamped | None = None) -> PointStamped:
     """Position reference (x, 0, z) at ``stamp_ns``."""
-    msg = PointStamped()
-    msg.header.stamp = ns_to_time(stamp_ns)
-    msg.header.frame_id = topics.WORLD_FRAME
+    if msg is None:
+        msg = PointStamped()
+        msg.header.frame_id = topics.WORLD_FRAME
+    _set_stamp(msg.header.stamp, stamp_ns)
     msg.point.x = float(x)
     msg.point.z = float(z)
     return msg
 
 
-def disturbance_to_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -> Vector3Stamped:
+def disturbance_to_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int,
+                       msg: Vector3Stamped | None = None) -> Vector3Stamped:
     """Applied disturbance of the step starting at ``stamp_ns`` (x total, y deterministic, z mass)."""
-    msg = Vector3Stamped()
-    msg.header.stamp = ns_to_time(stamp_ns)
-    msg.header.frame_id = topics.WORLD_FRAME
+    if msg is None:
+        msg = Vector3Stamped()
+        msg.header.frame_id = topics.WORLD_FRAME
+    _set_stamp(msg.header.stamp, stamp_ns)
     msg.vector.x = float(a_w)
     msg.vector.y = float(a_w_det)
     msg.vector.z = float(mass_kg)
@@ -134,13 +150,21 @@ def disturbance_to_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int
 
 
 def diagnostics_to_msg(name: str, values: dict, stamp_ns: int, level: int = 0,
-                    message: str = '') -> DiagnosticArray:
-    """One-status DiagnosticArray with ``values`` as key/value strings."""
-    status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
-                              hardware_id='t2s')
-    status.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
-    msg = DiagnosticArray(status=[status])
-    msg.header.stamp = ns_to_time(stamp_ns)
+                       message: str = '', msg: DiagnosticArray | None = None) -> DiagnosticArray:
+    """One-status DiagnosticArray with ``values`` as key/value strings (``msg`` is refilled only
+    if it has the same name and keys, else a new message is built).
+    """
+    status = msg.status[0] if msg is not None and msg.status else None
+    keys = [str(k) for k in values]
+    if status is None or status.name != name or [kv.key for kv in status.values] != keys:
+        status = DiagnosticStatus(name=name, hardware_id='t2s')
+        status.values = [KeyValue(key=k) for k in keys]
+        msg = DiagnosticArray(status=[status])
+    status.level = bytes([level])
+    status.message = message
+    for kv, v in zip(status.values, values.values()):
+        kv.value = _fmt(v)
+    _set_stamp(msg.header.stamp, stamp_ns)
     return msg
 
 
