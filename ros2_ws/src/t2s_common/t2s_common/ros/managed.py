@@ -79,13 +79,15 @@ def follows(value: Any) -> bool:
 
 def flush_publishers(node, timeout_s: float = FLUSH_TIMEOUT_S) -> list[str]:
     """Wait (at most ``timeout_s`` in all) until every reliable subscriber has acknowledged every
-    message ``node`` published; returns the topics still unacknowledged (logged as a warning).
+    message ``node`` published on its data topics (not the log, parameter events or transition
+    events); returns the topics still unacknowledged (logged as a warning).
     """
     from rclpy.duration import Duration
 
     deadline = time.monotonic() + timeout_s
     pending = []
-    for pub in list(node.publishers):
+    for pub in [p for p in node.publishers if p.topic_name not in ('/rosout', '/parameter_events')
+                and not p.topic_name.endswith('/transition_event')]:
         remaining = max(0.0, deadline - time.monotonic())
         try:
             acked = pub.wait_for_all_acked(Duration(nanoseconds=int(remaining * 1e9)))

@@ -11,7 +11,9 @@ still receive everything over DDS. The callbacks run one at a time, so the learn
 the MPC never overlap - which lockstep mode (Algorithm 1) serialises anyway. Realtime mode wants
 the opposite (the learner on another CPU): run the nodes as separate processes there.
 
-``run_stack.py --composed`` starts the stack this way (single episodes, lockstep or realtime).
+Each node is a lifecycle node with its own services; with ``autostart`` (default) each configures
+and activates itself. ``run_stack.py --composed`` starts the stack this way with ``autostart:=false``
+and drives the nodes' transitions (one episode or a ``--seeds`` batch, lockstep or realtime).
 """
 from __future__ import annotations
 

@@ -42,6 +42,13 @@ NODE_NAMES = {'controller': 'controller_node', 'learner': 'learner_node', 'sim':
 STACK_TOPICS = ('CLOCK', 'STATE', 'CMD', 'APPLIED_CMD', 'DISTURBANCE', 'SIM_STATUS', 'REFERENCE',
                 'MPC_CONFIG', 'MPC_DIAGNOSTICS', 'WEIGHTS_FAST', 'WEIGHTS_SLOW',
                 'LEARNER_DIAGNOSTICS', 'EPISODE')
+#: A request without an answer after this long (wall s) is checked and, if lost, sent again.
+RESEND_S = 5.0
+#: The state a transition starts from and the one it ends in.
+START = {'configure': 'unconfigured', 'activate': 'inactive', 'deactivate': 'active',
+         'cleanup': 'inactive'}
+GOAL = {'configure': 'inactive', 'activate': 'active', 'deactivate': 'inactive',
+        'cleanup': 'unconfigured'}
 #: Wall time the recorder may take to finish its file after SIGINT (s).
 RECORDER_STOP_S = 60.0
 #: Wall time a transition other than configure may take (s); configure gets ``--timeout``
@@ -326,11 +333,9 @@ class EpisodeRunner:
         summary = self.monitor.summary()
         wall = (self.monitor.done_wall - self.monitor.first_state_wall
                 if self.monitor.done and self.monitor.first_state_wall else None)
-        for name in reversed(self.names):
-            self.clients[name].change('deactivate', TRANSITION_TIMEOUT_S)
+        self._change_all('deactivate')   # each waits until the recorder has its messages
         self._stop_recorder()
-        for name in reversed(self.names):
-            self.clients[name].change('cleanup', TRANSITION_TIMEOUT_S)
+        self._change_all('cleanup')
         self._wait_graph_clear()
         if log is not None and log.exists():
             # The recorded log is the authority: analyze.py recomputes exactly this number.
@@ -348,6 +353,12 @@ class EpisodeRunner:
                 'log_dir': str(self.log_dir),
                 'exit_codes': {**self.stopped,
                                **{c.name: c.proc.returncode for c in self.stack.children}}}
+
+    def _change_all(self, transition: str) -> None:
+        """Request ``transition`` of every node at once (the simulator first), wait for all."""
+        pending = [self.clients[name].change_async(transition) for name in reversed(self.names)]
+        for client, future in pending:
+            client.finish(future, transition, TRANSITION_TIMEOUT_S)
 
     def spin(self, timeout_s: float = 0.05) -> None:
         """Spin the monitor and the clients once; raise :class:`NodeFailure` if a node died."""
@@ -437,17 +448,30 @@ class LifecycleClient:
             if time.monotonic() > deadline:
                 raise TimeoutError(f'{self.name}: its lifecycle services did not appear within '
                                    f'{timeout_s} s')
+        if self.state() != 'unconfigured':
+            raise TransitionFailed(f'{self.name} is {self.state()}, not unconfigured (autostart?)')
 
     def _call(self, client, request, timeout_s: float, what: str):
-        return self._result(client.call_async(request), timeout_s, what)
-
-    def _result(self, future, timeout_s: float, what: str):
+        """An idempotent request, sent again every :data:`RESEND_S` without an answer (a response
+        written before the server matched our reader is lost: seen with Fast DDS under load).
+        """
         deadline = time.monotonic() + timeout_s
-        while not future.done():
-            self.runner.spin(0.02)
+        while True:
+            future = client.call_async(request)
+            if self._wait(future, min(deadline, time.monotonic() + RESEND_S)):
+                return future.result()
+            client.remove_pending_request(future)
             if time.monotonic() > deadline:
                 raise TimeoutError(f'{self.name}: no answer to {what} within {timeout_s} s')
-        return future.result()
+
+    def _wait(self, futures, until: float) -> bool:
+        """Spin until one of ``futures`` (or the one future) is done; False at ``until``."""
+        futures = futures if isinstance(futures, list) else [futures]
+        while not any(f.done() for f in futures):
+            self.runner.spin(0.02)
+            if time.monotonic() > until:
+                return False
+        return True
 
     def set_parameters(self, values: dict) -> None:
         """Set parameters (the node must be unconfigured); raises :class:`TransitionFailed`."""
@@ -471,8 +495,25 @@ class LifecycleClient:
             ChangeState.Request(transition=Transition(id=tid)))
 
     def finish(self, future, transition: str, timeout_s: float) -> None:
-        """Wait for a requested transition; raises :class:`TransitionFailed` if it failed."""
-        if not self._result(future, timeout_s, transition).success:
+        """Wait for a requested transition; raises :class:`TransitionFailed` if it failed.
+
+        Without an answer for :data:`RESEND_S`, the node's state says whether the transition
+        happened (its answer was lost), is still running, or must be requested again.
+        """
+        deadline = time.monotonic() + timeout_s
+        futures = [future]
+        while not self._wait(futures, min(deadline, time.monotonic() + RESEND_S)):
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'{self.name}: {transition} did not end within {timeout_s} s')
+            try:
+                state = self.state(RESEND_S)
+            except TimeoutError:   # busy in the transition (a long configure): wait on
+                continue
+            if state == GOAL[transition]:
+                return
+            if state == START[transition]:   # the request itself was lost: again
+                futures.append(self.change_async(transition)[1])
+        if not any(f.result().success for f in futures if f.done()):
             state = self.state()
             raise TransitionFailed(f'{self.name}: {transition} failed (now {state}); its log:\n'
                                    f'{self._log_tail()}')
@@ -482,11 +523,11 @@ class LifecycleClient:
         _, future = self.change_async(transition)
         self.finish(future, transition, timeout_s)
 
-    def state(self) -> str:
+    def state(self, timeout_s: float = TRANSITION_TIMEOUT_S) -> str:
         """The node's lifecycle state label (``unconfigured``, ``inactive``, ``active``...)."""
         from lifecycle_msgs.srv import GetState
 
-        return self._call(self.state_client, GetState.Request(), TRANSITION_TIMEOUT_S,
+        return self._call(self.state_client, GetState.Request(), timeout_s,
                           'get_state').current_state.label
 
     def _log_tail(self) -> str:
