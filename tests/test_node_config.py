@@ -107,13 +107,14 @@ def test_every_parameter_has_a_description_and_a_valid_default(node):
 BAD_VALUES = {
     'sim_node': {
         'mode': 'paused', 'duration_s': 0.0, 'physics_rate_hz': -250.0, 'control_rate_hz': 0.0,
-        'seed': -1, 'disturbance': 'wind', 'protocol': 'huge', 'amplitude': -0.3,
+        'seed': -1, 'task': 'loop', 'disturbance': 'wind', 'protocol': 'huge', 'amplitude': -0.3,
         'period_s': 0.0, 'noise_std': -1e-3, 'wait_subscribers': -1,
         'wait_applied_subscribers': -1, 'wait_output_subscribers': -1, 'startup_timeout_s': 0.0,
         'command_timeout_s': -2.0,
         'resend_period_s': 0.0, 'max_timeouts': 0, 'hold_steps': 0, 'slope': None,
         'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -1, 'realtime_priority': 100,
         'lock_memory': None, 'gc_freeze': None, 'rephase_after_s': -0.005, 'stall_grace_s': -0.01,
+        'autostart': None,
     },
     'controller_node': {
         'method': 'bogus', 'task': 'loop', 'mode': 'async', 'duration_s': -20.0,
@@ -122,17 +123,17 @@ BAD_VALUES = {
         'disturbance': 'wind', 'protocol': 'x',
         'amplitude': -1.0, 'period_s': -2.0, 'slope': None,
         'resync_after_s': 0.0, 'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -4,
-        'realtime_priority': -1, 'lock_memory': None, 'gc_freeze': None,
+        'realtime_priority': -1, 'lock_memory': None, 'gc_freeze': None, 'autostart': None,
     },
     'learner_node': {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,
         'torch_threads': 0, 'wait_output_subscribers': -1, 'version_offset': -1,
         'gap_timeout_s': 0.0, 'cpu_mask': -2, 'realtime_priority': 1000,
-        'lock_memory': None, 'gc_freeze': None,
+        'lock_memory': None, 'gc_freeze': None, 'autostart': None,
     },
 }
 #: Parameters whose check accepts every number (listed with None above): documented, not forgotten.
-UNCHECKED = {'slope', 'lock_memory', 'gc_freeze'}
+UNCHECKED = {'slope', 'lock_memory', 'gc_freeze', 'autostart'}
 
 
 @pytest.mark.parametrize('node', list(NODES))
@@ -165,7 +166,7 @@ def test_stamp_conversions():
     assert (t.sec, t.nanosec) == (1234, 567_890_123)
     assert conv.time_to_ns(t) == 1_234_567_890_123
     assert conv.time_to_ns(conv.ns_to_time(0)) == 0
-    assert conv.time_to_ns(conv.clock_msg(20_000_000).clock) == 20_000_000
+    assert conv.time_to_ns(conv.clock_to_msg(20_000_000).clock) == 20_000_000
 
 
 def test_state_round_trip_through_odometry():
@@ -308,7 +309,7 @@ def test_weights_reject_a_malformed_layout(spec):
 def test_diagnostics_round_trip():
     values = {'step': 12, 'solve_ms': 1.25, 'done': True, 'ok': False, 'reason': 'duration_reached',
               'qp_status': ''}
-    msg = conv.diagnostics_msg('t2s_sim', values, 240_000_000, level=2, message='episode ended')
+    msg = conv.diagnostics_to_msg('t2s_sim', values, 240_000_000, level=2, message='episode ended')
     msg = deserialize_message(serialize_message(msg), DiagnosticArray)
     assert len(msg.status) == 1
     status = msg.status[0]
@@ -317,16 +318,58 @@ def test_diagnostics_round_trip():
     assert conv.diagnostics_to_dict(msg) == {'step': '12', 'solve_ms': '1.25', 'done': 'true',
                                              'ok': 'false', 'reason': 'duration_reached',
                                              'qp_status': ''}
-    assert float(conv.diagnostics_to_dict(conv.diagnostics_msg('x', {'v': 0.1 + 0.2}, 0))['v']) \
+    assert float(conv.diagnostics_to_dict(conv.diagnostics_to_msg('x', {'v': 0.1 + 0.2}, 0))['v']) \
         == 0.1 + 0.2                                          # floats survive exactly
     assert conv.diagnostics_to_dict(DiagnosticArray()) == {}
 
 
 def test_reference_and_disturbance_messages():
-    p = conv.point_msg(0.5, 1.25, 60_000_000)
+    p = conv.point_to_msg(0.5, 1.25, 60_000_000)
     assert (p.point.x, p.point.y, p.point.z) == (0.5, 0.0, 1.25)
     assert p.header.frame_id == 'world' and conv.time_to_ns(p.header.stamp) == 60_000_000
-    d = conv.disturbance_msg(0.31, 0.3, 0.027, 80_000_000)
+    d = conv.disturbance_to_msg(0.31, 0.3, 0.027, 80_000_000)
     assert (d.vector.x, d.vector.y, d.vector.z) == (0.31, 0.3, 0.027)
     assert conv.time_to_ns(d.header.stamp) == 80_000_000
     assert isinstance(conv.ns_to_time(5), Time)
+
+
+# ------------------------------------------------------------------------------ the episode
+def test_the_episode_announcement_round_trips_and_is_followed_unless_overridden():
+    from t2s_common.ros.managed import EPISODE_KEYS, episode_to_msg, follows, msg_to_episode
+    from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
+    from t2s_controller.controller_node import episode_params
+    from t2s_sim.sim_node import PARAMS as SIM_PARAMS
+
+    sim = {**defaults(SIM_PARAMS), 'duration_s': 60.0, 'task': 'circle', 'seed': 7,
+           'disturbance': 'linear', 'slope': 0.5}
+    episode = msg_to_episode(episode_to_msg(sim))
+    assert set(episode) == set(EPISODE_KEYS)
+    assert episode['duration_s'] == 60.0 and episode['seed'] == 7 and math.isnan(episode['amplitude'])
+    ctrl = defaults(CONTROLLER_PARAMS)
+    followed = episode_params(ctrl, episode)
+    assert (followed['duration_s'], followed['task'], followed['mode'], followed['disturbance'],
+            followed['slope'], followed['control_rate_hz']) == (60.0, 'circle', 'lockstep',
+                                                                'linear', 0.5, 50.0)
+    overridden = episode_params({**ctrl, 'task': 'figure8', 'disturbance': 'periodic'}, episode)
+    assert overridden['task'] == 'figure8' and overridden['duration_s'] == 60.0
+    assert overridden['disturbance'] == 'periodic' and math.isnan(overridden['slope'])
+    assert follows('') and follows(-1) and follows(float('nan')) and not follows(0)
+    with pytest.raises(ValueError, match='without'):
+        msg_to_episode(type(episode_to_msg(sim))(data='{"seed": 1}'))
+
+
+def test_a_refilled_message_equals_a_new_one():
+    x, y = np.arange(6.0) * 0.1, np.arange(6.0)[::-1] * 0.2
+    for build in (lambda v, t, m=None: conv.state_to_msg(v, t, m),
+                  lambda v, t, m=None: conv.command_to_msg(v[:2], t, m),
+                  lambda v, t, m=None: conv.point_to_msg(v[0], v[1], t, m),
+                  lambda v, t, m=None: conv.disturbance_to_msg(v[0], v[1], v[2], t, m),
+                  lambda v, t, m=None: conv.clock_to_msg(t, m),
+                  lambda v, t, m=None: conv.diagnostics_to_msg('n', {'a': v[0], 'b': 'x'}, t,
+                                                               msg=m)):
+        reused = build(x, 20_000_000)
+        assert build(y, 1_020_000_000, reused) is reused
+        assert reused == build(y, 1_020_000_000)
+    diag = conv.diagnostics_to_msg('n', {'a': 1}, 0)
+    other = conv.diagnostics_to_msg('n', {'a': 1, 'b': 2}, 0, msg=diag)   # other keys: a new one
+    assert other is not diag and conv.diagnostics_to_dict(other) == {'a': '1', 'b': '2'}

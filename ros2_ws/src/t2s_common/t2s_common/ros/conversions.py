@@ -1,15 +1,13 @@
-"""Message <-> array conversions, one place per message type (docs/interfaces.md).
+"""Message <-> array conversions: one function per message type and direction (``*_to_msg``,
+``msg_to_*``; layouts in docs/interfaces.md). ``msg_to_*`` raise ValueError on a malformed message.
 
-The per-step messages also have a serialized form (``*_to_wire`` / ``wire_to_*``, bytes for
-``Publisher.publish`` and raw subscriptions; :mod:`t2s_common.ros.wire`): the same bytes rclpy
-would write, without building the message objects. ``wire_to_*`` of bytes in any other layout
-falls back to rclpy's deserialization and the message conversion, so they accept and refuse
-exactly what ``msg_to_*`` does.
+The per-step ``*_to_msg`` take an optional ``msg`` to fill instead of building a new message: rclpy
+serializes a message when it is published, so a node keeps one per publisher and refills it
+(building a fresh Odometry costs several times filling one).
 """
 from __future__ import annotations
 
 import array
-import functools
 import math
 
 import numpy as np
@@ -17,7 +15,6 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
-from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
@@ -25,7 +22,6 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 from t2s_common.core import topics
 from t2s_common.core.model import NU, NX, InputIdx, StateIdx, pitch_to_quaternion, quaternion_to_pitch
 from t2s_common.core.residual import WeightSet
-from t2s_common.ros.wire import FixedWire, encode_diagnostics
 
 COMMAND_NAMES = ('T1', 'T2')
 
@@ -51,17 +47,24 @@ def time_to_ns(stamp: Time) -> int:
     return join_ns(stamp.sec, stamp.nanosec)
 
 
-def clock_msg(stamp_ns: int) -> Clock:
-    """/clock message at ``stamp_ns``."""
-    return Clock(clock=ns_to_time(stamp_ns))
+def _set_stamp(stamp: Time, stamp_ns: int) -> None:
+    stamp.sec, stamp.nanosec = split_ns(stamp_ns)
 
 
-def state_to_msg(x: np.ndarray, stamp_ns: int) -> Odometry:
+def clock_to_msg(stamp_ns: int, msg: Clock | None = None) -> Clock:
+    """/clock message at ``stamp_ns`` (``msg``: see the module docstring)."""
+    msg = Clock() if msg is None else msg
+    _set_stamp(msg.clock, stamp_ns)
+    return msg
+
+
+def state_to_msg(x: np.ndarray, stamp_ns: int, msg: Odometry | None = None) -> Odometry:
     """State (6,) -> nav_msgs/Odometry (pitch as a rotation about +y)."""
-    msg = Odometry()
-    msg.header.stamp = ns_to_time(stamp_ns)
-    msg.header.frame_id = topics.WORLD_FRAME
-    msg.child_frame_id = topics.BODY_FRAME
+    if msg is None:
+        msg = Odometry()
+        msg.header.frame_id = topics.WORLD_FRAME
+        msg.child_frame_id = topics.BODY_FRAME
+    _set_stamp(msg.header.stamp, stamp_ns)
     msg.pose.pose.position.x = float(x[StateIdx.X])
     msg.pose.pose.position.z = float(x[StateIdx.Z])
     _, msg.pose.pose.orientation.y, _, msg.pose.pose.orientation.w = pitch_to_quaternion(
@@ -95,11 +98,12 @@ def _state(px: float, pz: float, qx: float, qy: float, qz: float, qw: float, vx:
     return x
 
 
-def command_to_msg(u: np.ndarray, stamp_ns: int) -> JointState:
+def command_to_msg(u: np.ndarray, stamp_ns: int, msg: JointState | None = None) -> JointState:
     """Thrust command (2,) -> sensor_msgs/JointState (effort = [T1, T2], N)."""
-    msg = JointState()
-    msg.header.stamp = ns_to_time(stamp_ns)
-    msg.name = list(COMMAND_NAMES)
+    if msg is None:
+        msg = JointState()
+        msg.name = list(COMMAND_NAMES)
+    _set_stamp(msg.header.stamp, stamp_ns)
     msg.effort = [float(u[InputIdx.T1]), float(u[InputIdx.T2])]
     return msg
 
@@ -120,35 +124,47 @@ def _finite_command(effort: np.ndarray) -> np.ndarray:
     return effort
 
 
-def point_msg(x: float, z: float, stamp_ns: int) -> PointStamped:
+def point_to_msg(x: float, z: float, stamp_ns: int,
+                 msg: PointStamped | None = None) -> PointStamped:
     """Position reference (x, 0, z) at ``stamp_ns``."""
-    msg = PointStamped()
-    msg.header.stamp = ns_to_time(stamp_ns)
-    msg.header.frame_id = topics.WORLD_FRAME
+    if msg is None:
+        msg = PointStamped()
+        msg.header.frame_id = topics.WORLD_FRAME
+    _set_stamp(msg.header.stamp, stamp_ns)
     msg.point.x = float(x)
     msg.point.z = float(z)
     return msg
 
 
-def disturbance_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -> Vector3Stamped:
+def disturbance_to_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int,
+                       msg: Vector3Stamped | None = None) -> Vector3Stamped:
     """Applied disturbance of the step starting at ``stamp_ns`` (x total, y deterministic, z mass)."""
-    msg = Vector3Stamped()
-    msg.header.stamp = ns_to_time(stamp_ns)
-    msg.header.frame_id = topics.WORLD_FRAME
+    if msg is None:
+        msg = Vector3Stamped()
+        msg.header.frame_id = topics.WORLD_FRAME
+    _set_stamp(msg.header.stamp, stamp_ns)
     msg.vector.x = float(a_w)
     msg.vector.y = float(a_w_det)
     msg.vector.z = float(mass_kg)
     return msg
 
 
-def diagnostics_msg(name: str, values: dict, stamp_ns: int, level: int = 0,
-                    message: str = '') -> DiagnosticArray:
-    """One-status DiagnosticArray with ``values`` as key/value strings."""
-    status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
-                              hardware_id='t2s')
-    status.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
-    msg = DiagnosticArray(status=[status])
-    msg.header.stamp = ns_to_time(stamp_ns)
+def diagnostics_to_msg(name: str, values: dict, stamp_ns: int, level: int = 0,
+                       message: str = '', msg: DiagnosticArray | None = None) -> DiagnosticArray:
+    """One-status DiagnosticArray with ``values`` as key/value strings (``msg`` is refilled only
+    if it has the same name and keys, else a new message is built).
+    """
+    status = msg.status[0] if msg is not None and msg.status else None
+    keys = [str(k) for k in values]
+    if status is None or status.name != name or [kv.key for kv in status.values] != keys:
+        status = DiagnosticStatus(name=name, hardware_id='t2s')
+        status.values = [KeyValue(key=k) for k in keys]
+        msg = DiagnosticArray(status=[status])
+    status.level = bytes([level])
+    status.message = message
+    for kv, v in zip(status.values, values.values()):
+        kv.value = _fmt(v)
+    _set_stamp(msg.header.stamp, stamp_ns)
     return msg
 
 
@@ -184,104 +200,3 @@ def msg_to_weights(msg: Float32MultiArray) -> WeightSet:
     data = np.frombuffer(bytes(msg.data), dtype=np.float32) if isinstance(msg.data, array.array) \
         else np.asarray(msg.data, dtype=np.float32)
     return WeightSet.from_layout([(d.label, d.size, d.stride) for d in msg.layout.dim], data)
-
-
-# ------------------------------------------------------------------------------ serialized forms
-_STAMP = (('header.stamp.sec', 'i'), ('header.stamp.nanosec', 'I'))
-
-
-@functools.cache
-def _state_wire() -> FixedWire:
-    return FixedWire(state_to_msg(np.zeros(NX), 0), _STAMP + (
-        ('pose.pose.position.x', 'd'), ('pose.pose.position.z', 'd'),
-        ('pose.pose.orientation.y', 'd'), ('pose.pose.orientation.w', 'd'),
-        ('twist.twist.linear.x', 'd'), ('twist.twist.linear.z', 'd'),
-        ('twist.twist.angular.y', 'd')))
-
-
-@functools.cache
-def _command_wire() -> FixedWire:
-    return FixedWire(command_to_msg(np.zeros(NU), 0), _STAMP + (('effort[0]', 'd'),
-                                                                ('effort[1]', 'd')))
-
-
-@functools.cache
-def _point_wire() -> FixedWire:
-    return FixedWire(point_msg(0.0, 0.0, 0), _STAMP + (('point.x', 'd'), ('point.z', 'd')))
-
-
-@functools.cache
-def _disturbance_wire() -> FixedWire:
-    return FixedWire(disturbance_msg(0.0, 0.0, 0.0, 0), _STAMP + (
-        ('vector.x', 'd'), ('vector.y', 'd'), ('vector.z', 'd')))
-
-
-@functools.cache
-def _clock_wire() -> FixedWire:
-    return FixedWire(clock_msg(0), (('clock.sec', 'i'), ('clock.nanosec', 'I')))
-
-
-def state_to_wire(x: np.ndarray, stamp_ns: int) -> bytes:
-    """:func:`state_to_msg`, serialized."""
-    _, qy, _, qw = pitch_to_quaternion(x[StateIdx.PHI])
-    return _state_wire().encode(*split_ns(stamp_ns), float(x[StateIdx.X]), float(x[StateIdx.Z]),
-                                float(qy), float(qw), float(x[StateIdx.VX]),
-                                float(x[StateIdx.VZ]), float(x[StateIdx.VPHI]))
-
-
-def wire_to_state(data: bytes) -> tuple[np.ndarray, int]:
-    """:func:`msg_to_state` of a serialized Odometry (raises ValueError as it does)."""
-    fields = _state_wire().decode(data)
-    if fields is None:
-        return msg_to_state(_deserialize(data, Odometry))
-    sec, nsec, px, pz, qy, qw, vx, vz, wy = fields
-    return _state(px, pz, 0.0, qy, 0.0, qw, vx, vz, wy), join_ns(sec, nsec)
-
-
-def command_to_wire(u: np.ndarray, stamp_ns: int) -> bytes:
-    """:func:`command_to_msg`, serialized."""
-    return _command_wire().encode(*split_ns(stamp_ns), float(u[InputIdx.T1]),
-                                  float(u[InputIdx.T2]))
-
-
-def wire_to_command(data: bytes) -> tuple[np.ndarray, int]:
-    """:func:`msg_to_command` of a serialized JointState (raises ValueError as it does)."""
-    fields = _command_wire().decode(data)
-    if fields is None:
-        return msg_to_command(_deserialize(data, JointState))
-    sec, nsec, t1, t2 = fields
-    effort = np.empty(NU)
-    effort[InputIdx.T1], effort[InputIdx.T2] = t1, t2
-    return _finite_command(effort), join_ns(sec, nsec)
-
-
-def point_to_wire(x: float, z: float, stamp_ns: int) -> bytes:
-    """:func:`point_msg`, serialized."""
-    return _point_wire().encode(*split_ns(stamp_ns), float(x), float(z))
-
-
-def disturbance_to_wire(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int) -> bytes:
-    """:func:`disturbance_msg`, serialized."""
-    return _disturbance_wire().encode(*split_ns(stamp_ns), float(a_w), float(a_w_det),
-                                      float(mass_kg))
-
-
-def clock_to_wire(stamp_ns: int) -> bytes:
-    """:func:`clock_msg`, serialized."""
-    return _clock_wire().encode(*split_ns(stamp_ns))
-
-
-def diagnostics_to_wire(name: str, values: dict, stamp_ns: int, level: int = 0,
-                        message: str = '') -> bytes:
-    """:func:`diagnostics_msg`, serialized."""
-    return encode_diagnostics(name, {str(k): _fmt(v) for k, v in values.items()},
-                              *split_ns(stamp_ns), level=level, message=message,
-                              hardware_id='t2s')
-
-
-def _deserialize(data: bytes, msg_type):
-    """rclpy's deserialization; bytes it cannot read are a ValueError like any malformed message."""
-    try:
-        return deserialize_message(data, msg_type)
-    except Exception as exc:  # rclpy raises a bare RuntimeError / _rclpy.RCLError
-        raise ValueError(f'undecodable {msg_type.__name__} ({len(data)} bytes): {exc}') from exc
