@@ -5,6 +5,8 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# Ray (optional extra: experiments on a cluster); installed for the tests only, not for the demo.
+RAY_STAMP := $(VENV)/.installed-ray
 PKGS := $(wildcard ros2_ws/src/*/setup.py)
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export PYTHONUNBUFFERED := 1
@@ -24,7 +26,11 @@ $(STAMP): requirements.txt $(PKGS)
 demo: $(STAMP)
 	$(PY) scripts/demo.py
 
-test: $(STAMP)
+$(RAY_STAMP): $(STAMP) requirements-ray.txt
+	$(PY) -m pip install -q -r requirements-ray.txt
+	touch $(RAY_STAMP)
+
+test: $(RAY_STAMP)
 	$(PY) -m pytest -q tests
 
 test-fast: $(STAMP)

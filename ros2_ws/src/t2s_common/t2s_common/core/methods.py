@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -24,6 +25,9 @@ METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale',
 #: Batch selection modes of an update.
 BATCH_MODES: tuple[str, str] = ('latest', 'uniform')
 METHODS_FILE = 'methods.yaml'
+#: Environment variable naming a methods.yaml read instead of the package's (the episodes of a
+#: sweep's method variant; unset: the package's file).
+METHODS_FILE_ENV = 'T2S_METHODS_FILE'
 
 
 @dataclass(frozen=True)
@@ -153,6 +157,8 @@ def config_dir() -> Path:
 
 
 def _read_methods(path: str | Path | None) -> dict[str, Any]:
+    if path is None and os.environ.get(METHODS_FILE_ENV):
+        path = os.environ[METHODS_FILE_ENV]
     path = Path(path) if path is not None else config_dir() / METHODS_FILE
     with open(path, encoding='utf-8') as f:
         doc = yaml.safe_load(f)
@@ -269,7 +275,8 @@ def load_method(name: str, overrides: Mapping[str, Any] | None = None,
         overrides: nested or dotted keys over the YAML entry, e.g. ``{'network.hidden': [32, 32]}``,
             ``{'schedules': {'fast': {'lr': 1e-3}, 'slow': {'lr': 1e-2}}}`` (schedules selected by
             their sets 'fast' / 'slow' / 'fast+slow' or by index; a list replaces all schedules).
-        path: methods.yaml to read instead of the package's.
+        path: methods.yaml to read instead of the package's (default: the file named by
+            :data:`METHODS_FILE_ENV` if it is set, else the package's).
 
     Raises:
         ValueError: unknown method, unknown override key, or invalid value.

@@ -1,5 +1,6 @@
 """The paper's experiments as data: which episodes each table needs, the paper's numbers, and the
-aggregation of per-episode results into tables (ROS-free; scripts/run_experiment.py runs them).
+aggregation of per-episode results into tables (ROS-free; :mod:`t2s_tools.experiments.runner` runs
+them).
 
 Tables (SPEC §6, issue 5):
 
@@ -61,6 +62,9 @@ class EpisodeSpec:
     method: str
     condition: Condition
     seed: int
+    variant: str = ''
+    """Method variant (a sweep's set of method overrides, see scripts/sweep.py); '' for the
+    method as methods.yaml defines it."""
 
     @property
     def key(self) -> str:
@@ -72,14 +76,15 @@ class EpisodeSpec:
         """:attr:`key` with ``{seed}`` for the seed: the same for every seed of a group."""
         c = self.condition
         extra = '' if c.amplitude is None else f'-A{c.amplitude:g}-T{c.period_s:g}'
-        return f'{self.protocol}-{c.task}-{c.disturbance}{extra}-{self.method}-s{{seed}}'
+        variant = f'{self.variant}-' if self.variant else ''
+        return f'{variant}{self.protocol}-{c.task}-{c.disturbance}{extra}-{self.method}-s{{seed}}'
 
     @property
     def group(self) -> tuple:
         """Everything but the seed: episodes with the same group can share one set of node
         processes (``run_stack.py --seeds``).
         """
-        return (self.protocol, self.method, self.condition)
+        return (self.variant, self.protocol, self.method, self.condition)
 
     def run_stack_args(self) -> list[str]:
         """Arguments of scripts/run_stack.py for this episode."""

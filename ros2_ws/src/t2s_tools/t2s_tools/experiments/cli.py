@@ -1,0 +1,113 @@
+"""Command lines of scripts/run_experiment.py and scripts/sweep.py (the scripts only call these)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from t2s_tools.experiments.runner import Backend, Progress, RunSettings, driver_env, run_specs
+from t2s_tools.experiments.tables import TABLES, aggregate, episodes, markdown_table, parse_seeds
+
+#: CPUs a Ray task asks for by default: one lockstep episode (simulator, controller, learner,
+#: recorder and run_stack, which mostly take turns) kept 0.6 of a core busy on average, measured
+#: with ``/usr/bin/time`` over a 20 s t2s episode; rounded up so that a node runs no more
+#: episodes at a time than it has cores.
+DEFAULT_CPUS_PER_EPISODE = 1.0
+
+RUN_EXPERIMENT_DOC = """Reproduce the paper's tables through the three-node stack (lockstep), every episode recorded.
+
+    python scripts/run_experiment.py --table all --jobs 2            # both protocols, seeds 42-51
+    python scripts/run_experiment.py --table 1 --protocol scaled --seeds 42-44
+    python scripts/run_experiment.py --table all --backend ray --address auto   # on a Ray cluster
+
+The episodes that differ only in their seed form a group; each group runs through one
+``scripts/run_stack.py --seeds ...`` call on its own private ROS domain (``--jobs N``: N groups at
+a time; ``--backend ray``: one Ray task per group, see docs/cluster.md). Every episode is recorded
+to ``<out>/logs/<key>.mcap``, its ē recomputed from the log and stored in
+``<out>/episodes/<key>.json``. A rerun skips finished episodes (``--force`` redoes them). A lost
+episode is retried once on its own and otherwise reported and shown as incomplete in its cell -
+never dropped from a mean. Writes ``<out>/table{1,2,3,payload}.json`` and ``.md`` and the figures.
+"""
+
+
+def add_backend_args(ap: argparse.ArgumentParser) -> None:
+    """The options that choose where episodes run (shared by run_experiment.py and sweep.py)."""
+    ap.add_argument('--backend', default='local', choices=('local', 'ray'),
+                    help='local: --jobs groups at a time here; ray: one Ray task per group')
+    ap.add_argument('--jobs', type=int, default=1, help='local: groups run at a time')
+    ap.add_argument('--address', default=None,
+                    help="ray: the cluster to join ('auto' or HOST:PORT of the head); "
+                         'default: start a Ray instance on this machine')
+    ap.add_argument('--cpus-per-episode', type=float, default=DEFAULT_CPUS_PER_EPISODE,
+                    help='ray: CPUs each task asks for (default %(default)s, measured)')
+    ap.add_argument('--logs', default='return', choices=('return', 'shared'),
+                    help='ray: return the logs to the driver as bytes (default), or write them '
+                         'straight into --out, which must then be a path every node shares')
+    ap.add_argument('--max-group', type=int, default=0,
+                    help='at most this many seeds per run_stack call / Ray task (0: all)')
+    ap.add_argument('--force', action='store_true', help='rerun episodes that already have results')
+    ap.add_argument('--timeout', type=float, default=300.0, help='per-episode limit (wall s)')
+    ap.add_argument('--duration', type=float, default=20.0,
+                    help='episode length (s); the tables are defined for 20 s')
+
+
+def backend_from_args(args: argparse.Namespace) -> Backend:
+    """The :class:`Backend` the options ask for."""
+    return Backend(args.backend, jobs=args.jobs, address=args.address,
+                   cpus_per_episode=args.cpus_per_episode, logs=args.logs, max_group=args.max_group)
+
+
+def settings_from_args(args: argparse.Namespace, variants: dict[str, str] | None = None) -> RunSettings:
+    """The :class:`RunSettings` the options ask for (the driver's numeric environment included)."""
+    return RunSettings(timeout_s=args.timeout, duration_s=args.duration, env=driver_env(),
+                       variants=variants or {})
+
+
+def print_failures(progress: Progress) -> None:
+    """The failed episodes and the totals, on stderr."""
+    for res in progress.failed:
+        print(f'FAILED {res["key"]}: {res.get("error", "")[-300:]}', file=sys.stderr)
+    print(f'total wall {progress.elapsed_s / 60:.1f} min, {len(progress.failed)} failed',
+          file=sys.stderr)
+
+
+def run_experiment_main(argv: list[str] | None = None) -> int:
+    """scripts/run_experiment.py."""
+    ap = argparse.ArgumentParser(description=RUN_EXPERIMENT_DOC,
+                                 formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument('--table', default='all', choices=(*TABLES, 'all'))
+    ap.add_argument('--protocol', default='both', choices=('scaled', 'paper', 'both'))
+    ap.add_argument('--seeds', default='42-51')
+    ap.add_argument('--out', default='results')
+    ap.add_argument('--no-figures', action='store_true')
+    add_backend_args(ap)
+    args = ap.parse_args(argv)
+
+    tables = TABLES if args.table == 'all' else (args.table,)
+    protocols = ('scaled', 'paper') if args.protocol == 'both' else (args.protocol,)
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError:
+        ap.error(f'--seeds {args.seeds!r}: expected e.g. 42-51 or 42,43,47')
+    out = Path(args.out)
+    todo = episodes(tables, protocols, seeds)
+    unique = {spec.key for spec in todo}  # a condition shared by two tables runs once
+    backend = backend_from_args(args)
+    where = f'{args.jobs} job(s)' if backend.name == 'local' else f'Ray at {args.address or "a new local instance"}'
+    print(f'{len(unique)} episodes ({len(todo)} table entries), {where}, out {out}',
+          file=sys.stderr, flush=True)
+    progress = run_specs(todo, out, settings_from_args(args), backend, force=args.force)
+    for table in tables:
+        cells = [c for p in protocols for c in aggregate(table, p, progress.results, seeds)]
+        (out / f'table{table}.json').write_text(json.dumps(
+            {'table': table, 'seeds': seeds, 'duration_s': args.duration,
+             'cells': [c.to_dict() for c in cells]}, indent=1))
+        (out / f'table{table}.md').write_text(markdown_table(table, cells))
+        print(markdown_table(table, cells))
+    if not args.no_figures:
+        from t2s_tools.figures.experiment import make_figures
+        for path in make_figures(out, progress.results, seeds):
+            print(f'figure: {path}')
+    print_failures(progress)
+    return 1 if progress.failed else 0

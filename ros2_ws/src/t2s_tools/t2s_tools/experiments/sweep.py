@@ -1,0 +1,355 @@
+r"""Sweeps: a grid of method overrides × conditions × seeds, ranked by the mean captured share.
+
+    python scripts/sweep.py --methods t2s --set schedules.fast.iterations=5,10,20 \
+        --set schedules.fast.lr=1e-3,1e-2 --seeds 42-44               # 6 variants, reference loop
+    python scripts/sweep.py --methods t2s neural --through stack --backend ray --address auto
+
+``--set KEY=V1,V2,...`` is a dotted method override (:func:`t2s_common.core.methods.load_method`)
+with the values to try, read as one YAML flow sequence (``network.hidden=[32, 32],[64, 64]`` is two
+values). The grid is every combination of the values of every ``--set``. An override applies to
+every swept method that has that key; a method without it (e.g. a 'fast' schedule override on
+neural) runs unchanged - once, shared by the variants it is the same in - and is marked so.
+
+Each (variant, method) runs every condition and seed, and so do nominal and oracle as they are
+(the bounds of the captured share: (ē_nominal − ē) / (ē_nominal − ē_oracle) per condition, where
+the oracle gains more than 2 % over nominal). ``--through reference`` runs the ROS-free reference
+loop (:func:`t2s_tools.experiments.reference_loop.run_episode`, the same cores and numbers as a
+lockstep run of the stack, about a second per episode); ``--through stack`` runs the episodes
+through the stack exactly as run_experiment.py does (recorded, ē from the log; the variant's
+methods.yaml is written to ``<out>/variants/``), with the same backends. Writes ``<out>/sweep.json``
+and ``<out>/sweep.md``: one row per (variant, method), best first; a row with a failed episode is
+shown incomplete and ranked last, never averaged without it.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+import json
+import math
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from t2s_tools.experiments.runner import Backend, Progress, failure
+from t2s_tools.experiments.tables import MIN_GAIN_FRACTION, Condition, EpisodeSpec, parse_seeds
+
+DEFAULT_CONDITIONS = ('stabilization/linear', 'stabilization/periodic', 'stabilization/payload',
+                      'circle/linear', 'stabilization/linear_step', 'stabilization/polynomial')
+#: The bounds every sweep runs as they are.
+BOUNDS = ('nominal', 'oracle')
+
+
+def _yaml_value(value):
+    if isinstance(value, str):  # YAML 1.1 reads '1e-3' as a string
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
+def parse_grid(items: list[str]) -> dict[str, list]:
+    """``['a.b=1,2', 'c=[1, 2]']`` -> ``{'a.b': [1, 2], 'c': [[1, 2]]}`` (values: one YAML flow
+    sequence).
+    """
+    import yaml
+
+    out: dict[str, list] = {}
+    for item in items:
+        key, sep, text = item.partition('=')
+        if not sep or not key.strip() or not text.strip():
+            raise ValueError(f'--set needs KEY=VALUE[,VALUE...], got {item!r}')
+        try:
+            values = yaml.safe_load(f'[{text}]')
+        except yaml.YAMLError as exc:
+            raise ValueError(f'--set {item!r}: not a YAML value list ({exc})') from None
+        if key.strip() in out:
+            raise ValueError(f'--set {key.strip()!r} given twice')
+        out[key.strip()] = [_yaml_value(v) for v in values]
+    return out
+
+
+def grid_points(grid: dict[str, list]) -> list[dict[str, object]]:
+    """Every combination of the values of ``grid`` (one empty point for an empty grid)."""
+    keys = list(grid)
+    return [dict(zip(keys, combo)) for combo in itertools.product(*(grid[k] for k in keys))]
+
+
+def method_overrides(name: str, overrides: dict[str, object]) -> dict[str, object]:
+    """The part of ``overrides`` that ``name`` has (raises ValueError for an invalid value of a key
+    it has).
+    """
+    from t2s_common.core.methods import load_method
+
+    try:
+        load_method(name, overrides or None)
+        return dict(overrides)
+    except ValueError:
+        pass
+    kept = {}
+    for key, value in overrides.items():
+        try:
+            load_method(name, {key: value})
+        except ValueError as exc:
+            if 'has no schedule' in str(exc) or 'unknown' in str(exc):
+                continue               # not a key of this method
+            raise                      # a key it has, with an invalid value
+        kept[key] = value
+    load_method(name, kept or None)
+    return kept
+
+
+def variant_id(name: str, kept: dict[str, object]) -> str:
+    """Stable id of method ``name`` with overrides ``kept`` ('' without overrides)."""
+    if not kept:
+        return ''
+    text = json.dumps({'method': name, 'overrides': kept}, sort_keys=True)
+    return 'v' + hashlib.sha1(text.encode()).hexdigest()[:8]
+
+
+def method_entry(method) -> dict:
+    """A :class:`~t2s_common.core.methods.MethodConfig` as its methods.yaml entry."""
+    net = method.network
+    return {'network': None if net is None else {'hidden': list(net.hidden), 'use_time': net.use_time,
+                                                 'embed_dim': net.embed_dim, 'n_out': net.n_out},
+            'schedules': [{'sets': list(s.sets), 'every_steps': s.every_steps,
+                           'batch_size': s.batch_size, 'batch_mode': s.batch_mode, 'lr': s.lr,
+                           'iterations': s.iterations, 'recent_fraction': s.recent_fraction}
+                          for s in method.schedules],
+            'oracle': method.oracle, 'zero_output_init': method.zero_output_init}
+
+
+def variant_methods_yaml(name: str, kept: dict[str, object]) -> str:
+    """The package's methods.yaml with method ``name`` replaced by its overridden entry."""
+    import yaml
+
+    from t2s_common.core.methods import METHODS_FILE, config_dir, load_method
+
+    doc = yaml.safe_load((config_dir() / METHODS_FILE).read_text())
+    doc['methods'][name] = method_entry(load_method(name, kept))
+    header = f'# methods.yaml of a sweep: {name} with {json.dumps(kept, sort_keys=True)}\n'
+    return header + yaml.safe_dump({'methods': doc['methods']}, sort_keys=False)
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One swept (variant, method): the overrides it runs with."""
+
+    label: str
+    """The grid point, e.g. ``schedules.fast.iterations=5``; 'as defined' for none."""
+    method: str
+    overrides: dict
+    """The overrides the method has (the rest of the grid point does not apply to it)."""
+    variant: str
+    partial: bool
+    """Part of the grid point did not apply to this method."""
+
+
+def entries(methods: list[str], grid: dict[str, list]) -> list[Entry]:
+    """Every (grid point, method) of the sweep (validated)."""
+    out = []
+    for point in grid_points(grid):
+        label = ' '.join(f'{k}={json.dumps(v)}' for k, v in point.items()) or 'as defined'
+        for name in methods:
+            kept = method_overrides(name, point)
+            out.append(Entry(label, name, kept, variant_id(name, kept), len(kept) < len(point)))
+    return out
+
+
+def sweep_specs(items: list[Entry], conditions: list[Condition], seeds: list[int],
+                protocol: str) -> list[EpisodeSpec]:
+    """The episodes of the sweep, the bounds included (duplicates once)."""
+    specs: dict[str, EpisodeSpec] = {}
+    runs = {(e.method, e.variant) for e in items} | {(b, '') for b in BOUNDS}
+    for method, variant in sorted(runs):
+        for cond in conditions:
+            for seed in seeds:
+                spec = EpisodeSpec('sweep', protocol, method, cond, seed, variant=variant)
+                specs.setdefault(spec.key, spec)
+    return list(specs.values())
+
+
+# -- the reference loop -------------------------------------------------------------------------
+def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> dict:
+    """One reference-loop episode of ``spec`` (its method with ``overrides``); its result dict."""
+    from t2s_common.core.disturbance import make_disturbance_config
+    from t2s_common.core.methods import load_method
+    from t2s_tools.experiments.reference_loop import run_episode
+    from t2s_tools.experiments.runner import host_info
+
+    method = load_method(spec.method, overrides or None)
+    result = run_episode(method, spec.condition.task,
+                         make_disturbance_config(spec.condition.disturbance, spec.protocol),
+                         spec.seed, duration_s=duration_s)
+    return {'key': spec.key, 'method': spec.method, 'variant': spec.variant,
+            'condition': f'{spec.condition.task}/{spec.condition.disturbance}',
+            'protocol': spec.protocol, 'seed': spec.seed, 'mean_error': result.mean_error,
+            'updates': result.updates, 'steps': len(result.commands), 'host': host_info(),
+            'ok': math.isfinite(result.mean_error)}
+
+
+def _reference_job(job: tuple) -> dict:
+    spec, overrides, duration_s = job
+    try:
+        return reference_episode(spec, overrides, duration_s)
+    except Exception as exc:  # noqa: BLE001 - reported as a failed episode
+        return failure(spec, repr(exc))
+
+
+def run_reference(specs: list[EpisodeSpec], overrides: dict[str, dict], duration_s: float,
+                  backend: Backend, progress: Progress) -> None:
+    """Run the reference-loop episodes (``overrides``: variant id -> overrides) on ``backend``."""
+    jobs = [(s, overrides.get(s.variant, {}), duration_s) for s in specs]
+    by_key = {s.key: s for s in specs}
+    if backend.name == 'ray':
+        import ray
+
+        started = not ray.is_initialized()
+        if started:
+            kwargs = {'include_dashboard': False} if backend.address is None else {}
+            ray.init(address=backend.address, log_to_driver=False, **kwargs)
+        try:
+            task = ray.remote(_reference_job).options(num_cpus=backend.cpus_per_episode, max_retries=1)
+            pending = {task.remote(job): job[0] for job in jobs}
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    spec = pending.pop(ref)
+                    try:
+                        res = ray.get(ref)
+                    except Exception as exc:  # noqa: BLE001 - the task failed twice
+                        res = failure(spec, f'Ray task failed: {exc!r}')
+                    progress.report(spec, res)
+        finally:
+            if started:
+                ray.shutdown()
+    elif backend.jobs <= 1:
+        for job in jobs:
+            progress.report(job[0], _reference_job(job))
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=backend.jobs) as pool:
+            for res in pool.map(_reference_job, jobs):
+                progress.report(by_key[res['key']], res)
+
+
+# -- the table ----------------------------------------------------------------------------------
+def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], protocol: str,
+         results: dict[str, dict]) -> list[dict]:
+    """One row per entry: ē and captured share per condition, their means; best first, then the
+    bounds (nominal, oracle; ``bound`` True, not ranked).
+    """
+    def mean_error(method: str, variant: str, cond: Condition) -> tuple[float, list[float]]:
+        errs = []
+        for seed in seeds:
+            res = results.get(EpisodeSpec('sweep', protocol, method, cond, seed, variant=variant).key)
+            errs.append(float(res['mean_error']) if res and res.get('ok') else math.nan)
+        ok = errs and all(math.isfinite(e) for e in errs)
+        return (sum(errs) / len(errs) if ok else math.nan), errs
+
+    rows = []
+    listed = items + [Entry('as defined', b, {}, '', False) for b in BOUNDS]
+    for entry in listed:
+        per = {}
+        for cond in conditions:
+            label = f'{cond.task}/{cond.disturbance}'
+            ours, errs = mean_error(entry.method, entry.variant, cond)
+            nom, _ = mean_error('nominal', '', cond)
+            orc, _ = mean_error('oracle', '', cond)
+            gain = nom - orc
+            share = ((nom - ours) / gain if all(map(math.isfinite, (ours, gain)))
+                     and gain > MIN_GAIN_FRACTION * nom else None)
+            per[label] = {'mean_error': ours, 'errors': errs, 'captured_share': share}
+        complete = all(math.isfinite(v['mean_error']) for v in per.values())
+        shares = [v['captured_share'] for v in per.values() if v['captured_share'] is not None]
+        rows.append({**asdict(entry), 'bound': entry in listed[len(items):],
+                     'conditions': per, 'complete': complete,
+                     'mean_error': (sum(v['mean_error'] for v in per.values()) / len(per)
+                                    if complete else math.nan),
+                     'mean_captured_share': sum(shares) / len(shares) if complete and shares else None})
+    ranked = sorted(rows[:len(items)], key=lambda r: (
+        not r['complete'], r['mean_captured_share'] is None, -(r['mean_captured_share'] or 0.0),
+        r['mean_error']))
+    return ranked + rows[len(items):]
+
+
+def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str) -> str:
+    """The ranked table as Markdown."""
+    conds = list(rows[0]['conditions']) if rows else []
+    head = '| rank | method | overrides | mean share | mean ē | ' + ' | '.join(conds) + ' |'
+    lines = [head, '|' + '---|' * (5 + len(conds))]
+    for i, r in enumerate(rows, 1):
+        share = (f'{100 * r["mean_captured_share"]:.0f} %' if r['mean_captured_share'] is not None
+                 else ('incomplete' if not r['complete'] else 'n/a'))
+        over = r['label'] + (' (partly n/a)' if r['partial'] else '')
+        cells = []
+        for c in conds:
+            v = r['conditions'][c]
+            if not math.isfinite(v['mean_error']):
+                cells.append('incomplete')
+                continue
+            cells.append(f'{v["mean_error"]:.5f}' + (f' ({100 * v["captured_share"]:.0f} %)'
+                                                     if v['captured_share'] is not None else ''))
+        mean = f'{r["mean_error"]:.5f}' if math.isfinite(r['mean_error']) else 'incomplete'
+        place = '(bound)' if r['bound'] else str(i)
+        lines.append(f'| {place} | {r["method"]} | {over} | {share} | {mean} | ' + ' | '.join(cells) + ' |')
+    note = (f'\nSeeds {seeds}, {protocol} protocol, through the {through}. Cells: mean ē over seeds '
+            '(captured share of the nominal→oracle gain, where the oracle gains > 2 %). Ranked by '
+            'the mean captured share over conditions.\n')
+    return '### Sweep\n\n' + '\n'.join(lines) + '\n' + note
+
+
+def main(argv: list[str] | None = None) -> int:
+    """scripts/sweep.py."""
+    from t2s_tools.experiments.cli import add_backend_args, backend_from_args, print_failures, settings_from_args
+    from t2s_tools.experiments.runner import run_specs
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--methods', nargs='+', default=['t2s'])
+    ap.add_argument('--set', dest='grid', action='append', default=[], metavar='KEY=V1,V2,...')
+    ap.add_argument('--conditions', nargs='+', default=list(DEFAULT_CONDITIONS),
+                    help='task/disturbance pairs')
+    ap.add_argument('--seeds', default='42-44')
+    ap.add_argument('--protocol', choices=('scaled', 'paper'), default='scaled')
+    ap.add_argument('--through', choices=('reference', 'stack'), default='reference')
+    ap.add_argument('--out', default='results/sweep')
+    ap.add_argument('--json', action='store_true', help='print one JSON line per episode too')
+    add_backend_args(ap)
+    args = ap.parse_args(argv)
+    try:
+        seeds = parse_seeds(args.seeds)
+        conds = [tuple(c.split('/')) for c in args.conditions]
+        if any(len(c) != 2 for c in conds):
+            raise ValueError(f'conditions must be task/disturbance, got {args.conditions}')
+        conditions = [Condition(t, d) for t, d in conds]
+        items = entries(args.methods, parse_grid(args.grid))
+    except ValueError as exc:
+        print(f'sweep.py: {exc}', file=sys.stderr)
+        return 2
+    specs = sweep_specs(items, conditions, seeds, args.protocol)
+    overrides = {e.variant: e.overrides for e in items}
+    backend = backend_from_args(args)
+    out = Path(args.out)
+    print(f'{len(items)} (variant, method) entries, {len(specs)} episodes through the {args.through}',
+          file=sys.stderr, flush=True)
+    if args.through == 'stack':
+        variants = {e.variant: variant_methods_yaml(e.method, e.overrides) for e in items if e.variant}
+        progress = run_specs(specs, out, settings_from_args(args, variants), backend, force=args.force)
+    else:
+        progress = Progress(len(specs))
+        run_reference(specs, overrides, args.duration, backend, progress)
+    if args.json:
+        for spec in specs:
+            print(json.dumps(progress.results[spec.key]))
+    rows = rank(items, conditions, seeds, args.protocol, progress.results)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / 'sweep.json').write_text(json.dumps({'seeds': seeds, 'protocol': args.protocol,
+                                                'through': args.through, 'duration_s': args.duration,
+                                                'rows': rows}, indent=1))
+    text = markdown(rows, seeds, args.protocol, args.through)
+    (out / 'sweep.md').write_text(text)
+    print(text)
+    print_failures(progress)
+    return 1 if progress.failed else 0
