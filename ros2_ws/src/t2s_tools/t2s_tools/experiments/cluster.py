@@ -25,7 +25,8 @@ from pathlib import Path
 from t2s_tools.experiments.runner import Backend, Report, RunSettings, failure, host_info, run_group
 from t2s_tools.experiments.tables import EpisodeSpec
 
-#: Where a task records its episodes on its node before they are returned or moved.
+#: Where a task records its episodes on its node before they are returned or moved: under the
+#: node's Ray temp directory (removed with the node's session), else under this.
 SCRATCH_DIR = Path(tempfile.gettempdir()) / 't2s_ray_episodes'
 #: What a task hands back: the logs and node logs (``logs='return'``).
 RETURNED_DIRS = ('logs', 'node_logs')
@@ -43,9 +44,19 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _clean_stale_scratch() -> None:
+def scratch_base() -> Path:
+    """The scratch directory of this node (see :data:`SCRATCH_DIR`)."""
+    try:
+        import ray
+
+        return Path(ray.get_runtime_context().get_temp_dir()) / 't2s_episodes'
+    except Exception:  # noqa: BLE001 - outside a Ray task, or an older Ray
+        return SCRATCH_DIR
+
+
+def _clean_stale_scratch(base: Path) -> None:
     """Remove the scratch directories of tasks whose worker died (named ``<pid>-...``)."""
-    for path in SCRATCH_DIR.glob('*-*'):
+    for path in base.glob('*-*'):
         pid = path.name.split('-', 1)[0]
         if pid.isdigit() and not _pid_alive(int(pid)):
             shutil.rmtree(path, ignore_errors=True)
@@ -66,9 +77,10 @@ def group_task(specs: list[EpisodeSpec], settings: RunSettings, logs: str,
     Returns ``{'results': [(key, result), ...], 'files': {relative path: bytes}, 'host': ...}``;
     ``files`` is empty with ``logs='shared'`` (they were moved into ``shared_out``).
     """
-    SCRATCH_DIR.mkdir(parents=True, exist_ok=True)
-    _clean_stale_scratch()
-    scratch = Path(tempfile.mkdtemp(prefix=f'{os.getpid()}-', dir=SCRATCH_DIR))
+    base = scratch_base()
+    base.mkdir(parents=True, exist_ok=True)
+    _clean_stale_scratch(base)
+    scratch = Path(tempfile.mkdtemp(prefix=f'{os.getpid()}-', dir=base))
     results: list[tuple[str, dict]] = []
     try:
         run_group(specs, scratch, True, settings, lambda spec, res: results.append((spec.key, res)))

@@ -158,9 +158,14 @@ def child_env(spec: EpisodeSpec, out: Path, settings: RunSettings) -> dict[str, 
 
 
 def _die_with_parent() -> None:
-    """In a child before exec: SIGTERM it when its parent dies (Linux), so a killed runner or Ray
-    worker takes its run_stack - which then stops its nodes - with it.
+    """In a child before exec: the default handling of SIGINT and SIGTERM, no blocked signals (a
+    Ray worker ignores SIGINT, and an ignored signal stays ignored across exec: run_stack could not
+    stop its nodes), and SIGTERM when its parent dies (Linux), so a killed runner or Ray worker
+    takes its run_stack - which then stops its nodes - with it.
     """
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_SETMASK, [])
     try:
         import ctypes
 

@@ -314,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--seeds', default='42-44')
     ap.add_argument('--protocol', choices=('scaled', 'paper'), default='scaled')
     ap.add_argument('--through', choices=('reference', 'stack'), default='reference')
-    ap.add_argument('--out', default='results/sweep')
+    ap.add_argument('--out', default='runs/sweep', help='where the table, variants and logs go')
     ap.add_argument('--json', action='store_true', help='print one JSON line per episode too')
     add_backend_args(ap)
     args = ap.parse_args(argv)
