@@ -348,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / 'sweep.json').write_text(json.dumps({'seeds': seeds, 'protocol': args.protocol,
                                                 'through': args.through, 'duration_s': args.duration,
                                                 'rows': rows}, indent=1))
-    text = markdown(rows, seeds, args.protocol, args.through)
+    text = markdown(rows, seeds, args.protocol,
+                    'reference loop' if args.through == 'reference' else 'stack')
     (out / 'sweep.md').write_text(text)
     print(text)
     print_failures(progress)

@@ -35,15 +35,17 @@ print((time.perf_counter() - t0) / 20 * 1e3)
 '''
 
 
-def _run(args: list[str], out: Path, wrap=lambda c: c, env=None) -> tuple[float, int]:
+def _run(args: list[str], out: Path, wrap=lambda c: c, env=None) -> tuple[float, int, int]:
+    """Wall time, episodes completed and episodes failed of one run_experiment.py call."""
     cmd = wrap([sys.executable, str(REPO_ROOT / 'scripts' / 'run_experiment.py'), *args,
                 '--out', str(out), '--no-figures'])
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.monotonic() - t0
-    if proc.returncode != 0:
+    failed = proc.stderr.count('\nFAILED ')
+    if proc.returncode != 0 and not failed:
         raise RuntimeError(f'{" ".join(cmd)} failed:\n{proc.stderr[-3000:]}')
-    return wall, len(list((out / 'episodes').glob('*.json')))
+    return wall, len(list((out / 'episodes').glob('*.json'))), failed
 
 
 def measure(args: list[str], configs: list[str]) -> dict:
@@ -53,22 +55,24 @@ def measure(args: list[str], configs: list[str]) -> dict:
     for name in configs:
         if name.startswith('local'):
             jobs = int(name[-1])
-            wall, n = _run([*args, '--jobs', str(jobs)], base / name)
+            wall, n, failed = _run([*args, '--jobs', str(jobs)], base / name)
             cores = jobs
         else:
             nodes = int(name[-1])
             with LocalCluster(n_nodes=nodes, cpus=1) as cluster:
-                wall, n = _run([*args, '--backend', 'ray', '--address', cluster.address],
+                wall, n, failed = _run([*args, '--backend', 'ray', '--address', cluster.address],
                                base / name, wrap=cluster.command, env=cluster.env)
                 if nodes == 1:
                     probe = subprocess.run(cluster.command([sys.executable, '-c', EMPTY_TASK_PROBE]),
                                            capture_output=True, text=True, env=cluster.env)
                     out['empty_task_ms'] = float(probe.stdout.strip().splitlines()[-1])
             cores = nodes
-        out[name] = {'wall_s': wall, 'episodes': n, 'episodes_per_min': 60.0 * n / wall,
+        out[name] = {'wall_s': wall, 'episodes': n, 'failed': failed,
+                     'episodes_per_min': 60.0 * n / wall,
                      'episodes_per_min_per_core': 60.0 * n / wall / cores}
+        print(json.dumps({name: out[name]}), file=sys.stderr, flush=True)
     if 'local1' in out and 'ray1' in out:
-        groups = out['local1']['episodes']  # one seed: one episode per group
+        groups = out['local1']['episodes'] + out['local1']['failed']  # one seed: one per group
         out['ray_overhead_s_per_group'] = (out['ray1']['wall_s'] - out['local1']['wall_s']) / groups
     return out
 
