@@ -62,6 +62,7 @@ def instrumented_run(argv: list[str], cmd_times: bool = False,
     'cmd_wall': {stamp_ns: monotonic s} (if ``cmd_times``), 'rss': {node: {'peak_mb', 'last_mb',
     'samples': [(t_s, mb)]}}, 'startup_s', 'shutdown_s'}``.
     """
+    from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
 
     import t2s_tools.nodes.monitor as monitor_mod
@@ -79,20 +80,21 @@ def instrumented_run(argv: list[str], cmd_times: bool = False,
     class TimedMonitor(base):
         def __init__(self, *a, **kw) -> None:
             super().__init__(*a, **kw)
+            self.cmd_raw: list[tuple[float, bytes]] = []
             if cmd_times:
-                self.create_subscription(JointState, topics.CMD, self._on_cmd, BUFFERED)
-
-        def _on_state(self, msg) -> None:
-            captured['state_wall'].setdefault(conv.time_to_ns(msg.header.stamp), time.monotonic())
-            super()._on_state(msg)
-
-        def _on_cmd(self, msg) -> None:
-            captured['cmd_wall'].setdefault(conv.time_to_ns(msg.header.stamp), time.monotonic())
+                self.create_subscription(JointState, topics.CMD,
+                                         lambda data: self.cmd_raw.append((time.monotonic(), data)),
+                                         BUFFERED, raw=True)
 
         def summary(self) -> dict:
+            summary = super().summary()
+            for wall, data in self.cmd_raw:
+                stamp = deserialize_message(data, JointState).header.stamp
+                captured['cmd_wall'].setdefault(conv.time_to_ns(stamp), wall)
             captured.update(mpc=list(self.mpc), learner=list(self.learner),
+                            state_wall=dict(self.state_wall),
                             first_state_wall=self.first_state_wall, done_wall=self.done_wall)
-            return super().summary()
+            return summary
 
     def sample(final: bool = False) -> None:
         now = time.monotonic()

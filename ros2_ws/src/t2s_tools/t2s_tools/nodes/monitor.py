@@ -4,6 +4,11 @@ It collects the state and reference of every control step (paired by stamp), the
 learner's diagnostics and the simulator's status, and says when the episode is over. The error
 metric is :func:`t2s_common.core.reference.mean_error` on the paired arrays - the same function
 ``analyze.py`` applies to the recorded log.
+
+The per-step topics are taken as serialized bytes and decoded only when read (``states``,
+``refs``, ``mpc``, ``learner``, ``summary()``): decoding an ``Odometry`` or a ``DiagnosticArray``
+costs rclpy 50-80 us, and in lockstep every microsecond a watcher spends per step is taken from the
+nodes' two cores.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 
 from t2s_common.core import topics
 from t2s_common.core.reference import mean_error
@@ -21,41 +27,92 @@ from t2s_common.ros import conversions as conv
 from t2s_common.ros.qos import BUFFERED, LATCHED
 
 
+class _Lazy:
+    """Serialized messages of one topic with their receive times (monotonic s), decoded on read."""
+
+    def __init__(self, msg_type) -> None:
+        self.msg_type = msg_type
+        self.pending: list[tuple[float, bytes]] = []
+
+    def take(self, data: bytes) -> None:
+        self.pending.append((time.monotonic(), data))
+
+    def drain(self):
+        """``(receive wall s, message)`` of everything received since the last drain."""
+        pending, self.pending = self.pending, []
+        return [(wall, deserialize_message(data, self.msg_type)) for wall, data in pending]
+
+
 class EpisodeMonitor(Node):
     """Collects what an episode summary needs; ``done`` once the simulator reports the end."""
 
     def __init__(self, name: str = 't2s_monitor') -> None:
         super().__init__(name)
+        self._raw = {'state': _Lazy(Odometry), 'ref': _Lazy(PointStamped),
+                     'mpc': _Lazy(DiagnosticArray), 'learner': _Lazy(DiagnosticArray)}
         self.reset()
-        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
-        self.create_subscription(PointStamped, topics.REFERENCE, self._on_ref, BUFFERED)
-        self.create_subscription(DiagnosticArray, topics.MPC_DIAGNOSTICS,
-                                 lambda m: self.mpc.append(conv.diagnostics_to_dict(m)), BUFFERED)
-        self.create_subscription(DiagnosticArray, topics.LEARNER_DIAGNOSTICS,
-                                 lambda m: self.learner.append(conv.diagnostics_to_dict(m)), BUFFERED)
+        for key, topic in (('state', topics.STATE), ('ref', topics.REFERENCE),
+                           ('mpc', topics.MPC_DIAGNOSTICS), ('learner', topics.LEARNER_DIAGNOSTICS)):
+            self.create_subscription(self._raw[key].msg_type, topic, self._taker(key), BUFFERED,
+                                     raw=True)
         self.create_subscription(DiagnosticArray, topics.SIM_STATUS, self._on_status, LATCHED)
+
+    def _taker(self, key: str):
+        lazy = self._raw[key]
+        if key != 'state':
+            return lazy.take
+
+        def take_state(data: bytes) -> None:
+            if self.first_state_wall is None:
+                self.first_state_wall = time.monotonic()
+            lazy.take(data)
+        return take_state
 
     def reset(self) -> None:
         """Forget the last episode (the runner calls it before the next one)."""
-        self.states: dict[int, np.ndarray] = {}
-        self.refs: dict[int, np.ndarray] = {}
-        self.mpc: list[dict[str, str]] = []
-        self.learner: list[dict[str, str]] = []
+        for lazy in self._raw.values():
+            lazy.pending = []
+        self._states: dict[int, np.ndarray] = {}
+        self._refs: dict[int, np.ndarray] = {}
+        self._mpc: list[dict[str, str]] = []
+        self._learner: list[dict[str, str]] = []
+        self.state_wall: dict[int, float] = {}
+        """Receive time (monotonic s) of the first copy of every state, by stamp (ns)."""
         self.status: dict[str, str] = {}
         self.first_state_wall: float | None = None
         self.done_wall: float | None = None
 
-    def _on_state(self, msg: Odometry) -> None:
-        try:
-            x, stamp = conv.msg_to_state(msg)
-        except ValueError:
-            return
-        if self.first_state_wall is None:
-            self.first_state_wall = time.monotonic()
-        self.states.setdefault(stamp, x)
+    @property
+    def states(self) -> dict[int, np.ndarray]:
+        """State (6,) of every step seen, by stamp (ns); a re-sent state keeps its first copy."""
+        for wall, msg in self._raw['state'].drain():
+            try:
+                x, stamp = conv.msg_to_state(msg)
+            except ValueError:
+                continue
+            if stamp not in self._states:
+                self._states[stamp] = x
+                self.state_wall[stamp] = wall
+        return self._states
 
-    def _on_ref(self, msg: PointStamped) -> None:
-        self.refs[conv.time_to_ns(msg.header.stamp)] = np.array([msg.point.x, msg.point.z])
+    @property
+    def refs(self) -> dict[int, np.ndarray]:
+        """Position reference (2,) of every answered step, by stamp (ns)."""
+        for _, msg in self._raw['ref'].drain():
+            self._refs[conv.time_to_ns(msg.header.stamp)] = np.array([msg.point.x, msg.point.z])
+        return self._refs
+
+    @property
+    def mpc(self) -> list[dict[str, str]]:
+        """The controller's diagnostics, in arrival order."""
+        self._mpc += [conv.diagnostics_to_dict(m) for _, m in self._raw['mpc'].drain()]
+        return self._mpc
+
+    @property
+    def learner(self) -> list[dict[str, str]]:
+        """The learner's diagnostics, in arrival order."""
+        self._learner += [conv.diagnostics_to_dict(m) for _, m in self._raw['learner'].drain()]
+        return self._learner
 
     def _on_status(self, msg: DiagnosticArray) -> None:
         self.status = conv.diagnostics_to_dict(msg)
@@ -78,7 +135,8 @@ class EpisodeMonitor(Node):
     def summary(self) -> dict:
         """Episode figures: steps, mean error, solve times, updates applied and their cost."""
         _, states, refs = self.paired()
-        solve = np.array([float(d['solve_ms']) for d in self.mpc if 'solve_ms' in d])
+        mpc = self.mpc
+        solve = np.array([float(d['solve_ms']) for d in mpc if 'solve_ms' in d])
         out = {
             'steps': int(states.shape[0]),
             'mean_error': float(mean_error(states, refs)) if states.shape[0] else float('nan'),
