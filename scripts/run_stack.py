@@ -78,7 +78,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
                     help='set one node parameter (NODE: sim, controller, learner; VALUE in YAML, '
                          'e.g. sim.realtime_priority=50 or learner.cpu_mask=2); repeatable')
+    # Viewer (docs/visualization.md): markers node and live Foxglove bridge.
+    ap.add_argument('--viz', action='store_true',
+                    help='also run the viewer markers node (vehicle and wind; single episodes)')
+    ap.add_argument('--live', nargs='?', type=int, const=8765, default=None, metavar='PORT',
+                    help='serve the run live to Foxglove/Lichtblick on ws://127.0.0.1:PORT '
+                         '(default 8765; implies --viz; single episodes)')
+    ap.add_argument('--max-rate', action='append', default=[], metavar='[TOPIC=]HZ',
+                    help='--live: forward at most HZ messages per second of TOPIC (repeatable)')
     args = ap.parse_args(argv)
+    if (args.viz or args.live is not None) and args.seeds is not None:
+        ap.error('--viz and --live run with single episodes (--seed), not --seeds batches')
     try:
         args.node_param = parse_node_params(args.node_param)
     except ValueError as exc:
@@ -192,8 +202,10 @@ def run(args: argparse.Namespace) -> dict:
             rec = int(record is not None)
             if record is not None:
                 record.parent.mkdir(parents=True, exist_ok=True)
-                stack.start('recorder', 'record.py', ['-o', str(record)])
+                stack.start('recorder', 'record.py', ['-o', str(record)]
+                            + (['--use-sim-time'] if args.mode == 'lockstep' else []))
             episode = _handshake_params(params, learns, rec)
+            episode = _start_viewer(args, stack, episode, rec)
             if args.composed:
                 _start_composed(stack, episode, pfile, learns, log_dir)
             else:
@@ -283,7 +295,9 @@ def run_batch(args: argparse.Namespace, emit) -> int:
         try:
             child = {}
             if record is not None:
-                child['recorder'] = stack.start('recorder', 'record.py', [], serve=True)
+                child['recorder'] = stack.start(
+                    'recorder', 'record.py', ['--use-sim-time'] if args.mode == 'lockstep' else [],
+                    serve=True)
             for name in names[1:] + names[:1]:  # the simulator last, as in a single run
                 child[name] = stack.start(name, f'{name}_node.py', ros_args({}, pfile[name]),
                                           serve=True)
@@ -353,6 +367,32 @@ def _handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[s
         'sim': {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl, monitor
                 'wait_applied_subscribers': int(learns) + rec, 'wait_output_subscribers': rec},
     }
+
+
+def _start_viewer(args: argparse.Namespace, stack, episode: dict[str, dict],
+                  rec: int) -> dict[str, dict]:
+    """``--viz``/``--live``: start the markers node and the live bridge before the loop's nodes;
+    returns the handshake parameters counting them as subscribers (so the simulator waits for them
+    and they see step 0, and none of them stands in for the monitor or recorder).
+    """
+    if not (args.viz or args.live is not None):
+        return episode
+    from t2s_tools.stack.processes import ros_args
+
+    live = int(args.live is not None)
+    if live:
+        stack.start('live', 'live.py', ['--port', str(args.live),
+                                        *[f'--max-rate={r}' for r in args.max_rate],
+                                        *(['--use-sim-time'] if args.mode == 'lockstep' else [])])
+    stack.start('viz', 'viz_node.py', ros_args({'wait_output_subscribers': rec}))
+    sim = episode['sim']
+    return {'controller': {**episode['controller'], 'wait_output_subscribers':
+                           episode['controller']['wait_output_subscribers'] + live},
+            'learner': {**episode['learner'], 'wait_output_subscribers':
+                        episode['learner']['wait_output_subscribers'] + live},
+            'sim': {**sim, 'wait_subscribers': sim['wait_subscribers'] + 1 + live,
+                    'wait_applied_subscribers': sim['wait_applied_subscribers'] + 1 + live,
+                    'wait_output_subscribers': sim['wait_output_subscribers'] + live}}
 
 
 def _served_episode(args, stack, child, params, log, learns, rec, graph):

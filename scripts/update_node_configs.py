@@ -14,7 +14,7 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 from t2s_common.core.config import config_dir  # noqa: E402
 
 NODES = (('t2s_sim', 'sim_node'), ('t2s_controller', 'controller_node'),
-         ('t2s_learner', 'learner_node'))
+         ('t2s_learner', 'learner_node'), ('t2s_tools', 'viz_node'))
 
 
 def _fmt(value) -> str:
@@ -29,7 +29,8 @@ def _fmt(value) -> str:
 
 def main() -> int:
     for pkg, node in NODES:
-        module = __import__(f'{pkg}.{node}', fromlist=['PARAMS'])
+        module = __import__(f'{pkg}.nodes.{node}' if pkg == 't2s_tools' else f'{pkg}.{node}',
+                            fromlist=['PARAMS'])
         lines = [f'# Parameters of {node} (defaults; override with --ros-args -p name:=value).',
                  f'# Generated from PARAMS in {pkg}/{node}.py by scripts/update_node_configs.py.',
                  f'{node}:', '  ros__parameters:']

@@ -23,6 +23,8 @@ setup(
         'console_scripts': [
             'recorder_node = t2s_tools.nodes.recorder_node:main',
             'composed = t2s_tools.nodes.composed:main',
+            'viz_node = t2s_tools.nodes.viz_node:main',
+            'live = t2s_tools.live.bridge:main',
         ],
     },
 )

@@ -40,6 +40,8 @@ controller_node:
     period_s: .nan
     # true slope (oracle only); NaN = protocol default
     slope: .nan
+    # publish the predicted trajectory and the reference over the horizon of every solve as nav_msgs/Path (for a viewer)
+    publish_paths: true
     # CPUs this process may run on, as a taskset bit mask (1 = CPU 0, 2 = CPU 1, 3 = both); 0 = any
     cpu_mask: 0
     # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)

@@ -32,7 +32,7 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
-from nav_msgs.msg import Odometry
+from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -45,6 +45,7 @@ from t2s_common.core.methods import METHODS, required_versions
 from t2s_common.core.model import StateIdx
 from t2s_common.core.reference import TASKS
 from t2s_common.ros import conversions as conv
+from t2s_common.ros import viz
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import (
@@ -98,6 +99,8 @@ PARAMS = (
               nan_or(non_negative)),
     ParamSpec('period_s', NAN, 'true period (oracle only); NaN = protocol default', nan_or(positive)),
     ParamSpec('slope', NAN, 'true slope (oracle only); NaN = protocol default', nan_or(lambda v: None)),
+    ParamSpec('publish_paths', True, 'publish the predicted trajectory and the reference over the '
+              'horizon of every solve as nav_msgs/Path (for a viewer)'),
     *SCHEDULING_PARAMS,
 )
 
@@ -135,6 +138,10 @@ class ControllerNode(Node):
         self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
         self.pub_config = self.create_publisher(String, topics.MPC_CONFIG, LATCHED)
+        # Viewer topics (t2s_common.ros.viz): the plan of every solve and its reference.
+        self.pub_paths = ((self.create_publisher(Path, topics.PREDICTED_PATH, STREAM),
+                           self.create_publisher(Path, topics.REFERENCE_PATH, STREAM))
+                          if p['publish_paths'] else None)
         self.pub_config.publish(String(data=json.dumps(
             {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in p.items()})))
         if self.core.learns:
@@ -273,6 +280,21 @@ class ControllerNode(Node):
                   **({'apply_wall_ns': solved_wall_ns} if applied else {})}
         self.pub_diag.publish(conv.diagnostics_to_wire('t2s_controller', values, stamp_ns,
                                                        level=0 if result.status == 0 else 2))
+        if self.pub_paths is not None:
+            self._publish_paths(result, stamp_ns, resolved)
+
+    def _publish_paths(self, result, stamp_ns: int, resolved: bool) -> None:
+        """Predicted trajectory of a successful solve and (not again for a re-solve) the reference
+        over its horizon, pose k stamped t + k dt (after the command: off the critical path).
+        """
+        mpc_cfg = self.core.mpc.config
+        dt_ns = int(round(mpc_cfg.dt_s * 1e9))
+        if result.status == 0 and np.all(np.isfinite(result.x_pred)):
+            self.pub_paths[0].publish(viz.planar_path_msg(result.x_pred, stamp_ns, dt_ns))
+        if not resolved:
+            refs = self.core.reference.horizon(stamp_ns * 1e-9, mpc_cfg.dt_s,
+                                               mpc_cfg.horizon_steps + 1)
+            self.pub_paths[1].publish(viz.planar_path_msg(refs, stamp_ns, dt_ns))
 
     def close(self) -> None:
         """End of the episode: write the event trace (if ``T2S_TRACE_DIR``)."""

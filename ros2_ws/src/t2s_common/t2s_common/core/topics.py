@@ -18,6 +18,11 @@ MPC_DIAGNOSTICS = NAMESPACE + '/mpc/diagnostics'   # diagnostic_msgs/msg/Diagnos
 WEIGHTS_FAST = NAMESPACE + '/learner/weights/fast'  # std_msgs/msg/Float32MultiArray
 WEIGHTS_SLOW = NAMESPACE + '/learner/weights/slow'  # std_msgs/msg/Float32MultiArray
 LEARNER_DIAGNOSTICS = NAMESPACE + '/learner/diagnostics'  # diagnostic_msgs/msg/DiagnosticArray
+# Drawn by a viewer (docs/visualization.md): the MPC's plan and the vehicle.
+PREDICTED_PATH = NAMESPACE + '/mpc/predicted_path'  # nav_msgs/msg/Path, x_pred of every solve
+REFERENCE_PATH = NAMESPACE + '/mpc/reference_path'  # nav_msgs/msg/Path, reference over the horizon
+VEHICLE_MARKERS = NAMESPACE + '/viz/vehicle'        # visualization_msgs/msg/MarkerArray
+WIND_MARKER = NAMESPACE + '/viz/wind'               # visualization_msgs/msg/Marker (arrow)
 
 #: Frame ids.
 WORLD_FRAME = 'world'

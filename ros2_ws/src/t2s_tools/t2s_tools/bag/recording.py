@@ -10,6 +10,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
+from t2s_tools.bag.sim_time import METADATA_NAME, SimClock
 from t2s_tools.bag.writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_INTERVAL_S, BagWriter
 
 #: Minimum history depth of a reliable subscription (50 Hz must never overflow it).
@@ -38,6 +39,8 @@ class RecorderSettings:
     """Close an MCAP chunk at the latest this long after its first message."""
     include_hidden: bool = False
     """Also record hidden topics (a path component starting with ``_``)."""
+    use_sim_time: bool = False
+    """Log times in sim time: the latest ``/clock`` at receipt (:mod:`t2s_tools.bag.sim_time`)."""
 
     def __post_init__(self) -> None:
         if not self.output:
@@ -99,10 +102,14 @@ class RecordSession:
     """topic -> type of every topic with a subscription."""
     skipped: dict[str, str] = field(default_factory=dict, init=False)
     """topic -> reason it is not recorded (reported once)."""
+    sim_clock: SimClock | None = field(default=None, init=False)
+    """With ``use_sim_time``: the sim time the log times are taken from."""
 
     def __post_init__(self) -> None:
         self.writer = BagWriter(self.settings.output, chunk_size=self.settings.chunk_size,
                                 flush_interval_s=self.settings.flush_interval_s)
+        if self.settings.use_sim_time:
+            self.sim_clock = SimClock()
 
     def plan(self, graph: Mapping[str, Sequence[str]]) -> list[tuple[str, str]]:
         """New ``(topic, type)`` pairs to subscribe to, from ``{topic: [types]}`` of the graph."""
@@ -125,7 +132,9 @@ class RecordSession:
 
     def on_message(self, topic: str, data: bytes, log_time_ns: int,
                    publish_time_ns: int | None, sequence: int = 0) -> None:
-        """Write one received message."""
+        """Write one received message (``log_time_ns``: wall receive time)."""
+        if self.sim_clock is not None:  # sim time: log time = /clock at receipt
+            log_time_ns = self.sim_clock.log_time(topic, data, log_time_ns)
         self.writer.write(topic, self.subscribed[topic], data, log_time_ns, publish_time_ns,
                           sequence)
 
@@ -135,6 +144,8 @@ class RecordSession:
 
     def close(self) -> dict[str, int]:
         """Finish the file; return messages per subscribed topic (0 for silent ones)."""
+        if self.sim_clock is not None:
+            self.writer.add_metadata(METADATA_NAME, self.sim_clock.metadata())
         counts = self.writer.close()
         return {topic: counts.get(topic, 0) for topic in sorted(self.subscribed)}
 

@@ -4,7 +4,9 @@ Every ``scan_period_s`` the node lists the graph's topics, and for each new want
 publishers it subscribes with ``raw=True`` (bytes as received), a QoS compatible with all
 publishers (reliable/transient-local when they all are, so latched messages arrive) and depth
 >= 100. ``log_time`` is the middleware's receive timestamp, ``publish_time`` the publisher's
-source timestamp (both from the ``MessageInfo`` rclpy passes to two-argument callbacks).
+source timestamp (both from the ``MessageInfo`` rclpy passes to two-argument callbacks). With
+``--use-sim-time`` the log time is the latest ``/clock`` at receipt instead
+(:mod:`t2s_tools.bag.sim_time`).
 
 SIGINT and SIGTERM end the recording: pending messages are taken, the file is finished, and the
 per-topic counts are printed (plus one JSON line with ``--json``).
@@ -148,6 +150,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument('--depth', type=int, default=1000,
                         help='subscription depth (>= 100); 1000 holds a whole lockstep burst')
     parser.add_argument('--domain-id', type=int, default=None, help='ROS domain id')
+    parser.add_argument('--use-sim-time', action='store_true',
+                        help='log times in sim time: the latest /clock at receipt, as ros2 bag '
+                             'record --use-sim-time (lockstep runs)')
     parser.add_argument('--json', action='store_true', help='also print the counts as JSON')
     parser.add_argument('--serve', action='store_true',
                         help='record one file per episode, driven by JSON lines on stdin')
@@ -163,7 +168,8 @@ def settings_from_args(args: argparse.Namespace) -> RecorderSettings:
     output = args.output or datetime.now().strftime('t2s_%Y%m%d_%H%M%S.mcap')
     return RecorderSettings(output=output, topics=tuple(args.topics), exclude=args.exclude,
                             duration_s=args.duration, scan_period_s=args.scan_period,
-                            depth=args.depth, include_hidden=args.include_hidden, **extra)
+                            depth=args.depth, include_hidden=args.include_hidden,
+                            use_sim_time=args.use_sim_time, **extra)
 
 
 def _drain(executor: Executor, node: RecorderNode, max_s: float = 1.0) -> None:

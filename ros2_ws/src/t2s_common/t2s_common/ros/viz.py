@@ -1,0 +1,137 @@
+"""Messages a viewer draws (Foxglove, Lichtblick, RViz): paths of the MPC, vehicle and wind markers.
+
+All in the world frame (``topics.WORLD_FRAME``), stamped with the control step they belong to:
+
+* :func:`path_msg` - ``nav_msgs/Path``, one ``PoseStamped`` per horizon node ``k`` stamped
+  ``t + k dt`` (the predicted trajectory ``x_pred`` of a solve, the reference over its horizon).
+* :func:`vehicle_markers` - ``visualization_msgs/MarkerArray``: the body (cube), one cylinder per
+  rotor and one arrow per rotor along the body +z axis, its length proportional to that rotor's
+  thrust (:func:`t2s_common.core.vehicle_shape.thrust_arrows`). Marker ids are fixed, so each
+  message replaces the last one.
+* :func:`wind_marker` - ``visualization_msgs/Marker``: an arrow from the vehicle along the
+  disturbance acceleration.
+
+The geometry is ROS-free (:mod:`t2s_common.core.vehicle_shape`); a plant passes its poses (position
+and quaternion) and rotor layout, so a 3D plant with four rotors uses the same functions.
+"""
+from __future__ import annotations
+
+import numpy as np
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import Point, PoseStamped
+from nav_msgs.msg import Path
+from std_msgs.msg import ColorRGBA, Header
+from visualization_msgs.msg import Marker, MarkerArray
+
+from t2s_common.core import topics
+from t2s_common.core.vehicle_shape import VehicleShape, planar_poses, rotate, thrust_arrows
+from t2s_common.ros.conversions import ns_to_time
+
+#: Namespaces of the markers (``Marker.ns``).
+VEHICLE_NS = 't2s_vehicle'
+WIND_NS = 't2s_wind'
+#: RGBA colours of the drawing.
+BODY_RGBA = (0.15, 0.15, 0.18, 1.0)
+ROTOR_RGBA = (0.25, 0.55, 0.95, 0.7)
+THRUST_RGBA = (0.95, 0.45, 0.1, 1.0)
+WIND_RGBA = (0.2, 0.75, 0.3, 1.0)
+
+
+def _header(stamp_ns: int) -> Header:
+    return Header(stamp=ns_to_time(stamp_ns), frame_id=topics.WORLD_FRAME)
+
+
+def path_msg(positions: np.ndarray, quaternions: np.ndarray, stamp_ns: int,
+             dt_ns: int) -> Path:
+    """Poses (n, 3) positions and (n, 4) quaternions -> ``nav_msgs/Path``.
+
+    The path is stamped ``stamp_ns``; pose ``k`` is stamped ``stamp_ns + k dt_ns``.
+    """
+    positions = np.asarray(positions, dtype=float)
+    quaternions = np.asarray(quaternions, dtype=float)
+    if positions.ndim != 2 or positions.shape[1] != 3 or quaternions.shape != (len(positions), 4):
+        raise ValueError(f'path poses: positions (n, 3) and quaternions (n, 4), got '
+                         f'{positions.shape} and {quaternions.shape}')
+    msg = Path(header=_header(stamp_ns))
+    poses = []
+    for k, (p, q) in enumerate(zip(positions.tolist(), quaternions.tolist())):
+        ps = PoseStamped(header=_header(stamp_ns + k * dt_ns))
+        ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = p
+        o = ps.pose.orientation
+        o.x, o.y, o.z, o.w = q
+        poses.append(ps)
+    msg.poses = poses
+    return msg
+
+
+def planar_path_msg(states: np.ndarray, stamp_ns: int, dt_ns: int) -> Path:
+    """Planar states (n, 6) at ``stamp_ns + k dt_ns`` -> ``nav_msgs/Path``."""
+    positions, quaternions = planar_poses(states)
+    return path_msg(positions, quaternions, stamp_ns, dt_ns)
+
+
+def _point(p) -> Point:
+    return Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+
+
+def _marker(kind: int, ns: str, marker_id: int, stamp_ns: int, rgba) -> Marker:
+    m = Marker(header=_header(stamp_ns), ns=ns, id=marker_id, type=kind, action=Marker.ADD)
+    m.color = ColorRGBA(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+    m.lifetime = Duration()   # 0: until replaced
+    m.pose.orientation.w = 1.0
+    return m
+
+
+def vehicle_markers(position: np.ndarray, quaternion: np.ndarray, shape: VehicleShape,
+                    thrusts_n: np.ndarray, stamp_ns: int) -> MarkerArray:
+    """The vehicle at a pose with its rotors' thrusts: body, R rotor discs, R thrust arrows.
+
+    Ids: 0 body, ``1..R`` rotors, ``R+1..2R`` thrust arrows (namespace :data:`VEHICLE_NS`).
+    """
+    position = np.asarray(position, dtype=float)
+    quaternion = np.asarray(quaternion, dtype=float)
+    q = quaternion.tolist()
+    body = _marker(Marker.CUBE, VEHICLE_NS, 0, stamp_ns, BODY_RGBA)
+    body.pose.position = _point(position)
+    o = body.pose.orientation
+    o.x, o.y, o.z, o.w = q
+    body.scale.x, body.scale.y, body.scale.z = shape.body_size_m
+    markers = [body]
+    centres = position + rotate(quaternion, np.array(shape.rotor_positions_m))
+    for i, c in enumerate(centres):
+        rotor = _marker(Marker.CYLINDER, VEHICLE_NS, 1 + i, stamp_ns, ROTOR_RGBA)
+        rotor.pose.position = _point(c)
+        o = rotor.pose.orientation
+        o.x, o.y, o.z, o.w = q
+        rotor.scale.x = rotor.scale.y = 2.0 * shape.rotor_radius_m
+        rotor.scale.z = 0.1 * shape.rotor_radius_m
+        markers.append(rotor)
+    for i, (start, end) in enumerate(thrust_arrows(position, quaternion, shape, thrusts_n)):
+        arrow = _marker(Marker.ARROW, VEHICLE_NS, 1 + shape.n_rotors + i, stamp_ns, THRUST_RGBA)
+        arrow.points = [_point(start), _point(end)]
+        # ARROW with points: scale.x shaft diameter, scale.y head diameter, scale.z head length
+        arrow.scale.x = 0.25 * shape.rotor_radius_m
+        arrow.scale.y = 0.5 * shape.rotor_radius_m
+        arrow.scale.z = 0.5 * shape.rotor_radius_m
+        markers.append(arrow)
+    return MarkerArray(markers=markers)
+
+
+def wind_marker(position: np.ndarray, accel_mps2: np.ndarray, stamp_ns: int,
+                m_per_mps2: float = 0.05, width_m: float = 0.01) -> Marker:
+    """An arrow from ``position`` along the disturbance acceleration (3,), ``m_per_mps2`` m per
+    m/s^2 (namespace :data:`WIND_NS`, id 0). A non-finite acceleration draws a zero-length arrow.
+    """
+    accel = np.asarray(accel_mps2, dtype=float)
+    if not np.all(np.isfinite(accel)):
+        accel = np.zeros(3)
+    start = np.asarray(position, dtype=float)
+    arrow = _marker(Marker.ARROW, WIND_NS, 0, stamp_ns, WIND_RGBA)
+    arrow.points = [_point(start), _point(start + m_per_mps2 * accel)]
+    arrow.scale.x, arrow.scale.y, arrow.scale.z = width_m, 2.0 * width_m, 2.0 * width_m
+    return arrow
+
+
+__all__ = [
+    'VEHICLE_NS', 'WIND_NS', 'path_msg', 'planar_path_msg', 'vehicle_markers', 'wind_marker',
+]

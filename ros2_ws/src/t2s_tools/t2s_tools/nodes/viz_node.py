@@ -1,0 +1,144 @@
+"""Viewer markers node: draws the vehicle and the wind from the stack's own topics.
+
+Subscribes to the state (``/t2s/state``), the command as the simulator applied it
+(``/t2s/sim/applied_cmd``) and the disturbance (``/t2s/disturbance``); publishes
+
+* ``/t2s/viz/vehicle`` (``visualization_msgs/MarkerArray``) for every applied command: the body and
+  rotors at the pose of the state that command answered, one thrust arrow per rotor scaled by the
+  applied thrust (:func:`t2s_common.ros.viz.vehicle_markers`), stamped like the command;
+* ``/t2s/viz/wind`` (``visualization_msgs/Marker``) for every disturbance sample: an arrow from the
+  vehicle along the disturbance acceleration (:func:`t2s_common.ros.viz.wind_marker`).
+
+It only listens to the loop (it never publishes on a topic the stack reads), so it cannot slow a
+lockstep episode down other than by the CPU it uses. A command or disturbance that arrives before
+any state is drawn once a state is there; malformed inputs are logged and skipped.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+from geometry_msgs.msg import Vector3Stamped
+from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from visualization_msgs.msg import Marker, MarkerArray
+
+from t2s_common.core import topics
+from t2s_common.core.model import PlantParams
+from t2s_common.core.vehicle_shape import planar_pose, planar_shape
+from t2s_common.ros import conversions as conv
+from t2s_common.ros import viz
+from t2s_common.ros.faultlog import FaultLog
+from t2s_common.ros.node_main import run_node
+from t2s_common.ros.params import ParamSpec, declare, non_negative, one_of, positive
+from t2s_common.ros.qos import BUFFERED, STREAM
+
+PARAMS = (
+    ParamSpec('plant', 'planar', 'plant whose vehicle is drawn: planar', one_of('planar')),
+    ParamSpec('vehicle_scale', 3.0, 'drawing scale of the body and rotors (1 = true size)',
+              positive),
+    ParamSpec('arrow_m_per_n', 0.5, 'length of a thrust arrow per newton of thrust (m/N)',
+              positive),
+    ParamSpec('wind_m_per_mps2', 0.05, 'length of the wind arrow per m/s^2 of disturbance '
+              'acceleration (m)', positive),
+    ParamSpec('wait_output_subscribers', 0, 'take inputs only once each marker topic has this many '
+              'subscribers (the recorder: start-up handshake)', non_negative),
+)
+
+#: States kept to find the one a command answered (lockstep delivers them in bursts).
+STATES_KEPT = 64
+
+
+class VizNode(Node):
+    """State + applied command + disturbance -> vehicle and wind markers."""
+
+    def __init__(self, parameter_overrides: list[Parameter] | None = None) -> None:
+        super().__init__('viz_node', parameter_overrides=parameter_overrides)
+        p = declare(self, PARAMS)
+        plant = PlantParams()
+        self.shape = planar_shape(plant, p['vehicle_scale'], p['arrow_m_per_n'])
+        self.wind_scale = p['wind_m_per_mps2']
+        self.states: OrderedDict[int, np.ndarray] = OrderedDict()  # stamp_ns -> state (6,)
+        self.faults = FaultLog(self.get_logger())
+        self.counts = {'vehicle': 0, 'wind': 0, 'rejected': 0}
+        self.pub_vehicle = self.create_publisher(MarkerArray, topics.VEHICLE_MARKERS, STREAM)
+        self.pub_wind = self.create_publisher(Marker, topics.WIND_MARKER, STREAM)
+        # Subscribe to the inputs only once the outputs are matched: a simulator that waits for
+        # this node's state subscription then starts an episode the recorder sees drawn from step 0.
+        self.need = p['wait_output_subscribers']
+        self.startup_timer = self.create_timer(
+            0.01, self._subscribe_inputs, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._subscribe_inputs()
+
+    def _subscribe_inputs(self) -> None:
+        if self.startup_timer.is_canceled() or any(
+                pub.get_subscription_count() < self.need for pub in (self.pub_vehicle, self.pub_wind)):
+            return
+        self.startup_timer.cancel()
+        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED, raw=True)
+        self.create_subscription(JointState, topics.APPLIED_CMD, self._on_applied, BUFFERED,
+                                 raw=True)
+        self.create_subscription(Vector3Stamped, topics.DISTURBANCE, self._on_disturbance,
+                                 BUFFERED)
+        self.get_logger().info('ready: taking states, applied commands and disturbances')
+
+    def _state_at(self, stamp_ns: int) -> np.ndarray | None:
+        """The state stamped ``stamp_ns``, else the newest one before it (None: no state yet)."""
+        x = self.states.get(stamp_ns)
+        if x is None:
+            older = [s for s in self.states if s <= stamp_ns]
+            x = self.states[max(older)] if older else None
+        return x
+
+    def _on_state(self, data: bytes) -> None:
+        try:
+            x, stamp_ns = conv.wire_to_state(data)
+        except ValueError as exc:
+            self._reject(f'state: {exc}')
+            return
+        self.states[stamp_ns] = x
+        while len(self.states) > STATES_KEPT:
+            self.states.popitem(last=False)
+
+    def _on_applied(self, data: bytes) -> None:
+        try:
+            u, stamp_ns = conv.wire_to_command(data)
+        except ValueError as exc:
+            self._reject(f'applied command: {exc}')
+            return
+        x = self._state_at(stamp_ns)
+        if x is None:
+            return
+        pos, quat = planar_pose(x)
+        self.pub_vehicle.publish(viz.vehicle_markers(pos, quat, self.shape, u, stamp_ns))
+        self.counts['vehicle'] += 1
+
+    def _on_disturbance(self, msg: Vector3Stamped) -> None:
+        stamp_ns = conv.time_to_ns(msg.header.stamp)
+        x = self._state_at(stamp_ns)
+        if x is None:
+            return
+        pos, _ = planar_pose(x)
+        accel = np.array([msg.vector.x, 0.0, 0.0])  # planar: x total disturbance acceleration
+        self.pub_wind.publish(viz.wind_marker(pos, accel, stamp_ns, self.wind_scale))
+        self.counts['wind'] += 1
+
+    def _reject(self, reason: str) -> None:
+        self.counts['rejected'] += 1
+        self.faults.report(f'ignoring {reason}')
+
+    def close(self) -> None:
+        """End of the run: say what was drawn."""
+        self.get_logger().info(f'markers published: {self.counts}')
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run t2s_tools viz_node``."""
+    return run_node(VizNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,108 @@
+// A Foxglove WebSocket client (the official @foxglove/ws-protocol library) for the live bridge's
+// tests: connects, subscribes to the given topics as soon as they are advertised, decodes every
+// message with the channel's advertised ros2msg schema (@foxglove/rosmsg2-serialization) and
+// prints one JSON summary line when every topic has `--count` messages or `--timeout` runs out.
+//
+//   node client.mjs --url ws://127.0.0.1:8765 --count 200 --timeout 60 /t2s/state /t2s/viz/vehicle
+//
+// Before connecting it prints {"ready": true}; on connecting {"connected": <subprotocol>}.
+import { FoxgloveClient } from "@foxglove/ws-protocol";
+import { parse } from "@foxglove/rosmsg";
+import { MessageReader } from "@foxglove/rosmsg2-serialization";
+import WebSocket from "ws";
+
+const argv = process.argv.slice(2);
+const opts = { url: "ws://127.0.0.1:8765", count: 200, timeout: 60 };
+const topics = [];
+for (let i = 0; i < argv.length; i++) {
+  if (argv[i] === "--url") opts.url = argv[++i];
+  else if (argv[i] === "--count") opts.count = Number(argv[++i]);
+  else if (argv[i] === "--timeout") opts.timeout = Number(argv[++i]);
+  else topics.push(argv[i]);
+}
+
+const stats = {};
+for (const t of topics) {
+  stats[t] = { decoded: 0, failed: 0, schemaName: null, encoding: null, schemaEncoding: null,
+               first: null, last: null, lastLogTime: null, errors: [] };
+}
+const readers = new Map(); // subscription id -> { topic, reader }
+const advertised = {};
+let subprotocol = null;
+const serverTime = { count: 0, last: null };
+
+function summary(reason) {
+  return JSON.stringify({ reason, subprotocol, serverTime, advertised, topics: stats });
+}
+
+function finish(reason, code) {
+  process.stdout.write(summary(reason) + "\n");
+  process.exit(code);
+}
+
+function toPlain(value) {
+  return JSON.parse(JSON.stringify(value, (_k, v) => {
+    if (typeof v === "bigint") return Number(v);
+    if (ArrayBuffer.isView(v)) return Array.from(v);
+    return v;
+  }));
+}
+
+// Offer both subprotocols: the SDK server speaks foxglove.sdk.v1, older servers
+// foxglove.websocket.v1 (the library's default).
+const ws = new WebSocket(opts.url, ["foxglove.sdk.v1", FoxgloveClient.SUPPORTED_SUBPROTOCOL]);
+const client = new FoxgloveClient({ ws });
+process.stdout.write(JSON.stringify({ ready: true }) + "\n");
+
+client.on("open", () => {
+  subprotocol = ws.protocol;
+  process.stdout.write(JSON.stringify({ connected: subprotocol }) + "\n");
+});
+client.on("error", (err) => {
+  process.stderr.write(`client error: ${err && err.message ? err.message : err}\n`);
+});
+client.on("close", () => finish("closed", 1));
+client.on("advertise", (channels) => {
+  for (const ch of channels) {
+    advertised[ch.topic] = { encoding: ch.encoding, schemaName: ch.schemaName,
+                             schemaEncoding: ch.schemaEncoding };
+    if (!(ch.topic in stats) || [...readers.values()].some((r) => r.topic === ch.topic)) continue;
+    const s = stats[ch.topic];
+    s.schemaName = ch.schemaName;
+    s.encoding = ch.encoding;
+    s.schemaEncoding = ch.schemaEncoding;
+    let reader;
+    try {
+      reader = new MessageReader(parse(ch.schema, { ros2: true }));
+    } catch (err) {
+      s.errors.push(`schema: ${err.message}`);
+      continue;
+    }
+    const id = client.subscribe(ch.id);
+    readers.set(id, { topic: ch.topic, reader });
+  }
+});
+client.on("time", ({ timestamp }) => {
+  serverTime.count += 1;
+  serverTime.last = Number(timestamp);
+});
+client.on("message", ({ subscriptionId, timestamp, data }) => {
+  const r = readers.get(subscriptionId);
+  if (r === undefined) return;
+  const s = stats[r.topic];
+  try {
+    const msg = r.reader.readMessage(new Uint8Array(data.buffer, data.byteOffset, data.byteLength));
+    s.decoded += 1;
+    const plain = toPlain(msg);
+    if (s.first === null) s.first = plain;
+    s.last = plain;
+    s.lastLogTime = Number(timestamp);
+  } catch (err) {
+    s.failed += 1;
+    if (s.errors.length < 5) s.errors.push(err.message);
+  }
+  if (topics.every((t) => stats[t].decoded >= opts.count)) finish("count_reached", 0);
+});
+
+setTimeout(() => finish("timeout", 2), opts.timeout * 1000);
+process.on("SIGTERM", () => finish("terminated", 3));
