@@ -64,9 +64,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="the simulator's stall_grace_s (default: its parameter file's; 0: a tick "
                          'after a stall of the simulator steps at once, without a delayed command)')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
+    ap.add_argument('--live', action='store_true',
+                    help='run_stack.py --live: also the viewer markers node and the live Foxglove '
+                         'bridge (docs/visualization.md)')
     args = ap.parse_args(argv)
     out: dict = {'machine': machine_info(), 'method': args.method, 'duration_s': args.duration,
-                 'scheduling': args.scheduling}
+                 'scheduling': args.scheduling, 'live': args.live}
     items = SCHEDULING[args.scheduling] + (
         tuple(f'{node}.gc_freeze=false' for node in ('sim', 'controller', 'learner'))
         if args.no_gc_freeze else ()) + (
@@ -77,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
 
     run = instrumented_run(['--method', args.method, '--task', args.task, '--seed', str(args.seed),
                             '--mode', 'realtime', '--duration', str(args.duration), '--no-record',
-                            '--timeout', str(args.duration + 300.0), *node_args],
+                            '--timeout', str(args.duration + 300.0), *node_args,
+                            *(['--live', '0'] if args.live else [])],
                            cmd_times=True, rss_period_s=args.rss_period)
     s = run['summary']
     states, cmds = run['state_wall'], run['cmd_wall']

@@ -166,8 +166,9 @@ def step_walls(run: dict, method_name: str, period_ns: int = 20_000_000) -> dict
 
 
 def run_once(method: str, duration_s: float, seed: int, node_params: list[str] = (),
-             composed: bool = False) -> dict:
+             composed: bool = False, live: bool = False) -> dict:
     extra = [a for item in node_params for a in ('--node-param', item)]
+    extra += ['--live', '0'] if live else []  # markers node + Foxglove bridge on a free port
     run = instrumented_run(['--method', method, '--duration', str(duration_s), '--seed', str(seed),
                             '--no-record', *extra, *(['--composed'] if composed else [])])
     s = run['summary']
@@ -199,15 +200,18 @@ def main(argv: list[str] | None = None) -> int:
                     help='composed: the three nodes in one process (run_stack.py --composed); '
                          'processes: one process per node; both (default): the composed figures '
                          'at the top level, the per-process ones under "processes"')
+    ap.add_argument('--live', action='store_true',
+                    help='run_stack.py --live: also the viewer markers node and the live Foxglove '
+                         'bridge (docs/visualization.md)')
     args = ap.parse_args(argv)
     out: dict = {'machine': machine_info(), 'duration_s': args.duration,
-                 'node_params': args.node_param}
+                 'node_params': args.node_param, 'live': args.live}
     layouts = {'composed': [True], 'processes': [False], 'both': [True, False]}[args.layout]
     for composed in layouts:
         target = out if composed or args.layout == 'processes' else out.setdefault('processes', {})
         target['layout'] = 'composed' if composed else 'processes'
         for method in args.methods:
-            runs = [run_once(method, args.duration, args.seed, args.node_param, composed)
+            runs = [run_once(method, args.duration, args.seed, args.node_param, composed, args.live)
                     for _ in range(args.repeat)]
             med = {key: float(np.median([r[key] for r in runs]))
                    for key in ('realtime_factor', 'wall_s', 'startup_s', 'shutdown_s',

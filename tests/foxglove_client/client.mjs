@@ -6,10 +6,14 @@
 //   node client.mjs --url ws://127.0.0.1:8765 --count 200 --timeout 60 /t2s/state /t2s/viz/vehicle
 //
 // Before connecting it prints {"ready": true}; on connecting {"connected": <subprotocol>}.
-import { FoxgloveClient } from "@foxglove/ws-protocol";
-import { parse } from "@foxglove/rosmsg";
-import { MessageReader } from "@foxglove/rosmsg2-serialization";
+import wsProtocol from "@foxglove/ws-protocol";
+import rosmsg from "@foxglove/rosmsg";
+import rosmsg2 from "@foxglove/rosmsg2-serialization";
 import WebSocket from "ws";
+
+const { FoxgloveClient } = wsProtocol;
+const { parse } = rosmsg;
+const { MessageReader } = rosmsg2;
 
 const argv = process.argv.slice(2);
 const opts = { url: "ws://127.0.0.1:8765", count: 200, timeout: 60 };
