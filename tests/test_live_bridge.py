@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import socket
 import subprocess
@@ -35,8 +36,20 @@ CLIENT_DIR = Path(__file__).resolve().parent / 'foxglove_client'
 WATCHED = {topics.STATE: 'nav_msgs/msg/Odometry', topics.PREDICTED_PATH: 'nav_msgs/msg/Path',
            topics.VEHICLE_MARKERS: 'visualization_msgs/msg/MarkerArray'}
 NEW_TOPICS = (topics.PREDICTED_PATH, topics.REFERENCE_PATH, topics.VEHICLE_MARKERS,
-              topics.WIND_MARKER)
+              topics.WIND_MARKER, topics.TRACKING_ERROR)
 MIN_DECODED = 200
+LAYOUT = REPO / 'docs' / 'foxglove' / 't2s.json'
+
+
+def layout_diagnostic_keys() -> dict[str, set[str]]:
+    """``{topic: {key}}`` of the diagnostics values the shipped layout plots."""
+    keys: dict[str, set[str]] = {}
+    for config in json.loads(LAYOUT.read_text())['configById'].values():
+        for series in config.get('paths', []):
+            m = re.match(r'([^.]+)\..*\{key=="([^"]+)"\}', series['value'])
+            if m:
+                keys.setdefault(m.group(1), set()).add(m.group(2))
+    return keys
 
 
 @pytest.fixture(scope='module')
@@ -148,17 +161,32 @@ def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
     # the log: new topics decode with rosbags, log times are sim time (20 s of episode)
     from rosbags.highlevel import AnyReader
     counts = dict.fromkeys(NEW_TOPICS, 0)
+    errors = []
+    published_keys: dict[str, set[str]] = {}
     with AnyReader([log]) as reader:
+        diag = [c for c in reader.connections
+                if c.topic in (topics.MPC_DIAGNOSTICS, topics.LEARNER_DIAGNOSTICS)]
+        for conn, _, raw in reader.messages(connections=diag):
+            msg = reader.deserialize(raw, conn.msgtype)
+            published_keys.setdefault(conn.topic, set()).update(
+                kv.key for kv in msg.status[0].values)
         conns = [c for c in reader.connections if c.topic in NEW_TOPICS]
         for conn, _, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
             counts[conn.topic] += 1
             if conn.topic == topics.VEHICLE_MARKERS:
                 assert len(msg.markers) == 5
+            elif conn.topic == topics.TRACKING_ERROR:
+                errors.append(math.hypot(msg.vector.x, msg.vector.y, msg.vector.z))
         clock = [c for c in reader.connections if c.topic == topics.CLOCK]
         times = [t for _, t, _ in reader.messages(connections=clock)]
     assert counts == dict.fromkeys(NEW_TOPICS, 1000), counts
     assert min(times) == 0 and max(times) == 20_000_000_000
+    # the layout plots keys the nodes publish
+    for topic, keys in layout_diagnostic_keys().items():
+        assert keys <= published_keys[topic], (topic, keys - published_keys[topic])
+    # the plotted position error is the one the mean error averages
+    assert sum(errors) / len(errors) == pytest.approx(summary['mean_error'], rel=1e-12)
     # analyze.py takes what it needs and ignores the rest
     proc = subprocess.run([sys.executable, str(SCRIPTS / 'analyze.py'), str(log), '--json'],
                           capture_output=True, text=True, timeout=120)

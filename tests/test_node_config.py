@@ -123,6 +123,7 @@ BAD_VALUES = {
         'amplitude': -1.0, 'period_s': -2.0, 'slope': None,
         'resync_after_s': 0.0, 'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -4,
         'realtime_priority': -1, 'lock_memory': None, 'gc_freeze': None,
+        'publish_paths': None,
     },
     'learner_node': {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,
@@ -132,7 +133,7 @@ BAD_VALUES = {
     },
 }
 #: Parameters whose check accepts every number (listed with None above): documented, not forgotten.
-UNCHECKED = {'slope', 'lock_memory', 'gc_freeze'}
+UNCHECKED = {'slope', 'lock_memory', 'gc_freeze', 'publish_paths'}
 
 
 @pytest.mark.parametrize('node', list(NODES))

@@ -23,6 +23,7 @@ PREDICTED_PATH = NAMESPACE + '/mpc/predicted_path'  # nav_msgs/msg/Path, x_pred 
 REFERENCE_PATH = NAMESPACE + '/mpc/reference_path'  # nav_msgs/msg/Path, reference over the horizon
 VEHICLE_MARKERS = NAMESPACE + '/viz/vehicle'        # visualization_msgs/msg/MarkerArray
 WIND_MARKER = NAMESPACE + '/viz/wind'               # visualization_msgs/msg/Marker (arrow)
+TRACKING_ERROR = NAMESPACE + '/viz/tracking_error'  # geometry_msgs/msg/Vector3Stamped, p - p_ref
 
 #: Frame ids.
 WORLD_FRAME = 'world'

@@ -10,6 +10,7 @@ All in the world frame (``topics.WORLD_FRAME``), stamped with the control step t
   message replaces the last one.
 * :func:`wind_marker` - ``visualization_msgs/Marker``: an arrow from the vehicle along the
   disturbance acceleration.
+* :func:`error_msg` - ``geometry_msgs/Vector3Stamped``: the position error of one step.
 
 The geometry is ROS-free (:mod:`t2s_common.core.vehicle_shape`); a plant passes its poses (position
 and quaternion) and rotor layout, so a 3D plant with four rotors uses the same functions.
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 from builtin_interfaces.msg import Duration
-from geometry_msgs.msg import Point, PoseStamped
+from geometry_msgs.msg import Point, PoseStamped, Vector3Stamped
 from nav_msgs.msg import Path
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -132,6 +133,13 @@ def wind_marker(position: np.ndarray, accel_mps2: np.ndarray, stamp_ns: int,
     return arrow
 
 
+def error_msg(error_m: np.ndarray, stamp_ns: int) -> Vector3Stamped:
+    """Position error ``p - p_ref`` (3,) of the step at ``stamp_ns`` (world frame, m)."""
+    msg = Vector3Stamped(header=_header(stamp_ns))
+    msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in error_m)
+    return msg
+
+
 __all__ = [
-    'VEHICLE_NS', 'WIND_NS', 'path_msg', 'planar_path_msg', 'vehicle_markers', 'wind_marker',
+    'VEHICLE_NS', 'WIND_NS', 'error_msg', 'path_msg', 'planar_path_msg', 'vehicle_markers', 'wind_marker',
 ]

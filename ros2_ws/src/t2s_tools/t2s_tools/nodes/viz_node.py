@@ -7,7 +7,10 @@ Subscribes to the state (``/t2s/state``), the command as the simulator applied i
   rotors at the pose of the state that command answered, one thrust arrow per rotor scaled by the
   applied thrust (:func:`t2s_common.ros.viz.vehicle_markers`), stamped like the command;
 * ``/t2s/viz/wind`` (``visualization_msgs/Marker``) for every disturbance sample: an arrow from the
-  vehicle along the disturbance acceleration (:func:`t2s_common.ros.viz.wind_marker`).
+  vehicle along the disturbance acceleration (:func:`t2s_common.ros.viz.wind_marker`);
+* ``/t2s/viz/tracking_error`` (``geometry_msgs/Vector3Stamped``) for every position reference
+  (``/t2s/reference``): the position error ``p - p_ref`` of the state of the same stamp, world
+  frame (its norm averaged over the episode is the mean error ē).
 
 It only listens to the loop (it never publishes on a topic the stack reads), so it cannot slow a
 lockstep episode down other than by the CPU it uses. A command or disturbance that arrives before
@@ -18,7 +21,7 @@ from __future__ import annotations
 from collections import OrderedDict
 
 import numpy as np
-from geometry_msgs.msg import Vector3Stamped
+from geometry_msgs.msg import PointStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -63,9 +66,10 @@ class VizNode(Node):
         self.wind_scale = p['wind_m_per_mps2']
         self.states: OrderedDict[int, np.ndarray] = OrderedDict()  # stamp_ns -> state (6,)
         self.faults = FaultLog(self.get_logger())
-        self.counts = {'vehicle': 0, 'wind': 0, 'rejected': 0}
+        self.counts = {'vehicle': 0, 'wind': 0, 'error': 0, 'rejected': 0}
         self.pub_vehicle = self.create_publisher(MarkerArray, topics.VEHICLE_MARKERS, STREAM)
         self.pub_wind = self.create_publisher(Marker, topics.WIND_MARKER, STREAM)
+        self.pub_error = self.create_publisher(Vector3Stamped, topics.TRACKING_ERROR, STREAM)
         # Subscribe to the inputs only once the outputs are matched: a simulator that waits for
         # this node's state subscription then starts an episode the recorder sees drawn from step 0.
         self.need = p['wait_output_subscribers']
@@ -74,8 +78,9 @@ class VizNode(Node):
         self._subscribe_inputs()
 
     def _subscribe_inputs(self) -> None:
+        outputs = (self.pub_vehicle, self.pub_wind, self.pub_error)
         if self.startup_timer.is_canceled() or any(
-                pub.get_subscription_count() < self.need for pub in (self.pub_vehicle, self.pub_wind)):
+                pub.get_subscription_count() < self.need for pub in outputs):
             return
         self.startup_timer.cancel()
         self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED, raw=True)
@@ -83,7 +88,8 @@ class VizNode(Node):
                                  raw=True)
         self.create_subscription(Vector3Stamped, topics.DISTURBANCE, self._on_disturbance,
                                  BUFFERED)
-        self.get_logger().info('ready: taking states, applied commands and disturbances')
+        self.create_subscription(PointStamped, topics.REFERENCE, self._on_reference, BUFFERED)
+        self.get_logger().info('ready: taking states, applied commands, disturbances, references')
 
     def _state_at(self, stamp_ns: int) -> np.ndarray | None:
         """The state stamped ``stamp_ns``, else the newest one before it (None: no state yet)."""
@@ -125,6 +131,16 @@ class VizNode(Node):
         accel = np.array([msg.vector.x, 0.0, 0.0])  # planar: x total disturbance acceleration
         self.pub_wind.publish(viz.wind_marker(pos, accel, stamp_ns, self.wind_scale))
         self.counts['wind'] += 1
+
+    def _on_reference(self, msg: PointStamped) -> None:
+        stamp_ns = conv.time_to_ns(msg.header.stamp)
+        x = self.states.get(stamp_ns)   # only the state of the same step
+        if x is None:
+            return
+        pos, _ = planar_pose(x)
+        err = pos - np.array([msg.point.x, msg.point.y, msg.point.z])
+        self.pub_error.publish(viz.error_msg(err, stamp_ns))
+        self.counts['error'] += 1
 
     def _reject(self, reason: str) -> None:
         self.counts['rejected'] += 1
