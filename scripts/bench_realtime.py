@@ -64,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the simulator's stall_grace_s (default: its parameter file's; 0: a tick "
                          'after a stall of the simulator steps at once, without a delayed command)')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
+    ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
+                    help='passed to run_stack.py after the scheduling ones; repeatable')
     ap.add_argument('--live', action='store_true',
                     help='run_stack.py --live: also the viewer markers node and the live Foxglove '
                          'bridge (docs/visualization.md)')
@@ -76,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         (f'sim.stall_grace_s={args.stall_grace}',) if args.stall_grace is not None else ())
     out['gc_freeze'] = not args.no_gc_freeze
     out['stall_grace_s'] = args.stall_grace
-    node_args = [a for item in items for a in ('--node-param', item)]
+    node_args = [a for item in (*items, *args.node_param) for a in ('--node-param', item)]
 
     run = instrumented_run(['--method', args.method, '--task', args.task, '--seed', str(args.seed),
                             '--mode', 'realtime', '--duration', str(args.duration), '--no-record',
