@@ -105,6 +105,23 @@ def test_path_poses_are_stamped_along_the_horizon():
         viz.path_msg(np.zeros((3, 2)), np.zeros((3, 4)), 0, 1)
 
 
+def test_filled_in_place_equals_fresh():
+    """A path or marker array refilled in place equals a fresh one (field by field)."""
+    xs = np.stack([state(0.1 * k, 1.0, 0.01 * k) for k in range(21)])
+    reused = viz.planar_path_msg(xs[::-1].copy(), 0, 1)
+    again = viz.planar_path_msg(xs, 40_000_000, 50_000_000, out=reused)
+    assert again is reused
+    assert again == viz.planar_path_msg(xs, 40_000_000, 50_000_000)
+    assert again != viz.planar_path_msg(xs, 40_000_000, 60_000_000)
+    shape = planar_shape(PLANT)
+    pos, quat = planar_pose(state(0.2, 1.1, 0.2))
+    old = viz.vehicle_markers(np.zeros(3), np.array([0, 0, 0, 1.0]), shape, np.zeros(2), 0)
+    filled = viz.vehicle_markers(pos, quat, shape, np.array([0.1, 0.2]), 5, out=old)
+    assert filled is old
+    assert filled == viz.vehicle_markers(pos, quat, shape, np.array([0.1, 0.2]), 5)
+    assert filled != viz.vehicle_markers(pos, quat, shape, np.array([0.1, 0.3]), 5)
+
+
 def test_vehicle_markers_scale_with_the_command():
     shape = planar_shape(PLANT, scale=3.0)
     pos, quat = planar_pose(state(0.2, 1.5, -0.1))

@@ -142,6 +142,7 @@ class ControllerNode(Node):
         self.pub_paths = ((self.create_publisher(Path, topics.PREDICTED_PATH, STREAM),
                            self.create_publisher(Path, topics.REFERENCE_PATH, STREAM))
                           if p['publish_paths'] else None)
+        self.path_msgs = [None, None]   # reused messages (viz.path_msg: filled in place)
         self.pub_config.publish(String(data=json.dumps(
             {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in p.items()})))
         if self.core.learns:
@@ -290,11 +291,14 @@ class ControllerNode(Node):
         mpc_cfg = self.core.mpc.config
         dt_ns = int(round(mpc_cfg.dt_s * 1e9))
         if result.status == 0 and np.all(np.isfinite(result.x_pred)):
-            self.pub_paths[0].publish(viz.planar_path_msg(result.x_pred, stamp_ns, dt_ns))
+            self.path_msgs[0] = viz.planar_path_msg(result.x_pred, stamp_ns, dt_ns,
+                                                    self.path_msgs[0])
+            self.pub_paths[0].publish(self.path_msgs[0])
         if not resolved:
             refs = self.core.reference.horizon(stamp_ns * 1e-9, mpc_cfg.dt_s,
                                                mpc_cfg.horizon_steps + 1)
-            self.pub_paths[1].publish(viz.planar_path_msg(refs, stamp_ns, dt_ns))
+            self.path_msgs[1] = viz.planar_path_msg(refs, stamp_ns, dt_ns, self.path_msgs[1])
+            self.pub_paths[1].publish(self.path_msgs[1])
 
     def close(self) -> None:
         """End of the episode: write the event trace (if ``T2S_TRACE_DIR``)."""

@@ -26,7 +26,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from t2s_common.core import topics
 from t2s_common.core.vehicle_shape import VehicleShape, planar_poses, rotate, thrust_arrows
-from t2s_common.ros.conversions import ns_to_time
+from t2s_common.ros.conversions import ns_to_time, split_ns
 
 #: Namespaces of the markers (``Marker.ns``).
 VEHICLE_NS = 't2s_vehicle'
@@ -42,80 +42,107 @@ def _header(stamp_ns: int) -> Header:
     return Header(stamp=ns_to_time(stamp_ns), frame_id=topics.WORLD_FRAME)
 
 
+def _stamp(header: Header, stamp_ns: int) -> None:
+    header.stamp.sec, header.stamp.nanosec = split_ns(stamp_ns)
+
+
+def _set_point(point, p) -> None:
+    point.x, point.y, point.z = p
+
+
+def _set_quaternion(orientation, q) -> None:
+    orientation.x, orientation.y, orientation.z, orientation.w = q
+
+
 def path_msg(positions: np.ndarray, quaternions: np.ndarray, stamp_ns: int,
-             dt_ns: int) -> Path:
+             dt_ns: int, out: Path | None = None) -> Path:
     """Poses (n, 3) positions and (n, 4) quaternions -> ``nav_msgs/Path``.
 
-    The path is stamped ``stamp_ns``; pose ``k`` is stamped ``stamp_ns + k dt_ns``.
+    The path is stamped ``stamp_ns``; pose ``k`` is stamped ``stamp_ns + k dt_ns``. ``out``: a
+    path of ``n`` poses returned by an earlier call, filled in place (building the message
+    objects costs more than filling them; publishing serializes the message at once).
     """
     positions = np.asarray(positions, dtype=float)
     quaternions = np.asarray(quaternions, dtype=float)
     if positions.ndim != 2 or positions.shape[1] != 3 or quaternions.shape != (len(positions), 4):
         raise ValueError(f'path poses: positions (n, 3) and quaternions (n, 4), got '
                          f'{positions.shape} and {quaternions.shape}')
-    msg = Path(header=_header(stamp_ns))
-    poses = []
-    for k, (p, q) in enumerate(zip(positions.tolist(), quaternions.tolist())):
-        ps = PoseStamped(header=_header(stamp_ns + k * dt_ns))
-        ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = p
-        o = ps.pose.orientation
-        o.x, o.y, o.z, o.w = q
-        poses.append(ps)
-    msg.poses = poses
+    msg = out
+    if msg is None or len(msg.poses) != len(positions):
+        msg = Path(header=_header(0))
+        msg.poses = [PoseStamped(header=_header(0)) for _ in range(len(positions))]
+    _stamp(msg.header, stamp_ns)
+    for k, (ps, p, q) in enumerate(zip(msg.poses, positions.tolist(), quaternions.tolist())):
+        _stamp(ps.header, stamp_ns + k * dt_ns)
+        _set_point(ps.pose.position, p)
+        _set_quaternion(ps.pose.orientation, q)
     return msg
 
 
-def planar_path_msg(states: np.ndarray, stamp_ns: int, dt_ns: int) -> Path:
-    """Planar states (n, 6) at ``stamp_ns + k dt_ns`` -> ``nav_msgs/Path``."""
+def planar_path_msg(states: np.ndarray, stamp_ns: int, dt_ns: int,
+                    out: Path | None = None) -> Path:
+    """Planar states (n, 6) at ``stamp_ns + k dt_ns`` -> ``nav_msgs/Path`` (``out``: see
+    :func:`path_msg`).
+    """
     positions, quaternions = planar_poses(states)
-    return path_msg(positions, quaternions, stamp_ns, dt_ns)
+    return path_msg(positions, quaternions, stamp_ns, dt_ns, out)
 
 
-def _point(p) -> Point:
-    return Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-
-
-def _marker(kind: int, ns: str, marker_id: int, stamp_ns: int, rgba) -> Marker:
-    m = Marker(header=_header(stamp_ns), ns=ns, id=marker_id, type=kind, action=Marker.ADD)
+def _marker(kind: int, ns: str, marker_id: int, rgba, n_points: int = 0) -> Marker:
+    m = Marker(header=_header(0), ns=ns, id=marker_id, type=kind, action=Marker.ADD)
     m.color = ColorRGBA(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
     m.lifetime = Duration()   # 0: until replaced
     m.pose.orientation.w = 1.0
+    m.points = [Point() for _ in range(n_points)]
     return m
 
 
-def vehicle_markers(position: np.ndarray, quaternion: np.ndarray, shape: VehicleShape,
-                    thrusts_n: np.ndarray, stamp_ns: int) -> MarkerArray:
-    """The vehicle at a pose with its rotors' thrusts: body, R rotor discs, R thrust arrows.
-
-    Ids: 0 body, ``1..R`` rotors, ``R+1..2R`` thrust arrows (namespace :data:`VEHICLE_NS`).
-    """
-    position = np.asarray(position, dtype=float)
-    quaternion = np.asarray(quaternion, dtype=float)
-    q = quaternion.tolist()
-    body = _marker(Marker.CUBE, VEHICLE_NS, 0, stamp_ns, BODY_RGBA)
-    body.pose.position = _point(position)
-    o = body.pose.orientation
-    o.x, o.y, o.z, o.w = q
+def _vehicle_template(shape: VehicleShape) -> MarkerArray:
+    body = _marker(Marker.CUBE, VEHICLE_NS, 0, BODY_RGBA)
     body.scale.x, body.scale.y, body.scale.z = shape.body_size_m
     markers = [body]
-    centres = position + rotate(quaternion, np.array(shape.rotor_positions_m))
-    for i, c in enumerate(centres):
-        rotor = _marker(Marker.CYLINDER, VEHICLE_NS, 1 + i, stamp_ns, ROTOR_RGBA)
-        rotor.pose.position = _point(c)
-        o = rotor.pose.orientation
-        o.x, o.y, o.z, o.w = q
+    for i in range(shape.n_rotors):
+        rotor = _marker(Marker.CYLINDER, VEHICLE_NS, 1 + i, ROTOR_RGBA)
         rotor.scale.x = rotor.scale.y = 2.0 * shape.rotor_radius_m
         rotor.scale.z = 0.1 * shape.rotor_radius_m
         markers.append(rotor)
-    for i, (start, end) in enumerate(thrust_arrows(position, quaternion, shape, thrusts_n)):
-        arrow = _marker(Marker.ARROW, VEHICLE_NS, 1 + shape.n_rotors + i, stamp_ns, THRUST_RGBA)
-        arrow.points = [_point(start), _point(end)]
+    for i in range(shape.n_rotors):
+        arrow = _marker(Marker.ARROW, VEHICLE_NS, 1 + shape.n_rotors + i, THRUST_RGBA, 2)
         # ARROW with points: scale.x shaft diameter, scale.y head diameter, scale.z head length
         arrow.scale.x = 0.25 * shape.rotor_radius_m
-        arrow.scale.y = 0.5 * shape.rotor_radius_m
-        arrow.scale.z = 0.5 * shape.rotor_radius_m
+        arrow.scale.y = arrow.scale.z = 0.5 * shape.rotor_radius_m
         markers.append(arrow)
     return MarkerArray(markers=markers)
+
+
+def vehicle_markers(position: np.ndarray, quaternion: np.ndarray, shape: VehicleShape,
+                    thrusts_n: np.ndarray, stamp_ns: int,
+                    out: MarkerArray | None = None) -> MarkerArray:
+    """The vehicle at a pose with its rotors' thrusts: body, R rotor discs, R thrust arrows.
+
+    Ids: 0 body, ``1..R`` rotors, ``R+1..2R`` thrust arrows (namespace :data:`VEHICLE_NS`).
+    ``out``: an array returned by an earlier call for the same ``shape``, filled in place.
+    """
+    position = np.asarray(position, dtype=float)
+    quaternion = np.asarray(quaternion, dtype=float)
+    arrows = thrust_arrows(position, quaternion, shape, thrusts_n)
+    msg = out if out is not None and len(out.markers) == 1 + 2 * shape.n_rotors else \
+        _vehicle_template(shape)
+    q = quaternion.tolist()
+    centres = position + rotate(quaternion, np.array(shape.rotor_positions_m))
+    body, rotors, thrusts = (msg.markers[0], msg.markers[1:1 + shape.n_rotors],
+                             msg.markers[1 + shape.n_rotors:])
+    for m in msg.markers:
+        _stamp(m.header, stamp_ns)
+    _set_point(body.pose.position, position.tolist())
+    _set_quaternion(body.pose.orientation, q)
+    for rotor, c in zip(rotors, centres.tolist()):
+        _set_point(rotor.pose.position, c)
+        _set_quaternion(rotor.pose.orientation, q)
+    for arrow, (start, end) in zip(thrusts, arrows.tolist()):
+        _set_point(arrow.points[0], start)
+        _set_point(arrow.points[1], end)
+    return msg
 
 
 def wind_marker(position: np.ndarray, accel_mps2: np.ndarray, stamp_ns: int,
@@ -127,8 +154,10 @@ def wind_marker(position: np.ndarray, accel_mps2: np.ndarray, stamp_ns: int,
     if not np.all(np.isfinite(accel)):
         accel = np.zeros(3)
     start = np.asarray(position, dtype=float)
-    arrow = _marker(Marker.ARROW, WIND_NS, 0, stamp_ns, WIND_RGBA)
-    arrow.points = [_point(start), _point(start + m_per_mps2 * accel)]
+    arrow = _marker(Marker.ARROW, WIND_NS, 0, WIND_RGBA, 2)
+    _stamp(arrow.header, stamp_ns)
+    _set_point(arrow.points[0], start.tolist())
+    _set_point(arrow.points[1], (start + m_per_mps2 * accel).tolist())
     arrow.scale.x, arrow.scale.y, arrow.scale.z = width_m, 2.0 * width_m, 2.0 * width_m
     return arrow
 

@@ -64,6 +64,7 @@ class VizNode(Node):
         plant = PlantParams()
         self.shape = planar_shape(plant, p['vehicle_scale'], p['arrow_m_per_n'])
         self.wind_scale = p['wind_m_per_mps2']
+        self.vehicle_msg: MarkerArray | None = None   # reused (viz.vehicle_markers fills it)
         self.states: OrderedDict[int, np.ndarray] = OrderedDict()  # stamp_ns -> state (6,)
         self.faults = FaultLog(self.get_logger())
         self.counts = {'vehicle': 0, 'wind': 0, 'error': 0, 'rejected': 0}
@@ -119,7 +120,8 @@ class VizNode(Node):
         if x is None:
             return
         pos, quat = planar_pose(x)
-        self.pub_vehicle.publish(viz.vehicle_markers(pos, quat, self.shape, u, stamp_ns))
+        self.vehicle_msg = viz.vehicle_markers(pos, quat, self.shape, u, stamp_ns, self.vehicle_msg)
+        self.pub_vehicle.publish(self.vehicle_msg)
         self.counts['vehicle'] += 1
 
     def _on_disturbance(self, msg: Vector3Stamped) -> None:
