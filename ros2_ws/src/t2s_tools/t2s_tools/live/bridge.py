@@ -18,6 +18,13 @@ It never slows the stack down:
   what comes sooner is dropped before any copy.
 * The WebSocket server keeps at most ``--backlog`` messages per client and drops the oldest for a
   slow client.
+* The executor is rclpy's EventsExecutor: about a third of the CPU time of the
+  SingleThreadedExecutor for the same stream (measured: 1.3 s instead of 3.9 s of user time for a
+  t2s lockstep episode and 30 s of idling), which matters on a machine the stack's own nodes fill.
+
+A bridge started by hand on the domain of a lockstep stack that is still starting up counts as a
+state subscriber in the simulator's start-up handshake and can let the episode start before a
+node of the stack is subscribed; ``run_stack.py --live`` counts the bridge in the handshake.
 
 Times: with ``--use-sim-time`` (lockstep runs, as ``run_stack.py`` passes it) a message's log time
 is the latest ``/clock`` received, and the server advertises the ``time`` capability and sends the
@@ -40,7 +47,8 @@ import time
 from typing import Any
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -216,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     try:
         node = BridgeNode(args, context, server)
-        executor = SingleThreadedExecutor()
+        executor = EventsExecutor()
         executor.add_node(node)
         end = time.monotonic() + args.duration if args.duration > 0 else None
         while not stop.is_set() and rclpy.ok() and (end is None or time.monotonic() < end):
