@@ -90,6 +90,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if (args.viz or args.live is not None) and args.seeds is not None:
         ap.error('--viz and --live run with single episodes (--seed), not --seeds batches')
     try:
+        from t2s_tools.live.throttle import parse_max_rates
+        parse_max_rates(args.max_rate)
+    except ValueError as exc:
+        ap.error(str(exc))
+    try:
         args.node_param = parse_node_params(args.node_param)
     except ValueError as exc:
         ap.error(str(exc))
