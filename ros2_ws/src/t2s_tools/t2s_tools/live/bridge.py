@@ -18,6 +18,8 @@ It never slows the stack down:
   what comes sooner is dropped before any copy.
 * The WebSocket server keeps at most ``--backlog`` messages per client and drops the oldest for a
   slow client.
+* It runs at a lower CPU priority (``--nice``, default 10): where the stack's nodes and the bridge
+  compete for a core, the kernel gives it to the nodes.
 * The executor is rclpy's EventsExecutor: about a third of the CPU time of the
   SingleThreadedExecutor for the same stream (measured: 1.3 s instead of 3.9 s of user time for a
   t2s lockstep episode and 30 s of idling), which matters on a machine the stack's own nodes fill.
@@ -38,6 +40,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import re
 import signal
 import struct
@@ -185,7 +188,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument('--duration', type=float, default=0.0, metavar='S',
                     help='stop after S seconds (default: until SIGINT/SIGTERM)')
     ap.add_argument('--domain-id', type=int, default=None, help='ROS domain id')
+    ap.add_argument('--nice', type=int, default=10, metavar='N',
+                    help='run at niceness N (default 10: the stack\'s nodes get the CPU first; '
+                         '0: unchanged)')
     args = ap.parse_args(argv)
+    if not 0 <= args.nice <= 19:
+        ap.error(f'--nice {args.nice}: must be 0..19')
     try:
         parse_max_rates(args.max_rate)
     except ValueError as exc:
@@ -206,6 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None:
         argv = rclpy.utilities.remove_ros_args(sys.argv)[1:]
     args = parse_args(argv)
+    if os.nice(0) < args.nice:
+        os.nice(args.nice - os.nice(0))
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     context = foxglove.Context()

@@ -18,6 +18,7 @@ any state is drawn once a state is there; malformed inputs are logged and skippe
 """
 from __future__ import annotations
 
+import os
 from collections import OrderedDict
 
 import numpy as np
@@ -47,6 +48,9 @@ PARAMS = (
               positive),
     ParamSpec('wind_m_per_mps2', 0.05, 'length of the wind arrow per m/s^2 of disturbance '
               'acceleration (m)', positive),
+    ParamSpec('nice', 10, 'niceness the process runs at (0..19, raised to it at start; the stack\'s '
+              'nodes get the CPU first where they compete for a core)',
+              lambda v: None if isinstance(v, int) and 0 <= v <= 19 else 'must be 0..19'),
     ParamSpec('wait_output_subscribers', 0, 'take inputs only once each marker topic has this many '
               'subscribers (the recorder: start-up handshake)', non_negative),
 )
@@ -61,6 +65,8 @@ class VizNode(Node):
     def __init__(self, parameter_overrides: list[Parameter] | None = None) -> None:
         super().__init__('viz_node', parameter_overrides=parameter_overrides)
         p = declare(self, PARAMS)
+        if os.nice(0) < p['nice']:
+            os.nice(p['nice'] - os.nice(0))
         plant = PlantParams()
         self.shape = planar_shape(plant, p['vehicle_scale'], p['arrow_m_per_n'])
         self.wind_scale = p['wind_m_per_mps2']
