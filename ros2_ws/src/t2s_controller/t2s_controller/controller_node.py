@@ -35,7 +35,7 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
-from nav_msgs.msg import Odometry
+from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
@@ -46,6 +46,7 @@ from t2s_common.core.methods import METHODS, load_method, required_versions
 from t2s_common.core.model import StateIdx
 from t2s_common.core.reference import TASKS
 from t2s_common.ros import conversions as conv
+from t2s_common.ros import viz
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.managed import AUTOSTART, ManagedNode, follows, msg_to_episode
 from t2s_common.ros.node_main import run_node
@@ -116,6 +117,8 @@ PARAMS = (
               nan_or(positive)),
     ParamSpec('slope', NAN, 'true slope (oracle, disturbance set); NaN = protocol default',
               nan_or(lambda v: None)),
+    ParamSpec('publish_paths', True, 'publish the predicted trajectory and the reference over the '
+              'horizon of every solve as nav_msgs/Path (for a viewer)'),
     *SCHEDULING_PARAMS,
     AUTOSTART,
 )
@@ -171,6 +174,11 @@ class ControllerNode(ManagedNode):
         self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
         self.pub_config = self.create_publisher(String, topics.MPC_CONFIG, LATCHED)
+        # Viewer topics (t2s_common.ros.viz): the plan of every solve and its reference.
+        self.pub_paths = ((self.create_publisher(Path, topics.PREDICTED_PATH, STREAM),
+                           self.create_publisher(Path, topics.REFERENCE_PATH, STREAM))
+                          if p['publish_paths'] else None)
+        self.path_msgs = [None, None]   # reused messages (viz.path_msg: filled in place)
         # one message per per-step publisher, refilled every solve (conversions)
         self.msg_cmd = conv.command_to_msg(np.zeros(2), 0)
         self.msg_ref = conv.point_to_msg(0.0, 0.0, 0)
@@ -381,6 +389,24 @@ class ControllerNode(ManagedNode):
                                                 level=0 if result.status == 0 else 2,
                                                 msg=self.msg_diag)
         self.pub_diag.publish(self.msg_diag)
+        if self.pub_paths is not None:
+            self._publish_paths(result, stamp_ns, resolved)
+
+    def _publish_paths(self, result, stamp_ns: int, resolved: bool) -> None:
+        """Predicted trajectory of a successful solve and (not again for a re-solve) the reference
+        over its horizon, pose k stamped t + k dt (after the command: off the critical path).
+        """
+        mpc_cfg = self.core.mpc.config
+        dt_ns = int(round(mpc_cfg.dt_s * 1e9))
+        if result.status == 0 and np.all(np.isfinite(result.x_pred)):
+            self.path_msgs[0] = viz.planar_path_msg(result.x_pred, stamp_ns, dt_ns,
+                                                    self.path_msgs[0])
+            self.pub_paths[0].publish(self.path_msgs[0])
+        if not resolved:
+            refs = self.core.reference.horizon(stamp_ns * 1e-9, mpc_cfg.dt_s,
+                                               mpc_cfg.horizon_steps + 1)
+            self.path_msgs[1] = viz.planar_path_msg(refs, stamp_ns, dt_ns, self.path_msgs[1])
+            self.pub_paths[1].publish(self.path_msgs[1])
 
 
 def main(args: list[str] | None = None) -> int:

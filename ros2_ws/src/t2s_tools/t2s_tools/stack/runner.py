@@ -94,6 +94,14 @@ def _parser(description: str) -> argparse.ArgumentParser:
     ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
                     help='set one node parameter (NODE: sim, controller, learner; VALUE in YAML, '
                          'e.g. sim.realtime_priority=50 or learner.cpu_mask=2); repeatable')
+    # Viewer (docs/visualization.md): markers node and live Foxglove bridge.
+    ap.add_argument('--viz', action='store_true',
+                    help='also run the viewer markers node (vehicle and wind; single episodes)')
+    ap.add_argument('--live', nargs='?', type=int, const=8765, default=None, metavar='PORT',
+                    help='serve the run live to Foxglove/Lichtblick on ws://127.0.0.1:PORT '
+                         '(default 8765; implies --viz; single episodes)')
+    ap.add_argument('--max-rate', action='append', default=[], metavar='[TOPIC=]HZ',
+                    help='--live: forward at most HZ messages per second of TOPIC (repeatable)')
     return ap
 
 
@@ -102,6 +110,13 @@ def parse_args(argv: list[str] | None = None,
     """The command line of ``run_stack.py`` (``description``: its help text)."""
     ap = _parser(description or __doc__)
     args = ap.parse_args(argv)
+    if (args.viz or args.live is not None) and args.seeds is not None:
+        ap.error('--viz and --live run with single episodes (--seed), not --seeds batches')
+    try:
+        from t2s_tools.live.throttle import parse_max_rates
+        parse_max_rates(args.max_rate)
+    except ValueError as exc:
+        ap.error(str(exc))
     try:
         args.node_param = parse_node_params(args.node_param)
     except ValueError as exc:
@@ -204,6 +219,24 @@ def handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[st
     }
 
 
+def viewer_params(args: argparse.Namespace, params: dict[str, dict]) -> dict[str, dict]:
+    """``--viz``/``--live``: the handshake parameters counting the markers node and the live bridge
+    as subscribers (so the simulator waits for them and they see step 0, and none of them stands
+    in for the monitor or recorder).
+    """
+    if not (args.viz or args.live is not None):
+        return params
+    live = int(args.live is not None)
+    sim = params['sim']
+    return {'controller': {**params['controller'], 'wait_output_subscribers':
+                           params['controller']['wait_output_subscribers'] + live},
+            'learner': {**params['learner'], 'wait_output_subscribers':
+                        params['learner']['wait_output_subscribers'] + live},
+            'sim': {**sim, 'wait_subscribers': sim['wait_subscribers'] + 1 + live,
+                    'wait_applied_subscribers': sim['wait_applied_subscribers'] + 1 + live,
+                    'wait_output_subscribers': sim['wait_output_subscribers'] + live}}
+
+
 class TransitionFailed(RuntimeError):
     """A lifecycle transition or a parameter change was refused by a node."""
 
@@ -270,6 +303,14 @@ class EpisodeRunner:
 
         pfile = _param_files()
         off = {'autostart': False}
+        args = self.args
+        if args.live is not None:   # the viewer first: the nodes' handshakes count it
+            self.stack.start('live', 'live.py', ['--port', str(args.live),
+                                                 *[f'--max-rate={r}' for r in args.max_rate],
+                                                 *(['--use-sim-time'] if args.mode == 'lockstep' else [])])
+        if args.viz or args.live is not None:
+            self.stack.start('viz', 'viz_node.py',
+                             ros_args({'wait_output_subscribers': int(self.record is not None)}))
         if self.args.composed:
             import yaml
 
@@ -312,13 +353,15 @@ class EpisodeRunner:
     def episode(self, seed: int) -> dict:
         """Run the episode of ``seed``; returns its summary (the keys of ``run_stack.py --json``)."""
         t_start = time.monotonic()
-        params = handshake_params(self.params[seed], self.learns, int(self.record is not None))
+        params = viewer_params(self.args, handshake_params(self.params[seed], self.learns,
+                                                           int(self.record is not None)))
         log = None if self.record is None else Path(self.record.format(seed=seed))
         self.monitor.reset()
         if log is not None:
             log.parent.mkdir(parents=True, exist_ok=True)
             self.recorder = self.stack.start(
-                'recorder', 'record.py', ['-o', str(log)],
+                'recorder', 'record.py',
+                ['-o', str(log), *(['--use-sim-time'] if self.args.mode == 'lockstep' else [])],
                 log_name='recorder' if self.args.seeds is None else f'recorder-s{seed}')
         for name in self.names:
             self.clients[name].set_parameters(params[name])
