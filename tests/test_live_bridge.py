@@ -191,7 +191,7 @@ def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
     proc = subprocess.run([sys.executable, str(SCRIPTS / 'analyze.py'), str(log), '--json'],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert last_json(proc.stdout)['mean_error_m'] == summary['mean_error']
+    assert last_json(proc.stdout)['mean_error'] == summary['mean_error']
 
 
 #: How realtime episodes are run for their deadlines (scripts/bench_realtime.py, pinned-fifo): the

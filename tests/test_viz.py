@@ -166,10 +166,14 @@ def test_throttle_keeps_at_most_the_rate():
 
 
 # ------------------------------------------------------------------------------ sim time
+def _clock_bytes(stamp_ns: int) -> bytes:
+    return serialize_message(conv.clock_to_msg(stamp_ns))
+
+
 def test_clock_bytes_decode():
     for stamp in (0, 20_000_000, 12_345_678_901):
-        assert clock_ns(conv.clock_to_wire(stamp)) == stamp
-        assert clock_ns(serialize_message(conv.clock_msg(stamp))) == stamp
+        assert clock_ns(_clock_bytes(stamp)) == stamp
+        assert clock_ns(serialize_message(conv.clock_to_msg(stamp))) == stamp
     with pytest.raises(ValueError):
         clock_ns(b'\x00\x01\x00\x00')
 
@@ -177,10 +181,10 @@ def test_clock_bytes_decode():
 def test_sim_clock_log_times():
     c = SimClock()
     assert c.log_time('/t2s/mpc/config', b'', 100) == 0          # before any /clock: 0
-    assert c.log_time(topics.CLOCK, conv.clock_to_wire(40_000_000), 200) == 40_000_000
+    assert c.log_time(topics.CLOCK, _clock_bytes(40_000_000), 200) == 40_000_000
     assert c.log_time(topics.STATE, b'', 300) == 40_000_000
     assert c.log_time(topics.CLOCK, b'\x00', 400) == 40_000_000    # malformed: time stays
-    assert c.log_time(topics.CLOCK, conv.clock_to_wire(20_000_000), 500) == 40_000_000  # no going back
+    assert c.log_time(topics.CLOCK, _clock_bytes(20_000_000), 500) == 40_000_000  # no going back
     md = c.metadata()
     assert md['log_time'] == 'sim' and md['malformed_clock_messages'] == '1'
     assert (md['wall_first_receive_ns'], md['wall_last_receive_ns']) == ('100', '500')
@@ -198,8 +202,8 @@ def test_session_log_times(tmp_path, sim):
     wall = 1_700_000_000_000_000_000
     for k in range(5):
         stamp = k * 20_000_000
-        session.on_message(topics.CLOCK, conv.clock_to_wire(stamp), wall + k * 2_000_000, wall)
-        session.on_message(topics.STATE, conv.state_to_wire(state(), stamp),
+        session.on_message(topics.CLOCK, _clock_bytes(stamp), wall + k * 2_000_000, wall)
+        session.on_message(topics.STATE, serialize_message(conv.state_to_msg(state(), stamp)),
                            wall + k * 2_000_000 + 1000, wall + k)
     session.close()
     got = [(m.topic, m.log_time_ns, m.publish_time_ns) for m in iter_log_messages(out)]

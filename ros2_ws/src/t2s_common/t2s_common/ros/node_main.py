@@ -60,8 +60,9 @@ def run_node(factory: Callable[[], 'rclpy.node.Node'] | list[Callable[[], 'rclpy
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)
-        for node in nodes:
-            if node.get_parameter('autostart').value and not _autostart(node):
+        for node in nodes:   # a managed node with autostart (a plain node is active as built)
+            if (node.has_parameter('autostart') and node.get_parameter('autostart').value
+                    and not _autostart(node)):
                 return EXIT_BAD_PARAMETER
         while rclpy.ok() and not stop.is_set():
             executor.spin_once(timeout_sec=0.1)
@@ -76,10 +77,13 @@ def run_node(factory: Callable[[], 'rclpy.node.Node'] | list[Callable[[], 'rclpy
         return 0
     finally:
         for node in reversed(nodes):   # the simulator (last built) ends its episode first
-            if node.active:
+            if getattr(node, 'active', False):
                 node.trigger_deactivate()
-            if node.configured:
+            if getattr(node, 'configured', False):
                 node.trigger_cleanup()
+            close = getattr(node, 'close', None)   # a plain node's end of the run
+            if close is not None and not hasattr(node, 'configured'):
+                close()
         if executor is not None:
             executor.shutdown()
         for node in nodes:

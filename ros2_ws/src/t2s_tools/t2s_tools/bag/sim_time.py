@@ -1,4 +1,4 @@
-"""Log times in sim time, as ``ros2 bag record --use-sim-time`` writes them (ROS-free).
+"""Log times in sim time, as ``ros2 bag record --use-sim-time`` writes them.
 
 A lockstep episode runs several times faster than real time, so a log whose log times are the wall
 clock plays its 20 s of sim time in a few seconds. Recorded in sim time, a message's log time is the
@@ -9,7 +9,6 @@ message go into the log's ``t2s_recording`` metadata record (:meth:`SimClock.met
 """
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass
 
 from t2s_common.core import topics
@@ -19,15 +18,19 @@ METADATA_NAME = 't2s_recording'
 
 
 def clock_ns(data: bytes) -> int:
-    """Time (ns) of a serialized ``rosgraph_msgs/Clock`` (CDR, either byte order).
+    """Time (ns) of a serialized ``rosgraph_msgs/Clock``.
 
     Raises:
-        ValueError: too short to hold the CDR header and a ``builtin_interfaces/Time``.
+        ValueError: the bytes are not a ``rosgraph_msgs/Clock``.
     """
-    if len(data) < 12:
-        raise ValueError(f'clock message of {len(data)} bytes')
-    sec, nanosec = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
-    return sec * 1_000_000_000 + nanosec
+    from rclpy.serialization import deserialize_message
+    from rosgraph_msgs.msg import Clock
+
+    try:
+        stamp = deserialize_message(data, Clock).clock
+    except Exception as exc:  # noqa: BLE001 - rclpy raises its own error types for bad bytes
+        raise ValueError(f'not a clock message ({len(data)} bytes): {exc}') from None
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
 @dataclass
@@ -51,7 +54,7 @@ class SimClock:
             try:
                 self.now_ns = max(self.now_ns, clock_ns(data))
                 self.clocks += 1
-            except (ValueError, struct.error):
+            except ValueError:
                 self.malformed += 1
         if self.first_wall_ns is None:
             self.first_wall_ns = wall_ns

@@ -37,7 +37,7 @@ from t2s_common.ros import conversions as conv
 from t2s_common.ros import viz
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.node_main import run_node
-from t2s_common.ros.params import ParamSpec, declare, non_negative, one_of, positive
+from t2s_common.ros.params import ParamSpec, declare, non_negative, one_of, positive, read
 from t2s_common.ros.qos import BUFFERED, STREAM
 
 PARAMS = (
@@ -64,7 +64,8 @@ class VizNode(Node):
 
     def __init__(self, parameter_overrides: list[Parameter] | None = None) -> None:
         super().__init__('viz_node', parameter_overrides=parameter_overrides)
-        p = declare(self, PARAMS)
+        declare(self, PARAMS)
+        p = read(self, PARAMS)
         if os.nice(0) < p['nice']:
             os.nice(p['nice'] - os.nice(0))
         plant = PlantParams()
@@ -90,9 +91,8 @@ class VizNode(Node):
                 pub.get_subscription_count() < self.need for pub in outputs):
             return
         self.startup_timer.cancel()
-        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED, raw=True)
-        self.create_subscription(JointState, topics.APPLIED_CMD, self._on_applied, BUFFERED,
-                                 raw=True)
+        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
+        self.create_subscription(JointState, topics.APPLIED_CMD, self._on_applied, BUFFERED)
         self.create_subscription(Vector3Stamped, topics.DISTURBANCE, self._on_disturbance,
                                  BUFFERED)
         self.create_subscription(PointStamped, topics.REFERENCE, self._on_reference, BUFFERED)
@@ -106,9 +106,9 @@ class VizNode(Node):
             x = self.states[max(older)] if older else None
         return x
 
-    def _on_state(self, data: bytes) -> None:
+    def _on_state(self, msg: Odometry) -> None:
         try:
-            x, stamp_ns = conv.wire_to_state(data)
+            x, stamp_ns = conv.msg_to_state(msg)
         except ValueError as exc:
             self._reject(f'state: {exc}')
             return
@@ -116,9 +116,9 @@ class VizNode(Node):
         while len(self.states) > STATES_KEPT:
             self.states.popitem(last=False)
 
-    def _on_applied(self, data: bytes) -> None:
+    def _on_applied(self, msg: JointState) -> None:
         try:
-            u, stamp_ns = conv.wire_to_command(data)
+            u, stamp_ns = conv.msg_to_command(msg)
         except ValueError as exc:
             self._reject(f'applied command: {exc}')
             return

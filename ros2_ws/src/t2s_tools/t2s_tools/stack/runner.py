@@ -379,7 +379,8 @@ class EpisodeRunner:
         self._change_all('deactivate')   # each waits until the recorder has its messages
         self._stop_recorder()
         self._change_all('cleanup')
-        self._wait_graph_clear()
+        if self.index + 1 < len(self.seeds):   # another episode follows on these processes
+            self._wait_graph_clear()
         if log is not None and log.exists():
             # The recorded log is the authority: analyze.py recomputes exactly this number.
             from t2s_tools.bag.reader import episode_from_log
