@@ -123,6 +123,10 @@ BAD_VALUES = {
         'amplitude': -1.0, 'period_s': -2.0, 'slope': None,
         'resync_after_s': 0.0, 'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -4,
         'realtime_priority': -1, 'lock_memory': None, 'gc_freeze': None,
+        # safety gate and nominal fallback (t2s_controller.safety)
+        'safety_gate': 'yes', 'gate_max_linear_mps2': 0.0, 'gate_max_angular_radps2': -1.0,
+        'gate_margin_mps2': -0.1, 'gate_margin_ratio': -0.5, 'gate_window': 0,
+        'gate_min_samples': 0, 'fallback_qp_failures': 0, 'fallback_error_growth_m': 0.0,
     },
     'learner_node': {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,

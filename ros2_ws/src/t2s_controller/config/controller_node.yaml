@@ -40,6 +40,24 @@ controller_node:
     period_s: .nan
     # true slope (oracle only); NaN = protocol default
     slope: .nan
+    # check every learned update on the latest samples before use (envelope, no worse than the weights in use) and fall back to the nominal model when the flight degrades
+    safety_gate: true
+    # safety gate: largest linear-acceleration residual an update may predict on the latest samples (m/s^2; 3 g)
+    gate_max_linear_mps2: 29.41995
+    # safety gate: largest angular-acceleration residual an update may predict (rad/s^2)
+    gate_max_angular_radps2: 500.0
+    # safety gate: an update may predict the latest samples worse than the weights in use by at most this RMS error (plus gate_margin_ratio of theirs)
+    gate_margin_mps2: 0.1
+    # safety gate: relative part of that allowance
+    gate_margin_ratio: 0.5
+    # safety gate: latest transitions an update is judged on
+    gate_window: 50
+    # safety gate: below this many transitions only the envelope is checked
+    gate_min_samples: 5
+    # failed solves in a row that switch to the nominal model
+    fallback_qp_failures: 3
+    # position error growth above the episode's smallest that switches to the nominal model (m)
+    fallback_error_growth_m: 0.5
     # CPUs this process may run on, as a taskset bit mask (1 = CPU 0, 2 = CPU 1, 3 = both); 0 = any
     cpu_mask: 0
     # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)

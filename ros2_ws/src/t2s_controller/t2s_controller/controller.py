@@ -32,6 +32,14 @@ from t2s_common.core.residual import (
     validate_weight_set,
 )
 from t2s_controller.mpc import Mpc, MpcConfig, MpcResult
+from t2s_controller.safety import (
+    FlightMonitor,
+    SafetyConfig,
+    SampleWindow,
+    UpdateGate,
+    planar_residual_plant,
+    probe_inputs,
+)
 
 
 @dataclass(frozen=True)
@@ -53,11 +61,14 @@ class Controller:
         task: reference task name.
         duration_s: episode length (for the references' period).
         oracle_disturbance: the true disturbance configuration (used only by the oracle).
+        safety: the update gate and nominal fallback (:mod:`t2s_controller.safety`; learned
+            methods only); default :class:`SafetyConfig` ().
     """
 
     def __init__(self, mpc_config: MpcConfig, plant: PlantParams, method: MethodConfig,
                  task: str, duration_s: float,
-                 oracle_disturbance: DisturbanceConfig | None = None) -> None:
+                 oracle_disturbance: DisturbanceConfig | None = None,
+                 safety: SafetyConfig | None = None) -> None:
         self.method = method
         self.plant = plant
         self.reference = Reference(task, duration_s)
@@ -87,6 +98,30 @@ class Controller:
         self.updates_stopped = False
         """Set by :meth:`stop_waiting` when a due update did not come (the learner stopped); cleared
         by the next accepted update."""
+        self.safety = SafetyConfig() if safety is None else safety
+        self.gate_rejections = 0
+        """Well-formed, newer updates the safety gate rejected (their versions were not taken)."""
+        self.last_gate_rejection = ''
+        """Why the gate rejected the latest of them."""
+        self.fallbacks = 0
+        """Times the flight degraded and the controller switched to the nominal model."""
+        self.fallback = ''
+        """While flying on the nominal model (residual off): why; '' otherwise."""
+        self.safety_events: list[str] = []
+        """Fallback switches since the caller last emptied the list (for its log)."""
+        self._gate: UpdateGate | None = None
+        if spec is not None and self.safety.enabled:
+            residual_plant = planar_residual_plant(plant)
+            self._window = SampleWindow(residual_plant, spec, mpc_config.control_period_s,
+                                        self.safety.window)
+            starts = self.reference.states(np.linspace(0.0, duration_s, 5))
+            hover = np.full(2, plant.hover_thrust_n)
+            self._gate = UpdateGate(self.safety, residual_plant, spec, probe_inputs(
+                spec, starts, hover, np.linspace(0.0, duration_s, 5)))
+            self._flight = FlightMonitor(self.safety)
+            self._pos_idx = list(residual_plant.pos_idx)
+        #: Weights the accepted sets (applied and queued) make up: what a candidate is compared with.
+        self._accepted = self.mpc.weights().astype(float)
 
     # ------------------------------------------------------------------------------ weights
     @property
@@ -109,6 +144,17 @@ class Controller:
                     'update')
         if ws.version < newest:
             return f'{ws.set_name} version {ws.version} is not newer than {newest}: a stale update'
+        if self._gate is not None:
+            candidate = self._accepted.copy()
+            candidate[self._slices[ws.set_name]] = ws.data
+            verdict = self._gate.check(candidate, None if self.fallback else self._accepted,
+                                       self._window)
+            if not verdict.accepted:
+                self.gate_rejections += 1
+                self.last_gate_rejection = (f'{ws.set_name} version {ws.version}: '
+                                            f'{verdict.reason}')
+                return f'safety gate: {verdict.reason}'
+            self._accepted = candidate
         self._queued[ws.set_name] = ws
         self.updates_stopped = False
         return None
@@ -143,17 +189,52 @@ class Controller:
         self.updates_stopped = True
 
     def apply_queued(self) -> list[AppliedUpdate]:
-        """Copy the queued weight sets into the MPC (numbers only, no rebuild)."""
+        """Copy the queued weight sets into the MPC (numbers only, no rebuild).
+
+        In the nominal fallback, a queued set (it passed the gate against the nominal model) ends
+        the fallback: every accepted set is in use again.
+        """
         applied = []
         for name in SET_NAMES:
             ws = self._queued.pop(name, None)
             if ws is None:
                 continue
-            self.mpc.set_weights(ws.data, start=self._slices[name].start)
+            if not self.fallback:
+                self.mpc.set_weights(ws.data, start=self._slices[name].start)
             self.versions[name] = ws.version
             self.trained_through[name] = ws.step
             applied.append(AppliedUpdate(name, ws.version, ws.step))
+        if applied and self.fallback:
+            self.mpc.set_weights(self._accepted)
+            sets = ', '.join(f'{a.set_name}:{a.version}' for a in applied)
+            self.safety_events.append(f'learned weights back in use ({sets} passed the safety '
+                                      f'gate); the nominal fallback ({self.fallback}) ends')
+            self.fallback = ''
         return applied
+
+    def _watch_flight(self, x: np.ndarray, t_s: float, result: MpcResult) -> None:
+        """Remember the transition for the gate; switch to the nominal model if the flight degraded
+        while learned weights were in use.
+        """
+        if self._gate is None:
+            return
+        self._window.add(x, result.u, t_s)
+        error = float(np.linalg.norm(x[self._pos_idx] - self.reference.state(t_s)[self._pos_idx]))
+        why = self._flight.observe(result.status, error)
+        if why and not self.fallback:
+            self.fallback = why
+            self.fallbacks += 1
+            self.mpc.set_weights(np.zeros(self.mpc.n_params))
+            self._flight.rearm(error)
+            self.safety_events.append(f'flight degraded ({why}): flying on the nominal model '
+                                      '(residual off) until an update passes the safety gate')
+
+    def safety_status(self) -> dict[str, Any]:
+        """The gate's and the fallback's state for the diagnostics."""
+        return {'gate_rejections': self.gate_rejections,
+                'last_gate_rejection': self.last_gate_rejection,
+                'fallbacks': self.fallbacks, 'nominal_fallback': bool(self.fallback),
+                'fallback_reason': self.fallback}
 
     def weights_age_steps(self, step: int) -> int:
         """Control steps since the newest data the weights in use were trained on (-1: no residual)."""
@@ -166,7 +247,9 @@ class Controller:
     def solve(self, x: np.ndarray, t_s: float) -> tuple[MpcResult, list[AppliedUpdate]]:
         """Apply queued weights, then one MPC step from state ``x`` (6,) at time ``t_s``."""
         applied = self.apply_queued()
-        return self.mpc.solve(x, t_s), applied
+        result = self.mpc.solve(x, t_s)
+        self._watch_flight(np.asarray(x, dtype=float), t_s, result)
+        return result, applied
 
     def resolve(self) -> tuple[MpcResult, list[AppliedUpdate]] | None:
         """Apply queued weights and re-solve the last :meth:`solve`'s problem with them
@@ -179,6 +262,8 @@ class Controller:
             return None
         applied = self.apply_queued()
         result = self.mpc.resolve()
+        if result is not None and self._gate is not None:
+            self._window.replace_last_command(result.u)
         return (result, applied) if result is not None else None
 
     def reset(self) -> None:
@@ -303,8 +388,28 @@ def controller_from_params(params: Mapping[str, Any],
         overrides = {k: (None if v is None or (isinstance(v, float) and math.isnan(v)) else v)
                      for k, v in overrides.items()}
         truth = make_disturbance_config(params['disturbance'], params['protocol'], **overrides)
+    safety = safety_config_from_params(params)
     mpc_cfg = MpcConfig(horizon_steps=int(params['horizon_steps']),
                         horizon_s=float(params['horizon_s']), qp_solver=params['qp_solver'],
                         init_iterations=int(params['init_iterations']),
                         control_period_s=1.0 / float(params['control_rate_hz']))
-    return Controller(mpc_cfg, plant, method, params['task'], float(params['duration_s']), truth)
+    return Controller(mpc_cfg, plant, method, params['task'], float(params['duration_s']), truth,
+                      safety)
+
+
+#: Controller parameter name -> :class:`SafetyConfig` field.
+SAFETY_PARAM_FIELDS = {
+    'safety_gate': 'enabled', 'gate_max_linear_mps2': 'max_linear_mps2',
+    'gate_max_angular_radps2': 'max_angular_radps2', 'gate_margin_mps2': 'margin_mps2',
+    'gate_margin_ratio': 'margin_ratio', 'gate_window': 'window',
+    'gate_min_samples': 'min_samples', 'fallback_qp_failures': 'fallback_qp_failures',
+    'fallback_error_growth_m': 'fallback_error_growth_m',
+}
+
+
+def safety_config_from_params(params: Mapping[str, Any]) -> SafetyConfig:
+    """:class:`SafetyConfig` of the controller parameters (:data:`SAFETY_PARAM_FIELDS`; a missing
+    one keeps its default).
+    """
+    return SafetyConfig(**{field: params[name] for name, field in SAFETY_PARAM_FIELDS.items()
+                           if name in params})

@@ -98,6 +98,27 @@ PARAMS = (
               nan_or(non_negative)),
     ParamSpec('period_s', NAN, 'true period (oracle only); NaN = protocol default', nan_or(positive)),
     ParamSpec('slope', NAN, 'true slope (oracle only); NaN = protocol default', nan_or(lambda v: None)),
+    # --- safety gate of learned updates and nominal fallback (t2s_controller.safety) ---
+    ParamSpec('safety_gate', True, 'check every learned update on the latest samples before use '
+              '(envelope, no worse than the weights in use) and fall back to the nominal model '
+              'when the flight degrades', lambda v: None if isinstance(v, bool) else 'must be a bool'),
+    ParamSpec('gate_max_linear_mps2', 29.41995, 'safety gate: largest linear-acceleration residual '
+              'an update may predict on the latest samples (m/s^2; 3 g)', positive),
+    ParamSpec('gate_max_angular_radps2', 500.0, 'safety gate: largest angular-acceleration '
+              'residual an update may predict (rad/s^2)', positive),
+    ParamSpec('gate_margin_mps2', 0.1, 'safety gate: an update may predict the latest samples worse '
+              'than the weights in use by at most this RMS error (plus gate_margin_ratio of theirs)',
+              non_negative),
+    ParamSpec('gate_margin_ratio', 0.5, 'safety gate: relative part of that allowance',
+              non_negative),
+    ParamSpec('gate_window', 50, 'safety gate: latest transitions an update is judged on',
+              _int_at_least(1)),
+    ParamSpec('gate_min_samples', 5, 'safety gate: below this many transitions only the envelope '
+              'is checked', _int_at_least(1)),
+    ParamSpec('fallback_qp_failures', 3, 'failed solves in a row that switch to the nominal model',
+              _int_at_least(1)),
+    ParamSpec('fallback_error_growth_m', 0.5, 'position error growth above the episode\'s smallest '
+              'that switches to the nominal model (m)', positive),
     *SCHEDULING_PARAMS,
 )
 
@@ -240,9 +261,16 @@ class ControllerNode(Node):
         self.pending = None
         result, applied = self.core.solve(x, stamp_ns * 1e-9)
         solved_wall_ns = time.time_ns()  # bench_update.py: publish -> applied latency
+        self._log_safety_events(step)
         self.counts['solves'] += 1
         self.answered = (stamp_ns, step)
         self._publish_result(result, applied, stamp_ns, step, solved_wall_ns)
+
+    def _log_safety_events(self, step: int) -> None:
+        """Log the core's fallback switches (t2s_controller.safety)."""
+        for event in self.core.safety_events:
+            self.get_logger().error(f'step {step}: {event}')
+        self.core.safety_events.clear()
 
     def _publish_result(self, result, applied, stamp_ns: int, step: int, solved_wall_ns: int,
                         resolved: bool = False) -> None:
@@ -270,6 +298,7 @@ class ControllerNode(Node):
                   'weights_age_steps': self.core.weights_age_steps(step),
                   'updates_stopped': self.core.updates_stopped,
                   'applied': ','.join(f'{a.set_name}:{a.version}' for a in applied), **self.counts,
+                  **self.core.safety_status(),
                   **({'apply_wall_ns': solved_wall_ns} if applied else {})}
         self.pub_diag.publish(conv.diagnostics_to_wire('t2s_controller', values, stamp_ns,
                                                        level=0 if result.status == 0 else 2))

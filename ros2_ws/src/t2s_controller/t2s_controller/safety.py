@@ -1,0 +1,328 @@
+"""Safety gate of learned updates and the nominal fallback (ROS-free, used by the controller core).
+
+A weight update is well formed once :func:`~t2s_common.core.residual.validate_weight_set` accepts
+it; it can still be harmful (an output layer scaled up, a network trained on garbage, a spoofed
+publisher). Before the controller uses an update, :class:`UpdateGate` evaluates the residual it
+would fly with on the most recent transitions the controller itself saw (:class:`SampleWindow`):
+
+* **envelope**: no residual output on those samples (or, before there are any, at the probe
+  points: hover at the reference) may exceed the physical envelope - ``max_linear_mps2`` for a
+  linear acceleration output, ``max_angular_radps2`` for an angular one;
+* **no worse**: its RMS prediction error on those samples (the learner's loss, square-rooted) may
+  exceed the error of the weights it would replace by at most
+  ``margin_mps2 + margin_ratio * error_in_use``.
+
+:class:`FlightMonitor` watches the flight itself: ``fallback_qp_failures`` failed solves in a row,
+or a position error that grew more than ``fallback_error_growth_m`` above the smallest error of the
+episode so far, switch the controller to the nominal model (residual off) until an update passes
+the gate again.
+
+Everything here is generic in the plant's dimensions: a :class:`ResidualPlant` says what the
+residual's target of one transition is, which outputs are linear or angular accelerations, and where
+the position is in the state. :func:`planar_residual_plant` is the planar quadrotor's.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from t2s_common.core.model import POS_IDX, VEL_IDX, PlantParams, rk4_step
+from t2s_common.core.residual import NetworkSpec, network_input
+
+#: Standard gravity (m/s^2): the unit of the linear envelope's default.
+G_MPS2 = 9.80665
+#: Kinds of residual output.
+LINEAR, ANGULAR = 'linear', 'angular'
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Settings of the update gate and of the nominal fallback."""
+
+    enabled: bool = True
+    """Gate updates and watch the flight; False: every well-formed newer update is used."""
+    max_linear_mps2: float = 3.0 * G_MPS2
+    """Largest plausible linear-acceleration residual (m/s^2; default 3 g)."""
+    max_angular_radps2: float = 500.0
+    """Largest plausible angular-acceleration residual (rad/s^2; the planar plant's whole
+    differential-thrust authority is about 480 rad/s^2)."""
+    margin_mps2: float = 0.1
+    """Absolute part of the allowed increase of the RMS prediction error over the weights in use."""
+    margin_ratio: float = 0.5
+    """Relative part of that allowance (a fraction of the error of the weights in use)."""
+    window: int = 50
+    """Most recent transitions the gate evaluates an update on."""
+    min_samples: int = 5
+    """Below this many transitions (at most ``window``) only the envelope is checked (at probe
+    points and samples)."""
+    fallback_qp_failures: int = 3
+    """Failed solves in a row that switch the controller to the nominal model."""
+    fallback_error_growth_m: float = 0.5
+    """Position error above the smallest one of the episode so far that switches to nominal (m)."""
+
+    def __post_init__(self) -> None:
+        for name in ('max_linear_mps2', 'max_angular_radps2', 'fallback_error_growth_m'):
+            if not getattr(self, name) > 0:
+                raise ValueError(f'SafetyConfig.{name} must be > 0, got {getattr(self, name)!r}')
+        for name in ('margin_mps2', 'margin_ratio'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f'SafetyConfig.{name} must be >= 0, got {value!r}')
+        for name, lo in (('window', 1), ('min_samples', 1), ('fallback_qp_failures', 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < lo:
+                raise ValueError(f'SafetyConfig.{name} must be an integer >= {lo}, got {value!r}')
+
+
+# ----------------------------------------------------------------------------------------------
+# The plant's side: residual targets, output kinds, position
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ResidualPlant:
+    """What the gate needs to know about a plant.
+
+    ``target(x (n, nx), u (n, nu), x_next (n, nx), dt_s) -> (n, n_out)`` is the residual the
+    learner would be trained on for those transitions; ``output_kinds`` says per residual output
+    whether it is a linear or an angular acceleration; ``pos_idx`` are the position components of
+    the state (tracking error).
+    """
+
+    target: Callable[[np.ndarray, np.ndarray, np.ndarray, float], np.ndarray]
+    output_kinds: tuple[str, ...]
+    pos_idx: tuple[int, ...]
+
+    def envelope(self, config: SafetyConfig) -> np.ndarray:
+        """Per-output bound of ``config``, shape (n_out,)."""
+        return np.array([config.max_linear_mps2 if k == LINEAR else config.max_angular_radps2
+                         for k in self.output_kinds])
+
+
+def planar_residual_plant(plant: PlantParams) -> ResidualPlant:
+    """The planar quadrotor: residual of [ddx, ddz, ddphi] with the learner's default target
+    (observed velocity minus one RK4 step of the nominal model, over dt).
+    """
+    vel = list(VEL_IDX)
+
+    def target(x: np.ndarray, u: np.ndarray, x_next: np.ndarray, dt_s: float) -> np.ndarray:
+        pred = np.array([rk4_step(xi, ui, dt_s, plant) for xi, ui in zip(x, u)])
+        return (x_next[:, vel] - pred[:, vel]) / dt_s
+
+    return ResidualPlant(target, (LINEAR, LINEAR, ANGULAR), tuple(int(i) for i in POS_IDX))
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluating a residual network on samples (numpy; the controller never imports torch)
+# ----------------------------------------------------------------------------------------------
+def residual_forward(spec: NetworkSpec, theta: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """Residual of the MLP ``spec`` with the flat weights ``theta`` (n_params,) at the network
+    input rows ``inputs`` (n, input_dim); shape (n, n_out).
+    """
+    z = np.asarray(inputs, dtype=float)
+    offset = 0
+    n_layers = spec.n_layers
+    for k, (n_in, n_out) in enumerate(spec.layer_dims, start=1):
+        w = theta[offset:offset + n_in * n_out].reshape(n_out, n_in)
+        offset += n_in * n_out
+        b = theta[offset:offset + n_out]
+        offset += n_out
+        z = z @ w.T + b
+        if k < n_layers:
+            np.maximum(z, 0.0, out=z)
+    return z
+
+
+class SampleWindow:
+    """The most recent transitions ``(x_k, u_k) -> x_{k+1}`` the controller saw, as arrays.
+
+    :meth:`add` takes each solved state with its time and the command answered; a transition is
+    formed from two consecutive control steps (time apart = ``dt_s``), so a skipped state (realtime)
+    breaks the chain instead of forming a wrong sample.
+    """
+
+    def __init__(self, plant: ResidualPlant, spec: NetworkSpec, dt_s: float, capacity: int) -> None:
+        self._plant = plant
+        self._spec = spec
+        self._dt = float(dt_s)
+        self._cap = int(capacity)
+        self._inputs: list[np.ndarray] = []
+        self._targets: list[np.ndarray] = []
+        self._prev: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return len(self._targets)
+
+    def add(self, x: np.ndarray, u: np.ndarray, t_s: float) -> None:
+        """State ``x`` at ``t_s`` was answered with command ``u``."""
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        prev = self._prev
+        self._prev = (x, u, float(t_s))
+        if prev is None or abs(t_s - prev[2] - self._dt) > 1e-3 * self._dt:
+            return
+        target = self._plant.target(prev[0][None, :], prev[1][None, :], x[None, :], self._dt)[0]
+        if not (np.all(np.isfinite(target)) and np.all(np.isfinite(prev[1]))):
+            return
+        self._inputs.append(network_input(prev[0], prev[1], prev[2], self._spec))
+        self._targets.append(target)
+        if len(self._targets) > self._cap:
+            del self._inputs[0], self._targets[0]
+        self._cache = None
+
+    def replace_last_command(self, u: np.ndarray) -> None:
+        """The newest state was answered again (a re-solve with new weights): with ``u`` instead."""
+        if self._prev is not None:
+            self._prev = (self._prev[0], np.asarray(u, dtype=float), self._prev[2])
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Network inputs (n, input_dim) and residual targets (n, n_out) of the window."""
+        if self._cache is None:
+            if self._targets:
+                self._cache = (np.array(self._inputs), np.array(self._targets))
+            else:
+                self._cache = (np.zeros((0, self._spec.input_dim)),
+                               np.zeros((0, self._spec.n_out)))
+        return self._cache
+
+    def last_input(self) -> np.ndarray | None:
+        """Network input of the newest answered state (even before it forms a transition)."""
+        if self._prev is None:
+            return None
+        x, u, t = self._prev
+        return network_input(x, u, t, self._spec)
+
+
+# ----------------------------------------------------------------------------------------------
+# The gate
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GateVerdict:
+    """Outcome of :meth:`UpdateGate.check`."""
+
+    accepted: bool
+    reason: str
+    """Why it was rejected ('' if accepted)."""
+    n_samples: int
+    """Transitions it was evaluated on."""
+    peak_ratio: float
+    """Largest residual output over its envelope (>1: outside)."""
+    error: float
+    """RMS prediction error of the candidate (NaN below ``min_samples``)."""
+    error_in_use: float
+    """RMS prediction error of the weights it would replace (NaN below ``min_samples``)."""
+
+
+class UpdateGate:
+    """Accepts or rejects a candidate weight vector against the recent samples (module docstring).
+
+    Args:
+        config: thresholds.
+        plant: the plant's residual description.
+        spec: the residual network.
+        probe_inputs: network input rows checked against the envelope when there are no samples yet
+            (n, input_dim): e.g. hover at the reference.
+    """
+
+    def __init__(self, config: SafetyConfig, plant: ResidualPlant, spec: NetworkSpec,
+                 probe_inputs: np.ndarray) -> None:
+        self.config = config
+        self.spec = spec
+        self._envelope = plant.envelope(config)
+        if self._envelope.shape != (spec.n_out,):
+            raise ValueError(f'the plant describes {self._envelope.size} residual outputs, the '
+                             f'network has {spec.n_out}')
+        self._probe = np.atleast_2d(np.asarray(probe_inputs, dtype=float))
+
+    def check(self, candidate: np.ndarray, in_use: np.ndarray | None,
+              window: SampleWindow) -> GateVerdict:
+        """Verdict on flying with ``candidate`` (n_params,) instead of ``in_use`` (n_params,;
+        ``None`` = the nominal model, residual 0), judged on ``window``.
+        """
+        inputs, targets = window.arrays()
+        n = len(targets)
+        probe = [self._probe]
+        last = window.last_input()
+        if last is not None:
+            probe.append(last[None, :])
+        points = np.concatenate([inputs, *probe]) if n else np.concatenate(probe)
+        pred = residual_forward(self.spec, candidate, points)
+        if not np.all(np.isfinite(pred)):
+            return GateVerdict(False, 'its residual is not finite on the recent samples', n,
+                               math.inf, math.nan, math.nan)
+        ratio = np.abs(pred) / self._envelope
+        peak = float(ratio.max())
+        if peak > 1.0:
+            row, col = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+            return GateVerdict(
+                False, f'its residual output {col} reaches {pred[row, col]:.3g} '
+                f'(envelope +-{self._envelope[col]:.3g})', n, peak, math.nan, math.nan)
+        if n < min(self.config.min_samples, self.config.window):
+            return GateVerdict(True, '', n, peak, math.nan, math.nan)
+        err = _rms(pred[:n] - targets)
+        ref = np.zeros_like(targets) if in_use is None else residual_forward(self.spec, in_use,
+                                                                             inputs)
+        err_use = _rms(ref - targets)
+        allowed = err_use + self.config.margin_mps2 + self.config.margin_ratio * err_use
+        if not err <= allowed:
+            what = 'the nominal model' if in_use is None else 'the weights in use'
+            return GateVerdict(
+                False, f'it predicts the last {n} samples worse than {what}: RMS error {err:.3g} '
+                f'against {err_use:.3g} (allowed {allowed:.3g})', n, peak, err, err_use)
+        return GateVerdict(True, '', n, peak, err, err_use)
+
+
+def _rms(diff: np.ndarray) -> float:
+    """Square root of the mean over samples of the squared error norm (the learner's loss)."""
+    return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))
+
+
+# ----------------------------------------------------------------------------------------------
+# Watching the flight
+# ----------------------------------------------------------------------------------------------
+class FlightMonitor:
+    """Decides when the flight has degraded: QP failures in a row, or a tracking error that grew
+    past ``fallback_error_growth_m`` above the episode's smallest so far.
+    """
+
+    def __init__(self, config: SafetyConfig) -> None:
+        self.config = config
+        self.failures_in_row = 0
+        self.min_error_m = math.inf
+
+    def observe(self, status: int, position_error_m: float) -> str:
+        """One solve (``status`` 0 = ok) at a position error (m); returns why the flight has
+        degraded, or ''.
+        """
+        self.failures_in_row = self.failures_in_row + 1 if status != 0 else 0
+        if self.failures_in_row >= self.config.fallback_qp_failures:
+            return f'{self.failures_in_row} failed solves in a row'
+        if math.isfinite(position_error_m):
+            self.min_error_m = min(self.min_error_m, position_error_m)
+            growth = position_error_m - self.min_error_m
+            if growth > self.config.fallback_error_growth_m:
+                return (f'the position error grew to {position_error_m:.3f} m, '
+                        f'{growth:.3f} m above its smallest ({self.min_error_m:.3f} m)')
+        return ''
+
+    def rearm(self, position_error_m: float | None = None) -> None:
+        """After a switch: count failures afresh and measure growth from the current error."""
+        self.failures_in_row = 0
+        self.min_error_m = math.inf if position_error_m is None else float(position_error_m)
+
+
+def probe_inputs(spec: NetworkSpec, states: Sequence[np.ndarray], u: np.ndarray,
+                 times_s: Sequence[float]) -> np.ndarray:
+    """Network input rows for the envelope's probe points: each state with input ``u`` at each
+    time, shape (len(states) * len(times_s), input_dim).
+    """
+    rows = [network_input(np.asarray(x, dtype=float), u, t, spec) for x in states for t in times_s]
+    return np.array(rows)
+
+
+__all__ = [
+    'ANGULAR', 'FlightMonitor', 'G_MPS2', 'GateVerdict', 'LINEAR', 'ResidualPlant', 'SafetyConfig',
+    'SampleWindow', 'UpdateGate', 'planar_residual_plant', 'probe_inputs', 'residual_forward',
+]
