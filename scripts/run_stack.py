@@ -229,6 +229,7 @@ def run(args: argparse.Namespace) -> dict:
         summary['monitor_mean_error'] = summary['mean_error']
         summary['mean_error'] = logged.mean_error
         summary['steps'] = logged.n_steps
+        summary.update(_recorder_losses(args, summary, record))
     summary = {'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
                'protocol': args.protocol, 'seed': args.seed, 'mode': args.mode, **summary,
                'wall_s': episode_wall, 'total_wall_s': time.monotonic() - t_start,
@@ -467,11 +468,30 @@ def _summarise(args, seed, summary, log, t_start, domain, log_dir, exit_codes) -
         summary['monitor_mean_error'] = summary['mean_error']
         summary['mean_error'] = logged.mean_error
         summary['steps'] = logged.n_steps
+        summary.update(_recorder_losses(args, summary, log))
     return {'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
             'protocol': args.protocol, 'seed': seed, 'mode': args.mode, **summary,
             'wall_s': episode_wall, 'total_wall_s': time.monotonic() - t_start,
             'domain_id': domain, 'log': str(log) if log else None,
             'log_dir': str(log_dir), 'exit_codes': exit_codes}
+
+
+def _recorder_losses(args, summary: dict, log: Path) -> dict:
+    """The recorder's losses in ``log`` (t2s_tools.bag.recording.loss_report): sequence gaps, and
+    for an episode that ran its full duration, the /clock messages the simulator published (one per
+    step and the final one) against those recorded (a lost tail).
+    """
+    from t2s_common.core import topics
+    from t2s_tools.bag.recording import loss_report
+
+    expected = ({topics.CLOCK: int(round(args.duration * 50.0)) + 1}
+                if summary.get('reason') == 'duration_reached' else {})
+    report = loss_report(str(log), expected)
+    if report['recorder_lost']:
+        print(f"run_stack.py: the recorder lost {report['recorder_lost']} message(s): "
+              f"{report['recorder_lost_topics'] or report.get('recorder_loss_error')}",
+              file=sys.stderr, flush=True)
+    return report
 
 
 def print_summary(summary: dict, as_json: bool) -> None:

@@ -1,10 +1,11 @@
 """A recorder that falls far behind a fast lockstep episode still records every message.
 
-A reliable KEEP_LAST writer drops its oldest unacknowledged sample once ``depth`` samples are
-pending, so a reader that is not scheduled for a while (a loaded machine) used to lose data when
-the stream's writers kept only 100 (a 20 s nominal episode runs at ~500 steps/s). The recorder is
-stopped with SIGSTOP for longer than the whole episode and resumed; the log must still hold every
-state, command and reference.
+A reader that is not scheduled for a while (a loaded machine) must still get every message: the
+stream's writers keep a whole episode for it (t2s_common.ros.qos.STREAM), the recorder talks UDP
+rather than shared memory to them (t2s_tools.nodes.recorder_node), keeps all it received until
+written and, asked to stop, writes its whole backlog. The recorder is stopped with SIGSTOP for
+longer than the whole lockstep episode and resumed; the log must still hold every step's state,
+command, reference and diagnostics, and the run's summary must report no loss.
 """
 from __future__ import annotations
 
@@ -20,12 +21,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
-# Opt-in stress test (T2S_STRESS_TESTS=1): it passed in 4 of 5 runs here. In the fifth, the writers
-# waited the whole FLUSH_TIMEOUT_S and the resumed recorder never received the retransmissions
-# (cause not found yet; possibly Fast DDS's shared-memory transport dropping to a stalled reader).
-# It is not part of CI until that is understood.
-pytestmark = pytest.mark.skipif(not os.environ.get('T2S_STRESS_TESTS'),
-                                reason='opt-in stress test: set T2S_STRESS_TESTS=1')
+pytestmark = pytest.mark.nodes
 
 
 def _recorder_pid(log: Path, deadline_s: float) -> int:
@@ -76,13 +72,21 @@ def test_a_paused_recorder_loses_nothing(tmp_path):
     summary = json.loads([ln for ln in out.splitlines() if ln.startswith('{')][-1])
     assert summary['steps'] == 1000
 
+    assert summary['recorder_lost'] == 0, summary['recorder_lost_topics']
+
     from mcap_ros2.reader import read_ros2_messages
 
-    counts: dict[str, int] = {}
+    # Under load the simulator re-sends a state whose command is late (and the controller answers
+    # it again): count the steps covered, each at least once.
+    stamps: dict[str, set[int]] = {}
     for m in read_ros2_messages(str(log)):
-        counts[m.channel.topic] = counts.get(m.channel.topic, 0) + 1
-    assert counts['/t2s/state'] == 1001
-    assert counts['/t2s/cmd'] == 1000
-    assert counts['/t2s/reference'] == 1000
-    assert counts['/t2s/mpc/diagnostics'] == 1000
-    assert counts['/clock'] == 1001
+        msg = m.ros_msg
+        t = msg.clock if m.channel.topic == '/clock' else getattr(msg, 'header', None)
+        t = t.stamp if hasattr(t, 'stamp') else t
+        if t is not None:
+            stamps.setdefault(m.channel.topic, set()).add(t.sec * 1_000_000_000 + t.nanosec)
+    grid = {k * 20_000_000 for k in range(1001)}
+    assert stamps['/t2s/state'] == grid
+    assert stamps['/clock'] == grid
+    for topic in ('/t2s/cmd', '/t2s/reference', '/t2s/mpc/diagnostics'):
+        assert stamps[topic] == grid - {1000 * 20_000_000}, topic

@@ -11,10 +11,10 @@ import math
 
 import numpy as np
 import pytest
+from safety_support import DT, PLANT, Flight, fly, forged, latest, shuffled_target_weights
 
-from t2s_common.core.disturbance import Disturbance, make_disturbance_config
+from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method
-from t2s_common.core.model import PlantParams, as_transmitted
 from t2s_common.core.residual import WeightSet, casadi_residual, network_input, time_embedding
 from t2s_controller.controller import Controller, safety_config_from_params
 from t2s_controller.mpc import MpcConfig, MpcResult
@@ -27,64 +27,11 @@ from t2s_controller.safety import (
     probe_inputs,
     residual_forward,
 )
-from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
-
-PLANT = PlantParams()
-DT = 0.02
-
-
-@dataclasses.dataclass
-class Flight:
-    controller: Controller
-    learner: object
-    genuine: list[WeightSet]
-
-
-def fly(method: str = 't2s', steps: int = 120, seed: int = 42, safety: SafetyConfig | None = None,
-        controller: Controller | None = None) -> Flight:
-    """``steps`` lockstep control steps of ``method`` with its learner (reference-loop order)."""
-    from t2s_learner.learner import Learner, LearnerConfig
-
-    cfg = load_method(method)
-    rng = np.random.default_rng(seed)
-    sim = Simulator(SimConfig(duration_s=20.0), PLANT,
-                    Disturbance(make_disturbance_config('periodic', 'scaled'), rng))
-    sim.reset(sample_initial_state(rng))
-    ctrl = controller or Controller(MpcConfig(), PLANT, cfg, 'stabilization', 20.0, safety=safety)
-    learner = Learner(LearnerConfig(method=cfg, dt_s=DT, seed=seed), PLANT)
-    genuine = []
-    for ws in learner.initial_weight_sets():
-        assert ctrl.offer(ws) is None
-    x = as_transmitted(sim.state())
-    try:
-        for k in range(steps):
-            result, _ = ctrl.solve(x, k * DT)
-            step = sim.step(result.u)
-            x_next = as_transmitted(step.state)
-            i = learner.add_transition(x, step.applied_u, x_next, k * DT)
-            for upd in learner.update(i, step=k):
-                for ws in upd.weight_sets:
-                    reason = ctrl.offer(ws)
-                    assert reason is None, f'a genuine update was rejected: {reason}'
-                    genuine.append(ws)
-            x = x_next
-    finally:
-        sim.close()
-    return Flight(ctrl, learner, genuine)
 
 
 @pytest.fixture(scope='module')
 def flight() -> Flight:
     return fly()
-
-
-def latest(flight: Flight, set_name: str) -> WeightSet:
-    return [ws for ws in flight.genuine if ws.set_name == set_name][-1]
-
-
-def forged(ws: WeightSet, data: np.ndarray, version: int) -> WeightSet:
-    """``ws`` with other numbers and a version far ahead (a valid header)."""
-    return dataclasses.replace(ws, data=np.asarray(data, dtype=np.float32), version=version)
 
 
 # ------------------------------------------------------------------------------ evaluation
@@ -147,28 +94,15 @@ def test_a_scaled_up_fast_set_is_rejected_and_does_not_move_the_version(flight, 
     assert ctrl.versions['fast'] == before[0]['fast'] + 1
 
 
-def test_weights_trained_on_shuffled_targets_are_rejected():
-    """A second learner on the same transitions, its targets shuffled across the buffer."""
-    from t2s_learner.learner import Learner, LearnerConfig
-
-    flight = fly(steps=150, seed=43)
-    ctrl, real = flight.controller, flight.learner
-    cfg = load_method('t2s')
-    fake = Learner(LearnerConfig(method=cfg, dt_s=DT, seed=7), PLANT)
-    batch = real.buffer.latest(len(real.buffer))
-    rng = np.random.default_rng(3)
-    targets = batch.target[rng.permutation(len(batch))]     # same values, wrong samples
-    produced = []
-    for i in range(len(batch)):
-        fake.buffer.add(batch.x[i], batch.u[i], batch.t_s[i], targets[i])
-        produced += [ws for upd in fake.update(i, step=i) for ws in upd.weight_sets]
-    # what the fake learner would publish: both of its sets, versions far ahead
-    full = fake.flat_params()
-    for set_name in ('slow', 'fast'):
-        ws = WeightSet.from_params(cfg.network, set_name, full, 5000, 149, 't2s')
+def test_weights_trained_on_shuffled_targets_are_rejected(flight):
+    """A second learner on the same transitions, its targets shuffled across samples; it publishes
+    both of its sets with versions far ahead."""
+    ctrl = flight.controller
+    before = ctrl.gate_rejections, dict(ctrl.versions)
+    for ws in shuffled_target_weights(flight, version=5000):
         reason = ctrl.offer(ws)
-        assert reason is not None and 'safety gate' in reason, reason
-    assert ctrl.gate_rejections == 2
+        assert reason is not None and 'worse than the weights in use' in reason, reason
+    assert ctrl.gate_rejections == before[0] + 2 and ctrl.versions == before[1]
 
 
 def test_before_any_sample_only_the_envelope_is_checked():

@@ -2,9 +2,19 @@
 
 Every ``scan_period_s`` the node lists the graph's topics, and for each new wanted topic that has
 publishers it subscribes with ``raw=True`` (bytes as received), a QoS compatible with all
-publishers (reliable/transient-local when they all are, so latched messages arrive) and depth
->= 100. ``log_time`` is the middleware's receive timestamp, ``publish_time`` the publisher's
-source timestamp (both from the ``MessageInfo`` rclpy passes to two-argument callbacks).
+publishers (reliable/transient-local when they all are, so latched messages arrive), keeping all
+received samples of a reliable topic until they are written (KEEP_ALL). ``log_time`` is the
+middleware's receive timestamp, ``publish_time`` the publisher's source timestamp (both from the
+``MessageInfo`` rclpy passes to two-argument callbacks); the writer's sequence number counts
+what was missed (:class:`~t2s_tools.bag.recording.LossTracker`, in the summary and the log).
+
+The recorder's participant talks UDP (loopback with the stack's localhost discovery), not Fast
+DDS's shared memory: when a process sharing memory with the writers is not scheduled for more
+than about a second (a loaded machine, SIGSTOP), each writer process's shared-memory watchdog
+declares its port dead; what that writer sends after that (its re-sends included) never reaches
+the reader, which was seen to leave a log with 6 of 1,001 states. Over UDP a stalled reader only
+loses datagrams, which the reliable protocol re-sends from the writers' histories once it runs
+again. ``FASTDDS_BUILTIN_TRANSPORTS`` set in the environment overrides this choice.
 
 SIGINT and SIGTERM end the recording: pending messages are taken, the file is finished, and the
 per-topic counts are printed (plus one JSON line with ``--json``).
@@ -24,6 +34,7 @@ import argparse
 import dataclasses
 import functools
 import importlib
+import os
 import signal
 import sys
 import threading
@@ -32,6 +43,7 @@ from datetime import datetime
 from typing import Any
 
 import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -67,6 +79,10 @@ def qos_to_dict(qos: QoSProfile) -> dict[str, Any]:
     )
 
 
+#: A gap between two upkeep ticks (every 0.1 s) longer than this is logged (s).
+STALL_REPORT_S = 1.0
+
+
 class RecorderNode(Node):
     """Discovers topics, subscribes raw, hands every message to a :class:`RecordSession`."""
 
@@ -75,6 +91,8 @@ class RecorderNode(Node):
         self.settings = settings
         self.session = RecordSession(settings)
         self._subs: dict[str, Any] = {}
+        self._matched: dict[str, int] = {}
+        self._last_tick = time.monotonic()
         self.received = 0
         self.create_timer(settings.scan_period_s, self.scan)
         self.create_timer(0.1, self._tick)
@@ -82,7 +100,17 @@ class RecorderNode(Node):
         self.scan()
 
     def scan(self) -> None:
-        """Subscribe to wanted topics that appeared since the last scan."""
+        """Subscribe to wanted topics that appeared since the last scan; note topics with several
+        writers at once (their losses cannot be counted).
+        """
+        for topic, tracker in self.session.losses.items():
+            if not tracker.shared:
+                tracker.note_writers(self.count_publishers(topic))
+            matched = self._subs[topic].get_publisher_count()
+            if matched != self._matched.get(topic):
+                self.get_logger().info(f'{topic}: {matched} matched publisher(s) '
+                                       f'({tracker.stats.received} received)')
+                self._matched[topic] = matched
         graph = dict(self.get_topic_names_and_types())
         for topic, type_name in self.session.plan(graph):
             infos = self.get_publishers_info_by_topic(topic)
@@ -95,9 +123,10 @@ class RecorderNode(Node):
                 self.get_logger().warning(f'not recording {topic}: {self.session.skipped[topic]}')
                 continue
             offers = [qos_to_dict(i.qos_profile) for i in infos]
-            req = request_for_offers(offers, self.settings.depth)
+            req = request_for_offers(offers, self.settings.depth, self.settings.keep_all)
             qos = QoSProfile(
-                history=HistoryPolicy.KEEP_LAST, depth=req.depth,
+                history=(HistoryPolicy.KEEP_ALL if req.history == 'keep_all'
+                         else HistoryPolicy.KEEP_LAST), depth=req.depth,
                 reliability=(ReliabilityPolicy.RELIABLE if req.reliability == 'reliable'
                              else ReliabilityPolicy.BEST_EFFORT),
                 durability=(DurabilityPolicy.TRANSIENT_LOCAL if req.durability == 'transient_local'
@@ -105,11 +134,20 @@ class RecorderNode(Node):
             type_hash = str(infos[0].topic_type_hash)
             self.session.add_topic(topic, type_name, offers,
                                    type_hash if type_hash.startswith('RIHS') else '')
+            events = SubscriptionEventCallbacks(
+                message_lost=functools.partial(self._on_lost, topic))
             self._subs[topic] = self.create_subscription(
-                msg_type, topic, functools.partial(self._on_message, topic), qos, raw=True)
+                msg_type, topic, functools.partial(self._on_message, topic), qos, raw=True,
+                event_callbacks=events)
             self.get_logger().info(
                 f'subscribed {topic} [{type_name}] {req.reliability}/{req.durability} '
-                f'depth {req.depth} ({len(infos)} publisher(s))')
+                f'{req.history} {req.depth} ({len(infos)} publisher(s))')
+
+    def _on_lost(self, topic: str, info: Any) -> None:
+        """The middleware reports samples of ``topic`` lost (counted, logged)."""
+        change = int(getattr(info, 'total_count_change', 0))
+        self.session.losses[topic].stats.middleware_lost += change
+        self.get_logger().error(f'{change} message(s) on {topic} lost (middleware report)')
 
     def _on_message(self, topic: str, data: bytes, info: dict) -> None:
         now = time.time_ns()
@@ -120,6 +158,11 @@ class RecorderNode(Node):
         self.received += 1
 
     def _tick(self) -> None:
+        now = time.monotonic()
+        if now - self._last_tick > STALL_REPORT_S:
+            self.get_logger().warning(f'the recorder was not scheduled for {now - self._last_tick:.1f} s '
+                                      f'({self.received} messages received so far)')
+        self._last_tick = now
         self.session.tick()
 
     def finish(self) -> dict[str, int]:
@@ -146,7 +189,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument('--flush-interval', type=float, default=None, metavar='S',
                         help='close a chunk at the latest S seconds after its first message')
     parser.add_argument('--depth', type=int, default=1000,
-                        help='subscription depth (>= 100); 1000 holds a whole lockstep burst')
+                        help='subscription depth (>= 100) of best-effort topics (and of reliable '
+                             'ones with --keep-last)')
+    parser.add_argument('--keep-last', action='store_true',
+                        help='reliable topics too keep only the last --depth samples (default: '
+                             'all until written)')
     parser.add_argument('--domain-id', type=int, default=None, help='ROS domain id')
     parser.add_argument('--json', action='store_true', help='also print the counts as JSON')
     parser.add_argument('--serve', action='store_true',
@@ -163,15 +210,31 @@ def settings_from_args(args: argparse.Namespace) -> RecorderSettings:
     output = args.output or datetime.now().strftime('t2s_%Y%m%d_%H%M%S.mcap')
     return RecorderSettings(output=output, topics=tuple(args.topics), exclude=args.exclude,
                             duration_s=args.duration, scan_period_s=args.scan_period,
-                            depth=args.depth, include_hidden=args.include_hidden, **extra)
+                            depth=args.depth, include_hidden=args.include_hidden,
+                            keep_all=not args.keep_last, **extra)
 
 
-def _drain(executor: Executor, node: RecorderNode, max_s: float = 1.0) -> None:
-    """Take what is already queued: spin until nothing new arrives for ~0.1 s (at most max_s)."""
+#: How long the recorder, asked to stop, keeps taking what is already queued (s): a recorder that
+#: was not scheduled for a while has its whole backlog in its subscriptions' histories (the writers
+#: have it acknowledged and may be gone), and all of it must reach the file. Below the 15 s
+#: :meth:`t2s_tools.stack.processes.Stack.stop` waits before SIGKILL.
+DRAIN_MAX_S = 12.0
+#: The backlog is taken once no message arrived for this long (s).
+DRAIN_QUIET_S = 0.25
+
+
+def _drain(executor: Executor, node: RecorderNode, max_s: float = DRAIN_MAX_S) -> None:
+    """Take what is already queued: spin until nothing new arrives for :data:`DRAIN_QUIET_S` (at
+    most ``max_s``; logged if that is not enough).
+    """
     deadline = time.monotonic() + max_s
     quiet_since = time.monotonic()
     last = node.received
-    while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.1:
+    while time.monotonic() - quiet_since < DRAIN_QUIET_S:
+        if time.monotonic() >= deadline:
+            node.get_logger().error(f'still receiving {max_s:.0f} s after the stop request: what '
+                                    'arrives later is not in the log')
+            return
         executor.spin_once(timeout_sec=0.02)
         if node.received != last:
             last = node.received
@@ -184,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     settings = settings_from_args(args)
     stop = threading.Event()
+    # UDP, not shared memory, between the writers and the recorder (module docstring).
+    os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
 
     def on_signal(signum, _frame) -> None:
         stop.set()

@@ -1,0 +1,146 @@
+"""Who can talk to the stack: a publisher on the same ROS domain but outside the stack's discovery
+range is not heard.
+
+The stack runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (t2s_tools.stack.processes.ros_env,
+run_stack.py). Two network namespaces made here stand for two hosts, joined by a veth pair with
+addresses of a private test range that exist only inside them (no traffic leaves them; both are
+removed afterwards, also on failure). A listener in one namespace and a talker in the other on the
+same domain: with unicast peers on both sides they hear each other (the control), with the stack's
+LOCALHOST range on the listener they do not, not even when the talker names the listener's address
+as its static peer. On the loopback alone: a talker with discovery OFF is not heard.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import uuid
+
+import pytest
+
+pytestmark = pytest.mark.nodes
+
+#: Addresses of the veth pair (a private range; they exist only inside the test's namespaces).
+ADDR_A, ADDR_B = '10.254.71.1', '10.254.71.2'
+LISTEN_S = 12.0
+
+LISTENER = '''
+import sys, time, rclpy
+from rclpy.node import Node
+from std_msgs.msg import String
+rclpy.init()
+node = Node('range_listener')
+got = []
+node.create_subscription(String, '/t2s/range_probe', lambda m: got.append(m.data), 10)
+end = time.monotonic() + float(sys.argv[1])
+while time.monotonic() < end:
+    rclpy.spin_once(node, timeout_sec=0.05)
+print(f'heard {len(got)}', flush=True)
+'''
+
+TALKER = '''
+import sys, time, rclpy
+from rclpy.node import Node
+from std_msgs.msg import String
+rclpy.init()
+node = Node('range_talker')
+pub = node.create_publisher(String, '/t2s/range_probe', 10)
+end = time.monotonic() + float(sys.argv[1])
+while time.monotonic() < end:
+    pub.publish(String(data='hello'))
+    rclpy.spin_once(node, timeout_sec=0.1)
+'''
+
+
+def _env(domain: int, discovery: str, peers: str = '') -> dict[str, str]:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE=discovery,
+               AMENT_PREFIX_PATH=os.environ.get('AMENT_PREFIX_PATH', sys.prefix))
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    env.pop('FASTDDS_BUILTIN_TRANSPORTS', None)
+    if peers:
+        env['ROS_STATIC_PEERS'] = peers
+    else:
+        env.pop('ROS_STATIC_PEERS', None)
+    return env
+
+
+def heard(listener: tuple[list[str], dict], talker: tuple[list[str], dict]) -> int:
+    """Run a listener and a talker (``(command prefix, environment)`` each) at once; the number
+    of messages the listener heard."""
+    lp = subprocess.Popen([*listener[0], sys.executable, '-c', LISTENER, str(LISTEN_S)],
+                          env=listener[1], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          text=True)
+    tp = subprocess.Popen([*talker[0], sys.executable, '-c', TALKER, str(LISTEN_S)],
+                          env=talker[1], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        out, _ = lp.communicate(timeout=LISTEN_S + 60)
+        tp.wait(timeout=30)
+    finally:
+        for p in (lp, tp):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    lines = [ln for ln in out.splitlines() if ln.startswith('heard ')]
+    assert lines, out
+    return int(lines[-1].split()[1])
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(['ip', *args], check=True, capture_output=True, text=True)
+
+
+@pytest.fixture
+def two_hosts():
+    """Two network namespaces joined by a veth pair: ``(exec prefix A, exec prefix B)``."""
+    if os.geteuid() != 0:
+        pytest.skip('network namespaces need root')
+    if shutil.which('ip') is None:
+        pytest.skip('the ip tool (iproute2) is not installed')
+    tag = uuid.uuid4().hex[:6]
+    ns_a, ns_b = f't2s_a_{tag}', f't2s_b_{tag}'
+    va, vb = f't2sa{tag}', f't2sb{tag}'
+    made: list[str] = []
+    try:
+        try:
+            _ip('netns', 'add', ns_a)
+            made.append(ns_a)
+            _ip('netns', 'add', ns_b)
+            made.append(ns_b)
+        except subprocess.CalledProcessError as exc:
+            pytest.skip(f'ip netns is not available here: {exc.stderr.strip()}')
+        _ip('link', 'add', va, 'netns', ns_a, 'type', 'veth', 'peer', 'name', vb, 'netns', ns_b)
+        for ns, dev, addr in ((ns_a, va, ADDR_A), (ns_b, vb, ADDR_B)):
+            _ip('-n', ns, 'addr', 'add', f'{addr}/24', 'dev', dev)
+            _ip('-n', ns, 'link', 'set', 'lo', 'up')
+            _ip('-n', ns, 'link', 'set', dev, 'up')
+            _ip('-n', ns, 'route', 'add', '224.0.0.0/4', 'dev', dev)
+        yield ['ip', 'netns', 'exec', ns_a], ['ip', 'netns', 'exec', ns_b]
+    finally:
+        for ns in made:   # the veth pair goes with its namespaces
+            subprocess.run(['ip', 'netns', 'del', ns], capture_output=True)
+
+
+@pytest.fixture
+def domain():
+    from t2s_tools.stack.processes import private_domain
+
+    with private_domain() as d:
+        yield d
+
+
+def test_a_talker_on_another_host_is_heard_only_inside_its_discovery_range(two_hosts, domain):
+    host_a, host_b = two_hosts
+    # control: unicast peers on both sides -> the path between the namespaces works
+    assert heard((host_a, _env(domain, 'SUBNET', ADDR_B)),
+                 (host_b, _env(domain, 'SUBNET', ADDR_A))) > 0
+    # the stack's setting on the listener: nothing from the other host, even aimed at it
+    assert heard((host_a, _env(domain, 'LOCALHOST')),
+                 (host_b, _env(domain, 'SUBNET', ADDR_A))) == 0
+    assert heard((host_a, _env(domain, 'LOCALHOST')),
+                 (host_b, _env(domain, 'LOCALHOST'))) == 0
+
+
+def test_on_one_host_a_talker_with_discovery_off_is_not_heard(domain):
+    assert heard(([], _env(domain, 'LOCALHOST')), ([], _env(domain, 'LOCALHOST'))) > 0
+    assert heard(([], _env(domain, 'LOCALHOST')), ([], _env(domain, 'OFF'))) == 0
