@@ -179,6 +179,7 @@ def run(args: argparse.Namespace) -> dict:
     with private_domain(args.domain_id) as domain:
         os.environ['ROS_DOMAIN_ID'] = str(domain)
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        _host_only_transport()
         stack = Stack(domain, log_dir)
         rclpy.init()
         monitor = EpisodeMonitor()
@@ -278,6 +279,7 @@ def run_batch(args: argparse.Namespace, emit) -> int:
     with private_domain(args.domain_id) as domain:
         os.environ['ROS_DOMAIN_ID'] = str(domain)
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        _host_only_transport()
         stack = Stack(domain, log_dir)
         rclpy.init()
         graph = rclpy.create_node('t2s_run_stack')  # no topics of its own: sees the others' only
@@ -474,6 +476,13 @@ def _summarise(args, seed, summary, log, t_start, domain, log_dir, exit_codes) -
             'wall_s': episode_wall, 'total_wall_s': time.monotonic() - t_start,
             'domain_id': domain, 'log': str(log) if log else None,
             'log_dir': str(log_dir), 'exit_codes': exit_codes}
+
+
+def _host_only_transport() -> None:
+    """Safety: this process's and the nodes' UDP on the loopback interface only (docs/safety.md)."""
+    from t2s_common.ros.qos import PROFILES_ENV, profile_path
+
+    os.environ.setdefault(PROFILES_ENV, profile_path())
 
 
 def _recorder_losses(args, summary: dict, log: Path) -> dict:

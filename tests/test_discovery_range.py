@@ -1,13 +1,20 @@
 """Who can talk to the stack: a publisher on the same ROS domain but outside the stack's discovery
 range is not heard.
 
-The stack runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (t2s_tools.stack.processes.ros_env,
-run_stack.py). Two network namespaces made here stand for two hosts, joined by a veth pair with
-addresses of a private test range that exist only inside them (no traffic leaves them; both are
-removed afterwards, also on failure). A listener in one namespace and a talker in the other on the
-same domain: with unicast peers on both sides they hear each other (the control), with the stack's
-LOCALHOST range on the listener they do not, not even when the talker names the listener's address
-as its static peer. On the loopback alone: a talker with discovery OFF is not heard.
+The stack's nodes run with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and t2s_common's host-only
+Fast DDS profile (UDP bound to the loopback interface, plus shared memory), both set by
+t2s_tools.stack.processes.ros_env. Two network namespaces made here stand for two hosts, joined by
+a veth pair with addresses of a private test range that exist only inside them (no traffic leaves
+them; both are removed afterwards, also on failure). A listener in one namespace, a talker in the
+other, same domain:
+
+* unicast peers on both sides: heard (the path between the "hosts" works);
+* the LOCALHOST range alone on the listener: still heard by a talker that sends its announcements
+  to the listener's address (why the stack adds the profile);
+* the stack's settings on the listener: not heard, from a talker aimed at it or one with the
+  stack's settings.
+
+On one host: a talker with the stack's settings is heard, one with discovery OFF is not.
 """
 from __future__ import annotations
 
@@ -56,12 +63,27 @@ while time.monotonic() < end:
 def _env(domain: int, discovery: str, peers: str = '') -> dict[str, str]:
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE=discovery,
                AMENT_PREFIX_PATH=os.environ.get('AMENT_PREFIX_PATH', sys.prefix))
-    env.pop('ROS_LOCALHOST_ONLY', None)
-    env.pop('FASTDDS_BUILTIN_TRANSPORTS', None)
+    for name in ('ROS_LOCALHOST_ONLY', 'FASTDDS_BUILTIN_TRANSPORTS', 'FASTRTPS_DEFAULT_PROFILES_FILE'):
+        env.pop(name, None)
     if peers:
         env['ROS_STATIC_PEERS'] = peers
     else:
         env.pop('ROS_STATIC_PEERS', None)
+    return env
+
+
+def stack_env(domain: int) -> dict[str, str]:
+    """The environment the stack's nodes get."""
+    from t2s_tools.stack.processes import ros_env
+
+    env = _env(domain, 'LOCALHOST')
+    saved = {k: os.environ.pop(k, None) for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',)}
+    try:
+        stack = ros_env(domain)
+    finally:
+        os.environ.update({k: v for k, v in saved.items() if v is not None})
+    env.update({k: stack[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE',
+                                      'FASTRTPS_DEFAULT_PROFILES_FILE')})
     return env
 
 
@@ -129,18 +151,15 @@ def domain():
         yield d
 
 
-def test_a_talker_on_another_host_is_heard_only_inside_its_discovery_range(two_hosts, domain):
+def test_a_talker_on_another_host_is_not_heard_by_the_stack(two_hosts, domain):
     host_a, host_b = two_hosts
-    # control: unicast peers on both sides -> the path between the namespaces works
-    assert heard((host_a, _env(domain, 'SUBNET', ADDR_B)),
-                 (host_b, _env(domain, 'SUBNET', ADDR_A))) > 0
-    # the stack's setting on the listener: nothing from the other host, even aimed at it
-    assert heard((host_a, _env(domain, 'LOCALHOST')),
-                 (host_b, _env(domain, 'SUBNET', ADDR_A))) == 0
-    assert heard((host_a, _env(domain, 'LOCALHOST')),
-                 (host_b, _env(domain, 'LOCALHOST'))) == 0
+    aimed = (host_b, _env(domain, 'SUBNET', ADDR_A))   # sends its announcements to host A
+    assert heard((host_a, _env(domain, 'SUBNET', ADDR_B)), aimed) > 0
+    assert heard((host_a, _env(domain, 'LOCALHOST')), aimed) > 0
+    assert heard((host_a, stack_env(domain)), aimed) == 0
+    assert heard((host_a, stack_env(domain)), (host_b, stack_env(domain))) == 0
 
 
-def test_on_one_host_a_talker_with_discovery_off_is_not_heard(domain):
-    assert heard(([], _env(domain, 'LOCALHOST')), ([], _env(domain, 'LOCALHOST'))) > 0
-    assert heard(([], _env(domain, 'LOCALHOST')), ([], _env(domain, 'OFF'))) == 0
+def test_on_one_host_the_stack_hears_its_own_but_not_discovery_off(domain):
+    assert heard(([], stack_env(domain)), ([], stack_env(domain))) > 0
+    assert heard(([], stack_env(domain)), ([], _env(domain, 'OFF'))) == 0

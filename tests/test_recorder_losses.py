@@ -60,6 +60,7 @@ def test_the_log_carries_the_losses_and_the_summary_reports_them(tmp_path):
     report = loss_report(str(out), {'/clock': 7})
     assert report['recorder_lost'] == 3 and report['recorder_lost_topics'] == {'/clock': 3}
     assert loss_report(str(out))['recorder_lost'] == 1
+    assert report['recorder_superseded'] == {'/t2s/sim/status': 2}
 
 
 def test_a_log_without_the_record_is_reported_not_taken_for_complete(tmp_path):

@@ -21,3 +21,17 @@ LATCHED = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
 #: :data:`STREAM_DEPTH`.
 BUFFERED = QoSProfile(depth=STREAM_DEPTH, history=HistoryPolicy.KEEP_LAST,
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+#: Environment variable naming Fast DDS's default XML profiles file.
+PROFILES_ENV = 'FASTRTPS_DEFAULT_PROFILES_FILE'
+#: The stack's participants: UDP on the loopback interface only, plus shared memory.
+HOST_ONLY_PROFILE = 'fastdds_host_only.xml'
+#: The recorder's participant: UDP on the loopback interface only (t2s_tools.nodes.recorder_node).
+RECORDER_PROFILE = 'fastdds_host_only_udp.xml'
+
+
+def profile_path(name: str = HOST_ONLY_PROFILE) -> str:
+    """Path of one of t2s_common's Fast DDS profiles (config/)."""
+    from t2s_common.core.config import config_dir
+
+    return str(config_dir('t2s_common', __file__) / name)

@@ -116,8 +116,8 @@ class TopicLoss:
     """Messages of a writer missing between the first and the last received one (sequence gaps),
     plus on volatile topics those before the first (sequence numbers start at 1)."""
     superseded: int = 0
-    """Gaps on a latest-value topic (transient local, writers keep the last one only): messages
-    replaced by a newer one before the recorder took them, by the writer's own QoS."""
+    """Gaps on a latest-value (transient-local) topic: values replaced by a newer one in the
+    writer's history before the recorder took them."""
     writers: int = 0
     """Writers seen (a new one is recognised by its sequence numbers starting over)."""
     first_sequence: int = 0
@@ -209,10 +209,11 @@ class RecordSession:
         """Register a subscribed topic in the file (channel with the publishers' QoS)."""
         self.writer.add_topic(topic, type_name, offered_qos=list(offers), type_hash=type_hash)
         self.subscribed[topic] = type_name
+        # Transient-local topics are the stack's latest-value topics (weights, status: their
+        # writers keep the newest only; the graph does not tell a writer's depth): their gaps are
+        # values replaced before the recorder took them, counted apart as superseded.
         volatile = not all(o.get('durability') == 'transient_local' for o in offers)
-        latest_only = not volatile and all(o.get('history') == 'keep_last' and o.get('depth') == 1
-                                           for o in offers)
-        self.losses[topic] = LossTracker(volatile, latest_only)
+        self.losses[topic] = LossTracker(volatile, latest_only=not volatile)
         self.losses[topic].note_writers(len(offers))
 
     def on_message(self, topic: str, data: bytes, log_time_ns: int,
@@ -290,8 +291,9 @@ def loss_report(path: str, expected: Mapping[str, int] | None = None) -> dict[st
     ``recorder_lost``: messages provably missed (sequence gaps of the :data:`LOSS_METADATA` record,
     plus for each topic of ``expected`` (topic -> messages its writer published) the shortfall of
     the received count, which also catches a lost tail); ``recorder_lost_topics``: the topics with a
-    loss; ``recorder_loss_unknown``: topics whose loss cannot be counted (several writers); -1 and
-    a reason in ``recorder_loss_error`` if the log has no loss record.
+    loss; ``recorder_loss_unknown``: topics whose loss cannot be counted (several writers);
+    ``recorder_superseded``: latest-value topics with values replaced before they were recorded;
+    -1 and a reason in ``recorder_loss_error`` if the log has no loss record.
     """
     losses = read_losses(path)
     if losses is None:
@@ -302,8 +304,10 @@ def loss_report(path: str, expected: Mapping[str, int] | None = None) -> dict[st
         received = losses['topics'].get(topic, {}).get('received', 0)
         per_topic[topic] = max(per_topic.get(topic, 0), int(n) - received)
     lost = {t: n for t, n in sorted(per_topic.items()) if n > 0}
+    superseded = {t: v['superseded'] for t, v in sorted(losses['topics'].items())
+                  if v.get('superseded')}
     return {'recorder_lost': sum(lost.values()), 'recorder_lost_topics': lost,
-            'recorder_loss_unknown': losses['unknown']}
+            'recorder_loss_unknown': losses['unknown'], 'recorder_superseded': superseded}
 
 
 __all__ = [

@@ -14,7 +14,10 @@ than about a second (a loaded machine, SIGSTOP), each writer process's shared-me
 declares its port dead; what that writer sends after that (its re-sends included) never reaches
 the reader, which was seen to leave a log with 6 of 1,001 states. Over UDP a stalled reader only
 loses datagrams, which the reliable protocol re-sends from the writers' histories once it runs
-again. ``FASTDDS_BUILTIN_TRANSPORTS`` set in the environment overrides this choice.
+again. With localhost discovery it uses t2s_common's loopback-only UDP profile
+(``config/fastdds_host_only_udp.xml``) in place of the stack's host-only one, else Fast DDS's
+built-in UDP transport; ``FASTRTPS_DEFAULT_PROFILES_FILE`` / ``FASTDDS_BUILTIN_TRANSPORTS`` set to
+anything else are left alone (:func:`use_udp_transport`).
 
 SIGINT and SIGTERM end the recording: pending messages are taken, the file is finished, and the
 per-topic counts are printed (plus one JSON line with ``--json``).
@@ -170,6 +173,19 @@ class RecorderNode(Node):
         return self.session.close()
 
 
+def use_udp_transport(env) -> None:
+    """UDP, not shared memory, between the writers and the recorder (module docstring): with the
+    stack's host-only profile (or none) and localhost discovery, the loopback-only UDP profile;
+    otherwise Fast DDS's built-in UDP transport (``FASTDDS_BUILTIN_TRANSPORTS``), unless set.
+    """
+    from t2s_common.ros.qos import HOST_ONLY_PROFILE, PROFILES_ENV, RECORDER_PROFILE, profile_path
+
+    host_only = env.get('ROS_AUTOMATIC_DISCOVERY_RANGE') == 'LOCALHOST'
+    if host_only and env.get(PROFILES_ENV, '') in ('', profile_path(HOST_ONLY_PROFILE)):
+        env[PROFILES_ENV] = profile_path(RECORDER_PROFILE)
+    env.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog='recorder_node', description=__doc__.split('\n')[0])
     parser.add_argument('-o', '--output', default=None,
@@ -247,8 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     settings = settings_from_args(args)
     stop = threading.Event()
-    # UDP, not shared memory, between the writers and the recorder (module docstring).
-    os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
+    use_udp_transport(os.environ)
 
     def on_signal(signum, _frame) -> None:
         stop.set()

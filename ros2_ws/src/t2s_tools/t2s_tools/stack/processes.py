@@ -59,6 +59,9 @@ def ros_env(domain_id: int) -> dict[str, str]:
     env['ROS_DOMAIN_ID'] = str(domain_id)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env.pop('ROS_LOCALHOST_ONLY', None)
+    # safety: UDP bound to the loopback interface (+ shared memory); docs/safety.md
+    from t2s_common.ros.qos import PROFILES_ENV, profile_path
+    env.setdefault(PROFILES_ENV, profile_path())
     env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
     env['PYTHONUNBUFFERED'] = '1'
     env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
