@@ -116,22 +116,34 @@ def planar_residual_plant(plant: PlantParams) -> ResidualPlant:
 # ----------------------------------------------------------------------------------------------
 # Evaluating a residual network on samples (numpy; the controller never imports torch)
 # ----------------------------------------------------------------------------------------------
+def hidden_features(spec: NetworkSpec, theta: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """Output of the last hidden layer of the MLP ``spec`` with weights ``theta`` (n_params,) at
+    the network input rows ``inputs`` (n, input_dim); shape (n, hidden[-1]).
+    """
+    z = np.asarray(inputs, dtype=float)
+    offset = 0
+    for n_in, n_out in spec.layer_dims[:-1]:
+        w = theta[offset:offset + n_in * n_out].reshape(n_out, n_in)
+        offset += n_in * n_out
+        z = z @ w.T + theta[offset:offset + n_out]
+        offset += n_out
+        np.maximum(z, 0.0, out=z)
+    return z
+
+
+def output_layer(spec: NetworkSpec, theta: np.ndarray, features: np.ndarray) -> np.ndarray:
+    """The linear output layer of ``theta`` applied to :func:`hidden_features`; (n, n_out)."""
+    n_in, n_out = spec.layer_dims[-1]
+    start = spec.n_params - n_in * n_out - n_out
+    w = theta[start:start + n_in * n_out].reshape(n_out, n_in)
+    return features @ w.T + theta[start + n_in * n_out:]
+
+
 def residual_forward(spec: NetworkSpec, theta: np.ndarray, inputs: np.ndarray) -> np.ndarray:
     """Residual of the MLP ``spec`` with the flat weights ``theta`` (n_params,) at the network
     input rows ``inputs`` (n, input_dim); shape (n, n_out).
     """
-    z = np.asarray(inputs, dtype=float)
-    offset = 0
-    n_layers = spec.n_layers
-    for k, (n_in, n_out) in enumerate(spec.layer_dims, start=1):
-        w = theta[offset:offset + n_in * n_out].reshape(n_out, n_in)
-        offset += n_in * n_out
-        b = theta[offset:offset + n_out]
-        offset += n_out
-        z = z @ w.T + b
-        if k < n_layers:
-            np.maximum(z, 0.0, out=z)
-    return z
+    return output_layer(spec, theta, hidden_features(spec, theta, inputs))
 
 
 class SampleWindow:
@@ -151,6 +163,8 @@ class SampleWindow:
         self._targets: list[np.ndarray] = []
         self._prev: tuple[np.ndarray, np.ndarray, float] | None = None
         self._cache: tuple[np.ndarray, np.ndarray] | None = None
+        self.version = 0
+        """Counts the changes of the window's transitions (for caches of evaluations on them)."""
 
     def __len__(self) -> int:
         return len(self._targets)
@@ -171,6 +185,7 @@ class SampleWindow:
         if len(self._targets) > self._cap:
             del self._inputs[0], self._targets[0]
         self._cache = None
+        self.version += 1
 
     def replace_last_command(self, u: np.ndarray) -> None:
         """The newest state was answered again (a re-solve with new weights): with ``u`` instead."""
@@ -235,20 +250,30 @@ class UpdateGate:
             raise ValueError(f'the plant describes {self._envelope.size} residual outputs, the '
                              f'network has {spec.n_out}')
         self._probe = np.atleast_2d(np.asarray(probe_inputs, dtype=float))
+        n_in, n_out = spec.layer_dims[-1]
+        self._hidden_size = spec.n_params - n_in * n_out - n_out
+        self._feature_cache: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._error_cache: tuple[int, np.ndarray | None, float] | None = None
 
     def check(self, candidate: np.ndarray, in_use: np.ndarray | None,
               window: SampleWindow) -> GateVerdict:
         """Verdict on flying with ``candidate`` (n_params,) instead of ``in_use`` (n_params,;
         ``None`` = the nominal model, residual 0), judged on ``window``.
+
+        The window's hidden features are cached per hidden-layer weights, so judging an output
+        layer (the fast set) costs one small matrix product; the error of ``in_use`` is cached too.
         """
         inputs, targets = window.arrays()
         n = len(targets)
-        probe = [self._probe]
-        last = window.last_input()
-        if last is not None:
-            probe.append(last[None, :])
-        points = np.concatenate([inputs, *probe]) if n else np.concatenate(probe)
-        pred = residual_forward(self.spec, candidate, points)
+        if n < min(self.config.min_samples, self.config.window):
+            probe = [self._probe]
+            last = window.last_input()
+            if last is not None:
+                probe.append(last[None, :])
+            points = np.concatenate([inputs, *probe])
+            pred = residual_forward(self.spec, candidate, points)
+        else:
+            pred = output_layer(self.spec, candidate, self._features(candidate, window, inputs))
         if not np.all(np.isfinite(pred)):
             return GateVerdict(False, 'its residual is not finite on the recent samples', n,
                                math.inf, math.nan, math.nan)
@@ -261,10 +286,8 @@ class UpdateGate:
                 f'(envelope +-{self._envelope[col]:.3g})', n, peak, math.nan, math.nan)
         if n < min(self.config.min_samples, self.config.window):
             return GateVerdict(True, '', n, peak, math.nan, math.nan)
-        err = _rms(pred[:n] - targets)
-        ref = np.zeros_like(targets) if in_use is None else residual_forward(self.spec, in_use,
-                                                                             inputs)
-        err_use = _rms(ref - targets)
+        err = _rms(pred - targets)
+        err_use = self._error_in_use(in_use, window, inputs, targets)
         allowed = err_use + self.config.margin_mps2 + self.config.margin_ratio * err_use
         if not err <= allowed:
             what = 'the nominal model' if in_use is None else 'the weights in use'
@@ -272,6 +295,31 @@ class UpdateGate:
                 False, f'it predicts the last {n} samples worse than {what}: RMS error {err:.3g} '
                 f'against {err_use:.3g} (allowed {allowed:.3g})', n, peak, err, err_use)
         return GateVerdict(True, '', n, peak, err, err_use)
+
+    def _features(self, theta: np.ndarray, window: SampleWindow, inputs: np.ndarray) -> np.ndarray:
+        """:func:`hidden_features` of the window under ``theta``'s hidden layers (cached)."""
+        hidden = theta[:self._hidden_size]
+        cached = self._feature_cache
+        if cached is None or cached[0] != window.version or not np.array_equal(cached[1], hidden):
+            self._feature_cache = cached = (window.version, hidden.copy(),
+                                            hidden_features(self.spec, theta, inputs))
+        return cached[2]
+
+    def _error_in_use(self, in_use: np.ndarray | None, window: SampleWindow, inputs: np.ndarray,
+                      targets: np.ndarray) -> float:
+        """RMS error of ``in_use`` (``None``: residual 0) on the window (cached)."""
+        cached = self._error_cache
+        if cached is not None and cached[0] == window.version and (
+                (in_use is None and cached[1] is None) or
+                (in_use is not None and cached[1] is not None and np.array_equal(cached[1], in_use))):
+            return cached[2]
+        if in_use is None:
+            err = _rms(-targets)
+        else:
+            err = _rms(output_layer(self.spec, in_use, self._features(in_use, window, inputs))
+                       - targets)
+        self._error_cache = (window.version, None if in_use is None else in_use.copy(), err)
+        return err
 
 
 def _rms(diff: np.ndarray) -> float:
@@ -324,5 +372,6 @@ def probe_inputs(spec: NetworkSpec, states: Sequence[np.ndarray], u: np.ndarray,
 
 __all__ = [
     'ANGULAR', 'FlightMonitor', 'G_MPS2', 'GateVerdict', 'LINEAR', 'ResidualPlant', 'SafetyConfig',
-    'SampleWindow', 'UpdateGate', 'planar_residual_plant', 'probe_inputs', 'residual_forward',
+    'SampleWindow', 'UpdateGate', 'hidden_features', 'output_layer', 'planar_residual_plant',
+    'probe_inputs', 'residual_forward',
 ]

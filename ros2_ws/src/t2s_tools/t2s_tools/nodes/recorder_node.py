@@ -8,16 +8,12 @@ middleware's receive timestamp, ``publish_time`` the publisher's source timestam
 ``MessageInfo`` rclpy passes to two-argument callbacks); the writer's sequence number counts
 what was missed (:class:`~t2s_tools.bag.recording.LossTracker`, in the summary and the log).
 
-The recorder's participant talks UDP (loopback with the stack's localhost discovery), not Fast
-DDS's shared memory: when a process sharing memory with the writers is not scheduled for more
-than about a second (a loaded machine, SIGSTOP), each writer process's shared-memory watchdog
-declares its port dead; what that writer sends after that (its re-sends included) never reaches
-the reader, which was seen to leave a log with 6 of 1,001 states. Over UDP a stalled reader only
-loses datagrams, which the reliable protocol re-sends from the writers' histories once it runs
-again. With localhost discovery it uses t2s_common's loopback-only UDP profile
-(``config/fastdds_host_only_udp.xml``) in place of the stack's host-only one, else Fast DDS's
-built-in UDP transport; ``FASTRTPS_DEFAULT_PROFILES_FILE`` / ``FASTDDS_BUILTIN_TRANSPORTS`` set to
-anything else are left alone (:func:`use_udp_transport`).
+A recorder that was not scheduled for a while (a loaded machine, SIGSTOP) must still get everything:
+the stack's writers keep a whole episode for it (t2s_common.ros.qos.STREAM), its subscriptions keep
+everything received until written, its stop request takes the whole backlog (:data:`DRAIN_MAX_S`),
+and t2s_common's host-only Fast DDS profile (set by the stack for every node) sizes the shared
+memory between the processes for a whole episode and stops its health check from declaring a
+stalled reader's port broken after 1 s. What it still misses is counted and reported.
 
 SIGINT and SIGTERM end the recording: pending messages are taken, the file is finished, and the
 per-topic counts are printed (plus one JSON line with ``--json``).
@@ -37,7 +33,6 @@ import argparse
 import dataclasses
 import functools
 import importlib
-import os
 import signal
 import sys
 import threading
@@ -173,19 +168,6 @@ class RecorderNode(Node):
         return self.session.close()
 
 
-def use_udp_transport(env) -> None:
-    """UDP, not shared memory, between the writers and the recorder (module docstring): with the
-    stack's host-only profile (or none) and localhost discovery, the loopback-only UDP profile;
-    otherwise Fast DDS's built-in UDP transport (``FASTDDS_BUILTIN_TRANSPORTS``), unless set.
-    """
-    from t2s_common.ros.qos import HOST_ONLY_PROFILE, PROFILES_ENV, RECORDER_PROFILE, profile_path
-
-    host_only = env.get('ROS_AUTOMATIC_DISCOVERY_RANGE') == 'LOCALHOST'
-    if host_only and env.get(PROFILES_ENV, '') in ('', profile_path(HOST_ONLY_PROFILE)):
-        env[PROFILES_ENV] = profile_path(RECORDER_PROFILE)
-    env.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog='recorder_node', description=__doc__.split('\n')[0])
     parser.add_argument('-o', '--output', default=None,
@@ -263,7 +245,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     settings = settings_from_args(args)
     stop = threading.Event()
-    use_udp_transport(os.environ)
 
     def on_signal(signum, _frame) -> None:
         stop.set()

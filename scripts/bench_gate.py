@@ -1,0 +1,114 @@
+#!/usr/bin/env python3
+"""Benchmark of the safety gate (t2s_controller.safety): what it costs per weight update and per
+solve.
+
+Every learned method flies ``--steps`` lockstep steps of the stabilization task (periodic
+disturbance, seed 42) with its real learner in the reference loop's order (simulator, controller
+core, learner, no ROS), and the wall time of each part is collected:
+
+* ``gate``: :meth:`UpdateGate.check` of each update (evaluating the candidate and the weights in
+  use on the latest samples) - target below 0.3 ms per update;
+* ``offer``: the whole :meth:`Controller.offer` (validation, version rules, gate);
+* ``watch``: what each solve adds (the transition into the sample window, the flight monitor).
+
+Last line with ``--json``: ``{"target_ms": 0.3, "met": bool, "methods": {name: {"gate": {...},
+"offer": {...}, "watch": {...}, "updates": n}}, "machine": {...}}``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
+
+#: Cost per applied update the gate must stay below (ms).
+TARGET_MS = 0.3
+METHODS = ('t2s', 't2s_no_time', 't2s_one_scale', 'neural')
+
+
+def timed(obj, name: str, out: list[float]):
+    """Wrap ``obj.name`` to append each call's wall time (ms) to ``out``."""
+    inner = getattr(obj, name)
+
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return inner(*args, **kwargs)
+        finally:
+            out.append((time.perf_counter() - t0) * 1e3)
+
+    setattr(obj, name, wrapper)
+
+
+def measure(method: str, steps: int, seed: int = 42) -> dict:
+    from t2s_common.core.disturbance import Disturbance, make_disturbance_config
+    from t2s_common.core.methods import load_method
+    from t2s_common.core.model import PlantParams, as_transmitted
+    from t2s_controller.controller import Controller
+    from t2s_controller.mpc import MpcConfig
+    from t2s_learner.learner import Learner, LearnerConfig
+    from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
+
+    plant, dt = PlantParams(), 0.02
+    cfg = load_method(method)
+    rng = np.random.default_rng(seed)
+    sim = Simulator(SimConfig(duration_s=steps * dt), plant,
+                    Disturbance(make_disturbance_config('periodic', 'scaled'), rng))
+    sim.reset(sample_initial_state(rng))
+    ctrl = Controller(MpcConfig(), plant, cfg, 'stabilization', steps * dt)
+    learner = Learner(LearnerConfig(method=cfg, dt_s=dt, seed=seed), plant)
+    gate_ms: list[float] = []
+    offer_ms: list[float] = []
+    watch_ms: list[float] = []
+    timed(ctrl._gate, 'check', gate_ms)       # noqa: SLF001 - the benchmark's subject
+    timed(ctrl, 'offer', offer_ms)
+    timed(ctrl, '_watch_flight', watch_ms)
+    for ws in learner.initial_weight_sets():
+        ctrl.offer(ws)
+    x = as_transmitted(sim.state())
+    try:
+        for k in range(steps):
+            result, _ = ctrl.solve(x, k * dt)
+            step = sim.step(result.u)
+            x_next = as_transmitted(step.state)
+            i = learner.add_transition(x, step.applied_u, x_next, k * dt)
+            for upd in learner.update(i, step=k):
+                for ws in upd.weight_sets:
+                    reason = ctrl.offer(ws)
+                    if reason is not None:
+                        raise RuntimeError(f'{method}: a genuine update was rejected: {reason}')
+            x = x_next
+    finally:
+        sim.close()
+    return {'gate': stats_ms(np.array(gate_ms)), 'offer': stats_ms(np.array(offer_ms)),
+            'watch': stats_ms(np.array(watch_ms)), 'updates': len(gate_ms)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--steps', type=int, default=500, help='control steps per method')
+    ap.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS)
+    ap.add_argument('--json', action='store_true', help='also print the figures as one JSON line')
+    args = ap.parse_args(argv)
+    out = {'target_ms': TARGET_MS, 'machine': machine_info(), 'methods': {}}
+    for method in args.methods:
+        res = measure(method, args.steps)
+        out['methods'][method] = res
+        print(f"{method:14s} {res['updates']:4d} updates: gate median {res['gate']['median_ms']:.3f} "
+              f"ms, p99 {res['gate']['p99_ms']:.3f} ms; offer p99 {res['offer']['p99_ms']:.3f} ms; "
+              f"per solve +{res['watch']['median_ms']:.3f} ms", flush=True)
+    out['met'] = all(r['gate']['p99_ms'] < TARGET_MS for r in out['methods'].values())
+    print(f"gate p99 below {TARGET_MS} ms for every method: {out['met']}")
+    report_end(out, args.json)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
