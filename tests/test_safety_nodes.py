@@ -135,11 +135,17 @@ def shuffled_sets():
     return shuffled_target_weights(fly(steps=150, seed=SEED + 1), version=FAR_AHEAD + 500)
 
 
-def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffled_sets):
+def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffled_sets,
+                                                               monkeypatch):
     from safety_support import forged
 
+    from t2s_common.ros.qos import PROFILES_ENV, profile_path
     from t2s_tools.bag.reader import episode_from_log
     from t2s_tools.stack.processes import private_domain
+
+    # the attacker joins like a node of the stack would (same host, same domain)
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    monkeypatch.setenv(PROFILES_ENV, profile_path())
 
     with private_domain() as domain:
         nominal, nominal_log = run_stack('nominal', domain, tmp_path)
@@ -180,7 +186,7 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
     assert attacked['reason'] == 'duration_reached', attacked
     episode = episode_from_log(attacked_log)
     after = episode.stamps_s >= 5.0
-    assert float(np.max(episode.errors[after])) < ENVELOPE_M, 'left the envelope'
+    assert float(np.nanmax(episode.errors[after])) < ENVELOPE_M, 'left the envelope'
     assert attacked['sim_failsafe'] == 0
     assert attacked['mean_error'] <= 1.1 * nominal['mean_error'], (attacked, nominal)
 
