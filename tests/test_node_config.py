@@ -126,7 +126,8 @@ BAD_VALUES = {
         # safety gate and nominal fallback (t2s_controller.safety)
         'safety_gate': 'yes', 'gate_max_linear_mps2': 0.0, 'gate_max_angular_radps2': -1.0,
         'gate_margin_mps2': -0.1, 'gate_margin_ratio': -0.5, 'gate_window': 0,
-        'gate_min_samples': 0, 'fallback_qp_failures': 0, 'fallback_error_growth_m': 0.0,
+        'gate_min_samples': 0, 'gate_max_version_jump': 0, 'fallback_qp_failures': 0,
+        'fallback_error_growth_m': 0.0,
     },
     'learner_node': {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,

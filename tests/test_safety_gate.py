@@ -79,11 +79,13 @@ def test_genuine_updates_pass_and_the_reference_loop_numbers_hold(flight):
 def test_a_scaled_up_fast_set_is_rejected_and_does_not_move_the_version(flight, factor):
     ctrl = flight.controller
     before = dict(ctrl.versions), ctrl.gate_rejections, ctrl.mpc.weights()
-    bogus = forged(latest(flight, 'fast'), latest(flight, 'fast').data * factor, 10_000)
+    version = ctrl.versions['fast'] + 1                # the next one: judged on its numbers
+    bogus = forged(latest(flight, 'fast'), latest(flight, 'fast').data * factor, version)
     reason = ctrl.offer(bogus)
     assert reason is not None and reason.startswith('safety gate:')
     assert ('envelope' in reason) if factor == 1000.0 else ('worse than the weights in use' in reason)
-    assert ctrl.gate_rejections == before[1] + 1 and 'fast version 10000' in ctrl.last_gate_rejection
+    assert ctrl.gate_rejections == before[1] + 1
+    assert f'fast version {version}' in ctrl.last_gate_rejection
     ctrl.apply_queued()
     assert ctrl.versions == before[0]
     np.testing.assert_array_equal(ctrl.mpc.weights(), before[2])
@@ -99,10 +101,33 @@ def test_weights_trained_on_shuffled_targets_are_rejected(flight):
     both of its sets with versions far ahead."""
     ctrl = flight.controller
     before = ctrl.gate_rejections, dict(ctrl.versions)
-    for ws in shuffled_target_weights(flight, version=5000):
+    for ws in shuffled_target_weights(flight, version=max(ctrl.versions.values()) + 1):
         reason = ctrl.offer(ws)
         assert reason is not None and 'worse than the weights in use' in reason, reason
     assert ctrl.gate_rejections == before[0] + 2 and ctrl.versions == before[1]
+
+
+def test_a_version_far_ahead_is_refused_while_updates_flow_and_followed_after_a_pause(flight):
+    """Even harmless weights (a copy of the genuine ones) with a spoofed version far ahead would
+    lock the genuine learner out; a restarted learner (versions offset) is followed once the
+    updates paused."""
+    ctrl = Controller(MpcConfig(), PLANT, load_method('t2s'), 'stabilization', 20.0)
+    genuine = flight.genuine
+    for ws in flight.learner.initial_weight_sets():
+        assert ctrl.offer(ws) is None
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    for k in range(10):
+        ctrl.solve(x, k * DT)
+    fast = [ws for ws in genuine if ws.set_name == 'fast']
+    assert ctrl.offer(forged(fast[0], fast[0].data, 1)) is None
+    reason = ctrl.offer(forged(fast[0], fast[0].data, 1_000_000))
+    assert reason is not None and 'jumps' in reason and ctrl.gate_rejections == 1
+    assert ctrl.offer(forged(fast[0], fast[0].data, 2)) is None     # the genuine learner goes on
+    for k in range(10, 10 + ctrl.safety.window):                     # the updates pause
+        ctrl.solve(x, k * DT)
+    assert ctrl.offer(forged(fast[0], fast[0].data, 1000)) is None   # a restarted learner
+    ctrl.stop_waiting()
+    assert ctrl.offer(forged(fast[0], fast[0].data, 5000)) is None   # or: updates stopped
 
 
 def test_before_any_sample_only_the_envelope_is_checked():

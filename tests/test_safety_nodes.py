@@ -2,10 +2,11 @@
 
 A realtime t2s episode runs through the real nodes (``run_stack.py`` on a private domain). An
 in-test node on the same domain publishes, through the real weights topics with valid headers:
-the latest real fast set scaled up x30 with a version far ahead (four times), both sets of a network
-trained on shuffled targets, and a flood of updates. The controller's gate rejects them (counted on
-its diagnostics); the episode completes inside the envelope, its mean error stays within 10 % of
-the nominal controller's on the same seed, and the genuine learner's updates keep being used.
+the latest real fast set scaled up x30, four times, each with a version far ahead and with the next
+version, both sets of a network trained on shuffled targets, and a flood of updates. The
+controller's gate rejects them (counted on its diagnostics); the episode completes inside the
+envelope, its mean error stays within 10 % of the nominal controller's on the same seed, and the
+genuine learner's updates keep being used.
 """
 from __future__ import annotations
 
@@ -163,7 +164,9 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
                 for _ in range(4):                       # the latest real fast set, x30
                     real = attacker.genuine['fast']
                     attacker.publish(forged(real, real.data * 30.0, version))
-                    attacks.append(f'x30 fast v{version}')
+                    attacker.spin_for(0.05)
+                    attacker.publish(forged(real, real.data * 30.0, real.version + 1))
+                    attacks.append(f'x30 fast v{version} and v{real.version + 1}')
                     version += 1000
                     attacker.spin_for(1.5)
                 for ws in shuffled_sets:                 # trained on shuffled targets
@@ -202,6 +205,8 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
     assert fast_version[-1] > fast_version[last_attack] + 5, (fast_version[last_attack],
                                                               fast_version[-1])
     controller_log = (tmp_path / 't2s-nodes' / 'controller.log').read_text()
-    assert 'safety gate: ' in controller_log
+    assert 'safety gate: its version jumps' in controller_log       # the versions far ahead
+    assert ('safety gate: it predicts' in controller_log             # judged on its numbers
+            or 'safety gate: its residual' in controller_log)
     print(f'attacks: {attacks}; rejected {int(rejections[-1])}; mean error {attacked["mean_error"]:.4f}'
           f' (nominal {nominal["mean_error"]:.4f}); fallbacks {int(mpc["fallbacks"][-1])}')

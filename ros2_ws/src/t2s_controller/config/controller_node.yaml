@@ -54,6 +54,8 @@ controller_node:
     gate_window: 50
     # safety gate: below this many transitions only the envelope is checked
     gate_min_samples: 5
+    # safety gate: while updates flow (one accepted within gate_window steps), reject a version more than this far ahead of the newest
+    gate_max_version_jump: 50
     # failed solves in a row that switch to the nominal model
     fallback_qp_failures: 3
     # position error growth above the episode's smallest that switches to the nominal model (m)

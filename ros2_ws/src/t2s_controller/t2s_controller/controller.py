@@ -122,6 +122,8 @@ class Controller:
             self._pos_idx = list(residual_plant.pos_idx)
         #: Weights the accepted sets (applied and queued) make up: what a candidate is compared with.
         self._accepted = self.mpc.weights().astype(float)
+        self._step = -1                       # control step of the latest solve
+        self._last_accept_step: int | None = None
 
     # ------------------------------------------------------------------------------ weights
     @property
@@ -145,6 +147,15 @@ class Controller:
         if ws.version < newest:
             return f'{ws.set_name} version {ws.version} is not newer than {newest}: a stale update'
         if self._gate is not None:
+            jump = ws.version - newest
+            flowing = (not self.updates_stopped and self._last_accept_step is not None
+                       and self._step - self._last_accept_step < self.safety.window)
+            if newest >= 0 and flowing and jump > self.safety.max_version_jump:
+                self.gate_rejections += 1
+                reason = (f'its version jumps {jump} ahead of the newest ({newest}) while updates '
+                          f'are flowing (at most {self.safety.max_version_jump})')
+                self.last_gate_rejection = f'{ws.set_name} version {ws.version}: {reason}'
+                return f'safety gate: {reason}'
             candidate = self._accepted.copy()
             candidate[self._slices[ws.set_name]] = ws.data
             verdict = self._gate.check(candidate, None if self.fallback else self._accepted,
@@ -155,6 +166,7 @@ class Controller:
                                             f'{verdict.reason}')
                 return f'safety gate: {verdict.reason}'
             self._accepted = candidate
+            self._last_accept_step = self._step
         self._queued[ws.set_name] = ws
         self.updates_stopped = False
         return None
@@ -248,6 +260,7 @@ class Controller:
         """Apply queued weights, then one MPC step from state ``x`` (6,) at time ``t_s``."""
         applied = self.apply_queued()
         result = self.mpc.solve(x, t_s)
+        self._step = int(round(t_s / self.mpc.config.control_period_s))
         self._watch_flight(np.asarray(x, dtype=float), t_s, result)
         return result, applied
 
@@ -402,7 +415,8 @@ SAFETY_PARAM_FIELDS = {
     'safety_gate': 'enabled', 'gate_max_linear_mps2': 'max_linear_mps2',
     'gate_max_angular_radps2': 'max_angular_radps2', 'gate_margin_mps2': 'margin_mps2',
     'gate_margin_ratio': 'margin_ratio', 'gate_window': 'window',
-    'gate_min_samples': 'min_samples', 'fallback_qp_failures': 'fallback_qp_failures',
+    'gate_min_samples': 'min_samples', 'gate_max_version_jump': 'max_version_jump',
+    'fallback_qp_failures': 'fallback_qp_failures',
     'fallback_error_growth_m': 'fallback_error_growth_m',
 }
 

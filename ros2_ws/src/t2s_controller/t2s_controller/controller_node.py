@@ -115,6 +115,9 @@ PARAMS = (
               _int_at_least(1)),
     ParamSpec('gate_min_samples', 5, 'safety gate: below this many transitions only the envelope '
               'is checked', _int_at_least(1)),
+    ParamSpec('gate_max_version_jump', 50, 'safety gate: while updates flow (one accepted within '
+              'gate_window steps), reject a version more than this far ahead of the newest',
+              _int_at_least(1)),
     ParamSpec('fallback_qp_failures', 3, 'failed solves in a row that switch to the nominal model',
               _int_at_least(1)),
     ParamSpec('fallback_error_growth_m', 0.5, 'position error growth above the episode\'s smallest '

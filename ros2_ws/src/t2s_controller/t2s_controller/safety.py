@@ -55,6 +55,11 @@ class SafetyConfig:
     """Relative part of that allowance (a fraction of the error of the weights in use)."""
     window: int = 50
     """Most recent transitions the gate evaluates an update on."""
+    max_version_jump: int = 50
+    """While updates are flowing (one was accepted within the last ``window`` control steps and
+    they have not stopped), a version more than this far ahead of the newest is rejected: a
+    spoofed version far ahead would otherwise lock the genuine learner out even with harmless
+    weights. A restarted learner (versions offset) is followed once the updates have paused."""
     min_samples: int = 5
     """Below this many transitions (at most ``window``) only the envelope is checked (at probe
     points and samples)."""
@@ -71,7 +76,8 @@ class SafetyConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f'SafetyConfig.{name} must be >= 0, got {value!r}')
-        for name, lo in (('window', 1), ('min_samples', 1), ('fallback_qp_failures', 1)):
+        for name, lo in (('window', 1), ('min_samples', 1), ('fallback_qp_failures', 1),
+                         ('max_version_jump', 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < lo:
                 raise ValueError(f'SafetyConfig.{name} must be an integer >= {lo}, got {value!r}')
