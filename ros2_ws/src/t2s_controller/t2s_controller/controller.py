@@ -123,7 +123,10 @@ class Controller:
         #: Weights the accepted sets (applied and queued) make up: what a candidate is compared with.
         self._accepted = self.mpc.weights().astype(float)
         self._step = -1                       # control step of the latest solve
-        self._last_accept_step: int | None = None
+        #: Per set: control step at which its latest update was accepted (the version-jump rule).
+        self._last_accept_step: dict[str, int] = {}
+        #: Sets whose next update may jump ahead (the updates stopped: a restarted learner).
+        self._jump_ok: set[str] = set()
 
     # ------------------------------------------------------------------------------ weights
     @property
@@ -148,8 +151,9 @@ class Controller:
             return f'{ws.set_name} version {ws.version} is not newer than {newest}: a stale update'
         if self._gate is not None:
             jump = ws.version - newest
-            flowing = (not self.updates_stopped and self._last_accept_step is not None
-                       and self._step - self._last_accept_step < self.safety.window)
+            last = self._last_accept_step.get(ws.set_name)
+            flowing = (ws.set_name not in self._jump_ok and last is not None
+                       and self._step - last < self.safety.window)
             if newest >= 0 and flowing and jump > self.safety.max_version_jump:
                 self.gate_rejections += 1
                 reason = (f'its version jumps {jump} ahead of the newest ({newest}) while updates '
@@ -166,7 +170,8 @@ class Controller:
                                             f'{verdict.reason}')
                 return f'safety gate: {verdict.reason}'
             self._accepted = candidate
-            self._last_accept_step = self._step
+            self._last_accept_step[ws.set_name] = self._step
+            self._jump_ok.discard(ws.set_name)
         self._queued[ws.set_name] = ws
         self.updates_stopped = False
         return None
@@ -199,6 +204,7 @@ class Controller:
         update is accepted again (:meth:`offer`).
         """
         self.updates_stopped = True
+        self._jump_ok = set(SET_NAMES)
 
     def apply_queued(self) -> list[AppliedUpdate]:
         """Copy the queued weight sets into the MPC (numbers only, no rebuild).

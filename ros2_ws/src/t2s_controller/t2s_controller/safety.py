@@ -56,10 +56,11 @@ class SafetyConfig:
     window: int = 50
     """Most recent transitions the gate evaluates an update on."""
     max_version_jump: int = 50
-    """While updates are flowing (one was accepted within the last ``window`` control steps and
-    they have not stopped), a version more than this far ahead of the newest is rejected: a
-    spoofed version far ahead would otherwise lock the genuine learner out even with harmless
-    weights. A restarted learner (versions offset) is followed once the updates have paused."""
+    """While a set's updates are flowing (one was accepted within the last ``window`` control
+    steps and the controller has not declared the updates stopped since), a version of it more
+    than this far ahead of the newest is rejected: a spoofed version far ahead would otherwise lock
+    the genuine learner out even with harmless weights. A restarted learner (versions offset) is
+    followed once its updates paused or were declared stopped."""
     min_samples: int = 5
     """Below this many transitions (at most ``window``) only the envelope is checked (at probe
     points and samples)."""

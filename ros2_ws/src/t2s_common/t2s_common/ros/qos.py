@@ -24,9 +24,10 @@ BUFFERED = QoSProfile(depth=STREAM_DEPTH, history=HistoryPolicy.KEEP_LAST,
 
 #: Environment variable naming Fast DDS's default XML profiles file.
 PROFILES_ENV = 'FASTRTPS_DEFAULT_PROFILES_FILE'
-#: The stack's participants: UDP on the loopback interface only, plus shared memory sized for a
-#: reader that is not scheduled for a while (config/fastdds_host_only.xml).
+#: The stack's participants: UDP on the loopback interface only, plus shared memory.
 HOST_ONLY_PROFILE = 'fastdds_host_only.xml'
+#: The recorder's participant: the same, its shared-memory port sized for a stall.
+RECORDER_PROFILE = 'fastdds_recorder.xml'
 
 
 def profile_path(name: str = HOST_ONLY_PROFILE) -> str:

@@ -11,9 +11,10 @@ what was missed (:class:`~t2s_tools.bag.recording.LossTracker`, in the summary a
 A recorder that was not scheduled for a while (a loaded machine, SIGSTOP) must still get everything:
 the stack's writers keep a whole episode for it (t2s_common.ros.qos.STREAM), its subscriptions keep
 everything received until written, its stop request takes the whole backlog (:data:`DRAIN_MAX_S`),
-and t2s_common's host-only Fast DDS profile (set by the stack for every node) sizes the shared
-memory between the processes for a whole episode and stops its health check from declaring a
-stalled reader's port broken after 1 s. What it still misses is counted and reported.
+and its Fast DDS profile (t2s_common's ``config/fastdds_recorder.xml``, in place of the stack's
+host-only one: :func:`use_recorder_profile`) sizes its shared-memory port for a whole episode and
+keeps the writers from declaring it broken after 1 s without the recorder running. What it still
+misses is counted and reported.
 
 SIGINT and SIGTERM end the recording: pending messages are taken, the file is finished, and the
 per-topic counts are printed (plus one JSON line with ``--json``).
@@ -33,6 +34,7 @@ import argparse
 import dataclasses
 import functools
 import importlib
+import os
 import signal
 import sys
 import threading
@@ -168,6 +170,18 @@ class RecorderNode(Node):
         return self.session.close()
 
 
+def use_recorder_profile(env) -> None:
+    """In ``env``: the recorder's Fast DDS profile in place of the stack's host-only one (or of
+    none, with localhost discovery); a profile of the user's is left alone.
+    """
+    from t2s_common.ros.qos import HOST_ONLY_PROFILE, PROFILES_ENV, RECORDER_PROFILE, profile_path
+
+    current = env.get(PROFILES_ENV, '')
+    if current == profile_path(HOST_ONLY_PROFILE) or (
+            not current and env.get('ROS_AUTOMATIC_DISCOVERY_RANGE') == 'LOCALHOST'):
+        env[PROFILES_ENV] = profile_path(RECORDER_PROFILE)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog='recorder_node', description=__doc__.split('\n')[0])
     parser.add_argument('-o', '--output', default=None,
@@ -245,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     settings = settings_from_args(args)
     stop = threading.Event()
+    use_recorder_profile(os.environ)
 
     def on_signal(signum, _frame) -> None:
         stop.set()

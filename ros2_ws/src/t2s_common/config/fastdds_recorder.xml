@@ -1,0 +1,37 @@
+<?xml version="1.0" encoding="UTF-8" ?>
+<!-- The recorder's Fast DDS participant (t2s_tools.nodes.recorder_node), in place of the stack's
+     fastdds_host_only.xml:
+
+     * UDP bound to the loopback interface only. With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+       alone a participant announces itself on this host only, but still accepts a participant of
+       another host that sends its announcements to this host's address (docs/safety.md).
+     * Shared memory whose receiving port holds a whole episode of the stack's topics and whose
+       health check waits a minute: by default, writers declare a port broken when its listener
+       has not run for 1 s (a loaded machine, a recorder stopped with SIGSTOP), and nothing sent to
+       it after that arrives. The check exists to find a crashed reader's port: only the recorder,
+       which must survive a stall, waits longer; a restarted node keeps the quick check. -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>t2s_loopback_udp</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>t2s_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>33554432</segment_size>
+      <port_queue_capacity>16384</port_queue_capacity>
+      <healthy_check_timeout_ms>60000</healthy_check_timeout_ms>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="t2s_recorder" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>t2s_shm</transport_id>
+        <transport_id>t2s_loopback_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
