@@ -1,10 +1,10 @@
 """A recorder that falls far behind a fast lockstep episode still records every message.
 
 A reader that is not scheduled for a while (a loaded machine) must still get every message: the
-stream's writers keep a whole episode for it (t2s_common.ros.qos.STREAM), the stack's host-only
-Fast DDS profile sizes the shared memory for it and does not declare its port broken, the recorder
-keeps all it received until written and, asked to stop, writes its whole backlog
-(t2s_tools.nodes.recorder_node). The recorder is stopped with SIGSTOP for longer than the whole
+stream's writers keep a whole episode for it (t2s_common.ros.qos.STREAM); the recorder's own Fast
+DDS profile gives its shared-memory port room for an episode and keeps the writers from declaring
+it broken; the recorder keeps all it received until written and, asked to stop, writes its whole
+backlog (t2s_tools.nodes.recorder_node). The recorder is stopped with SIGSTOP for longer than the whole
 lockstep episode and resumed; the log must still hold every step's state, command, reference and
 diagnostics, and the run's summary must report no loss (docs/safety.md).
 """

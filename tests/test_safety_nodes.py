@@ -186,6 +186,9 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
             attacker.close()
 
     assert nominal['steps'] == attacked['steps'] == 1000
+    # a realtime run says what its recorder missed (the weights topics had two writers: unknown)
+    assert nominal['recorder_lost'] == 0, nominal['recorder_lost_topics']
+    assert '/t2s/learner/weights/fast' in attacked['recorder_loss_unknown']
     assert attacked['reason'] == 'duration_reached', attacked
     episode = episode_from_log(attacked_log)
     after = episode.stamps_s >= 5.0
