@@ -280,6 +280,7 @@ class EpisodeRunner:
         self.domain = self._domain_cm.__enter__()
         os.environ['ROS_DOMAIN_ID'] = str(self.domain)
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        _host_only_transport()
         self.stack = Stack(self.domain, self.log_dir)
         rclpy.init()
         self.monitor = monitor_mod.EpisodeMonitor()   # looked up now: bench_stack.py extends it
@@ -388,6 +389,7 @@ class EpisodeRunner:
             summary['monitor_mean_error'] = summary['mean_error']
             summary['mean_error'] = logged.mean_error
             summary['steps'] = logged.n_steps
+            summary.update(_recorder_losses(self.args, summary, log))
         args = self.args
         self.index += 1
         return {'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
@@ -577,6 +579,31 @@ class LifecycleClient:
     def _log_tail(self) -> str:
         child = 'composed' if self.runner.args.composed else self.name.removesuffix('_node')
         return self.runner.stack.tail(child, 20)
+
+
+def _host_only_transport() -> None:
+    """This process's and the nodes' UDP on the loopback interface only (docs/safety.md)."""
+    from t2s_common.ros.qos import PROFILES_ENV, profile_path
+
+    os.environ.setdefault(PROFILES_ENV, profile_path())
+
+
+def _recorder_losses(args: argparse.Namespace, summary: dict, log: Path) -> dict:
+    """The recorder's losses in ``log`` (t2s_tools.bag.recording.loss_report): sequence gaps, and
+    for an episode that ran its full duration, the /clock messages the simulator published (one per
+    step and the final one) against those recorded (a lost tail).
+    """
+    from t2s_common.core import topics
+    from t2s_tools.bag.recording import loss_report
+
+    expected = ({topics.CLOCK: int(round(args.duration * 50.0)) + 1}
+                if summary.get('reason') == 'duration_reached' else {})
+    report = loss_report(str(log), expected)
+    if report['recorder_lost']:
+        print(f"run_stack.py: the recorder lost {report['recorder_lost']} message(s): "
+              f"{report['recorder_lost_topics'] or report.get('recorder_loss_error')}",
+              file=sys.stderr, flush=True)
+    return report
 
 
 def _param_files() -> dict[str, Path]:

@@ -1,0 +1,30 @@
+<?xml version="1.0" encoding="UTF-8" ?>
+<!-- The stack's Fast DDS participants (t2s_tools.stack.processes.ros_env, run_stack.py):
+
+     * UDP bound to the loopback interface only. With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+       alone a participant announces itself on this host only, but still accepts a participant of
+       another host that sends its announcements to this host's address (docs/safety.md).
+     * Shared memory between this host's processes (Fast DDS's defaults; the recorder's own
+       profile, fastdds_recorder.xml, sizes its port for a stall). -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>t2s_loopback_udp</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>t2s_shm</transport_id>
+      <type>SHM</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="t2s_host_only" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>t2s_shm</transport_id>
+        <transport_id>t2s_loopback_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
