@@ -428,13 +428,16 @@ class ControllerNode(ManagedNode):
         """Predicted trajectory of a successful solve and (not again for a re-solve) the reference
         over its horizon, pose k stamped t + k dt (after the command: off the critical path).
         """
+        # A Path costs rclpy ~0.3 ms to fill and serialize: built only for a subscriber (a viewer,
+        # the recorder), as visualization topics are.
+        want = [pub.get_subscription_count() > 0 for pub in self.pub_paths]
         mpc_cfg = self.core.mpc.config
         dt_ns = int(round(mpc_cfg.dt_s * 1e9))
-        if result.status == 0 and np.all(np.isfinite(result.x_pred)):
+        if want[0] and result.status == 0 and np.all(np.isfinite(result.x_pred)):
             self.path_msgs[0] = viz.planar_path_msg(result.x_pred, stamp_ns, dt_ns,
                                                     self.path_msgs[0])
             self.pub_paths[0].publish(self.path_msgs[0])
-        if not resolved:
+        if want[1] and not resolved:
             refs = self.core.reference.horizon(stamp_ns * 1e-9, mpc_cfg.dt_s,
                                                mpc_cfg.horizon_steps + 1)
             self.path_msgs[1] = viz.planar_path_msg(refs, stamp_ns, dt_ns, self.path_msgs[1])

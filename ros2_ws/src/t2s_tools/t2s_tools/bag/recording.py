@@ -17,6 +17,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
+from t2s_common.core import topics
 from t2s_tools.bag.sim_time import METADATA_NAME, SimClock
 from t2s_tools.bag.writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_INTERVAL_S, BagWriter
 
@@ -140,8 +141,9 @@ class LossTracker:
     as unknown (-1).
     """
 
-    def __init__(self, volatile: bool, latest_only: bool = False) -> None:
+    def __init__(self, volatile: bool, latest_only: bool = False, count_head: bool = True) -> None:
         self.volatile = volatile
+        self.count_head = count_head
         self.latest_only = latest_only
         self.stats = TopicLoss()
         self.shared = False
@@ -161,7 +163,7 @@ class LossTracker:
         if sequence <= self._last or s.writers == 0:      # a (new) writer's numbers start over
             s.writers += 1
             s.first_sequence = sequence if s.writers == 1 else s.first_sequence
-            if self.volatile:
+            if self.volatile and self.count_head:
                 s.lost += sequence - 1
         elif self.latest_only:
             s.superseded += sequence - self._last - 1
@@ -220,7 +222,13 @@ class RecordSession:
         # writers keep the newest only; the graph does not tell a writer's depth): their gaps are
         # values replaced before the recorder took them, counted apart as superseded.
         volatile = not all(o.get('durability') == 'transient_local' for o in offers)
-        self.losses[topic] = LossTracker(volatile, latest_only=not volatile)
+        # Only the stack's own streams wait for the recorder before they start (the start-up
+        # handshake): a message before the first received counts as lost there, and not on the
+        # ROS infrastructure topics (lifecycle transition events, parameter events), whose
+        # writers were publishing before this recorder existed.
+        stack_stream = topic == topics.CLOCK or topic.startswith(topics.NAMESPACE + '/')
+        self.losses[topic] = LossTracker(volatile, latest_only=not volatile,
+                                         count_head=stack_stream)
         self.losses[topic].note_writers(len(offers))
 
     def on_message(self, topic: str, data: bytes, log_time_ns: int,

@@ -288,6 +288,23 @@ class EpisodeRunner:
         self.executor = EventsExecutor()
         self.executor.add_node(self.monitor)
         self.executor.add_node(self.graph)
+        self.viz_drawn: list[int] | None = None   # --viz: vehicle markers seen (raw, not decoded)
+        if self.args.viz or self.args.live is not None:
+            from geometry_msgs.msg import Vector3Stamped
+            from visualization_msgs.msg import Marker, MarkerArray
+
+            from t2s_common.core import topics
+            from t2s_common.ros.qos import BUFFERED
+
+            # One subscription on each of its outputs (it waits for one more subscriber on each).
+            self.viz_drawn = [0]
+            self.graph.create_subscription(
+                MarkerArray, topics.VEHICLE_MARKERS,
+                lambda _: self.viz_drawn.__setitem__(0, self.viz_drawn[0] + 1), BUFFERED, raw=True)
+            self.graph.create_subscription(Marker, topics.WIND_MARKER, lambda _: None, BUFFERED,
+                                           raw=True)
+            self.graph.create_subscription(Vector3Stamped, topics.TRACKING_ERROR, lambda _: None,
+                                           BUFFERED, raw=True)
         self.recorder = None
         try:
             self._start_nodes()
@@ -311,7 +328,7 @@ class EpisodeRunner:
                                                  *(['--use-sim-time'] if args.mode == 'lockstep' else [])])
         if args.viz or args.live is not None:
             self.stack.start('viz', 'viz_node.py',
-                             ros_args({'wait_output_subscribers': int(self.record is not None)}))
+                             ros_args({'wait_output_subscribers': 1 + int(self.record is not None)}))
         if self.args.composed:
             import yaml
 
@@ -378,6 +395,7 @@ class EpisodeRunner:
         wall = (self.monitor.done_wall - self.monitor.first_state_wall
                 if self.monitor.done and self.monitor.first_state_wall else None)
         self._change_all('deactivate')   # each waits until the recorder has its messages
+        self._wait_for_viewer(summary.get('steps', 0))
         self._stop_recorder()
         self._change_all('cleanup')
         if self.index + 1 < len(self.seeds):   # another episode follows on these processes
@@ -399,6 +417,19 @@ class EpisodeRunner:
                 'log_dir': str(self.log_dir),
                 'exit_codes': {**self.stopped,
                                **{c.name: c.proc.returncode for c in self.stack.children}}}
+
+    def _wait_for_viewer(self, steps: int, timeout_s: float = 10.0) -> None:
+        """``--viz``: wait (bounded) until the markers node, a plain low-priority node the
+        lifecycle does not flush, has drawn every applied command, so the recorder gets them all.
+        """
+        if self.viz_drawn is None:
+            return
+        deadline = time.monotonic() + timeout_s
+        while self.viz_drawn[0] < steps and time.monotonic() < deadline:
+            self.spin(0.01)
+        if self.viz_drawn[0] < steps:
+            print(f'run_stack.py: the markers node drew {self.viz_drawn[0]} of {steps} steps',
+                  file=sys.stderr, flush=True)
 
     def _change_all(self, transition: str) -> None:
         """Request ``transition`` of every node at once (the simulator first), wait for all."""
