@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Benchmark of the weight updates (issue 6 target 2, issue 3): the learner's fast and slow updates
+"""Benchmark of the weight updates: the learner's fast and slow updates
 and the latency from the learner publishing an update to the controller solving with it.
 
 * (a), (b) Update cost: the t2s :class:`~t2s_learner.learner.Learner` (torch, one thread, seed 42)

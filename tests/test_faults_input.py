@@ -1,4 +1,4 @@
-"""Bad input to the real nodes (issue 7): states, commands, weight updates, start-up parameters, fuzz.
+"""Bad input to the real nodes: states, commands, weight updates, start-up parameters, fuzz.
 
 Each test spawns the real node processes on a private ROS domain; the test process stands in for the
 node on the other side of the topic (the simulator for the controller, the controller for the

@@ -1,4 +1,4 @@
-"""Dying nodes, interrupted runs and neighbouring stacks (issue 7), with the real node processes.
+"""Dying nodes, interrupted runs and neighbouring stacks, with the real node processes.
 
 * learner killed mid-episode -> the controller flies on its last good weights and reports that the
   updates stopped; a restarted learner (``version_offset``) is followed again;

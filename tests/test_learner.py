@@ -23,7 +23,7 @@ def _learner(method: str = 't2s', seed: int = 0, **overrides) -> Learner:
 def _synthetic_transitions(n: int, seed: int = 0):
     """n transitions (x_i, u_i, x_next, t_i) of the nominal plant plus a periodic a_w on ddx."""
     rng = np.random.default_rng(seed)
-    lo = np.array([-1.0, -0.1, 0.5, -0.1, -0.2, -0.1])     # SPEC §1 initial-state box
+    lo = np.array([-1.0, -0.1, 0.5, -0.1, -0.2, -0.1])     # the initial-state box (docs/design.md)
     hi = np.array([1.0, 0.1, 1.5, 0.1, 0.2, 0.1])
     x = rng.uniform(lo, hi)
     out = []
@@ -172,7 +172,7 @@ def test_initial_weight_sets():
 
 
 def test_only_the_scheduled_set_changes():
-    # The SPEC's t_f = 10, so that steps with only one of the two updates exist.
+    # The paper's t_f = 10, so that steps with only one of the two updates exist.
     learner = _learner('t2s', schedules={'fast': {'every_steps': 10}})
     spec = learner.spec
     fast_sl, slow_sl = spec.set_slices()['fast'], spec.set_slices()['slow']

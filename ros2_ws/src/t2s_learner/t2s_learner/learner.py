@@ -35,7 +35,7 @@ def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: fl
                   plant: PlantParams, mode: str = 'finite_difference') -> np.ndarray:
     """Residual target (3,) of [vx, vz, vphi] (m/s^2, m/s^2, rad/s^2).
 
-    ``mode='finite_difference'`` (SPEC §5, literal): (v_{i+1} - v_i) / dt_s minus the nominal
+    ``mode='finite_difference'`` (the paper's definition, literally): (v_{i+1} - v_i) / dt_s minus the nominal
     acceleration :func:`accelerations` at (x_i, u_i) (nominal mass, no disturbance).
 
     ``mode='rk4'``: (v_{i+1} - Phi(x_i, u_i)_v) / dt_s, Phi = one RK4 step of the nominal dynamics
@@ -198,7 +198,7 @@ class LearnerConfig:
     """``torch.set_num_threads`` of the process."""
     target: str = 'rk4'
     """Residual target of :func:`sample_target`: 'rk4' (default; a deliberate deviation from the
-    SPEC's literal finite difference, 'finite_difference', see docs/learning_investigation.md)."""
+    the paper's literal finite difference, 'finite_difference', see docs/learning_investigation.md)."""
     normalize_inputs: bool = True
     """Train on inputs mapped by :func:`input_normalisation` (default). The published weights are
     folded back into layer 1 (W1 / scale, b1 - W1 (offset / scale)), so they act on raw inputs

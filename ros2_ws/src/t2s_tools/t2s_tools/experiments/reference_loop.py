@@ -40,7 +40,7 @@ class EpisodeResult:
 
     @property
     def mean_error(self) -> float:
-        """Mean position error over the n control steps (SPEC §3)."""
+        """Mean position error over the n control steps (docs/design.md, the metric)."""
         return mean_error(self.states[:-1], self.refs)
 
 

@@ -2,7 +2,7 @@
 aggregation of per-episode results into tables (ROS-free; :mod:`t2s_tools.experiments.runner` runs
 them).
 
-Tables (SPEC §6, issue 5):
+Tables:
 
 * Table 1 - all methods, stabilization, linear and periodic.
 * Table 2 - nominal, neural, t2s on circle and figure8, linear and periodic.
@@ -138,7 +138,7 @@ def episodes(tables: Iterable[str], protocols: Iterable[str], seeds: Iterable[in
     return out
 
 
-# Paper values (SPEC §6), keyed by (table, condition label under the paper protocol, method).
+# The paper's values, keyed by (table, condition label under the paper protocol, method).
 _P1 = {'nominal': (0.0261, 0.0376), 'neural': (0.0221, 0.0339), 't2s_no_time': (0.0161, 0.0324),
        't2s_one_scale': (0.0229, 0.0274), 't2s': (0.0151, 0.0228)}
 _P1_STD = {'nominal': (0.0058, 0.0056), 'neural': (0.0069, 0.0077), 't2s_no_time': (0.0059, 0.0010),
@@ -254,7 +254,7 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# The claims of issue 5, checked on the aggregated cells
+# The paper's claims, checked on the aggregated cells
 # ----------------------------------------------------------------------------------------------
 #: Paper protocol: a learned method may be at most this much worse than nominal in any cell.
 MAX_HARM_FRACTION = 0.05
