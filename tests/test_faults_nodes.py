@@ -145,7 +145,10 @@ def test_controller_killed_lockstep_sim_fails_safe_and_a_restarted_controller_ta
 
 def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_takes_over(harness):
     h = harness
-    duration_s, hold = 9.0, 5
+    # The restarted controller must first discover the simulator and take its latched episode
+    # announcement; on a loaded machine that was seen to take more than 7 s, so the episode leaves
+    # it 25 s after the restart.
+    duration_s, hold = 30.0, 5
     applied: dict[int, np.ndarray] = {}
     commands: dict[int, np.ndarray] = {}
     h.node.create_subscription(JointState, topics.APPLIED_CMD, lambda m: applied.setdefault(
