@@ -156,7 +156,11 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
     h.node.create_subscription(JointState, topics.CMD, lambda m: commands.setdefault(
         conv.time_to_ns(m.header.stamp) // PERIOD_NS, np.array(m.effort)), BUFFERED)
     watch = Watch.on(h.node)
-    params = {'method': 'nominal', 'mode': 'realtime', 'duration_s': duration_s}
+    # The episode given in full: the controllers build at once instead of following the latched
+    # announcement (following it is tested in test_lifecycle.py).
+    params = {'method': 'nominal', 'mode': 'realtime', 'duration_s': duration_s,
+              'task': 'stabilization', 'control_rate_hz': 50.0, 'disturbance': 'periodic',
+              'protocol': 'scaled'}
     h.start('controller', 'controller_node.py', params)
     for sub in h.node.subscriptions:
         if sub.topic_name in (topics.CMD, topics.MPC_DIAGNOSTICS):

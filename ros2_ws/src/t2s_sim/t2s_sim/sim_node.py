@@ -185,7 +185,8 @@ class SimNode(ManagedNode):
         self.msgs = {'clock': conv.clock_to_msg(0), 'state': conv.state_to_msg(np.zeros(6), 0),
                      'applied': conv.command_to_msg(np.zeros(2), 0),
                      'dist': conv.disturbance_to_msg(0.0, 0.0, 0.0, 0)}
-        self.pub_episode.publish(episode_to_msg(p))
+        self.msg_episode = episode_to_msg(p)
+        self.pub_episode.publish(self.msg_episode)
         self.get_logger().info(
             f'{p["mode"]} episode: seed {p["seed"]}, {p["task"]}, {p["disturbance"]} '
             f'({p["protocol"]}), {self.n_steps} steps, physics {p["physics_rate_hz"]:g} Hz, '
@@ -427,6 +428,9 @@ class SimNode(ManagedNode):
                   **(self._final_figures() if self.done else {})}
         stamp = self.sim.step_index * self.period_ns
         self.pub_status.publish(conv.diagnostics_to_msg('t2s_sim', values, stamp, message=message))
+        # Again with the status: a node that joined late and missed the latched sample (a
+        # restarted controller) still learns the episode; a repeat changes nothing for the others.
+        self.pub_episode.publish(self.msg_episode)
 
     def _finish(self, reason: str) -> None:
         self.done = True
