@@ -11,11 +11,14 @@
 // Not part of the tests: it needs `npm install` here and a Chromium (Debian's `chromium`).
 
 import { createReadStream, existsSync, readFileSync, statSync, writeFileSync } from "node:fs";
+import { open } from "node:fs/promises";
 import { createServer } from "node:http";
 import path from "node:path";
 import { fileURLToPath } from "node:url";
 import { parseArgs } from "node:util";
 
+import { McapIndexedReader } from "@mcap/core";
+import { PNG } from "pngjs";
 import puppeteer from "puppeteer-core";
 
 const HERE = path.dirname(fileURLToPath(import.meta.url));
@@ -30,14 +33,16 @@ const { values: opts } = parseArgs({
     chromium: { type: "string", default: process.env.CHROMIUM ?? "/usr/bin/chromium" },
     width: { type: "string", default: "1600" },
     height: { type: "string", default: "900" },
-    seek: { type: "string", default: "" },
-    "settle-ms": { type: "string", default: "8000" },
+    at: { type: "string", default: "0.6" },
+    full: { type: "boolean", default: false },
+    "settle-ms": { type: "string", default: "2000" },
+    "min-pixels": { type: "string", default: "1000" },
     "timeout-s": { type: "string", default: "240" },
     "keep-open": { type: "boolean", default: false },
   },
 });
 if (!opts.mcap) {
-  console.error("usage: screenshots.mjs --mcap RUN.mcap [--out DIR] [--seek S] [--layout JSON]");
+  console.error("usage: screenshots.mjs --mcap RUN.mcap [--out DIR] [--at FRACTION] [--layout JSON]");
   process.exit(2);
 }
 
@@ -127,13 +132,71 @@ async function panelBox(page, panelId) {
   }, panelId);
 }
 
+/** First and last log time (ns) of an indexed MCAP file, from its statistics record. */
+async function logTimeRange(file) {
+  const handle = await open(file, "r");
+  try {
+    const readable = {
+      size: async () => BigInt((await handle.stat()).size),
+      read: async (offset, size) => {
+        const buffer = new Uint8Array(Number(size));
+        await handle.read(buffer, 0, buffer.length, Number(offset));
+        return buffer;
+      },
+    };
+    const reader = await McapIndexedReader.Initialize({ readable });
+    if (!reader.statistics) { throw new Error(`${file}: no statistics record`); }
+    return [reader.statistics.messageStartTime, reader.statistics.messageEndTime];
+  } finally {
+    await handle.close();
+  }
+}
+
+/** RFC 3339 text of a time in ns since the epoch, as the viewer's `time` URL parameter takes it. */
+function rfc3339(ns) {
+  const seconds = ns / 1_000_000_000n;
+  const nanos = ns % 1_000_000_000n;
+  const date = new Date(Number(seconds) * 1000).toISOString().slice(0, 19);
+  return `${date}.${String(nanos).padStart(9, "0")}Z`;
+}
+
+/** Pixels of a page region drawn in a saturated colour: the data of a panel, not its chrome. */
+async function colourfulPixels(page, clip) {
+  const png = PNG.sync.read(Buffer.from(await page.screenshot({ type: "png", clip })));
+  let count = 0;
+  for (let i = 0; i < png.data.length; i += 4) {
+    const r = png.data[i];
+    const g = png.data[i + 1];
+    const b = png.data[i + 2];
+    if (Math.max(r, g, b) - Math.min(r, g, b) > 80) { count += 1; }
+  }
+  return count;
+}
+
+/** Smallest box holding all the given boxes. */
+function union(boxes) {
+  const x = Math.min(...boxes.map((b) => b.x));
+  const y = Math.min(...boxes.map((b) => b.y));
+  const right = Math.max(...boxes.map((b) => b.x + b.width));
+  const bottom = Math.max(...boxes.map((b) => b.y + b.height));
+  return { x, y, width: right - x, height: bottom - y };
+}
+
 async function main() {
   const layout = JSON.parse(readFileSync(opts.layout, "utf8"));
   const panelIds = Object.keys(layout.configById);
   const server = createServer(serve);
   await new Promise((ok) => server.listen(0, "127.0.0.1", ok));
   const base = `http://127.0.0.1:${server.address().port}`;
-  const query = new URLSearchParams({ ds: "remote-file", "ds.url": `${base}/run.mcap`, layoutId: "t2s" });
+  const [start, end] = await logTimeRange(opts.mcap);
+  const fraction = Number(opts.at);
+  const at = start + BigInt(Math.round(Number(end - start) * fraction));
+  const query = new URLSearchParams({
+    ds: "remote-file",
+    "ds.url": `${base}/run.mcap`,
+    layoutId: "t2s",
+    time: rfc3339(at),
+  });
   const url = `${base}/?${query}`;
   console.log(`viewer: ${url}`);
 
@@ -171,8 +234,45 @@ async function main() {
       }
       await sleep(1000);
     }
-    await sleep(Number(opts["settle-ms"]));
-    writeFileSync(path.join(opts.out, "debug_full.png"), await page.screenshot({ type: "png" }));
+    // A first-run hint of the 3D panel and the data source sidebar cover the panels: close both.
+    for (const button of await page.$$('button[aria-label="Dismiss"]')) { await button.click(); }
+    const sidebarOpen = await page.evaluate(() => document.body.innerText.includes("CURRENT SOURCE"));
+    if (sidebarOpen) { await page.click('[data-sidebar-key="connection"]'); }
+    await page.mouse.move(0, height - 1);
+    // Wait until every panel draws data and keeps drawing the same: the log is loaded. A plot
+    // must hold at least --min-pixels coloured pixels (its lines), the 3D panel a fifth of that.
+    const boxes = Object.fromEntries(
+      await Promise.all(panelIds.map(async (id) => [id, await panelBox(page, id)])),
+    );
+    let previous = {};
+    for (;;) {
+      await sleep(Number(opts["settle-ms"]));
+      const counts = {};
+      for (const id of panelIds) { counts[id] = await colourfulPixels(page, boxes[id]); }
+      const minimum = (id) => Number(opts["min-pixels"]) / (id.startsWith("3D!") ? 5 : 1);
+      const drawn = panelIds.every((id) => counts[id] >= minimum(id));
+      const steady = panelIds.every((id) => Math.abs(counts[id] - (previous[id] ?? -1e9)) <= 0.01 * counts[id]);
+      if (drawn && steady) {
+        console.log(`panels drawn (coloured pixels): ${JSON.stringify(counts)}`);
+        break;
+      }
+      if (Date.now() > deadline) {
+        throw new Error(`panels without data in time (coloured pixels): ${JSON.stringify(counts)}`);
+      }
+      previous = counts;
+    }
+    if (opts.full) {
+      writeFileSync(path.join(opts.out, "layout_full.png"), await page.screenshot({ type: "png" }));
+    }
+    const shots = {
+      "t2s_3d.png": union(panelIds.filter((id) => id.startsWith("3D!")).map((id) => boxes[id])),
+      "t2s_plots.png": union(panelIds.filter((id) => id.startsWith("Plot!")).map((id) => boxes[id])),
+    };
+    for (const [name, clip] of Object.entries(shots)) {
+      const file = path.join(opts.out, name);
+      writeFileSync(file, await page.screenshot({ type: "png", clip }));
+      console.log(`wrote ${file} (${Math.round(clip.width)}x${Math.round(clip.height)})`);
+    }
   } finally {
     if (errors.length > 0) { console.log(`browser errors (${errors.length}):\n${errors.slice(0, 20).join("\n")}`); }
     if (!opts["keep-open"]) {
