@@ -31,18 +31,18 @@ const { values: opts } = parseArgs({
     layout: { type: "string", default: path.join(REPO, "docs", "foxglove", "t2s.json") },
     out: { type: "string", default: path.join(REPO, "docs", "foxglove") },
     chromium: { type: "string", default: process.env.CHROMIUM ?? "/usr/bin/chromium" },
-    width: { type: "string", default: "1600" },
-    height: { type: "string", default: "900" },
-    at: { type: "string", default: "0.6" },
+    width: { type: "string", default: "1800" },
+    height: { type: "string", default: "1000" },
+    "at-3d": { type: "string", default: "0.015" },
+    "at-plots": { type: "string", default: "1.0" },
     full: { type: "boolean", default: false },
     "settle-ms": { type: "string", default: "2000" },
     "min-pixels": { type: "string", default: "1000" },
     "timeout-s": { type: "string", default: "240" },
-    "keep-open": { type: "boolean", default: false },
   },
 });
 if (!opts.mcap) {
-  console.error("usage: screenshots.mjs --mcap RUN.mcap [--out DIR] [--at FRACTION] [--layout JSON]");
+  console.error("usage: screenshots.mjs --mcap RUN.mcap [--out DIR] [--at-3d F] [--at-plots F] [--layout JSON]");
   process.exit(2);
 }
 
@@ -79,6 +79,10 @@ function resolve(urlPath) {
 /** A static file server with single-range support (RFC 9110 `Range: bytes=a-b`). */
 function serve(req, res) {
   const urlPath = new URL(req.url, "http://127.0.0.1").pathname;
+  if (urlPath === "/favicon.ico") {
+    res.writeHead(204).end();
+    return;
+  }
   const file = resolve(urlPath);
   if (!file || !existsSync(file) || !statSync(file).isFile()) {
     res.writeHead(404).end();
@@ -160,9 +164,24 @@ function rfc3339(ns) {
   return `${date}.${String(nanos).padStart(9, "0")}Z`;
 }
 
-/** Pixels of a page region drawn in a saturated colour: the data of a panel, not its chrome. */
-async function colourfulPixels(page, clip) {
-  const png = PNG.sync.read(Buffer.from(await page.screenshot({ type: "png", clip })));
+/** The whole page as a decoded PNG. */
+async function grab(page) {
+  return PNG.sync.read(Buffer.from(await page.screenshot({ type: "png" })));
+}
+
+/** The region `box` (CSS px, device scale 1) of a decoded page image. */
+function crop(png, box) {
+  const x = Math.max(0, Math.round(box.x));
+  const y = Math.max(0, Math.round(box.y));
+  const width = Math.min(png.width - x, Math.round(box.width));
+  const height = Math.min(png.height - y, Math.round(box.height));
+  const out = new PNG({ width, height });
+  PNG.bitblt(png, out, x, y, width, height, 0, 0);
+  return out;
+}
+
+/** Pixels of an image drawn in a saturated colour: the data of a panel, not its chrome. */
+function colourfulPixels(png) {
   let count = 0;
   for (let i = 0; i < png.data.length; i += 4) {
     const r = png.data[i];
@@ -182,6 +201,54 @@ function union(boxes) {
   return { x, y, width: right - x, height: bottom - y };
 }
 
+/**
+ * Opens the viewer on the log at `url`, waits until every panel of the layout draws data and
+ * returns the page image it judged and the panels' boxes (id -> {x, y, width, height}).
+ */
+async function openViewer(page, url, panelIds, height) {
+  await page.goto(url, { waitUntil: "load", timeout: 120_000 });
+  const deadline = Date.now() + Number(opts["timeout-s"]) * 1000;
+  // The app boots and lays out every panel of the layout.
+  for (;;) {
+    const state = await page.evaluate(() => ({ booted: window.t2sBooted === true, error: window.t2sBootError }));
+    if (state.error) { throw new Error(`viewer failed to boot: ${state.error}`); }
+    const boxes = await Promise.all(panelIds.map((id) => panelBox(page, id)));
+    if (state.booted && boxes.every((b) => b && b.width > 0)) { break; }
+    if (Date.now() > deadline) {
+      throw new Error(`panels not laid out in time: ${panelIds.filter((_, i) => !boxes[i]).join(", ")}`);
+    }
+    await sleep(1000);
+  }
+  // A first-run hint of the 3D panel and the data source sidebar cover the panels: close both.
+  for (const button of await page.$$('button[aria-label="Dismiss"]')) { await button.click(); }
+  const sidebarOpen = await page.evaluate(() => document.body.innerText.includes("CURRENT SOURCE"));
+  if (sidebarOpen) { await page.click('[data-sidebar-key="connection"]'); }
+  await page.mouse.move(0, height - 1);
+  // Every panel draws data and keeps drawing the same: the log is loaded. A plot must hold at
+  // least --min-pixels coloured pixels (its lines), the 3D panel a fifth of that.
+  const boxes = Object.fromEntries(
+    await Promise.all(panelIds.map(async (id) => [id, await panelBox(page, id)])),
+  );
+  let previous = {};
+  for (;;) {
+    await sleep(Number(opts["settle-ms"]));
+    const image = await grab(page);
+    const counts = {};
+    for (const id of panelIds) { counts[id] = colourfulPixels(crop(image, boxes[id])); }
+    const minimum = (id) => Number(opts["min-pixels"]) / (id.startsWith("3D!") ? 5 : 1);
+    const drawn = panelIds.every((id) => counts[id] >= minimum(id));
+    const steady = panelIds.every((id) => Math.abs(counts[id] - (previous[id] ?? -1e9)) <= 0.01 * counts[id]);
+    if (drawn && steady) {
+      console.log(`panels drawn (coloured pixels): ${JSON.stringify(counts)}`);
+      return { image, boxes };
+    }
+    if (Date.now() > deadline) {
+      throw new Error(`panels without data in time (coloured pixels): ${JSON.stringify(counts)}`);
+    }
+    previous = counts;
+  }
+}
+
 async function main() {
   const layout = JSON.parse(readFileSync(opts.layout, "utf8"));
   const panelIds = Object.keys(layout.configById);
@@ -189,16 +256,22 @@ async function main() {
   await new Promise((ok) => server.listen(0, "127.0.0.1", ok));
   const base = `http://127.0.0.1:${server.address().port}`;
   const [start, end] = await logTimeRange(opts.mcap);
-  const fraction = Number(opts.at);
-  const at = start + BigInt(Math.round(Number(end - start) * fraction));
-  const query = new URLSearchParams({
-    ds: "remote-file",
-    "ds.url": `${base}/run.mcap`,
-    layoutId: "t2s",
-    time: rfc3339(at),
-  });
-  const url = `${base}/?${query}`;
-  console.log(`viewer: ${url}`);
+  /** The viewer's URL, the playback position at `fraction` of the log. */
+  const viewerUrl = (fraction) => {
+    const at = start + BigInt(Math.round(Number(end - start) * fraction));
+    const query = new URLSearchParams({
+      ds: "remote-file",
+      "ds.url": `${base}/run.mcap`,
+      layoutId: "t2s",
+      time: rfc3339(at),
+    });
+    return `${base}/?${query}`;
+  };
+  // Each picture: file name, playback position (fraction of the log), panels it shows.
+  const shots = [
+    { name: "t2s_3d.png", at: Number(opts["at-3d"]), panels: panelIds.filter((id) => id.startsWith("3D!")) },
+    { name: "t2s_plots.png", at: Number(opts["at-plots"]), panels: panelIds.filter((id) => id.startsWith("Plot!")) },
+  ];
 
   const width = Number(opts.width);
   const height = Number(opts.height);
@@ -218,67 +291,25 @@ async function main() {
   try {
     const page = await browser.newPage();
     page.on("console", (msg) => {
-      if (msg.type() === "error") { errors.push(msg.text()); }
+      if (msg.type() === "error") { errors.push(`${msg.text()} ${msg.location()?.url ?? ""}`); }
     });
     page.on("pageerror", (err) => errors.push(String(err)));
-    await page.goto(url, { waitUntil: "load", timeout: 120_000 });
-    const deadline = Date.now() + Number(opts["timeout-s"]) * 1000;
-    // Wait for the app to boot and lay out every panel of the layout.
-    for (;;) {
-      const state = await page.evaluate(() => ({ booted: window.t2sBooted === true, error: window.t2sBootError }));
-      if (state.error) { throw new Error(`viewer failed to boot: ${state.error}`); }
-      const boxes = await Promise.all(panelIds.map((id) => panelBox(page, id)));
-      if (state.booted && boxes.every((b) => b && b.width > 0)) { break; }
-      if (Date.now() > deadline) {
-        throw new Error(`panels not laid out in time: ${panelIds.filter((_, i) => !boxes[i]).join(", ")}`);
+    for (const shot of shots) {
+      const url = viewerUrl(shot.at);
+      console.log(`viewer: ${url}`);
+      const { image, boxes } = await openViewer(page, url, panelIds, height);
+      if (opts.full) {
+        writeFileSync(path.join(opts.out, shot.name.replace(".png", "_full.png")), PNG.sync.write(image));
       }
-      await sleep(1000);
-    }
-    // A first-run hint of the 3D panel and the data source sidebar cover the panels: close both.
-    for (const button of await page.$$('button[aria-label="Dismiss"]')) { await button.click(); }
-    const sidebarOpen = await page.evaluate(() => document.body.innerText.includes("CURRENT SOURCE"));
-    if (sidebarOpen) { await page.click('[data-sidebar-key="connection"]'); }
-    await page.mouse.move(0, height - 1);
-    // Wait until every panel draws data and keeps drawing the same: the log is loaded. A plot
-    // must hold at least --min-pixels coloured pixels (its lines), the 3D panel a fifth of that.
-    const boxes = Object.fromEntries(
-      await Promise.all(panelIds.map(async (id) => [id, await panelBox(page, id)])),
-    );
-    let previous = {};
-    for (;;) {
-      await sleep(Number(opts["settle-ms"]));
-      const counts = {};
-      for (const id of panelIds) { counts[id] = await colourfulPixels(page, boxes[id]); }
-      const minimum = (id) => Number(opts["min-pixels"]) / (id.startsWith("3D!") ? 5 : 1);
-      const drawn = panelIds.every((id) => counts[id] >= minimum(id));
-      const steady = panelIds.every((id) => Math.abs(counts[id] - (previous[id] ?? -1e9)) <= 0.01 * counts[id]);
-      if (drawn && steady) {
-        console.log(`panels drawn (coloured pixels): ${JSON.stringify(counts)}`);
-        break;
-      }
-      if (Date.now() > deadline) {
-        throw new Error(`panels without data in time (coloured pixels): ${JSON.stringify(counts)}`);
-      }
-      previous = counts;
-    }
-    if (opts.full) {
-      writeFileSync(path.join(opts.out, "layout_full.png"), await page.screenshot({ type: "png" }));
-    }
-    const shots = {
-      "t2s_3d.png": union(panelIds.filter((id) => id.startsWith("3D!")).map((id) => boxes[id])),
-      "t2s_plots.png": union(panelIds.filter((id) => id.startsWith("Plot!")).map((id) => boxes[id])),
-    };
-    for (const [name, clip] of Object.entries(shots)) {
-      const file = path.join(opts.out, name);
-      writeFileSync(file, await page.screenshot({ type: "png", clip }));
-      console.log(`wrote ${file} (${Math.round(clip.width)}x${Math.round(clip.height)})`);
+      const clip = union(shot.panels.map((id) => boxes[id]));
+      const file = path.join(opts.out, shot.name);
+      writeFileSync(file, PNG.sync.write(crop(image, clip)));
+      console.log(`wrote ${file} (${Math.round(clip.width)}x${Math.round(clip.height)}, ${statSync(file).size} bytes)`);
     }
   } finally {
     if (errors.length > 0) { console.log(`browser errors (${errors.length}):\n${errors.slice(0, 20).join("\n")}`); }
-    if (!opts["keep-open"]) {
-      await browser.close();
-      server.close();
-    }
+    await browser.close();
+    server.close();
   }
 }
 
