@@ -109,7 +109,8 @@ def test_plot_paths_name_real_fields():
             value = series['value']
             topic = value.split('.', 1)[0]
             assert topic in TOPIC_TYPES, f'{panel}: {topic} is not a stack topic'
-            assert series['timestampMethod'] == 'headerStamp'  # sim time, live and from a log
+            # the viewer's clock (sim time in lockstep, wall time in realtime), live and from a log
+            assert series['timestampMethod'] == 'receiveTime'
             final = walk(TOPIC_TYPES[topic], value[len(topic):])
             assert final in PRIMITIVE_TYPES, f'{value} ends on {final}, not a value'
             plotted.add(topic)

@@ -28,6 +28,7 @@ const MODULES = path.join(HERE, "node_modules");
 const { values: opts } = parseArgs({
   options: {
     mcap: { type: "string" },
+    ws: { type: "string" },
     layout: { type: "string", default: path.join(REPO, "docs", "foxglove", "t2s.json") },
     out: { type: "string", default: path.join(REPO, "docs", "foxglove") },
     chromium: { type: "string", default: process.env.CHROMIUM ?? "/usr/bin/chromium" },
@@ -41,8 +42,9 @@ const { values: opts } = parseArgs({
     "timeout-s": { type: "string", default: "240" },
   },
 });
-if (!opts.mcap) {
-  console.error("usage: screenshots.mjs --mcap RUN.mcap [--out DIR] [--at-3d F] [--at-plots F] [--layout JSON]");
+if (!opts.mcap === !opts.ws) {
+  console.error("usage: screenshots.mjs (--mcap RUN.mcap | --ws ws://127.0.0.1:PORT) [--out DIR]"
+    + " [--at-3d F] [--at-plots F] [--layout JSON]");
   process.exit(2);
 }
 
@@ -202,10 +204,10 @@ function union(boxes) {
 }
 
 /**
- * Opens the viewer on the log at `url`, waits until every panel of the layout draws data and
- * returns the page image it judged and the panels' boxes (id -> {x, y, width, height}).
+ * Opens the viewer at `url`, waits until every panel of the layout draws data (and, from a log,
+ * stops changing) and returns the page image it judged and the panels' boxes (id -> box).
  */
-async function openViewer(page, url, panelIds, height) {
+async function openViewer(page, url, panelIds, height, live) {
   await page.goto(url, { waitUntil: "load", timeout: 120_000 });
   const deadline = Date.now() + Number(opts["timeout-s"]) * 1000;
   // The app boots and lays out every panel of the layout.
@@ -237,13 +239,15 @@ async function openViewer(page, url, panelIds, height) {
     for (const id of panelIds) { counts[id] = colourfulPixels(crop(image, boxes[id])); }
     const minimum = (id) => Number(opts["min-pixels"]) / (id.startsWith("3D!") ? 5 : 1);
     const drawn = panelIds.every((id) => counts[id] >= minimum(id));
-    const steady = panelIds.every((id) => Math.abs(counts[id] - (previous[id] ?? -1e9)) <= 0.01 * counts[id]);
+    const steady = live || panelIds.every((id) => Math.abs(counts[id] - (previous[id] ?? -1e9)) <= 0.01 * counts[id]);
     if (drawn && steady) {
       console.log(`panels drawn (coloured pixels): ${JSON.stringify(counts)}`);
       return { image, boxes };
     }
     if (Date.now() > deadline) {
-      throw new Error(`panels without data in time (coloured pixels): ${JSON.stringify(counts)}`);
+      const file = path.join(opts.out, "failure.png");
+      writeFileSync(file, PNG.sync.write(image));
+      throw new Error(`panels without data in time (coloured pixels): ${JSON.stringify(counts)}; see ${file}`);
     }
     previous = counts;
   }
@@ -255,23 +259,32 @@ async function main() {
   const server = createServer(serve);
   await new Promise((ok) => server.listen(0, "127.0.0.1", ok));
   const base = `http://127.0.0.1:${server.address().port}`;
-  const [start, end] = await logTimeRange(opts.mcap);
-  /** The viewer's URL, the playback position at `fraction` of the log. */
-  const viewerUrl = (fraction) => {
-    const at = start + BigInt(Math.round(Number(end - start) * fraction));
-    const query = new URLSearchParams({
-      ds: "remote-file",
-      "ds.url": `${base}/run.mcap`,
-      layoutId: "t2s",
-      time: rfc3339(at),
-    });
-    return `${base}/?${query}`;
-  };
-  // Each picture: file name, playback position (fraction of the log), panels it shows.
-  const shots = [
-    { name: "t2s_3d.png", at: Number(opts["at-3d"]), panels: panelIds.filter((id) => id.startsWith("3D!")) },
-    { name: "t2s_plots.png", at: Number(opts["at-plots"]), panels: panelIds.filter((id) => id.startsWith("Plot!")) },
-  ];
+  let viewerUrl;
+  let shots;
+  if (opts.ws) {
+    // Live: the bridge of a running stack; one picture of the whole layout.
+    const query = new URLSearchParams({ ds: "foxglove-websocket", "ds.url": opts.ws, layoutId: "t2s" });
+    viewerUrl = () => `${base}/?${query}`;
+    shots = [{ name: "t2s_live.png", at: 0, panels: panelIds }];
+  } else {
+    const [start, end] = await logTimeRange(opts.mcap);
+    /** The viewer's URL, the playback position at `fraction` of the log. */
+    viewerUrl = (fraction) => {
+      const at = start + BigInt(Math.round(Number(end - start) * fraction));
+      const query = new URLSearchParams({
+        ds: "remote-file",
+        "ds.url": `${base}/run.mcap`,
+        layoutId: "t2s",
+        time: rfc3339(at),
+      });
+      return `${base}/?${query}`;
+    };
+    // Each picture: file name, playback position (fraction of the log), panels it shows.
+    shots = [
+      { name: "t2s_3d.png", at: Number(opts["at-3d"]), panels: panelIds.filter((id) => id.startsWith("3D!")) },
+      { name: "t2s_plots.png", at: Number(opts["at-plots"]), panels: panelIds.filter((id) => id.startsWith("Plot!")) },
+    ];
+  }
 
   const width = Number(opts.width);
   const height = Number(opts.height);
@@ -297,7 +310,7 @@ async function main() {
     for (const shot of shots) {
       const url = viewerUrl(shot.at);
       console.log(`viewer: ${url}`);
-      const { image, boxes } = await openViewer(page, url, panelIds, height);
+      const { image, boxes } = await openViewer(page, url, panelIds, height, Boolean(opts.ws));
       if (opts.full) {
         writeFileSync(path.join(opts.out, shot.name.replace(".png", "_full.png")), PNG.sync.write(image));
       }

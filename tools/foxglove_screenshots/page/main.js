@@ -44,7 +44,41 @@
     async importLayouts() {}
   }
 
+  /**
+   * This web build offers only the subprotocol `foxglove.websocket.v1`; a foxglove-sdk server
+   * (the live bridge) accepts only `foxglove.sdk.v1`, the same messages under a new name, which
+   * current Foxglove and Lichtblick releases offer as well. The app's WebSocket runs in a worker:
+   * offer both names there and report the connection under the name the app's client expects.
+   */
+  function offerSdkSubprotocol() {
+    const V1 = "foxglove.websocket.v1";
+    const SDK = "foxglove.sdk.v1";
+    const NativeWorker = self.Worker;
+    self.Worker = class extends NativeWorker {
+      postMessage(message, ...rest) {
+        const protocols = message?.type === "open" ? message.data?.protocols : undefined;
+        if (Array.isArray(protocols) && protocols.includes(V1) && !protocols.includes(SDK)) {
+          message = { ...message, data: { ...message.data, protocols: [...protocols, SDK] } };
+        }
+        return super.postMessage(message, ...rest);
+      }
+      get onmessage() { return super.onmessage; }
+      set onmessage(handler) {
+        super.onmessage = typeof handler !== "function" ? handler : (event) => {
+          if (event.data?.type === "open" && event.data.protocol === SDK) {
+            handler({ data: { ...event.data, protocol: V1 } });
+          } else {
+            handler(event);
+          }
+        };
+      }
+    };
+  }
+
   async function boot() {
+    if (new URLSearchParams(window.location.search).get("ds") === "foxglove-websocket") {
+      offerSdkSubprotocol();
+    }
     const response = await fetch("/layout.json");
     if (!response.ok) { throw new Error(`layout: HTTP ${response.status}`); }
     const data = await response.json();
