@@ -3,14 +3,17 @@
 // Foxglove Studio web app (@foxglove/studio-base from npm) under headless Chromium.
 //
 //   node tools/foxglove_screenshots/screenshots.mjs --mcap runs/shots/run.mcap
+//   node tools/foxglove_screenshots/screenshots.mjs --ws ws://127.0.0.1:8765 --out /tmp
 //
 // It serves the app, the layout (docs/foxglove/t2s.json) and the log on 127.0.0.1 (with HTTP
-// range requests, which the app's remote-file source needs), opens
-// `?ds=remote-file&ds.url=<log>&layoutId=t2s`, waits for the panels to draw the log, seeks to
-// `--seek` seconds into the log and writes two PNGs: the 3D panel and the plots.
-// Not part of the tests: it needs `npm install` here and a Chromium (Debian's `chromium`).
+// range requests, which the app's remote-file source needs) and opens
+// `?ds=remote-file&ds.url=<log>&layoutId=t2s&time=<t>`; once every panel draws the log it crops
+// two PNGs from the page: the 3D panel at --at-3d and the plots at --at-plots (fractions of the
+// log). With --ws it joins a live bridge instead and writes the whole layout (t2s_live.png).
+// --full also writes the whole page of each picture; a timeout writes failure.png.
+// Not part of the tests: it needs `npm ci` here and a Chromium (Debian's `chromium`).
 
-import { createReadStream, existsSync, readFileSync, statSync, writeFileSync } from "node:fs";
+import { readFileSync, statSync, writeFileSync } from "node:fs";
 import { open } from "node:fs/promises";
 import { createServer } from "node:http";
 import path from "node:path";
@@ -20,6 +23,7 @@ import { parseArgs } from "node:util";
 import { McapIndexedReader } from "@mcap/core";
 import { PNG } from "pngjs";
 import puppeteer from "puppeteer-core";
+import send from "send";
 
 const HERE = path.dirname(fileURLToPath(import.meta.url));
 const REPO = path.resolve(HERE, "..", "..");
@@ -48,16 +52,6 @@ if (!opts.mcap === !opts.ws) {
   process.exit(2);
 }
 
-const TYPES = {
-  ".html": "text/html; charset=utf-8",
-  ".js": "text/javascript; charset=utf-8",
-  ".json": "application/json",
-  ".wasm": "application/wasm",
-  ".png": "image/png",
-  ".ttf": "font/ttf",
-  ".mcap": "application/octet-stream",
-};
-
 /** URL path -> file on disk, or undefined. Only these files are served. */
 function resolve(urlPath) {
   const routes = [
@@ -68,7 +62,7 @@ function resolve(urlPath) {
   ];
   if (urlPath === "/" || urlPath === "/index.html") { return path.join(HERE, "page", "index.html"); }
   if (urlPath === "/layout.json") { return path.resolve(opts.layout); }
-  if (urlPath === "/run.mcap") { return path.resolve(opts.mcap); }
+  if (urlPath === "/run.mcap" && opts.mcap) { return path.resolve(opts.mcap); }
   for (const [prefix, dir] of routes) {
     if (urlPath.startsWith(prefix)) {
       const file = path.resolve(dir, "." + decodeURIComponent(urlPath.slice(prefix.length - 1)));
@@ -78,7 +72,7 @@ function resolve(urlPath) {
   return undefined;
 }
 
-/** A static file server with single-range support (RFC 9110 `Range: bytes=a-b`). */
+/** The static files of `resolve`, with range requests (`send` answers them). */
 function serve(req, res) {
   const urlPath = new URL(req.url, "http://127.0.0.1").pathname;
   if (urlPath === "/favicon.ico") {
@@ -86,41 +80,11 @@ function serve(req, res) {
     return;
   }
   const file = resolve(urlPath);
-  if (!file || !existsSync(file) || !statSync(file).isFile()) {
+  if (!file) {
     res.writeHead(404).end();
     return;
   }
-  const size = statSync(file).size;
-  const headers = {
-    "Content-Type": TYPES[path.extname(file)] ?? "application/octet-stream",
-    "Accept-Ranges": "bytes",
-    "Cache-Control": "no-store",
-  };
-  const range = /^bytes=(\d*)-(\d*)$/.exec(req.headers.range ?? "");
-  let start = 0;
-  let end = size - 1;
-  let status = 200;
-  if (range) {
-    if (range[1] === "") {
-      start = Math.max(0, size - Number(range[2]));
-    } else {
-      start = Number(range[1]);
-      end = range[2] === "" ? size - 1 : Math.min(Number(range[2]), size - 1);
-    }
-    if (start > end || start >= size) {
-      res.writeHead(416, { "Content-Range": `bytes */${size}` }).end();
-      return;
-    }
-    status = 206;
-    headers["Content-Range"] = `bytes ${start}-${end}/${size}`;
-  }
-  headers["Content-Length"] = String(end - start + 1);
-  res.writeHead(status, headers);
-  if (req.method === "HEAD") {
-    res.end();
-    return;
-  }
-  createReadStream(file, { start, end }).pipe(res);
+  send(req, file, { cacheControl: false, etag: false }).pipe(res);
 }
 
 function sleep(ms) {
