@@ -140,6 +140,11 @@ BAD_VALUES = {
 }
 #: Parameters whose check accepts every number (listed with None above): documented, not forgotten.
 UNCHECKED = {'slope', 'lock_memory', 'gc_freeze', 'autostart', 'publish_paths'}
+# the simulator's plant parameters: the quad3d effect switches are booleans
+UNCHECKED |= {'rotor_drag', 'motor_lag', 'motor_gain_error', 'thrust_noise', 'measurement_noise'}
+BAD_VALUES['sim_node'].update({
+    'plant': 'hexacopter', 'measurement_delay_steps': -1, 'rotor_drag': None, 'motor_lag': None,
+    'motor_gain_error': None, 'thrust_noise': None, 'measurement_noise': None})
 
 
 @pytest.mark.parametrize('node', list(NODES))

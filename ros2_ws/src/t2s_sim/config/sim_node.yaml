@@ -2,19 +2,21 @@
 # Generated from PARAMS in t2s_sim/sim_node.py by scripts/update_node_configs.py.
 sim_node:
   ros__parameters:
+    # the vehicle: planar, quad3d
+    plant: 'planar'
     # lockstep (simulator is the clock) or realtime (wall-clock paced)
     mode: 'lockstep'
     # episode length in seconds of sim time
     duration_s: 20.0
-    # PyBullet step rate (an integer multiple of the control rate)
-    physics_rate_hz: 250.0
+    # PyBullet step rate (an integer multiple of the control rate); NaN = the plant's (planar 250, quad3d 500)
+    physics_rate_hz: .nan
     # rate of states and commands
     control_rate_hz: 50.0
-    # episode seed: initial state and disturbance noise
+    # episode seed: initial state, disturbance and every effect's noise
     seed: 42
-    # reference the controller tracks: stabilization, circle, figure8
+    # reference the controller tracks, per plant: planar: stabilization, circle, figure8; quad3d: hover, circle, figure8
     task: 'stabilization'
-    # disturbance kind: none, linear, periodic, polynomial, linear_step, payload
+    # disturbance kind (quad3d: the wind scenario), per plant: planar: none, linear, periodic, polynomial, linear_step, payload; quad3d: none, mwi, tii, combined
     disturbance: 'periodic'
     # disturbance magnitudes: scaled (x100, default) or paper
     protocol: 'scaled'
@@ -46,10 +48,22 @@ sim_node:
     rephase_after_s: 0.005
     # realtime: when the simulator itself was stalled (its tick more than 2 ms late) and the command is missing, wait this long (wall s) for it before stepping without it: the controller lost its window in the same stall; 0 = step at once
     stall_grace_s: 0.005
-    # lower bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)
-    thrust_min_n: 0.0563
-    # upper bound of each side's thrust (N), the plant's actuator limits (commands are clipped to them)
-    thrust_max_n: 0.2967
+    # lower bound of each rotor's thrust (N), the plant's actuator limit (commands are clipped to it); NaN = the plant's (planar 0.0563, quad3d 0.0281)
+    thrust_min_n: .nan
+    # upper bound of each rotor's thrust (N), the plant's actuator limit; NaN = the plant's (planar 0.2967, quad3d 0.1488)
+    thrust_max_n: .nan
+    # quad3d: drag of each rotor in the local relative airflow
+    rotor_drag: true
+    # quad3d: first-order motor response (25 ms)
+    motor_lag: true
+    # quad3d: per-rotor thrust gain error, drawn per episode
+    motor_gain_error: true
+    # quad3d: correlated thrust noise
+    thrust_noise: true
+    # quad3d: control steps by which /t2s/state lags the true state (0 = none; planar: always 0)
+    measurement_delay_steps: 1
+    # quad3d: correlated noise on the measured state
+    measurement_noise: true
     # CPUs this process may run on, as a taskset bit mask (1 = CPU 0, 2 = CPU 1, 3 = both); 0 = any
     cpu_mask: 0
     # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)

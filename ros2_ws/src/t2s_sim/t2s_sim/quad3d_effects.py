@@ -57,10 +57,10 @@ from typing import Any
 import numpy as np
 
 from t2s_common.plants import rotations
-from t2s_common.plants.quad3d import POS, QUAT, RATE, VEL
+from t2s_common.plants.quad3d import DISTURBANCES, POS, QUAT, RATE, VEL
 
-#: Names of the wind scenarios.
-WIND_SCENARIOS: tuple[str, ...] = ('none', 'mwi', 'tii', 'combined')
+#: Names of the wind scenarios (the plant's ``disturbances``).
+WIND_SCENARIOS: tuple[str, ...] = DISTURBANCES
 
 _MEAN_START = (0.75, 0.2, 0.1)
 _MEAN_END_MWI = (1.5, 0.4, 0.2)

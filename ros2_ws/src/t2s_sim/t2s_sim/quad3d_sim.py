@@ -43,6 +43,7 @@ from t2s_sim.quad3d_effects import (
     Quad3dEffectsConfig,
     RotorDrag,
     Sensor,
+    make_effects_config,
     rotor_speeds_radps,
     rotor_wind_scales,
 )
@@ -78,6 +79,19 @@ class Quad3dStepResult:
     """Time at the start of the step, s."""
     step: int
     """Index k of the step (t_s = k / control_rate_hz)."""
+
+    # --- the simulator protocol (t2s_sim.protocol) -------------------------------------------
+    @property
+    def measured(self) -> np.ndarray:
+        """:attr:`measured_state`, (13,)."""
+        return self.measured_state
+
+    @property
+    def disturbance(self) -> np.ndarray:
+        """``[wind force (3, world, N), wind torque (3, body, N m)]``, the wrench topic's vector
+        and the oracle's stage parameters ``p``, shape (6,).
+        """
+        return np.concatenate([self.wind_force_n, self.wind_torque_nm])
 
 
 class Quad3dSimulator:
@@ -311,6 +325,47 @@ class Quad3dSimulator:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    # --- the simulator protocol (t2s_sim.protocol) -------------------------------------------
+    #: Physics rate of the protocol (the node's ``physics_rate_hz`` NaN).
+    DEFAULT_PHYSICS_RATE_HZ = QUAD3D_SIM_CONFIG.physics_rate_hz
+
+    @classmethod
+    def from_node_params(cls, p: dict, config: SimConfig, rng: np.random.Generator) -> Quad3dSimulator:
+        """The 3D simulator of the node parameters ``p``: ``thrust_min_n``, ``thrust_max_n`` (N,
+        resolved), ``disturbance`` (the wind scenario) and the switches ``rotor_drag``,
+        ``motor_lag``, ``motor_gain_error``, ``thrust_noise``, ``measurement_delay_steps``,
+        ``measurement_noise`` (:func:`t2s_sim.quad3d_effects.make_effects_config`); every effect
+        is seeded from ``rng``.
+        """
+        params = Quad3dParams(thrust_min_n=float(p['thrust_min_n']),
+                              thrust_max_n=float(p['thrust_max_n']))
+        effects = make_effects_config(
+            p['disturbance'], rotor_drag=p['rotor_drag'], motor_lag=p['motor_lag'],
+            motor_gain_error=p['motor_gain_error'], thrust_noise=p['thrust_noise'],
+            measurement_delay_steps=int(p['measurement_delay_steps']),
+            measurement_noise=p['measurement_noise'])
+        return cls(config, params, effects, rng)
+
+    @property
+    def u_min(self) -> np.ndarray:
+        """Lower thrust bound per rotor, (4,)."""
+        return self._params.u_min
+
+    @property
+    def u_max(self) -> np.ndarray:
+        """Upper thrust bound per rotor, (4,)."""
+        return self._params.u_max
+
+    @property
+    def u_hover(self) -> np.ndarray:
+        """Hover thrust m g / 4 per rotor, (4,)."""
+        return self._params.u_hover
+
+    @property
+    def measurement_delay_steps(self) -> int:
+        """Age of the measured state in control steps (the sensor's delay)."""
+        return self._effects.sensor.delay_steps
 
     def _read(self) -> tuple[np.ndarray, tuple[float, ...], np.ndarray, np.ndarray]:
         """Base position (world), orientation [x, y, z, w], linear and angular velocity (world)."""

@@ -1,5 +1,22 @@
 """Simulator node: publishes the quadrotor state and /clock, applies thrust commands.
 
+The vehicle is the parameter ``plant`` (``planar``, the default, or ``quad3d``): the node asks the
+plant (:func:`t2s_common.plants.get_plant`) for its simulator (:mod:`t2s_sim.protocol`), its tasks,
+disturbances, messages and command names. Per step it publishes ``/clock``, the state the sensor
+gives on ``/t2s/state`` (quad3d: one control step old and noisy, as the protocol's sensor
+reports it; planar: the true state), the true state on ``/t2s/sim/ground_truth``, the command as
+applied, and the true disturbance on the plant's topic (planar: a_w on ``/t2s/disturbance``;
+quad3d: the wind force and torque on ``/t2s/disturbance_wrench``). The episode (including
+``plant`` and ``measurement_delay_steps``) is announced on ``/t2s/episode``. quad3d's effects are
+switched by ``rotor_drag``, ``motor_lag``, ``motor_gain_error``, ``thrust_noise``,
+``measurement_delay_steps`` and ``measurement_noise``, its wind scenario is ``disturbance``; every
+random stream of an episode comes from ``seed``.
+
+Deadline rule (both plants, both modes): a step is taken with the command that answered its state
+by the step's deadline (realtime: its tick; lockstep: ``command_timeout_s``). A step taken without
+its command counts as a deadline miss (``deadline_misses``); a command that arrives after its step
+was taken is not applied (counted as ``late_discarded``), the one held stays.
+
 Modes (parameter ``mode``):
 
 * ``lockstep`` - the simulator is the clock. It publishes state k and waits for the command whose
@@ -13,6 +30,7 @@ Modes (parameter ``mode``):
   held (zero-order hold; an older one than that held is ignored). A command for state k that has not
   arrived when step k is taken counts as late; after ``hold_steps`` steps without any new command the
   failsafe command is applied (logged, status published) until commands come again (logged).
+  A command for a step already taken is discarded (the deadline rule above).
   A state published with more than ``rephase_after_s`` of its period lost (the process did not
   run on time: a stall of the machine) restarts the period from its publication (counted as
   ``rephased``; the timer's stale wake-up on the old phase is skipped, ``early_ticks``): the
@@ -38,7 +56,6 @@ import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -46,26 +63,19 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from t2s_common.core import topics
-from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS, Disturbance, make_disturbance_config
-from t2s_common.core.reference import TASKS
+from t2s_common.core.disturbance import PROTOCOLS
+from t2s_common.plants import PLANTS, get_plant
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import gc_control
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.managed import AUTOSTART, ManagedNode, episode_to_msg
 from t2s_common.ros.node_main import run_node
-from t2s_common.ros.params import (
-    ParamSpec,
-    nan_or,
-    non_negative,
-    one_of,
-    plant_params,
-    positive,
-    thrust_bound_specs,
-)
+from t2s_common.ros.params import ParameterError, ParamSpec, nan_or, non_negative, one_of, positive
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_common.ros.trace import EventTrace
-from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
+from t2s_sim.protocol import simulator_class
+from t2s_sim.simulator import SimConfig
 from t2s_sim.tick_clock import Tick, TickClock
 
 NAN = float('nan')
@@ -73,18 +83,30 @@ NAN = float('nan')
 #: (the issue's period-jitter bound).
 STALL_S = 0.002
 
+_PLANTS = {name: get_plant(name) for name in PLANTS}
+#: Every plant's tasks and disturbances (a value is checked against the chosen plant's at configure).
+_TASKS = tuple(dict.fromkeys(t for pl in _PLANTS.values() for t in pl.tasks))
+_DISTURBANCES = tuple(dict.fromkeys(d for pl in _PLANTS.values() for d in pl.disturbances))
+
+
+def _choices(kind: str) -> str:
+    return '; '.join(f'{name}: {", ".join(getattr(pl, kind))}' for name, pl in _PLANTS.items())
+
+
 PARAMS = (
+    ParamSpec('plant', 'planar', 'the vehicle: ' + ', '.join(PLANTS), one_of(*PLANTS)),
     ParamSpec('mode', 'lockstep', 'lockstep (simulator is the clock) or realtime (wall-clock paced)',
               one_of('lockstep', 'realtime')),
     ParamSpec('duration_s', 20.0, 'episode length in seconds of sim time', positive),
-    ParamSpec('physics_rate_hz', 250.0, 'PyBullet step rate (an integer multiple of the control rate)',
-              positive),
+    ParamSpec('physics_rate_hz', NAN, 'PyBullet step rate (an integer multiple of the control '
+              'rate); NaN = the plant\'s (planar 250, quad3d 500)', nan_or(positive)),
     ParamSpec('control_rate_hz', 50.0, 'rate of states and commands', positive),
-    ParamSpec('seed', 42, 'episode seed: initial state and disturbance noise', non_negative),
-    ParamSpec('task', 'stabilization', 'reference the controller tracks: ' + ', '.join(TASKS),
-              one_of(*TASKS)),
-    ParamSpec('disturbance', 'periodic', 'disturbance kind: ' + ', '.join(DISTURBANCE_KINDS),
-              one_of(*DISTURBANCE_KINDS)),
+    ParamSpec('seed', 42, 'episode seed: initial state, disturbance and every effect\'s noise',
+              non_negative),
+    ParamSpec('task', 'stabilization', 'reference the controller tracks, per plant: '
+              + _choices('tasks'), one_of(*_TASKS)),
+    ParamSpec('disturbance', 'periodic', 'disturbance kind (quad3d: the wind scenario), per plant: '
+              + _choices('disturbances'), one_of(*_DISTURBANCES)),
     ParamSpec('protocol', 'scaled', 'disturbance magnitudes: scaled (x100, default) or paper',
               one_of(*PROTOCOLS)),
     ParamSpec('amplitude', NAN, 'disturbance amplitude A (m/s^2); NaN = protocol default',
@@ -114,10 +136,51 @@ PARAMS = (
               'more than 2 ms late) and the command is missing, wait this long (wall s) for it '
               'before stepping without it: the controller lost its window in the same stall; '
               '0 = step at once', non_negative),
-    *thrust_bound_specs('the plant\'s actuator limits (commands are clipped to them)'),
+    ParamSpec('thrust_min_n', NAN, 'lower bound of each rotor\'s thrust (N), the plant\'s actuator '
+              'limit (commands are clipped to it); NaN = the plant\'s (planar 0.0563, quad3d 0.0281)',
+              nan_or(non_negative)),
+    ParamSpec('thrust_max_n', NAN, 'upper bound of each rotor\'s thrust (N), the plant\'s actuator '
+              'limit; NaN = the plant\'s (planar 0.2967, quad3d 0.1488)', nan_or(positive)),
+    # quad3d: the protocol's effects (t2s_sim.quad3d_effects.make_effects_config)
+    ParamSpec('rotor_drag', True, 'quad3d: drag of each rotor in the local relative airflow', None),
+    ParamSpec('motor_lag', True, 'quad3d: first-order motor response (25 ms)', None),
+    ParamSpec('motor_gain_error', True, 'quad3d: per-rotor thrust gain error, drawn per episode',
+              None),
+    ParamSpec('thrust_noise', True, 'quad3d: correlated thrust noise', None),
+    ParamSpec('measurement_delay_steps', 1, 'quad3d: control steps by which /t2s/state lags the '
+              'true state (0 = none; planar: always 0)', non_negative),
+    ParamSpec('measurement_noise', True, 'quad3d: correlated noise on the measured state', None),
     *SCHEDULING_PARAMS,
     AUTOSTART,
 )
+
+
+#: Length of the disturbance vector each disturbance topic carries.
+_DISTURBANCE_SIZE = {topics.DISTURBANCE: 3, topics.DISTURBANCE_WRENCH: 6}
+
+
+def resolve_params(p: dict, plant) -> dict:
+    """The node parameters ``p`` with the plant's defaults filled in (``physics_rate_hz``,
+    ``thrust_min_n``, ``thrust_max_n`` NaN) and checked against the plant: its tasks, its
+    disturbances, consistent thrust bounds. Raises :class:`ParameterError` naming the parameter.
+    """
+    if p['task'] not in plant.tasks:
+        raise ParameterError(f"parameter 'task' = {p['task']!r} is not a task of plant "
+                             f"{plant.name!r}: {', '.join(plant.tasks)}")
+    if p['disturbance'] not in plant.disturbances:
+        raise ParameterError(f"parameter 'disturbance' = {p['disturbance']!r} is not a disturbance "
+                             f"of plant {plant.name!r}: {', '.join(plant.disturbances)}")
+    out = dict(p)
+    if np.isnan(p['physics_rate_hz']):
+        out['physics_rate_hz'] = float(simulator_class(plant).DEFAULT_PHYSICS_RATE_HZ)
+    for name, nominal in (('thrust_min_n', plant.u_min), ('thrust_max_n', plant.u_max)):
+        if np.isnan(p[name]):
+            out[name] = float(nominal[0])
+    lo, hi = out['thrust_min_n'], out['thrust_max_n']
+    if not 0.0 <= lo < hi:
+        raise ParameterError(f"parameter 'thrust_min_n' = {lo!r} must be below parameter "
+                             f"'thrust_max_n' = {hi!r}")
+    return out
 
 
 class SimNode(ManagedNode):
@@ -136,22 +199,21 @@ class SimNode(ManagedNode):
         self.timers_: list = []
 
     def configure(self, p: dict) -> None:
-        self.plant = plant_params(p)
-        overrides = {k: (None if np.isnan(p[k]) else p[k])
-                     for k in ('amplitude', 'period_s', 'slope', 'noise_std')}
-        dist_cfg = make_disturbance_config(p['disturbance'], p['protocol'], **overrides)
+        self.plant = get_plant(p['plant'])
+        sim_p = resolve_params(p, self.plant)
+        sim_cls = simulator_class(self.plant)
         self.rng = np.random.default_rng(int(p['seed']))
-        x0 = sample_initial_state(self.rng)
-        self.sim_cfg = SimConfig(physics_rate_hz=p['physics_rate_hz'],
+        x0 = self.plant.sample_initial_state(self.rng, p['task'])
+        self.sim_cfg = SimConfig(physics_rate_hz=sim_p['physics_rate_hz'],
                                  control_rate_hz=p['control_rate_hz'], duration_s=p['duration_s'])
-        self.sim = Simulator(self.sim_cfg, self.plant, Disturbance(dist_cfg, self.rng))
+        self.sim = sim_cls.from_node_params(sim_p, self.sim_cfg, self.rng)
         self.sim.reset(x0)
         self.period_ns = int(round(1e9 / p['control_rate_hz']))
         self.n_steps = int(round(p['duration_s'] * p['control_rate_hz']))
-        self.failsafe_u = np.clip(np.full(2, self.plant.hover_thrust_n), self.plant.u_min,
-                                  self.plant.u_max)
+        self.failsafe_u = np.clip(self.sim.u_hover, self.sim.u_min, self.sim.u_max)
         self.last_u = self.failsafe_u.copy()
-        self.counts = {'clipped': 0, 'rejected': 0, 'timeouts': 0, 'late': 0, 'failsafe': 0}
+        self.counts = {'clipped': 0, 'rejected': 0, 'timeouts': 0, 'late': 0, 'failsafe': 0,
+                       'deadline_misses': 0, 'late_discarded': 0}
         if p['mode'] == 'realtime':
             self.counts.update(late_while_stalled=0, rephased=0, early_ticks=0, stall_waits=0)
         self.tick_timer = None
@@ -177,19 +239,27 @@ class SimNode(ManagedNode):
 
         self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, STREAM)
         self.pub_state = self.create_publisher(Odometry, topics.STATE, STREAM)
-        self.pub_dist = self.create_publisher(Vector3Stamped, topics.DISTURBANCE, STREAM)
+        self.pub_truth = self.create_publisher(Odometry, topics.GROUND_TRUTH, STREAM)
+        dist_topic = self.plant.disturbance_topic
+        self.pub_dist = self.create_publisher(conv.DISTURBANCE_TYPES[dist_topic], dist_topic, STREAM)
         self.pub_applied = self.create_publisher(JointState, topics.APPLIED_CMD, STREAM)
         self.pub_status = self.create_publisher(DiagnosticArray, topics.SIM_STATUS, LATCHED)
         self.pub_episode = self.create_publisher(String, topics.EPISODE, LATCHED)
         # one message per per-step publisher, refilled every step (conversions)
-        self.msgs = {'clock': conv.clock_to_msg(0), 'state': conv.state_to_msg(np.zeros(6), 0),
-                     'applied': conv.command_to_msg(np.zeros(2), 0),
-                     'dist': conv.disturbance_to_msg(0.0, 0.0, 0.0, 0)}
-        self.msg_episode = episode_to_msg(p)
+        x = self.sim.state()
+        pl = self.plant
+        self.msgs = {'clock': conv.clock_to_msg(0), 'state': conv.state_to_msg(x, 0, plant=pl),
+                     'truth': conv.state_to_msg(x, 0, plant=pl),
+                     'applied': conv.command_to_msg(np.zeros(pl.nu), 0, plant=pl),
+                     'dist': conv.disturbance_vector_to_msg(
+                         dist_topic, np.zeros(_DISTURBANCE_SIZE[dist_topic]), 0)}
+        self.msg_episode = episode_to_msg(
+            {**p, 'measurement_delay_steps': int(self.sim.measurement_delay_steps)})
         self.pub_episode.publish(self.msg_episode)
         self.get_logger().info(
-            f'{p["mode"]} episode: seed {p["seed"]}, {p["task"]}, {p["disturbance"]} '
-            f'({p["protocol"]}), {self.n_steps} steps, physics {p["physics_rate_hz"]:g} Hz, '
+            f'{p["mode"]} episode: {p["plant"]}, seed {p["seed"]}, {p["task"]}, {p["disturbance"]} '
+            f'({p["protocol"]}), {self.n_steps} steps, physics {sim_p["physics_rate_hz"]:g} Hz, '
+            f'measurement delay {self.sim.measurement_delay_steps} step(s), '
             f'x0 {np.round(x0, 4).tolist()}')
         self._publish_status()
 
@@ -232,7 +302,8 @@ class SimNode(ManagedNode):
     def _wait_for_subscribers(self) -> None:
         have = self.pub_state.get_subscription_count()
         have_applied = self.pub_applied.get_subscription_count()
-        outputs = min(self.pub_clock.get_subscription_count(), self.pub_dist.get_subscription_count())
+        outputs = min(self.pub_clock.get_subscription_count(), self.pub_dist.get_subscription_count(),
+                      self.pub_truth.get_subscription_count())
         if (have >= self.p['wait_subscribers'] and have_applied >= self.p['wait_applied_subscribers']
                 and outputs >= self.p['wait_output_subscribers']):
             self.startup_timer.cancel()
@@ -254,7 +325,7 @@ class SimNode(ManagedNode):
     # ------------------------------------------------------------------------------ commands
     def _on_command(self, msg: JointState) -> None:
         try:
-            u, stamp_ns = conv.msg_to_command(msg)
+            u, stamp_ns = conv.msg_to_command(msg, self.plant)
         except ValueError as exc:
             self._reject(str(exc))
             return
@@ -265,11 +336,14 @@ class SimNode(ManagedNode):
         self.trace.mark('cmd_in', step)
         if not self.started or self.done:
             return
-        if self.p['mode'] == 'lockstep':
+        if step < self.sim.step_index:   # its step was taken without it: not applied
+            self.counts['late_discarded'] += 1
+            self.trace.mark('late_discarded', step)
+        elif self.p['mode'] == 'lockstep':
             if step == self.sim.step_index and self.pending_u is None:
                 self.pending_u = u
                 self._lockstep_advance()
-        elif self.command_for_step is None or self.command_for_step <= step <= self.sim.step_index:
+        elif step == self.sim.step_index:
             # the newest command for the newest answered state wins (the controller re-solves a
             # state when weights arrive after it)
             if self.steps_without_command > self.p['hold_steps']:
@@ -295,13 +369,13 @@ class SimNode(ManagedNode):
         if result.clipped:
             self.counts['clipped'] += 1
             self.faults.report(
-                f'command {np.round(u, 4).tolist()} N out of [{self.plant.thrust_min_n}, '
-                f'{self.plant.thrust_max_n}] N: clipped to {np.round(result.applied_u, 4).tolist()}')
+                f'command {np.round(u, 4).tolist()} N out of [{self.sim.u_min[0]}, '
+                f'{self.sim.u_max[0]}] N: clipped to {np.round(result.applied_u, 4).tolist()}')
         stamp = result.step * self.period_ns
         m = self.msgs
         self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp, m['applied']))
-        self.pub_dist.publish(conv.disturbance_to_msg(result.a_w, result.a_w_deterministic,
-                                                      result.mass_kg, stamp, m['dist']))
+        self.pub_dist.publish(conv.disturbance_vector_to_msg(
+            self.plant.disturbance_topic, result.disturbance, stamp, m['dist']))
         if self.sim.step_index >= self.n_steps:
             self.done = True
             self.reason = 'duration_reached'
@@ -314,7 +388,9 @@ class SimNode(ManagedNode):
     def _publish_step(self) -> None:
         stamp = self.sim.step_index * self.period_ns
         self.pub_clock.publish(conv.clock_to_msg(stamp, self.msgs['clock']))
-        self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp, self.msgs['state']))
+        pl, m = self.plant, self.msgs
+        self.pub_state.publish(conv.state_to_msg(self.sim.measured_state(), stamp, m['state'], pl))
+        self.pub_truth.publish(conv.state_to_msg(self.sim.state(), stamp, m['truth'], pl))
         self.t_wait_start = self.t_last_publish = time.monotonic()
         self.trace.mark('state_out', self.sim.step_index)
         if self.tick_clock.published(time.monotonic_ns()) and self.tick_timer is not None:
@@ -332,6 +408,7 @@ class SimNode(ManagedNode):
         now = time.monotonic()
         if now - self.t_wait_start > self.p['command_timeout_s']:
             self.counts['timeouts'] += 1
+            self.counts['deadline_misses'] += 1
             self.counts['failsafe'] += 1
             self.consecutive_timeouts += 1
             self.get_logger().error(
@@ -346,7 +423,8 @@ class SimNode(ManagedNode):
             self._apply(self.failsafe_u)
         elif now - self.t_last_publish > self.p['resend_period_s']:
             stamp = self.sim.step_index * self.period_ns
-            self.pub_state.publish(conv.state_to_msg(self.sim.state(), stamp, self.msgs['state']))
+            self.pub_state.publish(conv.state_to_msg(self.sim.measured_state(), stamp,
+                                                     self.msgs['state'], self.plant))
             self.t_last_publish = now
 
     def _realtime_tick(self) -> None:
@@ -387,6 +465,7 @@ class SimNode(ManagedNode):
         """Step with the newest command, counting a late one; the failsafe after hold_steps."""
         if self.command_for_step != self.sim.step_index:
             self.counts['late'] += 1
+            self.counts['deadline_misses'] += 1
             if (tick.behind_ns > STALL_S * 1e9
                     or tick.window_ns < self.period_ns - STALL_S * 1e9):
                 self.counts['late_while_stalled'] += 1

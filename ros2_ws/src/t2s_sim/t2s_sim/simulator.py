@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from t2s_common.core.disturbance import Disturbance
+from t2s_common.core.disturbance import Disturbance, make_disturbance_config
 from t2s_common.core.model import NU, NX, PlantParams, StateIdx
 
 #: Lower bounds of the initial state [x, vx, z, vz, phi, vphi].
@@ -128,6 +128,17 @@ class StepResult:
     """Time at the start of the step, s."""
     step: int
     """Index k of the step (t_s = k / control_rate_hz)."""
+
+    # --- the simulator protocol (t2s_sim.protocol) -------------------------------------------
+    @property
+    def measured(self) -> np.ndarray:
+        """What the sensor reports at the end of the step: the true state (no sensor model), (6,)."""
+        return self.state
+
+    @property
+    def disturbance(self) -> np.ndarray:
+        """``[a_w, a_w_deterministic, mass_kg]``, the disturbance topic's vector, shape (3,)."""
+        return np.array([self.a_w, self.a_w_deterministic, self.mass_kg])
 
 
 class Simulator:
@@ -236,11 +247,13 @@ class Simulator:
         return self._client
 
     # ----------------------------------------------------------------------------- verbs
-    def reset(self, x0: np.ndarray) -> None:
-        """Put the body at state ``x0`` (6,) and restart time and the step count at 0.
+    def reset(self, x0: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Put the body at state ``x0`` (6,) and restart time and the step count at 0; returns the
+        state (the first measurement).
 
         The true mass is set back to its value at t = 0. Until the first :meth:`reset` the body
-        sits at ``[0, 0, 1, 0, 0, 0]``.
+        sits at ``[0, 0, 1, 0, 0, 0]``. With ``rng`` the disturbance draws its noise from it from
+        now on (a new episode); without, its stream goes on.
 
         Raises:
             ValueError: ``x0`` of the wrong size or not finite.
@@ -251,8 +264,11 @@ class Simulator:
         for joint, (i_pos, i_vel) in zip(_JOINTS, _JOINT_STATE_IDX):
             p.resetJointState(self._body, joint, targetValue=float(x[i_pos]),
                               targetVelocity=float(x[i_vel]), physicsClientId=self._client)
+        if rng is not None:
+            self._disturbance = Disturbance(self._disturbance.config, rng)
         self._step_index = 0
         self._set_mass(self._plant.mass_kg * self._disturbance.mass_factor(0.0))
+        return self.state()
 
     def state(self) -> np.ndarray:
         """Current state [x, vx, z, vz, phi, vphi] read from PyBullet, shape (6,)."""
@@ -319,6 +335,48 @@ class Simulator:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    # --- the simulator protocol (t2s_sim.protocol) -------------------------------------------
+    #: Physics rate of the planar protocol (the node's ``physics_rate_hz`` NaN).
+    DEFAULT_PHYSICS_RATE_HZ = 250.0
+
+    @classmethod
+    def from_node_params(cls, p: dict, config: SimConfig, rng: np.random.Generator) -> Simulator:
+        """The planar simulator of the node parameters ``p``: ``thrust_min_n``, ``thrust_max_n``
+        (N, resolved), ``disturbance``, ``protocol`` and the magnitudes ``amplitude``,
+        ``period_s``, ``slope``, ``noise_std`` (NaN: the protocol's); the disturbance noise is
+        drawn from ``rng``.
+        """
+        plant = PlantParams(thrust_min_n=float(p['thrust_min_n']),
+                            thrust_max_n=float(p['thrust_max_n']))
+        overrides = {k: (None if math.isnan(p[k]) else p[k])
+                     for k in ('amplitude', 'period_s', 'slope', 'noise_std')}
+        dist_cfg = make_disturbance_config(p['disturbance'], p['protocol'], **overrides)
+        return cls(config, plant, Disturbance(dist_cfg, rng))
+
+    @property
+    def u_min(self) -> np.ndarray:
+        """Lower thrust bound, (2,)."""
+        return self._plant.u_min
+
+    @property
+    def u_max(self) -> np.ndarray:
+        """Upper thrust bound, (2,)."""
+        return self._plant.u_max
+
+    @property
+    def u_hover(self) -> np.ndarray:
+        """Hover thrust of the nominal mass on both sides, (2,)."""
+        return np.full(NU, self._plant.hover_thrust_n)
+
+    @property
+    def measurement_delay_steps(self) -> int:
+        """The state is measured without delay: 0."""
+        return 0
+
+    def measured_state(self) -> np.ndarray:
+        """What the controller gets: the true state (no sensor model), (6,)."""
+        return self.state()
 
     def _set_mass(self, mass_kg: float) -> None:
         """Set the body's mass; its inertia stays the plant's (PyBullet zeroes it on a mass change,

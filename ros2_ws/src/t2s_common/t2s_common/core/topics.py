@@ -10,7 +10,9 @@ CLOCK = '/clock'                                   # rosgraph_msgs/msg/Clock, on
 STATE = NAMESPACE + '/state'                       # nav_msgs/msg/Odometry
 CMD = NAMESPACE + '/cmd'                           # sensor_msgs/msg/JointState (effort = [T1, T2])
 APPLIED_CMD = NAMESPACE + '/sim/applied_cmd'       # sensor_msgs/msg/JointState, as applied by the sim
-DISTURBANCE = NAMESPACE + '/disturbance'           # geometry_msgs/msg/Vector3Stamped
+DISTURBANCE = NAMESPACE + '/disturbance'           # geometry_msgs/msg/Vector3Stamped (planar)
+DISTURBANCE_WRENCH = NAMESPACE + '/disturbance_wrench'  # geometry_msgs/msg/WrenchStamped (quad3d)
+GROUND_TRUTH = NAMESPACE + '/sim/ground_truth'     # nav_msgs/msg/Odometry, the true state
 SIM_STATUS = NAMESPACE + '/sim/status'             # diagnostic_msgs/msg/DiagnosticArray
 EPISODE = NAMESPACE + '/episode'                   # std_msgs/msg/String (JSON), transient-local
 REFERENCE = NAMESPACE + '/reference'               # geometry_msgs/msg/PointStamped

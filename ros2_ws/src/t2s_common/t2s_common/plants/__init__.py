@@ -93,6 +93,26 @@ class Plant(Protocol):
     def attitude_error(self, states: np.ndarray, refs: np.ndarray) -> np.ndarray:
         """Geodesic angle on SO(3) between the attitudes of states and refs (n, nx), rad, (n,)."""
 
+    # --- messages and simulator: how the state, the command and the disturbance travel -------
+    command_names: tuple[str, ...]
+    """``name`` entries of the command messages (sensor_msgs/JointState), length nu."""
+    disturbances: tuple[str, ...]
+    """Values of the simulator's ``disturbance`` parameter."""
+    disturbance_topic: str
+    """Topic on which the simulator publishes the true disturbance (a topic keeps one type:
+    ``topics.DISTURBANCE`` Vector3Stamped, ``topics.DISTURBANCE_WRENCH`` WrenchStamped)."""
+    simulator: str
+    """``module:Class`` of the plant's simulator (``t2s_sim``), resolved only where it runs."""
+
+    def to_odometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """State (nx,) -> (position (3,), quaternion x, y, z, w (4,), linear velocity (3,),
+        angular velocity (3,)): the nav_msgs/Odometry pose and twist.
+        """
+
+    def from_odometry(self, pos: np.ndarray, quat_xyzw: np.ndarray, lin_vel: np.ndarray,
+                      ang_vel: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`to_odometry`, shape (nx,)."""
+
 
 def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     """SX symbols ``(x, u, p, r)`` and one RK4 interval of ``plant.dynamics()`` over ``dt_s``,

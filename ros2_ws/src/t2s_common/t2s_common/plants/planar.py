@@ -14,7 +14,19 @@ import casadi as ca
 import numpy as np
 
 from t2s_common.core import reference as planar_reference
-from t2s_common.core.model import NU, NX, POS_IDX, VEL_IDX, InputIdx, PlantParams, StateIdx
+from t2s_common.core import topics
+from t2s_common.core.disturbance import DISTURBANCE_KINDS
+from t2s_common.core.model import (
+    NU,
+    NX,
+    POS_IDX,
+    VEL_IDX,
+    InputIdx,
+    PlantParams,
+    StateIdx,
+    pitch_to_quaternion,
+    quaternion_to_pitch,
+)
 
 #: Per-stage parameters p = [a_w, mass].
 NP_STAGE = 2
@@ -106,3 +118,36 @@ class PlanarPlant:
                              f'{np.shape(states)} and {np.shape(refs)}')
         diff = x[:, StateIdx.PHI] - r[:, StateIdx.PHI]
         return np.abs(np.arctan2(np.sin(diff), np.cos(diff)))
+
+    # --- messages and simulator: how the state, the command and the disturbance travel -------
+    command_names: tuple[str, ...] = field(default=tuple(i.name for i in InputIdx), init=False)
+    """``name`` entries of the command messages (sensor_msgs/JointState), in input order."""
+    disturbances: tuple[str, ...] = field(default=DISTURBANCE_KINDS, init=False)
+    """Values of the simulator's ``disturbance`` parameter."""
+    disturbance_topic: str = field(default=topics.DISTURBANCE, init=False)
+    """Topic of the true disturbance (geometry_msgs/Vector3Stamped: a_w, its deterministic part,
+    the true mass)."""
+    simulator: str = field(default='t2s_sim.simulator:Simulator', init=False)
+    """``module:Class`` of the simulator of this plant (imported only by the simulator node)."""
+
+    def to_odometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """State (6,) -> (position (3,), quaternion x, y, z, w (4,), linear velocity (3,), angular
+        velocity (3,)), world frame; the vehicle lives in the x-z plane (y = 0), pitch about +y.
+        """
+        qx, qy, qz, qw = pitch_to_quaternion(x[StateIdx.PHI])
+        return (np.array([x[StateIdx.X], 0.0, x[StateIdx.Z]], dtype=float),
+                np.array([qx, qy, qz, qw]),
+                np.array([x[StateIdx.VX], 0.0, x[StateIdx.VZ]], dtype=float),
+                np.array([0.0, x[StateIdx.VPHI], 0.0], dtype=float))
+
+    def from_odometry(self, pos: np.ndarray, quat_xyzw: np.ndarray, lin_vel: np.ndarray,
+                      ang_vel: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`to_odometry`: pitch ``2 atan2(q.y, q.w)``; y components ignored, (6,)."""
+        x = np.empty(NX)
+        x[StateIdx.X] = pos[0]
+        x[StateIdx.Z] = pos[2]
+        x[StateIdx.PHI] = quaternion_to_pitch(quat_xyzw[1], quat_xyzw[3])
+        x[StateIdx.VX] = lin_vel[0]
+        x[StateIdx.VZ] = lin_vel[2]
+        x[StateIdx.VPHI] = ang_vel[1]
+        return x

@@ -47,6 +47,7 @@ from enum import IntEnum
 import casadi as ca
 import numpy as np
 
+from t2s_common.core import topics
 from t2s_common.plants import rotations
 from t2s_common.plants.quad3d_reference import TASKS, Quad3dReference
 
@@ -95,6 +96,8 @@ RESIDUAL_IDX: tuple[int, ...] = (StateIdx.VX, StateIdx.VY, StateIdx.VZ,
 POSITION_IDX: tuple[int, ...] = (StateIdx.PX, StateIdx.PY, StateIdx.PZ)
 #: Sign of each rotor's reaction torque about body z (rotor spin, see the module docstring).
 YAW_SIGNS: tuple[float, ...] = (-1.0, 1.0, -1.0, 1.0)
+#: Wind scenarios of the simulator's ``disturbance`` parameter (t2s_sim.quad3d_effects).
+DISTURBANCES: tuple[str, ...] = ('none', 'mwi', 'tii', 'combined')
 #: Unit rotor positions (body frame) in units of d = L / sqrt(2).
 _ROTOR_UNIT = ((1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0), (1.0, 1.0))
 
@@ -347,3 +350,35 @@ class Quad3dPlant:
         x = np.atleast_2d(np.asarray(states, dtype=float))
         r = np.atleast_2d(np.asarray(refs, dtype=float))
         return rotations.attitude_error(x[:, QUAT], r[:, QUAT])
+
+    # --- messages and simulator: how the state, the command and the disturbance travel -------
+    command_names: tuple[str, ...] = field(default=tuple(i.name for i in InputIdx), init=False)
+    """``name`` entries of the command messages (sensor_msgs/JointState), in rotor order."""
+    disturbances: tuple[str, ...] = field(default=DISTURBANCES, init=False)
+    """Wind scenarios, the values of the simulator's ``disturbance`` parameter."""
+    disturbance_topic: str = field(default=topics.DISTURBANCE_WRENCH, init=False)
+    """Topic of the true wind wrench (geometry_msgs/WrenchStamped: force world frame, N; torque
+    body frame, N m; the mean over the step that starts at the stamp)."""
+    simulator: str = field(default='t2s_sim.quad3d_sim:Quad3dSimulator', init=False)
+    """``module:Class`` of the simulator of this plant (imported only by the simulator node)."""
+
+    def to_odometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """State (13,) -> (position (3,), quaternion x, y, z, w (4,), linear velocity (3,) world
+        frame, body rates (3,)).
+        """
+        x = np.asarray(x, dtype=float)
+        return (x[POS].copy(), rotations.xyzw_from_wxyz(x[QUAT]), x[VEL].copy(), x[RATE].copy())
+
+    def from_odometry(self, pos: np.ndarray, quat_xyzw: np.ndarray, lin_vel: np.ndarray,
+                      ang_vel: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`to_odometry`, the quaternion normalised to ``w >= 0``, (13,).
+
+        Raises:
+            ValueError: a quaternion of zero or non-finite norm.
+        """
+        x = np.empty(NX)
+        x[POS] = pos
+        x[QUAT] = rotations.normalize(rotations.wxyz_from_xyzw(np.asarray(quat_xyzw, dtype=float)))
+        x[VEL] = lin_vel
+        x[RATE] = ang_vel
+        return x

@@ -13,16 +13,16 @@ import math
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PointStamped, Vector3Stamped
+from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from t2s_common.core import topics
-from t2s_common.core.model import NU, NX, InputIdx, StateIdx, pitch_to_quaternion, quaternion_to_pitch
 from t2s_common.core.residual import WeightSet
 
+#: Names of the planar plant's thrust commands (``PlanarPlant.command_names``).
 COMMAND_NAMES = ('T1', 'T2')
 
 
@@ -58,63 +58,80 @@ def clock_to_msg(stamp_ns: int, msg: Clock | None = None) -> Clock:
     return msg
 
 
-def state_to_msg(x: np.ndarray, stamp_ns: int, msg: Odometry | None = None) -> Odometry:
-    """State (6,) -> nav_msgs/Odometry (pitch as a rotation about +y)."""
+def _default_plant():
+    """The planar plant: what the conversions speak when no plant is given."""
+    global _PLANAR
+    if _PLANAR is None:
+        from t2s_common.plants.planar import PlanarPlant
+        _PLANAR = PlanarPlant()
+    return _PLANAR
+
+
+_PLANAR = None
+
+
+def state_to_msg(x: np.ndarray, stamp_ns: int, msg: Odometry | None = None,
+                 plant=None) -> Odometry:
+    """State (nx,) -> nav_msgs/Odometry through ``plant.to_odometry`` (default: the planar plant,
+    pitch as a rotation about +y). Frame ``world``, child ``base_link``.
+    """
+    plant = plant or _default_plant()
     if msg is None:
         msg = Odometry()
         msg.header.frame_id = topics.WORLD_FRAME
         msg.child_frame_id = topics.BODY_FRAME
     _set_stamp(msg.header.stamp, stamp_ns)
-    msg.pose.pose.position.x = float(x[StateIdx.X])
-    msg.pose.pose.position.z = float(x[StateIdx.Z])
-    _, msg.pose.pose.orientation.y, _, msg.pose.pose.orientation.w = pitch_to_quaternion(
-        x[StateIdx.PHI])
-    msg.twist.twist.linear.x = float(x[StateIdx.VX])
-    msg.twist.twist.linear.z = float(x[StateIdx.VZ])
-    msg.twist.twist.angular.y = float(x[StateIdx.VPHI])
+    pos, quat, lin, ang = plant.to_odometry(x)
+    pose, twist = msg.pose.pose, msg.twist.twist
+    pose.position.x, pose.position.y, pose.position.z = float(pos[0]), float(pos[1]), float(pos[2])
+    o = pose.orientation
+    o.x, o.y, o.z, o.w = float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])
+    twist.linear.x, twist.linear.y, twist.linear.z = float(lin[0]), float(lin[1]), float(lin[2])
+    twist.angular.x, twist.angular.y, twist.angular.z = float(ang[0]), float(ang[1]), float(ang[2])
     return msg
 
 
-def msg_to_state(msg: Odometry) -> tuple[np.ndarray, int]:
-    """nav_msgs/Odometry -> (state (6,), stamp_ns). Raises ValueError on a malformed message."""
+def msg_to_state(msg: Odometry, plant=None) -> tuple[np.ndarray, int]:
+    """nav_msgs/Odometry -> (state (nx,), stamp_ns) through ``plant.from_odometry`` (default: the
+    planar plant). Raises ValueError on a malformed message (frame, NaN/Inf, zero quaternion).
+    """
+    plant = plant or _default_plant()
     if msg.header.frame_id != topics.WORLD_FRAME:
         raise ValueError(f'state frame_id {msg.header.frame_id!r} is not {topics.WORLD_FRAME!r}')
-    q = msg.pose.pose.orientation
-    p, v, w = msg.pose.pose.position, msg.twist.twist.linear, msg.twist.twist.angular
-    return _state(p.x, p.z, q.x, q.y, q.z, q.w, v.x, v.z, w.y), time_to_ns(msg.header.stamp)
-
-
-def _state(px: float, pz: float, qx: float, qy: float, qz: float, qw: float, vx: float, vz: float,
-           wy: float) -> np.ndarray:
-    x = np.empty(NX)
-    x[StateIdx.X] = px
-    x[StateIdx.Z] = pz
-    x[StateIdx.PHI] = quaternion_to_pitch(qy, qw)
-    x[StateIdx.VX] = vx
-    x[StateIdx.VZ] = vz
-    x[StateIdx.VPHI] = wy
-    if not np.all(np.isfinite(x)) or not math.isfinite(qx + qy + qz + qw):
+    pose, twist = msg.pose.pose, msg.twist.twist
+    p, q, v, w = pose.position, pose.orientation, twist.linear, twist.angular
+    quat = (q.x, q.y, q.z, q.w)
+    if not math.isfinite(q.x + q.y + q.z + q.w):
         raise ValueError('state contains NaN or Inf')
-    return x
+    x = plant.from_odometry((p.x, p.y, p.z), quat, (v.x, v.y, v.z), (w.x, w.y, w.z))
+    if not np.all(np.isfinite(x)):
+        raise ValueError('state contains NaN or Inf')
+    return x, time_to_ns(msg.header.stamp)
 
 
-def command_to_msg(u: np.ndarray, stamp_ns: int, msg: JointState | None = None) -> JointState:
-    """Thrust command (2,) -> sensor_msgs/JointState (effort = [T1, T2], N)."""
+def command_to_msg(u: np.ndarray, stamp_ns: int, msg: JointState | None = None,
+                   plant=None) -> JointState:
+    """Thrust command (nu,) -> sensor_msgs/JointState (``name`` = ``plant.command_names``,
+    ``effort`` = the thrusts in N; default: the planar plant, ``[T1, T2]``).
+    """
     if msg is None:
         msg = JointState()
-        msg.name = list(COMMAND_NAMES)
+        msg.name = list((plant or _default_plant()).command_names)
     _set_stamp(msg.header.stamp, stamp_ns)
-    msg.effort = [float(u[InputIdx.T1]), float(u[InputIdx.T2])]
+    msg.effort = [float(v) for v in u]
     return msg
 
 
-def msg_to_command(msg: JointState) -> tuple[np.ndarray, int]:
-    """sensor_msgs/JointState -> (u (2,), stamp_ns). Raises ValueError if wrong-sized or non-finite."""
+def msg_to_command(msg: JointState, plant=None) -> tuple[np.ndarray, int]:
+    """sensor_msgs/JointState -> (u (nu,), stamp_ns). Raises ValueError if wrong-sized, wrongly
+    named (names other than ``plant.command_names``; none is accepted) or non-finite.
+    """
+    plant = plant or _default_plant()
     effort = np.asarray(msg.effort, dtype=float)
-    if effort.shape != (NU,):
-        raise ValueError(f'command has {effort.size} efforts, expected {NU}')
-    if msg.name and list(msg.name) != list(COMMAND_NAMES):
-        raise ValueError(f'command names {list(msg.name)} are not {list(COMMAND_NAMES)}')
+    if effort.shape != (plant.nu,):
+        raise ValueError(f'command has {effort.size} efforts, expected {plant.nu}')
+    if msg.name and list(msg.name) != list(plant.command_names):
+        raise ValueError(f'command names {list(msg.name)} are not {list(plant.command_names)}')
     return _finite_command(effort), time_to_ns(msg.header.stamp)
 
 
@@ -134,6 +151,72 @@ def point_to_msg(x: float, z: float, stamp_ns: int,
     msg.point.x = float(x)
     msg.point.z = float(z)
     return msg
+
+
+def position_to_msg(x: np.ndarray, stamp_ns: int, msg: PointStamped | None = None,
+                    plant=None) -> PointStamped:
+    """The position of a (reference) state (nx,) as a PointStamped, through ``plant.to_odometry``
+    (default: the planar plant, ``(x, 0, z)``: the message :func:`point_to_msg` builds).
+    """
+    pos = (plant or _default_plant()).to_odometry(x)[0]
+    if msg is None:
+        msg = PointStamped()
+        msg.header.frame_id = topics.WORLD_FRAME
+    _set_stamp(msg.header.stamp, stamp_ns)
+    msg.point.x, msg.point.y, msg.point.z = float(pos[0]), float(pos[1]), float(pos[2])
+    return msg
+
+
+def msg_to_position(msg: PointStamped, plant=None) -> tuple[np.ndarray, int]:
+    """PointStamped -> (position entries of the plant's state, in ``plant.position_idx`` order,
+    stamp_ns) (default: the planar plant, ``(x, z)``).
+    """
+    plant = plant or _default_plant()
+    x = plant.from_odometry((msg.point.x, msg.point.y, msg.point.z), (0.0, 0.0, 0.0, 1.0),
+                            (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    return x[list(plant.position_idx)], time_to_ns(msg.header.stamp)
+
+
+def wrench_to_msg(wrench: np.ndarray, stamp_ns: int,
+                  msg: WrenchStamped | None = None) -> WrenchStamped:
+    """Wind wrench ``[F (3, world frame, N), tau (3, body frame, N m)]`` of the step starting at
+    ``stamp_ns`` -> geometry_msgs/WrenchStamped (frame ``world``; the torque is about the body axes).
+    """
+    if msg is None:
+        msg = WrenchStamped()
+        msg.header.frame_id = topics.WORLD_FRAME
+    _set_stamp(msg.header.stamp, stamp_ns)
+    w = [float(v) for v in wrench]
+    if len(w) != 6:
+        raise ValueError(f'a wrench has 6 entries, got {len(w)}')
+    f, t = msg.wrench.force, msg.wrench.torque
+    f.x, f.y, f.z, t.x, t.y, t.z = w
+    return msg
+
+
+def msg_to_wrench(msg: WrenchStamped) -> tuple[np.ndarray, int]:
+    """geometry_msgs/WrenchStamped -> (``[F (3), tau (3)]``, stamp_ns); ValueError if not finite."""
+    f, t = msg.wrench.force, msg.wrench.torque
+    w = np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=float)
+    if not np.all(np.isfinite(w)):
+        raise ValueError('wrench contains NaN or Inf')
+    return w, time_to_ns(msg.header.stamp)
+
+
+def disturbance_vector_to_msg(topic: str, values: np.ndarray, stamp_ns: int, msg=None):
+    """The disturbance of one step on the topic a plant names (``plant.disturbance_topic``):
+    ``topics.DISTURBANCE`` takes ``[a_w, a_w deterministic, mass]`` (Vector3Stamped),
+    ``topics.DISTURBANCE_WRENCH`` ``[F (3), tau (3)]`` (WrenchStamped); ``msg``: as above.
+    """
+    if topic == topics.DISTURBANCE:
+        return disturbance_to_msg(values[0], values[1], values[2], stamp_ns, msg)
+    if topic == topics.DISTURBANCE_WRENCH:
+        return wrench_to_msg(values, stamp_ns, msg)
+    raise ValueError(f'no disturbance message on topic {topic!r}')
+
+
+#: The message type of each disturbance topic (a topic keeps one type).
+DISTURBANCE_TYPES = {topics.DISTURBANCE: Vector3Stamped, topics.DISTURBANCE_WRENCH: WrenchStamped}
 
 
 def disturbance_to_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int,

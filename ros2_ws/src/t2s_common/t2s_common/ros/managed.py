@@ -50,7 +50,10 @@ FLUSH_TIMEOUT_S = 10.0
 
 #: The episode's keys in the announcement on ``/t2s/episode`` (std_msgs/String, JSON object).
 EPISODE_KEYS = ('mode', 'seed', 'duration_s', 'control_rate_hz', 'task', 'disturbance',
-                'protocol', 'amplitude', 'period_s', 'slope', 'noise_std')
+                'protocol', 'amplitude', 'period_s', 'slope', 'noise_std', 'plant',
+                'measurement_delay_steps')
+#: Values of the keys an announcement may lack (one recorded before they were announced).
+EPISODE_DEFAULTS = {'plant': 'planar', 'measurement_delay_steps': 0}
 
 
 def episode_to_msg(episode: dict[str, Any]) -> String:
@@ -59,10 +62,13 @@ def episode_to_msg(episode: dict[str, Any]) -> String:
 
 
 def msg_to_episode(msg: String) -> dict[str, Any]:
-    """The announcement's episode (null back to NaN); raises ValueError if a key is missing."""
+    """The announcement's episode (null back to NaN; a key of :data:`EPISODE_DEFAULTS` missing:
+    its default); raises ValueError if another key is missing.
+    """
     data = json.loads(msg.data)
     if not isinstance(data, dict):
         raise ValueError(f'episode announcement is not a JSON object: {msg.data[:80]!r}')
+    data = {**EPISODE_DEFAULTS, **data}
     if not set(EPISODE_KEYS) <= set(data):
         raise ValueError(f'episode announcement without {sorted(set(EPISODE_KEYS) - set(data))}')
     return {k: (math.nan if data[k] is None else data[k]) for k in EPISODE_KEYS}

@@ -5,6 +5,7 @@ named as in ``run_stack.py --json`` where both report a figure (``mean_error`` i
 """
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -15,6 +16,10 @@ from t2s_tools.bag.reader import Episode
 def _finite(values: np.ndarray) -> np.ndarray:
     values = np.asarray(values, dtype=float)
     return values[np.isfinite(values)]
+
+
+def _none_if_nan(value: float) -> float | None:
+    return None if math.isnan(value) else value
 
 
 def losses_by_set(ep: Episode) -> dict[str, dict[str, np.ndarray]]:
@@ -33,11 +38,18 @@ def losses_by_set(ep: Episode) -> dict[str, dict[str, np.ndarray]]:
 
 
 def summarize(ep: Episode) -> dict[str, Any]:
-    """ē, step and message counts, solve-time statistics (ms), updates and losses per set."""
+    """ē (``mean_error``, m) and the time-mean SO(3) attitude error (``mean_attitude_error_rad``)
+    of the true states (:mod:`t2s_tools.bag.metrics`), step and message counts, solve-time
+    statistics (ms), updates and losses per set.
+    """
     solve = _finite(ep.mpc.get('solve_ms', np.array([])))
     losses = losses_by_set(ep)
     return {
+        'plant': ep.plant_name,
+        'task': ep.task,
         'mean_error': ep.mean_error,
+        'mean_attitude_error_rad': _none_if_nan(ep.mean_attitude_error),   # None: no task recorded
+        'state_topic': ep.state_topic,
         'n_steps': ep.n_steps,
         'n_states': int(ep.states.shape[0]),
         'n_commands': int(ep.commands.shape[0]),

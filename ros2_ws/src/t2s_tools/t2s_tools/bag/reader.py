@@ -16,8 +16,8 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from t2s_common.core import topics as T
-from t2s_common.core.model import NX, StateIdx, quaternion_to_pitch
-from t2s_common.core.reference import mean_error, tracking_error
+from t2s_common.plants import get_plant
+from t2s_tools.bag import metrics
 from t2s_tools.bag.writer import parse_qos_profiles
 
 PathLike = str | os.PathLike
@@ -135,18 +135,39 @@ def stamp_ns(stamp: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def odometry_to_state(msg: Any) -> np.ndarray:
-    """``nav_msgs/Odometry`` (interfaces.md layout) -> state ``[x, vx, z, vz, phi, vphi]``."""
+def odometry_to_state(msg: Any, plant=None) -> np.ndarray:
+    """``nav_msgs/Odometry`` (interfaces.md layout) -> the plant's state (nx,) through
+    ``plant.from_odometry`` (default planar: ``[x, vx, z, vz, phi, vphi]``, phi = 2 atan2(q.y, q.w)).
+    """
+    plant = plant or get_plant('planar')
     pose, twist = msg.pose.pose, msg.twist.twist
-    q = pose.orientation
-    state = np.empty(NX)
-    state[StateIdx.X] = pose.position.x
-    state[StateIdx.VX] = twist.linear.x
-    state[StateIdx.Z] = pose.position.z
-    state[StateIdx.VZ] = twist.linear.z
-    state[StateIdx.PHI] = quaternion_to_pitch(q.y, q.w)  # 2 atan2(q.y, q.w)
-    state[StateIdx.VPHI] = twist.angular.y
-    return state
+    p, q, v, w = pose.position, pose.orientation, twist.linear, twist.angular
+    return plant.from_odometry((p.x, p.y, p.z), (q.x, q.y, q.z, q.w), (v.x, v.y, v.z),
+                               (w.x, w.y, w.z))
+
+
+def point_to_position(msg: Any, plant) -> np.ndarray:
+    """``geometry_msgs/PointStamped`` -> the position entries of the plant's state
+    (``plant.position_idx`` order; planar ``(x, z)``).
+    """
+    pt = msg.point
+    x = plant.from_odometry((pt.x, pt.y, pt.z), (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0),
+                            (0.0, 0.0, 0.0))
+    return x[list(plant.position_idx)]
+
+
+def episode_announcement(messages: list[LoggedMessage]) -> dict[str, Any]:
+    """The last recorded ``/t2s/episode`` announcement as a dict ({} if none)."""
+    import json
+
+    for lm in reversed(messages):
+        try:
+            data = json.loads(lm.msg.data)
+        except (TypeError, ValueError):
+            continue
+        if isinstance(data, dict):
+            return data
+    return {}
 
 
 def _parse_value(text: str) -> float | None:
@@ -201,27 +222,32 @@ def weight_label_fields(label: str) -> dict[str, str]:
 
 @dataclass
 class Episode:
-    """A recorded run as arrays (shapes in the field docs; n states, m commands)."""
+    """A recorded run as arrays (shapes in the field docs; n states, m commands; nx, nu and the
+    position size k are the plant's: planar 6, 2, 2; quad3d 13, 4, 3).
+    """
 
     stamps_s: np.ndarray
     """(n,) state stamps t_k (sim time, s)."""
     stamps_ns: np.ndarray
     """(n,) state stamps, integer ns (the pairing key)."""
     states: np.ndarray
-    """(n, 6) states ``[x, vx, z, vz, phi, vphi]``."""
+    """(n, nx) true states (``/t2s/sim/ground_truth``, else ``/t2s/state``: :attr:`state_topic`);
+    planar ``[x, vx, z, vz, phi, vphi]``."""
     references: np.ndarray
-    """(n, 2) reference ``(x_ref, z_ref)`` with the same stamp as each state, NaN if none."""
+    """(n, k) position reference (planar ``(x_ref, z_ref)``, quad3d ``(x, y, z)``) with the same
+    stamp as each state, NaN if none."""
     errors: np.ndarray
-    """(n,) position error sqrt((x - x_ref)^2 + (z - z_ref)^2) (``np.hypot``), NaN where there is
-    no reference."""
+    """(n,) position error (``plant.tracking_error``; planar ``np.hypot`` of the x and z errors),
+    NaN where there is no reference."""
     cmd_stamps_s: np.ndarray
     """(m,) stamps of the commands (= stamp of the state each answers)."""
     commands: np.ndarray
-    """(m, 2) thrusts ``[T1, T2]`` (N)."""
+    """(m, nu) thrusts (N), in ``plant.command_names`` order."""
     disturbance_stamps_s: np.ndarray
     """(d,) start of the step each disturbance sample applies to."""
     disturbance: np.ndarray
-    """(d, 3) ``[a_w applied, a_w deterministic part, true mass]``."""
+    """(d, 3) planar ``[a_w applied, a_w deterministic part, true mass]``; (d, 6) quad3d
+    ``[wind force (world, N), wind torque (body, N m)]`` (``plant.disturbance_topic``)."""
     mpc: dict[str, np.ndarray] = field(default_factory=dict)
     """MPC diagnostics per key (see :func:`diagnostics_to_arrays`)."""
     learner: dict[str, np.ndarray] = field(default_factory=dict)
@@ -230,6 +256,38 @@ class Episode:
     """Number of weight messages per set (``fast``, ``slow``)."""
     topic_counts: dict[str, int] = field(default_factory=dict)
     """Messages per recorded topic."""
+    plant_name: str = 'planar'
+    """The plant of the run (the recorded announcement's ``plant``; planar without one)."""
+    task: str | None = None
+    """The announced task (None: no announcement recorded)."""
+    state_topic: str = T.STATE
+    """Where :attr:`states` come from (``/t2s/sim/ground_truth`` when recorded)."""
+    measured_states: np.ndarray | None = None
+    """(n, nx) the states on ``/t2s/state`` at the same stamps (what the controller got; NaN
+    where none), None if there were none."""
+    applied_stamps_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(a,) stamps of the commands as the simulator applied them."""
+    applied: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    """(a, nu) the commands as applied (after clipping or failsafe), N."""
+
+    @property
+    def plant(self):
+        """The plant object (:func:`t2s_common.plants.get_plant`)."""
+        return get_plant(self.plant_name)
+
+    @property
+    def attitude_errors(self) -> np.ndarray:
+        """(n,) SO(3) attitude error (rad) against the task's reference attitude (NaN: no task)."""
+        if self.task is None:
+            return np.full(self.stamps_s.shape, np.nan)
+        return metrics.attitude_errors(self.plant, self.task, self.stamps_s, self.states)
+
+    @property
+    def mean_attitude_error(self) -> float:
+        """Time mean of :attr:`attitude_errors` over the paired steps (rad; NaN without a task)."""
+        m = self.paired
+        return metrics.mean_attitude_error(self.plant, self.task, self.stamps_s[m], self.states[m]) \
+            if m.any() else math.nan
 
     @property
     def paired(self) -> np.ndarray:
@@ -245,11 +303,12 @@ class Episode:
     def mean_error(self) -> float:
         """ē over the steps with both a state and a reference (stamp order).
 
-        Computed with :func:`t2s_common.core.reference.mean_error` on the paired arrays, the same
+        Computed with :func:`t2s_tools.bag.metrics.mean_error` on the paired arrays, the same
         function and order as the live episode monitor, so the value is bit-identical.
         """
         m = self.paired
-        return mean_error(self.states[m], self.references[m]) if m.any() else math.nan
+        return metrics.mean_error(self.plant, self.states[m], self.references[m]) if m.any() \
+            else math.nan
 
 
 def _by_stamp(messages: list[LoggedMessage], keep: str) -> dict[int, LoggedMessage]:
@@ -265,35 +324,62 @@ def _by_stamp(messages: list[LoggedMessage], keep: str) -> dict[int, LoggedMessa
 def episode_from_log(path: PathLike) -> Episode:
     """Build an :class:`Episode` from a recorded run.
 
-    States come from ``/t2s/state`` (one per distinct stamp, the first received; sorted by stamp),
-    references from ``/t2s/reference`` paired by identical header stamp (integer ns; the last one
-    received for a stamp) - the same rules as the live episode monitor. The state after the last
-    control step has no reference and is excluded from ē.
+    The plant and task are the recorded announcement's (``/t2s/episode``; planar without one).
+    States come from ``/t2s/sim/ground_truth`` when it was recorded, else from ``/t2s/state`` (one
+    per distinct stamp, the first received; sorted by stamp), references from ``/t2s/reference``
+    paired by identical header stamp (integer ns; the last one received for a stamp) - the same
+    rules as the live episode monitor. The state after the last control step has no reference and
+    is excluded from ē.
     """
-    wanted = [T.STATE, T.REFERENCE, T.CMD, T.DISTURBANCE, T.MPC_DIAGNOSTICS,
-              T.LEARNER_DIAGNOSTICS, T.WEIGHTS_FAST, T.WEIGHTS_SLOW]
-    msgs = read_messages(path, wanted)
+    wanted = [T.STATE, T.GROUND_TRUTH, T.REFERENCE, T.CMD, T.APPLIED_CMD, T.DISTURBANCE,
+              T.DISTURBANCE_WRENCH, T.EPISODE, T.MPC_DIAGNOSTICS, T.LEARNER_DIAGNOSTICS,
+              T.WEIGHTS_FAST, T.WEIGHTS_SLOW]
     counts = {name: info.message_count for name, info in topic_infos(path).items()}
+    present = [t for t in wanted if t in counts]
+    msgs = read_messages(path, present) if present else {}
+    announced = episode_announcement(msgs.get(T.EPISODE, []))
+    plant = get_plant(announced.get('plant') or 'planar')
+    task = announced.get('task')
 
-    states_by_stamp = _by_stamp(msgs.get(T.STATE, []), keep='first')
+    state_topic = T.GROUND_TRUTH if msgs.get(T.GROUND_TRUTH) else T.STATE
+    states_by_stamp = _by_stamp(msgs.get(state_topic, []), keep='first')
     refs_by_stamp = _by_stamp(msgs.get(T.REFERENCE, []), keep='last')
     stamps = np.array(sorted(states_by_stamp), dtype=np.int64)
     n = stamps.size
-    states = np.full((n, NX), np.nan)
-    refs = np.full((n, 2), np.nan)
+    states = np.full((n, plant.nx), np.nan)
+    refs = np.full((n, len(plant.position_idx)), np.nan)
     for i, s in enumerate(stamps):
-        states[i] = odometry_to_state(states_by_stamp[int(s)].msg)
+        states[i] = odometry_to_state(states_by_stamp[int(s)].msg, plant)
         ref = refs_by_stamp.get(int(s))
         if ref is not None:
-            refs[i] = (ref.msg.point.x, ref.msg.point.z)
-    errors = tracking_error(states, refs) if n else np.zeros(0)  # NaN where no reference
+            refs[i] = point_to_position(ref.msg, plant)
+    errors = metrics.position_errors(plant, states, refs) if n else np.zeros(0)  # NaN: no reference
+    measured = None
+    if state_topic != T.STATE and msgs.get(T.STATE):
+        measured_by_stamp = _by_stamp(msgs[T.STATE], keep='first')
+        measured = np.full((n, plant.nx), np.nan)
+        for i, s in enumerate(stamps):
+            if int(s) in measured_by_stamp:
+                measured[i] = odometry_to_state(measured_by_stamp[int(s)].msg, plant)
+
+    def efforts(messages: list[LoggedMessage]) -> np.ndarray:
+        out = np.full((len(messages), plant.nu), np.nan)
+        for i, lm in enumerate(messages):
+            effort = list(lm.msg.effort)[:plant.nu]
+            out[i, :len(effort)] = effort
+        return out
 
     cmds = msgs.get(T.CMD, [])
-    commands = np.full((len(cmds), 2), np.nan)
-    for i, lm in enumerate(cmds):
-        effort = list(lm.msg.effort)[:2]
-        commands[i, :len(effort)] = effort
-    dist = msgs.get(T.DISTURBANCE, [])
+    commands = efforts(cmds)
+    applied = msgs.get(T.APPLIED_CMD, [])
+    dist = msgs.get(plant.disturbance_topic, [])
+    if plant.disturbance_topic == T.DISTURBANCE_WRENCH:
+        dist_rows = [(w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z)
+                     for w in (lm.msg.wrench for lm in dist)]
+        dist_size = 6
+    else:
+        dist_rows = [(lm.msg.vector.x, lm.msg.vector.y, lm.msg.vector.z) for lm in dist]
+        dist_size = 3
 
     weight_counts = {'fast': 0, 'slow': 0}
     for topic, default_set in ((T.WEIGHTS_FAST, 'fast'), (T.WEIGHTS_SLOW, 'slow')):
@@ -312,17 +398,23 @@ def episode_from_log(path: PathLike) -> Episode:
         cmd_stamps_s=np.array([stamp_ns(lm.msg.header.stamp) * 1e-9 for lm in cmds]),
         commands=commands,
         disturbance_stamps_s=np.array([stamp_ns(lm.msg.header.stamp) * 1e-9 for lm in dist]),
-        disturbance=np.array([(lm.msg.vector.x, lm.msg.vector.y, lm.msg.vector.z)
-                              for lm in dist]).reshape(-1, 3),
+        disturbance=np.array(dist_rows, dtype=float).reshape(-1, dist_size),
         mpc=diagnostics_to_arrays(msgs.get(T.MPC_DIAGNOSTICS, [])),
         learner=diagnostics_to_arrays(msgs.get(T.LEARNER_DIAGNOSTICS, [])),
         weight_counts=weight_counts,
         topic_counts=counts,
+        plant_name=plant.name,
+        task=task,
+        state_topic=state_topic,
+        measured_states=measured,
+        applied_stamps_s=np.array([stamp_ns(lm.msg.header.stamp) * 1e-9 for lm in applied]),
+        applied=efforts(applied),
     )
 
 
 __all__ = [
     'Episode', 'LoggedMessage', 'RawMessage', 'TopicInfo', 'diagnostics_to_arrays',
-    'episode_from_log', 'iter_log_messages', 'odometry_to_state', 'read_messages', 'stamp_ns',
+    'episode_announcement', 'episode_from_log', 'iter_log_messages', 'odometry_to_state',
+    'point_to_position', 'read_messages', 'stamp_ns',
     'topic_infos', 'weight_label_fields',
 ]

@@ -1,9 +1,11 @@
 """Episode monitor: an rclpy node that watches a running stack and summarises the episode.
 
-It collects the state and reference of every control step (paired by stamp), the controller's and
-learner's diagnostics and the simulator's status, and says when the episode is over. The error
-metric is :func:`t2s_common.core.reference.mean_error` on the paired arrays - the same function
-``analyze.py`` applies to the recorded log.
+It collects the true state (``/t2s/sim/ground_truth``; the state topic when no ground truth came)
+and reference of every control step (paired by stamp), the controller's and learner's diagnostics
+and the simulator's status, and says when the episode is over. The metrics are those of
+:mod:`t2s_tools.bag.metrics` on the paired arrays - the functions ``analyze.py`` applies to the
+recorded log. :attr:`EpisodeMonitor.plant` and :attr:`EpisodeMonitor.task` say what flies
+(planar and no task until set; the runner sets them per episode).
 
 The per-step topics are taken as serialized bytes and decoded only when read (``states``,
 ``refs``, ``mpc``, ``learner``, ``summary()``): decoding an ``Odometry`` or a ``DiagnosticArray``
@@ -22,9 +24,10 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
 from t2s_common.core import topics
-from t2s_common.core.reference import mean_error
+from t2s_common.plants import get_plant
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.qos import BUFFERED, LATCHED
+from t2s_tools.bag import metrics
 
 
 class _Lazy:
@@ -48,10 +51,15 @@ class EpisodeMonitor(Node):
 
     def __init__(self, name: str = 't2s_monitor') -> None:
         super().__init__(name)
-        self._raw = {'state': _Lazy(Odometry), 'ref': _Lazy(PointStamped),
+        self._raw = {'state': _Lazy(Odometry), 'truth': _Lazy(Odometry), 'ref': _Lazy(PointStamped),
                      'mpc': _Lazy(DiagnosticArray), 'learner': _Lazy(DiagnosticArray)}
+        self.plant = get_plant('planar')
+        """The plant of the episode (its messages and metrics)."""
+        self.task: str | None = None
+        """The task of the episode (for the attitude error; None: not computed)."""
         self.reset()
-        for key, topic in (('state', topics.STATE), ('ref', topics.REFERENCE),
+        for key, topic in (('state', topics.STATE), ('truth', topics.GROUND_TRUTH),
+                           ('ref', topics.REFERENCE),
                            ('mpc', topics.MPC_DIAGNOSTICS), ('learner', topics.LEARNER_DIAGNOSTICS)):
             self.create_subscription(self._raw[key].msg_type, topic, self._taker(key), BUFFERED,
                                      raw=True)
@@ -73,6 +81,7 @@ class EpisodeMonitor(Node):
         for lazy in self._raw.values():
             lazy.pending = []
         self._states: dict[int, np.ndarray] = {}
+        self._truth: dict[int, np.ndarray] = {}
         self._refs: dict[int, np.ndarray] = {}
         self._mpc: list[dict[str, str]] = []
         self._learner: list[dict[str, str]] = []
@@ -84,10 +93,12 @@ class EpisodeMonitor(Node):
 
     @property
     def states(self) -> dict[int, np.ndarray]:
-        """State (6,) of every step seen, by stamp (ns); a re-sent state keeps its first copy."""
+        """State (nx,) on the state topic of every step seen, by stamp (ns); a re-sent state keeps
+        its first copy.
+        """
         for wall, msg in self._raw['state'].drain():
             try:
-                x, stamp = conv.msg_to_state(msg)
+                x, stamp = conv.msg_to_state(msg, self.plant)
             except ValueError:
                 continue
             if stamp not in self._states:
@@ -96,10 +107,26 @@ class EpisodeMonitor(Node):
         return self._states
 
     @property
+    def true_states(self) -> dict[int, np.ndarray]:
+        """The true state (nx,) of every step, by stamp (ns): the ground truth, or :attr:`states`
+        when no ground truth came.
+        """
+        for _, msg in self._raw['truth'].drain():
+            try:
+                x, stamp = conv.msg_to_state(msg, self.plant)
+            except ValueError:
+                continue
+            self._truth.setdefault(stamp, x)
+        return self._truth if self._truth else self.states
+
+    @property
     def refs(self) -> dict[int, np.ndarray]:
-        """Position reference (2,) of every answered step, by stamp (ns)."""
+        """Position reference (planar (x, z); the plant's position entries) of every answered
+        step, by stamp (ns).
+        """
         for _, msg in self._raw['ref'].drain():
-            self._refs[conv.time_to_ns(msg.header.stamp)] = np.array([msg.point.x, msg.point.z])
+            pos, stamp = conv.msg_to_position(msg, self.plant)
+            self._refs[stamp] = pos
         return self._refs
 
     @property
@@ -125,21 +152,25 @@ class EpisodeMonitor(Node):
         return self.done_wall is not None
 
     def paired(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(stamps (n,), states (n, 6), position refs (n, 2)) of the steps that have both."""
-        stamps = np.array(sorted(set(self.states) & set(self.refs)), dtype=np.int64)
+        """(stamps (n,), true states (n, nx), position refs (n, k)) of the steps that have both."""
+        self.states   # (drained: their receive times)
+        truth = self.true_states
+        stamps = np.array(sorted(set(truth) & set(self.refs)), dtype=np.int64)
         if stamps.size == 0:
-            return stamps, np.zeros((0, 6)), np.zeros((0, 2))
-        return (stamps, np.array([self.states[s] for s in stamps]),
+            return stamps, np.zeros((0, self.plant.nx)), np.zeros((0, len(self.plant.position_idx)))
+        return (stamps, np.array([truth[s] for s in stamps]),
                 np.array([self.refs[s] for s in stamps]))
 
     def summary(self) -> dict:
         """Episode figures: steps, mean error, solve times, updates applied and their cost."""
-        _, states, refs = self.paired()
+        stamps, states, refs = self.paired()
         mpc = self.mpc
         solve = np.array([float(d['solve_ms']) for d in mpc if 'solve_ms' in d])
         out = {
             'steps': int(states.shape[0]),
-            'mean_error': float(mean_error(states, refs)) if states.shape[0] else float('nan'),
+            'mean_error': metrics.mean_error(self.plant, states, refs),
+            'mean_attitude_error_rad': metrics.mean_attitude_error(
+                self.plant, self.task, stamps * 1e-9, states),
             'reason': self.status.get('reason', ''),
             'solve_ms_median': float(np.median(solve)) if solve.size else None,
             'solve_ms_p99': float(np.percentile(solve, 99)) if solve.size else None,
@@ -162,7 +193,7 @@ class EpisodeMonitor(Node):
                 if key in last:
                     out[key] = int(last[key])
         for key in ('clipped', 'rejected', 'timeouts', 'late', 'failsafe', 'late_while_stalled',
-                    'rephased', 'early_ticks', 'stall_waits'):
+                    'rephased', 'early_ticks', 'stall_waits', 'deadline_misses', 'late_discarded'):
             if key in self.status:
                 out[f'sim_{key}'] = int(self.status[key])
         for key in ('period_jitter_p99_us', 'period_jitter_max_us',   # realtime, final status only

@@ -29,9 +29,9 @@ import sys
 import time
 from pathlib import Path
 
-from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS
+from t2s_common.core.disturbance import PROTOCOLS
 from t2s_common.core.methods import METHODS, load_method
-from t2s_common.core.reference import TASKS
+from t2s_common.plants import PLANTS, get_plant
 from t2s_common.ros.params import ParameterError, defaults, validate
 
 NAN = float('nan')
@@ -39,7 +39,8 @@ NAN = float('nan')
 NODE_NAMES = {'controller': 'controller_node', 'learner': 'learner_node', 'sim': 'sim_node'}
 #: The stack's topics: between two episodes none may have a publisher (or a subscriber other than
 #: the runner's monitor) left.
-STACK_TOPICS = ('CLOCK', 'STATE', 'CMD', 'APPLIED_CMD', 'DISTURBANCE', 'SIM_STATUS', 'REFERENCE',
+STACK_TOPICS = ('CLOCK', 'STATE', 'GROUND_TRUTH', 'CMD', 'APPLIED_CMD', 'DISTURBANCE',
+                'DISTURBANCE_WRENCH', 'SIM_STATUS', 'REFERENCE',
                 'MPC_CONFIG', 'MPC_DIAGNOSTICS', 'WEIGHTS_FAST', 'WEIGHTS_SLOW',
                 'LEARNER_DIAGNOSTICS', 'EPISODE')
 #: A request without an answer after this long (wall s) is checked and, if lost, sent again.
@@ -49,6 +50,12 @@ START = {'configure': 'unconfigured', 'activate': 'inactive', 'deactivate': 'act
          'cleanup': 'inactive'}
 GOAL = {'configure': 'inactive', 'activate': 'active', 'deactivate': 'inactive',
         'cleanup': 'unconfigured'}
+#: Default task and disturbance of ``run_stack.py`` per plant (the first task of the plant; the
+#: planar stack's periodic disturbance, no wind for quad3d).
+DEFAULT_TASK = {name: get_plant(name).tasks[0] for name in PLANTS}
+DEFAULT_DISTURBANCE = {'planar': 'periodic', 'quad3d': 'none'}
+_ALL_TASKS = tuple(dict.fromkeys(t for n in PLANTS for t in get_plant(n).tasks))
+_ALL_DISTURBANCES = tuple(dict.fromkeys(d for n in PLANTS for d in get_plant(n).disturbances))
 #: Wall time the recorder may take to finish its file after SIGINT (s).
 RECORDER_STOP_S = 60.0
 #: Wall time a transition other than configure may take (s); configure gets ``--timeout``
@@ -59,9 +66,14 @@ TRANSITION_TIMEOUT_S = 60.0
 def _parser(description: str) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=description,
                                  formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument('--plant', default='planar', choices=PLANTS,
+                    help='the vehicle (every node follows the simulator\'s announcement)')
     ap.add_argument('--method', default='nominal', choices=METHODS)
-    ap.add_argument('--task', default='stabilization', choices=TASKS)
-    ap.add_argument('--disturbance', default='periodic', choices=DISTURBANCE_KINDS)
+    ap.add_argument('--task', default=None, choices=_ALL_TASKS,
+                    help='default: the plant\'s first task (planar stabilization, quad3d hover)')
+    ap.add_argument('--disturbance', default=None, choices=_ALL_DISTURBANCES,
+                    help='planar: the disturbance kind (default periodic); quad3d: the wind '
+                         'scenario (default none)')
     ap.add_argument('--protocol', default='scaled', choices=PROTOCOLS)
     ap.add_argument('--seed', type=int, default=42)
     ap.add_argument('--seeds', default=None,
@@ -72,7 +84,8 @@ def _parser(description: str) -> argparse.ArgumentParser:
     ap.add_argument('--period', type=float, default=None, help='disturbance period (s)')
     ap.add_argument('--slope', type=float, default=None, help='linear slope (m/s^3)')
     ap.add_argument('--noise-std', type=float, default=None, help='disturbance noise sigma (m/s^2)')
-    ap.add_argument('--physics-rate', type=float, default=250.0, help='PyBullet rate (Hz)')
+    ap.add_argument('--physics-rate', type=float, default=None,
+                    help='PyBullet rate (Hz; default the plant\'s: planar 250, quad3d 500)')
     ap.add_argument('--horizon-s', type=float, default=1.0, help='MPC horizon t_p (s)')
     ap.add_argument('--thrust-min', type=float, default=None,
                     help='lower thrust bound per side (N), plant and model (default 0.0563)')
@@ -110,6 +123,16 @@ def parse_args(argv: list[str] | None = None,
     """The command line of ``run_stack.py`` (``description``: its help text)."""
     ap = _parser(description or __doc__)
     args = ap.parse_args(argv)
+    plant = get_plant(args.plant)
+    if args.task is None:
+        args.task = DEFAULT_TASK[args.plant]
+    if args.disturbance is None:
+        args.disturbance = DEFAULT_DISTURBANCE[args.plant]
+    if args.task not in plant.tasks:
+        ap.error(f'--task {args.task}: not a task of plant {args.plant} ({", ".join(plant.tasks)})')
+    if args.disturbance not in plant.disturbances:
+        ap.error(f'--disturbance {args.disturbance}: not a disturbance of plant {args.plant} '
+                 f'({", ".join(plant.disturbances)})')
     if (args.viz or args.live is not None) and args.seeds is not None:
         ap.error('--viz and --live run with single episodes (--seed), not --seeds batches')
     try:
@@ -167,9 +190,12 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     and learner follow its announcement. Raises :class:`ParameterError` naming a bad value.
     """
     from t2s_common.ros.params import plant_params
+    from t2s_sim.sim_node import resolve_params
 
-    sim = {'mode': args.mode, 'duration_s': float(args.duration), 'seed': int(args.seed),
-           'task': args.task, 'physics_rate_hz': float(args.physics_rate),
+    physics = getattr(args, 'physics_rate', None)
+    sim = {'plant': getattr(args, 'plant', 'planar'), 'mode': args.mode,
+           'duration_s': float(args.duration), 'seed': int(args.seed),
+           'task': args.task, 'physics_rate_hz': NAN if physics is None else float(physics),
            'disturbance': args.disturbance, 'protocol': args.protocol,
            'amplitude': NAN if args.A is None else float(args.A),
            'period_s': NAN if args.period is None else float(args.period),
@@ -198,8 +224,9 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     checks = ['sim', 'controller'] + (['learner'] if _learns(args.method) else [])
     for name in checks:
         validate(tables[name], {**defaults(tables[name]), **out[name]})
-    for name in ('sim', 'controller'):  # what the sim and controller build their plant from
-        plant_params({**defaults(tables[name]), **out[name]})
+    # what the sim and controller build their plant from
+    resolve_params({**defaults(tables['sim']), **out['sim']}, get_plant(out['sim']['plant']))
+    plant_params({**defaults(tables['controller']), **out['controller']})
     return out
 
 
@@ -375,6 +402,8 @@ class EpisodeRunner:
                                                            int(self.record is not None)))
         log = None if self.record is None else Path(self.record.format(seed=seed))
         self.monitor.reset()
+        self.monitor.plant = get_plant(self.args.plant)
+        self.monitor.task = self.args.task
         if log is not None:
             log.parent.mkdir(parents=True, exist_ok=True)
             self.recorder = self.stack.start(
@@ -406,12 +435,14 @@ class EpisodeRunner:
             logged = episode_from_log(log)
             summary['monitor_mean_error'] = summary['mean_error']
             summary['mean_error'] = logged.mean_error
+            summary['mean_attitude_error_rad'] = logged.mean_attitude_error
             summary['steps'] = logged.n_steps
             summary.update(_recorder_losses(self.args, summary, log))
         args = self.args
         self.index += 1
-        return {'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
-                'protocol': args.protocol, 'seed': seed, 'mode': args.mode, **summary,
+        return {'plant': args.plant, 'method': args.method, 'task': args.task,
+                'disturbance': args.disturbance, 'protocol': args.protocol, 'seed': seed,
+                'mode': args.mode, **summary,
                 'wall_s': wall, 'total_wall_s': time.monotonic() - t_start,
                 'domain_id': self.domain, 'log': str(log) if log else None,
                 'log_dir': str(self.log_dir),
@@ -695,7 +726,8 @@ def run_batch(args: argparse.Namespace, emit) -> int:
         print(f'run_stack.py: {error}; stopped every node; episodes not completed: '
               f'seeds {seeds[index:]}', file=sys.stderr, flush=True)
         for i, seed in enumerate(seeds[index:], start=index):
-            emit({'method': args.method, 'task': args.task, 'disturbance': args.disturbance,
+            emit({'plant': args.plant, 'method': args.method, 'task': args.task,
+                  'disturbance': args.disturbance,
                   'protocol': args.protocol, 'seed': seed, 'mode': args.mode,
                   'episode_index': i, 'steps': 0, 'mean_error': NAN, 'reason': 'batch_failed',
                   'error': error, 'domain_id': getattr(runner, 'domain', None),

@@ -1,0 +1,63 @@
+"""The episode metrics of every plant (ROS-free): position error and SO(3) attitude error.
+
+The live episode monitor (``run_stack.py --json``) and the recorded-log analysis
+(``analyze.py``) both call these functions on the same arrays in the same order, so their numbers
+are equal to the bit:
+
+* ``mean_error`` - time mean of the position error ``plant.tracking_error`` (m) over the steps that
+  have both a state and a position reference (``/t2s/reference``, paired by stamp);
+* ``mean_attitude_error_rad`` - time mean of the geodesic angle on SO(3) between the attitude and
+  the task's reference attitude at the same time (``plant.attitude_error``, rad).
+
+The state is the true one (``/t2s/sim/ground_truth``) where it was published, else the state topic
+(logs from before the ground-truth topic; for the planar plant both carry the same state).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def reference_rows(plant, positions: np.ndarray) -> np.ndarray:
+    """Position references (n, len(position_idx)) as state rows (n, nx), NaN off the position."""
+    pos = np.asarray(positions, dtype=float).reshape(-1, len(plant.position_idx))
+    rows = np.full((pos.shape[0], plant.nx), np.nan)
+    rows[:, list(plant.position_idx)] = pos
+    return rows
+
+
+def position_errors(plant, states: np.ndarray, ref_positions: np.ndarray) -> np.ndarray:
+    """Position error (m) per row of states (n, nx) and position references (n, k), shape (n,)."""
+    states = np.asarray(states, dtype=float).reshape(-1, plant.nx)
+    return plant.tracking_error(states, reference_rows(plant, ref_positions))
+
+
+def mean_error(plant, states: np.ndarray, ref_positions: np.ndarray) -> float:
+    """Time mean of :func:`position_errors` (NaN for no rows)."""
+    if len(states) == 0:
+        return math.nan
+    return float(np.mean(position_errors(plant, states, ref_positions)))
+
+
+def attitude_errors(plant, task: str, stamps_s: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """SO(3) attitude error (rad) of each state (n, nx) against the task's reference attitude at
+    its stamp (s), shape (n,).
+    """
+    states = np.asarray(states, dtype=float).reshape(-1, plant.nx)
+    if states.shape[0] == 0:
+        return np.zeros(0)
+    refs = plant.reference(task).states(np.asarray(stamps_s, dtype=float))
+    return np.asarray(plant.attitude_error(states, refs), dtype=float)
+
+
+def mean_attitude_error(plant, task: str | None, stamps_s: np.ndarray,
+                        states: np.ndarray) -> float:
+    """Time mean of :func:`attitude_errors` (NaN without rows or without a task)."""
+    if task is None or len(states) == 0:
+        return math.nan
+    return float(np.mean(attitude_errors(plant, task, stamps_s, states)))
+
+
+__all__ = ['attitude_errors', 'mean_attitude_error', 'mean_error', 'position_errors',
+           'reference_rows']
