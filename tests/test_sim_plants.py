@@ -119,8 +119,8 @@ def test_the_wind_wrench_message_round_trips():
 def test_both_simulators_satisfy_the_protocol(name):
     plant = get_plant(name)
     cls = simulator_class(plant)
-    from t2s_sim.sim_node import PARAMS, resolve_params
     from t2s_common.ros.params import defaults
+    from t2s_sim.sim_node import PARAMS, resolve_params
 
     task = plant.tasks[0]
     p = resolve_params({**defaults(PARAMS), 'plant': name, 'task': task,
