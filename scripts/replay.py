@@ -34,6 +34,7 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.signals import SignalHandlerOptions  # noqa: E402
 
+from t2s_common.plants import PLANTS  # noqa: E402
 from t2s_tools.bag.reader import RawMessage, TopicInfo, iter_log_messages, topic_infos  # noqa: E402
 from t2s_tools.nodes.recorder_node import import_message_type  # noqa: E402
 
@@ -122,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
                              'controller and compare its commands with the recorded ones')
     parser.add_argument('--tolerance', type=float, default=1e-9,
                         help='--reproduce: largest accepted command difference (N)')
+    parser.add_argument('--plant', default=None, choices=PLANTS,
+                        help='--reproduce: the plant of the log (default: as recorded, else planar)')
     args = parser.parse_args(argv)
     if args.rate <= 0:
         parser.error('--rate must be > 0')
@@ -167,7 +170,7 @@ def reproduce_main(args: argparse.Namespace) -> int:
     """``--reproduce``: exit 0 if the fresh controller reproduces every recorded command."""
     from t2s_tools.experiments.reproduce import reproduce
 
-    res = reproduce(args.log, tol_n=args.tolerance)
+    res = reproduce(args.log, tol_n=args.tolerance, plant=args.plant)
     verdict = 'reproduced' if res.ok(args.tolerance) else 'MISMATCH'
     print(f'{verdict}: {res.steps} steps of {res.method}, max |du| = {res.max_abs_diff_n:.3e} N, '
           f'{res.weight_sets_applied} weight sets applied'

@@ -2,7 +2,7 @@
 # Generated from PARAMS in t2s_tools/viz_node.py by scripts/update_node_configs.py.
 viz_node:
   ros__parameters:
-    # plant whose vehicle is drawn: planar
+    # plant whose vehicle is drawn: planar, quad3d
     plant: 'planar'
     # drawing scale of the body and rotors (1 = true size)
     vehicle_scale: 3.0

@@ -103,6 +103,8 @@ class Plant(Protocol):
     ``topics.DISTURBANCE`` Vector3Stamped, ``topics.DISTURBANCE_WRENCH`` WrenchStamped)."""
     simulator: str
     """``module:Class`` of the plant's simulator (``t2s_sim``), resolved only where it runs."""
+    run_figure: str
+    """``module:function`` ``(episode, out_path) -> Path`` drawing a recorded run (``t2s_tools``)."""
 
     def to_odometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """State (nx,) -> (position (3,), quaternion x, y, z, w (4,), linear velocity (3,),
@@ -112,6 +114,16 @@ class Plant(Protocol):
     def from_odometry(self, pos: np.ndarray, quat_xyzw: np.ndarray, lin_vel: np.ndarray,
                       ang_vel: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`to_odometry`, shape (nx,)."""
+
+    def vehicle_shape(self, scale: float = 1.0, arrow_m_per_n: float = 0.5):
+        """The :class:`t2s_common.core.vehicle_shape.VehicleShape` a viewer draws (rotors in
+        command order).
+        """
+
+    def disturbance_acceleration(self, disturbance: np.ndarray) -> np.ndarray:
+        """World-frame acceleration (m/s^2, (3,)) of a disturbance vector of the plant's
+        disturbance topic (the viewer's wind arrow).
+        """
 
 
 def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:

@@ -27,6 +27,7 @@ from t2s_common.core.model import (
     pitch_to_quaternion,
     quaternion_to_pitch,
 )
+from t2s_common.core.vehicle_shape import VehicleShape, planar_shape
 
 #: Per-stage parameters p = [a_w, mass].
 NP_STAGE = 2
@@ -129,6 +130,8 @@ class PlanarPlant:
     the true mass)."""
     simulator: str = field(default='t2s_sim.simulator:Simulator', init=False)
     """``module:Class`` of the simulator of this plant (imported only by the simulator node)."""
+    run_figure: str = field(default='t2s_tools.figures.run:plot_run', init=False)
+    """``module:function`` drawing one recorded run of this plant (``analyze.py --plot``)."""
 
     def to_odometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """State (6,) -> (position (3,), quaternion x, y, z, w (4,), linear velocity (3,), angular
@@ -151,3 +154,15 @@ class PlanarPlant:
         x[StateIdx.VZ] = lin_vel[2]
         x[StateIdx.VPHI] = ang_vel[1]
         return x
+
+    def vehicle_shape(self, scale: float = 1.0, arrow_m_per_n: float = 0.5) -> VehicleShape:
+        """What a viewer draws: two rotors on the body x axis (``planar_shape``), ``scale`` times
+        the true size, thrust arrows of ``arrow_m_per_n`` m per newton.
+        """
+        return planar_shape(self.params, scale, arrow_m_per_n)
+
+    def disturbance_acceleration(self, disturbance: np.ndarray) -> np.ndarray:
+        """World-frame acceleration (m/s^2, (3,)) of the disturbance vector ``[a_w, ...]``: a_w
+        along x.
+        """
+        return np.array([float(disturbance[0]), 0.0, 0.0])

@@ -48,6 +48,7 @@ import casadi as ca
 import numpy as np
 
 from t2s_common.core import topics
+from t2s_common.core.vehicle_shape import VehicleShape
 from t2s_common.plants import rotations
 from t2s_common.plants.quad3d_reference import TASKS, Quad3dReference
 
@@ -361,6 +362,8 @@ class Quad3dPlant:
     body frame, N m; the mean over the step that starts at the stamp)."""
     simulator: str = field(default='t2s_sim.quad3d_sim:Quad3dSimulator', init=False)
     """``module:Class`` of the simulator of this plant (imported only by the simulator node)."""
+    run_figure: str = field(default='t2s_tools.figures.quad3d:plot_quad3d_run', init=False)
+    """``module:function`` drawing one recorded run of this plant (``analyze.py --plot``)."""
 
     def to_odometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """State (13,) -> (position (3,), quaternion x, y, z, w (4,), linear velocity (3,) world
@@ -382,3 +385,16 @@ class Quad3dPlant:
         x[VEL] = lin_vel
         x[RATE] = ang_vel
         return x
+
+    def vehicle_shape(self, scale: float = 1.0, arrow_m_per_n: float = 0.5) -> VehicleShape:
+        """What a viewer draws: the four rotors of the X layout, ``scale`` times the true size,
+        thrust arrows of ``arrow_m_per_n`` m per newton.
+        """
+        d = self.params.moment_arm_m * scale
+        rotors = tuple(tuple(float(c) * scale for c in r) for r in self.params.rotor_positions_m)
+        return VehicleShape(rotor_positions_m=rotors, body_size_m=(1.2 * d, 1.2 * d, 0.4 * d),
+                            rotor_radius_m=0.6 * d, arrow_m_per_n=arrow_m_per_n)
+
+    def disturbance_acceleration(self, disturbance: np.ndarray) -> np.ndarray:
+        """World-frame acceleration (m/s^2, (3,)) of the wind wrench ``[F (3), tau (3)]``: F / m."""
+        return np.asarray(disturbance[:3], dtype=float) / self.params.mass_kg

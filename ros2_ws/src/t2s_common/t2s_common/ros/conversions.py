@@ -215,6 +215,16 @@ def disturbance_vector_to_msg(topic: str, values: np.ndarray, stamp_ns: int, msg
     raise ValueError(f'no disturbance message on topic {topic!r}')
 
 
+def msg_to_disturbance_vector(topic: str, msg) -> tuple[np.ndarray, int]:
+    """Inverse of :func:`disturbance_vector_to_msg`: (the vector, stamp_ns)."""
+    if topic == topics.DISTURBANCE:
+        v = msg.vector
+        return np.array([v.x, v.y, v.z], dtype=float), time_to_ns(msg.header.stamp)
+    if topic == topics.DISTURBANCE_WRENCH:
+        return msg_to_wrench(msg)
+    raise ValueError(f'no disturbance message on topic {topic!r}')
+
+
 #: The message type of each disturbance topic (a topic keeps one type).
 DISTURBANCE_TYPES = {topics.DISTURBANCE: Vector3Stamped, topics.DISTURBANCE_WRENCH: WrenchStamped}
 

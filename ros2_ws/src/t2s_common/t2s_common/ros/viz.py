@@ -12,8 +12,10 @@ All in the world frame (``topics.WORLD_FRAME``), stamped with the control step t
   disturbance acceleration.
 * :func:`error_msg` - ``geometry_msgs/Vector3Stamped``: the position error of one step.
 
-The geometry is ROS-free (:mod:`t2s_common.core.vehicle_shape`); a plant passes its poses (position
-and quaternion) and rotor layout, so a 3D plant with four rotors uses the same functions.
+The geometry is ROS-free (:mod:`t2s_common.core.vehicle_shape`); the plant gives the poses
+(``plant.to_odometry``), the rotor layout (``plant.vehicle_shape``) and the wind acceleration
+(``plant.disturbance_acceleration``), so the 3D plant's four rotors use the same functions
+(:func:`state_path_msg` draws any plant's states as a path).
 """
 from __future__ import annotations
 
@@ -85,6 +87,17 @@ def planar_path_msg(states: np.ndarray, stamp_ns: int, dt_ns: int,
     :func:`path_msg`).
     """
     positions, quaternions = planar_poses(states)
+    return path_msg(positions, quaternions, stamp_ns, dt_ns, out)
+
+
+def state_path_msg(states: np.ndarray, stamp_ns: int, dt_ns: int, plant,
+                   out: Path | None = None) -> Path:
+    """States (n, nx) of ``plant`` at ``stamp_ns + k dt_ns`` -> ``nav_msgs/Path``, each pose from
+    ``plant.to_odometry`` (``out``: see :func:`path_msg`).
+    """
+    poses = [plant.to_odometry(x)[:2] for x in np.asarray(states, dtype=float)]
+    positions = np.array([p for p, _ in poses]).reshape(-1, 3)
+    quaternions = np.array([q for _, q in poses]).reshape(-1, 4)
     return path_msg(positions, quaternions, stamp_ns, dt_ns, out)
 
 
@@ -170,5 +183,6 @@ def error_msg(error_m: np.ndarray, stamp_ns: int) -> Vector3Stamped:
 
 
 __all__ = [
-    'VEHICLE_NS', 'WIND_NS', 'error_msg', 'path_msg', 'planar_path_msg', 'vehicle_markers', 'wind_marker',
+    'VEHICLE_NS', 'WIND_NS', 'error_msg', 'path_msg', 'planar_path_msg', 'state_path_msg',
+    'vehicle_markers', 'wind_marker',
 ]

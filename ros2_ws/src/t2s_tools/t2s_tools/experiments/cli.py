@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+from t2s_common.plants import PLANTS
 from t2s_tools.experiments.runner import Backend, Progress, RunSettings, driver_env, run_specs
 from t2s_tools.experiments.tables import TABLES, aggregate, episodes, markdown_table, parse_seeds
 
@@ -50,6 +51,8 @@ def add_backend_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument('--timeout', type=float, default=300.0, help='per-episode limit (wall s)')
     ap.add_argument('--duration', type=float, default=20.0,
                     help='episode length (s); the tables are defined for 20 s')
+    ap.add_argument('--plant', default='planar', choices=PLANTS,
+                    help='the vehicle (passed to run_stack.py; the tables are defined for planar)')
 
 
 def backend_from_args(args: argparse.Namespace) -> Backend:
@@ -61,7 +64,7 @@ def backend_from_args(args: argparse.Namespace) -> Backend:
 def settings_from_args(args: argparse.Namespace, variants: dict[str, str] | None = None) -> RunSettings:
     """The :class:`RunSettings` the options ask for (the driver's numeric environment included)."""
     return RunSettings(timeout_s=args.timeout, duration_s=args.duration, env=driver_env(),
-                       variants=variants or {})
+                       variants=variants or {}, plant=getattr(args, 'plant', 'planar'))
 
 
 def print_failures(progress: Progress) -> None:

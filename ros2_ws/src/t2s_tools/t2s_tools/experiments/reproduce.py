@@ -16,7 +16,8 @@ import numpy as np
 
 from t2s_common.core import topics as T
 from t2s_common.core.residual import WeightSet
-from t2s_tools.bag.reader import odometry_to_state, read_messages, stamp_ns
+from t2s_common.plants import get_plant
+from t2s_tools.bag.reader import episode_announcement, odometry_to_state, read_messages, stamp_ns
 
 
 @dataclass(frozen=True)
@@ -39,21 +40,31 @@ def _weight_set(msg) -> WeightSet:
     return WeightSet.from_layout(dims, np.asarray(msg.data, dtype=np.float32))
 
 
-def reproduce(path: str | Path, tol_n: float = 1e-9, max_steps: int | None = None) -> ReproduceResult:
-    """Feed the log's states and weights to a fresh controller; compare commands (N)."""
+def reproduce(path: str | Path, tol_n: float = 1e-9, max_steps: int | None = None,
+              plant: str | None = None) -> ReproduceResult:
+    """Feed the log's states and weights to a fresh controller; compare commands (N).
+
+    ``plant``: the plant of the log (default: the recorded controller configuration's, else the
+    recorded episode announcement's, else planar); it is handed to the controller's parameters.
+    """
     from t2s_controller.controller import controller_from_params
 
-    msgs = read_messages(path, [T.MPC_CONFIG, T.STATE, T.CMD, T.WEIGHTS_FAST, T.WEIGHTS_SLOW])
+    msgs = read_messages(path, [T.MPC_CONFIG, T.STATE, T.CMD, T.WEIGHTS_FAST, T.WEIGHTS_SLOW,
+                                T.EPISODE])
     if not msgs.get(T.MPC_CONFIG):
         raise ValueError(f'{path}: no {T.MPC_CONFIG} message: cannot rebuild the controller')
     params = json.loads(msgs[T.MPC_CONFIG][0].msg.data)
     params = {k: (float('nan') if v is None else v) for k, v in params.items()}
+    plant = (plant or params.get('plant') or episode_announcement(msgs.get(T.EPISODE, [])).get('plant')
+             or 'planar')
+    params['plant'] = plant
+    plant_obj = get_plant(plant)
     controller = controller_from_params(params)
     period_ns = int(round(1e9 / params['control_rate_hz']))
 
     states: dict[int, np.ndarray] = {}
     for lm in msgs.get(T.STATE, []):
-        states.setdefault(stamp_ns(lm.msg.header.stamp), odometry_to_state(lm.msg))
+        states.setdefault(stamp_ns(lm.msg.header.stamp), odometry_to_state(lm.msg, plant_obj))
     commands: dict[int, np.ndarray] = {}
     for lm in msgs.get(T.CMD, []):
         commands.setdefault(stamp_ns(lm.msg.header.stamp), np.asarray(lm.msg.effort, dtype=float))

@@ -57,6 +57,8 @@ class RunSettings:
     """(name, value) set in the run_stack child's environment; value ``None`` removes the name."""
     variants: Mapping[str, str] = field(default_factory=dict)
     """Method variant id -> text of the methods.yaml its episodes use (:attr:`EpisodeSpec.variant`)."""
+    plant: str = 'planar'
+    """The plant every episode flies (``run_stack.py --plant``, passed through)."""
 
     @property
     def steps(self) -> int:
@@ -182,8 +184,8 @@ def _run_stack_cmd(spec: EpisodeSpec, settings: RunSettings, record: Path, log_d
     if seeds is not None:
         i = args.index('--seed')
         args[i:i + 2] = ['--seeds', ','.join(str(s) for s in seeds)]
-    return [sys.executable, str(SCRIPTS / 'run_stack.py'), *args, '--duration',
-            repr(float(settings.duration_s)), '--json', '--record', str(record),
+    return [sys.executable, str(SCRIPTS / 'run_stack.py'), *args, '--plant', settings.plant,
+            '--duration', repr(float(settings.duration_s)), '--json', '--record', str(record),
             '--log-dir', str(log_dir), '--timeout', str(settings.timeout_s)]
 
 

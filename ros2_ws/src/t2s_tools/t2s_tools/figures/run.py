@@ -1,6 +1,9 @@
-"""The four-panel figure of one recorded run (headless matplotlib, no ROS needed)."""
+"""The figure of one recorded run (headless matplotlib, no ROS needed): :func:`plot_episode` draws
+the one the run's plant names, :func:`plot_run` the planar four-panel figure.
+"""
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 
 import matplotlib
@@ -54,3 +57,9 @@ def plot_run(ep: Episode, out: str | Path) -> Path:
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def plot_episode(ep: Episode, out: str | Path) -> Path:
+    """The figure of ``ep``'s plant (``plant.run_figure``, ``module:function``) written to ``out``."""
+    module, _, name = ep.plant.run_figure.partition(':')
+    return getattr(importlib.import_module(module), name)(ep, out)

@@ -1,13 +1,17 @@
 """Viewer markers node: draws the vehicle and the wind from the stack's own topics.
 
-Subscribes to the state (``/t2s/state``), the command as the simulator applied it
-(``/t2s/sim/applied_cmd``) and the disturbance (``/t2s/disturbance``); publishes
+Subscribes to the state (``/t2s/state``, and the true state ``/t2s/sim/ground_truth``, which it
+draws where it has one), the command as the simulator applied it (``/t2s/sim/applied_cmd``) and the
+disturbance on the plant's topic (planar ``/t2s/disturbance``, quad3d ``/t2s/disturbance_wrench``);
+the parameter ``plant`` says which vehicle it draws (its rotors, poses and wind from the plant
+object). Publishes
 
 * ``/t2s/viz/vehicle`` (``visualization_msgs/MarkerArray``) for every applied command: the body and
   rotors at the pose of the state that command answered, one thrust arrow per rotor scaled by the
   applied thrust (:func:`t2s_common.ros.viz.vehicle_markers`), stamped like the command;
 * ``/t2s/viz/wind`` (``visualization_msgs/Marker``) for every disturbance sample: an arrow from the
-  vehicle along the disturbance acceleration (:func:`t2s_common.ros.viz.wind_marker`);
+  vehicle along the disturbance acceleration (planar a_w; quad3d the wind force over the mass,
+  :func:`t2s_common.ros.viz.wind_marker`);
 * ``/t2s/viz/tracking_error`` (``geometry_msgs/Vector3Stamped``) for every position reference
   (``/t2s/reference``): the position error ``p - p_ref`` of the state of the same stamp, world
   frame (its norm averaged over the episode is the mean error ē).
@@ -31,8 +35,7 @@ from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
 from t2s_common.core import topics
-from t2s_common.core.model import PlantParams
-from t2s_common.core.vehicle_shape import planar_pose, planar_shape
+from t2s_common.plants import PLANTS, get_plant
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import viz
 from t2s_common.ros.faultlog import FaultLog
@@ -41,7 +44,8 @@ from t2s_common.ros.params import ParamSpec, declare, non_negative, one_of, posi
 from t2s_common.ros.qos import BUFFERED, STREAM
 
 PARAMS = (
-    ParamSpec('plant', 'planar', 'plant whose vehicle is drawn: planar', one_of('planar')),
+    ParamSpec('plant', 'planar', 'plant whose vehicle is drawn: ' + ', '.join(PLANTS),
+              one_of(*PLANTS)),
     ParamSpec('vehicle_scale', 3.0, 'drawing scale of the body and rotors (1 = true size)',
               positive),
     ParamSpec('arrow_m_per_n', 0.5, 'length of a thrust arrow per newton of thrust (m/N)',
@@ -68,11 +72,12 @@ class VizNode(Node):
         p = read(self, PARAMS)
         if os.nice(0) < p['nice']:
             os.nice(p['nice'] - os.nice(0))
-        plant = PlantParams()
-        self.shape = planar_shape(plant, p['vehicle_scale'], p['arrow_m_per_n'])
+        self.plant = get_plant(p['plant'])
+        self.shape = self.plant.vehicle_shape(p['vehicle_scale'], p['arrow_m_per_n'])
         self.wind_scale = p['wind_m_per_mps2']
         self.vehicle_msg: MarkerArray | None = None   # reused (viz.vehicle_markers fills it)
-        self.states: OrderedDict[int, np.ndarray] = OrderedDict()  # stamp_ns -> state (6,)
+        self.states: OrderedDict[int, np.ndarray] = OrderedDict()  # stamp_ns -> state (nx,)
+        self.truth: OrderedDict[int, np.ndarray] = OrderedDict()   # stamp_ns -> true state
         self.faults = FaultLog(self.get_logger())
         self.counts = {'vehicle': 0, 'wind': 0, 'error': 0, 'rejected': 0}
         self.pub_vehicle = self.create_publisher(MarkerArray, topics.VEHICLE_MARKERS, STREAM)
@@ -92,60 +97,82 @@ class VizNode(Node):
             return
         self.startup_timer.cancel()
         self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
+        self.create_subscription(Odometry, topics.GROUND_TRUTH, self._on_truth, BUFFERED)
         self.create_subscription(JointState, topics.APPLIED_CMD, self._on_applied, BUFFERED)
-        self.create_subscription(Vector3Stamped, topics.DISTURBANCE, self._on_disturbance,
+        dist = self.plant.disturbance_topic
+        self.create_subscription(conv.DISTURBANCE_TYPES[dist], dist, self._on_disturbance,
                                  BUFFERED)
         self.create_subscription(PointStamped, topics.REFERENCE, self._on_reference, BUFFERED)
         self.get_logger().info('ready: taking states, applied commands, disturbances, references')
 
     def _state_at(self, stamp_ns: int) -> np.ndarray | None:
-        """The state stamped ``stamp_ns``, else the newest one before it (None: no state yet)."""
-        x = self.states.get(stamp_ns)
-        if x is None:
-            older = [s for s in self.states if s <= stamp_ns]
-            x = self.states[max(older)] if older else None
-        return x
+        """The (true, where known) state stamped ``stamp_ns``, else the newest one before it
+        (None: no state yet).
+        """
+        for states in (self.truth, self.states):
+            x = states.get(stamp_ns)
+            if x is not None:
+                return x
+        for states in (self.truth, self.states):
+            older = [s for s in states if s <= stamp_ns]
+            if older:
+                return states[max(older)]
+        return None
+
+    def _keep(self, states: OrderedDict, msg: Odometry, what: str) -> None:
+        try:
+            x, stamp_ns = conv.msg_to_state(msg, self.plant)
+        except ValueError as exc:
+            self._reject(f'{what}: {exc}')
+            return
+        states[stamp_ns] = x
+        while len(states) > STATES_KEPT:
+            states.popitem(last=False)
 
     def _on_state(self, msg: Odometry) -> None:
-        try:
-            x, stamp_ns = conv.msg_to_state(msg)
-        except ValueError as exc:
-            self._reject(f'state: {exc}')
-            return
-        self.states[stamp_ns] = x
-        while len(self.states) > STATES_KEPT:
-            self.states.popitem(last=False)
+        self._keep(self.states, msg, 'state')
+
+    def _on_truth(self, msg: Odometry) -> None:
+        self._keep(self.truth, msg, 'true state')
+
+    def _pose(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pos, quat, _, _ = self.plant.to_odometry(x)
+        return np.asarray(pos, dtype=float), np.asarray(quat, dtype=float)
 
     def _on_applied(self, msg: JointState) -> None:
         try:
-            u, stamp_ns = conv.msg_to_command(msg)
+            u, stamp_ns = conv.msg_to_command(msg, self.plant)
         except ValueError as exc:
             self._reject(f'applied command: {exc}')
             return
         x = self._state_at(stamp_ns)
         if x is None:
             return
-        pos, quat = planar_pose(x)
+        pos, quat = self._pose(x)
         self.vehicle_msg = viz.vehicle_markers(pos, quat, self.shape, u, stamp_ns, self.vehicle_msg)
         self.pub_vehicle.publish(self.vehicle_msg)
         self.counts['vehicle'] += 1
 
-    def _on_disturbance(self, msg: Vector3Stamped) -> None:
-        stamp_ns = conv.time_to_ns(msg.header.stamp)
+    def _on_disturbance(self, msg) -> None:
+        try:
+            values, stamp_ns = conv.msg_to_disturbance_vector(self.plant.disturbance_topic, msg)
+        except ValueError as exc:
+            self._reject(f'disturbance: {exc}')
+            return
         x = self._state_at(stamp_ns)
         if x is None:
             return
-        pos, _ = planar_pose(x)
-        accel = np.array([msg.vector.x, 0.0, 0.0])  # planar: x total disturbance acceleration
+        pos, _ = self._pose(x)
+        accel = self.plant.disturbance_acceleration(values)
         self.pub_wind.publish(viz.wind_marker(pos, accel, stamp_ns, self.wind_scale))
         self.counts['wind'] += 1
 
     def _on_reference(self, msg: PointStamped) -> None:
         stamp_ns = conv.time_to_ns(msg.header.stamp)
-        x = self.states.get(stamp_ns)   # only the state of the same step
+        x = self.truth.get(stamp_ns, self.states.get(stamp_ns))   # only the state of the same step
         if x is None:
             return
-        pos, _ = planar_pose(x)
+        pos, _ = self._pose(x)
         err = pos - np.array([msg.point.x, msg.point.y, msg.point.z])
         self.pub_error.publish(viz.error_msg(err, stamp_ns))
         self.counts['error'] += 1

@@ -355,7 +355,8 @@ class EpisodeRunner:
                                                  *(['--use-sim-time'] if args.mode == 'lockstep' else [])])
         if args.viz or args.live is not None:
             self.stack.start('viz', 'viz_node.py',
-                             ros_args({'wait_output_subscribers': 1 + int(self.record is not None)}))
+                             ros_args({'wait_output_subscribers': 1 + int(self.record is not None),
+                                       'plant': args.plant}))
         if self.args.composed:
             import yaml
 
