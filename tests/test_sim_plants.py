@@ -257,6 +257,18 @@ def test_quad3d_lockstep_publishes_delayed_state_ground_truth_and_wrench_and_is_
     assert summary['mean_error'] == pytest.approx(float(np.mean(err)), rel=1e-12)
     assert summary['mean_attitude_error_rad'] == pytest.approx(float(np.mean(att)), rel=1e-12)
     assert (tmp_path / 'quad3d.png').stat().st_size > 20_000
+    # an independent reader decodes every message of the log, the wrench and ground truth too
+    from rosbags.highlevel import AnyReader
+
+    counts: dict[str, int] = {}
+    with AnyReader([log]) as reader:
+        for conn, _t, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            if conn.topic == topics.DISTURBANCE_WRENCH and counts[conn.topic] == 1:
+                assert conn.msgtype == 'geometry_msgs/msg/WrenchStamped'
+                assert msg.wrench.force.x == stub.wrench[0][0]
+    assert counts[topics.DISTURBANCE_WRENCH] == 50 and counts[topics.GROUND_TRUTH] >= 51
 
 
 @pytest.mark.nodes
@@ -283,3 +295,85 @@ def test_quad3d_realtime_discards_a_late_command_and_counts_the_miss(harness):
     # realtime too: the state topic lags the truth by one step
     for k in range(1, 51):
         assert np.array_equal(stub.states[k], stub.truth[k - 1]), k
+
+
+# ------------------------------------------------------------------------------ tools
+def test_run_stack_takes_the_plant_and_its_defaults():
+    from t2s_tools.stack.runner import node_params, parse_args
+
+    args = parse_args(['--plant', 'quad3d', '--seed', '3'])
+    assert (args.plant, args.task, args.disturbance) == ('quad3d', 'hover', 'none')
+    sim = node_params(args)['sim']
+    assert (sim['plant'], sim['task'], sim['disturbance']) == ('quad3d', 'hover', 'none')
+    assert math.isnan(sim['physics_rate_hz'])   # the plant's own (500 Hz)
+    planar = parse_args([])
+    assert (planar.plant, planar.task, planar.disturbance) == ('planar', 'stabilization', 'periodic')
+    with pytest.raises(SystemExit):
+        parse_args(['--plant', 'quad3d', '--task', 'stabilization'])
+    with pytest.raises(SystemExit):
+        parse_args(['--disturbance', 'mwi'])   # a wind scenario is not a planar disturbance
+
+
+def test_quad3d_vehicle_markers_have_four_rotors_and_the_wind_arrow_follows_the_force():
+    from t2s_common.ros import viz
+
+    x = hover_state((0.5, -0.5, 1.0))
+    yaw = math.pi / 2
+    x[QUAT] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+    shape = QUAD.vehicle_shape(scale=2.0, arrow_m_per_n=1.0)
+    pos, quat, _, _ = QUAD.to_odometry(x)
+    thrusts = np.array([0.05, 0.06, 0.07, 0.08])
+    msg = viz.vehicle_markers(pos, quat, shape, thrusts, 20_000_000)
+    assert len(msg.markers) == 9   # body, 4 rotors, 4 thrust arrows
+    d = 2.0 * QUAD.params.moment_arm_m
+    rotor1 = msg.markers[1].pose.position
+    # rotor 1 sits front-right (+d, -d) in the body; yawed by 90 degrees that is (+d, +d) in the world
+    np.testing.assert_allclose([rotor1.x, rotor1.y, rotor1.z], [0.5 + d, -0.5 + d, 1.0], atol=1e-15)
+    arrow4 = msg.markers[8].points
+    assert arrow4[1].z - arrow4[0].z == pytest.approx(0.08)   # up, 1 m per N
+    accel = QUAD.disturbance_acceleration(np.array([0.0027, 0.0, 0.0, 1e-5, 0.0, 0.0]))
+    np.testing.assert_allclose(accel, [0.1, 0.0, 0.0])        # F / m, m = 27 g
+    wind = viz.wind_marker(pos, accel, 0, m_per_mps2=1.0)
+    assert wind.points[1].x - wind.points[0].x == pytest.approx(0.1)
+    np.testing.assert_array_equal(PLANAR.disturbance_acceleration([0.3, 0.2, 0.027]), [0.3, 0, 0])
+    path = viz.state_path_msg(np.array([x, hover_state()]), 0, PERIOD_NS, QUAD)
+    assert path.poses[0].pose.orientation.z == pytest.approx(math.sin(yaw / 2))
+    assert conv.time_to_ns(path.poses[1].header.stamp) == PERIOD_NS
+
+
+@pytest.mark.nodes
+def test_the_markers_node_draws_the_quad3d_vehicle_and_its_wind(harness):
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    h = harness
+    stub = QuadStub(h.node, n_steps=25)
+    vehicles: list = []
+    winds: list = []
+    h.node.create_subscription(MarkerArray, topics.VEHICLE_MARKERS, vehicles.append, BUFFERED)
+    h.node.create_subscription(Marker, topics.WIND_MARKER, winds.append, BUFFERED)
+    errors: list = []
+    from geometry_msgs.msg import Vector3Stamped
+    h.node.create_subscription(Vector3Stamped, topics.TRACKING_ERROR, errors.append, BUFFERED)
+    from t2s_tools.stack.processes import ros_args
+
+    h.stack.start('viz', 'viz_node.py', ros_args({'plant': 'quad3d', 'wait_output_subscribers': 1}))
+    h.start('sim', 'sim_node.py', {**QUAD_SIM, 'mode': 'lockstep', 'duration_s': 0.5,
+                                   'wait_subscribers': 2, 'wait_applied_subscribers': 2,
+                                   'wait_output_subscribers': 1})   # (no /clock for the viewer)
+    h.wait_for(lambda: stub.episode, 120.0, 'the episode announcement')
+    h.wait_matched(stub.pub_ref)   # the viewer takes the references from the first one
+    stub.open_gate()
+    h.wait_for(lambda: len(vehicles) == 25 and len(winds) == 25, 60.0,
+               lambda: f'25 vehicle and wind markers ({len(vehicles)}, {len(winds)})')
+    last = vehicles[-1]
+    assert len(last.markers) == 9 and last.markers[0].type == Marker.CUBE
+    truth = stub.truth[24]   # the vehicle of step 24 is drawn at the true state of step 24
+    body = last.markers[0].pose.position
+    assert (body.x, body.y, body.z) == tuple(float(v) for v in truth[:3])
+    w = stub.wrench[24]
+    arrow = winds[-1].points
+    np.testing.assert_allclose([arrow[1].x - arrow[0].x, arrow[1].y - arrow[0].y],
+                               0.05 * w[:2] / QUAD.params.mass_kg, rtol=1e-12)
+    h.wait_for(lambda: len(errors) == 25, 20.0, lambda: f'25 tracking errors ({len(errors)})')
+    e = errors[-1].vector   # p - p_ref of the true state
+    assert (e.x, e.y, e.z) == (float(truth[0]), float(truth[1]), float(truth[2]) - 1.0)
