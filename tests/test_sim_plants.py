@@ -377,3 +377,26 @@ def test_the_markers_node_draws_the_quad3d_vehicle_and_its_wind(harness):
     h.wait_for(lambda: len(errors) == 25, 20.0, lambda: f'25 tracking errors ({len(errors)})')
     e = errors[-1].vector   # p - p_ref of the true state
     assert (e.x, e.y, e.z) == (float(truth[0]), float(truth[1]), float(truth[2]) - 1.0)
+
+
+@pytest.mark.nodes
+def test_the_controller_and_the_learner_never_read_the_ground_truth(harness):
+    """A t2s episode with the real controller and learner: both read the state topic, neither
+    subscribes to the true state (only metrics, recorder and viewer do)."""
+    from fault_support import Watch
+
+    h = harness
+    watch = Watch.on(h.node)
+    h.start('controller', 'controller_node.py', {'method': 't2s', 'mode': 'lockstep'})
+    h.start('learner', 'learner_node.py', {'method': 't2s'})
+    h.start('sim', 'sim_node.py', {'mode': 'lockstep', 'duration_s': 2.0, 'wait_subscribers': 2,
+                                   'wait_applied_subscribers': 1})
+    h.wait_for(lambda: watch.mpc_step() >= 20 and watch.learner, 180.0, 'step 20 and an update')
+
+    def readers(topic: str) -> set[str]:
+        return {info.node_name for info in h.node.get_subscriptions_info_by_topic(topic)}
+
+    assert {'controller_node', 'learner_node'} <= readers(topics.STATE)
+    assert readers(topics.GROUND_TRUTH) == set()
+    assert h.node.count_publishers(topics.GROUND_TRUTH) == 1   # the simulator publishes it
+    h.wait_for(lambda: watch.done, 120.0, 'the end of the episode')
