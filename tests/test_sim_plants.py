@@ -400,3 +400,21 @@ def test_the_controller_and_the_learner_never_read_the_ground_truth(harness):
     assert readers(topics.GROUND_TRUTH) == set()
     assert h.node.count_publishers(topics.GROUND_TRUTH) == 1   # the simulator publishes it
     h.wait_for(lambda: watch.done, 120.0, 'the end of the episode')
+
+
+@pytest.mark.nodes
+def test_lockstep_applies_the_failsafe_at_the_timeout_and_discards_the_late_command(harness):
+    h = harness
+    late_step = 10
+    stub = QuadStub(h.node, late_step=late_step, n_steps=30)
+    h.start('sim', 'sim_node.py', {**QUAD_SIM, 'mode': 'lockstep', 'duration_s': 0.6,
+                                   'command_timeout_s': 0.3, 'wait_subscribers': 1,
+                                   'wait_output_subscribers': 1})
+    h.wait_for(lambda: stub.episode, 120.0, 'the episode announcement')
+    stub.open_gate()
+    h.wait_for(lambda: stub.status.get('done') == 'true' and len(stub.applied) == 30, 60.0,
+               'the end of the episode')
+    status = stub.status
+    assert (status['timeouts'], status['deadline_misses'], status['late_discarded']) == ('1', '1', '1')
+    np.testing.assert_array_equal(stub.applied[late_step], QUAD.u_hover)   # the failsafe
+    assert not any(np.array_equal(u, QUAD.u_hover + 0.01) for u in stub.applied.values())

@@ -15,7 +15,8 @@ random stream of an episode comes from ``seed``.
 Deadline rule (both plants, both modes): a step is taken with the command that answered its state
 by the step's deadline (realtime: its tick; lockstep: ``command_timeout_s``). A step taken without
 its command counts as a deadline miss (``deadline_misses``); a command that arrives after its step
-was taken is not applied (counted as ``late_discarded``), the one held stays.
+was taken is not applied, the one held stays (counted as ``late_discarded`` when that step was a
+miss; a repeated answer to a step taken with its command is dropped silently).
 
 Modes (parameter ``mode``):
 
@@ -223,6 +224,7 @@ class SimNode(ManagedNode):
         self.tick_clock = TickClock(self.period_ns, int(round(p['rephase_after_s'] * 1e9)))
         self.consecutive_timeouts = 0
         self.steps_without_command = 0
+        self.missed_steps: set[int] = set()   # steps taken without their command
         self.command_for_step: int | None = None  # realtime: step the latest command answers
         # realtime: wall time (monotonic ns) of every tick; the period jitter in the final status
         self.tick_ns = np.zeros(self.n_steps + 1 if p['mode'] == 'realtime' else 0, dtype=np.int64)
@@ -336,9 +338,10 @@ class SimNode(ManagedNode):
         self.trace.mark('cmd_in', step)
         if not self.started or self.done:
             return
-        if step < self.sim.step_index:   # its step was taken without it: not applied
-            self.counts['late_discarded'] += 1
-            self.trace.mark('late_discarded', step)
+        if step < self.sim.step_index:   # its step was taken: not applied
+            if step in self.missed_steps:   # (without it; else a repeat of an applied answer)
+                self.counts['late_discarded'] += 1
+                self.trace.mark('late_discarded', step)
         elif self.p['mode'] == 'lockstep':
             if step == self.sim.step_index and self.pending_u is None:
                 self.pending_u = u
@@ -409,6 +412,7 @@ class SimNode(ManagedNode):
         if now - self.t_wait_start > self.p['command_timeout_s']:
             self.counts['timeouts'] += 1
             self.counts['deadline_misses'] += 1
+            self.missed_steps.add(self.sim.step_index)
             self.counts['failsafe'] += 1
             self.consecutive_timeouts += 1
             self.get_logger().error(
@@ -466,6 +470,7 @@ class SimNode(ManagedNode):
         if self.command_for_step != self.sim.step_index:
             self.counts['late'] += 1
             self.counts['deadline_misses'] += 1
+            self.missed_steps.add(self.sim.step_index)
             if (tick.behind_ns > STALL_S * 1e9
                     or tick.window_ns < self.period_ns - STALL_S * 1e9):
                 self.counts['late_while_stalled'] += 1
