@@ -418,3 +418,30 @@ def test_lockstep_applies_the_failsafe_at_the_timeout_and_discards_the_late_comm
     assert (status['timeouts'], status['deadline_misses'], status['late_discarded']) == ('1', '1', '1')
     np.testing.assert_array_equal(stub.applied[late_step], QUAD.u_hover)   # the failsafe
     assert not any(np.array_equal(u, QUAD.u_hover + 0.01) for u in stub.applied.values())
+
+
+def test_the_bag_writer_stores_the_wrench_schema_so_independent_readers_decode_it(tmp_path):
+    from rclpy.serialization import serialize_message
+    from rosbags.highlevel import AnyReader
+
+    from t2s_tools.bag import msgdefs
+    from t2s_tools.bag.reader import read_messages
+    from t2s_tools.bag.writer import BagWriter
+
+    text = msgdefs.schema_text('geometry_msgs/msg/WrenchStamped')
+    nested = [ln[5:] for ln in text.splitlines() if ln.startswith('MSG: ')]
+    assert nested == ['geometry_msgs/Wrench', 'geometry_msgs/Vector3', 'std_msgs/Header',
+                      'builtin_interfaces/Time']
+    w = np.array([0.01, -0.02, 0.003, 1e-5, -2e-5, 3e-6])
+    path = tmp_path / 'wrench.mcap'
+    writer = BagWriter(path)
+    for k in range(3):
+        msg = conv.wrench_to_msg(w * (k + 1), k * PERIOD_NS)
+        writer.write(topics.DISTURBANCE_WRENCH, 'geometry_msgs/msg/WrenchStamped',
+                     serialize_message(msg), k * PERIOD_NS + 1)
+    writer.close()
+    decoded = read_messages(path)[topics.DISTURBANCE_WRENCH]
+    assert [lm.msg.wrench.torque.y for lm in decoded] == [w[4] * (k + 1) for k in range(3)]
+    with AnyReader([path]) as reader:
+        got = [reader.deserialize(raw, c.msgtype).wrench.force.x for c, _, raw in reader.messages()]
+    assert got == [w[0] * (k + 1) for k in range(3)]
