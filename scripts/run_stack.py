@@ -15,10 +15,16 @@ of ``--seed`` runs of the same seeds. A node that dies, a transition that fails 
 times out fails the remaining episodes of the batch (a line each with ``"reason": "batch_failed"``),
 every node is stopped and the exit status is 1.
 
+``--plant quad3d`` flies the 3D quadrotor (tasks hover, circle, figure8; ``--disturbance`` is then
+the wind scenario none, mwi, tii or combined); every node follows the simulator's announcement.
+The JSON has ``mean_error`` (time-mean position error, m) and ``mean_attitude_error_rad``
+(time-mean SO(3) attitude error), both from the true states, as ``analyze.py`` computes them.
+
 Example::
 
     python scripts/run_stack.py --method t2s --task stabilization --disturbance periodic --seed 42 --json
     python scripts/run_stack.py --method t2s --seeds 42-44 --json
+    python scripts/run_stack.py --plant quad3d --method nominal --task circle --disturbance combined --seed 42 --json
 """
 from __future__ import annotations
 
