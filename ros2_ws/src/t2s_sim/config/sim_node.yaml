@@ -32,7 +32,7 @@ sim_node:
     wait_subscribers: 1
     # applied-command subscribers (learner, recorder) to wait for before step 0
     wait_applied_subscribers: 0
-    # /clock and disturbance subscribers (recorder) to wait for before step 0
+    # /clock, disturbance and ground-truth subscribers (recorder) to wait for before step 0
     wait_output_subscribers: 0
     # give up waiting for subscribers after this long (wall s)
     startup_timeout_s: 60.0

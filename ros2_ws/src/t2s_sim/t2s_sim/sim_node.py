@@ -119,8 +119,8 @@ PARAMS = (
     ParamSpec('wait_subscribers', 1, 'state subscribers to wait for before step 0', non_negative),
     ParamSpec('wait_applied_subscribers', 0, 'applied-command subscribers (learner, recorder) to '
               'wait for before step 0', non_negative),
-    ParamSpec('wait_output_subscribers', 0, '/clock and disturbance subscribers (recorder) to wait '
-              'for before step 0', non_negative),
+    ParamSpec('wait_output_subscribers', 0, '/clock, disturbance and ground-truth subscribers '
+              '(recorder) to wait for before step 0', non_negative),
     ParamSpec('startup_timeout_s', 60.0, 'give up waiting for subscribers after this long (wall s)',
               positive),
     ParamSpec('command_timeout_s', 2.0, 'lockstep: wall time to wait for a command before failsafe',
