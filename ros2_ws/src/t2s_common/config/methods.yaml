@@ -2,7 +2,8 @@
 # t2s_common.core.methods.load_method(name, overrides); every value can be overridden there.
 #
 # network:    null (no residual) or {hidden: [widths], use_time: bool, embed_dim: d}
-#             input [x(6), u(2), psi(d) if use_time] -> ReLU hidden layers -> linear 3 outputs.
+#             input [x(nx), u(nu), psi(d) if use_time] -> ReLU hidden layers -> linear outputs, one
+#             per residual index of the plant (planar: x(6), u(2), 3 outputs; quad3d: x(13), u(4), 6)
 # schedules:  applied in the listed order after every sample i with i % every_steps == 0
 #             (Algorithm 1: fast before slow); each trains on samples 0..i and is used by the
 #             controller from step i + 1 on.
@@ -14,6 +15,9 @@
 #   iterations:  Adam steps per update on the same batch
 #   recent_fraction: (uniform only, optional, default 0) share of the batch that is the newest
 #                samples; the rest is drawn uniformly without replacement from the older ones
+#   fifo_size, reservoir_size: (fifo_reservoir only) the batch is drawn half from the newest
+#                fifo_size samples and half from a reservoir of reservoir_size older samples (every
+#                sample that left the FIFO equally likely to be in it: reservoir sampling)
 #
 # The T2S schedules deviate from the paper in three numbers, for every method that uses them and every
 # condition (docs/learning_investigation.md): the fast update runs every 5 steps (paper: 10) with 20
@@ -27,6 +31,8 @@ schedule_templates:  # shared by several methods below (YAML anchors); not metho
   t2s_fast: &t2s_fast {sets: [fast], every_steps: 5, batch_size: 32, batch_mode: latest, lr: 1.0e-2, iterations: 20}
   t2s_slow: &t2s_slow {sets: [slow], every_steps: 25, batch_size: 128, batch_mode: uniform, recent_fraction: 0.25, lr: 1.0e-3, iterations: 20}
   all_params: &all_params {sets: [fast, slow], every_steps: 25, batch_size: 32, batch_mode: latest, lr: 1.0e-3, iterations: 20}
+  quad3d_fast: &quad3d_fast {sets: [fast], every_steps: 2, batch_size: 4, batch_mode: latest, lr: 1.0e-3, iterations: 5}
+  quad3d_slow: &quad3d_slow {sets: [slow], every_steps: 50, batch_size: 64, batch_mode: fifo_reservoir, fifo_size: 50, reservoir_size: 50, lr: 1.0e-3, iterations: 20}
 
 methods:
   nominal:
@@ -59,3 +65,20 @@ methods:
     schedules: []
     oracle: true
     zero_output_init: false
+
+# Per-plant layers over the methods above (load_method(name, plant=...)), in the format of
+# load_method's overrides; the network's input and output sizes always come from the plant.
+# planar: none (the methods above are its configuration). quad3d: the two-timescale schedule of
+# the authors' published 3D follow-up as the starting point - fast every 2 steps on the 4 newest
+# samples (5 Adam steps), slow every 50 steps on 64 samples, half from a FIFO of the 50 newest and
+# half from a reservoir of 50 older ones (20 Adam steps), learning rate 1e-3 for both - and a time
+# embedding of 16 features.
+plant_overrides:
+  quad3d:
+    t2s_no_time:
+      schedules: [*quad3d_fast, *quad3d_slow]
+    t2s_one_scale:
+      network: {embed_dim: 16}
+    t2s:
+      network: {embed_dim: 16}
+      schedules: [*quad3d_fast, *quad3d_slow]

@@ -3,6 +3,13 @@
 One verb: after inserting sample i with :meth:`Learner.add_transition`, :meth:`Learner.update` runs
 the schedules due after sample i (Algorithm 1, see :mod:`t2s_common.core.methods`) and returns the
 new weight sets to publish. The learner node and the ROS-free reference loop call the same code.
+
+Everything vehicle-specific comes from the plant (:class:`t2s_common.plants.Plant`; planar by
+default): the state and input sizes, the residual's state indices, the nominal model of the targets
+(:meth:`~t2s_common.plants.Plant.nominal_acceleration`, :meth:`~t2s_common.plants.Plant.nominal_step`)
+and the centre and scale of the input normalisation. Where a plant is expected, the planar
+quadrotor's :class:`~t2s_common.core.model.PlantParams` are accepted too (that plant with those
+parameters).
 """
 from __future__ import annotations
 
@@ -15,7 +22,7 @@ import torch
 from torch.optim.adam import adam as functional_adam
 
 from t2s_common.core.methods import MethodConfig, UpdateSchedule
-from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams, StateIdx, accelerations, rk4_step
+from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams
 from t2s_common.core.residual import (
     SET_NAMES,
     NetworkSpec,
@@ -25,64 +32,87 @@ from t2s_common.core.residual import (
     network_input,
     time_embedding,
 )
+from t2s_common.plants import Plant
+from t2s_common.plants.planar import PlanarPlant
 
+#: Number of residual targets of the planar plant (:attr:`Plant.residual_idx` of any plant).
 N_TARGET = len(VEL_IDX)
 #: Residual target definitions (:attr:`LearnerConfig.target`).
 TARGET_MODES: tuple[str, str] = ('finite_difference', 'rk4')
 
 
+def as_plant(plant: Plant | PlantParams | None) -> Plant:
+    """``plant`` as a :class:`~t2s_common.plants.Plant`: ``None`` is the planar quadrotor,
+    :class:`~t2s_common.core.model.PlantParams` the planar quadrotor with those parameters.
+    """
+    if plant is None:
+        return PlanarPlant()
+    if isinstance(plant, PlantParams):
+        return PlanarPlant(params=plant)
+    return plant
+
+
 def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: float,
-                  plant: PlantParams, mode: str = 'finite_difference') -> np.ndarray:
-    """Residual target (3,) of [vx, vz, vphi] (m/s^2, m/s^2, rad/s^2).
+                  plant: Plant | PlantParams | None, mode: str = 'finite_difference') -> np.ndarray:
+    """Residual target (len(residual_idx),) of the derivatives of the states at the plant's
+    ``residual_idx`` (planar: [vx, vz, vphi], m/s^2, m/s^2, rad/s^2; 3D: [v (3), w (3)]).
 
     ``mode='finite_difference'`` (the paper's definition, literally): (v_{i+1} - v_i) / dt_s minus the nominal
-    acceleration :func:`accelerations` at (x_i, u_i) (nominal mass, no disturbance).
+    acceleration :meth:`~t2s_common.plants.Plant.nominal_acceleration` at (x_i, u_i) (nominal
+    parameters, no disturbance), v = the states at ``residual_idx``.
 
     ``mode='rk4'``: (v_{i+1} - Phi(x_i, u_i)_v) / dt_s, Phi = one RK4 step of the nominal dynamics
-    over dt_s with the held input - the constant acceleration that, added to the nominal model over
+    over dt_s with the held input (:meth:`~t2s_common.plants.Plant.nominal_step`) - the constant
+    acceleration that, added to the nominal model over
     the interval, reproduces the observed velocity. The finite difference also contains the change
     of the nominal acceleration over the interval (e.g. (T/m) cos(phi) vphi dt/2, ~0.1 m/s^2 in the
     initial transient), which the MPC's own RK4 model already integrates; the network would learn
     that artefact as a spurious state-dependent residual (docs/learning_investigation.md). Both
     coincide when the nominal acceleration is constant over the interval.
     """
-    vel = list(VEL_IDX)
+    plant = as_plant(plant)
+    vel = list(plant.residual_idx)
     x_i = np.asarray(x_i, dtype=float)
     u_i = np.asarray(u_i, dtype=float)
     x_next = np.asarray(x_next, dtype=float)
     if mode == 'finite_difference':
-        return (x_next[vel] - x_i[vel]) / dt_s - accelerations(x_i, u_i, plant)
+        return (x_next[vel] - x_i[vel]) / dt_s - plant.nominal_acceleration(x_i, u_i)
     if mode == 'rk4':
-        return (x_next[vel] - rk4_step(x_i, u_i, dt_s, plant)[vel]) / dt_s
+        return (x_next[vel] - plant.nominal_step(x_i, u_i, dt_s)[vel]) / dt_s
     raise ValueError(f'target mode must be one of {TARGET_MODES}, got {mode!r}')
 
 
-def input_normalisation(plant: PlantParams, input_dim: int) -> tuple[np.ndarray, np.ndarray]:
+def input_normalisation(plant: Plant | PlantParams | None,
+                        input_dim: int) -> tuple[np.ndarray, np.ndarray]:
     """Fixed affine input map of :attr:`LearnerConfig.normalize_inputs`: ``(offset, scale)``, each
     (input_dim,), normalised input = (input - offset) / scale.
 
-    z is centred on 1 m (the hover height of every task), each thrust on the hover thrust and scaled by
-    half the thrust range, so that [x, u] reach the first layer with magnitudes comparable to psi's
-    (raw thrust varies by ~1e-3 N around 0.13 N and is invisible next to the 32 unit-size psi
-    inputs). Everything else (and psi) is left as is.
+    The state is centred on the plant's :meth:`~t2s_common.plants.Plant.learner_state_offset` (the
+    hover state: z = 1 m, the hover height of every task, and for the 3D plant the level
+    quaternion), each input on the hover input and scaled by half its range, so that [x, u] reach
+    the first layer with magnitudes comparable to psi's (raw thrust varies by ~1e-3 N around
+    0.13 N and is invisible next to the 32 unit-size psi inputs). Everything else (and psi) is
+    left as is.
     """
+    plant = as_plant(plant)
+    nx, nu = plant.nx, plant.nu
     offset = np.zeros(input_dim)
     scale = np.ones(input_dim)
-    offset[StateIdx.Z] = 1.0
-    offset[NX:NX + NU] = plant.hover_thrust_n
-    scale[NX:NX + NU] = 0.5 * (plant.thrust_max_n - plant.thrust_min_n)
+    offset[:nx] = plant.learner_state_offset()
+    offset[nx:nx + nu] = plant.u_hover
+    scale[nx:nx + nu] = 0.5 * (plant.u_max - plant.u_min)
     return offset, scale
 
 
 def make_sample(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, t_i: float, dt_s: float,
-                plant: PlantParams, embed_dim: int = 32,
+                plant: Plant | PlantParams | None, embed_dim: int = 32,
                 mode: str = 'finite_difference') -> tuple[np.ndarray, np.ndarray]:
     """Training sample of the transition (x_i, u_i) -> x_next observed at time ``t_i`` (s).
 
     Returns:
-        ``(features, target)``: features ``[x_i (6), u_i (2), psi(t_i) (embed_dim)]`` and the
-        target of :func:`sample_target` (3,). A network without time uses only the first 8
-        features (the buffer stores t_i, the embedding is rebuilt per network).
+        ``(features, target)``: features ``[x_i (nx), u_i (nu), psi(t_i) (embed_dim)]`` and the
+        target of :func:`sample_target` (len(residual_idx),). A network without time uses only
+        the first nx + nu features (the buffer stores t_i, the embedding is rebuilt per network).
     """
     features = np.concatenate([np.asarray(x_i, dtype=float), np.asarray(u_i, dtype=float),
                                time_embedding(t_i, embed_dim)])
@@ -99,29 +129,33 @@ class Batch:
     indices: np.ndarray
     """Global sample indices i, shape (n,)."""
     x: np.ndarray
-    """States x_i, shape (n, 6)."""
+    """States x_i, shape (n, nx)."""
     u: np.ndarray
-    """Inputs u_i, shape (n, 2)."""
+    """Inputs u_i, shape (n, nu)."""
     t_s: np.ndarray
     """Sample times t_i (s), shape (n,)."""
     target: np.ndarray
-    """Residual targets, shape (n, 3)."""
+    """Residual targets, shape (n, n_target)."""
 
     def __len__(self) -> int:
         return int(self.indices.size)
 
 
 class SampleBuffer:
-    """Ring buffer of the latest ``capacity`` samples (x, u, t, target) in preallocated arrays."""
+    """Ring buffer of the latest ``capacity`` samples (x, u, t, target) in preallocated arrays.
 
-    def __init__(self, capacity: int = 5000) -> None:
+    ``nx``, ``nu``, ``n_target``: sample sizes (defaults: the planar plant's).
+    """
+
+    def __init__(self, capacity: int = 5000, nx: int = NX, nu: int = NU,
+                 n_target: int = N_TARGET) -> None:
         if isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1:
             raise ValueError(f'buffer capacity must be an integer >= 1, got {capacity!r}')
         self._capacity = int(capacity)
-        self._x = np.zeros((self._capacity, NX))
-        self._u = np.zeros((self._capacity, NU))
+        self._x = np.zeros((self._capacity, nx))
+        self._u = np.zeros((self._capacity, nu))
         self._t = np.zeros(self._capacity)
-        self._target = np.zeros((self._capacity, N_TARGET))
+        self._target = np.zeros((self._capacity, n_target))
         self._n_added = 0
 
     @property
@@ -178,6 +212,94 @@ class SampleBuffer:
             return self.get(first + offsets)
         return self.get(np.concatenate([np.arange(self._n_added - k, self._n_added), first + offsets]))
 
+    def sample_fifo_reservoir(self, n: int, rng: np.random.Generator, fifo_size: int,
+                              reservoir: Reservoir) -> Batch:
+        """A batch half from the FIFO, half from ``reservoir``: ``min(n // 2, len(reservoir))``
+        samples drawn without replacement from the reservoir, then up to ``n`` in all drawn without
+        replacement from the newest ``fifo_size`` samples (the FIFO rows first, in draw order).
+        While the reservoir holds fewer than ``n // 2`` samples the FIFO gives the rest.
+        """
+        n = int(n)
+        n_fifo_all = min(int(fifo_size), len(self))
+        n_res = min(n // 2, len(reservoir))
+        offsets = rng.choice(n_fifo_all, size=min(n - n_res, n_fifo_all), replace=False)
+        fifo = self.get(self._n_added - n_fifo_all + offsets)
+        if n_res == 0:
+            return fifo
+        old = reservoir.sample(n_res, rng)
+        return Batch(np.concatenate([fifo.indices, old.indices]), np.concatenate([fifo.x, old.x]),
+                     np.concatenate([fifo.u, old.u]), np.concatenate([fifo.t_s, old.t_s]),
+                     np.concatenate([fifo.target, old.target]))
+
+
+class Reservoir:
+    """A uniform random subset of fixed size of a stream of samples (reservoir sampling).
+
+    The j-th sample offered (j = 0, 1, ...) fills slot j while there is room; after that it
+    replaces a uniformly chosen slot with probability ``capacity / (j + 1)``. After n offers every
+    one of them is in the reservoir with the same probability ``min(1, capacity / n)``. The
+    learner offers each sample as it leaves the FIFO of the ``fifo_reservoir`` batches, so the
+    reservoir is an unbiased memory of all older data (not only what the ring buffer still holds).
+
+    Args:
+        capacity: number of samples kept (>= 1).
+        rng: the generator of the replacement draws (one draw per offer once full).
+        nx, nu, n_target: sample sizes (defaults: the planar plant's).
+    """
+
+    def __init__(self, capacity: int, rng: np.random.Generator, nx: int = NX, nu: int = NU,
+                 n_target: int = N_TARGET) -> None:
+        if isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1:
+            raise ValueError(f'reservoir capacity must be an integer >= 1, got {capacity!r}')
+        self._capacity = int(capacity)
+        self._rng = rng
+        self._index = np.zeros(self._capacity, dtype=np.int64)
+        self._x = np.zeros((self._capacity, nx))
+        self._u = np.zeros((self._capacity, nu))
+        self._t = np.zeros(self._capacity)
+        self._target = np.zeros((self._capacity, n_target))
+        self._n_seen = 0
+
+    @property
+    def capacity(self) -> int:
+        """Maximum number of samples kept."""
+        return self._capacity
+
+    @property
+    def n_seen(self) -> int:
+        """Number of samples offered so far."""
+        return self._n_seen
+
+    def __len__(self) -> int:
+        return min(self._n_seen, self._capacity)
+
+    def offer(self, index: int, x: np.ndarray, u: np.ndarray, t_s: float, target: np.ndarray) -> bool:
+        """Offer sample ``index`` (its global index and data); returns whether it was kept."""
+        j = self._n_seen
+        self._n_seen += 1
+        if j < self._capacity:
+            slot = j
+        else:
+            slot = int(self._rng.integers(0, j + 1))
+            if slot >= self._capacity:
+                return False
+        self._index[slot] = index
+        self._x[slot] = x
+        self._u[slot] = u
+        self._t[slot] = t_s
+        self._target[slot] = target
+        return True
+
+    def indices(self) -> np.ndarray:
+        """Global indices of the samples kept, shape (len,) (slot order)."""
+        return self._index[:len(self)].copy()
+
+    def sample(self, n: int, rng: np.random.Generator) -> Batch:
+        """``min(n, len)`` distinct kept samples drawn uniformly without replacement."""
+        k = rng.choice(len(self), size=min(int(n), len(self)), replace=False)
+        return Batch(self._index[k].copy(), self._x[k].copy(), self._u[k].copy(), self._t[k].copy(),
+                     self._target[k].copy())
+
 
 # ----------------------------------------------------------------------------------------------
 # Learner
@@ -214,6 +336,10 @@ class LearnerConfig:
             raise ValueError(f'LearnerConfig.torch_threads must be an integer >= 1, got {self.torch_threads!r}')
         if self.target not in TARGET_MODES:
             raise ValueError(f'LearnerConfig.target must be one of {TARGET_MODES}, got {self.target!r}')
+        for schedule in self.method.schedules:
+            if schedule.batch_mode == 'fifo_reservoir' and schedule.fifo_size >= self.buffer_capacity:
+                raise ValueError(f'schedule {schedule.key!r}: fifo_size {schedule.fifo_size} must be '
+                                 f'smaller than the buffer capacity {self.buffer_capacity}')
         object.__setattr__(self, 'normalize_inputs', bool(self.normalize_inputs))
 
 
@@ -293,19 +419,37 @@ class Learner:
 
     Each schedule has its own Adam optimizer over exactly the parameters of its sets (fast = output
     layer, slow = hidden layers), created once so its moment estimates persist across updates.
+    A ``fifo_reservoir`` schedule has its own :class:`Reservoir` (seeded from the learner's seed).
+
+    Args:
+        config: the learner's settings; its method's network must have the plant's sizes (load
+            it with :func:`~t2s_common.core.methods.load_method`'s ``plant``).
+        plant: the vehicle (default: the planar quadrotor; its ``PlantParams`` are accepted too).
     """
 
-    def __init__(self, config: LearnerConfig, plant: PlantParams | None = None) -> None:
+    def __init__(self, config: LearnerConfig, plant: Plant | PlantParams | None = None) -> None:
         self._config = config
-        self._plant = plant if plant is not None else PlantParams()
+        self._plant = as_plant(plant)
         self._method = config.method
         self._spec: NetworkSpec = config.method.network
+        n_target = len(self._plant.residual_idx)
+        if (self._spec.nx, self._spec.nu, self._spec.n_out) != (self._plant.nx, self._plant.nu, n_target):
+            raise ValueError(
+                f'the network of method {self._method.name!r} has nx={self._spec.nx}, '
+                f'nu={self._spec.nu}, n_out={self._spec.n_out} but plant {self._plant.name!r} needs '
+                f'{self._plant.nx}, {self._plant.nu}, {n_target}: load the method with '
+                f'load_method(name, plant={self._plant.name!r})')
         torch.set_num_threads(int(config.torch_threads))
         torch.use_deterministic_algorithms(True)
         torch.manual_seed(config.seed)
         self._torch_gen = torch.Generator().manual_seed(config.seed)
         self._rng = np.random.default_rng(config.seed)
-        self._buffer = SampleBuffer(config.buffer_capacity)
+        self._buffer = SampleBuffer(config.buffer_capacity, self._plant.nx, self._plant.nu, n_target)
+        #: Per schedule: its reservoir of older samples ('fifo_reservoir' batches), else None.
+        self._reservoirs: list[Reservoir | None] = [
+            Reservoir(s.reservoir_size, np.random.default_rng([config.seed, k]), self._plant.nx,
+                      self._plant.nu, n_target) if s.batch_mode == 'fifo_reservoir' else None
+            for k, s in enumerate(self._method.schedules)]
         self._module = make_torch_module(self._spec, zero_output=self._method.zero_output_init,
                                          generator=self._torch_gen)
         named = dict(self._module.named_parameters())
@@ -345,6 +489,10 @@ class Learner:
         return self._spec
 
     @property
+    def plant(self) -> Plant:
+        return self._plant
+
+    @property
     def module(self) -> torch.nn.Module:
         """The torch network (treat as read-only outside the learner). With
         ``normalize_inputs`` it acts on normalised inputs; :meth:`flat_params` and :meth:`predict`
@@ -382,33 +530,53 @@ class Learner:
         return out
 
     def predict(self, x: np.ndarray, u: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
-        """Current residual at (n, 6) states, (n, 2) inputs, (n,) times: shape (n, 3) (or (3,))."""
+        """Current residual at (n, nx) states, (n, nu) inputs, (n,) times: shape (n, n_out) (or
+        (n_out,)).
+        """
         with torch.no_grad():
             return self._module(self._input(x, u, t_s)).numpy().astype(float)
 
     # --- verbs -------------------------------------------------------------------------------
-    def initial_weight_sets(self) -> list[WeightSet]:
-        """Version-0 weight sets (step -1) of both sets, fast first."""
+    def initial_weight_sets(self, step: int = -1) -> list[WeightSet]:
+        """Version-0 weight sets of both sets, fast first.
+
+        ``step``: the newest sample index they stand for (-1: none). A learner whose first
+        samples cannot exist (a measurement delay of d steps: samples 0..d-1 have no applied
+        command) gives d - 1: an update after those samples would have had no data and left the
+        initial network as it is.
+        """
         flat = self.flat_params()
-        return [WeightSet.from_params(self._spec, s, flat, 0, -1, self._method.name) for s in SET_NAMES]
+        return [WeightSet.from_params(self._spec, s, flat, 0, step, self._method.name) for s in SET_NAMES]
+
+    def reservoir(self, k: int) -> Reservoir | None:
+        """The reservoir of schedule ``k`` (None unless its batch mode is 'fifo_reservoir')."""
+        return self._reservoirs[k]
 
     def add_transition(self, x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, t_i: float) -> int:
-        """Insert sample (x_i (6,), u_i (2,), x_{i+1} (6,)) observed at t_i (s); returns its index i.
+        """Insert sample (x_i (nx,), u_i (nu,), x_{i+1} (nx,)) observed at t_i (s); returns its index i.
 
         Raises:
             ValueError: on wrong shapes or non-finite values (nothing is inserted).
         """
+        nx, nu = self._plant.nx, self._plant.nu
         x_i = np.asarray(x_i, dtype=float).reshape(-1)
         u_i = np.asarray(u_i, dtype=float).reshape(-1)
         x_next = np.asarray(x_next, dtype=float).reshape(-1)
-        if x_i.size != NX or x_next.size != NX or u_i.size != NU:
-            raise ValueError(f'transition needs x_i ({NX},), u_i ({NU},), x_next ({NX},); '
+        if x_i.size != nx or x_next.size != nx or u_i.size != nu:
+            raise ValueError(f'transition needs x_i ({nx},), u_i ({nu},), x_next ({nx},); '
                              f'got {x_i.size}, {u_i.size}, {x_next.size}')
-        target = sample_target(x_i, u_i, x_next, self._config.dt_s, self._plant, self._config.target)
-        if not (np.all(np.isfinite(x_i)) and np.all(np.isfinite(u_i)) and np.all(np.isfinite(target))
-                and math.isfinite(t_i)):
+        if not (np.all(np.isfinite(x_i)) and np.all(np.isfinite(u_i)) and np.all(np.isfinite(x_next))):
             raise ValueError('transition has non-finite values; not inserted')
-        return self._buffer.add(x_i, u_i, float(t_i), target)
+        target = sample_target(x_i, u_i, x_next, self._config.dt_s, self._plant, self._config.target)
+        if not (np.all(np.isfinite(target)) and math.isfinite(t_i)):
+            raise ValueError('transition has non-finite values; not inserted')
+        i = self._buffer.add(x_i, u_i, float(t_i), target)
+        for schedule, reservoir in zip(self._method.schedules, self._reservoirs):
+            if reservoir is not None and i >= schedule.fifo_size:
+                left = self._buffer.get(np.array([i - schedule.fifo_size]))  # it leaves the FIFO
+                reservoir.offer(int(left.indices[0]), left.x[0], left.u[0], float(left.t_s[0]),
+                                left.target[0])
+        return i
 
     def update(self, i: int, step: int | None = None) -> list[WeightUpdate]:
         """Run the schedules due after sample ``i`` (which must be the newest sample), in order.
@@ -431,6 +599,9 @@ class Learner:
         t0 = time.perf_counter()
         if schedule.batch_mode == 'latest':
             batch = self._buffer.latest(schedule.batch_size)
+        elif schedule.batch_mode == 'fifo_reservoir':
+            batch = self._buffer.sample_fifo_reservoir(schedule.batch_size, self._rng,
+                                                       schedule.fifo_size, self._reservoirs[k])
         else:
             batch = self._buffer.sample_uniform(schedule.batch_size, self._rng, schedule.recent_fraction)
         inp = self._input(batch.x, batch.u, batch.t_s)

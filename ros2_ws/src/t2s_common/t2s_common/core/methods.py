@@ -6,24 +6,32 @@ sample i is inserted, each schedule (in order: fast before slow) with ``i % ever
 on samples 0..i; its result is used by the controller from control step i+1 on. Each parameter set
 ('fast', 'slow') has its own version counter, 0 for the initial weights; an update touching both
 sets increments both.
+
+The methods are parameter sets shared by every plant; :func:`load_method` with a ``plant`` gives the
+network the plant's input and output sizes (:meth:`NetworkSpec.with_plant`) and applies that
+plant's entry of the ``plant_overrides`` section of methods.yaml (e.g. the 3D quadrotor's schedule).
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import yaml
 
 from t2s_common.core.residual import SET_NAMES, NetworkSpec
 
+if TYPE_CHECKING:
+    from t2s_common.plants import Plant
+
 #: Method names: the five of the paper, then the oracle.
 METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
 #: Batch selection modes of an update.
-BATCH_MODES: tuple[str, str] = ('latest', 'uniform')
+BATCH_MODES: tuple[str, ...] = ('latest', 'uniform', 'fifo_reservoir')
 METHODS_FILE = 'methods.yaml'
 #: Environment variable naming a methods.yaml read instead of the package's (the episodes of a
 #: sweep's method variant; unset: the package's file).
@@ -41,7 +49,10 @@ class UpdateSchedule:
     batch_size: int
     """Batch size B (capped by the number of samples in the buffer)."""
     batch_mode: str
-    """'latest' (the newest B samples) or 'uniform' (uniform without replacement over the buffer)."""
+    """'latest' (the newest B samples), 'uniform' (uniform without replacement over the buffer) or
+    'fifo_reservoir' (half the batch drawn from the newest ``fifo_size`` samples, half from a
+    reservoir of ``reservoir_size`` older ones kept by reservoir sampling; see
+    :class:`t2s_learner.learner.Reservoir`)."""
     lr: float
     """Adam learning rate."""
     iterations: int
@@ -49,6 +60,11 @@ class UpdateSchedule:
     recent_fraction: float = 0.0
     """'uniform' only: share of the batch that is the newest samples, the rest drawn uniformly
     without replacement from the older ones (0: plain uniform; see docs/learning_investigation.md)."""
+    fifo_size: int = 0
+    """'fifo_reservoir' only: number of newest samples that form the FIFO of recent data."""
+    reservoir_size: int = 0
+    """'fifo_reservoir' only: number of older samples (those that left the FIFO) kept in the
+    reservoir, each of them equally likely."""
 
     def __post_init__(self) -> None:
         sets = (self.sets,) if isinstance(self.sets, str) else tuple(self.sets)
@@ -77,6 +93,14 @@ class UpdateSchedule:
         if frac > 0.0 and self.batch_mode != 'uniform':
             raise ValueError("UpdateSchedule.recent_fraction applies to batch_mode 'uniform' only")
         object.__setattr__(self, 'recent_fraction', frac)
+        reservoir = self.batch_mode == 'fifo_reservoir'
+        for name in ('fifo_size', 'reservoir_size'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < (1 if reservoir else 0):
+                raise ValueError(f'UpdateSchedule.{name} must be an integer >= 1 with batch_mode '
+                                 f"'fifo_reservoir' (else 0), got {value!r}")
+            if value and not reservoir:
+                raise ValueError(f"UpdateSchedule.{name} applies to batch_mode 'fifo_reservoir' only")
 
     @property
     def key(self) -> str:
@@ -156,7 +180,7 @@ def config_dir() -> Path:
                             't2s_common share directory')
 
 
-def _read_methods(path: str | Path | None) -> dict[str, Any]:
+def _read_doc(path: str | Path | None) -> dict[str, Any]:
     if path is None and os.environ.get(METHODS_FILE_ENV):
         path = os.environ[METHODS_FILE_ENV]
     path = Path(path) if path is not None else config_dir() / METHODS_FILE
@@ -164,7 +188,17 @@ def _read_methods(path: str | Path | None) -> dict[str, Any]:
         doc = yaml.safe_load(f)
     if not isinstance(doc, dict) or not isinstance(doc.get('methods'), dict):
         raise ValueError(f'{path}: expected a mapping with a "methods" mapping')
-    return doc['methods']
+    plants = doc.get(PLANT_OVERRIDES)
+    if plants is not None and not (isinstance(plants, dict) and all(
+            isinstance(v, dict) and all(isinstance(m, dict) for m in v.values())
+            for v in plants.values())):
+        raise ValueError(f'{path}: "{PLANT_OVERRIDES}" must map plant names to mappings of '
+                         'method overrides')
+    return doc
+
+
+def _read_methods(path: str | Path | None) -> dict[str, Any]:
+    return _read_doc(path)['methods']
 
 
 def _expand_dotted(overrides: Mapping[str, Any]) -> dict[str, Any]:
@@ -197,7 +231,10 @@ _METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init')
 _NETWORK_KEYS = ('hidden', 'use_time', 'embed_dim', 'n_out')
 _SCHEDULE_KEYS = ('sets', 'every_steps', 'batch_size', 'batch_mode', 'lr', 'iterations')
 #: Schedule keys that may be omitted (the field's default applies).
-_OPTIONAL_SCHEDULE_KEYS = ('recent_fraction',)
+_OPTIONAL_SCHEDULE_KEYS = ('recent_fraction', 'fifo_size', 'reservoir_size')
+#: Section of methods.yaml with per-plant overrides: ``plant_overrides: {<plant>: {<method>:
+#: overrides}}``, each in the format of :func:`load_method`'s ``overrides``.
+PLANT_OVERRIDES = 'plant_overrides'
 
 
 def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
@@ -267,8 +304,14 @@ def method_from_dict(name: str, raw: Mapping[str, Any]) -> MethodConfig:
 
 
 def load_method(name: str, overrides: Mapping[str, Any] | None = None,
-                path: str | Path | None = None) -> MethodConfig:
+                path: str | Path | None = None, plant: Plant | str | None = None) -> MethodConfig:
     """Load method ``name`` from methods.yaml, with optional layered overrides.
+
+    Layers, each over the previous: the ``methods.<name>`` entry, the plant's entry
+    ``plant_overrides.<plant>.<name>`` (if ``plant`` is given and the file has one), ``overrides``;
+    then, with a ``plant``, the network takes the plant's sizes (:meth:`NetworkSpec.with_plant`:
+    inputs ``[x (nx), u (nu), psi]``, one output per residual index). Without a plant the network
+    has the planar sizes.
 
     Args:
         name: one of :data:`METHODS` (or another method defined in the file at ``path``).
@@ -277,17 +320,30 @@ def load_method(name: str, overrides: Mapping[str, Any] | None = None,
             their sets 'fast' / 'slow' / 'fast+slow' or by index; a list replaces all schedules).
         path: methods.yaml to read instead of the package's (default: the file named by
             :data:`METHODS_FILE_ENV` if it is set, else the package's).
+        plant: a :class:`t2s_common.plants.Plant` or its registry name (``planar`` gives the same
+            method as ``None``).
 
     Raises:
         ValueError: unknown method, unknown override key, or invalid value.
     """
-    methods = _read_methods(path)
+    doc = _read_doc(path)
+    methods = doc['methods']
     if name not in methods:
         raise ValueError(f'unknown method {name!r}; known methods: {sorted(methods)}')
     raw = methods[name] or {}
+    if plant is not None:
+        if isinstance(plant, str):
+            from t2s_common.plants import get_plant
+            plant = get_plant(plant)
+        plant_overrides = (doc.get(PLANT_OVERRIDES) or {}).get(plant.name, {}).get(name)
+        if plant_overrides:
+            raw = _apply_overrides(name, raw, plant_overrides)
     if overrides:
         raw = _apply_overrides(name, raw, overrides)
-    return method_from_dict(name, raw)
+    method = method_from_dict(name, raw)
+    if plant is None or method.network is None:
+        return method
+    return dataclasses.replace(method, network=method.network.with_plant(plant))
 
 
 def required_versions(method: MethodConfig | str, step: int) -> dict[str, int]:

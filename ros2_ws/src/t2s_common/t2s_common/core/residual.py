@@ -1,9 +1,12 @@
 """Residual network shared by the learner (PyTorch) and the controller (CasADi), and weight-set layout.
 
 The residual r_theta(x, u, psi(t)) is an MLP with ReLU hidden layers and a linear output layer
-(docs/design.md). Its input is ``[x (6), u (2), psi (embed_dim)]`` (``psi`` only if the network uses time);
-its output is the continuous-time acceleration residual ``[ddx, ddz, ddphi]`` (m/s^2, m/s^2,
-rad/s^2), added to the nominal accelerations at :data:`t2s_common.core.model.VEL_IDX`.
+(docs/design.md). Its input is ``[x (nx), u (nu), psi (embed_dim)]`` (``psi`` only if the network uses
+time); its output is the continuous-time residual of the state derivatives at the plant's
+``residual_idx`` (:class:`t2s_common.plants.Plant`). The sizes come from the plant
+(:meth:`NetworkSpec.for_plant`); the defaults are the planar quadrotor's: ``x (6), u (2)`` and the
+residual ``[ddx, ddz, ddphi]`` (m/s^2, m/s^2, rad/s^2) at :data:`t2s_common.core.model.VEL_IDX`.
+The 3D quadrotor has ``x (13), u (4)`` and 6 outputs (3 translational, 3 angular accelerations).
 
 Parameters travel as one flat float32 vector ``theta``: every tensor of :meth:`NetworkSpec.param_layout`
 row-major (PyTorch order), back to back. The last layer is the *fast* set, all others the *slow*
@@ -29,11 +32,14 @@ from t2s_common.core.model import NU, NX
 if TYPE_CHECKING:  # torch is imported lazily (see the PyTorch section)
     import torch
 
+    from t2s_common.plants import Plant
+
 #: Names of the two parameter sets, in the order they appear in a weight message pair.
 SET_NAMES: tuple[str, str] = ('fast', 'slow')
 #: Magic first field of a weight message header label.
 HEADER_MAGIC = 't2s_weights'
-#: Number of network inputs that are [x, u] (the Jacobian columns).
+#: Number of network inputs that are [x, u] (the Jacobian columns) of the planar network;
+#: :attr:`NetworkSpec.n_xu` of any network.
 N_XU = NX + NU
 
 
@@ -44,7 +50,9 @@ N_XU = NX + NU
 class NetworkSpec:
     """Architecture of the residual MLP.
 
-    Input ``[x(6), u(2), psi(embed_dim) if use_time]``, ReLU after every hidden layer, linear output.
+    Input ``[x(nx), u(nu), psi(embed_dim) if use_time]``, ReLU after every hidden layer, linear
+    output (``n_out``). The defaults of ``nx``, ``nu`` and ``n_out`` are the planar quadrotor's;
+    :meth:`for_plant` takes them from a plant.
     """
 
     hidden: tuple[int, ...]
@@ -55,7 +63,11 @@ class NetworkSpec:
     """Dimension d of psi(t) (even). Also the size of the ``psi`` input of the CasADi functions,
     which is ignored when ``use_time`` is False."""
     n_out: int = 3
-    """Number of outputs: the residual of [ddx, ddz, ddphi]."""
+    """Number of outputs: one per entry of the plant's ``residual_idx`` (planar: [ddx, ddz, ddphi])."""
+    nx: int = NX
+    """State size: the first ``nx`` inputs are the state."""
+    nu: int = NU
+    """Input size: the next ``nu`` inputs are the plant's inputs."""
 
     def __post_init__(self) -> None:
         hidden = tuple(int(h) for h in self.hidden)
@@ -65,13 +77,34 @@ class NetworkSpec:
             raise ValueError(f'NetworkSpec.hidden must be a non-empty tuple of positive widths, got {hidden!r}')
         if int(self.embed_dim) != self.embed_dim or self.embed_dim < 2 or self.embed_dim % 2:
             raise ValueError(f'NetworkSpec.embed_dim must be a positive even integer, got {self.embed_dim!r}')
-        if int(self.n_out) != self.n_out or self.n_out < 1:
-            raise ValueError(f'NetworkSpec.n_out must be a positive integer, got {self.n_out!r}')
+        for name in ('n_out', 'nx', 'nu'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f'NetworkSpec.{name} must be a positive integer, got {value!r}')
+            object.__setattr__(self, name, int(value))
+
+    @classmethod
+    def for_plant(cls, plant: Plant, hidden: Sequence[int], use_time: bool,
+                  embed_dim: int = 32) -> 'NetworkSpec':
+        """The network of ``plant``: inputs ``[x (plant.nx), u (plant.nu), psi]``, one output per
+        entry of ``plant.residual_idx``.
+        """
+        return cls(tuple(hidden), use_time, embed_dim, n_out=len(plant.residual_idx),
+                   nx=plant.nx, nu=plant.nu)
+
+    def with_plant(self, plant: Plant) -> 'NetworkSpec':
+        """This network (widths, time embedding) with the sizes of ``plant``."""
+        return NetworkSpec.for_plant(plant, self.hidden, self.use_time, self.embed_dim)
+
+    @property
+    def n_xu(self) -> int:
+        """Number of network inputs that are [x, u] (the Jacobian columns)."""
+        return self.nx + self.nu
 
     @property
     def input_dim(self) -> int:
-        """Number of network inputs: 8, plus ``embed_dim`` with time."""
-        return N_XU + (self.embed_dim if self.use_time else 0)
+        """Number of network inputs: ``nx + nu`` (planar: 8), plus ``embed_dim`` with time."""
+        return self.n_xu + (self.embed_dim if self.use_time else 0)
 
     @property
     def n_layers(self) -> int:
@@ -129,7 +162,7 @@ class NetworkSpec:
     def arch_hash(self) -> str:
         """Short stable hex digest of everything that defines the meaning of ``theta``."""
         canon = (
-            f't2s-residual-mlp/v1;input=x{NX}u{NU}'
+            f't2s-residual-mlp/v1;input=x{self.nx}u{self.nu}'
             f"{f'psi{self.embed_dim}(sin,cos;omega=pi/i)' if self.use_time else ''};"
             f"hidden={'x'.join(str(h) for h in self.hidden)};act=relu;out={self.n_out};layout=torch-row-major")
         return hashlib.sha256(canon.encode('ascii')).hexdigest()[:12]
@@ -171,8 +204,8 @@ def network_input(x: np.ndarray, u: np.ndarray, t_s: np.ndarray | float, spec: N
     """Network input rows ``[x, u, psi(t)]`` (psi only if ``spec.use_time``).
 
     Args:
-        x: states, shape (n, 6) or (6,).
-        u: inputs, shape (n, 2) or (2,).
+        x: states, shape (n, nx) or (nx,).
+        u: inputs, shape (n, nu) or (nu,).
         t_s: times (s), shape (n,) or scalar.
         spec: network specification.
 
@@ -304,8 +337,8 @@ def _unpack_theta(spec: NetworkSpec, theta):
 
 def _inputs(spec: NetworkSpec, kind: str, n: int = 1):
     sym = _sym(kind)
-    x = sym.sym('x', NX, n)
-    u = sym.sym('u', NU, n)
+    x = sym.sym('x', spec.nx, n)
+    u = sym.sym('u', spec.nu, n)
     psi = sym.sym('psi', spec.embed_dim, n)
     theta = sym.sym('theta', spec.n_params)
     z0 = ca.vertcat(x, u, psi) if spec.use_time else ca.vertcat(x, u)
@@ -337,20 +370,22 @@ def _forward(layers, z0, n: int = 1):
     return r, pre
 
 
-def _jacobian_xu(layers, pre):
-    """J = W_L D_{L-1} W_{L-1} ... D_1 W_1[:, :8] of one stage, evaluated left to right (3 rows)."""
+def _jacobian_xu(layers, pre, n_xu: int):
+    """J = W_L D_{L-1} W_{L-1} ... D_1 W_1[:, :n_xu] of one stage, evaluated left to right
+    (n_out rows).
+    """
     g = layers[-1][0]
     n_rows = g.shape[0]
     for k in range(len(layers) - 2, -1, -1):
         d = pre[k] > 0                               # relu'(a_k) as 0/1, (h_k x 1)
         g = g * ca.repmat(d.T, n_rows, 1)            # G D_k
         w = layers[k][0]
-        g = _mm(g, w[:, :N_XU] if k == 0 else w)
+        g = _mm(g, w[:, :n_xu] if k == 0 else w)
     return g
 
 
 def casadi_residual(spec: NetworkSpec, kind: str = DEFAULT_KIND) -> ca.Function:
-    """``residual(x[6], u[2], psi[d], theta[n_params]) -> (r[3])``.
+    """``residual(x[nx], u[nu], psi[d], theta[n_params]) -> (r[n_out])``.
 
     ``psi`` is always an input (ignored if ``spec.use_time`` is False) so that callers are uniform.
     """
@@ -360,15 +395,16 @@ def casadi_residual(spec: NetworkSpec, kind: str = DEFAULT_KIND) -> ca.Function:
 
 
 def casadi_residual_jac(spec: NetworkSpec, kind: str = DEFAULT_KIND) -> ca.Function:
-    """``residual_jac(x[6], u[2], psi[d], theta[n_params]) -> (r[3], J[3x8])`` with J = dr/d[x, u].
+    """``residual_jac(x[nx], u[nu], psi[d], theta[n_params]) -> (r[n_out], J[n_out x (nx+nu)])``
+    with J = dr/d[x, u] (planar: r[3], J[3x8]).
 
-    J is built by the chain rule of the MLP (``W_L D_{L-1} W_{L-1} ... D_1 W_1[:, :8]``, D = diag of
+    J is built by the chain rule of the MLP (``W_L D_{L-1} W_{L-1} ... D_1 W_1[:, :nx+nu]``, D = diag of
     relu'(pre-activation), relu'(0) = 0), not by generic AD.
     """
     x, u, psi, theta, z0 = _inputs(spec, kind)
     layers = _unpack_theta(spec, theta)
     r, pre = _forward(layers, z0)
-    jac = _jacobian_xu(layers, pre)
+    jac = _jacobian_xu(layers, pre, spec.n_xu)
     return ca.Function('t2s_residual_jac', [x, u, psi, theta], [r, jac],
                        ['x', 'u', 'psi', 'theta'], ['r', 'J'])
 
@@ -378,17 +414,17 @@ def _batched_jac(spec: NetworkSpec, kind: str, n: int) -> ca.Function:
     x, u, psi, theta, z0 = _inputs(spec, kind, n)
     layers = _unpack_theta(spec, theta)
     r, pre = _forward(layers, z0, n)
-    n_out = spec.n_out
+    n_out, n_xu = spec.n_out, spec.n_xu
     rows = [k for k in range(n) for _ in range(n_out)]     # stage index of each stacked row
     g = ca.repmat(layers[-1][0], n, 1)                      # (n_out n x h_L), block k = W_L
     for k in range(len(layers) - 2, -1, -1):
         d_t = (pre[k] > 0).T                                # (n x h_k), row = stage
         g = g * d_t[rows, :]
         w = layers[k][0]
-        g = _mm(g, w[:, :N_XU] if k == 0 else w)      # (n_out n x ...)
-    # g is vertcat(J_0..J_{n-1}) (n_out n x 8); reorder to horzcat(J_0..J_{n-1}) (n_out x 8n).
-    g = ca.reshape(g, n_out, N_XU * n)                      # column j = stage (j % n), input (j // n)
-    perm = [stage + n * col for stage in range(n) for col in range(N_XU)]
+        g = _mm(g, w[:, :n_xu] if k == 0 else w)      # (n_out n x ...)
+    # g is vertcat(J_0..J_{n-1}) (n_out n x n_xu); reorder to horzcat(J_0..J_{n-1}) (n_out x n_xu n).
+    g = ca.reshape(g, n_out, n_xu * n)                      # column j = stage (j % n), input (j // n)
+    perm = [stage + n * col for stage in range(n) for col in range(n_xu)]
     jac = g[:, perm]
     return ca.Function(f't2s_residual_jac_batched{n}', [x, u, psi, theta], [r, jac],
                        ['X', 'U', 'PSI', 'theta'], ['R', 'J'])
@@ -398,8 +434,9 @@ def casadi_residual_jac_map(spec: NetworkSpec, n_stages: int, kind: str = DEFAUL
                             impl: str = 'batched') -> ca.Function:
     """Residual and Jacobian of ``n_stages`` stages with ONE shared weight vector.
 
-    ``(X[6 x n], U[2 x n], PSI[d x n], theta[n_params]) -> (R[3 x n], J[3 x 8n])``, stage k in
-    column k of R and columns 8k..8k+7 of J (J_k = dr_k/d[x_k, u_k]). theta is not repeated.
+    ``(X[nx x n], U[nu x n], PSI[d x n], theta[n_params]) -> (R[n_out x n], J[n_out x m n])``,
+    m = nx + nu (planar: X[6 x n], U[2 x n], R[3 x n], J[3 x 8n]), stage k in column k of R and
+    columns m k .. m k + m - 1 of J (J_k = dr_k/d[x_k, u_k]). theta is not repeated.
 
     Args:
         spec: network specification.
@@ -418,8 +455,8 @@ def casadi_residual_jac_map(spec: NetworkSpec, n_stages: int, kind: str = DEFAUL
     stage = casadi_residual_jac(spec, kind)
     mapped = stage.map(n_stages, [False, False, False, True], [False, False])
     sym = ca.MX
-    xs = sym.sym('X', NX, n_stages)
-    us = sym.sym('U', NU, n_stages)
+    xs = sym.sym('X', spec.nx, n_stages)
+    us = sym.sym('U', spec.nu, n_stages)
     psis = sym.sym('PSI', spec.embed_dim, n_stages)
     theta = sym.sym('theta', spec.n_params)
     r, jac = mapped(xs, us, psis, theta)

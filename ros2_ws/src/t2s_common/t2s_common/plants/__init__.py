@@ -93,6 +93,22 @@ class Plant(Protocol):
     def attitude_error(self, states: np.ndarray, refs: np.ndarray) -> np.ndarray:
         """Geodesic angle on SO(3) between the attitudes of states and refs (n, nx), rad, (n,)."""
 
+    # --- learner: the nominal model evaluated numerically, the network's input centre ----------
+    def nominal_acceleration(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Nominal derivatives of the states at :attr:`residual_idx` (p nominal, r = 0) at state
+        ``x`` (nx,) and input ``u`` (nu,), shape (len(residual_idx),).
+        """
+
+    def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+        """One RK4 interval of the nominal model over ``dt_s`` (input held, p nominal, r = 0),
+        shape (nx,).
+        """
+
+    def learner_state_offset(self) -> np.ndarray:
+        """State the learner centres the network's state inputs on (the hover state of the
+        tasks), shape (nx,).
+        """
+
 
 def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     """SX symbols ``(x, u, p, r)`` and one RK4 interval of ``plant.dynamics()`` over ``dt_s``,

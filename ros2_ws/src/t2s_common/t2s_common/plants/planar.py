@@ -14,7 +14,17 @@ import casadi as ca
 import numpy as np
 
 from t2s_common.core import reference as planar_reference
-from t2s_common.core.model import NU, NX, POS_IDX, VEL_IDX, InputIdx, PlantParams, StateIdx
+from t2s_common.core.model import (
+    NU,
+    NX,
+    POS_IDX,
+    VEL_IDX,
+    InputIdx,
+    PlantParams,
+    StateIdx,
+    accelerations,
+    rk4_step,
+)
 
 #: Per-stage parameters p = [a_w, mass].
 NP_STAGE = 2
@@ -106,3 +116,19 @@ class PlanarPlant:
                              f'{np.shape(states)} and {np.shape(refs)}')
         diff = x[:, StateIdx.PHI] - r[:, StateIdx.PHI]
         return np.abs(np.arctan2(np.sin(diff), np.cos(diff)))
+
+    # --- learner: the nominal model evaluated numerically, the network's input centre ----------
+    # The numpy formulas of t2s_common.core.model (the learner's targets as they always were).
+    def nominal_acceleration(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Nominal [ddx, ddz, ddphi] (:func:`t2s_common.core.model.accelerations`), shape (3,)."""
+        return accelerations(x, u, self.params)
+
+    def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+        """One RK4 step of the nominal model (:func:`t2s_common.core.model.rk4_step`), shape (6,)."""
+        return rk4_step(x, u, dt_s, self.params)
+
+    def learner_state_offset(self) -> np.ndarray:
+        """z = 1 m (the hover height of every task), the rest 0, shape (6,)."""
+        offset = np.zeros(NX)
+        offset[StateIdx.Z] = 1.0
+        return offset

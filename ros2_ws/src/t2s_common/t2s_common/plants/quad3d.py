@@ -40,6 +40,7 @@ inside the model.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -47,7 +48,7 @@ from enum import IntEnum
 import casadi as ca
 import numpy as np
 
-from t2s_common.plants import rotations
+from t2s_common.plants import discretize, rotations
 from t2s_common.plants.quad3d_reference import TASKS, Quad3dReference
 
 NX = 13
@@ -347,3 +348,29 @@ class Quad3dPlant:
         x = np.atleast_2d(np.asarray(states, dtype=float))
         r = np.atleast_2d(np.asarray(refs, dtype=float))
         return rotations.attitude_error(x[:, QUAT], r[:, QUAT])
+
+    # --- learner: the nominal model evaluated numerically, the network's input centre ----------
+    def nominal_acceleration(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Nominal [v_dot (3), w_dot (3)] of :meth:`dynamics` (p = 0, r = 0), shape (6,)."""
+        xdot = _nominal_dynamics(self.params)(x, u, np.zeros(NP_STAGE), np.zeros(len(RESIDUAL_IDX)))
+        return np.asarray(xdot, dtype=float).reshape(-1)[list(RESIDUAL_IDX)]
+
+    def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+        """One RK4 interval of :func:`t2s_common.plants.discretize` (p = 0, r = 0), shape (13,)."""
+        x_next = _nominal_step(self, float(dt_s))(x, u, np.zeros(NP_STAGE), np.zeros(len(RESIDUAL_IDX)))
+        return np.asarray(x_next, dtype=float).reshape(-1)
+
+    def learner_state_offset(self) -> np.ndarray:
+        """The hover state at (0, 0, 1) m (level: q = [1, 0, 0, 0]), shape (13,)."""
+        return hover_state()
+
+
+# --- learner: the CasADi functions of the nominal model, built once per parameter set ----------
+@functools.lru_cache(maxsize=8)
+def _nominal_dynamics(params: Quad3dParams) -> ca.Function:
+    return continuous_dynamics(params)
+
+
+@functools.lru_cache(maxsize=8)
+def _nominal_step(plant: Quad3dPlant, dt_s: float) -> ca.Function:
+    return discretize(plant, dt_s)
