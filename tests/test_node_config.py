@@ -145,6 +145,8 @@ UNCHECKED |= {'rotor_drag', 'motor_lag', 'motor_gain_error', 'thrust_noise', 'me
 BAD_VALUES['sim_node'].update({
     'plant': 'hexacopter', 'measurement_delay_steps': -1, 'rotor_drag': None, 'motor_lag': None,
     'motor_gain_error': None, 'thrust_noise': None, 'measurement_noise': None})
+# the learner's plant parameters ('' and -1 follow the episode)
+BAD_VALUES['learner_node'].update({'plant': 'hexacopter', 'measurement_delay_steps': -2})
 
 
 @pytest.mark.parametrize('node', list(NODES))

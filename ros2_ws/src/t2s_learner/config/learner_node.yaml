@@ -4,6 +4,10 @@ learner_node:
   ros__parameters:
     # learned method: neural, t2s_no_time, t2s_one_scale, t2s
     method: 't2s'
+    # vehicle: planar, quad3d; '' = the episode's
+    plant: ''
+    # control steps by which the received states lag the truth (the learner pairs them with the command applied that many steps earlier); -1 = the episode's
+    measurement_delay_steps: -1
     # seed of the network initialisation and batch sampling; -1 = the episode's
     seed: -1
     # rate of states and commands (finite-difference step); NaN = the episode's

@@ -1,12 +1,18 @@
-"""Learner node: turns (state k, command k, state k+1) into samples and publishes weight updates.
+"""Learner node: turns (state k, command k - d, state k+1) into samples and publishes weight updates.
 
-* Pairs the state and the applied command (``/t2s/sim/applied_cmd``) of every step by stamp; once
-  state k+1 has arrived, sample k
-  goes into the buffer (:meth:`Learner.add_transition`) and the updates due after it
+* Pairs the states the controller receives (``/t2s/state``: delayed by d =
+  ``measurement_delay_steps`` control steps, noisy on the 3D plant) with the commands the simulator
+  applied (``/t2s/sim/applied_cmd``), by stamp and aligned for the delay
+  (:class:`t2s_learner.pairing.TransitionPairer`: the states of steps k and k+1 with the command of
+  step k - d, at time t_{k-d}). Never the simulator's ground truth. Once state k+1 has arrived,
+  sample k goes into the buffer (:meth:`Learner.add_transition`) and the updates due after it
   (:meth:`Learner.update`, the method's schedule) run immediately; each touched set is published on
   its own transient-local topic (version, step trained through, tensor layout: docs/interfaces.md).
+* The vehicle (``plant``) and the delay follow the episode announcement unless set; the network,
+  the targets and the message conversions are the plant's.
 * The initial network (version 0 of both sets) is published at start-up, so a controller that
-  (re)starts gets the current weights. Versions only grow: a restarted learner is given a
+  (re)starts gets the current weights; with a delay it stands for samples 0..d-1, which cannot
+  exist (no command before step 0). Versions only grow: a restarted learner is given a
   ``version_offset`` above the versions already in use, else the controller rejects its updates as
   stale.
 * Invalid states or commands (NaN/Inf, wrong size, off the control grid, older than the next
@@ -19,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import Callable
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -29,8 +36,8 @@ from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
 from t2s_common.core.methods import METHODS, load_method
-from t2s_common.core.model import PlantParams
 from t2s_common.core.residual import WeightSet
+from t2s_common.plants import PLANTS, get_plant
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.managed import AUTOSTART, ManagedNode, follows, msg_to_episode
@@ -39,12 +46,18 @@ from t2s_common.ros.params import ParameterError, ParamSpec, non_negative, one_o
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_learner.learner import Learner, LearnerConfig
+from t2s_learner.pairing import Gap, TransitionPairer
 
 NAN = float('nan')
 LEARNED = tuple(m for m in METHODS if m not in ('nominal', 'oracle'))
 
 PARAMS = (
     ParamSpec('method', 't2s', 'learned method: ' + ', '.join(LEARNED), one_of(*LEARNED)),
+    ParamSpec('plant', '', 'vehicle: ' + ', '.join(PLANTS) + '; \'\' = the episode\'s',
+              one_of('', *PLANTS)),
+    ParamSpec('measurement_delay_steps', -1, 'control steps by which the received states lag the '
+              'truth (the learner pairs them with the command applied that many steps earlier); '
+              '-1 = the episode\'s', lambda v: None if v == -1 else non_negative(v)),
     ParamSpec('seed', -1, 'seed of the network initialisation and batch sampling; -1 = the '
               'episode\'s', lambda v: None if v == -1 else non_negative(v)),
     ParamSpec('control_rate_hz', NAN, 'rate of states and commands (finite-difference step); '
@@ -82,18 +95,16 @@ class LearnerNode(ManagedNode):
         if self.method.network is None:
             raise ParameterError(f'parameter \'method\' = {p["method"]!r} has nothing to learn')
         self.version_offset = int(p['version_offset'])
-        self.states: dict[int, np.ndarray] = {}
-        self.commands: dict[int, np.ndarray] = {}
-        self.next_sample = 0
+        self.pairer: TransitionPairer | None = None
         self.counts = {'samples': 0, 'rejected': 0, 'updates': 0}
         self.faults = FaultLog(self.get_logger())
         self.gap_timeout_s = float(p['gap_timeout_s'])
-        self.incomplete: tuple[int, float] | None = None  # (sample, since when, monotonic s)
         self.pub = {'fast': self.create_publisher(Float32MultiArray, topics.WEIGHTS_FAST, LATCHED),
                     'slow': self.create_publisher(Float32MultiArray, topics.WEIGHTS_SLOW, LATCHED)}
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.LEARNER_DIAGNOSTICS, STREAM)
         self.need_subscribers = int(p['wait_output_subscribers'])
-        if self.episode is not None or not (follows(p['seed']) or follows(p['control_rate_hz'])):
+        if self.episode is not None or not any(
+                follows(p[k]) for k in ('seed', 'control_rate_hz', 'plant', 'measurement_delay_steps')):
             self._build()
         else:
             self.get_logger().info(f'waiting for the episode on {topics.EPISODE}')
@@ -101,10 +112,14 @@ class LearnerNode(ManagedNode):
     def _on_episode(self, msg: String) -> None:
         try:
             episode = msg_to_episode(msg)
+            plant = episode.get('plant', 'planar')
+            delay = episode.get('measurement_delay_steps', 0)
             if not (isinstance(episode['seed'], int) and episode['seed'] >= 0
-                    and positive(episode['control_rate_hz']) is None):
-                raise ValueError(f'seed {episode["seed"]!r}, rate {episode["control_rate_hz"]!r}')
-            self.episode = episode
+                    and positive(episode['control_rate_hz']) is None and plant in PLANTS
+                    and isinstance(delay, int) and not isinstance(delay, bool) and delay >= 0):
+                raise ValueError(f'seed {episode["seed"]!r}, rate {episode["control_rate_hz"]!r}, '
+                                 f'plant {plant!r}, measurement delay {delay!r}')
+            self.episode = {**episode, 'plant': plant, 'measurement_delay_steps': delay}
         except (ValueError, TypeError) as exc:
             self.get_logger().error(f'ignoring the episode announcement: {exc}')
             return
@@ -112,20 +127,28 @@ class LearnerNode(ManagedNode):
             self._build()
 
     def _build(self) -> None:
-        """The network of this episode (its seed), version 0 of both sets published."""
+        """The network of this episode (its plant and seed), version 0 of both sets published."""
         p, ep = self.p, self.episode or {}
-        seed = ep['seed'] if follows(p['seed']) else p['seed']
-        rate = ep['control_rate_hz'] if follows(p['control_rate_hz']) else p['control_rate_hz']
+
+        def value(key: str, default=None):
+            return ep.get(key, default) if follows(p[key]) else p[key]
+
+        seed, rate = value('seed'), value('control_rate_hz')
+        delay = int(value('measurement_delay_steps', 0))
+        self.plant = get_plant(value('plant', 'planar'))
+        self.method = load_method(p['method'], plant=self.plant)
         self.dt_s = 1.0 / rate
         self.period_ns = int(round(1e9 / rate))
+        self.pairer = TransitionPairer(delay, self.dt_s, self.gap_timeout_s)
         self.core = Learner(LearnerConfig(method=self.method, dt_s=self.dt_s,
                                           buffer_capacity=int(p['buffer_capacity']),
                                           seed=int(seed), torch_threads=int(p['torch_threads'])),
-                            PlantParams())
-        for ws in self.core.initial_weight_sets():
+                            self.plant)
+        for ws in self.core.initial_weight_sets(step=self.pairer.first_sample - 1):
             self._publish_weights(ws)
         method = self.method
-        self.get_logger().info(f'{method.name}: seed {seed}, {method.network.n_params} weights, '
+        self.get_logger().info(f'{method.name}: plant {self.plant.name}, measurement delay {delay} '
+                               f'steps, seed {seed}, {method.network.n_params} weights, '
                                f'schedules {[(s.sets, s.every_steps) for s in method.schedules]}; '
                                'initial weights published')
 
@@ -148,7 +171,7 @@ class LearnerNode(ManagedNode):
         for pub in list(self.publishers):
             if pub.topic_name.startswith(topics.NAMESPACE):
                 self.destroy_publisher(pub)
-        self.core = self.episode = None
+        self.core = self.episode = self.pairer = None
 
     def _subscribe_inputs(self) -> None:
         """Take states and commands once the network is built and every output topic has its
@@ -167,19 +190,21 @@ class LearnerNode(ManagedNode):
         self.get_logger().info('ready: taking states and commands')
 
     def _on_state(self, msg: Odometry) -> None:
-        self._take('state', conv.msg_to_state, msg, self.states)
+        self._take('state', conv.msg_to_state, msg, self.pairer.add_state)
 
     def _on_command(self, msg: JointState) -> None:
-        self._take('command', conv.msg_to_command, msg, self.commands)
+        self._take('command', conv.msg_to_command, msg, self.pairer.add_command)
 
     def _step_of(self, stamp_ns: int) -> int | None:
         step, rem = divmod(stamp_ns, self.period_ns)
         return int(step) if rem == 0 and step >= 0 else None
 
-    def _take(self, kind: str, parse, msg, store: dict[int, np.ndarray]) -> None:
-        """Parse a state or command, check its stamp, keep the first one per step, consume."""
+    def _take(self, kind: str, parse, msg, add: Callable[[int, np.ndarray], str | None]) -> None:
+        """Parse a state or command with the plant, check its stamp, hand it to the pairer
+        (which keeps the first one per step), consume.
+        """
         try:
-            value, stamp = parse(msg)
+            value, stamp = parse(msg, self.plant)
         except ValueError as exc:
             self._reject(f'{kind}: {exc}')
             return
@@ -187,10 +212,10 @@ class LearnerNode(ManagedNode):
         if step is None:
             self._reject(f'{kind} stamp {stamp} ns off the control grid')
             return
-        if step < self.next_sample:
-            self._reject(f'{kind} of step {step}: its sample is done (next is {self.next_sample})')
+        refused = add(step, value)
+        if refused:
+            self._reject(refused)
             return
-        store.setdefault(step, value)
         self._consume()
 
     def _reject(self, reason: str) -> None:
@@ -199,27 +224,21 @@ class LearnerNode(ManagedNode):
 
     def _consume(self) -> None:
         """Insert every complete sample in order and run the updates due after each."""
+        if self.pairer is None:
+            return
         while True:
-            k = self.next_sample
-            if k not in self.states or k not in self.commands or k + 1 not in self.states:
-                # A gap (a lost message): skip ahead once a later sample is complete and this one
-                # has stayed incomplete for gap_timeout_s.
-                later = [s for s in self.states if s > k and s + 1 in self.states and s in self.commands]
-                if not later:
-                    return
-                now = time.monotonic()
-                if self.incomplete is None or self.incomplete[0] != k:
-                    self.incomplete = (k, now)
-                if now - self.incomplete[1] < self.gap_timeout_s:
-                    return
-                self.faults.report(f'sample {k} incomplete for {self.gap_timeout_s} s; resuming at '
-                                   f'{min(later)}')
-                self._skip_to(min(later))
+            # A gap (a lost message): the pairer skips ahead once a later sample is complete and
+            # this one has stayed incomplete for gap_timeout_s.
+            item = self.pairer.pop(time.monotonic())
+            if item is None:
+                return
+            if isinstance(item, Gap):
+                self.faults.report(f'sample {item.missing} incomplete for {self.gap_timeout_s} s; '
+                                   f'resuming at {item.resume}')
                 continue
-            x, u, x_next = self.states.pop(k), self.commands.pop(k), self.states[k + 1]
-            self.next_sample = k + 1
+            k = item.step
             try:
-                i = self.core.add_transition(x, u, x_next, k * self.dt_s)
+                i = self.core.add_transition(item.x, item.u, item.x_next, item.t_s)
             except ValueError as exc:  # e.g. a finite but absurd state: the target overflows
                 self._reject(f'sample {k}: {exc}')
                 continue
@@ -236,13 +255,6 @@ class LearnerNode(ManagedNode):
                               'samples': len(self.core.buffer), **self.counts}
                     self.pub_diag.publish(conv.diagnostics_to_msg(
                         't2s_learner', values, (k + 1) * self.period_ns))
-
-    def _skip_to(self, k: int) -> None:
-        """Continue at sample ``k``; forget what is older."""
-        self.next_sample = k
-        for pending in (self.states, self.commands):
-            for old in [s for s in pending if s < k]:
-                del pending[old]
 
     def _publish_weights(self, ws: WeightSet) -> None:
         if self.version_offset:
