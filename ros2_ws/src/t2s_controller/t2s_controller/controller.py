@@ -14,16 +14,16 @@ stamp or a restarted simulator.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
 
-from t2s_common.core.disturbance import Disturbance, DisturbanceConfig, make_disturbance_config
+from t2s_common.core.disturbance import DisturbanceConfig
 from t2s_common.core.methods import MethodConfig, load_method, required_steps, required_versions
 from t2s_common.core.model import PlantParams
-from t2s_common.core.reference import Reference
 from t2s_common.core.residual import (
     SET_NAMES,
     WeightSet,
@@ -31,15 +31,16 @@ from t2s_common.core.residual import (
     time_embedding_batch,
     validate_weight_set,
 )
-from t2s_controller.mpc import Mpc, MpcConfig, MpcResult
-from t2s_controller.planar import planar_model
+from t2s_common.plants import Plant, discretize, get_plant
+from t2s_common.plants.planar import PlanarPlant
+from t2s_controller.mpc import Mpc, MpcConfig, MpcResult, mpc_model
 from t2s_controller.safety import (
     FlightMonitor,
     SafetyConfig,
     SampleWindow,
     UpdateGate,
-    planar_residual_plant,
     probe_inputs,
+    residual_plant,
 )
 
 
@@ -56,44 +57,68 @@ class Controller:
     """MPC + weights of one method.
 
     Args:
-        mpc_config: MPC settings.
-        plant: the nominal plant (the model's parameters; the oracle adds the true deviations).
+        mpc_config: MPC settings (``q_diag``/``r_diag`` sized for the plant; :func:`mpc_config_for`
+            starts from the plant's defaults).
+        plant: the plant (:class:`~t2s_common.plants.Plant`; a :class:`PlantParams` means the
+            planar quadrotor with those parameters). The model's parameters; the oracle adds the
+            true deviations.
         method: method parameter set.
-        task: reference task name.
-        duration_s: episode length (for the references' period).
-        oracle_disturbance: the true disturbance configuration (used only by the oracle).
+        task: reference task name (one of ``plant.tasks``).
+        duration_s: episode length (the planar references' period).
+        oracle_disturbance: the true disturbance configuration, for a plant whose oracle follows a
+            known schedule (planar, :meth:`oracle_schedule`); a plant without one (quad3d) holds
+            the measured disturbance given to :meth:`solve` over the horizon.
         safety: the update gate and nominal fallback (:mod:`t2s_controller.safety`; learned
             methods only); default :class:`SafetyConfig` ().
+        measurement_delay_steps: control steps by which the received state lags the truth; the
+            state is predicted forward that many steps with the nominal model and the controller's
+            own last commands before each solve (0: solved on as received).
     """
 
-    def __init__(self, mpc_config: MpcConfig, plant: PlantParams, method: MethodConfig,
+    def __init__(self, mpc_config: MpcConfig, plant: Plant | PlantParams, method: MethodConfig,
                  task: str, duration_s: float,
                  oracle_disturbance: DisturbanceConfig | None = None,
-                 safety: SafetyConfig | None = None) -> None:
+                 safety: SafetyConfig | None = None, measurement_delay_steps: int = 0) -> None:
+        plant = as_plant(plant)
+        delay = measurement_delay_steps
+        if isinstance(delay, bool) or int(delay) != delay or delay < 0:
+            raise ValueError(f'measurement_delay_steps must be an integer >= 0, got {delay!r}')
         self.method = method
         self.plant = plant
-        self.reference = Reference(task, duration_s)
+        self.reference = plant.episode_reference(task, duration_s)
         spec = method.network
         stage_params = None
+        self._schedule = None
+        self._held: np.ndarray | None = None
         if method.oracle:
-            if oracle_disturbance is None:
-                raise ValueError('the oracle method needs the true disturbance configuration')
-            truth = Disturbance(oracle_disturbance, np.random.default_rng(0))
+            self._schedule = plant.oracle_schedule(oracle_disturbance)
+            if self._schedule is not None:
+                stage_params = self._schedule
+            else:
+                held = self._held = np.array(plant.nominal_stage_params(), dtype=float)
 
-            def stage_params(tau: np.ndarray) -> np.ndarray:
-                mass = plant.mass_kg * np.array([truth.mass_factor(t) for t in tau])
-                return np.column_stack([truth.deterministic_array(tau), mass])
+                def stage_params(tau: np.ndarray) -> np.ndarray:
+                    return np.broadcast_to(held, (len(tau), held.size))
+        model = mpc_model(plant)
         if spec is None:
-            self.mpc = Mpc(mpc_config, planar_model(plant), self.reference.horizon,
+            self.mpc = Mpc(mpc_config, model, self.reference.horizon,
                            stage_params=stage_params)
             self._slices = {}
         else:
             embed = spec.embed_dim
-            self.mpc = Mpc(mpc_config, planar_model(plant), self.reference.horizon,
+            self.mpc = Mpc(mpc_config, model, self.reference.horizon,
                            residual=casadi_residual_jac_map(spec, mpc_config.horizon_steps),
                            embedding=lambda t: time_embedding_batch(t, embed),
                            n_params=spec.n_params, stage_params=stage_params)
             self._slices = spec.set_slices()
+        self.measurement_delay_steps = int(delay)
+        """Steps of measurement delay compensated before each solve."""
+        self._period_s = mpc_config.control_period_s
+        self._commands: dict[int, np.ndarray] = {}   # control step -> command answered (delay > 0)
+        self._predict_fn = (discretize(plant, self._period_s) if delay else None)
+        self._zero_r = np.zeros(len(plant.residual_idx))
+        self.last_predicted_state: np.ndarray | None = None
+        """The state the latest solve started from (the received one predicted over the delay)."""
         self.versions = {name: -1 for name in SET_NAMES} if spec is not None else {}
         self.trained_through = {name: -2 for name in SET_NAMES} if spec is not None else {}
         self._queued: dict[str, WeightSet] = {}
@@ -113,15 +138,15 @@ class Controller:
         """Fallback switches since the caller last emptied the list (for its log)."""
         self._gate: UpdateGate | None = None
         if spec is not None and self.safety.enabled:
-            residual_plant = planar_residual_plant(plant)
-            self._window = SampleWindow(residual_plant, spec, mpc_config.control_period_s,
+            gate_plant = residual_plant(plant)
+            self._window = SampleWindow(gate_plant, spec, mpc_config.control_period_s,
                                         self.safety.window)
             starts = self.reference.states(np.linspace(0.0, duration_s, 5))
-            hover = np.full(2, plant.hover_thrust_n)
-            self._gate = UpdateGate(self.safety, residual_plant, spec, probe_inputs(
-                spec, starts, hover, np.linspace(0.0, duration_s, 5)))
+            self._gate = UpdateGate(self.safety, gate_plant, spec, probe_inputs(
+                spec, starts, np.asarray(plant.u_hover, dtype=float),
+                np.linspace(0.0, duration_s, 5)))
             self._flight = FlightMonitor(self.safety)
-            self._pos_idx = list(residual_plant.pos_idx)
+            self._pos_idx = list(gate_plant.pos_idx)
         #: Weights the accepted sets (applied and queued) make up: what a candidate is compared with.
         self._accepted = self.mpc.weights().astype(float)
         self._step = -1                       # control step of the latest solve
@@ -232,15 +257,19 @@ class Controller:
             self.fallback = ''
         return applied
 
-    def _watch_flight(self, x: np.ndarray, t_s: float, result: MpcResult) -> None:
-        """Remember the transition for the gate; switch to the nominal model if the flight degraded
-        while learned weights were in use.
+    def _watch_flight(self, x: np.ndarray, u: np.ndarray, t_x: float, x_now: np.ndarray,
+                      t_s: float, status: int) -> None:
+        """Remember the transition (state ``x`` at ``t_x`` answered with ``u``) for the gate;
+        switch to the nominal model if the flight (state ``x_now`` at ``t_s``) degraded while
+        learned weights were in use.
         """
         if self._gate is None:
             return
-        self._window.add(x, result.u, t_s)
-        error = float(np.linalg.norm(x[self._pos_idx] - self.reference.state(t_s)[self._pos_idx]))
-        why = self._flight.observe(result.status, error)
+        if u is not None:
+            self._window.add(x, u, t_x)
+        error = float(np.linalg.norm(x_now[self._pos_idx]
+                                     - self.reference.state(t_s)[self._pos_idx]))
+        why = self._flight.observe(status, error)
         if why and not self.fallback:
             self.fallback = why
             self.fallbacks += 1
@@ -264,13 +293,76 @@ class Controller:
         return step - newest - 1
 
     # -------------------------------------------------------------------------------- solve
-    def solve(self, x: np.ndarray, t_s: float) -> tuple[MpcResult, list[AppliedUpdate]]:
-        """Apply queued weights, then one MPC step from state ``x`` (6,) at time ``t_s``."""
+    def solve(self, x: np.ndarray, t_s: float, stage_params: np.ndarray | None = None
+              ) -> tuple[MpcResult, list[AppliedUpdate]]:
+        """Apply queued weights, then one MPC step from the received state ``x`` (nx,) at time
+        ``t_s``.
+
+        ``stage_params`` (n_stage_params,): the disturbance measured at this step (the quad3d
+        oracle holds it over the horizon; the last one given stays in use while none comes);
+        ignored by every other method. With a measurement delay of d steps, the MPC starts from
+        ``x`` predicted over the last d control steps (:meth:`predict_received`).
+        """
         applied = self.apply_queued()
-        result = self.mpc.solve(x, t_s)
-        self._step = int(round(t_s / self.mpc.config.control_period_s))
-        self._watch_flight(np.asarray(x, dtype=float), t_s, result)
+        step = int(round(t_s / self._period_s))
+        if self._held is not None and stage_params is not None:
+            held = np.asarray(stage_params, dtype=float).reshape(-1)
+            if held.shape != self._held.shape or not np.all(np.isfinite(held)):
+                raise ValueError(f'stage_params must be {self._held.size} finite values, got '
+                                 f'{stage_params!r}')
+            self._held[:] = held
+        if not self.measurement_delay_steps:
+            result = self.mpc.solve(x, t_s)
+            self._step = step
+            x = np.asarray(x, dtype=float)
+            self.last_predicted_state = x
+            self._watch_flight(x, result.u, t_s, x, t_s, result.status)
+            return result, applied
+        x = np.asarray(x, dtype=float)
+        x_now = self.predict_received(x, step)
+        self.last_predicted_state = x_now
+        result = self.mpc.solve(x_now, t_s)
+        self._step = step
+        self._commands[step] = result.u.copy()
+        for old in [k for k in self._commands if k < step - self.measurement_delay_steps - 1]:
+            del self._commands[old]
+        # The received state is that of step - d, which the command of step - d acted on.
+        j = step - self.measurement_delay_steps
+        self._watch_flight(x, self._command_at(j) if j >= 0 else None, j * self._period_s,
+                           x_now, t_s, result.status)
         return result, applied
+
+    def predict_received(self, x: np.ndarray, step: int) -> np.ndarray:
+        """The received state ``x`` (nx,) of control ``step`` (the truth of ``step - d``, or of
+        step 0 early in the episode) predicted to ``step``: one RK4 interval of the nominal model
+        (the oracle's held disturbance included) per step from ``max(step - d, 0)`` on, with the
+        command this controller answered at that step (held over a missed one).
+        """
+        x = np.asarray(x, dtype=float)
+        if not self.measurement_delay_steps:
+            return x
+        p = self._prediction_params
+        for j in range(max(step - self.measurement_delay_steps, 0), step):
+            u = self._command_at(j)
+            if u is None:
+                continue
+            x = np.asarray(self._predict_fn(x, u, p(j), self._zero_r)).ravel()
+        return x
+
+    def _prediction_params(self, step: int) -> np.ndarray:
+        """Stage parameters of the model over control ``step`` (the prediction over the delay)."""
+        if self._held is not None:
+            return self._held
+        if self._schedule is not None:
+            return self._schedule(np.array([step * self._period_s]))[0]
+        return self.mpc.model.stage_params
+
+    def _command_at(self, step: int) -> np.ndarray | None:
+        """The command in effect over control ``step``: the latest answered at or before it."""
+        if step in self._commands:
+            return self._commands[step]
+        earlier = [k for k in self._commands if k <= step]
+        return self._commands[max(earlier)] if earlier else None
 
     def resolve(self) -> tuple[MpcResult, list[AppliedUpdate]] | None:
         """Apply queued weights and re-solve the last :meth:`solve`'s problem with them
@@ -283,13 +375,19 @@ class Controller:
             return None
         applied = self.apply_queued()
         result = self.mpc.resolve()
-        if result is not None and self._gate is not None:
-            self._window.replace_last_command(result.u)
+        if result is not None:
+            if self.measurement_delay_steps:
+                self._commands[self._step] = result.u.copy()
+            elif self._gate is not None:
+                self._window.replace_last_command(result.u)
         return (result, applied) if result is not None else None
 
     def reset(self) -> None:
-        """Forget the MPC's warm start (the next solve is a cold start), e.g. after a time jump."""
+        """Forget the MPC's warm start (the next solve is a cold start) and the commands of the
+        delay compensation, e.g. after a time jump.
+        """
         self.mpc.reset()
+        self._commands.clear()
 
 
 @dataclass(frozen=True)
@@ -389,33 +487,73 @@ class StateGate:
         self._t_admitted = now_s
 
 
-def controller_from_params(params: Mapping[str, Any],
-                           plant: PlantParams | None = None) -> Controller:
-    """Build the :class:`Controller` the controller node builds from its parameters.
-
-    ``params`` has the node's parameter names (controller_node.PARAMS); NaN or None disturbance
-    parameters mean the protocol's default. ``plant`` (default: the nominal plant with the thrust
-    bounds ``thrust_min_n``/``thrust_max_n`` of ``params`` where given) is the model's plant. Used by
-    the node and by ``replay.py --reproduce``.
+def as_plant(plant: Plant | PlantParams | str | None) -> Plant:
+    """A :class:`~t2s_common.plants.Plant`: a plant as it is, a registered name
+    (:func:`~t2s_common.plants.get_plant`), planar :class:`PlantParams` as the planar plant, None
+    as the default planar plant.
     """
     if plant is None:
-        nominal = PlantParams()
-        plant = PlantParams(thrust_min_n=float(params.get('thrust_min_n', nominal.thrust_min_n)),
-                            thrust_max_n=float(params.get('thrust_max_n', nominal.thrust_max_n)))
+        return get_plant('planar')
+    if isinstance(plant, str):
+        return get_plant(plant)
+    if isinstance(plant, PlantParams):
+        return PlanarPlant(params=plant)
+    return plant
+
+
+def mpc_config_for(plant: Plant, **overrides: Any) -> MpcConfig:
+    """:class:`MpcConfig` with the plant's default weights (``plant.mpc_defaults``), overridden
+    by ``overrides`` (any MpcConfig field).
+    """
+    return MpcConfig(**{**as_plant(plant).mpc_defaults, **overrides})
+
+
+def _weights(text: Any, n: int, name: str) -> tuple[float, ...] | None:
+    """Weights of a parameter: '' / None -> None (the plant's), else n comma-separated numbers."""
+    if text is None or (isinstance(text, str) and not text.strip()):
+        return None
+    values = tuple(float(v) for v in str(text).split(',')) if isinstance(text, str) \
+        else tuple(float(v) for v in text)
+    if len(values) != n:
+        raise ValueError(f'{name} needs {n} weights for this plant, got {len(values)}: {text!r}')
+    return values
+
+
+def _bound(params: Mapping[str, Any], name: str, default: float) -> float:
+    value = params.get(name)
+    return default if value is None or (isinstance(value, float) and math.isnan(value)) \
+        else float(value)
+
+
+def controller_from_params(params: Mapping[str, Any],
+                           plant: Plant | PlantParams | None = None) -> Controller:
+    """Build the :class:`Controller` the controller node builds from its parameters.
+
+    ``params`` has the node's parameter names (controller_node.PARAMS): ``plant`` (default
+    ``planar``), ``measurement_delay_steps`` (default 0), ``q_diag``/``r_diag`` (''/missing: the
+    plant's defaults), NaN or None disturbance parameters mean the protocol's default. ``plant``
+    (default: the plant named by ``params['plant']`` with the thrust bounds
+    ``thrust_min_n``/``thrust_max_n`` of ``params`` where given and not NaN) is the model's plant.
+    Used by the node and by ``replay.py --reproduce``.
+    """
+    if plant is None:
+        base = get_plant(params.get('plant') or 'planar')
+        lo = _bound(params, 'thrust_min_n', float(base.params.thrust_min_n))
+        hi = _bound(params, 'thrust_max_n', float(base.params.thrust_max_n))
+        plant = dataclasses.replace(base, params=dataclasses.replace(
+            base.params, thrust_min_n=lo, thrust_max_n=hi))
+    plant = as_plant(plant)
     method = load_method(params['method'])
-    truth = None
-    if method.oracle:
-        overrides = {k: params.get(k) for k in ('amplitude', 'period_s', 'slope')}
-        overrides = {k: (None if v is None or (isinstance(v, float) and math.isnan(v)) else v)
-                     for k, v in overrides.items()}
-        truth = make_disturbance_config(params['disturbance'], params['protocol'], **overrides)
+    truth = plant.oracle_truth(params) if method.oracle else None
     safety = safety_config_from_params(params)
-    mpc_cfg = MpcConfig(horizon_steps=int(params['horizon_steps']),
-                        horizon_s=float(params['horizon_s']), qp_solver=params['qp_solver'],
-                        init_iterations=int(params['init_iterations']),
-                        control_period_s=1.0 / float(params['control_rate_hz']))
+    weights = {name: w for name, n in (('q_diag', plant.nx), ('r_diag', plant.nu))
+               if (w := _weights(params.get(name), n, name)) is not None}
+    mpc_cfg = mpc_config_for(plant, horizon_steps=int(params['horizon_steps']),
+                             horizon_s=float(params['horizon_s']), qp_solver=params['qp_solver'],
+                             init_iterations=int(params['init_iterations']),
+                             control_period_s=1.0 / float(params['control_rate_hz']), **weights)
     return Controller(mpc_cfg, plant, method, params['task'], float(params['duration_s']), truth,
-                      safety)
+                      safety, int(params.get('measurement_delay_steps', 0)))
 
 
 #: Controller parameter name -> :class:`SafetyConfig` field.

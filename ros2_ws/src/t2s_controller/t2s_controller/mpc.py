@@ -5,8 +5,9 @@ Problem, horizon ``N`` intervals of ``dt = t_p / N``, multiple shooting with exp
     min  sum_{k=0}^{N} |x_k - xref_k|_Q^2 + sum_{k=0}^{N-1} |u_k|_R^2
     s.t. x_0 = x(t),  x_{k+1} = F(x_k, u_k; p_k, r_k),  u_min <= u_k <= u_max
 
-``F`` is one RK4 step of the model's continuous dynamics ``f(x, u, p, r)`` (:class:`MpcModel`;
-the planar quadrotor's is :func:`t2s_controller.planar.planar_model`) with the stage's residual
+``F`` is one RK4 step of the model's continuous dynamics ``f(x, u, p, r)`` followed by the model's
+projection (:class:`MpcModel`, built from a plant by :func:`mpc_model`: the quaternion of the 3D
+quadrotor normalised, the identity for the planar one) with the stage's residual
 ``r_k = r_theta(x_k, u_k, psi(tau_k))`` (``tau_k = t + k dt``) held over the interval, the same
 zero-order hold over which the learner's finite-difference target is defined. ``p_k`` are per-stage
 plant parameters (the model's nominal ones, or the oracle's true values at ``tau_k``).
@@ -49,6 +50,8 @@ from typing import Callable
 
 import casadi as ca
 import numpy as np
+
+from t2s_common.plants import Plant, rk4_interval
 
 #: Status codes of :class:`MpcResult`.
 STATUS_OK = 0
@@ -137,6 +140,9 @@ class MpcModel:
     """Command when a solve fails, and the cold start's inputs, shape (nu,), within the bounds."""
     stage_params: np.ndarray
     """Nominal per-stage parameters p, shape (np,)."""
+    project: Callable[[ca.SX], ca.SX] | None = None
+    """Puts a state back on its manifold after each RK4 interval (symbolic, (nx,) -> (nx,); the
+    plant's :meth:`~t2s_common.plants.Plant.project`); ``None``: the identity."""
 
     def __post_init__(self) -> None:
         f = self.dynamics
@@ -174,6 +180,17 @@ class MpcModel:
     def n_residual(self) -> int:
         """Number of residual outputs the dynamics take."""
         return self.dynamics.size1_in(3)
+
+
+def mpc_model(plant: Plant) -> MpcModel:
+    """The MPC's model of ``plant``: its nominal dynamics, projection, input bounds and nominal
+    stage parameters; the hover input (clipped to the bounds) as the safe command.
+    """
+    u_min, u_max = np.asarray(plant.u_min, float), np.asarray(plant.u_max, float)
+    return MpcModel(dynamics=plant.dynamics(), u_min=u_min, u_max=u_max,
+                    u_safe=np.clip(np.asarray(plant.u_hover, float), u_min, u_max),
+                    stage_params=np.asarray(plant.nominal_stage_params(), float),
+                    project=plant.project)
 
 
 @dataclass(frozen=True)
@@ -216,17 +233,10 @@ class BuildInfo:
 # Stage functions
 # ------------------------------------------------------------------------------------------------
 def _rk4_sx(model: MpcModel, dt_s: float):
-    """SX symbols (x, u, p, r) and one explicit RK4 step x_next of the model over dt_s."""
-    f = model.dynamics
-    x = ca.SX.sym('x', model.nx)
-    u = ca.SX.sym('u', model.nu)
-    p = ca.SX.sym('p', model.n_stage_params)
-    r = ca.SX.sym('r', model.n_residual)
-    k1 = f(x, u, p, r)
-    k2 = f(x + 0.5 * dt_s * k1, u, p, r)
-    k3 = f(x + 0.5 * dt_s * k2, u, p, r)
-    k4 = f(x + dt_s * k3, u, p, r)
-    return x, u, p, r, x + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    """SX symbols (x, u, p, r) and one explicit RK4 step x_next of the model over dt_s, followed
+    by the model's projection (:func:`t2s_common.plants.rk4_interval`).
+    """
+    return rk4_interval(model.dynamics, dt_s, model.project)
 
 
 def stage_linearisation(model: MpcModel, dt_s: float) -> ca.Function:
@@ -554,7 +564,7 @@ class Mpc:
 
     Args:
         config: MPC settings (``q_diag`` of nx values, ``r_diag`` of nu values).
-        model: the plant as the MPC sees it (e.g. :func:`t2s_controller.planar.planar_model`).
+        model: the plant as the MPC sees it (:func:`mpc_model`).
         reference: callable ``(t0_s, dt_s, n) -> (n, nx)`` full-state reference at ``t0 + k dt``.
         residual: ``None`` (no residual) or a CasADi function
             ``(X[nx x N], U[nu x N], PSI[d x N], theta[n]) -> (R[nr x N], J[nr x (nx+nu)N])``

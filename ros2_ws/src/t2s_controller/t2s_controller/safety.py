@@ -19,7 +19,7 @@ the gate again.
 
 Everything here is generic in the plant's dimensions: a :class:`ResidualPlant` says what the
 residual's target of one transition is, which outputs are linear or angular accelerations, and where
-the position is in the state. :func:`planar_residual_plant` is the planar quadrotor's.
+the position is in the state; :func:`residual_plant` builds it from a plant's description.
 """
 from __future__ import annotations
 
@@ -29,8 +29,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from t2s_common.core.model import POS_IDX, VEL_IDX, PlantParams, rk4_step
+from t2s_common.core.model import PlantParams
 from t2s_common.core.residual import NetworkSpec, network_input
+from t2s_common.plants import Plant
+from t2s_common.plants.planar import PlanarPlant
 
 #: Standard gravity (m/s^2): the unit of the linear envelope's default.
 G_MPS2 = 9.80665
@@ -107,17 +109,26 @@ class ResidualPlant:
                          for k in self.output_kinds])
 
 
-def planar_residual_plant(plant: PlantParams) -> ResidualPlant:
-    """The planar quadrotor: residual of [ddx, ddz, ddphi] with the learner's default target
-    (observed velocity minus one RK4 step of the nominal model, over dt).
+def residual_plant(plant: Plant) -> ResidualPlant:
+    """The gate's view of ``plant``: the residual of the accelerations at ``plant.residual_idx``
+    with the learner's default target (observed velocity minus one RK4 interval of the nominal
+    model, :meth:`nominal_step`, over dt), the output kinds of ``plant.residual_kinds``.
     """
-    vel = list(VEL_IDX)
+    idx = list(plant.residual_idx)
 
     def target(x: np.ndarray, u: np.ndarray, x_next: np.ndarray, dt_s: float) -> np.ndarray:
-        pred = np.array([rk4_step(xi, ui, dt_s, plant) for xi, ui in zip(x, u)])
-        return (x_next[:, vel] - pred[:, vel]) / dt_s
+        pred = plant.nominal_step(x, u, dt_s)
+        return (x_next[:, idx] - pred[:, idx]) / dt_s
 
-    return ResidualPlant(target, (LINEAR, LINEAR, ANGULAR), tuple(int(i) for i in POS_IDX))
+    return ResidualPlant(target, tuple(plant.residual_kinds),
+                         tuple(int(i) for i in plant.position_idx))
+
+
+def planar_residual_plant(plant: PlantParams) -> ResidualPlant:
+    """:func:`residual_plant` of the planar quadrotor with the parameters ``plant``: residual of
+    [ddx, ddz, ddphi].
+    """
+    return residual_plant(PlanarPlant(params=plant))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -380,5 +391,5 @@ def probe_inputs(spec: NetworkSpec, states: Sequence[np.ndarray], u: np.ndarray,
 __all__ = [
     'ANGULAR', 'FlightMonitor', 'G_MPS2', 'GateVerdict', 'LINEAR', 'ResidualPlant', 'SafetyConfig',
     'SampleWindow', 'UpdateGate', 'hidden_features', 'output_layer', 'planar_residual_plant',
-    'probe_inputs', 'residual_forward',
+    'probe_inputs', 'residual_forward', 'residual_plant',
 ]

@@ -21,7 +21,7 @@ Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` and ``quad3d``
 from __future__ import annotations
 
 from enum import IntEnum
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import casadi as ca
 import numpy as np
@@ -98,18 +98,27 @@ def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.S
     """SX symbols ``(x, u, p, r)`` and one RK4 interval of ``plant.dynamics()`` over ``dt_s``,
     followed by :meth:`Plant.project`; the input, ``p`` and ``r`` are held over the interval.
     """
+    return rk4_interval(plant.dynamics(), dt_s, plant.project)
+
+
+def rk4_interval(f: ca.Function, dt_s: float,
+                 project: Callable[[ca.SX], ca.SX] | None = None
+                 ) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+    """:func:`rk4_expression` of any ``f(x, u, p, r) -> xdot`` (sizes from ``f``) and projection
+    (``None``: the identity): the one RK4 of the stack, also the MPC's shooting interval.
+    """
     if not dt_s > 0.0:
         raise ValueError(f'dt_s must be > 0, got {dt_s!r}')
-    f = plant.dynamics()
-    x = ca.SX.sym('x', plant.nx)
-    u = ca.SX.sym('u', plant.nu)
-    p = ca.SX.sym('p', plant.n_stage_params)
-    r = ca.SX.sym('r', len(plant.residual_idx))
+    x = ca.SX.sym('x', f.size1_in(0))
+    u = ca.SX.sym('u', f.size1_in(1))
+    p = ca.SX.sym('p', f.size1_in(2))
+    r = ca.SX.sym('r', f.size1_in(3))
     k1 = f(x, u, p, r)
     k2 = f(x + 0.5 * dt_s * k1, u, p, r)
     k3 = f(x + 0.5 * dt_s * k2, u, p, r)
     k4 = f(x + dt_s * k3, u, p, r)
-    return x, u, p, r, plant.project(x + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))
+    x_next = x + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x, u, p, r, (x_next if project is None else project(x_next))
 
 
 def discretize(plant: Plant, dt_s: float) -> ca.Function:

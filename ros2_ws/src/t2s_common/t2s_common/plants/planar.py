@@ -7,14 +7,17 @@ mass (kg)]`` (nominal value ``[0, m]``) and the residual on [ddx, ddz, ddphi].
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any, Callable, Mapping
 
 import casadi as ca
 import numpy as np
 
 from t2s_common.core import reference as planar_reference
-from t2s_common.core.model import NU, NX, POS_IDX, VEL_IDX, InputIdx, PlantParams, StateIdx
+from t2s_common.core.disturbance import Disturbance, DisturbanceConfig, make_disturbance_config
+from t2s_common.core.model import NU, NX, POS_IDX, VEL_IDX, InputIdx, PlantParams, StateIdx, rk4_step
 
 #: Per-stage parameters p = [a_w, mass].
 NP_STAGE = 2
@@ -106,3 +109,46 @@ class PlanarPlant:
                              f'{np.shape(states)} and {np.shape(refs)}')
         diff = x[:, StateIdx.PHI] - r[:, StateIdx.PHI]
         return np.abs(np.arctan2(np.sin(diff), np.cos(diff)))
+
+    # --- Controller side: MPC defaults, the episode's reference, the oracle, the residual gate ---
+    #: Kind of each residual output (residual_idx order): linear or angular acceleration.
+    residual_kinds: tuple[str, ...] = field(default=('linear', 'linear', 'angular'), init=False)
+
+    @property
+    def mpc_defaults(self) -> dict[str, tuple[float, ...]]:
+        """Default MPC weights: ``q_diag`` (state order), ``r_diag`` (input order)."""
+        return {'q_diag': (5.0, 0.1, 5.0, 0.1, 0.1, 0.1), 'r_diag': (0.1, 0.1)}
+
+    def episode_reference(self, task: str, duration_s: float) -> planar_reference.Reference:
+        """The reference of ``task`` in an episode of ``duration_s`` (one lap in the episode)."""
+        return planar_reference.Reference(task, duration_s)
+
+    def oracle_truth(self, params: Mapping[str, Any]) -> DisturbanceConfig:
+        """The true disturbance the oracle knows, from the flat parameters ``disturbance``,
+        ``protocol`` and (None or NaN: the protocol's default) ``amplitude``, ``period_s``, ``slope``.
+        """
+        overrides = {k: params.get(k) for k in ('amplitude', 'period_s', 'slope')}
+        overrides = {k: (None if v is None or (isinstance(v, float) and math.isnan(v)) else v)
+                     for k, v in overrides.items()}
+        return make_disturbance_config(params['disturbance'], params['protocol'], **overrides)
+
+    def oracle_schedule(self, truth: DisturbanceConfig | None
+                        ) -> Callable[[np.ndarray], np.ndarray] | None:
+        """The oracle's stage parameters as a function of the stage times ``tau`` (N,) -> (N, 2):
+        the true deterministic a_w and mass of ``truth`` (which must be given).
+        """
+        if truth is None:
+            raise ValueError('the oracle method needs the true disturbance configuration')
+        disturbance = Disturbance(truth, np.random.default_rng(0))
+        mass_kg = self.params.mass_kg
+
+        def stage_params(tau: np.ndarray) -> np.ndarray:
+            mass = mass_kg * np.array([disturbance.mass_factor(t) for t in tau])
+            return np.column_stack([disturbance.deterministic_array(tau), mass])
+        return stage_params
+
+    def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+        """One RK4 interval of the nominal model (no disturbance, no residual) per row of ``x``
+        (n, 6) and ``u`` (n, 2), shape (n, 6).
+        """
+        return np.array([rk4_step(xi, ui, dt_s, self.params) for xi, ui in zip(x, u)])

@@ -40,9 +40,11 @@ inside the model.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any, Mapping
 
 import casadi as ca
 import numpy as np
@@ -347,3 +349,50 @@ class Quad3dPlant:
         x = np.atleast_2d(np.asarray(states, dtype=float))
         r = np.atleast_2d(np.asarray(refs, dtype=float))
         return rotations.attitude_error(x[:, QUAT], r[:, QUAT])
+
+    # --- Controller side: MPC defaults, the episode's reference, the oracle, the residual gate ---
+    #: Kind of each residual output (residual_idx order): linear or angular acceleration.
+    residual_kinds: tuple[str, ...] = field(default=('linear',) * 3 + ('angular',) * 3, init=False)
+
+    @property
+    def mpc_defaults(self) -> dict[str, tuple[float, ...]]:
+        """Default MPC weights, tuned once for the three tasks: ``q_diag`` (state order: position,
+        quaternion, velocity, body rates), ``r_diag`` (rotor order).
+        """
+        return {'q_diag': MPC_Q_DIAG, 'r_diag': MPC_R_DIAG}
+
+    def episode_reference(self, task: str, duration_s: float) -> Quad3dReference:
+        """The reference of ``task``; its lap time is :attr:`period_s` whatever the episode length."""
+        return self.reference(task)
+
+    def oracle_truth(self, params: Mapping[str, Any]) -> None:
+        """None: the 3D oracle is given the measured wind wrench at every step, no schedule."""
+        return None
+
+    def oracle_schedule(self, truth: Any) -> None:
+        """None: the oracle holds the wind force and torque of the current step over its horizon
+        (``Controller.solve(..., stage_params=[F (3), tau (3)])``).
+        """
+        return None
+
+    def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+        """One RK4 interval (quaternion normalised) of the nominal model (no wind, no residual)
+        per row of ``x`` (n, 13) and ``u`` (n, 4), shape (n, 13).
+        """
+        x2, u2 = np.atleast_2d(x), np.atleast_2d(u)
+        f = _discrete_model(self.params, float(dt_s))
+        zero_p, zero_r = np.zeros(NP_STAGE), np.zeros(len(RESIDUAL_IDX))
+        return np.array([np.asarray(f(xi, ui, zero_p, zero_r)).ravel() for xi, ui in zip(x2, u2)])
+
+
+#: Default MPC state weights (position, quaternion, velocity, body rates) and rotor weights.
+MPC_Q_DIAG: tuple[float, ...] = (100.0, 100.0, 100.0, 1.0, 1.0, 1.0, 1.0,
+                                 1.0, 1.0, 1.0, 0.01, 0.01, 0.01)
+MPC_R_DIAG: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
+
+
+@functools.lru_cache(maxsize=8)
+def _discrete_model(params: Quad3dParams, dt_s: float) -> ca.Function:
+    """:func:`t2s_common.plants.discretize` of the nominal model (built once per params and dt)."""
+    from t2s_common.plants import discretize
+    return discretize(Quad3dPlant(params=params), dt_s)
