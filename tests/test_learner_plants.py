@@ -147,7 +147,7 @@ def test_quad3d_weight_sets_round_trip_and_are_refused_by_the_planar_network():
 # ------------------------------------------------------------------------------ targets
 def test_quad3d_hover_transition_has_zero_target():
     x = hover_state((0.3, -0.2, 1.0))
-    x_next = QUAD.nominal_step(x, QUAD.u_hover, DT)
+    x_next = QUAD.nominal_step(x[None], QUAD.u_hover[None], DT)[0]
     np.testing.assert_array_equal(x_next, x)              # the nominal vehicle stays put
     for mode in ('rk4', 'finite_difference'):
         np.testing.assert_array_equal(sample_target(x, QUAD.u_hover, x_next, DT, QUAD, mode), np.zeros(6))
@@ -159,9 +159,9 @@ def test_quad3d_perfect_nominal_transition_has_zero_rk4_target_anywhere():
                                         rng.normal(0, 0.5, 3), rng.normal(0, 1.0, 3)])
     x[Q.QW:Q.QZ + 1] /= np.linalg.norm(x[Q.QW:Q.QZ + 1])
     u = QUAD.u_hover + rng.normal(0, 0.005, 4)
-    target = sample_target(x, u, QUAD.nominal_step(x, u, DT), DT, QUAD, 'rk4')
+    target = sample_target(x, u, QUAD.nominal_step(x[None], u[None], DT)[0], DT, QUAD, 'rk4')
     np.testing.assert_allclose(target, np.zeros(6), atol=1e-9)
-    assert np.linalg.norm(sample_target(x, u, QUAD.nominal_step(x, u, DT), DT, QUAD,
+    assert np.linalg.norm(sample_target(x, u, QUAD.nominal_step(x[None], u[None], DT)[0], DT, QUAD,
                                         'finite_difference')) > 1e-3  # the change over the interval
 
 

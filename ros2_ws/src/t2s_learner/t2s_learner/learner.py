@@ -78,7 +78,7 @@ def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: fl
     if mode == 'finite_difference':
         return (x_next[vel] - x_i[vel]) / dt_s - plant.nominal_acceleration(x_i, u_i)
     if mode == 'rk4':
-        return (x_next[vel] - plant.nominal_step(x_i, u_i, dt_s)[vel]) / dt_s
+        return (x_next[vel] - plant.nominal_step(x_i[None], u_i[None], dt_s)[0, vel]) / dt_s
     raise ValueError(f'target mode must be one of {TARGET_MODES}, got {mode!r}')
 
 
