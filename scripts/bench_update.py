@@ -2,11 +2,15 @@
 """Benchmark of the weight updates: the learner's fast and slow updates
 and the latency from the learner publishing an update to the controller solving with it.
 
-* (a), (b) Update cost: the t2s :class:`~t2s_learner.learner.Learner` (torch, one thread, seed 42)
-  replays the transitions of a real closed-loop episode (the ROS-free reference loop, seed 42,
-  stabilization, periodic disturbance) on its schedule - 200 fast and 40 slow updates per replay -
-  and each update's ``compute_ms`` (batch, Adam iterations, weight extraction) is collected.
-* (c) Apply latency, from real runs of the three nodes (``run_stack.py``, no recording): the
+* (a), (b) Update cost: the t2s :class:`~t2s_learner.learner.Learner` of ``--plant`` (torch, one
+  thread, seed 42) replays the transitions of a real closed-loop episode on its schedule (planar:
+  200 fast and 40 slow updates per replay; quad3d: 500 and 20) and each update's ``compute_ms``
+  (batch, Adam iterations, weight extraction) is collected. The episode: the plant's simulator
+  (seed 42, ``--task``, ``--disturbance``, its sensing effects as the simulator node sets them) flown
+  by the nominal MPC without ROS; the states as the controller receives them and the commands as
+  applied, paired for the measurement delay by :class:`~t2s_learner.pairing.TransitionPairer` as
+  the learner node pairs them.
+* (c) Apply latency, from real runs of the three nodes (``run_stack.py --plant``, no recording): the
   learner's diagnostics carry ``publish_wall_ns`` (wall clock just before the weight message is
   published), the controller's carry ``applied`` and ``apply_wall_ns`` (wall clock when the first
   solve with that update has returned). Lockstep, and realtime mode for ``--realtime-duration`` s.
@@ -30,29 +34,76 @@ import numpy as np  # noqa: E402
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 from bench_stack import instrumented_run  # noqa: E402
 
-from t2s_common.core.disturbance import make_disturbance_config  # noqa: E402
 from t2s_common.core.methods import load_method  # noqa: E402
-from t2s_common.core.model import PlantParams  # noqa: E402
+from t2s_common.plants import PLANTS, get_plant  # noqa: E402
 
 
-def update_costs(method_name: str, seed: int, replays: int) -> dict[str, list[float]]:
-    """compute_ms of every update of ``replays`` replays of one reference-loop episode."""
+def nominal_episode(plant_name: str, task: str, disturbance: str, seed: int,
+                    duration_s: float = 20.0) -> tuple[list, float]:
+    """Transitions of one nominal closed-loop episode of the plant's simulator, as the learner
+    node would form them: ``([Transition, ...], dt_s)``.
+
+    The simulator is built as the simulator node builds it (its parameter defaults, the plant's
+    defaults resolved, every effect seeded from ``seed``); the controller as the controller node
+    builds it (:func:`~t2s_controller.controller.controller_from_params`, method ``nominal``,
+    compensating the simulator's measurement delay).
+    """
+    from t2s_controller.controller import controller_from_params
+    from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
+    from t2s_learner.pairing import TransitionPairer
+    from t2s_sim.protocol import simulator_class
+    from t2s_sim.sim_node import PARAMS as SIM_PARAMS
+    from t2s_sim.sim_node import resolve_params
+    from t2s_sim.simulator import SimConfig
+
+    plant = get_plant(plant_name)
+    p = {**{s.name: s.default for s in SIM_PARAMS}, 'plant': plant_name, 'task': task,
+         'disturbance': disturbance, 'seed': seed, 'duration_s': duration_s}
+    sim_p = resolve_params(p, plant)
+    rng = np.random.default_rng(seed)
+    x0 = plant.sample_initial_state(rng, task)
+    config = SimConfig(physics_rate_hz=sim_p['physics_rate_hz'],
+                       control_rate_hz=p['control_rate_hz'], duration_s=duration_s)
+    sim = simulator_class(plant).from_node_params(sim_p, config, rng)
+    measured = sim.reset(x0)
+    delay = int(sim.measurement_delay_steps)
+    controller = controller_from_params({
+        **{s.name: s.default for s in CONTROLLER_PARAMS}, 'plant': plant_name, 'method': 'nominal',
+        'task': task, 'disturbance': 'none', 'measurement_delay_steps': delay,
+        'control_rate_hz': p['control_rate_hz'], 'duration_s': duration_s})
+    dt_s = 1.0 / p['control_rate_hz']
+    pairer = TransitionPairer(delay, dt_s)
+    transitions = []
+    try:
+        for k in range(int(round(duration_s * p['control_rate_hz']))):
+            pairer.add_state(k, measured)
+            result, _ = controller.solve(measured, k * dt_s)
+            out = sim.step(result.u)
+            pairer.add_command(k, out.applied_u)
+            measured = out.measured
+            while (t := pairer.pop(0.0)) is not None:
+                transitions.append(t)
+    finally:
+        sim.close()
+    return transitions, dt_s
+
+
+def update_costs(method_name: str, seed: int, replays: int, plant_name: str = 'planar',
+                 task: str = 'circle', disturbance: str = 'none') -> dict[str, list[float]]:
+    """compute_ms of every update of ``replays`` replays of one episode (:func:`nominal_episode`)."""
     from t2s_learner.learner import Learner, LearnerConfig
-    from t2s_tools.experiments.reference_loop import run_episode
 
-    method = load_method(method_name)
-    episode = run_episode(method, 'stabilization', make_disturbance_config('periodic', 'scaled'),
-                          seed)
-    dt_s = 0.02
+    plant = get_plant(plant_name)
+    method = load_method(method_name, plant=plant)
+    transitions, dt_s = nominal_episode(plant_name, task, disturbance, seed)
     costs: dict[str, list[float]] = {'fast': [], 'slow': [], 'wall_fast': [], 'wall_slow': []}
     for _ in range(replays):
         learner = Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed, torch_threads=1),
-                          PlantParams())
-        for k in range(episode.commands.shape[0]):
-            i = learner.add_transition(episode.states[k], episode.commands[k],
-                                       episode.states[k + 1], k * dt_s)
+                          plant)
+        for tr in transitions:
+            i = learner.add_transition(tr.x, tr.u, tr.x_next, tr.t_s)
             t0 = time.perf_counter()
-            updates = learner.update(i, step=k)
+            updates = learner.update(i, step=tr.step)
             wall = (time.perf_counter() - t0) * 1e3
             for upd in updates:
                 key = 'slow' if 'slow' in upd.schedule.sets else 'fast'
@@ -82,7 +133,11 @@ def apply_latencies(run: dict) -> list[float]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument('--plant', default='planar', choices=PLANTS)
     ap.add_argument('--method', default='t2s')
+    ap.add_argument('--task', default='circle', help='task of the replayed episode (a task of the plant)')
+    ap.add_argument('--disturbance', default='none',
+                    help='disturbance of the replayed episode (one of the plant\'s)')
     ap.add_argument('--seed', type=int, default=42)
     ap.add_argument('--replays', type=int, default=2, help='replays of the episode for (a), (b)')
     ap.add_argument('--lockstep-duration', type=float, default=20.0,
@@ -91,9 +146,11 @@ def main(argv: list[str] | None = None) -> int:
                     help='realtime episode for (c) (wall s; 0 skips)')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)
-    out: dict = {'machine': machine_info(), 'method': args.method}
+    out: dict = {'machine': machine_info(), 'plant': args.plant, 'method': args.method,
+                 'episode': {'task': args.task, 'disturbance': args.disturbance, 'seed': args.seed}}
 
-    costs = update_costs(args.method, args.seed, args.replays)
+    costs = update_costs(args.method, args.seed, args.replays, args.plant, args.task,
+                         args.disturbance)
     for name in ('fast', 'slow'):
         out[name] = {**stats_ms(np.array(costs[name])),
                      'wall_alone': stats_ms(np.array(costs[f'wall_{name}']))
@@ -106,7 +163,9 @@ def main(argv: list[str] | None = None) -> int:
                            ('realtime', args.realtime_duration)):
         if duration <= 0:
             continue
-        run = instrumented_run(['--method', args.method, '--seed', str(args.seed), '--no-record',
+        run = instrumented_run(['--plant', args.plant, '--method', args.method,
+                                '--task', args.task, '--disturbance', args.disturbance,
+                                '--seed', str(args.seed), '--no-record',
                                 '--mode', mode, '--duration', str(duration)])
         lat = apply_latencies(run)
         if not lat:
