@@ -87,6 +87,10 @@ class Controller:
         self.plant = plant
         self.reference = plant.episode_reference(task, duration_s)
         spec = method.network
+        if spec is not None and spec.n_out != len(plant.residual_idx):
+            raise ValueError(f'the {method.name} residual network has {spec.n_out} outputs, the '
+                             f'{plant.name} plant corrects {len(plant.residual_idx)} accelerations: '
+                             f'no residual network for this plant')
         stage_params = None
         self._schedule = None
         self._held: np.ndarray | None = None

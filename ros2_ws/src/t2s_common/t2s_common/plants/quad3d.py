@@ -355,8 +355,8 @@ class Quad3dPlant:
     residual_kinds: tuple[str, ...] = field(default=('linear',) * 3 + ('angular',) * 3, init=False)
 
     @property
-    def mpc_defaults(self) -> dict[str, tuple[float, ...]]:
-        """Default MPC weights, tuned once for the three tasks: ``q_diag`` (state order: position,
+    def mpc_defaults(self) -> dict[str, Any]:
+        """Default MPC settings, tuned once for the three tasks: ``q_diag`` (state order: position,
         quaternion, velocity, body rates), ``r_diag`` (rotor order).
         """
         return {'q_diag': MPC_Q_DIAG, 'r_diag': MPC_R_DIAG}
@@ -385,10 +385,13 @@ class Quad3dPlant:
         return np.array([np.asarray(f(xi, ui, zero_p, zero_r)).ravel() for xi, ui in zip(x2, u2)])
 
 
-#: Default MPC state weights (position, quaternion, velocity, body rates) and rotor weights.
-MPC_Q_DIAG: tuple[float, ...] = (100.0, 100.0, 100.0, 1.0, 1.0, 1.0, 1.0,
-                                 1.0, 1.0, 1.0, 0.01, 0.01, 0.01)
-MPC_R_DIAG: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
+#: Default MPC state weights, in state order: position (m), quaternion [w, x, y, z], velocity
+#: (m/s), body rates (rad/s). Yaw (qz) is weighted most: the rotors' gain errors give a yaw torque
+#: the nominal model lacks, and only a stiff weight keeps the yaw offset it causes small.
+MPC_Q_DIAG: tuple[float, ...] = (300.0, 300.0, 300.0, 1.0, 10.0, 10.0, 1000.0,
+                                 10.0, 10.0, 10.0, 0.1, 0.1, 0.1)
+#: Default MPC input weights (per rotor thrust, N).
+MPC_R_DIAG: tuple[float, ...] = (10.0, 10.0, 10.0, 10.0)
 
 
 @functools.lru_cache(maxsize=8)

@@ -1,25 +1,34 @@
 """ROS-free reference loop: one episode of Algorithm 1 with the core modules only.
 
-It runs the same cores as the three nodes - :class:`~t2s_sim.simulator.Simulator`,
-:class:`~t2s_controller.controller.Controller`, :class:`~t2s_learner.learner.Learner` - in the same
-order and with the same numbers the messages carry (the pitch through the state message's
-quaternion, weights as float32), so a lockstep run of the nodes gives the same mean error. It is the
-regression oracle for the ROS stack and a quick way to try a configuration without ROS.
+It runs the same cores as the three nodes - the plant's simulator
+(:class:`~t2s_sim.simulator.Simulator` for ``planar``, :class:`~t2s_sim.quad3d_sim.Quad3dSimulator`
+for ``quad3d``), :class:`~t2s_controller.controller.Controller`,
+:class:`~t2s_learner.learner.Learner` - in the same order and with the same numbers the messages
+carry (the planar pitch through the state message's quaternion, weights as float32), so a lockstep
+run of the nodes gives the same mean error. It is the regression oracle for the ROS stack and a
+quick way to try a configuration without ROS.
+
+What the controller receives is what the state topic carries: for ``quad3d`` the delayed, noisy
+measurement (the controller compensates the delay it is told); the metrics use the true states.
+The ``quad3d`` oracle is given the true wind force and torque of the latest step (what the
+disturbance topic carries when the state of the next step arrives).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 
 from t2s_common.core.disturbance import Disturbance, DisturbanceConfig
 from t2s_common.core.methods import MethodConfig
-from t2s_common.core.model import PlantParams, StateIdx, as_transmitted
-from t2s_common.core.reference import mean_error
-from t2s_controller.controller import Controller
+from t2s_common.core.model import PlantParams, as_transmitted
+from t2s_common.plants import Plant
+from t2s_common.plants.planar import PlanarPlant
+from t2s_controller.controller import Controller, as_plant, mpc_config_for
 from t2s_controller.mpc import MpcConfig
-from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
+from t2s_sim.simulator import SimConfig
 
 
 @dataclass
@@ -27,67 +36,157 @@ class EpisodeResult:
     """Arrays of one episode (n control steps)."""
 
     states: np.ndarray
-    """States x_0..x_n as transmitted, shape (n+1, 6)."""
+    """True states x_0..x_n (planar: as transmitted), shape (n+1, nx)."""
     refs: np.ndarray
-    """Position references of steps 0..n-1, shape (n, 2)."""
+    """Position references of steps 0..n-1 (the plant's position components), shape (n, npos)."""
     commands: np.ndarray
-    """Applied commands, shape (n, 2)."""
+    """Applied commands, shape (n, nu)."""
     solve_ms: np.ndarray
     """MPC step times, shape (n,)."""
     updates: dict[str, int] = field(default_factory=dict)
     """Number of weight sets applied per set (version > 0)."""
     wall_s: float = 0.0
+    ref_states: np.ndarray | None = None
+    """Full reference states of steps 0..n-1, shape (n, nx)."""
+    measured: np.ndarray | None = None
+    """States the controller received at steps 0..n-1, shape (n, nx)."""
+    plant: Any = None
+    """The plant (:class:`~t2s_common.plants.Plant`) of the episode."""
+    dt_s: float = 0.02
+    """Control period, s."""
+
+    def errors(self) -> np.ndarray:
+        """Position error of each of the n control steps, shape (n,)."""
+        return self.plant.tracking_error(self.states[:-1], self.ref_states)
 
     @property
     def mean_error(self) -> float:
         """Mean position error over the n control steps (docs/design.md, the metric)."""
-        return mean_error(self.states[:-1], self.refs)
+        return float(np.mean(self.errors()))
+
+    def mean_error_after(self, t_s: float) -> float:
+        """Mean position error over the control steps at or after ``t_s`` (s)."""
+        return float(np.mean(self.errors()[int(round(t_s / self.dt_s)):]))
+
+    @property
+    def max_error(self) -> float:
+        """Largest position error of the episode, m."""
+        return float(np.max(self.errors()))
+
+    @property
+    def mean_attitude_error_rad(self) -> float:
+        """Mean geodesic attitude error against the reference attitude, rad."""
+        return float(np.mean(self.plant.attitude_error(self.states[:-1], self.ref_states)))
 
 
-def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig, seed: int,
+@dataclass
+class _Episode:
+    """A plant's simulator wrapped for the loop."""
+
+    sim: Any
+    x_true: np.ndarray
+    """True initial state (planar: as transmitted)."""
+    y0: np.ndarray
+    """First state the controller receives."""
+    truth: Any
+    """What the oracle is built with (planar: the disturbance configuration; else None)."""
+    delay_steps: int
+    measured: Callable[[Any], np.ndarray]
+    true_state: Callable[[Any], np.ndarray]
+    disturbance: Callable[[Any], np.ndarray | None]
+
+
+def _planar_episode(plant: Plant, disturbance: DisturbanceConfig, rng: np.random.Generator,
+                    sim_config: SimConfig, task: str) -> _Episode:
+    from t2s_sim.simulator import Simulator, sample_initial_state
+    x0 = sample_initial_state(rng)
+    sim = Simulator(sim_config, plant.params, Disturbance(disturbance, rng))
+    sim.reset(x0)
+    x = as_transmitted(sim.state())
+    return _Episode(sim, x, x, disturbance, 0, lambda s: as_transmitted(s.state),
+                    lambda s: as_transmitted(s.state), lambda s: None)
+
+
+def _quad3d_episode(plant: Plant, disturbance: Any, rng: np.random.Generator,
+                    sim_config: SimConfig, task: str) -> _Episode:
+    from t2s_sim.quad3d_effects import Quad3dEffectsConfig, make_effects_config
+    from t2s_sim.quad3d_sim import Quad3dSimulator
+    effects = disturbance if isinstance(disturbance, Quad3dEffectsConfig) \
+        else make_effects_config(str(disturbance))
+    x0 = plant.sample_initial_state(rng, task)   # drawn before the effects' generators spawn
+    sim = Quad3dSimulator(sim_config, plant.params, effects, rng)
+    y0 = sim.reset(x0)
+    return _Episode(sim, sim.state(), y0, None, effects.sensor.delay_steps,
+                    lambda s: s.measured_state, lambda s: s.state,
+                    lambda s: np.concatenate([s.wind_force_n, s.wind_torque_nm]))
+
+
+#: How the loop builds each plant's simulator (the simulators' constructors differ).
+_EPISODES = {'planar': _planar_episode, 'quad3d': _quad3d_episode}
+
+
+def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig | Any, seed: int,
                 duration_s: float = 20.0, mpc_config: MpcConfig | None = None,
-                sim_config: SimConfig | None = None, plant: PlantParams | None = None
-                ) -> EpisodeResult:
-    """Run one lockstep episode without ROS; same seed and settings -> same numbers as the nodes."""
+                sim_config: SimConfig | None = None,
+                plant: Plant | PlantParams | str | None = None,
+                measurement_delay_steps: int | None = None) -> EpisodeResult:
+    """Run one lockstep episode without ROS; same seed and settings -> same numbers as the nodes.
+
+    Args:
+        method, task, seed, duration_s: the episode.
+        disturbance: planar: the :class:`DisturbanceConfig`; quad3d: a wind scenario name (the
+            protocol's other effects on) or a :class:`~t2s_sim.quad3d_effects.Quad3dEffectsConfig`.
+        mpc_config: default: the plant's weights (:func:`mpc_config_for`) at the control period.
+        sim_config: default: the plant's protocol timing for ``duration_s``.
+        plant: a plant, its name or planar :class:`PlantParams` (default planar).
+        measurement_delay_steps: what the controller compensates; default: the sensor's delay.
+    """
     t0 = time.perf_counter()
-    plant = plant or PlantParams()
+    plant = as_plant(plant)
     sim_config = sim_config or SimConfig(duration_s=duration_s)
-    mpc_config = mpc_config or MpcConfig(control_period_s=sim_config.control_dt_s)
+    mpc_config = mpc_config or mpc_config_for(plant, control_period_s=sim_config.control_dt_s)
     period_ns = int(round(1e9 / sim_config.control_rate_hz))
     dt_s = 1.0 / sim_config.control_rate_hz
     n_steps = int(round(duration_s * sim_config.control_rate_hz))
+    if task not in plant.tasks:
+        raise ValueError(f'task must be one of {plant.tasks} for the {plant.name} plant, got {task!r}')
 
     rng = np.random.default_rng(seed)
-    x0 = sample_initial_state(rng)
-    sim = Simulator(sim_config, plant, Disturbance(disturbance, rng))
-    sim.reset(x0)
-    controller = Controller(mpc_config, plant, method, task, duration_s,
-                            disturbance if method.oracle else None)
+    ep = _EPISODES[plant.name](plant, disturbance, rng, sim_config, task)
+    delay = ep.delay_steps if measurement_delay_steps is None else int(measurement_delay_steps)
+    sim = ep.sim
     learner = None
-    if method.network is not None:
-        from t2s_learner.learner import Learner, LearnerConfig
-        learner = Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed), plant)
-        for ws in learner.initial_weight_sets():
-            _offer(controller, ws)
-
-    states = [as_transmitted(sim.state())]
-    refs, commands, solve_ms = [], [], []
-    updates = {'fast': 0, 'slow': 0}
     try:
+        controller = Controller(mpc_config, plant, method, task, duration_s,
+                                ep.truth if method.oracle else None,
+                                measurement_delay_steps=delay)
+        if method.network is not None:
+            learner = _learner(method, dt_s, seed, plant)
+            for ws in learner.initial_weight_sets():
+                _offer(controller, ws)
+        states = [ep.x_true]
+        measured = [ep.y0]
+        refs, ref_states, commands, solve_ms = [], [], [], []
+        updates = {'fast': 0, 'slow': 0}
+        pos = list(plant.position_idx)
+        wrench = None
         for k in range(n_steps):
             t_s = k * period_ns * 1e-9
-            result, applied = controller.solve(states[k], t_s)
+            result, applied = controller.solve(measured[k], t_s, wrench)
             for a in applied:
                 if a.version > 0:
                     updates[a.set_name] += 1
             ref = controller.reference.state(t_s)
-            refs.append([ref[StateIdx.X], ref[StateIdx.Z]])
+            refs.append(ref[pos])
+            ref_states.append(ref)
             solve_ms.append(result.solve_ms)
             step = sim.step(result.u)
             commands.append(step.applied_u)
-            states.append(as_transmitted(step.state))
+            states.append(ep.true_state(step))
+            measured.append(ep.measured(step))
+            wrench = ep.disturbance(step)
             if learner is not None:
-                i = learner.add_transition(states[k], step.applied_u, states[k + 1], k * dt_s)
+                i = learner.add_transition(measured[k], step.applied_u, measured[k + 1], k * dt_s)
                 for upd in learner.update(i, step=k):
                     for ws in upd.weight_sets:
                         _offer(controller, ws)
@@ -95,7 +194,15 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig,
         sim.close()
     return EpisodeResult(states=np.array(states), refs=np.array(refs), commands=np.array(commands),
                          solve_ms=np.array(solve_ms), updates=updates,
-                         wall_s=time.perf_counter() - t0)
+                         wall_s=time.perf_counter() - t0, ref_states=np.array(ref_states),
+                         measured=np.array(measured[:-1]), plant=plant, dt_s=dt_s)
+
+
+def _learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
+    from t2s_learner.learner import Learner, LearnerConfig
+    # The learner takes the planar PlantParams, or a Plant where it knows the plant.
+    return Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed),
+                   plant.params if isinstance(plant, PlanarPlant) else plant)
 
 
 def _offer(controller: Controller, ws) -> None:
