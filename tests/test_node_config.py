@@ -130,6 +130,8 @@ BAD_VALUES = {
         'gate_margin_mps2': -0.1, 'gate_margin_ratio': -0.5, 'gate_window': 0,
         'gate_min_samples': 0, 'gate_max_version_jump': 0, 'fallback_qp_failures': 0,
         'fallback_error_growth_m': 0.0,
+        # the plant and the MPC weights
+        'plant': 'hexacopter', 'measurement_delay_steps': -2, 'q_diag': '1,x', 'r_diag': '-1,1',
     },
     'learner_node': {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,

@@ -4,7 +4,11 @@ controller_node:
   ros__parameters:
     # method: nominal, neural, t2s_no_time, t2s_one_scale, t2s, oracle
     method: 'nominal'
-    # reference: stabilization, circle, figure8; empty = the episode's
+    # vehicle: planar, quad3d; empty = the episode's
+    plant: ''
+    # control steps by which the received state lags the truth; the state is predicted forward over them with the commands already sent; -1 = the episode's
+    measurement_delay_steps: -1
+    # reference: stabilization, circle, figure8, hover (the plant's); empty = the episode's
     task: ''
     # lockstep (wait for due weight updates) or realtime (never wait); empty = the episode's
     mode: ''
@@ -16,6 +20,10 @@ controller_node:
     horizon_steps: 20
     # MPC prediction horizon t_p (s)
     horizon_s: 1.0
+    # MPC state weights, comma-separated in the plant's state order; empty = the plant's defaults
+    q_diag: ''
+    # MPC input weights, comma-separated in the plant's input order; empty = the plant's defaults
+    r_diag: ''
     # CasADi conic plugin of the condensed QP
     qp_solver: 'daqp'
     # Gauss-Newton iterations of a cold start
@@ -24,13 +32,13 @@ controller_node:
     weight_timeout_s: 1.0
     # resynchronise on states rejected for their stamp order after this long without an admitted one (wall s; below the sim's command_timeout_s)
     resync_after_s: 0.5
-    # lower bound of each side's thrust (N), the MPC model's input bounds
-    thrust_min_n: 0.0563
-    # upper bound of each side's thrust (N), the MPC model's input bounds
-    thrust_max_n: 0.2967
+    # lower bound of each thrust (N) of the MPC model; NaN = the plant's
+    thrust_min_n: .nan
+    # upper bound of each thrust (N) of the MPC model; NaN = the plant's
+    thrust_max_n: .nan
     # take states only once each output topic (command, reference, diagnostics) has this many subscribers (lockstep start-up handshake)
     wait_output_subscribers: 0
-    # true disturbance (oracle only): none, linear, periodic, polynomial, linear_step, payload; empty = the episode's (with its amplitude, period and slope)
+    # true disturbance (oracle only), one of the plant's (planar: none, linear, periodic, polynomial, linear_step, payload); empty = the episode's (with its amplitude, period and slope)
     disturbance: ''
     # true disturbance protocol (oracle only); empty = the episode's
     protocol: ''

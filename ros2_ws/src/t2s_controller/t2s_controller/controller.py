@@ -159,6 +159,13 @@ class Controller:
         #: Sets whose next update may jump ahead (the updates stopped: a restarted learner).
         self._jump_ok: set[str] = set()
 
+    @property
+    def oracle_measured(self) -> bool:
+        """Whether this is an oracle fed the measured disturbance (:meth:`solve`'s
+        ``stage_params``), not a known schedule.
+        """
+        return self._held is not None
+
     # ------------------------------------------------------------------------------ weights
     @property
     def learns(self) -> bool:

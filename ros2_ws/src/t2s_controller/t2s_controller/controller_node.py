@@ -29,12 +29,13 @@ and the solve diagnostics.
 """
 from __future__ import annotations
 
+import inspect
 import json
 import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped
+from geometry_msgs.msg import PointStamped, WrenchStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
@@ -43,21 +44,20 @@ from std_msgs.msg import Float32MultiArray, String
 from t2s_common.core import topics
 from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS
 from t2s_common.core.methods import METHODS, load_method, required_versions
-from t2s_common.core.model import StateIdx
-from t2s_common.core.reference import TASKS
+from t2s_common.core.vehicle_shape import planar_poses
+from t2s_common.plants import PLANTS, Plant, get_plant
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import viz
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.managed import AUTOSTART, ManagedNode, follows, msg_to_episode
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import (
+    ParameterError,
     ParamSpec,
     nan_or,
     non_negative,
     one_of,
-    plant_params,
     positive,
-    thrust_bound_specs,
     validate,
 )
 from t2s_common.ros.qos import LATCHED, STREAM
@@ -77,15 +77,45 @@ def _or_follow(check):
     return lambda v: None if follows(v) else check(v)
 
 
-#: Parameters that follow the episode announced by the simulator unless set ('' / NaN).
-FOLLOWED = ('task', 'mode', 'duration_s', 'control_rate_hz', 'disturbance', 'protocol')
+def _weights_text(v) -> str | None:
+    if not isinstance(v, str):
+        return 'must be a string'
+    try:
+        values = [float(w) for w in v.split(',')] if v.strip() else []
+    except ValueError:
+        return 'must be empty or comma-separated numbers'
+    return None if all(w >= 0 for w in values) else 'must be non-negative weights'
+
+
+def _union(*groups) -> tuple[str, ...]:
+    return tuple(dict.fromkeys(name for group in groups for name in group))
+
+
+#: Tasks and disturbances of every plant (the plant of the episode checks its own at build time).
+ALL_TASKS = _union(*(get_plant(name).tasks for name in PLANTS))
+ALL_DISTURBANCES = _union(DISTURBANCE_KINDS,
+                          *(getattr(get_plant(name), 'disturbances', ()) for name in PLANTS))
+
+#: Parameters that follow the episode announced by the simulator unless set ('' / NaN / -1).
+FOLLOWED = ('plant', 'measurement_delay_steps', 'task', 'mode', 'duration_s', 'control_rate_hz',
+            'disturbance', 'protocol')
 #: Follow the episode together with ``disturbance``; NaN otherwise means the protocol's default.
 DISTURBANCE_DETAIL = ('amplitude', 'period_s', 'slope')
+#: Values of followed keys an announcement may not carry (an older simulator: the planar plant);
+#: left to follow without an announcement, they take these values (no wait for one).
+EPISODE_DEFAULTS = {'plant': 'planar', 'measurement_delay_steps': 0}
+#: Followed parameters without which the node waits for the announcement.
+WAIT_FOR = tuple(k for k in FOLLOWED if k not in EPISODE_DEFAULTS)
 
 PARAMS = (
     ParamSpec('method', 'nominal', 'method: ' + ', '.join(METHODS), one_of(*METHODS)),
-    ParamSpec('task', '', 'reference: ' + ', '.join(TASKS) + '; empty = the episode\'s',
-              _or_follow(one_of(*TASKS))),
+    ParamSpec('plant', '', 'vehicle: ' + ', '.join(PLANTS) + '; empty = the episode\'s',
+              _or_follow(one_of(*PLANTS))),
+    ParamSpec('measurement_delay_steps', -1, 'control steps by which the received state lags the '
+              'truth; the state is predicted forward over them with the commands already sent; '
+              '-1 = the episode\'s', _or_follow(_int_at_least(0))),
+    ParamSpec('task', '', 'reference: ' + ', '.join(ALL_TASKS) + ' (the plant\'s); empty = the '
+              'episode\'s', _or_follow(one_of(*ALL_TASKS))),
     ParamSpec('mode', '', 'lockstep (wait for due weight updates) or realtime (never wait); '
               'empty = the episode\'s', _or_follow(one_of('lockstep', 'realtime'))),
     ParamSpec('duration_s', NAN, 'episode length (s); states at or after it are not answered; '
@@ -94,6 +124,10 @@ PARAMS = (
               _or_follow(positive)),
     ParamSpec('horizon_steps', 20, 'MPC shooting intervals N', _int_at_least(1)),
     ParamSpec('horizon_s', 1.0, 'MPC prediction horizon t_p (s)', positive),
+    ParamSpec('q_diag', '', 'MPC state weights, comma-separated in the plant\'s state order; '
+              'empty = the plant\'s defaults', _weights_text),
+    ParamSpec('r_diag', '', 'MPC input weights, comma-separated in the plant\'s input order; '
+              'empty = the plant\'s defaults', _weights_text),
     ParamSpec('qp_solver', 'daqp', 'CasADi conic plugin of the condensed QP',
               one_of('daqp', 'qpoases', 'osqp', 'hpipm')),
     ParamSpec('init_iterations', 10, 'Gauss-Newton iterations of a cold start', _int_at_least(1)),
@@ -102,13 +136,17 @@ PARAMS = (
     ParamSpec('resync_after_s', 0.5, 'resynchronise on states rejected for their stamp order after '
               'this long without an admitted one (wall s; below the sim\'s command_timeout_s)',
               positive),
-    *thrust_bound_specs('the MPC model\'s input bounds'),
+    ParamSpec('thrust_min_n', NAN, 'lower bound of each thrust (N) of the MPC model; NaN = the '
+              'plant\'s', nan_or(non_negative)),
+    ParamSpec('thrust_max_n', NAN, 'upper bound of each thrust (N) of the MPC model; NaN = the '
+              'plant\'s', nan_or(positive)),
     ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (command, '
               'reference, diagnostics) has this many subscribers (lockstep start-up handshake)',
               non_negative),
-    ParamSpec('disturbance', '', 'true disturbance (oracle only): ' + ', '.join(DISTURBANCE_KINDS)
-              + '; empty = the episode\'s (with its amplitude, period and slope)',
-              _or_follow(one_of(*DISTURBANCE_KINDS))),
+    ParamSpec('disturbance', '', 'true disturbance (oracle only), one of the plant\'s (planar: '
+              + ', '.join(DISTURBANCE_KINDS) + '); empty = the episode\'s (with its amplitude, '
+              'period and slope)',
+              _or_follow(one_of(*ALL_DISTURBANCES))),
     ParamSpec('protocol', '', 'true disturbance protocol (oracle only); empty = the episode\'s',
               _or_follow(one_of(*PROTOCOLS))),
     ParamSpec('amplitude', NAN, 'true amplitude (oracle, disturbance set); NaN = protocol default',
@@ -155,7 +193,10 @@ def episode_params(p: dict, episode: dict) -> dict:
     out = dict(p)
     for key in FOLLOWED:
         if follows(p[key]):
-            out[key] = episode[key]
+            out[key] = episode.get(key, EPISODE_DEFAULTS.get(key))
+    for key, value in EPISODE_DEFAULTS.items():   # no episode to follow: the default plant
+        if follows(out[key]):
+            out[key] = value
     if follows(p['disturbance']):
         out.update({key: episode[key] for key in DISTURBANCE_DETAIL})
     return out
@@ -179,11 +220,15 @@ class ControllerNode(ManagedNode):
         self.built_for: dict | None = None   # the parameters the core was built with
         self.inputs: list = []   # subscriptions and timers of the active node
         self.sub_state = None
+        self.sub_wrench = None
         self.create_subscription(String, topics.EPISODE, self._on_episode, LATCHED)
 
     def configure(self, p: dict) -> None:
         self.learns = load_method(p['method']).network is not None
-        self.plant = plant_params(p)
+        lo, hi = p['thrust_min_n'], p['thrust_max_n']
+        if not (follows(lo) or follows(hi) or lo < hi):
+            raise ParameterError(f'parameter \'thrust_min_n\' = {lo!r} must be below parameter '
+                                 f'\'thrust_max_n\' = {hi!r}')
         self.pending: tuple[np.ndarray, int, int] | None = None  # (x, stamp_ns, step)
         self.pending_since = 0.0
         self.last_cmd: JointState | None = None
@@ -198,18 +243,20 @@ class ControllerNode(ManagedNode):
         self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
         self.pub_config = self.create_publisher(String, topics.MPC_CONFIG, LATCHED)
+        self.wrench: np.ndarray | None = None   # newest measured wind wrench (quad3d oracle)
+        self.wrench_stamp_ns = -1
         # Viewer topics (t2s_common.ros.viz): the plan of every solve and its reference.
         self.pub_paths = ((self.create_publisher(Path, topics.PREDICTED_PATH, STREAM),
                            self.create_publisher(Path, topics.REFERENCE_PATH, STREAM))
                           if p['publish_paths'] else None)
         self.path_msgs = [None, None]   # reused messages (viz.path_msg: filled in place)
         # one message per per-step publisher, refilled every solve (conversions)
-        self.msg_cmd = conv.command_to_msg(np.zeros(2), 0)
+        self.msg_cmd: JointState | None = None   # made for the plant's rotors when built
         self.msg_ref = conv.point_to_msg(0.0, 0.0, 0)
         self.msg_diag: DiagnosticArray | None = None
         if self.episode is not None and any(follows(p[k]) for k in FOLLOWED):
             validate(PARAMS, episode_params(p, self.episode))   # an announcement before configure
-        if self.episode is not None or not any(follows(p[k]) for k in FOLLOWED):
+        if self.episode is not None or not any(follows(p[k]) for k in WAIT_FOR):
             self._build()
         else:
             self.get_logger().info(f'waiting for the episode on {topics.EPISODE}')
@@ -228,17 +275,32 @@ class ControllerNode(ManagedNode):
 
     def _build(self) -> None:
         """Build the core for the parameters with the episode's values (the MPC: compile cache)."""
-        q = episode_params(self.p, self.episode) if self.episode is not None else dict(self.p)
+        q = episode_params(self.p, self.episode or {})
         if self.core is not None:
             self.get_logger().info('a new episode was announced: rebuilding the MPC')
         t0 = time.perf_counter()
-        self.core = controller_from_params(q, self.plant)
+        try:
+            core = controller_from_params(q)
+        except ValueError as exc:   # e.g. a task or weights the plant does not have
+            self.core = None
+            self.built_for = q
+            self.get_logger().error(f'cannot build the controller for this episode: {exc}')
+            return
+        self.core = core
         self.built_for = q
+        plant = core.plant
+        self.plant = plant
+        self.msg_cmd = _command_msg(plant)
+        self.state_from_msg = _state_reader(plant)
+        self._wrench_subscription()
         method, mpc_cfg = self.core.method, self.core.mpc.config
-        self.get_logger().info(f'{method.name} MPC built in {time.perf_counter() - t0:.2f} s '
+        self.get_logger().info(f'{method.name} MPC of the {plant.name} plant built in '
+                               f'{time.perf_counter() - t0:.2f} s '
                                f'(N={mpc_cfg.horizon_steps}, t_p={mpc_cfg.horizon_s} s, '
-                               f'{self.core.mpc.n_params} runtime weights, QP {mpc_cfg.qp_solver}); '
-                               f'{q["mode"]} episode, {q["task"]}, {q["duration_s"]:g} s')
+                               f'{self.core.mpc.n_params} runtime weights, QP {mpc_cfg.qp_solver}, '
+                               f'measurement delay {self.core.measurement_delay_steps} steps '
+                               f'compensated); {q["mode"]} episode, {q["task"]}, '
+                               f'{q["duration_s"]:g} s')
         self.period_ns = int(round(1e9 / q['control_rate_hz']))
         self.n_steps = int(round(q['duration_s'] * q['control_rate_hz']))
         self.lockstep = q['mode'] == 'lockstep'
@@ -248,6 +310,30 @@ class ControllerNode(ManagedNode):
         early, self.early_weights = self.early_weights, {}
         for set_name, msg in early.items():
             self._on_weights(msg, set_name)
+
+    def _wrench_subscription(self) -> None:
+        """The oracle of a plant without a disturbance schedule (quad3d) takes the measured wind
+        wrench; every other controller takes none (and never the ground truth).
+        """
+        wants = self.core.oracle_measured
+        if wants and self.sub_wrench is None:
+            self.sub_wrench = self.create_subscription(WrenchStamped, DISTURBANCE_WRENCH,
+                                                       self._on_wrench, STREAM)
+        elif not wants and self.sub_wrench is not None:
+            self.destroy_subscription(self.sub_wrench)
+            self.sub_wrench = None
+        self.wrench, self.wrench_stamp_ns = None, -1
+
+    def _on_wrench(self, msg: WrenchStamped) -> None:
+        f, t = msg.wrench.force, msg.wrench.torque
+        w = np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=float)
+        stamp_ns = conv.time_to_ns(msg.header.stamp)
+        if not np.all(np.isfinite(w)):
+            self.faults.report('ignoring a non-finite disturbance wrench')
+            return
+        if stamp_ns >= self.wrench_stamp_ns:
+            self.wrench, self.wrench_stamp_ns = w, stamp_ns
+            self._try_solve()
 
     def activate(self) -> None:
         if self.learns:
@@ -281,6 +367,9 @@ class ControllerNode(ManagedNode):
         for pub in list(self.publishers):
             if pub.topic_name.startswith(topics.NAMESPACE):
                 self.destroy_publisher(pub)
+        if self.sub_wrench is not None:
+            self.destroy_subscription(self.sub_wrench)
+            self.sub_wrench = None
         self.core = self.built_for = self.episode = None
 
     def _subscribe_states(self) -> None:
@@ -302,8 +391,10 @@ class ControllerNode(ManagedNode):
 
     # ------------------------------------------------------------------------------ inputs
     def _on_state(self, msg: Odometry) -> None:
+        if self.core is None:
+            return
         try:
-            x, stamp_ns = conv.msg_to_state(msg)
+            x, stamp_ns = self.state_from_msg(msg)
         except ValueError as exc:
             self._reject_state(str(exc))
             return
@@ -374,8 +465,15 @@ class ControllerNode(ManagedNode):
                 f'{self.p["weight_timeout_s"]} s: updates stopped (the learner may have died); flying '
                 f'on the last good weights {self.core.versions}, not waiting again until an update '
                 'arrives')
+        if self.lockstep and self.core.oracle_measured and step > 0 \
+                and self.wrench_stamp_ns < (step - 1) * self.period_ns:
+            # Lockstep: the wrench of the step before this state comes with it; wait for it.
+            if time.monotonic() - self.pending_since < self.p['weight_timeout_s']:
+                return
+            self.faults.report(f'step {step}: no disturbance wrench of step {step - 1} within '
+                               f'{self.p["weight_timeout_s"]} s; the oracle holds the newest one')
         self.pending = None
-        result, applied = self.core.solve(x, stamp_ns * 1e-9)
+        result, applied = self.core.solve(x, stamp_ns * 1e-9, self.wrench)
         solved_wall_ns = time.time_ns()  # bench_update.py: publish -> applied latency
         self._log_safety_events(step)
         self.counts['solves'] += 1
@@ -398,7 +496,7 @@ class ControllerNode(ManagedNode):
             self.faults.report(f'step {step}: MPC failed (status {result.status}, '
                                f'{result.qp_status}); publishing the safe command, the next step '
                                'starts cold', level='error')
-        cmd = conv.command_to_msg(result.u, stamp_ns, self.msg_cmd)
+        cmd = _fill_command(self.msg_cmd, result.u, stamp_ns)
         self.trace.mark('resolved' if resolved else 'solved', step)
         self.pub_cmd.publish(cmd)
         self.trace.mark('cmd_out', step)
@@ -406,8 +504,10 @@ class ControllerNode(ManagedNode):
         self.gate.answered(time.monotonic())
         if not resolved:
             ref = self.core.reference.state(stamp_ns * 1e-9)
-            self.pub_ref.publish(conv.point_to_msg(ref[StateIdx.X], ref[StateIdx.Z], stamp_ns,
-                                                   self.msg_ref))
+            pos = _poses(self.plant, ref[None, :])[0][0]
+            msg_ref = conv.point_to_msg(pos[0], pos[2], stamp_ns, self.msg_ref)
+            msg_ref.point.y = float(pos[1])
+            self.pub_ref.publish(msg_ref)
         values = {'step': step, 'resolved': resolved, 'solve_ms': result.solve_ms,
                   'status': result.status,
                   'qp_status': result.qp_status, **{f'{k}_version': v for k, v in
@@ -434,14 +534,53 @@ class ControllerNode(ManagedNode):
         mpc_cfg = self.core.mpc.config
         dt_ns = int(round(mpc_cfg.dt_s * 1e9))
         if want[0] and result.status == 0 and np.all(np.isfinite(result.x_pred)):
-            self.path_msgs[0] = viz.planar_path_msg(result.x_pred, stamp_ns, dt_ns,
-                                                    self.path_msgs[0])
+            self.path_msgs[0] = viz.path_msg(*_poses(self.plant, result.x_pred), stamp_ns, dt_ns,
+                                             self.path_msgs[0])
             self.pub_paths[0].publish(self.path_msgs[0])
         if want[1] and not resolved:
             refs = self.core.reference.horizon(stamp_ns * 1e-9, mpc_cfg.dt_s,
                                                mpc_cfg.horizon_steps + 1)
-            self.path_msgs[1] = viz.planar_path_msg(refs, stamp_ns, dt_ns, self.path_msgs[1])
+            self.path_msgs[1] = viz.path_msg(*_poses(self.plant, refs), stamp_ns, dt_ns,
+                                             self.path_msgs[1])
             self.pub_paths[1].publish(self.path_msgs[1])
+
+
+#: Topic of the measured wind force and torque (geometry_msgs/WrenchStamped).
+DISTURBANCE_WRENCH = getattr(topics, 'DISTURBANCE_WRENCH', topics.NAMESPACE + '/disturbance_wrench')
+
+
+def _poses(plant: Plant, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (n, 3) and orientations [x, y, z, w] (n, 4) of the states (n, nx) of ``plant``
+    (:meth:`to_odometry`; a plant without it is the planar one).
+    """
+    if not hasattr(plant, 'to_odometry'):
+        return planar_poses(states)
+    poses = [plant.to_odometry(x)[:2] for x in states]
+    return (np.array([np.asarray(p, dtype=float) for p, _ in poses]),
+            np.array([np.asarray(q, dtype=float) for _, q in poses]))
+
+
+def _state_reader(plant: Plant):
+    """``msg -> (x, stamp_ns)`` of ``plant`` (conversions.msg_to_state; without its ``plant``
+    argument, the planar conversion).
+    """
+    if 'plant' in inspect.signature(conv.msg_to_state).parameters:
+        return lambda msg: conv.msg_to_state(msg, plant)
+    return conv.msg_to_state
+
+
+def _command_msg(plant: Plant) -> JointState:
+    """A command message with the plant's rotor names (``plant.command_names``; planar's)."""
+    msg = conv.command_to_msg(np.zeros(2), 0)
+    msg.name = list(getattr(plant, 'command_names', msg.name))
+    return msg
+
+
+def _fill_command(msg: JointState, u: np.ndarray, stamp_ns: int) -> JointState:
+    """``msg`` with the thrusts ``u`` (nu,) stamped ``stamp_ns`` (effort in the names' order)."""
+    msg.header.stamp = conv.ns_to_time(stamp_ns)
+    msg.effort = [float(v) for v in u]
+    return msg
 
 
 def main(args: list[str] | None = None) -> int:
