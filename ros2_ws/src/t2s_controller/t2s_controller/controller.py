@@ -87,6 +87,10 @@ class Controller:
         self.plant = plant
         self.reference = plant.episode_reference(task, duration_s)
         spec = method.network
+        if spec is not None and spec.n_out != len(plant.residual_idx):
+            raise ValueError(f'the {method.name} residual network has {spec.n_out} outputs, the '
+                             f'{plant.name} plant corrects {len(plant.residual_idx)} accelerations: '
+                             f'no residual network for this plant')
         stage_params = None
         self._schedule = None
         self._held: np.ndarray | None = None
@@ -154,6 +158,13 @@ class Controller:
         self._last_accept_step: dict[str, int] = {}
         #: Sets whose next update may jump ahead (the updates stopped: a restarted learner).
         self._jump_ok: set[str] = set()
+
+    @property
+    def oracle_measured(self) -> bool:
+        """Whether this is an oracle fed the measured disturbance (:meth:`solve`'s
+        ``stage_params``), not a known schedule.
+        """
+        return self._held is not None
 
     # ------------------------------------------------------------------------------ weights
     @property
