@@ -554,7 +554,7 @@ def controller_from_params(params: Mapping[str, Any],
         plant = dataclasses.replace(base, params=dataclasses.replace(
             base.params, thrust_min_n=lo, thrust_max_n=hi))
     plant = as_plant(plant)
-    method = load_method(params['method'])
+    method = load_method(params['method'], plant=plant)  # the network of the plant's sizes
     truth = plant.oracle_truth(params) if method.oracle else None
     safety = safety_config_from_params(params)
     weights = {name: w for name, n in (('q_diag', plant.nx), ('r_diag', plant.nu))
