@@ -130,6 +130,8 @@ BAD_VALUES = {
         'gate_margin_mps2': -0.1, 'gate_margin_ratio': -0.5, 'gate_window': 0,
         'gate_min_samples': 0, 'gate_max_version_jump': 0, 'fallback_qp_failures': 0,
         'fallback_error_growth_m': 0.0,
+        # the plant and the MPC weights
+        'plant': 'hexacopter', 'measurement_delay_steps': -2, 'q_diag': '1,x', 'r_diag': '-1,1',
     },
     'learner_node': {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,
@@ -145,6 +147,8 @@ UNCHECKED |= {'rotor_drag', 'motor_lag', 'motor_gain_error', 'thrust_noise', 'me
 BAD_VALUES['sim_node'].update({
     'plant': 'hexacopter', 'measurement_delay_steps': -1, 'rotor_drag': None, 'motor_lag': None,
     'motor_gain_error': None, 'thrust_noise': None, 'measurement_noise': None})
+# the learner's plant parameters ('' and -1 follow the episode)
+BAD_VALUES['learner_node'].update({'plant': 'hexacopter', 'measurement_delay_steps': -2})
 
 
 @pytest.mark.parametrize('node', list(NODES))
