@@ -1,7 +1,8 @@
 """Fixtures and markers shared by the test modules.
 
 Two tiers: a test (or module) that starts processes or ROS nodes carries ``pytest.mark.nodes``;
-every other test is marked ``unit`` here, and ``make test-fast`` runs those (``-m unit``).
+every other test is marked ``unit`` here, and ``make test-fast`` runs those (``-m unit``). A long
+ROS-free closed loop carries ``pytest.mark.slow``: not a unit test either (``make test`` runs it).
 """
 from __future__ import annotations
 
@@ -12,11 +13,12 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line('markers', 'nodes: starts processes or ROS nodes (run by make test and CI)')
     config.addinivalue_line('markers', 'unit: starts no process; set on every test not marked nodes '
                                        '(make test-fast)')
+    config.addinivalue_line('markers', 'slow: a long closed loop that starts no process (make test)')
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        if item.get_closest_marker('nodes') is None:
+        if item.get_closest_marker('nodes') is None and item.get_closest_marker('slow') is None:
             item.add_marker(pytest.mark.unit)
 
 

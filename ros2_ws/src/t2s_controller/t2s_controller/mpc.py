@@ -2,9 +2,10 @@
 
 Problem, horizon ``N`` intervals of ``dt = t_p / N``, multiple shooting with explicit RK4::
 
-    min  sum_{k=0}^{N} |x_k - xref_k|_Q^2 + sum_{k=0}^{N-1} |u_k|_R^2
+    min  sum_{k=0}^{N} |x_k - xref_k|_Q^2 + sum_{k=0}^{N-1} |u_k - u_c|_R^2
     s.t. x_0 = x(t),  x_{k+1} = F(x_k, u_k; p_k, r_k),  u_min <= u_k <= u_max
 
+``u_c`` is 0, or the model's safe (hover) input with :attr:`MpcConfig.input_cost_about_safe`.
 ``F`` is one RK4 step of the model's continuous dynamics ``f(x, u, p, r)`` followed by the model's
 projection (:class:`MpcModel`, built from a plant by :func:`mpc_model`: the quaternion of the 3D
 quadrotor normalised, the identity for the planar one) with the stage's residual
@@ -89,6 +90,10 @@ class MpcConfig:
     """Gauss-Newton iterations on the first call (cold start); later calls do one (RTI)."""
     control_period_s: float = 0.02
     """Time between two calls (s); the warm start is shifted by this much (linear interpolation)."""
+    input_cost_about_safe: bool = False
+    """Input cost ``|u_k - u_safe|_R^2`` (about the model's safe command, the hover input) instead
+    of ``|u_k|_R^2``, so that hovering at the reference is the problem's solution (with the cost on
+    ``u`` itself the answer at rest sits below the hover thrust)."""
     compile: bool = True
     """Compile the per-step functions to a cached shared library (False: CasADi's virtual machine
     on the graphs; the same numbers, several times slower)."""
@@ -362,7 +367,9 @@ def qp_data_function(config: MpcConfig, model: MpcModel,
     upper = ca.horzcat(*cols)
     half = ca.triu(upper) + ca.triu(upper, False).T
     h = ca.densify(2.0 * half + ca.diag(2.0 * r_vec))
-    g = 2.0 * ca.vertcat(*grad) + 2.0 * (r_vec * ca.vec(ubar))
+    u_dev = ca.vec(ubar) - ca.DM(np.tile(model.u_safe, n)) if config.input_cost_about_safe \
+        else ca.vec(ubar)
+    g = 2.0 * ca.vertcat(*grad) + 2.0 * (r_vec * u_dev)
     lbx = ca.DM(np.tile(model.u_min, n)) - ca.vec(ubar)
     ubx = ca.DM(np.tile(model.u_max, n)) - ca.vec(ubar)
     gmat = ca.densify(ca.vertcat(ca.MX(nx, nv), *[

@@ -357,9 +357,10 @@ class Quad3dPlant:
     @property
     def mpc_defaults(self) -> dict[str, Any]:
         """Default MPC settings, tuned once for the three tasks: ``q_diag`` (state order: position,
-        quaternion, velocity, body rates), ``r_diag`` (rotor order).
+        quaternion, velocity, body rates), ``r_diag`` (rotor order) on the deviation from the hover
+        input (``input_cost_about_safe``: hovering at the reference is the MPC's equilibrium).
         """
-        return {'q_diag': MPC_Q_DIAG, 'r_diag': MPC_R_DIAG}
+        return {'q_diag': MPC_Q_DIAG, 'r_diag': MPC_R_DIAG, 'input_cost_about_safe': True}
 
     def episode_reference(self, task: str, duration_s: float) -> Quad3dReference:
         """The reference of ``task``; its lap time is :attr:`period_s` whatever the episode length."""

@@ -97,10 +97,14 @@ def thrust_bound_specs(what: str) -> tuple[ParamSpec, ParamSpec]:
 def plant_params(values: dict[str, Any]) -> PlantParams:
     """The :class:`PlantParams` of a node's ``thrust_min_n``/``thrust_max_n`` parameters.
 
-    Raises :class:`ParameterError` naming both when the bounds are inconsistent (what
+    A NaN bound (a node that takes its plant's) is the planar plant's. Raises
+    :class:`ParameterError` naming both when the bounds are inconsistent (what
     ``PlantParams.__post_init__`` refuses: not 0 <= thrust_min_n < thrust_max_n).
     """
     lo, hi = values['thrust_min_n'], values['thrust_max_n']
+    nominal = PlantParams()   # NaN (a node that takes its plant's bounds): the planar plant's
+    lo = nominal.thrust_min_n if isinstance(lo, float) and math.isnan(lo) else lo
+    hi = nominal.thrust_max_n if isinstance(hi, float) and math.isnan(hi) else hi
     try:
         return PlantParams(thrust_min_n=float(lo), thrust_max_n=float(hi))
     except ValueError as exc:
