@@ -93,6 +93,54 @@ class Plant(Protocol):
     def attitude_error(self, states: np.ndarray, refs: np.ndarray) -> np.ndarray:
         """Geodesic angle on SO(3) between the attitudes of states and refs (n, nx), rad, (n,)."""
 
+    # --- messages and simulator: how the state, the command and the disturbance travel -------
+    command_names: tuple[str, ...]
+    """``name`` entries of the command messages (sensor_msgs/JointState), length nu."""
+    disturbances: tuple[str, ...]
+    """Values of the simulator's ``disturbance`` parameter."""
+    disturbance_topic: str
+    """Topic on which the simulator publishes the true disturbance (a topic keeps one type:
+    ``topics.DISTURBANCE`` Vector3Stamped, ``topics.DISTURBANCE_WRENCH`` WrenchStamped)."""
+    simulator: str
+    """``module:Class`` of the plant's simulator (``t2s_sim``), resolved only where it runs."""
+    run_figure: str
+    """``module:function`` ``(episode, out_path) -> Path`` drawing a recorded run (``t2s_tools``)."""
+
+    def to_odometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """State (nx,) -> (position (3,), quaternion x, y, z, w (4,), linear velocity (3,),
+        angular velocity (3,)): the nav_msgs/Odometry pose and twist.
+        """
+
+    def from_odometry(self, pos: np.ndarray, quat_xyzw: np.ndarray, lin_vel: np.ndarray,
+                      ang_vel: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`to_odometry`, shape (nx,)."""
+
+    def vehicle_shape(self, scale: float = 1.0, arrow_m_per_n: float = 0.5):
+        """The :class:`t2s_common.core.vehicle_shape.VehicleShape` a viewer draws (rotors in
+        command order).
+        """
+
+    def disturbance_acceleration(self, disturbance: np.ndarray) -> np.ndarray:
+        """World-frame acceleration (m/s^2, (3,)) of a disturbance vector of the plant's
+        disturbance topic (the viewer's wind arrow).
+        """
+
+    # --- learner: the nominal model evaluated numerically, the network's input centre ----------
+    def nominal_acceleration(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Nominal derivatives of the states at :attr:`residual_idx` (p nominal, r = 0) at state
+        ``x`` (nx,) and input ``u`` (nu,), shape (len(residual_idx),).
+        """
+
+    def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+        """One RK4 interval of the nominal model over ``dt_s`` (input held, p nominal, r = 0) per
+        row of ``x`` (n, nx) and ``u`` (n, nu), shape (n, nx) (the safety gate's prediction too).
+        """
+
+    def learner_state_offset(self) -> np.ndarray:
+        """State the learner centres the network's state inputs on (the hover state of the
+        tasks), shape (nx,).
+        """
+
 
 def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     """SX symbols ``(x, u, p, r)`` and one RK4 interval of ``plant.dynamics()`` over ``dt_s``,

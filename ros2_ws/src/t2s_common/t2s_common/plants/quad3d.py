@@ -49,6 +49,8 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
+from t2s_common.core import topics
+from t2s_common.core.vehicle_shape import VehicleShape
 from t2s_common.plants import rotations
 from t2s_common.plants.quad3d_reference import TASKS, Quad3dReference
 
@@ -97,6 +99,8 @@ RESIDUAL_IDX: tuple[int, ...] = (StateIdx.VX, StateIdx.VY, StateIdx.VZ,
 POSITION_IDX: tuple[int, ...] = (StateIdx.PX, StateIdx.PY, StateIdx.PZ)
 #: Sign of each rotor's reaction torque about body z (rotor spin, see the module docstring).
 YAW_SIGNS: tuple[float, ...] = (-1.0, 1.0, -1.0, 1.0)
+#: Wind scenarios of the simulator's ``disturbance`` parameter (t2s_sim.quad3d_effects).
+DISTURBANCES: tuple[str, ...] = ('none', 'mwi', 'tii', 'combined')
 #: Unit rotor positions (body frame) in units of d = L / sqrt(2).
 _ROTOR_UNIT = ((1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0), (1.0, 1.0))
 
@@ -350,6 +354,63 @@ class Quad3dPlant:
         r = np.atleast_2d(np.asarray(refs, dtype=float))
         return rotations.attitude_error(x[:, QUAT], r[:, QUAT])
 
+    # --- messages and simulator: how the state, the command and the disturbance travel -------
+    command_names: tuple[str, ...] = field(default=tuple(i.name for i in InputIdx), init=False)
+    """``name`` entries of the command messages (sensor_msgs/JointState), in rotor order."""
+    disturbances: tuple[str, ...] = field(default=DISTURBANCES, init=False)
+    """Wind scenarios, the values of the simulator's ``disturbance`` parameter."""
+    disturbance_topic: str = field(default=topics.DISTURBANCE_WRENCH, init=False)
+    """Topic of the true wind wrench (geometry_msgs/WrenchStamped: force world frame, N; torque
+    body frame, N m; the mean over the step that starts at the stamp)."""
+    simulator: str = field(default='t2s_sim.quad3d_sim:Quad3dSimulator', init=False)
+    """``module:Class`` of the simulator of this plant (imported only by the simulator node)."""
+    run_figure: str = field(default='t2s_tools.figures.quad3d:plot_quad3d_run', init=False)
+    """``module:function`` drawing one recorded run of this plant (``analyze.py --plot``)."""
+
+    def to_odometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """State (13,) -> (position (3,), quaternion x, y, z, w (4,), linear velocity (3,) world
+        frame, body rates (3,)).
+        """
+        x = np.asarray(x, dtype=float)
+        return (x[POS].copy(), rotations.xyzw_from_wxyz(x[QUAT]), x[VEL].copy(), x[RATE].copy())
+
+    def from_odometry(self, pos: np.ndarray, quat_xyzw: np.ndarray, lin_vel: np.ndarray,
+                      ang_vel: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`to_odometry`, the quaternion normalised to ``w >= 0``, (13,).
+
+        Raises:
+            ValueError: a quaternion of zero or non-finite norm.
+        """
+        x = np.empty(NX)
+        x[POS] = pos
+        x[QUAT] = rotations.normalize(rotations.wxyz_from_xyzw(np.asarray(quat_xyzw, dtype=float)))
+        x[VEL] = lin_vel
+        x[RATE] = ang_vel
+        return x
+
+    def vehicle_shape(self, scale: float = 1.0, arrow_m_per_n: float = 0.5) -> VehicleShape:
+        """What a viewer draws: the four rotors of the X layout, ``scale`` times the true size,
+        thrust arrows of ``arrow_m_per_n`` m per newton.
+        """
+        d = self.params.moment_arm_m * scale
+        rotors = tuple(tuple(float(c) * scale for c in r) for r in self.params.rotor_positions_m)
+        return VehicleShape(rotor_positions_m=rotors, body_size_m=(1.2 * d, 1.2 * d, 0.4 * d),
+                            rotor_radius_m=0.6 * d, arrow_m_per_n=arrow_m_per_n)
+
+    def disturbance_acceleration(self, disturbance: np.ndarray) -> np.ndarray:
+        """World-frame acceleration (m/s^2, (3,)) of the wind wrench ``[F (3), tau (3)]``: F / m."""
+        return np.asarray(disturbance[:3], dtype=float) / self.params.mass_kg
+
+    # --- learner: the nominal model evaluated numerically, the network's input centre ----------
+    def nominal_acceleration(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Nominal [v_dot (3), w_dot (3)] of :meth:`dynamics` (p = 0, r = 0), shape (6,)."""
+        xdot = _nominal_dynamics(self.params)(x, u, np.zeros(NP_STAGE), np.zeros(len(RESIDUAL_IDX)))
+        return np.asarray(xdot, dtype=float).reshape(-1)[list(RESIDUAL_IDX)]
+
+    def learner_state_offset(self) -> np.ndarray:
+        """The hover state at (0, 0, 1) m (level: q = [1, 0, 0, 0]), shape (13,)."""
+        return hover_state()
+
     # --- Controller side: MPC defaults, the episode's reference, the oracle, the residual gate ---
     #: Kind of each residual output (residual_idx order): linear or angular acceleration.
     residual_kinds: tuple[str, ...] = field(default=('linear',) * 3 + ('angular',) * 3, init=False)
@@ -400,3 +461,9 @@ def _discrete_model(params: Quad3dParams, dt_s: float) -> ca.Function:
     """:func:`t2s_common.plants.discretize` of the nominal model (built once per params and dt)."""
     from t2s_common.plants import discretize
     return discretize(Quad3dPlant(params=params), dt_s)
+
+
+# --- learner: the CasADi functions of the nominal model, built once per parameter set ----------
+@functools.lru_cache(maxsize=8)
+def _nominal_dynamics(params: Quad3dParams) -> ca.Function:
+    return continuous_dynamics(params)
