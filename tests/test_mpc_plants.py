@@ -176,7 +176,8 @@ def test_controller_from_params_for_each_plant():
     with pytest.raises(ValueError, match='task'):
         controller_from_params({**NODE, 'plant': 'quad3d', 'task': 'stabilization'})
     with pytest.raises(ValueError, match='no residual network for this plant'):
-        controller_from_params({**NODE, 'plant': 'quad3d', 'method': 't2s'})
+        # a network of the planar sizes (load_method without the plant)
+        Controller(mpc_config_for(QUAD), QUAD, load_method('t2s'), 'hover', 20.0)
 
 
 def test_the_gate_target_of_a_nominal_transition_is_zero():

@@ -17,7 +17,7 @@ QUAD = get_plant('quad3d')
 
 
 def _run(method: str, task: str, wind: str, seed: int = 42, **kw):
-    return run_episode(load_method(method), task, wind, seed, plant=QUAD, **kw)
+    return run_episode(load_method(method, plant=QUAD), task, wind, seed, plant=QUAD, **kw)
 
 
 def test_a_short_quad3d_loop_the_oracle_beats_nominal():
@@ -31,9 +31,9 @@ def test_a_short_quad3d_loop_the_oracle_beats_nominal():
     assert oracle.mean_error_after(1.0) < nominal.mean_error_after(1.0)
 
 
-def test_learning_methods_need_a_residual_network_of_the_plant():
+def test_a_learning_method_needs_the_network_of_the_plant():
     with pytest.raises(ValueError, match='no residual network for this plant'):
-        _run('t2s', 'hover', 'none', duration_s=0.1)
+        run_episode(load_method('t2s'), 'hover', 'none', 42, duration_s=0.1, plant=QUAD)
 
 
 @pytest.mark.slow

@@ -90,7 +90,8 @@ class Controller:
         if spec is not None and spec.n_out != len(plant.residual_idx):
             raise ValueError(f'the {method.name} residual network has {spec.n_out} outputs, the '
                              f'{plant.name} plant corrects {len(plant.residual_idx)} accelerations: '
-                             f'no residual network for this plant')
+                             f'no residual network for this plant (load_method(name, plant=...) '
+                             f'sizes it)')
         stage_params = None
         self._schedule = None
         self._held: np.ndarray | None = None

@@ -29,13 +29,12 @@ and the solve diagnostics.
 """
 from __future__ import annotations
 
-import inspect
 import json
 import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped, WrenchStamped
+from geometry_msgs.msg import PointStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
@@ -44,7 +43,6 @@ from std_msgs.msg import Float32MultiArray, String
 from t2s_common.core import topics
 from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS
 from t2s_common.core.methods import METHODS, load_method, required_versions
-from t2s_common.core.vehicle_shape import planar_poses
 from t2s_common.plants import PLANTS, Plant, get_plant
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import viz
@@ -93,8 +91,7 @@ def _union(*groups) -> tuple[str, ...]:
 
 #: Tasks and disturbances of every plant (the plant of the episode checks its own at build time).
 ALL_TASKS = _union(*(get_plant(name).tasks for name in PLANTS))
-ALL_DISTURBANCES = _union(DISTURBANCE_KINDS,
-                          *(getattr(get_plant(name), 'disturbances', ()) for name in PLANTS))
+ALL_DISTURBANCES = _union(*(get_plant(name).disturbances for name in PLANTS))
 
 #: Parameters that follow the episode announced by the simulator unless set ('' / NaN / -1).
 FOLLOWED = ('plant', 'measurement_delay_steps', 'task', 'mode', 'duration_s', 'control_rate_hz',
@@ -220,7 +217,7 @@ class ControllerNode(ManagedNode):
         self.built_for: dict | None = None   # the parameters the core was built with
         self.inputs: list = []   # subscriptions and timers of the active node
         self.sub_state = None
-        self.sub_wrench = None
+        self.sub_disturbance = None
         self.create_subscription(String, topics.EPISODE, self._on_episode, LATCHED)
 
     def configure(self, p: dict) -> None:
@@ -290,9 +287,8 @@ class ControllerNode(ManagedNode):
         self.built_for = q
         plant = core.plant
         self.plant = plant
-        self.msg_cmd = _command_msg(plant)
-        self.state_from_msg = _state_reader(plant)
-        self._wrench_subscription()
+        self.msg_cmd = conv.command_to_msg(np.zeros(plant.nu), 0, plant=plant)
+        self._disturbance_subscription()
         method, mpc_cfg = self.core.method, self.core.mpc.config
         self.get_logger().info(f'{method.name} MPC of the {plant.name} plant built in '
                                f'{time.perf_counter() - t0:.2f} s '
@@ -311,25 +307,28 @@ class ControllerNode(ManagedNode):
         for set_name, msg in early.items():
             self._on_weights(msg, set_name)
 
-    def _wrench_subscription(self) -> None:
-        """The oracle of a plant without a disturbance schedule (quad3d) takes the measured wind
-        wrench; every other controller takes none (and never the ground truth).
+    def _disturbance_subscription(self) -> None:
+        """The oracle of a plant without a disturbance schedule (quad3d) takes the measured
+        disturbance from the plant's disturbance topic (the wind wrench); every other controller
+        takes none (and no controller ever takes the ground truth).
         """
-        wants = self.core.oracle_measured
-        if wants and self.sub_wrench is None:
-            self.sub_wrench = self.create_subscription(WrenchStamped, DISTURBANCE_WRENCH,
-                                                       self._on_wrench, STREAM)
-        elif not wants and self.sub_wrench is not None:
-            self.destroy_subscription(self.sub_wrench)
-            self.sub_wrench = None
+        topic = self.plant.disturbance_topic
+        if self.sub_disturbance is not None and (not self.core.oracle_measured
+                                            or self.sub_disturbance.topic_name != topic):
+            self.destroy_subscription(self.sub_disturbance)
+            self.sub_disturbance = None
+        if self.core.oracle_measured and self.sub_disturbance is None:
+            self.sub_disturbance = self.create_subscription(
+                conv.DISTURBANCE_TYPES[topic], topic, self._on_disturbance, STREAM)
         self.wrench, self.wrench_stamp_ns = None, -1
 
-    def _on_wrench(self, msg: WrenchStamped) -> None:
-        f, t = msg.wrench.force, msg.wrench.torque
-        w = np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=float)
-        stamp_ns = conv.time_to_ns(msg.header.stamp)
-        if not np.all(np.isfinite(w)):
-            self.faults.report('ignoring a non-finite disturbance wrench')
+    def _on_disturbance(self, msg) -> None:
+        try:
+            w, stamp_ns = conv.msg_to_disturbance_vector(self.plant.disturbance_topic, msg)
+            if w.shape != (self.plant.n_stage_params,) or not np.all(np.isfinite(w)):
+                raise ValueError(f'{w.size} values, expected {self.plant.n_stage_params} finite')
+        except ValueError as exc:
+            self.faults.report(f'ignoring a disturbance message: {exc}')
             return
         if stamp_ns >= self.wrench_stamp_ns:
             self.wrench, self.wrench_stamp_ns = w, stamp_ns
@@ -367,9 +366,9 @@ class ControllerNode(ManagedNode):
         for pub in list(self.publishers):
             if pub.topic_name.startswith(topics.NAMESPACE):
                 self.destroy_publisher(pub)
-        if self.sub_wrench is not None:
-            self.destroy_subscription(self.sub_wrench)
-            self.sub_wrench = None
+        if self.sub_disturbance is not None:
+            self.destroy_subscription(self.sub_disturbance)
+            self.sub_disturbance = None
         self.core = self.built_for = self.episode = None
 
     def _subscribe_states(self) -> None:
@@ -394,7 +393,7 @@ class ControllerNode(ManagedNode):
         if self.core is None:
             return
         try:
-            x, stamp_ns = self.state_from_msg(msg)
+            x, stamp_ns = conv.msg_to_state(msg, self.plant)
         except ValueError as exc:
             self._reject_state(str(exc))
             return
@@ -496,7 +495,7 @@ class ControllerNode(ManagedNode):
             self.faults.report(f'step {step}: MPC failed (status {result.status}, '
                                f'{result.qp_status}); publishing the safe command, the next step '
                                'starts cold', level='error')
-        cmd = _fill_command(self.msg_cmd, result.u, stamp_ns)
+        cmd = conv.command_to_msg(result.u, stamp_ns, self.msg_cmd)
         self.trace.mark('resolved' if resolved else 'solved', step)
         self.pub_cmd.publish(cmd)
         self.trace.mark('cmd_out', step)
@@ -545,42 +544,13 @@ class ControllerNode(ManagedNode):
             self.pub_paths[1].publish(self.path_msgs[1])
 
 
-#: Topic of the measured wind force and torque (geometry_msgs/WrenchStamped).
-DISTURBANCE_WRENCH = getattr(topics, 'DISTURBANCE_WRENCH', topics.NAMESPACE + '/disturbance_wrench')
-
-
 def _poses(plant: Plant, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions (n, 3) and orientations [x, y, z, w] (n, 4) of the states (n, nx) of ``plant``
-    (:meth:`to_odometry`; a plant without it is the planar one).
+    (:meth:`~t2s_common.plants.Plant.to_odometry`).
     """
-    if not hasattr(plant, 'to_odometry'):
-        return planar_poses(states)
     poses = [plant.to_odometry(x)[:2] for x in states]
     return (np.array([np.asarray(p, dtype=float) for p, _ in poses]),
             np.array([np.asarray(q, dtype=float) for _, q in poses]))
-
-
-def _state_reader(plant: Plant):
-    """``msg -> (x, stamp_ns)`` of ``plant`` (conversions.msg_to_state; without its ``plant``
-    argument, the planar conversion).
-    """
-    if 'plant' in inspect.signature(conv.msg_to_state).parameters:
-        return lambda msg: conv.msg_to_state(msg, plant)
-    return conv.msg_to_state
-
-
-def _command_msg(plant: Plant) -> JointState:
-    """A command message with the plant's rotor names (``plant.command_names``; planar's)."""
-    msg = conv.command_to_msg(np.zeros(2), 0)
-    msg.name = list(getattr(plant, 'command_names', msg.name))
-    return msg
-
-
-def _fill_command(msg: JointState, u: np.ndarray, stamp_ns: int) -> JointState:
-    """``msg`` with the thrusts ``u`` (nu,) stamped ``stamp_ns`` (effort in the names' order)."""
-    msg.header.stamp = conv.ns_to_time(stamp_ns)
-    msg.effort = [float(v) for v in u]
-    return msg
 
 
 def main(args: list[str] | None = None) -> int:

@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from t2s_common.core.disturbance import Disturbance, DisturbanceConfig
 from t2s_common.core.methods import MethodConfig
-from t2s_common.core.model import PlantParams, as_transmitted
+from t2s_common.core.model import PlantParams
 from t2s_common.plants import Plant
 from t2s_common.plants.planar import PlanarPlant
 from t2s_controller.controller import Controller, as_plant, mpc_config_for
@@ -81,30 +81,22 @@ class EpisodeResult:
 
 @dataclass
 class _Episode:
-    """A plant's simulator wrapped for the loop."""
+    """A plant's simulator at the start of an episode."""
 
     sim: Any
-    x_true: np.ndarray
-    """True initial state (planar: as transmitted)."""
-    y0: np.ndarray
-    """First state the controller receives."""
+    """The simulator (:class:`t2s_sim.protocol.SimulatorProtocol`: ``step(u).state``,
+    ``.measured``, ``.disturbance``)."""
     truth: Any
     """What the oracle is built with (planar: the disturbance configuration; else None)."""
-    delay_steps: int
-    measured: Callable[[Any], np.ndarray]
-    true_state: Callable[[Any], np.ndarray]
-    disturbance: Callable[[Any], np.ndarray | None]
 
 
 def _planar_episode(plant: Plant, disturbance: DisturbanceConfig, rng: np.random.Generator,
                     sim_config: SimConfig, task: str) -> _Episode:
-    from t2s_sim.simulator import Simulator, sample_initial_state
-    x0 = sample_initial_state(rng)
+    from t2s_sim.simulator import Simulator
+    x0 = plant.sample_initial_state(rng, task)
     sim = Simulator(sim_config, plant.params, Disturbance(disturbance, rng))
     sim.reset(x0)
-    x = as_transmitted(sim.state())
-    return _Episode(sim, x, x, disturbance, 0, lambda s: as_transmitted(s.state),
-                    lambda s: as_transmitted(s.state), lambda s: None)
+    return _Episode(sim, disturbance)
 
 
 def _quad3d_episode(plant: Plant, disturbance: Any, rng: np.random.Generator,
@@ -115,14 +107,20 @@ def _quad3d_episode(plant: Plant, disturbance: Any, rng: np.random.Generator,
         else make_effects_config(str(disturbance))
     x0 = plant.sample_initial_state(rng, task)   # drawn before the effects' generators spawn
     sim = Quad3dSimulator(sim_config, plant.params, effects, rng)
-    y0 = sim.reset(x0)
-    return _Episode(sim, sim.state(), y0, None, effects.sensor.delay_steps,
-                    lambda s: s.measured_state, lambda s: s.state,
-                    lambda s: np.concatenate([s.wind_force_n, s.wind_torque_nm]))
+    sim.reset(x0)
+    return _Episode(sim, None)
 
 
-#: How the loop builds each plant's simulator (the simulators' constructors differ).
+#: How the loop builds each plant's simulator from a disturbance description, drawing from the
+#: episode's generator in the order the simulator node does (initial state, then the simulator).
 _EPISODES = {'planar': _planar_episode, 'quad3d': _quad3d_episode}
+
+
+def _transmitted(plant: Plant, x: np.ndarray) -> np.ndarray:
+    """The state as a receiver of its nav_msgs/Odometry message sees it (planar: the pitch through
+    the quaternion).
+    """
+    return plant.from_odometry(*plant.to_odometry(x))
 
 
 def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig | Any, seed: int,
@@ -153,8 +151,9 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
 
     rng = np.random.default_rng(seed)
     ep = _EPISODES[plant.name](plant, disturbance, rng, sim_config, task)
-    delay = ep.delay_steps if measurement_delay_steps is None else int(measurement_delay_steps)
     sim = ep.sim
+    delay = sim.measurement_delay_steps if measurement_delay_steps is None \
+        else int(measurement_delay_steps)
     learner = None
     try:
         controller = Controller(mpc_config, plant, method, task, duration_s,
@@ -164,8 +163,8 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
             learner = _learner(method, dt_s, seed, plant)
             for ws in learner.initial_weight_sets():
                 _offer(controller, ws)
-        states = [ep.x_true]
-        measured = [ep.y0]
+        states = [_transmitted(plant, sim.state())]
+        measured = [_transmitted(plant, sim.measured_state())]
         refs, ref_states, commands, solve_ms = [], [], [], []
         updates = {'fast': 0, 'slow': 0}
         pos = list(plant.position_idx)
@@ -182,9 +181,9 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
             solve_ms.append(result.solve_ms)
             step = sim.step(result.u)
             commands.append(step.applied_u)
-            states.append(ep.true_state(step))
-            measured.append(ep.measured(step))
-            wrench = ep.disturbance(step)
+            states.append(_transmitted(plant, step.state))
+            measured.append(_transmitted(plant, step.measured))
+            wrench = step.disturbance   # what the disturbance topic carries with the next state
             if learner is not None:
                 i = learner.add_transition(measured[k], step.applied_u, measured[k + 1], k * dt_s)
                 for upd in learner.update(i, step=k):
