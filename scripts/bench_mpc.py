@@ -2,9 +2,13 @@
 """Benchmark of the MPC step: the real-time-iteration step with the t2s residual and with the
 nominal model in a closed loop, against the same problem built with do-mpc.
 
-* Closed loop: the PyBullet plant, the method's :class:`~t2s_controller.controller.Controller` and,
-  for t2s, the :class:`~t2s_learner.learner.Learner` on its schedule, exactly as in the reference
-  loop. Timed per step: ``Controller.solve`` (apply the queued weights + one RTI step), wall clock.
+* Plant (``--plant``): ``planar`` (default; the stabilization task under the periodic
+  disturbance) or ``quad3d`` (the circle under the ``combined`` wind, the protocol's motors and
+  sensing, the one-step measurement delay compensated).
+* Closed loop: the plant's PyBullet simulator, the method's
+  :class:`~t2s_controller.controller.Controller` and, for t2s, the
+  :class:`~t2s_learner.learner.Learner` on its schedule, exactly as in the reference loop. Timed
+  per step: ``Controller.solve`` (apply the queued weights + one RTI step), wall clock.
 * Build: the MPC built in an empty cache (code generation + C compiler), then again (cached
   library), and uncompiled.
 * do-mpc (``pip install --no-deps do-mpc==5.1.2 scipy pandas``; skipped with a message if it is
@@ -34,41 +38,53 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
 import numpy as np  # noqa: E402
 
-from t2s_common.core.disturbance import Disturbance, make_disturbance_config  # noqa: E402
+from t2s_common.core.disturbance import make_disturbance_config  # noqa: E402
 from t2s_common.core.methods import MethodConfig, load_method  # noqa: E402
-from t2s_common.core.model import PlantParams, as_transmitted  # noqa: E402
 from t2s_common.core.residual import casadi_residual, time_embedding  # noqa: E402
-from t2s_controller.controller import Controller  # noqa: E402
-from t2s_controller.mpc import CACHE_ENV, MpcConfig, stage_step  # noqa: E402
-from t2s_controller.planar import planar_model  # noqa: E402
-from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state  # noqa: E402
+from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
+from t2s_controller.controller import Controller, mpc_config_for  # noqa: E402
+from t2s_controller.mpc import CACHE_ENV, MpcConfig, mpc_model, stage_step  # noqa: E402
+from t2s_sim.simulator import SimConfig  # noqa: E402
+from t2s_tools.experiments.reference_loop import (  # noqa: E402
+    make_learner,
+    start_simulator,
+    transmitted,
+)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 
+#: The closed loop each plant is benchmarked in: (task, disturbance description).
+BENCH_EPISODES = {'planar': ('stabilization', make_disturbance_config('periodic', 'scaled')),
+                  'quad3d': ('circle', 'combined')}
 
-def closed_loop(method: MethodConfig, steps: int, seed: int, task: str = 'stabilization',
-                disturbance: str = 'periodic', snapshot_steps: tuple[int, ...] = ()) -> dict:
-    """Run ``steps`` closed-loop steps; returns per-step controller times (wall and CPU), the first
+
+def closed_loop(method: MethodConfig, steps: int, seed: int, plant: Plant | None = None,
+                snapshot_steps: tuple[int, ...] = ()) -> dict:
+    """Run ``steps`` closed-loop steps of ``plant`` (default planar) in its
+    :data:`BENCH_EPISODES` episode; returns per-step controller times (wall and CPU), the first
     call, and at ``snapshot_steps`` the state, time, weights and RTI command (for do-mpc).
     """
-    plant = PlantParams()
+    plant = plant or get_plant('planar')
+    task, disturbance = BENCH_EPISODES[plant.name]
     dt_s = 0.02
     duration_s = steps * dt_s
     rng = np.random.default_rng(seed)
-    dist = make_disturbance_config(disturbance, 'scaled')
-    x0 = sample_initial_state(rng)
-    sim = Simulator(SimConfig(duration_s=duration_s), plant, Disturbance(dist, rng))
-    sim.reset(x0)
-    controller = Controller(MpcConfig(control_period_s=dt_s), plant, method, task, duration_s,
-                            dist if method.oracle else None)
-    learner = None
+    sim, truth = start_simulator(plant, disturbance, rng, SimConfig(duration_s=duration_s), task)
+    delay = sim.measurement_delay_steps
+    controller = Controller(mpc_config_for(plant, control_period_s=dt_s), plant, method, task,
+                            duration_s, truth if method.oracle else None,
+                            measurement_delay_steps=delay)
+    learner = pairer = None
     if method.network is not None:
-        from t2s_learner.learner import Learner, LearnerConfig
-        learner = Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed), plant)
-        for ws in learner.initial_weight_sets():
+        from t2s_learner.pairing import TransitionPairer
+        learner = make_learner(method, dt_s, seed, plant)
+        pairer = TransitionPairer(delay, dt_s)
+        for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
             controller.offer(ws)
-    x = as_transmitted(sim.state())
+    x = transmitted(plant, sim.measured_state())
+    if pairer is not None:
+        pairer.add_state(0, x)
     wall_ms, cpu_ms, mpc_ms, updates = [], [], [], 0
     first_ms = None
     snapshots = []
@@ -94,14 +110,17 @@ def closed_loop(method: MethodConfig, steps: int, seed: int, task: str = 'stabil
                 cpu_ms.append(cpu)
                 mpc_ms.append(result.solve_ms)
             step = sim.step(result.u)
-            x_next = as_transmitted(step.state)
+            x_next = transmitted(plant, step.measured)
             if learner is not None:
-                i = learner.add_transition(x, step.applied_u, x_next, k * dt_s)
-                for upd in learner.update(i, step=k):
-                    for ws in upd.weight_sets:
-                        reason = controller.offer(ws)
-                        if reason is not None:
-                            raise RuntimeError(reason)
+                pairer.add_command(k, step.applied_u)
+                pairer.add_state(k + 1, x_next)
+                while (item := pairer.pop(0.0)) is not None:
+                    i = learner.add_transition(item.x, item.u, item.x_next, item.t_s)
+                    for upd in learner.update(i, step=item.step):
+                        for ws in upd.weight_sets:
+                            reason = controller.offer(ws)
+                            if reason is not None:
+                                raise RuntimeError(reason)
             x = x_next
     finally:
         sim.close()
@@ -110,9 +129,9 @@ def closed_loop(method: MethodConfig, steps: int, seed: int, task: str = 'stabil
             'snapshots': snapshots}
 
 
-def build_times(method: MethodConfig) -> dict:
+def build_times(method: MethodConfig, plant: Plant) -> dict:
     """Constructor time with an empty cache (compile) and with the library cached."""
-    plant = PlantParams()
+    task = BENCH_EPISODES[plant.name][0]
     old = os.environ.get(CACHE_ENV)
     out = {}
     try:
@@ -120,12 +139,12 @@ def build_times(method: MethodConfig) -> dict:
             os.environ[CACHE_ENV] = tmp
             for label in ('cold_cache', 'cached'):
                 t0 = time.perf_counter()
-                c = Controller(MpcConfig(), plant, method, 'stabilization', 20.0)
+                c = Controller(mpc_config_for(plant), plant, method, task, 20.0)
                 info = c.mpc.build_info
                 out[label] = {'build_s': time.perf_counter() - t0, 'compile_s': info.compile_s,
                               'compiled': info.compiled, 'cache_hit': info.cache_hit}
         t0 = time.perf_counter()
-        Controller(MpcConfig(compile=False), plant, method, 'stabilization', 20.0)
+        Controller(mpc_config_for(plant, compile=False), plant, method, task, 20.0)
         out['uncompiled'] = {'build_s': time.perf_counter() - t0}
     finally:
         if old is None:
@@ -139,7 +158,7 @@ def build_times(method: MethodConfig) -> dict:
 DO_MPC_INSTALL = 'pip install --no-deps do-mpc==5.1.2 scipy pandas'
 
 
-def do_mpc_controller(method: MethodConfig, config: MpcConfig, plant: PlantParams, reference):
+def do_mpc_controller(method: MethodConfig, config: MpcConfig, plant: Plant, reference):
     """The MPC problem of :class:`~t2s_controller.mpc.Mpc` built with do-mpc.
 
     Discrete-time model ``x+ = F(x, u)`` (the MPC's RK4 interval, nominal stage parameters), with
@@ -153,7 +172,7 @@ def do_mpc_controller(method: MethodConfig, config: MpcConfig, plant: PlantParam
     import do_mpc
 
     spec = method.network
-    model_mpc = planar_model(plant)
+    model_mpc = mpc_model(plant)
     nx, nu = model_mpc.nx, model_mpc.nu
     n, dt = config.horizon_steps, config.dt_s
     model = do_mpc.model.Model('discrete')
@@ -173,7 +192,8 @@ def do_mpc_controller(method: MethodConfig, config: MpcConfig, plant: PlantParam
     mpc.settings.supress_ipopt_output()
     q, rr = np.diag(config.q_diag), np.diag(config.r_diag)
     e = x - xref
-    mpc.set_objective(mterm=e.T @ q @ e, lterm=e.T @ q @ e + u.T @ rr @ u)
+    du = u - model_mpc.u_safe if config.input_cost_about_safe else u
+    mpc.set_objective(mterm=e.T @ q @ e, lterm=e.T @ q @ e + du.T @ rr @ du)
     mpc.bounds['lower', '_u', 'u'] = model_mpc.u_min
     mpc.bounds['upper', '_u', 'u'] = model_mpc.u_max
     now = {'t_s': 0.0, 'theta': np.zeros(spec.n_params if spec is not None else 0)}
@@ -213,7 +233,7 @@ def do_mpc_controller(method: MethodConfig, config: MpcConfig, plant: PlantParam
 def time_do_mpc(method: MethodConfig, loop: dict, config: MpcConfig, reference) -> dict:
     """do-mpc's ``make_step`` at the loop's snapshot pairs (cold at step k, warm at k + 1)."""
     t0 = time.perf_counter()
-    solve = do_mpc_controller(method, config, PlantParams(), reference)
+    solve = do_mpc_controller(method, config, loop['controller'].plant, reference)
     build_s = time.perf_counter() - t0
     snaps = {s_['step']: s_ for s_ in loop['snapshots']}
     solves = []
@@ -237,22 +257,24 @@ def time_do_mpc(method: MethodConfig, loop: dict, config: MpcConfig, reference) 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument('--steps', type=int, default=1000, help='closed-loop steps per method (>= 1000)')
+    ap.add_argument('--plant', choices=PLANTS, default='planar', help='the vehicle (default planar)')
     ap.add_argument('--seed', type=int, default=42)
     ap.add_argument('--no-do-mpc', action='store_true', help='skip the do-mpc comparison')
     ap.add_argument('--no-build', action='store_true', help='skip the empty-cache build timing')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
     args = ap.parse_args(argv)
 
-    out: dict = {'machine': machine_info(), 'steps': args.steps}
-    t2s, nominal = load_method('t2s'), load_method('nominal')
+    plant = get_plant(args.plant)
+    out: dict = {'machine': machine_info(), 'steps': args.steps, 'plant': plant.name}
+    t2s, nominal = load_method('t2s', plant=plant), load_method('nominal', plant=plant)
     if not args.no_build:
-        out['build'] = {'t2s': build_times(t2s), 'nominal': build_times(nominal)}
+        out['build'] = {'t2s': build_times(t2s, plant), 'nominal': build_times(nominal, plant)}
 
     loops = {}
     snap = tuple(sorted({k for s_ in (0, 10, 50, args.steps // 2, args.steps - 2)
                          for k in (s_, s_ + 1) if 0 <= k < args.steps}))
     for name, method in (('residual', t2s), ('nominal', nominal)):
-        loop = closed_loop(method, args.steps, args.seed, snapshot_steps=snap)
+        loop = closed_loop(method, args.steps, args.seed, plant, snapshot_steps=snap)
         loops[name] = loop
         out[name] = {**stats_ms(loop['wall_ms']), 'cpu': stats_ms(loop['cpu_ms']),
                      'mpc_only': stats_ms(loop['mpc_ms']),

@@ -33,7 +33,7 @@ from t2s_common.core.residual import (
 )
 from t2s_common.plants import Plant, discretize, get_plant
 from t2s_common.plants.planar import PlanarPlant
-from t2s_controller.mpc import Mpc, MpcConfig, MpcResult, mpc_model
+from t2s_controller.mpc import BoundFunction, Mpc, MpcConfig, MpcResult, mpc_model
 from t2s_controller.safety import (
     FlightMonitor,
     SafetyConfig,
@@ -120,8 +120,12 @@ class Controller:
         """Steps of measurement delay compensated before each solve."""
         self._period_s = mpc_config.control_period_s
         self._commands: dict[int, np.ndarray] = {}   # control step -> command answered (delay > 0)
-        self._predict_fn = (discretize(plant, self._period_s) if delay else None)
-        self._zero_r = np.zeros(len(plant.residual_idx))
+        # The prediction's RK4 interval, called on fixed arrays (x, u, p in; x_next out).
+        self._pred = {'x': np.zeros(plant.nx), 'u': np.zeros(plant.nu),
+                      'p': np.zeros(plant.n_stage_params), 'r': np.zeros(len(plant.residual_idx))}
+        self._pred_next = np.zeros(plant.nx)
+        self._predict_fn = (BoundFunction(discretize(plant, self._period_s), self._pred,
+                                          {'x_next': self._pred_next}) if delay else None)
         self.last_predicted_state: np.ndarray | None = None
         """The state the latest solve started from (the received one predicted over the delay)."""
         self.versions = {name: -1 for name in SET_NAMES} if spec is not None else {}
@@ -353,12 +357,14 @@ class Controller:
         x = np.asarray(x, dtype=float)
         if not self.measurement_delay_steps:
             return x
-        p = self._prediction_params
+        arg = self._pred
         for j in range(max(step - self.measurement_delay_steps, 0), step):
             u = self._command_at(j)
             if u is None:
                 continue
-            x = np.asarray(self._predict_fn(x, u, p(j), self._zero_r)).ravel()
+            arg['x'][:], arg['u'][:], arg['p'][:] = x, u, self._prediction_params(j)
+            self._predict_fn.trigger()
+            x = self._pred_next.copy()
         return x
 
     def _prediction_params(self, step: int) -> np.ndarray:

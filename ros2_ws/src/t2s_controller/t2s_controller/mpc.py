@@ -542,8 +542,9 @@ def _blas_link_args(source: str) -> tuple[str, ...]:
     return (f'-L{pkg}', f'-l:{lib.name}', f'-Wl,-rpath,{pkg}')
 
 
-class _Bound:
-    """A CasADi function called through its buffer interface on fixed numpy arrays."""
+class BoundFunction:
+    """A CasADi function called through its buffer interface on fixed numpy arrays (``trigger()``
+    evaluates it on the arrays given at construction, in place; no conversion per call)."""
 
     def __init__(self, fn: ca.Function, args: dict[str, np.ndarray],
                  results: dict[str, np.ndarray]) -> None:
@@ -655,13 +656,13 @@ class Mpc:
                 _log.warning('Mpc: compiling the step functions failed, using the uncompiled '
                              'CasADi functions (several times slower): %s', error)
         self._qp_data_fn, self._rollout_fn, update_fn = functions
-        self._f_qp_data = _Bound(self._qp_data_fn, args, views)
-        self._f_rollout = _Bound(self._rollout_fn, roll_args, {'xbar': self._xbar})
+        self._f_qp_data = BoundFunction(self._qp_data_fn, args, views)
+        self._f_rollout = BoundFunction(self._rollout_fn, roll_args, {'xbar': self._xbar})
         # The step's end: x_pred, u_plan (the new iterate) and their shift (the next warm start).
         self._x_pred, self._x_next = np.zeros((n + 1, nx)), np.zeros((n + 1, nx))
         self._u_plan, self._u_next = np.zeros((n, nu)), np.zeros((n, nu))
         self._gdu = np.zeros(nx * (n + 1))
-        self._f_update = _Bound(update_fn, {'xbar': self._xbar, 'ubar': self._ubar,
+        self._f_update = BoundFunction(update_fn, {'xbar': self._xbar, 'ubar': self._ubar,
                                             'phi': self._phi, 'gdu': self._gdu, 'du': self._du},
                                 {'x_pred': self._x_pred, 'u_plan': self._u_plan,
                                  'x_next': self._x_next, 'u_next': self._u_next})
@@ -669,7 +670,7 @@ class Mpc:
         self._qp = ca.conic('qp', config.qp_solver,
                             {'h': ca.Sparsity.dense(nv, nv), 'a': ca.Sparsity(0, nv)},
                             _qp_options(config.qp_solver))
-        self._f_qp = _Bound(self._qp, self._qp_views, {'x': self._du})
+        self._f_qp = BoundFunction(self._qp, self._qp_views, {'x': self._du})
 
         self.build_info = BuildInfo(build_s=time.perf_counter() - t_build, compiled=compiled,
                                     cache_hit=hit, compile_s=compile_s, library=lib, error=error)

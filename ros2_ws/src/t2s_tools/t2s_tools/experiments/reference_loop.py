@@ -25,7 +25,6 @@ from t2s_common.core.disturbance import Disturbance, DisturbanceConfig
 from t2s_common.core.methods import MethodConfig
 from t2s_common.core.model import PlantParams
 from t2s_common.plants import Plant
-from t2s_common.plants.planar import PlanarPlant
 from t2s_controller.controller import Controller, as_plant, mpc_config_for
 from t2s_controller.mpc import MpcConfig
 from t2s_sim.simulator import SimConfig
@@ -116,7 +115,18 @@ def _quad3d_episode(plant: Plant, disturbance: Any, rng: np.random.Generator,
 _EPISODES = {'planar': _planar_episode, 'quad3d': _quad3d_episode}
 
 
-def _transmitted(plant: Plant, x: np.ndarray) -> np.ndarray:
+def start_simulator(plant: Plant, disturbance: Any, rng: np.random.Generator,
+                    sim_config: SimConfig, task: str) -> tuple[Any, Any]:
+    """The plant's simulator reset to an initial state of ``task`` drawn from ``rng`` (then its
+    effects seeded from ``rng``, as the simulator node does), and what the oracle is built with
+    (planar: ``disturbance``, a :class:`DisturbanceConfig`; quad3d: None, the oracle is given the
+    measured wrench). quad3d ``disturbance``: a wind scenario or a ``Quad3dEffectsConfig``.
+    """
+    ep = _EPISODES[plant.name](plant, disturbance, rng, sim_config, task)
+    return ep.sim, ep.truth
+
+
+def transmitted(plant: Plant, x: np.ndarray) -> np.ndarray:
     """The state as a receiver of its nav_msgs/Odometry message sees it (planar: the pitch through
     the quaternion).
     """
@@ -150,21 +160,25 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
         raise ValueError(f'task must be one of {plant.tasks} for the {plant.name} plant, got {task!r}')
 
     rng = np.random.default_rng(seed)
-    ep = _EPISODES[plant.name](plant, disturbance, rng, sim_config, task)
-    sim = ep.sim
+    sim, truth = start_simulator(plant, disturbance, rng, sim_config, task)
     delay = sim.measurement_delay_steps if measurement_delay_steps is None \
         else int(measurement_delay_steps)
     learner = None
     try:
         controller = Controller(mpc_config, plant, method, task, duration_s,
-                                ep.truth if method.oracle else None,
+                                truth if method.oracle else None,
                                 measurement_delay_steps=delay)
         if method.network is not None:
-            learner = _learner(method, dt_s, seed, plant)
-            for ws in learner.initial_weight_sets():
+            from t2s_learner.pairing import TransitionPairer
+            learner = make_learner(method, dt_s, seed, plant)
+            # The learner node's pairing: sample k = (m_k, u_{k-d}, m_{k+1}) at (k - d) dt.
+            pairer = TransitionPairer(delay, dt_s)
+            for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
                 _offer(controller, ws)
-        states = [_transmitted(plant, sim.state())]
-        measured = [_transmitted(plant, sim.measured_state())]
+        states = [transmitted(plant, sim.state())]
+        measured = [transmitted(plant, sim.measured_state())]
+        if learner is not None:
+            pairer.add_state(0, measured[0])
         refs, ref_states, commands, solve_ms = [], [], [], []
         updates = {'fast': 0, 'slow': 0}
         pos = list(plant.position_idx)
@@ -181,14 +195,17 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
             solve_ms.append(result.solve_ms)
             step = sim.step(result.u)
             commands.append(step.applied_u)
-            states.append(_transmitted(plant, step.state))
-            measured.append(_transmitted(plant, step.measured))
+            states.append(transmitted(plant, step.state))
+            measured.append(transmitted(plant, step.measured))
             wrench = step.disturbance   # what the disturbance topic carries with the next state
             if learner is not None:
-                i = learner.add_transition(measured[k], step.applied_u, measured[k + 1], k * dt_s)
-                for upd in learner.update(i, step=k):
-                    for ws in upd.weight_sets:
-                        _offer(controller, ws)
+                pairer.add_command(k, step.applied_u)
+                pairer.add_state(k + 1, measured[k + 1])
+                while (item := pairer.pop(0.0)) is not None:
+                    i = learner.add_transition(item.x, item.u, item.x_next, item.t_s)
+                    for upd in learner.update(i, step=item.step):
+                        for ws in upd.weight_sets:
+                            _offer(controller, ws)
     finally:
         sim.close()
     return EpisodeResult(states=np.array(states), refs=np.array(refs), commands=np.array(commands),
@@ -197,11 +214,12 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
                          measured=np.array(measured[:-1]), plant=plant, dt_s=dt_s)
 
 
-def _learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
+def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
+    """The learner of ``method`` for ``plant`` with the episode's seed, as the learner node builds
+    it (``method`` loaded for the plant: its network of the plant's sizes).
+    """
     from t2s_learner.learner import Learner, LearnerConfig
-    # The learner takes the planar PlantParams, or a Plant where it knows the plant.
-    return Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed),
-                   plant.params if isinstance(plant, PlanarPlant) else plant)
+    return Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed), plant)
 
 
 def _offer(controller: Controller, ws) -> None:
