@@ -544,7 +544,8 @@ def _blas_link_args(source: str) -> tuple[str, ...]:
 
 class BoundFunction:
     """A CasADi function called through its buffer interface on fixed numpy arrays (``trigger()``
-    evaluates it on the arrays given at construction, in place; no conversion per call)."""
+    evaluates it on the arrays given at construction, in place; no conversion per call).
+    """
 
     def __init__(self, fn: ca.Function, args: dict[str, np.ndarray],
                  results: dict[str, np.ndarray]) -> None:
