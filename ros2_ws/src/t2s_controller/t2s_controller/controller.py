@@ -1,8 +1,10 @@
 """Controller core (ROS-free): the MPC of one method, its weights and their versions.
 
 One :class:`Controller` per episode, used identically by the controller node and the ROS-free
-reference loop. It owns the :class:`~t2s_controller.mpc.Mpc` built for the method (no residual for
-``nominal``; the true stage disturbance for ``oracle``; the method's network otherwise), checks and
+reference loop, for any plant (:mod:`t2s_common.plants`). It owns the
+:class:`~t2s_controller.mpc.Mpc` built for the method from the plant (no residual for ``nominal``;
+the true stage disturbance for ``oracle``, a known schedule or the measured disturbance held over
+the horizon; the method's network otherwise), compensates a known measurement delay, checks and
 queues weight updates (:meth:`offer`), applies the queued ones before a solve (:meth:`solve`) and
 says whether the updates due at a control step have arrived (:meth:`ready`, lockstep semantics of
 Algorithm 1: see :func:`t2s_common.core.methods.required_versions`) and whether to wait for them
@@ -457,7 +459,7 @@ class StateGate:
         self._t_admitted = 0.0
 
     def admit(self, x: np.ndarray, stamp_ns: int, now_s: float) -> StateVerdict:
-        """Verdict on state ``x`` (6,) stamped ``stamp_ns``, received at ``now_s`` (monotonic s)."""
+        """Verdict on state ``x`` (nx,) stamped ``stamp_ns``, received at ``now_s`` (monotonic s)."""
         step, rem = divmod(int(stamp_ns), self.period_ns)
         if stamp_ns < 0 or rem != 0:
             return StateVerdict('reject', reason=f'stamp {stamp_ns} ns is not on the '

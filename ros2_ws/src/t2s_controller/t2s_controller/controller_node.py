@@ -4,9 +4,13 @@ The node is event-driven on ``/t2s/state`` (50 Hz of sim time; the simulator set
 state k it publishes the command (stamped with state k's stamp), the position reference of step k
 and the solve diagnostics.
 
-* The episode (task, length, mode, rate, the oracle's true disturbance) comes from the simulator's
-  announcement on ``/t2s/episode`` unless a parameter overrides it (:func:`episode_params`), so
-  the controller answers every state of the simulator's episode.
+* The episode (plant, measurement delay, task, length, mode, rate, the oracle's true disturbance)
+  comes from the simulator's announcement on ``/t2s/episode`` unless a parameter overrides it
+  (:func:`episode_params`), so the controller answers every state of the simulator's episode. The
+  plant (:mod:`t2s_common.plants`) gives the MPC's model and default weights, the state and command
+  messages and the paths; a state that lags the truth by the announced delay is predicted forward
+  with the commands already sent before the solve. The ``quad3d`` oracle takes the measured wind
+  wrench from the plant's disturbance topic; no controller reads the ground truth.
 * Start-up handshake: the node subscribes to the states only once each of its output topics has
   ``wait_output_subscribers`` matched subscribers and (learned methods) the initial weights
   (version 0 of both sets) have arrived, so a simulator waiting for its state subscribers starts an
