@@ -44,9 +44,9 @@ from t2s_common.core.residual import casadi_residual, time_embedding  # noqa: E4
 from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
 from t2s_controller.controller import Controller, mpc_config_for  # noqa: E402
 from t2s_controller.mpc import CACHE_ENV, MpcConfig, mpc_model, stage_step  # noqa: E402
-from t2s_sim.simulator import SimConfig  # noqa: E402
 from t2s_tools.experiments.reference_loop import (  # noqa: E402
     make_learner,
+    protocol_sim_config,
     start_simulator,
     transmitted,
 )
@@ -70,7 +70,8 @@ def closed_loop(method: MethodConfig, steps: int, seed: int, plant: Plant | None
     dt_s = 0.02
     duration_s = steps * dt_s
     rng = np.random.default_rng(seed)
-    sim, truth = start_simulator(plant, disturbance, rng, SimConfig(duration_s=duration_s), task)
+    sim, truth = start_simulator(plant, disturbance, rng, protocol_sim_config(plant, duration_s),
+                                 task)
     delay = sim.measurement_delay_steps
     controller = Controller(mpc_config_for(plant, control_period_s=dt_s), plant, method, task,
                             duration_s, truth if method.oracle else None,

@@ -126,6 +126,15 @@ def start_simulator(plant: Plant, disturbance: Any, rng: np.random.Generator,
     return ep.sim, ep.truth
 
 
+def protocol_sim_config(plant: Plant, duration_s: float) -> SimConfig:
+    """The simulator timing of the plant's protocol (its simulator's physics rate, 50 Hz control)
+    for an episode of ``duration_s``, as the simulator node resolves it.
+    """
+    from t2s_sim.protocol import simulator_class
+    return SimConfig(physics_rate_hz=float(simulator_class(plant).DEFAULT_PHYSICS_RATE_HZ),
+                     duration_s=duration_s)
+
+
 def transmitted(plant: Plant, x: np.ndarray) -> np.ndarray:
     """The state as a receiver of its nav_msgs/Odometry message sees it (planar: the pitch through
     the quaternion).
@@ -145,13 +154,14 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
         disturbance: planar: the :class:`DisturbanceConfig`; quad3d: a wind scenario name (the
             protocol's other effects on) or a :class:`~t2s_sim.quad3d_effects.Quad3dEffectsConfig`.
         mpc_config: default: the plant's weights (:func:`mpc_config_for`) at the control period.
-        sim_config: default: the plant's protocol timing for ``duration_s``.
+        sim_config: default: the plant's protocol timing for ``duration_s``
+            (:func:`protocol_sim_config`).
         plant: a plant, its name or planar :class:`PlantParams` (default planar).
         measurement_delay_steps: what the controller compensates; default: the sensor's delay.
     """
     t0 = time.perf_counter()
     plant = as_plant(plant)
-    sim_config = sim_config or SimConfig(duration_s=duration_s)
+    sim_config = sim_config or protocol_sim_config(plant, duration_s)
     mpc_config = mpc_config or mpc_config_for(plant, control_period_s=sim_config.control_dt_s)
     period_ns = int(round(1e9 / sim_config.control_rate_hz))
     dt_s = 1.0 / sim_config.control_rate_hz
