@@ -97,3 +97,33 @@ def test_quad3d_oracle_controller_node_follows_the_episode_and_matches_the_core(
         assert 'measurement delay 1 steps compensated' in log
     finally:
         h.close()
+
+
+def _run_stack_in_process(argv: list[str]) -> dict:
+    """``run_stack.run(parse_args(argv))``, restoring the environment variables it sets."""
+    from t2s_tools.stack import runner as run_stack
+    with pytest.MonkeyPatch.context() as mp:
+        for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
+            mp.delenv(name, raising=False)  # run() sets them for its own rclpy context
+        return run_stack.run(run_stack.parse_args(argv))
+
+
+@pytest.mark.parametrize('method', ['nominal', 'oracle'])
+def test_a_quad3d_lockstep_stack_episode_is_the_reference_loops(tmp_path, method):
+    """The sim and controller nodes fly the reference loop's quad3d episode bit for bit (the same
+    mean error), the oracle with the wrench the nodes exchange."""
+    from t2s_common.core.methods import load_method
+    from t2s_tools.experiments.reference_loop import run_episode
+
+    duration_s = 3.0
+    summary = _run_stack_in_process([
+        '--plant', 'quad3d', '--method', method, '--task', 'circle', '--disturbance', 'combined',
+        '--seed', '42', '--duration', str(duration_s), '--mode', 'lockstep', '--no-record',
+        '--log-dir', str(tmp_path / 'logs'), '--timeout', '180'])
+    assert summary['reason'] == 'duration_reached' and summary['steps'] == 150
+    assert summary['safe_commands'] == 0 and summary['rejected_states'] == 0
+    loop = run_episode(load_method(method, plant=QUAD), 'circle', 'combined', 42,
+                       duration_s=duration_s, plant=QUAD)
+    assert summary['mean_error'] == pytest.approx(loop.mean_error, rel=1e-9, abs=1e-12)
+    assert summary['mean_attitude_error_rad'] == pytest.approx(loop.mean_attitude_error_rad,
+                                                               rel=1e-9, abs=1e-12)

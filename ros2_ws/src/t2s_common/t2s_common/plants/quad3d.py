@@ -448,9 +448,9 @@ class Quad3dPlant:
 
 
 #: Default MPC state weights, in state order: position (m), quaternion [w, x, y, z], velocity
-#: (m/s), body rates (rad/s). Yaw (qz) is weighted most: the rotors' gain errors give a yaw torque
-#: the nominal model lacks, and only a stiff weight keeps the yaw offset it causes small.
-MPC_Q_DIAG: tuple[float, ...] = (300.0, 300.0, 300.0, 1.0, 10.0, 10.0, 1000.0,
+#: (m/s), body rates (rad/s). The rotors' gain errors give torques the nominal model lacks: the
+#: stiff position and yaw (qz) weights keep the offsets they cause small (docs/quad3d.md).
+MPC_Q_DIAG: tuple[float, ...] = (1000.0, 1000.0, 1000.0, 1.0, 10.0, 10.0, 1000.0,
                                  10.0, 10.0, 10.0, 0.1, 0.1, 0.1)
 #: Default MPC input weights (per rotor thrust, N).
 MPC_R_DIAG: tuple[float, ...] = (10.0, 10.0, 10.0, 10.0)
