@@ -21,7 +21,7 @@ Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` and ``quad3d``
 from __future__ import annotations
 
 from enum import IntEnum
-from typing import Callable, Protocol, runtime_checkable
+from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 
 import casadi as ca
 import numpy as np
@@ -139,6 +139,29 @@ class Plant(Protocol):
     def learner_state_offset(self) -> np.ndarray:
         """State the learner centres the network's state inputs on (the hover state of the
         tasks), shape (nx,).
+        """
+
+    # --- controller: MPC defaults, the episode's reference, the oracle, the safety gate --------
+    residual_kinds: tuple[str, ...]
+    """``'linear'`` or ``'angular'`` per residual output (the safety gate's envelope)."""
+
+    @property
+    def mpc_defaults(self) -> dict[str, Any]:
+        """Default :class:`t2s_controller.mpc.MpcConfig` fields of the plant (``q_diag``,
+        ``r_diag``, ...).
+        """
+
+    def episode_reference(self, task: str, duration_s: float) -> TaskReference:
+        """The reference of ``task`` in an episode of ``duration_s`` s."""
+
+    def oracle_truth(self, params: Mapping[str, Any]) -> Any:
+        """What the oracle knows, from the flat node parameters (``disturbance``, ...), or None
+        (the oracle is given the measured disturbance).
+        """
+
+    def oracle_schedule(self, truth: Any) -> Callable[[np.ndarray], np.ndarray] | None:
+        """The oracle's stage parameters as a function of the stage times, (N,) -> (N, np), from
+        :meth:`oracle_truth`; None: the oracle holds the measured disturbance over its horizon.
         """
 
 
