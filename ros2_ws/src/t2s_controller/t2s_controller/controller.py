@@ -1,8 +1,10 @@
 """Controller core (ROS-free): the MPC of one method, its weights and their versions.
 
 One :class:`Controller` per episode, used identically by the controller node and the ROS-free
-reference loop. It owns the :class:`~t2s_controller.mpc.Mpc` built for the method (no residual for
-``nominal``; the true stage disturbance for ``oracle``; the method's network otherwise), checks and
+reference loop, for any plant (:mod:`t2s_common.plants`). It owns the
+:class:`~t2s_controller.mpc.Mpc` built for the method from the plant (no residual for ``nominal``;
+the true stage disturbance for ``oracle``, a known schedule or the measured disturbance held over
+the horizon; the method's network otherwise), compensates a known measurement delay, checks and
 queues weight updates (:meth:`offer`), applies the queued ones before a solve (:meth:`solve`) and
 says whether the updates due at a control step have arrived (:meth:`ready`, lockstep semantics of
 Algorithm 1: see :func:`t2s_common.core.methods.required_versions`) and whether to wait for them
@@ -33,7 +35,7 @@ from t2s_common.core.residual import (
 )
 from t2s_common.plants import Plant, discretize, get_plant
 from t2s_common.plants.planar import PlanarPlant
-from t2s_controller.mpc import Mpc, MpcConfig, MpcResult, mpc_model
+from t2s_controller.mpc import BoundFunction, Mpc, MpcConfig, MpcResult, mpc_model
 from t2s_controller.safety import (
     FlightMonitor,
     SafetyConfig,
@@ -90,7 +92,8 @@ class Controller:
         if spec is not None and spec.n_out != len(plant.residual_idx):
             raise ValueError(f'the {method.name} residual network has {spec.n_out} outputs, the '
                              f'{plant.name} plant corrects {len(plant.residual_idx)} accelerations: '
-                             f'no residual network for this plant')
+                             f'no residual network for this plant (load_method(name, plant=...) '
+                             f'sizes it)')
         stage_params = None
         self._schedule = None
         self._held: np.ndarray | None = None
@@ -119,8 +122,12 @@ class Controller:
         """Steps of measurement delay compensated before each solve."""
         self._period_s = mpc_config.control_period_s
         self._commands: dict[int, np.ndarray] = {}   # control step -> command answered (delay > 0)
-        self._predict_fn = (discretize(plant, self._period_s) if delay else None)
-        self._zero_r = np.zeros(len(plant.residual_idx))
+        # The prediction's RK4 interval, called on fixed arrays (x, u, p in; x_next out).
+        self._pred = {'x': np.zeros(plant.nx), 'u': np.zeros(plant.nu),
+                      'p': np.zeros(plant.n_stage_params), 'r': np.zeros(len(plant.residual_idx))}
+        self._pred_next = np.zeros(plant.nx)
+        self._predict_fn = (BoundFunction(discretize(plant, self._period_s), self._pred,
+                                          {'x_next': self._pred_next}) if delay else None)
         self.last_predicted_state: np.ndarray | None = None
         """The state the latest solve started from (the received one predicted over the delay)."""
         self.versions = {name: -1 for name in SET_NAMES} if spec is not None else {}
@@ -352,12 +359,14 @@ class Controller:
         x = np.asarray(x, dtype=float)
         if not self.measurement_delay_steps:
             return x
-        p = self._prediction_params
+        arg = self._pred
         for j in range(max(step - self.measurement_delay_steps, 0), step):
             u = self._command_at(j)
             if u is None:
                 continue
-            x = np.asarray(self._predict_fn(x, u, p(j), self._zero_r)).ravel()
+            arg['x'][:], arg['u'][:], arg['p'][:] = x, u, self._prediction_params(j)
+            self._predict_fn.trigger()
+            x = self._pred_next.copy()
         return x
 
     def _prediction_params(self, step: int) -> np.ndarray:
@@ -450,7 +459,7 @@ class StateGate:
         self._t_admitted = 0.0
 
     def admit(self, x: np.ndarray, stamp_ns: int, now_s: float) -> StateVerdict:
-        """Verdict on state ``x`` (6,) stamped ``stamp_ns``, received at ``now_s`` (monotonic s)."""
+        """Verdict on state ``x`` (nx,) stamped ``stamp_ns``, received at ``now_s`` (monotonic s)."""
         step, rem = divmod(int(stamp_ns), self.period_ns)
         if stamp_ns < 0 or rem != 0:
             return StateVerdict('reject', reason=f'stamp {stamp_ns} ns is not on the '

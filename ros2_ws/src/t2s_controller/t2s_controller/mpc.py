@@ -2,9 +2,10 @@
 
 Problem, horizon ``N`` intervals of ``dt = t_p / N``, multiple shooting with explicit RK4::
 
-    min  sum_{k=0}^{N} |x_k - xref_k|_Q^2 + sum_{k=0}^{N-1} |u_k|_R^2
+    min  sum_{k=0}^{N} |x_k - xref_k|_Q^2 + sum_{k=0}^{N-1} |u_k - u_c|_R^2
     s.t. x_0 = x(t),  x_{k+1} = F(x_k, u_k; p_k, r_k),  u_min <= u_k <= u_max
 
+``u_c`` is 0, or the model's safe (hover) input with :attr:`MpcConfig.input_cost_about_safe`.
 ``F`` is one RK4 step of the model's continuous dynamics ``f(x, u, p, r)`` followed by the model's
 projection (:class:`MpcModel`, built from a plant by :func:`mpc_model`: the quaternion of the 3D
 quadrotor normalised, the identity for the planar one) with the stage's residual
@@ -89,6 +90,10 @@ class MpcConfig:
     """Gauss-Newton iterations on the first call (cold start); later calls do one (RTI)."""
     control_period_s: float = 0.02
     """Time between two calls (s); the warm start is shifted by this much (linear interpolation)."""
+    input_cost_about_safe: bool = False
+    """Input cost ``|u_k - u_safe|_R^2`` (about the model's safe command, the hover input) instead
+    of ``|u_k|_R^2``, so that hovering at the reference is the problem's solution (with the cost on
+    ``u`` itself the answer at rest sits below the hover thrust)."""
     compile: bool = True
     """Compile the per-step functions to a cached shared library (False: CasADi's virtual machine
     on the graphs; the same numbers, several times slower)."""
@@ -362,7 +367,9 @@ def qp_data_function(config: MpcConfig, model: MpcModel,
     upper = ca.horzcat(*cols)
     half = ca.triu(upper) + ca.triu(upper, False).T
     h = ca.densify(2.0 * half + ca.diag(2.0 * r_vec))
-    g = 2.0 * ca.vertcat(*grad) + 2.0 * (r_vec * ca.vec(ubar))
+    u_dev = ca.vec(ubar) - ca.DM(np.tile(model.u_safe, n)) if config.input_cost_about_safe \
+        else ca.vec(ubar)
+    g = 2.0 * ca.vertcat(*grad) + 2.0 * (r_vec * u_dev)
     lbx = ca.DM(np.tile(model.u_min, n)) - ca.vec(ubar)
     ubx = ca.DM(np.tile(model.u_max, n)) - ca.vec(ubar)
     gmat = ca.densify(ca.vertcat(ca.MX(nx, nv), *[
@@ -535,8 +542,10 @@ def _blas_link_args(source: str) -> tuple[str, ...]:
     return (f'-L{pkg}', f'-l:{lib.name}', f'-Wl,-rpath,{pkg}')
 
 
-class _Bound:
-    """A CasADi function called through its buffer interface on fixed numpy arrays."""
+class BoundFunction:
+    """A CasADi function called through its buffer interface on fixed numpy arrays (``trigger()``
+    evaluates it on the arrays given at construction, in place; no conversion per call).
+    """
 
     def __init__(self, fn: ca.Function, args: dict[str, np.ndarray],
                  results: dict[str, np.ndarray]) -> None:
@@ -648,13 +657,13 @@ class Mpc:
                 _log.warning('Mpc: compiling the step functions failed, using the uncompiled '
                              'CasADi functions (several times slower): %s', error)
         self._qp_data_fn, self._rollout_fn, update_fn = functions
-        self._f_qp_data = _Bound(self._qp_data_fn, args, views)
-        self._f_rollout = _Bound(self._rollout_fn, roll_args, {'xbar': self._xbar})
+        self._f_qp_data = BoundFunction(self._qp_data_fn, args, views)
+        self._f_rollout = BoundFunction(self._rollout_fn, roll_args, {'xbar': self._xbar})
         # The step's end: x_pred, u_plan (the new iterate) and their shift (the next warm start).
         self._x_pred, self._x_next = np.zeros((n + 1, nx)), np.zeros((n + 1, nx))
         self._u_plan, self._u_next = np.zeros((n, nu)), np.zeros((n, nu))
         self._gdu = np.zeros(nx * (n + 1))
-        self._f_update = _Bound(update_fn, {'xbar': self._xbar, 'ubar': self._ubar,
+        self._f_update = BoundFunction(update_fn, {'xbar': self._xbar, 'ubar': self._ubar,
                                             'phi': self._phi, 'gdu': self._gdu, 'du': self._du},
                                 {'x_pred': self._x_pred, 'u_plan': self._u_plan,
                                  'x_next': self._x_next, 'u_next': self._u_next})
@@ -662,7 +671,7 @@ class Mpc:
         self._qp = ca.conic('qp', config.qp_solver,
                             {'h': ca.Sparsity.dense(nv, nv), 'a': ca.Sparsity(0, nv)},
                             _qp_options(config.qp_solver))
-        self._f_qp = _Bound(self._qp, self._qp_views, {'x': self._du})
+        self._f_qp = BoundFunction(self._qp, self._qp_views, {'x': self._du})
 
         self.build_info = BuildInfo(build_s=time.perf_counter() - t_build, compiled=compiled,
                                     cache_hit=hit, compile_s=compile_s, library=lib, error=error)

@@ -17,15 +17,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from t2s_common.core.disturbance import Disturbance, DisturbanceConfig
 from t2s_common.core.methods import MethodConfig
-from t2s_common.core.model import PlantParams, as_transmitted
+from t2s_common.core.model import PlantParams
 from t2s_common.plants import Plant
-from t2s_common.plants.planar import PlanarPlant
 from t2s_controller.controller import Controller, as_plant, mpc_config_for
 from t2s_controller.mpc import MpcConfig
 from t2s_sim.simulator import SimConfig
@@ -81,30 +80,22 @@ class EpisodeResult:
 
 @dataclass
 class _Episode:
-    """A plant's simulator wrapped for the loop."""
+    """A plant's simulator at the start of an episode."""
 
     sim: Any
-    x_true: np.ndarray
-    """True initial state (planar: as transmitted)."""
-    y0: np.ndarray
-    """First state the controller receives."""
+    """The simulator (:class:`t2s_sim.protocol.SimulatorProtocol`: ``step(u).state``,
+    ``.measured``, ``.disturbance``)."""
     truth: Any
     """What the oracle is built with (planar: the disturbance configuration; else None)."""
-    delay_steps: int
-    measured: Callable[[Any], np.ndarray]
-    true_state: Callable[[Any], np.ndarray]
-    disturbance: Callable[[Any], np.ndarray | None]
 
 
 def _planar_episode(plant: Plant, disturbance: DisturbanceConfig, rng: np.random.Generator,
                     sim_config: SimConfig, task: str) -> _Episode:
-    from t2s_sim.simulator import Simulator, sample_initial_state
-    x0 = sample_initial_state(rng)
+    from t2s_sim.simulator import Simulator
+    x0 = plant.sample_initial_state(rng, task)
     sim = Simulator(sim_config, plant.params, Disturbance(disturbance, rng))
     sim.reset(x0)
-    x = as_transmitted(sim.state())
-    return _Episode(sim, x, x, disturbance, 0, lambda s: as_transmitted(s.state),
-                    lambda s: as_transmitted(s.state), lambda s: None)
+    return _Episode(sim, disturbance)
 
 
 def _quad3d_episode(plant: Plant, disturbance: Any, rng: np.random.Generator,
@@ -115,14 +106,40 @@ def _quad3d_episode(plant: Plant, disturbance: Any, rng: np.random.Generator,
         else make_effects_config(str(disturbance))
     x0 = plant.sample_initial_state(rng, task)   # drawn before the effects' generators spawn
     sim = Quad3dSimulator(sim_config, plant.params, effects, rng)
-    y0 = sim.reset(x0)
-    return _Episode(sim, sim.state(), y0, None, effects.sensor.delay_steps,
-                    lambda s: s.measured_state, lambda s: s.state,
-                    lambda s: np.concatenate([s.wind_force_n, s.wind_torque_nm]))
+    sim.reset(x0)
+    return _Episode(sim, None)
 
 
-#: How the loop builds each plant's simulator (the simulators' constructors differ).
+#: How the loop builds each plant's simulator from a disturbance description, drawing from the
+#: episode's generator in the order the simulator node does (initial state, then the simulator).
 _EPISODES = {'planar': _planar_episode, 'quad3d': _quad3d_episode}
+
+
+def start_simulator(plant: Plant, disturbance: Any, rng: np.random.Generator,
+                    sim_config: SimConfig, task: str) -> tuple[Any, Any]:
+    """The plant's simulator reset to an initial state of ``task`` drawn from ``rng`` (then its
+    effects seeded from ``rng``, as the simulator node does), and what the oracle is built with
+    (planar: ``disturbance``, a :class:`DisturbanceConfig`; quad3d: None, the oracle is given the
+    measured wrench). quad3d ``disturbance``: a wind scenario or a ``Quad3dEffectsConfig``.
+    """
+    ep = _EPISODES[plant.name](plant, disturbance, rng, sim_config, task)
+    return ep.sim, ep.truth
+
+
+def protocol_sim_config(plant: Plant, duration_s: float) -> SimConfig:
+    """The simulator timing of the plant's protocol (its simulator's physics rate, 50 Hz control)
+    for an episode of ``duration_s``, as the simulator node resolves it.
+    """
+    from t2s_sim.protocol import simulator_class
+    return SimConfig(physics_rate_hz=float(simulator_class(plant).DEFAULT_PHYSICS_RATE_HZ),
+                     duration_s=duration_s)
+
+
+def transmitted(plant: Plant, x: np.ndarray) -> np.ndarray:
+    """The state as a receiver of its nav_msgs/Odometry message sees it (planar: the pitch through
+    the quaternion).
+    """
+    return plant.from_odometry(*plant.to_odometry(x))
 
 
 def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig | Any, seed: int,
@@ -137,13 +154,14 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
         disturbance: planar: the :class:`DisturbanceConfig`; quad3d: a wind scenario name (the
             protocol's other effects on) or a :class:`~t2s_sim.quad3d_effects.Quad3dEffectsConfig`.
         mpc_config: default: the plant's weights (:func:`mpc_config_for`) at the control period.
-        sim_config: default: the plant's protocol timing for ``duration_s``.
+        sim_config: default: the plant's protocol timing for ``duration_s``
+            (:func:`protocol_sim_config`).
         plant: a plant, its name or planar :class:`PlantParams` (default planar).
         measurement_delay_steps: what the controller compensates; default: the sensor's delay.
     """
     t0 = time.perf_counter()
     plant = as_plant(plant)
-    sim_config = sim_config or SimConfig(duration_s=duration_s)
+    sim_config = sim_config or protocol_sim_config(plant, duration_s)
     mpc_config = mpc_config or mpc_config_for(plant, control_period_s=sim_config.control_dt_s)
     period_ns = int(round(1e9 / sim_config.control_rate_hz))
     dt_s = 1.0 / sim_config.control_rate_hz
@@ -152,20 +170,25 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
         raise ValueError(f'task must be one of {plant.tasks} for the {plant.name} plant, got {task!r}')
 
     rng = np.random.default_rng(seed)
-    ep = _EPISODES[plant.name](plant, disturbance, rng, sim_config, task)
-    delay = ep.delay_steps if measurement_delay_steps is None else int(measurement_delay_steps)
-    sim = ep.sim
+    sim, truth = start_simulator(plant, disturbance, rng, sim_config, task)
+    delay = sim.measurement_delay_steps if measurement_delay_steps is None \
+        else int(measurement_delay_steps)
     learner = None
     try:
         controller = Controller(mpc_config, plant, method, task, duration_s,
-                                ep.truth if method.oracle else None,
+                                truth if method.oracle else None,
                                 measurement_delay_steps=delay)
         if method.network is not None:
-            learner = _learner(method, dt_s, seed, plant)
-            for ws in learner.initial_weight_sets():
+            from t2s_learner.pairing import TransitionPairer
+            learner = make_learner(method, dt_s, seed, plant)
+            # The learner node's pairing: sample k = (m_k, u_{k-d}, m_{k+1}) at (k - d) dt.
+            pairer = TransitionPairer(delay, dt_s)
+            for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
                 _offer(controller, ws)
-        states = [ep.x_true]
-        measured = [ep.y0]
+        states = [transmitted(plant, sim.state())]
+        measured = [transmitted(plant, sim.measured_state())]
+        if learner is not None:
+            pairer.add_state(0, measured[0])
         refs, ref_states, commands, solve_ms = [], [], [], []
         updates = {'fast': 0, 'slow': 0}
         pos = list(plant.position_idx)
@@ -182,14 +205,17 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
             solve_ms.append(result.solve_ms)
             step = sim.step(result.u)
             commands.append(step.applied_u)
-            states.append(ep.true_state(step))
-            measured.append(ep.measured(step))
-            wrench = ep.disturbance(step)
+            states.append(transmitted(plant, step.state))
+            measured.append(transmitted(plant, step.measured))
+            wrench = step.disturbance   # what the disturbance topic carries with the next state
             if learner is not None:
-                i = learner.add_transition(measured[k], step.applied_u, measured[k + 1], k * dt_s)
-                for upd in learner.update(i, step=k):
-                    for ws in upd.weight_sets:
-                        _offer(controller, ws)
+                pairer.add_command(k, step.applied_u)
+                pairer.add_state(k + 1, measured[k + 1])
+                while (item := pairer.pop(0.0)) is not None:
+                    i = learner.add_transition(item.x, item.u, item.x_next, item.t_s)
+                    for upd in learner.update(i, step=item.step):
+                        for ws in upd.weight_sets:
+                            _offer(controller, ws)
     finally:
         sim.close()
     return EpisodeResult(states=np.array(states), refs=np.array(refs), commands=np.array(commands),
@@ -198,11 +224,12 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
                          measured=np.array(measured[:-1]), plant=plant, dt_s=dt_s)
 
 
-def _learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
+def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
+    """The learner of ``method`` for ``plant`` with the episode's seed, as the learner node builds
+    it (``method`` loaded for the plant: its network of the plant's sizes).
+    """
     from t2s_learner.learner import Learner, LearnerConfig
-    # The learner takes the planar PlantParams, or a Plant where it knows the plant.
-    return Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed),
-                   plant.params if isinstance(plant, PlanarPlant) else plant)
+    return Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed), plant)
 
 
 def _offer(controller: Controller, ws) -> None:
