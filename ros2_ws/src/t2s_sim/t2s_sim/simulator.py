@@ -39,11 +39,7 @@ import pybullet as p
 
 from t2s_common.core.disturbance import Disturbance, make_disturbance_config
 from t2s_common.core.model import NU, NX, PlantParams, StateIdx
-
-#: Lower bounds of the initial state [x, vx, z, vz, phi, vphi].
-INITIAL_STATE_LOW: np.ndarray = np.array([-1.0, -0.1, 0.5, -0.1, -0.2, -0.1])
-#: Upper bounds of the initial state [x, vx, z, vz, phi, vphi].
-INITIAL_STATE_HIGH: np.ndarray = np.array([1.0, 0.1, 1.5, 0.1, 0.2, 0.1])
+from t2s_common.plants.planar import INITIAL_STATE_HIGH, INITIAL_STATE_LOW
 
 #: PyBullet link (and joint) index of each generalized coordinate; the quadrotor is the last link.
 _JOINT_X, _JOINT_Z, _JOINT_PHI = 0, 1, 2
@@ -58,7 +54,9 @@ _IZZ_KGM2 = 2.17e-5
 
 
 def sample_initial_state(rng: np.random.Generator) -> np.ndarray:
-    """Uniform initial state in the box above, shape (6,), drawn in the order x, vx, z, vz, phi, vphi."""
+    """Uniform initial state in the planar plant's box (:mod:`t2s_common.plants.planar`), shape (6,),
+    drawn in the order x, vx, z, vz, phi, vphi.
+    """
     return rng.uniform(INITIAL_STATE_LOW, INITIAL_STATE_HIGH)
 
 
