@@ -8,7 +8,15 @@ from pathlib import Path
 
 from t2s_common.plants import PLANTS
 from t2s_tools.experiments.runner import Backend, Progress, RunSettings, driver_env, run_specs
-from t2s_tools.experiments.tables import TABLES, aggregate, episodes, markdown_table, parse_seeds
+from t2s_tools.experiments.tables import (
+    PLANT_TABLES,
+    TABLE_DEFS,
+    TABLES,
+    aggregate,
+    episodes,
+    markdown_table,
+    parse_seeds,
+)
 
 #: CPUs a Ray task asks for by default: one lockstep episode (simulator, controller, learner,
 #: recorder and run_stack, which mostly take turns) kept 0.6 of a core busy on average, measured
@@ -21,6 +29,15 @@ RUN_EXPERIMENT_DOC = """Reproduce the paper's tables through the three-node stac
     python scripts/run_experiment.py --table all --jobs 2            # both protocols, seeds 42-51
     python scripts/run_experiment.py --table 1 --protocol scaled --seeds 42-44
     python scripts/run_experiment.py --table all --backend ray --address auto   # on a Ray cluster
+    python scripts/run_experiment.py --plant quad3d --table wind --jobs 2      # the 3D wind table
+    python scripts/run_experiment.py --plant quad3d --table wind_none wind_realtime
+
+Tables (``--table``, several allowed; ``all``: every table of ``--plant``): planar 1, 2, 3,
+payload (the paper's, both protocols); quad3d wind ({hover, circle, figure8} x {mwi, tii,
+combined}), wind_none (the same tasks without wind) and wind_realtime (circle under combined in
+realtime mode, the 20 ms deadline enforced, the learner on its own CPU; its groups run one at a
+time after the lockstep ones, whatever ``--jobs`` says). Without ``--seeds`` each table runs its
+own default seeds (42-51; wind_realtime 42-44).
 
 The episodes that differ only in their seed form a group; each group runs through one
 ``scripts/run_stack.py --seeds ...`` call on its own private ROS domain (``--jobs N``: N groups at
@@ -28,7 +45,8 @@ a time; ``--backend ray``: one Ray task per group, see docs/cluster.md). Every e
 to ``<out>/logs/<key>.mcap``, its ē recomputed from the log and stored in
 ``<out>/episodes/<key>.json``. A rerun skips finished episodes (``--force`` redoes them). A lost
 episode is retried once on its own and otherwise reported and shown as incomplete in its cell -
-never dropped from a mean. Writes ``<out>/table{1,2,3,payload}.json`` and ``.md`` and the figures.
+never dropped from a mean. Writes ``<out>/table{1,2,3,payload}.json`` / ``<out>/quad3d_<table>.json``
+and ``.md`` and the figures.
 """
 
 
@@ -52,7 +70,7 @@ def add_backend_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument('--duration', type=float, default=20.0,
                     help='episode length (s); the tables are defined for 20 s')
     ap.add_argument('--plant', default='planar', choices=PLANTS,
-                    help='the vehicle (passed to run_stack.py; the tables are defined for planar)')
+                    help='the vehicle (passed to run_stack.py); run_experiment.py runs its tables')
 
 
 def backend_from_args(args: argparse.Namespace) -> Backend:
@@ -79,38 +97,74 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
     """scripts/run_experiment.py."""
     ap = argparse.ArgumentParser(description=RUN_EXPERIMENT_DOC,
                                  formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument('--table', default='all', choices=(*TABLES, 'all'))
-    ap.add_argument('--protocol', default='both', choices=('scaled', 'paper', 'both'))
-    ap.add_argument('--seeds', default='42-51')
+    ap.add_argument('--table', nargs='+', default=['all'], choices=(*TABLE_DEFS, 'all'))
+    ap.add_argument('--protocol', default='both', choices=('scaled', 'paper', 'both'),
+                    help='the planar tables\' protocols (the 3D tables have one)')
+    ap.add_argument('--seeds', default=None, help='e.g. 42-51 or 42,43 (default: each table\'s own)')
     ap.add_argument('--out', default='results')
     ap.add_argument('--no-figures', action='store_true')
+    ap.add_argument('--methods', nargs='+', default=None,
+                    help='run only these methods of the tables (the other cells show incomplete)')
+    ap.add_argument('--conditions', nargs='+', default=None, metavar='TASK/DISTURBANCE',
+                    help='run only these columns of the tables, e.g. circle/combined')
     add_backend_args(ap)
     args = ap.parse_args(argv)
 
-    tables = TABLES if args.table == 'all' else (args.table,)
+    tables = PLANT_TABLES[args.plant] if 'all' in args.table else tuple(dict.fromkeys(args.table))
+    wrong = [t for t in tables if TABLE_DEFS[t].plant != args.plant]
+    if wrong:
+        ap.error(f'--table {" ".join(wrong)}: not a table of plant {args.plant} '
+                 f'(its tables: {", ".join(PLANT_TABLES[args.plant])}; --plant chooses the plant)')
     protocols = ('scaled', 'paper') if args.protocol == 'both' else (args.protocol,)
-    try:
-        seeds = parse_seeds(args.seeds)
-    except ValueError:
-        ap.error(f'--seeds {args.seeds!r}: expected e.g. 42-51 or 42,43,47')
+    seeds_of: dict[str, list[int]] = {}
+    for table in tables:
+        text = args.seeds if args.seeds is not None else TABLE_DEFS[table].seeds
+        try:
+            seeds_of[table] = parse_seeds(text)
+        except ValueError:
+            ap.error(f'--seeds {text!r}: expected e.g. 42-51 or 42,43,47')
     out = Path(args.out)
-    todo = episodes(tables, protocols, seeds)
+    todo = [spec for t in tables for spec in episodes([t], protocols, seeds_of[t])
+            if (args.methods is None or spec.method in args.methods) and
+            (args.conditions is None or
+             f'{spec.condition.task}/{spec.condition.disturbance}' in args.conditions)]
+    if not todo:
+        ap.error('no episode left: --methods / --conditions match none of the tables\' cells')
     unique = {spec.key for spec in todo}  # a condition shared by two tables runs once
     backend = backend_from_args(args)
     where = f'{args.jobs} job(s)' if backend.name == 'local' else f'Ray at {args.address or "a new local instance"}'
     print(f'{len(unique)} episodes ({len(todo)} table entries), {where}, out {out}',
           file=sys.stderr, flush=True)
-    progress = run_specs(todo, out, settings_from_args(args), backend, force=args.force)
+    settings = settings_from_args(args)
+    progress = Progress(len(unique))
+    lockstep = [s for s in todo if s.mode == 'lockstep']
+    timed = [s for s in todo if s.mode != 'lockstep']
+    if lockstep:
+        run_specs(lockstep, out, settings, backend, force=args.force, progress=progress)
+    if timed:   # realtime episodes one group at a time: nothing else competes for the CPUs
+        alone = Backend(backend.name, jobs=1, address=backend.address,
+                        cpus_per_episode=max(backend.cpus_per_episode, 2.0), logs=backend.logs,
+                        max_group=backend.max_group)
+        run_specs(timed, out, settings, alone, force=args.force, progress=progress)
     for table in tables:
-        cells = [c for p in protocols for c in aggregate(table, p, progress.results, seeds)]
-        (out / f'table{table}.json').write_text(json.dumps(
-            {'table': table, 'seeds': seeds, 'duration_s': args.duration,
+        tdef = TABLE_DEFS[table]
+        seeds = seeds_of[table]
+        cells = [c for p in tdef.protocols_for(protocols)
+                 for c in aggregate(table, p, progress.results, seeds)]
+        (out / f'{tdef.stem}.json').write_text(json.dumps(
+            {'table': table, 'plant': tdef.plant, 'mode': tdef.mode, 'seeds': seeds,
+             'duration_s': args.duration, 'ddof': tdef.ddof,
              'cells': [c.to_dict() for c in cells]}, indent=1))
-        (out / f'table{table}.md').write_text(markdown_table(table, cells))
+        (out / f'{tdef.stem}.md').write_text(markdown_table(table, cells))
         print(markdown_table(table, cells))
     if not args.no_figures:
-        from t2s_tools.figures.experiment import make_figures
-        for path in make_figures(out, progress.results, seeds):
-            print(f'figure: {path}')
+        from t2s_tools.figures.experiment import make_figures, make_table_figures
+        paper = [t for t in tables if t in TABLES]
+        if paper:   # the paper's figures
+            for path in make_figures(out, progress.results, seeds_of[paper[0]]):
+                print(f'figure: {path}')
+        for table in tables:
+            for path in make_table_figures(out, table, seeds_of[table]):
+                print(f'figure: {path}')
     print_failures(progress)
     return 1 if progress.failed else 0

@@ -124,7 +124,17 @@ def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int,
             'fast_updates': summary['fast_updates'],
             'slow_updates': summary['slow_updates'], 'wall_s': summary['wall_s'],
             'domain_id': summary.get('domain_id'), 'host': host_info(),
-            'attempts': attempt, 'ok': episode.n_steps == steps}
+            'attempts': attempt, 'ok': episode.n_steps == steps,
+            # the 3D tables' figures: plant and mode of the episode, its time-mean attitude error
+            # (from the log) and the simulator's deadline misses (None where it reports none)
+            'plant': spec.plant, 'mode': spec.mode,
+            'mean_attitude_error_rad': _finite_or_none(episode.mean_attitude_error),
+            'deadline_misses': summary.get('sim_deadline_misses')}
+
+
+def _finite_or_none(value: float) -> float | None:
+    """``value`` as a float, or None if it is not finite (stored as JSON null)."""
+    return float(value) if math.isfinite(value) else None
 
 
 def child_env(spec: EpisodeSpec, out: Path, settings: RunSettings) -> dict[str, str]:

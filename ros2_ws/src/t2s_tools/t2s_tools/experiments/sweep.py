@@ -3,6 +3,12 @@ r"""Sweeps: a grid of method overrides × conditions × seeds, ranked by the mea
     python scripts/sweep.py --methods t2s --set schedules.fast.iterations=5,10,20 \
         --set schedules.fast.lr=1e-3,1e-2 --seeds 42-44               # 6 variants, reference loop
     python scripts/sweep.py --methods t2s neural --through stack --backend ray --address auto
+    python scripts/sweep.py --plant quad3d --methods t2s --set schedules.slow.batch_size=64,128 \
+        --seeds 42-43                                    # the 3D quadrotor, its own conditions
+
+``--plant`` chooses the vehicle: its conditions by default (:data:`PLANT_CONDITIONS`), its entry of
+methods.yaml's ``plant_overrides`` under the swept overrides, and its wind scenarios as
+disturbances (the 3D quadrotor has one protocol; ``--protocol`` applies to the planar plant).
 
 ``--set KEY=V1,V2,...`` is a dotted method override (:func:`t2s_common.core.methods.load_method`)
 with the values to try, read as one YAML flow sequence (``network.hidden=[32, 32],[64, 64]`` is two
@@ -32,10 +38,22 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from t2s_tools.experiments.runner import Backend, Progress, failure
-from t2s_tools.experiments.tables import MIN_GAIN_FRACTION, Condition, EpisodeSpec, parse_seeds
+from t2s_tools.experiments.tables import (
+    DEFAULT_PLANT,
+    MIN_GAIN_FRACTION,
+    Condition,
+    EpisodeSpec,
+    parse_seeds,
+    plant_protocol,
+)
 
 DEFAULT_CONDITIONS = ('stabilization/linear', 'stabilization/periodic', 'stabilization/payload',
                       'circle/linear', 'stabilization/linear_step', 'stabilization/polynomial')
+#: Default conditions per plant (the 3D quadrotor: the circle in every wind scenario, and the two
+#: other tasks under the combined one).
+PLANT_CONDITIONS = {DEFAULT_PLANT: DEFAULT_CONDITIONS,
+                    'quad3d': ('circle/mwi', 'circle/tii', 'circle/combined', 'hover/combined',
+                               'figure8/combined')}
 #: The bounds every sweep runs as they are.
 BOUNDS = ('nominal', 'oracle')
 
@@ -76,12 +94,16 @@ def grid_points(grid: dict[str, list]) -> list[dict[str, object]]:
     return [dict(zip(keys, combo)) for combo in itertools.product(*(grid[k] for k in keys))]
 
 
-def method_overrides(name: str, overrides: dict[str, object]) -> dict[str, object]:
-    """The part of ``overrides`` that ``name`` has (raises ValueError for an invalid value of a key
-    it has).
+def method_overrides(name: str, overrides: dict[str, object],
+                     plant: str | None = None) -> dict[str, object]:
+    """The part of ``overrides`` that ``name`` (for ``plant``: its ``plant_overrides`` applied
+    first) has (raises ValueError for an invalid value of a key it has).
     """
-    from t2s_common.core.methods import load_method
+    from functools import partial
 
+    from t2s_common.core.methods import load_method as _load
+
+    load_method = partial(_load, plant=plant)
     try:
         load_method(name, overrides or None)
         return dict(overrides)
@@ -115,21 +137,31 @@ def method_entry(method) -> dict:
                                                  'embed_dim': net.embed_dim, 'n_out': net.n_out},
             'schedules': [{'sets': list(s.sets), 'every_steps': s.every_steps,
                            'batch_size': s.batch_size, 'batch_mode': s.batch_mode, 'lr': s.lr,
-                           'iterations': s.iterations, 'recent_fraction': s.recent_fraction}
+                           'iterations': s.iterations, 'recent_fraction': s.recent_fraction,
+                           **({'fifo_size': s.fifo_size, 'reservoir_size': s.reservoir_size}
+                              if s.batch_mode == 'fifo_reservoir' else {})}
                           for s in method.schedules],
             'oracle': method.oracle, 'zero_output_init': method.zero_output_init}
 
 
-def variant_methods_yaml(name: str, kept: dict[str, object]) -> str:
-    """The package's methods.yaml with method ``name`` replaced by its overridden entry."""
+def variant_methods_yaml(name: str, kept: dict[str, object], plant: str | None = None) -> str:
+    """The package's methods.yaml with method ``name`` replaced by its overridden entry (with
+    ``plant``: its ``plant_overrides`` entry applied under the overrides, and removed from the
+    file's ``plant_overrides``; the other plants' and methods' entries stay).
+    """
     import yaml
 
-    from t2s_common.core.methods import METHODS_FILE, config_dir, load_method
+    from t2s_common.core.methods import METHODS_FILE, PLANT_OVERRIDES, config_dir, load_method
 
     doc = yaml.safe_load((config_dir() / METHODS_FILE).read_text())
-    doc['methods'][name] = method_entry(load_method(name, kept))
+    doc['methods'][name] = method_entry(load_method(name, kept, plant=plant))
+    out = {'methods': doc['methods']}
+    if plant is not None and doc.get(PLANT_OVERRIDES):
+        plants = {p: {m: v for m, v in entry.items() if not (p == plant and m == name)}
+                  for p, entry in doc[PLANT_OVERRIDES].items()}
+        out[PLANT_OVERRIDES] = {p: entry for p, entry in plants.items() if entry}
     header = f'# methods.yaml of a sweep: {name} with {json.dumps(kept, sort_keys=True)}\n'
-    return header + yaml.safe_dump({'methods': doc['methods']}, sort_keys=False)
+    return header + yaml.safe_dump(out, sort_keys=False)
 
 
 @dataclass(frozen=True)
@@ -146,47 +178,63 @@ class Entry:
     """Part of the grid point did not apply to this method."""
 
 
-def entries(methods: list[str], grid: dict[str, list]) -> list[Entry]:
-    """Every (grid point, method) of the sweep (validated)."""
+def entries(methods: list[str], grid: dict[str, list], plant: str | None = None) -> list[Entry]:
+    """Every (grid point, method) of the sweep (validated; for ``plant``, see
+    :func:`method_overrides`).
+    """
     out = []
     for point in grid_points(grid):
         label = ' '.join(f'{k}={json.dumps(v)}' for k, v in point.items()) or 'as defined'
         for name in methods:
-            kept = method_overrides(name, point)
+            kept = method_overrides(name, point, plant)
             out.append(Entry(label, name, kept, variant_id(name, kept), len(kept) < len(point)))
     return out
 
 
 def sweep_specs(items: list[Entry], conditions: list[Condition], seeds: list[int],
-                protocol: str) -> list[EpisodeSpec]:
+                protocol: str, plant: str = DEFAULT_PLANT) -> list[EpisodeSpec]:
     """The episodes of the sweep, the bounds included (duplicates once)."""
     specs: dict[str, EpisodeSpec] = {}
     runs = {(e.method, e.variant) for e in items} | {(b, '') for b in BOUNDS}
     for method, variant in sorted(runs):
         for cond in conditions:
             for seed in seeds:
-                spec = EpisodeSpec('sweep', protocol, method, cond, seed, variant=variant)
+                spec = EpisodeSpec('sweep', protocol, method, cond, seed, variant=variant,
+                                   plant=plant)
                 specs.setdefault(spec.key, spec)
     return list(specs.values())
 
 
 # -- the reference loop -------------------------------------------------------------------------
-def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> dict:
-    """One reference-loop episode of ``spec`` (its method with ``overrides``); its result dict."""
+def _planar_disturbance(name: str, protocol: str):
     from t2s_common.core.disturbance import make_disturbance_config
+    return make_disturbance_config(name, protocol)
+
+
+#: What the reference loop takes as a plant's disturbance (:func:`reference_loop.run_episode`):
+#: planar: the protocol's configuration of the kind; quad3d: the wind scenario's name.
+REFERENCE_DISTURBANCE = {DEFAULT_PLANT: _planar_disturbance, 'quad3d': lambda name, _protocol: name}
+
+
+def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> dict:
+    """One reference-loop episode of ``spec`` (its method, for its plant, with ``overrides``);
+    its result dict.
+    """
     from t2s_common.core.methods import load_method
     from t2s_tools.experiments.reference_loop import run_episode
     from t2s_tools.experiments.runner import host_info
 
-    method = load_method(spec.method, overrides or None)
-    result = run_episode(method, spec.condition.task,
-                         make_disturbance_config(spec.condition.disturbance, spec.protocol),
-                         spec.seed, duration_s=duration_s)
-    return {'key': spec.key, 'method': spec.method, 'variant': spec.variant,
+    method = load_method(spec.method, overrides or None, plant=spec.plant)
+    disturbance = REFERENCE_DISTURBANCE[spec.plant](spec.condition.disturbance, spec.protocol)
+    result = run_episode(method, spec.condition.task, disturbance, spec.seed,
+                         duration_s=duration_s, plant=spec.plant)
+    attitude = result.mean_attitude_error_rad
+    return {'key': spec.key, 'method': spec.method, 'variant': spec.variant, 'plant': spec.plant,
             'condition': f'{spec.condition.task}/{spec.condition.disturbance}',
             'protocol': spec.protocol, 'seed': spec.seed, 'mean_error': result.mean_error,
-            'updates': result.updates, 'steps': len(result.commands), 'host': host_info(),
-            'ok': math.isfinite(result.mean_error)}
+            'mean_attitude_error_rad': attitude if math.isfinite(attitude) else None,
+            'updates': result.updates, 'steps': len(result.commands), 'wall_s': result.wall_s,
+            'host': host_info(), 'ok': math.isfinite(result.mean_error)}
 
 
 def _reference_job(job: tuple) -> dict:
@@ -237,14 +285,15 @@ def run_reference(specs: list[EpisodeSpec], overrides: dict[str, dict], duration
 
 # -- the table ----------------------------------------------------------------------------------
 def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], protocol: str,
-         results: dict[str, dict]) -> list[dict]:
+         results: dict[str, dict], plant: str = DEFAULT_PLANT) -> list[dict]:
     """One row per entry: ē and captured share per condition, their means; best first, then the
     bounds (nominal, oracle; ``bound`` True, not ranked).
     """
     def mean_error(method: str, variant: str, cond: Condition) -> tuple[float, list[float]]:
         errs = []
         for seed in seeds:
-            res = results.get(EpisodeSpec('sweep', protocol, method, cond, seed, variant=variant).key)
+            res = results.get(EpisodeSpec('sweep', protocol, method, cond, seed, variant=variant,
+                                          plant=plant).key)
             errs.append(float(res['mean_error']) if res and res.get('ok') else math.nan)
         ok = errs and all(math.isfinite(e) for e in errs)
         return (sum(errs) / len(errs) if ok else math.nan), errs
@@ -275,7 +324,8 @@ def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], prot
     return ranked + rows[len(items):]
 
 
-def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str) -> str:
+def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str,
+             plant: str = DEFAULT_PLANT) -> str:
     """The ranked table as Markdown."""
     conds = list(rows[0]['conditions']) if rows else []
     head = '| rank | method | overrides | mean share | mean ē | ' + ' | '.join(conds) + ' |'
@@ -295,7 +345,8 @@ def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str) ->
         mean = f'{r["mean_error"]:.5f}' if math.isfinite(r['mean_error']) else 'incomplete'
         place = '(bound)' if r['bound'] else str(i)
         lines.append(f'| {place} | {r["method"]} | {over} | {share} | {mean} | ' + ' | '.join(cells) + ' |')
-    note = (f'\nSeeds {seeds}, {protocol} protocol, through the {through}. Cells: mean ē over seeds '
+    where = f'{protocol} protocol' if protocol else f'the {plant} protocol'
+    note = (f'\nPlant {plant}, seeds {seeds}, {where}, through the {through}. Cells: mean ē over seeds '
             '(captured share of the nominal→oracle gain, where the oracle gains > 2 %). Ranked by '
             'the mean captured share over conditions.\n')
     return '### Sweep\n\n' + '\n'.join(lines) + '\n' + note
@@ -309,10 +360,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--methods', nargs='+', default=['t2s'])
     ap.add_argument('--set', dest='grid', action='append', default=[], metavar='KEY=V1,V2,...')
-    ap.add_argument('--conditions', nargs='+', default=list(DEFAULT_CONDITIONS),
-                    help='task/disturbance pairs')
+    ap.add_argument('--conditions', nargs='+', default=None,
+                    help='task/disturbance pairs (default: the plant\'s, PLANT_CONDITIONS)')
     ap.add_argument('--seeds', default='42-44')
-    ap.add_argument('--protocol', choices=('scaled', 'paper'), default='scaled')
+    ap.add_argument('--protocol', choices=('scaled', 'paper'), default='scaled',
+                    help='the planar protocol (the 3D quadrotor has one)')
     ap.add_argument('--through', choices=('reference', 'stack'), default='reference')
     ap.add_argument('--out', default='runs/sweep', help='where the table, variants and logs go')
     ap.add_argument('--json', action='store_true', help='print one JSON line per episode too')
@@ -320,22 +372,25 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         seeds = parse_seeds(args.seeds)
-        conds = [tuple(c.split('/')) for c in args.conditions]
+        given = args.conditions if args.conditions is not None else list(PLANT_CONDITIONS[args.plant])
+        conds = [tuple(c.split('/')) for c in given]
         if any(len(c) != 2 for c in conds):
-            raise ValueError(f'conditions must be task/disturbance, got {args.conditions}')
+            raise ValueError(f'conditions must be task/disturbance, got {given}')
         conditions = [Condition(t, d) for t, d in conds]
-        items = entries(args.methods, parse_grid(args.grid))
+        items = entries(args.methods, parse_grid(args.grid), args.plant)
     except ValueError as exc:
         print(f'sweep.py: {exc}', file=sys.stderr)
         return 2
-    specs = sweep_specs(items, conditions, seeds, args.protocol)
+    protocol = plant_protocol(args.plant, args.protocol)
+    specs = sweep_specs(items, conditions, seeds, protocol, args.plant)
     overrides = {e.variant: e.overrides for e in items}
     backend = backend_from_args(args)
     out = Path(args.out)
     print(f'{len(items)} (variant, method) entries, {len(specs)} episodes through the {args.through}',
           file=sys.stderr, flush=True)
     if args.through == 'stack':
-        variants = {e.variant: variant_methods_yaml(e.method, e.overrides) for e in items if e.variant}
+        variants = {e.variant: variant_methods_yaml(e.method, e.overrides, args.plant)
+                    for e in items if e.variant}
         progress = run_specs(specs, out, settings_from_args(args, variants), backend, force=args.force)
     else:
         progress = Progress(len(specs))
@@ -343,13 +398,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         for spec in specs:
             print(json.dumps(progress.results[spec.key]))
-    rows = rank(items, conditions, seeds, args.protocol, progress.results)
+    rows = rank(items, conditions, seeds, protocol, progress.results, args.plant)
     out.mkdir(parents=True, exist_ok=True)
-    (out / 'sweep.json').write_text(json.dumps({'seeds': seeds, 'protocol': args.protocol,
+    (out / 'sweep.json').write_text(json.dumps({'plant': args.plant, 'seeds': seeds, 'protocol': protocol,
                                                 'through': args.through, 'duration_s': args.duration,
                                                 'rows': rows}, indent=1))
-    text = markdown(rows, seeds, args.protocol,
-                    'reference loop' if args.through == 'reference' else 'stack')
+    text = markdown(rows, seeds, protocol,
+                    'reference loop' if args.through == 'reference' else 'stack', args.plant)
     (out / 'sweep.md').write_text(text)
     print(text)
     print_failures(progress)

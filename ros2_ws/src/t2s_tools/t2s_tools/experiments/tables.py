@@ -8,6 +8,15 @@ Tables:
 * Table 2 - nominal, neural, t2s on circle and figure8, linear and periodic.
 * Table 3 - nominal, neural, t2s on stabilization, periodic (A, T) sweep, polynomial, linear_step.
 * payload (beyond the paper, scaled protocol only) - all methods, stabilization and circle.
+* wind (3D quadrotor) - all methods, {hover, circle, figure8} x the wind scenarios {mwi, tii,
+  combined}, lockstep; position and attitude error and deadline misses.
+* wind_none (3D quadrotor) - the same methods and tasks without wind (motors and sensing as in the
+  protocol): whether learning does harm where there is little to learn.
+* wind_realtime (3D quadrotor) - all methods, circle under combined, realtime mode with the 20 ms
+  deadline enforced and the learner on its own CPU: deadline misses per method.
+
+Each table is a :class:`TableDef` (:data:`TABLE_DEFS`): its plant, methods, conditions, mode, default
+seeds and what its cells report; one runner runs them all.
 
 The oracle runs in every cell as the attainable bound; the captured share of the attainable gain is
 (ē_nominal − ē_method) / (ē_nominal − ē_oracle).
@@ -15,8 +24,8 @@ The oracle runs in every cell as the attainable bound; the captured share of the
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Iterable
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -28,6 +37,8 @@ TABLE_METHODS = {
     'payload': LEARNED_AND_NOMINAL + ('oracle',),
 }
 TABLES = ('1', '2', '3', 'payload')
+"""The planar plant's tables (the paper's); :data:`PLANT_TABLES` has every plant's."""
+DEFAULT_PLANT = 'planar'
 #: Periodic sweep of Table 3 under the paper protocol; ×100 under scaled.
 TABLE3_PERIODIC = ((0.001, 2.0), (0.001, 4.0), (0.003, 2.0), (0.003, 4.0), (0.005, 2.0), (0.005, 4.0))
 PROTOCOL_SCALE = {'paper': 1.0, 'scaled': 100.0}
@@ -65,6 +76,10 @@ class EpisodeSpec:
     variant: str = ''
     """Method variant (a sweep's set of method overrides, see scripts/sweep.py); '' for the
     method as methods.yaml defines it."""
+    plant: str = DEFAULT_PLANT
+    """The vehicle (``run_stack.py --plant``); part of the key except for the default plant."""
+    mode: str = 'lockstep'
+    """``lockstep`` or ``realtime`` (``run_stack.py --mode``); part of the key if realtime."""
 
     @property
     def key(self) -> str:
@@ -76,23 +91,34 @@ class EpisodeSpec:
         """:attr:`key` with ``{seed}`` for the seed: the same for every seed of a group."""
         c = self.condition
         extra = '' if c.amplitude is None else f'-A{c.amplitude:g}-T{c.period_s:g}'
-        variant = f'{self.variant}-' if self.variant else ''
-        return f'{variant}{self.protocol}-{c.task}-{c.disturbance}{extra}-{self.method}-s{{seed}}'
+        parts = (self.variant, '' if self.plant == DEFAULT_PLANT else self.plant, self.protocol,
+                 c.task, f'{c.disturbance}{extra}', self.method,
+                 '' if self.mode == 'lockstep' else self.mode)
+        return '-'.join(p for p in parts if p) + '-s{seed}'
 
     @property
     def group(self) -> tuple:
         """Everything but the seed: episodes with the same group can share one set of node
         processes (``run_stack.py --seeds``).
         """
-        return (self.variant, self.protocol, self.method, self.condition)
+        return (self.variant, self.protocol, self.method, self.condition, self.plant, self.mode)
 
     def run_stack_args(self) -> list[str]:
-        """Arguments of scripts/run_stack.py for this episode."""
+        """Arguments of scripts/run_stack.py for this episode (the plant is the run's setting,
+        :attr:`t2s_tools.experiments.runner.RunSettings.plant`; a realtime episode gets
+        :data:`REALTIME_NODE_PARAMS`).
+        """
         c = self.condition
-        args = ['--method', self.method, '--task', c.task, '--disturbance', c.disturbance,
-                '--protocol', self.protocol, '--seed', str(self.seed)]
+        args = ['--method', self.method, '--task', c.task, '--disturbance', c.disturbance]
+        if self.protocol:
+            args += ['--protocol', self.protocol]
+        args += ['--seed', str(self.seed)]
         if c.amplitude is not None:
             args += ['--A', repr(c.amplitude), '--period', repr(c.period_s)]
+        if self.mode != 'lockstep':
+            args += ['--mode', self.mode]
+            for item in REALTIME_NODE_PARAMS:
+                args += ['--node-param', item]
         return args
 
 
@@ -108,33 +134,128 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
-def conditions(table: str, protocol: str) -> list[Condition]:
-    """Columns of ``table`` under ``protocol`` (payload exists only under scaled)."""
-    if table == '1':
-        return [Condition('stabilization', 'linear'), Condition('stabilization', 'periodic')]
-    if table == '2':
-        return [Condition(task, d) for d in ('linear', 'periodic') for task in ('circle', 'figure8')]
-    if table == '3':
-        scale = PROTOCOL_SCALE[protocol]
-        out = [Condition('stabilization', 'periodic', round(a * scale, 10), t)
-               for a, t in TABLE3_PERIODIC]
-        return out + [Condition('stabilization', 'polynomial'), Condition('stabilization', 'linear_step')]
-    if table == 'payload':
+#: The wind scenarios of the 3D protocol and the 3D plant's tasks, as the wind tables run them.
+WIND_SCENARIOS = ('mwi', 'tii', 'combined')
+QUAD3D_TASKS = ('hover', 'circle', 'figure8')
+#: Node parameters of a realtime episode (``run_stack.py --node-param``): the simulator and the
+#: controller on CPU 0 under SCHED_FIFO with locked memory, the learner on CPU 1 (a node without the
+#: permission logs a warning and runs unprivileged, :mod:`t2s_common.ros.scheduling`).
+REALTIME_NODE_PARAMS = ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'learner.cpu_mask=2',
+                        'sim.realtime_priority=50', 'controller.realtime_priority=49',
+                        'sim.lock_memory=true', 'controller.lock_memory=true')
+
+
+@dataclass(frozen=True)
+class TableDef:
+    """One table as data: what it runs and what its cells report."""
+
+    name: str
+    plant: str
+    methods: tuple[str, ...]
+    conditions: Callable[[str], list[Condition]]
+    """protocol -> the table's columns."""
+    protocols: tuple[str, ...] | None = None
+    """The protocols the table runs under; ``None``: those asked for (the planar tables).
+    ``('',)``: the plant's one protocol (no ``--protocol`` option)."""
+    mode: str = 'lockstep'
+    seeds: str = '42-51'
+    """Default seeds."""
+    ddof: int = 0
+    """Delta degrees of freedom of the std over seeds (the planar tables: 0, as published)."""
+    stem: str = ''
+    """File name stem of its results (``<out>/<stem>.json`` and ``.md``)."""
+    title: str = ''
+    columns: tuple[str, ...] = ('position',)
+    """What the Markdown shows: ``position`` (ē), ``attitude`` (time-mean SO(3) error),
+    ``misses`` (deadline misses)."""
+
+    def protocols_for(self, asked: Iterable[str]) -> tuple[str, ...]:
+        """The protocols this table runs under when ``asked`` are asked for."""
+        return tuple(asked) if self.protocols is None else self.protocols
+
+    def spec(self, protocol: str, method: str, condition: Condition, seed: int) -> EpisodeSpec:
+        """The episode of this table in one cell for one seed."""
+        return EpisodeSpec(self.name, protocol, method, condition, seed, plant=self.plant,
+                           mode=self.mode)
+
+
+def _planar_conditions(table: str) -> Callable[[str], list[Condition]]:
+    def of(protocol: str) -> list[Condition]:
+        if table == '1':
+            return [Condition('stabilization', 'linear'), Condition('stabilization', 'periodic')]
+        if table == '2':
+            return [Condition(task, d) for d in ('linear', 'periodic') for task in ('circle', 'figure8')]
+        if table == '3':
+            scale = PROTOCOL_SCALE[protocol]
+            out = [Condition('stabilization', 'periodic', round(a * scale, 10), t)
+                   for a, t in TABLE3_PERIODIC]
+            return out + [Condition('stabilization', 'polynomial'), Condition('stabilization', 'linear_step')]
         return [] if protocol != 'scaled' else [Condition('stabilization', 'payload'),
                                                 Condition('circle', 'payload')]
-    raise ValueError(f'unknown table {table!r}; expected one of {TABLES}')
+    return of
+
+
+_ALL_METHODS = LEARNED_AND_NOMINAL + ('oracle',)
+TABLE_DEFS: dict[str, TableDef] = {
+    **{t: TableDef(t, DEFAULT_PLANT, TABLE_METHODS[t], _planar_conditions(t), stem=f'table{t}',
+                   title=f'Table {t}') for t in TABLES},
+    'wind': TableDef('wind', 'quad3d', _ALL_METHODS,
+                     lambda _p: [Condition(t, d) for t in QUAD3D_TASKS for d in WIND_SCENARIOS],
+                     protocols=('',), ddof=1, stem='quad3d_wind', title='3D quadrotor: wind',
+                     columns=('position', 'attitude', 'misses')),
+    'wind_none': TableDef('wind_none', 'quad3d', _ALL_METHODS,
+                          lambda _p: [Condition(t, 'none') for t in QUAD3D_TASKS],
+                          protocols=('',), ddof=1, stem='quad3d_wind_none',
+                          title='3D quadrotor: no wind', columns=('position', 'attitude', 'misses')),
+    'wind_realtime': TableDef('wind_realtime', 'quad3d', _ALL_METHODS,
+                              lambda _p: [Condition('circle', 'combined')], protocols=('',),
+                              mode='realtime', seeds='42-44', ddof=1, stem='quad3d_wind_realtime',
+                              title='3D quadrotor: realtime (20 ms deadline)',
+                              columns=('position', 'attitude', 'misses')),
+}
+TABLE_METHODS.update({name: d.methods for name, d in TABLE_DEFS.items()})
+#: Every plant's tables (``run_experiment.py --table all`` runs those of ``--plant``).
+PLANT_TABLES: dict[str, tuple[str, ...]] = {}
+for _name, _def in TABLE_DEFS.items():
+    PLANT_TABLES.setdefault(_def.plant, ())
+    PLANT_TABLES[_def.plant] += (_name,)
+
+
+def table_def(table: str) -> TableDef:
+    """The definition of ``table`` (ValueError naming the tables for an unknown one)."""
+    try:
+        return TABLE_DEFS[table]
+    except KeyError:
+        raise ValueError(f'unknown table {table!r}; expected one of {tuple(TABLE_DEFS)}') from None
+
+
+def plant_protocol(plant: str, asked: str) -> str:
+    """The protocol an episode of ``plant`` runs under when ``asked`` is asked for (the planar
+    plant's are scaled and paper; a plant with one protocol gives '', as its tables do).
+    """
+    tdef = TABLE_DEFS[PLANT_TABLES[plant][0]]
+    return tdef.protocols_for((asked,))[0]
+
+
+def conditions(table: str, protocol: str) -> list[Condition]:
+    """Columns of ``table`` under ``protocol`` (payload exists only under scaled)."""
+    return table_def(table).conditions(protocol)
 
 
 def episodes(tables: Iterable[str], protocols: Iterable[str], seeds: Iterable[int]) -> list[EpisodeSpec]:
-    """Every episode the tables need (a condition shared by two tables runs once per table)."""
+    """Every episode the tables need (a condition shared by two tables runs once per table); a
+    table with its own protocols (:attr:`TableDef.protocols`) ignores ``protocols``.
+    """
     out = []
     seeds = list(seeds)
+    protocols = list(protocols)
     for table in tables:
-        for protocol in protocols:
-            for cond in conditions(table, protocol):
-                for method in TABLE_METHODS[table]:
+        tdef = table_def(table)
+        for protocol in tdef.protocols_for(protocols):
+            for cond in tdef.conditions(protocol):
+                for method in tdef.methods:
                     for seed in seeds:
-                        out.append(EpisodeSpec(table, protocol, method, cond, seed))
+                        out.append(tdef.spec(protocol, method, cond, seed))
     return out
 
 
@@ -178,46 +299,84 @@ class Cell:
     paper_mean: float | None
     paper_std: float | None
     captured_share: float | None
+    attitude_errors: list[float] = field(default_factory=list)
+    """Per seed (of :attr:`seeds`): time-mean SO(3) attitude error, rad (empty: not recorded)."""
+    attitude_mean: float | None = None
+    attitude_std: float | None = None
+    deadline_misses: list[int] = field(default_factory=list)
+    """Per seed (of :attr:`seeds`): steps taken without their command (empty: not recorded)."""
+    misses_total: int | None = None
+    ddof: int = 0
+    """Delta degrees of freedom of :attr:`std` and :attr:`attitude_std`."""
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _std(values: list[float], ddof: int) -> float:
+    """Std of ``values`` with ``ddof`` (NaN where there are too few values for it)."""
+    return float(np.std(values, ddof=ddof)) if len(values) > ddof else math.nan
 
 
 def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[int]) -> list[Cell]:
     """Cells of ``table`` under ``protocol`` from per-episode results {EpisodeSpec.key: result}.
 
     A cell with a missing or failed seed keeps ``mean = nan`` and lists the missing seeds: a failed
-    episode is never silently dropped from a mean.
+    episode is never silently dropped from a mean. The attitude error and deadline misses are
+    aggregated where every seed's result has them (``mean_attitude_error_rad``,
+    ``deadline_misses``).
     """
+    tdef = table_def(table)
     cells = []
-    for col, cond in enumerate(conditions(table, protocol)):
+    for col, cond in enumerate(tdef.conditions(protocol)):
         means = {}
-        for method in TABLE_METHODS[table]:
-            errs, have, missing = [], [], []
+        for method in tdef.methods:
+            errs, atts, misses, have, missing = [], [], [], [], []
             for seed in seeds:
-                res = results.get(EpisodeSpec(table, protocol, method, cond, seed).key)
+                res = results.get(tdef.spec(protocol, method, cond, seed).key)
                 if res is None or not math.isfinite(res.get('mean_error', math.nan)):
                     missing.append(seed)
-                else:
-                    errs.append(float(res['mean_error']))
-                    have.append(seed)
-            mean = float(np.mean(errs)) if errs and not missing else math.nan
-            std = float(np.std(errs)) if errs and not missing else math.nan
+                    continue
+                errs.append(float(res['mean_error']))
+                have.append(seed)
+                att = res.get('mean_attitude_error_rad')
+                atts.append(math.nan if att is None else float(att))
+                miss = res.get('deadline_misses')
+                misses.append(-1 if miss is None else int(miss))
+            complete = bool(errs) and not missing
+            mean = float(np.mean(errs)) if complete else math.nan
+            std = _std(errs, tdef.ddof) if complete else math.nan
+            att_ok = complete and all(math.isfinite(a) for a in atts)
+            miss_ok = complete and all(m >= 0 for m in misses)
             means[method] = mean
             paper = paper_value(table, col, method)
             cells.append(Cell(protocol, cond.label, method, errs, have, missing, mean, std,
-                              paper[0] if paper else None, paper[1] if paper else None, None))
+                              paper[0] if paper else None, paper[1] if paper else None, None,
+                              attitude_errors=atts if att_ok else [],
+                              attitude_mean=float(np.mean(atts)) if att_ok else None,
+                              attitude_std=_std(atts, tdef.ddof) if att_ok else None,
+                              deadline_misses=misses if miss_ok else [],
+                              misses_total=int(sum(misses)) if miss_ok else None, ddof=tdef.ddof))
         nom, orc = means.get('nominal', math.nan), means.get('oracle', math.nan)
         gain = nom - orc
-        for cell in cells[-len(TABLE_METHODS[table]):]:
+        for cell in cells[-len(tdef.methods):]:
             # A share of a gain within seed noise says nothing: only where the oracle gains > 2 %.
             if math.isfinite(cell.mean) and math.isfinite(gain) and gain > MIN_GAIN_FRACTION * nom:
                 cell.captured_share = (nom - cell.mean) / gain
     return cells
 
 
+def _pm(mean: float | None, std: float | None, digits: int = 4) -> str:
+    if std is None or not math.isfinite(std):
+        return f'{mean:.{digits}f} ± n/a'
+    return f'{mean:.{digits}f} ± {std:.{digits}f}'
+
+
 def markdown_table(table: str, cells: list[Cell]) -> str:
-    """Markdown: one row per method, one column per (protocol, condition); ours ± std | paper."""
+    """Markdown: one row per method, one column per (protocol, condition); ours ± std | paper.
+    Tables whose :attr:`TableDef.columns` ask for them get an attitude and a deadline-miss table too.
+    """
+    tdef = TABLE_DEFS.get(table)
     cols = []
     for c in cells:
         if (c.protocol, c.condition) not in cols:
@@ -227,30 +386,58 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
         if c.method not in methods:
             methods.append(c.method)
     by = {(c.protocol, c.condition, c.method): c for c in cells}
-    head = '| method | ' + ' | '.join(f'{p}: {cond}' for p, cond in cols) + ' |'
-    lines = [head, '|' + '---|' * (len(cols) + 1)]
-    for m in methods:
-        row = [m]
-        for p, cond in cols:
-            c = by.get((p, cond, m))
-            if c is None:
-                row.append('')
-                continue
-            ours = (f'{c.mean:.4f} ± {c.std:.4f}' if math.isfinite(c.mean)
-                    else f'incomplete (missing seeds {c.missing_seeds})')
-            if c.captured_share is not None and m not in ('nominal', 'oracle'):
-                ours += f' ({100 * c.captured_share:.0f} %)'
-            if c.paper_mean is not None:
-                paper = f'{c.paper_mean:.4f}' + (f' ± {c.paper_std:.4f}' if c.paper_std else '')
-                ours += f' / paper {paper}'
-            row.append(ours)
-        lines.append('| ' + ' | '.join(row) + ' |')
-    note = ('\nCells: our ē mean ± std over seeds (share of the attainable gain, nominal→oracle, '
-            'captured; only where the oracle gains > 2 % over nominal) / the paper\'s value. '
-            'The paper reports its values at the paper protocol\'s magnitudes; they are shown '
-            'beside both protocols for reference.\n')
-    return f'### Table {table}\n\n' + '\n'.join(lines) + '\n' + note
+    head = '| method | ' + ' | '.join(f'{p}: {cond}' if p else cond for p, cond in cols) + ' |'
 
+    def section(fmt: Callable[[Cell], str]) -> list[str]:
+        lines = [head, '|' + '---|' * (len(cols) + 1)]
+        for m in methods:
+            row = [m]
+            for p, cond in cols:
+                c = by.get((p, cond, m))
+                row.append('' if c is None else fmt(c))
+            lines.append('| ' + ' | '.join(row) + ' |')
+        return lines
+
+    def position(c: Cell) -> str:
+        ours = (_pm(c.mean, c.std) if math.isfinite(c.mean)
+                else f'incomplete (missing seeds {c.missing_seeds})')
+        if c.captured_share is not None and c.method not in ('nominal', 'oracle'):
+            ours += f' ({100 * c.captured_share:.0f} %)'
+        if c.paper_mean is not None:
+            paper = f'{c.paper_mean:.4f}' + (f' ± {c.paper_std:.4f}' if c.paper_std else '')
+            ours += f' / paper {paper}'
+        return ours
+
+    def attitude(c: Cell) -> str:
+        return _pm(c.attitude_mean, c.attitude_std) if c.attitude_mean is not None else 'incomplete'
+
+    def misses(c: Cell) -> str:
+        if c.misses_total is None:
+            return 'incomplete'
+        return f'{c.misses_total} (max {max(c.deadline_misses)} / episode)'
+
+    columns = tdef.columns if tdef else ('position',)
+    title = tdef.title if tdef else f'Table {table}'
+    if columns == ('position',):   # the paper's tables, as published
+        note = ('\nCells: our ē mean ± std over seeds (share of the attainable gain, nominal→oracle, '
+                'captured; only where the oracle gains > 2 % over nominal) / the paper\'s value. '
+                'The paper reports its values at the paper protocol\'s magnitudes; they are shown '
+                'beside both protocols for reference.\n')
+        return f'### {title}\n\n' + '\n'.join(section(position)) + '\n' + note
+    seeds = sorted({s for c in cells for s in c.seeds + c.missing_seeds})
+    ddof = cells[0].ddof if cells else tdef.ddof
+    mode = tdef.mode if tdef else 'lockstep'
+    parts = [f'### {title}\n', f'Seeds {seeds}, {mode}; mean ± std over seeds (ddof {ddof}).\n',
+             '**Position error ē (m)**, time mean over the episode from the ground truth (share of '
+             'the nominal→oracle gain captured, where the oracle gains > 2 % over nominal):\n',
+             '\n'.join(section(position)) + '\n']
+    if 'attitude' in columns:
+        parts += ['**Attitude error (rad)**, time-mean SO(3) geodesic angle to the reference '
+                  'attitude:\n', '\n'.join(section(attitude)) + '\n']
+    if 'misses' in columns:
+        parts += ['**Deadline misses**, steps taken without the command that answered their '
+                  'state, summed over seeds:\n', '\n'.join(section(misses)) + '\n']
+    return '\n'.join(parts)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -286,7 +473,8 @@ def _means(cells: Iterable[Cell]) -> dict[tuple[str, str], dict[str, float]]:
 
 
 def check_claims(table: str, cells: list[Cell]) -> list[Claim]:
-    """The issue-5 claims for one table's cells (both protocols, whatever is present).
+    """The claims for one table's cells (both protocols, whatever is present); the 3D tables'
+    claims are :func:`wind_claims`.
 
     Scaled, Table 1: t2s lowest of the five learned-or-nominal methods; t2s_no_time and
     t2s_one_scale better than nominal; t2s captures >= MIN_T2S_SHARE of the nominal->oracle gain.
@@ -294,6 +482,8 @@ def check_claims(table: str, cells: list[Cell]) -> list[Claim]:
     Paper protocol, every table: no learned method more than MAX_HARM_FRACTION worse than nominal;
     the oracle's gain over nominal is reported.
     """
+    if table_def(table).plant != DEFAULT_PLANT:
+        return wind_claims(table, cells)
     out = []
     for (protocol, cond), m in _means(cells).items():
         def claim(name: str, holds: bool | None, detail: str) -> None:
@@ -333,6 +523,74 @@ def check_claims(table: str, cells: list[Cell]) -> list[Claim]:
             claim(f'no learned method > {MAX_HARM_FRACTION:.0%} worse than nominal',
                   harm <= MAX_HARM_FRACTION if have('nominal', *learned) and learned else None,
                   f'worst {worst} {100 * harm:+.1f} % vs nominal {nom:.5f}; {gain_txt}')
+    return out
+
+
+#: The 3D tables' claims: the methods that learn, and the share of the oracle's gain t2s must
+#: capture in the scenarios of :data:`SHARE_SCENARIOS`.
+LEARNED = ('neural', 't2s_no_time', 't2s_one_scale', 't2s')
+SHARE_SCENARIOS = ('mwi', 'combined')
+
+
+def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
+    """The 3D quadrotor's claims, cell by cell.
+
+    wind: on the circle task t2s has the lowest ē of the learned methods (every scenario); t2s
+    beats nominal in every cell; under ``mwi`` and ``combined`` t2s captures at least
+    MIN_T2S_SHARE of the nominal->oracle gain (undecidable where the oracle does not beat nominal).
+    wind_none: no learned method more than MAX_HARM_FRACTION worse than nominal (every task).
+    wind_realtime: 0 deadline misses, per method.
+    An incomplete cell makes its claims undecidable (``holds`` None), never a pass.
+    """
+    out = []
+    by_cond: dict[str, dict[str, Cell]] = {}
+    for c in cells:
+        by_cond.setdefault(c.condition, {})[c.method] = c
+    for cond, m in by_cond.items():
+        task, _, scenario = cond.partition('/')
+        protocol = next(iter(m.values())).protocol
+
+        def claim(name: str, holds: bool | None, detail: str) -> None:
+            out.append(Claim(name, table, protocol, cond, holds, detail))
+
+        def mean(name: str) -> float:
+            return m[name].mean if name in m else math.nan
+
+        def have(*names: str) -> bool:
+            return all(math.isfinite(mean(n)) for n in names)
+
+        nom, orc, t2s = mean('nominal'), mean('oracle'), mean('t2s')
+        gain_txt = (f'oracle {100 * (nom - orc) / nom:+.1f} % vs nominal' if have('nominal', 'oracle')
+                    else 'oracle incomplete')
+        if table == 'wind':
+            if task == 'circle':
+                rivals = {k: mean(k) for k in LEARNED if k != 't2s' and k in m}
+                best = min(rivals, key=rivals.get) if rivals else None
+                claim('t2s lowest of the learned methods',
+                      t2s < min(rivals.values()) if rivals and have('t2s', *rivals) else None,
+                      f't2s {t2s:.5f}, best other {best} {rivals.get(best, math.nan):.5f}')
+            claim('t2s beats nominal', t2s < nom if have('t2s', 'nominal') else None,
+                  f't2s {t2s:.5f}, nominal {nom:.5f} ({100 * (t2s - nom) / nom:+.1f} %)')
+            if scenario in SHARE_SCENARIOS:
+                ok = have('t2s', 'nominal', 'oracle') and orc < nom
+                share = (nom - t2s) / (nom - orc) if ok else math.nan
+                claim(f't2s captures >= {MIN_T2S_SHARE:.0%} of the oracle gain',
+                      share >= MIN_T2S_SHARE if ok else None,
+                      f'share {share:.2f} ({gain_txt})' if ok else
+                      f'not decidable: {gain_txt}; t2s {t2s:.5f}')
+        elif table == 'wind_none':
+            learned = {k: mean(k) for k in LEARNED if k in m}
+            worst = max(learned, key=learned.get) if learned else None
+            harm = (learned[worst] - nom) / nom if worst else math.nan
+            claim(f'no learned method > {MAX_HARM_FRACTION:.0%} worse than nominal',
+                  harm <= MAX_HARM_FRACTION if learned and have('nominal', *learned) else None,
+                  f'worst {worst} {100 * harm:+.1f} % vs nominal {nom:.5f}; {gain_txt}')
+        elif table == 'wind_realtime':
+            for name, c in m.items():
+                total = c.misses_total
+                claim(f'{name}: 0 deadline misses', None if total is None else total == 0,
+                      f'{total} misses over seeds {c.seeds}' if total is not None
+                      else f'incomplete (missing seeds {c.missing_seeds})')
     return out
 
 

@@ -102,3 +102,109 @@ def disturbance_profiles(path: Path, duration_s: float = 20.0) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+# ----------------------------------------------------------------------------------------------
+# Figures of any table from its definition (the 3D tables: error over time, horizontal paths)
+# ----------------------------------------------------------------------------------------------
+#: Methods drawn in the path figure (the error figure draws every method of the table).
+PATH_METHODS = ('nominal', 'neural', 't2s', 'oracle')
+
+
+def _grid(conds) -> tuple[list[str], list[str]]:
+    """Rows (tasks) and columns (disturbances) of a table's conditions, in first-seen order."""
+    tasks = list(dict.fromkeys(c.task for c in conds))
+    dists = list(dict.fromkeys(c.disturbance for c in conds))
+    return tasks, dists
+
+
+def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
+    """Figures of ``table`` (a :class:`~t2s_tools.experiments.tables.TableDef` that reports more
+    than the position error, i.e. the 3D tables; none for the paper's tables, see
+    :func:`make_figures`) from the logs under ``out``, seed ``seeds[0]``:
+
+    * ``<stem>_error.png``: the position error over time of every method, one panel per (task,
+      disturbance);
+    * ``<stem>_paths.png``: the horizontal paths (the first two position components) of
+      :data:`PATH_METHODS` against the reference, one panel per (task, disturbance).
+
+    A panel without logs says so; returns the paths written (none if no log exists).
+    """
+    from t2s_tools.experiments.tables import table_def
+
+    tdef = table_def(table)
+    if tdef.columns == ('position',):
+        return []
+    seed = seeds[0]
+    protocol = tdef.protocols_for(('scaled',))[0]
+    conds = tdef.conditions(protocol)
+    tasks, dists = _grid(conds)
+    episodes = {}
+    for cond in conds:
+        for method in tdef.methods:
+            log = _log(out, tdef.spec(protocol, method, cond, seed).key)
+            if log is not None:
+                episodes[(cond.task, cond.disturbance, method)] = episode_from_log(log)
+    if not episodes:
+        return []
+    fig_dir = out / 'figures'
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    shape = (len(tasks), len(dists))
+    size = (4.8 * len(dists), 3.6 * len(tasks))
+    written = []
+
+    fig, axes = plt.subplots(*shape, figsize=size, squeeze=False, sharex=True)
+    for (r, task), (c, dist) in ((rt, cd) for rt in enumerate(tasks) for cd in enumerate(dists)):
+        ax = axes[r, c]
+        for method in tdef.methods:
+            ep = episodes.get((task, dist, method))
+            if ep is None:
+                continue
+            m = ep.paired
+            ax.plot(ep.stamps_s[m], ep.errors[m], lw=0.9, ls='--' if method == 'oracle' else '-',
+                    label=f'{method} ({ep.mean_error:.4f})')
+        ax.set_title(f'{task}, {dist}, seed {seed}')
+        ax.set_xlabel('t (s)')
+        ax.set_ylabel('position error (m)')
+        ax.grid(True, alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, 'no log', ha='center', va='center', transform=ax.transAxes)
+    fig.suptitle(f'{tdef.title}: position error over time')
+    fig.tight_layout()
+    written.append(fig_dir / f'{tdef.stem}_error.png')
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(*shape, figsize=size, squeeze=False)
+    for (r, task), (c, dist) in ((rt, cd) for rt in enumerate(tasks) for cd in enumerate(dists)):
+        ax = axes[r, c]
+        ref_done = False
+        for method in PATH_METHODS:
+            ep = episodes.get((task, dist, method))
+            if ep is None:
+                continue
+            m = ep.paired
+            pos = list(ep.plant.position_idx)
+            if not ref_done:
+                ax.plot(ep.references[m, 0], ep.references[m, 1], 'k--', lw=1.0, marker='+',
+                        ms=12, markevery=[0], label='reference')
+                ref_done = True
+            ax.plot(ep.states[m, pos[0]], ep.states[m, pos[1]], lw=0.9,
+                    ls='--' if method == 'oracle' else '-', label=f'{method} ({ep.mean_error:.4f})')
+        ax.set_title(f'{task}, {dist}, seed {seed}')
+        ax.set_xlabel('x (m)')
+        ax.set_ylabel('y (m)')
+        ax.set_aspect('equal', adjustable='datalim')
+        ax.grid(True, alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, 'no log', ha='center', va='center', transform=ax.transAxes)
+    fig.suptitle(f'{tdef.title}: horizontal paths')
+    fig.tight_layout()
+    written.append(fig_dir / f'{tdef.stem}_paths.png')
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+    return written
