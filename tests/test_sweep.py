@@ -105,3 +105,50 @@ def test_short_reference_sweep_writes_one_ranked_table(tmp_path, capsys):
     assert [r['method'] for r in table['rows']].count('t2s') == 2 and len(table['rows']) == 4
     assert (out / 'sweep.md').read_text().startswith('### Sweep')
     assert sweep.main(['--conditions', 'periodic']) == 2        # not task/disturbance
+
+
+# -- the 3D quadrotor ---------------------------------------------------------------------------
+def test_a_quad3d_variant_file_keeps_the_plant_layer_under_the_overrides(tmp_path, monkeypatch):
+    from t2s_common.core.methods import METHODS_FILE_ENV
+
+    base = load_method('t2s', plant='quad3d')
+    assert base.schedules[1].batch_mode == 'fifo_reservoir'          # the plant's own schedule
+    kept = sweep.method_overrides('t2s', {'schedules.slow.batch_size': 128}, plant='quad3d')
+    text = sweep.variant_methods_yaml('t2s', kept, plant='quad3d')
+    doc = yaml.safe_load(text)
+    assert 't2s' not in doc['plant_overrides']['quad3d']             # baked into the entry
+    assert 't2s_no_time' in doc['plant_overrides']['quad3d']         # the others' stay
+    path = tmp_path / 'methods.yaml'
+    path.write_text(text)
+    monkeypatch.setenv(METHODS_FILE_ENV, str(path))
+    got = load_method('t2s', plant='quad3d')
+    assert got.schedules[1].batch_size == 128
+    assert got == load_method('t2s', {'schedules.slow.batch_size': 128}, plant='quad3d')
+    monkeypatch.delenv(METHODS_FILE_ENV)
+    assert load_method('t2s_no_time', plant='quad3d').schedules == base.schedules
+
+
+def test_quad3d_sweep_episodes_carry_the_plant_and_no_protocol():
+    items = sweep.entries(['t2s'], sweep.parse_grid(['schedules.fast.iterations=5,10']), 'quad3d')
+    conds = [Condition('circle', 'combined')]
+    specs = sweep.sweep_specs(items, conds, [42], '', 'quad3d')
+    keys = sorted(s.key for s in specs)
+    assert len(keys) == 4 and 'quad3d-circle-combined-nominal-s42' in keys
+    assert all(s.plant == 'quad3d' and '--protocol' not in s.run_stack_args() for s in specs)
+
+
+def test_short_quad3d_reference_sweep(tmp_path, capsys):
+    out = tmp_path / 'sweep'
+    assert sweep.main(['--plant', 'quad3d', '--methods', 't2s',
+                       '--set', 'schedules.fast.iterations=1,5', '--conditions', 'circle/combined',
+                       '--seeds', '42', '--duration', '0.4', '--json', '--out', str(out)]) == 0
+    rows = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith('{')]
+    assert {r['plant'] for r in rows} == {'quad3d'} and len(rows) == 4
+    t2s = [r for r in rows if r['method'] == 't2s']
+    fast = {r['updates']['fast'] for r in t2s}
+    assert len(fast) == 1 and 8 <= fast.pop() <= 10                   # t_f = 2 over 20 steps
+    assert t2s[0]['mean_error'] != t2s[1]['mean_error']               # the iterations matter
+    assert all(math.isfinite(r['mean_attitude_error_rad']) for r in rows)
+    table = json.loads((out / 'sweep.json').read_text())
+    assert table['plant'] == 'quad3d' and table['protocol'] == ''
+    assert 'Plant quad3d' in (out / 'sweep.md').read_text()

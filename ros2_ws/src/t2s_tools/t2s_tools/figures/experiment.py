@@ -208,3 +208,45 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
     return written
+
+
+def plot_runs(episodes: dict, out: Path, title: str = '') -> Path:
+    """Several runs of one condition, any plant: position error over time (log scale), the path in
+    the plane of the first two position components against the reference, and (where the plant
+    has one) the attitude error over time. Returns ``out`` (PNG).
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig, (ax_e, ax_p, ax_a) = plt.subplots(1, 3, figsize=(17, 4.8))
+    ref_drawn = False
+    for label, ep in episodes.items():
+        m = ep.paired
+        pos = list(ep.plant.position_idx)
+        names = [ep.plant.state_idx(i).name.lower() for i in pos[:2]]
+        ax_e.plot(ep.stamps_s[m], ep.errors[m], lw=1.1, label=f'{label} (ē = {ep.mean_error:.4f} m)')
+        if not ref_drawn:
+            ax_p.plot(ep.references[m, 0], ep.references[m, 1], 'k--', lw=1.0, marker='+', ms=14,
+                      markevery=[0], label='reference')
+            ax_p.set(xlabel=f'{names[0]} (m)', ylabel=f'{names[1]} (m)')
+            ref_drawn = True
+        ax_p.plot(ep.states[m, pos[0]], ep.states[m, pos[1]], lw=1.1, label=label)
+        att = ep.attitude_errors
+        if np.any(np.isfinite(att)):
+            ax_a.plot(ep.stamps_s, np.degrees(att), lw=1.0,
+                      label=f'{label} (mean {ep.mean_attitude_error:.4f} rad)')
+    ax_e.set(xlabel='t (s)', ylabel='position error e(t) (m)', yscale='log')
+    ax_e.grid(True, which='both', alpha=0.3)
+    ax_e.legend()
+    ax_p.set_aspect('equal', adjustable='datalim')
+    ax_p.grid(True, alpha=0.3)
+    ax_p.legend()
+    ax_a.set(xlabel='t (s)', ylabel='attitude error (deg)', title='attitude error (SO(3))')
+    ax_a.grid(True, alpha=0.3)
+    if ax_a.lines:
+        ax_a.legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
