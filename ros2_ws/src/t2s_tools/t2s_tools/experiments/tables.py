@@ -560,8 +560,8 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
             return all(math.isfinite(mean(n)) for n in names)
 
         nom, orc, t2s = mean('nominal'), mean('oracle'), mean('t2s')
-        gain_txt = (f'oracle {100 * (nom - orc) / nom:+.1f} % vs nominal' if have('nominal', 'oracle')
-                    else 'oracle incomplete')
+        gain_txt = (f'oracle gains {100 * (nom - orc) / nom:.1f} % over nominal'
+                    if have('nominal', 'oracle') else 'oracle incomplete')
         if table == 'wind':
             if task == 'circle':
                 rivals = {k: mean(k) for k in LEARNED if k != 't2s' and k in m}
