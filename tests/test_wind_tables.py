@@ -157,6 +157,7 @@ def test_the_wind_claims_fail_where_the_numbers_say_so():
     bad[('hover/mwi', 't2s')] = 0.041                       # worse than nominal
     bad[('figure8/combined', 't2s')] = 0.035                # 25 % of the gain
     bad[('hover/combined', 'oracle')] = 0.045               # oracle no better than nominal
+    bad[('figure8/mwi', 'oracle')] = 0.0395                 # gains 1.2 %: within noise
     by = {(c.condition, c.claim): c for c in _claims('wind', bad)}
     assert by[('circle/tii', 't2s lowest of the learned methods')].holds is False
     assert by[('circle/mwi', 't2s lowest of the learned methods')].holds is True
@@ -165,6 +166,8 @@ def test_the_wind_claims_fail_where_the_numbers_say_so():
     assert 'share 0.25' in by[('figure8/combined', 't2s captures >= 50% of the oracle gain')].detail
     undecided = by[('hover/combined', 't2s captures >= 50% of the oracle gain')]
     assert undecided.holds is None and 'not decidable' in undecided.detail
+    noise = by[('figure8/mwi', 't2s captures >= 50% of the oracle gain')]
+    assert noise.holds is None and 'gains 1.2 %' in noise.detail
     text = claims_markdown(list(by.values()))
     assert '**fails**' in text and 'incomplete' in text
 

@@ -537,7 +537,8 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
 
     wind: on the circle task t2s has the lowest ē of the learned methods (every scenario); t2s
     beats nominal in every cell; under ``mwi`` and ``combined`` t2s captures at least
-    MIN_T2S_SHARE of the nominal->oracle gain (undecidable where the oracle does not beat nominal).
+    MIN_T2S_SHARE of the nominal->oracle gain (undecidable where the oracle gains no more than
+    MIN_GAIN_FRACTION over nominal).
     wind_none: no learned method more than MAX_HARM_FRACTION worse than nominal (every task).
     wind_realtime: 0 deadline misses, per method.
     An incomplete cell makes its claims undecidable (``holds`` None), never a pass.
@@ -572,7 +573,8 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
             claim('t2s beats nominal', t2s < nom if have('t2s', 'nominal') else None,
                   f't2s {t2s:.5f}, nominal {nom:.5f} ({100 * (t2s - nom) / nom:+.1f} %)')
             if scenario in SHARE_SCENARIOS:
-                ok = have('t2s', 'nominal', 'oracle') and orc < nom
+                # (a share of a gain within seed noise says nothing, as in the tables)
+                ok = have('t2s', 'nominal', 'oracle') and nom - orc > MIN_GAIN_FRACTION * nom
                 share = (nom - t2s) / (nom - orc) if ok else math.nan
                 claim(f't2s captures >= {MIN_T2S_SHARE:.0%} of the oracle gain',
                       share >= MIN_T2S_SHARE if ok else None,
