@@ -166,16 +166,9 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
         ax.set_title(f'{task}, {dist}, seed {seed}')
         ax.set_xlabel('t (s)')
         ax.set_ylabel('position error (m)')
-        ax.grid(True, alpha=0.3)
-        if ax.lines:
-            ax.legend(fontsize=7)
-        else:
-            ax.text(0.5, 0.5, 'no log', ha='center', va='center', transform=ax.transAxes)
+        _finish_panel(ax)
     fig.suptitle(f'{tdef.title}: position error over time')
-    fig.tight_layout()
-    written.append(fig_dir / f'{tdef.stem}_error.png')
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+    written.append(_save(fig, fig_dir / f'{tdef.stem}_error.png'))
 
     fig, axes = plt.subplots(*shape, figsize=size, squeeze=False)
     for (r, task), (c, dist) in ((rt, cd) for rt in enumerate(tasks) for cd in enumerate(dists)):
@@ -197,18 +190,28 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
         ax.set_xlabel('x (m)')
         ax.set_ylabel('y (m)')
         ax.set_aspect('equal', adjustable='datalim')
-        ax.grid(True, alpha=0.3)
-        if ax.lines:
-            ax.legend(fontsize=7)
-        else:
-            ax.text(0.5, 0.5, 'no log', ha='center', va='center', transform=ax.transAxes)
+        _finish_panel(ax)
     fig.suptitle(f'{tdef.title}: horizontal paths')
-    fig.tight_layout()
-    written.append(fig_dir / f'{tdef.stem}_paths.png')
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+    written.append(_save(fig, fig_dir / f'{tdef.stem}_paths.png'))
     return written
 
+
+
+def _finish_panel(ax) -> None:
+    """Grid, and a legend, or 'no log' on a panel without a run."""
+    ax.grid(True, alpha=0.3)
+    if ax.lines:
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, 'no log', ha='center', va='center', transform=ax.transAxes)
+
+
+def _save(fig, path: Path) -> Path:
+    """Lay out, write and close ``fig``; returns ``path``."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 def plot_runs(episodes: dict, out: Path, title: str = '') -> Path:
     """Several runs of one condition, any plant: position error over time (log scale), the path in
