@@ -71,7 +71,15 @@ from t2s_common.ros import gc_control
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.managed import AUTOSTART, ManagedNode, episode_to_msg
 from t2s_common.ros.node_main import run_node
-from t2s_common.ros.params import ParameterError, ParamSpec, nan_or, non_negative, one_of, positive
+from t2s_common.ros.params import (
+    ParameterError,
+    ParamSpec,
+    nan_or,
+    non_negative,
+    one_of,
+    positive,
+    thrust_bounds,
+)
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_common.ros.trace import EventTrace
@@ -174,13 +182,8 @@ def resolve_params(p: dict, plant) -> dict:
     out = dict(p)
     if np.isnan(p['physics_rate_hz']):
         out['physics_rate_hz'] = float(simulator_class(plant).DEFAULT_PHYSICS_RATE_HZ)
-    for name, nominal in (('thrust_min_n', plant.u_min), ('thrust_max_n', plant.u_max)):
-        if np.isnan(p[name]):
-            out[name] = float(nominal[0])
-    lo, hi = out['thrust_min_n'], out['thrust_max_n']
-    if not 0.0 <= lo < hi:
-        raise ParameterError(f"parameter 'thrust_min_n' = {lo!r} must be below parameter "
-                             f"'thrust_max_n' = {hi!r}")
+    out['thrust_min_n'], out['thrust_max_n'] = thrust_bounds(p, float(plant.u_min[0]),
+                                                             float(plant.u_max[0]))
     return out
 
 

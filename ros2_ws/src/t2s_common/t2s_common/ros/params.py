@@ -94,22 +94,18 @@ def thrust_bound_specs(what: str) -> tuple[ParamSpec, ParamSpec]:
                       f'(N), {what}', positive))
 
 
-def plant_params(values: dict[str, Any]) -> PlantParams:
-    """The :class:`PlantParams` of a node's ``thrust_min_n``/``thrust_max_n`` parameters.
+def thrust_bounds(values: dict[str, Any], u_min: float, u_max: float) -> tuple[float, float]:
+    """A node's ``thrust_min_n``/``thrust_max_n`` parameters, NaN meaning the plant's bound
+    (``u_min``, ``u_max``, N).
 
-    A NaN bound (a node that takes its plant's) is the planar plant's. Raises
-    :class:`ParameterError` naming both when the bounds are inconsistent (what
-    ``PlantParams.__post_init__`` refuses: not 0 <= thrust_min_n < thrust_max_n).
+    Raises :class:`ParameterError` naming both when they are inconsistent (not 0 <= min < max).
     """
-    lo, hi = values['thrust_min_n'], values['thrust_max_n']
-    nominal = PlantParams()   # NaN (a node that takes its plant's bounds): the planar plant's
-    lo = nominal.thrust_min_n if isinstance(lo, float) and math.isnan(lo) else lo
-    hi = nominal.thrust_max_n if isinstance(hi, float) and math.isnan(hi) else hi
-    try:
-        return PlantParams(thrust_min_n=float(lo), thrust_max_n=float(hi))
-    except ValueError as exc:
-        raise ParameterError(f'parameter \'thrust_min_n\' = {lo!r} must be below parameter '
-                             f'\'thrust_max_n\' = {hi!r} ({exc})') from None
+    lo, hi = float(values['thrust_min_n']), float(values['thrust_max_n'])
+    lo, hi = (u_min if math.isnan(lo) else lo), (u_max if math.isnan(hi) else hi)
+    if not 0.0 <= lo < hi:
+        raise ParameterError(f"parameter 'thrust_min_n' = {lo!r} must be below parameter "
+                             f"'thrust_max_n' = {hi!r}")
+    return lo, hi
 
 
 def defaults(specs: Sequence[ParamSpec]) -> dict[str, Any]:

@@ -189,7 +189,7 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     The episode (mode, length, seed, task, disturbance) goes to the simulator only; the controller
     and learner follow its announcement. Raises :class:`ParameterError` naming a bad value.
     """
-    from t2s_common.ros.params import plant_params
+    from t2s_common.ros.params import thrust_bounds
     from t2s_sim.sim_node import resolve_params
 
     physics = getattr(args, 'physics_rate', None)
@@ -224,9 +224,11 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     checks = ['sim', 'controller'] + (['learner'] if _learns(args.method) else [])
     for name in checks:
         validate(tables[name], {**defaults(tables[name]), **out[name]})
-    # what the sim and controller build their plant from
-    resolve_params({**defaults(tables['sim']), **out['sim']}, get_plant(out['sim']['plant']))
-    plant_params({**defaults(tables['controller']), **out['controller']})
+    # what the sim and controller build their plant from (NaN bounds: the plant's)
+    plant = get_plant(out['sim']['plant'])
+    resolve_params({**defaults(tables['sim']), **out['sim']}, plant)
+    thrust_bounds({**defaults(tables['controller']), **out['controller']},
+                  float(plant.u_min[0]), float(plant.u_max[0]))
     return out
 
 
