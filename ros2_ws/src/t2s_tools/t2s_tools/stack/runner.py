@@ -224,9 +224,12 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     checks = ['sim', 'controller'] + (['learner'] if _learns(args.method) else [])
     for name in checks:
         validate(tables[name], {**defaults(tables[name]), **out[name]})
-    # what the sim and controller build their plant from
+    # what the sim and controller build their plant from (the controller's bounds: NaN = the
+    # plant's, checked when both are set)
     resolve_params({**defaults(tables['sim']), **out['sim']}, get_plant(out['sim']['plant']))
-    plant_params({**defaults(tables['controller']), **out['controller']})
+    ctrl_bounds = {**defaults(tables['controller']), **out['controller']}
+    if not any(math.isnan(ctrl_bounds[k]) for k in ('thrust_min_n', 'thrust_max_n')):
+        plant_params(ctrl_bounds)
     return out
 
 
