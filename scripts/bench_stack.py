@@ -15,6 +15,10 @@ Two layouts (``--layout``, default both): ``composed``, the three nodes in one p
 (``run_stack.py --composed``, t2s_tools/nodes/composed.py: intra-process delivery, one executor), and
 ``processes``, one process per node. The numbers (ē, update counts) are the same in both.
 
+Each run also gives the CPU time (user + system, all threads) every process spent from the first
+state to the end of the episode (``cpu_s``: the nodes' processes and ``monitor``, this one): on a
+loaded machine it compares variants much better than the wall time does.
+
 Also the home of :func:`instrumented_run`, used by bench_update.py and bench_realtime.py.
 
 Last line with ``--json``: ``{"t2s": {"realtime_factor", "wall_s", ...}, "nominal": {...},
@@ -53,6 +57,16 @@ def _proc_status(pid: int) -> dict[str, int]:
     return out
 
 
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU time (s) of every thread of a live process so far, from /proc."""
+    try:
+        with open(f'/proc/{pid}/stat') as fh:
+            fields = fh.read().rpartition(')')[2].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
 def instrumented_run(argv: list[str], cmd_times: bool = False,
                      rss_period_s: float | None = None) -> dict:
     """``run_stack.run(parse_args(argv))`` with the monitor's data, wall stamps and memory captured.
@@ -60,7 +74,9 @@ def instrumented_run(argv: list[str], cmd_times: bool = False,
     Returns ``{'summary': run_stack's summary, 'mpc': [controller diagnostics dicts],
     'learner': [learner diagnostics dicts], 'state_wall': {stamp_ns: monotonic s},
     'cmd_wall': {stamp_ns: monotonic s} (if ``cmd_times``), 'rss': {node: {'peak_mb', 'last_mb',
-    'samples': [(t_s, mb)]}}, 'startup_s', 'shutdown_s'}``.
+    'samples': [(t_s, mb)]}}, 'startup_s', 'shutdown_s', 'cpu_s': {process: CPU s from the first
+    state to the end of the episode}}`` (``cpu_s``: every node process, and ``monitor`` for this
+    one; CPU time moves much less than wall time with the machine's load).
     """
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
@@ -77,7 +93,29 @@ def instrumented_run(argv: list[str], cmd_times: bool = False,
     stop_sampling = threading.Event()
     base = monitor_mod.EpisodeMonitor
 
+    def cpu_now() -> dict[str, float]:
+        out = {child.name: _cpu_s(child.proc.pid) for child in children}
+        times = os.times()
+        out['monitor'] = times.user + times.system
+        return {name: value for name, value in out.items() if value is not None}
+
     class TimedMonitor(base):
+        def _taker(self, key: str):
+            take = super()._taker(key)
+            if key != 'state':
+                return take
+
+            def take_state(data: bytes) -> None:
+                if self.first_state_wall is None:
+                    captured['cpu_start'] = cpu_now()
+                take(data)
+            return take_state
+
+        def _on_status(self, msg) -> None:
+            super()._on_status(msg)
+            if self.done_wall is not None and 'cpu_end' not in captured:
+                captured['cpu_end'] = cpu_now()
+
         def __init__(self, *a, **kw) -> None:
             super().__init__(*a, **kw)
             self.cmd_raw: list[tuple[float, bytes]] = []
@@ -139,6 +177,8 @@ def instrumented_run(argv: list[str], cmd_times: bool = False,
         stack_mod.Stack.start, stack_mod.Stack.stop = orig_start, orig_stop
     t_end = time.monotonic()
     first = captured.get('first_state_wall')
+    start, end = captured.pop('cpu_start', {}), captured.pop('cpu_end', {})
+    captured['cpu_s'] = {name: end[name] - start[name] for name in end if name in start}
     captured.update(summary=summary, rss=rss,
                     startup_s=(first - t_call) if first else None,
                     shutdown_s=t_end - captured.get('stop_wall', t_end))
@@ -185,7 +225,7 @@ def run_once(method: str, duration_s: float, seed: int, node_params: list[str] =
             'learner_compute_s': float(np.sum(learner_ms)) / 1e3,
             'mpc_total_s': float(np.sum([float(d['solve_ms']) for d in run['mpc']
                                          if 'solve_ms' in d])) / 1e3,
-            'step_wall': step_walls(run, method),
+            'step_wall': step_walls(run, method), 'cpu_s': run['cpu_s'],
             'weight_timeouts': s.get('weight_timeouts'), 'sim_timeouts': s.get('sim_timeouts')}
 
 
@@ -218,7 +258,9 @@ def main(argv: list[str] | None = None) -> int:
             med = {key: float(np.median([r[key] for r in runs]))
                    for key in ('realtime_factor', 'wall_s', 'startup_s', 'shutdown_s',
                                'total_wall_s', 'learner_compute_s', 'mpc_total_s')}
-            target[method] = {**med, 'mean_error': runs[0]['mean_error'],
+            cpu = {name: float(np.median([r['cpu_s'].get(name, np.nan) for r in runs]))
+                   for name in runs[0]['cpu_s']}
+            target[method] = {**med, 'cpu_s': cpu, 'mean_error': runs[0]['mean_error'],
                               'mean_error_identical': len({r['mean_error'] for r in runs}) == 1,
                               'runs': runs}
             print(f"{method} ({target['layout']}): realtime factor {med['realtime_factor']:.2f}x "
@@ -227,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"shut-down {med['shutdown_s']:.2f} s; in the episode: MPC "
                   f"{med['mpc_total_s']:.2f} s, learner {med['learner_compute_s']:.2f} s; mean "
                   f"error {runs[0]['mean_error']!r}")
+            print('    CPU time in the episode (s, median): '
+                  + ', '.join(f'{name} {v:.2f}' for name, v in cpu.items()))
             for name, g in runs[0]['step_wall'].items():
                 print(f"    steps with update {name:9s}: {g['n']:4d}, median {g['median_ms']:.2f} "
                       f"ms, total {g['total_s']:.2f} s")

@@ -46,6 +46,8 @@ Modes (parameter ``mode``):
 
 After every step the command actually applied (after clipping or failsafe) is published on
 ``/t2s/sim/applied_cmd`` with the stamp of the step it was applied over: the learner trains on it.
+The per-step outputs other than the state (clock, ground truth, applied command, disturbance) are
+published only while a subscriber is matched (:func:`_matched`).
 
 Bad commands: non-finite, wrong-sized, wrongly named or stamped off the control grid -> rejected
 with a log line and counted (``rejected``), the last valid command is kept; out of range -> clipped
@@ -376,9 +378,11 @@ class SimNode(ManagedNode):
                 f'{self.sim.u_max[0]}] N: clipped to {np.round(result.applied_u, 4).tolist()}')
         stamp = result.step * self.period_ns
         m = self.msgs
-        self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp, m['applied']))
-        self.pub_dist.publish(conv.disturbance_vector_to_msg(
-            self.plant.disturbance_topic, result.disturbance, stamp, m['dist']))
+        if _matched(self.pub_applied):
+            self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp, m['applied']))
+        if _matched(self.pub_dist):
+            self.pub_dist.publish(conv.disturbance_vector_to_msg(
+                self.plant.disturbance_topic, result.disturbance, stamp, m['dist']))
         if self.sim.step_index >= self.n_steps:
             self.done = True
             self.reason = 'duration_reached'
@@ -390,10 +394,12 @@ class SimNode(ManagedNode):
 
     def _publish_step(self) -> None:
         stamp = self.sim.step_index * self.period_ns
-        self.pub_clock.publish(conv.clock_to_msg(stamp, self.msgs['clock']))
+        if _matched(self.pub_clock):
+            self.pub_clock.publish(conv.clock_to_msg(stamp, self.msgs['clock']))
         pl, m = self.plant, self.msgs
         self.pub_state.publish(conv.state_to_msg(self.sim.measured_state(), stamp, m['state'], pl))
-        self.pub_truth.publish(conv.state_to_msg(self.sim.state(), stamp, m['truth'], pl))
+        if _matched(self.pub_truth):
+            self.pub_truth.publish(conv.state_to_msg(self.sim.state(), stamp, m['truth'], pl))
         self.t_wait_start = self.t_last_publish = time.monotonic()
         self.trace.mark('state_out', self.sim.step_index)
         if self.tick_clock.published(time.monotonic_ns()) and self.tick_timer is not None:
@@ -522,6 +528,16 @@ class SimNode(ManagedNode):
         self._publish_status(message=f'episode ended: {reason}')
         level = self.get_logger().info if reason == 'duration_reached' else self.get_logger().error
         level(f'episode ended after {self.sim.step_index} steps: {reason}; counts {self.counts}')
+
+
+def _matched(pub) -> bool:
+    """Whether ``pub`` has a matched subscriber: the per-step outputs besides the state (clock,
+    ground truth, applied command, disturbance) are filled and serialized only for a reader (a
+    recorder, monitor or viewer; the learner), as a publisher without one delivers nothing. The
+    start-up handshake (``wait_output_subscribers``, ``wait_applied_subscribers``) makes the
+    recorder's and learner's readers matched before step 0.
+    """
+    return pub.get_subscription_count() > 0
 
 
 def main(args: list[str] | None = None) -> int:
