@@ -226,7 +226,9 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
         validate(tables[name], {**defaults(tables[name]), **out[name]})
     # what the sim and controller build their plant from
     resolve_params({**defaults(tables['sim']), **out['sim']}, get_plant(out['sim']['plant']))
-    plant_params({**defaults(tables['controller']), **out['controller']})
+    ctrl_bounds = {**defaults(tables['controller']), **out['controller']}
+    if not any(math.isnan(ctrl_bounds[k]) for k in ('thrust_min_n', 'thrust_max_n')):
+        plant_params(ctrl_bounds)   # NaN: the controller follows the episode's plant
     return out
 
 
