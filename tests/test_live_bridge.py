@@ -110,11 +110,15 @@ def live_episode(client: Path, args: list[str], tmp_path: Path,
                              stdin=subprocess.DEVNULL)
     viewer = None
     try:
-        wait_for_port(port, stack)
+        # The viewer starts with the stack and connects as soon as the bridge listens (it retries),
+        # so it has subscribed to the channels when they are advertised, before the episode
+        # starts; started only after the port opened, node's own start-up under load raced the
+        # episode.
         viewer = subprocess.Popen(['node', str(client / 'client.mjs'), '--url',
                                    f'ws://127.0.0.1:{port}', '--count', str(MIN_DECODED),
                                    '--timeout', str(timeout_s), *WATCHED],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        wait_for_port(port, stack)
         out, err = stack.communicate(timeout=timeout_s)
         assert stack.returncode == 0, err[-3000:]
         if viewer.poll() is None:       # the bridge stopped with the stack: the client ends too

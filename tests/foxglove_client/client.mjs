@@ -5,7 +5,10 @@
 //
 //   node client.mjs --url ws://127.0.0.1:8765 --count 200 --timeout 60 /t2s/state /t2s/viz/vehicle
 //
-// Before connecting it prints {"ready": true}; on connecting {"connected": <subprotocol>}.
+// It may be started before the server listens: it retries connecting every 100 ms until
+// `--timeout`. Before connecting it prints {"ready": true}; on connecting {"connected":
+// <subprotocol>}; once subscribed to every topic {"subscribed": [...]}. The summary gives, per
+// topic, the wall time (ms since the epoch) of the subscription and of the first message.
 import wsProtocol from "@foxglove/ws-protocol";
 import rosmsg from "@foxglove/rosmsg";
 import rosmsg2 from "@foxglove/rosmsg2-serialization";
@@ -28,7 +31,8 @@ for (let i = 0; i < argv.length; i++) {
 const stats = {};
 for (const t of topics) {
   stats[t] = { decoded: 0, failed: 0, schemaName: null, encoding: null, schemaEncoding: null,
-               first: null, last: null, lastLogTime: null, errors: [] };
+               first: null, last: null, lastLogTime: null, errors: [], subscribedAt: null,
+               firstAt: null };
 }
 const readers = new Map(); // subscription id -> { topic, reader }
 const advertised = {};
@@ -54,19 +58,35 @@ function toPlain(value) {
 
 // Offer both subprotocols: the SDK server speaks foxglove.sdk.v1, older servers
 // foxglove.websocket.v1 (the library's default).
-const ws = new WebSocket(opts.url, ["foxglove.sdk.v1", FoxgloveClient.SUPPORTED_SUBPROTOCOL]);
-const client = new FoxgloveClient({ ws });
-process.stdout.write(JSON.stringify({ ready: true }) + "\n");
+const started = Date.now();
+let client = null;
+let ws = null;
 
-client.on("open", () => {
+function connect() {
+  ws = new WebSocket(opts.url, ["foxglove.sdk.v1", FoxgloveClient.SUPPORTED_SUBPROTOCOL]);
+  let opened = false;
+  ws.on("open", () => { opened = true; });
+  ws.on("error", () => {});
+  ws.on("close", () => {
+    if (!opened && Date.now() - started < opts.timeout * 1000) setTimeout(connect, 100);
+  });
+  client = new FoxgloveClient({ ws });
+  client.on("open", onOpen);
+  client.on("error", (err) => {
+    if (opened) process.stderr.write(`client error: ${err && err.message ? err.message : err}\n`);
+  });
+  client.on("close", () => { if (opened) finish("closed", 1); });
+  client.on("advertise", onAdvertise);
+  client.on("time", onTime);
+  client.on("message", onMessage);
+}
+
+function onOpen() {
   subprotocol = ws.protocol;
   process.stdout.write(JSON.stringify({ connected: subprotocol }) + "\n");
-});
-client.on("error", (err) => {
-  process.stderr.write(`client error: ${err && err.message ? err.message : err}\n`);
-});
-client.on("close", () => finish("closed", 1));
-client.on("advertise", (channels) => {
+}
+
+function onAdvertise(channels) {
   for (const ch of channels) {
     advertised[ch.topic] = { encoding: ch.encoding, schemaName: ch.schemaName,
                              schemaEncoding: ch.schemaEncoding };
@@ -84,19 +104,25 @@ client.on("advertise", (channels) => {
     }
     const id = client.subscribe(ch.id);
     readers.set(id, { topic: ch.topic, reader });
+    s.subscribedAt = Date.now();
+    if (topics.every((t) => stats[t].subscribedAt !== null)) {
+      process.stdout.write(JSON.stringify({ subscribed: topics }) + "\n");
+    }
   }
-});
-client.on("time", ({ timestamp }) => {
+}
+
+function onTime({ timestamp }) {
   serverTime.count += 1;
   serverTime.last = Number(timestamp);
-});
-client.on("message", ({ subscriptionId, timestamp, data }) => {
+}
+function onMessage({ subscriptionId, timestamp, data }) {
   const r = readers.get(subscriptionId);
   if (r === undefined) return;
   const s = stats[r.topic];
   try {
     const msg = r.reader.readMessage(new Uint8Array(data.buffer, data.byteOffset, data.byteLength));
     s.decoded += 1;
+    if (s.firstAt === null) s.firstAt = Date.now();
     const plain = toPlain(msg);
     if (s.first === null) s.first = plain;
     s.last = plain;
@@ -106,7 +132,9 @@ client.on("message", ({ subscriptionId, timestamp, data }) => {
     if (s.errors.length < 5) s.errors.push(err.message);
   }
   if (topics.every((t) => stats[t].decoded >= opts.count)) finish("count_reached", 0);
-});
+}
 
+process.stdout.write(JSON.stringify({ ready: true }) + "\n");
+connect();
 setTimeout(() => finish("timeout", 2), opts.timeout * 1000);
 process.on("SIGTERM", () => finish("terminated", 3));
