@@ -34,7 +34,7 @@ from std_msgs.msg import String
 
 from t2s_common.ros import gc_control
 from t2s_common.ros.params import ParameterError, ParamSpec, declare, read
-from t2s_common.ros.scheduling import apply_node_scheduling
+from t2s_common.ros.scheduling import apply_node_scheduling, raise_middleware_threads
 
 SUCCESS = TransitionCallbackReturn.SUCCESS
 FAILURE = TransitionCallbackReturn.FAILURE
@@ -164,6 +164,9 @@ class ManagedNode(LifecycleNode):
         return SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
+        # realtime: the middleware's threads run under SCHED_FIFO too (scheduling.py)
+        logger = self.get_logger()
+        raise_middleware_threads(self.p, lambda level, text: getattr(logger, level)(text))
         return self._hook(self.activate, 'activate', active=True)
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:

@@ -137,3 +137,34 @@ def proc_threads_scheduling(pid: int) -> list[tuple[int, set[int], int]]:
         except OSError:
             continue
     return out
+
+
+# ---------------------------------------------------------------- middleware threads (realtime)
+#: Name prefix of Fast DDS's own threads (receive, event, shared-memory watchdog).
+DDS_THREAD_PREFIX = 'dds.'
+
+
+def raise_middleware_threads(values: dict[str, Any], log: Callable[[str, str], None]) -> int:
+    """With ``realtime_priority`` > 0: put this process's Fast DDS threads under ``SCHED_FIFO``
+    one level below the executor; returns how many were raised.
+
+    Every message a node takes passes through one of them (the receive thread puts it in the
+    reader's queue and wakes the executor): left at the normal policy, a command that reached the
+    simulator's port in time waited there behind any busy normal process, and the tick ran without
+    it. Called at activation, once discovery is done (see the module docstring).
+    """
+    priority = int(values.get('realtime_priority', 0))
+    if priority <= 0:
+        return 0
+    raised = 0
+    for tid in _threads():
+        try:
+            name = Path(f'/proc/self/task/{tid}/comm').read_text().strip()
+            if name.startswith(DDS_THREAD_PREFIX):
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, priority - 1)))
+                raised += 1
+        except (OSError, AttributeError) as exc:
+            log('warning', f'middleware thread {tid} not raised to SCHED_FIFO ({exc})')
+    if raised:
+        log('info', f'{raised} middleware threads under SCHED_FIFO priority {max(1, priority - 1)}')
+    return raised
