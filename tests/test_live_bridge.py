@@ -123,7 +123,12 @@ def live_episode(client: Path, args: list[str], tmp_path: Path,
         assert stack.returncode == 0, err[-3000:]
         if viewer.poll() is None:       # the bridge stopped with the stack: the client ends too
             viewer.wait(timeout=30)
-        view = last_json(viewer.stdout.read())
+        text = viewer.stdout.read()
+        view = last_json(text)
+        assert 'topics' in view, text[-3000:] + viewer.stderr.read()[-3000:]
+        print('viewer:', {t: {k: v[k] for k in ('decoded', 'resubscribed', 'subscribedAt',
+                                               'firstAt')} for t, v in view['topics'].items()},
+              view.get('statuses'))
         return last_json(out), view
     finally:
         for proc in (viewer, stack):

@@ -32,15 +32,17 @@ const stats = {};
 for (const t of topics) {
   stats[t] = { decoded: 0, failed: 0, schemaName: null, encoding: null, schemaEncoding: null,
                first: null, last: null, lastLogTime: null, errors: [], subscribedAt: null,
-               firstAt: null };
+               firstAt: null, resubscribed: 0 };
 }
 const readers = new Map(); // subscription id -> { topic, reader }
+const watched = {}; // topic -> { id, reader } of its advertised channel
+const statuses = []; // the server's status messages
 const advertised = {};
 let subprotocol = null;
 const serverTime = { count: 0, last: null };
 
 function summary(reason) {
-  return JSON.stringify({ reason, subprotocol, serverTime, advertised, topics: stats });
+  return JSON.stringify({ reason, subprotocol, serverTime, advertised, statuses, topics: stats });
 }
 
 function finish(reason, code) {
@@ -78,6 +80,7 @@ function connect() {
   client.on("close", () => { if (opened) finish("closed", 1); });
   client.on("advertise", onAdvertise);
   client.on("time", onTime);
+  client.on("status", onStatus);
   client.on("message", onMessage);
 }
 
@@ -90,7 +93,7 @@ function onAdvertise(channels) {
   for (const ch of channels) {
     advertised[ch.topic] = { encoding: ch.encoding, schemaName: ch.schemaName,
                              schemaEncoding: ch.schemaEncoding };
-    if (!(ch.topic in stats) || [...readers.values()].some((r) => r.topic === ch.topic)) continue;
+    if (!(ch.topic in stats) || ch.topic in watched) continue;
     const s = stats[ch.topic];
     s.schemaName = ch.schemaName;
     s.encoding = ch.encoding;
@@ -102,14 +105,48 @@ function onAdvertise(channels) {
       s.errors.push(`schema: ${err.message}`);
       continue;
     }
-    const id = client.subscribe(ch.id);
-    readers.set(id, { topic: ch.topic, reader });
-    s.subscribedAt = Date.now();
+    watched[ch.topic] = { id: ch.id, reader };
+    subscribe(ch.topic);
     if (topics.every((t) => stats[t].subscribedAt !== null)) {
       process.stdout.write(JSON.stringify({ subscribed: topics }) + "\n");
     }
   }
 }
+
+// A channel the server has just created can be advertised to a client that connects at that
+// moment before the server accepts subscriptions to it: it logs "attempted to subscribe to
+// unknown channel" (and says so in a status message) and the subscription is lost. The client
+// subscribes again to a channel that got nothing for a second while another topic streams.
+function subscribe(topic) {
+  const s = stats[topic];
+  for (const [id, r] of readers) {
+    if (r.topic === topic) {
+      client.unsubscribe(id);
+      readers.delete(id);
+      s.resubscribed += 1;
+    }
+  }
+  const { id: channelId, reader } = watched[topic];
+  readers.set(client.subscribe(channelId), { topic, reader });
+  s.subscribedAt = Date.now();
+}
+
+function onStatus(message) {
+  if (statuses.length < 20) statuses.push(message.message);
+  const m = /unknown channel:? *(\d+)/i.exec(message.message);
+  if (m === null) return;
+  for (const [topic, ch] of Object.entries(watched)) {
+    if (ch.id === Number(m[1]) && stats[topic].decoded === 0) subscribe(topic);
+  }
+}
+
+setInterval(() => {
+  const streaming = topics.some((t) => stats[t].decoded > 0);
+  for (const topic of Object.keys(watched)) {
+    const s = stats[topic];
+    if (streaming && s.decoded === 0 && Date.now() - s.subscribedAt > 1000) subscribe(topic);
+  }
+}, 250).unref();
 
 function onTime({ timestamp }) {
   serverTime.count += 1;
