@@ -133,7 +133,7 @@ function subscribe(topic) {
 
 function onStatus(message) {
   if (statuses.length < 20) statuses.push(message.message);
-  const m = /unknown channel:? *(\d+)/i.exec(message.message);
+  const m = /unknown channel(?: id)?:? *(\d+)/i.exec(message.message);
   if (m === null) return;
   for (const [topic, ch] of Object.entries(watched)) {
     if (ch.id === Number(m[1]) && stats[topic].decoded === 0) subscribe(topic);

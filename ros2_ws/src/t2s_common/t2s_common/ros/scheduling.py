@@ -21,7 +21,9 @@ Four parameters every node declares (:data:`SCHEDULING_PARAMS`):
 The CPU mask applies to every thread the process has when the node starts (rclpy's and the DDS
 threads); the real-time policy only to the thread that builds and spins the node, the one that runs
 the callbacks (with every thread under SCHED_FIFO on one CPU, the stack's start-up never completed
-discovery in a trial). Threads started later by that thread inherit both. Without the permission
+discovery in a trial). Threads started later by that thread inherit both. At activation, once
+discovery is done, Fast DDS's threads follow one level below (:func:`raise_middleware_threads`):
+every message the node takes passes through them. Without the permission
 (``CAP_SYS_NICE`` / ``RLIMIT_RTPRIO``, ``CAP_IPC_LOCK`` / ``RLIMIT_MEMLOCK``), or on a system
 without these calls, the node logs a warning and runs without: realtime mode still works, with
 the jitter of an unprivileged process.
