@@ -110,16 +110,25 @@ def live_episode(client: Path, args: list[str], tmp_path: Path,
                              stdin=subprocess.DEVNULL)
     viewer = None
     try:
-        wait_for_port(port, stack)
+        # The viewer starts with the stack and connects as soon as the bridge listens (it retries),
+        # so it has subscribed to the channels when they are advertised, before the episode
+        # starts; started only after the port opened, node's own start-up under load raced the
+        # episode.
         viewer = subprocess.Popen(['node', str(client / 'client.mjs'), '--url',
                                    f'ws://127.0.0.1:{port}', '--count', str(MIN_DECODED),
                                    '--timeout', str(timeout_s), *WATCHED],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        wait_for_port(port, stack)
         out, err = stack.communicate(timeout=timeout_s)
         assert stack.returncode == 0, err[-3000:]
         if viewer.poll() is None:       # the bridge stopped with the stack: the client ends too
             viewer.wait(timeout=30)
-        view = last_json(viewer.stdout.read())
+        text = viewer.stdout.read()
+        view = last_json(text)
+        assert 'topics' in view, text[-3000:] + viewer.stderr.read()[-3000:]
+        print('viewer:', {t: {k: v[k] for k in ('decoded', 'resubscribed', 'subscribedAt',
+                                               'firstAt')} for t, v in view['topics'].items()},
+              view.get('statuses'))
         return last_json(out), view
     finally:
         for proc in (viewer, stack):

@@ -21,7 +21,9 @@ Four parameters every node declares (:data:`SCHEDULING_PARAMS`):
 The CPU mask applies to every thread the process has when the node starts (rclpy's and the DDS
 threads); the real-time policy only to the thread that builds and spins the node, the one that runs
 the callbacks (with every thread under SCHED_FIFO on one CPU, the stack's start-up never completed
-discovery in a trial). Threads started later by that thread inherit both. Without the permission
+discovery in a trial). Threads started later by that thread inherit both. At activation, once
+discovery is done, Fast DDS's threads follow one level below (:func:`raise_middleware_threads`):
+every message the node takes passes through them. Without the permission
 (``CAP_SYS_NICE`` / ``RLIMIT_RTPRIO``, ``CAP_IPC_LOCK`` / ``RLIMIT_MEMLOCK``), or on a system
 without these calls, the node logs a warning and runs without: realtime mode still works, with
 the jitter of an unprivileged process.
@@ -137,3 +139,34 @@ def proc_threads_scheduling(pid: int) -> list[tuple[int, set[int], int]]:
         except OSError:
             continue
     return out
+
+
+# ---------------------------------------------------------------- middleware threads (realtime)
+#: Name prefix of Fast DDS's own threads (receive, event, shared-memory watchdog).
+DDS_THREAD_PREFIX = 'dds.'
+
+
+def raise_middleware_threads(values: dict[str, Any], log: Callable[[str, str], None]) -> int:
+    """With ``realtime_priority`` > 0: put this process's Fast DDS threads under ``SCHED_FIFO``
+    one level below the executor; returns how many were raised.
+
+    Every message a node takes passes through one of them (the receive thread puts it in the
+    reader's queue and wakes the executor): left at the normal policy, a command that reached the
+    simulator's port in time waited there behind any busy normal process, and the tick ran without
+    it. Called at activation, once discovery is done (see the module docstring).
+    """
+    priority = int(values.get('realtime_priority', 0))
+    if priority <= 0:
+        return 0
+    raised = 0
+    for tid in _threads():
+        try:
+            name = Path(f'/proc/self/task/{tid}/comm').read_text().strip()
+            if name.startswith(DDS_THREAD_PREFIX):
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, priority - 1)))
+                raised += 1
+        except (OSError, AttributeError) as exc:
+            log('warning', f'middleware thread {tid} not raised to SCHED_FIFO ({exc})')
+    if raised:
+        log('info', f'{raised} middleware threads under SCHED_FIFO priority {max(1, priority - 1)}')
+    return raised
