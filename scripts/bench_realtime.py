@@ -50,7 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument('--duration', type=float, default=60.0, help='episode length (s of wall time)')
     ap.add_argument('--method', default='t2s')
-    ap.add_argument('--task', default='stabilization')
+    ap.add_argument('--plant', default='planar', help='planar or quad3d')
+    ap.add_argument('--task', default=None, help="default: the plant's (planar stabilization)")
+    ap.add_argument('--disturbance', default=None, help="default: the plant's")
     ap.add_argument('--seed', type=int, default=42)
     ap.add_argument('--rss-period', type=float, default=5.0, help='RSS sampling period (s)')
     ap.add_argument('--scheduling', default='pinned-fifo', choices=tuple(SCHEDULING),
@@ -80,7 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     out['stall_grace_s'] = args.stall_grace
     node_args = [a for item in (*items, *args.node_param) for a in ('--node-param', item)]
 
-    run = instrumented_run(['--method', args.method, '--task', args.task, '--seed', str(args.seed),
+    episode = [a for flag, value in (('--task', args.task), ('--disturbance', args.disturbance))
+               if value is not None for a in (flag, value)]
+    run = instrumented_run(['--plant', args.plant, '--method', args.method, *episode,
+                            '--seed', str(args.seed),
                             '--mode', 'realtime', '--duration', str(args.duration), '--no-record',
                             '--timeout', str(args.duration + 300.0), *node_args,
                             *(['--live', '0'] if args.live else [])],

@@ -208,8 +208,11 @@ def step_walls(run: dict, method_name: str, period_ns: int = 20_000_000) -> dict
 
 
 def run_once(method: str, duration_s: float, seed: int, node_params: list[str] = (),
-             composed: bool = False, live: bool = False) -> dict:
-    extra = [a for item in node_params for a in ('--node-param', item)]
+             composed: bool = False, live: bool = False, episode: list[str] = ()) -> dict:
+    """One lockstep episode of ``method``; ``episode``: more run_stack.py arguments (plant, task,
+    disturbance).
+    """
+    extra = [a for item in node_params for a in ('--node-param', item)] + list(episode)
     extra += ['--live', '0'] if live else []  # markers node + Foxglove bridge on a free port
     run = instrumented_run(['--method', method, '--duration', str(duration_s), '--seed', str(seed),
                             '--no-record', *extra, *(['--composed'] if composed else [])])
@@ -233,6 +236,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument('--duration', type=float, default=20.0, help='episode length (sim s)')
     ap.add_argument('--seed', type=int, default=42)
+    ap.add_argument('--plant', default=None, help="run_stack.py --plant (default: run_stack's)")
+    ap.add_argument('--task', default=None, help="run_stack.py --task (default: the plant's)")
+    ap.add_argument('--disturbance', default=None,
+                    help="run_stack.py --disturbance (default: the plant's)")
     ap.add_argument('--repeat', type=int, default=3, help='episodes per method (median reported)')
     ap.add_argument('--methods', nargs='+', default=['t2s', 'nominal'])
     ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
@@ -246,15 +253,18 @@ def main(argv: list[str] | None = None) -> int:
                     help='run_stack.py --live: also the viewer markers node and the live Foxglove '
                          'bridge (docs/visualization.md)')
     args = ap.parse_args(argv)
+    episode = [a for flag, value in (('--plant', args.plant), ('--task', args.task),
+                                     ('--disturbance', args.disturbance)) if value is not None
+               for a in (flag, value)]
     out: dict = {'machine': machine_info(), 'duration_s': args.duration,
-                 'node_params': args.node_param, 'live': args.live}
+                 'node_params': args.node_param, 'live': args.live, 'episode': episode}
     layouts = {'composed': [True], 'processes': [False], 'both': [True, False]}[args.layout]
     for composed in layouts:
         target = out if composed or args.layout == 'processes' else out.setdefault('processes', {})
         target['layout'] = 'composed' if composed else 'processes'
         for method in args.methods:
-            runs = [run_once(method, args.duration, args.seed, args.node_param, composed, args.live)
-                    for _ in range(args.repeat)]
+            runs = [run_once(method, args.duration, args.seed, args.node_param, composed, args.live,
+                             episode) for _ in range(args.repeat)]
             med = {key: float(np.median([r[key] for r in runs]))
                    for key in ('realtime_factor', 'wall_s', 'startup_s', 'shutdown_s',
                                'total_wall_s', 'learner_compute_s', 'mpc_total_s')}
