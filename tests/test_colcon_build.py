@@ -207,7 +207,7 @@ def test_installed_sim_and_controller_fly_an_episode_together(install, tmp_path)
     sim_log = logs['sim'].read_text()
     assert 'episode ended after 50 steps: duration_reached' in sim_log, sim_log
     assert "'timeouts': 0" in sim_log and "'failsafe': 0" in sim_log, sim_log
-    assert 'MPC built' in logs['controller'].read_text()
+    assert 'MPC of the planar plant built' in logs['controller'].read_text()
 
 
 def test_the_composed_container_is_installed(install):
