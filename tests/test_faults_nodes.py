@@ -232,6 +232,18 @@ def test_a_stall_of_the_machine_restarts_the_realtime_period(harness):
     assert int(watch.status['late_while_stalled']) <= int(watch.status['late'])
 
 
+def _wait_idle(pid: int, timeout_s: float = 0.5) -> None:
+    """Until the main thread of ``pid`` (the executor's) sleeps: a simulator stopped between
+    publishing a state and noting its publication time restarts its period when it runs again
+    (``rephased``), a stall of the publication rather than of the wait for the command."""
+    path = Path(f'/proc/{pid}/task/{pid}/stat')
+    deadline = time.monotonic() + timeout_s
+    while path.read_text().rsplit(')', 1)[1].split()[0] != 'S':
+        if time.monotonic() > deadline:
+            pytest.fail(f'the simulator did not go idle within {timeout_s} s of publishing')
+        time.sleep(0.0002)  # polling /proc for a thread's state, with a deadline
+
+
 #: The command the test node answers the states of its stalls with (hover elsewhere).
 STALL_ANSWER = np.array([HOVER + 0.01, HOVER + 0.01])
 
@@ -261,6 +273,7 @@ def _stalled_sim_episode(h: Harness, grace_s: float, stall_steps: tuple[int, ...
         u = np.array([HOVER, HOVER])
         if step in stall_steps:
             pid = h.child('sim').proc.pid
+            _wait_idle(pid)   # the simulator has finished publishing (else it rephases instead)
             os.kill(pid, signal.SIGSTOP)
             time.sleep(stall_s)
             os.kill(pid, signal.SIGCONT)
