@@ -106,7 +106,9 @@ def run_nominal_over_ros(log_dir: Path, duration_s: float, seed: int = SEED,
         try:
             stack.start('controller', 'controller_node.py', ros_args(
                 {'method': 'nominal', 'task': 'stabilization', 'mode': 'lockstep',
-                 'duration_s': duration_s}, params_file('t2s_controller', 'controller_node')))
+                 'duration_s': duration_s,
+                 # its writers must see the monitor too (a reader's match is one-sided)
+                 'wait_output_subscribers': 1}, params_file('t2s_controller', 'controller_node')))
             upstream = [topics.REFERENCE, topics.MPC_DIAGNOSTICS]
             subs = {t: _subscription(monitor, t) for t in upstream + [topics.STATE]}
             wait_until(lambda: all(subs[t].get_publisher_count() >= 1 for t in upstream), 120.0,
