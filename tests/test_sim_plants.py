@@ -358,8 +358,8 @@ def test_the_markers_node_draws_the_quad3d_vehicle_and_its_wind(harness):
 
     h.stack.start('viz', 'viz_node.py', ros_args({'plant': 'quad3d', 'wait_output_subscribers': 1}))
     h.start('sim', 'sim_node.py', {**QUAD_SIM, 'mode': 'lockstep', 'duration_s': 0.5,
-                                   'wait_subscribers': 2, 'wait_applied_subscribers': 2,
-                                   'wait_output_subscribers': 1})   # (no /clock for the viewer)
+                                   'wait_subscribers': 1, 'wait_applied_subscribers': 2,
+                                   'wait_output_subscribers': 1, 'wait_truth_subscribers': 2})
     h.wait_for(lambda: stub.episode, 120.0, 'the episode announcement')
     h.wait_matched(stub.pub_ref)   # the viewer takes the references from the first one
     stub.open_gate()

@@ -34,6 +34,8 @@ sim_node:
     wait_applied_subscribers: 0
     # /clock, disturbance and ground-truth subscribers (recorder) to wait for before step 0
     wait_output_subscribers: 0
+    # ground-truth subscribers to wait for before step 0 (counting the recorder; the markers node reads only the true state)
+    wait_truth_subscribers: 0
     # give up waiting for subscribers after this long (wall s)
     startup_timeout_s: 60.0
     # lockstep: wall time to wait for a command before failsafe

@@ -129,6 +129,8 @@ PARAMS = (
               'wait for before step 0', non_negative),
     ParamSpec('wait_output_subscribers', 0, '/clock, disturbance and ground-truth subscribers '
               '(recorder) to wait for before step 0', non_negative),
+    ParamSpec('wait_truth_subscribers', 0, 'ground-truth subscribers to wait for before step 0 '
+              '(counting the recorder; the markers node reads only the true state)', non_negative),
     ParamSpec('startup_timeout_s', 60.0, 'give up waiting for subscribers after this long (wall s)',
               positive),
     ParamSpec('command_timeout_s', 2.0, 'lockstep: wall time to wait for a command before failsafe',
@@ -310,7 +312,8 @@ class SimNode(ManagedNode):
         outputs = min(self.pub_clock.get_subscription_count(), self.pub_dist.get_subscription_count(),
                       self.pub_truth.get_subscription_count())
         if (have >= self.p['wait_subscribers'] and have_applied >= self.p['wait_applied_subscribers']
-                and outputs >= self.p['wait_output_subscribers']):
+                and outputs >= self.p['wait_output_subscribers']
+                and self.pub_truth.get_subscription_count() >= self.p['wait_truth_subscribers']):
             self.startup_timer.cancel()
             self.started = True
             self.get_logger().info(f'{have} state subscriber(s) matched; starting the episode')

@@ -1,8 +1,9 @@
 """Viewer markers node: draws the vehicle and the wind from the stack's own topics.
 
-Subscribes to the state (``/t2s/state``, and the true state ``/t2s/sim/ground_truth``, which it
-draws where it has one), the command as the simulator applied it (``/t2s/sim/applied_cmd``) and the
-disturbance on the plant's topic (planar ``/t2s/disturbance``, quad3d ``/t2s/disturbance_wrench``);
+Subscribes to the true state (``/t2s/sim/ground_truth``: what the vehicle did, not what the
+controller measured), the command as the simulator applied it (``/t2s/sim/applied_cmd``), the
+disturbance on the plant's topic (planar ``/t2s/disturbance``, quad3d ``/t2s/disturbance_wrench``)
+and the position reference (``/t2s/reference``);
 the parameter ``plant`` says which vehicle it draws (its rotors, poses and wind from the plant
 object). Publishes
 
@@ -17,13 +18,16 @@ object). Publishes
   frame (its norm averaged over the episode is the mean error ē).
 
 It only listens to the loop (it never publishes on a topic the stack reads), so it cannot slow a
-lockstep episode down other than by the CPU it uses. A command or disturbance that arrives before
-any state is drawn once a state is there; malformed inputs are logged and skipped.
+lockstep episode down other than by the CPU it uses. Each input is drawn at the true state of its
+stamp; one that arrives before that state (they come from different publishers) waits for it, and
+one whose state never comes is drawn at the newest state before its stamp once a later state is
+there. Malformed inputs are logged and skipped.
 """
 from __future__ import annotations
 
 import os
 from collections import OrderedDict
+from collections.abc import Callable
 
 import numpy as np
 from geometry_msgs.msg import PointStamped, Vector3Stamped
@@ -59,8 +63,10 @@ PARAMS = (
               'subscribers (the recorder: start-up handshake)', non_negative),
 )
 
-#: States kept to find the one a command answered (lockstep delivers them in bursts).
+#: True states kept to find the one an input is stamped with (lockstep delivers them in bursts).
 STATES_KEPT = 64
+#: Inputs kept waiting for the true state of their stamp (older ones are dropped, logged).
+PENDING_KEPT = 256
 
 
 class VizNode(Node):
@@ -76,15 +82,17 @@ class VizNode(Node):
         self.shape = self.plant.vehicle_shape(p['vehicle_scale'], p['arrow_m_per_n'])
         self.wind_scale = p['wind_m_per_mps2']
         self.vehicle_msg: MarkerArray | None = None   # reused (viz.vehicle_markers fills it)
-        self.states: OrderedDict[int, np.ndarray] = OrderedDict()  # stamp_ns -> state (nx,)
-        self.truth: OrderedDict[int, np.ndarray] = OrderedDict()   # stamp_ns -> true state
+        self.truth: OrderedDict[int, np.ndarray] = OrderedDict()   # stamp_ns -> true state (nx,)
+        # inputs waiting for the true state of their stamp: (stamp_ns, draw(state)), in arrival order
+        self.pending: list[tuple[int, Callable[[np.ndarray], None]]] = []
         self.faults = FaultLog(self.get_logger())
-        self.counts = {'vehicle': 0, 'wind': 0, 'error': 0, 'rejected': 0}
+        self.counts = {'vehicle': 0, 'wind': 0, 'error': 0, 'rejected': 0, 'dropped': 0}
         self.pub_vehicle = self.create_publisher(MarkerArray, topics.VEHICLE_MARKERS, STREAM)
         self.pub_wind = self.create_publisher(Marker, topics.WIND_MARKER, STREAM)
         self.pub_error = self.create_publisher(Vector3Stamped, topics.TRACKING_ERROR, STREAM)
         # Subscribe to the inputs only once the outputs are matched: a simulator that waits for
-        # this node's state subscription then starts an episode the recorder sees drawn from step 0.
+        # this node's ground-truth subscription then starts an episode the recorder sees drawn
+        # from step 0.
         self.need = p['wait_output_subscribers']
         self.startup_timer = self.create_timer(
             0.01, self._subscribe_inputs, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -96,44 +104,49 @@ class VizNode(Node):
                 pub.get_subscription_count() < self.need for pub in outputs):
             return
         self.startup_timer.cancel()
-        self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED)
         self.create_subscription(Odometry, topics.GROUND_TRUTH, self._on_truth, BUFFERED)
         self.create_subscription(JointState, topics.APPLIED_CMD, self._on_applied, BUFFERED)
         dist = self.plant.disturbance_topic
         self.create_subscription(conv.DISTURBANCE_TYPES[dist], dist, self._on_disturbance,
                                  BUFFERED)
         self.create_subscription(PointStamped, topics.REFERENCE, self._on_reference, BUFFERED)
-        self.get_logger().info('ready: taking states, applied commands, disturbances, references')
+        self.get_logger().info('ready: taking true states, applied commands, disturbances, '
+                               'references')
 
-    def _state_at(self, stamp_ns: int) -> np.ndarray | None:
-        """The (true, where known) state stamped ``stamp_ns``, else the newest one before it
-        (None: no state yet).
-        """
-        for states in (self.truth, self.states):
-            x = states.get(stamp_ns)
-            if x is not None:
-                return x
-        for states in (self.truth, self.states):
-            older = [s for s in states if s <= stamp_ns]
-            if older:
-                return states[max(older)]
-        return None
-
-    def _keep(self, states: OrderedDict, msg: Odometry, what: str) -> None:
+    def _on_truth(self, msg: Odometry) -> None:
         try:
             x, stamp_ns = conv.msg_to_state(msg, self.plant)
         except ValueError as exc:
-            self._reject(f'{what}: {exc}')
+            self._reject(f'true state: {exc}')
             return
-        states[stamp_ns] = x
-        while len(states) > STATES_KEPT:
-            states.popitem(last=False)
+        self.truth[stamp_ns] = x
+        while len(self.truth) > STATES_KEPT:
+            self.truth.popitem(last=False)
+        if self.pending:
+            due = [(s, d) for s, d in self.pending if s <= stamp_ns]
+            self.pending = [(s, d) for s, d in self.pending if s > stamp_ns]
+            for s, draw in due:
+                draw(self._state_at(s))
 
-    def _on_state(self, msg: Odometry) -> None:
-        self._keep(self.states, msg, 'state')
+    def _state_at(self, stamp_ns: int) -> np.ndarray:
+        """The true state stamped ``stamp_ns``, else the newest one before it (one exists)."""
+        x = self.truth.get(stamp_ns)
+        if x is None:
+            older = [s for s in self.truth if s <= stamp_ns]
+            x = self.truth[max(older)] if older else next(iter(self.truth.values()))
+        return x
 
-    def _on_truth(self, msg: Odometry) -> None:
-        self._keep(self.truth, msg, 'true state')
+    def _when_drawn(self, stamp_ns: int, draw: Callable[[np.ndarray], None]) -> None:
+        """Draw now if the true state of ``stamp_ns`` (or a later one) is here, else later."""
+        if self.truth and (stamp_ns in self.truth or next(reversed(self.truth)) > stamp_ns):
+            draw(self._state_at(stamp_ns))
+            return
+        self.pending.append((stamp_ns, draw))
+        if len(self.pending) > PENDING_KEPT:
+            del self.pending[0]
+            self.counts['dropped'] += 1
+            self.faults.report(f'more than {PENDING_KEPT} inputs wait for their true state; '
+                               'dropping the oldest (is the simulator publishing ground truth?)')
 
     def _pose(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos, quat, _, _ = self.plant.to_odometry(x)
@@ -145,9 +158,9 @@ class VizNode(Node):
         except ValueError as exc:
             self._reject(f'applied command: {exc}')
             return
-        x = self._state_at(stamp_ns)
-        if x is None:
-            return
+        self._when_drawn(stamp_ns, lambda x: self._draw_vehicle(x, u, stamp_ns))
+
+    def _draw_vehicle(self, x: np.ndarray, u: np.ndarray, stamp_ns: int) -> None:
         pos, quat = self._pose(x)
         self.vehicle_msg = viz.vehicle_markers(pos, quat, self.shape, u, stamp_ns, self.vehicle_msg)
         self.pub_vehicle.publish(self.vehicle_msg)
@@ -159,9 +172,9 @@ class VizNode(Node):
         except ValueError as exc:
             self._reject(f'disturbance: {exc}')
             return
-        x = self._state_at(stamp_ns)
-        if x is None:
-            return
+        self._when_drawn(stamp_ns, lambda x: self._draw_wind(x, values, stamp_ns))
+
+    def _draw_wind(self, x: np.ndarray, values: np.ndarray, stamp_ns: int) -> None:
         pos, _ = self._pose(x)
         accel = self.plant.disturbance_acceleration(values)
         self.pub_wind.publish(viz.wind_marker(pos, accel, stamp_ns, self.wind_scale))
@@ -169,11 +182,12 @@ class VizNode(Node):
 
     def _on_reference(self, msg: PointStamped) -> None:
         stamp_ns = conv.time_to_ns(msg.header.stamp)
-        x = self.truth.get(stamp_ns, self.states.get(stamp_ns))   # only the state of the same step
-        if x is None:
-            return
+        ref = np.array([msg.point.x, msg.point.y, msg.point.z])
+        self._when_drawn(stamp_ns, lambda x: self._draw_error(x, ref, stamp_ns))
+
+    def _draw_error(self, x: np.ndarray, ref: np.ndarray, stamp_ns: int) -> None:
         pos, _ = self._pose(x)
-        err = pos - np.array([msg.point.x, msg.point.y, msg.point.z])
+        err = pos - ref
         self.pub_error.publish(viz.error_msg(err, stamp_ns))
         self.counts['error'] += 1
 

@@ -261,9 +261,10 @@ def viewer_params(args: argparse.Namespace, params: dict[str, dict]) -> dict[str
                            params['controller']['wait_output_subscribers'] + live},
             'learner': {**params['learner'], 'wait_output_subscribers':
                         params['learner']['wait_output_subscribers'] + live},
-            'sim': {**sim, 'wait_subscribers': sim['wait_subscribers'] + 1 + live,
+            'sim': {**sim, 'wait_subscribers': sim['wait_subscribers'] + live,
                     'wait_applied_subscribers': sim['wait_applied_subscribers'] + 1 + live,
-                    'wait_output_subscribers': sim['wait_output_subscribers'] + live}}
+                    'wait_output_subscribers': sim['wait_output_subscribers'] + live,
+                    'wait_truth_subscribers': sim['wait_output_subscribers'] + live + 1}}
 
 
 class TransitionFailed(RuntimeError):
@@ -452,18 +453,22 @@ class EpisodeRunner:
                 'exit_codes': {**self.stopped,
                                **{c.name: c.proc.returncode for c in self.stack.children}}}
 
-    def _wait_for_viewer(self, steps: int, timeout_s: float = 10.0) -> None:
-        """``--viz``: wait (bounded) until the markers node, a plain low-priority node the
-        lifecycle does not flush, has drawn every applied command, so the recorder gets them all.
+    def _wait_for_viewer(self, steps: int, stall_s: float = 10.0) -> None:
+        """``--viz``: wait until the markers node, a plain low-priority node the lifecycle does
+        not flush, has drawn every applied command, so the recorder gets them all. It runs at a
+        high niceness and may trail a fast lockstep episode by many steps on a loaded machine, so
+        the wait ends when it is done or has drawn nothing for ``stall_s`` (then it says so).
         """
         if self.viz_drawn is None:
             return
-        deadline = time.monotonic() + timeout_s
-        while self.viz_drawn[0] < steps and time.monotonic() < deadline:
+        last, last_change = self.viz_drawn[0], time.monotonic()
+        while self.viz_drawn[0] < steps and time.monotonic() - last_change < stall_s:
             self.spin(0.01)
+            if self.viz_drawn[0] != last:
+                last, last_change = self.viz_drawn[0], time.monotonic()
         if self.viz_drawn[0] < steps:
-            print(f'run_stack.py: the markers node drew {self.viz_drawn[0]} of {steps} steps',
-                  file=sys.stderr, flush=True)
+            print(f'run_stack.py: the markers node drew {self.viz_drawn[0]} of {steps} steps '
+                  f'(nothing more for {stall_s:g} s)', file=sys.stderr, flush=True)
 
     def _change_all(self, transition: str) -> None:
         """Request ``transition`` of every node at once (the simulator first), wait for all."""
