@@ -37,7 +37,7 @@ DELAY = 1
 WRENCH = np.array([0.01, -0.005, 0.0, 0.0, 0.0, 1e-5])   # 0.37 m/s^2 along x
 EPISODE = {**defaults(SIM_PARAMS), 'plant': 'quad3d', 'task': 'circle', 'disturbance': 'combined',
            'measurement_delay_steps': DELAY, 'seed': 42, 'control_rate_hz': RATE_HZ,
-           'mode': 'lockstep', 'duration_s': 2.0}
+           'mode': 'lockstep', 'duration_s': 2.0, 'motor_gains': [1.03, 0.98, 1.0, 0.96]}
 NODE = {'method': 'oracle', 'wait_output_subscribers': 1}
 
 

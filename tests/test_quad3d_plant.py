@@ -192,6 +192,25 @@ def test_gyroscopic_term_and_external_wrench() -> None:
     assert [i.name for i in InputIdx] == ['T1', 'T2', 'T3', 'T4'] and NU == 4
 
 
+def test_the_oracle_models_the_rotor_gains_as_a_held_wrench() -> None:
+    """The wrench the oracle adds for gains g makes the nominal model under command u move as the
+    vehicle does under the thrusts g u, at any attitude; with no gains announced it adds nothing."""
+    gains = PLANT.oracle_truth({'motor_gains': [1.04, 0.97, 1.01, 0.955]})
+    x = hover_state((0.2, 0.1, 0.9))
+    x[QUAT] = rotations.from_rotation_vector(np.array([0.15, -0.1, 0.4]))
+    x[RATE] = [0.3, -0.2, 0.1]
+    u = PLANT.u_hover * np.array([1.1, 0.9, 1.05, 0.97])
+    wind = np.array([0.002, -0.001, 0.0005, 1e-6, -2e-6, 5e-7])
+    held = PLANT.oracle_held(gains, wind, x, u)
+    np.testing.assert_allclose(_f(x, u, held), _f(x, gains * u, wind), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(PLANT.oracle_held(gains, wind, x, None), wind)
+    ones = PLANT.oracle_truth({'plant': 'quad3d'})
+    np.testing.assert_array_equal(PLANT.oracle_held(ones, wind, x, u), wind)
+    for bad in ([1.0, 1.0, 1.0], [1.0, 1.0, float('nan'), 1.0], [1.0, 0.0, 1.0, 1.0]):
+        with pytest.raises(ValueError, match='motor_gains'):
+            PLANT.oracle_truth({'motor_gains': bad})
+
+
 def test_rk4_keeps_the_quaternion_unit() -> None:
     """The projected RK4 keeps |q| = 1 to round-off; the same RK4 without it drifts."""
     x = hover_state()

@@ -31,7 +31,7 @@ schedule_templates:  # shared by several methods below (YAML anchors); not metho
   t2s_fast: &t2s_fast {sets: [fast], every_steps: 5, batch_size: 32, batch_mode: latest, lr: 1.0e-2, iterations: 20}
   t2s_slow: &t2s_slow {sets: [slow], every_steps: 25, batch_size: 128, batch_mode: uniform, recent_fraction: 0.25, lr: 1.0e-3, iterations: 20}
   all_params: &all_params {sets: [fast, slow], every_steps: 25, batch_size: 32, batch_mode: latest, lr: 1.0e-3, iterations: 20}
-  quad3d_fast: &quad3d_fast {sets: [fast], every_steps: 2, batch_size: 4, batch_mode: latest, lr: 1.0e-3, iterations: 5}
+  quad3d_fast: &quad3d_fast {sets: [fast], every_steps: 2, batch_size: 16, batch_mode: latest, lr: 1.0e-3, iterations: 5}
   quad3d_slow: &quad3d_slow {sets: [slow], every_steps: 50, batch_size: 64, batch_mode: fifo_reservoir, fifo_size: 50, reservoir_size: 50, lr: 1.0e-3, iterations: 20}
 
 methods:
@@ -69,10 +69,11 @@ methods:
 # Per-plant layers over the methods above (load_method(name, plant=...)), in the format of
 # load_method's overrides; the network's input and output sizes always come from the plant.
 # planar: none (the methods above are its configuration). quad3d: the two-timescale schedule of
-# the authors' published 3D follow-up as the starting point - fast every 2 steps on the 4 newest
-# samples (5 Adam steps), slow every 50 steps on 64 samples, half from a FIFO of the 50 newest and
-# half from a reservoir of 50 older ones (20 Adam steps), learning rate 1e-3 for both - and a time
-# embedding of 16 features.
+# the authors' published 3D follow-up - fast every 2 steps (5 Adam steps), slow every 50 steps on
+# 64 samples, half from a FIFO of the 50 newest and half from a reservoir of 50 older ones (20 Adam
+# steps), learning rate 1e-3 for both - and a time embedding of 16 features, with one change chosen
+# by a screen (docs/quad3d.md, "Choosing the learning schedule"): the fast batch is the 16 newest
+# samples, not 4.
 plant_overrides:
   quad3d:
     t2s_no_time:

@@ -67,9 +67,11 @@ class Controller:
         method: method parameter set.
         task: reference task name (one of ``plant.tasks``).
         duration_s: episode length (the planar references' period).
-        oracle_disturbance: the true disturbance configuration, for a plant whose oracle follows a
-            known schedule (planar, :meth:`oracle_schedule`); a plant without one (quad3d) holds
-            the measured disturbance given to :meth:`solve` over the horizon.
+        oracle_disturbance: what the oracle knows (:meth:`Plant.oracle_truth`): for a plant whose
+            oracle follows a known schedule (planar, :meth:`oracle_schedule`) the true disturbance
+            configuration; a plant without one (quad3d) holds the measured disturbance given to
+            :meth:`solve` over the horizon, completed by :meth:`Plant.oracle_held` with this
+            truth (quad3d: the rotors' gains).
         safety: the update gate and nominal fallback (:mod:`t2s_controller.safety`; learned
             methods only); default :class:`SafetyConfig` ().
         measurement_delay_steps: control steps by which the received state lags the truth; the
@@ -97,6 +99,7 @@ class Controller:
         stage_params = None
         self._schedule = None
         self._held: np.ndarray | None = None
+        self._oracle_truth = oracle_disturbance
         if method.oracle:
             self._schedule = plant.oracle_schedule(oracle_disturbance)
             if self._schedule is not None:
@@ -121,7 +124,8 @@ class Controller:
         self.measurement_delay_steps = int(delay)
         """Steps of measurement delay compensated before each solve."""
         self._period_s = mpc_config.control_period_s
-        self._commands: dict[int, np.ndarray] = {}   # control step -> command answered (delay > 0)
+        # control step -> command answered (delay > 0; a holding oracle: the latest)
+        self._commands: dict[int, np.ndarray] = {}
         # The prediction's RK4 interval, called on fixed arrays (x, u, p in; x_next out).
         self._pred = {'x': np.zeros(plant.nx), 'u': np.zeros(plant.nu),
                       'p': np.zeros(plant.n_stage_params), 'r': np.zeros(len(plant.residual_idx))}
@@ -328,10 +332,14 @@ class Controller:
             if held.shape != self._held.shape or not np.all(np.isfinite(held)):
                 raise ValueError(f'stage_params must be {self._held.size} finite values, got '
                                  f'{stage_params!r}')
-            self._held[:] = held
+            # the disturbance of the step before this one, under the command answered there
+            self._held[:] = self.plant.oracle_held(self._oracle_truth, held, x,
+                                                   self._command_at(step - 1))
         if not self.measurement_delay_steps:
             result = self.mpc.solve(x, t_s)
             self._step = step
+            if self._held is not None:
+                self._commands = {step: result.u.copy()}
             x = np.asarray(x, dtype=float)
             self.last_predicted_state = x
             self._watch_flight(x, result.u, t_s, x, t_s, result.status)

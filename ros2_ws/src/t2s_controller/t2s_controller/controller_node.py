@@ -101,7 +101,8 @@ ALL_DISTURBANCES = _union(*(get_plant(name).disturbances for name in PLANTS))
 FOLLOWED = ('plant', 'measurement_delay_steps', 'task', 'mode', 'duration_s', 'control_rate_hz',
             'disturbance', 'protocol')
 #: Follow the episode together with ``disturbance``; NaN otherwise means the protocol's default.
-DISTURBANCE_DETAIL = ('amplitude', 'period_s', 'slope')
+#: (``motor_gains``: the quad3d rotors' gains, the oracle's truth, :meth:`Plant.oracle_truth`.)
+DISTURBANCE_DETAIL = ('amplitude', 'period_s', 'slope', 'motor_gains')
 #: Values of followed keys an announcement may not carry (an older simulator: the planar plant);
 #: left to follow without an announcement, they take these values (no wait for one).
 EPISODE_DEFAULTS = {'plant': 'planar', 'measurement_delay_steps': 0}

@@ -82,6 +82,12 @@ class SimulatorProtocol(Protocol):
     def measurement_delay_steps(self) -> int:
         """Control steps by which :meth:`measured_state` lags :meth:`state`."""
 
+    @property
+    def oracle_announcement(self) -> dict[str, Any]:
+        """What the episode announcement tells the oracle about this episode's true plant beyond
+        the node parameters (JSON values; planar: nothing, quad3d: ``motor_gains``).
+        """
+
     def reset(self, x0: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Start an episode at the true state ``x0``; returns the first measurement."""
 

@@ -31,6 +31,7 @@ at the control period the body agrees to O(a dt_phys t) in position (see the tes
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pybullet as p
@@ -178,6 +179,11 @@ class Quad3dSimulator:
     def motor_gains(self) -> np.ndarray:
         """This episode's per-rotor gains 1 + e_i, shape (4,)."""
         return self._motors.gain.copy()
+
+    @property
+    def oracle_announcement(self) -> dict[str, Any]:
+        """``motor_gains``: the per-rotor gains (the oracle models them; nothing else reads them)."""
+        return {'motor_gains': [float(g) for g in self._motors.gain]}
 
     @property
     def wind(self) -> DrydenWind:

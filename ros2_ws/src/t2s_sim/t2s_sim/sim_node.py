@@ -7,7 +7,8 @@ gives on ``/t2s/state`` (quad3d: one control step old and noisy, as the protocol
 reports it; planar: the true state), the true state on ``/t2s/sim/ground_truth``, the command as
 applied, and the true disturbance on the plant's topic (planar: a_w on ``/t2s/disturbance``;
 quad3d: the wind force and torque on ``/t2s/disturbance_wrench``). The episode (including
-``plant`` and ``measurement_delay_steps``) is announced on ``/t2s/episode``. quad3d's effects are
+``plant``, ``measurement_delay_steps`` and, for the quad3d oracle, ``motor_gains``) is announced
+on ``/t2s/episode``. quad3d's effects are
 switched by ``rotor_drag``, ``motor_lag``, ``motor_gain_error``, ``thrust_noise``,
 ``measurement_delay_steps`` and ``measurement_noise``, its wind scenario is ``disturbance``; every
 random stream of an episode comes from ``seed``.
@@ -261,7 +262,8 @@ class SimNode(ManagedNode):
                      'dist': conv.disturbance_vector_to_msg(
                          dist_topic, np.zeros(_DISTURBANCE_SIZE[dist_topic]), 0)}
         self.msg_episode = episode_to_msg(
-            {**p, 'measurement_delay_steps': int(self.sim.measurement_delay_steps)})
+            {**p, 'measurement_delay_steps': int(self.sim.measurement_delay_steps),
+             **self.sim.oracle_announcement})
         self.pub_episode.publish(self.msg_episode)
         self.get_logger().info(
             f'{p["mode"]} episode: {p["plant"]}, seed {p["seed"]}, {p["task"]}, {p["disturbance"]} '

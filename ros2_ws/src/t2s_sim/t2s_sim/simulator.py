@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pybullet as p
@@ -371,6 +372,11 @@ class Simulator:
     def measurement_delay_steps(self) -> int:
         """The state is measured without delay: 0."""
         return 0
+
+    @property
+    def oracle_announcement(self) -> dict[str, Any]:
+        """Nothing: the planar oracle's truth is the disturbance the parameters describe."""
+        return {}
 
     def measured_state(self) -> np.ndarray:
         """What the controller gets: the true state (no sensor model), (6,)."""

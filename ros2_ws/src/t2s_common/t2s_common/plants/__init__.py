@@ -164,6 +164,13 @@ class Plant(Protocol):
         :meth:`oracle_truth`; None: the oracle holds the measured disturbance over its horizon.
         """
 
+    def oracle_held(self, truth: Any, measured: np.ndarray, x: np.ndarray,
+                    u: np.ndarray | None) -> np.ndarray:
+        """Stage parameters (np,) an oracle without a schedule holds over its horizon, from the
+        disturbance ``measured`` at the latest step, the received state ``x`` and the command
+        ``u`` answered at that step (None: none yet) and its :meth:`oracle_truth`.
+        """
+
 
 def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     """SX symbols ``(x, u, p, r)`` and one RK4 interval of ``plant.dynamics()`` over ``dt_s``,

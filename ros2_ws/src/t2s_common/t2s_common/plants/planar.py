@@ -225,6 +225,11 @@ class PlanarPlant:
             return np.column_stack([disturbance.deterministic_array(tau), mass])
         return stage_params
 
+    def oracle_held(self, truth: Any, measured: np.ndarray, x: np.ndarray,
+                    u: np.ndarray | None) -> np.ndarray:
+        """``measured`` as it is (the planar oracle follows :meth:`oracle_schedule` instead)."""
+        return np.array(measured, dtype=float)
+
     def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
         """One RK4 interval of the nominal model (no disturbance, no residual) per row of ``x``
         (n, 6) and ``u`` (n, 2), shape (n, 6).

@@ -427,15 +427,37 @@ class Quad3dPlant:
         """The reference of ``task``; its lap time is :attr:`period_s` whatever the episode length."""
         return self.reference(task)
 
-    def oracle_truth(self, params: Mapping[str, Any]) -> None:
-        """None: the 3D oracle is given the measured wind wrench at every step, no schedule."""
-        return None
+    def oracle_truth(self, params: Mapping[str, Any]) -> np.ndarray:
+        """The per-rotor gains the oracle knows, shape (4,): the announced ``motor_gains`` (ones
+        where the episode has none). Its wind it is given as measured at every step.
+        """
+        gains = params.get('motor_gains')
+        if gains is None or (isinstance(gains, float) and math.isnan(gains)):   # null: none
+            return np.ones(NU)
+        gains = np.asarray(gains, dtype=float).reshape(-1)
+        if gains.shape != (NU,) or not np.all(np.isfinite(gains)) or np.any(gains <= 0.0):
+            raise ValueError(f'motor_gains must be {NU} positive numbers, got {params["motor_gains"]!r}')
+        return gains
 
     def oracle_schedule(self, truth: Any) -> None:
-        """None: the oracle holds the wind force and torque of the current step over its horizon
-        (``Controller.solve(..., stage_params=[F (3), tau (3)])``).
-        """
+        """None: the oracle holds a disturbance over its horizon (:meth:`oracle_held`)."""
         return None
+
+    def oracle_held(self, truth: np.ndarray, measured: np.ndarray, x: np.ndarray,
+                    u: np.ndarray | None) -> np.ndarray:
+        """Stage parameters ``[F (3, world, N), tau (3, body, N m)]`` the oracle holds over its
+        horizon: the measured wind wrench ``measured`` (6,) of the latest step plus what the rotors'
+        gains ``truth`` (4,) add to the command ``u`` (4,; None: nothing yet) at the attitude of
+        ``x`` (13,): the thrust error ``(g_i - 1) u_i`` along body z and its torques.
+        """
+        held = np.array(measured, dtype=float)
+        if u is None:
+            return held
+        wrench = self.params.allocation_matrix @ ((np.asarray(truth) - 1.0) * np.asarray(u))
+        rot = rotations.to_rotation_matrix(np.asarray(x, dtype=float)[QUAT])
+        held[:3] += rot[:, 2] * wrench[0]
+        held[3:] += wrench[1:]
+        return held
 
     def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
         """One RK4 interval (quaternion normalised) of the nominal model (no wind, no residual)

@@ -51,13 +51,17 @@ FLUSH_TIMEOUT_S = 10.0
 #: The episode's keys in the announcement on ``/t2s/episode`` (std_msgs/String, JSON object).
 EPISODE_KEYS = ('mode', 'seed', 'duration_s', 'control_rate_hz', 'task', 'disturbance',
                 'protocol', 'amplitude', 'period_s', 'slope', 'noise_std', 'plant',
-                'measurement_delay_steps')
+                'measurement_delay_steps', 'motor_gains')
 #: Values of the keys an announcement may lack (one recorded before they were announced).
-EPISODE_DEFAULTS = {'plant': 'planar', 'measurement_delay_steps': 0}
+#: ``motor_gains`` (quad3d: the per-rotor gains, for the oracle) is null where the plant has none.
+EPISODE_DEFAULTS = {'plant': 'planar', 'measurement_delay_steps': 0, 'motor_gains': None}
 
 
 def episode_to_msg(episode: dict[str, Any]) -> String:
-    """The episode announcement: a JSON object of :data:`EPISODE_KEYS` (NaN as null)."""
+    """The episode announcement: a JSON object of :data:`EPISODE_KEYS` (NaN as null; a key of
+    :data:`EPISODE_DEFAULTS` missing: its default).
+    """
+    episode = {**EPISODE_DEFAULTS, **episode}
     return String(data=json.dumps({k: _json_value(episode[k]) for k in EPISODE_KEYS}))
 
 

@@ -11,7 +11,8 @@ quick way to try a configuration without ROS.
 What the controller receives is what the state topic carries: for ``quad3d`` the delayed, noisy
 measurement (the controller compensates the delay it is told); the metrics use the true states.
 The ``quad3d`` oracle is given the true wind force and torque of the latest step (what the
-disturbance topic carries when the state of the next step arrives).
+disturbance topic carries when the state of the next step arrives) and the rotors' gains (what the
+episode announcement carries).
 """
 from __future__ import annotations
 
@@ -86,7 +87,8 @@ class _Episode:
     """The simulator (:class:`t2s_sim.protocol.SimulatorProtocol`: ``step(u).state``,
     ``.measured``, ``.disturbance``)."""
     truth: Any
-    """What the oracle is built with (planar: the disturbance configuration; else None)."""
+    """What the oracle is built with (planar: the disturbance configuration; quad3d: the rotors'
+    gains)."""
 
 
 def _planar_episode(plant: Plant, disturbance: DisturbanceConfig, rng: np.random.Generator,
@@ -107,7 +109,7 @@ def _quad3d_episode(plant: Plant, disturbance: Any, rng: np.random.Generator,
     x0 = plant.sample_initial_state(rng, task)   # drawn before the effects' generators spawn
     sim = Quad3dSimulator(sim_config, plant.params, effects, rng)
     sim.reset(x0)
-    return _Episode(sim, None)
+    return _Episode(sim, plant.oracle_truth(sim.oracle_announcement))
 
 
 #: How the loop builds each plant's simulator from a disturbance description, drawing from the
