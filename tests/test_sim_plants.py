@@ -373,7 +373,7 @@ def test_the_markers_node_draws_the_quad3d_vehicle_and_its_wind(harness):
     w = stub.wrench[24]
     arrow = winds[-1].points
     np.testing.assert_allclose([arrow[1].x - arrow[0].x, arrow[1].y - arrow[0].y],
-                               0.05 * w[:2] / QUAD.params.mass_kg, rtol=1e-12)
+                               0.3 * w[:2] / QUAD.params.mass_kg, rtol=1e-12)
     h.wait_for(lambda: len(errors) == 25, 20.0, lambda: f'25 tracking errors ({len(errors)})')
     e = errors[-1].vector   # p - p_ref of the true state
     assert (e.x, e.y, e.z) == (float(truth[0]), float(truth[1]), float(truth[2]) - 1.0)

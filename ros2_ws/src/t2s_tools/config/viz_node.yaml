@@ -9,7 +9,7 @@ viz_node:
     # length of a thrust arrow per newton of thrust (m/N)
     arrow_m_per_n: 0.5
     # length of the wind arrow per m/s^2 of disturbance acceleration (m)
-    wind_m_per_mps2: 0.05
+    wind_m_per_mps2: 0.3
     # niceness the process runs at (0..19, raised to it at start; the stack's nodes get the CPU first where they compete for a core)
     nice: 10
     # take inputs only once each marker topic has this many subscribers (the recorder: start-up handshake)

@@ -54,7 +54,7 @@ PARAMS = (
               positive),
     ParamSpec('arrow_m_per_n', 0.5, 'length of a thrust arrow per newton of thrust (m/N)',
               positive),
-    ParamSpec('wind_m_per_mps2', 0.05, 'length of the wind arrow per m/s^2 of disturbance '
+    ParamSpec('wind_m_per_mps2', 0.3, 'length of the wind arrow per m/s^2 of disturbance '
               'acceleration (m)', positive),
     ParamSpec('nice', 10, 'niceness the process runs at (0..19, raised to it at start; the stack\'s '
               'nodes get the CPU first where they compete for a core)',
