@@ -184,6 +184,26 @@ def test_ready_is_not_fooled_by_a_rejected_update(ctrl, spec):
     assert not ctrl.ready(1)
 
 
+def test_an_update_the_safety_gate_refuses_counts_as_arrived(ctrl, spec):
+    """Lockstep does not wait for an update the gate refused: the weights in use stay, and the
+    next due update is waited for as usual."""
+    initialised(ctrl, spec)
+    in_use = ctrl.mpc.weights()
+    wild = weight_set(spec, 'fast', 1, 0, seed=3)
+    wild = dataclasses.replace(wild, data=(wild.data * 1e6).astype(np.float32))
+    offer_ok(ctrl, weight_set(spec, 'slow', 1, 0))
+    assert not ctrl.ready(1)
+    reason = ctrl.offer(wild)
+    assert reason is not None and reason.startswith('safety gate:'), reason
+    assert ctrl.gate_rejections == 1 and ctrl.ready(1)
+    ctrl.solve(X, 0.0)
+    np.testing.assert_array_equal(ctrl.mpc.weights()[spec.set_slices()['fast']],
+                                  in_use[spec.set_slices()['fast']])
+    assert ctrl.versions['fast'] == 0 and not ctrl.ready(6)   # sample 5's update is due next
+    offer_ok(ctrl, weight_set(spec, 'fast', 2, 5, seed=4))
+    assert ctrl.ready(6)
+
+
 # ------------------------------------------------------------------------------ applying
 @pytest.mark.parametrize('set_name', ['fast', 'slow'])
 def test_apply_queued_changes_only_the_slice_of_that_set(ctrl, spec, set_name):

@@ -145,6 +145,9 @@ class Controller:
         """Well-formed, newer updates the safety gate rejected (their versions were not taken)."""
         self.last_gate_rejection = ''
         """Why the gate rejected the latest of them."""
+        # set -> (version, trained-through step) of the newest update the gate refused on its
+        # numbers: it arrived, so a lockstep solve does not wait for it (:meth:`ready`)
+        self._refused: dict[str, tuple[int, int]] = {}
         self.fallbacks = 0
         """Times the flight degraded and the controller switched to the nominal model."""
         self.fallback = ''
@@ -217,6 +220,7 @@ class Controller:
                 self.gate_rejections += 1
                 self.last_gate_rejection = (f'{ws.set_name} version {ws.version}: '
                                             f'{verdict.reason}')
+                self._refused[ws.set_name] = (ws.version, ws.step)
                 return f'safety gate: {verdict.reason}'
             self._accepted = candidate
             self._last_accept_step[ws.set_name] = self._step
@@ -230,7 +234,8 @@ class Controller:
 
         A set is ready when its newest version has the count of updates due (Algorithm 1), or - a
         learner that skipped an update after a lost sample - was trained on the data the due update
-        would have been trained on.
+        would have been trained on. An update the safety gate refused counts as arrived (the
+        weights in use stay; waiting for it would only stall the episode).
         """
         if not self.learns:
             return True
@@ -240,6 +245,9 @@ class Controller:
             newest = self._queued.get(name)
             version = newest.version if newest is not None else self.versions[name]
             trained = newest.step if newest is not None else self.trained_through[name]
+            refused = self._refused.get(name)
+            if refused is not None and refused[0] > version:
+                version, trained = refused
             if version < need_version[name] and (version < 0 or trained < need_step[name]):
                 return False
         return True

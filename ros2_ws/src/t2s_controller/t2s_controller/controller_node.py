@@ -436,6 +436,8 @@ class ControllerNode(ManagedNode):
         if reason is not None:
             self.counts['rejected_weights'] += 1
             self.faults.report(f'rejected weight update: {reason}; keeping the last good weights')
+            if reason.startswith('safety gate:'):
+                self._try_solve()   # a state waiting for this update goes on without it
             return
         self.trace.mark(f'{ws.set_name}_in', ws.step)
         if was_stopped:

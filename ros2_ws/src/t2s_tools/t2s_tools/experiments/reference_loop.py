@@ -54,6 +54,10 @@ class EpisodeResult:
     """The plant (:class:`~t2s_common.plants.Plant`) of the episode."""
     dt_s: float = 0.02
     """Control period, s."""
+    gate_rejections: int = 0
+    """Weight updates the controller's safety gate refused (the weights in use stayed)."""
+    fallbacks: int = 0
+    """Times the controller switched to the nominal model after the flight degraded."""
 
     def errors(self) -> np.ndarray:
         """Position error of each of the n control steps, shape (n,)."""
@@ -223,7 +227,9 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
     return EpisodeResult(states=np.array(states), refs=np.array(refs), commands=np.array(commands),
                          solve_ms=np.array(solve_ms), updates=updates,
                          wall_s=time.perf_counter() - t0, ref_states=np.array(ref_states),
-                         measured=np.array(measured[:-1]), plant=plant, dt_s=dt_s)
+                         measured=np.array(measured[:-1]), plant=plant, dt_s=dt_s,
+                         gate_rejections=controller.gate_rejections,
+                         fallbacks=controller.fallbacks)
 
 
 def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
@@ -235,7 +241,10 @@ def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
 
 
 def _offer(controller: Controller, ws) -> None:
+    """Offer ``ws`` as the node does: an update the safety gate refuses is dropped (the weights in
+    use stay, counted in ``controller.gate_rejections``); any other refusal is a bug of the loop.
+    """
     # The message carries float32; WeightSet already stores float32, as the node receives it.
     reason = controller.offer(ws)
-    if reason is not None:
+    if reason is not None and not reason.startswith('safety gate:'):
         raise RuntimeError(f'reference loop: weight update rejected: {reason}')
