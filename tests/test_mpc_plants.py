@@ -190,3 +190,27 @@ def test_the_gate_target_of_a_nominal_transition_is_zero():
     x_push = x_next.copy()
     x_push[0, VEL] += [0.002, 0.0, 0.0]
     np.testing.assert_allclose(gate.target(x, u, x_push, DT)[0], [0.1, 0, 0, 0, 0, 0], atol=1e-9)
+
+
+def test_priming_keeps_the_solution_as_the_warm_start_of_the_first_solve():
+    """Realtime start (:meth:`Mpc.prime`): after priming at the reference's first state, a solve
+    at the same state and time is one Gauss-Newton step from the converged, unshifted solution
+    (the same answer), and a solve from a nearby state is one step too (not a cold start), nearer
+    the full cold start's answer than a cold start of one step."""
+    x_ref = QUAD.reference('circle').state(0.0)
+    mpc = _quad_mpc()
+    primed = mpc.prime(x_ref, 0.0)
+    assert primed.status == STATUS_OK and not mpc.can_resolve
+    again = mpc.solve(x_ref, 0.0)
+    np.testing.assert_allclose(again.u, primed.u, atol=1e-7)
+
+    x0 = x_ref.copy()
+    x0[0] += 0.05
+    x0[VEL] += [0.05, -0.03, 0.02]
+    cold = _quad_mpc().solve(x0, 0.0)
+    one = _quad_mpc(init_iterations=1).solve(x0, 0.0)
+    mpc.prime(x_ref, 0.0)
+    first = mpc.solve(x0, 0.0)
+    assert first.status == STATUS_OK and cold.status == STATUS_OK
+    near = np.abs(first.u - cold.u).max()
+    assert 1e-6 < near < np.abs(one.u - cold.u).max()

@@ -368,6 +368,13 @@ class Controller:
                            x_now, t_s, result.status)
         return result, applied
 
+    def prime(self) -> MpcResult:
+        """Realtime start: solve the episode's problem at its reference's first state, t = 0, from
+        cold (:meth:`Mpc.prime`), so that the first state is answered by an RTI step. Changes no
+        other state of the controller (the first :meth:`solve` applies the queued weights).
+        """
+        return self.mpc.prime(self.reference.state(0.0), 0.0)
+
     def predict_received(self, x: np.ndarray, step: int) -> np.ndarray:
         """The received state ``x`` (nx,) of control ``step`` (the truth of ``step - d``, or of
         step 0 early in the episode) predicted to ``step``: one RK4 interval of the nominal model

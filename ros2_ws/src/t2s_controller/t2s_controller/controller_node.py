@@ -14,7 +14,9 @@ and the solve diagnostics.
 * Start-up handshake: the node subscribes to the states only once each of its output topics has
   ``wait_output_subscribers`` matched subscribers and (learned methods) the initial weights
   (version 0 of both sets) have arrived, so a simulator waiting for its state subscribers starts an
-  episode that the recorder and monitor see from its first step.
+  episode that the recorder and monitor see from its first step. In realtime it first primes the
+  MPC at the reference's first state (:meth:`Controller.prime`), so the first state is answered by
+  an RTI step within its period, not by a cold start.
 * Weights (learned methods) arrive on the two transient-local weight topics, are validated by
   :meth:`Controller.offer` (size, layout, finite values, architecture, method, newer version) and
   applied at the next solve; a bad one is logged and ignored, the last good weights stay in use.
@@ -389,6 +391,12 @@ class ControllerNode(ManagedNode):
         if not self.core.ready(0):
             return
         self.startup_timer.cancel()
+        if not self.lockstep:   # the first state must be answered within its period
+            t0 = time.perf_counter()
+            primed = self.core.prime()
+            self.get_logger().info(f'realtime: MPC primed at the reference\'s first state in '
+                                   f'{(time.perf_counter() - t0) * 1e3:.1f} ms (status '
+                                   f'{primed.status})')
         self.sub_state = self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
         self.inputs.append(self.sub_state)
         self.get_logger().info('ready: taking states')

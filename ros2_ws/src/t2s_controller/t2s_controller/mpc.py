@@ -713,6 +713,20 @@ class Mpc:
         self._warm = False
         self._resolvable = False
 
+    def prime(self, x0: np.ndarray, t_s: float) -> MpcResult:
+        """Solve from cold at state ``x0`` (nx,) and time ``t_s`` (s), and keep that solution,
+        unshifted, as the warm start: a :meth:`solve` at ``t_s`` from a state near ``x0`` is then
+        one RTI step instead of a cold start of ``init_iterations`` (a realtime episode's first
+        answer within its period). Nothing to re-solve afterwards. On failure: as :meth:`reset`.
+        """
+        self.reset()
+        result = self.solve(x0, t_s)
+        if result.status == STATUS_OK:
+            self._xbar[:] = self._x_pred_last
+            self._ubar[:] = self._u_plan_last
+        self._resolvable = False
+        return result
+
     # ----------------------------------------------------------------------------------------
     def solve(self, x0: np.ndarray, t_s: float) -> MpcResult:
         """One RTI step from state ``x0`` (nx,) at time ``t_s`` (s); returns the command to apply."""
