@@ -209,7 +209,17 @@ def test_flight_monitor_rules():
     assert mon.observe(0, math.nan) == ''
 
 
-def test_failed_solves_switch_to_nominal_until_an_update_passes_the_gate(monkeypatch):
+def test_flight_monitor_holds_the_fallback_for_the_gate_window():
+    mon = FlightMonitor(SafetyConfig(window=50))
+    assert mon.may_return(0)                       # no switch yet
+    mon.rearm(0.6, step=100)
+    assert not mon.may_return(100) and not mon.may_return(149)
+    assert mon.may_return(150) and mon.may_return(400)
+    mon.rearm(0.3)                                 # no step given: the switch step stays
+    assert mon.switched_step == 100
+
+
+def test_failed_solves_switch_to_nominal_for_the_window_then_until_an_update_passes(monkeypatch):
     flight = fly(steps=60, seed=44)
     ctrl = flight.controller
     learned = ctrl.mpc.weights()
@@ -233,14 +243,29 @@ def test_failed_solves_switch_to_nominal_until_an_update_passes_the_gate(monkeyp
     monkeypatch.setattr(ctrl.mpc, 'solve', real_solve)
     ctrl.solve(x, 63 * DT)
     assert ctrl.fallbacks == 1                                    # no second switch while in it
-    # a harmful update does not end the fallback; a sane one (judged against nominal) does
+    # a harmful update does not end the fallback
     fast = latest(flight, 'fast')
     assert ctrl.offer(forged(fast, fast.data * 1000.0, ctrl.versions['fast'] + 1)) is not None
     ctrl.apply_queued()
     assert ctrl.fallback
+    # a sane one (judged against nominal) is taken, but ends the fallback only once it has lasted
+    # the gate's window (the switch was at step 62)
+    assert ctrl.offer(forged(fast, fast.data, ctrl.versions['fast'] + 1)) is None
+    ctrl.apply_queued()
+    assert ctrl.fallback and ctrl.versions['fast'] == fast.version + 1
+    np.testing.assert_array_equal(ctrl.mpc.weights(), 0.0)
+    hold_end = 62 + ctrl.safety.window
+    for k in range(65, hold_end, 2):   # every other step: the gate's samples stay those above
+        ctrl.solve(x, k * DT)
+    assert ctrl.offer(forged(fast, fast.data, ctrl.versions['fast'] + 1)) is None
+    ctrl.apply_queued()
+    assert ctrl.fallback                                           # one step short of the window
+    ctrl.solve(x, (hold_end + 1) * DT)
+    assert ctrl.fallback
     assert ctrl.offer(forged(fast, fast.data, ctrl.versions['fast'] + 1)) is None
     ctrl.apply_queued()
     assert not ctrl.fallback and 'back in use' in ctrl.safety_events[-1]
+    assert ctrl.fallbacks == 1
     np.testing.assert_allclose(ctrl.mpc.weights(), learned)
 
 

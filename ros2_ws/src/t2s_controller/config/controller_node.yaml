@@ -60,7 +60,7 @@ controller_node:
     gate_margin_mps2: 0.1
     # safety gate: relative part of that allowance
     gate_margin_ratio: 0.5
-    # safety gate: latest transitions an update is judged on
+    # safety gate: latest transitions an update is judged on; also the shortest nominal fallback (control steps)
     gate_window: 50
     # safety gate: below this many transitions only the envelope is checked
     gate_min_samples: 5

@@ -255,7 +255,8 @@ class Controller:
         """Copy the queued weight sets into the MPC (numbers only, no rebuild).
 
         In the nominal fallback, a queued set (it passed the gate against the nominal model) ends
-        the fallback: every accepted set is in use again.
+        the fallback once it has lasted the gate's window (:meth:`FlightMonitor.may_return`): every
+        accepted set is in use again.
         """
         applied = []
         for name in SET_NAMES:
@@ -267,7 +268,7 @@ class Controller:
             self.versions[name] = ws.version
             self.trained_through[name] = ws.step
             applied.append(AppliedUpdate(name, ws.version, ws.step))
-        if applied and self.fallback:
+        if applied and self.fallback and self._flight.may_return(self._step):
             self.mpc.set_weights(self._accepted)
             sets = ', '.join(f'{a.set_name}:{a.version}' for a in applied)
             self.safety_events.append(f'learned weights back in use ({sets} passed the safety '
@@ -292,9 +293,10 @@ class Controller:
             self.fallback = why
             self.fallbacks += 1
             self.mpc.set_weights(np.zeros(self.mpc.n_params))
-            self._flight.rearm(error)
+            self._flight.rearm(error, step=self._step)
             self.safety_events.append(f'flight degraded ({why}): flying on the nominal model '
-                                      '(residual off) until an update passes the safety gate')
+                                      f'(residual off) for at least {self.safety.window} steps, '
+                                      'until an update passes the safety gate')
 
     def safety_status(self) -> dict[str, Any]:
         """The gate's and the fallback's state for the diagnostics."""

@@ -171,8 +171,8 @@ PARAMS = (
               non_negative),
     ParamSpec('gate_margin_ratio', 0.5, 'safety gate: relative part of that allowance',
               non_negative),
-    ParamSpec('gate_window', 50, 'safety gate: latest transitions an update is judged on',
-              _int_at_least(1)),
+    ParamSpec('gate_window', 50, 'safety gate: latest transitions an update is judged on; also '
+              'the shortest nominal fallback (control steps)', _int_at_least(1)),
     ParamSpec('gate_min_samples', 5, 'safety gate: below this many transitions only the envelope '
               'is checked', _int_at_least(1)),
     ParamSpec('gate_max_version_jump', 50, 'safety gate: while updates flow (one accepted within '

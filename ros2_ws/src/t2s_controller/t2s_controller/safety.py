@@ -14,8 +14,13 @@ would fly with on the most recent transitions the controller itself saw (:class:
 
 :class:`FlightMonitor` watches the flight itself: ``fallback_qp_failures`` failed solves in a row,
 or a position error that grew more than ``fallback_error_growth_m`` above the smallest error of the
-episode so far, switch the controller to the nominal model (residual off) until an update passes
-the gate again.
+episode so far, switch the controller to the nominal model (residual off). The fallback holds for
+``window`` control steps, so that the update which ends it is judged on transitions flown on the
+nominal model only, not on those of the degraded flight; after that the first update that passes
+the gate brings the learned weights back. (Without the hold, the next fast update - two control
+steps later on the 3D quadrotor - passed the gate on the degraded flight's own samples, put the
+weights that had just degraded the flight back in use, and the switches repeated every few steps
+while the flight diverged.)
 
 Everything here is generic in the plant's dimensions: a :class:`ResidualPlant` says what the
 residual's target of one transition is, which outputs are linear or angular accelerations, and where
@@ -56,7 +61,8 @@ class SafetyConfig:
     margin_ratio: float = 0.5
     """Relative part of that allowance (a fraction of the error of the weights in use)."""
     window: int = 50
-    """Most recent transitions the gate evaluates an update on."""
+    """Most recent transitions the gate evaluates an update on; also the shortest nominal
+    fallback (control steps), so that the update ending it is judged on nominal flight only."""
     max_version_jump: int = 50
     """While a set's updates are flowing (one was accepted within the last ``window`` control
     steps and the controller has not declared the updates stopped since), a version of it more
@@ -357,6 +363,8 @@ class FlightMonitor:
         self.config = config
         self.failures_in_row = 0
         self.min_error_m = math.inf
+        self.switched_step: int | None = None
+        """Control step of the latest switch to the nominal model (:meth:`rearm`; None: none)."""
 
     def observe(self, status: int, position_error_m: float) -> str:
         """One solve (``status`` 0 = ok) at a position error (m); returns why the flight has
@@ -373,10 +381,20 @@ class FlightMonitor:
                         f'{growth:.3f} m above its smallest ({self.min_error_m:.3f} m)')
         return ''
 
-    def rearm(self, position_error_m: float | None = None) -> None:
-        """After a switch: count failures afresh and measure growth from the current error."""
+    def rearm(self, position_error_m: float | None = None, step: int | None = None) -> None:
+        """After a switch (at control ``step``, if given): count failures afresh and measure
+        growth from the current error.
+        """
         self.failures_in_row = 0
         self.min_error_m = math.inf if position_error_m is None else float(position_error_m)
+        if step is not None:
+            self.switched_step = int(step)
+
+    def may_return(self, step: int) -> bool:
+        """Whether learned weights may come back at control ``step``: ``window`` steps after the
+        latest switch to the nominal model (the gate's window then holds nominal flight only).
+        """
+        return self.switched_step is None or step - self.switched_step >= self.config.window
 
 
 def probe_inputs(spec: NetworkSpec, states: Sequence[np.ndarray], u: np.ndarray,
