@@ -202,7 +202,7 @@ def episode_params(p: dict, episode: dict) -> dict:
         if follows(out[key]):
             out[key] = value
     if follows(p['disturbance']):
-        out.update({key: episode[key] for key in DISTURBANCE_DETAIL})
+        out.update({key: episode.get(key) for key in DISTURBANCE_DETAIL})   # None: default
     return out
 
 
