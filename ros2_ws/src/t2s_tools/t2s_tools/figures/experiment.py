@@ -109,6 +109,8 @@ def disturbance_profiles(path: Path, duration_s: float = 20.0) -> Path:
 # ----------------------------------------------------------------------------------------------
 #: Methods drawn in the path figure (the error figure draws every method of the table).
 PATH_METHODS = ('nominal', 'neural', 't2s', 'oracle')
+#: Margin around the reference's extent of a paths panel (m).
+PATH_MARGIN_M = 0.5
 
 
 def _grid(conds) -> tuple[list[str], list[str]]:
@@ -166,6 +168,8 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
         ax.set_title(f'{task}, {dist}, seed {seed}')
         ax.set_xlabel('t (s)')
         ax.set_ylabel('position error (m)')
+        if ax.lines:
+            ax.set_yscale('log')   # a method that leaves the reference must not flatten the rest
         _finish_panel(ax)
     fig.suptitle(f'{tdef.title}: position error over time')
     written.append(_save(fig, fig_dir / f'{tdef.stem}_error.png'))
@@ -184,12 +188,16 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
                 ax.plot(ep.references[m, 0], ep.references[m, 1], 'k--', lw=1.0, marker='+',
                         ms=12, markevery=[0], label='reference')
                 ref_done = True
+                ref_box = (ep.references[m, 0], ep.references[m, 1])
             ax.plot(ep.states[m, pos[0]], ep.states[m, pos[1]], lw=0.9,
                     ls='--' if method == 'oracle' else '-', label=f'{method} ({ep.mean_error:.4f})')
         ax.set_title(f'{task}, {dist}, seed {seed}')
         ax.set_xlabel('x (m)')
         ax.set_ylabel('y (m)')
-        ax.set_aspect('equal', adjustable='datalim')
+        if ref_done:   # framed on the reference: a path that leaves it is seen leaving
+            ax.set_xlim(ref_box[0].min() - PATH_MARGIN_M, ref_box[0].max() + PATH_MARGIN_M)
+            ax.set_ylim(ref_box[1].min() - PATH_MARGIN_M, ref_box[1].max() + PATH_MARGIN_M)
+        ax.set_aspect('equal', adjustable='box')
         _finish_panel(ax)
     fig.suptitle(f'{tdef.title}: horizontal paths')
     written.append(_save(fig, fig_dir / f'{tdef.stem}_paths.png'))
