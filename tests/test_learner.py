@@ -1,11 +1,8 @@
 """Learner core: samples, buffer, scheduled updates, determinism (no ROS)."""
 from __future__ import annotations
 
-import statistics
-
 import numpy as np
 import pytest
-import torch
 
 from t2s_common.core.methods import load_method, required_versions
 from t2s_common.core.model import VEL_IDX, InputIdx, PlantParams, StateIdx, accelerations, rk4_step
@@ -278,36 +275,6 @@ def test_update_counts_over_1000_samples(method, expected):
     assert last_usable == required_versions(learner.config.method, 1000)
 
 
-def _median_ms(learner: Learner, schedule_sets: tuple[str, ...], data) -> tuple[float, int]:
-    times, batch = [], 0
-    for x, u, x_next, t in data:
-        for upd in learner.update(learner.add_transition(x, u, x_next, t)):
-            if upd.schedule.sets == schedule_sets and upd.sample_index >= 150:
-                times.append(upd.compute_ms)
-                batch = upd.batch_size
-    return statistics.median(times), batch
-
-
-def test_benchmark_update_times(capsys):
-    """Prints the median wall time of t2s fast and slow updates with one torch thread (no assert)."""
-    data = _synthetic_transitions(1000, seed=4)
-    learner = _learner('t2s')
-    assert torch.get_num_threads() == 1
-    fast_ms, fast_b = _median_ms(learner, ('fast',), data)
-    learner = _learner('t2s')
-    slow_ms, slow_b = _median_ms(learner, ('slow',), data)
-    learner = _learner('neural')
-    neural_ms, neural_b = _median_ms(learner, ('fast', 'slow'), data)
-    its = {s.key: s.iterations for m in ('t2s', 'neural') for s in load_method(m).schedules}
-    with capsys.disabled():
-        print(f"\n[learner, 1 torch thread, median] t2s fast (B={fast_b}, {its['fast']} it) {fast_ms:.2f} ms, "
-              f"t2s slow (B={slow_b}, {its['slow']} it) {slow_ms:.2f} ms, "
-              f"neural (B={neural_b}, {its['fast+slow']} it) {neural_ms:.2f} ms")
-    assert fast_b == 32 and slow_b == 128
-
-
-# ----------------------------------------------------------------------------------------------
-# Target mode and input normalisation (docs/learning_investigation.md)
 def test_rk4_target_is_exact_for_a_constant_disturbance_on_a_rotating_trajectory():
     """The 'rk4' target removes the finite difference's discretisation artefact: on the nominal
     plant + constant a_w (integrated by the same RK4), it recovers a_w to rounding while

@@ -415,12 +415,14 @@ def golden_now() -> dict:
     return compute_golden()
 
 
+@pytest.mark.nodes   # starts a process
 def test_golden_runs_on_the_portable_cpu_paths(golden_now):
     """The child really ran torch's and NumPy's baseline kernels (an ignored variable would show)."""
     assert golden_now['numerics'] == {'torch_cpu_capability': 'DEFAULT',
                                       'numpy_x86_v3': False, 'numpy_x86_v4': False}
 
 
+@pytest.mark.nodes   # starts a process
 @pytest.mark.parametrize('method', GOLDEN_METHODS)
 def test_golden_closed_loop(method, golden_now):
     # Regenerate: .venv/bin/python tests/test_mpc.py --regenerate-golden (see the module docstring).
@@ -433,6 +435,7 @@ def test_golden_closed_loop(method, golden_now):
     np.testing.assert_allclose(got['first_commands'], want['first_commands'], rtol=1e-9, atol=0)
 
 
+@pytest.mark.nodes   # starts a process
 def test_golden_methods_differ(golden_now):
     """The stored regression distinguishes the methods (so a mix-up of methods would show)."""
     errs = [golden_now['results'][m]['mean_error'] for m in GOLDEN_METHODS]
@@ -440,6 +443,7 @@ def test_golden_methods_differ(golden_now):
     assert golden_now['results']['t2s']['updates'] == {'fast': 20, 'slow': 4}   # t_f = 5
 
 
+@pytest.mark.nodes   # starts a process
 def test_the_portable_environment_is_printed_for_the_shell():
     """``env $(python -m t2s_tools.portable) command`` gets exactly PORTABLE_ENV."""
     from t2s_tools.portable import PORTABLE_ENV

@@ -227,6 +227,7 @@ def recorded(ros, tmp_path_factory):
 # ------------------------------------------------------------------------------------------------
 # tests
 # ------------------------------------------------------------------------------------------------
+@pytest.mark.nodes   # starts a process
 def test_sigint_gives_complete_file_with_exact_counts(recorded):
     stack, path = recorded['stack'], recorded['path']
     assert recorded['proc'].returncode == 0, Processes.output(recorded['proc'])
@@ -255,6 +256,7 @@ def test_sigint_gives_complete_file_with_exact_counts(recorded):
             t: f'{typ.__module__.split(".")[0]}/msg/{typ.__name__}' for t, typ in TYPES.items()}
 
 
+@pytest.mark.nodes   # starts a process
 def test_replay_into_listener_delivers_the_recorded_messages(recorded, tmp_path):
     path = recorded['path']
     expected = recorded_messages(path)
@@ -283,6 +285,7 @@ def test_replay_into_listener_delivers_the_recorded_messages(recorded, tmp_path)
         node.destroy_node()
 
 
+@pytest.mark.nodes   # starts a process
 def test_sigterm_finishes_and_sigkill_loses_at_most_the_last_second(ros, tmp_path):
     # Last in the module: the killed recorder stays on the graph until its lease expires.
     procs = Processes(tmp_path)
