@@ -7,7 +7,14 @@ import sys
 from pathlib import Path
 
 from t2s_common.plants import PLANTS
-from t2s_tools.experiments.runner import Backend, Progress, RunSettings, driver_env, run_specs
+from t2s_tools.experiments.runner import (
+    Backend,
+    Progress,
+    RunSettings,
+    driver_env,
+    run_specs,
+    stored_result,
+)
 from t2s_tools.experiments.tables import (
     PLANT_TABLES,
     TABLE_DEFS,
@@ -149,8 +156,16 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
     for table in tables:
         tdef = TABLE_DEFS[table]
         seeds = seeds_of[table]
+        # The whole table: this run's episodes and those stored by earlier runs (--methods and
+        # --conditions choose what runs, not what the table shows).
+        results = dict(progress.results)
+        for spec in episodes([table], protocols, seeds):
+            if spec.key not in results:
+                stored = stored_result(out, spec, settings)
+                if stored is not None:
+                    results[spec.key] = stored
         cells = [c for p in tdef.protocols_for(protocols)
-                 for c in aggregate(table, p, progress.results, seeds)]
+                 for c in aggregate(table, p, results, seeds)]
         (out / f'{tdef.stem}.json').write_text(json.dumps(
             {'table': table, 'plant': tdef.plant, 'mode': tdef.mode, 'seeds': seeds,
              'duration_s': args.duration, 'ddof': tdef.ddof,
