@@ -55,6 +55,10 @@ class AppliedUpdate:
     step: int
 
 
+#: How :meth:`Controller.offer` begins the reason of an update the safety gate refused (as
+#: opposed to a malformed, stale or repeated one).
+GATE_REFUSAL = 'safety gate: '
+
 class Controller:
     """MPC + weights of one method.
 
@@ -211,7 +215,7 @@ class Controller:
                 reason = (f'its version jumps {jump} ahead of the newest ({newest}) while updates '
                           f'are flowing (at most {self.safety.max_version_jump})')
                 self.last_gate_rejection = f'{ws.set_name} version {ws.version}: {reason}'
-                return f'safety gate: {reason}'
+                return f'{GATE_REFUSAL}{reason}'
             candidate = self._accepted.copy()
             candidate[self._slices[ws.set_name]] = ws.data
             verdict = self._gate.check(candidate, None if self.fallback else self._accepted,
@@ -221,7 +225,7 @@ class Controller:
                 self.last_gate_rejection = (f'{ws.set_name} version {ws.version}: '
                                             f'{verdict.reason}')
                 self._refused[ws.set_name] = (ws.version, ws.step)
-                return f'safety gate: {verdict.reason}'
+                return f'{GATE_REFUSAL}{verdict.reason}'
             self._accepted = candidate
             self._last_accept_step[ws.set_name] = self._step
             self._jump_ok.discard(ws.set_name)

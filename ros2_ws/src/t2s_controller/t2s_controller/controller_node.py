@@ -67,7 +67,7 @@ from t2s_common.ros.params import (
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_common.ros.trace import EventTrace
-from t2s_controller.controller import StateGate, controller_from_params
+from t2s_controller.controller import GATE_REFUSAL, StateGate, controller_from_params
 
 NAN = float('nan')
 
@@ -444,7 +444,7 @@ class ControllerNode(ManagedNode):
         if reason is not None:
             self.counts['rejected_weights'] += 1
             self.faults.report(f'rejected weight update: {reason}; keeping the last good weights')
-            if reason.startswith('safety gate:'):
+            if reason.startswith(GATE_REFUSAL):
                 self._try_solve()   # a state waiting for this update goes on without it
             return
         self.trace.mark(f'{ws.set_name}_in', ws.step)

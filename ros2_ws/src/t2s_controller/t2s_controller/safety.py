@@ -18,9 +18,8 @@ episode so far, switch the controller to the nominal model (residual off). The f
 ``window`` control steps, so that the update which ends it is judged on transitions flown on the
 nominal model only, not on those of the degraded flight; after that the first update that passes
 the gate brings the learned weights back. (Without the hold, the next fast update - two control
-steps later on the 3D quadrotor - passed the gate on the degraded flight's own samples, put the
-weights that had just degraded the flight back in use, and the switches repeated every few steps
-while the flight diverged.)
+steps later on the 3D quadrotor - would pass the gate on the degraded flight's own samples and put
+the weights that had just degraded the flight back in use, switch after switch.)
 
 Everything here is generic in the plant's dimensions: a :class:`ResidualPlant` says what the
 residual's target of one transition is, which outputs are linear or angular accelerations, and where

@@ -311,11 +311,12 @@ class SimNode(ManagedNode):
     def _wait_for_subscribers(self) -> None:
         have = self.pub_state.get_subscription_count()
         have_applied = self.pub_applied.get_subscription_count()
+        truth = self.pub_truth.get_subscription_count()
         outputs = min(self.pub_clock.get_subscription_count(), self.pub_dist.get_subscription_count(),
-                      self.pub_truth.get_subscription_count())
+                      truth)
         if (have >= self.p['wait_subscribers'] and have_applied >= self.p['wait_applied_subscribers']
                 and outputs >= self.p['wait_output_subscribers']
-                and self.pub_truth.get_subscription_count() >= self.p['wait_truth_subscribers']):
+                and truth >= self.p['wait_truth_subscribers']):
             self.startup_timer.cancel()
             self.started = True
             self.get_logger().info(f'{have} state subscriber(s) matched; starting the episode')

@@ -26,7 +26,7 @@ from t2s_common.core.disturbance import Disturbance, DisturbanceConfig
 from t2s_common.core.methods import MethodConfig
 from t2s_common.core.model import PlantParams
 from t2s_common.plants import Plant
-from t2s_controller.controller import Controller, as_plant, mpc_config_for
+from t2s_controller.controller import GATE_REFUSAL, Controller, as_plant, mpc_config_for
 from t2s_controller.mpc import MpcConfig
 from t2s_sim.simulator import SimConfig
 
@@ -246,5 +246,5 @@ def _offer(controller: Controller, ws) -> None:
     """
     # The message carries float32; WeightSet already stores float32, as the node receives it.
     reason = controller.offer(ws)
-    if reason is not None and not reason.startswith('safety gate:'):
+    if reason is not None and not reason.startswith(GATE_REFUSAL):
         raise RuntimeError(f'reference loop: weight update rejected: {reason}')
