@@ -362,6 +362,52 @@ def test_controller_rejects_bad_weight_updates_and_keeps_the_last_good_ones(harn
     assert last['weight_timeouts'] == '0' and last['updates_stopped'] == 'false'
 
 
+@pytest.mark.nodes
+def test_realtime_controller_resolves_only_while_the_command_can_still_count(harness):
+    """Realtime: an update that arrives soon after the state it follows re-solves that state (a
+    second command and diagnostics with its stamp, ``resolved``); one that arrives more than
+    ``resolve_within_periods`` periods after it does not (its command would come after the step
+    is taken and only delay the next state), and the next state is solved with it."""
+    within_periods = 50.0   # 1 s at the episode's 50 Hz
+    within_s = within_periods * PERIOD_NS * 1e-9
+    spec = load_method('t2s').network
+    rng = np.random.default_rng(11)
+    thetas = [rng.normal(0.0, 0.05, spec.n_params).astype(np.float32) for _ in range(3)]
+    pubs = {s: harness.node.create_publisher(Float32MultiArray, t, LATCHED)
+            for s, t in (('fast', topics.WEIGHTS_FAST), ('slow', topics.WEIGHTS_SLOW))}
+    for s in ('fast', 'slow'):
+        pubs[s].publish(weights_msg(WeightSet.from_params(spec, s, thetas[0], 0, -1, 't2s')))
+    harness.start('controller', 'controller_node.py', controller_params(
+        method='t2s', mode='realtime', resolve_within_periods=within_periods))
+    sim = FakeSim(harness)
+    sim.wait_ready()
+    x = np.array([0.2, 0.0, 0.9, 0.0, 0.05, 0.0])
+
+    def diags_of(step: int) -> list[dict]:
+        return [d for d in sim.diags if d['step'] == str(step)]
+
+    sim.answer(state_msg(x, 0), 'the command of step 0')
+    pubs['fast'].publish(weights_msg(WeightSet.from_params(spec, 'fast', thetas[1], 1, 0, 't2s')))
+    harness.wait_for(lambda: len(diags_of(0)) == 2, 20.0, 'the re-solve of step 0')
+    assert diags_of(0)[1]['resolved'] == 'true' and diags_of(0)[1]['fast_version'] == '1'
+    assert [step for step, _ in sim.cmds] == [0, 0]
+
+    def spin_for(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            harness.spin_once()
+
+    sim.answer(state_msg(x + 0.01, 1), 'the command of step 1')
+    spin_for(within_s * 1.5)
+    pubs['fast'].publish(weights_msg(WeightSet.from_params(spec, 'fast', thetas[2], 2, 1, 't2s')))
+    spin_for(within_s * 3)   # a re-solve would have come by now
+    assert len(diags_of(1)) == 1 and [step for step, _ in sim.cmds] == [0, 0, 1]
+    sim.answer(state_msg(x + 0.02, 2), 'the command of step 2')
+    last = diags_of(2)[-1]
+    assert last['fast_version'] == '2' and last['resolved'] == 'false'
+    assert last['resolves'] == '1' and last['rejected_weights'] == '0'
+
+
 # ------------------------------------------------------------------------------ bad commands
 @pytest.mark.nodes
 def test_sim_rejects_or_clips_bad_commands_and_keeps_stepping(harness):

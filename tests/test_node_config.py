@@ -122,7 +122,8 @@ BAD_VALUES = {
         'init_iterations': 0, 'weight_timeout_s': 0.0, 'wait_output_subscribers': -1,
         'disturbance': 'wind', 'protocol': 'x',
         'amplitude': -1.0, 'period_s': -2.0, 'slope': None,
-        'resync_after_s': 0.0, 'thrust_min_n': -0.1, 'thrust_max_n': 0.0, 'cpu_mask': -4,
+        'resync_after_s': 0.0, 'resolve_within_periods': 0.0, 'thrust_min_n': -0.1,
+        'thrust_max_n': 0.0, 'cpu_mask': -4,
         'realtime_priority': -1, 'lock_memory': None, 'gc_freeze': None, 'autostart': None,
         'publish_paths': None,
         # safety gate and nominal fallback (t2s_controller.safety)

@@ -59,3 +59,34 @@ def test_without_rephasing_the_missed_periods_are_skipped_on_the_old_phase():
     # due times 2P, 3P, 4P have passed: the next one is 5P, only 16 ms after that state
     assert c.next_due_ns == 5 * P
     assert c.tick(5 * P) == Tick(False, 0, 16 * MS)
+
+
+def _steady(c: TickClock, step_ns: int, n: int) -> int:
+    """``n`` on-time ticks, each step publishing its state ``step_ns`` after its tick; returns
+    the time of the next tick due."""
+    c.tick(0)
+    for k in range(1, n + 1):
+        c.published((k - 1) * P + step_ns)
+        c.tick(k * P)
+    return n * P
+
+
+def test_a_slow_step_of_its_own_is_not_a_stall_a_late_or_short_tick_is():
+    """The controller's window is a period minus the simulator's usual step time (a 3D step takes
+    about 2 ms): only a tick that came late, or a window shorter than that by more than the stall
+    threshold, counts as a stall of the simulator."""
+    stall = 2 * MS
+    for step_ns in (300_000, int(2.4 * MS)):   # planar-like, 3D-like
+        c = TickClock(P, rephase_ns=5 * MS)
+        t = _steady(c, step_ns, 40)
+        c.published(t + step_ns)
+        usual = c.tick(t + P)
+        assert usual.window_ns == P - step_ns and not c.stalled(usual, stall)
+        t += P
+        c.published(t + step_ns + int(2.5 * MS))     # this step took 2.5 ms longer than usual
+        short = c.tick(t + P)
+        assert c.stalled(short, stall)
+        t += P
+        c.published(t + step_ns)
+        late = c.tick(t + P + 3 * MS)                # the tick itself 3 ms behind
+        assert late.behind_ns == 3 * MS and c.stalled(late, stall)

@@ -30,6 +30,8 @@ controller_node:
     init_iterations: 10
     # lockstep: longest wall-time wait for a due weight update
     weight_timeout_s: 1.0
+    # realtime: re-solve an answered state with weights that arrived after it only within this share of a control period after the state arrived; later, the new command would reach the simulator after its step is taken (a 3D step leaves the controller 18 of 20 ms) and only delay the next state
+    resolve_within_periods: 0.6
     # resynchronise on states rejected for their stamp order after this long without an admitted one (wall s; below the sim's command_timeout_s)
     resync_after_s: 0.5
     # lower bound of each thrust (N) of the MPC model; NaN = the plant's

@@ -137,6 +137,11 @@ PARAMS = (
     ParamSpec('init_iterations', 10, 'Gauss-Newton iterations of a cold start', _int_at_least(1)),
     ParamSpec('weight_timeout_s', 1.0, 'lockstep: longest wall-time wait for a due weight update',
               positive),
+    ParamSpec('resolve_within_periods', 0.6, 'realtime: re-solve an answered state with weights '
+              'that arrived after it only within this share of a control period after the state '
+              'arrived; later, the new command would reach the simulator after its step is taken '
+              '(a 3D step leaves the controller 18 of 20 ms) and only delay the next state',
+              positive),
     ParamSpec('resync_after_s', 0.5, 'resynchronise on states rejected for their stamp order after '
               'this long without an admitted one (wall s; below the sim\'s command_timeout_s)',
               positive),
@@ -237,6 +242,7 @@ class ControllerNode(ManagedNode):
         self.pending_since = 0.0
         self.last_cmd: JointState | None = None
         self.answered: tuple[int, int] | None = None  # (stamp_ns, step) of the last solve
+        self.answered_since = 0.0  # when that state arrived (monotonic s)
         self.faults = FaultLog(self.get_logger())
         self.trace = EventTrace('controller')   # T2S_TRACE_DIR: states in, solves, commands out
         self.counts = {'rejected_states': 0, 'rejected_weights': 0, 'safe_commands': 0,
@@ -454,9 +460,12 @@ class ControllerNode(ManagedNode):
         self.last_weight_arrival = time.monotonic()
         self._subscribe_states()
         self._try_solve()
-        if not self.lockstep and self.pending is None and self.answered is not None:
+        if (not self.lockstep and self.pending is None and self.answered is not None
+                and time.monotonic() - self.answered_since
+                <= self.p['resolve_within_periods'] * self.period_ns * 1e-9):
             # Realtime: the state this update was trained through has been answered already;
-            # re-solve it with the new weights now rather than at the next state, one period later.
+            # re-solve it with the new weights now rather than at the next state, one period later
+            # (while the new command can still reach the simulator before that step is taken).
             out = self.core.resolve()
             if out is not None:
                 self.counts['resolves'] += 1
@@ -491,7 +500,7 @@ class ControllerNode(ManagedNode):
         solved_wall_ns = time.time_ns()  # bench_update.py: publish -> applied latency
         self._log_safety_events(step)
         self.counts['solves'] += 1
-        self.answered = (stamp_ns, step)
+        self.answered, self.answered_since = (stamp_ns, step), self.pending_since
         self._publish_result(result, applied, stamp_ns, step, solved_wall_ns)
 
     def _log_safety_events(self, step: int) -> None:

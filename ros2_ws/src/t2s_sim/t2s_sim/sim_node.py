@@ -43,7 +43,8 @@ Modes (parameter ``mode``):
   steps when it comes (counted as ``stall_waits``; the timer's ticks in the meantime are not new
   steps), or without it when the wait ends. A late command is also counted as
   ``late_while_stalled`` when the simulator was stalled: its tick more than :data:`STALL_S` behind,
-  or the state published less than a period minus :data:`STALL_S` before.
+  or the state published less than a period minus the simulator's usual step time minus
+  :data:`STALL_S` before (``TickClock.stalled``).
 
 After every step the command actually applied (after clipping or failsafe) is published on
 ``/t2s/sim/applied_cmd`` with the stamp of the step it was applied over: the learner trains on it.
@@ -480,8 +481,7 @@ class SimNode(ManagedNode):
             self.counts['late'] += 1
             self.counts['deadline_misses'] += 1
             self.missed_steps.add(self.sim.step_index)
-            if (tick.behind_ns > STALL_S * 1e9
-                    or tick.window_ns < self.period_ns - STALL_S * 1e9):
+            if self.tick_clock.stalled(tick, int(STALL_S * 1e9)):
                 self.counts['late_while_stalled'] += 1
             self.trace.mark('late', self.sim.step_index)
             self.steps_without_command += 1

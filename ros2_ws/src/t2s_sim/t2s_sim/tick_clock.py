@@ -1,7 +1,13 @@
 """When the realtime simulator's next tick is due (ROS-free; used by ``sim_node``)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+import statistics
+from collections import deque
+from dataclasses import dataclass, field
+
+#: Steps whose duration (tick -> the next state's publication) :meth:`TickClock.stalled` takes the
+#: simulator's usual step time from.
+STEP_TIMES_KEPT = 256
 
 
 @dataclass(frozen=True)
@@ -38,22 +44,28 @@ class TickClock:
             0 = never (phase-locked ticks).
         next_due_ns: when the next tick is due (monotonic ns; 0 before the first tick).
         published_ns: when the last state was published (monotonic ns; 0 before).
+        tick_ns: when the last tick that was a step came (monotonic ns; 0 before).
+        step_ns: the latest steps' durations, tick -> the next state's publication (ns).
     """
 
     period_ns: int
     rephase_ns: int = 0
     next_due_ns: int = 0
     published_ns: int = 0
+    tick_ns: int = 0
+    step_ns: deque = field(default_factory=lambda: deque(maxlen=STEP_TIMES_KEPT))
 
     def tick(self, now_ns: int) -> Tick:
         """A timer callback at ``now_ns``: early (skip it) or a step, and how late it is."""
         window = now_ns - self.published_ns if self.published_ns else 0
         if not self.next_due_ns:
             self.next_due_ns = now_ns + self.period_ns
+            self.tick_ns = now_ns
             return Tick(False, 0, window)
         behind = now_ns - self.next_due_ns
         if behind < -(self.period_ns // 4):
             return Tick(True, behind, window)
+        self.tick_ns = now_ns
         # the phase is kept; periods that passed without a tick are skipped
         self.next_due_ns += self.period_ns
         if self.next_due_ns <= now_ns:
@@ -65,8 +77,20 @@ class TickClock:
         the period (the caller must reset its timer to fire one period from now).
         """
         self.published_ns = now_ns
+        if self.tick_ns:
+            self.step_ns.append(now_ns - self.tick_ns)
         if (self.rephase_ns > 0 and self.next_due_ns
                 and self.next_due_ns - now_ns < self.period_ns - self.rephase_ns):
             self.next_due_ns = now_ns + self.period_ns
             return True
         return False
+
+    def stalled(self, tick: Tick, stall_ns: int) -> bool:
+        """Whether the simulator itself was stalled before ``tick``: the tick more than
+        ``stall_ns`` behind, or its window (the state's publication -> the tick) shorter by more
+        than ``stall_ns`` than a period minus the simulator's usual step time (the median of the
+        latest :data:`STEP_TIMES_KEPT`; a 3D step takes about 2 ms, a planar one a fraction).
+        """
+        usual_ns = statistics.median(self.step_ns) if self.step_ns else 0
+        return (tick.behind_ns > stall_ns
+                or tick.window_ns < self.period_ns - usual_ns - stall_ns)
