@@ -190,6 +190,21 @@ def test_safety_config_checks_and_params():
     assert SafetyConfig().max_linear_mps2 == pytest.approx(3 * 9.80665)
 
 
+def test_the_error_growth_that_ends_a_learned_flight_is_the_plants_unless_given():
+    """NaN (the default) takes the plant's: 0.5 m planar, 0.1 m for the 3D quadrotor, whose
+    degrading learned flights saturate their rotors before the error reaches 0.5 m."""
+    from t2s_common.plants import get_plant
+    from t2s_controller.controller import mpc_config_for
+    assert math.isnan(SafetyConfig().fallback_error_growth_m)
+    for plant, want in ((get_plant('planar'), 0.5), (get_plant('quad3d'), 0.1)):
+        for safety, expected in ((None, want), (SafetyConfig(fallback_error_growth_m=0.3), 0.3)):
+            ctrl = Controller(mpc_config_for(plant), plant, load_method('t2s', plant=plant),
+                              plant.tasks[-1], 2.0, safety=safety)
+            assert ctrl.safety.fallback_error_growth_m == expected, (plant, safety)
+    with pytest.raises(ValueError):
+        SafetyConfig(fallback_error_growth_m=0.0)
+
+
 def test_gate_disabled_accepts_what_validation_accepts(flight):
     ctrl = Controller(MpcConfig(), PLANT, load_method('t2s'), 'stabilization', 20.0,
                       safety=SafetyConfig(enabled=False))

@@ -145,6 +145,9 @@ class Controller:
         """Set by :meth:`stop_waiting` when a due update did not come (the learner stopped); cleared
         by the next accepted update."""
         self.safety = SafetyConfig() if safety is None else safety
+        if math.isnan(self.safety.fallback_error_growth_m):
+            self.safety = dataclasses.replace(
+                self.safety, fallback_error_growth_m=float(plant.fallback_error_growth_m))
         self.gate_rejections = 0
         """Well-formed, newer updates the safety gate rejected (their versions were not taken)."""
         self.last_gate_rejection = ''

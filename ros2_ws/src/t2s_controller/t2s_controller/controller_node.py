@@ -188,8 +188,9 @@ PARAMS = (
               _int_at_least(1)),
     ParamSpec('fallback_qp_failures', 3, 'failed solves in a row that switch to the nominal model',
               _int_at_least(1)),
-    ParamSpec('fallback_error_growth_m', 0.5, 'position error growth above the episode\'s smallest '
-              'that switches to the nominal model (m)', positive),
+    ParamSpec('fallback_error_growth_m', NAN, 'position error growth above the episode\'s smallest '
+              'that switches to the nominal model (m); NaN = the plant\'s (planar 0.5, quad3d 0.1)',
+              nan_or(positive)),
     *SCHEDULING_PARAMS,
     AUTOSTART,
 )

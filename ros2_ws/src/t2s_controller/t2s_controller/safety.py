@@ -73,13 +73,15 @@ class SafetyConfig:
     points and samples)."""
     fallback_qp_failures: int = 3
     """Failed solves in a row that switch the controller to the nominal model."""
-    fallback_error_growth_m: float = 0.5
-    """Position error above the smallest one of the episode so far that switches to nominal (m)."""
+    fallback_error_growth_m: float = math.nan
+    """Position error above the smallest one of the episode so far that switches to nominal (m);
+    NaN: the plant's (``Plant.fallback_error_growth_m``, set by the controller)."""
 
     def __post_init__(self) -> None:
         for name in ('max_linear_mps2', 'max_angular_radps2', 'fallback_error_growth_m'):
-            if not getattr(self, name) > 0:
-                raise ValueError(f'SafetyConfig.{name} must be > 0, got {getattr(self, name)!r}')
+            value = getattr(self, name)
+            if not (value > 0 or (name == 'fallback_error_growth_m' and math.isnan(value))):
+                raise ValueError(f'SafetyConfig.{name} must be > 0, got {value!r}')
         for name in ('margin_mps2', 'margin_ratio'):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):

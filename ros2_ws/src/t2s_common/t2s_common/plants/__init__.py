@@ -71,6 +71,9 @@ class Plant(Protocol):
     """Upper input bound, shape (nu,)."""
     u_hover: np.ndarray
     """Input that holds the nominal vehicle at rest, shape (nu,)."""
+    fallback_error_growth_m: float
+    """Position error growth (m) above the episode's smallest at which the controller switches a
+    degraded learned flight to the nominal model, by default."""
 
     def dynamics(self) -> ca.Function:
         """CasADi ``f(x, u, p, r) -> xdot`` of the nominal model (SX, built on each call)."""

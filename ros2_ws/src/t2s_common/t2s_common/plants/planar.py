@@ -129,6 +129,10 @@ class PlanarPlant:
         diff = x[:, StateIdx.PHI] - r[:, StateIdx.PHI]
         return np.abs(np.arctan2(np.sin(diff), np.cos(diff)))
 
+    fallback_error_growth_m: float = field(default=0.5, init=False)
+    """Growth of the position error above the episode's smallest that means a learned flight has
+    degraded (m): the controller's default for switching to the nominal model."""
+
     # --- messages and simulator: how the state, the command and the disturbance travel -------
     command_names: tuple[str, ...] = field(default=tuple(i.name for i in InputIdx), init=False)
     """``name`` entries of the command messages (sensor_msgs/JointState), in input order."""

@@ -354,6 +354,12 @@ class Quad3dPlant:
         r = np.atleast_2d(np.asarray(refs, dtype=float))
         return rotations.attitude_error(x[:, QUAT], r[:, QUAT])
 
+    fallback_error_growth_m: float = field(default=0.1, init=False)
+    """Growth of the position error above the episode's smallest that means a learned flight has
+    degraded (m): the controller's default for switching to the nominal model. About five times
+    the nominal controller's mean error: a learned 3D flight that degrades saturates its rotors
+    within a second, and a switch at 0.5 m came too late to recover."""
+
     # --- messages and simulator: how the state, the command and the disturbance travel -------
     command_names: tuple[str, ...] = field(default=tuple(i.name for i in InputIdx), init=False)
     """``name`` entries of the command messages (sensor_msgs/JointState), in rotor order."""
