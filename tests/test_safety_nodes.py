@@ -2,8 +2,8 @@
 
 A realtime t2s episode runs through the real nodes (``run_stack.py`` on a private domain). An
 in-test node on the same domain publishes, through the real weights topics with valid headers:
-the latest real fast set scaled up x30, four times, each with a version far ahead and with the next
-version, both sets of a network trained on shuffled targets, and a flood of updates. The
+the latest real fast set scaled up x30, four times, each with a version far ahead and with one a
+few versions ahead, both sets of a network trained on shuffled targets, and a flood of updates. The
 controller's gate rejects them (counted on its diagnostics); the episode completes inside the
 envelope, its mean error stays within 10 % of the nominal controller's on the same seed, and the
 genuine learner's updates keep being used.
@@ -162,11 +162,17 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
                                     attacker.genuine['fast'].version >= 5, 60.0, proc)
                 version = FAR_AHEAD
                 for _ in range(4):                       # the latest real fast set, x30
+                    # Just after a genuine update and a few versions ahead of it (within the
+                    # allowed jump): still the newest set when it arrives, so the gate judges
+                    # it on its numbers (one version ahead raced the genuine next update).
+                    seen = attacker.genuine['fast'].version
+                    attacker.spin_until(lambda: attacker.genuine['fast'].version > seen, 10.0,
+                                        proc)
                     real = attacker.genuine['fast']
+                    attacker.publish(forged(real, real.data * 30.0, real.version + 3))
+                    attacker.spin_for(0.02)
                     attacker.publish(forged(real, real.data * 30.0, version))
-                    attacker.spin_for(0.05)
-                    attacker.publish(forged(real, real.data * 30.0, real.version + 1))
-                    attacks.append(f'x30 fast v{version} and v{real.version + 1}')
+                    attacks.append(f'x30 fast v{real.version + 3} and v{version}')
                     version += 1000
                     attacker.spin_for(1.5)
                 for ws in shuffled_sets:                 # trained on shuffled targets
