@@ -34,4 +34,27 @@
       <useBuiltinTransports>false</useBuiltinTransports>
     </rtps>
   </participant>
+  <!-- Every writer and reader keeps as many samples as its history depth asks (the stack's
+       streams: 5,000, t2s_common.ros.qos.STREAM_DEPTH). Fast DDS's default resource limit of 400
+       samples per instance otherwise caps a deeper KEEP_LAST history at 400 (its RTPS_QOS_CHECK
+       warning), and a writer would drop the oldest sample a lagging reader (the recorder, the
+       monitor) still needs once 400 - 1.5 s of a fast lockstep episode - are pending. -->
+  <data_writer profile_name="t2s_writer" is_default_profile="true">
+    <topic>
+      <resourceLimitsQos>
+        <max_samples>5000</max_samples>
+        <max_instances>1</max_instances>
+        <max_samples_per_instance>5000</max_samples_per_instance>
+      </resourceLimitsQos>
+    </topic>
+  </data_writer>
+  <data_reader profile_name="t2s_reader" is_default_profile="true">
+    <topic>
+      <resourceLimitsQos>
+        <max_samples>5000</max_samples>
+        <max_instances>1</max_instances>
+        <max_samples_per_instance>5000</max_samples_per_instance>
+      </resourceLimitsQos>
+    </topic>
+  </data_reader>
 </profiles>

@@ -24,6 +24,7 @@ from rclpy.signals import SignalHandlerOptions
 from t2s_common.ros import gc_control
 from t2s_common.ros.managed import SUCCESS
 from t2s_common.ros.params import ParameterError
+from t2s_common.ros.qos import apply_fastdds_log_level
 
 #: Exit status of a node that refused to start because of a parameter.
 EXIT_BAD_PARAMETER = 2
@@ -43,6 +44,7 @@ def run_node(factory: Callable[[], 'rclpy.node.Node'] | list[Callable[[], 'rclpy
     # how to find out where a node that stopped answering is stuck.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = threading.Event()
+    apply_fastdds_log_level()   # T2S_FASTDDS_LOG (docs/interfaces.md)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     profile_dir = os.environ.get('T2S_PROFILE_DIR')  # docs/performance.md, "Profiling the nodes"

@@ -35,3 +35,48 @@ def profile_path(name: str = HOST_ONLY_PROFILE) -> str:
     from t2s_common.core.config import config_dir
 
     return str(config_dir('t2s_common', __file__) / name)
+
+
+#: Environment variable: Fast DDS's own log level in this process (``error``, its default;
+#: ``warning``; ``info``). Its warnings name transport losses (a shared-memory buffer invalidated,
+#: a history limit) that the stack's counters see only as their effect.
+FASTDDS_LOG_ENV = 'T2S_FASTDDS_LOG'
+_FASTDDS_LEVELS = {'error': 0, 'warning': 1, 'info': 2}
+#: eprosima::fastdds::dds::Log::SetVerbosity(Log::Kind) in the Fast DDS 2.x library.
+_SET_VERBOSITY = '_ZN8eprosima7fastdds3dds3Log12SetVerbosityENS2_4KindE'
+
+
+def apply_fastdds_log_level() -> str | None:
+    """Set Fast DDS's log level from :data:`FASTDDS_LOG_ENV` (unset: Fast DDS's default);
+    returns the level set, or None. An unknown level or a library without the call is said on
+    stderr and changes nothing.
+    """
+    import ctypes
+    import ctypes.util
+    import os
+    import sys
+
+    level = os.environ.get(FASTDDS_LOG_ENV, '').strip().lower()
+    if not level:
+        return None
+    if level not in _FASTDDS_LEVELS:
+        print(f'{FASTDDS_LOG_ENV}={level!r}: expected one of {", ".join(_FASTDDS_LEVELS)}; '
+              'Fast DDS keeps its log level', file=sys.stderr, flush=True)
+        return None
+    # The library by its soname (libfastrtps.so.2.14), the file the rmw loads: the wheels ship
+    # copies under other names, and a copy loaded under another name is a second instance.
+    import glob
+    import re
+    names = sorted(n for n in glob.glob(os.path.join(sys.prefix, 'lib', 'libfastrtps.so.*'))
+                   if re.search(r'\.so\.\d+\.\d+$', n))
+    for name in names + [ctypes.util.find_library('fastrtps')]:
+        if not name:
+            continue
+        try:
+            getattr(ctypes.CDLL(name), _SET_VERBOSITY)(ctypes.c_int(_FASTDDS_LEVELS[level]))
+            return level
+        except (OSError, AttributeError):
+            continue
+    print(f'{FASTDDS_LOG_ENV}: no Fast DDS 2.x library with Log::SetVerbosity found; Fast DDS '
+          'keeps its log level', file=sys.stderr, flush=True)
+    return None

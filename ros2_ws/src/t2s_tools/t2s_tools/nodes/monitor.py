@@ -73,6 +73,7 @@ class EpisodeMonitor(Node):
         def take_state(data: bytes) -> None:
             if self.first_state_wall is None:
                 self.first_state_wall = time.monotonic()
+            self._n_states += 1
             lazy.take(data)
         return take_state
 
@@ -88,6 +89,8 @@ class EpisodeMonitor(Node):
         self.state_wall: dict[int, float] = {}
         """Receive time (monotonic s) of the first copy of every state, by stamp (ns)."""
         self.status: dict[str, str] = {}
+        self._n_states = 0
+        self._n_status = 0
         self.first_state_wall: float | None = None
         self.done_wall: float | None = None
 
@@ -141,7 +144,13 @@ class EpisodeMonitor(Node):
         self._learner += [conv.diagnostics_to_dict(m) for _, m in self._raw['learner'].drain()]
         return self._learner
 
+    @property
+    def received(self) -> tuple[int, int]:
+        """(state messages, status messages) received since :meth:`reset`: progress."""
+        return self._n_states, self._n_status
+
     def _on_status(self, msg: DiagnosticArray) -> None:
+        self._n_status += 1
         self.status = conv.diagnostics_to_dict(msg)
         if self.status.get('done') == 'true' and self.done_wall is None:
             self.done_wall = time.monotonic()

@@ -46,6 +46,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from t2s_common.ros.qos import apply_fastdds_log_level
 from t2s_tools.bag.recording import RecorderSettings, RecordSession, request_for_offers
 from t2s_tools.bag.writer import qos_profile_dict
 
@@ -262,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     def on_signal(signum, _frame) -> None:
         stop.set()
 
+    apply_fastdds_log_level()   # T2S_FASTDDS_LOG (docs/interfaces.md)
     rclpy.init(args=sys.argv, domain_id=args.domain_id,
                signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}

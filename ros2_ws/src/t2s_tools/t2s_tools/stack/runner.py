@@ -43,8 +43,16 @@ STACK_TOPICS = ('CLOCK', 'STATE', 'GROUND_TRUTH', 'CMD', 'APPLIED_CMD', 'DISTURB
                 'DISTURBANCE_WRENCH', 'SIM_STATUS', 'REFERENCE',
                 'MPC_CONFIG', 'MPC_DIAGNOSTICS', 'WEIGHTS_FAST', 'WEIGHTS_SLOW',
                 'LEARNER_DIAGNOSTICS', 'EPISODE')
-#: A request without an answer after this long (wall s) is checked and, if lost, sent again.
+#: A request without an answer after this long (wall s) is sent once more (and reported).
 RESEND_S = 5.0
+#: Exit status of a single episode that ran to its end while a helper node had died (degraded).
+EXIT_DEGRADED = 3
+#: Nodes a single episode flies on without: their death is reported and the episode goes on. In a
+#: batch (``--seeds``, the tables) it fails the episode as any other node's death does.
+HELPERS = ('learner', 'recorder')
+#: Wall time without a new state or status after which the runner looks at its other end-of-episode
+#: signals (the last step's state, the simulator's lifecycle state), s.
+QUIET_S = 5.0
 #: The state a transition starts from and the one it ends in.
 START = {'configure': 'unconfigured', 'activate': 'inactive', 'deactivate': 'active',
          'cleanup': 'inactive'}
@@ -297,6 +305,11 @@ class EpisodeRunner:
                        for seed in seeds}
         self.index = 0
         self.stopped: dict[str, int] = {}   # exit status of the last recorder
+        self.died: dict[str, dict] = {}   # helper -> {'exit', 'step'}: died, the episode went on
+        self.resends: list[str] = []   # lifecycle requests sent a second time (since the last summary)
+        sim = {**defaults(param_tables()['sim']), **self.params[seeds[0]]['sim']}
+        self.rate_hz = float(sim['control_rate_hz'])
+        self.n_steps = int(round(float(args.duration) * self.rate_hz))
 
     # ------------------------------------------------------------------------------ set-up
     def __enter__(self) -> 'EpisodeRunner':
@@ -304,6 +317,7 @@ class EpisodeRunner:
         from rclpy.experimental import EventsExecutor
 
         import t2s_tools.nodes.monitor as monitor_mod
+        from t2s_common.ros.qos import apply_fastdds_log_level
         from t2s_tools.stack.processes import Stack, private_domain
 
         self._domain_cm = private_domain(self.args.domain_id)
@@ -312,6 +326,7 @@ class EpisodeRunner:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         _host_only_transport()
         self.stack = Stack(self.domain, self.log_dir)
+        apply_fastdds_log_level()   # T2S_FASTDDS_LOG (docs/interfaces.md)
         rclpy.init()
         self.monitor = monitor_mod.EpisodeMonitor()   # looked up now: bench_stack.py extends it
         self.graph = rclpy.create_node('t2s_run_stack')
@@ -406,6 +421,7 @@ class EpisodeRunner:
                                                            int(self.record is not None)))
         log = None if self.record is None else Path(self.record.format(seed=seed))
         self.monitor.reset()
+        self.died = {}
         self.monitor.plant = get_plant(self.args.plant)
         self.monitor.task = self.args.task
         if log is not None:
@@ -423,7 +439,7 @@ class EpisodeRunner:
             client.finish(future, 'configure', configure)
         for name in self.names:   # the simulator last: it starts the episode
             self.clients[name].change('activate', TRANSITION_TIMEOUT_S)
-        self._wait_for_done(deadline=t_start + self.args.timeout)
+        end_signal = self._wait_for_done(deadline=t_start + self.args.timeout)
         summary = self.monitor.summary()
         wall = (self.monitor.done_wall - self.monitor.first_state_wall
                 if self.monitor.done and self.monitor.first_state_wall else None)
@@ -433,15 +449,20 @@ class EpisodeRunner:
         self._change_all('cleanup')
         if self.index + 1 < len(self.seeds):   # another episode follows on these processes
             self._wait_graph_clear()
-        if log is not None and log.exists():
-            # The recorded log is the authority: analyze.py recomputes exactly this number.
-            from t2s_tools.bag.reader import episode_from_log
-            logged = episode_from_log(log)
-            summary['monitor_mean_error'] = summary['mean_error']
-            summary['mean_error'] = logged.mean_error
-            summary['mean_attitude_error_rad'] = logged.mean_attitude_error
-            summary['steps'] = logged.n_steps
-            summary.update(_recorder_losses(self.args, summary, log))
+        summary['monitor_steps'] = summary['steps']
+        summary['monitor_mean_error'] = summary['mean_error']
+        if log is not None and log.exists() and 'recorder' not in self.died:
+            self._take_log(summary, log)
+        elif log is not None:
+            summary['steps_source'] = 'monitor'
+            summary['log_error'] = ('the recorder died: the log was not finished '
+                                    '(scripts/mcap_recover.py rebuilds it)')
+        if not summary.get('reason') and end_signal != 'status':
+            summary['reason'] = f'unknown: the final status was not received ({end_signal})'
+        summary['end_signal'] = end_signal
+        summary['episode_steps'] = self.n_steps
+        summary['died'] = self.died
+        summary['lifecycle_resends'], self.resends = self.resends, []
         args = self.args
         self.index += 1
         return {'plant': args.plant, 'method': args.method, 'task': args.task,
@@ -452,6 +473,24 @@ class EpisodeRunner:
                 'log_dir': str(self.log_dir),
                 'exit_codes': {**self.stopped,
                                **{c.name: c.proc.returncode for c in self.stack.children}}}
+
+    def _take_log(self, summary: dict, log: Path) -> None:
+        """The recorded log is the authority (``analyze.py`` recomputes exactly these numbers):
+        its steps and errors replace the monitor's, and a disagreement is said, never hidden.
+        """
+        from t2s_tools.bag.reader import episode_from_log
+
+        logged = episode_from_log(log)
+        summary['mean_error'] = logged.mean_error
+        summary['mean_attitude_error_rad'] = logged.mean_attitude_error
+        summary['steps'] = logged.n_steps
+        summary['steps_source'] = 'log'
+        if logged.n_steps != summary['monitor_steps']:
+            note = (f"the monitor saw {summary['monitor_steps']} steps and the log holds "
+                    f"{logged.n_steps}: the log's are counted")
+            summary['steps_disagree'] = note
+            print(f'run_stack.py: {note}', file=sys.stderr, flush=True)
+        summary.update(_recorder_losses(self.args, summary, log, self.n_steps))
 
     def _wait_for_viewer(self, steps: int, stall_s: float = 10.0) -> None:
         """``--viz``: wait until the markers node, a plain low-priority node the lifecycle does
@@ -471,8 +510,9 @@ class EpisodeRunner:
                   f'(nothing more for {stall_s:g} s)', file=sys.stderr, flush=True)
 
     def _change_all(self, transition: str) -> None:
-        """Request ``transition`` of every node at once (the simulator first), wait for all."""
-        pending = [self.clients[name].change_async(transition) for name in reversed(self.names)]
+        """Request ``transition`` of every live node at once (the simulator first), wait for all."""
+        pending = [self.clients[name].change_async(transition) for name in reversed(self.names)
+                   if name not in self.died]
         for client, future in pending:
             client.finish(future, transition, TRANSITION_TIMEOUT_S)
 
@@ -481,25 +521,83 @@ class EpisodeRunner:
         from t2s_tools.stack.processes import NodeFailure
 
         self.executor.spin_once(timeout_sec=timeout_s)
-        dead = [c for c in self.stack.dead() if c is not self.recorder or c.proc.returncode]
-        if dead:
-            names = ', '.join(f'{c.name} (exit {c.proc.returncode})' for c in dead)
+        dead = [c for c in self.stack.dead() if c.name not in self.died
+                and (c is not self.recorder or c.proc.returncode)]
+        fatal = [c for c in dead if self.args.seeds is not None or c.name not in HELPERS]
+        for child in dead:
+            if child not in fatal:
+                self._helper_died(child)
+        if fatal:
+            names = ', '.join(f'{c.name} (exit {c.proc.returncode})' for c in fatal)
             raise NodeFailure(f'node(s) died: {names}\n' +
-                              '\n'.join(c.tail() for c in dead))
+                              '\n'.join(c.tail() for c in fatal))
 
-    def _wait_for_done(self, deadline: float) -> None:
-        """Spin until the simulator reports the end, then let trailing messages in."""
+    def resent(self, node: str, what: str, sent: bool = True) -> None:
+        """Report a lifecycle request that got no answer in time (``sent``: sent once more)."""
+        self.resends.append(f'{node}: {what}')
+        print(f"run_stack.py: {node}: no answer to {what} within {RESEND_S:g} s"
+              f"{'; sent once more' if sent else ''}", file=sys.stderr, flush=True)
+
+    def _helper_died(self, child) -> None:
+        """A helper (learner, recorder) of a single episode died: say so, note the step, fly on."""
+        stamps = self.monitor.states
+        step = int(max(stamps) // int(round(1e9 / self.rate_hz))) if stamps else None
+        self.died[child.name] = {'exit': child.proc.returncode, 'step': step}
+        print(f'run_stack.py: the {child.name} died (exit {child.proc.returncode}) at step {step}; '
+              f'the episode goes on without it (degraded, exit status {EXIT_DEGRADED})',
+              file=sys.stderr, flush=True)
+
+    def _wait_for_done(self, deadline: float) -> str:
+        """Spin until the episode has ended, then let trailing messages in; returns the signal
+        that said so: ``status`` (the simulator's latched status says done), ``last_state`` (the
+        state of the last step is in and nothing new came for :data:`QUIET_S`) or
+        ``sim_<state>`` (the simulator left the active lifecycle state). At ``deadline`` it raises
+        a TimeoutError that says which of them was missing.
+        """
+        final_ns = self.n_steps * int(round(1e9 / self.rate_hz))
+        seen, last_new, sim_state = None, time.monotonic(), 'not asked'
+        signal = 'status'
         while not self.monitor.done:
             self.spin()
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'episode did not finish within {self.args.timeout} s')
+            now = time.monotonic()
+            progress = self.monitor.received
+            if progress != seen:
+                seen, last_new = progress, now
+            elif now - last_new >= QUIET_S:
+                if final_ns in self.monitor.states:
+                    signal = 'last_state'
+                    break
+                try:
+                    sim_state = self.clients['sim'].state(RESEND_S)
+                except TimeoutError:
+                    sim_state = 'no answer'
+                if sim_state not in ('active', 'no answer'):
+                    signal = f'sim_{sim_state}'
+                    break
+                last_new = time.monotonic()
+            if now > deadline:
+                raise TimeoutError(self._missing(sim_state, now - last_new))
+        if signal != 'status':
+            print(f'run_stack.py: the simulator\'s final status was not received; the episode '
+                  f'ended by {signal}', file=sys.stderr, flush=True)
         # The last reference/diagnostics may trail the end-of-episode status a little.
         settle = time.monotonic() + 2.0
-        n_expected = int(round(self.args.duration * 50.0))
-        while time.monotonic() < settle and len(self.monitor.refs) < n_expected:
+        while time.monotonic() < settle and len(self.monitor.refs) < self.n_steps:
             self.spin(0.02)
         for _ in range(20):
             self.spin(0.01)
+        return signal
+
+    def _missing(self, sim_state: str, quiet_s: float) -> str:
+        """What the runner was missing when it gave up waiting for the end of the episode."""
+        status = self.monitor.status
+        stamps = self.monitor.states
+        last = int(max(stamps) // int(round(1e9 / self.rate_hz))) if stamps else None
+        return (f'episode did not finish within {self.args.timeout} s: the simulator\'s status '
+                f'never said done (last status: step {status.get("step", "none")}, reason '
+                f'{status.get("reason") or "none"}); states of {len(stamps)} steps received, the '
+                f'last of step {last} (the episode has {self.n_steps}); nothing new for '
+                f'{quiet_s:.0f} s; the simulator\'s lifecycle state: {sim_state}')
 
     def _stop_recorder(self) -> None:
         """SIGINT the episode's recorder and wait until it has finished its log."""
@@ -509,7 +607,7 @@ class EpisodeRunner:
         if rec is None:
             return
         self.stopped['recorder'] = self.stack.stop_child(rec, RECORDER_STOP_S)
-        if rec.proc.returncode != 0:
+        if rec.proc.returncode != 0 and 'recorder' not in self.died:
             raise NodeFailure(f'the recorder exited with status {rec.proc.returncode}:\n'
                               f'{rec.tail()}')
 
@@ -550,6 +648,7 @@ class LifecycleClient:
 
         self.runner = runner
         self.name = node_name
+        self._last_state = 'not asked'
         node = runner.graph
         self.change_client = node.create_client(ChangeState, f'/{node_name}/change_state')
         self.state_client = node.create_client(GetState, f'/{node_name}/get_state')
@@ -568,17 +667,22 @@ class LifecycleClient:
             raise TransitionFailed(f'{self.name} is {self.state()}, not unconfigured (autostart?)')
 
     def _call(self, client, request, timeout_s: float, what: str):
-        """An idempotent request, sent again every :data:`RESEND_S` without an answer (a response
-        written before the server matched our reader is lost: seen with Fast DDS under load).
+        """An idempotent request; without an answer after :data:`RESEND_S` it is sent once more
+        and the resend reported (rmw_fastrtps drops a response when the server has not matched
+        the client's response reader within 100 ms: seen under load). Raises TimeoutError.
         """
         deadline = time.monotonic() + timeout_s
-        while True:
-            future = client.call_async(request)
-            if self._wait(future, min(deadline, time.monotonic() + RESEND_S)):
-                return future.result()
-            client.remove_pending_request(future)
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'{self.name}: no answer to {what} within {timeout_s} s')
+        futures = [client.call_async(request)]
+        if not self._wait(futures, min(deadline, time.monotonic() + RESEND_S)):
+            if time.monotonic() < deadline:
+                self.runner.resent(self.name, what)
+                futures.append(client.call_async(request))
+            if not self._wait(futures, deadline):
+                for future in futures:
+                    client.remove_pending_request(future)
+                raise TimeoutError(f'{self.name}: no answer to {what} within {timeout_s} s '
+                                   f'({len(futures)} request(s) sent)')
+        return next(f for f in futures if f.done()).result()
 
     def _wait(self, futures, until: float) -> bool:
         """Spin until one of ``futures`` (or the one future) is done; False at ``until``."""
@@ -614,20 +718,27 @@ class LifecycleClient:
         """Wait for a requested transition; raises :class:`TransitionFailed` if it failed.
 
         Without an answer for :data:`RESEND_S`, the node's state says whether the transition
-        happened (its answer was lost), is still running, or must be requested again.
+        happened (its answer was lost), is still running, or must be requested again: that is
+        done once, and reported.
         """
         deadline = time.monotonic() + timeout_s
         futures = [future]
         while not self._wait(futures, min(deadline, time.monotonic() + RESEND_S)):
             if time.monotonic() > deadline:
-                raise TimeoutError(f'{self.name}: {transition} did not end within {timeout_s} s')
+                raise TimeoutError(f'{self.name}: {transition} did not end within {timeout_s} s '
+                                   f'({len(futures)} request(s) sent; state {self._last_state})')
             try:
                 state = self.state(RESEND_S)
             except TimeoutError:   # busy in the transition (a long configure): wait on
                 continue
+            self._last_state = state
+            if any(f.done() for f in futures):   # answered while the state was asked
+                break
             if state == GOAL[transition]:
+                self.runner.resent(self.name, f'{transition} (done, its answer lost)', sent=False)
                 return
-            if state == START[transition]:   # the request itself was lost: again
+            if state == START[transition] and len(futures) == 1:   # the request was lost
+                self.runner.resent(self.name, transition)
                 futures.append(self.change_async(transition)[1])
         if not any(f.result().success for f in futures if f.done()):
             state = self.state()
@@ -658,7 +769,7 @@ def _host_only_transport() -> None:
     os.environ.setdefault(PROFILES_ENV, profile_path())
 
 
-def _recorder_losses(args: argparse.Namespace, summary: dict, log: Path) -> dict:
+def _recorder_losses(args: argparse.Namespace, summary: dict, log: Path, n_steps: int) -> dict:
     """The recorder's losses in ``log`` (t2s_tools.bag.recording.loss_report): sequence gaps, and
     for an episode that ran its full duration, the /clock messages the simulator published (one per
     step and the final one) against those recorded (a lost tail).
@@ -666,7 +777,7 @@ def _recorder_losses(args: argparse.Namespace, summary: dict, log: Path) -> dict
     from t2s_common.core import topics
     from t2s_tools.bag.recording import loss_report
 
-    expected = ({topics.CLOCK: int(round(args.duration * 50.0)) + 1}
+    expected = ({topics.CLOCK: n_steps + 1}
                 if summary.get('reason') == 'duration_reached' else {})
     report = loss_report(str(log), expected)
     if report['recorder_lost']:
@@ -722,8 +833,7 @@ def run_batch(args: argparse.Namespace, emit) -> int:
                 summary = runner.episode(seed)
                 summary['episode_index'] = index
                 emit(summary)
-                if not (summary['reason'] == 'duration_reached' and
-                        summary['steps'] == int(round(args.duration * 50.0))):
+                if not _complete(summary):
                     status = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         print(f'run_stack.py: interrupted; stopped every node; logs in {runner.log_dir}',
@@ -764,7 +874,8 @@ def print_summary(summary: dict, as_json: bool) -> None:
 
 def main(argv: list[str] | None = None, description: str | None = None) -> int:
     """``run_stack.py``: exit status 0 if every episode ran its full duration, 1 if not, 2 for
-    an invalid argument (nothing spawned), 130 when interrupted.
+    an invalid argument (nothing spawned), :data:`EXIT_DEGRADED` (3) for a single episode that
+    ran its full duration after a helper node (learner, recorder) died, 130 when interrupted.
     """
     args = parse_args(argv, description)
     try:
@@ -781,8 +892,18 @@ def main(argv: list[str] | None = None, description: str | None = None) -> int:
         print('run_stack.py: interrupted; every node was stopped', file=sys.stderr, flush=True)
         return 130
     print_summary(summary, args.json)
-    n_steps = int(round(args.duration * 50.0))
+    n_steps = summary['episode_steps']
     if summary['steps'] != n_steps:
-        print(f"run_stack.py: only {summary['steps']} of {n_steps} steps were observed",
-              file=sys.stderr)
-    return 0 if summary['reason'] == 'duration_reached' and summary['steps'] == n_steps else 1
+        lost = summary.get('recorder_lost_topics') or {}
+        print(f"run_stack.py: only {summary['steps']} of {n_steps} steps were observed (the "
+              f"{summary.get('steps_source', 'monitor')}'s count; the monitor saw "
+              f"{summary['monitor_steps']}; recorder losses {lost or 'none'}; the episode "
+              f"ended by {summary['end_signal']}, reason {summary['reason']!r})", file=sys.stderr)
+    if not _complete(summary):
+        return 1
+    return EXIT_DEGRADED if summary['died'] else 0
+
+
+def _complete(summary: dict) -> bool:
+    """Whether an episode ran its full duration with every step observed."""
+    return summary['reason'] == 'duration_reached' and summary['steps'] == summary['episode_steps']

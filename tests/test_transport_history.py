@@ -1,0 +1,56 @@
+"""The stack's streams keep the history their QoS asks for, and Fast DDS's own warnings can be seen.
+
+A reliable KEEP_LAST writer drops its oldest unacknowledged sample once ``depth`` are pending, so
+the stream depth (:data:`t2s_common.ros.qos.STREAM_DEPTH`, 5,000) is how far a lagging reader may
+fall behind without a loss. Fast DDS caps a history at its resource limit of samples per instance
+(400 by default) and says so only in a warning; the stack's profiles
+(``config/fastdds_host_only.xml``, ``config/fastdds_recorder.xml``) raise the limit. A process with
+``T2S_FASTDDS_LOG=warning`` (Fast DDS's warnings in its output) creates a stream writer and reader
+under each profile: Fast DDS must warn of nothing but what the test expects.
+
+Every process spawned here runs on a private ROS domain.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from t2s_common.ros.qos import FASTDDS_LOG_ENV, PROFILES_ENV, RECORDER_PROFILE, profile_path
+from t2s_tools.stack.processes import private_domain, ros_env
+
+pytestmark = pytest.mark.nodes
+
+SCRIPT = r'''
+import rclpy
+from std_msgs.msg import String
+from t2s_common.ros.qos import BUFFERED, STREAM, apply_fastdds_log_level
+print('log level', apply_fastdds_log_level(), flush=True)
+rclpy.init()
+node = rclpy.create_node('t2s_history_check')
+node.create_publisher(String, 't2s_history', STREAM)
+node.create_subscription(String, 't2s_history', lambda m: None, BUFFERED)
+rclpy.spin_once(node, timeout_sec=0.5)
+node.destroy_node()
+rclpy.shutdown()
+'''
+
+
+@pytest.mark.parametrize('profile', [None, RECORDER_PROFILE])
+def test_stream_histories_are_not_capped_by_a_resource_limit(profile):
+    with private_domain() as domain:
+        env = {**ros_env(domain), FASTDDS_LOG_ENV: 'warning'}
+        if profile is not None:
+            env[PROFILES_ENV] = profile_path(profile)
+        out = subprocess.run([sys.executable, '-c', SCRIPT], env=env, capture_output=True,
+                             text=True, timeout=60)
+    text = out.stdout + out.stderr
+    assert out.returncode == 0, text[-3000:]
+    assert 'log level warning' in text
+    warnings = [ln for ln in text.splitlines() if 'Warning]' in ln]
+    # The one warning the profiles keep: Fast DDS 2.14 announces the end of interfaceWhiteList.
+    unexpected = [ln for ln in warnings if 'interfaceWhiteList' not in ln
+                  and 'unmatching on ~WriterProxy' not in ln]
+    assert unexpected == [], '\n'.join(unexpected)
+    assert not any('max_samples_per_instance' in ln for ln in warnings)
