@@ -32,3 +32,10 @@ def harness(tmp_path):
         yield h
     finally:
         h.close()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Remove the shared-memory files that nodes killed by the tests left behind."""
+    from t2s_tools.stack.processes import clean_stale_shm
+
+    clean_stale_shm()

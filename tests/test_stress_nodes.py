@@ -15,6 +15,8 @@ import os
 import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -24,14 +26,14 @@ from t2s_tools.stack.processes import SCRIPTS
 pytestmark = pytest.mark.nodes
 
 DURATION_S = 1.0
-#: (plant, method, seeds) batches of each stack: 25 episodes each, 50 in all.
+#: (plant, method, seeds) batches of each stack: 25 episodes each, 50 in all, every method and
+#: both plants among them.
 STACKS = {
-    'a': [('planar', 'nominal', '60-64'), ('planar', 'neural', '60-64'), ('planar', 't2s', '60-63'),
-          ('planar', 'oracle', '60-62'), ('planar', 't2s_no_time', '60-62'),
-          ('planar', 't2s_one_scale', '60-62'), ('quad3d', 'neural', '60-62')],
-    'b': [('quad3d', 'nominal', '60-64'), ('quad3d', 't2s', '60-63'), ('quad3d', 'oracle', '60-62'),
-          ('planar', 'neural', '70-74'), ('quad3d', 't2s_no_time', '60-61'),
-          ('planar', 't2s', '70-72'), ('quad3d', 't2s_one_scale', '60-62')],
+    'a': [('planar', 'nominal', '60-64'), ('planar', 'neural', '60-64'), ('planar', 't2s', '60-64'),
+          ('planar', 'oracle', '60-63'), ('planar', 't2s_no_time', '60-62'),
+          ('planar', 't2s_one_scale', '60-62')],
+    'b': [('quad3d', 'nominal', '60-66'), ('quad3d', 'neural', '60-65'), ('quad3d', 't2s', '60-65'),
+          ('quad3d', 'oracle', '60-65')],
 }
 #: Wall time one batch may take on the loaded machine (s): a hang, not a slow batch, exceeds it.
 BATCH_TIMEOUT_S = 300.0
@@ -53,31 +55,34 @@ def _stack_script(batches: list[tuple[str, str, str]], log_dir) -> list[list[str
 def test_fifty_episodes_in_two_stacks_under_two_busy_loops_lose_nothing(tmp_path):
     env = dict(os.environ, AMENT_PREFIX_PATH=os.environ.get('AMENT_PREFIX_PATH', sys.prefix))
     pending = {name: _stack_script(batches, tmp_path / name) for name, batches in STACKS.items()}
-    running: dict[str, tuple[subprocess.Popen, list[str]]] = {}
+    running: dict[str, tuple] = {}
     finished: list[tuple[list[str], int, str, str]] = []
     loops = _busy_loops()
     try:
         while pending or running:
-            for name in list(pending):
+            for name in list(pending):   # each stack starts its next batch once the last ended
                 if name not in running:
                     cmd = pending[name].pop(0)
                     if not pending[name]:
                         del pending[name]
-                    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                            stdin=subprocess.DEVNULL, text=True, env=env)
-                    running[name] = (proc, cmd)
-            name, (proc, cmd) = next(iter(running.items()))
-            try:
-                out, err = proc.communicate(timeout=BATCH_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                proc.send_signal(signal.SIGINT)
-                out, err = proc.communicate(timeout=60)
-                pytest.fail(f'hang: {" ".join(cmd[2:])} did not end within {BATCH_TIMEOUT_S} s:\n'
-                            f'{err[-3000:]}')
-            del running[name]
-            finished.append((cmd, proc.returncode, out, err))
+                    out = tmp_path / f'{name}-{len(finished)}-{len(running)}'
+                    proc = subprocess.Popen(cmd, stdout=open(f'{out}.out', 'w'),  # noqa: SIM115
+                                            stderr=open(f'{out}.err', 'w'),  # noqa: SIM115
+                                            stdin=subprocess.DEVNULL, env=env)
+                    running[name] = (proc, cmd, time.monotonic(), out)
+            time.sleep(0.2)
+            for name, (proc, cmd, t0, out) in list(running.items()):
+                if proc.poll() is None:
+                    if time.monotonic() - t0 > BATCH_TIMEOUT_S:
+                        pytest.fail(f'hang: {" ".join(cmd[2:9])} did not end within '
+                                    f'{BATCH_TIMEOUT_S} s:\n'
+                                    f'{Path(f"{out}.err").read_text()[-3000:]}')
+                    continue
+                del running[name]
+                finished.append((cmd, proc.returncode, Path(f'{out}.out').read_text(),
+                                 Path(f'{out}.err').read_text()))
     finally:
-        for proc, _ in running.values():
+        for proc, *_ in running.values():
             proc.send_signal(signal.SIGINT)
             try:
                 proc.wait(timeout=60)

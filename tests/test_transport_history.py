@@ -20,8 +20,6 @@ import pytest
 from t2s_common.ros.qos import FASTDDS_LOG_ENV, PROFILES_ENV, RECORDER_PROFILE, profile_path
 from t2s_tools.stack.processes import private_domain, ros_env
 
-pytestmark = pytest.mark.nodes
-
 SCRIPT = r'''
 import rclpy
 from std_msgs.msg import String
@@ -37,6 +35,7 @@ rclpy.shutdown()
 '''
 
 
+@pytest.mark.nodes
 @pytest.mark.parametrize('profile', [None, RECORDER_PROFILE])
 def test_stream_histories_are_not_capped_by_a_resource_limit(profile):
     with private_domain() as domain:
@@ -54,3 +53,26 @@ def test_stream_histories_are_not_capped_by_a_resource_limit(profile):
                   and 'unmatching on ~WriterProxy' not in ln]
     assert unexpected == [], '\n'.join(unexpected)
     assert not any('max_samples_per_instance' in ln for ln in warnings)
+
+
+def test_stale_shared_memory_files_go_and_held_ones_stay(tmp_path):
+    """:func:`clean_stale_shm` removes a segment whose lock file no process holds (with its lock
+    and mutex) and leaves a held one, one without a lock file and one whose lock file is new.
+    """
+    import fcntl
+
+    from t2s_tools.stack.processes import clean_stale_shm
+
+    for name in ('fastrtps_dead', 'fastrtps_port7411', 'fastrtps_live', 'fastrtps_port7000'):
+        (tmp_path / name).write_bytes(b'x')
+    for name in ('fastrtps_dead', 'fastrtps_port7411', 'fastrtps_live'):
+        (tmp_path / f'{name}_el').touch()
+    (tmp_path / 'sem.fastrtps_port7411_mutex').touch()
+    with open(tmp_path / 'fastrtps_live_el', 'rb') as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        assert clean_stale_shm(tmp_path, min_age_s=0.0) == ['fastrtps_dead', 'fastrtps_port7411']
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        'fastrtps_live', 'fastrtps_live_el', 'fastrtps_port7000']
+    (tmp_path / 'fastrtps_new').touch()
+    (tmp_path / 'fastrtps_new_el').touch()
+    assert clean_stale_shm(tmp_path) == []   # a lock file of this second: a process starting

@@ -4,8 +4,17 @@
      * UDP bound to the loopback interface only. With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
        alone a participant announces itself on this host only, but still accepts a participant of
        another host that sends its announcements to this host's address (docs/safety.md).
-     * Shared memory between this host's processes (Fast DDS's defaults; the recorder's own
-       profile, fastdds_recorder.xml, sizes its port for a stall). -->
+     * Shared memory between this host's processes. A writer that opens a reader's port checks
+       that the port's listeners answer within the port's healthy_check_timeout_ms; if they do
+       not, it removes the port and creates its own under the same name. With Fast DDS's 1 s, a
+       writer did that to a live node not scheduled for a second under two busy loops: the node
+       kept listening on the removed port, deaf to every writer that opened the name after (a
+       lockstep batch hung, "NOT Healthy ... Removed" in T2S_FASTDDS_LOG=warning). 10 s keeps a
+       live node's port; the price is that a crashed node's port is found dead after 10 s (a
+       restarted node is heard up to 10 s late; t2s_tools.stack.processes.clean_stale_shm removes
+       such ports before a node starts). A writer's segment of 4 MB holds a few seconds of the
+       stack's messages for a reader that lags instead of invalidating them (Fast DDS: 512 kB).
+       The recorder's own profile, fastdds_recorder.xml, sizes its port for a longer stall. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -16,6 +25,8 @@
     <transport_descriptor>
       <transport_id>t2s_shm</transport_id>
       <type>SHM</type>
+      <segment_size>4194304</segment_size>
+      <healthy_check_timeout_ms>10000</healthy_check_timeout_ms>
     </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="t2s_host_only" is_default_profile="true">

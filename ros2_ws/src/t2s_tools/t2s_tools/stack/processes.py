@@ -83,6 +83,36 @@ def _param_text(value: object) -> str:
     return str(value)
 
 
+#: Where Fast DDS keeps its shared-memory segments and ports (``fastrtps_*``).
+SHM_DIR = Path('/dev/shm')
+
+
+def clean_stale_shm(shm_dir: Path = SHM_DIR, min_age_s: float = 5.0) -> list[str]:
+    """Remove the Fast DDS shared-memory files that no live process holds; returns their names.
+
+    A process that ends normally removes its segments; one killed (SIGKILL, a crash) leaves its
+    data segment and its receiving port behind. Each of those has a lock file (``<name>_el``) that
+    its process holds for its lifetime, so a lock that can be taken means a dead owner (what Fast
+    DDS itself checks before it reuses a port). A lock file younger than ``min_age_s`` may belong
+    to a process that is creating it and is left for a later call, as are files without one.
+    """
+    removed = []
+    now = time.time()
+    for lock in sorted(shm_dir.glob('fastrtps_*_el')):
+        name = lock.name[:-len('_el')]
+        try:
+            if now - lock.stat().st_mtime < min_age_s:
+                continue
+            with open(lock, 'rb') as fh:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                for path in (shm_dir / name, shm_dir / f'sem.{name}_mutex', lock):
+                    path.unlink(missing_ok=True)
+        except OSError:   # held: a live process owns it (or it went meanwhile)
+            continue
+        removed.append(name)
+    return removed
+
+
 class NodeFailure(RuntimeError):
     """A node process died."""
 
@@ -136,6 +166,7 @@ class Stack:
         ``<log_dir>/<log_name or name>.log``.
         """
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        clean_stale_shm()   # a dead node's port would hold up the new participant (profile)
         log_path = self.log_dir / f'{log_name or name}.log'
         with open(log_path, 'w') as log:
             proc = subprocess.Popen([sys.executable, str(SCRIPTS / script), *args],
@@ -182,7 +213,10 @@ class Stack:
                 interrupt = exc
         if interrupt is not None:
             raise interrupt
-        return {c.name: c.proc.returncode for c in self.children}
+        codes = {c.name: c.proc.returncode for c in self.children}
+        if any(code is not None and code < 0 for code in codes.values()):
+            clean_stale_shm()   # a killed node leaves its shared-memory files behind
+        return codes
 
     @staticmethod
     def _stop_group(group: list[Child], signalled: dict[int, float], timeout_s: float) -> None:

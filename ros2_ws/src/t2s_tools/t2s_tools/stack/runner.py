@@ -317,7 +317,6 @@ class EpisodeRunner:
         from rclpy.experimental import EventsExecutor
 
         import t2s_tools.nodes.monitor as monitor_mod
-        from t2s_common.ros.qos import apply_fastdds_log_level
         from t2s_tools.stack.processes import Stack, private_domain
 
         self._domain_cm = private_domain(self.args.domain_id)
@@ -326,7 +325,6 @@ class EpisodeRunner:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         _host_only_transport()
         self.stack = Stack(self.domain, self.log_dir)
-        apply_fastdds_log_level()   # T2S_FASTDDS_LOG (docs/interfaces.md)
         rclpy.init()
         self.monitor = monitor_mod.EpisodeMonitor()   # looked up now: bench_stack.py extends it
         self.graph = rclpy.create_node('t2s_run_stack')
