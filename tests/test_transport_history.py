@@ -56,8 +56,8 @@ def test_stream_histories_are_not_capped_by_a_resource_limit(profile):
 
 
 def test_stale_shared_memory_files_go_and_held_ones_stay(tmp_path):
-    """:func:`clean_stale_shm` removes a segment whose lock file no process holds (with its lock
-    and mutex) and leaves a held one, one without a lock file and one whose lock file is new.
+    """:func:`clean_stale_shm` removes a segment or port whose lock file no process holds or that
+    has none (with its lock and mutex), and leaves a held one and a new one.
     """
     import fcntl
 
@@ -70,9 +70,9 @@ def test_stale_shared_memory_files_go_and_held_ones_stay(tmp_path):
     (tmp_path / 'sem.fastrtps_port7411_mutex').touch()
     with open(tmp_path / 'fastrtps_live_el', 'rb') as held:
         fcntl.flock(held, fcntl.LOCK_EX)
-        assert clean_stale_shm(tmp_path, min_age_s=0.0) == ['fastrtps_dead', 'fastrtps_port7411']
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
-        'fastrtps_live', 'fastrtps_live_el', 'fastrtps_port7000']
+        assert clean_stale_shm(tmp_path, min_age_s=0.0) == [
+            'fastrtps_dead', 'fastrtps_port7000', 'fastrtps_port7411']
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['fastrtps_live', 'fastrtps_live_el']
     (tmp_path / 'fastrtps_new').touch()
     (tmp_path / 'fastrtps_new_el').touch()
-    assert clean_stale_shm(tmp_path) == []   # a lock file of this second: a process starting
+    assert clean_stale_shm(tmp_path) == []   # files of this second: a process creating them

@@ -88,25 +88,35 @@ SHM_DIR = Path('/dev/shm')
 
 
 def clean_stale_shm(shm_dir: Path = SHM_DIR, min_age_s: float = 5.0) -> list[str]:
-    """Remove the Fast DDS shared-memory files that no live process holds; returns their names.
+    """Remove the Fast DDS shared-memory segments and ports no live process owns; returns their
+    names.
 
-    A process that ends normally removes its segments; one killed (SIGKILL, a crash) leaves its
-    data segment and its receiving port behind. Each of those has a lock file (``<name>_el``) that
-    its process holds for its lifetime, so a lock that can be taken means a dead owner (what Fast
-    DDS itself checks before it reuses a port). A lock file younger than ``min_age_s`` may belong
-    to a process that is creating it and is left for a later call, as are files without one.
+    A process that ends normally removes its segment and its receiving port; one killed (SIGKILL,
+    a crash) leaves both, and a port whose writers were killed outlives its owner. Such a port is
+    harmful: a new participant that gets the same port number reopens it with the old settings
+    and a dead listener that never frees a cell, and writers pin their buffers in it. The owner
+    holds a lock file (``<name>_el``) for its lifetime, so a file whose lock file is missing or
+    can be taken has no owner (what Fast DDS checks before it reuses a port); a port that readers
+    share (``<name>_sl``) is left alone. A file younger than
+    ``min_age_s`` may belong to a process that is creating it and is left for a later call.
     """
     removed = []
     now = time.time()
-    for lock in sorted(shm_dir.glob('fastrtps_*_el')):
-        name = lock.name[:-len('_el')]
+    for path in sorted(shm_dir.glob('fastrtps_*')):
+        name = path.name
+        if name.endswith('_el') or name.endswith('_sl'):
+            continue
+        lock = shm_dir / f'{name}_el'
+        if (shm_dir / f'{name}_sl').exists():   # a port shared by readers: not ours to judge
+            continue
         try:
-            if now - lock.stat().st_mtime < min_age_s:
+            if now - path.stat().st_mtime < min_age_s or \
+                    (lock.exists() and now - lock.stat().st_mtime < min_age_s):
                 continue
-            with open(lock, 'rb') as fh:
+            with open(lock, 'ab') as fh:   # creates a missing lock file (removed below)
                 fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                for path in (shm_dir / name, shm_dir / f'sem.{name}_mutex', lock):
-                    path.unlink(missing_ok=True)
+                for stale in (path, shm_dir / f'sem.{name}_mutex', lock):
+                    stale.unlink(missing_ok=True)
         except OSError:   # held: a live process owns it (or it went meanwhile)
             continue
         removed.append(name)
