@@ -161,3 +161,27 @@ class Watch:
     def count(self, key: str) -> int:
         """Latest value of a sim status counter."""
         return int(self.status.get(key, 0))
+
+
+def pid_of(pattern: str, deadline_s: float) -> int:
+    """The pid of the first process whose command line matches ``pattern`` (``pgrep -f``)."""
+    import subprocess
+
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        out = subprocess.run(['pgrep', '-f', pattern], capture_output=True, text=True)
+        if out.stdout.split():
+            return int(out.stdout.split()[0])
+        time.sleep(0.05)
+    raise AssertionError(f'no process matches {pattern!r} within {deadline_s} s')
+
+
+def wait_episode_started(log_dir: Path, deadline_s: float) -> None:
+    """Wait until the simulator of a ``run_stack.py --log-dir log_dir`` run started its episode."""
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        sim_log = log_dir / 'sim.log'
+        if sim_log.exists() and 'starting the episode' in sim_log.read_text():
+            return
+        time.sleep(0.02)
+    raise AssertionError('the episode did not start')

@@ -19,31 +19,12 @@ import time
 from pathlib import Path
 
 import pytest
+from fault_support import pid_of, wait_episode_started
 
 from t2s_tools.stack.processes import SCRIPTS
 from t2s_tools.stack.runner import EXIT_DEGRADED
 
 pytestmark = pytest.mark.nodes
-
-
-def _pid_of(pattern: str, deadline_s: float) -> int:
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        out = subprocess.run(['pgrep', '-f', pattern], capture_output=True, text=True)
-        if out.stdout.split():
-            return int(out.stdout.split()[0])
-        time.sleep(0.05)
-    raise AssertionError(f'no process matches {pattern!r}')
-
-
-def _episode_started(log_dir: Path, deadline_s: float) -> None:
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        sim_log = log_dir / 'sim.log'
-        if sim_log.exists() and 'starting the episode' in sim_log.read_text():
-            return
-        time.sleep(0.02)
-    raise AssertionError('the episode did not start')
 
 
 def _run_and_kill(tmp_path: Path, args: list[str], victim: str, after_s: float):
@@ -54,9 +35,9 @@ def _run_and_kill(tmp_path: Path, args: list[str], victim: str, after_s: float):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             stdin=subprocess.DEVNULL)
     try:
-        pid = _pid_of(f'record.py -o {tmp_path / "run.mcap"}' if victim == 'record.py' else
+        pid = pid_of(f'record.py -o {tmp_path / "run.mcap"}' if victim == 'record.py' else
                       f'{victim}.*autostart:=false', 60.0)
-        _episode_started(log_dir, 120.0)
+        wait_episode_started(log_dir, 120.0)
         time.sleep(after_s)
         os.kill(pid, signal.SIGKILL)
         out, err = proc.communicate(timeout=240)

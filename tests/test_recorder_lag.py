@@ -19,31 +19,11 @@ import time
 from pathlib import Path
 
 import pytest
+from fault_support import pid_of, wait_episode_started
 
 REPO = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.nodes
-
-
-def _recorder_pid(log: Path, deadline_s: float) -> int:
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        out = subprocess.run(['pgrep', '-f', f'record.py -o {log}'], capture_output=True, text=True)
-        pids = [int(p) for p in out.stdout.split()]
-        if pids:
-            return pids[0]
-        time.sleep(0.05)
-    raise AssertionError('the recorder did not start')
-
-
-def _first_state(log_dir: Path, deadline_s: float) -> None:
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        sim_log = log_dir / 'sim.log'
-        if sim_log.exists() and 'starting the episode' in sim_log.read_text():
-            return
-        time.sleep(0.02)
-    raise AssertionError('the episode did not start')
 
 
 def test_a_paused_recorder_loses_nothing(tmp_path):
@@ -55,8 +35,8 @@ def test_a_paused_recorder_loses_nothing(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     paused = None
     try:
-        pid = _recorder_pid(log, 60.0)
-        _first_state(log_dir, 60.0)
+        pid = pid_of(f'record.py -o {log}', 60.0)
+        wait_episode_started(log_dir, 60.0)
         os.kill(pid, signal.SIGSTOP)
         paused = pid
         time.sleep(3.0)                    # longer than the whole lockstep episode (~2 s)
