@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
 import socket
@@ -99,15 +100,15 @@ def run_stack(args: list[str], timeout_s: float = 600.0) -> dict:
     return last_json(proc.stdout)
 
 
-def live_episode(client: Path, args: list[str], tmp_path: Path,
-                 timeout_s: float = 600.0) -> tuple[dict, dict]:
+def live_episode(client: Path, args: list[str], tmp_path: Path, timeout_s: float = 600.0,
+                 env: dict[str, str] | None = None) -> tuple[dict, dict]:
     """``run_stack.py ARGS --live PORT`` with the Foxglove client subscribed; returns the run's
     summary and the client's."""
     port = free_port()
     stack = subprocess.Popen([sys.executable, str(SCRIPTS / 'run_stack.py'), *args, '--json',
                               '--live', str(port), '--log-dir', str(tmp_path / 'nodes')],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             stdin=subprocess.DEVNULL)
+                             stdin=subprocess.DEVNULL, env=env)
     viewer = None
     try:
         # The viewer starts with the stack and connects as soon as the bridge listens (it retries),
@@ -213,8 +214,16 @@ PINNED_FIFO = ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'sim.realtime_priority
 
 def test_realtime_live_view_misses_nothing(client_dir, tmp_path):
     sched = [a for item in PINNED_FIFO for a in ('--node-param', item)]
+    trace = tmp_path / 'trace'      # a miss is reported with what both nodes did around it
+    env = {**os.environ, 'T2S_TRACE_DIR': str(trace)}
     summary, view = live_episode(client_dir, ['--method', 'nominal', '--mode', 'realtime',
-                                              '--duration', '10', '--no-record', *sched], tmp_path)
+                                              '--duration', '10', '--no-record', *sched], tmp_path,
+                                 env=env)
     check_view(view)
     assert summary['steps'] == 500 and summary['reason'] == 'duration_reached'
-    assert summary['sim_late'] == 0 and summary['sim_timeouts'] == 0
+    if summary['sim_late'] or summary['sim_timeouts']:
+        proc = subprocess.run([sys.executable, str(SCRIPTS / 'trace_misses.py'), str(trace)],
+                              capture_output=True, text=True, timeout=120)
+        pytest.fail(f"{summary['sim_late']} late step(s), {summary['sim_timeouts']} timeout(s); "
+                    f"sim counts {({k: v for k, v in summary.items() if k.startswith('sim_')})}\n"
+                    f'{proc.stdout[-6000:]}{proc.stderr[-2000:]}')
