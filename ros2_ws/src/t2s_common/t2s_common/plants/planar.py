@@ -239,3 +239,25 @@ class PlanarPlant:
         (n, 6) and ``u`` (n, 2), shape (n, 6).
         """
         return np.array([rk4_step(xi, ui, dt_s, self.params) for xi, ui in zip(x, u)])
+
+    # --- estimator: the filter's error state and the sensor it is configured for -------------
+    #: Size of the error state: the state itself (a vector space).
+    error_dim: int = field(default=NX, init=False)
+
+    def retract(self, x: ca.SX, dx: ca.SX) -> ca.SX:
+        """``x + dx`` (6,)."""
+        return x + dx
+
+    def difference(self, x: ca.SX, y: ca.SX) -> ca.SX:
+        """``y - x`` (6,)."""
+        return y - x
+
+    @property
+    def estimator_defaults(self) -> dict[str, Any]:
+        """The planar sensor is exact and immediate; the stack runs no estimator for it by default.
+        These defaults (state order) make ``--estimator ekf`` follow the measurement closely.
+        """
+        return {'delay_steps': 0, 'measurement_std': (1e-4,) * NX,
+                'measurement_time_constant_s': 0.0, 'process_std': (0.01,) * NX,
+                'disturbance_std': (0.5,) * len(VEL_IDX), 'initial_std': (0.01,) * NX,
+                'initial_disturbance_std': (1.0,) * len(VEL_IDX)}

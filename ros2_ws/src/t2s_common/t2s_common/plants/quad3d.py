@@ -475,6 +475,57 @@ class Quad3dPlant:
         return np.array([np.asarray(f(xi, ui, zero_p, zero_r)).ravel() for xi, ui in zip(x2, u2)])
 
 
+    # --- estimator: the filter's error state and the sensor it is configured for -------------
+    #: Size of the error state: position, attitude (body-frame rotation vector), velocity, rates.
+    error_dim: int = field(default=12, init=False)
+
+    def retract(self, x: ca.SX, dx: ca.SX) -> ca.SX:
+        """``x (+) dx`` (13,): position, velocity and rates plus theirs; the quaternion times the
+        rotation of the body-frame rotation vector ``dx[3:6]`` (to first order, normalised).
+        """
+        q = quat_multiply_sx(x[QUAT], ca.vertcat(1.0, 0.5 * dx[3:6]))
+        return ca.vertcat(x[POS] + dx[0:3], q / ca.norm_2(q), x[VEL] + dx[6:9], x[RATE] + dx[9:12])
+
+    def difference(self, x: ca.SX, y: ca.SX) -> ca.SX:
+        """``y (-) x`` (12,): the error state taking ``x`` to ``y`` (attitude: twice the vector part
+        of ``conj(q_x) q_y``, sign of its scalar part, the rotation vector to first order).
+        """
+        dq = quat_multiply_sx(ca.vertcat(x[QUAT][0], -x[QUAT][1:4]), y[QUAT])
+        return ca.vertcat(y[POS] - x[POS], 2.0 * ca.sign(dq[0]) * dq[1:4], y[VEL] - x[VEL],
+                          y[RATE] - x[RATE])
+
+    @property
+    def estimator_defaults(self) -> dict[str, Any]:
+        """The sensor the estimator is configured for (the protocol's: one step of delay,
+        correlated noise of 0.1 s; error-state order) and its process model's uncertainty
+        (docs/quad3d.md).
+        """
+        return dict(ESTIMATOR_DEFAULTS)
+
+
+def quat_multiply_sx(a: ca.SX, b: ca.SX) -> ca.SX:
+    """Hamilton product ``a b`` of quaternions [w, x, y, z] as a CasADi expression (4,)."""
+    return ca.vertcat(a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+                      a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+                      a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+                      a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0])
+
+
+#: The estimator's defaults (t2s_controller.estimator.EstimatorConfig), per error-state group
+#: position, attitude, velocity, rates: the sensor's delay and correlated noise, and the process
+#: noise densities of the nominal model (per sqrt(s)) and of its acceleration disturbances.
+ESTIMATOR_DEFAULTS: dict[str, Any] = {
+    'delay_steps': 1,
+    'input_lag_s': 0.025,
+    'measurement_std': (0.01,) * 3 + (0.01,) * 3 + (0.02,) * 3 + (0.02,) * 3,
+    'measurement_time_constant_s': 0.1,
+    'process_std': (0.001,) * 3 + (0.01,) * 3 + (0.05,) * 3 + (1.0,) * 3,
+    'disturbance_std': (0.2,) * 3 + (5.0,) * 3,
+    'initial_std': (0.02,) * 3 + (0.02,) * 3 + (0.05,) * 3 + (0.05,) * 3,
+    'initial_disturbance_std': (0.5,) * 3 + (10.0,) * 3,
+}
+
+
 #: Default MPC state weights, in state order: position (m), quaternion [w, x, y, z], velocity
 #: (m/s), body rates (rad/s). The rotors' gain errors give torques the nominal model lacks: the
 #: stiff position and yaw (qz) weights keep the offsets they cause small (docs/quad3d.md).

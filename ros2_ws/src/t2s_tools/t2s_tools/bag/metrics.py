@@ -7,7 +7,10 @@ are equal to the bit:
 * ``mean_error`` - time mean of the position error ``plant.tracking_error`` (m) over the steps that
   have both a state and a position reference (``/t2s/reference``, paired by stamp);
 * ``mean_attitude_error_rad`` - time mean of the geodesic angle on SO(3) between the attitude and
-  the task's reference attitude at the same time (``plant.attitude_error``, rad).
+  the task's reference attitude at the same time (``plant.attitude_error``, rad);
+* ``thrust_rate_rms`` - root mean square, over the steps and the inputs, of the step-to-step
+  change of the applied command divided by the hover command (``plant.u_hover``): how much the
+  commands chatter (0.15: each rotor's thrust jumps by about 15 % of hover every step).
 
 The state is the true one (``/t2s/sim/ground_truth``) where it was published, else the state topic
 (logs from before the ground-truth topic; for the planar plant both carry the same state).
@@ -59,5 +62,15 @@ def mean_attitude_error(plant, task: str | None, stamps_s: np.ndarray,
     return float(np.mean(attitude_errors(plant, task, stamps_s, states)))
 
 
+def thrust_rate_rms(commands: np.ndarray, u_hover: np.ndarray) -> float:
+    """RMS of the step-to-step change of ``commands`` (n, nu) over ``u_hover`` (nu,) (NaN for
+    fewer than two rows).
+    """
+    u = np.asarray(commands, dtype=float)
+    if u.ndim != 2 or u.shape[0] < 2:
+        return math.nan
+    return float(np.sqrt(np.mean((np.diff(u, axis=0) / np.asarray(u_hover, dtype=float)) ** 2)))
+
+
 __all__ = ['attitude_errors', 'mean_attitude_error', 'mean_error', 'position_errors',
-           'reference_rows']
+           'reference_rows', 'thrust_rate_rms']

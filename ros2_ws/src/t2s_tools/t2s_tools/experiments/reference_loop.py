@@ -27,8 +27,10 @@ from t2s_common.core.methods import MethodConfig
 from t2s_common.core.model import PlantParams
 from t2s_common.plants import Plant
 from t2s_controller.controller import GATE_REFUSAL, Controller, as_plant, mpc_config_for
+from t2s_controller.estimator import Estimator, EstimatorConfig
 from t2s_controller.mpc import MpcConfig
 from t2s_sim.simulator import SimConfig
+from t2s_tools.bag.metrics import thrust_rate_rms
 
 
 @dataclass
@@ -49,7 +51,10 @@ class EpisodeResult:
     ref_states: np.ndarray | None = None
     """Full reference states of steps 0..n-1, shape (n, nx)."""
     measured: np.ndarray | None = None
-    """States the controller received at steps 0..n-1, shape (n, nx)."""
+    """States the sensor reported at steps 0..n-1, shape (n, nx)."""
+    estimates: np.ndarray | None = None
+    """States the controller solved on at steps 0..n-1 (the estimate, or the measurement
+    without an estimator), shape (n, nx)."""
     plant: Any = None
     """The plant (:class:`~t2s_common.plants.Plant`) of the episode."""
     dt_s: float = 0.02
@@ -76,6 +81,11 @@ class EpisodeResult:
     def max_error(self) -> float:
         """Largest position error of the episode, m."""
         return float(np.max(self.errors()))
+
+    @property
+    def thrust_rate_rms(self) -> float:
+        """Step-to-step RMS change of the applied commands over the hover command (all inputs)."""
+        return thrust_rate_rms(self.commands, self.plant.u_hover)
 
     @property
     def mean_attitude_error_rad(self) -> float:
@@ -152,7 +162,8 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
                 duration_s: float = 20.0, mpc_config: MpcConfig | None = None,
                 sim_config: SimConfig | None = None,
                 plant: Plant | PlantParams | str | None = None,
-                measurement_delay_steps: int | None = None) -> EpisodeResult:
+                measurement_delay_steps: int | None = None,
+                estimator: EstimatorConfig | None = None) -> EpisodeResult:
     """Run one lockstep episode without ROS; same seed and settings -> same numbers as the nodes.
 
     Args:
@@ -164,6 +175,9 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
             (:func:`protocol_sim_config`).
         plant: a plant, its name or planar :class:`PlantParams` (default planar).
         measurement_delay_steps: what the controller compensates; default: the sensor's delay.
+        estimator: the estimator node's filter (:class:`~t2s_controller.estimator.Estimator`):
+            the controller then flies on its estimate of the current state (no delay to
+            compensate); None: on the measurement, as without an estimator node.
     """
     t0 = time.perf_counter()
     plant = as_plant(plant)
@@ -179,11 +193,12 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
     sim, truth = start_simulator(plant, disturbance, rng, sim_config, task)
     delay = sim.measurement_delay_steps if measurement_delay_steps is None \
         else int(measurement_delay_steps)
+    filt = Estimator(plant, estimator) if estimator is not None else None
     learner = None
     try:
         controller = Controller(mpc_config, plant, method, task, duration_s,
                                 truth if method.oracle else None,
-                                measurement_delay_steps=delay)
+                                measurement_delay_steps=0 if filt is not None else delay)
         if method.network is not None:
             from t2s_learner.pairing import TransitionPairer
             learner = make_learner(method, dt_s, seed, plant)
@@ -195,13 +210,17 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
         measured = [transmitted(plant, sim.measured_state())]
         if learner is not None:
             pairer.add_state(0, measured[0])
-        refs, ref_states, commands, solve_ms = [], [], [], []
+        refs, ref_states, commands, solve_ms, estimates = [], [], [], [], []
         updates = {'fast': 0, 'slow': 0}
         pos = list(plant.position_idx)
         wrench = None
         for k in range(n_steps):
             t_s = k * period_ns * 1e-9
-            result, applied = controller.solve(measured[k], t_s, wrench)
+            x_in = measured[k]
+            if filt is not None:
+                x_in = transmitted(plant, filt.step(measured[k], k).x)
+            estimates.append(x_in)
+            result, applied = controller.solve(x_in, t_s, wrench)
             for a in applied:
                 if a.version > 0:
                     updates[a.set_name] += 1
@@ -211,6 +230,8 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
             solve_ms.append(result.solve_ms)
             step = sim.step(result.u)
             commands.append(step.applied_u)
+            if filt is not None:
+                filt.add_command(k, step.applied_u)
             states.append(transmitted(plant, step.state))
             measured.append(transmitted(plant, step.measured))
             wrench = step.disturbance   # what the disturbance topic carries with the next state
@@ -227,7 +248,8 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
     return EpisodeResult(states=np.array(states), refs=np.array(refs), commands=np.array(commands),
                          solve_ms=np.array(solve_ms), updates=updates,
                          wall_s=time.perf_counter() - t0, ref_states=np.array(ref_states),
-                         measured=np.array(measured[:-1]), plant=plant, dt_s=dt_s,
+                         measured=np.array(measured[:-1]), estimates=np.array(estimates),
+                         plant=plant, dt_s=dt_s,
                          gate_rejections=controller.gate_rejections,
                          fallbacks=controller.fallbacks)
 
