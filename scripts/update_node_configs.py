@@ -13,7 +13,7 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
 from t2s_common.core.config import config_dir  # noqa: E402
 
-NODES = (('t2s_sim', 'sim_node'), ('t2s_controller', 'controller_node'),
+NODES = (('t2s_sim', 'sim_node'), ('t2s_controller', 'controller_node'), ('t2s_controller', 'estimator_node'),
          ('t2s_learner', 'learner_node'), ('t2s_tools', 'viz_node'))
 
 

@@ -108,22 +108,27 @@ def _run_stack_in_process(argv: list[str]) -> dict:
         return run_stack.run(run_stack.parse_args(argv))
 
 
-@pytest.mark.parametrize('method', ['nominal', 'oracle'])
-def test_a_quad3d_lockstep_stack_episode_is_the_reference_loops(tmp_path, method):
-    """The sim and controller nodes fly the reference loop's quad3d episode bit for bit (the same
-    mean error), the oracle with the wrench the nodes exchange."""
+@pytest.mark.parametrize('method,estimator', [('nominal', 'ekf'), ('oracle', 'ekf'),
+                                              ('nominal', 'none')])
+def test_a_quad3d_lockstep_stack_episode_is_the_reference_loops(tmp_path, method, estimator):
+    """The sim, estimator and controller nodes fly the reference loop's quad3d episode bit for bit
+    (the same mean error), the oracle with the wrench the nodes exchange; without the estimator
+    node the controller compensates the sensor's delay itself, in both."""
     from t2s_common.core.methods import load_method
+    from t2s_controller.estimator import estimator_config_for
     from t2s_tools.experiments.reference_loop import run_episode
 
     duration_s = 3.0
     summary = _run_stack_in_process([
         '--plant', 'quad3d', '--method', method, '--task', 'circle', '--disturbance', 'combined',
         '--seed', '42', '--duration', str(duration_s), '--mode', 'lockstep', '--no-record',
-        '--log-dir', str(tmp_path / 'logs'), '--timeout', '180'])
+        '--estimator', estimator, '--log-dir', str(tmp_path / 'logs'), '--timeout', '180'])
     assert summary['reason'] == 'duration_reached' and summary['steps'] == 150
     assert summary['safe_commands'] == 0 and summary['rejected_states'] == 0
+    assert ('estimator' in summary['exit_codes']) == (estimator == 'ekf')
     loop = run_episode(load_method(method, plant=QUAD), 'circle', 'combined', 42,
-                       duration_s=duration_s, plant=QUAD)
+                       duration_s=duration_s, plant=QUAD,
+                       estimator=estimator_config_for(QUAD, 0.02) if estimator == 'ekf' else None)
     assert summary['mean_error'] == pytest.approx(loop.mean_error, rel=1e-9, abs=1e-12)
     assert summary['mean_attitude_error_rad'] == pytest.approx(loop.mean_attitude_error_rad,
                                                                rel=1e-9, abs=1e-12)

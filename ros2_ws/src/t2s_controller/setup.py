@@ -21,7 +21,8 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'controller_node = t2s_controller.controller_node:main'
+            'controller_node = t2s_controller.controller_node:main',
+            'estimator_node = t2s_controller.estimator_node:main',
         ],
     },
 )

@@ -8,6 +8,8 @@ controller_node:
     plant: ''
     # control steps by which the received state lags the truth; the state is predicted forward over them with the commands already sent; -1 = the episode's
     measurement_delay_steps: -1
+    # the state solved on: sensor (/t2s/state, the delay compensated here) or estimate (/t2s/estimate of the estimator node: the current state, no delay to compensate)
+    state_source: 'sensor'
     # reference: stabilization, circle, figure8, hover (the plant's); empty = the episode's
     task: ''
     # lockstep (wait for due weight updates) or realtime (never wait); empty = the episode's

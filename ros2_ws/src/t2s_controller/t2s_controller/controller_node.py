@@ -118,6 +118,9 @@ PARAMS = (
     ParamSpec('measurement_delay_steps', -1, 'control steps by which the received state lags the '
               'truth; the state is predicted forward over them with the commands already sent; '
               '-1 = the episode\'s', _or_follow(_int_at_least(0))),
+    ParamSpec('state_source', 'sensor', 'the state solved on: sensor (/t2s/state, the delay '
+              'compensated here) or estimate (/t2s/estimate of the estimator node: the current '
+              'state, no delay to compensate)', one_of('sensor', 'estimate')),
     ParamSpec('task', '', 'reference: ' + ', '.join(ALL_TASKS) + ' (the plant\'s); empty = the '
               'episode\'s', _or_follow(one_of(*ALL_TASKS))),
     ParamSpec('mode', '', 'lockstep (wait for due weight updates) or realtime (never wait); '
@@ -209,6 +212,8 @@ def episode_params(p: dict, episode: dict) -> dict:
             out[key] = value
     if follows(p['disturbance']):
         out.update({key: episode.get(key) for key in DISTURBANCE_DETAIL})   # None: default
+    if p['state_source'] == 'estimate':   # the estimate is of the current step
+        out['measurement_delay_steps'] = 0
     return out
 
 
@@ -404,7 +409,8 @@ class ControllerNode(ManagedNode):
             self.get_logger().info(f'realtime: MPC primed at the reference\'s first state in '
                                    f'{(time.perf_counter() - t0) * 1e3:.1f} ms (status '
                                    f'{primed.status})')
-        self.sub_state = self.create_subscription(Odometry, topics.STATE, self._on_state, STREAM)
+        topic = topics.ESTIMATE if self.p['state_source'] == 'estimate' else topics.STATE
+        self.sub_state = self.create_subscription(Odometry, topic, self._on_state, STREAM)
         self.inputs.append(self.sub_state)
         self.get_logger().info('ready: taking states')
 

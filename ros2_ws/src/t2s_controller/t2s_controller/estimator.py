@@ -27,7 +27,9 @@ filter is about a hundred lines of NumPy around two CasADi functions.
 """
 from __future__ import annotations
 
+import logging
 import math
+import subprocess
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -35,6 +37,8 @@ import casadi as ca
 import numpy as np
 
 from t2s_common.plants import Plant, rk4_expression
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -132,8 +136,8 @@ class Estimator:
         self.config = config
         ne, nr = plant.error_dim, len(plant.residual_idx)
         self._ne, self._nr = ne, nr
-        self._p_nom = np.asarray(plant.nominal_stage_params(), dtype=float)
-        self._step_fn, self._retract_fn, self._diff_fn = _functions(plant, config.dt_s)
+        self._bind(_functions(plant, config.dt_s), np.asarray(plant.nominal_stage_params(),
+                                                              dtype=float))
         dt = config.dt_s
         tc = config.measurement_time_constant_s
         self._a = math.exp(-dt / tc) if tc > 0.0 else 0.0
@@ -145,7 +149,9 @@ class Estimator:
                                           np.asarray(config.disturbance_std) ** 2 * dt,
                                           (1.0 - self._a ** 2) * sm ** 2]))
         self._r = np.eye(ne) * config.white_std ** 2
-        self._h = np.hstack([np.eye(ne), np.zeros((ne, nr)), np.eye(ne)])
+        # the transition of [dx, b, n]: F_x and F_b filled per step, b held, n decays
+        self._a_big = np.eye(n)
+        self._a_big[ne + nr:, ne + nr:] *= self._a
         self._p0 = np.diag(np.concatenate([np.asarray(config.initial_std) ** 2,
                                            np.asarray(config.initial_disturbance_std) ** 2,
                                            sm ** 2]))
@@ -178,7 +184,7 @@ class Estimator:
 
     def has_commands_before(self, step: int) -> bool:
         """Whether every command :meth:`step` needs for the measurement of ``step`` is known."""
-        lo = max(self._horizon if self._x is not None else 0, 0)
+        lo = self._horizon if self._x is not None else max(step - self.config.delay_steps, 0)
         return all(j in self._commands for j in range(lo, step))
 
     # --------------------------------------------------------------------------------- step
@@ -207,25 +213,25 @@ class Estimator:
         while self._horizon < horizon:            # predict the horizon, one step at a time
             x_next, f_x, f_b, self._delivered = self._propagate(
                 self._x, self._commands[self._horizon], self._delivered)
-            big = np.eye(self._n)
+            big = self._a_big
             big[:ne, :ne] = f_x
             big[:ne, ne:ne + nr] = f_b
-            big[ne + nr:, ne + nr:] *= a
             self._p = big @ self._p @ big.T + self._q
             self._x = x_next
             self._noise = a * self._noise
             self._horizon += 1
         # update with y (-) x = dx + n
-        innovation = np.asarray(self._diff_fn(self._x, y)).ravel() - self._noise
-        ph = self._p @ self._h.T
-        s = self._h @ ph + self._r
+        innovation = self._difference(self._x, y) - self._noise
+        # H = [I 0 I]: P H' is the sum of two column blocks, H P H' of four blocks
+        ph = self._p[:, :ne] + self._p[:, ne + nr:]
+        s = ph[:ne] + ph[ne + nr:] + self._r
         gain = np.linalg.solve(s, ph.T).T
         z = gain @ innovation
-        self._x = np.asarray(self._retract_fn(self._x, z[:ne])).ravel()
+        self._x = self._retract(self._x, z[:ne])
         self._b = self._b + z[ne:ne + nr]
         self._noise = self._noise + z[ne + nr:]
-        ikh = np.eye(self._n) - gain @ self._h
-        self._p = ikh @ self._p @ ikh.T + gain @ self._r @ gain.T
+        p_new = self._p - gain @ ph.T
+        self._p = 0.5 * (p_new + p_new.T)
         # the current step: the horizon predicted over the commands since
         x, cov, delivered = self._x, self._p[:ne, :ne], self._delivered
         q_x = self._q[:ne, :ne]
@@ -244,32 +250,70 @@ class Estimator:
         """One step from ``x`` under command ``u`` with the actuators at ``delivered``: the next
         state, its Jacobians and what the actuators deliver at the step's end.
         """
-        u_mean = u + (delivered - u) * self._mean_share
-        x_next, f_x, f_b = self._step_fn(x, u_mean, self._p_nom, self._b)
-        return (np.asarray(x_next).ravel(), np.asarray(f_x), np.asarray(f_b),
+        a = self._args
+        a['x'][:], a['u'][:], a['r'][:] = x, u + (delivered - u) * self._mean_share, self._b
+        self._step_fn.trigger()
+        out = self._outs
+        # CasADi fills the Jacobians column-major: the C-order buffers hold their transposes
+        return (out['x_next'].copy(), out['f_x'].T.copy(), out['f_b'].T.copy(),
                 u + (delivered - u) * self._decay)
 
+    def _retract(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        self._rx[:], self._rdx[:] = x, dx
+        self._retract_fn.trigger()
+        return self._rout.copy()
 
-def _functions(plant: Plant, dt_s: float) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """CasADi ``step(x, u, p, b) -> (x_next, F_x, F_b)`` (one RK4 interval and its error-state
-    Jacobians at ``dx = 0``), ``retract(x, dx)`` and ``difference(x, y)``.
+    def _difference(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        self._dx[:], self._dy[:] = x, y
+        self._diff_fn.trigger()
+        return self._dout.copy()
+
+    def _bind(self, functions: list[ca.Function], p_nom: np.ndarray) -> None:
+        """Compile the filter's functions (the MPC's compile cache; on failure they stay
+        interpreted, logged) and bind them to fixed arrays (buffer calls, no conversion).
+        """
+        from t2s_controller.mpc import BoundFunction, MpcConfig, compile_cached
+        try:
+            cfg = MpcConfig()
+            functions, _, _, _ = compile_cached(functions, cfg.compiler, cfg.compile_flags)
+        except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+            _log.warning('estimator: compiling the filter failed, it runs interpreted: %s', exc)
+        step, retract, diff = functions
+        nx, nu, ne, nr = self.plant.nx, self.plant.nu, self._ne, self._nr
+        self._args = {'x': np.zeros(nx), 'u': np.zeros(nu), 'p': p_nom.copy(), 'r': np.zeros(nr)}
+        self._outs = {'x_next': np.zeros(nx), 'f_x': np.zeros((ne, ne)), 'f_b': np.zeros((nr, ne))}
+        self._step_fn = BoundFunction(step, self._args, self._outs)
+        self._rx, self._rdx, self._rout = np.zeros(nx), np.zeros(ne), np.zeros(nx)
+        self._retract_fn = BoundFunction(retract, {'x': self._rx, 'dx': self._rdx},
+                                         {'x_out': self._rout})
+        self._dx, self._dy, self._dout = np.zeros(nx), np.zeros(nx), np.zeros(ne)
+        self._diff_fn = BoundFunction(diff, {'x': self._dx, 'y': self._dy}, {'d': self._dout})
+
+
+def _functions(plant: Plant, dt_s: float) -> list[ca.Function]:
+    """CasADi ``step(x, u, p, r) -> (x_next, f_x, f_b)`` (one RK4 interval and its dense
+    error-state Jacobians at ``dx = 0``), ``retract(x, dx) -> x_out`` and
+    ``difference(x, y) -> d``.
     """
     x, u, p, r, x_next = rk4_expression(plant, dt_s)
     ne = plant.error_dim
     dx = ca.SX.sym('dx', ne)
     xs = ca.SX.sym('xs', plant.nx)
     ys = ca.SX.sym('ys', plant.nx)
-    retract = ca.Function('retract', [xs, dx], [plant.retract(xs, dx)])
-    diff = ca.Function('difference', [xs, ys], [plant.difference(xs, ys)])
+    retract = ca.Function(f'{plant.name}_est_retract', [xs, dx], [plant.retract(xs, dx)],
+                          ['x', 'dx'], ['x_out'])
+    diff = ca.Function(f'{plant.name}_est_difference', [xs, ys], [plant.difference(xs, ys)],
+                       ['x', 'y'], ['d'])
     stepped = ca.Function('stepped', [x, u, p, r], [x_next])
     db = ca.SX.sym('db', r.size1())
     err = diff(x_next, stepped(retract(x, dx), u, p, r + db))
     both = ca.vertcat(dx, db)
     zero = ca.DM.zeros(both.size1())
-    f_x = ca.substitute(ca.jacobian(err, dx), both, zero)
-    f_b = ca.substitute(ca.jacobian(err, db), both, zero)
-    step = ca.Function('estimator_step', [x, u, p, r], [x_next, f_x, f_b])
-    return step, retract, diff
+    f_x = ca.densify(ca.substitute(ca.jacobian(err, dx), both, zero))
+    f_b = ca.densify(ca.substitute(ca.jacobian(err, db), both, zero))
+    step = ca.Function(f'{plant.name}_est_step', [x, u, p, r], [x_next, f_x, f_b],
+                       ['x', 'u', 'p', 'r'], ['x_next', 'f_x', 'f_b'])
+    return [step, retract, diff]
 
 
 def config_from_params(plant: Plant, dt_s: float, params: Mapping[str, Any]) -> EstimatorConfig:

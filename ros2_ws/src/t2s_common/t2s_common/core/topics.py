@@ -8,6 +8,7 @@ NAMESPACE = '/t2s'
 
 CLOCK = '/clock'                                   # rosgraph_msgs/msg/Clock, once per control step
 STATE = NAMESPACE + '/state'                       # nav_msgs/msg/Odometry
+ESTIMATE = NAMESPACE + '/estimate'                 # nav_msgs/msg/Odometry, with covariance
 CMD = NAMESPACE + '/cmd'                           # sensor_msgs/msg/JointState (effort = [T1, T2])
 APPLIED_CMD = NAMESPACE + '/sim/applied_cmd'       # sensor_msgs/msg/JointState, as applied by the sim
 DISTURBANCE = NAMESPACE + '/disturbance'           # geometry_msgs/msg/Vector3Stamped (planar)

@@ -241,8 +241,15 @@ class PlanarPlant:
         return np.array([rk4_step(xi, ui, dt_s, self.params) for xi, ui in zip(x, u)])
 
     # --- estimator: the filter's error state and the sensor it is configured for -------------
+    #: The stack's estimator for this plant by default (``run_stack.py --estimator``).
+    default_estimator: str = field(default='none', init=False)
     #: Size of the error state: the state itself (a vector space).
     error_dim: int = field(default=NX, init=False)
+    #: Error index of each nav_msgs/Odometry covariance slot (x, y, z, rotation about x, y, z;
+    #: linear and angular velocity x, y, z); -1: a slot the plane does not move in.
+    error_odometry_idx: tuple[int, ...] = field(default=(
+        StateIdx.X, -1, StateIdx.Z, -1, StateIdx.PHI, -1,
+        StateIdx.VX, -1, StateIdx.VZ, -1, StateIdx.VPHI, -1), init=False)
 
     def retract(self, x: ca.SX, dx: ca.SX) -> ca.SX:
         """``x + dx`` (6,)."""

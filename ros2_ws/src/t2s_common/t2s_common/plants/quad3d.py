@@ -476,8 +476,13 @@ class Quad3dPlant:
 
 
     # --- estimator: the filter's error state and the sensor it is configured for -------------
+    #: The stack's estimator for this plant by default (``run_stack.py --estimator``).
+    default_estimator: str = field(default='ekf', init=False)
     #: Size of the error state: position, attitude (body-frame rotation vector), velocity, rates.
     error_dim: int = field(default=12, init=False)
+    #: Error index of each nav_msgs/Odometry covariance slot (x, y, z, rotation about x, y, z;
+    #: linear and angular velocity x, y, z): the error state is in that order.
+    error_odometry_idx: tuple[int, ...] = field(default=tuple(range(12)), init=False)
 
     def retract(self, x: ca.SX, dx: ca.SX) -> ca.SX:
         """``x (+) dx`` (13,): position, velocity and rates plus theirs; the quaternion times the

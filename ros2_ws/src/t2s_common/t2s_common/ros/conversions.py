@@ -91,6 +91,20 @@ def state_to_msg(x: np.ndarray, stamp_ns: int, msg: Odometry | None = None,
     return msg
 
 
+def set_odometry_covariance(msg: Odometry, cov: np.ndarray, plant) -> Odometry:
+    """Fill the pose and twist covariances (row-major 6x6 each) of ``msg`` from the error-state
+    covariance ``cov`` (ne, ne) through ``plant.error_odometry_idx`` (slots the plant does not
+    move in: 0).
+    """
+    idx = np.asarray(plant.error_odometry_idx, dtype=int)
+    full = np.zeros((12, 12))
+    ok = idx >= 0
+    full[np.ix_(ok, ok)] = np.asarray(cov, dtype=float)[np.ix_(idx[ok], idx[ok])]
+    msg.pose.covariance = full[:6, :6].ravel().tolist()
+    msg.twist.covariance = full[6:, 6:].ravel().tolist()
+    return msg
+
+
 def msg_to_state(msg: Odometry, plant=None) -> tuple[np.ndarray, int]:
     """nav_msgs/Odometry -> (state (nx,), stamp_ns) through ``plant.from_odometry`` (default: the
     planar plant). Raises ValueError on a malformed message (frame, NaN/Inf, zero quaternion).

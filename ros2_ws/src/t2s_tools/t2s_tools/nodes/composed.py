@@ -23,6 +23,7 @@ import sys
 NODES = {
     'controller': ('t2s_controller.controller_node', 'ControllerNode'),
     'learner': ('t2s_learner.learner_node', 'LearnerNode'),
+    'estimator': ('t2s_controller.estimator_node', 'EstimatorNode'),
     'sim': ('t2s_sim.sim_node', 'SimNode'),
 }
 

@@ -36,7 +36,8 @@ from t2s_common.ros.params import ParameterError, defaults, validate
 
 NAN = float('nan')
 #: Node processes, in start order, and their ROS node names.
-NODE_NAMES = {'controller': 'controller_node', 'learner': 'learner_node', 'sim': 'sim_node'}
+NODE_NAMES = {'controller': 'controller_node', 'learner': 'learner_node',
+              'estimator': 'estimator_node', 'sim': 'sim_node'}
 #: The stack's topics: between two episodes none may have a publisher (or a subscriber other than
 #: the runner's monitor) left.
 STACK_TOPICS = ('CLOCK', 'STATE', 'GROUND_TRUTH', 'CMD', 'APPLIED_CMD', 'DISTURBANCE',
@@ -77,6 +78,10 @@ def _parser(description: str) -> argparse.ArgumentParser:
     ap.add_argument('--plant', default='planar', choices=PLANTS,
                     help='the vehicle (every node follows the simulator\'s announcement)')
     ap.add_argument('--method', default='nominal', choices=METHODS)
+    ap.add_argument('--estimator', default=None, choices=('ekf', 'none'),
+                    help='ekf: the controller flies on the estimator node\'s estimate of the '
+                         'current state; none: on the sensor (default: the plant\'s, quad3d ekf, '
+                         'planar none)')
     ap.add_argument('--task', default=None, choices=_ALL_TASKS,
                     help='default: the plant\'s first task (planar stabilization, quad3d hover)')
     ap.add_argument('--disturbance', default=None, choices=_ALL_DISTURBANCES,
@@ -136,6 +141,8 @@ def parse_args(argv: list[str] | None = None,
         args.task = DEFAULT_TASK[args.plant]
     if args.disturbance is None:
         args.disturbance = DEFAULT_DISTURBANCE[args.plant]
+    if args.estimator is None:
+        args.estimator = plant.default_estimator
     if args.task not in plant.tasks:
         ap.error(f'--task {args.task}: not a task of plant {args.plant} ({", ".join(plant.tasks)})')
     if args.disturbance not in plant.disturbances:
@@ -172,7 +179,7 @@ def parse_node_params(items: list[str]) -> dict[str, dict]:
     """``['sim.cpu_mask=1', ...]`` -> ``{'sim': {'cpu_mask': 1}, ...}`` (values parsed as YAML)."""
     import yaml
 
-    out: dict[str, dict] = {'sim': {}, 'controller': {}, 'learner': {}}
+    out: dict[str, dict] = {'sim': {}, 'controller': {}, 'learner': {}, 'estimator': {}}
     for item in items:
         key, sep, text = item.partition('=')
         node, dot, name = key.partition('.')
@@ -186,9 +193,11 @@ def parse_node_params(items: list[str]) -> dict[str, dict]:
 def param_tables() -> dict[str, tuple]:
     """The nodes' parameter tables."""
     from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
+    from t2s_controller.estimator_node import PARAMS as ESTIMATOR_PARAMS
     from t2s_learner.learner_node import PARAMS as LEARNER_PARAMS
     from t2s_sim.sim_node import PARAMS as SIM_PARAMS
-    return {'sim': SIM_PARAMS, 'controller': CONTROLLER_PARAMS, 'learner': LEARNER_PARAMS}
+    return {'sim': SIM_PARAMS, 'controller': CONTROLLER_PARAMS, 'learner': LEARNER_PARAMS,
+            'estimator': ESTIMATOR_PARAMS}
 
 
 def node_params(args: argparse.Namespace) -> dict[str, dict]:
@@ -216,20 +225,25 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     sim.update(bounds)
     ctrl.update(bounds)
     learner = {'method': args.method}
+    estimates = getattr(args, 'estimator', 'none') == 'ekf'
+    if estimates:
+        ctrl['state_source'] = 'estimate'
     tables = param_tables()
     extra = getattr(args, 'node_param', None) or {}
     for name, values in extra.items():
         unknown = sorted(set(values) - {spec.name for spec in tables[name]})
         if unknown:
             raise ParameterError(f'--node-param: {name} has no parameter {", ".join(unknown)}')
-    out = {'sim': sim, 'controller': ctrl, 'learner': learner}
+    out = {'sim': sim, 'controller': ctrl, 'learner': learner,
+           **({'estimator': {}} if estimates else {})}
     for name, values in out.items():
         values.update(extra.get(name, {}))
         kinds = {spec.name: type(spec.default) for spec in tables[name]}
         for key, value in values.items():  # 500 for a float parameter: 500.0
             if kinds.get(key) is float and isinstance(value, int) and not isinstance(value, bool):
                 values[key] = float(value)
-    checks = ['sim', 'controller'] + (['learner'] if _learns(args.method) else [])
+    checks = ['sim', 'controller'] + (['learner'] if _learns(args.method) else []) \
+        + (['estimator'] if estimates else [])
     for name in checks:
         validate(tables[name], {**defaults(tables[name]), **out[name]})
     # what the sim and controller build their plant from (NaN bounds: the plant's)
@@ -247,13 +261,20 @@ def _learns(method: str) -> bool:
 def handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[str, dict]:
     """Each node's parameters with the start-up handshake counts: a node takes its inputs only once
     its outputs have their subscribers (the monitor, the recorder if ``rec``, the next node).
+    With an estimator node it takes the states in the controller's place and the applied commands
+    too, and its estimate waits for the controller (and the recorder).
     """
-    return {
+    est = int('estimator' in params)
+    out = {
         'controller': {**params['controller'], 'wait_output_subscribers': 1 + rec},
         'learner': {**params['learner'], 'wait_output_subscribers': 1 + rec},
-        'sim': {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl, monitor
-                'wait_applied_subscribers': int(learns) + rec, 'wait_output_subscribers': rec},
+        'sim': {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl/est, monitor
+                'wait_applied_subscribers': int(learns) + rec + est,
+                'wait_output_subscribers': rec},
     }
+    if est:
+        out['estimator'] = {**params['estimator'], 'wait_output_subscribers': 1 + rec}
+    return out
 
 
 def viewer_params(args: argparse.Namespace, params: dict[str, dict]) -> dict[str, dict]:
@@ -265,7 +286,8 @@ def viewer_params(args: argparse.Namespace, params: dict[str, dict]) -> dict[str
         return params
     live = int(args.live is not None)
     sim = params['sim']
-    return {'controller': {**params['controller'], 'wait_output_subscribers':
+    return {**params,
+            'controller': {**params['controller'], 'wait_output_subscribers':
                            params['controller']['wait_output_subscribers'] + live},
             'learner': {**params['learner'], 'wait_output_subscribers':
                         params['learner']['wait_output_subscribers'] + live},
@@ -291,7 +313,8 @@ class EpisodeRunner:
         self.args = args
         self.seeds = list(seeds)
         self.learns = _learns(args.method)
-        self.names = ['controller', *(['learner'] if self.learns else []), 'sim']
+        self.names = ['controller', *(['learner'] if self.learns else []),
+                      *(['estimator'] if args.estimator == 'ekf' else []), 'sim']
         stamp = time.strftime('%Y%m%d-%H%M%S')
         span = f'{seeds[0]}' if len(seeds) == 1 else f'{seeds[0]}-{seeds[-1]}'
         self.log_dir = Path(args.log_dir or REPO_ROOT / 'runs' / f'{stamp}-{args.method}-{span}')
@@ -790,7 +813,7 @@ def _param_files() -> dict[str, Path]:
 
     return {name: config_dir(pkg, __import__(pkg).__file__) / f'{name}_node.yaml'
             for name, pkg in (('sim', 't2s_sim'), ('controller', 't2s_controller'),
-                              ('learner', 't2s_learner'))}
+                              ('learner', 't2s_learner'), ('estimator', 't2s_controller'))}
 
 
 def run(args: argparse.Namespace) -> dict:
