@@ -163,17 +163,20 @@ class Watch:
         return int(self.status.get(key, 0))
 
 
-def pid_of(pattern: str, deadline_s: float) -> int:
-    """The pid of the first process whose command line matches ``pattern`` (``pgrep -f``)."""
+def pid_of(pattern: str, deadline_s: float, parent: int) -> int:
+    """The pid of the first child of ``parent`` whose command line matches ``pattern`` (``pgrep
+    -P parent -f``): never a process of another stack on the machine.
+    """
     import subprocess
 
     end = time.monotonic() + deadline_s
     while time.monotonic() < end:
-        out = subprocess.run(['pgrep', '-f', pattern], capture_output=True, text=True)
+        out = subprocess.run(['pgrep', '-P', str(parent), '-f', pattern], capture_output=True,
+                             text=True)
         if out.stdout.split():
             return int(out.stdout.split()[0])
         time.sleep(0.05)
-    raise AssertionError(f'no process matches {pattern!r} within {deadline_s} s')
+    raise AssertionError(f'no child of {parent} matches {pattern!r} within {deadline_s} s')
 
 
 def wait_episode_started(log_dir: Path, deadline_s: float) -> None:

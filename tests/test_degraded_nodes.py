@@ -36,7 +36,7 @@ def _run_and_kill(tmp_path: Path, args: list[str], victim: str, after_s: float):
                             stdin=subprocess.DEVNULL)
     try:
         pid = pid_of(f'record.py -o {tmp_path / "run.mcap"}' if victim == 'record.py' else
-                      f'{victim}.*autostart:=false', 60.0)
+                      f'{victim}.*autostart:=false', 60.0, proc.pid)
         wait_episode_started(log_dir, 120.0)
         time.sleep(after_s)
         os.kill(pid, signal.SIGKILL)
@@ -74,3 +74,22 @@ def test_a_killed_recorder_leaves_the_monitors_count_and_says_so(tmp_path):
     assert s['reason'] == 'duration_reached' and s['steps'] == s['monitor_steps'] == 1000, s
     assert s['steps_source'] == 'monitor' and 'recorder died' in s['log_error']
     assert s['died']['recorder']['exit'] == -signal.SIGKILL
+
+
+def test_a_killed_controller_leaves_the_3d_vehicle_on_the_ground_with_a_crash_reason(tmp_path):
+    """The world goes on without the controller: the simulator holds the last command, then the
+    failsafe (hover thrust, which the rotors' gain errors turn into a tumble), until the vehicle
+    crashes; the log ends there, above the ground, and the run fails."""
+    from t2s_tools.bag.reader import episode_from_log
+
+    rc, s, err = _run_and_kill(tmp_path, ['--plant', 'quad3d', '--task', 'hover', '--mode',
+                                          'realtime', '--duration', '30'],
+                               'controller_node.py', 3.0)
+    assert rc == 1, err[-3000:]
+    assert s['reason'] in ('ground_impact', 'flipped'), s
+    died = s['died']['controller']
+    assert died['exit'] == -signal.SIGKILL and 0 < died['step'] < 1500, (died, s)
+    assert s['sim_failsafe'] > 0 and 'the vehicle flies on without it' in err
+    ep = episode_from_log(tmp_path / 'run.mcap')
+    assert ep.state_topic == '/t2s/sim/ground_truth'
+    assert ep.states[:, 2].min() >= 0.0 and len(ep.states) >= s['steps']

@@ -7,6 +7,8 @@ period (to the Euler scheme's own error, ~1e-4 per step at the rates used).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -290,3 +292,56 @@ def test_step_before_any_reset_starts_from_hover() -> None:
         res = s.step(HOVER)
         np.testing.assert_array_equal(res.measured_state, hover_state())
         assert res.step == 0
+
+
+# --- the ground and the crash limits ------------------------------------------------------------
+def _fly(sim: Quad3dSimulator, x0: np.ndarray, u: np.ndarray, steps: int) -> list:
+    sim.reset(x0)
+    out = []
+    for _ in range(steps):
+        out.append(sim.step(u))
+        if sim.crash is not None:
+            break
+    return out
+
+
+def test_a_vehicle_without_thrust_falls_to_the_ground_and_crashes() -> None:
+    with _sim() as sim:
+        steps = _fly(sim, hover_state(), np.full(4, PARAMS.thrust_min_n), 200)
+        assert sim.crash == 'ground_impact'
+        # from 1 m at a little under g (the minimum thrust still lifts): about 0.5 s
+        assert 20 <= sim.crash_step <= 35 and len(steps) == sim.crash_step + 1
+        z = [r.state[StateIdx.PZ] for r in steps]
+        assert min(z) >= 0.0 and steps[-1].state[StateIdx.PZ] < 0.05
+        assert np.all(np.diff(z) <= 1e-9)   # it fell, nothing held it up before the ground
+
+
+def test_a_gentle_touchdown_is_not_a_crash_and_the_ground_holds_the_vehicle() -> None:
+    with _sim() as sim:
+        x0 = hover_state((0.0, 0.0, 0.05))
+        steps = _fly(sim, x0, 0.9 * HOVER, 100)     # sinks slowly onto the ground and sits there
+        assert sim.crash is None and len(steps) == 100
+        assert abs(steps[-1].state[StateIdx.PZ] - 0.01) < 0.005   # resting on its frame
+        assert np.linalg.norm(steps[-1].state[VEL]) < 0.05
+
+
+def test_tilt_past_the_limit_and_leaving_the_geofence_are_crashes() -> None:
+    with _sim() as sim:
+        x0 = hover_state((0.0, 0.0, 5.0))
+        x0[QUAT] = rotations.from_euler_zyx(math.radians(100.0), 0.0, 0.0)
+        _fly(sim, x0, HOVER, 5)
+        assert (sim.crash, sim.crash_step) == ('flipped', 0)
+        _fly(sim, hover_state((9.99, 0.0, 1.0)) + np.eye(NX)[StateIdx.VX], HOVER, 20)
+        assert sim.crash == 'geofence' and sim.crash_step is not None
+        _fly(sim, hover_state(), HOVER, 3)          # a reset starts a flight without a crash
+        assert sim.crash is None
+
+
+def test_the_world_is_a_parameter() -> None:
+    from t2s_sim.quad3d_sim import WorldConfig
+    with Quad3dSimulator(QUAD3D_SIM_CONFIG, PARAMS, IDEAL_EFFECTS, np.random.default_rng(0),
+                         WorldConfig(ground=False)) as sim:
+        steps = _fly(sim, hover_state(), np.full(4, PARAMS.thrust_min_n), 40)
+        assert sim.crash is None and steps[-1].state[StateIdx.PZ] < 0.0   # nothing to stop it
+    with pytest.raises(ValueError, match='touchdown_speed_mps'):
+        WorldConfig(touchdown_speed_mps=0.0)

@@ -35,7 +35,7 @@ def test_a_paused_recorder_loses_nothing(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     paused = None
     try:
-        pid = pid_of(f'record.py -o {log}', 60.0)
+        pid = pid_of(f'record.py -o {log}', 60.0, proc.pid)
         wait_episode_started(log_dir, 60.0)
         os.kill(pid, signal.SIGSTOP)
         paused = pid

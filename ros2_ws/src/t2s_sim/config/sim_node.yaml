@@ -66,6 +66,14 @@ sim_node:
     measurement_delay_steps: 1
     # quad3d: correlated noise on the measured state
     measurement_noise: true
+    # quad3d: a ground plane at z = 0
+    ground: true
+    # quad3d: a ground contact faster than this ends the episode as ground_impact (m/s)
+    touchdown_speed_mps: 1.0
+    # quad3d: a tilt of the body z axis past this ends the episode as flipped (deg)
+    max_tilt_deg: 90.0
+    # quad3d: leaving |x|, |y| <= this or z <= this ends the episode as geofence (m)
+    geofence_m: 10.0
     # CPUs this process may run on, as a taskset bit mask (1 = CPU 0, 2 = CPU 1, 3 = both); 0 = any
     cpu_mask: 0
     # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)

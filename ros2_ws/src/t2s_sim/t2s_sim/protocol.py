@@ -88,6 +88,9 @@ class SimulatorProtocol(Protocol):
         the node parameters (JSON values; planar: nothing, quad3d: ``motor_gains``).
         """
 
+    crash: str | None
+    """Why the vehicle crashed (the episode's end reason), None while it flies."""
+
     def reset(self, x0: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Start an episode at the true state ``x0``; returns the first measurement."""
 

@@ -1,7 +1,7 @@
 """PyBullet 3D quadrotor under the real-time wind protocol, free of ROS.
 
 The vehicle is a single free rigid body (a PyBullet multibody base, box collision shape of the
-frame's size, no other bodies, so no contacts) with the Crazyflie's mass and diagonal inertia about
+frame's size) with the Crazyflie's mass and diagonal inertia about
 its centre of mass, no damping and gravity along world -z. Its state is the plant state of
 :mod:`t2s_common.plants.quad3d`: PyBullet's base position, orientation (reordered to [w, x, y, z],
 sign w >= 0), world-frame linear velocity and the world angular velocity rotated into the body.
@@ -25,11 +25,18 @@ others' random streams unchanged.
 the thrusts and the true wind force (world frame) and torque (body frame) averaged over the
 step's substeps: the disturbance the nominal model lacks, as an oracle would be given it.
 
+The world has a ground plane at z = 0 (:class:`WorldConfig`); the episode's vehicle crashes
+(:attr:`Quad3dSimulator.crash`) when it touches the ground faster than ``touchdown_speed_mps``
+(``ground_impact``), tilts past ``max_tilt_deg`` (``flipped``) or leaves the geofence, a box of
+``geofence_m`` about the origin horizontally and up to ``geofence_m`` high (``geofence``). The
+simulator node ends the episode with that reason.
+
 PyBullet integrates with semi-implicit Euler at the physics step; against the nominal RK4 model
 at the control period the body agrees to O(a dt_phys t) in position (see the tests).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,6 +61,30 @@ from t2s_sim.simulator import SimConfig
 QUAD3D_SIM_CONFIG: SimConfig = SimConfig(physics_rate_hz=500.0, control_rate_hz=50.0, duration_s=20.0)
 #: Half height of the collision box, m.
 _FRAME_HALF_HEIGHT_M = 0.01
+
+
+#: Crash reasons (:attr:`Quad3dSimulator.crash`), the simulator's episode-end ``reason``.
+CRASH_REASONS: tuple[str, ...] = ('ground_impact', 'flipped', 'geofence')
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """The ground and the limits past which the vehicle has crashed."""
+
+    ground: bool = True
+    """A ground plane at z = 0."""
+    touchdown_speed_mps: float = 1.0
+    """Fastest ground contact that is not a crash (m/s, speed just before the contact)."""
+    max_tilt_deg: float = 90.0
+    """Tilt of the body z axis from the vertical past which the vehicle has flipped (deg)."""
+    geofence_m: float = 10.0
+    """Horizontal half-width and height of the box the vehicle must stay in (m)."""
+
+    def __post_init__(self) -> None:
+        for name in ('touchdown_speed_mps', 'max_tilt_deg', 'geofence_m'):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+                raise ValueError(f'WorldConfig.{name} must be > 0, got {v!r}')
 
 
 @dataclass(frozen=True)
@@ -103,10 +134,11 @@ class Quad3dSimulator:
         params: true physical parameters.
         effects: the protocol's effects and their switches.
         rng: the episode's generator; each effect gets a child generator spawned from it.
+        world: the ground and the crash limits (default :class:`WorldConfig`).
     """
 
     def __init__(self, config: SimConfig, params: Quad3dParams, effects: Quad3dEffectsConfig,
-                 rng: np.random.Generator) -> None:
+                 rng: np.random.Generator, world: WorldConfig | None = None) -> None:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f'rng must be a numpy.random.Generator, got {type(rng).__name__}')
         self._config = config
@@ -115,6 +147,16 @@ class Quad3dSimulator:
         self._rotor_pos = params.rotor_positions_m
         self._yaw_coeff = params.yaw_torque_coeff_m * np.asarray(YAW_SIGNS)
         self._drag = RotorDrag(effects.drag, self._rotor_pos)
+        self._world = world or WorldConfig()
+        self._cos_tilt = math.cos(math.radians(self._world.max_tilt_deg))
+        # the body's lowest point is within this of its centre (the frame box's half diagonal)
+        self._reach_m = math.sqrt(2.0 * params.arm_length_m ** 2 + _FRAME_HALF_HEIGHT_M ** 2)
+        self._ground = -1
+        self.crash: str | None = None
+        """Why the vehicle crashed (:data:`CRASH_REASONS`), None while it flies."""
+        self.crash_step: int | None = None
+        """Control step during which it crashed."""
+        self._touching = False
         self._client = p.connect(p.GUI if config.gui else p.DIRECT)
         if self._client < 0:
             raise RuntimeError('could not connect to PyBullet')
@@ -125,6 +167,10 @@ class Quad3dSimulator:
             p.setPhysicsEngineParameter(fixedTimeStep=config.physics_dt_s, numSubSteps=0,
                                         deterministicOverlappingPairs=1, physicsClientId=cid)
             self._body = self._build_body()
+            if self._world.ground:
+                plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
+                self._ground = p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=plane,
+                                                 basePosition=[0.0, 0.0, 0.0], physicsClientId=cid)
             self._step_index = 0
             self._seed_effects(rng)
             self._place(hover_state())
@@ -234,6 +280,8 @@ class Quad3dSimulator:
         self._fresh_streams = False
         self._place(x)
         self._step_index = 0
+        self.crash = self.crash_step = None
+        self._touching = False
         self._motors.reset(self._params.u_hover)
         self._measured = self._sensor.reset(self.state())
         return self._measured.copy()
@@ -312,13 +360,36 @@ class Quad3dSimulator:
             yaw_world = rot[:, 2] * float(self._yaw_coeff @ thrusts)
             p.applyExternalTorque(body, -1, yaw_world.tolist(), p.WORLD_FRAME, physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
+            if self._ground >= 0 and pos[2] < self._reach_m + 0.05:
+                self._check_contact(vel, k)
         self._step_index = k + 1
         x_true = self.state()
+        self._check_limits(x_true, k)
         self._measured = self._sensor.measure(x_true)
         return Quad3dStepResult(
             state=x_true, measured_state=self._measured.copy(), applied_u=applied, clipped=clipped,
             rotor_thrusts_n=thrust_block.mean(axis=0), wind_force_n=force_sum / n, wind_torque_nm=torque_sum / n,
             wind_velocity_mps=wind_block[0].copy(), t_s=t0, step=k)
+
+    def _check_contact(self, vel_before: np.ndarray, step: int) -> None:
+        """A ground contact that begins faster than the touchdown speed is a crash."""
+        touching = bool(p.getContactPoints(self._body, self._ground, physicsClientId=self._client))
+        if touching and not self._touching and self.crash is None \
+                and float(np.linalg.norm(vel_before)) > self._world.touchdown_speed_mps:
+            self.crash, self.crash_step = 'ground_impact', step
+        self._touching = touching
+
+    def _check_limits(self, x: np.ndarray, step: int) -> None:
+        """Tilted past the limit, or out of the geofence: a crash (the first reason stays)."""
+        if self.crash is not None:
+            return
+        q = x[QUAT]
+        up = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])   # body z . world z
+        fence = self._world.geofence_m
+        if up < self._cos_tilt:
+            self.crash, self.crash_step = 'flipped', step
+        elif abs(x[0]) > fence or abs(x[1]) > fence or x[2] > fence:
+            self.crash, self.crash_step = 'geofence', step
 
     def close(self) -> None:
         """Disconnect the PyBullet client (idempotent)."""
@@ -351,7 +422,11 @@ class Quad3dSimulator:
             motor_gain_error=p['motor_gain_error'], thrust_noise=p['thrust_noise'],
             measurement_delay_steps=int(p['measurement_delay_steps']),
             measurement_noise=p['measurement_noise'])
-        return cls(config, params, effects, rng)
+        world = WorldConfig(ground=bool(p.get('ground', True)),
+                            touchdown_speed_mps=float(p.get('touchdown_speed_mps', 1.0)),
+                            max_tilt_deg=float(p.get('max_tilt_deg', 90.0)),
+                            geofence_m=float(p.get('geofence_m', 10.0)))
+        return cls(config, params, effects, rng, world)
 
     @property
     def u_min(self) -> np.ndarray:

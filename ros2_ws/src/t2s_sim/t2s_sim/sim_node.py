@@ -163,6 +163,14 @@ PARAMS = (
     ParamSpec('measurement_delay_steps', 1, 'quad3d: control steps by which /t2s/state lags the '
               'true state (0 = none; planar: always 0)', non_negative),
     ParamSpec('measurement_noise', True, 'quad3d: correlated noise on the measured state', None),
+    # quad3d: the world (t2s_sim.quad3d_sim.WorldConfig)
+    ParamSpec('ground', True, 'quad3d: a ground plane at z = 0', None),
+    ParamSpec('touchdown_speed_mps', 1.0, 'quad3d: a ground contact faster than this ends the '
+              'episode as ground_impact (m/s)', positive),
+    ParamSpec('max_tilt_deg', 90.0, 'quad3d: a tilt of the body z axis past this ends the episode '
+              'as flipped (deg)', positive),
+    ParamSpec('geofence_m', 10.0, 'quad3d: leaving |x|, |y| <= this or z <= this ends the episode '
+              'as geofence (m)', positive),
     *SCHEDULING_PARAMS,
     AUTOSTART,
 )
@@ -389,7 +397,10 @@ class SimNode(ManagedNode):
         self.pub_applied.publish(conv.command_to_msg(result.applied_u, stamp, m['applied']))
         self.pub_dist.publish(conv.disturbance_vector_to_msg(
             self.plant.disturbance_topic, result.disturbance, stamp, m['dist']))
-        if self.sim.step_index >= self.n_steps:
+        if self.sim.crash is not None:
+            self.done = True
+            self.reason = self.sim.crash
+        elif self.sim.step_index >= self.n_steps:
             self.done = True
             self.reason = 'duration_reached'
         self._publish_step()

@@ -149,6 +149,9 @@ class Simulator:
         disturbance: the seeded disturbance; :meth:`step` draws one sample from it per step.
     """
 
+    #: The planar vehicle never crashes (no ground; :attr:`t2s_sim.protocol.SimulatorProtocol.crash`).
+    crash: str | None = None
+
     def __init__(self, config: SimConfig, plant: PlantParams, disturbance: Disturbance) -> None:
         self._config = config
         self._plant = plant

@@ -63,6 +63,9 @@ class EpisodeResult:
     """Weight updates the controller's safety gate refused (the weights in use stayed)."""
     fallbacks: int = 0
     """Times the controller switched to the nominal model after the flight degraded."""
+    reason: str = 'duration_reached'
+    """How the episode ended: ``duration_reached`` or the simulator's crash reason (the arrays
+    then end with the step of the crash, as the simulator node ends the episode there)."""
 
     def errors(self) -> np.ndarray:
         """Position error of each of the n control steps, shape (n,)."""
@@ -214,6 +217,7 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
         updates = {'fast': 0, 'slow': 0}
         pos = list(plant.position_idx)
         wrench = None
+        reason = 'duration_reached'
         for k in range(n_steps):
             t_s = k * period_ns * 1e-9
             x_in = measured[k]
@@ -235,6 +239,9 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
             states.append(transmitted(plant, step.state))
             measured.append(transmitted(plant, step.measured))
             wrench = step.disturbance   # what the disturbance topic carries with the next state
+            if getattr(sim, 'crash', None) is not None:
+                reason = sim.crash
+                break
             if learner is not None:
                 pairer.add_command(k, step.applied_u)
                 pairer.add_state(k + 1, measured[k + 1])
@@ -251,7 +258,7 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
                          measured=np.array(measured[:-1]), estimates=np.array(estimates),
                          plant=plant, dt_s=dt_s,
                          gate_rejections=controller.gate_rejections,
-                         fallbacks=controller.fallbacks)
+                         fallbacks=controller.fallbacks, reason=reason)
 
 
 def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):

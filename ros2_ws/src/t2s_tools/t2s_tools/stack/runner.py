@@ -51,6 +51,10 @@ EXIT_DEGRADED = 3
 #: Nodes a single episode flies on without: their death is reported and the episode goes on. In a
 #: batch (``--seeds``, the tables) it fails the episode as any other node's death does.
 HELPERS = ('learner', 'recorder')
+#: Nodes on the vehicle's side whose death a single realtime episode flies on through: the
+#: simulated world does not stop, so the vehicle holds its last command, then the failsafe, until
+#: the episode's end or a crash; the run then fails (exit status 1) with the crash reason.
+VEHICLE_NODES = ('controller', 'estimator')
 #: Wall time without a new state or status after which the runner looks at its other end-of-episode
 #: signals (the last step's state, the simulator's lifecycle state), s.
 QUIET_S = 5.0
@@ -544,7 +548,8 @@ class EpisodeRunner:
         self.executor.spin_once(timeout_sec=timeout_s)
         dead = [c for c in self.stack.dead() if c.name not in self.died
                 and (c is not self.recorder or c.proc.returncode)]
-        fatal = [c for c in dead if self.args.seeds is not None or c.name not in HELPERS]
+        fly_on = HELPERS + (VEHICLE_NODES if self.args.mode == 'realtime' else ())
+        fatal = [c for c in dead if self.args.seeds is not None or c.name not in fly_on]
         for child in dead:
             if child not in fatal:
                 self._helper_died(child)
@@ -564,9 +569,11 @@ class EpisodeRunner:
         stamps = self.monitor.states
         step = int(max(stamps) // int(round(1e9 / self.rate_hz))) if stamps else None
         self.died[child.name] = {'exit': child.proc.returncode, 'step': step}
+        outcome = ('the vehicle flies on without it (the simulator\'s failsafe) until the '
+                   'episode ends; the run fails' if child.name in VEHICLE_NODES else
+                   f'the episode goes on without it (degraded, exit status {EXIT_DEGRADED})')
         print(f'run_stack.py: the {child.name} died (exit {child.proc.returncode}) at step {step}; '
-              f'the episode goes on without it (degraded, exit status {EXIT_DEGRADED})',
-              file=sys.stderr, flush=True)
+              f'{outcome}', file=sys.stderr, flush=True)
 
     def _wait_for_done(self, deadline: float) -> str:
         """Spin until the episode has ended, then let trailing messages in; returns the signal
@@ -896,7 +903,9 @@ def print_summary(summary: dict, as_json: bool) -> None:
 def main(argv: list[str] | None = None, description: str | None = None) -> int:
     """``run_stack.py``: exit status 0 if every episode ran its full duration, 1 if not, 2 for
     an invalid argument (nothing spawned), :data:`EXIT_DEGRADED` (3) for a single episode that
-    ran its full duration after a helper node (learner, recorder) died, 130 when interrupted.
+    ran its full duration after a helper node (learner, recorder) died, 130 when interrupted. A
+    realtime episode whose controller or estimator died runs to the simulator's end (the
+    duration or a crash) and exits with 1.
     """
     args = parse_args(argv, description)
     try:
@@ -920,7 +929,7 @@ def main(argv: list[str] | None = None, description: str | None = None) -> int:
               f"{summary.get('steps_source', 'monitor')}'s count; the monitor saw "
               f"{summary['monitor_steps']}; recorder losses {lost or 'none'}; the episode "
               f"ended by {summary['end_signal']}, reason {summary['reason']!r})", file=sys.stderr)
-    if not _complete(summary):
+    if not _complete(summary) or set(summary['died']) & set(VEHICLE_NODES):
         return 1
     return EXIT_DEGRADED if summary['died'] else 0
 
