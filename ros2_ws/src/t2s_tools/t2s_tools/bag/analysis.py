@@ -49,6 +49,7 @@ def summarize(ep: Episode) -> dict[str, Any]:
         'task': ep.task,
         'mean_error': ep.mean_error,
         'mean_attitude_error_rad': _none_if_nan(ep.mean_attitude_error),   # None: no task recorded
+        'thrust_rate_rms': _none_if_nan(ep.thrust_rate_rms),
         'state_topic': ep.state_topic,
         'n_steps': ep.n_steps,
         'n_states': int(ep.states.shape[0]),

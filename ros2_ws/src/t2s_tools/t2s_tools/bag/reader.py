@@ -290,6 +290,14 @@ class Episode:
             if m.any() else math.nan
 
     @property
+    def thrust_rate_rms(self) -> float:
+        """Step-to-step RMS change of the applied commands over the hover command, in stamp order
+        (:func:`t2s_tools.bag.metrics.thrust_rate_rms`; NaN with fewer than two).
+        """
+        order = np.argsort(self.applied_stamps_s, kind='stable')
+        return metrics.thrust_rate_rms(self.applied[order], self.plant.u_hover)
+
+    @property
     def paired(self) -> np.ndarray:
         """(n,) bool: the state has a reference (the control steps 0..N-1)."""
         return ~np.isnan(self.errors)

@@ -14,6 +14,7 @@ nodes' two cores.
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -22,6 +23,7 @@ from geometry_msgs.msg import PointStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import JointState
 
 from t2s_common.core import topics
 from t2s_common.plants import get_plant
@@ -52,14 +54,15 @@ class EpisodeMonitor(Node):
     def __init__(self, name: str = 't2s_monitor') -> None:
         super().__init__(name)
         self._raw = {'state': _Lazy(Odometry), 'truth': _Lazy(Odometry), 'ref': _Lazy(PointStamped),
-                     'mpc': _Lazy(DiagnosticArray), 'learner': _Lazy(DiagnosticArray)}
+                     'mpc': _Lazy(DiagnosticArray), 'learner': _Lazy(DiagnosticArray),
+                     'applied': _Lazy(JointState)}
         self.plant = get_plant('planar')
         """The plant of the episode (its messages and metrics)."""
         self.task: str | None = None
         """The task of the episode (for the attitude error; None: not computed)."""
         self.reset()
         for key, topic in (('state', topics.STATE), ('truth', topics.GROUND_TRUTH),
-                           ('ref', topics.REFERENCE),
+                           ('ref', topics.REFERENCE), ('applied', topics.APPLIED_CMD),
                            ('mpc', topics.MPC_DIAGNOSTICS), ('learner', topics.LEARNER_DIAGNOSTICS)):
             self.create_subscription(self._raw[key].msg_type, topic, self._taker(key), BUFFERED,
                                      raw=True)
@@ -84,6 +87,7 @@ class EpisodeMonitor(Node):
         self._states: dict[int, np.ndarray] = {}
         self._truth: dict[int, np.ndarray] = {}
         self._refs: dict[int, np.ndarray] = {}
+        self._applied: dict[int, np.ndarray] = {}
         self._mpc: list[dict[str, str]] = []
         self._learner: list[dict[str, str]] = []
         self.state_wall: dict[int, float] = {}
@@ -133,6 +137,17 @@ class EpisodeMonitor(Node):
         return self._refs
 
     @property
+    def applied(self) -> dict[int, np.ndarray]:
+        """The command (nu,) the simulator applied over every step seen, by stamp (ns)."""
+        for _, msg in self._raw['applied'].drain():
+            try:
+                u, stamp = conv.msg_to_command(msg, self.plant)
+            except ValueError:
+                continue
+            self._applied.setdefault(stamp, u)
+        return self._applied
+
+    @property
     def mpc(self) -> list[dict[str, str]]:
         """The controller's diagnostics, in arrival order."""
         self._mpc += [conv.diagnostics_to_dict(m) for _, m in self._raw['mpc'].drain()]
@@ -170,6 +185,12 @@ class EpisodeMonitor(Node):
         return (stamps, np.array([truth[s] for s in stamps]),
                 np.array([self.refs[s] for s in stamps]))
 
+    def _thrust_rate_rms(self) -> float | None:
+        applied = self.applied
+        rate = metrics.thrust_rate_rms(np.array([applied[s] for s in sorted(applied)]),
+                                       self.plant.u_hover) if applied else math.nan
+        return None if math.isnan(rate) else rate
+
     def summary(self) -> dict:
         """Episode figures: steps, mean error, solve times, updates applied and their cost."""
         stamps, states, refs = self.paired()
@@ -180,6 +201,7 @@ class EpisodeMonitor(Node):
             'mean_error': metrics.mean_error(self.plant, states, refs),
             'mean_attitude_error_rad': metrics.mean_attitude_error(
                 self.plant, self.task, stamps * 1e-9, states),
+            'thrust_rate_rms': self._thrust_rate_rms(),
             'reason': self.status.get('reason', ''),
             'solve_ms_median': float(np.median(solve)) if solve.size else None,
             'solve_ms_p99': float(np.percentile(solve, 99)) if solve.size else None,

@@ -508,6 +508,8 @@ class EpisodeRunner:
         logged = episode_from_log(log)
         summary['mean_error'] = logged.mean_error
         summary['mean_attitude_error_rad'] = logged.mean_attitude_error
+        rate = logged.thrust_rate_rms
+        summary['thrust_rate_rms'] = None if math.isnan(rate) else rate
         summary['steps'] = logged.n_steps
         summary['steps_source'] = 'log'
         if logged.n_steps != summary['monitor_steps']:
