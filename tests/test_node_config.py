@@ -33,6 +33,7 @@ NODES = {
     'sim_node': ('t2s_sim', 't2s_sim.sim_node'),
     'controller_node': ('t2s_controller', 't2s_controller.controller_node'),
     'learner_node': ('t2s_learner', 't2s_learner.learner_node'),
+    'estimator_node': ('t2s_controller', 't2s_controller.estimator_node'),
 }
 
 
@@ -133,6 +134,14 @@ BAD_VALUES = {
         'fallback_error_growth_m': 0.0,
         # the plant and the MPC weights
         'plant': 'hexacopter', 'measurement_delay_steps': -2, 'q_diag': '1,x', 'r_diag': '-1,1',
+        'state_source': 'gps',
+    },
+    'estimator_node': {
+        'plant': 'hexacopter', 'control_rate_hz': -50.0, 'delay_steps': -2,
+        'measurement_std': '0.1,x', 'measurement_time_constant_s': -0.1, 'process_std': '-1',
+        'disturbance_std': 'a', 'initial_std': '1,,2', 'initial_disturbance_std': '-0.5',
+        'wait_output_subscribers': -1, 'cpu_mask': -2, 'realtime_priority': 1000,
+        'lock_memory': None, 'gc_freeze': None, 'autostart': None,
     },
     'learner_node': {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,
@@ -144,10 +153,12 @@ BAD_VALUES = {
 #: Parameters whose check accepts every number (listed with None above): documented, not forgotten.
 UNCHECKED = {'slope', 'lock_memory', 'gc_freeze', 'autostart', 'publish_paths'}
 # the simulator's plant parameters: the quad3d effect switches are booleans
-UNCHECKED |= {'rotor_drag', 'motor_lag', 'motor_gain_error', 'thrust_noise', 'measurement_noise'}
+UNCHECKED |= {'rotor_drag', 'motor_lag', 'motor_gain_error', 'thrust_noise', 'measurement_noise',
+              'ground'}
 BAD_VALUES['sim_node'].update({
     'plant': 'hexacopter', 'measurement_delay_steps': -1, 'rotor_drag': None, 'motor_lag': None,
-    'motor_gain_error': None, 'thrust_noise': None, 'measurement_noise': None})
+    'motor_gain_error': None, 'thrust_noise': None, 'measurement_noise': None, 'ground': None,
+    'touchdown_speed_mps': 0.0, 'max_tilt_deg': -90.0, 'geofence_m': 0.0})
 # the learner's plant parameters ('' and -1 follow the episode)
 BAD_VALUES['learner_node'].update({'plant': 'hexacopter', 'measurement_delay_steps': -2})
 

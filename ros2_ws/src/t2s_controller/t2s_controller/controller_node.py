@@ -60,6 +60,7 @@ from t2s_common.ros.params import (
     ParamSpec,
     nan_or,
     non_negative,
+    number_list,
     one_of,
     positive,
     validate,
@@ -79,16 +80,6 @@ def _int_at_least(lo: int):
 def _or_follow(check):
     """Check: '' / NaN ("as the episode says") or passes ``check``."""
     return lambda v: None if follows(v) else check(v)
-
-
-def _weights_text(v) -> str | None:
-    if not isinstance(v, str):
-        return 'must be a string'
-    try:
-        values = [float(w) for w in v.split(',')] if v.strip() else []
-    except ValueError:
-        return 'must be empty or comma-separated numbers'
-    return None if all(w >= 0 for w in values) else 'must be non-negative weights'
 
 
 def _union(*groups) -> tuple[str, ...]:
@@ -132,9 +123,9 @@ PARAMS = (
     ParamSpec('horizon_steps', 20, 'MPC shooting intervals N', _int_at_least(1)),
     ParamSpec('horizon_s', 1.0, 'MPC prediction horizon t_p (s)', positive),
     ParamSpec('q_diag', '', 'MPC state weights, comma-separated in the plant\'s state order; '
-              'empty = the plant\'s defaults', _weights_text),
+              'empty = the plant\'s defaults', number_list),
     ParamSpec('r_diag', '', 'MPC input weights, comma-separated in the plant\'s input order; '
-              'empty = the plant\'s defaults', _weights_text),
+              'empty = the plant\'s defaults', number_list),
     ParamSpec('qp_solver', 'daqp', 'CasADi conic plugin of the condensed QP',
               one_of('daqp', 'qpoases', 'osqp', 'hpipm')),
     ParamSpec('init_iterations', 10, 'Gauss-Newton iterations of a cold start', _int_at_least(1)),

@@ -33,22 +33,12 @@ from t2s_common.ros import conversions as conv
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.managed import AUTOSTART, ManagedNode, follows, msg_to_episode
 from t2s_common.ros.node_main import run_node
-from t2s_common.ros.params import ParamSpec, non_negative, one_of
+from t2s_common.ros.params import ParamSpec, non_negative, number_list, one_of
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_controller.estimator import Estimator, config_from_params
 
 NAN = float('nan')
-
-
-def _vector_text(v) -> str | None:
-    if not isinstance(v, str):
-        return 'must be a string'
-    try:
-        values = [float(w) for w in v.split(',')] if v.strip() else []
-    except ValueError:
-        return 'must be empty or comma-separated numbers'
-    return None if all(w >= 0 for w in values) else 'must be non-negative'
 
 
 PARAMS = (
@@ -60,17 +50,17 @@ PARAMS = (
               'plant\'s sensor model', lambda v: None if isinstance(v, int) and v >= -1
               else 'must be an integer >= -1'),
     ParamSpec('measurement_std', '', 'sensor noise per error component, comma-separated; empty = '
-              'the plant\'s', _vector_text),
+              'the plant\'s', number_list),
     ParamSpec('measurement_time_constant_s', NAN, 'correlation time of the sensor noise (s); NaN '
               '= the plant\'s', lambda v: None if follows(v) or v >= 0 else 'must be >= 0'),
     ParamSpec('process_std', '', 'process noise density per error component (per sqrt(s)); empty '
-              '= the plant\'s', _vector_text),
+              '= the plant\'s', number_list),
     ParamSpec('disturbance_std', '', 'random-walk density of the acceleration disturbances; empty '
-              '= the plant\'s', _vector_text),
+              '= the plant\'s', number_list),
     ParamSpec('initial_std', '', 'initial uncertainty per error component; empty = the plant\'s',
-              _vector_text),
+              number_list),
     ParamSpec('initial_disturbance_std', '', 'initial uncertainty of the disturbances; empty = the '
-              'plant\'s', _vector_text),
+              'plant\'s', number_list),
     ParamSpec('wait_output_subscribers', 0, 'take measurements only once the estimate topic has '
               'this many subscribers (lockstep start-up handshake)', non_negative),
     *SCHEDULING_PARAMS,

@@ -44,7 +44,7 @@ import numpy as np
 import pybullet as p
 
 from t2s_common.plants import rotations
-from t2s_common.plants.quad3d import NU, NX, POS, QUAT, RATE, VEL, YAW_SIGNS, Quad3dParams, hover_state
+from t2s_common.plants.quad3d import CRASH_REASONS, NU, NX, POS, QUAT, RATE, VEL, YAW_SIGNS, Quad3dParams, hover_state
 from t2s_sim.quad3d_effects import (
     DrydenWind,
     Motors,
@@ -59,12 +59,9 @@ from t2s_sim.simulator import SimConfig
 
 #: Timing of the protocol: 500 Hz physics, 50 Hz control, 20 s episodes.
 QUAD3D_SIM_CONFIG: SimConfig = SimConfig(physics_rate_hz=500.0, control_rate_hz=50.0, duration_s=20.0)
+GROUND_IMPACT, FLIPPED, GEOFENCE = CRASH_REASONS
 #: Half height of the collision box, m.
 _FRAME_HALF_HEIGHT_M = 0.01
-
-
-#: Crash reasons (:attr:`Quad3dSimulator.crash`), the simulator's episode-end ``reason``.
-CRASH_REASONS: tuple[str, ...] = ('ground_impact', 'flipped', 'geofence')
 
 
 @dataclass(frozen=True)
@@ -376,7 +373,7 @@ class Quad3dSimulator:
         touching = bool(p.getContactPoints(self._body, self._ground, physicsClientId=self._client))
         if touching and not self._touching and self.crash is None \
                 and float(np.linalg.norm(vel_before)) > self._world.touchdown_speed_mps:
-            self.crash, self.crash_step = 'ground_impact', step
+            self.crash, self.crash_step = GROUND_IMPACT, step
         self._touching = touching
 
     def _check_limits(self, x: np.ndarray, step: int) -> None:
@@ -387,9 +384,9 @@ class Quad3dSimulator:
         up = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])   # body z . world z
         fence = self._world.geofence_m
         if up < self._cos_tilt:
-            self.crash, self.crash_step = 'flipped', step
+            self.crash, self.crash_step = FLIPPED, step
         elif abs(x[0]) > fence or abs(x[1]) > fence or x[2] > fence:
-            self.crash, self.crash_step = 'geofence', step
+            self.crash, self.crash_step = GEOFENCE, step
 
     def close(self) -> None:
         """Disconnect the PyBullet client (idempotent)."""

@@ -241,6 +241,8 @@ class PlanarPlant:
         return np.array([rk4_step(xi, ui, dt_s, self.params) for xi, ui in zip(x, u)])
 
     # --- estimator: the filter's error state and the sensor it is configured for -------------
+    #: How a flight of this plant can end before its time: never (no ground).
+    crash_reasons: tuple[str, ...] = field(default=(), init=False)
     #: The stack's estimator for this plant by default (``run_stack.py --estimator``).
     default_estimator: str = field(default='none', init=False)
     #: Size of the error state: the state itself (a vector space).

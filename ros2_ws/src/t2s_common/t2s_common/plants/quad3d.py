@@ -58,6 +58,9 @@ NX = 13
 NU = 4
 #: Size of the per-stage parameters p = [F_ext world (3), tau_ext body (3)].
 NP_STAGE = 6
+#: How the simulator ends a crashed flight (t2s_sim.quad3d_sim): a ground contact faster than the
+#: touchdown speed, a tilt past the limit, leaving the geofence.
+CRASH_REASONS: tuple[str, ...] = ('ground_impact', 'flipped', 'geofence')
 
 
 class StateIdx(IntEnum):
@@ -476,6 +479,8 @@ class Quad3dPlant:
 
 
     # --- estimator: the filter's error state and the sensor it is configured for -------------
+    #: How a flight of this plant can end before its time (the simulator's episode-end reasons).
+    crash_reasons: tuple[str, ...] = field(default=CRASH_REASONS, init=False)
     #: The stack's estimator for this plant by default (``run_stack.py --estimator``).
     default_estimator: str = field(default='ekf', init=False)
     #: Size of the error state: position, attitude (body-frame rotation vector), velocity, rates.

@@ -48,6 +48,17 @@ def non_negative(v: Any) -> str | None:
     return None if isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 else 'must be >= 0'
 
 
+def number_list(v: Any) -> str | None:
+    """Check: '' or comma-separated non-negative numbers (a vector parameter, '' = its default)."""
+    if not isinstance(v, str):
+        return 'must be a string'
+    try:
+        values = [float(w) for w in v.split(',')] if v.strip() else []
+    except ValueError:
+        return 'must be empty or comma-separated numbers'
+    return None if all(w >= 0 for w in values) else 'must be non-negative'
+
+
 def nan_or(check: Callable[[Any], str | None]) -> Callable[[Any], str | None]:
     """Check: NaN (meaning "the protocol's default") or passes ``check``."""
     return lambda v: None if isinstance(v, float) and math.isnan(v) else check(v)

@@ -115,6 +115,8 @@ def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int,
     from t2s_tools.bag.reader import episode_from_log
 
     episode = episode_from_log(log)
+    reason = summary.get('reason', '')
+    crashed = reason in episode.plant.crash_reasons
     return {'key': spec.key, 'table': spec.table, 'protocol': spec.protocol,
             'method': spec.method, 'variant': spec.variant, 'task': spec.condition.task,
             'disturbance': spec.condition.disturbance,
@@ -124,7 +126,10 @@ def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int,
             'fast_updates': summary['fast_updates'],
             'slow_updates': summary['slow_updates'], 'wall_s': summary['wall_s'],
             'domain_id': summary.get('domain_id'), 'host': host_info(),
-            'attempts': attempt, 'ok': episode.n_steps == steps,
+            # a crash is a result: its figures up to the crash, counted as crashed
+            'attempts': attempt, 'ok': episode.n_steps == steps or crashed,
+            'reason': reason, 'crashed': crashed,
+            'thrust_rate_rms': _finite_or_none(episode.thrust_rate_rms),
             # the 3D tables' figures: plant and mode of the episode, its time-mean attitude error
             # (from the log) and the simulator's deadline misses (None where it reports none)
             'plant': spec.plant, 'mode': spec.mode,

@@ -306,6 +306,12 @@ class Cell:
     deadline_misses: list[int] = field(default_factory=list)
     """Per seed (of :attr:`seeds`): steps taken without their command (empty: not recorded)."""
     misses_total: int | None = None
+    thrust_rates: list[float] = field(default_factory=list)
+    """Per seed (of :attr:`seeds`): ``thrust_rate_rms`` of the applied commands (empty: not
+    recorded)."""
+    thrust_rate_mean: float | None = None
+    crashed_seeds: list[int] = field(default_factory=list)
+    """Seeds whose episode ended in a crash: their figures are those up to the crash."""
     ddof: int = 0
     """Delta degrees of freedom of :attr:`std` and :attr:`attitude_std`."""
 
@@ -324,7 +330,8 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
     A cell with a missing or failed seed keeps ``mean = nan`` and lists the missing seeds: a failed
     episode is never silently dropped from a mean. The attitude error and deadline misses are
     aggregated where every seed's result has them (``mean_attitude_error_rad``,
-    ``deadline_misses``).
+    ``deadline_misses``, ``thrust_rate_rms``). A crashed episode counts with its figures up to the
+    crash and is named in :attr:`Cell.crashed_seeds`.
     """
     tdef = table_def(table)
     cells = []
@@ -332,6 +339,7 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
         means = {}
         for method in tdef.methods:
             errs, atts, misses, have, missing = [], [], [], [], []
+            rates, crashed = [], []
             for seed in seeds:
                 res = results.get(tdef.spec(protocol, method, cond, seed).key)
                 if res is None or not math.isfinite(res.get('mean_error', math.nan)):
@@ -343,11 +351,16 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
                 atts.append(math.nan if att is None else float(att))
                 miss = res.get('deadline_misses')
                 misses.append(-1 if miss is None else int(miss))
+                rate = res.get('thrust_rate_rms')
+                rates.append(math.nan if rate is None else float(rate))
+                if res.get('crashed'):
+                    crashed.append(seed)
             complete = bool(errs) and not missing
             mean = float(np.mean(errs)) if complete else math.nan
             std = _std(errs, tdef.ddof) if complete else math.nan
             att_ok = complete and all(math.isfinite(a) for a in atts)
             miss_ok = complete and all(m >= 0 for m in misses)
+            rate_ok = complete and all(math.isfinite(r) for r in rates)
             means[method] = mean
             paper = paper_value(table, col, method)
             cells.append(Cell(protocol, cond.label, method, errs, have, missing, mean, std,
@@ -356,7 +369,10 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
                               attitude_mean=float(np.mean(atts)) if att_ok else None,
                               attitude_std=_std(atts, tdef.ddof) if att_ok else None,
                               deadline_misses=misses if miss_ok else [],
-                              misses_total=int(sum(misses)) if miss_ok else None, ddof=tdef.ddof))
+                              misses_total=int(sum(misses)) if miss_ok else None,
+                              thrust_rates=rates if rate_ok else [],
+                              thrust_rate_mean=float(np.mean(rates)) if rate_ok else None,
+                              crashed_seeds=crashed, ddof=tdef.ddof))
         nom, orc = means.get('nominal', math.nan), means.get('oracle', math.nan)
         gain = nom - orc
         for cell in cells[-len(tdef.methods):]:
@@ -403,6 +419,8 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
                 else f'incomplete (missing seeds {c.missing_seeds})')
         if c.captured_share is not None and c.method not in ('nominal', 'oracle'):
             ours += f' ({100 * c.captured_share:.0f} %)'
+        if c.crashed_seeds:
+            ours += f' [{len(c.crashed_seeds)} crashed: seeds {c.crashed_seeds}]'
         if c.paper_mean is not None:
             paper = f'{c.paper_mean:.4f}' + (f' ± {c.paper_std:.4f}' if c.paper_std else '')
             ours += f' / paper {paper}'
@@ -410,6 +428,9 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
 
     def attitude(c: Cell) -> str:
         return _pm(c.attitude_mean, c.attitude_std) if c.attitude_mean is not None else 'incomplete'
+
+    def thrust(c: Cell) -> str:
+        return f'{c.thrust_rate_mean:.3f}' if c.thrust_rate_mean is not None else 'not recorded'
 
     def misses(c: Cell) -> str:
         if c.misses_total is None:
@@ -434,6 +455,9 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
     if 'attitude' in columns:
         parts += ['**Attitude error (rad)**, time-mean SO(3) geodesic angle to the reference '
                   'attitude:\n', '\n'.join(section(attitude)) + '\n']
+    if 'attitude' in columns:   # the 3D tables: how much the commands chatter
+        parts += ['**Command chatter** (`thrust_rate_rms`), RMS step-to-step change of the applied '
+                  'thrusts over hover thrust, mean over seeds:\n', '\n'.join(section(thrust)) + '\n']
     if 'misses' in columns:
         parts += ['**Deadline misses**, steps taken without the command that answered their '
                   'state, summed over seeds:\n', '\n'.join(section(misses)) + '\n']
