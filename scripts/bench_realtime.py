@@ -34,14 +34,15 @@ import numpy as np  # noqa: E402
 from bench_machine import machine_end, machine_info, stats_ms  # noqa: E402
 from bench_stack import instrumented_run  # noqa: E402
 
+from t2s_tools.experiments.tables import REALTIME_NODE_PARAMS  # noqa: E402
+
 PERIOD_NS = 20_000_000
 #: ``--scheduling`` choices: the node parameters (t2s_common.ros.scheduling) each one sets. The
 #: control loop (simulator, controller) shares CPU 0 and the learner trains on CPU 1.
 SCHEDULING = {
-    'pinned-fifo': ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'learner.cpu_mask=2',
-                    'sim.realtime_priority=50', 'controller.realtime_priority=49',
-                    'sim.lock_memory=true', 'controller.lock_memory=true'),
-    'pinned': ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'learner.cpu_mask=2'),
+    'pinned-fifo': REALTIME_NODE_PARAMS,
+    'pinned': ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'estimator.cpu_mask=1',
+               'learner.cpu_mask=2'),
     'none': (),
 }
 

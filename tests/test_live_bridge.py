@@ -28,6 +28,7 @@ from pathlib import Path
 import pytest
 
 from t2s_common.core import topics
+from t2s_tools.experiments.tables import REALTIME_NODE_PARAMS
 
 pytestmark = pytest.mark.nodes
 
@@ -207,9 +208,7 @@ def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
 #: How realtime episodes are run for their deadlines (scripts/bench_realtime.py, pinned-fifo): the
 #: simulator and controller on CPU 0 under SCHED_FIFO with locked memory; the bridge and the markers
 #: node run at normal priority and cannot delay them.
-PINNED_FIFO = ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'sim.realtime_priority=50',
-               'controller.realtime_priority=49', 'sim.lock_memory=true',
-               'controller.lock_memory=true')
+PINNED_FIFO = REALTIME_NODE_PARAMS
 
 
 def test_realtime_live_view_misses_nothing(client_dir, tmp_path):

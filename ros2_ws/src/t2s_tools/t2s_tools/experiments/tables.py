@@ -137,12 +137,15 @@ def parse_seeds(text: str) -> list[int]:
 #: The wind scenarios of the 3D protocol and the 3D plant's tasks, as the wind tables run them.
 WIND_SCENARIOS = ('mwi', 'tii', 'combined')
 QUAD3D_TASKS = ('hover', 'circle', 'figure8')
-#: Node parameters of a realtime episode (``run_stack.py --node-param``): the simulator and the
-#: controller on CPU 0 under SCHED_FIFO with locked memory, the learner on CPU 1 (a node without the
-#: permission logs a warning and runs unprivileged, :mod:`t2s_common.ros.scheduling`).
-REALTIME_NODE_PARAMS = ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'learner.cpu_mask=2',
-                        'sim.realtime_priority=50', 'controller.realtime_priority=49',
-                        'sim.lock_memory=true', 'controller.lock_memory=true')
+#: Node parameters of a realtime episode (``run_stack.py --node-param``): the simulator, the
+#: estimator and the controller on CPU 0 under SCHED_FIFO with locked memory, the learner on CPU 1
+#: (a node without the permission logs a warning and runs unprivileged,
+#: :mod:`t2s_common.ros.scheduling`; the estimator's are ignored where it does not run).
+REALTIME_NODE_PARAMS = ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'estimator.cpu_mask=1',
+                        'learner.cpu_mask=2', 'sim.realtime_priority=50',
+                        'estimator.realtime_priority=49', 'controller.realtime_priority=49',
+                        'sim.lock_memory=true', 'controller.lock_memory=true',
+                        'estimator.lock_memory=true')
 
 
 @dataclass(frozen=True)
