@@ -224,7 +224,6 @@ class ControllerNode(ManagedNode):
         self.trace = None
         self.episode: dict | None = None
         self.built_for: dict | None = None   # the parameters the core was built with
-        self.inputs: list = []   # subscriptions and timers of the active node
         self.sub_state = None
         self.sub_disturbance = None
         self.create_subscription(String, topics.EPISODE, self._on_episode, LATCHED)
@@ -359,12 +358,7 @@ class ControllerNode(ManagedNode):
         self.inputs.append(self.startup_timer)
 
     def deactivate(self) -> None:
-        for entity in self.inputs:
-            if entity in self.timers:
-                self.destroy_timer(entity)
-            else:
-                self.destroy_subscription(entity)
-        self.inputs = []
+        self.drop_inputs()
         self.sub_state = None
         self.pending = None
 

@@ -76,7 +76,6 @@ class EstimatorNode(ManagedNode):
         self.core: Estimator | None = None
         self.built_for: tuple[str, float] | None = None
         self.episode: dict | None = None
-        self.inputs: list = []
         self.create_subscription(String, topics.EPISODE, self._on_episode, LATCHED)
 
     def configure(self, p: dict) -> None:
@@ -146,12 +145,7 @@ class EstimatorNode(ManagedNode):
         self.get_logger().info('ready: taking measurements')
 
     def deactivate(self) -> None:
-        for entity in self.inputs:
-            if entity in self.timers:
-                self.destroy_timer(entity)
-            else:
-                self.destroy_subscription(entity)
-        self.inputs = []
+        self.drop_inputs()
         if self.step_ms:
             ms = np.asarray(self.step_ms)
             self.get_logger().info(f'{self.counts}; step {np.median(ms):.3f} ms median, '
@@ -168,36 +162,17 @@ class EstimatorNode(ManagedNode):
     def _on_applied(self, msg: JointState) -> None:
         if self.core is None:
             return
-        try:
-            u, stamp_ns = conv.msg_to_command(msg, self.plant)
-        except ValueError as exc:
-            self.counts['rejected'] += 1
-            self.faults.report(f'ignoring an applied command: {exc}')
-            return
-        step, rem = divmod(stamp_ns, self.period_ns)
-        if rem:
-            self.counts['rejected'] += 1
-            self.faults.report(f'ignoring an applied command stamped off the control grid '
-                               f'({stamp_ns} ns)')
-            return
-        self.core.add_command(int(step), u)
-        self._try_estimate()
+        u, step = self._parse(conv.msg_to_command, msg, 'an applied command')
+        if step is not None:
+            self.core.add_command(step, u)
+            self._try_estimate()
 
     def _on_state(self, msg: Odometry) -> None:
         if self.core is None:
             return
-        try:
-            y, stamp_ns = conv.msg_to_state(msg, self.plant)
-        except ValueError as exc:
-            self.counts['rejected'] += 1
-            self.faults.report(f'ignoring a measurement: {exc}')
+        y, step = self._parse(conv.msg_to_state, msg, 'a measurement')
+        if step is None:
             return
-        step, rem = divmod(stamp_ns, self.period_ns)
-        if rem or step < 0:
-            self.counts['rejected'] += 1
-            self.faults.report(f'ignoring a measurement stamped off the control grid ({stamp_ns} ns)')
-            return
-        step = int(step)
         if self.last is not None and step == self.last[0]:
             self.counts['resent'] += 1
             self.pub.publish(self.last[1])
@@ -210,6 +185,23 @@ class EstimatorNode(ManagedNode):
             self.last = None
         self.pending = (y, step)
         self._try_estimate()
+
+    def _parse(self, convert, msg, what: str) -> tuple[np.ndarray | None, int | None]:
+        """``(values, control step)`` of a message, or ``(None, None)`` for a malformed one or one
+        stamped off the control grid (counted as rejected, logged).
+        """
+        try:
+            values, stamp_ns = convert(msg, self.plant)
+        except ValueError as exc:
+            reason = str(exc)
+        else:
+            step, rem = divmod(stamp_ns, self.period_ns)
+            if rem == 0 and step >= 0:
+                return values, int(step)
+            reason = f'stamped off the control grid ({stamp_ns} ns)'
+        self.counts['rejected'] += 1
+        self.faults.report(f'ignoring {what}: {reason}')
+        return None, None
 
     def _try_estimate(self) -> None:
         if self.pending is None:

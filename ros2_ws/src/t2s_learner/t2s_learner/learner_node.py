@@ -87,7 +87,6 @@ class LearnerNode(ManagedNode):
         super().__init__('learner_node', PARAMS)
         self.core = None
         self.episode: dict | None = None
-        self.inputs: list = []
         self.create_subscription(String, topics.EPISODE, self._on_episode, LATCHED)
 
     def configure(self, p: dict) -> None:
@@ -159,12 +158,7 @@ class LearnerNode(ManagedNode):
         self.inputs.append(self.startup_timer)
 
     def deactivate(self) -> None:
-        for entity in self.inputs:
-            if entity in self.timers:
-                self.destroy_timer(entity)
-            else:
-                self.destroy_subscription(entity)
-        self.inputs = []
+        self.drop_inputs()
 
     def cleanup(self) -> None:
         """Free the network and the publishers."""

@@ -123,6 +123,8 @@ class ManagedNode(LifecycleNode):
         """Why the last configure failed ('' if it did not)."""
         self.configured = False
         self.active = False
+        self.inputs: list = []
+        """The active episode's subscriptions and timers (:meth:`drop_inputs` ends them)."""
         self._owns_pauses = False
         self.add_on_set_parameters_callback(self._guard_parameters)
 
@@ -138,6 +140,15 @@ class ManagedNode(LifecycleNode):
 
     def cleanup(self) -> None:
         """Free the episode's objects (must work after a partial :meth:`configure`)."""
+
+    def drop_inputs(self) -> None:
+        """Destroy every subscription and timer in :attr:`inputs` (a node's deactivate)."""
+        for entity in self.inputs:
+            if entity in self.timers:
+                self.destroy_timer(entity)
+            else:
+                self.destroy_subscription(entity)
+        self.inputs = []
 
     # ------------------------------------------------------------------------------ transitions
     def on_configure(self, state: State) -> TransitionCallbackReturn:
