@@ -32,7 +32,8 @@ from t2s_tools.stack.processes import Child, Stack, private_domain, ros_args
 #: node script -> (package, node name) of its parameter file.
 NODE_FILES = {'sim_node.py': ('t2s_sim', 'sim_node'),
               'controller_node.py': ('t2s_controller', 'controller_node'),
-              'learner_node.py': ('t2s_learner', 'learner_node')}
+              'learner_node.py': ('t2s_learner', 'learner_node'),
+              'estimator_node.py': ('t2s_controller', 'estimator_node')}
 PERIOD_NS = 20_000_000
 
 
