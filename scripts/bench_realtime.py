@@ -52,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--duration', type=float, default=60.0, help='episode length (s of wall time)')
     ap.add_argument('--method', default='t2s')
     ap.add_argument('--plant', default='planar', help='planar or quad3d')
+    ap.add_argument('--estimator', default=None, choices=('ekf', 'none'),
+                    help="run_stack.py --estimator (default: the plant's)")
     ap.add_argument('--task', default=None, help="default: the plant's (planar stabilization)")
     ap.add_argument('--disturbance', default=None, help="default: the plant's")
     ap.add_argument('--seed', type=int, default=42)
@@ -83,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     out['stall_grace_s'] = args.stall_grace
     node_args = [a for item in (*items, *args.node_param) for a in ('--node-param', item)]
 
-    episode = [a for flag, value in (('--task', args.task), ('--disturbance', args.disturbance))
+    episode = [a for flag, value in (('--task', args.task), ('--disturbance', args.disturbance),
+                                     ('--estimator', args.estimator))
                if value is not None for a in (flag, value)]
     run = instrumented_run(['--plant', args.plant, '--method', args.method, *episode,
                             '--seed', str(args.seed),
