@@ -209,8 +209,11 @@ class QuadStub:
         self.episode = msg_to_episode(msg)
 
 
+#: The stub flies the vehicle open loop: it tumbles within the second, which the tests here (the
+#: messages, not the flight) let it do without a crash ending the episode.
 QUAD_SIM = {'plant': 'quad3d', 'task': 'hover', 'disturbance': 'combined',
-            'measurement_noise': False, 'duration_s': 1.0, 'seed': 7}
+            'measurement_noise': False, 'duration_s': 1.0, 'seed': 7, 'max_tilt_deg': 180.0,
+            'ground': False}
 
 
 @pytest.mark.nodes
