@@ -200,14 +200,15 @@ class Estimator:
             raise ValueError(f'measurement must be {self.plant.nx} finite values, got {y!r}')
         step = int(step)
         horizon = max(step - self.config.delay_steps, 0)
-        if self._x is None:
-            self._x = y.copy()
-            self._horizon = horizon
-        elif step <= self._last_step:
+        if self._x is not None and step <= self._last_step:
             raise ValueError(f'measurement of step {step} after that of step {self._last_step}')
         if not self.has_commands_before(step):
-            missing = [j for j in range(self._horizon, step) if j not in self._commands]
+            lo = self._horizon if self._x is not None else horizon
+            missing = [j for j in range(lo, step) if j not in self._commands]
             raise ValueError(f'commands of steps {missing} are needed for step {step}')
+        if self._x is None:                       # the first measurement starts the filter
+            self._x = y.copy()
+            self._horizon = horizon
         ne, nr = self._ne, self._nr
         a = self._a
         while self._horizon < horizon:            # predict the horizon, one step at a time

@@ -419,10 +419,12 @@ class Quad3dSimulator:
             motor_gain_error=p['motor_gain_error'], thrust_noise=p['thrust_noise'],
             measurement_delay_steps=int(p['measurement_delay_steps']),
             measurement_noise=p['measurement_noise'])
-        world = WorldConfig(ground=bool(p.get('ground', True)),
-                            touchdown_speed_mps=float(p.get('touchdown_speed_mps', 1.0)),
-                            max_tilt_deg=float(p.get('max_tilt_deg', 90.0)),
-                            geofence_m=float(p.get('geofence_m', 10.0)))
+        d = WorldConfig()
+        world = WorldConfig(ground=bool(p.get('ground', d.ground)),
+                            touchdown_speed_mps=float(p.get('touchdown_speed_mps',
+                                                            d.touchdown_speed_mps)),
+                            max_tilt_deg=float(p.get('max_tilt_deg', d.max_tilt_deg)),
+                            geofence_m=float(p.get('geofence_m', d.geofence_m)))
         return cls(config, params, effects, rng, world)
 
     @property
