@@ -226,10 +226,4 @@ def test_realtime_live_view_misses_nothing(client_dir, tmp_path):
         account = (f"{summary['sim_late']} late step(s), {summary['sim_timeouts']} timeout(s); "
                    f"sim counts {({k: v for k, v in summary.items() if k.startswith('sim_')})}\n"
                    f'{proc.stdout[-6000:]}{proc.stderr[-2000:]}')
-        misses = last_json(proc.stdout)['misses'] if proc.returncode == 0 else []
-        if misses and all(m['answered_after_ms'] is not None and m['answered_after_ms'] < 0
-                          for m in misses):
-            # The known defect (docs/performance.md, known limits): the controller published the
-            # command before the tick, and it reached the simulator's callback after it.
-            pytest.xfail(f'command delivered into the simulator after the tick: {account}')
         pytest.fail(account)

@@ -109,3 +109,56 @@ def test_lock_memory_locks_the_pages_or_warns():
     else:
         assert out['logs'][0][0] == 'warning' and 'lock_memory' in out['logs'][0][1]
         assert out['locked_kb'] == 0
+
+
+HANDOVER = textwrap.dedent('''
+    import json, os, sys, time
+    from t2s_common.ros.scheduling import apply_scheduling, hand_over
+    # a peer at the same SCHED_FIFO priority on the same CPU, blocked on a pipe (as a receive
+    # thread on its port); this process wakes it, then works on for 50 ms
+    wake_r, wake_w = os.pipe()
+    back_r, back_w = os.pipe()
+    values = {'cpu_mask': 1, 'realtime_priority': 10}
+    if os.fork() == 0:
+        apply_scheduling(values, lambda *_: None)
+        os.read(wake_r, 1)
+        os.write(back_w, str(time.monotonic_ns()).encode())
+        os._exit(0)
+    state = apply_scheduling(values, lambda *_: None)
+    time.sleep(0.2)   # the peer is blocked in read
+    t0 = time.monotonic_ns()
+    os.write(wake_w, b'x')
+    if sys.argv[1] == 'yield':
+        hand_over(state)
+    while time.monotonic_ns() - t0 < 50_000_000:
+        pass
+    ran = int(os.read(back_r, 64))
+    os.wait()
+    print(json.dumps({'policy': state['policy'], 'peer_ms': (ran - t0) * 1e-6}))
+''')
+
+
+@pytest.mark.nodes
+@pytest.mark.parametrize('mode', ['yield', 'no-yield'])
+def test_hand_over_lets_an_equal_fifo_peer_run_first(mode):
+    out = subprocess.run([sys.executable, '-c', HANDOVER, mode], capture_output=True, text=True,
+                         timeout=60, check=True)
+    res = json.loads(out.stdout)
+    if res['policy'] != 'fifo':
+        pytest.skip('SCHED_FIFO is not permitted here')
+    if mode == 'yield':
+        assert res['peer_ms'] < 25.0, res    # it ran at once, not after the 50 ms of work
+    else:
+        assert res['peer_ms'] >= 50.0, res   # FIFO: the peer waits until the writer blocks
+
+
+def test_hand_over_does_nothing_without_fifo(monkeypatch):
+    from t2s_common.ros import scheduling
+
+    calls = []
+    monkeypatch.setattr(scheduling.os, 'sched_yield', lambda: calls.append(1))
+    scheduling.hand_over({'policy': 'other', 'priority': 0})
+    scheduling.hand_over({})
+    assert calls == []
+    scheduling.hand_over({'policy': 'fifo', 'priority': 49})
+    assert calls == [1]

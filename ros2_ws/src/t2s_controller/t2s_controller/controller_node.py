@@ -515,6 +515,7 @@ class ControllerNode(ManagedNode):
         self.trace.mark('resolved' if resolved else 'solved', step)
         self.pub_cmd.publish(cmd)
         self.trace.mark('cmd_out', step)
+        self.hand_over()   # the simulator's receive thread first, then the rest of the step
         self.last_cmd = cmd
         self.gate.answered(time.monotonic())
         if not resolved:

@@ -34,7 +34,7 @@ from std_msgs.msg import String
 
 from t2s_common.ros import gc_control
 from t2s_common.ros.params import ParameterError, ParamSpec, declare, read
-from t2s_common.ros.scheduling import apply_node_scheduling, raise_middleware_threads
+from t2s_common.ros.scheduling import apply_node_scheduling, hand_over, raise_middleware_threads
 
 SUCCESS = TransitionCallbackReturn.SUCCESS
 FAILURE = TransitionCallbackReturn.FAILURE
@@ -122,6 +122,8 @@ class ManagedNode(LifecycleNode):
         self.configure_error = ''
         """Why the last configure failed ('' if it did not)."""
         self.configured = False
+        self.scheduling: dict[str, Any] = {}
+        """What :func:`~t2s_common.ros.scheduling.apply_scheduling` put in force at configure."""
         self.active = False
         self.inputs: list = []
         """The active episode's subscriptions and timers (:meth:`drop_inputs` ends them)."""
@@ -150,12 +152,18 @@ class ManagedNode(LifecycleNode):
                 self.destroy_subscription(entity)
         self.inputs = []
 
+    def hand_over(self) -> None:
+        """Call right after publishing what a realtime peer waits for
+        (:func:`t2s_common.ros.scheduling.hand_over`).
+        """
+        hand_over(self.scheduling)
+
     # ------------------------------------------------------------------------------ transitions
     def on_configure(self, state: State) -> TransitionCallbackReturn:
         self.configure_error = ''
         try:
             p = read(self, self.specs)
-            apply_node_scheduling(self, p)
+            self.scheduling = apply_node_scheduling(self, p)
             self.p = p
             self.configure(p)
         except ParameterError as exc:

@@ -141,6 +141,20 @@ def proc_threads_scheduling(pid: int) -> list[tuple[int, set[int], int]]:
     return out
 
 
+def hand_over(state: dict[str, Any]) -> None:
+    """Right after publishing a message a peer on this CPU waits for: under ``SCHED_FIFO``
+    (``state`` from :func:`apply_scheduling`), yield the CPU to the threads of the same priority.
+
+    The peer's receive thread runs one level below its own executor, which can be this thread's
+    level (the simulator's at 49 takes the controller's command, published at 49). Under FIFO
+    a woken thread of equal priority waits until the running one blocks, so the command stayed in
+    the simulator's port while the controller built its reference, diagnostics and paths: 3.1 ms
+    median transit in the live-view test against 0.4 ms with the yield. Without FIFO, nothing.
+    """
+    if state.get('policy') == 'fifo':
+        os.sched_yield()
+
+
 # ---------------------------------------------------------------- middleware threads (realtime)
 #: Name prefix of Fast DDS's own threads (receive, event, shared-memory watchdog).
 DDS_THREAD_PREFIX = 'dds.'
