@@ -165,6 +165,7 @@ def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
     check_view(view)
     assert view['serverTime']['count'] > 0      # the viewer's clock is the sim time
     assert summary['steps'] == ref['steps'] == 1000
+    assert summary['sim_unwaited_subscribers'] == ref['sim_unwaited_subscribers'] == 0
     assert summary['mean_error'] == ref['mean_error']
     assert (summary['fast_updates'], summary['slow_updates']) == (ref['fast_updates'],
                                                                   ref['slow_updates'])
@@ -220,6 +221,7 @@ def test_realtime_live_view_misses_nothing(client_dir, tmp_path):
                                  env=env)
     check_view(view)
     assert summary['steps'] == 500 and summary['reason'] == 'duration_reached'
+    assert summary['sim_unwaited_subscribers'] == 0   # the bridge and markers node saw step 0
     if summary['sim_late'] or summary['sim_timeouts']:
         proc = subprocess.run([sys.executable, str(SCRIPTS / 'trace_misses.py'), str(trace),
                                '--json'], capture_output=True, text=True, timeout=120)

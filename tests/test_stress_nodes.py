@@ -4,7 +4,8 @@ Every method and both plants are among them (neural too), each stack a sequence 
 ``run_stack.py --seeds`` batches on its own private domain. What must hold on a machine whose two
 cores are taken by the busy loops: no hang (each batch ends within its timeout), every step of
 every episode observed by the monitor and in the recorded log, the end seen on the simulator's
-status, every lifecycle request answered the first time and no recorder loss.
+status, every lifecycle request answered the first time, every subscriber of the simulator's
+outputs waited for before step 0, and no recorder loss.
 
 Every process spawned here runs on a private ROS domain and is stopped in ``finally``.
 """
@@ -107,5 +108,7 @@ def test_fifty_episodes_in_two_stacks_under_two_busy_loops_lose_nothing(tmp_path
             assert s['steps_source'] == 'log' and s['end_signal'] == 'status', tag
             assert s['lifecycle_resends'] == [], (tag, s['lifecycle_resends'])
             assert s['recorder_lost'] == 0, (tag, s['recorder_lost_topics'])
+            # step 0 waited for every subscriber of every simulator output (the handshake counts)
+            assert s['sim_unwaited_subscribers'] == 0, tag
             assert s['sim_timeouts'] == 0 and s.get('weight_timeouts', 0) == 0, tag
     assert episodes == 50

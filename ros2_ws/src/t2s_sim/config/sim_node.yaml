@@ -32,10 +32,12 @@ sim_node:
     wait_subscribers: 1
     # applied-command subscribers (learner, recorder) to wait for before step 0
     wait_applied_subscribers: 0
-    # /clock, disturbance and ground-truth subscribers (recorder) to wait for before step 0
+    # /clock, disturbance and ground-truth subscribers (recorder) to wait for before step 0 (the least of each)
     wait_output_subscribers: 0
-    # ground-truth subscribers to wait for before step 0 (counting the recorder; the markers node reads only the true state)
+    # ground-truth subscribers to wait for before step 0, all of them (the monitor, recorder, markers node); at least wait_output_subscribers
     wait_truth_subscribers: 0
+    # disturbance subscribers to wait for before step 0, all of them (the recorder, a measuring oracle, the markers node); at least wait_output_subscribers
+    wait_disturbance_subscribers: 0
     # give up waiting for subscribers after this long (wall s)
     startup_timeout_s: 60.0
     # lockstep: wall time to wait for a command before failsafe

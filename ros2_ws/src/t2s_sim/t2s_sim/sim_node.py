@@ -56,6 +56,7 @@ to the thrust bounds (``thrust_min_n``, ``thrust_max_n``) and counted (``clipped
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -130,9 +131,13 @@ PARAMS = (
     ParamSpec('wait_applied_subscribers', 0, 'applied-command subscribers (learner, recorder) to '
               'wait for before step 0', non_negative),
     ParamSpec('wait_output_subscribers', 0, '/clock, disturbance and ground-truth subscribers '
-              '(recorder) to wait for before step 0', non_negative),
-    ParamSpec('wait_truth_subscribers', 0, 'ground-truth subscribers to wait for before step 0 '
-              '(counting the recorder; the markers node reads only the true state)', non_negative),
+              '(recorder) to wait for before step 0 (the least of each)', non_negative),
+    ParamSpec('wait_truth_subscribers', 0, 'ground-truth subscribers to wait for before step 0, '
+              'all of them (the monitor, recorder, markers node); at least '
+              'wait_output_subscribers', non_negative),
+    ParamSpec('wait_disturbance_subscribers', 0, 'disturbance subscribers to wait for before step '
+              '0, all of them (the recorder, a measuring oracle, the markers node); at least '
+              'wait_output_subscribers', non_negative),
     ParamSpec('startup_timeout_s', 60.0, 'give up waiting for subscribers after this long (wall s)',
               positive),
     ParamSpec('command_timeout_s', 2.0, 'lockstep: wall time to wait for a command before failsafe',
@@ -229,7 +234,7 @@ class SimNode(ManagedNode):
         self.failsafe_u = np.clip(self.sim.u_hover, self.sim.u_min, self.sim.u_max)
         self.last_u = self.failsafe_u.copy()
         self.counts = {'clipped': 0, 'rejected': 0, 'timeouts': 0, 'late': 0, 'failsafe': 0,
-                       'deadline_misses': 0, 'late_discarded': 0}
+                       'deadline_misses': 0, 'late_discarded': 0, 'unwaited_subscribers': 0}
         if p['mode'] == 'realtime':
             self.counts.update(late_while_stalled=0, rephased=0, early_ticks=0, stall_waits=0)
         self.tick_timer = None
@@ -317,15 +322,31 @@ class SimNode(ManagedNode):
         return timer
 
     # ----------------------------------------------------------------------------------- start
+    def _outputs(self) -> dict[str, tuple[Any, int]]:
+        """Each per-step output: (publisher, subscribers step 0 waits for)."""
+        p = self.p
+        floor = p['wait_output_subscribers']
+        return {'state': (self.pub_state, p['wait_subscribers']),
+                'applied': (self.pub_applied, p['wait_applied_subscribers']),
+                'clock': (self.pub_clock, floor),
+                'truth': (self.pub_truth, max(floor, p['wait_truth_subscribers'])),
+                'disturbance': (self.pub_dist, max(floor, p['wait_disturbance_subscribers']))}
+
+    def _unwaited_subscribers(self) -> dict[str, str]:
+        """Outputs with more matched subscribers than step 0 waited for: ``name -> 'have/waited'``.
+        Such a subscriber may have matched after the first steps and missed them (a reliable
+        volatile writer keeps a sample only for the readers matched when it was published).
+        """
+        out = {}
+        for name, (pub, need) in self._outputs().items():
+            have = pub.get_subscription_count()
+            if have > need:
+                out[name] = f'{have}/{need}'
+        return out
+
     def _wait_for_subscribers(self) -> None:
         have = self.pub_state.get_subscription_count()
-        have_applied = self.pub_applied.get_subscription_count()
-        truth = self.pub_truth.get_subscription_count()
-        outputs = min(self.pub_clock.get_subscription_count(), self.pub_dist.get_subscription_count(),
-                      truth)
-        if (have >= self.p['wait_subscribers'] and have_applied >= self.p['wait_applied_subscribers']
-                and outputs >= self.p['wait_output_subscribers']
-                and truth >= self.p['wait_truth_subscribers']):
+        if all(pub.get_subscription_count() >= need for pub, need in self._outputs().values()):
             self.startup_timer.cancel()
             self.started = True
             self.get_logger().info(f'{have} state subscriber(s) matched; starting the episode')
@@ -539,6 +560,14 @@ class SimNode(ManagedNode):
     def _finish(self, reason: str) -> None:
         self.done = True
         self.reason = reason
+        if self.started:
+            unwaited = self._unwaited_subscribers()
+            self.counts['unwaited_subscribers'] = len(unwaited)
+            if unwaited:
+                self.get_logger().warning(
+                    f'outputs with more subscribers at the end than step 0 waited for '
+                    f'(have/waited): {unwaited}; a subscriber that matched late may have missed '
+                    'the first steps (wait_*_subscribers)')
         self._publish_status(message=f'episode ended: {reason}')
         level = self.get_logger().info if reason == 'duration_reached' else self.get_logger().error
         level(f'episode ended after {self.sim.step_index} steps: {reason}; counts {self.counts}')

@@ -224,7 +224,8 @@ class EpisodeMonitor(Node):
                 if key in last:
                     out[key] = int(last[key])
         for key in ('clipped', 'rejected', 'timeouts', 'late', 'failsafe', 'late_while_stalled',
-                    'rephased', 'early_ticks', 'stall_waits', 'deadline_misses', 'late_discarded'):
+                    'rephased', 'early_ticks', 'stall_waits', 'deadline_misses', 'late_discarded',
+                    'unwaited_subscribers'):
             if key in self.status:
                 out[f'sim_{key}'] = int(self.status[key])
         for key in ('period_jitter_p99_us', 'period_jitter_max_us',   # realtime, final status only

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from t2s_common.core.disturbance import PROTOCOLS
 from t2s_common.core.methods import METHODS, load_method
-from t2s_common.plants import PLANTS, get_plant
+from t2s_common.plants import PLANTS, Plant, get_plant
 from t2s_common.ros.params import ParameterError, defaults, validate
 
 NAN = float('nan')
@@ -262,19 +262,32 @@ def _learns(method: str) -> bool:
     return load_method(method).network is not None
 
 
-def handshake_params(params: dict[str, dict], learns: bool, rec: int) -> dict[str, dict]:
+def _oracle_measured(method: str, plant: Plant, sim_params: dict) -> bool:
+    """Whether the controller of ``method`` takes the disturbance topic: an oracle without a
+    disturbance schedule (:meth:`~t2s_common.plants.Plant.oracle_schedule`).
+    """
+    return (load_method(method).oracle
+            and plant.oracle_schedule(plant.oracle_truth(sim_params)) is None)
+
+
+def handshake_params(params: dict[str, dict], learns: bool, rec: int,
+                     oracle_measured: bool = False) -> dict[str, dict]:
     """Each node's parameters with the start-up handshake counts: a node takes its inputs only once
-    its outputs have their subscribers (the monitor, the recorder if ``rec``, the next node).
-    With an estimator node it takes the states in the controller's place and the applied commands
-    too, and its estimate waits for the controller (and the recorder).
+    its outputs have all their subscribers (the monitor, the recorder if ``rec``, the next node),
+    so each of them sees step 0. With an estimator node it takes the states in the controller's
+    place and the applied commands too, and its estimate waits for the controller (and the
+    recorder). ``oracle_measured``: the controller takes the disturbance topic (an oracle of a
+    plant without a disturbance schedule).
     """
     est = int('estimator' in params)
     out = {
         'controller': {**params['controller'], 'wait_output_subscribers': 1 + rec},
         'learner': {**params['learner'], 'wait_output_subscribers': 1 + rec},
         'sim': {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl/est, monitor
-                'wait_applied_subscribers': int(learns) + rec + est,
-                'wait_output_subscribers': rec},
+                'wait_applied_subscribers': 1 + int(learns) + rec + est,     # monitor
+                'wait_output_subscribers': rec,                               # /clock
+                'wait_truth_subscribers': 1 + rec,                            # monitor
+                'wait_disturbance_subscribers': rec + int(oracle_measured)},
     }
     if est:
         out['estimator'] = {**params['estimator'], 'wait_output_subscribers': 1 + rec}
@@ -298,7 +311,9 @@ def viewer_params(args: argparse.Namespace, params: dict[str, dict]) -> dict[str
             'sim': {**sim, 'wait_subscribers': sim['wait_subscribers'] + live,
                     'wait_applied_subscribers': sim['wait_applied_subscribers'] + 1 + live,
                     'wait_output_subscribers': sim['wait_output_subscribers'] + live,
-                    'wait_truth_subscribers': sim['wait_output_subscribers'] + live + 1}}
+                    'wait_truth_subscribers': sim['wait_truth_subscribers'] + 1 + live,
+                    'wait_disturbance_subscribers':
+                        sim['wait_disturbance_subscribers'] + 1 + live}}
 
 
 class TransitionFailed(RuntimeError):
@@ -442,8 +457,11 @@ class EpisodeRunner:
     def episode(self, seed: int) -> dict:
         """Run the episode of ``seed``; returns its summary (the keys of ``run_stack.py --json``)."""
         t_start = time.monotonic()
+        plant = get_plant(self.args.plant)
+        oracle_measured = _oracle_measured(self.args.method, plant, self.params[seed]['sim'])
         params = viewer_params(self.args, handshake_params(self.params[seed], self.learns,
-                                                           int(self.record is not None)))
+                                                           int(self.record is not None),
+                                                           oracle_measured))
         log = None if self.record is None else Path(self.record.format(seed=seed))
         self.monitor.reset()
         self.died = {}
