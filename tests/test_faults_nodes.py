@@ -361,7 +361,15 @@ def test_run_stack_on_ctrl_c_stops_every_child_and_finishes_the_log(tmp_path):
         proc.send_signal(signal.SIGINT)                     # a terminal's Ctrl-C reaches only it
         _wait(lambda: not all(_alive(c) for c in children), 30.0, 'the first child to stop')
         proc.send_signal(signal.SIGINT)                     # impatient second Ctrl-C while stopping
-        stdout, stderr = proc.communicate(timeout=60)
+        try:
+            stdout, stderr = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR2)                # the runner's stacks, to say where
+            time.sleep(2.0)
+            proc.kill()
+            _, stderr = proc.communicate()
+            pytest.fail(f'run_stack.py did not exit within 60 s of the second Ctrl-C; its '
+                        f'stacks and log:\n{stderr[-8000:]}')
     finally:
         for pid in children + [proc.pid]:
             if _alive(pid):

@@ -925,8 +925,13 @@ def main(argv: list[str] | None = None, description: str | None = None) -> int:
     an invalid argument (nothing spawned), :data:`EXIT_DEGRADED` (3) for a single episode that
     ran its full duration after a helper node (learner, recorder) died, 130 when interrupted. A
     realtime episode whose controller or estimator died runs to the simulator's end (the
-    duration or a crash) and exits with 1.
+    duration or a crash) and exits with 1. SIGUSR2 prints every thread's Python stack on stderr
+    (a run that seems stuck: ``kill -USR2 <pid>``).
     """
+    import faulthandler
+    import signal
+
+    faulthandler.register(signal.SIGUSR2, all_threads=True)
     args = parse_args(argv, description)
     try:
         for seed in args.seeds or [args.seed]:
