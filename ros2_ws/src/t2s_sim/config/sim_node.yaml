@@ -30,7 +30,7 @@ sim_node:
     noise_std: .nan
     # state subscribers to wait for before step 0
     wait_subscribers: 1
-    # applied-command subscribers (learner, recorder) to wait for before step 0
+    # applied-command subscribers to wait for before step 0, all of them (the monitor, learner, estimator, recorder, markers node)
     wait_applied_subscribers: 0
     # /clock, disturbance and ground-truth subscribers (recorder) to wait for before step 0 (the least of each)
     wait_output_subscribers: 0

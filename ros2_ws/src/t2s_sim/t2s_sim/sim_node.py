@@ -128,8 +128,9 @@ PARAMS = (
     ParamSpec('noise_std', NAN, 'disturbance noise sigma (m/s^2); NaN = protocol default',
               nan_or(non_negative)),
     ParamSpec('wait_subscribers', 1, 'state subscribers to wait for before step 0', non_negative),
-    ParamSpec('wait_applied_subscribers', 0, 'applied-command subscribers (learner, recorder) to '
-              'wait for before step 0', non_negative),
+    ParamSpec('wait_applied_subscribers', 0, 'applied-command subscribers to wait for before step '
+              '0, all of them (the monitor, learner, estimator, recorder, markers node)',
+              non_negative),
     ParamSpec('wait_output_subscribers', 0, '/clock, disturbance and ground-truth subscribers '
               '(recorder) to wait for before step 0 (the least of each)', non_negative),
     ParamSpec('wait_truth_subscribers', 0, 'ground-truth subscribers to wait for before step 0, '
