@@ -1,57 +1,16 @@
-"""Simulator node: publishes the quadrotor state and /clock, applies thrust commands.
+"""Simulator node: steps the vehicle of ``plant`` (``planar`` or ``quad3d``) at the control rate.
 
-The vehicle is the parameter ``plant`` (``planar``, the default, or ``quad3d``): the node asks the
-plant (:func:`t2s_common.plants.get_plant`) for its simulator (:mod:`t2s_sim.protocol`), its tasks,
-disturbances, messages and command names. Per step it publishes ``/clock``, the state the sensor
-gives on ``/t2s/state`` (quad3d: one control step old and noisy, as the protocol's sensor
-reports it; planar: the true state), the true state on ``/t2s/sim/ground_truth``, the command as
-applied, and the true disturbance on the plant's topic (planar: a_w on ``/t2s/disturbance``;
-quad3d: the wind force and torque on ``/t2s/disturbance_wrench``). The episode (including
-``plant``, ``measurement_delay_steps`` and, for the quad3d oracle, ``motor_gains``) is announced
-on ``/t2s/episode``. quad3d's effects are
-switched by ``rotor_drag``, ``motor_lag``, ``motor_gain_error``, ``thrust_noise``,
-``measurement_delay_steps`` and ``measurement_noise``, its wind scenario is ``disturbance``; every
-random stream of an episode comes from ``seed``.
+Per step it publishes ``/clock``, the sensor's state on ``/t2s/state`` (quad3d: a step old and
+noisy; planar: the true state), the true state on ``/t2s/sim/ground_truth``, the command it applied
+(after clipping or the failsafe) on ``/t2s/sim/applied_cmd`` and the true disturbance on the plant's
+topic; the episode on ``/t2s/episode`` and its counters on ``/t2s/sim/status``. The plant
+(:func:`t2s_common.plants.get_plant`) gives the simulator (:mod:`t2s_sim.protocol`), tasks,
+disturbances and messages; every random stream of an episode comes from ``seed``.
 
-Deadline rule (both plants, both modes): a step is taken with the command that answered its state
-by the step's deadline (realtime: its tick; lockstep: ``command_timeout_s``). A step taken without
-its command counts as a deadline miss (``deadline_misses``); a command that arrives after its step
-was taken is not applied, the one held stays (counted as ``late_discarded`` when that step was a
-miss; a repeated answer to a step taken with its command is dropped silently).
-
-Modes (parameter ``mode``):
-
-* ``lockstep`` - the simulator is the clock. It publishes state k and waits for the command whose
-  stamp equals state k's, then steps. While waiting it re-publishes state k every
-  ``resend_period_s`` (a subscriber that matched late still gets it). If no valid command arrives
-  within ``command_timeout_s`` (wall time) it applies the failsafe command (hover thrust of the
-  nominal mass on both sides, within the thrust bounds) for that step, counts a timeout, logs it and
-  publishes its status; after ``max_timeouts`` timeouts in a row the episode ends with reason
-  ``controller_timeout``. Same seed -> same numbers, every run.
-* ``realtime`` - physics paced by the wall clock at the control rate; the newest valid command is
-  held (zero-order hold; an older one than that held is ignored). A command for state k that has not
-  arrived when step k is taken counts as late; after ``hold_steps`` steps without any new command the
-  failsafe command is applied (logged, status published) until commands come again (logged).
-  A command for a step already taken is discarded (the deadline rule above).
-  A state published with more than ``rephase_after_s`` of its period lost (the process did not
-  run on time: a stall of the machine) restarts the period from its publication (counted as
-  ``rephased``; the timer's stale wake-up on the old phase is skipped, ``early_ticks``): the
-  controller gets a full period for that state, instead of the rest of a period on the old phase
-  (``t2s_sim.tick_clock``). When the simulator itself, the loop's highest-priority thread, was
-  stalled (its tick more than :data:`STALL_S` behind) and the command is missing, the controller
-  lost its window in the same stall: the tick waits up to ``stall_grace_s`` for that command and
-  steps when it comes (counted as ``stall_waits``; the timer's ticks in the meantime are not new
-  steps), or without it when the wait ends. A late command is also counted as
-  ``late_while_stalled`` when the simulator was stalled: its tick more than :data:`STALL_S` behind,
-  or the state published less than a period minus the simulator's usual step time minus
-  :data:`STALL_S` before (``TickClock.stalled``).
-
-After every step the command actually applied (after clipping or failsafe) is published on
-``/t2s/sim/applied_cmd`` with the stamp of the step it was applied over: the learner trains on it.
-
-Bad commands: non-finite, wrong-sized, wrongly named or stamped off the control grid -> rejected
-with a log line and counted (``rejected``), the last valid command is kept; out of range -> clipped
-to the thrust bounds (``thrust_min_n``, ``thrust_max_n``) and counted (``clipped``).
+Commands are taken under the deadline rule (docs/interfaces.md): in ``lockstep`` the simulator
+waits for each state's command (re-sending the state, the failsafe after ``command_timeout_s``), in
+``realtime`` the wall clock paces the steps (stalls of the machine: :mod:`t2s_sim.tick_clock`).
+A bad command is rejected or clipped, logged and counted. Modes and faults: docs/running.md.
 """
 from __future__ import annotations
 

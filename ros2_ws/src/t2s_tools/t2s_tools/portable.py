@@ -4,8 +4,7 @@ Same seed, same numbers holds on one machine. Across machines, the last bits of 
 differ: the numerical libraries pick their kernels by the CPU they find at run time (OpenBLAS
 for NumPy's products, MKL and ATen for torch's, NumPy's own SIMD loops), and sums taken in
 another order round differently. A learning controller amplifies that. One seeded 2 s t2s
-episode gave a mean error 0.8 % apart on an AMD AVX2 machine and on the AVX-512 machine of
-an earlier session.
+episode gave a mean error 0.8 % apart on an AMD AVX2 machine and on an AVX-512 machine.
 
 :data:`PORTABLE_ENV` pins each library to the same code path on every machine. It must be set
 before the process imports NumPy or torch, so it is for child processes, or for the shell::
@@ -13,8 +12,8 @@ before the process imports NumPy or torch, so it is for child processes, or for 
     env $(python -m t2s_tools.portable) python scripts/run_experiment.py ...
 
 It costs speed (generic kernels, one thread), so the nodes do not use it. The golden closed-loop
-test (``tests/test_mpc.py``) computes its figures under it. Checked here: bit-identical results
-natively on an AMD EPYC (AVX2) and under ``qemu-x86_64 -cpu Skylake-Server`` (Intel, AVX2).
+test (``tests/test_mpc.py``) computes its figures under it: bit-identical natively on an AMD
+EPYC (AVX2) and under ``qemu-x86_64 -cpu Skylake-Server`` (Intel, AVX2).
 The MPC's network products run in the OpenBLAS that CasADi ships, a CORE2 build (no runtime
 dispatch, no FMA): the same code on every machine without a variable. Still machine-dependent, and
 left alone: glibc's ``sin``/``exp`` pick their FMA variant on CPUs
