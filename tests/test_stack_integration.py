@@ -184,7 +184,7 @@ def test_three_node_t2s_run_matches_the_reference_loop(t2s_runs):
     for key in ('rejected_weights', 'weight_timeouts', 'safe_commands', 'rejected_states',
                 'sim_timeouts', 'sim_rejected'):
         assert summary[key] == 0, key
-    # Bit-identical in practice; the bound is 1e-6.
+    # Bit-identical in practice; the bound asked of a lockstep replay is 1e-6.
     assert abs(summary['mean_error'] - reference.mean_error) <= 1e-6
     # Updates applied while answering steps 0..149 (Algorithm 1): the versions due at step 149.
     due = required_versions(load_method('t2s'), T2S_STEPS - 1)

@@ -50,8 +50,7 @@ from t2s_sim.simulator import SimConfig
 from t2s_sim.tick_clock import Tick, TickClock
 
 NAN = float('nan')
-#: Realtime: a tick more than this behind its due time (s) is a stall of the simulator itself
-#: (the issue's period-jitter bound).
+#: Realtime: a tick more than this behind its due time (s) is a stall of the simulator itself.
 STALL_S = 0.002
 
 _PLANTS = {name: get_plant(name) for name in PLANTS}
