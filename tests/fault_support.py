@@ -74,6 +74,7 @@ class Harness:
         self.expected_dead.add(name)
         child.proc.kill()
         child.proc.wait(timeout=10)
+        self.stack.dead_ports.reserve()   # as the runner does for a node that crashed
 
     def log(self, name: str) -> str:
         path = self.child(name).log_path

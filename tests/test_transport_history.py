@@ -76,3 +76,34 @@ def test_stale_shared_memory_files_go_and_held_ones_stay(tmp_path):
     (tmp_path / 'fastrtps_new').touch()
     (tmp_path / 'fastrtps_new_el').touch()
     assert clean_stale_shm(tmp_path) == []   # files of this second: a process creating them
+
+
+def test_dead_ports_are_reserved_until_they_expire(tmp_path):
+    """:class:`DeadPorts` holds the lock of every port without a live owner (not one a live
+    participant holds, not one readers share), so a new participant takes another port number and
+    :func:`clean_stale_shm` leaves the port alone; it gives them back when the time is up.
+    """
+    import fcntl
+
+    from t2s_tools.stack.processes import DeadPorts, clean_stale_shm
+
+    for name in ('fastrtps_port7411', 'fastrtps_port7413', 'fastrtps_port7000'):
+        (tmp_path / name).write_bytes(b'x')
+        (tmp_path / f'{name}_el').touch()
+    (tmp_path / 'fastrtps_port7000_sl').touch()
+    with open(tmp_path / 'fastrtps_port7413_el', 'rb') as live:
+        fcntl.flock(live, fcntl.LOCK_EX)
+        ports = DeadPorts(tmp_path, hold_s=3600.0)
+        assert ports.reserve() == ['fastrtps_port7411']
+        assert ports.reserve() == [] and ports.held == ['fastrtps_port7411']
+        with open(tmp_path / 'fastrtps_port7411_el', 'rb') as other:   # as a new participant
+            with pytest.raises(OSError):
+                fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert 'fastrtps_port7411' not in clean_stale_shm(tmp_path, min_age_s=0.0)
+        ports.release()
+        assert ports.held == []
+        expiring = DeadPorts(tmp_path, hold_s=0.0)
+        assert expiring.reserve() == ['fastrtps_port7411']
+        assert expiring.reserve() == ['fastrtps_port7411']   # expired, and taken again
+        expiring.release()
+    assert clean_stale_shm(tmp_path, min_age_s=0.0) == ['fastrtps_port7411', 'fastrtps_port7413']

@@ -10,9 +10,10 @@
        writer did that to a live node not scheduled for a second under two busy loops: the node
        kept listening on the removed port, deaf to every writer that opened the name after (a
        lockstep batch hung, "NOT Healthy ... Removed" in T2S_FASTDDS_LOG=warning). 10 s keeps a
-       live node's port; the price is that a crashed node's port is found dead after 10 s (a
-       restarted node is heard up to 10 s late; t2s_tools.stack.processes.clean_stale_shm removes
-       such ports before a node starts). A writer's segment of 4 MB holds a few seconds of the
+       live node's port; the price is that a crashed node's port is found dead after 10 s. Until
+       then a node that takes the crashed node's port number would lose its port to those writers,
+       so the stack keeps such numbers reserved for 12 s (t2s_tools.stack.processes.DeadPorts) and
+       removes the dead ports after (clean_stale_shm). A writer's segment of 4 MB holds a few seconds of the
        stack's messages for a reader that lags instead of invalidating them (Fast DDS: 512 kB).
        The recorder's own profile, fastdds_recorder.xml, sizes its port for a longer stall. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">

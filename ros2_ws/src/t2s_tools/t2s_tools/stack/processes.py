@@ -15,7 +15,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 #: Repository root (scripts/ lives here) when running from a source checkout.
 REPO_ROOT = Path(__file__).resolve().parents[5]
@@ -123,6 +123,70 @@ def clean_stale_shm(shm_dir: Path = SHM_DIR, min_age_s: float = 5.0) -> list[str
     return removed
 
 
+#: How long the port numbers of a participant that died stay reserved (s): the writers that had
+#: its ports open find them dead only after the profile's ``healthy_check_timeout_ms`` (10 s,
+#: t2s_common's ``config/fastdds_host_only.xml``).
+PORT_RESERVE_S = 12.0
+
+
+class DeadPorts:
+    """Keeps the shared-memory port numbers of dead participants from being taken again while the
+    writers that had those ports open still push into them.
+
+    A participant receives on ``fastrtps_port<N>``, N given by its participant id, and a new
+    participant takes the lowest N whose lock file (``<name>_el``) is free. A node restarted within
+    seconds of a crash took the dead node's N: the writers went on pushing into the dead port they
+    had open, and once they found it dead they removed the name, which was by then the new node's
+    port, and the new node stayed deaf (a restarted learner waited 52 s for the latched episode,
+    and its stack's next state went unanswered for 2 s). :meth:`reserve` holds the lock of every
+    port no live process owns for :data:`PORT_RESERVE_S`, so a node started meanwhile takes a
+    fresh N; :func:`clean_stale_shm` leaves a held port alone.
+    """
+
+    def __init__(self, shm_dir: Path = SHM_DIR, hold_s: float = PORT_RESERVE_S) -> None:
+        self.shm_dir = shm_dir
+        self.hold_s = hold_s
+        self._held: dict[str, tuple[float, Any]] = {}   # port name -> (until, open lock file)
+
+    @property
+    def held(self) -> list[str]:
+        """Names of the ports reserved now."""
+        return sorted(self._held)
+
+    def reserve(self) -> list[str]:
+        """Release the reservations that expired, then reserve every port without a live owner
+        not reserved yet; returns the names reserved by this call.
+        """
+        now = time.monotonic()
+        for name, (until, fh) in list(self._held.items()):
+            if now >= until:
+                fh.close()
+                del self._held[name]
+        reserved = []
+        for lock in sorted(self.shm_dir.glob('fastrtps_port*_el')):
+            name = lock.name[:-len('_el')]
+            if name in self._held or (self.shm_dir / f'{name}_sl').exists():
+                continue   # held already, or a port that readers share
+            try:
+                fh = open(lock, 'rb')   # noqa: SIM115 - kept open while reserved
+            except OSError:
+                continue
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:   # a live participant owns it
+                fh.close()
+                continue
+            self._held[name] = (now + self.hold_s, fh)
+            reserved.append(name)
+        return reserved
+
+    def release(self) -> None:
+        """Give every reserved port number back."""
+        for _, fh in self._held.values():
+            fh.close()
+        self._held = {}
+
+
 class NodeFailure(RuntimeError):
     """A node process died."""
 
@@ -170,12 +234,16 @@ class Stack:
     domain_id: int
     log_dir: Path
     children: list[Child] = field(default_factory=list)
+    dead_ports: DeadPorts = field(default_factory=DeadPorts)
+    """Port numbers of participants that died, kept from a node started soon after."""
+    _crashed_seen: set[int] = field(default_factory=set, repr=False)
 
     def start(self, name: str, script: str, args: list[str], log_name: str | None = None) -> Child:
         """Start ``scripts/<script>`` with ``args``; stdout and stderr go to
         ``<log_dir>/<log_name or name>.log``.
         """
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.dead_ports.reserve()   # a dead node's port number: not for the new participant
         clean_stale_shm()   # a dead node's port would hold up the new participant (profile)
         log_path = self.log_dir / f'{log_name or name}.log'
         with open(log_path, 'w') as log:
@@ -198,8 +266,13 @@ class Stack:
         return child.proc.returncode
 
     def dead(self) -> list[Child]:
-        """Children that have exited."""
-        return [c for c in self.children if c.proc.poll() is not None]
+        """Children that have exited (the port numbers of one that crashed are reserved)."""
+        out = [c for c in self.children if c.proc.poll() is not None]
+        crashed = {id(c) for c in out if c.proc.returncode != 0}
+        if crashed - self._crashed_seen:
+            self._crashed_seen |= crashed
+            self.dead_ports.reserve()
+        return out
 
     def stop(self, timeout_s: float = 15.0, last: tuple[str, ...] = ('recorder',)) -> dict[str, int]:
         """SIGINT every child (those named in ``last`` after the others), wait, SIGKILL stragglers.
@@ -224,6 +297,7 @@ class Stack:
         if interrupt is not None:
             raise interrupt
         codes = {c.name: c.proc.returncode for c in self.children}
+        self.dead_ports.release()   # every node of the stack is gone, and every writer with it
         if any(code is not None and code < 0 for code in codes.values()):
             clean_stale_shm()   # a killed node leaves its shared-memory files behind
         return codes
