@@ -147,9 +147,9 @@ def hand_over(state: dict[str, Any]) -> None:
 
     The peer's receive thread runs one level below its own executor, which can be this thread's
     level (the simulator's at 49 takes the controller's command, published at 49). Under FIFO
-    a woken thread of equal priority waits until the running one blocks, so the command stayed in
-    the simulator's port while the controller built its reference, diagnostics and paths: 3.1 ms
-    median transit in the live-view test against 0.4 ms with the yield. Without FIFO, nothing.
+    a woken thread of equal priority waits until the running one blocks, so without the yield the
+    command stays in the simulator's port while the controller builds its reference, diagnostics
+    and paths (figures: docs/performance.md). Without FIFO, nothing.
     """
     if state.get('policy') == 'fifo':
         os.sched_yield()

@@ -135,10 +135,9 @@ class DeadPorts:
 
     A participant receives on ``fastrtps_port<N>``, N given by its participant id, and a new
     participant takes the lowest N whose lock file (``<name>_el``) is free. A node restarted within
-    seconds of a crash took the dead node's N: the writers went on pushing into the dead port they
-    had open, and once they found it dead they removed the name, which was by then the new node's
-    port, and the new node stayed deaf (a restarted learner waited 52 s for the latched episode,
-    and its stack's next state went unanswered for 2 s). :meth:`reserve` holds the lock of every
+    seconds of a crash would take the dead node's N: the writers go on pushing into the dead port
+    they have open, and once they find it dead they remove the name, by then the new node's port,
+    and the new node stays deaf (docs/safety.md). :meth:`reserve` holds the lock of every
     port no live process owns for :data:`PORT_RESERVE_S`, so a node started meanwhile takes a
     fresh N; :func:`clean_stale_shm` leaves a held port alone.
     """

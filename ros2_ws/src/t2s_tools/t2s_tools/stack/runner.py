@@ -22,9 +22,11 @@ last, so its log is finished.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -928,9 +930,6 @@ def main(argv: list[str] | None = None, description: str | None = None) -> int:
     duration or a crash) and exits with 1. SIGUSR2 prints every thread's Python stack on stderr
     (a run that seems stuck: ``kill -USR2 <pid>``).
     """
-    import faulthandler
-    import signal
-
     faulthandler.register(signal.SIGUSR2, all_threads=True)
     args = parse_args(argv, description)
     try:
