@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fault_support import PERIOD_NS, Harness, Watch
+from fault_support import PERIOD_NS, Harness, Watch, pinned_fifo
 from geometry_msgs.msg import PointStamped
 from mcap.reader import make_reader
 from nav_msgs.msg import Odometry
@@ -158,22 +158,30 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
     watch = Watch.on(h.node)
     # The episode given in full: the controllers build at once instead of following the latched
     # announcement (following it is tested in test_lifecycle.py).
+    # Realtime nodes run as realtime episodes are flown (pinned, SCHED_FIFO): on normal priority a
+    # busy machine starves the controller for more than the hold, and the failsafe this test
+    # looks for after the restart would be the machine's, not the stack's.
     params = {'method': 'nominal', 'mode': 'realtime', 'duration_s': duration_s,
               'task': 'stabilization', 'control_rate_hz': 50.0, 'disturbance': 'periodic',
-              'protocol': 'scaled'}
+              'protocol': 'scaled', **pinned_fifo('controller')}
     h.start('controller', 'controller_node.py', params)
     for sub in h.node.subscriptions:
         if sub.topic_name in (topics.CMD, topics.MPC_DIAGNOSTICS):
             h.wait_matched(sub, 120.0)
     h.start('sim', 'sim_node.py', {'mode': 'realtime', 'duration_s': duration_s,
                                    'wait_subscribers': 1, 'wait_applied_subscribers': 1,
-                                   'hold_steps': hold})
+                                   'hold_steps': hold, **pinned_fifo('sim')})
     h.wait_for(lambda: watch.mpc_step() >= 50, 60.0, 'step 50')
     h.kill('controller')
     h.wait_for(lambda: watch.count('failsafe') >= 1, 10.0, 'the failsafe in the sim status')
-    last = max(commands)                                   # (everything in flight is in by now)
-    assert 'held the last one): applying the failsafe (hover thrust)' in h.log('sim')
-    h.wait_for(lambda: max(applied) > last + hold + 5, 10.0, 'steps under the failsafe')
+    h.wait_for_log('sim', 'held the last one): applying the failsafe (hover thrust) from step',
+                   timeout_s=10.0)
+    failsafe_from = int(re.search(r'applying the failsafe \(hover thrust\) from step (\d+)',
+                                  h.log('sim')).group(1))
+    # The steps this test has seen lag the simulator's on a busy machine: once the applied
+    # commands of five steps under the failsafe are in, so is every command the dead node sent.
+    h.wait_for(lambda: max(applied) > failsafe_from + 5, 10.0, 'steps under the failsafe')
+    last = max(commands)
     held = [k for k in range(last + 1, last + hold + 4) if np.array_equal(applied[k], commands[last])]
     assert hold - 1 <= len(held) <= hold + 1, (len(held), hold)  # the hold (± one tick of jitter)
     first_failsafe = last + 1 + len(held)
@@ -183,7 +191,8 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
 
     h.start('controller2', 'controller_node.py', params)
     h.wait_for_log('sim', 'commands resumed at step', timeout_s=60.0)
-    resumed = max(applied)
+    # The step the simulator names: this test's own view of the applied commands may lag it.
+    resumed = int(re.search(r'commands resumed at step (\d+)', h.log('sim')).group(1))
     h.wait_for(lambda: watch.done, 30.0, 'the end of the episode')
     assert watch.status['reason'] == 'duration_reached'
     late = [k for k in range(resumed + 5, max(applied) + 1)
