@@ -40,7 +40,8 @@ import numpy as np  # noqa: E402
 
 from t2s_common.core.disturbance import make_disturbance_config  # noqa: E402
 from t2s_common.core.methods import MethodConfig, load_method  # noqa: E402
-from t2s_common.core.residual import casadi_residual, time_embedding  # noqa: E402
+from t2s_common.core.network import time_embedding  # noqa: E402
+from t2s_common.core.network_casadi import casadi_residual  # noqa: E402
 from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
 from t2s_controller.controller import Controller, mpc_config_for  # noqa: E402
 from t2s_controller.mpc import CACHE_ENV, MpcConfig, mpc_model, stage_step  # noqa: E402
@@ -163,7 +164,7 @@ def do_mpc_controller(method: MethodConfig, config: MpcConfig, plant: Plant, ref
     """The MPC problem of :class:`~t2s_controller.mpc.Mpc` built with do-mpc.
 
     Discrete-time model ``x+ = F(x, u)`` (the MPC's RK4 interval, nominal stage parameters), with
-    the residual network (SX expressions of :func:`~t2s_common.core.residual.casadi_residual`)
+    the residual network (SX expressions of :func:`~t2s_common.core.network_casadi.casadi_residual`)
     for a learning method: weights ``theta`` a parameter (one scenario), the time embedding and the
     reference time-varying parameters. Stage cost ``|x - xref|_Q^2 + |u|_R^2``, terminal cost
     ``|x_N - xref_N|_Q^2``, input bounds; do-mpc's default IPOPT, output suppressed.

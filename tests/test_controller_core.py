@@ -12,7 +12,7 @@ import pytest
 from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method, required_versions
 from t2s_common.core.model import PlantParams
-from t2s_common.core.residual import WeightSet
+from t2s_common.core.weights import WeightSet
 from t2s_controller.controller import AppliedUpdate, Controller
 from t2s_controller.mpc import MpcConfig
 

@@ -6,7 +6,8 @@ import pytest
 
 from t2s_common.core.methods import load_method, required_versions
 from t2s_common.core.model import VEL_IDX, InputIdx, PlantParams, StateIdx, accelerations, rk4_step
-from t2s_common.core.residual import time_embedding, validate_weight_set
+from t2s_common.core.network import time_embedding
+from t2s_common.core.weights import validate_weight_set
 from t2s_learner.learner import Learner, LearnerConfig, SampleBuffer, make_sample
 
 PLANT = PlantParams()
@@ -315,7 +316,8 @@ def test_learner_uses_the_configured_target():
 def test_normalised_training_publishes_raw_coordinate_weights(method):
     """With normalize_inputs the published theta (folded layer 1) evaluated by the controller's
     CasADi network on raw inputs equals the learner's prediction, after training."""
-    from t2s_common.core.residual import casadi_residual, time_embedding
+    from t2s_common.core.network import time_embedding
+    from t2s_common.core.network_casadi import casadi_residual
     learner = Learner(LearnerConfig(method=load_method(method), dt_s=DT, seed=3), PLANT)
     for x, u, x_next, t in _synthetic_transitions(60, seed=2):
         learner.update(learner.add_transition(x, u, x_next, t))
@@ -331,7 +333,7 @@ def test_normalised_training_publishes_raw_coordinate_weights(method):
         np.testing.assert_allclose(r_ca, r_torch, rtol=1e-4, atol=1e-5)
     # The fast set is untouched by the folding; the slow set is the folded layer 1 (+ layer 2).
     fast_sl = learner.spec.set_slices()['fast']
-    raw = __import__('t2s_common.core.residual', fromlist=['flatten_params']).flatten_params(
+    raw = __import__('t2s_common.core.network_torch', fromlist=['flatten_params']).flatten_params(
         learner.module, learner.spec)
     np.testing.assert_array_equal(theta[fast_sl], raw[fast_sl])
 

@@ -17,7 +17,9 @@ from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
 from t2s_common.core.methods import load_method
-from t2s_common.core.residual import casadi_residual, insert_weight_set, network_input
+from t2s_common.core.network import network_input
+from t2s_common.core.network_casadi import casadi_residual
+from t2s_common.core.weights import insert_weight_set
 from t2s_common.plants import discretize, get_plant
 from t2s_common.plants.quad3d import hover_state
 from t2s_common.ros import conversions as conv

@@ -9,17 +9,10 @@ import pytest
 import torch
 
 from t2s_common.core.methods import METHODS, UpdateSchedule, load_method
-from t2s_common.core.residual import (
-    NetworkSpec,
-    WeightSet,
-    casadi_residual,
-    casadi_residual_jac,
-    casadi_residual_jac_map,
-    flatten_params,
-    make_torch_module,
-    network_input,
-    validate_weight_set,
-)
+from t2s_common.core.network import NetworkSpec, network_input
+from t2s_common.core.network_casadi import casadi_residual, casadi_residual_jac, casadi_residual_jac_map
+from t2s_common.core.network_torch import flatten_params, make_torch_module
+from t2s_common.core.weights import WeightSet, validate_weight_set
 from t2s_common.plants import discretize, get_plant
 from t2s_common.plants.quad3d import StateIdx as Q
 from t2s_common.plants.quad3d import hover_state

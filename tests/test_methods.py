@@ -15,7 +15,7 @@ from t2s_common.core.methods import (
     load_method,
     required_versions,
 )
-from t2s_common.core.residual import NetworkSpec
+from t2s_common.core.network import NetworkSpec
 
 # The paper's schedules, written out independently of the YAML.
 T2S_FAST_PAPER = UpdateSchedule(sets=('fast',), every_steps=10, batch_size=32, batch_mode='latest', lr=1e-2,

@@ -25,8 +25,9 @@ import pytest
 from t2s_common.core.disturbance import Disturbance, DisturbanceConfig, make_disturbance_config
 from t2s_common.core.methods import load_method
 from t2s_common.core.model import NX, VEL_IDX, PlantParams, StateIdx, dynamics, rk4_step
+from t2s_common.core.network import N_XU, time_embedding_batch
+from t2s_common.core.network_casadi import casadi_residual_jac_map
 from t2s_common.core.reference import Reference, tracking_error
-from t2s_common.core.residual import N_XU, casadi_residual_jac_map, time_embedding_batch
 from t2s_controller.mpc import STATUS_NONFINITE, STATUS_OK, STATUS_QP_FAILED, Mpc, MpcConfig
 from t2s_controller.planar import planar_model
 

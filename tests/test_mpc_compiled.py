@@ -12,14 +12,10 @@ import pytest
 import torch
 
 from t2s_common.core.model import PlantParams
+from t2s_common.core.network import NetworkSpec, time_embedding_batch
+from t2s_common.core.network_casadi import casadi_residual_jac_map
+from t2s_common.core.network_torch import flatten_params, make_torch_module
 from t2s_common.core.reference import Reference
-from t2s_common.core.residual import (
-    NetworkSpec,
-    casadi_residual_jac_map,
-    flatten_params,
-    make_torch_module,
-    time_embedding_batch,
-)
 from t2s_controller.mpc import (
     STATUS_OK,
     Mpc,

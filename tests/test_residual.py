@@ -9,23 +9,20 @@ import pytest
 import torch
 
 from t2s_common.core.methods import load_method
-from t2s_common.core.residual import (
-    NetworkSpec,
-    WeightSet,
+from t2s_common.core.network import NetworkSpec, network_input, time_embedding, time_embedding_batch
+from t2s_common.core.network_casadi import (
     casadi_residual,
     casadi_residual_jac,
     casadi_residual_jac_map,
     casadi_time_embedding,
+)
+from t2s_common.core.network_torch import flatten_params, load_flat_params, make_torch_module
+from t2s_common.core.weights import (
+    WeightSet,
     encode_header,
-    flatten_params,
     insert_weight_set,
-    load_flat_params,
-    make_torch_module,
-    network_input,
     parse_header,
     parse_tensor_label,
-    time_embedding,
-    time_embedding_batch,
     validate_weight_set,
 )
 

@@ -15,7 +15,9 @@ from safety_support import DT, PLANT, Flight, fly, forged, latest, shuffled_targ
 
 from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method
-from t2s_common.core.residual import WeightSet, casadi_residual, network_input, time_embedding
+from t2s_common.core.network import network_input, time_embedding
+from t2s_common.core.network_casadi import casadi_residual
+from t2s_common.core.weights import WeightSet
 from t2s_controller.controller import Controller, safety_config_from_params
 from t2s_controller.mpc import MpcConfig, MpcResult
 from t2s_controller.safety import (

@@ -26,13 +26,9 @@ import numpy as np
 from t2s_common.core.disturbance import DisturbanceConfig
 from t2s_common.core.methods import MethodConfig, load_method, required_steps, required_versions
 from t2s_common.core.model import PlantParams
-from t2s_common.core.residual import (
-    SET_NAMES,
-    WeightSet,
-    casadi_residual_jac_map,
-    time_embedding_batch,
-    validate_weight_set,
-)
+from t2s_common.core.network import SET_NAMES, time_embedding_batch
+from t2s_common.core.network_casadi import casadi_residual_jac_map
+from t2s_common.core.weights import WeightSet, validate_weight_set
 from t2s_common.plants import Plant, discretize, get_plant
 from t2s_common.plants.planar import PlanarPlant
 from t2s_controller.mpc import BoundFunction, Mpc, MpcConfig, MpcResult, mpc_model

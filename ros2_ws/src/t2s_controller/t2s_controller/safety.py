@@ -1,6 +1,6 @@
 """Safety gate of learned updates and the nominal fallback (ROS-free, used by the controller core).
 
-A weight update is well formed once :func:`~t2s_common.core.residual.validate_weight_set` accepts
+A weight update is well formed once :func:`~t2s_common.core.weights.validate_weight_set` accepts
 it; it can still be harmful (an output layer scaled up, a network trained on garbage, a spoofed
 publisher). Before the controller uses an update, :class:`UpdateGate` evaluates the residual it
 would fly with on the most recent transitions the controller itself saw (:class:`SampleWindow`):
@@ -34,7 +34,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from t2s_common.core.model import PlantParams
-from t2s_common.core.residual import NetworkSpec, network_input
+from t2s_common.core.network import NetworkSpec, network_input
 from t2s_common.plants import Plant
 from t2s_common.plants.planar import PlanarPlant
 

@@ -23,15 +23,9 @@ from torch.optim.adam import adam as functional_adam
 
 from t2s_common.core.methods import MethodConfig, UpdateSchedule
 from t2s_common.core.model import NU, NX, VEL_IDX, PlantParams
-from t2s_common.core.residual import (
-    SET_NAMES,
-    NetworkSpec,
-    WeightSet,
-    flatten_params,
-    make_torch_module,
-    network_input,
-    time_embedding,
-)
+from t2s_common.core.network import SET_NAMES, NetworkSpec, network_input, time_embedding
+from t2s_common.core.network_torch import flatten_params, make_torch_module
+from t2s_common.core.weights import WeightSet
 from t2s_common.plants import Plant
 from t2s_common.plants.planar import PlanarPlant
 

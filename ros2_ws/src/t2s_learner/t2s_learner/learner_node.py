@@ -36,7 +36,7 @@ from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
 from t2s_common.core.methods import METHODS, load_method
-from t2s_common.core.residual import WeightSet
+from t2s_common.core.weights import WeightSet
 from t2s_common.plants import PLANTS, get_plant
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.faultlog import FaultLog

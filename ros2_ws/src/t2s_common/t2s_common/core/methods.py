@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import yaml
 
-from t2s_common.core.residual import SET_NAMES, NetworkSpec
+from t2s_common.core.network import SET_NAMES, NetworkSpec
 
 if TYPE_CHECKING:
     from t2s_common.plants import Plant

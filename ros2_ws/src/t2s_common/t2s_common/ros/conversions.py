@@ -20,7 +20,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from t2s_common.core import topics
-from t2s_common.core.residual import WeightSet
+from t2s_common.core.weights import WeightSet
 
 #: Names of the planar plant's thrust commands (``PlanarPlant.command_names``).
 COMMAND_NAMES = ('T1', 'T2')

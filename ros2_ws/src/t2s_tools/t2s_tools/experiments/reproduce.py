@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from t2s_common.core import topics as T
-from t2s_common.core.residual import WeightSet
+from t2s_common.core.weights import WeightSet
 from t2s_common.plants import get_plant
 from t2s_tools.bag.reader import episode_announcement, odometry_to_state, read_messages, stamp_ns
 

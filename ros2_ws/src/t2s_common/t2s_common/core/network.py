@@ -1,0 +1,207 @@
+"""Residual network r_theta(x, u, psi(t)): architecture, parameter layout, time embedding (NumPy).
+
+The residual is an MLP with ReLU hidden layers and a linear output layer (docs/design.md). Its input
+is ``[x (nx), u (nu), psi (embed_dim)]`` (``psi`` only if the network uses time); its output is the
+continuous-time residual of the state derivatives at the plant's ``residual_idx``
+(:class:`t2s_common.plants.Plant`). The sizes come from the plant (:meth:`NetworkSpec.for_plant`);
+the defaults are the planar quadrotor's: ``x (6), u (2)`` and the residual ``[ddx, ddz, ddphi]``
+(m/s^2, m/s^2, rad/s^2) at :data:`t2s_common.core.model.VEL_IDX`.
+
+Parameters travel as one flat float32 vector ``theta``: every tensor of :meth:`NetworkSpec.param_layout`
+row-major (PyTorch order), back to back. The last layer is the *fast* set, all others the *slow*
+set, so ``theta = [slow | fast]``. The network itself is built by :mod:`t2s_common.core.network_torch`
+(learner) and :mod:`t2s_common.core.network_casadi` (controller); this module imports neither torch
+nor CasADi.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+
+from t2s_common.core.model import NU, NX
+
+if TYPE_CHECKING:
+    from t2s_common.plants import Plant
+
+#: Names of the two parameter sets, in the order they appear in a weight message pair.
+SET_NAMES: tuple[str, str] = ('fast', 'slow')
+#: Number of network inputs that are [x, u] (the Jacobian columns) of the planar network;
+#: :attr:`NetworkSpec.n_xu` of any network.
+N_XU = NX + NU
+
+
+# ----------------------------------------------------------------------------------------------
+# Network specification
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class NetworkSpec:
+    """Architecture of the residual MLP.
+
+    Input ``[x(nx), u(nu), psi(embed_dim) if use_time]``, ReLU after every hidden layer, linear
+    output (``n_out``). The defaults of ``nx``, ``nu`` and ``n_out`` are the planar quadrotor's;
+    :meth:`for_plant` takes them from a plant.
+    """
+
+    hidden: tuple[int, ...]
+    """Widths of the hidden layers, e.g. ``(64, 64)``."""
+    use_time: bool
+    """Whether the time embedding psi(t) is part of the input."""
+    embed_dim: int = 32
+    """Dimension d of psi(t) (even). Also the size of the ``psi`` input of the CasADi functions,
+    which is ignored when ``use_time`` is False."""
+    n_out: int = 3
+    """Number of outputs: one per entry of the plant's ``residual_idx`` (planar: [ddx, ddz, ddphi])."""
+    nx: int = NX
+    """State size: the first ``nx`` inputs are the state."""
+    nu: int = NU
+    """Input size: the next ``nu`` inputs are the plant's inputs."""
+
+    def __post_init__(self) -> None:
+        hidden = tuple(int(h) for h in self.hidden)
+        object.__setattr__(self, 'hidden', hidden)
+        object.__setattr__(self, 'use_time', bool(self.use_time))
+        if not hidden or any(h < 1 for h in hidden):
+            raise ValueError(f'NetworkSpec.hidden must be a non-empty tuple of positive widths, got {hidden!r}')
+        if int(self.embed_dim) != self.embed_dim or self.embed_dim < 2 or self.embed_dim % 2:
+            raise ValueError(f'NetworkSpec.embed_dim must be a positive even integer, got {self.embed_dim!r}')
+        for name in ('n_out', 'nx', 'nu'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f'NetworkSpec.{name} must be a positive integer, got {value!r}')
+            object.__setattr__(self, name, int(value))
+
+    @classmethod
+    def for_plant(cls, plant: Plant, hidden: Sequence[int], use_time: bool,
+                  embed_dim: int = 32) -> 'NetworkSpec':
+        """The network of ``plant``: inputs ``[x (plant.nx), u (plant.nu), psi]``, one output per
+        entry of ``plant.residual_idx``.
+        """
+        return cls(tuple(hidden), use_time, embed_dim, n_out=len(plant.residual_idx),
+                   nx=plant.nx, nu=plant.nu)
+
+    def with_plant(self, plant: Plant) -> 'NetworkSpec':
+        """This network (widths, time embedding) with the sizes of ``plant``."""
+        return NetworkSpec.for_plant(plant, self.hidden, self.use_time, self.embed_dim)
+
+    @property
+    def n_xu(self) -> int:
+        """Number of network inputs that are [x, u] (the Jacobian columns)."""
+        return self.nx + self.nu
+
+    @property
+    def input_dim(self) -> int:
+        """Number of network inputs: ``nx + nu`` (planar: 8), plus ``embed_dim`` with time."""
+        return self.n_xu + (self.embed_dim if self.use_time else 0)
+
+    @property
+    def n_layers(self) -> int:
+        """Number of affine layers (hidden layers + output layer)."""
+        return len(self.hidden) + 1
+
+    @property
+    def layer_dims(self) -> list[tuple[int, int]]:
+        """``(in, out)`` of every affine layer, first to last."""
+        widths = [self.input_dim, *self.hidden, self.n_out]
+        return list(zip(widths[:-1], widths[1:]))
+
+    def param_layout(self) -> list[tuple[str, tuple[int, ...]]]:
+        """``(name, shape)`` of every tensor in flat-vector order: ``layer1.weight (out, in)``,
+        ``layer1.bias (out,)``, ..., last layer.
+        """
+        layout: list[tuple[str, tuple[int, ...]]] = []
+        for k, (n_in, n_out) in enumerate(self.layer_dims, start=1):
+            layout.append((f'layer{k}.weight', (n_out, n_in)))
+            layout.append((f'layer{k}.bias', (n_out,)))
+        return layout
+
+    @property
+    def n_params(self) -> int:
+        """Total number of parameters (length of the flat vector ``theta``)."""
+        return sum(_numel(shape) for _, shape in self.param_layout())
+
+    def fast_names(self) -> list[str]:
+        """Tensor names of the fast set theta_f (the output layer)."""
+        return [f'layer{self.n_layers}.weight', f'layer{self.n_layers}.bias']
+
+    def slow_names(self) -> list[str]:
+        """Tensor names of the slow set theta_s (all hidden layers)."""
+        fast = set(self.fast_names())
+        return [name for name, _ in self.param_layout() if name not in fast]
+
+    def set_names(self, set_name: str) -> list[str]:
+        """Tensor names of ``set_name`` ('fast' or 'slow')."""
+        if set_name == 'fast':
+            return self.fast_names()
+        if set_name == 'slow':
+            return self.slow_names()
+        raise ValueError(f"unknown parameter set {set_name!r}; expected one of {SET_NAMES}")
+
+    def set_layout(self, set_name: str) -> list[tuple[str, tuple[int, ...]]]:
+        """``(name, shape)`` of the tensors of ``set_name``, in flat-vector order."""
+        names = set(self.set_names(set_name))
+        return [(name, shape) for name, shape in self.param_layout() if name in names]
+
+    def set_slices(self) -> dict[str, slice]:
+        """Where each set lives in ``theta``: ``{'slow': slice(0, n_s), 'fast': slice(n_s, n_params)}``."""
+        n_slow = sum(_numel(shape) for _, shape in self.set_layout('slow'))
+        return {'fast': slice(n_slow, self.n_params), 'slow': slice(0, n_slow)}
+
+    def arch_hash(self) -> str:
+        """Short stable hex digest of everything that defines the meaning of ``theta``."""
+        canon = (
+            f't2s-residual-mlp/v1;input=x{self.nx}u{self.nu}'
+            f"{f'psi{self.embed_dim}(sin,cos;omega=pi/i)' if self.use_time else ''};"
+            f"hidden={'x'.join(str(h) for h in self.hidden)};act=relu;out={self.n_out};layout=torch-row-major")
+        return hashlib.sha256(canon.encode('ascii')).hexdigest()[:12]
+
+
+def _numel(shape: Sequence[int]) -> int:
+    return int(math.prod(shape))
+
+
+# ----------------------------------------------------------------------------------------------
+# Time embedding
+# ----------------------------------------------------------------------------------------------
+def embedding_frequencies(embed_dim: int = 32) -> np.ndarray:
+    """Frequencies omega_i = pi / i, i = 1..d/2 (rad/s), shape (d/2,)."""
+    if embed_dim < 2 or embed_dim % 2:
+        raise ValueError(f'embed_dim must be a positive even integer, got {embed_dim!r}')
+    return math.pi / np.arange(1, embed_dim // 2 + 1, dtype=float)
+
+
+def time_embedding(t_s: float, embed_dim: int = 32) -> np.ndarray:
+    """psi(t) = [sin(omega_1 t)..sin(omega_{d/2} t), cos(omega_1 t)..cos(omega_{d/2} t)], shape (d,)."""
+    wt = embedding_frequencies(embed_dim) * float(t_s)
+    return np.concatenate([np.sin(wt), np.cos(wt)])
+
+
+def time_embedding_batch(t_s: np.ndarray, embed_dim: int = 32) -> np.ndarray:
+    """:func:`time_embedding` of every entry of ``t_s`` (n,), shape (n, d)."""
+    wt = np.asarray(t_s, dtype=float).reshape(-1, 1) * embedding_frequencies(embed_dim)[None, :]
+    return np.concatenate([np.sin(wt), np.cos(wt)], axis=1)
+
+
+def network_input(x: np.ndarray, u: np.ndarray, t_s: np.ndarray | float, spec: NetworkSpec) -> np.ndarray:
+    """Network input rows ``[x, u, psi(t)]`` (psi only if ``spec.use_time``).
+
+    Args:
+        x: states, shape (n, nx) or (nx,).
+        u: inputs, shape (n, nu) or (nu,).
+        t_s: times (s), shape (n,) or scalar.
+        spec: network specification.
+
+    Returns:
+        float64 array of shape (n, input_dim), or (input_dim,) for a single sample.
+    """
+    single = np.ndim(x) == 1
+    x2 = np.atleast_2d(np.asarray(x, dtype=float))
+    u2 = np.atleast_2d(np.asarray(u, dtype=float))
+    parts = [x2, u2]
+    if spec.use_time:
+        parts.append(time_embedding_batch(np.atleast_1d(t_s), spec.embed_dim))
+    out = np.concatenate(parts, axis=1)
+    return out[0] if single else out
