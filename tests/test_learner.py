@@ -8,7 +8,8 @@ from t2s_common.core.methods import load_method, required_versions
 from t2s_common.core.model import VEL_IDX, InputIdx, PlantParams, StateIdx, accelerations, rk4_step
 from t2s_common.core.network import time_embedding
 from t2s_common.core.weights import validate_weight_set
-from t2s_learner.learner import Learner, LearnerConfig, SampleBuffer, make_sample
+from t2s_learner.buffers import SampleBuffer
+from t2s_learner.learner import Learner, LearnerConfig, make_sample
 
 PLANT = PlantParams()
 DT = 0.02

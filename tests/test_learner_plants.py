@@ -16,14 +16,8 @@ from t2s_common.core.weights import WeightSet, validate_weight_set
 from t2s_common.plants import discretize, get_plant
 from t2s_common.plants.quad3d import StateIdx as Q
 from t2s_common.plants.quad3d import hover_state
-from t2s_learner.learner import (
-    Learner,
-    LearnerConfig,
-    Reservoir,
-    SampleBuffer,
-    input_normalisation,
-    sample_target,
-)
+from t2s_learner.buffers import Reservoir, SampleBuffer
+from t2s_learner.learner import Learner, LearnerConfig, input_normalisation, sample_target
 from t2s_learner.pairing import Gap, Transition, TransitionPairer
 
 DT = 0.02

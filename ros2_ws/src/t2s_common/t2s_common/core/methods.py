@@ -52,7 +52,7 @@ class UpdateSchedule:
     """'latest' (the newest B samples), 'uniform' (uniform without replacement over the buffer) or
     'fifo_reservoir' (half the batch drawn from the newest ``fifo_size`` samples, half from a
     reservoir of ``reservoir_size`` older ones kept by reservoir sampling; see
-    :class:`t2s_learner.learner.Reservoir`)."""
+    :class:`t2s_learner.buffers.Reservoir`)."""
     lr: float
     """Adam learning rate."""
     iterations: int
