@@ -45,6 +45,7 @@ from t2s_common.core.network_casadi import casadi_residual  # noqa: E402
 from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
 from t2s_controller.controller import Controller, mpc_config_for  # noqa: E402
 from t2s_controller.mpc import CACHE_ENV, MpcConfig, mpc_model, stage_step  # noqa: E402
+from t2s_learner.pairing import TransitionPairer  # noqa: E402
 from t2s_tools.experiments.reference_loop import (  # noqa: E402
     make_learner,
     protocol_sim_config,
@@ -79,7 +80,6 @@ def closed_loop(method: MethodConfig, steps: int, seed: int, plant: Plant | None
                             measurement_delay_steps=delay)
     learner = pairer = None
     if method.network is not None:
-        from t2s_learner.pairing import TransitionPairer
         learner = make_learner(method, dt_s, seed, plant)
         pairer = TransitionPairer(delay, dt_s)
         for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
@@ -171,7 +171,7 @@ def do_mpc_controller(method: MethodConfig, config: MpcConfig, plant: Plant, ref
 
     Returns ``solve(x, t_s, theta, cold) -> (u0, stats)`` or raises ``ImportError``.
     """
-    import do_mpc
+    import do_mpc  # optional dependency (DO_MPC_INSTALL): only this comparison needs it
 
     spec = method.network
     model_mpc = mpc_model(plant)

@@ -7,9 +7,11 @@ import pytest
 from t2s_common.core.methods import load_method, required_versions
 from t2s_common.core.model import VEL_IDX, InputIdx, PlantParams, StateIdx, accelerations, rk4_step
 from t2s_common.core.network import time_embedding
+from t2s_common.core.network_casadi import casadi_residual
+from t2s_common.core.network_torch import flatten_params
 from t2s_common.core.weights import validate_weight_set
 from t2s_learner.buffers import SampleBuffer
-from t2s_learner.learner import Learner, LearnerConfig, make_sample
+from t2s_learner.learner import Learner, LearnerConfig, input_normalisation, make_sample, sample_target
 
 PLANT = PlantParams()
 DT = 0.02
@@ -281,7 +283,6 @@ def test_rk4_target_is_exact_for_a_constant_disturbance_on_a_rotating_trajectory
     """The 'rk4' target removes the finite difference's discretisation artefact: on the nominal
     plant + constant a_w (integrated by the same RK4), it recovers a_w to rounding while
     'finite_difference' is off by ~(T/m) vphi dt/2."""
-    from t2s_learner.learner import sample_target
     a_w = 0.3
     x = np.array([0.0, 0.0, 1.0, 0.0, 0.1, 0.5])
     u = np.array([0.130, 0.134])
@@ -302,7 +303,6 @@ def test_learner_config_defaults_and_validation():
 
 
 def test_learner_uses_the_configured_target():
-    from t2s_learner.learner import sample_target
     x = np.array([0.0, 0.0, 1.0, 0.0, 0.1, 0.5])
     u = np.array([0.130, 0.134])
     x_next = rk4_step(x, u, DT, PLANT, a_w=0.3)
@@ -317,8 +317,6 @@ def test_learner_uses_the_configured_target():
 def test_normalised_training_publishes_raw_coordinate_weights(method):
     """With normalize_inputs the published theta (folded layer 1) evaluated by the controller's
     CasADi network on raw inputs equals the learner's prediction, after training."""
-    from t2s_common.core.network import time_embedding
-    from t2s_common.core.network_casadi import casadi_residual
     learner = Learner(LearnerConfig(method=load_method(method), dt_s=DT, seed=3), PLANT)
     for x, u, x_next, t in _synthetic_transitions(60, seed=2):
         learner.update(learner.add_transition(x, u, x_next, t))
@@ -334,14 +332,12 @@ def test_normalised_training_publishes_raw_coordinate_weights(method):
         np.testing.assert_allclose(r_ca, r_torch, rtol=1e-4, atol=1e-5)
     # The fast set is untouched by the folding; the slow set is the folded layer 1 (+ layer 2).
     fast_sl = learner.spec.set_slices()['fast']
-    raw = __import__('t2s_common.core.network_torch', fromlist=['flatten_params']).flatten_params(
-        learner.module, learner.spec)
+    raw = flatten_params(learner.module, learner.spec)
     np.testing.assert_array_equal(theta[fast_sl], raw[fast_sl])
 
 
 def test_normalisation_makes_thrust_visible():
     """The thrust enters layer 1 scaled by half the thrust range (not raw ~0.13 N)."""
-    from t2s_learner.learner import input_normalisation
     off, scale = input_normalisation(PLANT, 40)
     assert off[6] == off[7] == PLANT.hover_thrust_n
     np.testing.assert_allclose(scale[6:8], 0.5 * (PLANT.thrust_max_n - PLANT.thrust_min_n))

@@ -30,6 +30,7 @@ from t2s_common.core.network_casadi import casadi_residual_jac_map
 from t2s_common.core.reference import Reference, tracking_error
 from t2s_controller.mpc import STATUS_NONFINITE, STATUS_OK, STATUS_QP_FAILED, Mpc, MpcConfig
 from t2s_controller.planar import planar_model
+from t2s_tools.portable import PORTABLE_ENV, portable_env
 
 PLANT = PlantParams()
 MODEL = planar_model(PLANT)
@@ -377,6 +378,7 @@ def test_time_embedded_residual_uses_each_stage_time_like_the_oracle():
 # ------------------------------------------------------------------------------ golden regression
 def _golden_here() -> dict:
     """The golden figures computed in this process, with the CPU paths its libraries took."""
+    # Only the golden child process needs torch and the reference loop (its PyBullet plant).
     import torch
     from numpy._core._multiarray_umath import __cpu_features__
 
@@ -403,7 +405,6 @@ def compute_golden() -> dict:
     x86-64 machine (in this process the CPU's own kernels would change the last bits, and the
     learner amplifies them: 0.8 % in t2s's mean error between an AVX2 and an AVX-512 machine).
     Returns ``{'results': {method: figures}, 'numerics': the child's CPU paths}``."""
-    from t2s_tools.portable import portable_env
     proc = subprocess.run([sys.executable, __file__, '--print-golden'], env=portable_env(),
                           capture_output=True, text=True, timeout=900)
     if proc.returncode != 0:
@@ -447,7 +448,6 @@ def test_golden_methods_differ(golden_now):
 @pytest.mark.nodes   # starts a process
 def test_the_portable_environment_is_printed_for_the_shell():
     """``env $(python -m t2s_tools.portable) command`` gets exactly PORTABLE_ENV."""
-    from t2s_tools.portable import PORTABLE_ENV
     out = subprocess.run([sys.executable, '-m', 't2s_tools.portable'], capture_output=True,
                          text=True, check=True, timeout=60).stdout
     assert dict(line.split('=', 1) for line in out.splitlines()) == PORTABLE_ENV

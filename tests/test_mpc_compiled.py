@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from t2s_common.core.model import PlantParams
+from t2s_common.core.model import PlantParams, rk4_step
 from t2s_common.core.network import NetworkSpec, time_embedding_batch
 from t2s_common.core.network_casadi import casadi_residual_jac_map
 from t2s_common.core.network_torch import flatten_params, make_torch_module
@@ -95,8 +95,6 @@ def test_compiled_functions_equal_the_graphs(spec, horizon):
 
 def _closed_loop(mpc: Mpc, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """Commands and predicted trajectories of ``steps`` steps against the model's own RK4."""
-    from t2s_common.core.model import rk4_step
-
     x = np.array([0.3, 0.0, 0.8, 0.0, 0.05, 0.0])
     rng = np.random.default_rng(7)
     fast = T2S.set_slices()['fast']

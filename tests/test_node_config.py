@@ -25,7 +25,11 @@ from t2s_common.core.methods import load_method
 from t2s_common.core.model import NX, StateIdx, as_transmitted
 from t2s_common.core.weights import WeightSet
 from t2s_common.ros import conversions as conv
+from t2s_common.ros.managed import EPISODE_KEYS, episode_to_msg, follows, msg_to_episode
 from t2s_common.ros.params import ParameterError, defaults, validate
+from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
+from t2s_controller.controller_node import episode_params
+from t2s_sim.sim_node import PARAMS as SIM_PARAMS
 
 SRC = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'src'
 #: node name -> (package, module holding PARAMS)
@@ -363,11 +367,6 @@ def test_reference_and_disturbance_messages():
 
 # ------------------------------------------------------------------------------ the episode
 def test_the_episode_announcement_round_trips_and_is_followed_unless_overridden():
-    from t2s_common.ros.managed import EPISODE_KEYS, episode_to_msg, follows, msg_to_episode
-    from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
-    from t2s_controller.controller_node import episode_params
-    from t2s_sim.sim_node import PARAMS as SIM_PARAMS
-
     sim = {**defaults(SIM_PARAMS), 'duration_s': 60.0, 'task': 'circle', 'seed': 7,
            'disturbance': 'linear', 'slope': 0.5}
     episode = msg_to_episode(episode_to_msg(sim))

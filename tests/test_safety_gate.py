@@ -18,7 +18,8 @@ from t2s_common.core.methods import load_method
 from t2s_common.core.network import network_input, time_embedding
 from t2s_common.core.network_casadi import casadi_residual
 from t2s_common.core.weights import WeightSet
-from t2s_controller.controller import Controller, safety_config_from_params
+from t2s_common.plants import get_plant
+from t2s_controller.controller import Controller, mpc_config_for, safety_config_from_params
 from t2s_controller.mpc import MpcConfig, MpcResult
 from t2s_controller.safety import (
     FlightMonitor,
@@ -29,6 +30,7 @@ from t2s_controller.safety import (
     probe_inputs,
     residual_forward,
 )
+from t2s_learner.learner import sample_target
 
 
 @pytest.fixture(scope='module')
@@ -64,7 +66,6 @@ def test_the_window_holds_the_learners_targets_of_consecutive_steps_only():
     window.add(xs[5], u, 7 * DT)
     inputs, targets = window.arrays()
     assert inputs.shape == (3, spec.input_dim) and targets.shape == (3, 3)
-    from t2s_learner.learner import sample_target
     np.testing.assert_allclose(targets[-1], sample_target(xs[4], u, xs[5], DT, PLANT, 'rk4'))
     np.testing.assert_allclose(inputs[-1], network_input(xs[4], u, 6 * DT, spec))
 
@@ -195,8 +196,6 @@ def test_safety_config_checks_and_params():
 def test_the_error_growth_that_ends_a_learned_flight_is_the_plants_unless_given():
     """NaN (the default) takes the plant's: 0.5 m planar, 0.1 m for the 3D quadrotor, whose
     degrading learned flights saturate their rotors before the error reaches 0.5 m."""
-    from t2s_common.plants import get_plant
-    from t2s_controller.controller import mpc_config_for
     assert math.isnan(SafetyConfig().fallback_error_growth_m)
     for plant, want in ((get_plant('planar'), 0.5), (get_plant('quad3d'), 0.1)):
         for safety, expected in ((None, want), (SafetyConfig(fallback_error_growth_m=0.3), 0.3)):

@@ -19,14 +19,12 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import Any, Mapping
 
 import yaml
 
 from t2s_common.core.network import SET_NAMES, NetworkSpec
-
-if TYPE_CHECKING:
-    from t2s_common.plants import Plant
+from t2s_common.plants import Plant, get_plant
 
 #: Method names: the five of the paper, then the oracle.
 METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
@@ -333,7 +331,6 @@ def load_method(name: str, overrides: Mapping[str, Any] | None = None,
     raw = methods[name] or {}
     if plant is not None:
         if isinstance(plant, str):
-            from t2s_common.plants import get_plant
             plant = get_plant(plant)
         plant_overrides = (doc.get(PLANT_OVERRIDES) or {}).get(plant.name, {}).get(name)
         if plant_overrides:
