@@ -40,10 +40,12 @@ import numpy as np  # noqa: E402
 
 from t2s_common.core.disturbance import make_disturbance_config  # noqa: E402
 from t2s_common.core.methods import MethodConfig, load_method  # noqa: E402
-from t2s_common.core.residual import casadi_residual, time_embedding  # noqa: E402
+from t2s_common.core.network import time_embedding  # noqa: E402
+from t2s_common.core.network_casadi import casadi_residual  # noqa: E402
 from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
 from t2s_controller.controller import Controller, mpc_config_for  # noqa: E402
 from t2s_controller.mpc import CACHE_ENV, MpcConfig, mpc_model, stage_step  # noqa: E402
+from t2s_learner.pairing import TransitionPairer  # noqa: E402
 from t2s_tools.experiments.reference_loop import (  # noqa: E402
     make_learner,
     protocol_sim_config,
@@ -78,7 +80,6 @@ def closed_loop(method: MethodConfig, steps: int, seed: int, plant: Plant | None
                             measurement_delay_steps=delay)
     learner = pairer = None
     if method.network is not None:
-        from t2s_learner.pairing import TransitionPairer
         learner = make_learner(method, dt_s, seed, plant)
         pairer = TransitionPairer(delay, dt_s)
         for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
@@ -163,14 +164,14 @@ def do_mpc_controller(method: MethodConfig, config: MpcConfig, plant: Plant, ref
     """The MPC problem of :class:`~t2s_controller.mpc.Mpc` built with do-mpc.
 
     Discrete-time model ``x+ = F(x, u)`` (the MPC's RK4 interval, nominal stage parameters), with
-    the residual network (SX expressions of :func:`~t2s_common.core.residual.casadi_residual`)
+    the residual network (SX expressions of :func:`~t2s_common.core.network_casadi.casadi_residual`)
     for a learning method: weights ``theta`` a parameter (one scenario), the time embedding and the
     reference time-varying parameters. Stage cost ``|x - xref|_Q^2 + |u|_R^2``, terminal cost
     ``|x_N - xref_N|_Q^2``, input bounds; do-mpc's default IPOPT, output suppressed.
 
     Returns ``solve(x, t_s, theta, cold) -> (u0, stats)`` or raises ``ImportError``.
     """
-    import do_mpc
+    import do_mpc  # optional dependency (DO_MPC_INSTALL): only this comparison needs it
 
     spec = method.network
     model_mpc = mpc_model(plant)

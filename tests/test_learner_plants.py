@@ -9,28 +9,15 @@ import pytest
 import torch
 
 from t2s_common.core.methods import METHODS, UpdateSchedule, load_method
-from t2s_common.core.residual import (
-    NetworkSpec,
-    WeightSet,
-    casadi_residual,
-    casadi_residual_jac,
-    casadi_residual_jac_map,
-    flatten_params,
-    make_torch_module,
-    network_input,
-    validate_weight_set,
-)
+from t2s_common.core.network import NetworkSpec, network_input
+from t2s_common.core.network_casadi import casadi_residual, casadi_residual_jac, casadi_residual_jac_map
+from t2s_common.core.network_torch import flatten_params, make_torch_module
+from t2s_common.core.weights import WeightSet, validate_weight_set
 from t2s_common.plants import discretize, get_plant
 from t2s_common.plants.quad3d import StateIdx as Q
 from t2s_common.plants.quad3d import hover_state
-from t2s_learner.learner import (
-    Learner,
-    LearnerConfig,
-    Reservoir,
-    SampleBuffer,
-    input_normalisation,
-    sample_target,
-)
+from t2s_learner.buffers import Reservoir, SampleBuffer
+from t2s_learner.learner import Learner, LearnerConfig, input_normalisation, sample_target
 from t2s_learner.pairing import Gap, Transition, TransitionPairer
 
 DT = 0.02
