@@ -25,7 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 
-from t2s_common.plants.quad3d import Quad3dParams, Quad3dPlant  # noqa: E402
+from t2s_common.plants.quad3d import Quad3dPlant  # noqa: E402
+from t2s_common.plants.quad3d_model import Quad3dParams  # noqa: E402
 from t2s_sim.quad3d_effects import IDEAL_EFFECTS, Quad3dEffectsConfig, make_effects_config  # noqa: E402
 from t2s_sim.quad3d_sim import QUAD3D_SIM_CONFIG, Quad3dSimulator  # noqa: E402
 

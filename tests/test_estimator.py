@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from t2s_common.plants import discretize, get_plant, rotations
-from t2s_common.plants.quad3d import POS, QUAT, RATE, VEL, hover_state
+from t2s_common.plants.quad3d import hover_state
+from t2s_common.plants.quad3d_model import POS, QUAT, RATE, VEL
 from t2s_controller.estimator import Estimator, EstimatorConfig, estimator_config_for
 
 QUAD = get_plant('quad3d')

@@ -21,8 +21,8 @@ from t2s_common.core.residual import (
     validate_weight_set,
 )
 from t2s_common.plants import discretize, get_plant
-from t2s_common.plants.quad3d import StateIdx as Q
 from t2s_common.plants.quad3d import hover_state
+from t2s_common.plants.quad3d_model import StateIdx as Q
 from t2s_learner.learner import (
     Learner,
     LearnerConfig,

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from t2s_common.plants import rotations
-from t2s_common.plants.quad3d import QUAT, Quad3dParams, hover_state
+from t2s_common.plants.quad3d import hover_state
+from t2s_common.plants.quad3d_model import QUAT, Quad3dParams
 from t2s_sim.quad3d_effects import (
     WIND_SCENARIOS,
     DragConfig,

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from t2s_common.plants import discretize, rotations
-from t2s_common.plants.quad3d import NX, POS, QUAT, RATE, VEL, Quad3dParams, Quad3dPlant, StateIdx, hover_state
+from t2s_common.plants.quad3d import Quad3dPlant, hover_state
+from t2s_common.plants.quad3d_model import NX, POS, QUAT, RATE, VEL, Quad3dParams, StateIdx
 from t2s_sim.quad3d_effects import IDEAL_EFFECTS, Quad3dEffectsConfig, make_effects_config
 from t2s_sim.quad3d_sim import QUAD3D_SIM_CONFIG, Quad3dSimulator, Quad3dStepResult
 

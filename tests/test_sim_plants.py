@@ -19,7 +19,8 @@ from std_msgs.msg import String
 from t2s_common.core import topics
 from t2s_common.core.model import StateIdx, as_transmitted
 from t2s_common.plants import get_plant, rotations
-from t2s_common.plants.quad3d import QUAT, hover_state
+from t2s_common.plants.quad3d import hover_state
+from t2s_common.plants.quad3d_model import QUAT
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.managed import msg_to_episode
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM

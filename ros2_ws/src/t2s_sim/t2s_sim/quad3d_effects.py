@@ -57,7 +57,8 @@ from typing import Any
 import numpy as np
 
 from t2s_common.plants import rotations
-from t2s_common.plants.quad3d import DISTURBANCES, POS, QUAT, RATE, VEL
+from t2s_common.plants.quad3d import DISTURBANCES
+from t2s_common.plants.quad3d_model import POS, QUAT, RATE, VEL
 
 #: Names of the wind scenarios (the plant's ``disturbances``).
 WIND_SCENARIOS: tuple[str, ...] = DISTURBANCES

@@ -44,7 +44,8 @@ import numpy as np
 import pybullet as p
 
 from t2s_common.plants import rotations
-from t2s_common.plants.quad3d import CRASH_REASONS, NU, NX, POS, QUAT, RATE, VEL, YAW_SIGNS, Quad3dParams, hover_state
+from t2s_common.plants.quad3d import CRASH_REASONS, hover_state
+from t2s_common.plants.quad3d_model import NU, NX, POS, QUAT, RATE, VEL, YAW_SIGNS, Quad3dParams
 from t2s_sim.quad3d_effects import (
     DrydenWind,
     Motors,

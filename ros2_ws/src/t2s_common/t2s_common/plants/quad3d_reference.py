@@ -11,7 +11,7 @@ altitude ``h = 1 m`` (world z up)::
 Velocities and accelerations are the analytic derivatives. The reference attitude is level with
 yaw 0 (the identity quaternion) and the reference body rates are 0: the MPC's attitude weight is
 a regulariser, the task is the position. The reference state rows are laid out as the plant state
-(:class:`t2s_common.plants.quad3d.StateIdx`).
+(:class:`t2s_common.plants.quad3d_model.StateIdx`).
 """
 from __future__ import annotations
 
