@@ -14,22 +14,17 @@ from t2s_common.plants import rotations
 from t2s_common.plants.quad3d import hover_state
 from t2s_common.plants.quad3d_model import QUAT, Quad3dParams
 from t2s_sim.quad3d_effects import (
-    WIND_SCENARIOS,
     DragConfig,
-    DrydenWind,
     MotorConfig,
     Motors,
     OrnsteinUhlenbeck,
     RotorDrag,
     Sensor,
     SensorConfig,
-    WindConfig,
     make_effects_config,
-    make_wind_config,
     rotor_speeds_radps,
-    rotor_winds,
-    smoothstep,
 )
+from t2s_sim.quad3d_wind import WIND_SCENARIOS, DrydenWind, WindConfig, make_wind_config, rotor_winds, smoothstep
 
 PARAMS = Quad3dParams()
 ROTORS = PARAMS.rotor_positions_m

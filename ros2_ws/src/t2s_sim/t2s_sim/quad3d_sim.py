@@ -16,10 +16,10 @@ moment about the centre of mass; the yaw reaction torque with ``applyExternalTor
 * the sum of the rotors' reaction torques ``s_i kappa T_i`` about body z.
 
 The effects (:mod:`t2s_sim.quad3d_effects`) decide the thrusts (motor lag, gain error, noise), the
-wind at each rotor (Dryden turbulence about a ramped mean, scaled across the vehicle by the
-spatial gradient) and the drag; the sensor delays and perturbs the state the controller gets.
-Each effect has its own generator, spawned from the episode's, so switching one off leaves the
-others' random streams unchanged.
+wind at each rotor (:mod:`t2s_sim.quad3d_wind`: Dryden turbulence about a ramped mean, scaled
+across the vehicle by the spatial gradient) and the drag; the sensor delays and perturbs the state
+the controller gets. Each effect has its own generator, spawned from the episode's, so switching
+one off leaves the others' random streams unchanged.
 
 :meth:`Quad3dSimulator.step` returns the true state at the end of the step, the measured state,
 the thrusts and the true wind force (world frame) and torque (body frame) averaged over the
@@ -47,15 +47,14 @@ from t2s_common.plants import rotations
 from t2s_common.plants.quad3d import CRASH_REASONS, hover_state
 from t2s_common.plants.quad3d_model import NU, NX, POS, QUAT, RATE, VEL, YAW_SIGNS, Quad3dParams
 from t2s_sim.quad3d_effects import (
-    DrydenWind,
     Motors,
     Quad3dEffectsConfig,
     RotorDrag,
     Sensor,
     make_effects_config,
     rotor_speeds_radps,
-    rotor_wind_scales,
 )
+from t2s_sim.quad3d_wind import DrydenWind, rotor_wind_scales
 from t2s_sim.simulator import SimConfig
 
 #: Timing of the protocol: 500 Hz physics, 50 Hz control, 20 s episodes.

@@ -41,7 +41,7 @@ from t2s_common.plants.quad3d_reference import TASKS, Quad3dReference
 #: How the simulator ends a crashed flight (t2s_sim.quad3d_sim): a ground contact faster than the
 #: touchdown speed, a tilt past the limit, leaving the geofence.
 CRASH_REASONS: tuple[str, ...] = ('ground_impact', 'flipped', 'geofence')
-#: Wind scenarios of the simulator's ``disturbance`` parameter (t2s_sim.quad3d_effects).
+#: Wind scenarios of the simulator's ``disturbance`` parameter (t2s_sim.quad3d_wind).
 DISTURBANCES: tuple[str, ...] = ('none', 'mwi', 'tii', 'combined')
 
 
