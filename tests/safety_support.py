@@ -14,7 +14,8 @@ from t2s_common.core.residual import WeightSet
 from t2s_controller.controller import Controller
 from t2s_controller.mpc import MpcConfig
 from t2s_controller.safety import SafetyConfig
-from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
+from t2s_sim.sim_base import SimConfig
+from t2s_sim.simulator import Simulator, sample_initial_state
 
 PLANT = PlantParams()
 DT = 0.02

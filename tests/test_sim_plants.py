@@ -25,7 +25,7 @@ from t2s_common.ros import conversions as conv
 from t2s_common.ros.managed import msg_to_episode
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
 from t2s_sim.protocol import SimulatorProtocol, StepOutcome, simulator_class
-from t2s_sim.simulator import SimConfig
+from t2s_sim.sim_base import SimConfig
 
 PLANAR = get_plant('planar')
 QUAD = get_plant('quad3d')

@@ -15,10 +15,10 @@ import pytest
 
 from t2s_common.core.disturbance import Disturbance, make_disturbance_config
 from t2s_common.core.model import VEL_IDX, PlantParams, StateIdx, accelerations, rk4_step
+from t2s_sim.sim_base import SimConfig
 from t2s_sim.simulator import (
     INITIAL_STATE_HIGH,
     INITIAL_STATE_LOW,
-    SimConfig,
     Simulator,
     StepResult,
     sample_initial_state,

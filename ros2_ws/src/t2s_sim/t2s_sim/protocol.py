@@ -15,7 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from t2s_sim.simulator import SimConfig
+from t2s_sim.sim_base import SimConfig
 
 
 @runtime_checkable

@@ -55,7 +55,7 @@ from t2s_sim.quad3d_effects import (
     rotor_speeds_radps,
 )
 from t2s_sim.quad3d_wind import DrydenWind, rotor_wind_scales
-from t2s_sim.simulator import SimConfig
+from t2s_sim.sim_base import PybulletSimulator, SimConfig
 
 #: Timing of the protocol: 500 Hz physics, 50 Hz control, 20 s episodes.
 QUAD3D_SIM_CONFIG: SimConfig = SimConfig(physics_rate_hz=500.0, control_rate_hz=50.0, duration_s=20.0)
@@ -123,8 +123,14 @@ class Quad3dStepResult:
         return np.concatenate([self.wind_force_n, self.wind_torque_nm])
 
 
-class Quad3dSimulator:
+class Quad3dSimulator(PybulletSimulator[Quad3dStepResult]):
     """The 3D quadrotor in a private PyBullet client; one verb, :meth:`step`.
+
+    :meth:`reset` also normalises the quaternion (ValueError if it is zero) and starts the motors
+    at the hover thrust. With ``rng`` every effect is re-seeded from it (a new episode: new gains,
+    new streams), so a simulator built with a generator seeded s and reset once runs exactly as
+    any simulator reset with a generator seeded s; without, the effects' streams go on and the
+    wind filters restart from a new stationary draw.
 
     Args:
         config: timing (:data:`QUAD3D_SIM_CONFIG` for the protocol).
@@ -134,12 +140,13 @@ class Quad3dSimulator:
         world: the ground and the crash limits (default :class:`WorldConfig`).
     """
 
+    _NX = NX
+    _NU = NU
+
     def __init__(self, config: SimConfig, params: Quad3dParams, effects: Quad3dEffectsConfig,
                  rng: np.random.Generator, world: WorldConfig | None = None) -> None:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f'rng must be a numpy.random.Generator, got {type(rng).__name__}')
-        self._config = config
-        self._params = params
         self._effects = effects
         self._rotor_pos = params.rotor_positions_m
         self._yaw_coeff = params.yaw_torque_coeff_m * np.asarray(YAW_SIGNS)
@@ -154,28 +161,19 @@ class Quad3dSimulator:
         self.crash_step: int | None = None
         """Control step during which it crashed."""
         self._touching = False
-        self._client = p.connect(p.GUI if config.gui else p.DIRECT)
-        if self._client < 0:
-            raise RuntimeError('could not connect to PyBullet')
-        self._closed = False
-        try:
-            cid = self._client
-            p.setGravity(0.0, 0.0, -params.gravity_mps2, physicsClientId=cid)
-            p.setPhysicsEngineParameter(fixedTimeStep=config.physics_dt_s, numSubSteps=0,
-                                        deterministicOverlappingPairs=1, physicsClientId=cid)
-            self._body = self._build_body()
-            if self._world.ground:
-                plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
-                self._ground = p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=plane,
-                                                 basePosition=[0.0, 0.0, 0.0], physicsClientId=cid)
-            self._step_index = 0
-            self._seed_effects(rng)
-            self._place(hover_state())
-            self._sensor.prime(hover_state())
-            self._measured = hover_state()
-        except Exception:
-            self.close()
-            raise
+        super().__init__(config, params, rng)
+
+    def _setup(self, rng: np.random.Generator) -> None:
+        cid = self._client
+        self._body = self._build_body()
+        if self._world.ground:
+            plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
+            self._ground = p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=plane,
+                                             basePosition=[0.0, 0.0, 0.0], physicsClientId=cid)
+        self._seed_effects(rng)
+        self._place(hover_state())
+        self._sensor.prime(hover_state())
+        self._measured = hover_state()
 
     def _build_body(self) -> int:
         cid, prm = self._client, self._params
@@ -204,11 +202,6 @@ class Quad3dSimulator:
 
     # ----------------------------------------------------------------------------- properties
     @property
-    def config(self) -> SimConfig:
-        """Timing of this simulator."""
-        return self._config
-
-    @property
     def params(self) -> Quad3dParams:
         """True physical parameters."""
         return self._params
@@ -233,41 +226,8 @@ class Quad3dSimulator:
         """The wind model (its mean and sigma as functions of time)."""
         return self._wind
 
-    @property
-    def t_s(self) -> float:
-        """Current time (start of the next step), s."""
-        return self._step_index / self._config.control_rate_hz
-
-    @property
-    def step_index(self) -> int:
-        """Index of the next step (number of steps since :meth:`reset`)."""
-        return self._step_index
-
-    @property
-    def done(self) -> bool:
-        """Whether the episode's steps have been run."""
-        return self._step_index >= self._config.n_steps
-
-    @property
-    def physics_client_id(self) -> int:
-        """Id of this simulator's PyBullet client."""
-        return self._client
-
     # ----------------------------------------------------------------------------- verbs
-    def reset(self, x0: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Put the body at state ``x0`` (13,), restart time at 0; return the first measurement.
-
-        The motors start at the hover thrust. With ``rng`` every effect is re-seeded from it (a
-        new episode: new gains, new streams), so a simulator built with a generator seeded s and
-        reset once runs exactly as any simulator reset with a generator seeded s; without, the
-        effects' streams go on and the wind filters restart from a new stationary draw.
-
-        Raises:
-            ValueError: ``x0`` of the wrong size, not finite, or with a zero quaternion.
-        """
-        x = np.asarray(x0, dtype=float).reshape(-1)
-        if x.size != NX or not np.all(np.isfinite(x)):
-            raise ValueError(f'x0 must be {NX} finite values, got {x0!r}')
+    def _restart(self, x: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         x = x.copy()
         x[QUAT] = rotations.normalize(x[QUAT])
         if rng is not None:
@@ -276,7 +236,6 @@ class Quad3dSimulator:
             self._wind.reset()
         self._fresh_streams = False
         self._place(x)
-        self._step_index = 0
         self.crash = self.crash_step = None
         self._touching = False
         self._motors.reset(self._params.u_hover)
@@ -306,23 +265,11 @@ class Quad3dSimulator:
         """The sensor's latest report (after :meth:`reset` or the last :meth:`step`), shape (13,)."""
         return self._measured.copy()
 
-    def step(self, u: np.ndarray) -> Quad3dStepResult:
-        """Apply thrust commands ``u = [T1, T2, T3, T4]`` (N) for one control period.
-
-        The command is clipped to the thrust bounds and held over the physics substeps.
-
-        Raises:
-            ValueError: ``u`` not of size 4 or not finite (nothing is applied).
+    def _advance(self, applied: np.ndarray, clipped: bool, step: int, t_s: float) -> Quad3dStepResult:
+        """The delivered thrusts, the rotor drag in the wind and the yaw torques over the substeps;
+        then the crash checks and the sensor.
         """
-        cmd = np.asarray(u, dtype=float).reshape(-1)
-        if cmd.size != NU or not np.all(np.isfinite(cmd)):
-            raise ValueError(f'u must be {NU} finite thrusts, got {u!r}')
         prm = self._params
-        applied = np.clip(cmd, prm.thrust_min_n, prm.thrust_max_n)
-        clipped = bool(np.any(applied != cmd))
-
-        k = self._step_index
-        t0 = self.t_s
         cfg, eff = self._config, self._effects
         wind_on = eff.wind.active
         drag_on = eff.drag.enabled
@@ -331,7 +278,7 @@ class Quad3dSimulator:
         torque_sum = np.zeros(3)
         n = cfg.substeps
         thrust_block = self._motors.step_block(applied, n)
-        wind_block = self._wind.sample_block(t0, n) if wind_on else np.zeros((n, 3))
+        wind_block = self._wind.sample_block(t_s, n) if wind_on else np.zeros((n, 3))
         speed_block = rotor_speeds_radps(thrust_block, prm.thrust_coeff_n_per_rpm2)
         forces_body = np.zeros((NU, 3))
         for j in range(n):
@@ -358,15 +305,14 @@ class Quad3dSimulator:
             p.applyExternalTorque(body, -1, yaw_world.tolist(), p.WORLD_FRAME, physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
             if self._ground >= 0 and pos[2] < self._reach_m + 0.05:
-                self._check_contact(vel, k)
-        self._step_index = k + 1
+                self._check_contact(vel, step)
         x_true = self.state()
-        self._check_limits(x_true, k)
+        self._check_limits(x_true, step)
         self._measured = self._sensor.measure(x_true)
         return Quad3dStepResult(
             state=x_true, measured_state=self._measured.copy(), applied_u=applied, clipped=clipped,
             rotor_thrusts_n=thrust_block.mean(axis=0), wind_force_n=force_sum / n, wind_torque_nm=torque_sum / n,
-            wind_velocity_mps=wind_block[0].copy(), t_s=t0, step=k)
+            wind_velocity_mps=wind_block[0].copy(), t_s=t_s, step=step)
 
     def _check_contact(self, vel_before: np.ndarray, step: int) -> None:
         """A ground contact that begins faster than the touchdown speed is a crash."""
@@ -387,18 +333,6 @@ class Quad3dSimulator:
             self.crash, self.crash_step = FLIPPED, step
         elif abs(x[0]) > fence or abs(x[1]) > fence or x[2] > fence:
             self.crash, self.crash_step = GEOFENCE, step
-
-    def close(self) -> None:
-        """Disconnect the PyBullet client (idempotent)."""
-        if not self._closed:
-            self._closed = True
-            p.disconnect(physicsClientId=self._client)
-
-    def __enter__(self) -> Quad3dSimulator:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # --- the simulator protocol (t2s_sim.protocol) -------------------------------------------
     #: Physics rate of the protocol (the node's ``physics_rate_hz`` NaN).
@@ -426,16 +360,6 @@ class Quad3dSimulator:
                             max_tilt_deg=float(p.get('max_tilt_deg', d.max_tilt_deg)),
                             geofence_m=float(p.get('geofence_m', d.geofence_m)))
         return cls(config, params, effects, rng, world)
-
-    @property
-    def u_min(self) -> np.ndarray:
-        """Lower thrust bound per rotor, (4,)."""
-        return self._params.u_min
-
-    @property
-    def u_max(self) -> np.ndarray:
-        """Upper thrust bound per rotor, (4,)."""
-        return self._params.u_max
 
     @property
     def u_hover(self) -> np.ndarray:

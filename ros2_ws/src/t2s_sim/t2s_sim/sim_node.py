@@ -46,7 +46,7 @@ from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_common.ros.trace import EventTrace
 from t2s_sim.protocol import simulator_class
-from t2s_sim.simulator import SimConfig
+from t2s_sim.sim_base import SimConfig
 from t2s_sim.tick_clock import Tick, TickClock
 
 NAN = float('nan')

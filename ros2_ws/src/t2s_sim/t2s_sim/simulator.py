@@ -41,6 +41,7 @@ import pybullet as p
 from t2s_common.core.disturbance import Disturbance, make_disturbance_config
 from t2s_common.core.model import NU, NX, PlantParams, StateIdx
 from t2s_common.plants.planar import INITIAL_STATE_HIGH, INITIAL_STATE_LOW
+from t2s_sim.sim_base import PybulletSimulator, SimConfig
 
 #: PyBullet link (and joint) index of each generalized coordinate; the quadrotor is the last link.
 _JOINT_X, _JOINT_Z, _JOINT_PHI = 0, 1, 2
@@ -59,52 +60,6 @@ def sample_initial_state(rng: np.random.Generator) -> np.ndarray:
     drawn in the order x, vx, z, vz, phi, vphi.
     """
     return rng.uniform(INITIAL_STATE_LOW, INITIAL_STATE_HIGH)
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """Timing of the simulator."""
-
-    physics_rate_hz: float = 250.0
-    """PyBullet step rate; an integer multiple of control_rate_hz."""
-    control_rate_hz: float = 50.0
-    """Rate of :meth:`Simulator.step`; input and a_w are held over one control period."""
-    duration_s: float = 20.0
-    """Episode length; :attr:`Simulator.done` after duration_s * control_rate_hz steps."""
-    gui: bool = False
-    """Open the PyBullet GUI instead of a headless (DIRECT) client."""
-
-    def __post_init__(self) -> None:
-        for name in ('physics_rate_hz', 'control_rate_hz', 'duration_s'):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f'SimConfig.{name} must be finite and > 0, got {value!r}')
-        ratio = self.physics_rate_hz / self.control_rate_hz
-        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
-            raise ValueError(
-                'SimConfig.physics_rate_hz must be an integer multiple of control_rate_hz, got '
-                f'{self.physics_rate_hz!r} and {self.control_rate_hz!r}')
-
-    @property
-    def substeps(self) -> int:
-        """Physics steps per control step."""
-        return int(round(self.physics_rate_hz / self.control_rate_hz))
-
-    @property
-    def physics_dt_s(self) -> float:
-        """Physics step, s."""
-        return 1.0 / self.physics_rate_hz
-
-    @property
-    def control_dt_s(self) -> float:
-        """Control period, s."""
-        return 1.0 / self.control_rate_hz
-
-    @property
-    def n_steps(self) -> int:
-        """Control steps per episode, the smallest k with k >= duration_s * control_rate_hz."""
-        steps = self.duration_s * self.control_rate_hz
-        return max(1, int(math.ceil(steps - 1e-9 * steps)))
 
 
 @dataclass(frozen=True)
@@ -140,8 +95,14 @@ class StepResult:
         return np.array([self.a_w, self.a_w_deterministic, self.mass_kg])
 
 
-class Simulator:
+class Simulator(PybulletSimulator[StepResult]):
     """The planar quadrotor in a private PyBullet client; one verb, :meth:`step`.
+
+    :meth:`reset` also sets the true mass back to its value at t = 0; until the first reset the
+    body sits at ``[0, 0, 1, 0, 0, 0]``. With ``rng`` the disturbance draws its noise from it from
+    then on (a new episode); without, its stream goes on. :meth:`step` samples ``a_w`` once at the
+    step's start time and holds it, like the command, over all physics substeps. The planar
+    vehicle never crashes (no ground; :attr:`crash` stays None).
 
     Args:
         config: timing.
@@ -149,44 +110,33 @@ class Simulator:
         disturbance: the seeded disturbance; :meth:`step` draws one sample from it per step.
     """
 
-    #: The planar vehicle never crashes (no ground; :attr:`t2s_sim.protocol.SimulatorProtocol.crash`).
-    crash: str | None = None
+    _NX = NX
+    _NU = NU
 
     def __init__(self, config: SimConfig, plant: PlantParams, disturbance: Disturbance) -> None:
-        self._config = config
-        self._plant = plant
         self._disturbance = disturbance
-        self._client = p.connect(p.GUI if config.gui else p.DIRECT)
-        if self._client < 0:
-            raise RuntimeError('could not connect to PyBullet')
-        self._closed = False
-        cid = self._client
-        try:
-            p.setGravity(0.0, 0.0, -plant.gravity_mps2, physicsClientId=cid)
-            p.setPhysicsEngineParameter(fixedTimeStep=config.physics_dt_s, numSubSteps=0,
-                                        deterministicOverlappingPairs=1, physicsClientId=cid)
-            self._body = self._build_body()
-            self._mass_kg = plant.mass_kg
-            # Body-frame rotor positions of T1 and T2 (see the module docstring for the sign).
-            self._rotor_pos_m = ((plant.moment_arm_m, 0.0, 0.0), (-plant.moment_arm_m, 0.0, 0.0))
-            self._step_index = 0
-            self.reset(np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
-        except Exception:
-            self.close()
-            raise
+        super().__init__(config, plant)
+
+    def _setup(self) -> None:
+        self._body = self._build_body()
+        self._mass_kg = self._params.mass_kg
+        # Body-frame rotor positions of T1 and T2 (see the module docstring for the sign).
+        d = self._params.moment_arm_m
+        self._rotor_pos_m = ((d, 0.0, 0.0), (-d, 0.0, 0.0))
+        self.reset(np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
 
     def _build_body(self) -> int:
         cid = self._client
         visual = -1
         if self._config.gui:
-            arm = self._plant.arm_length_m
+            arm = self._params.arm_length_m
             visual = p.createVisualShape(p.GEOM_BOX, halfExtents=[arm, arm, 0.01],
                                          rgbaColor=[0.2, 0.4, 0.9, 1.0], physicsClientId=cid)
         n = len(_JOINTS)
         body = p.createMultiBody(
             baseMass=0.0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=-1,
             basePosition=[0.0, 0.0, 0.0], baseOrientation=[0.0, 0.0, 0.0, 1.0],
-            linkMasses=[0.0, 0.0, self._plant.mass_kg],
+            linkMasses=[0.0, 0.0, self._params.mass_kg],
             linkCollisionShapeIndices=[-1] * n,
             linkVisualShapeIndices=[-1, -1, visual],
             linkPositions=[[0.0, 0.0, 0.0]] * n,
@@ -209,14 +159,9 @@ class Simulator:
 
     # ----------------------------------------------------------------------------- properties
     @property
-    def config(self) -> SimConfig:
-        """Timing of this simulator."""
-        return self._config
-
-    @property
     def plant(self) -> PlantParams:
         """True parameters (nominal mass; see :attr:`mass_kg` for the current one)."""
-        return self._plant
+        return self._params
 
     @property
     def disturbance(self) -> Disturbance:
@@ -224,52 +169,18 @@ class Simulator:
         return self._disturbance
 
     @property
-    def t_s(self) -> float:
-        """Current time (start of the next step), s."""
-        return self._step_index / self._config.control_rate_hz
-
-    @property
-    def step_index(self) -> int:
-        """Index of the next step (number of steps since :meth:`reset`)."""
-        return self._step_index
-
-    @property
-    def done(self) -> bool:
-        """Whether the episode's duration_s * control_rate_hz steps have been run."""
-        return self._step_index >= self._config.n_steps
-
-    @property
     def mass_kg(self) -> float:
         """Current true mass of the body, kg."""
         return self._mass_kg
 
-    @property
-    def physics_client_id(self) -> int:
-        """Id of this simulator's PyBullet client."""
-        return self._client
-
     # ----------------------------------------------------------------------------- verbs
-    def reset(self, x0: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Put the body at state ``x0`` (6,) and restart time and the step count at 0; returns the
-        state (the first measurement).
-
-        The true mass is set back to its value at t = 0. Until the first :meth:`reset` the body
-        sits at ``[0, 0, 1, 0, 0, 0]``. With ``rng`` the disturbance draws its noise from it from
-        now on (a new episode); without, its stream goes on.
-
-        Raises:
-            ValueError: ``x0`` of the wrong size or not finite.
-        """
-        x = np.asarray(x0, dtype=float).reshape(-1)
-        if x.size != NX or not np.all(np.isfinite(x)):
-            raise ValueError(f'x0 must be {NX} finite values, got {x0!r}')
+    def _restart(self, x: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         for joint, (i_pos, i_vel) in zip(_JOINTS, _JOINT_STATE_IDX):
             p.resetJointState(self._body, joint, targetValue=float(x[i_pos]),
                               targetVelocity=float(x[i_vel]), physicsClientId=self._client)
         if rng is not None:
             self._disturbance = Disturbance(self._disturbance.config, rng)
-        self._step_index = 0
-        self._set_mass(self._plant.mass_kg * self._disturbance.mass_factor(0.0))
+        self._set_mass(self._params.mass_kg * self._disturbance.mass_factor(0.0))
         return self.state()
 
     def state(self) -> np.ndarray:
@@ -281,24 +192,9 @@ class Simulator:
             x[i_vel] = vel
         return x
 
-    def step(self, u: np.ndarray) -> StepResult:
-        """Apply thrusts ``u = [T1, T2]`` (N) for one control period and advance time.
-
-        The command is clipped to [thrust_min_n, thrust_max_n] per side; ``a_w`` is sampled once at
-        the step's start time and, like the command, held over all physics substeps.
-
-        Raises:
-            ValueError: ``u`` not of size 2 or not finite (nothing is applied).
-        """
-        cmd = np.asarray(u, dtype=float).reshape(-1)
-        if cmd.size != NU or not np.all(np.isfinite(cmd)):
-            raise ValueError(f'u must be {NU} finite thrusts, got {u!r}')
-        applied = np.clip(cmd, self._plant.thrust_min_n, self._plant.thrust_max_n)
-        clipped = bool(np.any(applied != cmd))
-
-        k = self._step_index
-        t_s = self.t_s
-        mass_kg = self._plant.mass_kg * self._disturbance.mass_factor(t_s)
+    def _advance(self, applied: np.ndarray, clipped: bool, step: int, t_s: float) -> StepResult:
+        """Thrusts ``applied = [T1, T2]`` and the disturbance force ``m a_w`` over the substeps."""
+        mass_kg = self._params.mass_kg * self._disturbance.mass_factor(t_s)
         if mass_kg != self._mass_kg:
             self._set_mass(mass_kg)
         a_w_det = self._disturbance.deterministic(t_s)
@@ -322,21 +218,8 @@ class Simulator:
                 p.applyExternalForce(body, _BODY_LINK, [force_x_n, 0.0, 0.0], com_world,
                                      p.WORLD_FRAME, physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
-        self._step_index = k + 1
         return StepResult(state=self.state(), applied_u=applied, clipped=clipped, a_w=a_w,
-                          a_w_deterministic=a_w_det, mass_kg=mass_kg, t_s=t_s, step=k)
-
-    def close(self) -> None:
-        """Disconnect the PyBullet client (idempotent)."""
-        if not self._closed:
-            self._closed = True
-            p.disconnect(physicsClientId=self._client)
-
-    def __enter__(self) -> Simulator:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+                          a_w_deterministic=a_w_det, mass_kg=mass_kg, t_s=t_s, step=step)
 
     # --- the simulator protocol (t2s_sim.protocol) -------------------------------------------
     #: Physics rate of the planar protocol (the node's ``physics_rate_hz`` NaN).
@@ -357,19 +240,9 @@ class Simulator:
         return cls(config, plant, Disturbance(dist_cfg, rng))
 
     @property
-    def u_min(self) -> np.ndarray:
-        """Lower thrust bound, (2,)."""
-        return self._plant.u_min
-
-    @property
-    def u_max(self) -> np.ndarray:
-        """Upper thrust bound, (2,)."""
-        return self._plant.u_max
-
-    @property
     def u_hover(self) -> np.ndarray:
         """Hover thrust of the nominal mass on both sides, (2,)."""
-        return np.full(NU, self._plant.hover_thrust_n)
+        return np.full(NU, self._params.hover_thrust_n)
 
     @property
     def measurement_delay_steps(self) -> int:
@@ -392,6 +265,6 @@ class Simulator:
         cid = self._client
         p.changeDynamics(self._body, _BODY_LINK, mass=mass_kg, physicsClientId=cid)
         p.changeDynamics(self._body, _BODY_LINK,
-                         localInertiaDiagonal=[_IXX_KGM2, self._plant.iyy_kgm2, _IZZ_KGM2],
+                         localInertiaDiagonal=[_IXX_KGM2, self._params.iyy_kgm2, _IZZ_KGM2],
                          physicsClientId=cid)
         self._mass_kg = mass_kg

@@ -29,7 +29,7 @@ from t2s_common.plants import Plant
 from t2s_controller.controller import GATE_REFUSAL, Controller, as_plant, mpc_config_for
 from t2s_controller.estimator import Estimator, EstimatorConfig
 from t2s_controller.mpc import MpcConfig
-from t2s_sim.simulator import SimConfig
+from t2s_sim.sim_base import SimConfig
 from t2s_tools.bag.metrics import thrust_rate_rms
 
 
