@@ -1,16 +1,9 @@
-"""Simulator node: steps the vehicle of ``plant`` (``planar`` or ``quad3d``) at the control rate.
+"""Simulator node: steps the vehicle of ``plant`` at the control rate, one episode per lifecycle cycle.
 
-Per step it publishes ``/clock``, the sensor's state on ``/t2s/state`` (quad3d: a step old and
-noisy; planar: the true state), the true state on ``/t2s/sim/ground_truth``, the command it applied
-(after clipping or the failsafe) on ``/t2s/sim/applied_cmd`` and the true disturbance on the plant's
-topic; the episode on ``/t2s/episode`` and its counters on ``/t2s/sim/status``. The plant
-(:func:`t2s_common.plants.get_plant`) gives the simulator (:mod:`t2s_sim.protocol`), tasks,
-disturbances and messages; every random stream of an episode comes from ``seed``.
-
-Commands are taken under the deadline rule (docs/interfaces.md): in ``lockstep`` the simulator
-waits for each state's command (re-sending the state, the failsafe after ``command_timeout_s``), in
-``realtime`` the wall clock paces the steps (stalls of the machine: :mod:`t2s_sim.tick_clock`).
-A bad command is rejected or clipped, logged and counted. Modes and faults: docs/running.md.
+Its topics, the episode announcement, the status counters and the deadline rule by which it takes
+commands are docs/interfaces.md; modes and faults docs/running.md. The node converts messages and
+keeps the timers; the simulator (:mod:`t2s_sim.protocol`), the tick clock
+(:mod:`t2s_sim.tick_clock`) and the deadline rule (:mod:`t2s_sim.deadline`) are ROS-free.
 """
 from __future__ import annotations
 
@@ -45,9 +38,10 @@ from t2s_common.ros.params import (
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_common.ros.trace import EventTrace
+from t2s_sim.deadline import DeadlineLedger
 from t2s_sim.protocol import simulator_class
 from t2s_sim.sim_base import SimConfig
-from t2s_sim.tick_clock import Tick, TickClock
+from t2s_sim.tick_clock import Tick, TickClock, period_jitter_us
 
 NAN = float('nan')
 #: Realtime: a tick more than this behind its due time (s) is a stall of the simulator itself.
@@ -140,10 +134,6 @@ PARAMS = (
 )
 
 
-#: Length of the disturbance vector each disturbance topic carries.
-_DISTURBANCE_SIZE = {topics.DISTURBANCE: 3, topics.DISTURBANCE_WRENCH: 6}
-
-
 def resolve_params(p: dict, plant) -> dict:
     """The node parameters ``p`` with the plant's defaults filled in (``physics_rate_hz``,
     ``thrust_min_n``, ``thrust_max_n`` NaN) and checked against the plant: its tasks, its
@@ -164,7 +154,8 @@ def resolve_params(p: dict, plant) -> dict:
 
 
 class SimNode(ManagedNode):
-    """Thin adapter around :class:`t2s_sim.simulator.Simulator`; one episode per lifecycle cycle.
+    """Thin adapter around the plant's simulator (:mod:`t2s_sim.protocol`); one episode per
+    lifecycle cycle.
 
     configure: the PyBullet world, the initial state and the disturbance of the episode, its
     publishers, and the announcement of the episode on ``/t2s/episode``; activate: take commands,
@@ -190,21 +181,14 @@ class SimNode(ManagedNode):
         self.sim.reset(x0)
         self.period_ns = int(round(1e9 / p['control_rate_hz']))
         self.n_steps = int(round(p['duration_s'] * p['control_rate_hz']))
-        self.failsafe_u = np.clip(self.sim.u_hover, self.sim.u_min, self.sim.u_max)
-        self.last_u = self.failsafe_u.copy()
-        self.counts = {'clipped': 0, 'rejected': 0, 'timeouts': 0, 'late': 0, 'failsafe': 0,
-                       'deadline_misses': 0, 'late_discarded': 0, 'unwaited_subscribers': 0}
-        if p['mode'] == 'realtime':
-            self.counts.update(late_while_stalled=0, rephased=0, early_ticks=0, stall_waits=0)
+        self.ledger = DeadlineLedger(np.clip(self.sim.u_hover, self.sim.u_min, self.sim.u_max),
+                                     self.period_ns, p['hold_steps'], p['mode'] == 'realtime')
+        self.counts = self.ledger.counts
         self.tick_timer = None
         # realtime: a tick after a stall of the simulator waiting for its command (stall_grace_s)
         self.grace_timer = None
         self.grace_tick: Tick | None = None
         self.tick_clock = TickClock(self.period_ns, int(round(p['rephase_after_s'] * 1e9)))
-        self.consecutive_timeouts = 0
-        self.steps_without_command = 0
-        self.missed_steps: set[int] = set()   # steps taken without their command
-        self.command_for_step: int | None = None  # realtime: step the latest command answers
         # realtime: wall time (monotonic ns) of every tick; the period jitter in the final status
         self.tick_ns = np.zeros(self.n_steps + 1 if p['mode'] == 'realtime' else 0, dtype=np.int64)
         self.n_ticks = 0
@@ -233,7 +217,7 @@ class SimNode(ManagedNode):
                      'truth': conv.state_to_msg(x, 0, plant=pl),
                      'applied': conv.command_to_msg(np.zeros(pl.nu), 0, plant=pl),
                      'dist': conv.disturbance_vector_to_msg(
-                         dist_topic, np.zeros(_DISTURBANCE_SIZE[dist_topic]), 0)}
+                         dist_topic, np.zeros(conv.DISTURBANCE_SIZES[dist_topic]), 0)}
         self.msg_episode = episode_to_msg(
             {**p, 'measurement_delay_steps': int(self.sim.measurement_delay_steps),
              **self.sim.oracle_announcement})
@@ -329,7 +313,7 @@ class SimNode(ManagedNode):
         except ValueError as exc:
             self._reject(str(exc))
             return
-        step = self._stamp_step(stamp_ns)
+        step = self.ledger.stamp_step(stamp_ns)
         if step is None:
             self._reject(f'stamp {stamp_ns} ns is not on the {self.period_ns} ns control grid')
             return
@@ -337,8 +321,7 @@ class SimNode(ManagedNode):
         if not self.started or self.done:
             return
         if step < self.sim.step_index:   # its step was taken: not applied
-            if step in self.missed_steps:   # (without it; else a repeat of an applied answer)
-                self.counts['late_discarded'] += 1
+            if self.ledger.discard_late(step):
                 self.trace.mark('late_discarded', step)
         elif self.p['mode'] == 'lockstep':
             if step == self.sim.step_index and self.pending_u is None:
@@ -347,22 +330,15 @@ class SimNode(ManagedNode):
         elif step == self.sim.step_index:
             # the newest command for the newest answered state wins (the controller re-solves a
             # state when weights arrive after it)
-            if self.steps_without_command > self.p['hold_steps']:
-                self.get_logger().info(f'commands resumed at step {step} after '
-                                       f'{self.steps_without_command} steps without one')
-            self.last_u = u
-            self.command_for_step = step
-            self.steps_without_command = 0
+            ended = self.ledger.hold(u, step)
+            if ended:
+                self.get_logger().info(f'commands resumed at step {step} after {ended} steps without one')
             if self.grace_tick is not None and step == self.sim.step_index:
                 self._end_grace()   # the command the stalled tick waits for
 
     def _reject(self, reason: str) -> None:
         self.counts['rejected'] += 1
         self.faults.report(f'rejected command ({reason}); keeping the last valid command')
-
-    def _stamp_step(self, stamp_ns: int) -> int | None:
-        step, rem = divmod(stamp_ns, self.period_ns)
-        return int(step) if rem == 0 and step >= 0 else None
 
     # ------------------------------------------------------------------------------ stepping
     def _apply(self, u: np.ndarray) -> None:
@@ -403,7 +379,7 @@ class SimNode(ManagedNode):
 
     def _lockstep_advance(self) -> None:
         u, self.pending_u = self.pending_u, None
-        self.consecutive_timeouts = 0
+        self.ledger.answered()
         self._apply(u)
 
     def _lockstep_watchdog(self) -> None:
@@ -411,21 +387,17 @@ class SimNode(ManagedNode):
             return
         now = time.monotonic()
         if now - self.t_wait_start > self.p['command_timeout_s']:
-            self.counts['timeouts'] += 1
-            self.counts['deadline_misses'] += 1
-            self.missed_steps.add(self.sim.step_index)
-            self.counts['failsafe'] += 1
-            self.consecutive_timeouts += 1
+            in_a_row = self.ledger.timeout(self.sim.step_index)
             self.get_logger().error(
                 f'no command for step {self.sim.step_index} within {self.p["command_timeout_s"]} s: '
-                f'applying the failsafe (hover thrust) [{self.consecutive_timeouts} in a row]')
-            if self.consecutive_timeouts >= self.p['max_timeouts']:
+                f'applying the failsafe (hover thrust) [{in_a_row} in a row]')
+            if in_a_row >= self.p['max_timeouts']:
                 self.done = True
                 self.reason = 'controller_timeout'
                 self._finish(self.reason)
                 return
             self._publish_status(message=f'no command for step {self.sim.step_index}: failsafe')
-            self._apply(self.failsafe_u)
+            self._apply(self.ledger.failsafe_u)
         elif now - self.t_last_publish > self.p['resend_period_s']:
             stamp = self.sim.step_index * self.period_ns
             self.pub_state.publish(conv.state_to_msg(self.sim.measured_state(), stamp,
@@ -444,7 +416,7 @@ class SimNode(ManagedNode):
             self.tick_ns[self.n_ticks] = now_ns
             self.n_ticks += 1
         self.trace.mark('tick', self.sim.step_index)
-        if (self.command_for_step != self.sim.step_index and self.grace_timer is not None
+        if (self.ledger.command_for_step != self.sim.step_index and self.grace_timer is not None
                 and tick.behind_ns > STALL_S * 1e9):
             # The simulator itself was stalled, so the controller most likely was too: give it
             # stall_grace_s to answer (the command ends the wait, _on_command) before stepping.
@@ -468,43 +440,25 @@ class SimNode(ManagedNode):
 
     def _realtime_step(self, tick: Tick) -> None:
         """Step with the newest command, counting a late one; the failsafe after hold_steps."""
-        if self.command_for_step != self.sim.step_index:
-            self.counts['late'] += 1
-            self.counts['deadline_misses'] += 1
-            self.missed_steps.add(self.sim.step_index)
-            if self.tick_clock.stalled(tick, int(STALL_S * 1e9)):
-                self.counts['late_while_stalled'] += 1
+        if self.ledger.command_for_step != self.sim.step_index:
+            self.ledger.miss(self.sim.step_index, self.tick_clock.stalled(tick, int(STALL_S * 1e9)))
             self.trace.mark('late', self.sim.step_index)
-            self.steps_without_command += 1
-        u = self.last_u
-        if self.steps_without_command > self.p['hold_steps']:
-            self.counts['failsafe'] += 1
-            u = self.failsafe_u
-            if self.steps_without_command == self.p['hold_steps'] + 1:
-                self.get_logger().error(
-                    f'no new command for {self.p["hold_steps"]} steps (held the last one): applying '
-                    f'the failsafe (hover thrust) from step {self.sim.step_index}')
-                self._publish_status(message='no command: failsafe')
+        u, failsafe_starts = self.ledger.realtime_command()
+        if failsafe_starts:
+            self.get_logger().error(
+                f'no new command for {self.p["hold_steps"]} steps (held the last one): applying '
+                f'the failsafe (hover thrust) from step {self.sim.step_index}')
+            self._publish_status(message='no command: failsafe')
         self._apply(u)
 
     # ------------------------------------------------------------------------------- status
-    def period_jitter_us(self) -> dict[str, float]:
-        """Realtime: the deviation of the tick intervals from the control period, as the
-        simulator took its steps (us): ``{'period_jitter_p99_us', 'period_jitter_max_us'}``
-        (empty before two ticks, and in lockstep).
-        """
-        if self.n_ticks < 2:
-            return {}
-        dev = np.abs(np.diff(self.tick_ns[:self.n_ticks]) - self.period_ns) * 1e-3
-        return {'period_jitter_p99_us': round(float(np.percentile(dev, 99)), 1),
-                'period_jitter_max_us': round(float(dev.max()), 1)}
-
     def _final_figures(self) -> dict[str, float]:
         """The final status's extra figures: the period jitter (realtime) and this process's
         garbage-collection pauses over the episode (``gc_control.GcPauses.summary``).
         """
         pauses = gc_control.process_pauses()
-        return {**self.period_jitter_us(), **(pauses.summary() if pauses is not None else {})}
+        return {**period_jitter_us(self.tick_ns[:self.n_ticks], self.period_ns),
+                **(pauses.summary() if pauses is not None else {})}
 
     def _publish_status(self, message: str = '') -> None:
         values = {'step': self.sim.step_index, 'mode': self.p['mode'], 'done': self.done,

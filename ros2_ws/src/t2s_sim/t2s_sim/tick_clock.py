@@ -5,6 +5,8 @@ import statistics
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 #: Steps whose duration (tick -> the next state's publication) :meth:`TickClock.stalled` takes the
 #: simulator's usual step time from.
 STEP_TIMES_KEPT = 256
@@ -94,3 +96,15 @@ class TickClock:
         usual_ns = statistics.median(self.step_ns) if self.step_ns else 0
         return (tick.behind_ns > stall_ns
                 or tick.window_ns < self.period_ns - usual_ns - stall_ns)
+
+
+def period_jitter_us(tick_ns: np.ndarray, period_ns: int) -> dict[str, float]:
+    """The deviation of the intervals between the ticks ``tick_ns`` (monotonic ns, in order) from
+    the control period ``period_ns``, us: ``{'period_jitter_p99_us', 'period_jitter_max_us'}``
+    (empty before two ticks).
+    """
+    if len(tick_ns) < 2:
+        return {}
+    dev = np.abs(np.diff(tick_ns) - period_ns) * 1e-3
+    return {'period_jitter_p99_us': round(float(np.percentile(dev, 99)), 1),
+            'period_jitter_max_us': round(float(dev.max()), 1)}

@@ -241,6 +241,8 @@ def msg_to_disturbance_vector(topic: str, msg) -> tuple[np.ndarray, int]:
 
 #: The message type of each disturbance topic (a topic keeps one type).
 DISTURBANCE_TYPES = {topics.DISTURBANCE: Vector3Stamped, topics.DISTURBANCE_WRENCH: WrenchStamped}
+#: Length of the disturbance vector each disturbance topic carries.
+DISTURBANCE_SIZES = {topics.DISTURBANCE: 3, topics.DISTURBANCE_WRENCH: 6}
 
 
 def disturbance_to_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int,
