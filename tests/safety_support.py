@@ -14,6 +14,7 @@ from t2s_common.core.residual import WeightSet
 from t2s_controller.controller import Controller
 from t2s_controller.mpc import MpcConfig
 from t2s_controller.safety import SafetyConfig
+from t2s_learner.learner import Learner, LearnerConfig
 from t2s_sim.sim_base import SimConfig
 from t2s_sim.simulator import Simulator, sample_initial_state
 
@@ -32,8 +33,6 @@ def fly(method: str = 't2s', steps: int = 120, seed: int = 42, safety: SafetyCon
         task: str = 'stabilization') -> Flight:
     """``steps`` lockstep control steps of ``method`` with its learner (the reference loop's
     order); every genuine update must pass the gate."""
-    from t2s_learner.learner import Learner, LearnerConfig
-
     cfg = load_method(method)
     rng = np.random.default_rng(seed)
     sim = Simulator(SimConfig(duration_s=20.0), PLANT,
@@ -75,8 +74,6 @@ def forged(ws: WeightSet, data: np.ndarray, version: int) -> WeightSet:
 def shuffled_target_weights(flight: Flight, version: int, seed: int = 7) -> list[WeightSet]:
     """Both sets of a second learner trained, with the method's own schedules, on the flight's
     transitions with their residual targets shuffled across samples (same values, wrong samples)."""
-    from t2s_learner.learner import Learner, LearnerConfig
-
     real = flight.learner
     cfg = real.config.method
     fake = Learner(LearnerConfig(method=cfg, dt_s=DT, seed=seed), PLANT)

@@ -18,6 +18,7 @@ from t2s_common.plants.planar import INITIAL_STATE_HIGH, INITIAL_STATE_LOW, Plan
 from t2s_common.plants.quad3d import InitialStateSpread, Quad3dPlant, hover_state, sample_initial_state
 from t2s_common.plants.quad3d_model import NU, NX, POS, QUAT, RATE, RESIDUAL_IDX, VEL, InputIdx, Quad3dParams, StateIdx
 from t2s_common.plants.quad3d_reference import TASKS, Quad3dReference
+from t2s_sim import simulator
 
 PARAMS = Quad3dParams()
 PLANT = Quad3dPlant()
@@ -81,8 +82,6 @@ def test_planar_plant_matches_core_model() -> None:
 
 
 def test_planar_initial_state_is_the_simulators() -> None:
-    from t2s_sim import simulator
-
     np.testing.assert_array_equal(INITIAL_STATE_LOW, simulator.INITIAL_STATE_LOW)
     np.testing.assert_array_equal(INITIAL_STATE_HIGH, simulator.INITIAL_STATE_HIGH)
     got = PlanarPlant().sample_initial_state(np.random.default_rng(42), 'circle')

@@ -16,7 +16,7 @@ from t2s_common.plants import discretize, rotations
 from t2s_common.plants.quad3d import Quad3dPlant, hover_state
 from t2s_common.plants.quad3d_model import NX, POS, QUAT, RATE, VEL, Quad3dParams, StateIdx
 from t2s_sim.quad3d_effects import IDEAL_EFFECTS, Quad3dEffectsConfig, make_effects_config
-from t2s_sim.quad3d_sim import QUAD3D_SIM_CONFIG, Quad3dSimulator, Quad3dStepResult
+from t2s_sim.quad3d_sim import QUAD3D_SIM_CONFIG, Quad3dSimulator, Quad3dStepResult, WorldConfig
 
 PARAMS = Quad3dParams()
 PLANT = Quad3dPlant()
@@ -339,7 +339,6 @@ def test_tilt_past_the_limit_and_leaving_the_geofence_are_crashes() -> None:
 
 
 def test_the_world_is_a_parameter() -> None:
-    from t2s_sim.quad3d_sim import WorldConfig
     with Quad3dSimulator(QUAD3D_SIM_CONFIG, PARAMS, IDEAL_EFFECTS, np.random.default_rng(0),
                          WorldConfig(ground=False)) as sim:
         steps = _fly(sim, hover_state(), np.full(4, PARAMS.thrust_min_n), 40)

@@ -10,11 +10,16 @@ import sys
 
 import numpy as np
 import pytest
-from geometry_msgs.msg import PointStamped, WrenchStamped
+from diagnostic_msgs.msg import DiagnosticArray
+from fault_support import Watch
+from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
+from rclpy.serialization import serialize_message
+from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
+from visualization_msgs.msg import Marker, MarkerArray
 
 from t2s_common.core import topics
 from t2s_common.core.model import StateIdx, as_transmitted
@@ -22,10 +27,18 @@ from t2s_common.plants import get_plant, rotations
 from t2s_common.plants.quad3d import hover_state
 from t2s_common.plants.quad3d_model import QUAT
 from t2s_common.ros import conversions as conv
+from t2s_common.ros import viz
 from t2s_common.ros.managed import msg_to_episode
+from t2s_common.ros.params import defaults
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
 from t2s_sim.protocol import SimulatorProtocol, StepOutcome, simulator_class
 from t2s_sim.sim_base import SimConfig
+from t2s_sim.sim_node import PARAMS, resolve_params
+from t2s_tools.bag import msgdefs
+from t2s_tools.bag.reader import read_messages
+from t2s_tools.bag.writer import BagWriter
+from t2s_tools.stack.processes import ros_args
+from t2s_tools.stack.runner import node_params, parse_args
 
 PLANAR = get_plant('planar')
 QUAD = get_plant('quad3d')
@@ -78,8 +91,6 @@ def _old_planar_msg(x: np.ndarray, stamp_ns: int) -> Odometry:
 
 
 def test_planar_state_message_is_bit_identical_to_the_documented_layout():
-    from rclpy.serialization import serialize_message
-
     rng = np.random.default_rng(3)
     for _ in range(20):
         x = rng.uniform(-2, 2, 6)
@@ -120,9 +131,6 @@ def test_the_wind_wrench_message_round_trips():
 def test_both_simulators_satisfy_the_protocol(name):
     plant = get_plant(name)
     cls = simulator_class(plant)
-    from t2s_common.ros.params import defaults
-    from t2s_sim.sim_node import PARAMS, resolve_params
-
     task = plant.tasks[0]
     p = resolve_params({**defaults(PARAMS), 'plant': name, 'task': task,
                         'disturbance': plant.disturbances[0]}, plant)
@@ -163,7 +171,6 @@ class QuadStub:
         node.create_subscription(WrenchStamped, topics.DISTURBANCE_WRENCH, self._on_wrench, BUFFERED)
         node.create_subscription(JointState, topics.APPLIED_CMD, self._on_applied, BUFFERED)
         node.create_subscription(Clock, topics.CLOCK, lambda _: None, BUFFERED)
-        from diagnostic_msgs.msg import DiagnosticArray
         node.create_subscription(DiagnosticArray, topics.SIM_STATUS, self._on_status, LATCHED)
         node.create_subscription(String, topics.EPISODE, self._on_episode, LATCHED)
         self.gate = None
@@ -262,8 +269,6 @@ def test_quad3d_lockstep_publishes_delayed_state_ground_truth_and_wrench_and_is_
     assert summary['mean_attitude_error_rad'] == pytest.approx(float(np.mean(att)), rel=1e-12)
     assert (tmp_path / 'quad3d.png').stat().st_size > 20_000
     # an independent reader decodes every message of the log, the wrench and ground truth too
-    from rosbags.highlevel import AnyReader
-
     counts: dict[str, int] = {}
     with AnyReader([log]) as reader:
         for conn, _t, raw in reader.messages():
@@ -303,8 +308,6 @@ def test_quad3d_realtime_discards_a_late_command_and_counts_the_miss(harness):
 
 # ------------------------------------------------------------------------------ tools
 def test_run_stack_takes_the_plant_and_its_defaults():
-    from t2s_tools.stack.runner import node_params, parse_args
-
     args = parse_args(['--plant', 'quad3d', '--seed', '3'])
     assert (args.plant, args.task, args.disturbance) == ('quad3d', 'hover', 'none')
     sim = node_params(args)['sim']
@@ -319,8 +322,6 @@ def test_run_stack_takes_the_plant_and_its_defaults():
 
 
 def test_quad3d_vehicle_markers_have_four_rotors_and_the_wind_arrow_follows_the_force():
-    from t2s_common.ros import viz
-
     x = hover_state((0.5, -0.5, 1.0))
     yaw = math.pi / 2
     x[QUAT] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
@@ -347,8 +348,6 @@ def test_quad3d_vehicle_markers_have_four_rotors_and_the_wind_arrow_follows_the_
 
 @pytest.mark.nodes
 def test_the_markers_node_draws_the_quad3d_vehicle_and_its_wind(harness):
-    from visualization_msgs.msg import Marker, MarkerArray
-
     h = harness
     stub = QuadStub(h.node, n_steps=25)
     vehicles: list = []
@@ -356,9 +355,7 @@ def test_the_markers_node_draws_the_quad3d_vehicle_and_its_wind(harness):
     h.node.create_subscription(MarkerArray, topics.VEHICLE_MARKERS, vehicles.append, BUFFERED)
     h.node.create_subscription(Marker, topics.WIND_MARKER, winds.append, BUFFERED)
     errors: list = []
-    from geometry_msgs.msg import Vector3Stamped
     h.node.create_subscription(Vector3Stamped, topics.TRACKING_ERROR, errors.append, BUFFERED)
-    from t2s_tools.stack.processes import ros_args
 
     h.stack.start('viz', 'viz_node.py', ros_args({'plant': 'quad3d', 'wait_output_subscribers': 1}))
     h.start('sim', 'sim_node.py', {**QUAD_SIM, 'mode': 'lockstep', 'duration_s': 0.5,
@@ -387,8 +384,6 @@ def test_the_markers_node_draws_the_quad3d_vehicle_and_its_wind(harness):
 def test_the_controller_and_the_learner_never_read_the_ground_truth(harness):
     """A t2s episode with the real controller and learner: both read the state topic, neither
     subscribes to the true state (only metrics, recorder and viewer do)."""
-    from fault_support import Watch
-
     h = harness
     watch = Watch.on(h.node)
     h.start('controller', 'controller_node.py', {'method': 't2s', 'mode': 'lockstep'})
@@ -425,13 +420,6 @@ def test_lockstep_applies_the_failsafe_at_the_timeout_and_discards_the_late_comm
 
 
 def test_the_bag_writer_stores_the_wrench_schema_so_independent_readers_decode_it(tmp_path):
-    from rclpy.serialization import serialize_message
-    from rosbags.highlevel import AnyReader
-
-    from t2s_tools.bag import msgdefs
-    from t2s_tools.bag.reader import read_messages
-    from t2s_tools.bag.writer import BagWriter
-
     text = msgdefs.schema_text('geometry_msgs/msg/WrenchStamped')
     nested = [ln[5:] for ln in text.splitlines() if ln.startswith('MSG: ')]
     assert nested == ['geometry_msgs/Wrench', 'geometry_msgs/Vector3', 'std_msgs/Header',

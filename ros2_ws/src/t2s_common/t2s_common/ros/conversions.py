@@ -21,6 +21,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from t2s_common.core import topics
 from t2s_common.core.residual import WeightSet
+from t2s_common.plants.planar import PlanarPlant
 
 #: Names of the planar plant's thrust commands (``PlanarPlant.command_names``).
 COMMAND_NAMES = ('T1', 'T2')
@@ -62,7 +63,6 @@ def _default_plant():
     """The planar plant: what the conversions speak when no plant is given."""
     global _PLANAR
     if _PLANAR is None:
-        from t2s_common.plants.planar import PlanarPlant
         _PLANAR = PlanarPlant()
     return _PLANAR
 
