@@ -15,7 +15,8 @@ from t2s_controller.controller import Controller
 from t2s_controller.mpc import MpcConfig
 from t2s_controller.safety import SafetyConfig
 from t2s_learner.learner import Learner, LearnerConfig
-from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
+from t2s_sim.sim_base import SimConfig
+from t2s_sim.simulator import Simulator, sample_initial_state
 
 PLANT = PlantParams()
 DT = 0.02
