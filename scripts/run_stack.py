@@ -33,8 +33,10 @@ import sys
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
-from t2s_tools.stack.runner import main as _main  # noqa: E402
-from t2s_tools.stack.runner import node_params, parse_args, print_summary, run, run_batch  # noqa: E402,F401
+from t2s_tools.stack.cli import main as _main  # noqa: E402
+from t2s_tools.stack.cli import parse_args, print_summary  # noqa: E402,F401
+from t2s_tools.stack.episode_params import node_params  # noqa: E402,F401
+from t2s_tools.stack.runner import run, run_batch  # noqa: E402,F401
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -101,11 +101,12 @@ def test_quad3d_oracle_controller_node_follows_the_episode_and_matches_the_core(
 
 def _run_stack_in_process(argv: list[str]) -> dict:
     """``run_stack.run(parse_args(argv))``, restoring the environment variables it sets."""
-    from t2s_tools.stack import runner as run_stack
+    from t2s_tools.stack.cli import parse_args
+    from t2s_tools.stack.runner import run
     with pytest.MonkeyPatch.context() as mp:
         for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
             mp.delenv(name, raising=False)  # run() sets them for its own rclpy context
-        return run_stack.run(run_stack.parse_args(argv))
+        return run(parse_args(argv))
 
 
 @pytest.mark.parametrize('method,estimator', [('nominal', 'ekf'), ('oracle', 'ekf'),

@@ -302,7 +302,8 @@ def test_quad3d_realtime_discards_a_late_command_and_counts_the_miss(harness):
 
 # ------------------------------------------------------------------------------ tools
 def test_run_stack_takes_the_plant_and_its_defaults():
-    from t2s_tools.stack.runner import node_params, parse_args
+    from t2s_tools.stack.cli import parse_args
+    from t2s_tools.stack.episode_params import node_params
 
     args = parse_args(['--plant', 'quad3d', '--seed', '3'])
     assert (args.plant, args.task, args.disturbance) == ('quad3d', 'hover', 'none')

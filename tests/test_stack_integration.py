@@ -26,8 +26,10 @@ from t2s_common.core.reference import tracking_error
 from t2s_common.ros.qos import STREAM
 from t2s_tools.experiments.reference_loop import run_episode
 from t2s_tools.nodes.monitor import EpisodeMonitor
-from t2s_tools.stack import runner as run_stack
+from t2s_tools.stack.cli import parse_args
+from t2s_tools.stack.episode_params import node_params
 from t2s_tools.stack.processes import SCRIPTS, Stack, private_domain, ros_args, ros_env
+from t2s_tools.stack.runner import run
 
 pytestmark = pytest.mark.nodes
 
@@ -41,7 +43,7 @@ def run_stack_in_process(argv: list[str]) -> dict:
     with pytest.MonkeyPatch.context() as mp:
         for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
             mp.delenv(name, raising=False)  # run() sets them for its own rclpy context
-        return run_stack.run(run_stack.parse_args(argv))
+        return run(parse_args(argv))
 
 
 def params_file(package: str, node: str) -> Path:
@@ -272,9 +274,9 @@ def test_composed_refuses_unknown_nodes():
 
 
 def test_node_param_reaches_the_node_and_a_typo_is_refused(tmp_path):
-    args = run_stack.parse_args(['--method', 't2s', '--node-param', 'learner.cpu_mask=2',
-                                 '--node-param', 'sim.realtime_priority=0'])
-    params = run_stack.node_params(args)
+    args = parse_args(['--method', 't2s', '--node-param', 'learner.cpu_mask=2',
+                       '--node-param', 'sim.realtime_priority=0'])
+    params = node_params(args)
     assert params['learner']['cpu_mask'] == 2 and params['sim']['realtime_priority'] == 0
     proc = subprocess.run([sys.executable, str(SCRIPTS / 'run_stack.py'), '--node-param',
                            'sim.cpu_maks=1', '--log-dir', str(tmp_path / 'logs')],
@@ -282,4 +284,4 @@ def test_node_param_reaches_the_node_and_a_typo_is_refused(tmp_path):
     assert proc.returncode == 2 and 'sim has no parameter cpu_maks' in proc.stderr
     assert not (tmp_path / 'logs').exists()
     with pytest.raises(SystemExit):
-        run_stack.parse_args(['--node-param', 'planner.x=1'])
+        parse_args(['--node-param', 'planner.x=1'])

@@ -22,32 +22,46 @@ last, so its log is finished.
 from __future__ import annotations
 
 import argparse
-import faulthandler
-import json
 import math
 import os
-import signal
 import sys
 import time
 from pathlib import Path
 
-from t2s_common.core.disturbance import PROTOCOLS
-from t2s_common.core.methods import METHODS, load_method
-from t2s_common.plants import PLANTS, Plant, get_plant
-from t2s_common.ros.params import ParameterError, defaults, validate
+import rclpy
+import yaml
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
+from visualization_msgs.msg import Marker, MarkerArray
 
-NAN = float('nan')
-#: Node processes, in start order, and their ROS node names.
-NODE_NAMES = {'controller': 'controller_node', 'learner': 'learner_node',
-              'estimator': 'estimator_node', 'sim': 'sim_node'}
+import t2s_tools.nodes.monitor as monitor_mod
+from t2s_common.core import topics
+from t2s_common.plants import get_plant
+from t2s_common.ros.params import defaults
+from t2s_common.ros.qos import BUFFERED, PROFILES_ENV, profile_path
+from t2s_tools.bag.reader import episode_from_log
+from t2s_tools.bag.recording import loss_report
+from t2s_tools.stack.episode_params import (
+    NAN,
+    NODE_NAMES,
+    handshake_params,
+    method_learns,
+    method_oracle_measured,
+    node_params,
+    param_files,
+    param_tables,
+    viewer_params,
+)
+from t2s_tools.stack.lifecycle_client import RESEND_S, TRANSITION_TIMEOUT_S, LifecycleClient, TransitionFailed
+from t2s_tools.stack.processes import REPO_ROOT, NodeFailure, Stack, private_domain, ros_args
+
 #: The stack's topics: between two episodes none may have a publisher (or a subscriber other than
 #: the runner's monitor) left.
 STACK_TOPICS = ('CLOCK', 'STATE', 'GROUND_TRUTH', 'CMD', 'APPLIED_CMD', 'DISTURBANCE',
                 'DISTURBANCE_WRENCH', 'SIM_STATUS', 'REFERENCE',
                 'MPC_CONFIG', 'MPC_DIAGNOSTICS', 'WEIGHTS_FAST', 'WEIGHTS_SLOW',
                 'LEARNER_DIAGNOSTICS', 'EPISODE')
-#: A request without an answer after this long (wall s) is sent once more (and reported).
-RESEND_S = 5.0
 #: Exit status of a single episode that ran to its end while a helper node had died (degraded).
 EXIT_DEGRADED = 3
 #: Nodes a single episode flies on without: their death is reported and the episode goes on. In a
@@ -60,266 +74,8 @@ VEHICLE_NODES = ('controller', 'estimator')
 #: Wall time without a new state or status after which the runner looks at its other end-of-episode
 #: signals (the last step's state, the simulator's lifecycle state), s.
 QUIET_S = 5.0
-#: The state a transition starts from and the one it ends in.
-START = {'configure': 'unconfigured', 'activate': 'inactive', 'deactivate': 'active',
-         'cleanup': 'inactive'}
-GOAL = {'configure': 'inactive', 'activate': 'active', 'deactivate': 'inactive',
-        'cleanup': 'unconfigured'}
-#: Default task and disturbance of ``run_stack.py`` per plant (the first task of the plant; the
-#: planar stack's periodic disturbance, no wind for quad3d).
-DEFAULT_TASK = {name: get_plant(name).tasks[0] for name in PLANTS}
-DEFAULT_DISTURBANCE = {'planar': 'periodic', 'quad3d': 'none'}
-_ALL_TASKS = tuple(dict.fromkeys(t for n in PLANTS for t in get_plant(n).tasks))
-_ALL_DISTURBANCES = tuple(dict.fromkeys(d for n in PLANTS for d in get_plant(n).disturbances))
 #: Wall time the recorder may take to finish its file after SIGINT (s).
 RECORDER_STOP_S = 60.0
-#: Wall time a transition other than configure may take (s); configure gets ``--timeout``
-#: (a cold compile cache builds the MPC library first).
-TRANSITION_TIMEOUT_S = 60.0
-
-
-def _parser(description: str) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(description=description,
-                                 formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument('--plant', default='planar', choices=PLANTS,
-                    help='the vehicle (every node follows the simulator\'s announcement)')
-    ap.add_argument('--method', default='nominal', choices=METHODS)
-    ap.add_argument('--estimator', default=None, choices=('ekf', 'none'),
-                    help='ekf: the controller flies on the estimator node\'s estimate of the '
-                         'current state; none: on the sensor (default: the plant\'s, quad3d ekf, '
-                         'planar none)')
-    ap.add_argument('--task', default=None, choices=_ALL_TASKS,
-                    help='default: the plant\'s first task (planar stabilization, quad3d hover)')
-    ap.add_argument('--disturbance', default=None, choices=_ALL_DISTURBANCES,
-                    help='planar: the disturbance kind (default periodic); quad3d: the wind '
-                         'scenario (default none)')
-    ap.add_argument('--protocol', default='scaled', choices=PROTOCOLS)
-    ap.add_argument('--seed', type=int, default=42)
-    ap.add_argument('--seeds', default=None,
-                    help='several episodes on one set of node processes, e.g. 42-44 or 42,43,47')
-    ap.add_argument('--duration', type=float, default=20.0, help='episode length (s)')
-    ap.add_argument('--mode', default='lockstep', choices=('lockstep', 'realtime'))
-    ap.add_argument('--A', type=float, default=None, help='disturbance amplitude (m/s^2)')
-    ap.add_argument('--period', type=float, default=None, help='disturbance period (s)')
-    ap.add_argument('--slope', type=float, default=None, help='linear slope (m/s^3)')
-    ap.add_argument('--noise-std', type=float, default=None, help='disturbance noise sigma (m/s^2)')
-    ap.add_argument('--physics-rate', type=float, default=None,
-                    help='PyBullet rate (Hz; default the plant\'s: planar 250, quad3d 500)')
-    ap.add_argument('--horizon-s', type=float, default=1.0, help='MPC horizon t_p (s)')
-    ap.add_argument('--thrust-min', type=float, default=None,
-                    help='lower thrust bound per side (N), plant and model (default 0.0563)')
-    ap.add_argument('--thrust-max', type=float, default=None,
-                    help='upper thrust bound per side (N), plant and model (default 0.2967)')
-    ap.add_argument('--domain-id', type=int, default=None,
-                    help='ROS domain (default: a free private one)')
-    ap.add_argument('--record', default=None,
-                    help='MCAP log path (default: <log-dir>/run.mcap); with --seeds it may '
-                         'contain {seed} (default <log-dir>/run-s{seed}.mcap)')
-    ap.add_argument('--no-record', action='store_true', help='do not record an MCAP log')
-    ap.add_argument('--log-dir', default=None, help='node logs (default: runs/<timestamp>-<method>)')
-    ap.add_argument('--timeout', type=float, default=600.0,
-                    help='give up on an episode after this long (wall s)')
-    ap.add_argument('--json', action='store_true', help='print the summary as one JSON object')
-    ap.add_argument('--composed', action='store_true',
-                    help='run the simulator, controller and learner nodes in one process '
-                         '(composition: intra-process delivery, one executor)')
-    ap.add_argument('--node-param', action='append', default=[], metavar='NODE.NAME=VALUE',
-                    help='set one node parameter (NODE: sim, controller, learner; VALUE in YAML, '
-                         'e.g. sim.realtime_priority=50 or learner.cpu_mask=2); repeatable')
-    # Viewer (docs/visualization.md): markers node and live Foxglove bridge.
-    ap.add_argument('--viz', action='store_true',
-                    help='also run the viewer markers node (vehicle and wind; single episodes)')
-    ap.add_argument('--live', nargs='?', type=int, const=8765, default=None, metavar='PORT',
-                    help='serve the run live to Foxglove/Lichtblick on ws://127.0.0.1:PORT '
-                         '(default 8765; implies --viz; single episodes)')
-    ap.add_argument('--max-rate', action='append', default=[], metavar='[TOPIC=]HZ',
-                    help='--live: forward at most HZ messages per second of TOPIC (repeatable)')
-    return ap
-
-
-def parse_args(argv: list[str] | None = None,
-               description: str | None = None) -> argparse.Namespace:
-    """The command line of ``run_stack.py`` (``description``: its help text)."""
-    ap = _parser(description or __doc__)
-    args = ap.parse_args(argv)
-    plant = get_plant(args.plant)
-    if args.task is None:
-        args.task = DEFAULT_TASK[args.plant]
-    if args.disturbance is None:
-        args.disturbance = DEFAULT_DISTURBANCE[args.plant]
-    if args.estimator is None:
-        args.estimator = plant.default_estimator
-    if args.task not in plant.tasks:
-        ap.error(f'--task {args.task}: not a task of plant {args.plant} ({", ".join(plant.tasks)})')
-    if args.disturbance not in plant.disturbances:
-        ap.error(f'--disturbance {args.disturbance}: not a disturbance of plant {args.plant} '
-                 f'({", ".join(plant.disturbances)})')
-    if (args.viz or args.live is not None) and args.seeds is not None:
-        ap.error('--viz and --live run with single episodes (--seed), not --seeds batches')
-    try:
-        from t2s_tools.live.throttle import parse_max_rates
-        parse_max_rates(args.max_rate)
-    except ValueError as exc:
-        ap.error(str(exc))
-    try:
-        args.node_param = parse_node_params(args.node_param)
-    except ValueError as exc:
-        ap.error(str(exc))
-    if args.seeds is not None:
-        from t2s_tools.experiments.tables import parse_seeds
-        try:
-            args.seeds = parse_seeds(args.seeds)
-        except ValueError:
-            ap.error(f'--seeds {args.seeds!r}: expected e.g. 42-44 or 42,43,47')
-        if not args.seeds:
-            ap.error('--seeds: no seed given')
-        if len(set(args.seeds)) != len(args.seeds):
-            ap.error('--seeds: a seed is repeated')
-        if args.record and len(args.seeds) > 1 and '{seed}' not in args.record:
-            ap.error('--record with several --seeds must contain {seed}')
-        args.seed = args.seeds[0]
-    return args
-
-
-def parse_node_params(items: list[str]) -> dict[str, dict]:
-    """``['sim.cpu_mask=1', ...]`` -> ``{'sim': {'cpu_mask': 1}, ...}`` (values parsed as YAML)."""
-    import yaml
-
-    out: dict[str, dict] = {'sim': {}, 'controller': {}, 'learner': {}, 'estimator': {}}
-    for item in items:
-        key, sep, text = item.partition('=')
-        node, dot, name = key.partition('.')
-        if not (sep and dot and name) or node not in out:
-            raise ValueError(f'--node-param {item!r}: expected NODE.NAME=VALUE with NODE one of '
-                             f'{", ".join(out)}')
-        out[node][name] = yaml.safe_load(text)
-    return out
-
-
-def param_tables() -> dict[str, tuple]:
-    """The nodes' parameter tables."""
-    from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
-    from t2s_controller.estimator_node import PARAMS as ESTIMATOR_PARAMS
-    from t2s_learner.learner_node import PARAMS as LEARNER_PARAMS
-    from t2s_sim.sim_node import PARAMS as SIM_PARAMS
-    return {'sim': SIM_PARAMS, 'controller': CONTROLLER_PARAMS, 'learner': LEARNER_PARAMS,
-            'estimator': ESTIMATOR_PARAMS}
-
-
-def node_params(args: argparse.Namespace) -> dict[str, dict]:
-    """Parameters of each node for this episode (validated against the nodes' own tables).
-
-    The episode (mode, length, seed, task, disturbance) goes to the simulator only; the controller
-    and learner follow its announcement. Raises :class:`ParameterError` naming a bad value.
-    """
-    from t2s_common.ros.params import thrust_bounds
-    from t2s_sim.sim_node import resolve_params
-
-    physics = getattr(args, 'physics_rate', None)
-    sim = {'plant': getattr(args, 'plant', 'planar'), 'mode': args.mode,
-           'duration_s': float(args.duration), 'seed': int(args.seed),
-           'task': args.task, 'physics_rate_hz': NAN if physics is None else float(physics),
-           'disturbance': args.disturbance, 'protocol': args.protocol,
-           'amplitude': NAN if args.A is None else float(args.A),
-           'period_s': NAN if args.period is None else float(args.period),
-           'slope': NAN if args.slope is None else float(args.slope),
-           'noise_std': NAN if args.noise_std is None else float(args.noise_std)}
-    ctrl = {'method': args.method, 'horizon_s': float(args.horizon_s)}
-    bounds = {name: float(value) for name, value in (('thrust_min_n', args.thrust_min),
-                                                      ('thrust_max_n', args.thrust_max))
-              if value is not None}
-    sim.update(bounds)
-    ctrl.update(bounds)
-    learner = {'method': args.method}
-    estimates = getattr(args, 'estimator', 'none') == 'ekf'
-    if estimates:
-        ctrl['state_source'] = 'estimate'
-    tables = param_tables()
-    extra = getattr(args, 'node_param', None) or {}
-    for name, values in extra.items():
-        unknown = sorted(set(values) - {spec.name for spec in tables[name]})
-        if unknown:
-            raise ParameterError(f'--node-param: {name} has no parameter {", ".join(unknown)}')
-    out = {'sim': sim, 'controller': ctrl, 'learner': learner,
-           **({'estimator': {}} if estimates else {})}
-    for name, values in out.items():
-        values.update(extra.get(name, {}))
-        kinds = {spec.name: type(spec.default) for spec in tables[name]}
-        for key, value in values.items():  # 500 for a float parameter: 500.0
-            if kinds.get(key) is float and isinstance(value, int) and not isinstance(value, bool):
-                values[key] = float(value)
-    checks = ['sim', 'controller'] + (['learner'] if _learns(args.method) else []) \
-        + (['estimator'] if estimates else [])
-    for name in checks:
-        validate(tables[name], {**defaults(tables[name]), **out[name]})
-    # what the sim and controller build their plant from (NaN bounds: the plant's)
-    plant = get_plant(out['sim']['plant'])
-    resolve_params({**defaults(tables['sim']), **out['sim']}, plant)
-    thrust_bounds({**defaults(tables['controller']), **out['controller']},
-                  float(plant.u_min[0]), float(plant.u_max[0]))
-    return out
-
-
-def _learns(method: str) -> bool:
-    return load_method(method).network is not None
-
-
-def _oracle_measured(method: str, plant: Plant, sim_params: dict) -> bool:
-    """Whether the controller of ``method`` takes the disturbance topic: an oracle without a
-    disturbance schedule (:meth:`~t2s_common.plants.Plant.oracle_schedule`).
-    """
-    return (load_method(method).oracle
-            and plant.oracle_schedule(plant.oracle_truth(sim_params)) is None)
-
-
-def handshake_params(params: dict[str, dict], learns: bool, rec: int,
-                     oracle_measured: bool = False) -> dict[str, dict]:
-    """Each node's parameters with the start-up handshake counts: a node takes its inputs only once
-    its outputs have all their subscribers (the monitor, the recorder if ``rec``, the next node),
-    so each of them sees step 0. With an estimator node it takes the states in the controller's
-    place and the applied commands too, and its estimate waits for the controller (and the
-    recorder). ``oracle_measured``: the controller takes the disturbance topic (an oracle of a
-    plant without a disturbance schedule).
-    """
-    est = int('estimator' in params)
-    out = {
-        'controller': {**params['controller'], 'wait_output_subscribers': 1 + rec},
-        'learner': {**params['learner'], 'wait_output_subscribers': 1 + rec},
-        'sim': {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl/est, monitor
-                'wait_applied_subscribers': 1 + int(learns) + rec + est,     # monitor
-                'wait_output_subscribers': rec,                               # /clock
-                'wait_truth_subscribers': 1 + rec,                            # monitor
-                'wait_disturbance_subscribers': rec + int(oracle_measured)},
-    }
-    if est:
-        out['estimator'] = {**params['estimator'], 'wait_output_subscribers': 1 + rec}
-    return out
-
-
-def viewer_params(args: argparse.Namespace, params: dict[str, dict]) -> dict[str, dict]:
-    """``--viz``/``--live``: the handshake parameters counting the markers node and the live bridge
-    as subscribers (so the simulator waits for them and they see step 0, and none of them stands
-    in for the monitor or recorder).
-    """
-    if not (args.viz or args.live is not None):
-        return params
-    live = int(args.live is not None)
-    sim = params['sim']
-    return {**params,
-            'controller': {**params['controller'], 'wait_output_subscribers':
-                           params['controller']['wait_output_subscribers'] + live},
-            'learner': {**params['learner'], 'wait_output_subscribers':
-                        params['learner']['wait_output_subscribers'] + live},
-            'sim': {**sim, 'wait_subscribers': sim['wait_subscribers'] + live,
-                    'wait_applied_subscribers': sim['wait_applied_subscribers'] + 1 + live,
-                    'wait_output_subscribers': sim['wait_output_subscribers'] + live,
-                    'wait_truth_subscribers': sim['wait_truth_subscribers'] + 1 + live,
-                    'wait_disturbance_subscribers':
-                        sim['wait_disturbance_subscribers'] + 1 + live}}
-
-
-class TransitionFailed(RuntimeError):
-    """A lifecycle transition or a parameter change was refused by a node."""
 
 
 class EpisodeRunner:
@@ -329,11 +85,9 @@ class EpisodeRunner:
     """
 
     def __init__(self, args: argparse.Namespace, seeds: list[int]) -> None:
-        from t2s_tools.stack.processes import REPO_ROOT
-
         self.args = args
         self.seeds = list(seeds)
-        self.learns = _learns(args.method)
+        self.learns = method_learns(args.method)
         self.names = ['controller', *(['learner'] if self.learns else []),
                       *(['estimator'] if args.estimator == 'ekf' else []), 'sim']
         stamp = time.strftime('%Y%m%d-%H%M%S')
@@ -357,17 +111,12 @@ class EpisodeRunner:
 
     # ------------------------------------------------------------------------------ set-up
     def __enter__(self) -> 'EpisodeRunner':
-        import rclpy
-        from rclpy.experimental import EventsExecutor
-
-        import t2s_tools.nodes.monitor as monitor_mod
-        from t2s_tools.stack.processes import Stack, private_domain
-
         self._domain_cm = private_domain(self.args.domain_id)
         self.domain = self._domain_cm.__enter__()
         os.environ['ROS_DOMAIN_ID'] = str(self.domain)
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-        _host_only_transport()
+        # this process's and the nodes' UDP on the loopback interface only (docs/safety.md)
+        os.environ.setdefault(PROFILES_ENV, profile_path())
         self.stack = Stack(self.domain, self.log_dir)
         rclpy.init()
         self.monitor = monitor_mod.EpisodeMonitor()   # looked up now: bench_stack.py extends it
@@ -377,12 +126,6 @@ class EpisodeRunner:
         self.executor.add_node(self.graph)
         self.viz_drawn: list[int] | None = None   # --viz: vehicle markers seen (raw, not decoded)
         if self.args.viz or self.args.live is not None:
-            from geometry_msgs.msg import Vector3Stamped
-            from visualization_msgs.msg import Marker, MarkerArray
-
-            from t2s_common.core import topics
-            from t2s_common.ros.qos import BUFFERED
-
             # One subscription on each of its outputs (it waits for one more subscriber on each).
             self.viz_drawn = [0]
             self.graph.create_subscription(
@@ -395,7 +138,8 @@ class EpisodeRunner:
         self.recorder = None
         try:
             self._start_nodes()
-            self.clients = {name: LifecycleClient(self, NODE_NAMES[name]) for name in self.names}
+            self.clients = {name: LifecycleClient(self.graph, NODE_NAMES[name], self)
+                            for name in self.names}
             for client in self.clients.values():
                 client.wait_ready(TRANSITION_TIMEOUT_S)
         except BaseException:
@@ -404,9 +148,7 @@ class EpisodeRunner:
         return self
 
     def _start_nodes(self) -> None:
-        from t2s_tools.stack.processes import ros_args
-
-        pfile = _param_files()
+        pfile = param_files()
         off = {'autostart': False}
         args = self.args
         if args.live is not None:   # the viewer first: the nodes' handshakes count it
@@ -418,8 +160,6 @@ class EpisodeRunner:
                              ros_args({'wait_output_subscribers': 1 + int(self.record is not None),
                                        'plant': args.plant}))
         if self.args.composed:
-            import yaml
-
             run_file = self.log_dir / 'composed_params.yaml'
             self.log_dir.mkdir(parents=True, exist_ok=True)
             run_file.write_text(yaml.safe_dump(
@@ -433,9 +173,6 @@ class EpisodeRunner:
                 self.stack.start(name, f'{name}_node.py', ros_args(off, pfile[name]))
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        import rclpy
-        from rclpy.executors import ExternalShutdownException
-
         interrupted = exc_type is not None and issubclass(
             exc_type, (KeyboardInterrupt, ExternalShutdownException))
         try:
@@ -460,7 +197,7 @@ class EpisodeRunner:
         """Run the episode of ``seed``; returns its summary (the keys of ``run_stack.py --json``)."""
         t_start = time.monotonic()
         plant = get_plant(self.args.plant)
-        oracle_measured = _oracle_measured(self.args.method, plant, self.params[seed]['sim'])
+        oracle_measured = method_oracle_measured(self.args.method, plant, self.params[seed]['sim'])
         params = viewer_params(self.args, handshake_params(self.params[seed], self.learns,
                                                            int(self.record is not None),
                                                            oracle_measured))
@@ -523,8 +260,6 @@ class EpisodeRunner:
         """The recorded log is the authority (``analyze.py`` recomputes exactly these numbers):
         its steps and errors replace the monitor's, and a disagreement is said, never hidden.
         """
-        from t2s_tools.bag.reader import episode_from_log
-
         logged = episode_from_log(log)
         summary['mean_error'] = logged.mean_error
         summary['mean_attitude_error_rad'] = logged.mean_attitude_error
@@ -565,8 +300,6 @@ class EpisodeRunner:
 
     def spin(self, timeout_s: float = 0.05) -> None:
         """Spin the monitor and the clients once; raise :class:`NodeFailure` if a node died."""
-        from t2s_tools.stack.processes import NodeFailure
-
         self.executor.spin_once(timeout_sec=timeout_s)
         dead = [c for c in self.stack.dead() if c.name not in self.died
                 and (c is not self.recorder or c.proc.returncode)]
@@ -585,6 +318,11 @@ class EpisodeRunner:
         self.resends.append(f'{node}: {what}')
         print(f"run_stack.py: {node}: no answer to {what} within {RESEND_S:g} s"
               f"{'; sent once more' if sent else ''}", file=sys.stderr, flush=True)
+
+    def log_tail(self, node_name: str) -> str:
+        """The last 20 lines of the log of the process that runs ``node_name``."""
+        child = 'composed' if self.args.composed else node_name.removesuffix('_node')
+        return self.stack.tail(child, 20)
 
     def _helper_died(self, child) -> None:
         """A helper (learner, recorder) of a single episode died: say so, note the step, fly on."""
@@ -651,8 +389,6 @@ class EpisodeRunner:
 
     def _stop_recorder(self) -> None:
         """SIGINT the episode's recorder and wait until it has finished its log."""
-        from t2s_tools.stack.processes import NodeFailure
-
         rec, self.recorder = self.recorder, None
         if rec is None:
             return
@@ -665,8 +401,6 @@ class EpisodeRunner:
         """Wait until no endpoint of the last episode is left in the graph (the next episode's
         start-up handshake counts matched subscribers).
         """
-        from t2s_common.core import topics
-
         own: dict[str, int] = {}
         for sub in self.monitor.subscriptions:
             own[sub.topic_name] = own.get(sub.topic_name, 0) + 1
@@ -689,144 +423,12 @@ class EpisodeRunner:
                                    f'{timeout_s} s: {left()}')
 
 
-class LifecycleClient:
-    """The standard services of one managed node: parameters, ``change_state``, ``get_state``."""
-
-    def __init__(self, runner: EpisodeRunner, node_name: str) -> None:
-        from lifecycle_msgs.srv import ChangeState, GetState
-        from rcl_interfaces.srv import SetParameters
-
-        self.runner = runner
-        self.name = node_name
-        self._last_state = 'not asked'
-        node = runner.graph
-        self.change_client = node.create_client(ChangeState, f'/{node_name}/change_state')
-        self.state_client = node.create_client(GetState, f'/{node_name}/get_state')
-        self.params_client = node.create_client(SetParameters, f'/{node_name}/set_parameters')
-
-    def wait_ready(self, timeout_s: float) -> None:
-        """Wait until the node's services are there."""
-        deadline = time.monotonic() + timeout_s
-        clients = (self.change_client, self.state_client, self.params_client)
-        while not all(c.service_is_ready() for c in clients):
-            self.runner.spin()
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'{self.name}: its lifecycle services did not appear within '
-                                   f'{timeout_s} s')
-        if self.state() != 'unconfigured':
-            raise TransitionFailed(f'{self.name} is {self.state()}, not unconfigured (autostart?)')
-
-    def _call(self, client, request, timeout_s: float, what: str):
-        """An idempotent request; without an answer after :data:`RESEND_S` it is sent once more
-        and the resend reported (rmw_fastrtps drops a response when the server has not matched
-        the client's response reader within 100 ms: seen under load). Raises TimeoutError.
-        """
-        deadline = time.monotonic() + timeout_s
-        futures = [client.call_async(request)]
-        if not self._wait(futures, min(deadline, time.monotonic() + RESEND_S)):
-            if time.monotonic() < deadline:
-                self.runner.resent(self.name, what)
-                futures.append(client.call_async(request))
-            if not self._wait(futures, deadline):
-                for future in futures:
-                    client.remove_pending_request(future)
-                raise TimeoutError(f'{self.name}: no answer to {what} within {timeout_s} s '
-                                   f'({len(futures)} request(s) sent)')
-        return next(f for f in futures if f.done()).result()
-
-    def _wait(self, futures, until: float) -> bool:
-        """Spin until one of ``futures`` (or the one future) is done; False at ``until``."""
-        futures = futures if isinstance(futures, list) else [futures]
-        while not any(f.done() for f in futures):
-            self.runner.spin(0.02)
-            if time.monotonic() > until:
-                return False
-        return True
-
-    def set_parameters(self, values: dict) -> None:
-        """Set parameters (the node must be unconfigured); raises :class:`TransitionFailed`."""
-        from rcl_interfaces.srv import SetParameters
-        from rclpy.parameter import Parameter
-
-        request = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg()
-                                                    for k, v in values.items()])
-        response = self._call(self.params_client, request, TRANSITION_TIMEOUT_S, 'set_parameters')
-        refused = [f'{k}: {r.reason}' for k, r in zip(values, response.results) if not r.successful]
-        if refused:
-            raise TransitionFailed(f'{self.name} refused parameters: {"; ".join(refused)}')
-
-    def change_async(self, transition: str):
-        """Request a transition by label (configure, activate, deactivate, cleanup)."""
-        from lifecycle_msgs.msg import Transition
-        from lifecycle_msgs.srv import ChangeState
-
-        tid = getattr(Transition, f'TRANSITION_{transition.upper()}')
-        return self, self.change_client.call_async(
-            ChangeState.Request(transition=Transition(id=tid)))
-
-    def finish(self, future, transition: str, timeout_s: float) -> None:
-        """Wait for a requested transition; raises :class:`TransitionFailed` if it failed.
-
-        Without an answer for :data:`RESEND_S`, the node's state says whether the transition
-        happened (its answer was lost), is still running, or must be requested again: that is
-        done once, and reported.
-        """
-        deadline = time.monotonic() + timeout_s
-        futures = [future]
-        while not self._wait(futures, min(deadline, time.monotonic() + RESEND_S)):
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'{self.name}: {transition} did not end within {timeout_s} s '
-                                   f'({len(futures)} request(s) sent; state {self._last_state})')
-            try:
-                state = self.state(RESEND_S)
-            except TimeoutError:   # busy in the transition (a long configure): wait on
-                continue
-            self._last_state = state
-            if any(f.done() for f in futures):   # answered while the state was asked
-                break
-            if state == GOAL[transition]:
-                self.runner.resent(self.name, f'{transition} (done, its answer lost)', sent=False)
-                return
-            if state == START[transition] and len(futures) == 1:   # the request was lost
-                self.runner.resent(self.name, transition)
-                futures.append(self.change_async(transition)[1])
-        if not any(f.result().success for f in futures if f.done()):
-            state = self.state()
-            raise TransitionFailed(f'{self.name}: {transition} failed (now {state}); its log:\n'
-                                   f'{self._log_tail()}')
-
-    def change(self, transition: str, timeout_s: float) -> None:
-        """Run a transition and wait for it."""
-        _, future = self.change_async(transition)
-        self.finish(future, transition, timeout_s)
-
-    def state(self, timeout_s: float = TRANSITION_TIMEOUT_S) -> str:
-        """The node's lifecycle state label (``unconfigured``, ``inactive``, ``active``...)."""
-        from lifecycle_msgs.srv import GetState
-
-        return self._call(self.state_client, GetState.Request(), timeout_s,
-                          'get_state').current_state.label
-
-    def _log_tail(self) -> str:
-        child = 'composed' if self.runner.args.composed else self.name.removesuffix('_node')
-        return self.runner.stack.tail(child, 20)
-
-
-def _host_only_transport() -> None:
-    """This process's and the nodes' UDP on the loopback interface only (docs/safety.md)."""
-    from t2s_common.ros.qos import PROFILES_ENV, profile_path
-
-    os.environ.setdefault(PROFILES_ENV, profile_path())
-
 
 def _recorder_losses(args: argparse.Namespace, summary: dict, log: Path, n_steps: int) -> dict:
     """The recorder's losses in ``log`` (t2s_tools.bag.recording.loss_report): sequence gaps, and
     for an episode that ran its full duration, the /clock messages the simulator published (one per
     step and the final one) against those recorded (a lost tail).
     """
-    from t2s_common.core import topics
-    from t2s_tools.bag.recording import loss_report
-
     expected = ({topics.CLOCK: n_steps + 1}
                 if summary.get('reason') == 'duration_reached' else {})
     report = loss_report(str(log), expected)
@@ -837,20 +439,10 @@ def _recorder_losses(args: argparse.Namespace, summary: dict, log: Path, n_steps
     return report
 
 
-def _param_files() -> dict[str, Path]:
-    from t2s_common.core.config import config_dir
-
-    return {name: config_dir(pkg, __import__(pkg).__file__) / f'{name}_node.yaml'
-            for name, pkg in (('sim', 't2s_sim'), ('controller', 't2s_controller'),
-                              ('learner', 't2s_learner'), ('estimator', 't2s_controller'))}
-
-
 def run(args: argparse.Namespace) -> dict:
     """Run the single episode of ``args.seed``; returns its summary (``exit_codes``: every
     process's exit status once stopped). Raises on a failure; KeyboardInterrupt on Ctrl-C.
     """
-    from rclpy.executors import ExternalShutdownException
-
     runner = EpisodeRunner(args, [args.seed])
     try:
         with runner:
@@ -869,10 +461,6 @@ def run_batch(args: argparse.Namespace, emit) -> int:
     ``batch_failed`` and the ``error``. Returns the exit status: 0 if every episode ran its full
     duration, else 1 (130: interrupted).
     """
-    from rclpy.executors import ExternalShutdownException
-
-    from t2s_tools.stack.processes import NodeFailure
-
     seeds = list(args.seeds)
     status = 0
     runner = EpisodeRunner(args, seeds)
@@ -883,7 +471,7 @@ def run_batch(args: argparse.Namespace, emit) -> int:
                 summary = runner.episode(seed)
                 summary['episode_index'] = index
                 emit(summary)
-                if not _complete(summary):
+                if not episode_complete(summary):
                     status = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         print(f'run_stack.py: interrupted; stopped every node; logs in {runner.log_dir}',
@@ -905,59 +493,6 @@ def run_batch(args: argparse.Namespace, emit) -> int:
     return status
 
 
-def print_summary(summary: dict, as_json: bool) -> None:
-    """One summary line: JSON, or the human-readable form."""
-    if as_json:
-        print(json.dumps(summary), flush=True)
-    elif summary.get('reason') == 'batch_failed':
-        print(f"{summary['method']} {summary['task']} {summary['disturbance']} "
-              f"({summary['protocol']}) seed {summary['seed']}: not run ({summary['error']})",
-              flush=True)
-    else:
-        err = summary['mean_error']
-        print(f"{summary['method']} {summary['task']} {summary['disturbance']} "
-              f"({summary['protocol']}) seed {summary['seed']}: {summary['steps']} steps, "
-              f"mean error {err:.5f} m, wall {summary['wall_s'] or math.nan:.2f} s, "
-              f"updates fast {summary['fast_updates']} slow {summary['slow_updates']}, "
-              f"log {summary['log']}", flush=True)
-
-
-def main(argv: list[str] | None = None, description: str | None = None) -> int:
-    """``run_stack.py``: exit status 0 if every episode ran its full duration, 1 if not, 2 for
-    an invalid argument (nothing spawned), :data:`EXIT_DEGRADED` (3) for a single episode that
-    ran its full duration after a helper node (learner, recorder) died, 130 when interrupted. A
-    realtime episode whose controller or estimator died runs to the simulator's end (the
-    duration or a crash) and exits with 1. SIGUSR2 prints every thread's Python stack on stderr
-    (a run that seems stuck: ``kill -USR2 <pid>``).
-    """
-    faulthandler.register(signal.SIGUSR2, all_threads=True)
-    args = parse_args(argv, description)
-    try:
-        for seed in args.seeds or [args.seed]:
-            node_params(argparse.Namespace(**{**vars(args), 'seed': seed}))
-    except ParameterError as exc:
-        print(f'run_stack.py: invalid argument: {exc}', file=sys.stderr)
-        return 2
-    if args.seeds is not None:
-        return run_batch(args, lambda summary: print_summary(summary, args.json))
-    try:
-        summary = run(args)
-    except KeyboardInterrupt:
-        print('run_stack.py: interrupted; every node was stopped', file=sys.stderr, flush=True)
-        return 130
-    print_summary(summary, args.json)
-    n_steps = summary['episode_steps']
-    if summary['steps'] != n_steps:
-        lost = summary.get('recorder_lost_topics') or {}
-        print(f"run_stack.py: only {summary['steps']} of {n_steps} steps were observed (the "
-              f"{summary.get('steps_source', 'monitor')}'s count; the monitor saw "
-              f"{summary['monitor_steps']}; recorder losses {lost or 'none'}; the episode "
-              f"ended by {summary['end_signal']}, reason {summary['reason']!r})", file=sys.stderr)
-    if not _complete(summary) or set(summary['died']) & set(VEHICLE_NODES):
-        return 1
-    return EXIT_DEGRADED if summary['died'] else 0
-
-
-def _complete(summary: dict) -> bool:
+def episode_complete(summary: dict) -> bool:
     """Whether an episode ran its full duration with every step observed."""
     return summary['reason'] == 'duration_reached' and summary['steps'] == summary['episode_steps']
