@@ -85,7 +85,7 @@ def _cells(protocol: str, condition: str, means: dict[str, float]):
 
 
 def test_claims_table1_scaled_hold_and_fail():
-    from t2s_tools.experiments.tables import check_claims
+    from t2s_tools.experiments.claims import check_claims
 
     good = {'nominal': 0.030, 'neural': 0.018, 't2s_no_time': 0.017, 't2s_one_scale': 0.0175,
             't2s': 0.016, 'oracle': 0.015}
@@ -104,7 +104,7 @@ def test_claims_table1_scaled_hold_and_fail():
 
 
 def test_claims_other_tables_and_paper_protocol():
-    from t2s_tools.experiments.tables import check_claims, claims_markdown
+    from t2s_tools.experiments.claims import check_claims, claims_markdown
 
     cells = _cells('scaled', 'circle/linear', {'nominal': 0.03, 'neural': 0.0141, 't2s': 0.0142,
                                                 'oracle': 0.013})

@@ -12,6 +12,7 @@ import pytest
 
 from t2s_common.plants import get_plant
 from t2s_tools.experiments import cli
+from t2s_tools.experiments.claims import check_claims, claims_markdown
 from t2s_tools.experiments.claims import main as check_claims_main
 from t2s_tools.experiments.tables import (
     PLANT_TABLES,
@@ -19,8 +20,6 @@ from t2s_tools.experiments.tables import (
     TABLE_DEFS,
     Cell,
     aggregate,
-    check_claims,
-    claims_markdown,
     conditions,
     episodes,
     markdown_table,
