@@ -8,7 +8,9 @@ import math
 
 import pytest
 
+from t2s_tools.experiments import cluster
 from t2s_tools.experiments import runner as rx
+from t2s_tools.experiments.dispatch import run_specs
 from t2s_tools.experiments.runner import RunSettings
 from t2s_tools.experiments.tables import EpisodeSpec, conditions, episodes, parse_seeds
 
@@ -221,9 +223,9 @@ def test_the_local_backend_reports_every_episode_once_even_when_a_group_crashes(
             report(spec, {'key': spec.key, 'ok': True, 'mean_error': 0.1})
 
     monkeypatch.setattr(rx, 'run_group', crash)
-    progress = rx.run_specs(episodes(['1'], ['scaled'], [42, 43]), tmp_path, SETTINGS,
-                            rx.Backend('local', jobs=2), progress=rx.Progress(24, stream=open(
-                                tmp_path / 'progress.txt', 'w')))
+    progress = run_specs(episodes(['1'], ['scaled'], [42, 43]), tmp_path, SETTINGS,
+                         rx.Backend('local', jobs=2), progress=rx.Progress(24, stream=open(
+                             tmp_path / 'progress.txt', 'w')))
     assert len(progress.results) == 24
     failed = [r for r in progress.results.values() if not r['ok']]
     assert len(failed) == 4 and all('no such file' in r['error'] for r in failed)
@@ -232,8 +234,6 @@ def test_the_local_backend_reports_every_episode_once_even_when_a_group_crashes(
 
 
 def test_the_ray_driver_stores_returned_logs_before_results(tmp_path):
-    from t2s_tools.experiments import cluster
-
     spec = _spec(42)
     reply = {'results': [(spec.key, {'key': spec.key, 'ok': True, 'mean_error': 0.2, 'steps': 1000})],
              'files': {f'logs/{spec.key}.mcap': b'MCAP', f'node_logs/{spec.key}/sim.log': b'x'},

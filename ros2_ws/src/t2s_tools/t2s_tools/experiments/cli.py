@@ -7,14 +7,8 @@ import sys
 from pathlib import Path
 
 from t2s_common.plants import PLANTS
-from t2s_tools.experiments.runner import (
-    Backend,
-    Progress,
-    RunSettings,
-    driver_env,
-    run_specs,
-    stored_result,
-)
+from t2s_tools.experiments.dispatch import run_specs
+from t2s_tools.experiments.runner import Backend, Progress, RunSettings, driver_env, stored_result
 from t2s_tools.experiments.tables import (
     PLANT_TABLES,
     TABLE_DEFS,

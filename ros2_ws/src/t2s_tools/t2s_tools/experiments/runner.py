@@ -10,8 +10,9 @@ them); only the missing seeds go into a group. An episode that a group run lost 
 retried once on its own (a single-episode ``run_stack.py --seed``) and otherwise reported and shown
 as incomplete in its cell - never dropped from a mean.
 
-Where the groups run is the backend: :func:`run_local` (``jobs`` groups at a time on this machine)
-or :func:`t2s_tools.experiments.cluster.run_ray` (one Ray task per group, on whichever node Ray
+Where the groups run is the backend (:func:`t2s_tools.experiments.dispatch.run_specs` chooses):
+:func:`run_local` (``jobs`` groups at a time on this machine) or
+:func:`t2s_tools.experiments.cluster.run_ray` (one Ray task per group, on whichever node Ray
 picks). Both call :func:`run_group` on the node that runs the episodes, with the same
 :class:`RunSettings`, so they give the same numbers.
 """
@@ -428,27 +429,3 @@ class Backend:
     every node shares; the nodes write into it)."""
     max_group: int = 0
     """Episodes per group at most (0: all seeds of a configuration in one group)."""
-
-
-def run_specs(specs: Iterable[EpisodeSpec], out: Path, settings: RunSettings, backend: Backend,
-              force: bool = False, progress: Progress | None = None) -> Progress:
-    """Run (or reuse) every episode of ``specs`` (duplicate keys run once) on ``backend``;
-    returns the :class:`Progress` holding every result, keyed by :attr:`EpisodeSpec.key`.
-    """
-    unique: dict[str, EpisodeSpec] = {}
-    for spec in specs:
-        unique.setdefault(spec.key, spec)
-    progress = progress or Progress(len(unique))
-    todo = pending_groups(unique.values(), out, force, settings, progress.report, backend.max_group)
-    if backend.name == 'local':
-        run_local(todo, out, settings, progress.report, backend.jobs)
-    elif backend.name == 'ray':
-        from t2s_tools.experiments.cluster import run_ray
-
-        run_ray(todo, out, settings, progress.report, backend)
-    else:
-        raise ValueError(f'unknown backend {backend.name!r}; expected local or ray')
-    for spec in unique.values():  # nothing is dropped: a backend that lost one reports it here
-        if spec.key not in progress.results:
-            progress.report(spec, failure(spec, 'no result came back'))
-    return progress

@@ -355,7 +355,7 @@ def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str,
 def main(argv: list[str] | None = None) -> int:
     """scripts/sweep.py."""
     from t2s_tools.experiments.cli import add_backend_args, backend_from_args, print_failures, settings_from_args
-    from t2s_tools.experiments.runner import run_specs
+    from t2s_tools.experiments.dispatch import run_specs
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--methods', nargs='+', default=['t2s'])
