@@ -11,8 +11,9 @@ or moves them into ``out`` (``logs='shared'``: ``out`` is a path every node shar
 
 A task asks for ``cpus_per_episode`` CPUs (a group's episodes run one after the other). A task
 whose worker dies is run again once by Ray (``max_retries=1``); if that fails too its episodes
-are reported as failed - never dropped from a mean. Ray is imported here only: the local backend
-needs no Ray.
+are reported as failed - never dropped from a mean. :func:`run_tasks` is the one Ray submit/wait
+loop (the sweeps' reference-loop episodes use it too). Ray is imported here only: the local
+backend needs no Ray.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Any, Callable, Iterable
 
 from t2s_tools.experiments.runner import Backend, Report, RunSettings, failure, host_info, run_group
 from t2s_tools.experiments.tables import EpisodeSpec
@@ -47,7 +49,7 @@ def _pid_alive(pid: int) -> bool:
 def scratch_base() -> Path:
     """The scratch directory of this node (see :data:`SCRATCH_DIR`)."""
     try:
-        import ray
+        import ray  # optional: inside a Ray task it is there
 
         return Path(ray.get_runtime_context().get_temp_dir()) / 't2s_episodes'
     except Exception:  # noqa: BLE001 - outside a Ray task, or an older Ray
@@ -112,48 +114,67 @@ def _store(out: Path, reply: dict) -> None:
             res_path.write_text(json.dumps(res, indent=1))
 
 
+def run_tasks(body: Callable, jobs: Iterable[tuple[Any, tuple]], address: str | None,
+              num_cpus: float, on_reply: Callable[[Any, Any], None],
+              on_error: Callable[[Any, Exception], None]) -> None:
+    """Run ``body(*args)`` as one Ray task per ``(key, args)`` of ``jobs`` on the cluster at
+    ``address`` (``None``: a Ray instance started here, and stopped at the end); as each task ends,
+    ``on_reply(key, reply)``, or ``on_error(key, exc)`` for a task that failed (tried
+    :data:`MAX_RETRIES` + 1 times). Ctrl-C cancels the tasks not yet done.
+    """
+    import ray  # optional (requirements-ray.txt): only the Ray backend needs it
+
+    started = not ray.is_initialized()
+    if started:
+        kwargs = {'include_dashboard': False} if address is None else {}
+        ray.init(address=address, log_to_driver=False, **kwargs)
+    try:
+        task = ray.remote(body).options(num_cpus=num_cpus, max_retries=MAX_RETRIES,
+                                        retry_exceptions=False)
+        pending = {task.remote(*args): key for key, args in jobs}
+        try:
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    key = pending.pop(ref)
+                    try:
+                        reply = ray.get(ref)
+                    except Exception as exc:  # noqa: BLE001 - the task failed: reported
+                        on_error(key, exc)
+                        continue
+                    on_reply(key, reply)
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def run_ray(group_list: list[list[EpisodeSpec]], out: Path, settings: RunSettings, report: Report,
             backend: Backend) -> None:
     """Run each group as a Ray task on the cluster at ``backend.address``; ``report`` each
     episode as its task's reply arrives.
     """
-    import ray
-
     if backend.logs not in ('return', 'shared'):
         raise ValueError(f"logs must be 'return' or 'shared', got {backend.logs!r}")
-    started = not ray.is_initialized()
-    if started:
-        kwargs = {'include_dashboard': False} if backend.address is None else {}
-        ray.init(address=backend.address, log_to_driver=False, **kwargs)
-    task = ray.remote(group_task).options(num_cpus=backend.cpus_per_episode,
-                                          max_retries=MAX_RETRIES, retry_exceptions=False)
     shared_out = str(out.resolve()) if backend.logs == 'shared' else None
     if shared_out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    pending = {task.remote(group, settings, backend.logs, shared_out): group for group in group_list}
-    try:
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            for ref in ready:
-                group = pending.pop(ref)
-                try:
-                    reply = ray.get(ref)
-                except Exception as exc:  # noqa: BLE001 - the task failed twice: reported
-                    for spec in group:
-                        report(spec, failure(spec, f'Ray task failed (tried {MAX_RETRIES + 1} '
-                                                   f'times): {exc!r}'[-2000:]))
-                    continue
-                _store(out, reply)
-                by_key = dict(reply['results'])
-                for spec in group:
-                    res = by_key.get(spec.key) or {**failure(spec, 'the task returned no result'),
-                                                   'host': reply['host']}
-                    report(spec, res)
-    except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref, force=True)
-        raise
-    finally:
-        if started:
-            ray.shutdown()
 
+    def stored(group: list[EpisodeSpec], reply: dict) -> None:
+        _store(out, reply)
+        by_key = dict(reply['results'])
+        for spec in group:
+            res = by_key.get(spec.key) or {**failure(spec, 'the task returned no result'),
+                                           'host': reply['host']}
+            report(spec, res)
+
+    def failed(group: list[EpisodeSpec], exc: Exception) -> None:
+        for spec in group:
+            report(spec, failure(spec, f'Ray task failed (tried {MAX_RETRIES + 1} '
+                                       f'times): {exc!r}'[-2000:]))
+
+    run_tasks(group_task, [(group, (group, settings, backend.logs, shared_out)) for group in group_list],
+              backend.address, backend.cpus_per_episode, stored, failed)

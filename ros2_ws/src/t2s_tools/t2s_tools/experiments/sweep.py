@@ -37,6 +37,7 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from t2s_tools.experiments.cluster import run_tasks
 from t2s_tools.experiments.runner import Backend, Progress, failure
 from t2s_tools.experiments.tables import (
     DEFAULT_PLANT,
@@ -251,27 +252,9 @@ def run_reference(specs: list[EpisodeSpec], overrides: dict[str, dict], duration
     jobs = [(s, overrides.get(s.variant, {}), duration_s) for s in specs]
     by_key = {s.key: s for s in specs}
     if backend.name == 'ray':
-        import ray
-
-        started = not ray.is_initialized()
-        if started:
-            kwargs = {'include_dashboard': False} if backend.address is None else {}
-            ray.init(address=backend.address, log_to_driver=False, **kwargs)
-        try:
-            task = ray.remote(_reference_job).options(num_cpus=backend.cpus_per_episode, max_retries=1)
-            pending = {task.remote(job): job[0] for job in jobs}
-            while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1)
-                for ref in ready:
-                    spec = pending.pop(ref)
-                    try:
-                        res = ray.get(ref)
-                    except Exception as exc:  # noqa: BLE001 - the task failed twice
-                        res = failure(spec, f'Ray task failed: {exc!r}')
-                    progress.report(spec, res)
-        finally:
-            if started:
-                ray.shutdown()
+        run_tasks(_reference_job, [(job[0], (job,)) for job in jobs], backend.address,
+                  backend.cpus_per_episode, progress.report,
+                  lambda spec, exc: progress.report(spec, failure(spec, f'Ray task failed: {exc!r}')))
     elif backend.jobs <= 1:
         for job in jobs:
             progress.report(job[0], _reference_job(job))
