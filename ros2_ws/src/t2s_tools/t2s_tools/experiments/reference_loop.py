@@ -57,7 +57,7 @@ class EpisodeResult:
     without an estimator), shape (n, nx)."""
     plant: Any = None
     """The plant (:class:`~t2s_common.plants.Plant`) of the episode."""
-    dt_s: float = 0.02
+    dt_s: float = 1.0 / SimConfig.control_rate_hz
     """Control period, s."""
     gate_rejections: int = 0
     """Weight updates the controller's safety gate refused (the weights in use stayed)."""

@@ -33,10 +33,12 @@ from pathlib import Path
 from typing import Callable, Iterable, Mapping
 
 from t2s_common.core.methods import METHODS_FILE_ENV
+from t2s_sim.simulator import SimConfig
 from t2s_tools.experiments.tables import EpisodeSpec
 
-#: Control rate of the stack (Hz): a complete episode has ``duration_s * CONTROL_RATE_HZ`` steps.
-CONTROL_RATE_HZ = 50.0
+#: Control rate of the stack (Hz, the simulator's default): a complete episode has
+#: ``duration_s * CONTROL_RATE_HZ`` steps.
+CONTROL_RATE_HZ = SimConfig.control_rate_hz
 #: Variables that change the numbers (thread counts, kernel choice, see :mod:`t2s_tools.portable`):
 #: a remote episode gets the driver's values (or their absence), not its worker's.
 NUMERIC_ENV = ('OPENBLAS_CORETYPE', 'OPENBLAS_NUM_THREADS', 'MKL_CBWR', 'MKL_NUM_THREADS',
