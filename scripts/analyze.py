@@ -29,6 +29,7 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
 from t2s_tools.bag.analysis import summarize  # noqa: E402
 from t2s_tools.bag.reader import episode_from_log  # noqa: E402
+from t2s_tools.figures.run import plot_episode  # noqa: E402
 
 
 def _fmt(value: Any, unit: str = '') -> str:
@@ -47,8 +48,6 @@ def main(argv: list[str] | None = None) -> int:
     ep = episode_from_log(args.log)
     summary = summarize(ep)
     if args.plot:
-        from t2s_tools.figures.run import plot_episode
-
         plot_episode(ep, args.plot)
         summary['plot'] = args.plot
     if args.json:

@@ -23,6 +23,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 
+from t2s_common.core.methods import load_method  # noqa: E402
+from t2s_common.plants import get_plant  # noqa: E402
+from t2s_controller.estimator import Estimator, estimator_config_for  # noqa: E402
+from t2s_tools.experiments.reference_loop import run_episode  # noqa: E402
+
 #: Median step time the estimator must stay below (ms).
 TARGET_MS = 0.3
 
@@ -33,12 +38,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--json', action='store_true', help='also print the figures as one JSON line')
     args = ap.parse_args(argv)
     out = {'target_ms': TARGET_MS, 'machine': machine_info()}
-
-    from t2s_common.core.methods import load_method
-    from t2s_common.plants import get_plant
-    from t2s_controller.estimator import Estimator, estimator_config_for
-    from t2s_tools.experiments.reference_loop import run_episode
-
     plant = get_plant('quad3d')
     cfg = estimator_config_for(plant, 0.02)
     flight = run_episode(load_method('nominal', plant=plant), 'circle', 'none', 100,

@@ -31,6 +31,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 
+from t2s_common.core.disturbance import Disturbance, make_disturbance_config  # noqa: E402
+from t2s_common.core.methods import load_method  # noqa: E402
+from t2s_common.core.model import PlantParams, as_transmitted  # noqa: E402
+from t2s_controller.controller import Controller  # noqa: E402
+from t2s_controller.mpc import MpcConfig  # noqa: E402
+from t2s_learner.learner import Learner, LearnerConfig  # noqa: E402
+from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state  # noqa: E402
+
 #: Cost per applied update the gate must stay below (ms).
 TARGET_MS = 0.3
 METHODS = ('t2s', 't2s_no_time', 't2s_one_scale', 'neural')
@@ -51,14 +59,6 @@ def timed(obj, name: str, out: list[float]):
 
 
 def measure(method: str, steps: int, seed: int = 42, repeat: int = 200) -> dict:
-    from t2s_common.core.disturbance import Disturbance, make_disturbance_config
-    from t2s_common.core.methods import load_method
-    from t2s_common.core.model import PlantParams, as_transmitted
-    from t2s_controller.controller import Controller
-    from t2s_controller.mpc import MpcConfig
-    from t2s_learner.learner import Learner, LearnerConfig
-    from t2s_sim.simulator import SimConfig, Simulator, sample_initial_state
-
     plant, dt = PlantParams(), 0.02
     cfg = load_method(method)
     rng = np.random.default_rng(seed)

@@ -44,6 +44,7 @@ from t2s_common.core.residual import casadi_residual, time_embedding  # noqa: E4
 from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
 from t2s_controller.controller import Controller, mpc_config_for  # noqa: E402
 from t2s_controller.mpc import CACHE_ENV, MpcConfig, mpc_model, stage_step  # noqa: E402
+from t2s_learner.pairing import TransitionPairer  # noqa: E402
 from t2s_tools.experiments.reference_loop import (  # noqa: E402
     make_learner,
     protocol_sim_config,
@@ -78,7 +79,6 @@ def closed_loop(method: MethodConfig, steps: int, seed: int, plant: Plant | None
                             measurement_delay_steps=delay)
     learner = pairer = None
     if method.network is not None:
-        from t2s_learner.pairing import TransitionPairer
         learner = make_learner(method, dt_s, seed, plant)
         pairer = TransitionPairer(delay, dt_s)
         for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):

@@ -39,8 +39,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import run_stack  # noqa: E402
 from bench_machine import machine_info, report_end  # noqa: E402
+from rclpy.serialization import deserialize_message  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
 
+import t2s_tools.nodes.monitor as monitor_mod  # noqa: E402
+import t2s_tools.stack.processes as stack_mod  # noqa: E402
+from t2s_common.core import topics  # noqa: E402
 from t2s_common.core.methods import load_method, required_versions  # noqa: E402
+from t2s_common.ros import conversions as conv  # noqa: E402
+from t2s_common.ros.qos import BUFFERED  # noqa: E402
 
 
 def _proc_status(pid: int) -> dict[str, int]:
@@ -78,15 +85,6 @@ def instrumented_run(argv: list[str], cmd_times: bool = False,
     state to the end of the episode}}`` (``cpu_s``: every node process, and ``monitor`` for this
     one; CPU time moves much less than wall time with the machine's load).
     """
-    from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import JointState
-
-    import t2s_tools.nodes.monitor as monitor_mod
-    import t2s_tools.stack.processes as stack_mod
-    from t2s_common.core import topics
-    from t2s_common.ros import conversions as conv
-    from t2s_common.ros.qos import BUFFERED
-
     captured: dict = {'state_wall': {}, 'cmd_wall': {}}
     children: list = []
     rss: dict[str, dict] = {}

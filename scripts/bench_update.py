@@ -36,6 +36,14 @@ from bench_stack import instrumented_run  # noqa: E402
 
 from t2s_common.core.methods import load_method  # noqa: E402
 from t2s_common.plants import PLANTS, get_plant  # noqa: E402
+from t2s_controller.controller import controller_from_params  # noqa: E402
+from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS  # noqa: E402
+from t2s_learner.learner import Learner, LearnerConfig  # noqa: E402
+from t2s_learner.pairing import TransitionPairer  # noqa: E402
+from t2s_sim.protocol import simulator_class  # noqa: E402
+from t2s_sim.sim_node import PARAMS as SIM_PARAMS  # noqa: E402
+from t2s_sim.sim_node import resolve_params  # noqa: E402
+from t2s_sim.simulator import SimConfig  # noqa: E402
 
 
 def nominal_episode(plant_name: str, task: str, disturbance: str, seed: int,
@@ -48,14 +56,6 @@ def nominal_episode(plant_name: str, task: str, disturbance: str, seed: int,
     builds it (:func:`~t2s_controller.controller.controller_from_params`, method ``nominal``,
     compensating the simulator's measurement delay).
     """
-    from t2s_controller.controller import controller_from_params
-    from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
-    from t2s_learner.pairing import TransitionPairer
-    from t2s_sim.protocol import simulator_class
-    from t2s_sim.sim_node import PARAMS as SIM_PARAMS
-    from t2s_sim.sim_node import resolve_params
-    from t2s_sim.simulator import SimConfig
-
     plant = get_plant(plant_name)
     p = {**{s.name: s.default for s in SIM_PARAMS}, 'plant': plant_name, 'task': task,
          'disturbance': disturbance, 'seed': seed, 'duration_s': duration_s}
@@ -91,8 +91,6 @@ def nominal_episode(plant_name: str, task: str, disturbance: str, seed: int,
 def update_costs(method_name: str, seed: int, replays: int, plant_name: str = 'planar',
                  task: str = 'circle', disturbance: str = 'none') -> dict[str, list[float]]:
     """compute_ms of every update of ``replays`` replays of one episode (:func:`nominal_episode`)."""
-    from t2s_learner.learner import Learner, LearnerConfig
-
     plant = get_plant(plant_name)
     method = load_method(method_name, plant=plant)
     transitions, dt_s = nominal_episode(plant_name, task, disturbance, seed)

@@ -36,6 +36,7 @@ from rclpy.signals import SignalHandlerOptions  # noqa: E402
 
 from t2s_common.plants import PLANTS  # noqa: E402
 from t2s_tools.bag.reader import RawMessage, TopicInfo, iter_log_messages, topic_infos  # noqa: E402
+from t2s_tools.experiments.reproduce import reproduce  # noqa: E402
 from t2s_tools.nodes.recorder_node import import_message_type  # noqa: E402
 
 #: Publisher depth of volatile topics on replay.
@@ -168,8 +169,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def reproduce_main(args: argparse.Namespace) -> int:
     """``--reproduce``: exit 0 if the fresh controller reproduces every recorded command."""
-    from t2s_tools.experiments.reproduce import reproduce
-
     res = reproduce(args.log, tol_n=args.tolerance, plant=args.plant)
     verdict = 'reproduced' if res.ok(args.tolerance) else 'MISMATCH'
     print(f'{verdict}: {res.steps} steps of {res.method}, max |du| = {res.max_abs_diff_n:.3e} N, '

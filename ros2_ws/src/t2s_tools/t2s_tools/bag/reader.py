@@ -6,6 +6,7 @@ ROS installation or running graph is needed. :func:`iter_log_messages` is the ra
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -158,8 +159,6 @@ def point_to_position(msg: Any, plant) -> np.ndarray:
 
 def episode_announcement(messages: list[LoggedMessage]) -> dict[str, Any]:
     """The last recorded ``/t2s/episode`` announcement as a dict ({} if none)."""
-    import json
-
     for lm in reversed(messages):
         try:
             data = json.loads(lm.msg.data)

@@ -17,6 +17,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
+from mcap.reader import make_reader
+
 from t2s_common.core import topics
 from t2s_tools.bag.sim_time import METADATA_NAME, SimClock
 from t2s_tools.bag.writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_INTERVAL_S, BagWriter
@@ -294,8 +296,6 @@ def read_losses(path: str) -> dict[str, Any] | None:
     """The :data:`LOSS_METADATA` record of a log (:meth:`RecordSession.loss_summary`), or None
     (a log written without it, or not finished).
     """
-    from mcap.reader import make_reader
-
     with open(path, 'rb') as fh:
         try:
             for record in make_reader(fh).iter_metadata():

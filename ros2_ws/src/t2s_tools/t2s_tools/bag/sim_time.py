@@ -23,6 +23,7 @@ def clock_ns(data: bytes) -> int:
     Raises:
         ValueError: the bytes are not a ``rosgraph_msgs/Clock``.
     """
+    # rclpy here only: the bag package is ROS-free, this is the recorder's and bridge's path
     from rclpy.serialization import deserialize_message
     from rosgraph_msgs.msg import Clock
 

@@ -18,6 +18,7 @@ from t2s_tools.experiments.tables import (
     markdown_table,
     parse_seeds,
 )
+from t2s_tools.figures.experiment import make_figures, make_table_figures
 
 #: CPUs a Ray task asks for by default: one lockstep episode (simulator, controller, learner,
 #: recorder and run_stack, which mostly take turns) kept 0.6 of a core busy on average, measured
@@ -167,7 +168,6 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
         (out / f'{tdef.stem}.md').write_text(markdown_table(table, cells))
         print(markdown_table(table, cells))
     if not args.no_figures:
-        from t2s_tools.figures.experiment import make_figures, make_table_figures
         paper = [t for t in tables if t in TABLES]
         if paper:   # the paper's figures
             for path in make_figures(out, progress.results, seeds_of[paper[0]]):

@@ -29,7 +29,11 @@ from t2s_common.plants import Plant
 from t2s_controller.controller import GATE_REFUSAL, Controller, as_plant, mpc_config_for
 from t2s_controller.estimator import Estimator, EstimatorConfig
 from t2s_controller.mpc import MpcConfig
-from t2s_sim.simulator import SimConfig
+from t2s_learner.pairing import TransitionPairer
+from t2s_sim.protocol import simulator_class
+from t2s_sim.quad3d_effects import Quad3dEffectsConfig, make_effects_config
+from t2s_sim.quad3d_sim import Quad3dSimulator
+from t2s_sim.simulator import SimConfig, Simulator
 from t2s_tools.bag.metrics import thrust_rate_rms
 
 
@@ -110,7 +114,6 @@ class _Episode:
 
 def _planar_episode(plant: Plant, disturbance: DisturbanceConfig, rng: np.random.Generator,
                     sim_config: SimConfig, task: str) -> _Episode:
-    from t2s_sim.simulator import Simulator
     x0 = plant.sample_initial_state(rng, task)
     sim = Simulator(sim_config, plant.params, Disturbance(disturbance, rng))
     sim.reset(x0)
@@ -119,8 +122,6 @@ def _planar_episode(plant: Plant, disturbance: DisturbanceConfig, rng: np.random
 
 def _quad3d_episode(plant: Plant, disturbance: Any, rng: np.random.Generator,
                     sim_config: SimConfig, task: str) -> _Episode:
-    from t2s_sim.quad3d_effects import Quad3dEffectsConfig, make_effects_config
-    from t2s_sim.quad3d_sim import Quad3dSimulator
     effects = disturbance if isinstance(disturbance, Quad3dEffectsConfig) \
         else make_effects_config(str(disturbance))
     x0 = plant.sample_initial_state(rng, task)   # drawn before the effects' generators spawn
@@ -149,7 +150,6 @@ def protocol_sim_config(plant: Plant, duration_s: float) -> SimConfig:
     """The simulator timing of the plant's protocol (its simulator's physics rate, 50 Hz control)
     for an episode of ``duration_s``, as the simulator node resolves it.
     """
-    from t2s_sim.protocol import simulator_class
     return SimConfig(physics_rate_hz=float(simulator_class(plant).DEFAULT_PHYSICS_RATE_HZ),
                      duration_s=duration_s)
 
@@ -203,7 +203,6 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
                                 truth if method.oracle else None,
                                 measurement_delay_steps=0 if filt is not None else delay)
         if method.network is not None:
-            from t2s_learner.pairing import TransitionPairer
             learner = make_learner(method, dt_s, seed, plant)
             # The learner node's pairing: sample k = (m_k, u_{k-d}, m_{k+1}) at (k - d) dt.
             pairer = TransitionPairer(delay, dt_s)
@@ -265,7 +264,7 @@ def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
     """The learner of ``method`` for ``plant`` with the episode's seed, as the learner node builds
     it (``method`` loaded for the plant: its network of the plant's sizes).
     """
-    from t2s_learner.learner import Learner, LearnerConfig
+    from t2s_learner.learner import Learner, LearnerConfig  # torch: loaded for a learned method only
     return Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed), plant)
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from t2s_common.core import topics as T
 from t2s_common.core.residual import WeightSet
 from t2s_common.plants import get_plant
+from t2s_controller.controller import controller_from_params
 from t2s_tools.bag.reader import episode_announcement, odometry_to_state, read_messages, stamp_ns
 
 
@@ -47,8 +48,6 @@ def reproduce(path: str | Path, tol_n: float = 1e-9, max_steps: int | None = Non
     ``plant``: the plant of the log (default: the recorded controller configuration's, else the
     recorded episode announcement's, else planar); it is handed to the controller's parameters.
     """
-    from t2s_controller.controller import controller_from_params
-
     msgs = read_messages(path, [T.MPC_CONFIG, T.STATE, T.CMD, T.WEIGHTS_FAST, T.WEIGHTS_SLOW,
                                 T.EPISODE])
     if not msgs.get(T.MPC_CONFIG):

@@ -18,6 +18,7 @@ picks). Both call :func:`run_group` on the node that runs the episodes, with the
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import math
 import os
@@ -34,7 +35,9 @@ from typing import Callable, Iterable, Mapping
 
 from t2s_common.core.methods import METHODS_FILE_ENV
 from t2s_sim.simulator import SimConfig
+from t2s_tools.bag.reader import episode_from_log
 from t2s_tools.experiments.tables import EpisodeSpec
+from t2s_tools.stack.processes import SCRIPTS
 
 #: Control rate of the stack (Hz, the simulator's default): a complete episode has
 #: ``duration_s * CONTROL_RATE_HZ`` steps.
@@ -101,7 +104,7 @@ def host_info() -> dict:
     """
     info: dict[str, object] = {'hostname': socket.gethostname(), 'pid': os.getpid()}
     if 'ray' in sys.modules:
-        import ray
+        import ray  # optional (requirements-ray.txt); only if this process uses it already
 
         if ray.is_initialized():
             ctx = ray.get_runtime_context()
@@ -115,8 +118,6 @@ def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int,
     """The result dict of a run_stack summary line, ē recomputed from the log; ``ok`` if the log
     has all ``steps`` steps.
     """
-    from t2s_tools.bag.reader import episode_from_log
-
     episode = episode_from_log(log)
     reason = summary.get('reason', '')
     crashed = reason in episode.plant.crash_reasons
@@ -187,8 +188,6 @@ def _die_with_parent() -> None:
         signal.signal(sig, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_SETMASK, [])
     try:
-        import ctypes
-
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
@@ -196,8 +195,6 @@ def _die_with_parent() -> None:
 
 def _run_stack_cmd(spec: EpisodeSpec, settings: RunSettings, record: Path, log_dir: Path,
                    seeds: list[int] | None = None) -> list[str]:
-    from t2s_tools.stack.processes import SCRIPTS
-
     args = spec.run_stack_args()
     if seeds is not None:
         i = args.index('--seed')

@@ -34,11 +34,20 @@ import itertools
 import json
 import math
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
+import yaml
+
+from t2s_common.core.disturbance import make_disturbance_config
+from t2s_common.core.methods import METHODS_FILE, PLANT_OVERRIDES, config_dir, load_method
+from t2s_tools.experiments.cli import add_backend_args, backend_from_args, print_failures, settings_from_args
 from t2s_tools.experiments.cluster import run_tasks
-from t2s_tools.experiments.runner import Backend, Progress, failure
+from t2s_tools.experiments.dispatch import run_specs
+from t2s_tools.experiments.reference_loop import run_episode
+from t2s_tools.experiments.runner import Backend, Progress, failure, host_info
 from t2s_tools.experiments.tables import (
     DEFAULT_PLANT,
     MIN_GAIN_FRACTION,
@@ -72,8 +81,6 @@ def parse_grid(items: list[str]) -> dict[str, list]:
     """``['a.b=1,2', 'c=[1, 2]']`` -> ``{'a.b': [1, 2], 'c': [[1, 2]]}`` (values: one YAML flow
     sequence).
     """
-    import yaml
-
     out: dict[str, list] = {}
     for item in items:
         key, sep, text = item.partition('=')
@@ -100,26 +107,22 @@ def method_overrides(name: str, overrides: dict[str, object],
     """The part of ``overrides`` that ``name`` (for ``plant``: its ``plant_overrides`` applied
     first) has (raises ValueError for an invalid value of a key it has).
     """
-    from functools import partial
-
-    from t2s_common.core.methods import load_method as _load
-
-    load_method = partial(_load, plant=plant)
+    load = partial(load_method, plant=plant)
     try:
-        load_method(name, overrides or None)
+        load(name, overrides or None)
         return dict(overrides)
     except ValueError:
         pass
     kept = {}
     for key, value in overrides.items():
         try:
-            load_method(name, {key: value})
+            load(name, {key: value})
         except ValueError as exc:
             if 'has no schedule' in str(exc) or 'unknown' in str(exc):
                 continue               # not a key of this method
             raise                      # a key it has, with an invalid value
         kept[key] = value
-    load_method(name, kept or None)
+    load(name, kept or None)
     return kept
 
 
@@ -150,10 +153,6 @@ def variant_methods_yaml(name: str, kept: dict[str, object], plant: str | None =
     ``plant``: its ``plant_overrides`` entry applied under the overrides, and removed from the
     file's ``plant_overrides``; the other plants' and methods' entries stay).
     """
-    import yaml
-
-    from t2s_common.core.methods import METHODS_FILE, PLANT_OVERRIDES, config_dir, load_method
-
     doc = yaml.safe_load((config_dir() / METHODS_FILE).read_text())
     doc['methods'][name] = method_entry(load_method(name, kept, plant=plant))
     out = {'methods': doc['methods']}
@@ -208,7 +207,6 @@ def sweep_specs(items: list[Entry], conditions: list[Condition], seeds: list[int
 
 # -- the reference loop -------------------------------------------------------------------------
 def _planar_disturbance(name: str, protocol: str):
-    from t2s_common.core.disturbance import make_disturbance_config
     return make_disturbance_config(name, protocol)
 
 
@@ -221,10 +219,6 @@ def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> 
     """One reference-loop episode of ``spec`` (its method, for its plant, with ``overrides``);
     its result dict.
     """
-    from t2s_common.core.methods import load_method
-    from t2s_tools.experiments.reference_loop import run_episode
-    from t2s_tools.experiments.runner import host_info
-
     method = load_method(spec.method, overrides or None, plant=spec.plant)
     disturbance = REFERENCE_DISTURBANCE[spec.plant](spec.condition.disturbance, spec.protocol)
     result = run_episode(method, spec.condition.task, disturbance, spec.seed,
@@ -259,8 +253,6 @@ def run_reference(specs: list[EpisodeSpec], overrides: dict[str, dict], duration
         for job in jobs:
             progress.report(job[0], _reference_job(job))
     else:
-        from concurrent.futures import ProcessPoolExecutor
-
         with ProcessPoolExecutor(max_workers=backend.jobs) as pool:
             for res in pool.map(_reference_job, jobs):
                 progress.report(by_key[res['key']], res)
@@ -337,9 +329,6 @@ def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str,
 
 def main(argv: list[str] | None = None) -> int:
     """scripts/sweep.py."""
-    from t2s_tools.experiments.cli import add_backend_args, backend_from_args, print_failures, settings_from_args
-    from t2s_tools.experiments.dispatch import run_specs
-
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--methods', nargs='+', default=['t2s'])
     ap.add_argument('--set', dest='grid', action='append', default=[], metavar='KEY=V1,V2,...')

@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 from t2s_common.core.disturbance import Disturbance, make_disturbance_config  # noqa: E402
 from t2s_common.core.model import StateIdx  # noqa: E402
 from t2s_tools.bag.reader import episode_from_log  # noqa: E402
-from t2s_tools.experiments.tables import LEARNED_AND_NOMINAL  # noqa: E402
+from t2s_tools.experiments.tables import LEARNED_AND_NOMINAL, table_def  # noqa: E402
 
 
 def _log(out: Path, key: str) -> Path | None:
@@ -132,8 +132,6 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
 
     A panel without logs says so; returns the paths written (none if no log exists).
     """
-    from t2s_tools.experiments.tables import table_def
-
     tdef = table_def(table)
     if tdef.columns == ('position',):
         return []

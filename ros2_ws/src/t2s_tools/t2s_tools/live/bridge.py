@@ -49,7 +49,9 @@ import threading
 import time
 from typing import Any
 
+import foxglove
 import rclpy
+from foxglove.websocket import Capability
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -61,6 +63,7 @@ from t2s_tools.bag.msgdefs import MsgDefinitionNotFound, long_name, schema_text
 from t2s_tools.bag.recording import is_hidden
 from t2s_tools.bag.sim_time import clock_ns
 from t2s_tools.live.throttle import Throttle, parse_max_rates
+from t2s_tools.nodes.recorder_node import import_message_type
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = '127.0.0.1'
@@ -88,8 +91,6 @@ class BridgeNode(Node):
 
     def __init__(self, args: argparse.Namespace, context: Any, server: Any) -> None:
         super().__init__('t2s_live_bridge', start_parameter_services=False)
-        import foxglove
-
         self._foxglove = foxglove
         self.args = args
         self.fg_context = context
@@ -125,7 +126,6 @@ class BridgeNode(Node):
                 continue
             type_name = long_name(types[0])
             try:
-                from t2s_tools.nodes.recorder_node import import_message_type
                 msg_type = import_message_type(type_name)
                 schema = schema_text(type_name)
             except (ImportError, AttributeError, ValueError, MsgDefinitionNotFound) as exc:
@@ -208,9 +208,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the bridge until SIGINT/SIGTERM (or ``--duration``); returns the exit status."""
-    import foxglove
-    from foxglove.websocket import Capability
-
     if argv is None:
         argv = rclpy.utilities.remove_ros_args(sys.argv)[1:]
     args = parse_args(argv)

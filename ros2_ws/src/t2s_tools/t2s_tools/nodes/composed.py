@@ -17,7 +17,10 @@ and drives the nodes' transitions (one episode or a ``--seeds`` batch, lockstep 
 """
 from __future__ import annotations
 
+import importlib
 import sys
+
+from t2s_common.ros.node_main import run_node
 
 #: Node name -> (module, class) of the nodes a composed process can host, in start order.
 NODES = {
@@ -48,10 +51,6 @@ def split_nodes_flag(args: list[str]) -> tuple[list[str], list[str]]:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: build the chosen nodes in one process and spin them on one executor."""
-    import importlib
-
-    from t2s_common.ros.node_main import run_node
-
     argv = sys.argv if argv is None else argv
     try:
         args, names = split_nodes_flag(argv)

@@ -46,7 +46,13 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from t2s_common.ros.qos import apply_fastdds_log_level
+from t2s_common.ros.qos import (
+    HOST_ONLY_PROFILE,
+    PROFILES_ENV,
+    RECORDER_PROFILE,
+    apply_fastdds_log_level,
+    profile_path,
+)
 from t2s_tools.bag.recording import RecorderSettings, RecordSession, request_for_offers
 from t2s_tools.bag.writer import qos_profile_dict
 
@@ -172,8 +178,6 @@ def use_recorder_profile(env) -> None:
     """In ``env``: the recorder's Fast DDS profile in place of the stack's host-only one (or of
     none, with localhost discovery); a profile of the user's is left alone.
     """
-    from t2s_common.ros.qos import HOST_ONLY_PROFILE, PROFILES_ENV, RECORDER_PROFILE, profile_path
-
     current = env.get(PROFILES_ENV, '')
     if current == profile_path(HOST_ONLY_PROFILE) or (
             not current and env.get('ROS_AUTOMATIC_DISCOVERY_RANGE') == 'LOCALHOST'):

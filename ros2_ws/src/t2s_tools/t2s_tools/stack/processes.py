@@ -57,7 +57,7 @@ def ros_env(domain_id: int) -> dict[str, str]:
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env.pop('ROS_LOCALHOST_ONLY', None)
     # safety: UDP bound to the loopback interface (+ shared memory); docs/safety.md
-    from t2s_common.ros.qos import PROFILES_ENV, profile_path
+    from t2s_common.ros.qos import PROFILES_ENV, profile_path  # imports rclpy: see the docstring
     env.setdefault(PROFILES_ENV, profile_path())
     env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
     env['PYTHONUNBUFFERED'] = '1'
