@@ -1,7 +1,7 @@
 """run_experiment.py --backend ray on a real two-node Ray cluster on this machine.
 
 Two ``ray start`` nodes (one CPU each) in a private network namespace with only the loopback
-interface (:class:`t2s_tools.experiments.local_cluster.LocalCluster`) run Table 1 for one seed
+interface (:class:`local_cluster.LocalCluster`) run Table 1 for one seed
 (2 s episodes); the same table runs with ``--backend local``. Per-episode ē must be bit-identical,
 both nodes must have run episodes, and a task whose Ray worker is killed mid-episode must be
 retried so that the table completes. A second, short run writes the logs straight into a shared
@@ -23,7 +23,8 @@ import pytest
 
 pytest.importorskip('ray')
 
-from t2s_tools.experiments.local_cluster import LocalCluster  # noqa: E402
+from local_cluster import LocalCluster  # noqa: E402
+
 from t2s_tools.stack.processes import REPO_ROOT  # noqa: E402
 
 pytestmark = pytest.mark.nodes
