@@ -37,8 +37,9 @@ from t2s_sim.sim_node import PARAMS, resolve_params
 from t2s_tools.bag import msgdefs
 from t2s_tools.bag.reader import read_messages
 from t2s_tools.bag.writer import BagWriter
+from t2s_tools.stack.cli import parse_args
+from t2s_tools.stack.episode_params import node_params
 from t2s_tools.stack.processes import ros_args
-from t2s_tools.stack.runner import node_params, parse_args
 
 PLANAR = get_plant('planar')
 QUAD = get_plant('quad3d')

@@ -10,13 +10,15 @@ them); only the missing seeds go into a group. An episode that a group run lost 
 retried once on its own (a single-episode ``run_stack.py --seed``) and otherwise reported and shown
 as incomplete in its cell - never dropped from a mean.
 
-Where the groups run is the backend: :func:`run_local` (``jobs`` groups at a time on this machine)
-or :func:`t2s_tools.experiments.cluster.run_ray` (one Ray task per group, on whichever node Ray
+Where the groups run is the backend (:func:`t2s_tools.experiments.dispatch.run_specs` chooses):
+:func:`run_local` (``jobs`` groups at a time on this machine) or
+:func:`t2s_tools.experiments.cluster.run_ray` (one Ray task per group, on whichever node Ray
 picks). Both call :func:`run_group` on the node that runs the episodes, with the same
 :class:`RunSettings`, so they give the same numbers.
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import math
 import os
@@ -32,10 +34,14 @@ from pathlib import Path
 from typing import Callable, Iterable, Mapping
 
 from t2s_common.core.methods import METHODS_FILE_ENV
+from t2s_sim.sim_base import SimConfig
+from t2s_tools.bag.reader import episode_from_log
 from t2s_tools.experiments.tables import EpisodeSpec
+from t2s_tools.stack.processes import SCRIPTS
 
-#: Control rate of the stack (Hz): a complete episode has ``duration_s * CONTROL_RATE_HZ`` steps.
-CONTROL_RATE_HZ = 50.0
+#: Control rate of the stack (Hz, the simulator's default): a complete episode has
+#: ``duration_s * CONTROL_RATE_HZ`` steps.
+CONTROL_RATE_HZ = SimConfig.control_rate_hz
 #: Variables that change the numbers (thread counts, kernel choice, see :mod:`t2s_tools.portable`):
 #: a remote episode gets the driver's values (or their absence), not its worker's.
 NUMERIC_ENV = ('OPENBLAS_CORETYPE', 'OPENBLAS_NUM_THREADS', 'MKL_CBWR', 'MKL_NUM_THREADS',
@@ -98,7 +104,7 @@ def host_info() -> dict:
     """
     info: dict[str, object] = {'hostname': socket.gethostname(), 'pid': os.getpid()}
     if 'ray' in sys.modules:
-        import ray
+        import ray  # optional (requirements-ray.txt); only if this process uses it already
 
         if ray.is_initialized():
             ctx = ray.get_runtime_context()
@@ -112,8 +118,6 @@ def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int,
     """The result dict of a run_stack summary line, ē recomputed from the log; ``ok`` if the log
     has all ``steps`` steps.
     """
-    from t2s_tools.bag.reader import episode_from_log
-
     episode = episode_from_log(log)
     reason = summary.get('reason', '')
     crashed = reason in episode.plant.crash_reasons
@@ -184,8 +188,6 @@ def _die_with_parent() -> None:
         signal.signal(sig, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_SETMASK, [])
     try:
-        import ctypes
-
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
@@ -193,8 +195,6 @@ def _die_with_parent() -> None:
 
 def _run_stack_cmd(spec: EpisodeSpec, settings: RunSettings, record: Path, log_dir: Path,
                    seeds: list[int] | None = None) -> list[str]:
-    from t2s_tools.stack.processes import SCRIPTS
-
     args = spec.run_stack_args()
     if seeds is not None:
         i = args.index('--seed')
@@ -428,27 +428,3 @@ class Backend:
     every node shares; the nodes write into it)."""
     max_group: int = 0
     """Episodes per group at most (0: all seeds of a configuration in one group)."""
-
-
-def run_specs(specs: Iterable[EpisodeSpec], out: Path, settings: RunSettings, backend: Backend,
-              force: bool = False, progress: Progress | None = None) -> Progress:
-    """Run (or reuse) every episode of ``specs`` (duplicate keys run once) on ``backend``;
-    returns the :class:`Progress` holding every result, keyed by :attr:`EpisodeSpec.key`.
-    """
-    unique: dict[str, EpisodeSpec] = {}
-    for spec in specs:
-        unique.setdefault(spec.key, spec)
-    progress = progress or Progress(len(unique))
-    todo = pending_groups(unique.values(), out, force, settings, progress.report, backend.max_group)
-    if backend.name == 'local':
-        run_local(todo, out, settings, progress.report, backend.jobs)
-    elif backend.name == 'ray':
-        from t2s_tools.experiments.cluster import run_ray
-
-        run_ray(todo, out, settings, progress.report, backend)
-    else:
-        raise ValueError(f'unknown backend {backend.name!r}; expected local or ray')
-    for spec in unique.values():  # nothing is dropped: a backend that lost one reports it here
-        if spec.key not in progress.results:
-            progress.report(spec, failure(spec, 'no result came back'))
-    return progress
