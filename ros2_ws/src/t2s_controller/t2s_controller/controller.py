@@ -31,7 +31,8 @@ from t2s_common.core.network_casadi import casadi_residual_jac_map
 from t2s_common.core.weights import WeightSet, validate_weight_set
 from t2s_common.plants import Plant, discretize, get_plant
 from t2s_common.plants.planar import PlanarPlant
-from t2s_controller.mpc import BoundFunction, Mpc, MpcConfig, MpcResult, mpc_model
+from t2s_controller.compiled import BoundFunction
+from t2s_controller.mpc import Mpc, MpcConfig, MpcResult, mpc_model
 from t2s_controller.safety import (
     FlightMonitor,
     SafetyConfig,

@@ -37,6 +37,8 @@ import casadi as ca
 import numpy as np
 
 from t2s_common.plants import Plant, rk4_expression
+from t2s_controller.compiled import BoundFunction, compile_cached
+from t2s_controller.mpc import MpcConfig
 
 _log = logging.getLogger(__name__)
 
@@ -273,7 +275,6 @@ class Estimator:
         """Compile the filter's functions (the MPC's compile cache; on failure they stay
         interpreted, logged) and bind them to fixed arrays (buffer calls, no conversion).
         """
-        from t2s_controller.mpc import BoundFunction, MpcConfig, compile_cached
         try:
             cfg = MpcConfig()
             functions, _, _, _ = compile_cached(functions, cfg.compiler, cfg.compile_flags)

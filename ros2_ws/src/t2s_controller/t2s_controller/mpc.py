@@ -18,41 +18,28 @@ shifted previous solution (the residual's Jacobian enters by the chain rule
 ``A_k = dF/dx + dF/dr dr/dx``), condense the states out, and solve the ``nu N``-variable
 box-constrained QP with a CasADi conic plugin (daqp by default).
 
-Implementation: linearisation and condensing are one CasADi graph (:func:`qp_data_function`:
-inputs x0, xbar, ubar, p, xref [, psi, theta]; outputs the QP's H, g, bounds and the affine map
-``dX = phi + G du`` that recovers the states). The Hessian is condensed by the backward recursion
-``P_k = Q + A_k^T P_{k+1} A_k`` (``H_ij = G_{j+1,i}^T P_{j+1} B_j``), the gradient by the adjoint
-``lambda_k = Q e_k + A_k^T lambda_{k+1}``. The residual network's dense products use CasADi's
-'classic' BLAS plugin (:data:`t2s_common.core.residual.BLAS`). With the cold-start rollout and :func:`update_function`
-(apply the QP's step, clip, shift the warm start) it is turned into C by CasADi's code generator,
-compiled into one shared library cached under :func:`cache_dir` (keyed by a hash of the generated
-source and the compiler command) and loaded with ``casadi.external``; if compiling fails the
-graphs run in CasADi's virtual machine (the same numbers, several times slower). Every function
-(and the QP) is called through CasADi's buffer interface on preallocated numpy arrays, so a step
+Each step runs the functions of :mod:`t2s_controller.mpc_functions` (the condensed QP's data, the
+cold-start rollout, the update), compiled by :mod:`t2s_controller.compiled`. Every function (and
+the QP) is called through CasADi's buffer interface on preallocated numpy arrays, so a step
 converts nothing; the QP runs with ``error_on_fail`` so that a solved one needs no statistics. The
 network weights ``theta`` are one such array, a runtime input shared by all stages:
 :meth:`Mpc.set_weights` only copies numbers into it.
 """
 from __future__ import annotations
 
-import ctypes
-import hashlib
 import logging
 import math
-import os
-import platform
-import shlex
 import subprocess
-import tempfile
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable
 
 import casadi as ca
 import numpy as np
 
-from t2s_common.plants import Plant, rk4_interval
+from t2s_common.plants import Plant
+from t2s_controller.compiled import BoundFunction, compile_cached
+from t2s_controller.mpc_functions import qp_data_function, rollout_function, update_function
 
 #: Status codes of :class:`MpcResult`.
 STATUS_OK = 0
@@ -63,8 +50,6 @@ STATUS_NONFINITE = 2
 QP_SOLVED = 'SOLVER_RET_SUCCESS'
 #: Part of CasADi's message when a conic plugin did not solve the QP (option error_on_fail).
 _ERROR_ON_FAIL = 'error_on_fail'
-#: Environment variable that overrides :func:`cache_dir`.
-CACHE_ENV = 'T2S_CACHE_DIR'
 
 _log = logging.getLogger(__name__)
 
@@ -232,337 +217,6 @@ class BuildInfo:
     """Path of the shared library ('' when uncompiled)."""
     error: str = ''
     """Why compiling failed, if it did."""
-
-
-# ------------------------------------------------------------------------------------------------
-# Stage functions
-# ------------------------------------------------------------------------------------------------
-def _rk4_sx(model: MpcModel, dt_s: float):
-    """SX symbols (x, u, p, r) and one explicit RK4 step x_next of the model over dt_s, followed
-    by the model's projection (:func:`t2s_common.plants.rk4_interval`).
-    """
-    return rk4_interval(model.dynamics, dt_s, model.project)
-
-
-def stage_linearisation(model: MpcModel, dt_s: float) -> ca.Function:
-    """CasADi ``lin(x, u, p, r) -> (F[nx], Fx[nx x nx], Fu[nx x nu], Fr[nx x nr])`` of one RK4
-    interval.
-    """
-    x, u, p, r, xn = _rk4_sx(model, dt_s)
-    return ca.Function('lin', [x, u, p, r],
-                       [xn, ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(xn, r)],
-                       ['x', 'u', 'p', 'r'], ['F', 'Fx', 'Fu', 'Fr'])
-
-
-def stage_chain(model: MpcModel, dt_s: float) -> ca.Function:
-    """CasADi ``stage(x, u, p, r, J[nr x (nx+nu)]) -> (F[nx], A[nx x nx], B[nx x nu])`` of one RK4
-    interval with the residual's Jacobian ``J = dr/d[x, u]`` chained in: ``A = Fx + Fr J_x``,
-    ``B = Fu + Fr J_u``.
-    """
-    x, u, p, r, xn = _rk4_sx(model, dt_s)
-    jac = ca.SX.sym('J', model.n_residual, model.nx + model.nu)
-    fr = ca.jacobian(xn, r)
-    a = ca.jacobian(xn, x) + ca.mtimes(fr, jac[:, :model.nx])
-    b = ca.jacobian(xn, u) + ca.mtimes(fr, jac[:, model.nx:])
-    return ca.Function('t2s_stage', [x, u, p, r, jac], [xn, ca.densify(a), ca.densify(b)],
-                       ['x', 'u', 'p', 'r', 'J'], ['F', 'A', 'B'])
-
-
-def stage_step(model: MpcModel, dt_s: float) -> ca.Function:
-    """CasADi ``step(x, u, p, r) -> F[nx]``: one RK4 interval of the model (no derivatives)."""
-    x, u, p, r, xn = _rk4_sx(model, dt_s)
-    return ca.Function('t2s_step', [x, u, p, r], [xn], ['x', 'u', 'p', 'r'], ['F'])
-
-
-def stages_function(config: MpcConfig, model: MpcModel) -> ca.Function:
-    """:func:`stage_chain` of every stage, ``(x[nx x N], u[nu x N], p[np x N], r[nr x N],
-    J[nr x (nx+nu)N]) -> (F[nx x N], A[nx x nx N], B[nx x nu N])`` (stage k in column k, in
-    columns nx k.., in columns nu k..).
-    """
-    n, nx, nu, nr = config.horizon_steps, model.nx, model.nu, model.n_residual
-    args = [ca.MX.sym('x', nx, n), ca.MX.sym('u', nu, n),
-            ca.MX.sym('p', model.n_stage_params, n), ca.MX.sym('r', nr, n),
-            ca.MX.sym('J', nr, (nx + nu) * n)]
-    outs = stage_chain(model, config.dt_s).map(n, 'serial')(*args)
-    return ca.Function('t2s_mpc_stages', args, list(outs), ['x', 'u', 'p', 'r', 'J'],
-                       ['F', 'A', 'B'])
-
-
-# ------------------------------------------------------------------------------------------------
-# Linearisation + condensing, cold-start rollout, update
-# ------------------------------------------------------------------------------------------------
-def _check_residual(model: MpcModel, residual: ca.Function, n: int) -> None:
-    """``residual`` must be ``(X[nx x N], U[nu x N], PSI[d x N], theta[n]) -> (R[nr x N],
-    J[nr x (nx+nu)N])``.
-    """
-    nx, nu, nr = model.nx, model.nu, model.n_residual
-    ok = (residual.n_in() == 4 and residual.n_out() == 2
-          and residual.size_in(0) == (nx, n) and residual.size_in(1) == (nu, n)
-          and residual.size2_in(2) == n and residual.size2_in(3) == 1
-          and residual.size_out(0) == (nr, n) and residual.size_out(1) == (nr, (nx + nu) * n))
-    if not ok:
-        raise ValueError(f'Mpc: the residual {residual} is not (X[{nx}x{n}], U[{nu}x{n}], '
-                         f'PSI[d x {n}], theta) -> (R[{nr}x{n}], J[{nr}x{(nx + nu) * n}])')
-
-
-def qp_data_function(config: MpcConfig, model: MpcModel,
-                     residual: ca.Function | None = None) -> ca.Function:
-    """One Gauss-Newton step's condensed QP as one CasADi function.
-
-    ``(x0[nx], xbar[nx x N+1], ubar[nu x N], p[np x N], xref[nx x N+1] [, psi[d x N], theta[n]])
-    -> (h[nv x nv], g[nv], lbx[nv], ubx[nv], gmat[nx(N+1) x nv], phi[nx x N+1])``, ``nv = nu N``.
-
-    The QP is ``min 1/2 du' h du + g' du, lbx <= du <= ubx`` in the input deviations ``du`` from
-    ``ubar`` (stage k in entries nu k..); the state deviations are ``dX = phi + gmat du`` (stage k
-    in rows nx k..). ``psi`` and ``theta`` (the residual's inputs) exist only with a residual.
-    """
-    n, nx, nu, nr = config.horizon_steps, model.nx, model.nu, model.n_residual
-    nv = nu * n
-    x0 = ca.MX.sym('x0', nx)
-    xbar = ca.MX.sym('xbar', nx, n + 1)
-    ubar = ca.MX.sym('ubar', nu, n)
-    p = ca.MX.sym('p', model.n_stage_params, n)
-    xref = ca.MX.sym('xref', nx, n + 1)
-    inputs = [x0, xbar, ubar, p, xref]
-    xs = xbar[:, :n]
-    if residual is None:
-        r = ca.MX.zeros(nr, n)
-        jac = ca.MX.zeros(nr, (nx + nu) * n)
-    else:
-        _check_residual(model, residual, n)
-        psi = ca.MX.sym('psi', residual.size1_in(2), n)
-        theta = ca.MX.sym('theta', residual.size1_in(3))
-        inputs += [psi, theta]
-        r, jac = residual(xs, ubar, psi, theta)
-    f, a_all, b_all = stages_function(config, model)(xs, ubar, p, r, jac)
-    defect = f - xbar[:, 1:]
-    a = [a_all[:, nx * k:nx * (k + 1)] for k in range(n)]
-    b = [b_all[:, nu * k:nu * (k + 1)] for k in range(n)]
-    q = ca.DM(config.q_diag)
-    q_mat = ca.diag(q)
-    r_vec = ca.DM(np.tile(config.r_diag, n))
-
-    # Forward: phi_{k+1} = A_k phi_k + d_k, G_{k+1} = [A_k G_k, B_k] (nx x nu(k+1)).
-    phi = [x0 - xbar[:, 0]]
-    gk = [ca.MX(nx, 0)]
-    for k in range(n):
-        phi.append(ca.mtimes(a[k], phi[k]) + defect[:, k])
-        gk.append(ca.horzcat(ca.mtimes(a[k], gk[k]), b[k]) if k else b[k])
-    err = [xbar[:, k] + phi[k] - xref[:, k] for k in range(n + 1)]
-
-    # Backward: P_N = Q, P_k = Q + A_k' P_{k+1} A_k; lambda_N = Q e_N, lambda_k = Q e_k + A_k' lambda_{k+1}.
-    # Block column j of the upper triangle of G'QG is G_{j+1}' P_{j+1} B_j, gradient block j is
-    # B_j' lambda_{j+1}.
-    p_next = q_mat
-    lam = q * err[n]
-    cols = [None] * n
-    grad = [None] * n
-    for j in range(n - 1, -1, -1):
-        col = ca.mtimes(gk[j + 1].T, ca.mtimes(p_next, b[j]))
-        cols[j] = ca.vertcat(col, ca.MX(nv - nu * (j + 1), nu)) if j < n - 1 else col
-        grad[j] = ca.mtimes(b[j].T, lam)
-        if j:
-            p_next = q_mat + ca.mtimes(a[j].T, ca.mtimes(p_next, a[j]))
-            lam = q * err[j] + ca.mtimes(a[j].T, lam)
-    upper = ca.horzcat(*cols)
-    half = ca.triu(upper) + ca.triu(upper, False).T
-    h = ca.densify(2.0 * half + ca.diag(2.0 * r_vec))
-    u_dev = ca.vec(ubar) - ca.DM(np.tile(model.u_safe, n)) if config.input_cost_about_safe \
-        else ca.vec(ubar)
-    g = 2.0 * ca.vertcat(*grad) + 2.0 * (r_vec * u_dev)
-    lbx = ca.DM(np.tile(model.u_min, n)) - ca.vec(ubar)
-    ubx = ca.DM(np.tile(model.u_max, n)) - ca.vec(ubar)
-    gmat = ca.densify(ca.vertcat(ca.MX(nx, nv), *[
-        ca.horzcat(gk[k], ca.MX(nx, nv - nu * k)) if k < n else gk[k] for k in range(1, n + 1)]))
-    names = ['x0', 'xbar', 'ubar', 'p', 'xref'] + (['psi', 'theta'] if residual is not None else [])
-    return ca.Function('t2s_mpc_qp_data', inputs,
-                       [h, g, lbx, ubx, gmat, ca.densify(ca.horzcat(*phi))],
-                       names, ['h', 'g', 'lbx', 'ubx', 'gmat', 'phi'])
-
-
-def rollout_function(config: MpcConfig, model: MpcModel,
-                     residual: ca.Function | None = None) -> ca.Function:
-    """Forward simulation of the model (the cold start's initial guess) as one CasADi function.
-
-    ``(x0[nx], ubar[nu x N], p[np x N] [, psi[d x N], theta[n]]) -> xbar[nx x N+1]``. With a
-    residual the stages are evaluated as N sweeps of the batched network (stage k uses sweep k's
-    column k).
-    """
-    n, nu = config.horizon_steps, model.nu
-    step = stage_step(model, config.dt_s)
-    x0 = ca.MX.sym('x0', model.nx)
-    ubar = ca.MX.sym('ubar', nu, n)
-    p = ca.MX.sym('p', model.n_stage_params, n)
-    inputs = [x0, ubar, p]
-    names = ['x0', 'ubar', 'p']
-    if residual is not None:
-        _check_residual(model, residual, n)
-        psi = ca.MX.sym('psi', residual.size1_in(2), n)
-        theta = ca.MX.sym('theta', residual.size1_in(3))
-        inputs += [psi, theta]
-        names += ['psi', 'theta']
-        r_only = _residual_only(residual)
-    xs = [x0]
-    for k in range(n):
-        if residual is None:
-            r_k = ca.MX.zeros(model.n_residual, 1)
-        else:
-            sweep = ca.horzcat(*xs, ca.repmat(xs[-1], 1, n - len(xs))) if len(xs) < n \
-                else ca.horzcat(*xs[:n])
-            r_k = r_only(sweep, ubar, psi, theta)[:, k]
-        xs.append(step(xs[k], ubar[:, k], p[:, k], r_k))
-    return ca.Function('t2s_mpc_rollout', inputs, [ca.horzcat(*xs)], names, ['xbar'])
-
-
-def update_function(config: MpcConfig, model: MpcModel) -> ca.Function:
-    """The end of a Gauss-Newton step as one CasADi function: apply the QP's step and shift.
-
-    ``(xbar[nx x N+1], ubar[nu x N], phi[nx x N+1], gdu[nx x N+1], du[nu N])
-    -> (x_pred[nx x N+1], u_plan[nu x N], x_next[nx x N+1], u_next[nu x N])``
-
-    ``gdu = gmat du`` is the caller's (numpy's matrix-vector product); ``x_pred = xbar + (phi + gdu)``
-    and ``u_plan = clip(ubar + du, u_min, u_max)`` are the new iterate; ``x_next`` and ``u_next``
-    are it shifted by one control period for the next problem's warm start: stage k of the next
-    problem starts at ``k dt + control_period`` of this one, states and inputs are interpolated
-    linearly between stages, the last stage is held.
-    """
-    n, nx, nu = config.horizon_steps, model.nx, model.nu
-    xbar = ca.MX.sym('xbar', nx, n + 1)
-    ubar = ca.MX.sym('ubar', nu, n)
-    phi = ca.MX.sym('phi', nx, n + 1)
-    gdu = ca.MX.sym('gdu', nx, n + 1)
-    du = ca.MX.sym('du', nu * n)
-    x_pred = xbar + (phi + gdu)
-    u_plan = ca.fmin(ca.fmax(ubar + ca.reshape(du, nu, n), ca.repmat(ca.DM(model.u_min), 1, n)),
-                     ca.repmat(ca.DM(model.u_max), 1, n))
-    s = config.control_period_s / config.dt_s
-
-    def shifted(values: ca.MX, columns: int) -> ca.MX:
-        lo, hi, w = _interp_weights(np.minimum(np.arange(columns, dtype=float) + s, columns - 1),
-                                    columns)
-        w = w.ravel()
-        return (values[:, lo.tolist()] * ca.repmat(ca.DM(1.0 - w).T, values.shape[0], 1)
-                + values[:, hi.tolist()] * ca.repmat(ca.DM(w).T, values.shape[0], 1))
-
-    return ca.Function('t2s_mpc_update', [xbar, ubar, phi, gdu, du],
-                       [x_pred, u_plan, shifted(x_pred, n + 1), shifted(u_plan, n)],
-                       ['xbar', 'ubar', 'phi', 'gdu', 'du'],
-                       ['x_pred', 'u_plan', 'x_next', 'u_next'])
-
-
-def _residual_only(residual: ca.Function) -> ca.Function:
-    """``(X, U, PSI, theta) -> R`` of ``residual``: inlined where possible, so that the unused
-    Jacobian is pruned; called (not inlined) by the rollout, so its code exists once.
-    """
-    args = [ca.MX.sym(residual.name_in(i), residual.sparsity_in(i)) for i in range(4)]
-    try:
-        r = residual.call(args, True, False)[0]
-    except RuntimeError:
-        r = residual.call(args)[0]
-    return ca.Function('t2s_residual_forward', args, [r])
-
-
-# ------------------------------------------------------------------------------------------------
-# Compiled-function cache
-# ------------------------------------------------------------------------------------------------
-def cache_dir() -> Path:
-    """Directory of the compiled MPC libraries: ``$T2S_CACHE_DIR`` or ``~/.cache/t2s_mpc``."""
-    env = os.environ.get(CACHE_ENV)
-    return Path(env) if env else Path.home() / '.cache' / 't2s_mpc'
-
-
-def compile_cached(functions: list[ca.Function], compiler: str, flags: tuple[str, ...],
-                   directory: Path | None = None) -> tuple[list[ca.Function], bool, float, Path]:
-    """Code-generate ``functions`` into one C file (CasADi's ``CodeGenerator``), compile it into
-    ``<dir>/t2s_mpc_<hash>.so`` unless that exists, and load them from it (``casadi.external``).
-    Products that use CasADi's 'classic' BLAS plugin call the OpenBLAS that CasADi ships
-    (:func:`_blas_link_args`).
-
-    The hash covers the generated source, the compiler command, the CasADi version and the platform,
-    so a changed model, horizon, weight layout or flag builds a new library; concurrent builders of
-    the same library are safe (compile to a temporary name, atomic rename). A cached library that
-    does not load is rebuilt once.
-
-    Returns:
-        (loaded functions in order, cache hit, compiler wall time s, library path).
-
-    Raises:
-        RuntimeError / OSError / subprocess errors when generating, compiling or loading fails.
-    """
-    directory = directory or cache_dir()
-    gen = ca.CodeGenerator('t2s_mpc.c', {'with_header': False})
-    for fn in functions:
-        gen.add(fn)
-    source = gen.dump()
-    libs = _blas_link_args(source)
-    names = [fn.name() for fn in functions]
-    cmd = [*shlex.split(compiler), *flags, '-fPIC', '-shared']
-    key = [ca.__version__, platform.system(), platform.machine(), *cmd, *libs, source]
-    digest = hashlib.sha256('\0'.join(key).encode()).hexdigest()[:24]
-    lib = directory / f't2s_mpc_{digest}.so'
-    if lib.exists():
-        try:
-            return [ca.external(name, str(lib)) for name in names], True, 0.0, lib
-        except RuntimeError:
-            _log.warning('Mpc: cached library %s does not load; rebuilding it', lib)
-    directory.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        src = Path(tmp) / f't2s_mpc_{digest}.c'
-        src.write_text(source)
-        out = Path(tmp) / lib.name
-        proc = subprocess.run([*cmd, str(src), '-o', str(out), *libs, '-lm'], capture_output=True,
-                              text=True, check=False)
-        if proc.returncode != 0:
-            raise RuntimeError(f'{shlex.join(cmd)} failed ({proc.returncode}): '
-                               f'{proc.stderr.strip()[-2000:]}')
-        os.replace(out, lib)
-    compile_s = time.perf_counter() - t0
-    return [ca.external(name, str(lib)) for name in names], False, compile_s, lib
-
-
-#: The OpenBLAS that CasADi ships (its 'classic' BLAS plugin uses it), in the casadi package.
-_CASADI_OPENBLAS = 'libcasadi-tp-openblas.so.0'
-#: What generated C that calls BLAS through the 'classic' plugin contains.
-_CLASSIC_BLAS_CALL = 'CASADI_BLAS_DGEMM('
-
-
-def _blas_link_args(source: str) -> tuple[str, ...]:
-    """Linker arguments for generated C that calls dgemm (CasADi's OpenBLAS, found at run time
-    through the rpath), and that library set to one thread (small products on a loaded machine:
-    no thread hand-off). Empty when the source calls no BLAS.
-    """
-    if _CLASSIC_BLAS_CALL not in source:
-        return ()
-    pkg = Path(ca.__file__).resolve().parent
-    lib = pkg / _CASADI_OPENBLAS
-    if not lib.exists():
-        raise RuntimeError(f'the generated code calls BLAS, but {lib} does not exist')
-    ctypes.CDLL(str(lib)).openblas_set_num_threads(1)
-    return (f'-L{pkg}', f'-l:{lib.name}', f'-Wl,-rpath,{pkg}')
-
-
-class BoundFunction:
-    """A CasADi function called through its buffer interface on fixed numpy arrays (``trigger()``
-    evaluates it on the arrays given at construction, in place; no conversion per call).
-    """
-
-    def __init__(self, fn: ca.Function, args: dict[str, np.ndarray],
-                 results: dict[str, np.ndarray]) -> None:
-        self.fn = fn
-        self.buffer, self.trigger = fn.buffer()
-        self._keep = (args, results)  # the buffer holds raw pointers into these arrays
-        for name, arr in args.items():
-            self.buffer.set_arg(fn.index_in(name), _checked(fn, arr, fn.nnz_in(name), name))
-        for name, arr in results.items():
-            self.buffer.set_res(fn.index_out(name), _checked(fn, arr, fn.nnz_out(name), name))
-
-
-def _checked(fn: ca.Function, arr: np.ndarray, nnz: int, name: str) -> memoryview:
-    if arr.dtype != np.float64 or not arr.flags.c_contiguous or arr.size != nnz:
-        raise ValueError(f'{fn.name()}.{name}: need a contiguous float64 array of {nnz} values, '
-                         f'got {arr.dtype} {arr.shape}')
-    return memoryview(arr.reshape(-1))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -825,13 +479,6 @@ class Mpc:
         self._xbar[:] = self._x_pred
         self._ubar[:] = self._u_plan
         return STATUS_OK, qp_status
-
-
-def _interp_weights(at: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Row indices (lo, hi) and weight w (k, 1) that interpolate ``rows`` rows at fractional ``at``."""
-    lo = np.floor(at).astype(int)
-    hi = np.minimum(lo + 1, rows - 1)
-    return lo, hi, (at - lo)[:, None]
 
 
 def _qp_options(plugin: str) -> dict:

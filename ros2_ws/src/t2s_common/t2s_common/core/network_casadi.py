@@ -48,9 +48,10 @@ def _inputs(spec: NetworkSpec, kind: str, n: int = 1):
 
 
 #: CasADi BLAS plugin of the network's dense products: 'classic' is the OpenBLAS that CasADi ships
-#: (in the virtual machine and in generated C, linked by :func:`t2s_controller.mpc.compile_cached`),
-#: about 3x faster than the reference triple loop for the batched stages. Its kernels (CORE2 build,
-#: no FMA) sum every product in the reference loop's order: the same numbers.
+#: (in the virtual machine and in generated C, linked by
+#: :func:`t2s_controller.compiled.compile_cached`), about 3x faster than the reference triple loop
+#: for the batched stages. Its kernels (CORE2 build, no FMA) sum every product in the reference
+#: loop's order: the same numbers.
 BLAS = 'classic'
 
 
