@@ -30,7 +30,7 @@ and the solve diagnostics.
   (``rejected_states``) and not solved on: the node publishes nothing for them (the simulator's
   timeout/failsafe covers a real loss). A re-sent state gets the cached command again. If states
   keep being rejected for their order for ``resync_after_s``, the node resynchronises on them
-  (:class:`~t2s_controller.controller.StateGate`). A failed or non-finite solve publishes the safe
+  (:class:`~t2s_controller.state_gate.StateGate`). A failed or non-finite solve publishes the safe
   command (hover thrust) and the next step starts cold.
 """
 from __future__ import annotations
@@ -68,7 +68,8 @@ from t2s_common.ros.params import (
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_common.ros.trace import EventTrace
-from t2s_controller.controller import GATE_REFUSAL, StateGate, controller_from_params
+from t2s_controller.controller import GATE_REFUSAL, controller_from_params
+from t2s_controller.state_gate import StateGate
 
 NAN = float('nan')
 
