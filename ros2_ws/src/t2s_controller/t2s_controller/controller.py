@@ -25,8 +25,7 @@ from t2s_common.core.model import PlantParams
 from t2s_common.core.network import SET_NAMES, time_embedding_batch
 from t2s_common.core.network_casadi import casadi_residual_jac_map
 from t2s_common.core.weights import WeightSet, validate_weight_set
-from t2s_common.plants import Plant, discretize, get_plant
-from t2s_common.plants.planar import PlanarPlant
+from t2s_common.plants import Plant, as_plant, discretize, get_plant
 from t2s_controller.compiled import BoundFunction
 from t2s_controller.mpc import Mpc, MpcConfig, MpcResult, mpc_model
 from t2s_controller.safety import (
@@ -433,20 +432,6 @@ class Controller:
         """
         self.mpc.reset()
         self._commands.clear()
-
-
-def as_plant(plant: Plant | PlantParams | str | None) -> Plant:
-    """A :class:`~t2s_common.plants.Plant`: a plant as it is, a registered name
-    (:func:`~t2s_common.plants.get_plant`), planar :class:`PlantParams` as the planar plant, None
-    as the default planar plant.
-    """
-    if plant is None:
-        return get_plant('planar')
-    if isinstance(plant, str):
-        return get_plant(plant)
-    if isinstance(plant, PlantParams):
-        return PlanarPlant(params=plant)
-    return plant
 
 
 def mpc_config_for(plant: Plant, **overrides: Any) -> MpcConfig:

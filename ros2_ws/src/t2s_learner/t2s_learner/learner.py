@@ -27,23 +27,11 @@ from t2s_common.core.model import PlantParams
 from t2s_common.core.network import SET_NAMES, NetworkSpec, network_input, time_embedding
 from t2s_common.core.network_torch import flatten_params, make_torch_module
 from t2s_common.core.weights import WeightSet
-from t2s_common.plants import Plant
-from t2s_common.plants.planar import PlanarPlant
+from t2s_common.plants import Plant, as_plant
 from t2s_learner.buffers import Reservoir, SampleBuffer
 
 #: Residual target definitions (:attr:`LearnerConfig.target`).
 TARGET_MODES: tuple[str, str] = ('finite_difference', 'rk4')
-
-
-def as_plant(plant: Plant | PlantParams | None) -> Plant:
-    """``plant`` as a :class:`~t2s_common.plants.Plant`: ``None`` is the planar quadrotor,
-    :class:`~t2s_common.core.model.PlantParams` the planar quadrotor with those parameters.
-    """
-    if plant is None:
-        return PlanarPlant()
-    if isinstance(plant, PlantParams):
-        return PlanarPlant(params=plant)
-    return plant
 
 
 def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: float,

@@ -16,7 +16,8 @@ the ``oracle`` method replaces it with the true disturbance), ``r`` is the resid
 ``f`` into one explicit RK4 interval followed by :meth:`Plant.project`, which puts the state back
 on its manifold (the unit quaternion of the 3D plant; the identity for the planar one).
 
-Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` and ``quad3d``.
+Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` and ``quad3d``; :func:`as_plant`
+takes a plant, a name, the planar :class:`~t2s_common.core.model.PlantParams` or None (planar).
 """
 from __future__ import annotations
 
@@ -25,6 +26,8 @@ from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 
 import casadi as ca
 import numpy as np
+
+from t2s_common.core.model import PlantParams
 
 #: Names of the registered plants; ``planar`` is the default of the stack.
 PLANTS: tuple[str, ...] = ('planar', 'quad3d')
@@ -214,6 +217,7 @@ def get_plant(name: str) -> Plant:
     Raises:
         ValueError: ``name`` not in :data:`PLANTS`.
     """
+    # Each plant module is imported when its plant is asked for (quad3d imports this package).
     if name == 'planar':
         from t2s_common.plants.planar import PlanarPlant
         return PlanarPlant()
@@ -221,3 +225,18 @@ def get_plant(name: str) -> Plant:
         from t2s_common.plants.quad3d import Quad3dPlant
         return Quad3dPlant()
     raise ValueError(f'plant must be one of {PLANTS}, got {name!r}')
+
+
+def as_plant(plant: Plant | PlantParams | str | None) -> Plant:
+    """``plant`` as a :class:`Plant`: a plant as it is, a registered name (:func:`get_plant`), the
+    planar quadrotor's :class:`~t2s_common.core.model.PlantParams` as the planar plant with those
+    parameters, None as the default planar plant.
+    """
+    if plant is None:
+        return get_plant('planar')
+    if isinstance(plant, str):
+        return get_plant(plant)
+    if isinstance(plant, PlantParams):
+        from t2s_common.plants.planar import PlanarPlant  # as in get_plant
+        return PlanarPlant(params=plant)
+    return plant

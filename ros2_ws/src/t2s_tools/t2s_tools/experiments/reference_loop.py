@@ -25,8 +25,8 @@ import numpy as np
 from t2s_common.core.disturbance import Disturbance, DisturbanceConfig
 from t2s_common.core.methods import MethodConfig
 from t2s_common.core.model import PlantParams
-from t2s_common.plants import Plant
-from t2s_controller.controller import GATE_REFUSAL, Controller, as_plant, mpc_config_for
+from t2s_common.plants import Plant, as_plant
+from t2s_controller.controller import GATE_REFUSAL, Controller, mpc_config_for
 from t2s_controller.estimator import Estimator, EstimatorConfig
 from t2s_controller.mpc import MpcConfig
 from t2s_learner.pairing import TransitionPairer
