@@ -44,7 +44,8 @@ from t2s_common.core.network import time_embedding  # noqa: E402
 from t2s_common.core.network_casadi import casadi_residual  # noqa: E402
 from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
 from t2s_controller.compiled import CACHE_ENV  # noqa: E402
-from t2s_controller.controller import Controller, mpc_config_for  # noqa: E402
+from t2s_controller.controller import Controller  # noqa: E402
+from t2s_controller.factory import mpc_config_for  # noqa: E402
 from t2s_controller.mpc import MpcConfig, mpc_model  # noqa: E402
 from t2s_controller.mpc_functions import stage_step  # noqa: E402
 from t2s_learner.pairing import TransitionPairer  # noqa: E402

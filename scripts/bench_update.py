@@ -36,8 +36,8 @@ from bench_stack import instrumented_run  # noqa: E402
 
 from t2s_common.core.methods import load_method  # noqa: E402
 from t2s_common.plants import PLANTS, get_plant  # noqa: E402
-from t2s_controller.controller import controller_from_params  # noqa: E402
 from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS  # noqa: E402
+from t2s_controller.factory import controller_from_params  # noqa: E402
 from t2s_learner.learner import Learner, LearnerConfig  # noqa: E402
 from t2s_learner.pairing import TransitionPairer  # noqa: E402
 from t2s_sim.protocol import simulator_class  # noqa: E402
@@ -53,7 +53,7 @@ def nominal_episode(plant_name: str, task: str, disturbance: str, seed: int,
 
     The simulator is built as the simulator node builds it (its parameter defaults, the plant's
     defaults resolved, every effect seeded from ``seed``); the controller as the controller node
-    builds it (:func:`~t2s_controller.controller.controller_from_params`, method ``nominal``,
+    builds it (:func:`~t2s_controller.factory.controller_from_params`, method ``nominal``,
     compensating the simulator's measurement delay).
     """
     plant = get_plant(plant_name)

@@ -15,7 +15,8 @@ from t2s_common.core.model import PlantParams
 from t2s_common.plants import discretize, get_plant, rotations
 from t2s_common.plants.quad3d import Quad3dPlant, hover_state
 from t2s_common.plants.quad3d_model import QUAT, RATE, VEL
-from t2s_controller.controller import Controller, controller_from_params, mpc_config_for
+from t2s_controller.controller import Controller
+from t2s_controller.factory import controller_from_params, mpc_config_for
 from t2s_controller.mpc import STATUS_OK, Mpc, mpc_model
 from t2s_controller.mpc_functions import stage_step
 from t2s_controller.planar import planar_model

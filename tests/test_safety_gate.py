@@ -19,7 +19,8 @@ from t2s_common.core.network import network_input, time_embedding
 from t2s_common.core.network_casadi import casadi_residual
 from t2s_common.core.weights import WeightSet
 from t2s_common.plants import get_plant
-from t2s_controller.controller import Controller, mpc_config_for, safety_config_from_params
+from t2s_controller.controller import Controller
+from t2s_controller.factory import mpc_config_for, safety_config_from_params
 from t2s_controller.mpc import MpcConfig, MpcResult
 from t2s_controller.safety import (
     FlightMonitor,

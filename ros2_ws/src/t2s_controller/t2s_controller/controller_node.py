@@ -68,7 +68,8 @@ from t2s_common.ros.params import (
 from t2s_common.ros.qos import LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_common.ros.trace import EventTrace
-from t2s_controller.controller import GATE_REFUSAL, controller_from_params
+from t2s_controller.controller import GATE_REFUSAL
+from t2s_controller.factory import controller_from_params
 from t2s_controller.state_gate import StateGate
 
 NAN = float('nan')

@@ -26,8 +26,9 @@ from t2s_common.core.disturbance import Disturbance, DisturbanceConfig
 from t2s_common.core.methods import MethodConfig
 from t2s_common.core.model import PlantParams
 from t2s_common.plants import Plant, as_plant
-from t2s_controller.controller import GATE_REFUSAL, Controller, mpc_config_for
+from t2s_controller.controller import GATE_REFUSAL, Controller
 from t2s_controller.estimator import Estimator, EstimatorConfig
+from t2s_controller.factory import mpc_config_for
 from t2s_controller.mpc import MpcConfig
 from t2s_learner.pairing import TransitionPairer
 from t2s_sim.protocol import simulator_class

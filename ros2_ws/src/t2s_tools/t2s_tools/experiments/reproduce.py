@@ -1,7 +1,7 @@
 """Re-run a fresh controller on a recorded log and compare its commands with the recorded ones.
 
 The controller is rebuilt from the recorded ``/t2s/mpc/config`` (the node's parameters) with the
-same code the node uses (:func:`t2s_controller.controller.controller_from_params`). It is fed the
+same code the node uses (:func:`t2s_controller.factory.controller_from_params`). It is fed the
 recorded states in order and, before step k, every recorded weight set trained through a step < k
 (the lockstep semantics of Algorithm 1). A controller that still produces the same plan gives the
 same commands bit for bit; ``max_abs_diff_n`` says how far a changed one drifted.
@@ -17,7 +17,7 @@ import numpy as np
 from t2s_common.core import topics as T
 from t2s_common.core.weights import WeightSet
 from t2s_common.plants import get_plant
-from t2s_controller.controller import controller_from_params
+from t2s_controller.factory import controller_from_params
 from t2s_tools.bag.reader import episode_announcement, odometry_to_state, read_messages, stamp_ns
 
 
