@@ -220,6 +220,8 @@ class ControllerNode(ManagedNode):
     cleanup: free the MPC and the publishers.
     """
 
+    episode_state = ('core', 'built_for', 'episode')
+
     def __init__(self) -> None:
         super().__init__('controller_node', PARAMS)
         self.core = None
@@ -360,22 +362,20 @@ class ControllerNode(ManagedNode):
         self.inputs.append(self.startup_timer)
 
     def deactivate(self) -> None:
-        self.drop_inputs()
-        self.sub_state = None
-        self.pending = None
+        super().deactivate()
+        self.sub_state = self.pending = None
 
     def cleanup(self) -> None:
-        """Free the MPC and the publishers; write the event trace (if ``T2S_TRACE_DIR``)."""
+        """Write the event trace (if ``T2S_TRACE_DIR``), free the MPC and the publishers, drop the
+        disturbance subscription.
+        """
         if self.trace is not None:
             self.trace.write()
             self.trace = None
-        for pub in list(self.publishers):
-            if pub.topic_name.startswith(topics.NAMESPACE):
-                self.destroy_publisher(pub)
+        super().cleanup()
         if self.sub_disturbance is not None:
             self.destroy_subscription(self.sub_disturbance)
             self.sub_disturbance = None
-        self.core = self.built_for = self.episode = None
 
     def _subscribe_states(self) -> None:
         """Take states once the outputs are matched, the MPC is built and (learned methods) the

@@ -83,6 +83,8 @@ class LearnerNode(ManagedNode):
     and commands once the outputs are matched; deactivate: stop; cleanup: free the network.
     """
 
+    episode_state = ('core', 'episode', 'pairer')
+
     def __init__(self) -> None:
         super().__init__('learner_node', PARAMS)
         self.core = None
@@ -156,16 +158,6 @@ class LearnerNode(ManagedNode):
         self.startup_timer = self.create_timer(
             0.01, self._subscribe_inputs, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.inputs.append(self.startup_timer)
-
-    def deactivate(self) -> None:
-        self.drop_inputs()
-
-    def cleanup(self) -> None:
-        """Free the network and the publishers."""
-        for pub in list(self.publishers):
-            if pub.topic_name.startswith(topics.NAMESPACE):
-                self.destroy_publisher(pub)
-        self.core = self.episode = self.pairer = None
 
     def _subscribe_inputs(self) -> None:
         """Take states and commands once the network is built and every output topic has its

@@ -11,9 +11,11 @@ configure/activate/deactivate/cleanup cycle (docs/interfaces.md, "Lifecycle"):
   fails, the node stays unconfigured), applies the scheduling parameters, calls
   :meth:`ManagedNode.configure` (build what is slow) and freezes the Python heap (``gc_freeze``);
 * ``activate`` calls :meth:`ManagedNode.activate` (the episode starts);
-* ``deactivate`` calls :meth:`ManagedNode.deactivate` (the episode ends), then waits until every
-  reliable subscriber has what the node published (:func:`flush_publishers`);
-* ``cleanup`` calls :meth:`ManagedNode.cleanup` (free the episode's state), thaws the heap.
+* ``deactivate`` calls :meth:`ManagedNode.deactivate` (the episode ends: by default the node
+  stops taking its inputs), then waits until every reliable subscriber has what the node published
+  (:func:`flush_publishers`);
+* ``cleanup`` calls :meth:`ManagedNode.cleanup` (free the episode's state: by default the node's
+  publishers and :attr:`ManagedNode.episode_state`), thaws the heap.
 
 An exception in a hook is logged with its traceback; the node then frees its state and ends up
 unconfigured. With ``autostart`` (default true) :func:`t2s_common.ros.node_main.run_node`
@@ -28,10 +30,12 @@ import traceback
 from typing import Any, Sequence
 
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.duration import Duration
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State, TransitionCallbackReturn
 from std_msgs.msg import String
 
+from t2s_common.core import topics
 from t2s_common.ros import gc_control
 from t2s_common.ros.params import ParameterError, ParamSpec, declare, read
 from t2s_common.ros.scheduling import apply_node_scheduling, hand_over, raise_middleware_threads
@@ -92,8 +96,6 @@ def flush_publishers(node, timeout_s: float = FLUSH_TIMEOUT_S) -> list[str]:
     message ``node`` published on its data topics (not the log, parameter events or transition
     events); returns the topics still unacknowledged (logged as a warning).
     """
-    from rclpy.duration import Duration
-
     deadline = time.monotonic() + timeout_s
     pending = []
     for pub in [p for p in node.publishers if p.topic_name not in ('/rosout', '/parameter_events')
@@ -112,7 +114,13 @@ def flush_publishers(node, timeout_s: float = FLUSH_TIMEOUT_S) -> list[str]:
 
 
 class ManagedNode(LifecycleNode):
-    """A lifecycle node with a parameter table; subclasses implement the four hooks."""
+    """A lifecycle node with a parameter table; subclasses implement the hooks (:meth:`configure`,
+    :meth:`activate`; :meth:`deactivate` and :meth:`cleanup` where the defaults do not free all).
+    """
+
+    episode_state: tuple[str, ...] = ()
+    """Attributes that hold one episode's objects (the core, the episode, ...): :meth:`cleanup`
+    sets them to None."""
 
     def __init__(self, name: str, specs: Sequence[ParamSpec]) -> None:
         super().__init__(name)
@@ -138,10 +146,16 @@ class ManagedNode(LifecycleNode):
         """Start the episode."""
 
     def deactivate(self) -> None:
-        """End the episode (stop taking inputs, stop timers)."""
+        """End the episode: stop taking inputs (:meth:`drop_inputs`)."""
+        self.drop_inputs()
 
     def cleanup(self) -> None:
-        """Free the episode's objects (must work after a partial :meth:`configure`)."""
+        """Free the episode's objects (must work after a partial :meth:`configure`): the stack's
+        publishers (:meth:`drop_outputs`), then the attributes of :attr:`episode_state`.
+        """
+        self.drop_outputs()
+        for name in self.episode_state:
+            setattr(self, name, None)
 
     def drop_inputs(self) -> None:
         """Destroy every subscription and timer in :attr:`inputs` (a node's deactivate)."""
@@ -151,6 +165,14 @@ class ManagedNode(LifecycleNode):
             else:
                 self.destroy_subscription(entity)
         self.inputs = []
+
+    def drop_outputs(self) -> None:
+        """Destroy every publisher on the stack's topics (under ``topics.NAMESPACE``: not the log,
+        the parameter events or the transition events), as a node's cleanup does.
+        """
+        for pub in list(self.publishers):
+            if pub.topic_name.startswith(topics.NAMESPACE):
+                self.destroy_publisher(pub)
 
     def hand_over(self) -> None:
         """Call right after publishing what a realtime peer waits for
