@@ -36,7 +36,7 @@ from bench_stack import instrumented_run  # noqa: E402
 
 from t2s_common.core.methods import load_method  # noqa: E402
 from t2s_common.plants import PLANTS, get_plant  # noqa: E402
-from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS  # noqa: E402
+from t2s_controller.controller_node_params import PARAMS as CONTROLLER_PARAMS  # noqa: E402
 from t2s_controller.factory import controller_from_params  # noqa: E402
 from t2s_learner.learner import Learner, LearnerConfig  # noqa: E402
 from t2s_learner.pairing import TransitionPairer  # noqa: E402

@@ -15,6 +15,8 @@ from t2s_common.core.config import config_dir  # noqa: E402
 
 NODES = (('t2s_sim', 'sim_node'), ('t2s_controller', 'controller_node'), ('t2s_controller', 'estimator_node'),
          ('t2s_learner', 'learner_node'), ('t2s_tools', 'viz_node'))
+#: Nodes whose PARAMS table is not in the node's own module: node -> the table's module.
+TABLES = {'controller_node': 'controller_node_params'}
 
 
 def _fmt(value) -> str:
@@ -29,10 +31,11 @@ def _fmt(value) -> str:
 
 def main() -> int:
     for pkg, node in NODES:
-        module = __import__(f'{pkg}.nodes.{node}' if pkg == 't2s_tools' else f'{pkg}.{node}',
+        table = TABLES.get(node, node)
+        module = __import__(f'{pkg}.nodes.{table}' if pkg == 't2s_tools' else f'{pkg}.{table}',
                             fromlist=['PARAMS'])
         lines = [f'# Parameters of {node} (defaults; override with --ros-args -p name:=value).',
-                 f'# Generated from PARAMS in {pkg}/{node}.py by scripts/update_node_configs.py.',
+                 f'# Generated from PARAMS in {pkg}/{table}.py by scripts/update_node_configs.py.',
                  f'{node}:', '  ros__parameters:']
         for spec in module.PARAMS:
             lines += [f'    # {spec.description}', f'    {spec.name}: {_fmt(spec.default)}']

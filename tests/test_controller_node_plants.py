@@ -23,7 +23,7 @@ from t2s_common.ros import conversions as conv
 from t2s_common.ros.managed import episode_to_msg
 from t2s_common.ros.params import defaults
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
-from t2s_controller.controller_node import PARAMS, episode_params
+from t2s_controller.controller_node_params import PARAMS, episode_params
 from t2s_controller.factory import controller_from_params
 from t2s_sim.sim_node import PARAMS as SIM_PARAMS
 

@@ -35,8 +35,8 @@ from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.managed import episode_to_msg
 from t2s_common.ros.params import defaults
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
-from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
-from t2s_controller.controller_node import episode_params
+from t2s_controller.controller_node_params import PARAMS as CONTROLLER_PARAMS
+from t2s_controller.controller_node_params import episode_params
 from t2s_controller.factory import controller_from_params
 from t2s_controller.state_gate import StateGate, StateVerdict
 from t2s_sim.sim_node import PARAMS as SIM_PARAMS

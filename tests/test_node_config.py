@@ -27,15 +27,15 @@ from t2s_common.core.weights import WeightSet
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.managed import EPISODE_KEYS, episode_to_msg, follows, msg_to_episode
 from t2s_common.ros.params import ParameterError, defaults, validate
-from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
-from t2s_controller.controller_node import episode_params
+from t2s_controller.controller_node_params import PARAMS as CONTROLLER_PARAMS
+from t2s_controller.controller_node_params import episode_params
 from t2s_sim.sim_node import PARAMS as SIM_PARAMS
 
 SRC = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'src'
 #: node name -> (package, module holding PARAMS)
 NODES = {
     'sim_node': ('t2s_sim', 't2s_sim.sim_node'),
-    'controller_node': ('t2s_controller', 't2s_controller.controller_node'),
+    'controller_node': ('t2s_controller', 't2s_controller.controller_node_params'),
     'learner_node': ('t2s_learner', 't2s_learner.learner_node'),
     'estimator_node': ('t2s_controller', 't2s_controller.estimator_node'),
 }

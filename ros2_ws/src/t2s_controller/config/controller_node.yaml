@@ -1,5 +1,5 @@
 # Parameters of controller_node (defaults; override with --ros-args -p name:=value).
-# Generated from PARAMS in t2s_controller/controller_node.py by scripts/update_node_configs.py.
+# Generated from PARAMS in t2s_controller/controller_node_params.py by scripts/update_node_configs.py.
 controller_node:
   ros__parameters:
     # method: nominal, neural, t2s_no_time, t2s_one_scale, t2s, oracle

@@ -48,9 +48,10 @@ def controller_from_params(params: Mapping[str, Any],
                            plant: Plant | PlantParams | None = None) -> Controller:
     """Build the :class:`Controller` the controller node builds from its parameters.
 
-    ``params`` has the node's parameter names (controller_node.PARAMS): ``plant`` (default
-    ``planar``), ``measurement_delay_steps`` (default 0), ``q_diag``/``r_diag`` (''/missing: the
-    plant's defaults), NaN or None disturbance parameters mean the protocol's default. ``plant``
+    ``params`` has the node's parameter names
+    (:data:`~t2s_controller.controller_node_params.PARAMS`): ``plant`` (default ``planar``),
+    ``measurement_delay_steps`` (default 0), ``q_diag``/``r_diag`` (''/missing: the plant's
+    defaults), NaN or None disturbance parameters mean the protocol's default. ``plant``
     (default: the plant named by ``params['plant']`` with the thrust bounds
     ``thrust_min_n``/``thrust_max_n`` of ``params`` where given and not NaN) is the model's plant.
     Used by the node and by ``replay.py --reproduce``.

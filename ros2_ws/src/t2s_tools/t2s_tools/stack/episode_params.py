@@ -31,7 +31,7 @@ ALL_DISTURBANCES = tuple(dict.fromkeys(d for n in PLANTS for d in get_plant(n).d
 def param_tables() -> dict[str, tuple]:
     """The nodes' parameter tables."""
     # the node modules load torch, CasADi and PyBullet: only when parameters are checked
-    from t2s_controller.controller_node import PARAMS as CONTROLLER_PARAMS
+    from t2s_controller.controller_node_params import PARAMS as CONTROLLER_PARAMS
     from t2s_controller.estimator_node import PARAMS as ESTIMATOR_PARAMS
     from t2s_learner.learner_node import PARAMS as LEARNER_PARAMS
     from t2s_sim.sim_node import PARAMS as SIM_PARAMS
