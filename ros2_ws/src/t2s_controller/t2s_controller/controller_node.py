@@ -1,37 +1,11 @@
 """Controller node: answers every state with one real-time-iteration MPC step.
 
-The node is event-driven on ``/t2s/state`` (50 Hz of sim time; the simulator sets the rate). Per
-state k it publishes the command (stamped with state k's stamp), the position reference of step k
-and the solve diagnostics.
-
-* The episode (plant, measurement delay, task, length, mode, rate, the oracle's true disturbance)
-  comes from the simulator's announcement on ``/t2s/episode`` unless a parameter overrides it
-  (:func:`episode_params`), so the controller answers every state of the simulator's episode. The
-  plant (:mod:`t2s_common.plants`) gives the MPC's model and default weights, the state and command
-  messages and the paths; a state that lags the truth by the announced delay is predicted forward
-  with the commands already sent before the solve. The ``quad3d`` oracle takes the measured wind
-  wrench from the plant's disturbance topic; no controller reads the ground truth.
-* Start-up handshake: the node subscribes to the states only once each of its output topics has
-  ``wait_output_subscribers`` matched subscribers and (learned methods) the initial weights
-  (version 0 of both sets) have arrived, so a simulator waiting for its state subscribers starts an
-  episode that the recorder and monitor see from its first step. In realtime it first primes the
-  MPC at the reference's first state (:meth:`Controller.prime`), so the first state is answered by
-  an RTI step within its period, not by a cold start.
-* Weights (learned methods) arrive on the two transient-local weight topics, are validated by
-  :meth:`Controller.offer` (size, layout, finite values, architecture, method, newer version) and
-  applied at the next solve; a bad one is logged and ignored, the last good weights stay in use.
-* Lockstep: before solving step k the node waits (bounded by ``weight_timeout_s`` of wall time) until
-  the updates due at k (Algorithm 1) have arrived. If they do not come, it logs that the updates
-  stopped, counts a ``weight_timeouts`` and flies on its last good weights without waiting again
-  until an update is accepted (a restarted learner); realtime: it never waits and reports the age of
-  its weights.
-* Invalid states (NaN/Inf, wrong frame, off the control grid, stamps going backwards, a repeated
-  stamp with a different state, in lockstep a jump of more than one step) are logged, counted
-  (``rejected_states``) and not solved on: the node publishes nothing for them (the simulator's
-  timeout/failsafe covers a real loss). A re-sent state gets the cached command again. If states
-  keep being rejected for their order for ``resync_after_s``, the node resynchronises on them
-  (:class:`~t2s_controller.state_gate.StateGate`). A failed or non-finite solve publishes the safe
-  command (hover thrust) and the next step starts cold.
+A thin adapter around :class:`t2s_controller.controller.Controller`. Per state k (``/t2s/state``,
+or ``/t2s/estimate``) it publishes the command stamped with state k's stamp, the position reference
+of step k and the solve's diagnostics. The episode is the simulator's announcement unless a
+parameter overrides it (:mod:`t2s_controller.controller_node_params`). The start-up handshake, the
+weight updates, the lockstep wait and what the node does with invalid input: docs/interfaces.md
+("Controller").
 """
 from __future__ import annotations
 
