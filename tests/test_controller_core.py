@@ -195,7 +195,7 @@ def test_an_update_the_safety_gate_refuses_counts_as_arrived(ctrl, spec):
     assert not ctrl.ready(1)
     reason = ctrl.offer(wild)
     assert reason is not None and reason.startswith('safety gate:'), reason
-    assert ctrl.gate_rejections == 1 and ctrl.ready(1)
+    assert ctrl.gate_refusals == 1 and ctrl.ready(1)
     ctrl.solve(X, 0.0)
     np.testing.assert_array_equal(ctrl.mpc.weights()[spec.set_slices()['fast']],
                                   in_use[spec.set_slices()['fast']])

@@ -116,3 +116,44 @@ def test_claims_other_tables_and_paper_protocol():
     assert c.holds is False and 't2s +5.3 %' in c.detail and 'oracle gains 0.7 %' in c.detail
     text = claims_markdown(check_claims('2', cells + paper))
     assert text.count('**fails**') == 2 and '0 hold, 2 fail' in text
+
+
+def test_fallback_steps_are_shown_per_cell_and_carried_by_the_claims():
+    from t2s_tools.experiments.claims import check_claims, claims_markdown
+
+    values = {'nominal': 0.030, 'neural': 0.025, 't2s_no_time': 0.024, 't2s_one_scale': 0.023,
+              't2s': 0.020, 'oracle': 0.010}
+    results = _results(values)
+    for key, res in results.items():
+        res['fallback_steps'] = 0
+    cond = conditions('1', 'scaled')[0]
+    results[EpisodeSpec('1', 'scaled', 't2s', cond, 43).key]['fallback_steps'] = 120
+    cells = [c for c in aggregate('1', 'scaled', results, [42, 43])
+             if c.condition == 'stabilization/linear']
+    by = {c.method: c for c in cells}
+    assert by['t2s'].fallback_steps == [0, 120] and by['t2s'].fallback_steps_total == 120
+    assert by['neural'].fallback_steps_total == 0
+    text = markdown_table('1', cells)
+    assert '[fallback: 120 steps in 1 episode(s)]' in text
+    assert text.count('steps in ') == 1                           # only the cell that fell back
+    claims = check_claims('1', cells)
+    assert claims and all(c.fallback_steps == 120 for c in claims)
+    assert '| 120 |' in claims_markdown(claims)
+    # a result without the count (an older run) is "not recorded", never a 0
+    del results[EpisodeSpec('1', 'scaled', 'neural', cond, 42).key]['fallback_steps']
+    cells = [c for c in aggregate('1', 'scaled', results, [42, 43])
+             if c.condition == 'stabilization/linear']
+    assert {c.method: c for c in cells}['neural'].fallback_steps_total is None
+    claims = check_claims('1', cells)
+    assert all(c.fallback_steps is None for c in claims)
+    assert 'not recorded' in claims_markdown(claims)
+
+
+def test_safety_counts_of_the_diagnostics_never_guess_a_zero():
+    from t2s_tools.bag.metrics import SAFETY_COUNTS, safety_counts
+
+    last = {'gate_refusals': '3', 'fallbacks': 1.0, 'fallback_steps': '57', 'degradations': '1',
+            'failed_solves': 'nan'}
+    assert safety_counts(last) == {'gate_refusals': 3, 'fallbacks': 1, 'fallback_steps': 57,
+                                   'degradations': 1, 'failed_solves': None}
+    assert safety_counts({}) == dict.fromkeys(SAFETY_COUNTS)

@@ -136,7 +136,7 @@ BAD_VALUES = {
         'safety_gate': 'yes', 'gate_max_linear_mps2': 0.0, 'gate_max_angular_radps2': -1.0,
         'gate_margin_mps2': -0.1, 'gate_margin_ratio': -0.5, 'gate_window': 0,
         'gate_min_samples': 0, 'gate_max_version_jump': 0, 'fallback_qp_failures': 0,
-        'fallback_error_growth_m': 0.0,
+        'fallback_error_growth_m': 0.0, 'fallback_enabled': 'no',
         # the plant and the MPC weights
         'plant': 'hexacopter', 'measurement_delay_steps': -2, 'q_diag': '1,x', 'r_diag': '-1,1',
         'state_source': 'gps',

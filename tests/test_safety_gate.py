@@ -76,19 +76,19 @@ def test_genuine_updates_pass_and_the_reference_loop_numbers_hold(flight):
     """Every genuine update of 120 steps passed (fly() asserts it); nothing was rejected."""
     ctrl = flight.controller
     assert len(flight.genuine) > 20
-    assert ctrl.gate_rejections == 0 and ctrl.fallbacks == 0 and not ctrl.fallback
+    assert ctrl.gate_refusals == 0 and ctrl.fallbacks == 0 and not ctrl.fallback
 
 
 @pytest.mark.parametrize('factor', [30.0, 1000.0])
 def test_a_scaled_up_fast_set_is_rejected_and_does_not_move_the_version(flight, factor):
     ctrl = flight.controller
-    before = dict(ctrl.versions), ctrl.gate_rejections, ctrl.mpc.weights()
+    before = dict(ctrl.versions), ctrl.gate_refusals, ctrl.mpc.weights()
     version = ctrl.versions['fast'] + 1                # the next one: judged on its numbers
     bogus = forged(latest(flight, 'fast'), latest(flight, 'fast').data * factor, version)
     reason = ctrl.offer(bogus)
     assert reason is not None and reason.startswith('safety gate:')
     assert ('envelope' in reason) if factor == 1000.0 else ('worse than the weights in use' in reason)
-    assert ctrl.gate_rejections == before[1] + 1
+    assert ctrl.gate_refusals == before[1] + 1
     assert f'fast version {version}' in ctrl.last_gate_rejection
     ctrl.apply_queued()
     assert ctrl.versions == before[0]
@@ -104,11 +104,11 @@ def test_weights_trained_on_shuffled_targets_are_rejected(flight):
     """A second learner on the same transitions, its targets shuffled across samples; it publishes
     both of its sets with versions far ahead."""
     ctrl = flight.controller
-    before = ctrl.gate_rejections, dict(ctrl.versions)
+    before = ctrl.gate_refusals, dict(ctrl.versions)
     for ws in shuffled_target_weights(flight, version=max(ctrl.versions.values()) + 1):
         reason = ctrl.offer(ws)
         assert reason is not None and 'worse than the weights in use' in reason, reason
-    assert ctrl.gate_rejections == before[0] + 2 and ctrl.versions == before[1]
+    assert ctrl.gate_refusals == before[0] + 2 and ctrl.versions == before[1]
 
 
 def test_a_version_far_ahead_is_refused_while_updates_flow_and_followed_after_a_pause(flight):
@@ -125,7 +125,7 @@ def test_a_version_far_ahead_is_refused_while_updates_flow_and_followed_after_a_
     fast = [ws for ws in genuine if ws.set_name == 'fast']
     assert ctrl.offer(forged(fast[0], fast[0].data, 1)) is None
     reason = ctrl.offer(forged(fast[0], fast[0].data, 1_000_000))
-    assert reason is not None and 'jumps' in reason and ctrl.gate_rejections == 1
+    assert reason is not None and 'jumps' in reason and ctrl.gate_refusals == 1
     assert ctrl.offer(forged(fast[0], fast[0].data, 2)) is None     # the genuine learner goes on
     for k in range(10, 10 + ctrl.safety.window):                     # the updates pause
         ctrl.solve(x, k * DT)
@@ -211,7 +211,7 @@ def test_gate_disabled_accepts_what_validation_accepts(flight):
     ctrl = Controller(MpcConfig(), PLANT, load_method('t2s'), 'stabilization', 20.0,
                       safety=SafetyConfig(enabled=False))
     bogus = forged(latest(flight, 'fast'), latest(flight, 'fast').data * 1000.0, 3)
-    assert ctrl.offer(bogus) is None and ctrl.gate_rejections == 0
+    assert ctrl.offer(bogus) is None and ctrl.gate_refusals == 0
 
 
 # ------------------------------------------------------------------------------ fallback
@@ -249,10 +249,14 @@ def test_failed_solves_switch_to_nominal_for_the_window_then_until_an_update_pas
 
     monkeypatch.setattr(ctrl.mpc, 'solve', failing)
     x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    failed_before = ctrl.failed_solves
+    assert ctrl.fallback_steps == 0
     for k in range(60, 63):
         result, _ = ctrl.solve(x, k * DT)
         assert isinstance(result, MpcResult)
-    assert ctrl.fallback and ctrl.fallbacks == 1
+    assert ctrl.fallback and ctrl.fallbacks == 1 and ctrl.degradations == 1
+    assert ctrl.failed_solves == failed_before + 3
+    assert ctrl.fallback_steps == 0                    # the third solve still had the residual
     assert '3 failed solves in a row' in ctrl.safety_events[-1]
     np.testing.assert_array_equal(ctrl.mpc.weights(), 0.0)      # residual off
     status = ctrl.safety_status()
@@ -260,6 +264,7 @@ def test_failed_solves_switch_to_nominal_for_the_window_then_until_an_update_pas
     monkeypatch.setattr(ctrl.mpc, 'solve', real_solve)
     ctrl.solve(x, 63 * DT)
     assert ctrl.fallbacks == 1                                    # no second switch while in it
+    assert ctrl.fallback_steps == 1 and ctrl.safety_status()['fallback_steps'] == 1
     # a harmful update does not end the fallback
     fast = latest(flight, 'fast')
     assert ctrl.offer(forged(fast, fast.data * 1000.0, ctrl.versions['fast'] + 1)) is not None
@@ -284,6 +289,28 @@ def test_failed_solves_switch_to_nominal_for_the_window_then_until_an_update_pas
     assert not ctrl.fallback and 'back in use' in ctrl.safety_events[-1]
     assert ctrl.fallbacks == 1
     np.testing.assert_allclose(ctrl.mpc.weights(), learned)
+    flown_on_nominal = 1 + len(range(65, hold_end, 2)) + 1       # steps 63, 65.., hold_end + 1
+    assert ctrl.fallback_steps == flown_on_nominal
+    ctrl.solve(x, (hold_end + 2) * DT)                            # the residual is back
+    assert ctrl.fallback_steps == flown_on_nominal and ctrl.failed_solves == failed_before + 3
+
+
+def test_with_the_fallback_disabled_a_degraded_flight_is_counted_and_flies_on(monkeypatch):
+    flight = fly(steps=60, seed=44, safety=SafetyConfig(fallback=False))
+    ctrl = flight.controller
+    learned = ctrl.mpc.weights().copy()
+    real_solve = ctrl.mpc.solve
+    monkeypatch.setattr(ctrl.mpc, 'solve', lambda x0, t_s: dataclasses.replace(
+        real_solve(x0, t_s), status=1, qp_status='injected failure'))
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    for k in range(60, 66):
+        ctrl.solve(x, k * DT)
+    assert not ctrl.fallback and ctrl.fallbacks == 0 and ctrl.fallback_steps == 0
+    assert ctrl.degradations == 2                  # 3 failed solves in a row, twice
+    assert 'the fallback is disabled' in ctrl.safety_events[-1]
+    np.testing.assert_array_equal(ctrl.mpc.weights(), learned)    # the method alone: residual on
+    status = ctrl.safety_status()
+    assert (status['degradations'], status['fallbacks']) == (2, 0) and status['failed_solves'] >= 6
 
 
 def test_growing_tracking_error_switches_to_nominal():

@@ -203,7 +203,7 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
     assert attacked['mean_error'] <= 1.1 * nominal['mean_error'], (attacked, nominal)
 
     mpc = episode.mpc
-    rejections = mpc['gate_rejections']
+    rejections = mpc['gate_refusals']
     fast_version = mpc['fast_version']
     # Four x30 sets, two shuffled ones and (the subscription keeps the latest only) part of the
     # flood: every one that reached the controller was rejected, none was ever in use.

@@ -74,6 +74,8 @@ controller_node:
     fallback_qp_failures: 3
     # position error growth above the episode's smallest that switches to the nominal model (m); NaN = the plant's (planar 0.5, quad3d 0.1)
     fallback_error_growth_m: .nan
+    # switch to the nominal model when the flight degrades; false = the learned method alone (degradations are counted and logged)
+    fallback_enabled: true
     # CPUs this process may run on, as a taskset bit mask (1 = CPU 0, 2 = CPU 1, 3 = both); 0 = any
     cpu_mask: 0
     # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)

@@ -140,7 +140,7 @@ class Controller:
         if math.isnan(self.safety.fallback_error_growth_m):
             self.safety = dataclasses.replace(
                 self.safety, fallback_error_growth_m=float(plant.fallback_error_growth_m))
-        self.gate_rejections = 0
+        self.gate_refusals = 0
         """Well-formed, newer updates the safety gate rejected (their versions were not taken)."""
         self.last_gate_rejection = ''
         """Why the gate rejected the latest of them."""
@@ -149,6 +149,13 @@ class Controller:
         self._refused: dict[str, tuple[int, int]] = {}
         self.fallbacks = 0
         """Times the flight degraded and the controller switched to the nominal model."""
+        self.fallback_steps = 0
+        """Control steps solved on the nominal model by the fallback (the residual switched off)."""
+        self.failed_solves = 0
+        """Solves (re-solves too) that failed or gave a non-finite command (the safe command
+        was used)."""
+        self.degradations = 0
+        """Times the flight degraded while learned weights were in use, fallback or not."""
         self.fallback = ''
         """While flying on the nominal model (residual off): why; '' otherwise."""
         self.safety_events: list[str] = []
@@ -206,7 +213,7 @@ class Controller:
             flowing = (ws.set_name not in self._jump_ok and last is not None
                        and self._step - last < self.safety.window)
             if newest >= 0 and flowing and jump > self.safety.max_version_jump:
-                self.gate_rejections += 1
+                self.gate_refusals += 1
                 reason = (f'its version jumps {jump} ahead of the newest ({newest}) while updates '
                           f'are flowing (at most {self.safety.max_version_jump})')
                 self.last_gate_rejection = f'{ws.set_name} version {ws.version}: {reason}'
@@ -216,7 +223,7 @@ class Controller:
             verdict = self._gate.check(candidate, None if self.fallback else self._accepted,
                                        self._window)
             if not verdict.accepted:
-                self.gate_rejections += 1
+                self.gate_refusals += 1
                 self.last_gate_rejection = (f'{ws.set_name} version {ws.version}: '
                                             f'{verdict.reason}')
                 self._refused[ws.set_name] = (ws.version, ws.step)
@@ -300,7 +307,15 @@ class Controller:
         error = float(np.linalg.norm(x_now[self._pos_idx]
                                      - self.reference.state(t_s)[self._pos_idx]))
         why = self._flight.observe(status, error)
+        if why and not self.fallback and not self.safety.fallback:
+            # the method alone: counted and reported, never switched off
+            self.degradations += 1
+            self._flight.rearm(error, step=self._step)
+            self.safety_events.append(f'flight degraded ({why}); the fallback is disabled: '
+                                      'flying on with the learned weights')
+            return
         if why and not self.fallback:
+            self.degradations += 1
             self.fallback = why
             self.fallbacks += 1
             self.mpc.set_weights(np.zeros(self.mpc.n_params))
@@ -311,10 +326,11 @@ class Controller:
 
     def safety_status(self) -> dict[str, Any]:
         """The gate's and the fallback's state for the diagnostics."""
-        return {'gate_rejections': self.gate_rejections,
+        return {'gate_refusals': self.gate_refusals,
                 'last_gate_rejection': self.last_gate_rejection,
-                'fallbacks': self.fallbacks, 'nominal_fallback': bool(self.fallback),
-                'fallback_reason': self.fallback}
+                'fallbacks': self.fallbacks, 'fallback_steps': self.fallback_steps,
+                'degradations': self.degradations, 'failed_solves': self.failed_solves,
+                'nominal_fallback': bool(self.fallback), 'fallback_reason': self.fallback}
 
     def weights_age_steps(self, step: int) -> int:
         """Control steps since the newest data the weights in use were trained on (-1: no residual)."""
@@ -336,6 +352,8 @@ class Controller:
         """
         applied = self.apply_queued()
         step = int(round(t_s / self._period_s))
+        if self.fallback:
+            self.fallback_steps += 1
         if self._held is not None and stage_params is not None:
             held = np.asarray(stage_params, dtype=float).reshape(-1)
             if held.shape != self._held.shape or not np.all(np.isfinite(held)):
@@ -346,6 +364,7 @@ class Controller:
                                                    self._command_at(step - 1))
         if not self.measurement_delay_steps:
             result = self.mpc.solve(x, t_s)
+            self.failed_solves += result.status != 0
             self._step = step
             if self._held is not None:
                 self._commands = {step: result.u.copy()}
@@ -357,6 +376,7 @@ class Controller:
         x_now = self.predict_received(x, step)
         self.last_predicted_state = x_now
         result = self.mpc.solve(x_now, t_s)
+        self.failed_solves += result.status != 0
         self._step = step
         self._commands[step] = result.u.copy()
         for old in [k for k in self._commands if k < step - self.measurement_delay_steps - 1]:
@@ -420,6 +440,7 @@ class Controller:
         applied = self.apply_queued()
         result = self.mpc.resolve()
         if result is not None:
+            self.failed_solves += result.status != 0
             if self.measurement_delay_steps:
                 self._commands[self._step] = result.u.copy()
             elif self._gate is not None:

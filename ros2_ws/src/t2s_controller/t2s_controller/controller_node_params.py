@@ -125,6 +125,9 @@ PARAMS = (
     ParamSpec('fallback_error_growth_m', NAN, 'position error growth above the episode\'s smallest '
               'that switches to the nominal model (m); NaN = the plant\'s (planar 0.5, quad3d 0.1)',
               nan_or(positive)),
+    ParamSpec('fallback_enabled', True, 'switch to the nominal model when the flight degrades; '
+              'false = the learned method alone (degradations are counted and logged)',
+              lambda v: None if isinstance(v, bool) else 'must be a bool'),
     *SCHEDULING_PARAMS,
     AUTOSTART,
 )

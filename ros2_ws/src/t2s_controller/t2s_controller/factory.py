@@ -83,7 +83,7 @@ SAFETY_PARAM_FIELDS = {
     'gate_margin_ratio': 'margin_ratio', 'gate_window': 'window',
     'gate_min_samples': 'min_samples', 'gate_max_version_jump': 'max_version_jump',
     'fallback_qp_failures': 'fallback_qp_failures',
-    'fallback_error_growth_m': 'fallback_error_growth_m',
+    'fallback_error_growth_m': 'fallback_error_growth_m', 'fallback_enabled': 'fallback',
 }
 
 

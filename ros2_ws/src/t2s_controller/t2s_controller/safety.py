@@ -76,6 +76,9 @@ class SafetyConfig:
     fallback_error_growth_m: float = math.nan
     """Position error above the smallest one of the episode so far that switches to nominal (m);
     NaN: the plant's (``Plant.fallback_error_growth_m``, set by the controller)."""
+    fallback: bool = True
+    """Switch to the nominal model when the flight degrades; False: the method alone (a
+    degradation is counted and logged, the learned weights stay in use)."""
 
     def __post_init__(self) -> None:
         for name in ('max_linear_mps2', 'max_angular_radps2', 'fallback_error_growth_m'):

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from t2s_tools.bag import metrics
 from t2s_tools.bag.reader import Episode
 
 
@@ -20,6 +21,12 @@ def _finite(values: np.ndarray) -> np.ndarray:
 
 def _none_if_nan(value: float) -> float | None:
     return None if math.isnan(value) else value
+
+
+def _last(diagnostics: dict[str, np.ndarray], key: str) -> str | None:
+    """The last recorded value of ``key`` as text (None: never recorded)."""
+    values = [v for v in diagnostics.get(key, []) if v is not None and v == v]
+    return str(values[-1]) if values else None
 
 
 def losses_by_set(ep: Episode) -> dict[str, dict[str, np.ndarray]]:
@@ -50,6 +57,8 @@ def summarize(ep: Episode) -> dict[str, Any]:
         'mean_error': ep.mean_error,
         'mean_attitude_error_rad': _none_if_nan(ep.mean_attitude_error),   # None: no task recorded
         'thrust_rate_rms': _none_if_nan(ep.thrust_rate_rms),
+        'reason': _last(ep.sim, 'reason'),
+        **metrics.safety_counts({k: v[-1] for k, v in ep.mpc.items() if len(v)}),
         'state_topic': ep.state_topic,
         'n_steps': ep.n_steps,
         'n_states': int(ep.states.shape[0]),

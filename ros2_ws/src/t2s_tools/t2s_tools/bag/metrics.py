@@ -21,6 +21,26 @@ import math
 
 import numpy as np
 
+#: The controller's safety counts (``/t2s/mpc/diagnostics``, cumulative over the episode) that
+#: every summary carries: updates the safety gate refused, switches to the nominal model and the
+#: control steps flown on it (the residual off), degradations of the flight (with the fallback
+#: disabled too) and failed solves (the safe command used).
+SAFETY_COUNTS = ('gate_refusals', 'fallbacks', 'fallback_steps', 'degradations', 'failed_solves')
+
+
+def safety_counts(last: dict) -> dict[str, int | None]:
+    """The :data:`SAFETY_COUNTS` of the latest controller diagnostics ``last`` (key -> value);
+    None for a count it does not carry (a log of a controller without it), never a guessed 0.
+    """
+    out: dict[str, int | None] = {}
+    for key in SAFETY_COUNTS:
+        try:
+            value = float(last[key])
+        except (KeyError, TypeError, ValueError):
+            value = math.nan
+        out[key] = int(value) if math.isfinite(value) else None
+    return out
+
 
 def reference_rows(plant, positions: np.ndarray) -> np.ndarray:
     """Position references (n, len(position_idx)) as state rows (n, nx), NaN off the position."""

@@ -251,6 +251,8 @@ class Episode:
     """MPC diagnostics per key (see :func:`diagnostics_to_arrays`)."""
     learner: dict[str, np.ndarray] = field(default_factory=dict)
     """Learner diagnostics per key."""
+    sim: dict[str, np.ndarray] = field(default_factory=dict)
+    """Simulator status per key (``/t2s/sim/status``: counts, ``done``, ``reason``)."""
     weight_counts: dict[str, int] = field(default_factory=dict)
     """Number of weight messages per set (``fast``, ``slow``)."""
     topic_counts: dict[str, int] = field(default_factory=dict)
@@ -340,7 +342,7 @@ def episode_from_log(path: PathLike) -> Episode:
     """
     wanted = [T.STATE, T.GROUND_TRUTH, T.REFERENCE, T.CMD, T.APPLIED_CMD, T.DISTURBANCE,
               T.DISTURBANCE_WRENCH, T.EPISODE, T.MPC_DIAGNOSTICS, T.LEARNER_DIAGNOSTICS,
-              T.WEIGHTS_FAST, T.WEIGHTS_SLOW]
+              T.WEIGHTS_FAST, T.WEIGHTS_SLOW, T.SIM_STATUS]
     counts = {name: info.message_count for name, info in topic_infos(path).items()}
     present = [t for t in wanted if t in counts]
     msgs = read_messages(path, present) if present else {}
@@ -408,6 +410,7 @@ def episode_from_log(path: PathLike) -> Episode:
         disturbance=np.array(dist_rows, dtype=float).reshape(-1, dist_size),
         mpc=diagnostics_to_arrays(msgs.get(T.MPC_DIAGNOSTICS, [])),
         learner=diagnostics_to_arrays(msgs.get(T.LEARNER_DIAGNOSTICS, [])),
+        sim=diagnostics_to_arrays(msgs.get(T.SIM_STATUS, [])),
         weight_counts=weight_counts,
         topic_counts=counts,
         plant_name=plant.name,

@@ -42,6 +42,10 @@ class Claim:
     holds: bool | None
     """None: not decidable (a cell is incomplete or missing)."""
     detail: str
+    fallback_steps: int | None = None
+    """Control steps the learned methods of the condition flew on the nominal model by the safety
+    fallback, over their seeds (None: not recorded). A claim holds for the method alone only
+    where this is 0."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -65,7 +69,27 @@ def check_claims(table: str, cells: list[Cell]) -> list[Claim]:
     the oracle's gain over nominal is reported.
     """
     if table_def(table).plant != DEFAULT_PLANT:
-        return wind_claims(table, cells)
+        return _with_fallback(wind_claims(table, cells), cells)
+    return _with_fallback(_planar_claims(table, cells), cells)
+
+
+def _with_fallback(claims: list[Claim], cells: list[Cell]) -> list[Claim]:
+    """``claims`` with :attr:`Claim.fallback_steps` of the learned cells of their condition."""
+    steps: dict[tuple[str, str], int | None] = {}
+    for c in cells:
+        if c.method in ('nominal', 'oracle'):
+            continue
+        key = (c.protocol, c.condition)
+        have = steps.get(key, 0)
+        steps[key] = (None if have is None or c.fallback_steps_total is None
+                      else have + c.fallback_steps_total)
+    for claim in claims:
+        claim.fallback_steps = steps.get((claim.protocol, claim.condition))
+    return claims
+
+
+def _planar_claims(table: str, cells: list[Cell]) -> list[Claim]:
+    """The planar tables' claims (:func:`check_claims`)."""
     out = []
     for (protocol, cond), m in _means(cells).items():
         def claim(name: str, holds: bool | None, detail: str) -> None:
@@ -179,11 +203,16 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
 
 
 def claims_markdown(claims: list[Claim]) -> str:
-    """One Markdown table of claim outcomes."""
+    """One Markdown table of claim outcomes, with the fallback steps of the learned methods
+    behind each (a claim holds for the methods alone where they are 0).
+    """
     mark = {True: 'holds', False: '**fails**', None: 'incomplete'}
-    lines = ['| table | protocol | condition | claim | outcome | numbers |', '|---|---|---|---|---|---|']
+    lines = ['| table | protocol | condition | claim | outcome | fallback steps | numbers |',
+             '|---|---|---|---|---|---|---|']
     for c in claims:
-        lines.append(f'| {c.table} | {c.protocol} | {c.condition} | {c.claim} | {mark[c.holds]} | {c.detail} |')
+        fallback = 'not recorded' if c.fallback_steps is None else str(c.fallback_steps)
+        lines.append(f'| {c.table} | {c.protocol} | {c.condition} | {c.claim} | {mark[c.holds]} '
+                     f'| {fallback} | {c.detail} |')
     held = sum(c.holds is True for c in claims)
     failed = sum(c.holds is False for c in claims)
     return '\n'.join(lines) + f'\n\n{held} hold, {failed} fail, {len(claims) - held - failed} incomplete.\n'

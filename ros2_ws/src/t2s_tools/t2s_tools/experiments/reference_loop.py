@@ -65,10 +65,16 @@ class EpisodeResult:
     """The plant (:class:`~t2s_common.plants.Plant`) of the episode."""
     dt_s: float = 1.0 / SimConfig.control_rate_hz
     """Control period, s."""
-    gate_rejections: int = 0
+    gate_refusals: int = 0
     """Weight updates the controller's safety gate refused (the weights in use stayed)."""
     fallbacks: int = 0
     """Times the controller switched to the nominal model after the flight degraded."""
+    fallback_steps: int = 0
+    """Control steps flown on the nominal model by the fallback (the residual off)."""
+    degradations: int = 0
+    """Times the flight degraded with learned weights in use (with the fallback disabled too)."""
+    failed_solves: int = 0
+    """Solves that failed (the safe command was used)."""
     reason: str = 'duration_reached'
     """How the episode ended: ``duration_reached`` or the simulator's crash reason (the arrays
     then end with the step of the crash, as the simulator node ends the episode there)."""
@@ -258,8 +264,11 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
                          wall_s=time.perf_counter() - t0, ref_states=np.array(ref_states),
                          measured=np.array(measured[:-1]), estimates=np.array(estimates),
                          plant=plant, dt_s=dt_s,
-                         gate_rejections=controller.gate_rejections,
-                         fallbacks=controller.fallbacks, reason=reason)
+                         gate_refusals=controller.gate_refusals,
+                         fallbacks=controller.fallbacks,
+                         fallback_steps=controller.fallback_steps,
+                         degradations=controller.degradations,
+                         failed_solves=controller.failed_solves, reason=reason)
 
 
 def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
@@ -272,7 +281,7 @@ def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
 
 def _offer(controller: Controller, ws) -> None:
     """Offer ``ws`` as the node does: an update the safety gate refuses is dropped (the weights in
-    use stay, counted in ``controller.gate_rejections``); any other refusal is a bug of the loop.
+    use stay, counted in ``controller.gate_refusals``); any other refusal is a bug of the loop.
     """
     # The message carries float32; WeightSet already stores float32, as the node receives it.
     reason = controller.offer(ws)

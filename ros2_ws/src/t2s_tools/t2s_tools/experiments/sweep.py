@@ -229,6 +229,9 @@ def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> 
             'protocol': spec.protocol, 'seed': spec.seed, 'mean_error': result.mean_error,
             'mean_attitude_error_rad': attitude if math.isfinite(attitude) else None,
             'updates': result.updates, 'steps': len(result.commands), 'wall_s': result.wall_s,
+            'reason': result.reason, 'gate_refusals': result.gate_refusals,
+            'fallbacks': result.fallbacks, 'fallback_steps': result.fallback_steps,
+            'degradations': result.degradations, 'failed_solves': result.failed_solves,
             'host': host_info(), 'ok': math.isfinite(result.mean_error)}
 
 

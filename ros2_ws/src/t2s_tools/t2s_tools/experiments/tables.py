@@ -315,6 +315,11 @@ class Cell:
     thrust_rate_mean: float | None = None
     crashed_seeds: list[int] = field(default_factory=list)
     """Seeds whose episode ended in a crash: their figures are those up to the crash."""
+    fallback_steps: list[int] = field(default_factory=list)
+    """Per seed (of :attr:`seeds`): control steps flown on the nominal model by the safety
+    fallback (empty: not recorded for every seed)."""
+    fallback_steps_total: int | None = None
+    """Sum of :attr:`fallback_steps` (None: not recorded for every seed)."""
     ddof: int = 0
     """Delta degrees of freedom of :attr:`std` and :attr:`attitude_std`."""
 
@@ -342,7 +347,7 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
         means = {}
         for method in tdef.methods:
             errs, atts, misses, have, missing = [], [], [], [], []
-            rates, crashed = [], []
+            rates, crashed, fallback = [], [], []
             for seed in seeds:
                 res = results.get(tdef.spec(protocol, method, cond, seed).key)
                 if res is None or not math.isfinite(res.get('mean_error', math.nan)):
@@ -358,12 +363,15 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
                 rates.append(math.nan if rate is None else float(rate))
                 if res.get('crashed'):
                     crashed.append(seed)
+                steps = res.get('fallback_steps')
+                fallback.append(-1 if steps is None else int(steps))
             complete = bool(errs) and not missing
             mean = float(np.mean(errs)) if complete else math.nan
             std = _std(errs, tdef.ddof) if complete else math.nan
             att_ok = complete and all(math.isfinite(a) for a in atts)
             miss_ok = complete and all(m >= 0 for m in misses)
             rate_ok = complete and all(math.isfinite(r) for r in rates)
+            fallback_ok = complete and all(f >= 0 for f in fallback)
             means[method] = mean
             paper = paper_value(table, col, method)
             cells.append(Cell(protocol, cond.label, method, errs, have, missing, mean, std,
@@ -375,7 +383,10 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
                               misses_total=int(sum(misses)) if miss_ok else None,
                               thrust_rates=rates if rate_ok else [],
                               thrust_rate_mean=float(np.mean(rates)) if rate_ok else None,
-                              crashed_seeds=crashed, ddof=tdef.ddof))
+                              crashed_seeds=crashed,
+                              fallback_steps=fallback if fallback_ok else [],
+                              fallback_steps_total=int(sum(fallback)) if fallback_ok else None,
+                              ddof=tdef.ddof))
         nom, orc = means.get('nominal', math.nan), means.get('oracle', math.nan)
         gain = nom - orc
         for cell in cells[-len(tdef.methods):]:
@@ -424,6 +435,9 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
             ours += f' ({100 * c.captured_share:.0f} %)'
         if c.crashed_seeds:
             ours += f' [{len(c.crashed_seeds)} crashed: seeds {c.crashed_seeds}]'
+        if c.fallback_steps_total:
+            behind = sum(1 for f in c.fallback_steps if f > 0)
+            ours += f' [fallback: {c.fallback_steps_total} steps in {behind} episode(s)]'
         if c.paper_mean is not None:
             paper = f'{c.paper_mean:.4f}' + (f' ± {c.paper_std:.4f}' if c.paper_std else '')
             ours += f' / paper {paper}'
@@ -434,6 +448,11 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
 
     def thrust(c: Cell) -> str:
         return f'{c.thrust_rate_mean:.3f}' if c.thrust_rate_mean is not None else 'not recorded'
+
+    def fallback(c: Cell) -> str:
+        if c.fallback_steps_total is None:
+            return 'not recorded'
+        return f'{c.fallback_steps_total} (max {max(c.fallback_steps)} / episode)'
 
     def misses(c: Cell) -> str:
         if c.misses_total is None:
@@ -446,7 +465,8 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
         note = ('\nCells: our ē mean ± std over seeds (share of the attainable gain, nominal→oracle, '
                 'captured; only where the oracle gains > 2 % over nominal) / the paper\'s value. '
                 'The paper reports its values at the paper protocol\'s magnitudes; they are shown '
-                'beside both protocols for reference.\n')
+                'beside both protocols for reference. [fallback: N steps] marks a cell whose '
+                'episodes flew N control steps on the nominal model (the safety fallback).\n')
         return f'### {title}\n\n' + '\n'.join(section(position)) + '\n' + note
     seeds = sorted({s for c in cells for s in c.seeds + c.missing_seeds})
     ddof = cells[0].ddof if cells else tdef.ddof
@@ -461,6 +481,9 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
     if 'attitude' in columns:   # the 3D tables: how much the commands chatter
         parts += ['**Command chatter** (`thrust_rate_rms`), RMS step-to-step change of the applied '
                   'thrusts over hover thrust, mean over seeds:\n', '\n'.join(section(thrust)) + '\n']
+    parts += ['**Fallback steps**, control steps flown on the nominal model by the safety '
+              'fallback (the residual off), summed over seeds:\n',
+              '\n'.join(section(fallback)) + '\n']
     if 'misses' in columns:
         parts += ['**Deadline misses**, steps taken without the command that answered their '
                   'state, summed over seeds:\n', '\n'.join(section(misses)) + '\n']

@@ -223,6 +223,7 @@ class EpisodeMonitor(Node):
             for key in ('rejected_states', 'rejected_weights', 'safe_commands', 'weight_timeouts'):
                 if key in last:
                     out[key] = int(last[key])
+        out.update(metrics.safety_counts(self.mpc[-1] if self.mpc else {}))
         for key in ('clipped', 'rejected', 'timeouts', 'late', 'failsafe', 'late_while_stalled',
                     'rephased', 'early_ticks', 'stall_waits', 'deadline_misses', 'late_discarded',
                     'unwaited_subscribers'):
