@@ -15,7 +15,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, BinaryIO, Iterator
 
 #: Repository root (scripts/ lives here) when running from a source checkout.
 REPO_ROOT = Path(__file__).resolve().parents[5]
@@ -113,14 +113,35 @@ def clean_stale_shm(shm_dir: Path = SHM_DIR, min_age_s: float = 5.0) -> list[str
             if now - path.stat().st_mtime < min_age_s or \
                     (lock.exists() and now - lock.stat().st_mtime < min_age_s):
                 continue
-            with open(lock, 'ab') as fh:   # creates a missing lock file (removed below)
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:   # it went meanwhile
+            continue
+        fh = _free_lock(lock, create=True)   # creates a missing lock file (removed below)
+        if fh is None:   # held: a live process owns it
+            continue
+        with fh:
+            try:
                 for stale in (path, shm_dir / f'sem.{name}_mutex', lock):
                     stale.unlink(missing_ok=True)
-        except OSError:   # held: a live process owns it (or it went meanwhile)
-            continue
+            except OSError:
+                continue
         removed.append(name)
     return removed
+
+
+def _free_lock(lock: Path, create: bool = False) -> BinaryIO | None:
+    """``lock`` opened and locked by this process if no live process holds its lock (the
+    caller closes the file to let it go), else None. ``create``: a missing lock file is made.
+    """
+    try:
+        fh = open(lock, 'ab' if create else 'rb')  # noqa: SIM115 - the caller closes it
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        return None
+    return fh
 
 
 #: How long the port numbers of a participant that died stay reserved (s): the writers that had
@@ -166,14 +187,8 @@ class DeadPorts:
             name = lock.name[:-len('_el')]
             if name in self._held or (self.shm_dir / f'{name}_sl').exists():
                 continue   # held already, or a port that readers share
-            try:
-                fh = open(lock, 'rb')   # noqa: SIM115 - kept open while reserved
-            except OSError:
-                continue
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:   # a live participant owns it
-                fh.close()
+            fh = _free_lock(lock)   # kept open while reserved
+            if fh is None:   # a live participant owns it
                 continue
             self._held[name] = (now + self.hold_s, fh)
             reserved.append(name)
