@@ -1,7 +1,16 @@
 """Explicit QoS of every stack topic (docs/interfaces.md)."""
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import glob
+import os
+import re
+import sys
+
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from t2s_common.core.config import config_dir
 
 #: Samples a stream writer keeps for a reader that lags: 100 s of a 50 Hz stream.
 STREAM_DEPTH = 5000
@@ -32,8 +41,6 @@ RECORDER_PROFILE = 'fastdds_recorder.xml'
 
 def profile_path(name: str = HOST_ONLY_PROFILE) -> str:
     """Path of one of t2s_common's Fast DDS profiles (config/)."""
-    from t2s_common.core.config import config_dir
-
     return str(config_dir('t2s_common', __file__) / name)
 
 
@@ -51,11 +58,6 @@ def apply_fastdds_log_level() -> str | None:
     returns the level set, or None. An unknown level or a library without the call is said on
     stderr and changes nothing.
     """
-    import ctypes
-    import ctypes.util
-    import os
-    import sys
-
     level = os.environ.get(FASTDDS_LOG_ENV, '').strip().lower()
     if not level:
         return None
@@ -65,8 +67,6 @@ def apply_fastdds_log_level() -> str | None:
         return None
     # The library by its soname (libfastrtps.so.2.14), the file the rmw loads: the wheels ship
     # copies under other names, and a copy loaded under another name is a second instance.
-    import glob
-    import re
     names = sorted(n for n in glob.glob(os.path.join(sys.prefix, 'lib', 'libfastrtps.so.*'))
                    if re.search(r'\.so\.\d+\.\d+$', n))
     for name in names + [ctypes.util.find_library('fastrtps')]:

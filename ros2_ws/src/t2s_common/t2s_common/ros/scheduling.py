@@ -30,6 +30,8 @@ the jitter of an unprivileged process.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 from pathlib import Path
 from typing import Any, Callable
@@ -62,9 +64,6 @@ MCL_CURRENT, MCL_FUTURE = 1, 2
 
 def _mlockall() -> None:
     """Lock every current and future page of this process in RAM (raises OSError)."""
-    import ctypes
-    import ctypes.util
-
     libc = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6', use_errno=True)
     if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
         err = ctypes.get_errno()
