@@ -11,6 +11,7 @@ import sys
 
 import pytest
 
+from t2s_tools.bag.metrics import SAFETY_COUNTS
 from t2s_tools.bag.reader import episode_from_log
 from t2s_tools.stack.processes import REPO_ROOT
 
@@ -29,6 +30,8 @@ def test_one_wind_cell_through_the_runner(tmp_path):
     result = json.loads((out / 'episodes' / f'{key}.json').read_text())
     assert result['ok'] and result['steps'] == 100 and result['plant'] == 'quad3d'
     assert result['deadline_misses'] == 0
+    # the safety counts travel into the episode file and the table's cell (nominal: all 0)
+    assert all(result[key] == 0 for key in SAFETY_COUNTS), result
     episode = episode_from_log(out / 'logs' / f'{key}.mcap')
     assert episode.state_topic == '/t2s/sim/ground_truth'
     assert result['mean_error'] == episode.mean_error
@@ -38,6 +41,7 @@ def test_one_wind_cell_through_the_runner(tmp_path):
     cells = {(c['condition'], c['method']): c for c in doc['cells']}
     cell = cells[('circle/combined', 'nominal')]
     assert cell['mean'] == result['mean_error'] and cell['misses_total'] == 0
+    assert cell['fallback_steps'] == [0] and cell['fallback_steps_total'] == 0
     assert math.isnan(cell['std'])                      # one seed, ddof 1
     assert math.isnan(cells[('circle/combined', 't2s')]['mean'])   # not run: incomplete
     assert '### 3D quadrotor: wind' in (out / 'quad3d_wind.md').read_text()

@@ -35,6 +35,7 @@ from typing import Callable, Iterable, Mapping
 
 from t2s_common.core.methods import METHODS_FILE_ENV
 from t2s_sim.sim_base import SimConfig
+from t2s_tools.bag.metrics import SAFETY_COUNTS
 from t2s_tools.bag.reader import episode_from_log
 from t2s_tools.experiments.tables import EpisodeSpec
 from t2s_tools.stack.processes import SCRIPTS
@@ -138,7 +139,9 @@ def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int,
             # (from the log) and the simulator's deadline misses (None where it reports none)
             'plant': spec.plant, 'mode': spec.mode,
             'mean_attitude_error_rad': _finite_or_none(episode.mean_attitude_error),
-            'deadline_misses': summary.get('sim_deadline_misses')}
+            'deadline_misses': summary.get('sim_deadline_misses'),
+            # the controller's safety counts (None: a controller that did not report them)
+            **{key: summary.get(key) for key in SAFETY_COUNTS}}
 
 
 def _finite_or_none(value: float) -> float | None:
