@@ -139,7 +139,7 @@ def test_only_missing_seeds_go_into_the_group(tmp_path, monkeypatch):
         res.parent.mkdir(parents=True, exist_ok=True)
         log.write_bytes(b'')
         res.write_text(json.dumps({'key': _spec(seed).key, 'ok': True, 'mean_error': 0.5,
-                                   'steps': 1000}))
+                                   'steps': 1000, **SETTINGS.provenance(_spec(seed))}))
     rec, cmds = Recorder(), []
     rx.run_group([_spec(s) for s in (42, 43, 44, 45)], tmp_path, False, SETTINGS, rec.report,
                  stream=_stream([_summary(43), _summary(45)], 0, cmds), single=rec.single)
@@ -202,7 +202,8 @@ def test_a_stored_result_of_another_length_or_failed_is_not_reused(tmp_path):
     log.parent.mkdir(parents=True)
     res.parent.mkdir(parents=True)
     log.write_bytes(b'')
-    res.write_text(json.dumps({'key': spec.key, 'ok': True, 'steps': 100, 'mean_error': 0.5}))
+    res.write_text(json.dumps({'key': spec.key, 'ok': True, 'steps': 100, 'mean_error': 0.5,
+                               **RunSettings(duration_s=2.0).provenance(spec)}))
     assert rx.stored_result(tmp_path, spec, RunSettings()) is None            # 1000 steps wanted
     assert rx.stored_result(tmp_path, spec, RunSettings(duration_s=2.0))['skipped']
     assert rx.stored_result(tmp_path, spec, RunSettings(duration_s=2.0), force=True) is None
@@ -235,9 +236,41 @@ def test_the_local_backend_reports_every_episode_once_even_when_a_group_crashes(
 
 def test_the_ray_driver_stores_returned_logs_before_results(tmp_path):
     spec = _spec(42)
-    reply = {'results': [(spec.key, {'key': spec.key, 'ok': True, 'mean_error': 0.2, 'steps': 1000})],
+    reply = {'results': [(spec.key, {'key': spec.key, 'ok': True, 'mean_error': 0.2, 'steps': 1000,
+                                     **RunSettings().provenance(spec)})],
              'files': {f'logs/{spec.key}.mcap': b'MCAP', f'node_logs/{spec.key}/sim.log': b'x'},
              'host': {}}
     cluster._store(tmp_path, reply)
     assert (tmp_path / 'logs' / f'{spec.key}.mcap').read_bytes() == b'MCAP'
     assert rx.stored_result(tmp_path, spec, RunSettings())['mean_error'] == 0.2
+
+
+def test_a_stored_result_of_other_source_or_configuration_is_stale(tmp_path, capsys):
+    from t2s_tools.experiments import provenance
+    from t2s_tools.experiments.cli import check_stored
+
+    specs = [_spec(42), _spec(43), _spec(44)]
+    settings = RunSettings(duration_s=2.0)
+    for spec in specs[:2]:
+        log, res = rx.paths(tmp_path, spec)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        res.parent.mkdir(parents=True, exist_ok=True)
+        log.write_bytes(b'')
+        res.write_text(json.dumps({'key': spec.key, 'ok': True, 'steps': 100, 'mean_error': 0.5,
+                                   **settings.provenance(spec)}))
+    stamp = settings.provenance(specs[0])
+    assert stamp['source_hash'] == provenance.source_hash() and stamp['commit']
+    assert rx.stored_result(tmp_path, specs[0], settings)['skipped']
+    # the same episode under another configuration, made by other source, or without provenance
+    assert rx.stored_result(tmp_path, specs[0], RunSettings(duration_s=2.0, env=(('X', '1'),))) is None
+    res = rx.paths(tmp_path, specs[1])[1]
+    res.write_text(json.dumps({**json.loads(res.read_text()), 'source_hash': '0' * 16}))
+    assert rx.stored_result(tmp_path, specs[1], settings) is None
+    assert 'other source' in provenance.stale_reason(json.loads(res.read_text()),
+                                                     settings.provenance(specs[1]))
+    assert provenance.stale_reason({'ok': True}, stamp) == 'no provenance recorded'
+    assert check_stored(specs, tmp_path, settings) == 1
+    out = capsys.readouterr().out
+    assert f'stale    {specs[1].key}: made by other source' in out
+    assert f'missing  {specs[2].key}' in out and '1 current, 1 stale, 1 missing' in out
+    assert check_stored(specs[:1], tmp_path, settings) == 0

@@ -7,12 +7,21 @@ import sys
 from pathlib import Path
 
 from t2s_common.plants import PLANTS
+from t2s_tools.experiments import provenance
 from t2s_tools.experiments.dispatch import run_specs
-from t2s_tools.experiments.runner import Backend, Progress, RunSettings, driver_env, stored_result
+from t2s_tools.experiments.runner import (
+    Backend,
+    Progress,
+    RunSettings,
+    driver_env,
+    paths,
+    stored_result,
+)
 from t2s_tools.experiments.tables import (
     PLANT_TABLES,
     TABLE_DEFS,
     TABLES,
+    EpisodeSpec,
     aggregate,
     episodes,
     markdown_table,
@@ -95,6 +104,28 @@ def print_failures(progress: Progress) -> None:
           file=sys.stderr)
 
 
+def check_stored(specs: list[EpisodeSpec], out: Path, settings: RunSettings) -> int:
+    """``--check``: one line per stale or missing episode and a count; 1 if any, else 0."""
+    counts = {'current': 0, 'stale': 0, 'missing': 0}
+    for spec in {s.key: s for s in specs}.values():
+        path = paths(out, spec)[1]
+        try:
+            stored = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            counts['missing'] += 1
+            print(f'missing  {spec.key}')
+            continue
+        why = provenance.stale_reason(stored, settings.provenance(spec))
+        if why:
+            counts['stale'] += 1
+            print(f'stale    {spec.key}: {why}')
+        else:
+            counts['current'] += 1
+    print(f'{counts["current"]} current, {counts["stale"]} stale, {counts["missing"]} missing '
+          f'(source {provenance.source_hash()}, commit {provenance.commit()})')
+    return 1 if counts['stale'] or counts['missing'] else 0
+
+
 def run_experiment_main(argv: list[str] | None = None) -> int:
     """scripts/run_experiment.py."""
     ap = argparse.ArgumentParser(description=RUN_EXPERIMENT_DOC,
@@ -109,6 +140,9 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
                     help='run only these methods of the tables (the other cells show incomplete)')
     ap.add_argument('--conditions', nargs='+', default=None, metavar='TASK/DISTURBANCE',
                     help='run only these columns of the tables, e.g. circle/combined')
+    ap.add_argument('--check', action='store_true',
+                    help='run nothing: list the stored episodes of the tables that are stale (made '
+                         'by other source or configuration) or missing; exit status 1 if any')
     add_backend_args(ap)
     args = ap.parse_args(argv)
 
@@ -133,6 +167,8 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
     if not todo:
         ap.error('no episode left: --methods / --conditions match none of the tables\' cells')
     unique = {spec.key for spec in todo}  # a condition shared by two tables runs once
+    if args.check:
+        return check_stored(todo, out, settings_from_args(args))
     backend = backend_from_args(args)
     where = f'{args.jobs} job(s)' if backend.name == 'local' else f'Ray at {args.address or "a new local instance"}'
     print(f'{len(unique)} episodes ({len(todo)} table entries), {where}, out {out}',

@@ -5,10 +5,12 @@ method variant) form a group; each group runs through one ``scripts/run_stack.py
 call - one set of node processes in serve mode on its own private ROS domain, one JSON line per
 episode. Every episode is recorded to ``<out>/logs/<key>.mcap``; its ē is recomputed from the log
 with the analysis code (:func:`t2s_tools.bag.reader.episode_from_log`) and stored in
-``<out>/episodes/<key>.json``. A rerun skips episodes whose log and result exist (``force`` redoes
-them); only the missing seeds go into a group. An episode that a group run lost or failed is
-retried once on its own (a single-episode ``run_stack.py --seed``) and otherwise reported and shown
-as incomplete in its cell - never dropped from a mean.
+``<out>/episodes/<key>.json`` with its provenance (:mod:`t2s_tools.experiments.provenance`). A
+rerun skips episodes whose log and current result exist (``force`` redoes them; a stale one, made
+by other source or configuration, runs again); only the missing seeds go into a group. An
+episode that a group run lost or failed is retried once on its own (a single-episode
+``run_stack.py --seed``) and otherwise reported and shown as incomplete in its cell - never
+dropped from a mean.
 
 Where the groups run is the backend (:func:`t2s_tools.experiments.dispatch.run_specs` chooses):
 :func:`run_local` (``jobs`` groups at a time on this machine) or
@@ -37,6 +39,7 @@ from t2s_common.core.methods import METHODS_FILE_ENV
 from t2s_sim.sim_base import SimConfig
 from t2s_tools.bag.metrics import SAFETY_COUNTS
 from t2s_tools.bag.reader import episode_from_log
+from t2s_tools.experiments import provenance
 from t2s_tools.experiments.tables import EpisodeSpec
 from t2s_tools.stack.processes import SCRIPTS
 
@@ -72,6 +75,13 @@ class RunSettings:
         """Control steps of a complete episode."""
         return int(round(self.duration_s * CONTROL_RATE_HZ))
 
+    def provenance(self, spec: EpisodeSpec) -> dict[str, str]:
+        """Commit, source and configuration hashes of ``spec`` run by this checkout
+        (:mod:`t2s_tools.experiments.provenance`).
+        """
+        return provenance.stamp(spec, self.plant, self.duration_s, self.env,
+                                self.variants.get(spec.variant, ''))
+
 
 def driver_env() -> tuple[tuple[str, str | None], ...]:
     """This process's values of :data:`NUMERIC_ENV` (``None``: unset), for :attr:`RunSettings.env`."""
@@ -96,6 +106,8 @@ def stored_result(out: Path, spec: EpisodeSpec, settings: RunSettings, force: bo
         return None
     if not stored.get('ok', True) or stored.get('steps', settings.steps) != settings.steps:
         return None
+    if provenance.stale_reason(stored, settings.provenance(spec)):
+        return None   # made by other code or another configuration: run again
     return {**stored, 'skipped': True}
 
 
@@ -228,7 +240,8 @@ def run_episode(spec: EpisodeSpec, out: Path, force: bool, settings: RunSettings
             continue
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('{')]
         if proc.returncode == 0 and lines:
-            result = episode_result(spec, json.loads(lines[-1]), log, attempt, settings.steps)
+            result = {**episode_result(spec, json.loads(lines[-1]), log, attempt, settings.steps),
+                      **settings.provenance(spec)}
             if result['ok']:
                 res_path.write_text(json.dumps(result, indent=1))
                 return result
@@ -319,7 +332,8 @@ def run_group(specs: list[EpisodeSpec], out: Path, force: bool, settings: RunSet
             if summary.get('reason') != 'batch_failed':
                 log, res_path = paths(out, spec)
                 try:
-                    result = episode_result(spec, summary, log, 1, settings.steps)
+                    result = {**episode_result(spec, summary, log, 1, settings.steps),
+                              **settings.provenance(spec)}
                 except Exception as exc:  # noqa: BLE001 - an unreadable log: retried below
                     errors[spec.seed] = f'log unreadable: {exc!r}'
                 else:
