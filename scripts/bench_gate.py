@@ -31,9 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 
-from t2s_common.core.disturbance import Disturbance, make_disturbance_config  # noqa: E402
 from t2s_common.core.methods import load_method  # noqa: E402
-from t2s_common.core.model import PlantParams, as_transmitted  # noqa: E402
+from t2s_common.plants.planar_disturbance import Disturbance, make_disturbance_config  # noqa: E402
+from t2s_common.plants.planar_model import PlantParams, as_transmitted  # noqa: E402
 from t2s_controller.controller import Controller  # noqa: E402
 from t2s_controller.mpc import MpcConfig  # noqa: E402
 from t2s_learner.learner import Learner, LearnerConfig  # noqa: E402

@@ -38,11 +38,11 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
 import numpy as np  # noqa: E402
 
-from t2s_common.core.disturbance import make_disturbance_config  # noqa: E402
 from t2s_common.core.methods import MethodConfig, load_method  # noqa: E402
 from t2s_common.core.network import time_embedding  # noqa: E402
 from t2s_common.core.network_casadi import casadi_residual  # noqa: E402
 from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
+from t2s_common.plants.planar_disturbance import make_disturbance_config  # noqa: E402
 from t2s_controller.compiled import CACHE_ENV  # noqa: E402
 from t2s_controller.controller import Controller  # noqa: E402
 from t2s_controller.factory import mpc_config_for  # noqa: E402

@@ -7,10 +7,10 @@ import dataclasses
 
 import numpy as np
 
-from t2s_common.core.disturbance import Disturbance, make_disturbance_config
 from t2s_common.core.methods import load_method
-from t2s_common.core.model import PlantParams, as_transmitted
 from t2s_common.core.weights import WeightSet
+from t2s_common.plants.planar_disturbance import Disturbance, make_disturbance_config
+from t2s_common.plants.planar_model import PlantParams, as_transmitted
 from t2s_controller.controller import Controller
 from t2s_controller.mpc import MpcConfig
 from t2s_controller.safety import SafetyConfig

@@ -9,10 +9,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method, required_versions
-from t2s_common.core.model import PlantParams
 from t2s_common.core.weights import WeightSet
+from t2s_common.plants.planar_disturbance import make_disturbance_config
+from t2s_common.plants.planar_model import PlantParams
 from t2s_controller.controller import AppliedUpdate, Controller
 from t2s_controller.mpc import MpcConfig
 

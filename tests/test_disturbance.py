@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from t2s_common.core.disturbance import (
+from t2s_common.plants.planar_disturbance import (
     DISTURBANCE_KINDS,
     NOISE_STD_MPS2,
     PROTOCOLS,

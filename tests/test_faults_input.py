@@ -28,8 +28,8 @@ from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
 from t2s_common.core.methods import load_method, required_versions
-from t2s_common.core.model import PlantParams, as_transmitted
 from t2s_common.core.weights import WeightSet
+from t2s_common.plants.planar_model import PlantParams, as_transmitted
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.faultlog import FaultLog
 from t2s_common.ros.managed import episode_to_msg

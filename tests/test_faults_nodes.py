@@ -34,9 +34,9 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 
 from t2s_common.core import topics
-from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method
-from t2s_common.core.model import PlantParams
+from t2s_common.plants.planar_disturbance import make_disturbance_config
+from t2s_common.plants.planar_model import PlantParams
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.qos import BUFFERED, STREAM
 from t2s_tools.bag.reader import iter_log_messages

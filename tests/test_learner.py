@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from t2s_common.core.methods import load_method, required_versions
-from t2s_common.core.model import VEL_IDX, InputIdx, PlantParams, StateIdx, accelerations, rk4_step
 from t2s_common.core.network import time_embedding
 from t2s_common.core.network_casadi import casadi_residual
 from t2s_common.core.network_torch import flatten_params
 from t2s_common.core.weights import validate_weight_set
+from t2s_common.plants.planar_model import VEL_IDX, InputIdx, PlantParams, StateIdx, accelerations, rk4_step
 from t2s_learner.buffers import SampleBuffer
 from t2s_learner.learner import Learner, LearnerConfig, input_normalisation, make_sample, sample_target
 

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from t2s_common.core.methods import load_method
-from t2s_common.core.model import PlantParams
+from t2s_common.plants.planar_model import PlantParams
 from t2s_learner.learner import Adam, Learner, LearnerConfig, _loss, _output_layer_grads
 
 

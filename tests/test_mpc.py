@@ -1,6 +1,6 @@
 """Real-time-iteration MPC core (t2s_controller.mpc), no ROS.
 
-Closed loops here run the MPC against the ideal plant ``t2s_common.core.model.rk4_step`` (same
+Closed loops here run the MPC against the ideal plant ``t2s_common.plants.planar_model.rk4_step`` (same
 model as the MPC's), except the golden regression, which runs the ROS-free reference loop
 (PyBullet plant) in a child process under ``t2s_tools.portable.PORTABLE_ENV`` (the same bits on
 every x86-64 machine) and compares with ``tests/golden/closed_loop.json``.
@@ -22,12 +22,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from t2s_common.core.disturbance import Disturbance, DisturbanceConfig, make_disturbance_config
 from t2s_common.core.methods import load_method
-from t2s_common.core.model import NX, VEL_IDX, PlantParams, StateIdx, dynamics, rk4_step
 from t2s_common.core.network import N_XU, time_embedding_batch
 from t2s_common.core.network_casadi import casadi_residual_jac_map
-from t2s_common.core.reference import Reference, tracking_error
+from t2s_common.plants.planar_disturbance import Disturbance, DisturbanceConfig, make_disturbance_config
+from t2s_common.plants.planar_model import NX, VEL_IDX, PlantParams, StateIdx, dynamics, rk4_step
+from t2s_common.plants.planar_reference import Reference, tracking_error
 from t2s_controller.mpc import STATUS_NONFINITE, STATUS_OK, STATUS_QP_FAILED, Mpc, MpcConfig
 from t2s_controller.planar import planar_model
 from t2s_tools.portable import PORTABLE_ENV, portable_env

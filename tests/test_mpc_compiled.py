@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from t2s_common.core.model import PlantParams, rk4_step
 from t2s_common.core.network import NetworkSpec, time_embedding_batch
 from t2s_common.core.network_casadi import casadi_residual_jac_map
 from t2s_common.core.network_torch import flatten_params, make_torch_module
-from t2s_common.core.reference import Reference
+from t2s_common.plants.planar_model import PlantParams, rk4_step
+from t2s_common.plants.planar_reference import Reference
 from t2s_controller.compiled import compile_cached
 from t2s_controller.mpc import STATUS_OK, Mpc, MpcConfig, MpcModel
 from t2s_controller.mpc_functions import (

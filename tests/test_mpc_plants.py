@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from t2s_common.core.methods import load_method
-from t2s_common.core.model import PlantParams
 from t2s_common.plants import discretize, get_plant, rotations
+from t2s_common.plants.planar_model import PlantParams
 from t2s_common.plants.quad3d import Quad3dPlant, hover_state
 from t2s_common.plants.quad3d_model import QUAT, RATE, VEL
 from t2s_controller.controller import Controller

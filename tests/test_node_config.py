@@ -22,8 +22,8 @@ from std_msgs.msg import Float32MultiArray
 
 from t2s_common.core import topics
 from t2s_common.core.methods import load_method
-from t2s_common.core.model import NX, StateIdx, as_transmitted
 from t2s_common.core.weights import WeightSet
+from t2s_common.plants.planar_model import NX, StateIdx, as_transmitted
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.managed import EPISODE_KEYS, episode_to_msg, follows, msg_to_episode
 from t2s_common.ros.params import ParameterError, defaults, validate

@@ -12,9 +12,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from t2s_common.core.model import PlantParams, dynamics
 from t2s_common.plants import PLANTS, Plant, TaskReference, discretize, get_plant, rk4_expression, rotations
 from t2s_common.plants.planar import INITIAL_STATE_HIGH, INITIAL_STATE_LOW, PlanarPlant
+from t2s_common.plants.planar_model import PlantParams, dynamics
 from t2s_common.plants.quad3d import InitialStateSpread, Quad3dPlant, hover_state, sample_initial_state
 from t2s_common.plants.quad3d_model import NU, NX, POS, QUAT, RATE, RESIDUAL_IDX, VEL, InputIdx, Quad3dParams, StateIdx
 from t2s_common.plants.quad3d_reference import TASKS, Quad3dReference

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from t2s_common.core.model import StateIdx
-from t2s_common.core.reference import TASKS, Reference, mean_error, tracking_error
+from t2s_common.plants.planar_model import StateIdx
+from t2s_common.plants.planar_reference import TASKS, Reference, mean_error, tracking_error
 
 DURATION_S = 20.0
 OMEGA = 2.0 * math.pi / DURATION_S

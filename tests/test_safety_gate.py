@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from safety_support import DT, PLANT, Flight, fly, forged, latest, shuffled_target_weights
 
-from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method
 from t2s_common.core.network import network_input, time_embedding
 from t2s_common.core.network_casadi import casadi_residual
 from t2s_common.core.weights import WeightSet
 from t2s_common.plants import get_plant
+from t2s_common.plants.planar_disturbance import make_disturbance_config
 from t2s_controller.controller import Controller
 from t2s_controller.factory import mpc_config_for, safety_config_from_params
 from t2s_controller.mpc import MpcConfig, MpcResult

@@ -22,8 +22,8 @@ from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from t2s_common.core import topics
-from t2s_common.core.model import StateIdx, as_transmitted
 from t2s_common.plants import get_plant, rotations
+from t2s_common.plants.planar_model import StateIdx, as_transmitted
 from t2s_common.plants.quad3d import hover_state
 from t2s_common.plants.quad3d_model import QUAT
 from t2s_common.ros import conversions as conv

@@ -1,4 +1,4 @@
-"""PyBullet plant against the analytic model of ``model.py`` (no ROS).
+"""PyBullet plant against the analytic model of ``planar_model.py`` (no ROS).
 
 PyBullet integrates with semi-implicit (symplectic) Euler: ``v += a dt; q += v dt``. So the body is
 checked against that integration of :func:`model.accelerations` at the physics rate to round-off
@@ -13,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from t2s_common.core.disturbance import Disturbance, make_disturbance_config
-from t2s_common.core.model import VEL_IDX, PlantParams, StateIdx, accelerations, rk4_step
+from t2s_common.plants.planar_disturbance import Disturbance, make_disturbance_config
+from t2s_common.plants.planar_model import VEL_IDX, PlantParams, StateIdx, accelerations, rk4_step
 from t2s_sim.sim_base import SimConfig
 from t2s_sim.simulator import (
     INITIAL_STATE_HIGH,

@@ -20,9 +20,9 @@ from rclpy.executors import SingleThreadedExecutor
 
 from t2s_common.core import topics
 from t2s_common.core.config import config_dir
-from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import load_method, required_versions
-from t2s_common.core.reference import tracking_error
+from t2s_common.plants.planar_disturbance import make_disturbance_config
+from t2s_common.plants.planar_reference import tracking_error
 from t2s_common.ros.qos import STREAM
 from t2s_tools.experiments.reference_loop import run_episode
 from t2s_tools.nodes.monitor import EpisodeMonitor

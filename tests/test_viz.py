@@ -11,15 +11,9 @@ from rclpy.serialization import deserialize_message, serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
 from t2s_common.core import topics
-from t2s_common.core.model import PlantParams, StateIdx
-from t2s_common.core.vehicle_shape import (
-    VehicleShape,
-    planar_pose,
-    planar_poses,
-    planar_shape,
-    rotate,
-    thrust_arrows,
-)
+from t2s_common.core.vehicle_shape import VehicleShape, rotate, thrust_arrows
+from t2s_common.plants.planar import planar_shape
+from t2s_common.plants.planar_model import PlantParams, StateIdx, planar_pose, planar_poses
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import viz
 from t2s_tools.bag.reader import iter_log_messages

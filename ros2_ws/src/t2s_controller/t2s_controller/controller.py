@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from t2s_common.core.disturbance import DisturbanceConfig
 from t2s_common.core.methods import MethodConfig, required_steps, required_versions
-from t2s_common.core.model import PlantParams
 from t2s_common.core.network import SET_NAMES, time_embedding_batch
 from t2s_common.core.network_casadi import casadi_residual_jac_map
 from t2s_common.core.weights import WeightSet, validate_weight_set
 from t2s_common.plants import Plant, as_plant, discretize
+from t2s_common.plants.planar_disturbance import DisturbanceConfig
+from t2s_common.plants.planar_model import PlantParams
 from t2s_controller.compiled import BoundFunction
 from t2s_controller.mpc import Mpc, MpcConfig, MpcResult, mpc_model
 from t2s_controller.safety import (

@@ -3,9 +3,9 @@ and how the ones left to the episode take the simulator's announced values (:fun
 """
 from __future__ import annotations
 
-from t2s_common.core.disturbance import DISTURBANCE_KINDS, PROTOCOLS
 from t2s_common.core.methods import METHODS
 from t2s_common.plants import PLANTS, get_plant
+from t2s_common.plants.planar_disturbance import DISTURBANCE_KINDS, PROTOCOLS
 from t2s_common.ros.managed import AUTOSTART, follows
 from t2s_common.ros.params import ParamSpec, nan_or, non_negative, number_list, one_of, positive
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS

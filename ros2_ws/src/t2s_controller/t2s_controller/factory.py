@@ -13,8 +13,8 @@ import math
 from typing import Any, Mapping
 
 from t2s_common.core.methods import load_method
-from t2s_common.core.model import PlantParams
 from t2s_common.plants import Plant, as_plant, get_plant
+from t2s_common.plants.planar_model import PlantParams
 from t2s_controller.controller import Controller
 from t2s_controller.mpc import MpcConfig
 from t2s_controller.safety import SafetyConfig

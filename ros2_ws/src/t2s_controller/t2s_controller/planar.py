@@ -1,12 +1,12 @@
 """The planar quadrotor's MPC model by its physical parameters (ROS-free).
 
-The dynamics are those of the plant module (:func:`t2s_common.plants.planar.continuous_dynamics`);
+The dynamics are those of the plant module (:func:`t2s_common.plants.planar_model.continuous_dynamics`);
 this module only keeps the shorthand of building the model from :class:`PlantParams`.
 """
 from __future__ import annotations
 
-from t2s_common.core.model import PlantParams
 from t2s_common.plants.planar import PlanarPlant
+from t2s_common.plants.planar_model import PlantParams
 from t2s_controller.mpc import MpcModel, mpc_model
 
 

@@ -33,10 +33,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from t2s_common.core.model import PlantParams
 from t2s_common.core.network import NetworkSpec, network_input
 from t2s_common.plants import Plant
 from t2s_common.plants.planar import PlanarPlant
+from t2s_common.plants.planar_model import PlantParams
 
 #: Standard gravity (m/s^2): the unit of the linear envelope's default.
 G_MPS2 = 9.80665

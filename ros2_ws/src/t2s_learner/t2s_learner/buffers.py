@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from t2s_common.core.model import NU, NX, VEL_IDX
+from t2s_common.plants.planar_model import NU, NX, VEL_IDX
 
 #: Number of residual targets of the planar plant (:attr:`Plant.residual_idx` of any plant).
 N_TARGET = len(VEL_IDX)

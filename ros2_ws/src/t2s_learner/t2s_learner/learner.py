@@ -9,7 +9,7 @@ Everything vehicle-specific comes from the plant (:class:`t2s_common.plants.Plan
 default): the state and input sizes, the residual's state indices, the nominal model of the targets
 (:meth:`~t2s_common.plants.Plant.nominal_acceleration`, :meth:`~t2s_common.plants.Plant.nominal_step`)
 and the centre and scale of the input normalisation. Where a plant is expected, the planar
-quadrotor's :class:`~t2s_common.core.model.PlantParams` are accepted too (that plant with those
+quadrotor's :class:`~t2s_common.plants.planar_model.PlantParams` are accepted too (that plant with those
 parameters).
 """
 from __future__ import annotations
@@ -23,11 +23,11 @@ import torch
 from torch.optim.adam import adam as functional_adam
 
 from t2s_common.core.methods import MethodConfig, UpdateSchedule
-from t2s_common.core.model import PlantParams
 from t2s_common.core.network import SET_NAMES, NetworkSpec, network_input, time_embedding
 from t2s_common.core.network_torch import flatten_params, make_torch_module
 from t2s_common.core.weights import WeightSet
 from t2s_common.plants import Plant, as_plant
+from t2s_common.plants.planar_model import PlantParams
 from t2s_learner.buffers import Reservoir, SampleBuffer
 
 #: Residual target definitions (:attr:`LearnerConfig.target`).

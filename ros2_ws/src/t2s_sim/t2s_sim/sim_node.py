@@ -19,8 +19,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from t2s_common.core import topics
-from t2s_common.core.disturbance import PROTOCOLS
 from t2s_common.plants import PLANTS, get_plant
+from t2s_common.plants.planar_disturbance import PROTOCOLS
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import gc_control
 from t2s_common.ros.faultlog import FaultLog

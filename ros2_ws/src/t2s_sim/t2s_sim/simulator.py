@@ -14,9 +14,9 @@ Forces, re-applied at every physics substep (PyBullet clears them after each ste
 * thrust along the body z axis at the rotors, in the body frame: ``T1`` at ``+d`` and ``T2`` at
   ``-d`` along the body x axis (``d = L / sqrt(2)``). A positive pitch joint angle is a right-hand
   rotation about +y, which tilts the body z axis toward +x, so ``ddx = sin(phi) (T1 + T2) / m``;
-  the rotor that gives ``ddphi = (T2 - T1) d / Iyy`` (the convention of ``model.py``) is then the
-  one on the body's -x side, i.e. ``T2`` at ``-d``. (Seen from +y, +x is on the left, so T1 is the
-  left and T2 the right rotor in that view.)
+  the rotor that gives ``ddphi = (T2 - T1) d / Iyy`` (the convention of ``planar_model.py``) is
+  then the one on the body's -x side, i.e. ``T2`` at ``-d``. (Seen from +y, +x is on the left, so
+  T1 is the left and T2 the right rotor in that view.)
 * gravity ``-g`` along world z (PyBullet gravity on the true mass);
 * the disturbance as a world-frame force ``m_true a_w`` along x through the centre of mass.
 
@@ -24,10 +24,11 @@ Control inputs and ``a_w`` are held constant over a control step (zero-order hol
 drawn once per control step at the step's start time.
 
 PyBullet integrates with semi-implicit (symplectic) Euler, ``v += a dt; q += v dt``: the body
-follows that scheme applied to ``model.accelerations`` to round-off (~1e-15). Against the exact
-solution (``model.rk4_step`` at the physics rate), velocities are exact while the acceleration is
-constant, and positions run ahead by ``a dt_phys t / 2`` along the acceleration: 3.9e-4 m in free
-fall over one 20 ms control step at 250 Hz. Raising physics_rate_hz shrinks it proportionally.
+follows that scheme applied to ``planar_model.accelerations`` to round-off (~1e-15). Against the
+exact solution (``planar_model.rk4_step`` at the physics rate), velocities are exact while the
+acceleration is constant, and positions run ahead by ``a dt_phys t / 2`` along the acceleration:
+3.9e-4 m in free fall over one 20 ms control step at 250 Hz. Raising physics_rate_hz shrinks it
+proportionally.
 """
 from __future__ import annotations
 
@@ -38,9 +39,9 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from t2s_common.core.disturbance import Disturbance, make_disturbance_config
-from t2s_common.core.model import NU, NX, PlantParams, StateIdx
 from t2s_common.plants.planar import INITIAL_STATE_HIGH, INITIAL_STATE_LOW
+from t2s_common.plants.planar_disturbance import Disturbance, make_disturbance_config
+from t2s_common.plants.planar_model import NU, NX, PlantParams, StateIdx
 from t2s_sim.sim_base import PybulletSimulator, SimConfig
 
 #: PyBullet link (and joint) index of each generalized coordinate; the quadrotor is the last link.

@@ -5,7 +5,7 @@ is ``[x (nx), u (nu), psi (embed_dim)]`` (``psi`` only if the network uses time)
 continuous-time residual of the state derivatives at the plant's ``residual_idx``
 (:class:`t2s_common.plants.Plant`). The sizes come from the plant (:meth:`NetworkSpec.for_plant`);
 the defaults are the planar quadrotor's: ``x (6), u (2)`` and the residual ``[ddx, ddz, ddphi]``
-(m/s^2, m/s^2, rad/s^2) at :data:`t2s_common.core.model.VEL_IDX`.
+(m/s^2, m/s^2, rad/s^2) at :data:`t2s_common.plants.planar_model.VEL_IDX`.
 
 Parameters travel as one flat float32 vector ``theta``: every tensor of :meth:`NetworkSpec.param_layout`
 row-major (PyTorch order), back to back. The last layer is the *fast* set, all others the *slow*
@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from t2s_common.core.model import NU, NX
+from t2s_common.plants.planar_model import NU, NX
 
 if TYPE_CHECKING:
     from t2s_common.plants import Plant

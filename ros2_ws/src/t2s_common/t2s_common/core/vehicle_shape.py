@@ -1,10 +1,10 @@
-"""What a viewer draws of the vehicle: rotor layout, poses from states, thrust arrows (ROS-free).
+"""What a viewer draws of the vehicle: rotor layout and thrust arrows (ROS-free, plant-independent).
 
 A plant is drawn as a body box and ``R`` rotors, each at a fixed position in the body frame
-(``base_link``: x forward, z up) pushing along the body +z axis. The planar plant has two rotors on
-the body x axis (its x-z plane is the world's, y = 0, pitch about +y); a plant with a full 3D
-attitude (unit quaternion) and four rotors uses the same :class:`VehicleShape` and
-:func:`thrust_arrows`, only its own state-to-pose function.
+(``base_link``: x forward, z up) pushing along the body +z axis. Every plant describes itself with
+a :class:`VehicleShape` (:meth:`t2s_common.plants.Plant.vehicle_shape`) and gives its pose
+(position, unit quaternion) through :meth:`t2s_common.plants.Plant.to_odometry`; the same
+:func:`thrust_arrows` then draws any of them.
 
 Quaternions are ``(x, y, z, w)`` as in ``geometry_msgs/Quaternion``.
 """
@@ -13,8 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from t2s_common.core.model import NX, PlantParams, StateIdx, pitch_to_quaternion
 
 
 @dataclass(frozen=True)
@@ -45,38 +43,6 @@ class VehicleShape:
         return len(self.rotor_positions_m)
 
 
-def planar_shape(plant: PlantParams, scale: float = 1.0, arrow_m_per_n: float = 0.5) -> VehicleShape:
-    """Planar quadrotor: rotor 1 (T1) at body x = +d, rotor 2 (T2) at x = -d, d = L / sqrt(2).
-
-    The signs follow the model: ``ddphi = (T2 - T1) d / Iyy`` is a positive pitch about +y, which
-    a thrust at negative body x produces. ``scale`` enlarges the drawing (not the physics);
-    ``arrow_m_per_n``: thrust arrow length per newton.
-    """
-    d = plant.moment_arm_m * scale
-    return VehicleShape(rotor_positions_m=((d, 0.0, 0.0), (-d, 0.0, 0.0)),
-                        body_size_m=(1.2 * d, 1.2 * d, 0.4 * d), rotor_radius_m=0.6 * d,
-                        arrow_m_per_n=arrow_m_per_n)
-
-
-def planar_pose(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Planar state (6,) -> (position (3,), quaternion (4,)) in the world frame."""
-    pos = np.array([x[StateIdx.X], 0.0, x[StateIdx.Z]], dtype=float)
-    return pos, np.array(pitch_to_quaternion(float(x[StateIdx.PHI])), dtype=float)
-
-
-def planar_poses(xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Planar states (n, 6) -> positions (n, 3) and quaternions (n, 4)."""
-    xs = np.asarray(xs, dtype=float)
-    if xs.ndim != 2 or xs.shape[1] != NX:
-        raise ValueError(f'states must have shape (n, {NX}), got {xs.shape}')
-    pos = np.zeros((xs.shape[0], 3))
-    pos[:, 0], pos[:, 2] = xs[:, StateIdx.X], xs[:, StateIdx.Z]
-    half = 0.5 * xs[:, StateIdx.PHI]
-    quat = np.zeros((xs.shape[0], 4))
-    quat[:, 1], quat[:, 3] = np.sin(half), np.cos(half)
-    return pos, quat
-
-
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vector(s) ``v`` (3,) or (n, 3) by the unit quaternion ``q`` (x, y, z, w)."""
     u, w = np.asarray(q[:3], dtype=float), float(q[3])
@@ -102,12 +68,4 @@ def thrust_arrows(position: np.ndarray, quaternion: np.ndarray, shape: VehicleSh
     return np.stack([starts, ends], axis=1)
 
 
-def hover_thrusts(plant: PlantParams, n_rotors: int = 2) -> np.ndarray:
-    """Thrust per rotor that holds the vehicle in hover, shape (n_rotors,), N."""
-    return np.full(n_rotors, plant.mass_kg * plant.gravity_mps2 / n_rotors)
-
-
-__all__ = [
-    'VehicleShape', 'hover_thrusts', 'planar_pose', 'planar_poses', 'planar_shape', 'rotate',
-    'thrust_arrows',
-]
+__all__ = ['VehicleShape', 'rotate', 'thrust_arrows']

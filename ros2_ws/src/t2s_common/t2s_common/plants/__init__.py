@@ -16,8 +16,10 @@ the ``oracle`` method replaces it with the true disturbance), ``r`` is the resid
 ``f`` into one explicit RK4 interval followed by :meth:`Plant.project`, which puts the state back
 on its manifold (the unit quaternion of the 3D plant; the identity for the planar one).
 
-Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` and ``quad3d``; :func:`as_plant`
-takes a plant, a name, the planar :class:`~t2s_common.core.model.PlantParams` or None (planar).
+Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` (:mod:`t2s_common.plants.planar`
+and its ``planar_*`` modules) and ``quad3d`` (:mod:`t2s_common.plants.quad3d`, ``quad3d_*``);
+:func:`as_plant` takes a plant, a name, the planar
+:class:`~t2s_common.plants.planar_model.PlantParams` or None (planar).
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 import casadi as ca
 import numpy as np
 
-from t2s_common.core.model import PlantParams
+from t2s_common.plants.planar_model import PlantParams
 
 #: Names of the registered plants; ``planar`` is the default of the stack.
 PLANTS: tuple[str, ...] = ('planar', 'quad3d')
@@ -229,8 +231,8 @@ def get_plant(name: str) -> Plant:
 
 def as_plant(plant: Plant | PlantParams | str | None) -> Plant:
     """``plant`` as a :class:`Plant`: a plant as it is, a registered name (:func:`get_plant`), the
-    planar quadrotor's :class:`~t2s_common.core.model.PlantParams` as the planar plant with those
-    parameters, None as the default planar plant.
+    planar quadrotor's :class:`~t2s_common.plants.planar_model.PlantParams` as the planar plant
+    with those parameters, None as the default planar plant.
     """
     if plant is None:
         return get_plant('planar')

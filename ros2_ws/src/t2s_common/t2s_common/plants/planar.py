@@ -1,9 +1,11 @@
-"""The planar (x-z) quadrotor of :mod:`t2s_common.core.model` as a :class:`t2s_common.plants.Plant`.
+"""The planar (x-z) quadrotor as a plant (:class:`PlanarPlant`).
 
-The physics, the indices, the references and the initial-state box are those of the core modules;
-this module only states them through the plant contract. The CasADi dynamics are the formulas of
-:func:`t2s_common.core.model.accelerations` with the per-stage parameters ``p = [a_w (m/s^2),
-mass (kg)]`` (nominal value ``[0, m]``) and the residual on [ddx, ddz, ddphi].
+What the stack asks of the vehicle beyond its nominal model (:mod:`t2s_common.plants.planar_model`:
+state and input layout, parameters, NumPy and CasADi dynamics): the initial-state box of the
+tasks (:mod:`t2s_common.plants.planar_reference`), the disturbances
+(:mod:`t2s_common.plants.planar_disturbance`) and the oracle's schedule, the messages and the
+viewer's shape (two rotors on the body x axis; the vehicle's x-z plane is the world's, y = 0,
+pitch about +y), and the MPC's and the estimator's defaults.
 """
 from __future__ import annotations
 
@@ -15,15 +17,17 @@ from typing import Any, Callable, Mapping
 import casadi as ca
 import numpy as np
 
-from t2s_common.core import reference as planar_reference
 from t2s_common.core import topics
-from t2s_common.core.disturbance import (
+from t2s_common.core.vehicle_shape import VehicleShape
+from t2s_common.plants import planar_reference
+from t2s_common.plants.planar_disturbance import (
     DISTURBANCE_KINDS,
     Disturbance,
     DisturbanceConfig,
     make_disturbance_config,
 )
-from t2s_common.core.model import (
+from t2s_common.plants.planar_model import (
+    NP_STAGE,
     NU,
     NX,
     POS_IDX,
@@ -32,40 +36,34 @@ from t2s_common.core.model import (
     PlantParams,
     StateIdx,
     accelerations,
+    continuous_dynamics,
     pitch_to_quaternion,
     quaternion_to_pitch,
     rk4_step,
 )
-from t2s_common.core.vehicle_shape import VehicleShape, planar_shape
 
-#: Per-stage parameters p = [a_w, mass].
-NP_STAGE = 2
 #: Lower and upper bounds of the uniform initial state [x, vx, z, vz, phi, vphi], the same for
 #: every task.
 INITIAL_STATE_LOW: np.ndarray = np.array([-1.0, -0.1, 0.5, -0.1, -0.2, -0.1])
 INITIAL_STATE_HIGH: np.ndarray = np.array([1.0, 0.1, 1.5, 0.1, 0.2, 0.1])
 
 
-def continuous_dynamics(params: PlantParams) -> ca.Function:
-    """CasADi ``f(x[6], u[2], p[2], r[3]) -> xdot[6]`` of the planar quadrotor."""
-    x = ca.SX.sym('x', NX)
-    u = ca.SX.sym('u', NU)
-    p = ca.SX.sym('p', NP_STAGE)
-    r = ca.SX.sym('r', len(VEL_IDX))
-    thrust = u[InputIdx.T1] + u[InputIdx.T2]
-    phi = x[StateIdx.PHI]
-    acc = [
-        ca.sin(phi) * thrust / p[1] + p[0],
-        ca.cos(phi) * thrust / p[1] - params.gravity_mps2,
-        (u[InputIdx.T2] - u[InputIdx.T1]) * params.moment_arm_m / params.iyy_kgm2,
-    ]
-    xdot = [None] * NX
-    xdot[StateIdx.X] = x[StateIdx.VX]
-    xdot[StateIdx.Z] = x[StateIdx.VZ]
-    xdot[StateIdx.PHI] = x[StateIdx.VPHI]
-    for i, idx in enumerate(VEL_IDX):
-        xdot[idx] = acc[i] + r[i]
-    return ca.Function('planar_f', [x, u, p, r], [ca.vertcat(*xdot)], ['x', 'u', 'p', 'r'], ['xdot'])
+def planar_shape(plant: PlantParams, scale: float = 1.0, arrow_m_per_n: float = 0.5) -> VehicleShape:
+    """Planar quadrotor: rotor 1 (T1) at body x = +d, rotor 2 (T2) at x = -d, d = L / sqrt(2).
+
+    The signs follow the model: ``ddphi = (T2 - T1) d / Iyy`` is a positive pitch about +y, which
+    a thrust at negative body x produces. ``scale`` enlarges the drawing (not the physics);
+    ``arrow_m_per_n``: thrust arrow length per newton.
+    """
+    d = plant.moment_arm_m * scale
+    return VehicleShape(rotor_positions_m=((d, 0.0, 0.0), (-d, 0.0, 0.0)),
+                        body_size_m=(1.2 * d, 1.2 * d, 0.4 * d), rotor_radius_m=0.6 * d,
+                        arrow_m_per_n=arrow_m_per_n)
+
+
+def hover_thrusts(plant: PlantParams, n_rotors: int = 2) -> np.ndarray:
+    """Thrust per rotor that holds the vehicle in hover, shape (n_rotors,), N."""
+    return np.full(n_rotors, plant.mass_kg * plant.gravity_mps2 / n_rotors)
 
 
 @dataclass(frozen=True)
@@ -181,9 +179,9 @@ class PlanarPlant:
         return np.array([float(disturbance[0]), 0.0, 0.0])
 
     # --- learner: the nominal model evaluated numerically, the network's input centre ----------
-    # The numpy formulas of t2s_common.core.model (the learner's targets as they always were).
+    # The numpy formulas of t2s_common.plants.planar_model (the learner's targets as they always were).
     def nominal_acceleration(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Nominal [ddx, ddz, ddphi] (:func:`t2s_common.core.model.accelerations`), shape (3,)."""
+        """Nominal [ddx, ddz, ddphi] (:func:`t2s_common.plants.planar_model.accelerations`), shape (3,)."""
         return accelerations(x, u, self.params)
 
     def learner_state_offset(self) -> np.ndarray:

@@ -15,7 +15,7 @@ from typing import Any, Callable, Sequence
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException
 
-from t2s_common.core.model import PlantParams
+from t2s_common.plants.planar_model import PlantParams
 
 
 class ParameterError(ValueError):

@@ -27,7 +27,8 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from t2s_common.core import topics
-from t2s_common.core.vehicle_shape import VehicleShape, planar_poses, rotate, thrust_arrows
+from t2s_common.core.vehicle_shape import VehicleShape, rotate, thrust_arrows
+from t2s_common.plants.planar_model import planar_poses
 from t2s_common.ros.conversions import ns_to_time, split_ns
 
 #: Namespaces of the markers (``Marker.ns``).

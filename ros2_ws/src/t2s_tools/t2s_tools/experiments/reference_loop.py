@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from t2s_common.core.disturbance import Disturbance, DisturbanceConfig
 from t2s_common.core.methods import MethodConfig
-from t2s_common.core.model import PlantParams
 from t2s_common.plants import Plant, as_plant
+from t2s_common.plants.planar_disturbance import Disturbance, DisturbanceConfig
+from t2s_common.plants.planar_model import PlantParams
 from t2s_controller.controller import GATE_REFUSAL, Controller
 from t2s_controller.estimator import Estimator, EstimatorConfig
 from t2s_controller.factory import mpc_config_for

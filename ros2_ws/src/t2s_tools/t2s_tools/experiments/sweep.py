@@ -41,8 +41,8 @@ from pathlib import Path
 
 import yaml
 
-from t2s_common.core.disturbance import make_disturbance_config
 from t2s_common.core.methods import METHODS_FILE, PLANT_OVERRIDES, config_dir, load_method
+from t2s_common.plants.planar_disturbance import make_disturbance_config
 from t2s_tools.experiments.cli import add_backend_args, backend_from_args, print_failures, settings_from_args
 from t2s_tools.experiments.cluster import run_tasks
 from t2s_tools.experiments.dispatch import run_specs

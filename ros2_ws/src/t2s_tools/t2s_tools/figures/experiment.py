@@ -9,8 +9,8 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from t2s_common.core.disturbance import Disturbance, make_disturbance_config  # noqa: E402
-from t2s_common.core.model import StateIdx  # noqa: E402
+from t2s_common.plants.planar_disturbance import Disturbance, make_disturbance_config  # noqa: E402
+from t2s_common.plants.planar_model import StateIdx  # noqa: E402
 from t2s_tools.bag.reader import episode_from_log  # noqa: E402
 from t2s_tools.experiments.tables import LEARNED_AND_NOMINAL, table_def  # noqa: E402
 

@@ -11,7 +11,7 @@ import matplotlib
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 
-from t2s_common.core.model import StateIdx  # noqa: E402
+from t2s_common.plants.planar_model import StateIdx  # noqa: E402
 from t2s_tools.bag.analysis import losses_by_set  # noqa: E402
 from t2s_tools.bag.reader import Episode  # noqa: E402
 

@@ -12,9 +12,9 @@ import sys
 
 import yaml
 
-from t2s_common.core.disturbance import PROTOCOLS
 from t2s_common.core.methods import METHODS
 from t2s_common.plants import PLANTS, get_plant
+from t2s_common.plants.planar_disturbance import PROTOCOLS
 from t2s_common.ros.params import ParameterError
 from t2s_tools.experiments.tables import parse_seeds
 from t2s_tools.live.throttle import parse_max_rates

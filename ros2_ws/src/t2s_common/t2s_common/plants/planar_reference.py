@@ -1,4 +1,4 @@
-"""Task references and the tracking error metric (docs/design.md).
+"""Task references of the planar quadrotor and its tracking error metric (docs/design.md).
 
 Each task gives a full state reference ``[x, vx, z, vz, phi, vphi]`` with analytic velocities and
 zero attitude, with ``omega = 2 pi / duration_s``::
@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from t2s_common.core.model import NX, POS_IDX, StateIdx
+from t2s_common.plants.planar_model import NX, POS_IDX, StateIdx
 
 #: Names of the tasks.
 TASKS: tuple[str, ...] = ('stabilization', 'circle', 'figure8')

@@ -1,4 +1,4 @@
-"""Planar (x-z) quadrotor: named indices, true parameters and the nominal dynamics.
+"""Nominal model of the planar (x-z) quadrotor: named indices, parameters, dynamics (NumPy, CasADi).
 
 State ``x = [x, vx, z, vz, phi, vphi]`` (m, m/s, m, m/s, rad, rad/s), input ``u = [T1, T2]``
 (left/right thrust, N). Dynamics (safe-control-gym convention; docs/design.md)::
@@ -6,6 +6,9 @@ State ``x = [x, vx, z, vz, phi, vphi]`` (m, m/s, m, m/s, rad, rad/s), input ``u 
     ddx   = sin(phi) (T1 + T2) / m + a_w(t)
     ddz   = cos(phi) (T1 + T2) / m - g
     ddphi = (T2 - T1) d / Iyy,     d = L / sqrt(2)
+
+:func:`continuous_dynamics` states the same formulas in CasADi with the per-stage parameters
+``p = [a_w (m/s^2), mass (kg)]`` (nominal value ``[0, m]``) and the residual on [ddx, ddz, ddphi].
 """
 from __future__ import annotations
 
@@ -13,10 +16,13 @@ import math
 from dataclasses import dataclass
 from enum import IntEnum
 
+import casadi as ca
 import numpy as np
 
 NX = 6
 NU = 2
+#: Per-stage parameters p = [a_w, mass].
+NP_STAGE = 2
 
 
 class StateIdx(IntEnum):
@@ -128,6 +134,28 @@ def rk4_step(x: np.ndarray, u: np.ndarray, dt_s: float, params: PlantParams, a_w
     return x + dt_s / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
+def continuous_dynamics(params: PlantParams) -> ca.Function:
+    """CasADi ``f(x[6], u[2], p[2], r[3]) -> xdot[6]`` of the planar quadrotor."""
+    x = ca.SX.sym('x', NX)
+    u = ca.SX.sym('u', NU)
+    p = ca.SX.sym('p', NP_STAGE)
+    r = ca.SX.sym('r', len(VEL_IDX))
+    thrust = u[InputIdx.T1] + u[InputIdx.T2]
+    phi = x[StateIdx.PHI]
+    acc = [
+        ca.sin(phi) * thrust / p[1] + p[0],
+        ca.cos(phi) * thrust / p[1] - params.gravity_mps2,
+        (u[InputIdx.T2] - u[InputIdx.T1]) * params.moment_arm_m / params.iyy_kgm2,
+    ]
+    xdot = [None] * NX
+    xdot[StateIdx.X] = x[StateIdx.VX]
+    xdot[StateIdx.Z] = x[StateIdx.VZ]
+    xdot[StateIdx.PHI] = x[StateIdx.VPHI]
+    for i, idx in enumerate(VEL_IDX):
+        xdot[idx] = acc[i] + r[i]
+    return ca.Function('planar_f', [x, u, p, r], [ca.vertcat(*xdot)], ['x', 'u', 'p', 'r'], ['xdot'])
+
+
 def pitch_to_quaternion(phi_rad: float) -> tuple[float, float, float, float]:
     """Rotation of ``phi_rad`` about +y as a unit quaternion (x, y, z, w)."""
     half = 0.5 * float(phi_rad)
@@ -145,3 +173,22 @@ def as_transmitted(x: np.ndarray) -> np.ndarray:
     _, qy, _, qw = pitch_to_quaternion(out[StateIdx.PHI])
     out[StateIdx.PHI] = quaternion_to_pitch(qy, qw)
     return out
+
+
+def planar_pose(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Planar state (6,) -> (position (3,), quaternion (4,)) in the world frame."""
+    pos = np.array([x[StateIdx.X], 0.0, x[StateIdx.Z]], dtype=float)
+    return pos, np.array(pitch_to_quaternion(float(x[StateIdx.PHI])), dtype=float)
+
+
+def planar_poses(xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Planar states (n, 6) -> positions (n, 3) and quaternions (n, 4)."""
+    xs = np.asarray(xs, dtype=float)
+    if xs.ndim != 2 or xs.shape[1] != NX:
+        raise ValueError(f'states must have shape (n, {NX}), got {xs.shape}')
+    pos = np.zeros((xs.shape[0], 3))
+    pos[:, 0], pos[:, 2] = xs[:, StateIdx.X], xs[:, StateIdx.Z]
+    half = 0.5 * xs[:, StateIdx.PHI]
+    quat = np.zeros((xs.shape[0], 4))
+    quat[:, 1], quat[:, 3] = np.sin(half), np.cos(half)
+    return pos, quat

@@ -1,4 +1,5 @@
-"""Time-varying x-acceleration disturbances a_w(t) and the payload mass switch (docs/design.md).
+"""Disturbances of the planar quadrotor: a time-varying x-acceleration a_w(t) and the payload mass
+switch (docs/design.md).
 
 Every disturbance is a deterministic part plus Gaussian noise ``N(0, noise_std^2)`` drawn from a
 seeded :class:`numpy.random.Generator` handed in by the caller (one per episode, never global).
