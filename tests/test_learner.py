@@ -9,12 +9,14 @@ from t2s_common.core.network import time_embedding
 from t2s_common.core.network_casadi import casadi_residual
 from t2s_common.core.network_torch import flatten_params
 from t2s_common.core.weights import validate_weight_set
-from t2s_common.plants.planar_model import VEL_IDX, InputIdx, PlantParams, StateIdx, accelerations, rk4_step
+from t2s_common.plants.planar_model import NU, NX, VEL_IDX, InputIdx, PlantParams, StateIdx, accelerations, rk4_step
 from t2s_learner.buffers import SampleBuffer
 from t2s_learner.learner import Learner, LearnerConfig, input_normalisation, make_sample, sample_target
 
 PLANT = PlantParams()
 DT = 0.02
+#: Sample sizes of the planar plant.
+SIZES = {'nx': NX, 'nu': NU, 'n_target': len(VEL_IDX)}
 
 
 def _learner(method: str = 't2s', seed: int = 0, **overrides) -> Learner:
@@ -80,7 +82,7 @@ def _fill(buffer: SampleBuffer, n: int) -> None:
 
 
 def test_buffer_ring_and_latest():
-    buffer = SampleBuffer(capacity=5)
+    buffer = SampleBuffer(capacity=5, **SIZES)
     assert len(buffer) == 0 and len(buffer.latest(3)) == 0
     _fill(buffer, 3)
     assert len(buffer) == 3
@@ -98,11 +100,11 @@ def test_buffer_ring_and_latest():
     with pytest.raises(IndexError):
         buffer.get([6])                    # overwritten
     with pytest.raises(ValueError):
-        SampleBuffer(0)
+        SampleBuffer(0, **SIZES)
 
 
 def test_buffer_uniform_without_replacement():
-    buffer = SampleBuffer(capacity=50)
+    buffer = SampleBuffer(capacity=50, **SIZES)
     _fill(buffer, 120)                    # holds samples 70..119
     rng = np.random.default_rng(0)
     counts = np.zeros(120)
@@ -117,13 +119,13 @@ def test_buffer_uniform_without_replacement():
     assert counts[70:].min() > 110 and counts[70:].max() < 210
     whole = buffer.sample_uniform(500, rng)      # capped by the buffer size: a permutation
     np.testing.assert_array_equal(np.sort(whole.indices), np.arange(70, 120))
-    small = SampleBuffer(capacity=10)
+    small = SampleBuffer(capacity=10, **SIZES)
     _fill(small, 4)
     assert sorted(small.sample_uniform(128, rng).indices) == [0, 1, 2, 3]
 
 
 def test_buffer_uniform_with_a_recent_share():
-    buffer = SampleBuffer(capacity=50)
+    buffer = SampleBuffer(capacity=50, **SIZES)
     _fill(buffer, 120)                    # holds samples 70..119
     rng = np.random.default_rng(1)
     counts = np.zeros(120)
@@ -137,7 +139,7 @@ def test_buffer_uniform_with_a_recent_share():
     # Each older sample is drawn with probability 15/45: 133 expected of 400, sd ~9.
     assert counts[70:115].min() > 90 and counts[70:115].max() < 180
     # Fewer samples than the batch: every sample once, the newest share first.
-    small = SampleBuffer(capacity=10)
+    small = SampleBuffer(capacity=10, **SIZES)
     _fill(small, 8)
     batch = small.sample_uniform(128, rng, recent_fraction=0.25)
     assert list(batch.indices[:2]) == [6, 7] and sorted(batch.indices) == list(range(8))

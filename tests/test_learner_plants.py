@@ -298,7 +298,7 @@ def test_reservoir_is_seeded_and_keeps_the_sample_data():
     np.testing.assert_allclose(batch.t_s, 0.1 * i)
     np.testing.assert_array_equal(batch.target[:, 0], 3 * i)
     with pytest.raises(ValueError):
-        Reservoir(0, np.random.default_rng(0))
+        Reservoir(0, np.random.default_rng(0), nx=1, nu=1, n_target=1)
 
 
 def test_fifo_reservoir_batch_is_half_recent_half_older():
@@ -320,7 +320,8 @@ def test_fifo_reservoir_batch_is_half_recent_half_older():
     small = SampleBuffer(capacity=200, nx=1, nu=1, n_target=1)
     for i in range(10):
         small.add(np.array([i]), np.array([0.0]), 0.0, np.array([0.0]))
-    early = small.sample_fifo_reservoir(64, np.random.default_rng(2), fifo, Reservoir(30, np.random.default_rng(0)))
+    empty = Reservoir(30, np.random.default_rng(0), nx=1, nu=1, n_target=1)
+    early = small.sample_fifo_reservoir(64, np.random.default_rng(2), fifo, empty)
     assert sorted(early.indices) == list(range(10))
     short = Reservoir(20, np.random.default_rng(0), nx=1, nu=1, n_target=1)
     for i in range(20):

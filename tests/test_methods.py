@@ -16,7 +16,10 @@ from t2s_common.core.methods import (
     required_versions,
 )
 from t2s_common.core.network import NetworkSpec
+from t2s_common.plants.planar_model import NU, NX, VEL_IDX
 
+#: The planar network sizes, the default plant's.
+PLANAR_SIZES = {'n_out': len(VEL_IDX), 'nx': NX, 'nu': NU}
 # The paper's schedules, written out independently of the YAML.
 T2S_FAST_PAPER = UpdateSchedule(sets=('fast',), every_steps=10, batch_size=32, batch_mode='latest', lr=1e-2,
                                iterations=10)
@@ -29,10 +32,10 @@ ALL_PARAMS = UpdateSchedule(sets=('fast', 'slow'), every_steps=25, batch_size=32
                             iterations=20)
 EXPECTED_METHODS = {
     'nominal': (None, (), False),
-    'neural': (NetworkSpec((64, 64, 64), use_time=False), (ALL_PARAMS,), False),
-    't2s_no_time': (NetworkSpec((64, 64), use_time=False), (T2S_FAST, T2S_SLOW), False),
-    't2s_one_scale': (NetworkSpec((64, 64), use_time=True), (ALL_PARAMS,), False),
-    't2s': (NetworkSpec((64, 64), use_time=True), (T2S_FAST, T2S_SLOW), False),
+    'neural': (NetworkSpec((64, 64, 64), use_time=False, **PLANAR_SIZES), (ALL_PARAMS,), False),
+    't2s_no_time': (NetworkSpec((64, 64), use_time=False, **PLANAR_SIZES), (T2S_FAST, T2S_SLOW), False),
+    't2s_one_scale': (NetworkSpec((64, 64), use_time=True, **PLANAR_SIZES), (ALL_PARAMS,), False),
+    't2s': (NetworkSpec((64, 64), use_time=True, **PLANAR_SIZES), (T2S_FAST, T2S_SLOW), False),
     'oracle': (None, (), True),
 }
 

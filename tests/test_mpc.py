@@ -23,17 +23,17 @@ import numpy as np
 import pytest
 
 from t2s_common.core.methods import load_method
-from t2s_common.core.network import N_XU, time_embedding_batch
+from t2s_common.core.network import time_embedding_batch
 from t2s_common.core.network_casadi import casadi_residual_jac_map
+from t2s_common.plants.planar import PlanarPlant
 from t2s_common.plants.planar_disturbance import Disturbance, DisturbanceConfig, make_disturbance_config
 from t2s_common.plants.planar_model import NX, VEL_IDX, PlantParams, StateIdx, dynamics, rk4_step
 from t2s_common.plants.planar_reference import Reference, tracking_error
-from t2s_controller.mpc import STATUS_NONFINITE, STATUS_OK, STATUS_QP_FAILED, Mpc, MpcConfig
-from t2s_controller.planar import planar_model
+from t2s_controller.mpc import STATUS_NONFINITE, STATUS_OK, STATUS_QP_FAILED, Mpc, MpcConfig, mpc_model
 from t2s_tools.portable import PORTABLE_ENV, portable_env
 
 PLANT = PlantParams()
-MODEL = planar_model(PLANT)
+MODEL = mpc_model(PlanarPlant(params=PLANT))
 DT_S = 0.02  # control period of the closed loops (50 Hz)
 GOLDEN = Path(__file__).resolve().parent / 'golden' / 'closed_loop.json'
 GOLDEN_METHODS = ('nominal', 't2s', 'oracle')
@@ -46,7 +46,7 @@ def stabilization() -> Reference:
 
 
 def nominal_mpc(config: MpcConfig | None = None, plant: PlantParams = PLANT) -> Mpc:
-    return Mpc(config or MpcConfig(), planar_model(plant), stabilization().horizon)
+    return Mpc(config or MpcConfig(), mpc_model(PlanarPlant(params=plant)), stabilization().horizon)
 
 
 def constant_stage_params(a_w: float, mass_kg: float = PLANT.mass_kg):
@@ -58,7 +58,7 @@ def residual_mpc(config: MpcConfig | None = None, plant: PlantParams = PLANT):
     """MPC with the t2s network (time-embedded) as residual; all weights 0 until set."""
     config = config or MpcConfig()
     spec = load_method('t2s').network
-    mpc = Mpc(config, planar_model(plant), stabilization().horizon,
+    mpc = Mpc(config, mpc_model(PlanarPlant(params=plant)), stabilization().horizon,
               residual=casadi_residual_jac_map(spec, config.horizon_steps),
               embedding=lambda t: time_embedding_batch(t, spec.embed_dim),
               n_params=spec.n_params)
@@ -345,7 +345,7 @@ def test_time_embedded_residual_uses_each_stage_time_like_the_oracle():
     theta = np.zeros(spec.n_params)
     shift = 2.0  # psi_1 + 2 > 0, so both ReLUs pass it through
     w1, (_, n_in) = off['layer1.weight'][0], off['layer1.weight'][1]
-    theta[w1 + 0 * n_in + N_XU] = 1.0                    # hidden1[0] = psi_1 + shift
+    theta[w1 + 0 * n_in + spec.n_xu] = 1.0               # hidden1[0] = psi_1 + shift
     theta[off['layer1.bias'][0] + 0] = shift
     w2, (_, h1_width) = off['layer2.weight'][0], off['layer2.weight'][1]
     theta[w2 + 0 * h1_width + 0] = 1.0                   # hidden2[0] = hidden1[0]

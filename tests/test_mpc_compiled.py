@@ -14,21 +14,22 @@ import torch
 from t2s_common.core.network import NetworkSpec, time_embedding_batch
 from t2s_common.core.network_casadi import casadi_residual_jac_map
 from t2s_common.core.network_torch import flatten_params, make_torch_module
-from t2s_common.plants.planar_model import PlantParams, rk4_step
+from t2s_common.plants.planar import PlanarPlant
+from t2s_common.plants.planar_model import NU, NX, VEL_IDX, PlantParams, rk4_step
 from t2s_common.plants.planar_reference import Reference
 from t2s_controller.compiled import compile_cached
-from t2s_controller.mpc import STATUS_OK, Mpc, MpcConfig, MpcModel
+from t2s_controller.mpc import STATUS_OK, Mpc, MpcConfig, MpcModel, mpc_model
 from t2s_controller.mpc_functions import (
     qp_data_function,
     rollout_function,
     stage_linearisation,
     update_function,
 )
-from t2s_controller.planar import planar_model
 
 PLANT = PlantParams()
-MODEL = planar_model(PLANT)
-T2S = NetworkSpec(hidden=(64, 64), use_time=True)
+MODEL = mpc_model(PlanarPlant(params=PLANT))
+PLANAR_SIZES = {'n_out': len(VEL_IDX), 'nx': NX, 'nu': NU}
+T2S = NetworkSpec(hidden=(64, 64), use_time=True, **PLANAR_SIZES)
 RTOL = 1e-12
 
 
@@ -66,8 +67,8 @@ def _assert_close(compiled: ca.Function, graph: ca.Function, args: dict) -> None
 @pytest.mark.parametrize('spec, horizon', [
     (None, 20),
     (T2S, 20),
-    (NetworkSpec(hidden=(16,), use_time=False), 7),
-    (NetworkSpec(hidden=(32, 8, 16), use_time=True, embed_dim=4), 5),
+    (NetworkSpec(hidden=(16,), use_time=False, **PLANAR_SIZES), 7),
+    (NetworkSpec(hidden=(32, 8, 16), use_time=True, embed_dim=4, **PLANAR_SIZES), 5),
 ])
 def test_compiled_functions_equal_the_graphs(spec, horizon):
     config = MpcConfig(horizon_steps=horizon, horizon_s=0.05 * horizon)
@@ -139,7 +140,7 @@ def test_library_is_cached_per_problem(tmp_path, monkeypatch):
     assert second.build_info.library == first.build_info.library
     assert [p.name for p in tmp_path.iterdir()] == [os.path.basename(first.build_info.library)]
     # Another plant is another library (its constants are in the generated code).
-    other = Mpc(config, planar_model(PlantParams(iyy_kgm2=2e-5)),
+    other = Mpc(config, mpc_model(PlanarPlant(params=PlantParams(iyy_kgm2=2e-5))),
                 Reference('stabilization', 20.0).horizon)
     assert other.build_info.library != first.build_info.library
     assert not other.build_info.cache_hit

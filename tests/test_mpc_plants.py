@@ -12,6 +12,7 @@ import pytest
 
 from t2s_common.core.methods import load_method
 from t2s_common.plants import discretize, get_plant, rotations
+from t2s_common.plants.planar import PlanarPlant
 from t2s_common.plants.planar_model import PlantParams
 from t2s_common.plants.quad3d import Quad3dPlant, hover_state
 from t2s_common.plants.quad3d_model import QUAT, RATE, VEL
@@ -19,7 +20,6 @@ from t2s_controller.controller import Controller
 from t2s_controller.factory import controller_from_params, mpc_config_for
 from t2s_controller.mpc import STATUS_OK, Mpc, mpc_model
 from t2s_controller.mpc_functions import stage_step
-from t2s_controller.planar import planar_model
 from t2s_controller.safety import residual_plant
 
 QUAD = Quad3dPlant()
@@ -53,8 +53,9 @@ def test_the_mpc_model_is_the_plants_dynamics_and_rk4():
         got = np.asarray(step(x, u, p, r)).ravel()
         np.testing.assert_array_equal(got, np.asarray(plant_step(x, u, p, r)).ravel())
         assert np.linalg.norm(got[QUAT]) == pytest.approx(1.0, abs=1e-15)   # projected
-    # planar: planar_model is the plant's model (same dynamics, identity projection)
-    planar = planar_model(PlantParams())
+    # planar: the MPC model of the planar plant is the plant's model (same dynamics, identity
+    # projection)
+    planar = mpc_model(PlanarPlant(params=PlantParams()))
     x, u = np.array([0.1, 0.2, 0.9, -0.1, 0.05, 0.3]), np.array([0.1, 0.15])
     np.testing.assert_array_equal(
         np.asarray(stage_step(planar, 0.05)(x, u, [0.2, 0.027], [0.1, 0.0, -1.0])),

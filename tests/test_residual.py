@@ -25,7 +25,10 @@ from t2s_common.core.weights import (
     parse_tensor_label,
     validate_weight_set,
 )
+from t2s_common.plants.planar_model import NU, NX, VEL_IDX
 
+#: The planar network sizes, the default plant's.
+PLANAR_SIZES = {'n_out': len(VEL_IDX), 'nx': NX, 'nu': NU}
 LEARNING_METHODS = ('neural', 't2s_no_time', 't2s_one_scale', 't2s')
 KINDS = ('SX', 'MX')
 
@@ -51,7 +54,7 @@ def _random_inputs(spec: NetworkSpec, rng: np.random.Generator, n: int):
 
 
 def test_t2s_parameter_count_and_layout():
-    spec = NetworkSpec(hidden=(64, 64), use_time=True)
+    spec = NetworkSpec(hidden=(64, 64), use_time=True, **PLANAR_SIZES)
     assert spec.input_dim == 40
     assert spec.n_params == 6979
     assert spec.layer_dims == [(40, 64), (64, 64), (64, 3)]
@@ -61,16 +64,18 @@ def test_t2s_parameter_count_and_layout():
     assert spec.fast_names() == ['layer3.weight', 'layer3.bias']
     assert spec.slow_names() == ['layer1.weight', 'layer1.bias', 'layer2.weight', 'layer2.bias']
     assert spec.set_slices() == {'slow': slice(0, 6784), 'fast': slice(6784, 6979)}
-    assert NetworkSpec(hidden=(64, 64), use_time=False).input_dim == 8
-    assert NetworkSpec(hidden=[64, 64], use_time=True) == spec  # lists from YAML become tuples
+    assert NetworkSpec(hidden=(64, 64), use_time=False, **PLANAR_SIZES).input_dim == 8
+    assert NetworkSpec(hidden=[64, 64], use_time=True, **PLANAR_SIZES) == spec  # lists from YAML become tuples
 
 
 def test_arch_hash_is_stable_and_distinguishes_networks():
-    spec = NetworkSpec((64, 64), True)
-    assert spec.arch_hash() == NetworkSpec((64, 64), True).arch_hash()
+    spec = NetworkSpec((64, 64), True, **PLANAR_SIZES)
+    assert spec.arch_hash() == NetworkSpec((64, 64), True, **PLANAR_SIZES).arch_hash()
     assert len(spec.arch_hash()) == 12 and int(spec.arch_hash(), 16) >= 0
-    others = [NetworkSpec((64, 64), False), NetworkSpec((64, 64, 64), False), NetworkSpec((64, 64), True, 16),
-              NetworkSpec((32, 64), True)]
+    others = [NetworkSpec((64, 64), False, **PLANAR_SIZES),
+              NetworkSpec((64, 64, 64), False, **PLANAR_SIZES),
+              NetworkSpec((64, 64), True, 16, **PLANAR_SIZES),
+              NetworkSpec((32, 64), True, **PLANAR_SIZES)]
     assert len({spec.arch_hash(), *(o.arch_hash() for o in others)}) == 1 + len(others)
 
 
@@ -265,7 +270,7 @@ _BAD_SETS = {
     'inf': lambda g: _variant(g, data=np.where(np.arange(g.data.size) == 0, np.inf, g.data)),
     'wrong names': lambda g: _variant(g, tensors=(('layer2.weight', (3, 64)), ('layer3.bias', (3,)))),
     'wrong shapes': lambda g: _variant(g, tensors=(('layer3.weight', (64, 3)), ('layer3.bias', (3,)))),
-    'wrong arch': lambda g: _variant(g, arch=NetworkSpec((64, 64), use_time=False).arch_hash()),
+    'wrong arch': lambda g: _variant(g, arch=NetworkSpec((64, 64), use_time=False, **PLANAR_SIZES).arch_hash()),
     'fast data labelled slow': lambda g: _variant(g, set_name='slow'),
 }
 _BAD_REASONS = {'wrong size': 'floats', 'nan': 'non-finite', 'inf': 'non-finite', 'wrong names': 'tensors',
@@ -288,5 +293,5 @@ def test_validate_weight_set_checks_method_and_network():
     with pytest.raises(ValueError, match='method'):
         validate_weight_set(good, spec, expected_method='neural')
     with pytest.raises(ValueError, match='arch'):
-        validate_weight_set(good, NetworkSpec((64, 64), use_time=False))
+        validate_weight_set(good, NetworkSpec((64, 64), use_time=False, **PLANAR_SIZES))
 

@@ -18,6 +18,7 @@ from t2s_common.core.network import network_input, time_embedding
 from t2s_common.core.network_casadi import casadi_residual
 from t2s_common.core.weights import WeightSet
 from t2s_common.plants import get_plant
+from t2s_common.plants.planar import PlanarPlant
 from t2s_common.plants.planar_disturbance import make_disturbance_config
 from t2s_controller.controller import Controller
 from t2s_controller.factory import mpc_config_for, safety_config_from_params
@@ -27,9 +28,9 @@ from t2s_controller.safety import (
     SafetyConfig,
     SampleWindow,
     UpdateGate,
-    planar_residual_plant,
     probe_inputs,
     residual_forward,
+    residual_plant,
 )
 from t2s_learner.learner import sample_target
 
@@ -54,7 +55,7 @@ def test_numpy_forward_matches_the_casadi_residual(flight):
 
 def test_the_window_holds_the_learners_targets_of_consecutive_steps_only():
     spec = load_method('t2s').network
-    plant = planar_residual_plant(PLANT)
+    plant = residual_plant(PlanarPlant(params=PLANT))
     window = SampleWindow(plant, spec, DT, capacity=3)
     rng = np.random.default_rng(1)
     xs = rng.normal(0, 0.1, (6, 6))
@@ -148,7 +149,7 @@ def test_before_any_sample_only_the_envelope_is_checked():
 
 def test_gate_verdict_rules_on_synthetic_samples():
     spec = load_method('t2s_no_time').network
-    plant = planar_residual_plant(PLANT)
+    plant = residual_plant(PlanarPlant(params=PLANT))
     window = SampleWindow(plant, spec, DT, capacity=50)
     cfg = SafetyConfig(margin_mps2=0.25, margin_ratio=0.5)
     gate = UpdateGate(cfg, plant, spec, probe_inputs(spec, [np.zeros(6)], np.full(2, 0.13), [0.0]))

@@ -12,7 +12,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from t2s_common.core import topics
 from t2s_common.core.vehicle_shape import VehicleShape, rotate, thrust_arrows
-from t2s_common.plants.planar import planar_shape
+from t2s_common.plants.planar import PlanarPlant, planar_shape
 from t2s_common.plants.planar_model import PlantParams, StateIdx, planar_pose, planar_poses
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import viz
@@ -22,6 +22,7 @@ from t2s_tools.bag.sim_time import METADATA_NAME, SimClock, clock_ns
 from t2s_tools.live.throttle import ALL_TOPICS, Throttle, parse_max_rates
 
 PLANT = PlantParams()
+PLANAR = PlanarPlant(params=PLANT)
 
 
 def state(x=0.0, z=1.0, phi=0.0) -> np.ndarray:
@@ -86,7 +87,7 @@ def test_four_rotor_shape_fits():
 # ------------------------------------------------------------------------------ messages
 def test_path_poses_are_stamped_along_the_horizon():
     xs = np.stack([state(0.1 * k, 1.0 + 0.01 * k, 0.02 * k) for k in range(21)])
-    msg = viz.planar_path_msg(xs, 3_000_000_000, 50_000_000)
+    msg = viz.state_path_msg(xs, 3_000_000_000, 50_000_000, PLANAR)
     back = deserialize_message(serialize_message(msg), type(msg))
     assert back.header.frame_id == topics.WORLD_FRAME and len(back.poses) == 21
     assert conv.time_to_ns(back.header.stamp) == 3_000_000_000
@@ -102,11 +103,11 @@ def test_path_poses_are_stamped_along_the_horizon():
 def test_filled_in_place_equals_fresh():
     """A path or marker array refilled in place equals a fresh one (field by field)."""
     xs = np.stack([state(0.1 * k, 1.0, 0.01 * k) for k in range(21)])
-    reused = viz.planar_path_msg(xs[::-1].copy(), 0, 1)
-    again = viz.planar_path_msg(xs, 40_000_000, 50_000_000, out=reused)
+    reused = viz.state_path_msg(xs[::-1].copy(), 0, 1, PLANAR)
+    again = viz.state_path_msg(xs, 40_000_000, 50_000_000, PLANAR, out=reused)
     assert again is reused
-    assert again == viz.planar_path_msg(xs, 40_000_000, 50_000_000)
-    assert again != viz.planar_path_msg(xs, 40_000_000, 60_000_000)
+    assert again == viz.state_path_msg(xs, 40_000_000, 50_000_000, PLANAR)
+    assert again != viz.state_path_msg(xs, 40_000_000, 60_000_000, PLANAR)
     shape = planar_shape(PLANT)
     pos, quat = planar_pose(state(0.2, 1.1, 0.2))
     old = viz.vehicle_markers(np.zeros(3), np.array([0, 0, 0, 1.0]), shape, np.zeros(2), 0)

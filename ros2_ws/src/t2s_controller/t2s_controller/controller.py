@@ -23,9 +23,7 @@ from t2s_common.core.methods import MethodConfig, required_steps, required_versi
 from t2s_common.core.network import SET_NAMES, time_embedding_batch
 from t2s_common.core.network_casadi import casadi_residual_jac_map
 from t2s_common.core.weights import WeightSet, validate_weight_set
-from t2s_common.plants import Plant, as_plant, discretize
-from t2s_common.plants.planar_disturbance import DisturbanceConfig
-from t2s_common.plants.planar_model import PlantParams
+from t2s_common.plants import PlantLike, as_plant, discretize
 from t2s_controller.compiled import BoundFunction
 from t2s_controller.mpc import Mpc, MpcConfig, MpcResult, mpc_model
 from t2s_controller.safety import (
@@ -57,8 +55,8 @@ class Controller:
     Args:
         mpc_config: MPC settings (``q_diag``/``r_diag`` sized for the plant;
             :func:`~t2s_controller.factory.mpc_config_for` starts from the plant's defaults).
-        plant: the plant (:class:`~t2s_common.plants.Plant`; a :class:`PlantParams` means the
-            planar quadrotor with those parameters). The model's parameters; the oracle adds the
+        plant: the plant (:class:`~t2s_common.plants.Plant`, or anything
+            :func:`~t2s_common.plants.as_plant` takes). The model's parameters; the oracle adds the
             true deviations.
         method: method parameter set.
         task: reference task name (one of ``plant.tasks``).
@@ -75,9 +73,9 @@ class Controller:
             own last commands before each solve (0: solved on as received).
     """
 
-    def __init__(self, mpc_config: MpcConfig, plant: Plant | PlantParams, method: MethodConfig,
+    def __init__(self, mpc_config: MpcConfig, plant: PlantLike, method: MethodConfig,
                  task: str, duration_s: float,
-                 oracle_disturbance: DisturbanceConfig | None = None,
+                 oracle_disturbance: Any = None,
                  safety: SafetyConfig | None = None, measurement_delay_steps: int = 0) -> None:
         plant = as_plant(plant)
         delay = measurement_delay_steps

@@ -13,8 +13,7 @@ import math
 from typing import Any, Mapping
 
 from t2s_common.core.methods import load_method
-from t2s_common.plants import Plant, as_plant, get_plant
-from t2s_common.plants.planar_model import PlantParams
+from t2s_common.plants import Plant, PlantLike, as_plant, get_plant
 from t2s_controller.controller import Controller
 from t2s_controller.mpc import MpcConfig
 from t2s_controller.safety import SafetyConfig
@@ -45,7 +44,7 @@ def _bound(params: Mapping[str, Any], name: str, default: float) -> float:
 
 
 def controller_from_params(params: Mapping[str, Any],
-                           plant: Plant | PlantParams | None = None) -> Controller:
+                           plant: PlantLike = None) -> Controller:
     """Build the :class:`Controller` the controller node builds from its parameters.
 
     ``params`` has the node's parameter names

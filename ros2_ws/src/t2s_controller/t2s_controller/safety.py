@@ -35,8 +35,6 @@ import numpy as np
 
 from t2s_common.core.network import NetworkSpec, network_input
 from t2s_common.plants import Plant
-from t2s_common.plants.planar import PlanarPlant
-from t2s_common.plants.planar_model import PlantParams
 
 #: Standard gravity (m/s^2): the unit of the linear envelope's default.
 G_MPS2 = 9.80665
@@ -132,13 +130,6 @@ def residual_plant(plant: Plant) -> ResidualPlant:
 
     return ResidualPlant(target, tuple(plant.residual_kinds),
                          tuple(int(i) for i in plant.position_idx))
-
-
-def planar_residual_plant(plant: PlantParams) -> ResidualPlant:
-    """:func:`residual_plant` of the planar quadrotor with the parameters ``plant``: residual of
-    [ddx, ddz, ddphi].
-    """
-    return residual_plant(PlanarPlant(params=plant))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -412,6 +403,6 @@ def probe_inputs(spec: NetworkSpec, states: Sequence[np.ndarray], u: np.ndarray,
 
 __all__ = [
     'ANGULAR', 'FlightMonitor', 'G_MPS2', 'GateVerdict', 'LINEAR', 'ResidualPlant', 'SafetyConfig',
-    'SampleWindow', 'UpdateGate', 'hidden_features', 'output_layer', 'planar_residual_plant',
+    'SampleWindow', 'UpdateGate', 'hidden_features', 'output_layer',
     'probe_inputs', 'residual_forward', 'residual_plant',
 ]

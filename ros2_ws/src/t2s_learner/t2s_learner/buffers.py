@@ -7,11 +7,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from t2s_common.plants.planar_model import NU, NX, VEL_IDX
-
-#: Number of residual targets of the planar plant (:attr:`Plant.residual_idx` of any plant).
-N_TARGET = len(VEL_IDX)
-
 
 @dataclass(frozen=True)
 class Batch:
@@ -35,11 +30,11 @@ class Batch:
 class SampleBuffer:
     """Ring buffer of the latest ``capacity`` samples (x, u, t, target) in preallocated arrays.
 
-    ``nx``, ``nu``, ``n_target``: sample sizes (defaults: the planar plant's).
+    ``nx``, ``nu``, ``n_target``: sample sizes (the plant's ``nx``, ``nu`` and
+    ``len(residual_idx)``).
     """
 
-    def __init__(self, capacity: int = 5000, nx: int = NX, nu: int = NU,
-                 n_target: int = N_TARGET) -> None:
+    def __init__(self, capacity: int = 5000, *, nx: int, nu: int, n_target: int) -> None:
         if isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1:
             raise ValueError(f'buffer capacity must be an integer >= 1, got {capacity!r}')
         self._capacity = int(capacity)
@@ -135,11 +130,11 @@ class Reservoir:
     Args:
         capacity: number of samples kept (>= 1).
         rng: the generator of the replacement draws (one draw per offer once full).
-        nx, nu, n_target: sample sizes (defaults: the planar plant's).
+        nx, nu, n_target: sample sizes (the plant's ``nx``, ``nu`` and ``len(residual_idx)``).
     """
 
-    def __init__(self, capacity: int, rng: np.random.Generator, nx: int = NX, nu: int = NU,
-                 n_target: int = N_TARGET) -> None:
+    def __init__(self, capacity: int, rng: np.random.Generator, *, nx: int, nu: int,
+                 n_target: int) -> None:
         if isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1:
             raise ValueError(f'reservoir capacity must be an integer >= 1, got {capacity!r}')
         self._capacity = int(capacity)

@@ -8,9 +8,8 @@ the ROS-free reference loop call the same code.
 Everything vehicle-specific comes from the plant (:class:`t2s_common.plants.Plant`; planar by
 default): the state and input sizes, the residual's state indices, the nominal model of the targets
 (:meth:`~t2s_common.plants.Plant.nominal_acceleration`, :meth:`~t2s_common.plants.Plant.nominal_step`)
-and the centre and scale of the input normalisation. Where a plant is expected, the planar
-quadrotor's :class:`~t2s_common.plants.planar_model.PlantParams` are accepted too (that plant with those
-parameters).
+and the centre and scale of the input normalisation. Where a plant is expected, anything
+:func:`~t2s_common.plants.as_plant` takes is accepted (:data:`~t2s_common.plants.PlantLike`).
 """
 from __future__ import annotations
 
@@ -26,8 +25,7 @@ from t2s_common.core.methods import MethodConfig, UpdateSchedule
 from t2s_common.core.network import SET_NAMES, NetworkSpec, network_input, time_embedding
 from t2s_common.core.network_torch import flatten_params, make_torch_module
 from t2s_common.core.weights import WeightSet
-from t2s_common.plants import Plant, as_plant
-from t2s_common.plants.planar_model import PlantParams
+from t2s_common.plants import Plant, PlantLike, as_plant
 from t2s_learner.buffers import Reservoir, SampleBuffer
 
 #: Residual target definitions (:attr:`LearnerConfig.target`).
@@ -35,7 +33,7 @@ TARGET_MODES: tuple[str, str] = ('finite_difference', 'rk4')
 
 
 def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: float,
-                  plant: Plant | PlantParams | None, mode: str = 'finite_difference') -> np.ndarray:
+                  plant: PlantLike, mode: str = 'finite_difference') -> np.ndarray:
     """Residual target (len(residual_idx),) of the derivatives of the states at the plant's
     ``residual_idx`` (planar: [vx, vz, vphi], m/s^2, m/s^2, rad/s^2; 3D: [v (3), w (3)]).
 
@@ -64,7 +62,7 @@ def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: fl
     raise ValueError(f'target mode must be one of {TARGET_MODES}, got {mode!r}')
 
 
-def input_normalisation(plant: Plant | PlantParams | None,
+def input_normalisation(plant: PlantLike,
                         input_dim: int) -> tuple[np.ndarray, np.ndarray]:
     """Fixed affine input map of :attr:`LearnerConfig.normalize_inputs`: ``(offset, scale)``, each
     (input_dim,), normalised input = (input - offset) / scale.
@@ -87,7 +85,7 @@ def input_normalisation(plant: Plant | PlantParams | None,
 
 
 def make_sample(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, t_i: float, dt_s: float,
-                plant: Plant | PlantParams | None, embed_dim: int = 32,
+                plant: PlantLike, embed_dim: int = 32,
                 mode: str = 'finite_difference') -> tuple[np.ndarray, np.ndarray]:
     """Training sample of the transition (x_i, u_i) -> x_next observed at time ``t_i`` (s).
 
@@ -224,10 +222,10 @@ class Learner:
     Args:
         config: the learner's settings; its method's network must have the plant's sizes (load
             it with :func:`~t2s_common.core.methods.load_method`'s ``plant``).
-        plant: the vehicle (default: the planar quadrotor; its ``PlantParams`` are accepted too).
+        plant: the vehicle (:func:`~t2s_common.plants.as_plant`; default: the default plant).
     """
 
-    def __init__(self, config: LearnerConfig, plant: Plant | PlantParams | None = None) -> None:
+    def __init__(self, config: LearnerConfig, plant: PlantLike = None) -> None:
         self._config = config
         self._plant = as_plant(plant)
         self._method = config.method
@@ -244,11 +242,12 @@ class Learner:
         torch.manual_seed(config.seed)
         self._torch_gen = torch.Generator().manual_seed(config.seed)
         self._rng = np.random.default_rng(config.seed)
-        self._buffer = SampleBuffer(config.buffer_capacity, self._plant.nx, self._plant.nu, n_target)
+        self._buffer = SampleBuffer(config.buffer_capacity, nx=self._plant.nx, nu=self._plant.nu,
+                                    n_target=n_target)
         #: Per schedule: its reservoir of older samples ('fifo_reservoir' batches), else None.
         self._reservoirs: list[Reservoir | None] = [
-            Reservoir(s.reservoir_size, np.random.default_rng([config.seed, k]), self._plant.nx,
-                      self._plant.nu, n_target) if s.batch_mode == 'fifo_reservoir' else None
+            Reservoir(s.reservoir_size, np.random.default_rng([config.seed, k]), nx=self._plant.nx,
+                      nu=self._plant.nu, n_target=n_target) if s.batch_mode == 'fifo_reservoir' else None
             for k, s in enumerate(self._method.schedules)]
         self._module = make_torch_module(self._spec, zero_output=self._method.zero_output_init,
                                          generator=self._torch_gen)

@@ -24,7 +24,7 @@ from typing import Any, Mapping
 import yaml
 
 from t2s_common.core.network import SET_NAMES, NetworkSpec
-from t2s_common.plants import Plant, get_plant
+from t2s_common.plants import Plant, as_plant, get_plant
 
 #: Method names: the five of the paper, then the oracle.
 METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
@@ -275,8 +275,12 @@ def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any
     return raw
 
 
-def method_from_dict(name: str, raw: Mapping[str, Any]) -> MethodConfig:
-    """Build a :class:`MethodConfig` from one ``methods.<name>`` mapping of methods.yaml."""
+def method_from_dict(name: str, raw: Mapping[str, Any],
+                     plant: Plant | str | None = None) -> MethodConfig:
+    """Build a :class:`MethodConfig` from one ``methods.<name>`` mapping of methods.yaml; its network
+    has the sizes of ``plant`` (:func:`~t2s_common.plants.as_plant`: None is the default plant)
+    where the mapping does not give them.
+    """
     _check_keys(f'method {name!r}', raw, _METHOD_KEYS)
     net_raw = raw.get('network')
     network = None
@@ -285,7 +289,7 @@ def method_from_dict(name: str, raw: Mapping[str, Any]) -> MethodConfig:
             raise ValueError(f'network of method {name!r} must be a mapping or null')
         _check_keys(f'network of method {name!r}', net_raw, _NETWORK_KEYS)
         try:
-            network = NetworkSpec(**net_raw)
+            network = NetworkSpec(**{**_plant_sizes(as_plant(plant)), **net_raw})
         except TypeError as err:
             raise ValueError(f'network of method {name!r}: {err}') from None
     schedules = []
@@ -301,6 +305,11 @@ def method_from_dict(name: str, raw: Mapping[str, Any]) -> MethodConfig:
                         oracle=raw.get('oracle', False), zero_output_init=raw.get('zero_output_init', False))
 
 
+def _plant_sizes(plant: Plant) -> dict[str, int]:
+    """The network sizes of ``plant`` (:meth:`NetworkSpec.for_plant`)."""
+    return {'n_out': len(plant.residual_idx), 'nx': plant.nx, 'nu': plant.nu}
+
+
 def load_method(name: str, overrides: Mapping[str, Any] | None = None,
                 path: str | Path | None = None, plant: Plant | str | None = None) -> MethodConfig:
     """Load method ``name`` from methods.yaml, with optional layered overrides.
@@ -309,7 +318,7 @@ def load_method(name: str, overrides: Mapping[str, Any] | None = None,
     ``plant_overrides.<plant>.<name>`` (if ``plant`` is given and the file has one), ``overrides``;
     then, with a ``plant``, the network takes the plant's sizes (:meth:`NetworkSpec.with_plant`:
     inputs ``[x (nx), u (nu), psi]``, one output per residual index). Without a plant the network
-    has the planar sizes.
+    has the sizes of the default plant (:func:`~t2s_common.plants.as_plant` of None).
 
     Args:
         name: one of :data:`METHODS` (or another method defined in the file at ``path``).
@@ -337,7 +346,7 @@ def load_method(name: str, overrides: Mapping[str, Any] | None = None,
             raw = _apply_overrides(name, raw, plant_overrides)
     if overrides:
         raw = _apply_overrides(name, raw, overrides)
-    method = method_from_dict(name, raw)
+    method = method_from_dict(name, raw, plant)
     if plant is None or method.network is None:
         return method
     return dataclasses.replace(method, network=method.network.with_plant(plant))

@@ -3,9 +3,9 @@
 The residual is an MLP with ReLU hidden layers and a linear output layer (docs/design.md). Its input
 is ``[x (nx), u (nu), psi (embed_dim)]`` (``psi`` only if the network uses time); its output is the
 continuous-time residual of the state derivatives at the plant's ``residual_idx``
-(:class:`t2s_common.plants.Plant`). The sizes come from the plant (:meth:`NetworkSpec.for_plant`);
-the defaults are the planar quadrotor's: ``x (6), u (2)`` and the residual ``[ddx, ddz, ddphi]``
-(m/s^2, m/s^2, rad/s^2) at :data:`t2s_common.plants.planar_model.VEL_IDX`.
+(:class:`t2s_common.plants.Plant`). The sizes come from the plant (:meth:`NetworkSpec.for_plant`;
+the planar quadrotor's: ``x (6), u (2)`` and the residual ``[ddx, ddz, ddphi]``, m/s^2, m/s^2,
+rad/s^2).
 
 Parameters travel as one flat float32 vector ``theta``: every tensor of :meth:`NetworkSpec.param_layout`
 row-major (PyTorch order), back to back. The last layer is the *fast* set, all others the *slow*
@@ -17,21 +17,16 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
-
-from t2s_common.plants.planar_model import NU, NX
 
 if TYPE_CHECKING:
     from t2s_common.plants import Plant
 
 #: Names of the two parameter sets, in the order they appear in a weight message pair.
 SET_NAMES: tuple[str, str] = ('fast', 'slow')
-#: Number of network inputs that are [x, u] (the Jacobian columns) of the planar network;
-#: :attr:`NetworkSpec.n_xu` of any network.
-N_XU = NX + NU
 
 
 # ----------------------------------------------------------------------------------------------
@@ -42,7 +37,7 @@ class NetworkSpec:
     """Architecture of the residual MLP.
 
     Input ``[x(nx), u(nu), psi(embed_dim) if use_time]``, ReLU after every hidden layer, linear
-    output (``n_out``). The defaults of ``nx``, ``nu`` and ``n_out`` are the planar quadrotor's;
+    output (``n_out``). The sizes ``n_out``, ``nx`` and ``nu`` (keyword-only) are the plant's:
     :meth:`for_plant` takes them from a plant.
     """
 
@@ -53,11 +48,11 @@ class NetworkSpec:
     embed_dim: int = 32
     """Dimension d of psi(t) (even). Also the size of the ``psi`` input of the CasADi functions,
     which is ignored when ``use_time`` is False."""
-    n_out: int = 3
+    n_out: int = field(kw_only=True)
     """Number of outputs: one per entry of the plant's ``residual_idx`` (planar: [ddx, ddz, ddphi])."""
-    nx: int = NX
+    nx: int = field(kw_only=True)
     """State size: the first ``nx`` inputs are the state."""
-    nu: int = NU
+    nu: int = field(kw_only=True)
     """Input size: the next ``nu`` inputs are the plant's inputs."""
 
     def __post_init__(self) -> None:

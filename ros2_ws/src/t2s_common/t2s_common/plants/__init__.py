@@ -18,7 +18,7 @@ on its manifold (the unit quaternion of the 3D plant; the identity for the plana
 
 Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` (:mod:`t2s_common.plants.planar`
 and its ``planar_*`` modules) and ``quad3d`` (:mod:`t2s_common.plants.quad3d`, ``quad3d_*``);
-:func:`as_plant` takes a plant, a name, the planar
+:func:`as_plant` takes anything of :data:`PlantLike`: a plant, a name, the planar
 :class:`~t2s_common.plants.planar_model.PlantParams` or None (planar).
 """
 from __future__ import annotations
@@ -229,7 +229,11 @@ def get_plant(name: str) -> Plant:
     raise ValueError(f'plant must be one of {PLANTS}, got {name!r}')
 
 
-def as_plant(plant: Plant | PlantParams | str | None) -> Plant:
+#: What :func:`as_plant` takes where a plant is expected (the controller, the learner, the loop).
+PlantLike = Plant | PlantParams | str | None
+
+
+def as_plant(plant: PlantLike) -> Plant:
     """``plant`` as a :class:`Plant`: a plant as it is, a registered name (:func:`get_plant`), the
     planar quadrotor's :class:`~t2s_common.plants.planar_model.PlantParams` as the planar plant
     with those parameters, None as the default planar plant.

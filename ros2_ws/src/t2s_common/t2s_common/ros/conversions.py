@@ -21,10 +21,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from t2s_common.core import topics
 from t2s_common.core.weights import WeightSet
-from t2s_common.plants.planar import PlanarPlant
-
-#: Names of the planar plant's thrust commands (``PlanarPlant.command_names``).
-COMMAND_NAMES = ('T1', 'T2')
+from t2s_common.plants import as_plant
 
 
 def split_ns(stamp_ns: int) -> tuple[int, int]:
@@ -60,14 +57,16 @@ def clock_to_msg(stamp_ns: int, msg: Clock | None = None) -> Clock:
 
 
 def _default_plant():
-    """The planar plant: what the conversions speak when no plant is given."""
-    global _PLANAR
-    if _PLANAR is None:
-        _PLANAR = PlanarPlant()
-    return _PLANAR
+    """The default plant (:func:`~t2s_common.plants.as_plant` of None): what the conversions speak
+    when no plant is given.
+    """
+    global _DEFAULT_PLANT
+    if _DEFAULT_PLANT is None:
+        _DEFAULT_PLANT = as_plant(None)
+    return _DEFAULT_PLANT
 
 
-_PLANAR = None
+_DEFAULT_PLANT = None
 
 
 def state_to_msg(x: np.ndarray, stamp_ns: int, msg: Odometry | None = None,

@@ -15,7 +15,7 @@ from typing import Any, Callable, Sequence
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException
 
-from t2s_common.plants.planar_model import PlantParams
+from t2s_common.plants import as_plant
 
 
 class ParameterError(ValueError):
@@ -95,13 +95,14 @@ def validate(specs: Sequence[ParamSpec], values: dict[str, Any]) -> None:
 
 
 def thrust_bound_specs(what: str) -> tuple[ParamSpec, ParamSpec]:
-    """``thrust_min_n`` / ``thrust_max_n`` rows (defaults: :class:`PlantParams`); ``what`` says
-    whose bounds they are (the plant's, the model's).
+    """``thrust_min_n`` / ``thrust_max_n`` rows (defaults: the input bounds of the default plant,
+    :func:`~t2s_common.plants.as_plant` of None); ``what`` says whose bounds they are (the plant's,
+    the model's).
     """
-    nominal = PlantParams()
-    return (ParamSpec('thrust_min_n', nominal.thrust_min_n, f'lower bound of each side\'s thrust '
+    nominal = as_plant(None)
+    return (ParamSpec('thrust_min_n', float(nominal.u_min[0]), f'lower bound of each side\'s thrust '
                       f'(N), {what}', non_negative),
-            ParamSpec('thrust_max_n', nominal.thrust_max_n, f'upper bound of each side\'s thrust '
+            ParamSpec('thrust_max_n', float(nominal.u_max[0]), f'upper bound of each side\'s thrust '
                       f'(N), {what}', positive))
 
 

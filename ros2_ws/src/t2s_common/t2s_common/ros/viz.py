@@ -28,7 +28,6 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from t2s_common.core import topics
 from t2s_common.core.vehicle_shape import VehicleShape, rotate, thrust_arrows
-from t2s_common.plants.planar_model import planar_poses
 from t2s_common.ros.conversions import ns_to_time, split_ns
 
 #: Namespaces of the markers (``Marker.ns``).
@@ -80,15 +79,6 @@ def path_msg(positions: np.ndarray, quaternions: np.ndarray, stamp_ns: int,
         _set_point(ps.pose.position, p)
         _set_quaternion(ps.pose.orientation, q)
     return msg
-
-
-def planar_path_msg(states: np.ndarray, stamp_ns: int, dt_ns: int,
-                    out: Path | None = None) -> Path:
-    """Planar states (n, 6) at ``stamp_ns + k dt_ns`` -> ``nav_msgs/Path`` (``out``: see
-    :func:`path_msg`).
-    """
-    positions, quaternions = planar_poses(states)
-    return path_msg(positions, quaternions, stamp_ns, dt_ns, out)
 
 
 def state_path_msg(states: np.ndarray, stamp_ns: int, dt_ns: int, plant,
@@ -184,6 +174,6 @@ def error_msg(error_m: np.ndarray, stamp_ns: int) -> Vector3Stamped:
 
 
 __all__ = [
-    'VEHICLE_NS', 'WIND_NS', 'error_msg', 'path_msg', 'planar_path_msg', 'state_path_msg',
+    'VEHICLE_NS', 'WIND_NS', 'error_msg', 'path_msg', 'state_path_msg',
     'vehicle_markers', 'wind_marker',
 ]
