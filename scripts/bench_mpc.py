@@ -42,7 +42,6 @@ from t2s_common.core.methods import MethodConfig, load_method  # noqa: E402
 from t2s_common.core.network import time_embedding  # noqa: E402
 from t2s_common.core.network_casadi import casadi_residual  # noqa: E402
 from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
-from t2s_common.plants.planar_disturbance import make_disturbance_config  # noqa: E402
 from t2s_controller.compiled import CACHE_ENV  # noqa: E402
 from t2s_controller.controller import Controller  # noqa: E402
 from t2s_controller.factory import mpc_config_for  # noqa: E402
@@ -59,19 +58,16 @@ from t2s_tools.experiments.reference_loop import (  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 
-#: The closed loop each plant is benchmarked in: (task, disturbance description).
-BENCH_EPISODES = {'planar': ('stabilization', make_disturbance_config('periodic', 'scaled')),
-                  'quad3d': ('circle', 'combined')}
-
 
 def closed_loop(method: MethodConfig, steps: int, seed: int, plant: Plant | None = None,
                 snapshot_steps: tuple[int, ...] = ()) -> dict:
-    """Run ``steps`` closed-loop steps of ``plant`` (default planar) in its
-    :data:`BENCH_EPISODES` episode; returns per-step controller times (wall and CPU), the first
+    """Run ``steps`` closed-loop steps of ``plant`` (default planar) in its benchmark episode
+    (``plant.benchmark_condition``); returns per-step controller times (wall and CPU), the first
     call, and at ``snapshot_steps`` the state, time, weights and RTI command (for do-mpc).
     """
     plant = plant or get_plant('planar')
-    task, disturbance = BENCH_EPISODES[plant.name]
+    task, kind = plant.benchmark_condition
+    disturbance = plant.disturbance_config(kind)
     dt_s = 0.02
     duration_s = steps * dt_s
     rng = np.random.default_rng(seed)
@@ -136,7 +132,7 @@ def closed_loop(method: MethodConfig, steps: int, seed: int, plant: Plant | None
 
 def build_times(method: MethodConfig, plant: Plant) -> dict:
     """Constructor time with an empty cache (compile) and with the library cached."""
-    task = BENCH_EPISODES[plant.name][0]
+    task = plant.benchmark_condition[0]
     old = os.environ.get(CACHE_ENV)
     out = {}
     try:

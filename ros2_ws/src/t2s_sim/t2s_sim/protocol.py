@@ -3,7 +3,8 @@
 A plant names its simulator as ``'module:Class'`` (:attr:`t2s_common.plants.Plant.simulator`);
 :func:`simulator_class` imports it. Every simulator satisfies :class:`SimulatorProtocol`: one
 episode is ``from_node_params`` (built from the simulator node's parameters and the episode's
-generator), ``reset(x0)``, then ``step(u)`` once per control period until ``done``. The step's
+generator; in the ROS-free loop ``for_episode``, from the plant and a disturbance description),
+``reset(x0)``, then ``step(u)`` once per control period until ``done``. The step's
 result carries the command as applied, the true state and the measured one at the end of the step
 and the true disturbance as the vector the plant's disturbance topic carries
 (:func:`t2s_common.ros.conversions.disturbance_vector_to_msg`).
@@ -52,6 +53,15 @@ class SimulatorProtocol(Protocol):
                          rng: np.random.Generator) -> SimulatorProtocol:
         """The simulator of one episode from the node's parameters ``p`` (its effects and
         disturbance seeded from ``rng``). Raises ValueError naming a bad parameter.
+        """
+
+    @classmethod
+    def for_episode(cls, plant: Any, disturbance: Any, config: SimConfig,
+                    rng: np.random.Generator) -> SimulatorProtocol:
+        """The simulator of one episode of the ROS-free loop: the parameters of ``plant`` under
+        the disturbance description ``disturbance``
+        (:meth:`t2s_common.plants.Plant.disturbance_config`), its effects and disturbance seeded
+        from ``rng``.
         """
 
     @property

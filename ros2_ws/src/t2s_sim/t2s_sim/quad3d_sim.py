@@ -361,6 +361,18 @@ class Quad3dSimulator(PybulletSimulator[Quad3dStepResult]):
                             geofence_m=float(p.get('geofence_m', d.geofence_m)))
         return cls(config, params, effects, rng, world)
 
+    @classmethod
+    def for_episode(cls, plant, disturbance: Any, config: SimConfig,
+                    rng: np.random.Generator) -> Quad3dSimulator:
+        """The 3D simulator of one episode of the ROS-free loop: the parameters of ``plant`` (a
+        :class:`~t2s_common.plants.quad3d.Quad3dPlant`) under ``disturbance``, a wind scenario
+        (the protocol's other effects on) or a :class:`Quad3dEffectsConfig`; every effect is
+        seeded from ``rng``.
+        """
+        effects = disturbance if isinstance(disturbance, Quad3dEffectsConfig) \
+            else make_effects_config(str(disturbance))
+        return cls(config, plant.params, effects, rng)
+
     @property
     def u_hover(self) -> np.ndarray:
         """Hover thrust m g / 4 per rotor, (4,)."""

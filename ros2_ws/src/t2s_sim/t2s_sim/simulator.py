@@ -40,7 +40,7 @@ import numpy as np
 import pybullet as p
 
 from t2s_common.plants.planar import INITIAL_STATE_HIGH, INITIAL_STATE_LOW
-from t2s_common.plants.planar_disturbance import Disturbance, make_disturbance_config
+from t2s_common.plants.planar_disturbance import Disturbance, DisturbanceConfig, make_disturbance_config
 from t2s_common.plants.planar_model import NU, NX, PlantParams, StateIdx
 from t2s_sim.sim_base import PybulletSimulator, SimConfig
 
@@ -239,6 +239,15 @@ class Simulator(PybulletSimulator[StepResult]):
                      for k in ('amplitude', 'period_s', 'slope', 'noise_std')}
         dist_cfg = make_disturbance_config(p['disturbance'], p['protocol'], **overrides)
         return cls(config, plant, Disturbance(dist_cfg, rng))
+
+    @classmethod
+    def for_episode(cls, plant, disturbance: DisturbanceConfig, config: SimConfig,
+                    rng: np.random.Generator) -> Simulator:
+        """The planar simulator of one episode of the ROS-free loop: the parameters of ``plant`` (a
+        :class:`~t2s_common.plants.planar.PlanarPlant`) under ``disturbance``, its noise drawn from
+        ``rng``.
+        """
+        return cls(config, plant.params, Disturbance(disturbance, rng))
 
     @property
     def u_hover(self) -> np.ndarray:

@@ -179,6 +179,26 @@ class Plant(Protocol):
         ``u`` answered at that step (None: none yet) and its :meth:`oracle_truth`.
         """
 
+    # --- tools: the ROS-free loop's episodes, the defaults of run_stack.py and the scripts -----
+    default_disturbance: str
+    """The disturbance ``run_stack.py`` flies when none is given (one of :attr:`disturbances`)."""
+    sweep_conditions: tuple[str, ...]
+    """The ``task/disturbance`` conditions ``sweep.py`` runs when none are given."""
+    benchmark_condition: tuple[str, str]
+    """Task and disturbance of the closed loop ``bench_mpc.py`` times."""
+
+    def disturbance_config(self, kind: str, protocol: str = ...) -> Any:
+        """The disturbance description the ROS-free loop's simulator takes
+        (``SimulatorProtocol.for_episode``) for the disturbance ``kind`` (one of
+        :attr:`disturbances`) under ``protocol`` (default: the plant's).
+        """
+
+    def episode_oracle_truth(self, disturbance: Any, announcement: Mapping[str, Any]) -> Any:
+        """What the oracle knows (:meth:`oracle_truth`) of an episode of the ROS-free loop flown
+        under ``disturbance`` (:meth:`disturbance_config`) by a simulator that announced
+        ``announcement`` (``oracle_announcement``).
+        """
+
 
 def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     """SX symbols ``(x, u, p, r)`` and one RK4 interval of ``plant.dynamics()`` over ``dt_s``,

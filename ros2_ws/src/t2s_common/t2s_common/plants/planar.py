@@ -238,6 +238,27 @@ class PlanarPlant:
         """
         return np.array([rk4_step(xi, ui, dt_s, self.params) for xi, ui in zip(x, u)])
 
+    # --- tools: the ROS-free loop's episodes, the defaults of run_stack.py and the scripts -----
+    #: The disturbance ``run_stack.py`` flies when none is given.
+    default_disturbance: str = field(default='periodic', init=False)
+    #: The ``task/disturbance`` conditions ``sweep.py`` runs when none are given.
+    sweep_conditions: tuple[str, ...] = field(default=(
+        'stabilization/linear', 'stabilization/periodic', 'stabilization/payload', 'circle/linear',
+        'stabilization/linear_step', 'stabilization/polynomial'), init=False)
+    #: Task and disturbance of the closed loop ``bench_mpc.py`` times.
+    benchmark_condition: tuple[str, str] = field(default=('stabilization', 'periodic'), init=False)
+
+    def disturbance_config(self, kind: str, protocol: str = 'scaled') -> DisturbanceConfig:
+        """The :class:`DisturbanceConfig` of ``kind`` with the magnitudes of ``protocol``
+        (:func:`make_disturbance_config`): what the planar simulator of the ROS-free loop takes.
+        """
+        return make_disturbance_config(kind, protocol)
+
+    def episode_oracle_truth(self, disturbance: DisturbanceConfig,
+                             announcement: Mapping[str, Any]) -> DisturbanceConfig:
+        """``disturbance`` itself: the oracle knows the configuration it is flown under."""
+        return disturbance
+
     # --- estimator: the filter's error state and the sensor it is configured for -------------
     #: How a flight of this plant can end before its time: never (no ground).
     crash_reasons: tuple[str, ...] = field(default=(), init=False)

@@ -280,6 +280,27 @@ class Quad3dPlant:
         zero_p, zero_r = np.zeros(NP_STAGE), np.zeros(len(RESIDUAL_IDX))
         return np.array([np.asarray(f(xi, ui, zero_p, zero_r)).ravel() for xi, ui in zip(x2, u2)])
 
+    # --- tools: the ROS-free loop's episodes, the defaults of run_stack.py and the scripts -----
+    #: The disturbance ``run_stack.py`` flies when none is given: no wind.
+    default_disturbance: str = field(default='none', init=False)
+    #: The ``task/disturbance`` conditions ``sweep.py`` runs when none are given: the circle in
+    #: every wind scenario, and the two other tasks under the combined one.
+    sweep_conditions: tuple[str, ...] = field(default=(
+        'circle/mwi', 'circle/tii', 'circle/combined', 'hover/combined', 'figure8/combined'),
+        init=False)
+    #: Task and disturbance of the closed loop ``bench_mpc.py`` times.
+    benchmark_condition: tuple[str, str] = field(default=('circle', 'combined'), init=False)
+
+    def disturbance_config(self, kind: str, protocol: str = '') -> str:
+        """The wind scenario ``kind`` itself (the protocol's other effects on): the 3D plant has
+        one protocol, ``protocol`` is ignored.
+        """
+        return kind
+
+    def episode_oracle_truth(self, disturbance: Any, announcement: Mapping[str, Any]) -> np.ndarray:
+        """The rotors' gains the simulator announced (:meth:`oracle_truth`)."""
+        return self.oracle_truth(announcement)
+
 
     # --- estimator: the filter's error state and the sensor it is configured for -------------
     #: How a flight of this plant can end before its time (the simulator's episode-end reasons).

@@ -24,7 +24,7 @@ import numpy as np
 
 from t2s_common.core.methods import MethodConfig
 from t2s_common.plants import Plant, as_plant
-from t2s_common.plants.planar_disturbance import Disturbance, DisturbanceConfig
+from t2s_common.plants.planar_disturbance import DisturbanceConfig
 from t2s_common.plants.planar_model import PlantParams
 from t2s_controller.controller import GATE_REFUSAL, Controller
 from t2s_controller.estimator import Estimator, EstimatorConfig
@@ -32,10 +32,7 @@ from t2s_controller.factory import mpc_config_for
 from t2s_controller.mpc import MpcConfig
 from t2s_learner.pairing import TransitionPairer
 from t2s_sim.protocol import simulator_class
-from t2s_sim.quad3d_effects import Quad3dEffectsConfig, make_effects_config
-from t2s_sim.quad3d_sim import Quad3dSimulator
 from t2s_sim.sim_base import SimConfig
-from t2s_sim.simulator import Simulator
 from t2s_tools.bag.metrics import thrust_rate_rms
 
 
@@ -108,50 +105,20 @@ class EpisodeResult:
         return float(np.mean(self.plant.attitude_error(self.states[:-1], self.ref_states)))
 
 
-@dataclass
-class _Episode:
-    """A plant's simulator at the start of an episode."""
-
-    sim: Any
-    """The simulator (:class:`t2s_sim.protocol.SimulatorProtocol`: ``step(u).state``,
-    ``.measured``, ``.disturbance``)."""
-    truth: Any
-    """What the oracle is built with (planar: the disturbance configuration; quad3d: the rotors'
-    gains)."""
-
-
-def _planar_episode(plant: Plant, disturbance: DisturbanceConfig, rng: np.random.Generator,
-                    sim_config: SimConfig, task: str) -> _Episode:
-    x0 = plant.sample_initial_state(rng, task)
-    sim = Simulator(sim_config, plant.params, Disturbance(disturbance, rng))
-    sim.reset(x0)
-    return _Episode(sim, disturbance)
-
-
-def _quad3d_episode(plant: Plant, disturbance: Any, rng: np.random.Generator,
-                    sim_config: SimConfig, task: str) -> _Episode:
-    effects = disturbance if isinstance(disturbance, Quad3dEffectsConfig) \
-        else make_effects_config(str(disturbance))
-    x0 = plant.sample_initial_state(rng, task)   # drawn before the effects' generators spawn
-    sim = Quad3dSimulator(sim_config, plant.params, effects, rng)
-    sim.reset(x0)
-    return _Episode(sim, plant.oracle_truth(sim.oracle_announcement))
-
-
-#: How the loop builds each plant's simulator from a disturbance description, drawing from the
-#: episode's generator in the order the simulator node does (initial state, then the simulator).
-_EPISODES = {'planar': _planar_episode, 'quad3d': _quad3d_episode}
-
-
 def start_simulator(plant: Plant, disturbance: Any, rng: np.random.Generator,
                     sim_config: SimConfig, task: str) -> tuple[Any, Any]:
     """The plant's simulator reset to an initial state of ``task`` drawn from ``rng`` (then its
     effects seeded from ``rng``, as the simulator node does), and what the oracle is built with
     (planar: ``disturbance``, a :class:`DisturbanceConfig`; quad3d: None, the oracle is given the
-    measured wrench). quad3d ``disturbance``: a wind scenario or a ``Quad3dEffectsConfig``.
+    measured wrench). quad3d ``disturbance``: a wind scenario or a ``Quad3dEffectsConfig``. The
+    draws from ``rng`` are in the order of the simulator node: the initial state, then the
+    simulator (``SimulatorProtocol.for_episode``); the truth is the plant's
+    (:meth:`~t2s_common.plants.Plant.episode_oracle_truth`).
     """
-    ep = _EPISODES[plant.name](plant, disturbance, rng, sim_config, task)
-    return ep.sim, ep.truth
+    x0 = plant.sample_initial_state(rng, task)   # drawn before the simulator's generators spawn
+    sim = simulator_class(plant).for_episode(plant, disturbance, sim_config, rng)
+    sim.reset(x0)
+    return sim, plant.episode_oracle_truth(disturbance, sim.oracle_announcement)
 
 
 def protocol_sim_config(plant: Plant, duration_s: float) -> SimConfig:

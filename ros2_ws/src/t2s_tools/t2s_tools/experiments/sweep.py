@@ -6,7 +6,7 @@ r"""Sweeps: a grid of method overrides × conditions × seeds, ranked by the mea
     python scripts/sweep.py --plant quad3d --methods t2s --set schedules.slow.batch_size=64,128 \
         --seeds 42-43                                    # the 3D quadrotor, its own conditions
 
-``--plant`` chooses the vehicle: its conditions by default (:data:`PLANT_CONDITIONS`), its entry of
+``--plant`` chooses the vehicle: its conditions by default (``Plant.sweep_conditions``), its entry of
 methods.yaml's ``plant_overrides`` under the swept overrides, and its wind scenarios as
 disturbances (the 3D quadrotor has one protocol; ``--protocol`` applies to the planar plant).
 
@@ -42,7 +42,7 @@ from pathlib import Path
 import yaml
 
 from t2s_common.core.methods import METHODS_FILE, PLANT_OVERRIDES, config_dir, load_method
-from t2s_common.plants.planar_disturbance import make_disturbance_config
+from t2s_common.plants import get_plant
 from t2s_tools.experiments.cli import add_backend_args, backend_from_args, print_failures, settings_from_args
 from t2s_tools.experiments.cluster import run_tasks
 from t2s_tools.experiments.dispatch import run_specs
@@ -57,13 +57,6 @@ from t2s_tools.experiments.tables import (
     plant_protocol,
 )
 
-DEFAULT_CONDITIONS = ('stabilization/linear', 'stabilization/periodic', 'stabilization/payload',
-                      'circle/linear', 'stabilization/linear_step', 'stabilization/polynomial')
-#: Default conditions per plant (the 3D quadrotor: the circle in every wind scenario, and the two
-#: other tasks under the combined one).
-PLANT_CONDITIONS = {DEFAULT_PLANT: DEFAULT_CONDITIONS,
-                    'quad3d': ('circle/mwi', 'circle/tii', 'circle/combined', 'hover/combined',
-                               'figure8/combined')}
 #: The bounds every sweep runs as they are.
 BOUNDS = ('nominal', 'oracle')
 
@@ -206,21 +199,12 @@ def sweep_specs(items: list[Entry], conditions: list[Condition], seeds: list[int
 
 
 # -- the reference loop -------------------------------------------------------------------------
-def _planar_disturbance(name: str, protocol: str):
-    return make_disturbance_config(name, protocol)
-
-
-#: What the reference loop takes as a plant's disturbance (:func:`reference_loop.run_episode`):
-#: planar: the protocol's configuration of the kind; quad3d: the wind scenario's name.
-REFERENCE_DISTURBANCE = {DEFAULT_PLANT: _planar_disturbance, 'quad3d': lambda name, _protocol: name}
-
-
 def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> dict:
     """One reference-loop episode of ``spec`` (its method, for its plant, with ``overrides``);
     its result dict.
     """
     method = load_method(spec.method, overrides or None, plant=spec.plant)
-    disturbance = REFERENCE_DISTURBANCE[spec.plant](spec.condition.disturbance, spec.protocol)
+    disturbance = get_plant(spec.plant).disturbance_config(spec.condition.disturbance, spec.protocol)
     result = run_episode(method, spec.condition.task, disturbance, spec.seed,
                          duration_s=duration_s, plant=spec.plant)
     attitude = result.mean_attitude_error_rad
@@ -336,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--methods', nargs='+', default=['t2s'])
     ap.add_argument('--set', dest='grid', action='append', default=[], metavar='KEY=V1,V2,...')
     ap.add_argument('--conditions', nargs='+', default=None,
-                    help='task/disturbance pairs (default: the plant\'s, PLANT_CONDITIONS)')
+                    help='task/disturbance pairs (default: the plant\'s, Plant.sweep_conditions)')
     ap.add_argument('--seeds', default='42-44')
     ap.add_argument('--protocol', choices=('scaled', 'paper'), default='scaled',
                     help='the planar protocol (the 3D quadrotor has one)')
@@ -347,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         seeds = parse_seeds(args.seeds)
-        given = args.conditions if args.conditions is not None else list(PLANT_CONDITIONS[args.plant])
+        given = args.conditions if args.conditions is not None else list(get_plant(args.plant).sweep_conditions)
         conds = [tuple(c.split('/')) for c in given]
         if any(len(c) != 2 for c in conds):
             raise ValueError(f'conditions must be task/disturbance, got {given}')

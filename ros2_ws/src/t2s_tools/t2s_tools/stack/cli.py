@@ -19,7 +19,7 @@ from t2s_common.ros.params import ParameterError
 from t2s_tools.experiments.tables import parse_seeds
 from t2s_tools.live.throttle import parse_max_rates
 from t2s_tools.stack import runner
-from t2s_tools.stack.episode_params import ALL_DISTURBANCES, ALL_TASKS, DEFAULT_DISTURBANCE, DEFAULT_TASK, node_params
+from t2s_tools.stack.episode_params import ALL_DISTURBANCES, ALL_TASKS, node_params
 from t2s_tools.stack.runner import EXIT_DEGRADED, VEHICLE_NODES, episode_complete, run, run_batch
 
 
@@ -91,9 +91,9 @@ def parse_args(argv: list[str] | None = None,
     args = ap.parse_args(argv)
     plant = get_plant(args.plant)
     if args.task is None:
-        args.task = DEFAULT_TASK[args.plant]
+        args.task = plant.tasks[0]
     if args.disturbance is None:
-        args.disturbance = DEFAULT_DISTURBANCE[args.plant]
+        args.disturbance = plant.default_disturbance
     if args.estimator is None:
         args.estimator = plant.default_estimator
     if args.task not in plant.tasks:

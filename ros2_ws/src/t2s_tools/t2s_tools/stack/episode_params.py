@@ -3,7 +3,7 @@
 :func:`node_params` turns the arguments into each node's parameters and validates them with the
 nodes' own tables (:func:`param_tables`) before anything is spawned; :func:`handshake_params` and
 :func:`viewer_params` add the start-up handshake counts (how many subscribers each node waits for
-on its outputs). Also each plant's default task and disturbance, and the nodes' parameter files.
+on its outputs). Also every plant's tasks and disturbances, and the nodes' parameter files.
 """
 from __future__ import annotations
 
@@ -19,10 +19,6 @@ NAN = float('nan')
 #: Node processes, in start order, and their ROS node names.
 NODE_NAMES = {'controller': 'controller_node', 'learner': 'learner_node',
               'estimator': 'estimator_node', 'sim': 'sim_node'}
-#: Default task and disturbance of ``run_stack.py`` per plant (the first task of the plant; the
-#: planar stack's periodic disturbance, no wind for quad3d).
-DEFAULT_TASK = {name: get_plant(name).tasks[0] for name in PLANTS}
-DEFAULT_DISTURBANCE = {'planar': 'periodic', 'quad3d': 'none'}
 #: Every plant's tasks and disturbances (the command line's choices).
 ALL_TASKS = tuple(dict.fromkeys(t for n in PLANTS for t in get_plant(n).tasks))
 ALL_DISTURBANCES = tuple(dict.fromkeys(d for n in PLANTS for d in get_plant(n).disturbances))
