@@ -16,8 +16,10 @@ the ``oracle`` method replaces it with the true disturbance), ``r`` is the resid
 ``f`` into one explicit RK4 interval followed by :meth:`Plant.project`, which puts the state back
 on its manifold (the unit quaternion of the 3D plant; the identity for the planar one).
 
-Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` and ``quad3d``; :func:`as_plant`
-takes a plant, a name, the planar :class:`~t2s_common.core.model.PlantParams` or None (planar).
+Registered plants (:data:`PLANTS`, :func:`get_plant`): ``planar`` (:mod:`t2s_common.plants.planar`
+and its ``planar_*`` modules) and ``quad3d`` (:mod:`t2s_common.plants.quad3d`, ``quad3d_*``);
+:func:`as_plant` takes anything of :data:`PlantLike`: a plant, a name, the planar
+:class:`~t2s_common.plants.planar_model.PlantParams` or None (planar).
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 import casadi as ca
 import numpy as np
 
-from t2s_common.core.model import PlantParams
+from t2s_common.plants.planar_model import PlantParams
 
 #: Names of the registered plants; ``planar`` is the default of the stack.
 PLANTS: tuple[str, ...] = ('planar', 'quad3d')
@@ -177,6 +179,26 @@ class Plant(Protocol):
         ``u`` answered at that step (None: none yet) and its :meth:`oracle_truth`.
         """
 
+    # --- tools: the ROS-free loop's episodes, the defaults of run_stack.py and the scripts -----
+    default_disturbance: str
+    """The disturbance ``run_stack.py`` flies when none is given (one of :attr:`disturbances`)."""
+    sweep_conditions: tuple[str, ...]
+    """The ``task/disturbance`` conditions ``sweep.py`` runs when none are given."""
+    benchmark_condition: tuple[str, str]
+    """Task and disturbance of the closed loop ``bench_mpc.py`` times."""
+
+    def disturbance_config(self, kind: str, protocol: str = ...) -> Any:
+        """The disturbance description the ROS-free loop's simulator takes
+        (``SimulatorProtocol.for_episode``) for the disturbance ``kind`` (one of
+        :attr:`disturbances`) under ``protocol`` (default: the plant's).
+        """
+
+    def episode_oracle_truth(self, disturbance: Any, announcement: Mapping[str, Any]) -> Any:
+        """What the oracle knows (:meth:`oracle_truth`) of an episode of the ROS-free loop flown
+        under ``disturbance`` (:meth:`disturbance_config`) by a simulator that announced
+        ``announcement`` (``oracle_announcement``).
+        """
+
 
 def rk4_expression(plant: Plant, dt_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     """SX symbols ``(x, u, p, r)`` and one RK4 interval of ``plant.dynamics()`` over ``dt_s``,
@@ -227,10 +249,14 @@ def get_plant(name: str) -> Plant:
     raise ValueError(f'plant must be one of {PLANTS}, got {name!r}')
 
 
-def as_plant(plant: Plant | PlantParams | str | None) -> Plant:
+#: What :func:`as_plant` takes where a plant is expected (the controller, the learner, the loop).
+PlantLike = Plant | PlantParams | str | None
+
+
+def as_plant(plant: PlantLike) -> Plant:
     """``plant`` as a :class:`Plant`: a plant as it is, a registered name (:func:`get_plant`), the
-    planar quadrotor's :class:`~t2s_common.core.model.PlantParams` as the planar plant with those
-    parameters, None as the default planar plant.
+    planar quadrotor's :class:`~t2s_common.plants.planar_model.PlantParams` as the planar plant
+    with those parameters, None as the default planar plant.
     """
     if plant is None:
         return get_plant('planar')
