@@ -13,24 +13,32 @@ measurement (the controller compensates the delay it is told); the metrics use t
 The ``quad3d`` oracle is given the true wind force and torque of the latest step (what the
 disturbance topic carries when the state of the next step arrives) and the rotors' gains (what the
 episode announcement carries).
+
+:func:`run_episode` collects the arrays of an episode. The loop itself is :meth:`Episode.steps`
+(one :class:`LoopStep` per control step, weight sets offered through a hook), for the benchmarks
+and tests that build the cores their own way (:func:`start_episode` builds them as
+:func:`run_episode` does).
 """
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from t2s_common.core.methods import MethodConfig
+from t2s_common.core.weights import WeightSet
 from t2s_common.plants import Plant, as_plant
 from t2s_common.plants.planar_disturbance import DisturbanceConfig
 from t2s_common.plants.planar_model import PlantParams
-from t2s_controller.controller import GATE_REFUSAL, Controller
+from t2s_controller.controller import GATE_REFUSAL, AppliedUpdate, Controller
 from t2s_controller.estimator import Estimator, EstimatorConfig
 from t2s_controller.factory import mpc_config_for
-from t2s_controller.mpc import MpcConfig
-from t2s_learner.pairing import TransitionPairer
+from t2s_controller.mpc import MpcConfig, MpcResult
+from t2s_controller.safety import SafetyConfig
+from t2s_learner.pairing import Transition, TransitionPairer
 from t2s_sim.protocol import simulator_class
 from t2s_sim.sim_base import SimConfig
 from t2s_tools.bag.metrics import thrust_rate_rms
@@ -136,6 +144,161 @@ def transmitted(plant: Plant, x: np.ndarray) -> np.ndarray:
     return plant.from_odometry(*plant.to_odometry(x))
 
 
+def offer_update(controller: Controller, ws: WeightSet) -> None:
+    """Offer ``ws`` as the node does: an update the safety gate refuses is dropped (the weights in
+    use stay, counted in ``controller.gate_refusals``); any other refusal is a bug of the loop.
+    """
+    # The message carries float32; WeightSet already stores float32, as the node receives it.
+    reason = controller.offer(ws)
+    if reason is not None and not reason.startswith(GATE_REFUSAL):
+        raise RuntimeError(f'reference loop: weight update rejected: {reason}')
+
+
+@dataclass(frozen=True)
+class LoopStep:
+    """What one control step of :meth:`Episode.steps` did, in its order."""
+
+    k: int
+    """Control step."""
+    t_s: float
+    """Its time as the state message's stamp carries it, s."""
+    measured: np.ndarray
+    """The sensor's state of step k as transmitted, shape (nx,)."""
+    x: np.ndarray
+    """What the controller solved on: the estimate, or ``measured`` without an estimator, (nx,)."""
+    result: MpcResult
+    """The controller's answer."""
+    applied: list[AppliedUpdate]
+    """The queued weight sets the solve started using."""
+    solve_wall_ms: float
+    """Wall time of :meth:`Controller.solve` (``time.perf_counter``), ms."""
+    solve_cpu_ms: float
+    """CPU time of this thread in it (``time.thread_time``), ms."""
+    outcome: Any
+    """The simulator's step result (``applied_u``, ``state``, ``measured``, ``disturbance``)."""
+    state: np.ndarray
+    """True state after the step, as transmitted, (nx,)."""
+    transitions: list[Transition]
+    """Transitions the step completed, in order (the learner was given each and its updates were
+    offered); none after a crash."""
+    crash: str | None
+    """The simulator's crash reason (the last step), or None."""
+
+
+@dataclass
+class Episode:
+    """The cores of one lockstep episode, built as the nodes build them, and its loop.
+
+    A context manager: leaving it closes the simulator.
+    """
+
+    plant: Plant
+    sim: Any
+    """The simulator (:class:`t2s_sim.protocol.SimulatorProtocol`), reset to the first state."""
+    controller: Controller
+    n_steps: int
+    """Control steps of the episode."""
+    learner: Any = None
+    """The method's :class:`~t2s_learner.learner.Learner` (None: nothing is learned)."""
+    delay_steps: int = 0
+    """The sensor's delay: how the transitions are paired (:class:`TransitionPairer`)."""
+    estimator: Estimator | None = None
+    """The estimator node's filter, whose estimate the controller flies on (None: the measurement)."""
+
+    @property
+    def dt_s(self) -> float:
+        """Control period, s."""
+        return 1.0 / self.sim.config.control_rate_hz
+
+    def steps(self, offer: Callable[[Controller, WeightSet], None] = offer_update,
+              n_steps: int | None = None) -> Iterator[LoopStep]:
+        """Run the episode, once (``n_steps``, default :attr:`n_steps`; it ends early at a crash),
+        one :class:`LoopStep` per control step: the estimator (if any), the controller, the simulator,
+        the pairing and the learner, in the nodes' order. Weight sets, the learner's initial ones
+        first, reach the controller through ``offer(controller, ws)``.
+        """
+        plant, sim, controller, learner, filt = (self.plant, self.sim, self.controller,
+                                                 self.learner, self.estimator)
+        period_ns = int(round(1e9 / sim.config.control_rate_hz))
+        # The learner node's pairing: sample k = (m_k, u_{k-d}, m_{k+1}) at (k - d) dt.
+        pairer = TransitionPairer(self.delay_steps, self.dt_s)
+        if learner is not None:
+            for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
+                offer(controller, ws)
+        measured = transmitted(plant, sim.measured_state())
+        pairer.add_state(0, measured)
+        wrench = None
+        for k in range(self.n_steps if n_steps is None else n_steps):
+            t_s = k * period_ns * 1e-9
+            x_in = measured if filt is None else transmitted(plant, filt.step(measured, k).x)
+            c0 = time.thread_time()
+            t0 = time.perf_counter()
+            result, applied = controller.solve(x_in, t_s, wrench)
+            wall_ms = (time.perf_counter() - t0) * 1e3
+            cpu_ms = (time.thread_time() - c0) * 1e3
+            outcome = sim.step(result.u)
+            if filt is not None:
+                filt.add_command(k, outcome.applied_u)
+            measured_next = transmitted(plant, outcome.measured)
+            wrench = outcome.disturbance   # what the disturbance topic carries with the next state
+            crash = getattr(sim, 'crash', None)
+            transitions = []
+            if crash is None:
+                pairer.add_command(k, outcome.applied_u)
+                pairer.add_state(k + 1, measured_next)
+                while (item := pairer.pop(0.0)) is not None:
+                    transitions.append(item)
+                    if learner is not None:
+                        i = learner.add_transition(item.x, item.u, item.x_next, item.t_s)
+                        for upd in learner.update(i, step=item.step):
+                            for ws in upd.weight_sets:
+                                offer(controller, ws)
+            yield LoopStep(k, t_s, measured, x_in, result, applied, wall_ms, cpu_ms, outcome,
+                           transmitted(plant, outcome.state), transitions, crash)
+            if crash is not None:
+                return
+            measured = measured_next
+
+    def __enter__(self) -> Episode:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.sim.close()
+
+
+def start_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig | Any,
+                  seed: int, duration_s: float = 20.0, mpc_config: MpcConfig | None = None,
+                  sim_config: SimConfig | None = None,
+                  plant: Plant | PlantParams | str | None = None,
+                  measurement_delay_steps: int | None = None,
+                  estimator: EstimatorConfig | None = None,
+                  safety: SafetyConfig | None = None) -> Episode:
+    """The cores of the episode :func:`run_episode` runs (its arguments), drawn from the episode's
+    generator in the nodes' order; ``safety``: the controller's (default :class:`SafetyConfig`).
+    """
+    plant = as_plant(plant)
+    sim_config = sim_config or protocol_sim_config(plant, duration_s)
+    mpc_config = mpc_config or mpc_config_for(plant, control_period_s=sim_config.control_dt_s)
+    dt_s = 1.0 / sim_config.control_rate_hz
+    if task not in plant.tasks:
+        raise ValueError(f'task must be one of {plant.tasks} for the {plant.name} plant, got {task!r}')
+    rng = np.random.default_rng(seed)
+    sim, truth = start_simulator(plant, disturbance, rng, sim_config, task)
+    delay = sim.measurement_delay_steps if measurement_delay_steps is None \
+        else int(measurement_delay_steps)
+    try:
+        filt = Estimator(plant, estimator) if estimator is not None else None
+        controller = Controller(mpc_config, plant, method, task, duration_s,
+                                truth if method.oracle else None, safety,
+                                measurement_delay_steps=0 if filt is not None else delay)
+        learner = make_learner(method, dt_s, seed, plant) if method.network is not None else None
+    except BaseException:
+        sim.close()
+        raise
+    return Episode(plant, sim, controller, int(round(duration_s * sim_config.control_rate_hz)),
+                   learner, delay, filt)
+
+
 def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig | Any, seed: int,
                 duration_s: float = 20.0, mpc_config: MpcConfig | None = None,
                 sim_config: SimConfig | None = None,
@@ -158,78 +321,32 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
             compensate); None: on the measurement, as without an estimator node.
     """
     t0 = time.perf_counter()
-    plant = as_plant(plant)
-    sim_config = sim_config or protocol_sim_config(plant, duration_s)
-    mpc_config = mpc_config or mpc_config_for(plant, control_period_s=sim_config.control_dt_s)
-    period_ns = int(round(1e9 / sim_config.control_rate_hz))
-    dt_s = 1.0 / sim_config.control_rate_hz
-    n_steps = int(round(duration_s * sim_config.control_rate_hz))
-    if task not in plant.tasks:
-        raise ValueError(f'task must be one of {plant.tasks} for the {plant.name} plant, got {task!r}')
-
-    rng = np.random.default_rng(seed)
-    sim, truth = start_simulator(plant, disturbance, rng, sim_config, task)
-    delay = sim.measurement_delay_steps if measurement_delay_steps is None \
-        else int(measurement_delay_steps)
-    filt = Estimator(plant, estimator) if estimator is not None else None
-    learner = None
-    try:
-        controller = Controller(mpc_config, plant, method, task, duration_s,
-                                truth if method.oracle else None,
-                                measurement_delay_steps=0 if filt is not None else delay)
-        if method.network is not None:
-            learner = make_learner(method, dt_s, seed, plant)
-            # The learner node's pairing: sample k = (m_k, u_{k-d}, m_{k+1}) at (k - d) dt.
-            pairer = TransitionPairer(delay, dt_s)
-            for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
-                _offer(controller, ws)
-        states = [transmitted(plant, sim.state())]
-        measured = [transmitted(plant, sim.measured_state())]
-        if learner is not None:
-            pairer.add_state(0, measured[0])
-        refs, ref_states, commands, solve_ms, estimates = [], [], [], [], []
+    with start_episode(method, task, disturbance, seed, duration_s, mpc_config, sim_config, plant,
+                       measurement_delay_steps, estimator) as ep:
+        plant, controller, dt_s = ep.plant, ep.controller, ep.dt_s
+        states = [transmitted(plant, ep.sim.state())]
+        measured, refs, ref_states, commands, solve_ms, estimates = [], [], [], [], [], []
         updates = {'fast': 0, 'slow': 0}
         pos = list(plant.position_idx)
-        wrench = None
         reason = 'duration_reached'
-        for k in range(n_steps):
-            t_s = k * period_ns * 1e-9
-            x_in = measured[k]
-            if filt is not None:
-                x_in = transmitted(plant, filt.step(measured[k], k).x)
-            estimates.append(x_in)
-            result, applied = controller.solve(x_in, t_s, wrench)
-            for a in applied:
+        for s in ep.steps():
+            measured.append(s.measured)
+            estimates.append(s.x)
+            for a in s.applied:
                 if a.version > 0:
                     updates[a.set_name] += 1
-            ref = controller.reference.state(t_s)
+            ref = controller.reference.state(s.t_s)
             refs.append(ref[pos])
             ref_states.append(ref)
-            solve_ms.append(result.solve_ms)
-            step = sim.step(result.u)
-            commands.append(step.applied_u)
-            if filt is not None:
-                filt.add_command(k, step.applied_u)
-            states.append(transmitted(plant, step.state))
-            measured.append(transmitted(plant, step.measured))
-            wrench = step.disturbance   # what the disturbance topic carries with the next state
-            if getattr(sim, 'crash', None) is not None:
-                reason = sim.crash
-                break
-            if learner is not None:
-                pairer.add_command(k, step.applied_u)
-                pairer.add_state(k + 1, measured[k + 1])
-                while (item := pairer.pop(0.0)) is not None:
-                    i = learner.add_transition(item.x, item.u, item.x_next, item.t_s)
-                    for upd in learner.update(i, step=item.step):
-                        for ws in upd.weight_sets:
-                            _offer(controller, ws)
-    finally:
-        sim.close()
+            solve_ms.append(s.result.solve_ms)
+            commands.append(s.outcome.applied_u)
+            states.append(s.state)
+            if s.crash is not None:
+                reason = s.crash
     return EpisodeResult(states=np.array(states), refs=np.array(refs), commands=np.array(commands),
                          solve_ms=np.array(solve_ms), updates=updates,
                          wall_s=time.perf_counter() - t0, ref_states=np.array(ref_states),
-                         measured=np.array(measured[:-1]), estimates=np.array(estimates),
+                         measured=np.array(measured), estimates=np.array(estimates),
                          plant=plant, dt_s=dt_s,
                          gate_refusals=controller.gate_refusals,
                          fallbacks=controller.fallbacks,
@@ -244,13 +361,3 @@ def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
     """
     from t2s_learner.learner import Learner, LearnerConfig  # torch: loaded for a learned method only
     return Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed), plant)
-
-
-def _offer(controller: Controller, ws) -> None:
-    """Offer ``ws`` as the node does: an update the safety gate refuses is dropped (the weights in
-    use stay, counted in ``controller.gate_refusals``); any other refusal is a bug of the loop.
-    """
-    # The message carries float32; WeightSet already stores float32, as the node receives it.
-    reason = controller.offer(ws)
-    if reason is not None and not reason.startswith(GATE_REFUSAL):
-        raise RuntimeError(f'reference loop: weight update rejected: {reason}')
