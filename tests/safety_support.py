@@ -9,14 +9,12 @@ import numpy as np
 
 from t2s_common.core.methods import load_method
 from t2s_common.core.weights import WeightSet
-from t2s_common.plants.planar_disturbance import Disturbance, make_disturbance_config
-from t2s_common.plants.planar_model import PlantParams, as_transmitted
+from t2s_common.plants.planar_disturbance import make_disturbance_config
+from t2s_common.plants.planar_model import PlantParams
 from t2s_controller.controller import Controller
-from t2s_controller.mpc import MpcConfig
 from t2s_controller.safety import SafetyConfig
 from t2s_learner.learner import Learner, LearnerConfig
-from t2s_sim.sim_base import SimConfig
-from t2s_sim.simulator import Simulator, sample_initial_state
+from t2s_tools.experiments.reference_loop import start_episode
 
 PLANT = PlantParams()
 DT = 0.02
@@ -31,34 +29,22 @@ class Flight:
 
 def fly(method: str = 't2s', steps: int = 120, seed: int = 42, safety: SafetyConfig | None = None,
         task: str = 'stabilization') -> Flight:
-    """``steps`` lockstep control steps of ``method`` with its learner (the reference loop's
-    order); every genuine update must pass the gate."""
-    cfg = load_method(method)
-    rng = np.random.default_rng(seed)
-    sim = Simulator(SimConfig(duration_s=20.0), PLANT,
-                    Disturbance(make_disturbance_config('periodic', 'scaled'), rng))
-    sim.reset(sample_initial_state(rng))
-    ctrl = Controller(MpcConfig(), PLANT, cfg, task, 20.0, safety=safety)
-    learner = Learner(LearnerConfig(method=cfg, dt_s=DT, seed=seed), PLANT)
+    """The first ``steps`` control steps of a 20 s episode of ``method`` with its learner in the
+    reference loop (periodic disturbance); every update, the initial sets included, must pass the
+    gate."""
     genuine = []
-    for ws in learner.initial_weight_sets():
-        assert ctrl.offer(ws) is None
-    x = as_transmitted(sim.state())
-    try:
-        for k in range(steps):
-            result, _ = ctrl.solve(x, k * DT)
-            step = sim.step(result.u)
-            x_next = as_transmitted(step.state)
-            i = learner.add_transition(x, step.applied_u, x_next, k * DT)
-            for upd in learner.update(i, step=k):
-                for ws in upd.weight_sets:
-                    reason = ctrl.offer(ws)
-                    assert reason is None, f'a genuine update was rejected: {reason}'
-                    genuine.append(ws)
-            x = x_next
-    finally:
-        sim.close()
-    return Flight(ctrl, learner, genuine)
+
+    def offer(controller: Controller, ws: WeightSet) -> None:
+        reason = controller.offer(ws)
+        assert reason is None, f'a genuine update was rejected: {reason}'
+        if ws.version > 0:
+            genuine.append(ws)
+
+    with start_episode(load_method(method), task, make_disturbance_config('periodic', 'scaled'),
+                       seed, 20.0, plant=PLANT, safety=safety) as ep:
+        for _ in ep.steps(offer, n_steps=steps):
+            pass
+    return Flight(ep.controller, ep.learner, genuine)
 
 
 def latest(flight: Flight, set_name: str) -> WeightSet:
