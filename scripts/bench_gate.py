@@ -3,8 +3,9 @@
 solve.
 
 Every learned method flies ``--steps`` lockstep steps of the stabilization task (periodic
-disturbance, seed 42) with its real learner in the reference loop's order (simulator, controller
-core, learner, no ROS), and the wall time of each part is collected:
+disturbance, seed 42) with its real learner in the reference loop
+(:meth:`t2s_tools.experiments.reference_loop.Episode.steps`, no ROS), and the wall time of each part
+is collected:
 
 * ``gate``: :meth:`UpdateGate.check` of each update (evaluating the candidate and the weights in
   use on the latest samples) - target below 0.3 ms per update;
@@ -32,17 +33,17 @@ import numpy as np  # noqa: E402
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
 
 from t2s_common.core.methods import load_method  # noqa: E402
-from t2s_common.plants.planar_disturbance import Disturbance, make_disturbance_config  # noqa: E402
-from t2s_common.plants.planar_model import PlantParams, as_transmitted  # noqa: E402
+from t2s_common.core.weights import WeightSet  # noqa: E402
+from t2s_common.plants.planar_disturbance import make_disturbance_config  # noqa: E402
+from t2s_common.plants.planar_model import PlantParams  # noqa: E402
 from t2s_controller.controller import Controller  # noqa: E402
-from t2s_controller.mpc import MpcConfig  # noqa: E402
-from t2s_learner.learner import Learner, LearnerConfig  # noqa: E402
-from t2s_sim.sim_base import SimConfig  # noqa: E402
-from t2s_sim.simulator import Simulator, sample_initial_state  # noqa: E402
+from t2s_tools.experiments.reference_loop import start_episode  # noqa: E402
 
 #: Cost per applied update the gate must stay below (ms).
 TARGET_MS = 0.3
 METHODS = ('t2s', 't2s_no_time', 't2s_one_scale', 'neural')
+#: Control period of the protocol (s).
+DT_S = 0.02
 
 
 def timed(obj, name: str, out: list[float]):
@@ -60,39 +61,27 @@ def timed(obj, name: str, out: list[float]):
 
 
 def measure(method: str, steps: int, seed: int = 42, repeat: int = 200) -> dict:
-    plant, dt = PlantParams(), 0.02
-    cfg = load_method(method)
-    rng = np.random.default_rng(seed)
-    sim = Simulator(SimConfig(duration_s=steps * dt), plant,
-                    Disturbance(make_disturbance_config('periodic', 'scaled'), rng))
-    sim.reset(sample_initial_state(rng))
-    ctrl = Controller(MpcConfig(), plant, cfg, 'stabilization', steps * dt)
-    learner = Learner(LearnerConfig(method=cfg, dt_s=dt, seed=seed), plant)
     gate_ms: list[float] = []
     offer_ms: list[float] = []
     watch_ms: list[float] = []
-    timed(ctrl._gate, 'check', gate_ms)       # noqa: SLF001 - the benchmark's subject
-    timed(ctrl, 'offer', offer_ms)
-    timed(ctrl, '_watch_flight', watch_ms)
-    last: dict[str, object] = {}
-    for ws in learner.initial_weight_sets():
-        ctrl.offer(ws)
-    x = as_transmitted(sim.state())
-    try:
-        for k in range(steps):
-            result, _ = ctrl.solve(x, k * dt)
-            step = sim.step(result.u)
-            x_next = as_transmitted(step.state)
-            i = learner.add_transition(x, step.applied_u, x_next, k * dt)
-            for upd in learner.update(i, step=k):
-                for ws in upd.weight_sets:
-                    reason = ctrl.offer(ws)
-                    if reason is not None:
-                        raise RuntimeError(f'{method}: a genuine update was rejected: {reason}')
-                    last[ws.set_name] = ws
-            x = x_next
-    finally:
-        sim.close()
+    last: dict[str, WeightSet] = {}
+
+    def offer(ctrl: Controller, ws: WeightSet) -> None:
+        reason = ctrl.offer(ws)
+        if reason is not None:
+            raise RuntimeError(f'{method}: a genuine update was rejected: {reason}')
+        if ws.version > 0:
+            last[ws.set_name] = ws
+
+    with start_episode(load_method(method), 'stabilization',
+                       make_disturbance_config('periodic', 'scaled'), seed, steps * DT_S,
+                       plant=PlantParams()) as ep:
+        ctrl = ep.controller
+        timed(ctrl._gate, 'check', gate_ms)       # noqa: SLF001 - the benchmark's subject
+        timed(ctrl, 'offer', offer_ms)
+        timed(ctrl, '_watch_flight', watch_ms)
+        for _ in ep.steps(offer):
+            pass
     out = {'gate': stats_ms(np.array(gate_ms)), 'offer': stats_ms(np.array(offer_ms)),
            'watch': stats_ms(np.array(watch_ms)), 'updates': len(gate_ms)}
     gate = ctrl._gate                            # noqa: SLF001

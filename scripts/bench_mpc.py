@@ -7,8 +7,9 @@ nominal model in a closed loop, against the same problem built with do-mpc.
   sensing, the one-step measurement delay compensated).
 * Closed loop: the plant's PyBullet simulator, the method's
   :class:`~t2s_controller.controller.Controller` and, for t2s, the
-  :class:`~t2s_learner.learner.Learner` on its schedule, exactly as in the reference loop. Timed
-  per step: ``Controller.solve`` (apply the queued weights + one RTI step), wall clock.
+  :class:`~t2s_learner.learner.Learner` on its schedule, in the reference loop
+  (:meth:`~t2s_tools.experiments.reference_loop.Episode.steps`). Timed per step:
+  ``Controller.solve`` (apply the queued weights + one RTI step), wall clock.
 * Build: the MPC built in an empty cache (code generation + C compiler), then again (cached
   library), and uncompiled.
 * do-mpc (``pip install --no-deps do-mpc==5.1.2 scipy pandas``; skipped with a message if it is
@@ -41,19 +42,14 @@ import numpy as np  # noqa: E402
 from t2s_common.core.methods import MethodConfig, load_method  # noqa: E402
 from t2s_common.core.network import time_embedding  # noqa: E402
 from t2s_common.core.network_casadi import casadi_residual  # noqa: E402
+from t2s_common.core.weights import WeightSet  # noqa: E402
 from t2s_common.plants import PLANTS, Plant, get_plant  # noqa: E402
 from t2s_controller.compiled import CACHE_ENV  # noqa: E402
 from t2s_controller.controller import Controller  # noqa: E402
 from t2s_controller.factory import mpc_config_for  # noqa: E402
 from t2s_controller.mpc import MpcConfig, mpc_model  # noqa: E402
 from t2s_controller.mpc_functions import stage_step  # noqa: E402
-from t2s_learner.pairing import TransitionPairer  # noqa: E402
-from t2s_tools.experiments.reference_loop import (  # noqa: E402
-    make_learner,
-    protocol_sim_config,
-    start_simulator,
-    transmitted,
-)
+from t2s_tools.experiments.reference_loop import start_episode  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_machine import machine_info, report_end, stats_ms  # noqa: E402
@@ -68,63 +64,35 @@ def closed_loop(method: MethodConfig, steps: int, seed: int, plant: Plant | None
     plant = plant or get_plant('planar')
     task, kind = plant.benchmark_condition
     disturbance = plant.disturbance_config(kind)
-    dt_s = 0.02
-    duration_s = steps * dt_s
-    rng = np.random.default_rng(seed)
-    sim, truth = start_simulator(plant, disturbance, rng, protocol_sim_config(plant, duration_s),
-                                 task)
-    delay = sim.measurement_delay_steps
-    controller = Controller(mpc_config_for(plant, control_period_s=dt_s), plant, method, task,
-                            duration_s, truth if method.oracle else None,
-                            measurement_delay_steps=delay)
-    learner = pairer = None
-    if method.network is not None:
-        learner = make_learner(method, dt_s, seed, plant)
-        pairer = TransitionPairer(delay, dt_s)
-        for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
-            controller.offer(ws)
-    x = transmitted(plant, sim.measured_state())
-    if pairer is not None:
-        pairer.add_state(0, x)
     wall_ms, cpu_ms, mpc_ms, updates = [], [], [], 0
     first_ms = None
     snapshots = []
-    try:
-        for k in range(steps):
-            if k in snapshot_steps:
-                snapshots.append({'step': k, 'x': x.copy(), 't_s': k * dt_s,
-                                  'theta': controller.mpc.weights()})
-            c0 = time.thread_time()
-            t0 = time.perf_counter()
-            result, applied = controller.solve(x, k * dt_s)
-            elapsed = (time.perf_counter() - t0) * 1e3
-            cpu = (time.thread_time() - c0) * 1e3
-            if snapshots and snapshots[-1]['step'] == k:
-                snapshots[-1]['u_rti'] = result.u.copy()
-            if result.status != 0:
-                raise RuntimeError(f'step {k}: MPC failed ({result.qp_status})')
-            updates += sum(1 for a in applied if a.version > 0)
-            if k == 0:
-                first_ms = elapsed
+
+    def offer(controller: Controller, ws: WeightSet) -> None:
+        reason = controller.offer(ws)
+        if reason is not None:
+            raise RuntimeError(reason)
+
+    duration_s = steps * 0.02   # the protocol's 50 Hz control
+    with start_episode(method, task, disturbance, seed, duration_s, plant=plant) as ep:
+        controller = ep.controller
+        # The weights the next solve starts from (it applies the queued sets first).
+        theta = controller.mpc.weights()
+        for s in ep.steps(offer):
+            if s.k in snapshot_steps:
+                snapshots.append({'step': s.k, 'x': s.x.copy(), 't_s': s.t_s, 'theta': theta,
+                                  'u_rti': s.result.u.copy()})
+            if s.result.status != 0:
+                raise RuntimeError(f'step {s.k}: MPC failed ({s.result.qp_status})')
+            updates += sum(1 for a in s.applied if a.version > 0)
+            if s.k == 0:
+                first_ms = s.solve_wall_ms
             else:
-                wall_ms.append(elapsed)
-                cpu_ms.append(cpu)
-                mpc_ms.append(result.solve_ms)
-            step = sim.step(result.u)
-            x_next = transmitted(plant, step.measured)
-            if learner is not None:
-                pairer.add_command(k, step.applied_u)
-                pairer.add_state(k + 1, x_next)
-                while (item := pairer.pop(0.0)) is not None:
-                    i = learner.add_transition(item.x, item.u, item.x_next, item.t_s)
-                    for upd in learner.update(i, step=item.step):
-                        for ws in upd.weight_sets:
-                            reason = controller.offer(ws)
-                            if reason is not None:
-                                raise RuntimeError(reason)
-            x = x_next
-    finally:
-        sim.close()
+                wall_ms.append(s.solve_wall_ms)
+                cpu_ms.append(s.solve_cpu_ms)
+                mpc_ms.append(s.result.solve_ms)
+            if s.k + 1 in snapshot_steps:
+                theta = controller.mpc.weights()
     return {'wall_ms': np.array(wall_ms), 'cpu_ms': np.array(cpu_ms), 'mpc_ms': np.array(mpc_ms),
             'first_call_ms': first_ms, 'updates_applied': updates, 'controller': controller,
             'snapshots': snapshots}

@@ -7,9 +7,9 @@ and the latency from the learner publishing an update to the controller solving 
   200 fast and 40 slow updates per replay; quad3d: 500 and 20) and each update's ``compute_ms``
   (batch, Adam iterations, weight extraction) is collected. The episode: the plant's simulator
   (seed 42, ``--task``, ``--disturbance``, its sensing effects as the simulator node sets them) flown
-  by the nominal MPC without ROS; the states as the controller receives them and the commands as
-  applied, paired for the measurement delay by :class:`~t2s_learner.pairing.TransitionPairer` as
-  the learner node pairs them.
+  by the nominal MPC in the reference loop (:class:`~t2s_tools.experiments.reference_loop.Episode`,
+  no ROS); the states as the controller receives them and the commands as applied, paired for the
+  measurement delay as the learner node pairs them.
 * (c) Apply latency, from real runs of the three nodes (``run_stack.py --plant``, no recording): the
   learner's diagnostics carry ``publish_wall_ns`` (wall clock just before the weight message is
   published), the controller's carry ``applied`` and ``apply_wall_ns`` (wall clock when the first
@@ -39,11 +39,11 @@ from t2s_common.plants import PLANTS, get_plant  # noqa: E402
 from t2s_controller.controller_node_params import PARAMS as CONTROLLER_PARAMS  # noqa: E402
 from t2s_controller.factory import controller_from_params  # noqa: E402
 from t2s_learner.learner import Learner, LearnerConfig  # noqa: E402
-from t2s_learner.pairing import TransitionPairer  # noqa: E402
 from t2s_sim.protocol import simulator_class  # noqa: E402
 from t2s_sim.sim_base import SimConfig  # noqa: E402
 from t2s_sim.sim_node import PARAMS as SIM_PARAMS  # noqa: E402
 from t2s_sim.sim_node import resolve_params  # noqa: E402
+from t2s_tools.experiments.reference_loop import Episode  # noqa: E402
 
 
 def nominal_episode(plant_name: str, task: str, disturbance: str, seed: int,
@@ -65,26 +65,18 @@ def nominal_episode(plant_name: str, task: str, disturbance: str, seed: int,
     config = SimConfig(physics_rate_hz=sim_p['physics_rate_hz'],
                        control_rate_hz=p['control_rate_hz'], duration_s=duration_s)
     sim = simulator_class(plant).from_node_params(sim_p, config, rng)
-    measured = sim.reset(x0)
+    sim.reset(x0)
     delay = int(sim.measurement_delay_steps)
     controller = controller_from_params({
         **{s.name: s.default for s in CONTROLLER_PARAMS}, 'plant': plant_name, 'method': 'nominal',
         'task': task, 'disturbance': 'none', 'measurement_delay_steps': delay,
         'control_rate_hz': p['control_rate_hz'], 'duration_s': duration_s})
-    dt_s = 1.0 / p['control_rate_hz']
-    pairer = TransitionPairer(delay, dt_s)
     transitions = []
-    try:
-        for k in range(int(round(duration_s * p['control_rate_hz']))):
-            pairer.add_state(k, measured)
-            result, _ = controller.solve(measured, k * dt_s)
-            out = sim.step(result.u)
-            pairer.add_command(k, out.applied_u)
-            measured = out.measured
-            while (t := pairer.pop(0.0)) is not None:
-                transitions.append(t)
-    finally:
-        sim.close()
+    with Episode(controller.plant, sim, controller, int(round(duration_s * p['control_rate_hz'])),
+                 delay_steps=delay) as ep:
+        for step in ep.steps():
+            transitions.extend(step.transitions)
+        dt_s = ep.dt_s
     return transitions, dt_s
 
 
