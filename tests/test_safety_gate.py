@@ -1,7 +1,7 @@
 """Safety gate of learned updates and the nominal fallback (t2s_controller.safety, ROS-free).
 
 The genuine updates come from the real learner flying the real controller on the simulator for a few
-seconds (the reference loop's order); the harmful ones are built from them as a careless or hostile
+seconds in the reference loop; the harmful ones are built from them as a careless or hostile
 node would: the latest fast set scaled up, a network trained on shuffled targets.
 """
 from __future__ import annotations
