@@ -27,7 +27,6 @@ from t2s_common.core import topics
 from t2s_common.core.config import config_dir
 from t2s_common.ros import conversions as conv
 from t2s_common.ros.qos import BUFFERED, LATCHED
-from t2s_tools.experiments.tables import REALTIME_NODE_PARAMS
 from t2s_tools.stack.processes import Child, Stack, private_domain, ros_args
 
 #: node script -> (package, node name) of its parameter file.
@@ -36,13 +35,6 @@ NODE_FILES = {'sim_node.py': ('t2s_sim', 'sim_node'),
               'learner_node.py': ('t2s_learner', 'learner_node'),
               'estimator_node.py': ('t2s_controller', 'estimator_node')}
 PERIOD_NS = 20_000_000
-
-
-def pinned_fifo(node: str) -> dict[str, str]:
-    """The scheduling parameters of ``node`` (``sim``, ``controller``, ...) in a realtime episode
-    of the tables (:data:`~t2s_tools.experiments.tables.REALTIME_NODE_PARAMS`)."""
-    pairs = (item.split('=', 1) for item in REALTIME_NODE_PARAMS)
-    return {key.split('.', 1)[1]: value for key, value in pairs if key.startswith(f'{node}.')}
 
 
 def params_file(script: str) -> Path:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fault_support import PERIOD_NS, Harness, Watch, pinned_fifo
+from fault_support import PERIOD_NS, Harness, Watch
 from geometry_msgs.msg import PointStamped
 from mcap.reader import make_reader
 from nav_msgs.msg import Odometry
@@ -158,19 +158,16 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
     watch = Watch.on(h.node)
     # The episode given in full: the controllers build at once instead of following the latched
     # announcement (following it is tested in test_lifecycle.py).
-    # Realtime nodes run as realtime episodes are flown (pinned, SCHED_FIFO): on normal priority a
-    # busy machine starves the controller for more than the hold, and the failsafe this test
-    # looks for after the restart would be the machine's, not the stack's.
     params = {'method': 'nominal', 'mode': 'realtime', 'duration_s': duration_s,
               'task': 'stabilization', 'control_rate_hz': 50.0, 'disturbance': 'periodic',
-              'protocol': 'scaled', **pinned_fifo('controller')}
+              'protocol': 'scaled'}
     h.start('controller', 'controller_node.py', params)
     for sub in h.node.subscriptions:
         if sub.topic_name in (topics.CMD, topics.MPC_DIAGNOSTICS):
             h.wait_matched(sub, 120.0)
     h.start('sim', 'sim_node.py', {'mode': 'realtime', 'duration_s': duration_s,
                                    'wait_subscribers': 1, 'wait_applied_subscribers': 1,
-                                   'hold_steps': hold, **pinned_fifo('sim')})
+                                   'hold_steps': hold})
     h.wait_for(lambda: watch.mpc_step() >= 50, 60.0, 'step 50')
     h.kill('controller')
     h.wait_for(lambda: watch.count('failsafe') >= 1, 10.0, 'the failsafe in the sim status')
