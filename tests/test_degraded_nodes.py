@@ -21,7 +21,6 @@ from pathlib import Path
 import pytest
 from fault_support import pid_of, wait_episode_started
 
-from t2s_tools.experiments.tables import REALTIME_NODE_PARAMS
 from t2s_tools.stack.processes import SCRIPTS
 from t2s_tools.stack.runner import EXIT_DEGRADED
 
@@ -55,11 +54,8 @@ def _run_and_kill(tmp_path: Path, args: list[str], victim: str, after_s: float):
 
 
 def test_a_killed_learner_lets_a_realtime_episode_fly_to_its_end(tmp_path):
-    # Flown as realtime episodes are (pinned, SCHED_FIFO): on normal priority a busy machine
-    # starves the controller into the failsafe this test says the learner's death does not cause.
-    pinned = [a for item in REALTIME_NODE_PARAMS for a in ('--node-param', item)]
     rc, s, err = _run_and_kill(tmp_path, ['--method', 't2s', '--mode', 'realtime',
-                                          '--duration', '10', *pinned], 'learner_node.py', 3.0)
+                                          '--duration', '10'], 'learner_node.py', 3.0)
     assert rc == EXIT_DEGRADED, err[-3000:]
     assert s['reason'] == 'duration_reached' and s['steps'] == s['episode_steps'] == 500, s
     assert s['steps_source'] == 'log' and s['end_signal'] == 'status'

@@ -20,8 +20,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from t2s_tools.experiments.tables import REALTIME_NODE_PARAMS
-
 pytestmark = pytest.mark.nodes
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,11 +28,6 @@ SEED = 42
 ENVELOPE_M = 0.25
 #: The attacks' versions start here: far ahead of anything the genuine learner publishes.
 FAR_AHEAD = 1_000_000
-
-
-#: Realtime episodes fly pinned under SCHED_FIFO, as the realtime tables do: on normal priority a
-#: busy machine starves the controller into the simulator's failsafe, which this test counts.
-PINNED = [a for item in REALTIME_NODE_PARAMS for a in ('--node-param', item)]
 
 
 def run_stack(method: str, domain: int, out: Path, extra: list[str] | None = None,
@@ -46,7 +39,7 @@ def run_stack(method: str, domain: int, out: Path, extra: list[str] | None = Non
         [sys.executable, str(REPO / 'scripts/run_stack.py'), '--method', method, '--task',
          'stabilization', '--disturbance', 'periodic', '--seed', str(SEED), '--mode', 'realtime',
          '--domain-id', str(domain), '--json', '--record', str(log), '--log-dir',
-         str(out / f'{method}-nodes'), *PINNED, *(extra or [])],
+         str(out / f'{method}-nodes'), *(extra or [])],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         if wait is not None:
