@@ -13,6 +13,15 @@ delay, so the update schedule and the controller's lockstep wait (updates after 
 before step k) are unchanged. Samples 0..d-1 cannot exist (no command was applied before step 0;
 their messages carry the initial state); the first sample is d.
 
+With ``state_source='estimate'`` the states are the estimator node's instead (``/t2s/estimate``):
+the estimate stamped with step k is the state of step k itself (the filter has removed the delay
+by predicting over the commands applied since the measurement, with its own acceleration
+disturbances), so the pairing has no delay to undo (:func:`pairing_delay`):
+
+    sample k = (e_k, u_k, e_{k+1}),   time k dt,   due on control step k
+
+the command u_k being the one applied over the step from e_k to e_{k+1}.
+
 A sample whose state or command is lost is skipped once a later sample is complete and this one
 has stayed incomplete for ``gap_timeout_s``; waiting first keeps a stray message stamped ahead from
 making the pairer skip the samples still coming. ROS-free: the learner node feeds it the decoded
@@ -25,6 +34,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: Where the learner's states come from (the learner node's ``state_source``): the sensor's
+#: delayed measurements (``/t2s/state``) or the estimator node's current estimates (``/t2s/estimate``).
+STATE_SOURCES: tuple[str, str] = ('sensor', 'estimate')
+
+
+def pairing_delay(state_source: str, measurement_delay_steps: int) -> int:
+    """The delay d of :class:`TransitionPairer` for states from ``state_source``: the sensor's
+    ``measurement_delay_steps`` for 'sensor', 0 for 'estimate' (an estimate is of its own step).
+    """
+    if state_source not in STATE_SOURCES:
+        raise ValueError(f'state_source must be one of {STATE_SOURCES}, got {state_source!r}')
+    return int(measurement_delay_steps) if state_source == 'sensor' else 0
+
 
 @dataclass(frozen=True)
 class Transition:
@@ -34,7 +56,8 @@ class Transition:
     """Sample index k on the control timeline: the step of the first state message (the update
     schedule runs on it)."""
     x: np.ndarray
-    """State message of step k (the truth of step k - d as measured), shape (nx,)."""
+    """State message of step k (the truth of step k - d as measured; an estimate: of step k),
+    shape (nx,)."""
     u: np.ndarray
     """Command applied at step k - d, shape (nu,)."""
     x_next: np.ndarray

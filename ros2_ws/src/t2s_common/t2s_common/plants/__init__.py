@@ -134,6 +134,10 @@ class Plant(Protocol):
         """
 
     # --- learner: the nominal model evaluated numerically, the network's input centre ----------
+    learner_state_source: str
+    """The learner's states when the controller flies on the estimator's estimate: 'sensor' (the
+    measurements) or 'estimate' (:data:`t2s_learner.pairing.STATE_SOURCES`)."""
+
     def nominal_acceleration(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Nominal derivatives of the states at :attr:`residual_idx` (p nominal, r = 0) at state
         ``x`` (nx,) and input ``u`` (nu,), shape (len(residual_idx),).

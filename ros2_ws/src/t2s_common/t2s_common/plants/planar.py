@@ -264,6 +264,9 @@ class PlanarPlant:
     crash_reasons: tuple[str, ...] = field(default=(), init=False)
     #: The stack's estimator for this plant by default (``run_stack.py --estimator``).
     default_estimator: str = field(default='none', init=False)
+    #: What the learner's samples are made of when the controller flies on the estimator's
+    #: estimate (the learner node's ``state_source``): 'sensor' or 'estimate' (docs/quad3d.md).
+    learner_state_source: str = field(default='sensor', init=False)
     #: Size of the error state: the state itself (a vector space).
     error_dim: int = field(default=NX, init=False)
     #: Error index of each nav_msgs/Odometry covariance slot (x, y, z, rotation about x, y, z;

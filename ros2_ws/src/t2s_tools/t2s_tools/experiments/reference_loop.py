@@ -38,7 +38,7 @@ from t2s_controller.estimator import Estimator, EstimatorConfig
 from t2s_controller.factory import mpc_config_for
 from t2s_controller.mpc import MpcConfig, MpcResult
 from t2s_controller.safety import SafetyConfig
-from t2s_learner.pairing import Transition, TransitionPairer
+from t2s_learner.pairing import STATE_SOURCES, Transition, TransitionPairer, pairing_delay
 from t2s_sim.protocol import simulator_class
 from t2s_sim.sim_base import SimConfig
 from t2s_tools.bag.metrics import thrust_rate_rms
@@ -204,6 +204,9 @@ class Episode:
     """The sensor's delay: how the transitions are paired (:class:`TransitionPairer`)."""
     estimator: Estimator | None = None
     """The estimator node's filter, whose estimate the controller flies on (None: the measurement)."""
+    learner_state_source: str = 'sensor'
+    """The learner node's ``state_source``: its samples pair the measurements ('sensor') or the
+    estimates ('estimate', needs :attr:`estimator`) (:func:`~t2s_learner.pairing.pairing_delay`)."""
 
     @property
     def dt_s(self) -> float:
@@ -220,17 +223,27 @@ class Episode:
         plant, sim, controller, learner, filt = (self.plant, self.sim, self.controller,
                                                  self.learner, self.estimator)
         period_ns = int(round(1e9 / sim.config.control_rate_hz))
-        # The learner node's pairing: sample k = (m_k, u_{k-d}, m_{k+1}) at (k - d) dt.
-        pairer = TransitionPairer(self.delay_steps, self.dt_s)
+        # The learner node's pairing: sample k = (m_k, u_{k-d}, m_{k+1}) at (k - d) dt, or of the
+        # estimates (e_k, u_k, e_{k+1}) at k dt.
+        on_estimate = self.learner_state_source == 'estimate'
+        if on_estimate and filt is None:
+            raise ValueError('learner_state_source \'estimate\' needs the estimator')
+        pairer = TransitionPairer(pairing_delay(self.learner_state_source, self.delay_steps),
+                                  self.dt_s)
         if learner is not None:
             for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
                 offer(controller, ws)
+
+        def estimate(measured: np.ndarray, k: int) -> np.ndarray:
+            """What the controller solves on at step k (the estimator node's message)."""
+            return measured if filt is None else transmitted(plant, filt.step(measured, k).x)
+
         measured = transmitted(plant, sim.measured_state())
-        pairer.add_state(0, measured)
+        x_in = estimate(measured, 0)
+        pairer.add_state(0, x_in if on_estimate else measured)
         wrench = None
         for k in range(self.n_steps if n_steps is None else n_steps):
             t_s = k * period_ns * 1e-9
-            x_in = measured if filt is None else transmitted(plant, filt.step(measured, k).x)
             c0 = time.thread_time()
             t0 = time.perf_counter()
             result, applied = controller.solve(x_in, t_s, wrench)
@@ -243,9 +256,12 @@ class Episode:
             wrench = outcome.disturbance   # what the disturbance topic carries with the next state
             crash = getattr(sim, 'crash', None)
             transitions = []
+            x_next = None
             if crash is None:
+                # the estimate of step k + 1 (the estimator takes command k, then measurement k + 1)
+                x_next = estimate(measured_next, k + 1)
                 pairer.add_command(k, outcome.applied_u)
-                pairer.add_state(k + 1, measured_next)
+                pairer.add_state(k + 1, x_next if on_estimate else measured_next)
                 while (item := pairer.pop(0.0)) is not None:
                     transitions.append(item)
                     if learner is not None:
@@ -257,7 +273,7 @@ class Episode:
                            transmitted(plant, outcome.state), transitions, crash)
             if crash is not None:
                 return
-            measured = measured_next
+            measured, x_in = measured_next, x_next
 
     def __enter__(self) -> Episode:
         return self
@@ -272,11 +288,13 @@ def start_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfi
                   plant: Plant | PlantParams | str | None = None,
                   measurement_delay_steps: int | None = None,
                   estimator: EstimatorConfig | None = None,
-                  safety: SafetyConfig | None = None) -> Episode:
+                  safety: SafetyConfig | None = None,
+                  learner_state_source: str | None = None) -> Episode:
     """The cores of the episode :func:`run_episode` runs (its arguments), drawn from the episode's
     generator in the nodes' order; ``safety``: the controller's (default :class:`SafetyConfig`).
     """
     plant = as_plant(plant)
+    source = learner_source(plant, estimator is not None, learner_state_source)
     sim_config = sim_config or protocol_sim_config(plant, duration_s)
     mpc_config = mpc_config or mpc_config_for(plant, control_period_s=sim_config.control_dt_s)
     dt_s = 1.0 / sim_config.control_rate_hz
@@ -296,7 +314,20 @@ def start_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfi
         sim.close()
         raise
     return Episode(plant, sim, controller, int(round(duration_s * sim_config.control_rate_hz)),
-                   learner, delay, filt)
+                   learner, delay, filt, source)
+
+
+def learner_source(plant: Plant, estimates: bool, state_source: str | None = None) -> str:
+    """The learner's ``state_source``: ``state_source`` if given, else the plant's
+    :attr:`~t2s_common.plants.Plant.learner_state_source` when the controller flies on the
+    estimate (``estimates``), else 'sensor'. 'estimate' needs ``estimates``.
+    """
+    source = state_source or (plant.learner_state_source if estimates else 'sensor')
+    if source not in STATE_SOURCES:
+        raise ValueError(f'learner state_source must be one of {STATE_SOURCES}, got {source!r}')
+    if source == 'estimate' and not estimates:
+        raise ValueError('learner state_source \'estimate\' needs the estimator')
+    return source
 
 
 def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig | Any, seed: int,
@@ -304,7 +335,8 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
                 sim_config: SimConfig | None = None,
                 plant: Plant | PlantParams | str | None = None,
                 measurement_delay_steps: int | None = None,
-                estimator: EstimatorConfig | None = None) -> EpisodeResult:
+                estimator: EstimatorConfig | None = None,
+                learner_state_source: str | None = None) -> EpisodeResult:
     """Run one lockstep episode without ROS; same seed and settings -> same numbers as the nodes.
 
     Args:
@@ -319,10 +351,13 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
         estimator: the estimator node's filter (:class:`~t2s_controller.estimator.Estimator`):
             the controller then flies on its estimate of the current state (no delay to
             compensate); None: on the measurement, as without an estimator node.
+        learner_state_source: what the learner's samples pair, 'sensor' or 'estimate' (needs
+            ``estimator``); default :func:`learner_source` (the plant's choice with an estimator).
     """
     t0 = time.perf_counter()
     with start_episode(method, task, disturbance, seed, duration_s, mpc_config, sim_config, plant,
-                       measurement_delay_steps, estimator) as ep:
+                       measurement_delay_steps, estimator,
+                       learner_state_source=learner_state_source) as ep:
         plant, controller, dt_s = ep.plant, ep.controller, ep.dt_s
         states = [transmitted(plant, ep.sim.state())]
         measured, refs, ref_states, commands, solve_ms, estimates = [], [], [], [], [], []
