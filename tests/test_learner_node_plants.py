@@ -4,6 +4,8 @@ pairs the delayed states with the applied commands, learns, and never reads the 
 The test plays the simulator: it announces a quad3d episode with a one-step measurement delay and
 publishes the states (the truth one step late) and the applied commands of a rollout of the
 nominal model plus a constant extra acceleration, under collective commands that change every step.
+With ``state_source:=estimate`` it plays the estimator node instead: the state of each step on
+``/t2s/estimate``, which the learner pairs with the command of the same step.
 """
 from __future__ import annotations
 
@@ -50,13 +52,16 @@ def rollout(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(xs), np.array(us)
 
 
-def test_quad3d_learner_node_follows_the_episode_aligns_for_the_delay_and_learns(tmp_path):
+@pytest.mark.parametrize('source', ['sensor', 'estimate'])
+def test_quad3d_learner_node_follows_the_episode_aligns_for_the_delay_and_learns(tmp_path, source):
+    # the sensor's states lag the truth by the delay; an estimate is of its own step
+    lag, state_topic = (DELAY, topics.STATE) if source == 'sensor' else (0, topics.ESTIMATE)
     h = Harness(tmp_path / 'logs')
     try:
         node = h.node
         pub_episode = node.create_publisher(String, topics.EPISODE, LATCHED)
         pub_episode.publish(episode_to_msg(EPISODE))
-        pub_state = node.create_publisher(Odometry, topics.STATE, BUFFERED)
+        pub_state = node.create_publisher(Odometry, state_topic, BUFFERED)
         pub_cmd = node.create_publisher(JointState, topics.APPLIED_CMD, BUFFERED)
         weights: list = []
         diags: list[dict] = []
@@ -66,34 +71,36 @@ def test_quad3d_learner_node_follows_the_episode_aligns_for_the_delay_and_learns
         subs.append(node.create_subscription(DiagnosticArray, topics.LEARNER_DIAGNOSTICS,
                                              lambda m: diags.append(conv.diagnostics_to_dict(m)),
                                              STREAM))
-        h.start('learner', 'learner_node.py', {'method': 't2s', 'wait_output_subscribers': 1})
+        h.start('learner', 'learner_node.py', {'method': 't2s', 'wait_output_subscribers': 1,
+                                               'state_source': source})
         for sub in subs:
             h.wait_matched(sub, timeout_s=120.0)
         h.wait_for(lambda: len(weights) >= 2, 60.0, 'the initial weights')
         spec = load_method('t2s', plant='quad3d').network
         assert {(w.set_name, w.version, w.step, w.arch) for w in weights} == {
-            ('fast', 0, DELAY - 1, spec.arch_hash()), ('slow', 0, DELAY - 1, spec.arch_hash())}
+            ('fast', 0, lag - 1, spec.arch_hash()), ('slow', 0, lag - 1, spec.arch_hash())}
         h.wait_matched(pub_state, timeout_s=60.0)
         h.wait_matched(pub_cmd, timeout_s=60.0)
 
         n = 60
         xs, us = rollout(n)
         for k in range(n + 1):
-            # The state message of step k carries the truth of step k - d; the command applied at
-            # step k follows it, as the simulator publishes them.
-            pub_state.publish(conv.state_to_msg(xs[max(k - DELAY, 0)], k * PERIOD_NS, plant=QUAD))
+            # The state message of step k carries the truth of step k - d (an estimate: of step
+            # k); the command applied at step k follows it, as the simulator publishes them.
+            pub_state.publish(conv.state_to_msg(xs[max(k - lag, 0)], k * PERIOD_NS, plant=QUAD))
             if k < n:
                 pub_cmd.publish(conv.command_to_msg(us[k], k * PERIOD_NS, plant=QUAD))
             h.spin_once(0.005)
-        # Samples 1..n-1 (sample 0 cannot exist with the delay); fast updates after the even ones.
+        # Samples d..n-1 (samples before d cannot exist with the delay); fast updates after the
+        # even ones.
         h.wait_for(lambda: any(w.set_name == 'fast' and w.step == n - 2 for w in weights)
                    and any(d['set'] == 'fast' and d['step'] == str(n - 2) for d in diags), 60.0,
                    'the fast update after the last even sample and its diagnostics')
         last = diags[-1]
         assert last['step'] == str(n - 2)
-        assert int(last['samples']) == n - 2 and int(last['rejected']) == 0   # samples 1..n-2
+        assert int(last['samples']) == n - 1 - lag and int(last['rejected']) == 0  # d..n-2
         fast = [d for d in diags if d['set'] == 'fast']
-        assert [int(d['step']) for d in fast] == list(range(2, n - 1, 2))
+        assert [int(d['step']) for d in fast] == list(range(2 * lag, n - 1, 2))
         assert float(fast[-1]['loss']) < 0.1 * float(fast[0]['loss_before'])
 
         # The published network predicts the extra acceleration of the aligned transitions.
@@ -107,8 +114,10 @@ def test_quad3d_learner_node_follows_the_episode_aligns_for_the_delay_and_learns
 
         # What the learner reads: the states and the applied commands, never the ground truth.
         names = dict(node.get_subscriber_names_and_types_by_node('learner_node', '/'))
-        assert topics.STATE in names and topics.APPLIED_CMD in names and topics.EPISODE in names
-        assert topics.GROUND_TRUTH not in names
-        assert 'plant quad3d, measurement delay 1 steps' in h.log('learner')
+        other = topics.ESTIMATE if source == 'sensor' else topics.STATE
+        assert state_topic in names and topics.APPLIED_CMD in names and topics.EPISODE in names
+        assert topics.GROUND_TRUTH not in names and other not in names
+        assert f'plant quad3d, measurement delay 1 steps, samples of the ' \
+               f'{"sensor" if source == "sensor" else "estimates"}' in h.log('learner')
     finally:
         h.close()

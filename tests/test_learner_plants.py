@@ -18,7 +18,7 @@ from t2s_common.plants.quad3d import hover_state
 from t2s_common.plants.quad3d_model import StateIdx as Q
 from t2s_learner.buffers import Reservoir, SampleBuffer
 from t2s_learner.learner import Learner, LearnerConfig, input_normalisation, sample_target
-from t2s_learner.pairing import Gap, Transition, TransitionPairer
+from t2s_learner.pairing import STATE_SOURCES, Gap, Transition, TransitionPairer, pairing_delay
 
 DT = 0.02
 QUAD = get_plant('quad3d')
@@ -233,6 +233,38 @@ def test_delay_aligned_samples_recover_a_constant_extra_acceleration_and_misalig
         wrong.append(sample_target(t.x, us[t.step], t.x_next, DT, QUAD, 'rk4'))  # ignores the delay
     np.testing.assert_allclose(np.array(targets), np.tile(extra, (len(targets), 1)), rtol=1e-9, atol=1e-9)
     assert np.max(np.abs(np.array(wrong) - extra)) > 1.0   # the collective thrust steps, ~m/s^2
+
+
+def test_estimates_pair_each_with_the_command_applied_over_their_step():
+    """An estimate is of its own step (the filter removed the sensor's delay): sample k pairs e_k,
+    u_k and e_{k+1} at k dt, and only that pairing gives the extra acceleration back."""
+    assert STATE_SOURCES == ('sensor', 'estimate')
+    assert pairing_delay('sensor', 3) == 3 and pairing_delay('estimate', 3) == 0
+    with pytest.raises(ValueError, match='state_source'):
+        pairing_delay('truth', 1)
+    extra = np.array([0.3, -0.2, 0.5, 0.0, 0.0, 1.0])
+    xs, us = _rollout(20, extra, seed=2)
+    estimates = list(xs)                       # e_k: the state of step k itself
+    pairer = TransitionPairer(pairing_delay('estimate', 1), DT)
+    for k in range(len(us)):
+        pairer.add_state(k, estimates[k])
+        pairer.add_command(k, us[k])
+    pairer.add_state(len(us), estimates[len(us)])
+    out = []
+    while (t := pairer.pop(0.0)) is not None:
+        out.append(t)
+    assert [t.step for t in out] == list(range(len(us)))
+    for t in out:
+        np.testing.assert_array_equal(t.x, xs[t.step])
+        np.testing.assert_array_equal(t.u, us[t.step])
+        np.testing.assert_array_equal(t.x_next, xs[t.step + 1])
+        assert t.t_s == t.step * DT
+    targets = np.array([sample_target(t.x, t.u, t.x_next, DT, QUAD, 'rk4') for t in out])
+    np.testing.assert_allclose(targets, np.tile(extra, (len(out), 1)), rtol=1e-9, atol=1e-9)
+    # the sensor's pairing (the command one step earlier) is wrong for estimates
+    wrong = np.array([sample_target(t.x, us[max(t.step - 1, 0)], t.x_next, DT, QUAD, 'rk4')
+                      for t in out[1:]])
+    assert np.max(np.abs(wrong - extra)) > 1.0
 
 
 def test_pairer_refuses_late_messages_and_skips_a_lost_sample_after_the_timeout():

@@ -152,7 +152,7 @@ BAD_VALUES = {
         'method': 'nominal', 'seed': -42, 'control_rate_hz': -50.0, 'buffer_capacity': 0,
         'torch_threads': 0, 'wait_output_subscribers': -1, 'version_offset': -1,
         'gap_timeout_s': 0.0, 'cpu_mask': -2, 'realtime_priority': 1000,
-        'lock_memory': None, 'gc_freeze': None, 'autostart': None,
+        'lock_memory': None, 'gc_freeze': None, 'autostart': None, 'state_source': 'gps',
     },
 }
 #: Parameters whose check accepts every number (listed with None above): documented, not forgotten.

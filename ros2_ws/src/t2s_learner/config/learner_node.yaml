@@ -8,6 +8,8 @@ learner_node:
     plant: ''
     # control steps by which the received states lag the truth (the learner pairs them with the command applied that many steps earlier); -1 = the episode's
     measurement_delay_steps: -1
+    # the states the samples pair: sensor (/t2s/state, with the command applied the measurement delay earlier) or estimate (/t2s/estimate of the estimator node: the current state, with the command applied over its step)
+    state_source: 'sensor'
     # seed of the network initialisation and batch sampling; -1 = the episode's
     seed: -1
     # rate of states and commands (finite-difference step); NaN = the episode's

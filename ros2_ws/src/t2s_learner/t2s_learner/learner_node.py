@@ -4,7 +4,9 @@
   ``measurement_delay_steps`` control steps, noisy on the 3D plant) with the commands the simulator
   applied (``/t2s/sim/applied_cmd``), by stamp and aligned for the delay
   (:class:`t2s_learner.pairing.TransitionPairer`: the states of steps k and k+1 with the command of
-  step k - d, at time t_{k-d}). Never the simulator's ground truth. Once state k+1 has arrived,
+  step k - d, at time t_{k-d}). With ``state_source:=estimate`` the states are the estimator
+  node's (``/t2s/estimate``, each of its own step): the estimates of steps k and k+1 with the
+  command of step k, at time t_k. Never the simulator's ground truth. Once state k+1 has arrived,
   sample k goes into the buffer (:meth:`Learner.add_transition`) and the updates due after it
   (:meth:`Learner.update`, the method's schedule) run immediately; each touched set is published on
   its own transient-local topic (version, step trained through, tensor layout: docs/interfaces.md).
@@ -46,7 +48,7 @@ from t2s_common.ros.params import ParameterError, ParamSpec, non_negative, one_o
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
 from t2s_learner.learner import Learner, LearnerConfig
-from t2s_learner.pairing import Gap, TransitionPairer
+from t2s_learner.pairing import STATE_SOURCES, Gap, TransitionPairer, pairing_delay
 
 NAN = float('nan')
 LEARNED = tuple(m for m in METHODS if m not in ('nominal', 'oracle'))
@@ -58,6 +60,10 @@ PARAMS = (
     ParamSpec('measurement_delay_steps', -1, 'control steps by which the received states lag the '
               'truth (the learner pairs them with the command applied that many steps earlier); '
               '-1 = the episode\'s', lambda v: None if v == -1 else non_negative(v)),
+    ParamSpec('state_source', 'sensor', 'the states the samples pair: sensor (/t2s/state, with the '
+              'command applied the measurement delay earlier) or estimate (/t2s/estimate of the '
+              'estimator node: the current state, with the command applied over its step)',
+              one_of(*STATE_SOURCES)),
     ParamSpec('seed', -1, 'seed of the network initialisation and batch sampling; -1 = the '
               'episode\'s', lambda v: None if v == -1 else non_negative(v)),
     ParamSpec('control_rate_hz', NAN, 'rate of states and commands (finite-difference step); '
@@ -135,7 +141,8 @@ class LearnerNode(ManagedNode):
             return ep.get(key, default) if follows(p[key]) else p[key]
 
         seed, rate = value('seed'), value('control_rate_hz')
-        delay = int(value('measurement_delay_steps', 0))
+        measured_delay = int(value('measurement_delay_steps', 0))
+        delay = pairing_delay(p['state_source'], measured_delay)
         self.plant = get_plant(value('plant', 'planar'))
         self.method = load_method(p['method'], plant=self.plant)
         self.dt_s = 1.0 / rate
@@ -148,8 +155,10 @@ class LearnerNode(ManagedNode):
         for ws in self.core.initial_weight_sets(step=self.pairer.first_sample - 1):
             self._publish_weights(ws)
         method = self.method
-        self.get_logger().info(f'{method.name}: plant {self.plant.name}, measurement delay {delay} '
-                               f'steps, seed {seed}, {method.network.n_params} weights, '
+        samples = 'the sensor\'s states' if p['state_source'] == 'sensor' else 'the estimates'
+        self.get_logger().info(f'{method.name}: plant {self.plant.name}, measurement delay '
+                               f'{measured_delay} steps, samples of {samples} paired {delay} steps '
+                               f'apart from the commands, seed {seed}, {method.network.n_params} weights, '
                                f'schedules {[(s.sets, s.every_steps) for s in method.schedules]}; '
                                'initial weights published')
 
@@ -171,7 +180,8 @@ class LearnerNode(ManagedNode):
         self.subscribed = True
         self.inputs += [
             self.create_subscription(JointState, topics.APPLIED_CMD, self._on_command, BUFFERED),
-            self.create_subscription(Odometry, topics.STATE, self._on_state, BUFFERED),
+            self.create_subscription(Odometry, topics.ESTIMATE if self.p['state_source'] == 'estimate'
+                                     else topics.STATE, self._on_state, BUFFERED),
             self.create_timer(0.05, self._consume, clock=Clock(clock_type=ClockType.STEADY_TIME))]
         self.get_logger().info('ready: taking states and commands')
 

@@ -39,7 +39,9 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     """Parameters of each node for this episode (validated against the nodes' own tables).
 
     The episode (mode, length, seed, task, disturbance) goes to the simulator only; the controller
-    and learner follow its announcement. Raises :class:`ParameterError` naming a bad value.
+    and learner follow its announcement. With the estimator node the controller flies on its
+    estimate and the learner's samples are the plant's
+    :attr:`~t2s_common.plants.Plant.learner_state_source`. Raises :class:`ParameterError` naming a bad value.
     """
     from t2s_sim.sim_node import resolve_params  # a node module: see param_tables
 
@@ -60,8 +62,9 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     ctrl.update(bounds)
     learner = {'method': args.method}
     estimates = getattr(args, 'estimator', 'none') == 'ekf'
-    if estimates:
+    if estimates:   # the controller flies on the estimate; the learner takes the plant's choice
         ctrl['state_source'] = 'estimate'
+        learner['state_source'] = get_plant(sim['plant']).learner_state_source
     tables = param_tables()
     extra = getattr(args, 'node_param', None) or {}
     for name, values in extra.items():
@@ -107,21 +110,25 @@ def handshake_params(params: dict[str, dict], learns: bool, rec: int,
     its outputs have all their subscribers (the monitor, the recorder if ``rec``, the next node),
     so each of them sees step 0. With an estimator node it takes the states in the controller's
     place and the applied commands too, and its estimate waits for the controller (and the
-    recorder). ``oracle_measured``: the controller takes the disturbance topic (an oracle of a
-    plant without a disturbance schedule).
+    recorder, and a learner with ``state_source`` 'estimate', which then takes no sensor states).
+    ``oracle_measured``: the controller takes the disturbance topic (an oracle of a plant without
+    a disturbance schedule).
     """
     est = int('estimator' in params)
+    on_estimate = int(learns and params['learner'].get('state_source', 'sensor') == 'estimate')
     out = {
         'controller': {**params['controller'], 'wait_output_subscribers': 1 + rec},
         'learner': {**params['learner'], 'wait_output_subscribers': 1 + rec},
-        'sim': {**params['sim'], 'wait_subscribers': 2 + int(learns) + rec,  # ctrl/est, monitor
+        'sim': {**params['sim'], 'wait_subscribers':                  # ctrl/est, monitor
+                2 + int(learns) - on_estimate + rec,
                 'wait_applied_subscribers': 1 + int(learns) + rec + est,     # monitor
                 'wait_output_subscribers': rec,                               # /clock
                 'wait_truth_subscribers': 1 + rec,                            # monitor
                 'wait_disturbance_subscribers': rec + int(oracle_measured)},
     }
     if est:
-        out['estimator'] = {**params['estimator'], 'wait_output_subscribers': 1 + rec}
+        out['estimator'] = {**params['estimator'],
+                            'wait_output_subscribers': 1 + rec + on_estimate}
     return out
 
 
