@@ -265,7 +265,7 @@ class PlanarPlant:
     #: The stack's estimator for this plant by default (``run_stack.py --estimator``).
     default_estimator: str = field(default='none', init=False)
     #: What the learner's samples are made of when the controller flies on the estimator's
-    #: estimate (the learner node's ``state_source``): 'sensor' or 'estimate' (docs/quad3d.md).
+    #: estimate (the learner node's ``state_source``): the sensor's states (exact and immediate).
     learner_state_source: str = field(default='sensor', init=False)
     #: Size of the error state: the state itself (a vector space).
     error_dim: int = field(default=NX, init=False)

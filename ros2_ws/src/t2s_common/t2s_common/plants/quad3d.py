@@ -308,8 +308,9 @@ class Quad3dPlant:
     #: The stack's estimator for this plant by default (``run_stack.py --estimator``).
     default_estimator: str = field(default='ekf', init=False)
     #: What the learner's samples are made of when the controller flies on the estimator's
-    #: estimate (the learner node's ``state_source``): 'sensor' or 'estimate' (docs/quad3d.md).
-    learner_state_source: str = field(default='sensor', init=False)
+    #: estimate (the learner node's ``state_source``): the estimates, which measured a lower
+    #: tracking error than the sensor's states ("What the learner trains on", docs/quad3d.md).
+    learner_state_source: str = field(default='estimate', init=False)
     #: Size of the error state: position, attitude (body-frame rotation vector), velocity, rates.
     error_dim: int = field(default=12, init=False)
     #: Error index of each nav_msgs/Odometry covariance slot (x, y, z, rotation about x, y, z;
