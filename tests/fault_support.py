@@ -35,6 +35,13 @@ NODE_FILES = {'sim_node.py': ('t2s_sim', 'sim_node'),
               'learner_node.py': ('t2s_learner', 'learner_node'),
               'estimator_node.py': ('t2s_controller', 'estimator_node')}
 PERIOD_NS = 20_000_000
+#: The scheduling of realtime nodes in tests where nodes die and restart mid-episode: favoured over
+#: every normal process, so that a busy machine does not starve the control loop for longer than
+#: the simulator's hold, yet under the time-sharing policy (``nice`` in
+#: :mod:`t2s_common.ros.scheduling`), where no thread can starve another of the same process.
+FAVOURED = {'nice': -15}
+#: The same as ``run_stack.py`` arguments, for the simulator and the controller.
+FAVOURED_ARGS = ('--node-param', 'sim.nice=-15', '--node-param', 'controller.nice=-15')
 
 
 def params_file(script: str) -> Path:

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from fault_support import pid_of, wait_episode_started
+from fault_support import FAVOURED_ARGS, pid_of, wait_episode_started
 
 from t2s_tools.stack.processes import SCRIPTS
 from t2s_tools.stack.runner import EXIT_DEGRADED
@@ -54,8 +54,10 @@ def _run_and_kill(tmp_path: Path, args: list[str], victim: str, after_s: float):
 
 
 def test_a_killed_learner_lets_a_realtime_episode_fly_to_its_end(tmp_path):
+    # The simulator and the controller favoured over normal processes: a busy machine would
+    # otherwise starve them into the failsafe this test asserts is never applied.
     rc, s, err = _run_and_kill(tmp_path, ['--method', 't2s', '--mode', 'realtime',
-                                          '--duration', '10'], 'learner_node.py', 3.0)
+                                          '--duration', '10', *FAVOURED_ARGS], 'learner_node.py', 3.0)
     assert rc == EXIT_DEGRADED, err[-3000:]
     assert s['reason'] == 'duration_reached' and s['steps'] == s['episode_steps'] == 500, s
     assert s['steps_source'] == 'log' and s['end_signal'] == 'status'

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fault_support import PERIOD_NS, Harness, Watch
+from fault_support import FAVOURED, PERIOD_NS, Harness, Watch
 from geometry_msgs.msg import PointStamped
 from mcap.reader import make_reader
 from nav_msgs.msg import Odometry
@@ -160,14 +160,14 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
     # announcement (following it is tested in test_lifecycle.py).
     params = {'method': 'nominal', 'mode': 'realtime', 'duration_s': duration_s,
               'task': 'stabilization', 'control_rate_hz': 50.0, 'disturbance': 'periodic',
-              'protocol': 'scaled'}
+              'protocol': 'scaled', **FAVOURED}
     h.start('controller', 'controller_node.py', params)
     for sub in h.node.subscriptions:
         if sub.topic_name in (topics.CMD, topics.MPC_DIAGNOSTICS):
             h.wait_matched(sub, 120.0)
     h.start('sim', 'sim_node.py', {'mode': 'realtime', 'duration_s': duration_s,
                                    'wait_subscribers': 1, 'wait_applied_subscribers': 1,
-                                   'hold_steps': hold})
+                                   'hold_steps': hold, **FAVOURED})
     h.wait_for(lambda: watch.mpc_step() >= 50, 60.0, 'step 50')
     h.kill('controller')
     h.wait_for(lambda: watch.count('failsafe') >= 1, 10.0, 'the failsafe in the sim status')
@@ -190,7 +190,10 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
     h.wait_for_log('sim', 'commands resumed at step', timeout_s=60.0)
     # The step the simulator names: this test's own view of the applied commands may lag it.
     resumed = int(re.search(r'commands resumed at step (\d+)', h.log('sim')).group(1))
-    h.wait_for(lambda: watch.done, 30.0, 'the end of the episode')
+    # The simulator restarts its period after every stall of the machine, so a loaded machine
+    # stretches the episode's wall time (721 of 1,500 periods restarted in one run at load 8).
+    h.wait_for_log('sim', 'episode ended after', timeout_s=2 * duration_s)
+    h.wait_for(lambda: watch.done, 30.0, 'the end of the episode in the sim status')
     assert watch.status['reason'] == 'duration_reached'
     late = [k for k in range(resumed + 5, max(applied) + 1)
             if np.array_equal(applied[k], [HOVER, HOVER])]

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fault_support import FAVOURED_ARGS
 
 pytestmark = pytest.mark.nodes
 
@@ -32,14 +33,16 @@ FAR_AHEAD = 1_000_000
 
 def run_stack(method: str, domain: int, out: Path, extra: list[str] | None = None,
               wait=None) -> tuple[dict, Path]:
-    """One realtime episode; ``wait(proc)`` runs while it does. Returns (summary, log)."""
+    """One realtime episode, the simulator and the controller favoured over normal processes
+    (``FAVOURED_ARGS``: the attacked run must not see the failsafe); ``wait(proc)`` runs while it
+    does. Returns (summary, log)."""
     log = out / f'{method}.mcap'
     env = dict(os.environ, AMENT_PREFIX_PATH=os.environ.get('AMENT_PREFIX_PATH', sys.prefix))
     proc = subprocess.Popen(
         [sys.executable, str(REPO / 'scripts/run_stack.py'), '--method', method, '--task',
          'stabilization', '--disturbance', 'periodic', '--seed', str(SEED), '--mode', 'realtime',
          '--domain-id', str(domain), '--json', '--record', str(log), '--log-dir',
-         str(out / f'{method}-nodes'), *(extra or [])],
+         str(out / f'{method}-nodes'), *FAVOURED_ARGS, *(extra or [])],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         if wait is not None:

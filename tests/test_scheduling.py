@@ -25,13 +25,15 @@ CHILD = textwrap.dedent('''
     state = apply_scheduling(json.loads(sys.argv[1]), lambda level, text: logs.append([level, text]))
     after = []
     t = threading.Thread(target=lambda: after.append((sorted(os.sched_getaffinity(0)),
-                                                      os.sched_getscheduler(0))))
+                                                      os.sched_getscheduler(0),
+                                                      os.getpriority(os.PRIO_PROCESS, 0))))
     t.start(); t.join()  # a thread started later inherits
     threads = [(sorted(c), p) for _, c, p in proc_threads_scheduling(os.getpid())]
+    nices = [os.getpriority(os.PRIO_PROCESS, tid) for tid, _, _ in proc_threads_scheduling(os.getpid())]
     stop.set()
     locked_kb = [int(line.split()[1]) for line in open('/proc/self/status') if line.startswith('VmLck')]
-    print(json.dumps({'state': state, 'logs': logs, 'threads': threads, 'after': after[0],
-                      'locked_kb': locked_kb[0]}))
+    print(json.dumps({'state': state, 'logs': logs, 'threads': threads, 'after': after[0][:2],
+                      'after_nice': after[0][2], 'nices': nices, 'locked_kb': locked_kb[0]}))
 ''')
 
 
@@ -51,10 +53,10 @@ def test_cpu_mask_is_a_taskset_mask():
 
 
 def test_parameters_are_checked():
-    good = {'cpu_mask': 3, 'realtime_priority': 50}
+    good = {'cpu_mask': 3, 'realtime_priority': 50, 'nice': -10}
     validate(SCHEDULING_PARAMS, good)
     for bad in ({**good, 'cpu_mask': -2}, {**good, 'realtime_priority': 100},
-                {**good, 'realtime_priority': -1}):
+                {**good, 'realtime_priority': -1}, {**good, 'nice': -21}, {**good, 'nice': 20}):
         with pytest.raises(ParameterError):
             validate(SCHEDULING_PARAMS, bad)
 
@@ -62,7 +64,8 @@ def test_parameters_are_checked():
 @pytest.mark.nodes
 def test_defaults_change_nothing():
     out = _child({'cpu_mask': 0, 'realtime_priority': 0})
-    assert out['state'] == {'cpus': None, 'policy': 'other', 'priority': 0, 'memory_locked': False}
+    assert out['state'] == {'cpus': None, 'policy': 'other', 'priority': 0, 'nice': 0,
+                            'memory_locked': False}
     assert out['logs'] == [] and out['locked_kb'] == 0
     assert all(policy == os.SCHED_OTHER for _, policy in out['threads'])
 
@@ -98,6 +101,20 @@ def test_realtime_priority_is_fifo_on_the_calling_thread_or_a_warning():
     else:
         assert out['logs'][0][0] == 'warning' and 'not applied' in out['logs'][0][1]
         assert all(policy == os.SCHED_OTHER for _, policy in out['threads'])
+
+
+@pytest.mark.nodes
+def test_nice_applies_to_every_thread_and_is_inherited_or_warns():
+    out = _child({'cpu_mask': 0, 'realtime_priority': 0, 'nice': -5})
+    if out['state']['nice'] == -5:   # permitted here (root or CAP_SYS_NICE)
+        assert len(out['threads']) >= 2
+        assert all(nice == -5 for nice in out['nices'])      # the thread from before too
+        assert out['after_nice'] == -5                       # and one started afterwards
+        assert all(policy == os.SCHED_OTHER for _, policy in out['threads'])
+        assert 'nice -5' in out['logs'][-1][1]
+    else:
+        assert out['logs'][0][0] == 'warning' and 'nice -5 not applied' in out['logs'][0][1]
+        assert all(nice == out['nices'][0] for nice in out['nices'])
 
 
 @pytest.mark.nodes

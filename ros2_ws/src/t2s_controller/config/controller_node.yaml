@@ -80,6 +80,8 @@ controller_node:
     cpu_mask: 0
     # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)
     realtime_priority: 0
+    # niceness -20..19 of every thread of this process under the normal policy (negative = favoured over normal processes; needs CAP_SYS_NICE, else a warning); 0 = unchanged
+    nice: 0
     # mlockall the process (current and future pages): no page fault stalls on reclaimed pages (needs CAP_IPC_LOCK, else a warning)
     lock_memory: false
     # after the node is built, freeze the Python heap out of the garbage collector (gc.freeze): collections then scan only what the episode allocates

@@ -1,6 +1,6 @@
 """CPU pinning, real-time scheduling and locked memory of a node process (realtime mode).
 
-Four parameters every node declares (:data:`SCHEDULING_PARAMS`):
+Five parameters every node declares (:data:`SCHEDULING_PARAMS`):
 
 * ``cpu_mask``: the CPUs the process may run on, as a ``taskset`` bit mask (``1`` = CPU 0,
   ``2`` = CPU 1, ``3`` = both); ``0`` (default) leaves the affinity alone. The realtime benchmark
@@ -10,6 +10,12 @@ Four parameters every node declares (:data:`SCHEDULING_PARAMS`):
   node's executor thread under ``SCHED_FIFO`` with that priority, so a control-loop wake-up
   preempts any normal process at once (Linux caps the real-time class at 95 % of each second by
   default, so a runaway node cannot lock the machine).
+* ``nice``: the niceness of every thread of the process (-20..19; ``0``, the default, leaves it).
+  A negative value keeps the time-sharing policy but weighs the node's threads above every normal
+  process (at -15 about 28 times a niceness-0 process), so a busy machine no longer starves the
+  control loop. Unlike ``SCHED_FIFO`` it cannot starve anything itself: a thread that waits in a
+  loop for another still lets it run. The fault tests, where nodes die and restart mid-episode,
+  fly their realtime nodes this way.
 * ``lock_memory``: ``mlockall`` the process (current and future pages), so that no page it uses is
   reclaimed and faulted back in mid-loop. On this machine the kernel's proactive reclaim (DAMON)
   is active, and the simulator's resident size fell by 20 MB during a 5-minute realtime run.
@@ -52,6 +58,10 @@ SCHEDULING_PARAMS = (
     ParamSpec('realtime_priority', 0, 'SCHED_FIFO priority 1-99 for this process; 0 = normal '
               'scheduling (needs CAP_SYS_NICE, else a warning)',
               lambda v: None if isinstance(v, int) and 0 <= v <= 99 else 'must be 0..99'),
+    ParamSpec('nice', 0, 'niceness -20..19 of every thread of this process under the normal '
+              'policy (negative = favoured over normal processes; needs CAP_SYS_NICE, else a '
+              'warning); 0 = unchanged',
+              lambda v: None if isinstance(v, int) and -20 <= v <= 19 else 'must be -20..19'),
     ParamSpec('lock_memory', False, 'mlockall the process (current and future pages): no page '
               'fault stalls on reclaimed pages (needs CAP_IPC_LOCK, else a warning)'),
     ParamSpec('gc_freeze', True, 'after the node is built, freeze the Python heap out of the '
@@ -79,11 +89,12 @@ def _threads() -> list[int]:
 
 
 def apply_scheduling(values: dict[str, Any], log: Callable[[str, str], None]) -> dict[str, Any]:
-    """Apply ``cpu_mask``, ``realtime_priority`` and ``lock_memory`` from a node's parameter ``values`` to all of
-    this process's threads; ``log(level, text)`` with level 'info' or 'warning'.
+    """Apply ``cpu_mask``, ``realtime_priority``, ``nice`` and ``lock_memory`` from a node's
+    parameter ``values`` to all of this process's threads; ``log(level, text)`` with level 'info'
+    or 'warning'.
 
     Returns what is in force: ``{'cpus': sorted list or None, 'policy': 'fifo' | 'other',
-    'priority': int, 'memory_locked': bool}``.
+    'priority': int, 'nice': int, 'memory_locked': bool}``.
     """
     cpus = cpus_of_mask(int(values.get('cpu_mask', 0)))
     priority = int(values.get('realtime_priority', 0))
@@ -107,6 +118,15 @@ def apply_scheduling(values: dict[str, Any], log: Callable[[str, str], None]) ->
         except (OSError, AttributeError) as exc:
             log('warning', f'realtime_priority {priority} not applied ({exc}); running with the '
                 'normal scheduling policy')
+    nice = int(values.get('nice', 0))
+    state['nice'] = 0
+    if nice:
+        try:
+            for tid in _threads():
+                os.setpriority(os.PRIO_PROCESS, tid, nice)   # Linux: a thread id sets that thread
+            state['nice'] = nice
+        except (OSError, AttributeError) as exc:
+            log('warning', f'nice {nice} not applied ({exc}); running at the default niceness')
     state['memory_locked'] = False
     if values.get('lock_memory', False):
         try:
@@ -114,11 +134,12 @@ def apply_scheduling(values: dict[str, Any], log: Callable[[str, str], None]) ->
             state['memory_locked'] = True
         except (OSError, AttributeError) as exc:
             log('warning', f'lock_memory not applied ({exc}); pages may be reclaimed')
-    if state['cpus'] is not None or state['policy'] == 'fifo' or state['memory_locked']:
+    if state['cpus'] is not None or state['policy'] == 'fifo' or state['memory_locked'] or state['nice']:
         fifo = f' priority {priority}' if state['policy'] == 'fifo' else ''
+        niceness = f', nice {state["nice"]}' if state['nice'] else ''
         locked = ', memory locked' if state['memory_locked'] else ''
         log('info', f'scheduling: CPUs {state["cpus"] or "any"}, policy {state["policy"]}{fifo}'
-            f'{locked} ({len(_threads())} threads)')
+            f'{niceness}{locked} ({len(_threads())} threads)')
     return state
 
 
