@@ -18,7 +18,8 @@ import numpy as np
 
 from t2s_common.core import topics
 from t2s_common.core.vehicle_shape import VehicleShape
-from t2s_common.plants import discretize, rotations
+from t2s_common.plants import rotations
+from t2s_common.plants.base import discretize
 from t2s_common.plants.quad3d_model import (
     NP_STAGE,
     NU,
