@@ -305,22 +305,20 @@ class Controller:
         error = float(np.linalg.norm(x_now[self._pos_idx]
                                      - self.reference.state(t_s)[self._pos_idx]))
         why = self._flight.observe(status, error)
-        if why and not self.fallback and not self.safety.fallback:
-            # the method alone: counted and reported, never switched off
-            self.degradations += 1
-            self._flight.rearm(error, step=self._step)
+        if not why or self.fallback:
+            return
+        self.degradations += 1
+        self._flight.rearm(error, step=self._step)
+        if not self.safety.fallback:   # the method alone: counted and reported, never switched off
             self.safety_events.append(f'flight degraded ({why}); the fallback is disabled: '
                                       'flying on with the learned weights')
             return
-        if why and not self.fallback:
-            self.degradations += 1
-            self.fallback = why
-            self.fallbacks += 1
-            self.mpc.set_weights(np.zeros(self.mpc.n_params))
-            self._flight.rearm(error, step=self._step)
-            self.safety_events.append(f'flight degraded ({why}): flying on the nominal model '
-                                      f'(residual off) for at least {self.safety.window} steps, '
-                                      'until an update passes the safety gate')
+        self.fallback = why
+        self.fallbacks += 1
+        self.mpc.set_weights(np.zeros(self.mpc.n_params))
+        self.safety_events.append(f'flight degraded ({why}): flying on the nominal model '
+                                  f'(residual off) for at least {self.safety.window} steps, '
+                                  'until an update passes the safety gate')
 
     def safety_status(self) -> dict[str, Any]:
         """The gate's and the fallback's state for the diagnostics."""
