@@ -35,6 +35,7 @@ from t2s_controller.controller import GATE_REFUSAL
 from t2s_controller.controller_node_params import FOLLOWED, PARAMS, WAIT_FOR, episode_params
 from t2s_controller.factory import controller_from_params
 from t2s_controller.state_gate import StateGate
+from t2s_controller.weight_inbox import WeightInbox
 
 
 class ControllerNode(ManagedNode):
@@ -72,10 +73,12 @@ class ControllerNode(ManagedNode):
         self.answered_since = 0.0  # when that state arrived (monotonic s)
         self.faults = FaultLog(self.get_logger())
         self.trace = EventTrace('controller')   # T2S_TRACE_DIR: states in, solves, commands out
-        self.counts = {'rejected_states': 0, 'rejected_weights': 0, 'safe_commands': 0,
-                       'weight_timeouts': 0, 'resyncs': 0, 'solves': 0, 'resolves': 0}
+        self.counts = {'rejected_states': 0, 'rejected_weights': 0, 'superseded_weights': 0,
+                       'safe_commands': 0, 'weight_timeouts': 0, 'resyncs': 0, 'solves': 0,
+                       'resolves': 0}
         self.last_weight_arrival = None
         self.early_weights: dict[str, Float32MultiArray] = {}
+        self.inbox: WeightInbox[Float32MultiArray] = WeightInbox()   # realtime: one check a period
         self.pub_cmd = self.create_publisher(JointState, topics.CMD, STREAM)
         self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
@@ -261,6 +264,20 @@ class ControllerNode(ManagedNode):
         if self.core is None:   # the episode is not known yet: offered once the MPC is built
             self.early_weights[set_name] = msg
             return
+        if not self.lockstep:   # realtime: at most one check of each set per control period
+            msg = self.inbox.arrive(set_name, msg, -1 if self.answered is None else self.answered[1])
+            self.counts['superseded_weights'] = self.inbox.superseded
+            if msg is None:
+                return
+        self._take_weights(msg, set_name)
+
+    def _take_due_weights(self, step: int) -> None:
+        """Realtime, once the command of ``step`` is out: check the weights that waited for it."""
+        for set_name, msg in self.inbox.due(step):
+            self._take_weights(msg, set_name)
+
+    def _take_weights(self, msg: Float32MultiArray, set_name: str) -> None:
+        """Offer one weight message to the core (validation, versions, the safety gate)."""
         was_stopped = self.core.updates_stopped
         try:
             ws = conv.msg_to_weights(msg)
@@ -323,6 +340,8 @@ class ControllerNode(ManagedNode):
         self.counts['solves'] += 1
         self.answered, self.answered_since = (stamp_ns, step), self.pending_since
         self._publish_result(result, applied, stamp_ns, step, solved_wall_ns)
+        if self.inbox:
+            self._take_due_weights(step)
 
     def _log_safety_events(self, step: int) -> None:
         """Log the core's fallback switches (t2s_controller.safety)."""
