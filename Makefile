@@ -1,5 +1,5 @@
 # Two commands for a new user: `make demo` and `make test`. Both create .venv on first use.
-# For maintainers: `make test-fast` (the unit tests: no process started, under a minute) and `make lint`.
+# For maintainers: `make test-fast` (the unit tests: no node started, two workers) and `make lint`.
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -33,8 +33,10 @@ $(RAY_STAMP): $(STAMP) requirements-ray.txt
 test: $(RAY_STAMP)
 	$(PY) -m pytest -q --durations=30 tests
 
+# The unit tests start no ROS node and share nothing on disk but the compile cache (atomic
+# renames), so they run in two worker processes (pytest-xdist); the node tests run one at a time.
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m unit tests
+	$(PY) -m pytest -q -n 2 -m unit tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
