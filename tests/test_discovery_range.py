@@ -41,20 +41,21 @@ node = Node('range_listener')
 got = []
 node.create_subscription(String, '/t2s/range_probe', lambda m: got.append(m.data), 10)
 end = time.monotonic() + float(sys.argv[1])
-while time.monotonic() < end:
+first = sys.argv[2:] == ['first']
+while time.monotonic() < end and not (first and got):
     rclpy.spin_once(node, timeout_sec=0.05)
 print(f'heard {len(got)}', flush=True)
 '''
 
 TALKER = '''
-import sys, time, rclpy
+import select, sys, time, rclpy
 from rclpy.node import Node
 from std_msgs.msg import String
 rclpy.init()
 node = Node('range_talker')
 pub = node.create_publisher(String, '/t2s/range_probe', 10)
 end = time.monotonic() + float(sys.argv[1])
-while time.monotonic() < end:
+while time.monotonic() < end and not select.select([sys.stdin], [], [], 0)[0]:  # until stdin closes
     pub.publish(String(data='hello'))
     rclpy.spin_once(node, timeout_sec=0.1)
 '''
@@ -87,16 +88,21 @@ def stack_env(domain: int) -> dict[str, str]:
     return env
 
 
-def heard(listener: tuple[list[str], dict], talker: tuple[list[str], dict]) -> int:
+def heard(listener: tuple[list[str], dict], talker: tuple[list[str], dict],
+          first: bool = False) -> int:
     """Run a listener and a talker (``(command prefix, environment)`` each) at once; the number
-    of messages the listener heard."""
-    lp = subprocess.Popen([*listener[0], sys.executable, '-c', LISTENER, str(LISTEN_S)],
+    of messages the listener heard in ``LISTEN_S`` (``first``: it stops at the first one, and the
+    talker with it)."""
+    lp = subprocess.Popen([*listener[0], sys.executable, '-c', LISTENER, str(LISTEN_S),
+                           *(['first'] if first else [])],
                           env=listener[1], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True)
     tp = subprocess.Popen([*talker[0], sys.executable, '-c', TALKER, str(LISTEN_S)],
-                          env=talker[1], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                          env=talker[1], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
     try:
         out, _ = lp.communicate(timeout=LISTEN_S + 60)
+        tp.stdin.close()   # the talker ends its loop and exits normally
         tp.wait(timeout=30)
     finally:
         for p in (lp, tp):
@@ -154,12 +160,12 @@ def domain():
 def test_a_talker_on_another_host_is_not_heard_by_the_stack(two_hosts, domain):
     host_a, host_b = two_hosts
     aimed = (host_b, _env(domain, 'SUBNET', ADDR_A))   # sends its announcements to host A
-    assert heard((host_a, _env(domain, 'SUBNET', ADDR_B)), aimed) > 0
-    assert heard((host_a, _env(domain, 'LOCALHOST')), aimed) > 0
+    assert heard((host_a, _env(domain, 'SUBNET', ADDR_B)), aimed, first=True) > 0
+    assert heard((host_a, _env(domain, 'LOCALHOST')), aimed, first=True) > 0
     assert heard((host_a, stack_env(domain)), aimed) == 0
     assert heard((host_a, stack_env(domain)), (host_b, stack_env(domain))) == 0
 
 
 def test_on_one_host_the_stack_hears_its_own_but_not_discovery_off(domain):
-    assert heard(([], stack_env(domain)), ([], stack_env(domain))) > 0
+    assert heard(([], stack_env(domain)), ([], stack_env(domain)), first=True) > 0
     assert heard(([], stack_env(domain)), ([], _env(domain, 'OFF'))) == 0
