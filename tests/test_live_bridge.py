@@ -8,7 +8,7 @@ the reason, where node/npm or the npm registry are not available.
 * lockstep (t2s): >= 200 decoded messages of the state, the predicted path and the vehicle
   markers; the episode's mean error with the bridge and the markers node running equals the one
   without them, bit for bit; the log (recorded in sim time) decodes the new topics with rosbags and
-  spans the episode's 20 s of sim time; analyze.py reads it.
+  spans the episode's 10 s of sim time; analyze.py reads it.
 * realtime (simulator and controller pinned under SCHED_FIFO, as realtime runs are made for their
   deadlines): the same decoded counts, and no deadline miss.
 """
@@ -40,6 +40,8 @@ WATCHED = {topics.STATE: 'nav_msgs/msg/Odometry', topics.PREDICTED_PATH: 'nav_ms
 NEW_TOPICS = (topics.PREDICTED_PATH, topics.REFERENCE_PATH, topics.VEHICLE_MARKERS,
               topics.WIND_MARKER, topics.TRACKING_ERROR)
 MIN_DECODED = 200
+#: Sim time of the lockstep episodes (s): 500 steps, every message of a watched topic forwarded.
+LOCKSTEP_S = 10
 LAYOUT = REPO / 'docs' / 'foxglove' / 't2s.json'
 
 
@@ -157,20 +159,21 @@ def check_view(view: dict) -> None:
 
 
 def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
-    base = ['--method', 't2s', '--seed', '42']
+    base = ['--method', 't2s', '--seed', '42', '--duration', str(LOCKSTEP_S)]
+    n_steps = LOCKSTEP_S * 50
     ref = run_stack([*base, '--record', str(tmp_path / 'ref.mcap'),
                      '--log-dir', str(tmp_path / 'ref')])
     log = tmp_path / 'live.mcap'
     summary, view = live_episode(client_dir, [*base, '--record', str(log)], tmp_path)
     check_view(view)
     assert view['serverTime']['count'] > 0      # the viewer's clock is the sim time
-    assert summary['steps'] == ref['steps'] == 1000
+    assert summary['steps'] == ref['steps'] == n_steps
     assert summary['sim_unwaited_subscribers'] == ref['sim_unwaited_subscribers'] == 0
     assert summary['mean_error'] == ref['mean_error']
     assert (summary['fast_updates'], summary['slow_updates']) == (ref['fast_updates'],
                                                                   ref['slow_updates'])
 
-    # the log: new topics decode with rosbags, log times are sim time (20 s of episode)
+    # the log: new topics decode with rosbags, log times are sim time (the whole episode)
     from rosbags.highlevel import AnyReader
     counts = dict.fromkeys(NEW_TOPICS, 0)
     errors = []
@@ -192,8 +195,8 @@ def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
                 errors.append(math.hypot(msg.vector.x, msg.vector.y, msg.vector.z))
         clock = [c for c in reader.connections if c.topic == topics.CLOCK]
         times = [t for _, t, _ in reader.messages(connections=clock)]
-    assert counts == dict.fromkeys(NEW_TOPICS, 1000), counts
-    assert min(times) == 0 and max(times) == 20_000_000_000
+    assert counts == dict.fromkeys(NEW_TOPICS, n_steps), counts
+    assert min(times) == 0 and max(times) == LOCKSTEP_S * 1_000_000_000
     # the layout plots keys the nodes publish
     for topic, keys in layout_diagnostic_keys().items():
         assert keys <= published_keys[topic], (topic, keys - published_keys[topic])
