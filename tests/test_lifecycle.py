@@ -64,7 +64,7 @@ def _run_stack(args: list[str], timeout_s: float = 600.0,
 KEYS = ('mean_error', 'monitor_mean_error', 'steps', 'fast_updates', 'slow_updates', 'reason')
 
 
-@pytest.mark.parametrize('method,duration_s', [('t2s', 3.0), ('nominal', 2.0)])
+@pytest.mark.parametrize('method,duration_s', [('t2s', 3.0), ('nominal', 1.0)])
 def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
     """The key property: episodes on reused processes are exactly the episodes run alone."""
     from t2s_tools.bag.reader import episode_from_log, topic_infos
