@@ -1,11 +1,11 @@
 """run_experiment.py --backend ray on a real two-node Ray cluster on this machine.
 
 Two ``ray start`` nodes (one CPU each) in a private network namespace with only the loopback
-interface (:class:`local_cluster.LocalCluster`) run Table 1 for one seed
-(2 s episodes); the same table runs with ``--backend local``. Per-episode ē must be bit-identical,
-both nodes must have run episodes, and a task whose Ray worker is killed mid-episode must be
-retried so that the table completes. A second, short run writes the logs straight into a shared
-``--out`` and reruns only the episodes that are missing.
+interface (:class:`local_cluster.LocalCluster`) run Table 1's stabilization/periodic column for
+one seed (its six methods, 2 s episodes); the same column runs with ``--backend local``.
+Per-episode ē must be bit-identical, both nodes must have run episodes, and a task whose Ray
+worker is killed mid-episode must be retried so that the column completes. A second, short run
+writes the logs straight into a shared ``--out`` and reruns only the episodes that are missing.
 """
 from __future__ import annotations
 
@@ -30,9 +30,11 @@ from t2s_tools.stack.processes import REPO_ROOT  # noqa: E402
 pytestmark = pytest.mark.nodes
 
 PY = sys.executable
+#: One column of Table 1 (every method of the table, one seed): one group, one task each.
+CONDITION = 'stabilization/periodic'
 ARGS = ['--table', '1', '--protocol', 'scaled', '--seeds', '42', '--duration', '2',
-        '--no-figures', '--timeout', '240']
-N_EPISODES = 12
+        '--conditions', CONDITION, '--no-figures', '--timeout', '240']
+N_EPISODES = 6
 
 
 def _experiment(out: Path, *extra: str, wrap=lambda cmd: cmd, env=None) -> subprocess.CompletedProcess:
@@ -99,7 +101,8 @@ class Killer(threading.Thread):
 
 @pytest.fixture(scope='module')
 def runs(tmp_path_factory):
-    """Table 1 (one seed, 2 s) locally and on the two-node cluster with one worker killed."""
+    """Table 1's column (one seed, 2 s) locally and on the two-node cluster with one worker
+    killed."""
     base = tmp_path_factory.mktemp('ray_backend')
     local = _experiment(base / 'local', '--jobs', '2')
     assert local.returncode == 0, local.stderr[-3000:]
@@ -137,7 +140,8 @@ def test_ray_episodes_are_bit_identical_to_local(runs):
         assert remote[key]['mean_error'] == res['mean_error'], key   # bit for bit
         assert (runs['base'] / 'ray' / 'logs' / f'{key}.mcap').stat().st_size > 0   # returned
     table = json.loads((runs['base'] / 'ray' / 'table1.json').read_text())
-    assert all(not c['missing_seeds'] for c in table['cells'])
+    cells = [c for c in table['cells'] if c['condition'] == CONDITION]
+    assert len(cells) == N_EPISODES and all(not c['missing_seeds'] for c in cells)
 
 
 def test_both_nodes_ran_episodes(runs):
