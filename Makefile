@@ -30,8 +30,11 @@ $(RAY_STAMP): $(STAMP) requirements-ray.txt
 	$(PY) -m pip install -q -r requirements-ray.txt
 	touch $(RAY_STAMP)
 
+# The tests that start no node (unit and slow) in two workers, then the node tests one at a time:
+# they time the wall clock, and two node stacks at once would share the machine's cores.
 test: $(RAY_STAMP)
-	$(PY) -m pytest -q --durations=30 tests
+	$(PY) -m pytest -q -n 2 -m 'not nodes' tests
+	$(PY) -m pytest -q --durations=30 -m nodes tests
 
 # The unit tests start no ROS node and share nothing on disk but the compile cache (atomic
 # renames), so they run in two worker processes (pytest-xdist); the node tests run one at a time.

@@ -2,7 +2,8 @@
 
 Two tiers: a test (or module) that starts processes or ROS nodes carries ``pytest.mark.nodes``;
 every other test is marked ``unit`` here, and ``make test-fast`` runs those (``-m unit``). A long
-ROS-free closed loop carries ``pytest.mark.slow``: not a unit test either (``make test`` runs it).
+ROS-free closed loop carries ``pytest.mark.slow``: not a unit test either. ``make test`` runs
+everything not marked ``nodes`` in two workers (pytest-xdist), then the node tests one at a time.
 """
 from __future__ import annotations
 
