@@ -126,8 +126,8 @@ class LinearisationProbe:
 
     def stage_matrices(self) -> dict[str, np.ndarray]:
         """At the latest linearisation point: ``a_nom`` and ``a`` (N, nx, nx), ``b_nom`` and ``b``
-        (N, nx, nu), the stages' A and B without and with the residual; ``r`` (N, nr) the residual, ``jx`` (N, nr, nx) and ``ju``
-        (N, nr, nu) its Jacobians (zero without a residual).
+        (N, nx, nu), the stages' A and B without and with the residual; ``r`` (N, nr) the
+        residual, ``jx`` (N, nr, nx) and ``ju`` (N, nr, nu) its Jacobians (zero without one).
         """
         n, nx, nu, nr = self._n, self._nx, self._nu, self._nr
         pt = self.point
@@ -142,7 +142,8 @@ class LinearisationProbe:
         split = lambda m, w: np.array(m).reshape(m.shape[0], n, w).transpose(1, 0, 2)  # noqa: E731
         j = split(jac, nx + nu)
         return {'a': split(np.array(a_full), nx), 'a_nom': split(np.array(a_nom), nx),
-                'b': split(np.array(b_full), nu), 'b_nom': split(np.array(b_nom), nu), 'r': r_mat.T, 'jx': j[:, :, :nx], 'ju': j[:, :, nx:]}
+                'b': split(np.array(b_full), nu), 'b_nom': split(np.array(b_nom), nu),
+                'r': r_mat.T, 'jx': j[:, :, :nx], 'ju': j[:, :, nx:]}
 
 
 # ------------------------------------------------------------------------------------------------

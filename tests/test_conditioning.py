@@ -1,0 +1,102 @@
+"""Conditioning probe (t2s_tools.experiments.conditioning): its matrix statistics on known small
+cases, and the probe reading back the MPC's own linearisation without changing a solve.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from t2s_common.core.methods import load_method
+from t2s_common.core.network import time_embedding_batch
+from t2s_common.core.network_casadi import casadi_residual_jac_map
+from t2s_common.plants.planar import PlanarPlant
+from t2s_common.plants.planar_reference import Reference
+from t2s_controller.mpc import STATUS_OK, Mpc, MpcConfig, mpc_model
+from t2s_tools.experiments.conditioning import (
+    LinearisationProbe,
+    column_norms,
+    first_step,
+    hessian_stats,
+    spectral_norm,
+    spectral_radius,
+    transition_norm,
+)
+
+
+def test_spectral_radius_of_known_matrices():
+    assert spectral_radius(np.array([[1.1, 5.0], [0.0, 0.5]])) == pytest.approx(1.1)
+    theta = 0.3
+    rot = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    assert spectral_radius(1.2 * rot) == pytest.approx(1.2)     # complex pair
+    assert spectral_radius(np.array([[0.0, 4.0], [1.0, 0.0]])) == pytest.approx(2.0)
+
+
+def test_spectral_norm_and_transition_norm():
+    assert spectral_norm(np.diag([3.0, -4.0])) == pytest.approx(4.0)
+    assert spectral_norm(np.zeros((3, 0))) == 0.0
+    # a Jordan block: spectral radius 1, but its powers grow linearly
+    jordan = np.array([[1.0, 1.0], [0.0, 1.0]])
+    assert spectral_radius(jordan) == pytest.approx(1.0)
+    assert transition_norm([jordan] * 20) == pytest.approx(spectral_norm(np.array([[1.0, 20.0],
+                                                                                    [0.0, 1.0]])))
+    assert transition_norm([np.diag([1.1, 0.5])] * 20) == pytest.approx(1.1 ** 20)
+    # the order of the product: A1 A0, not A0 A1
+    a0, a1 = np.array([[1.0, 0.0], [0.0, 0.0]]), np.array([[0.0, 1.0], [0.0, 0.0]])
+    assert transition_norm([a0, a1]) == 0.0 and spectral_norm(a0 @ a1) == 1.0
+
+
+def test_hessian_stats():
+    h = np.array([[100.0, 0.0], [0.0, 1.0]])
+    s = hessian_stats(h)
+    assert (s.max_abs, s.eig_min, s.eig_max) == pytest.approx((100.0, 1.0, 100.0))
+    assert s.cond == pytest.approx(100.0)
+    assert hessian_stats(np.array([[1.0, 2.0], [2.0, 1.0]])).cond == math.inf   # indefinite
+    assert math.isnan(hessian_stats(np.array([[np.inf, 0.0], [0.0, 1.0]])).cond)
+
+
+def test_column_norms_and_first_step():
+    assert column_norms(np.array([[3.0, 0.0], [4.0, 1.0]]), ['a', 'b']) == pytest.approx(
+        {'a': 5.0, 'b': 1.0})
+    samples = [{'step': 0, 'v': 1.0}, {'step': 25, 'v': 3.0}, {'step': 50, 'v': 9.0}]
+    assert first_step(samples, 'v', 2.0) == 25
+    assert first_step(samples, 'v', 10.0) is None
+
+
+def _planar_residual_mpc() -> tuple[Mpc, int]:
+    spec = load_method('t2s').network
+    config = MpcConfig()
+    mpc = Mpc(config, mpc_model(PlanarPlant()), Reference('stabilization', 20.0).horizon,
+              residual=casadi_residual_jac_map(spec, config.horizon_steps),
+              embedding=lambda t: time_embedding_batch(t, spec.embed_dim), n_params=spec.n_params)
+    return mpc, spec.n_params
+
+
+def test_probe_reads_the_mpc_linearisation_and_changes_no_solve():
+    probed, n_params = _planar_residual_mpc()
+    plain, _ = _planar_residual_mpc()
+    theta = 0.05 * np.random.default_rng(3).standard_normal(n_params)
+    for mpc in (probed, plain):
+        mpc.set_weights(theta)
+    probe = LinearisationProbe(probed)
+    x = np.array([0.1, 0.0, 0.9, 0.0, 0.05, 0.0])
+    for k in range(3):
+        a, b = probed.solve(x, 0.02 * k), plain.solve(x, 0.02 * k)
+        assert a.status == b.status == STATUS_OK
+        assert np.array_equal(a.u, b.u) and np.array_equal(a.x_pred, b.x_pred)
+    # the captured point is the one the Hessian was computed at
+    data = probed._qp_data_fn(**{k: v.T if v.ndim == 2 else v  # numpy (n, m) is CasADi's m x n
+                                 for k, v in probe.point.items()})  # noqa: SLF001
+    np.testing.assert_array_equal(np.array(data['h']), probe.hessian)
+    m = probe.stage_matrices()
+    n, nx, nu = 20, 6, 2
+    assert m['a'].shape == m['a_nom'].shape == (n, nx, nx) and m['b'].shape == (n, nx, nu)
+    assert m['jx'].shape == (n, 3, nx) and m['ju'].shape == (n, 3, nu)
+    # the residual changes A (its Jacobian chained in); the nominal A does not depend on it
+    assert not np.allclose(m['a'], m['a_nom'])
+    probed.set_weights(np.zeros(n_params))
+    probed.solve(x, 0.06)
+    zero = probe.stage_matrices()
+    np.testing.assert_allclose(zero['a'], zero['a_nom'], rtol=0, atol=1e-12)
+    assert np.all(zero['r'] == 0.0) and np.all(zero['jx'] == 0.0)
