@@ -7,7 +7,8 @@ every failed solve, prints the condensed Hessian's largest |entry| and condition
 largest spectral radius of the stages' one-interval dynamics A = dF/dx (nominal / with the
 residual), the spectral norm of the horizon's transition A_{N-1}...A_0 (nominal / with the
 residual), the spectral norms of the residual's Jacobians dr/dx and dr/du, its magnitude, the
-largest columns of dr/d[x, u], the fallback state and the tracking error
+eigenvalue of largest modulus of the worst stage's A and the states it lives in, the largest
+entries of dr/dx and dr/du there, the fallback state and the tracking error
 (:mod:`t2s_tools.experiments.conditioning`).
 
 Last line with ``--json``: ``{"episode": {...}, "summary": {...}, "first": {...}, "samples":
@@ -55,16 +56,19 @@ def main(argv: list[str] | None = None) -> int:
     samples = out['samples']
     if not args.quiet:
         print(' step  fb st  error_m    |H|max     cond(H)  rho(A)nom rho(A)  |Phi|nom    |Phi|'
-              '      |B|nom   |B|     |dr/dx|   |dr/du|    |r|   largest dr/d[x,u] columns')
+              '      |B|nom   |B|     |dr/dx|   |dr/du|    |r|   eig(A) of largest modulus, its mode; '
+              'largest entries of dr/dx, dr/du')
         for s in samples:
-            top = sorted(s['jac_columns'].items(), key=lambda kv: -kv[1])[:3]
-            cols = ' '.join(f'{k}:{v:.2g}' for k, v in top if v > 0.0)
+            mode = ','.join(s['eig_mode'])
+            jac = ' '.join(f'd{r}/d{c}:{v:.3g}' for r, c, v in s['jx_top'][:3] + s['ju_top'][:1]
+                           if v != 0.0)
             print(f"{s['step']:5d} {'F' if s['fallback'] else '-':>3s} {s['status']:2d} "
                   f"{s['error_m']:8.4f} {s['h_max_abs']:9.3g} {s['h_cond']:11.3g} "
                   f"{s['rho_a_nom_max']:8.4f} {s['rho_a_max']:8.4f} {s['phi_nom']:9.3g} "
                   f"{s['phi']:9.3g} {s['b_nom_norm_max']:7.3g} {s['b_norm_max']:7.3g} "
                   f"{s['jx_norm_max']:9.3g} {s['ju_norm_max']:9.3g} "
-                  f"{s['r_norm_max']:7.3g}  {cols}", flush=True)
+                  f"{s['r_norm_max']:7.3g}  {s['eig_re']:.3g}{s['eig_im']:+.3g}j ({mode}); {jac}",
+                  flush=True)
     first = {key: first_step(samples, key, thr) for key, thr in THRESHOLDS.items()}
     summary = out['summary']
     print(f"{args.method} {args.task} {args.disturbance} seed {args.seed}: mean error "

@@ -33,14 +33,41 @@ from t2s_tools.experiments.reference_loop import start_episode, transmitted
 # Pure functions
 # ------------------------------------------------------------------------------------------------
 def spectral_radius(a: np.ndarray) -> float:
-    """Largest |eigenvalue| of the square matrix ``a``."""
-    return float(np.max(np.abs(np.linalg.eigvals(np.asarray(a, dtype=float)))))
+    """Largest |eigenvalue| of the square matrix ``a`` (NaN if it has a non-finite entry)."""
+    a = np.asarray(a, dtype=float)
+    if not np.all(np.isfinite(a)):
+        return float('nan')
+    return float(np.max(np.abs(np.linalg.eigvals(a))))
 
 
 def spectral_norm(m: np.ndarray) -> float:
-    """Largest singular value of ``m`` (0 for an empty matrix)."""
+    """Largest singular value of ``m`` (0 for an empty matrix, NaN for a non-finite one)."""
     m = np.asarray(m, dtype=float)
+    if not np.all(np.isfinite(m)):
+        return float('nan')
     return float(np.linalg.norm(m, 2)) if m.size else 0.0
+
+
+def dominant_mode(a: np.ndarray, names: Sequence[str], k: int = 3) -> tuple[complex, dict[str, float]]:
+    """The eigenvalue of largest modulus of ``a`` (n, n) and the ``k`` largest |components| of its
+    unit eigenvector, keyed by the state ``names`` (n); (NaN, {}) for a non-finite ``a``.
+    """
+    a = np.asarray(a, dtype=float)
+    if not np.all(np.isfinite(a)):
+        return complex('nan'), {}
+    w, v = np.linalg.eig(a)
+    i = int(np.argmax(np.abs(w)))
+    comp = np.abs(v[:, i]) / np.linalg.norm(v[:, i])
+    top = np.argsort(-comp)[:k]
+    return complex(w[i]), {names[j]: float(comp[j]) for j in top}
+
+
+def largest_entries(m: np.ndarray, rows: Sequence[str], cols: Sequence[str],
+                    k: int = 4) -> list[tuple[str, str, float]]:
+    """The ``k`` entries of ``m`` (r, c) of largest |value|, as (row name, column name, value)."""
+    m = np.asarray(m, dtype=float)
+    flat = np.argsort(-np.abs(np.nan_to_num(m, nan=np.inf)), axis=None)[:k]
+    return [(rows[i], cols[j], float(m[i, j])) for i, j in zip(*np.unravel_index(flat, m.shape))]
 
 
 def transition_norm(a_stages: Sequence[np.ndarray]) -> float:
@@ -48,6 +75,8 @@ def transition_norm(a_stages: Sequence[np.ndarray]) -> float:
     how much the linearised horizon amplifies an initial deviation.
     """
     phi = np.eye(np.asarray(a_stages[0]).shape[0])
+    if not all(np.all(np.isfinite(a)) for a in a_stages):
+        return float('nan')
     for a in a_stages:
         phi = np.asarray(a, dtype=float) @ phi
     return spectral_norm(phi)
@@ -190,6 +219,18 @@ class ProbeSample:
     residual output corrects)."""
     jx_rows: dict[str, float] = field(default_factory=dict)
     """Stage 0: the same of dr/dx."""
+    worst_stage: int = 0
+    """Stage whose A (with the residual) has the largest spectral radius."""
+    eig_re: float = 0.0
+    """Real part of that A's eigenvalue of largest modulus."""
+    eig_im: float = 0.0
+    """Its imaginary part."""
+    eig_mode: dict[str, float] = field(default_factory=dict)
+    """The largest |components| of its unit eigenvector, by state name."""
+    jx_top: list[tuple[str, str, float]] = field(default_factory=list)
+    """That stage's largest entries of dr/dx: (residual output, state, value)."""
+    ju_top: list[tuple[str, str, float]] = field(default_factory=list)
+    """That stage's largest entries of dr/du: (residual output, input, value)."""
 
 
 def probe_sample(probe: LinearisationProbe, step: int, t_s: float, status: int, fallback: bool,
@@ -200,19 +241,27 @@ def probe_sample(probe: LinearisationProbe, step: int, t_s: float, status: int, 
     hs = hessian_stats(probe.hessian)
     m = probe.stage_matrices()
     n = len(m['a'])
+    nx = m['a'].shape[1]
+
+    def largest(fn, key: str) -> float:
+        return float(np.max([fn(m[key][k]) for k in range(n)]))   # NaN propagates
+
+    rho = np.array([spectral_radius(m['a'][k]) for k in range(n)])
+    worst = int(np.argmax(np.nan_to_num(rho, nan=np.inf)))
+    eig, mode = dominant_mode(m['a'][worst], names[:nx])
     return ProbeSample(
         step=step, t_s=t_s, status=int(status), fallback=fallback, error_m=error_m,
         h_max_abs=hs.max_abs, h_eig_min=hs.eig_min, h_eig_max=hs.eig_max, h_cond=hs.cond,
-        rho_a_nom_max=max(spectral_radius(m['a_nom'][k]) for k in range(n)),
-        rho_a_max=max(spectral_radius(m['a'][k]) for k in range(n)),
+        rho_a_nom_max=largest(spectral_radius, 'a_nom'), rho_a_max=float(np.max(rho)),
         phi_nom=transition_norm(m['a_nom']), phi=transition_norm(m['a']),
-        b_nom_norm_max=max(spectral_norm(m['b_nom'][k]) for k in range(n)),
-        b_norm_max=max(spectral_norm(m['b'][k]) for k in range(n)),
-        jx_norm_max=max(spectral_norm(m['jx'][k]) for k in range(n)),
-        ju_norm_max=max(spectral_norm(m['ju'][k]) for k in range(n)),
+        b_nom_norm_max=largest(spectral_norm, 'b_nom'), b_norm_max=largest(spectral_norm, 'b'),
+        jx_norm_max=largest(spectral_norm, 'jx'), ju_norm_max=largest(spectral_norm, 'ju'),
         r_norm_max=float(np.max(np.linalg.norm(m['r'], axis=1))),
         jac_columns=column_norms(np.hstack([m['jx'][0], m['ju'][0]]), names),
-        ju_rows=column_norms(m['ju'][0].T, out_names), jx_rows=column_norms(m['jx'][0].T, out_names))
+        ju_rows=column_norms(m['ju'][0].T, out_names), jx_rows=column_norms(m['jx'][0].T, out_names),
+        worst_stage=worst, eig_re=eig.real, eig_im=eig.imag, eig_mode=mode,
+        jx_top=largest_entries(m['jx'][worst], out_names, names[:nx]),
+        ju_top=largest_entries(m['ju'][worst], out_names, names[nx:]))
 
 
 def probe_episode(method: Any, task: str, disturbance: Any, seed: int, duration_s: float,
