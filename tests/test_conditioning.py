@@ -100,3 +100,46 @@ def test_probe_reads_the_mpc_linearisation_and_changes_no_solve():
     zero = probe.stage_matrices()
     np.testing.assert_allclose(zero['a'], zero['a_nom'], rtol=0, atol=1e-12)
     assert np.all(zero['r'] == 0.0) and np.all(zero['jx'] == 0.0)
+
+
+def test_input_jacobian_matches_autograd_and_is_differentiable():
+    import torch
+
+    from t2s_common.core.network import NetworkSpec
+    from t2s_common.core.network_torch import input_jacobian, make_torch_module
+
+    spec = NetworkSpec((8, 8), False, n_out=3, nx=4, nu=2)
+    module = make_torch_module(spec, generator=torch.Generator().manual_seed(1))
+    inp = torch.randn(5, spec.input_dim, generator=torch.Generator().manual_seed(2))
+    scale = torch.tensor([1.0, 2.0, 0.5, 4.0])
+    jac = input_jacobian(module, inp, slice(0, 4), scale)
+    for b in range(5):
+        full = torch.autograd.functional.jacobian(module, inp[b:b + 1]).reshape(3, spec.input_dim)
+        torch.testing.assert_close(jac[b], full[:, :4] / scale)
+    grads = torch.autograd.grad(jac.square().sum(), list(module.parameters()), allow_unused=True)
+    assert grads[0] is not None and grads[0].abs().sum() > 0   # reaches the first layer
+
+
+def test_jacobian_penalty_flattens_the_residual_in_the_state():
+    import torch
+
+    from t2s_learner.learner import Learner, LearnerConfig
+
+    method = load_method('t2s')
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.0, 0.05, (300, 6)) + np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    u = 0.13 + rng.normal(0.0, 0.005, (300, 2))
+    steep = []
+    for penalty in (0.0, 1.0):
+        learner = Learner(LearnerConfig(method=method, seed=1, jacobian_penalty=penalty))
+        for i in range(300):
+            # the next state: the true residual is steep in vx (a 30/s slope in x's acceleration)
+            x_next = x[i].copy()
+            x_next[1] += 0.02 * 30.0 * x[i][1]
+            learner.add_transition(x[i], u[i], x_next, 0.02 * i)
+            learner.update(i)
+        inp = learner._input(x, u, 0.02 * np.arange(300))  # noqa: SLF001
+        jac = learner._feature_jacobian(inp)               # noqa: SLF001
+        with torch.no_grad():
+            steep.append(float(torch.matmul(learner.module[-1].weight, jac).square().sum((1, 2)).mean()))
+    assert steep[1] < 0.5 * steep[0]

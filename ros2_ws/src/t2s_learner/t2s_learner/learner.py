@@ -23,7 +23,7 @@ from torch.optim.adam import adam as functional_adam
 
 from t2s_common.core.methods import MethodConfig, UpdateSchedule
 from t2s_common.core.network import SET_NAMES, NetworkSpec, network_input, time_embedding
-from t2s_common.core.network_torch import flatten_params, make_torch_module
+from t2s_common.core.network_torch import flatten_params, input_jacobian, make_torch_module
 from t2s_common.core.weights import WeightSet
 from t2s_common.plants import Plant, PlantLike, as_plant
 from t2s_learner.buffers import Reservoir, SampleBuffer
@@ -124,6 +124,12 @@ class LearnerConfig:
     folded back into layer 1 (W1 / scale, b1 - W1 (offset / scale)), so they act on raw inputs
     exactly like the controller's network expects: the weight layout, arch hash and the controller
     are unchanged. False: train on raw inputs (the previous behaviour)."""
+    jacobian_penalty: float = 0.0
+    """Weight of a penalty on the residual's steepness in the state, ``mean over the batch of
+    ||dr/dx||_F^2`` (raw state units, the Jacobian the MPC chains into its linearisation), added
+    to the loss of every update; 0: the loss alone. On closed-loop data the commands follow the
+    state, so the fit leaves dr/dx free along directions the flight never excites; a steep one
+    makes the MPC's linearised dynamics unstable (docs/performance.md, conditioning)."""
 
     def __post_init__(self) -> None:
         if self.method.network is None:
@@ -139,6 +145,9 @@ class LearnerConfig:
                 raise ValueError(f'schedule {schedule.key!r}: fifo_size {schedule.fifo_size} must be '
                                  f'smaller than the buffer capacity {self.buffer_capacity}')
         object.__setattr__(self, 'normalize_inputs', bool(self.normalize_inputs))
+        if not (math.isfinite(self.jacobian_penalty) and self.jacobian_penalty >= 0.0):
+            raise ValueError(f'LearnerConfig.jacobian_penalty must be >= 0, got {self.jacobian_penalty!r}')
+        object.__setattr__(self, 'jacobian_penalty', float(self.jacobian_penalty))
 
 
 @dataclass(frozen=True)
@@ -270,6 +279,16 @@ class Learner:
             self._in_offset, self._in_scale = input_normalisation(self._plant, self._spec.input_dim)
         else:
             self._in_offset = self._in_scale = None
+        #: The state's columns of the network input and their scale (the Jacobian penalty's).
+        self._state_cols = slice(0, self._plant.nx)
+        self._state_scale = None if self._in_scale is None else torch.from_numpy(
+            self._in_scale[:self._plant.nx].astype(np.float32))
+
+    def _feature_jacobian(self, inp: torch.Tensor) -> torch.Tensor:
+        """State Jacobian of the hidden layers' output at the input rows ``inp`` (B, n_in), raw
+        state units: (B, n_hidden, nx).
+        """
+        return input_jacobian(self._module[:-1], inp, self._state_cols, self._state_scale)
 
     def _input(self, x: np.ndarray, u: np.ndarray, t_s) -> torch.Tensor:
         """Network input rows as the torch module sees them (normalised if configured), float32."""
@@ -408,31 +427,48 @@ class Learner:
         optimizer = self._optimizers[k]
         loss_before = math.nan
         model: torch.nn.Module = self._module
+        penalty = self._config.jacobian_penalty
+        raw = inp
         if self._closed_form[k]:
             # The hidden layers are frozen during this update: compute their output once, and the
             # output layer's gradient in closed form (no autograd graph: ~2x faster, same bits).
             with torch.no_grad():
                 inp = self._module[:-1](inp)
+                # penalty * mean_b |W K_b|^2 (K_b: the hidden output's state Jacobian) has the
+                # gradient 2 penalty W mean_b(K_b K_b^T) in the output weights W
+                gram = None
+                if penalty:
+                    fj = self._feature_jacobian(raw)
+                    gram = (2.0 * penalty / inp.shape[0]) * torch.einsum('bhc,bgc->hg', fj, fj)
             model = self._module[-1]
             inv_batch = torch.tensor(1.0 / inp.shape[0], dtype=torch.float32)
             for it in range(schedule.iterations):
                 grads, loss = _output_layer_grads(model, inp, target, inv_batch)
                 if it == 0:
                     loss_before = float(loss)
+                if gram is not None:
+                    grads[0] = grads[0] + torch.mm(model.weight.detach(), gram)
                 optimizer.step(grads)
         else:
             trained = self._schedule_names[k]
             for name, p in self._module.named_parameters():
                 p.requires_grad_(name in trained)
+            features = None
             if 'slow' not in schedule.sets:
                 with torch.no_grad():
                     inp = self._module[:-1](inp)
+                    features = self._feature_jacobian(raw) if penalty else None
                 model = self._module[-1]
             for it in range(schedule.iterations):
                 loss = _loss(model(inp), target)
                 if it == 0:
                     loss_before = float(loss.detach())
-                optimizer.step(list(torch.autograd.grad(loss, optimizer.params)))
+                total = loss
+                if penalty:
+                    jac = torch.matmul(model.weight, features) if features is not None \
+                        else input_jacobian(model, raw, self._state_cols, self._state_scale)
+                    total = loss + penalty * jac.square().sum(dim=(1, 2)).mean()
+                optimizer.step(list(torch.autograd.grad(total, optimizer.params)))
             for p in self._module.parameters():
                 p.requires_grad_(True)
         with torch.no_grad():

@@ -70,6 +70,8 @@ PARAMS = (
               'NaN = the episode\'s', lambda v: None if follows(v) else positive(v)),
     ParamSpec('buffer_capacity', 5000, 'samples kept (the latest)', positive),
     ParamSpec('torch_threads', 1, 'torch intra-op threads', positive),
+    ParamSpec('jacobian_penalty', 0.0, 'weight of the penalty on the residual\'s state Jacobian '
+              '|dr/dx|^2 in every update\'s loss (0 = the loss alone)', non_negative),
     ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (weights, '
               'diagnostics) has this many subscribers (lockstep start-up handshake)', non_negative),
     ParamSpec('gap_timeout_s', 0.5, 'skip an incomplete sample after this long (wall s) once a '
@@ -150,7 +152,8 @@ class LearnerNode(ManagedNode):
         self.pairer = TransitionPairer(delay, self.dt_s, self.gap_timeout_s)
         self.core = Learner(LearnerConfig(method=self.method, dt_s=self.dt_s,
                                           buffer_capacity=int(p['buffer_capacity']),
-                                          seed=int(seed), torch_threads=int(p['torch_threads'])),
+                                          seed=int(seed), torch_threads=int(p['torch_threads']),
+                                          jacobian_penalty=float(p['jacobian_penalty'])),
                             self.plant)
         for ws in self.core.initial_weight_sets(step=self.pairer.first_sample - 1):
             self._publish_weights(ws)

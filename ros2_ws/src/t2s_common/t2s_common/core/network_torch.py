@@ -88,3 +88,34 @@ def load_flat_params(module: torch.nn.Module, spec: NetworkSpec, flat: np.ndarra
             n = p.numel()
             p.copy_(torch.from_numpy(flat[offset:offset + n].copy()).reshape(p.shape))
             offset += n
+
+
+def input_jacobian(module: torch.nn.Sequential, inp: torch.Tensor, cols: slice,
+                   col_scale: torch.Tensor | None = None) -> torch.Tensor:
+    """Jacobian of the output of ``module`` (Linear and ReLU layers) with respect to the input
+    columns ``cols``, per row of ``inp`` (B, n_in): shape (B, n_out, c).
+
+    The ReLU masks are those of ``inp``; the result is differentiable with respect to the layers'
+    weights (a penalty on it trains them). ``col_scale`` (c,): the columns were divided by it
+    before the module (the learner's input normalisation), so the Jacobian is divided by it too:
+    with respect to the raw inputs.
+    """
+    first = next(m for m in module if isinstance(m, torch.nn.Linear))
+    jac = first.weight[:, cols]
+    if col_scale is not None:
+        jac = jac / col_scale
+    jac = jac.expand(inp.shape[0], *jac.shape)
+    x = inp
+    seen_first = False
+    for layer in module:
+        if isinstance(layer, torch.nn.Linear):
+            if seen_first:
+                jac = torch.matmul(layer.weight, jac)
+            seen_first = True
+            x = layer(x)
+        elif isinstance(layer, torch.nn.ReLU):
+            jac = (x > 0).to(jac.dtype).unsqueeze(-1) * jac
+            x = layer(x)
+        else:
+            raise ValueError(f'input_jacobian: unsupported layer {layer!r}')
+    return jac

@@ -22,7 +22,7 @@ and tests that build the cores their own way (:func:`start_episode` builds them 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -289,9 +289,12 @@ def start_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfi
                   measurement_delay_steps: int | None = None,
                   estimator: EstimatorConfig | None = None,
                   safety: SafetyConfig | None = None,
-                  learner_state_source: str | None = None) -> Episode:
+                  learner_state_source: str | None = None,
+                  learner: Mapping[str, Any] | None = None) -> Episode:
     """The cores of the episode :func:`run_episode` runs (its arguments), drawn from the episode's
-    generator in the nodes' order; ``safety``: the controller's (default :class:`SafetyConfig`).
+    generator in the nodes' order; ``safety``: the controller's (default :class:`SafetyConfig`);
+    ``learner``: :class:`~t2s_learner.learner.LearnerConfig` fields over the node's defaults
+    (e.g. ``jacobian_penalty``).
     """
     plant = as_plant(plant)
     source = learner_source(plant, estimator is not None, learner_state_source)
@@ -309,12 +312,13 @@ def start_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfi
         controller = Controller(mpc_config, plant, method, task, duration_s,
                                 truth if method.oracle else None, safety,
                                 measurement_delay_steps=0 if filt is not None else delay)
-        learner = make_learner(method, dt_s, seed, plant) if method.network is not None else None
+        core = make_learner(method, dt_s, seed, plant, **(learner or {})) \
+            if method.network is not None else None
     except BaseException:
         sim.close()
         raise
     return Episode(plant, sim, controller, int(round(duration_s * sim_config.control_rate_hz)),
-                   learner, delay, filt, source)
+                   core, delay, filt, source)
 
 
 def learner_source(plant: Plant, estimates: bool, state_source: str | None = None) -> str:
@@ -390,9 +394,10 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
                          failed_solves=controller.failed_solves, reason=reason)
 
 
-def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant):
+def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant, **overrides: Any):
     """The learner of ``method`` for ``plant`` with the episode's seed, as the learner node builds
-    it (``method`` loaded for the plant: its network of the plant's sizes).
+    it (``method`` loaded for the plant: its network of the plant's sizes); ``overrides``: other
+    :class:`~t2s_learner.learner.LearnerConfig` fields.
     """
     from t2s_learner.learner import Learner, LearnerConfig  # torch: loaded for a learned method only
-    return Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed), plant)
+    return Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed, **overrides), plant)
