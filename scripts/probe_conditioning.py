@@ -80,6 +80,12 @@ def main(argv: list[str] | None = None) -> int:
           f"gate_refusals {summary['gate_refusals']}, failed_solves {summary['failed_solves']}, "
           f"thrust_rate_rms {summary['thrust_rate_rms']:.4f}")
     print('first step above: ' + ', '.join(f'{k} > {THRESHOLDS[k]:g}: {v}' for k, v in first.items()))
+    solved = [s for s in samples if s['status'] == 0]
+    if solved:
+        print(f"largest over the solved samples: |H| {max(s['h_max_abs'] for s in solved):.3g}, "
+              f"rho(A) {max(s['rho_a_max'] for s in solved):.4f}, "
+              f"|dr/dx| {max(s['jx_norm_max'] for s in solved):.3g}, "
+              f"|dr/du| {max(s['ju_norm_max'] for s in solved):.3g}")
     if args.json:
         print(json.dumps({'episode': vars(args), 'summary': summary, 'first': first,
                           'thresholds': THRESHOLDS, 'samples': samples}))

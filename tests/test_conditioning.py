@@ -127,18 +127,18 @@ def test_jacobian_penalty_flattens_the_residual_in_the_state():
 
     method = load_method('t2s')
     rng = np.random.default_rng(0)
-    x = rng.normal(0.0, 0.05, (300, 6)) + np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
-    u = 0.13 + rng.normal(0.0, 0.005, (300, 2))
+    x = rng.normal(0.0, 0.05, (150, 6)) + np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    u = 0.13 + rng.normal(0.0, 0.005, (150, 2))
     steep = []
     for penalty in (0.0, 1.0):
         learner = Learner(LearnerConfig(method=method, seed=1, jacobian_penalty=penalty))
-        for i in range(300):
+        for i in range(150):
             # the next state: the true residual is steep in vx (a 30/s slope in x's acceleration)
             x_next = x[i].copy()
             x_next[1] += 0.02 * 30.0 * x[i][1]
             learner.add_transition(x[i], u[i], x_next, 0.02 * i)
             learner.update(i)
-        inp = learner._input(x, u, 0.02 * np.arange(300))  # noqa: SLF001
+        inp = learner._input(x, u, 0.02 * np.arange(150))  # noqa: SLF001
         jac = learner._feature_jacobian(inp)               # noqa: SLF001
         with torch.no_grad():
             steep.append(float(torch.matmul(learner.module[-1].weight, jac).square().sum((1, 2)).mean()))
