@@ -45,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--every', type=int, default=25, help='control steps between two probes')
     ap.add_argument('--estimator', choices=('ekf', 'none'), default='ekf',
                     help="fly on the estimator's estimate (ekf) or on the measurement")
+    ap.add_argument('--learner-state-source', choices=('sensor', 'estimate'), default=None,
+                    help="the states the learner pairs (default: the plant's, 'sensor' without "
+                         'the estimator)')
     ap.add_argument('--jacobian-penalty', type=float, default=0.0,
                     help="the learner's jacobian_penalty (0: the loss alone)")
     ap.add_argument('--quiet', action='store_true', help='print the summary only')
@@ -55,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         else make_disturbance_config(args.disturbance, 'scaled')
     out = probe_episode(load_method(args.method, plant=plant), args.task, disturbance, args.seed,
                         args.duration, plant, every=args.every, estimator=args.estimator == 'ekf',
-                        learner={'jacobian_penalty': args.jacobian_penalty})
+                        learner={'jacobian_penalty': args.jacobian_penalty},
+                        learner_state_source=args.learner_state_source)
     samples = out['samples']
     if not args.quiet:
         print(' step  fb st  error_m    |H|max     cond(H)  rho(A)nom rho(A)  |Phi|nom    |Phi|'

@@ -266,7 +266,8 @@ def probe_sample(probe: LinearisationProbe, step: int, t_s: float, status: int, 
 
 def probe_episode(method: Any, task: str, disturbance: Any, seed: int, duration_s: float,
                   plant: Any, every: int = 10, estimator: bool = True,
-                  learner: dict[str, Any] | None = None) -> dict[str, Any]:
+                  learner: dict[str, Any] | None = None,
+                  learner_state_source: str | None = None) -> dict[str, Any]:
     """Fly one reference-loop episode (:func:`start_episode`), probing every ``every`` steps and at
     every failed solve.
 
@@ -277,6 +278,8 @@ def probe_episode(method: Any, task: str, disturbance: Any, seed: int, duration_
         estimator: fly on the estimator's estimate (the plant's defaults), as the controller's
             ``state_source: estimate``; False: on the measurement.
         learner: :class:`~t2s_learner.learner.LearnerConfig` fields over the defaults.
+        learner_state_source: the states the learner pairs ('sensor' or 'estimate'; None: the
+            plant's default, as :func:`start_episode`).
 
     Returns:
         ``{'samples': [ProbeSample as dict], 'summary': {...}}``; the summary has the episode's
@@ -292,7 +295,8 @@ def probe_episode(method: Any, task: str, disturbance: Any, seed: int, duration_
     commands: list[np.ndarray] = []
     reason = 'duration_reached'
     with start_episode(method, task, disturbance, seed, duration_s, plant=plant,
-                       estimator=est, learner=learner) as ep:
+                       estimator=est, learner_state_source=learner_state_source,
+                       learner=learner) as ep:
         ctrl = ep.controller
         probe = LinearisationProbe(ctrl.mpc)
         x_true = transmitted(ep.plant, ep.sim.state())
