@@ -17,6 +17,8 @@ from rclpy.parameter import Parameter
 
 #: A request without an answer after this long (wall s) is sent once more (and reported).
 RESEND_S = 5.0
+#: A readiness probe without an answer after this long (wall s) is sent again.
+PROBE_S = 0.5
 #: Wall time a transition other than configure may take (s); configure gets ``--timeout``
 #: (a cold compile cache builds the MPC library first).
 TRANSITION_TIMEOUT_S = 60.0
@@ -40,6 +42,9 @@ class LifecycleHost(Protocol):
     def resent(self, node: str, what: str, sent: bool = True) -> None:
         """Report a request that got no answer in time (``sent``: sent once more)."""
 
+    def probed(self, node: str, what: str, unanswered: int) -> None:
+        """Report readiness probes of ``what`` that went unanswered before one was answered."""
+
     def log_tail(self, node_name: str) -> str:
         """The last lines of the log of the process that runs ``node_name``."""
 
@@ -58,7 +63,15 @@ class LifecycleClient:
         self.params_client = node.create_client(SetParameters, f'/{node_name}/set_parameters')
 
     def wait_ready(self, timeout_s: float) -> None:
-        """Wait until the node's services are there."""
+        """Wait until the node's services are there and have answered a request.
+
+        A client sees only its own side of a service's match (``service_is_ready``); the server's
+        response writer can match the client's response reader later, and rmw_fastrtps drops a
+        response it cannot send within 100 ms. So readiness is a round trip: idempotent probes
+        (``get_state``, an empty ``set_parameters``) are sent every :data:`PROBE_S` until each
+        service has answered one. A probe that went unanswered is reported to the host
+        (:meth:`LifecycleHost.probed`); no request of the handshake is sent before that.
+        """
         deadline = time.monotonic() + timeout_s
         clients = (self.change_client, self.state_client, self.params_client)
         while not all(c.service_is_ready() for c in clients):
@@ -66,6 +79,32 @@ class LifecycleClient:
             if time.monotonic() > deadline:
                 raise TimeoutError(f'{self.name}: its lifecycle services did not appear within '
                                    f'{timeout_s} s')
+        probes = {'get_state': (self.state_client, GetState.Request()),
+                  'set_parameters': (self.params_client, SetParameters.Request(parameters=[]))}
+        sent = {what: [client.call_async(request)] for what, (client, request) in probes.items()}
+        last = time.monotonic()
+        while not all(any(f.done() for f in futures) for futures in sent.values()):
+            self.host.spin(0.02)
+            now = time.monotonic()
+            if now > deadline:
+                for what, futures in sent.items():
+                    for future in futures:
+                        probes[what][0].remove_pending_request(future)
+                raise TimeoutError(f'{self.name}: no answer to a probe of '
+                                   f'{", ".join(w for w, f in sent.items() if not any(x.done() for x in f))} '
+                                   f'within {timeout_s} s ({sum(map(len, sent.values()))} sent)')
+            if now - last >= PROBE_S:
+                last = now
+                for what, futures in sent.items():
+                    if not any(f.done() for f in futures):
+                        client, request = probes[what]
+                        futures.append(client.call_async(request))
+        for what, futures in sent.items():
+            for future in futures:
+                if not future.done():
+                    probes[what][0].remove_pending_request(future)
+            if len(futures) > 1:
+                self.host.probed(self.name, what, len(futures) - 1)
         if self.state() != 'unconfigured':
             raise TransitionFailed(f'{self.name} is {self.state()}, not unconfigured (autostart?)')
 

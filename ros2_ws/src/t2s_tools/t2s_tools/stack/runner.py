@@ -105,6 +105,7 @@ class EpisodeRunner:
         self.stopped: dict[str, int] = {}   # exit status of the last recorder
         self.died: dict[str, dict] = {}   # helper -> {'exit', 'step'}: died, the episode went on
         self.resends: list[str] = []   # lifecycle requests sent a second time (since the last summary)
+        self.probes: list[str] = []   # unanswered readiness probes (since the last summary)
         sim = {**defaults(param_tables()['sim']), **self.params[seeds[0]]['sim']}
         self.rate_hz = float(sim['control_rate_hz'])
         self.n_steps = int(round(float(args.duration) * self.rate_hz))
@@ -245,6 +246,7 @@ class EpisodeRunner:
         summary['episode_steps'] = self.n_steps
         summary['died'] = self.died
         summary['lifecycle_resends'], self.resends = self.resends, []
+        summary['readiness_probes'], self.probes = self.probes, []
         args = self.args
         self.index += 1
         return {'plant': args.plant, 'method': args.method, 'task': args.task,
@@ -318,6 +320,12 @@ class EpisodeRunner:
         self.resends.append(f'{node}: {what}')
         print(f"run_stack.py: {node}: no answer to {what} within {RESEND_S:g} s"
               f"{'; sent once more' if sent else ''}", file=sys.stderr, flush=True)
+
+    def probed(self, node: str, what: str, unanswered: int) -> None:
+        """Report readiness probes that went unanswered before one was answered."""
+        self.probes.append(f'{node}: {what} ({unanswered} unanswered)')
+        print(f'run_stack.py: {node}: {unanswered} readiness probe(s) of {what} unanswered '
+              f'before one was answered', file=sys.stderr, flush=True)
 
     def log_tail(self, node_name: str) -> str:
         """The last 20 lines of the log of the process that runs ``node_name``."""
