@@ -50,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
                          'the estimator)')
     ap.add_argument('--jacobian-penalty', type=float, default=0.0,
                     help="the learner's jacobian_penalty (0: the loss alone)")
+    ap.add_argument('--input-jacobian-penalty', type=float, default=0.0,
+                    help="the learner's input_jacobian_penalty (0: none)")
     ap.add_argument('--quiet', action='store_true', help='print the summary only')
     ap.add_argument('--json', action='store_true', help='also print the figures as one JSON line')
     args = ap.parse_args(argv)
@@ -58,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
         else make_disturbance_config(args.disturbance, 'scaled')
     out = probe_episode(load_method(args.method, plant=plant), args.task, disturbance, args.seed,
                         args.duration, plant, every=args.every, estimator=args.estimator == 'ekf',
-                        learner={'jacobian_penalty': args.jacobian_penalty},
+                        learner={'jacobian_penalty': args.jacobian_penalty,
+                                 'input_jacobian_penalty': args.input_jacobian_penalty},
                         learner_state_source=args.learner_state_source)
     samples = out['samples']
     if not args.quiet:

@@ -120,26 +120,43 @@ def test_input_jacobian_matches_autograd_and_is_differentiable():
     assert grads[0] is not None and grads[0].abs().sum() > 0   # reaches the first layer
 
 
-def test_jacobian_penalty_flattens_the_residual_in_the_state():
+def _steepness(config: dict) -> tuple[float, float]:
+    """Mean over the samples of |dr/dx|^2 and |dr/du|^2 (raw units) after a planar t2s learner
+    trained with ``config`` on closed-loop-like data whose true residual is steep in vx."""
     import torch
 
     from t2s_learner.learner import Learner, LearnerConfig
 
-    method = load_method('t2s')
     rng = np.random.default_rng(0)
     x = rng.normal(0.0, 0.05, (150, 6)) + np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
     u = 0.13 + rng.normal(0.0, 0.005, (150, 2))
-    steep = []
-    for penalty in (0.0, 1.0):
-        learner = Learner(LearnerConfig(method=method, seed=1, jacobian_penalty=penalty))
-        for i in range(150):
-            # the next state: the true residual is steep in vx (a 30/s slope in x's acceleration)
-            x_next = x[i].copy()
-            x_next[1] += 0.02 * 30.0 * x[i][1]
-            learner.add_transition(x[i], u[i], x_next, 0.02 * i)
-            learner.update(i)
-        inp = learner._input(x, u, 0.02 * np.arange(150))  # noqa: SLF001
-        jac = learner._feature_jacobian(inp)               # noqa: SLF001
-        with torch.no_grad():
-            steep.append(float(torch.matmul(learner.module[-1].weight, jac).square().sum((1, 2)).mean()))
-    assert steep[1] < 0.5 * steep[0]
+    u[:, 0] += 0.1 * x[:, 1]   # the command follows the state: dr/du and dr/dx are not separable
+    learner = Learner(LearnerConfig(method=load_method('t2s'), seed=1, **config))
+    for i in range(150):
+        x_next = x[i].copy()
+        x_next[1] += 0.02 * 30.0 * x[i][1]   # a 30/s slope in x's acceleration
+        learner.add_transition(x[i], u[i], x_next, 0.02 * i)
+        learner.update(i)
+    inp = learner._input(x, u, 0.02 * np.arange(150))  # noqa: SLF001
+    full = torch.func.vmap(torch.func.jacrev(learner.module))(inp).detach()
+    full = full / torch.from_numpy(learner._in_scale.astype(np.float32))  # noqa: SLF001 (raw units)
+    return (float(full[:, :, :6].square().sum((1, 2)).mean()),
+            float(full[:, :, 6:8].square().sum((1, 2)).mean()))
+
+
+def test_jacobian_penalties_flatten_the_residual_in_the_state_and_in_the_input():
+    jx0, ju0 = _steepness({})
+    jx1, _ = _steepness({'jacobian_penalty': 1.0})
+    _, ju1 = _steepness({'input_jacobian_penalty': 1e-3})
+    jx2, ju2 = _steepness({'jacobian_penalty': 1.0, 'input_jacobian_penalty': 1e-3})
+    assert jx1 < 0.5 * jx0 and ju1 < 0.5 * ju0
+    assert jx2 < 0.5 * jx0 and ju2 < 0.5 * ju0
+
+
+def test_jacobian_penalties_are_checked():
+    from t2s_learner.learner import LearnerConfig
+
+    method = load_method('t2s')
+    for bad in (-1.0, float('nan'), float('inf')):
+        with pytest.raises(ValueError, match='input_jacobian_penalty'):
+            LearnerConfig(method=method, input_jacobian_penalty=bad)

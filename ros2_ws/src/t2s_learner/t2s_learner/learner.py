@@ -130,6 +130,11 @@ class LearnerConfig:
     to the loss of every update; 0: the loss alone. On closed-loop data the commands follow the
     state, so the fit leaves dr/dx free along directions the flight never excites; a steep one
     makes the MPC's linearised dynamics unstable (docs/performance.md, conditioning)."""
+    input_jacobian_penalty: float = 0.0
+    """Weight of the same penalty on the residual's steepness in the input, ``mean over the
+    batch of ||dr/du||_F^2`` (raw input units), added to the state's; 0: none. The fit leaves
+    dr/du as free as dr/dx (the commands follow the state), and a steep dr/du changes the MPC's
+    control authority."""
 
     def __post_init__(self) -> None:
         if self.method.network is None:
@@ -148,6 +153,10 @@ class LearnerConfig:
         if not (math.isfinite(self.jacobian_penalty) and self.jacobian_penalty >= 0.0):
             raise ValueError(f'LearnerConfig.jacobian_penalty must be >= 0, got {self.jacobian_penalty!r}')
         object.__setattr__(self, 'jacobian_penalty', float(self.jacobian_penalty))
+        if not (math.isfinite(self.input_jacobian_penalty) and self.input_jacobian_penalty >= 0.0):
+            raise ValueError('LearnerConfig.input_jacobian_penalty must be >= 0, got '
+                             f'{self.input_jacobian_penalty!r}')
+        object.__setattr__(self, 'input_jacobian_penalty', float(self.input_jacobian_penalty))
 
 
 @dataclass(frozen=True)
@@ -279,16 +288,24 @@ class Learner:
             self._in_offset, self._in_scale = input_normalisation(self._plant, self._spec.input_dim)
         else:
             self._in_offset = self._in_scale = None
-        #: The state's columns of the network input and their scale (the Jacobian penalty's).
-        self._state_cols = slice(0, self._plant.nx)
-        self._state_scale = None if self._in_scale is None else torch.from_numpy(
-            self._in_scale[:self._plant.nx].astype(np.float32))
+        #: The columns of the network input the Jacobian penalty takes (the state's, the input's
+        #: or both) and what the module's Jacobian is divided by to give the penalised one: the
+        #: input normalisation's scale over the square root of the column's weight.
+        nx, nu = self._plant.nx, self._plant.nu
+        weight = np.concatenate([np.full(nx, config.jacobian_penalty),
+                                 np.full(nu, config.input_jacobian_penalty)])
+        used = np.flatnonzero(weight)
+        self._penalised = used.size > 0
+        self._jac_cols = slice(int(used[0]), int(used[-1]) + 1) if self._penalised else slice(0, 0)
+        scale = np.ones(nx + nu) if self._in_scale is None else self._in_scale[:nx + nu]
+        self._jac_scale = torch.from_numpy(
+            (scale[self._jac_cols] / np.sqrt(weight[self._jac_cols])).astype(np.float32))
 
     def _feature_jacobian(self, inp: torch.Tensor) -> torch.Tensor:
-        """State Jacobian of the hidden layers' output at the input rows ``inp`` (B, n_in), raw
-        state units: (B, n_hidden, nx).
+        """Penalised Jacobian (raw units, times the square root of each column's weight) of the
+        hidden layers' output at the input rows ``inp`` (B, n_in): (B, n_hidden, c).
         """
-        return input_jacobian(self._module[:-1], inp, self._state_cols, self._state_scale)
+        return input_jacobian(self._module[:-1], inp, self._jac_cols, self._jac_scale)
 
     def _input(self, x: np.ndarray, u: np.ndarray, t_s) -> torch.Tensor:
         """Network input rows as the torch module sees them (normalised if configured), float32."""
@@ -427,19 +444,19 @@ class Learner:
         optimizer = self._optimizers[k]
         loss_before = math.nan
         model: torch.nn.Module = self._module
-        penalty = self._config.jacobian_penalty
+        penalty = self._penalised
         raw = inp
         if self._closed_form[k]:
             # The hidden layers are frozen during this update: compute their output once, and the
             # output layer's gradient in closed form (no autograd graph: ~2x faster, same bits).
             with torch.no_grad():
                 inp = self._module[:-1](inp)
-                # penalty * mean_b |W K_b|^2 (K_b: the hidden output's state Jacobian) has the
-                # gradient 2 penalty W mean_b(K_b K_b^T) in the output weights W
+                # mean_b |W K_b|^2 (K_b: the hidden output's weighted Jacobian) has the
+                # gradient 2 W mean_b(K_b K_b^T) in the output weights W
                 gram = None
                 if penalty:
                     fj = self._feature_jacobian(raw)
-                    gram = (2.0 * penalty / inp.shape[0]) * torch.einsum('bhc,bgc->hg', fj, fj)
+                    gram = (2.0 / inp.shape[0]) * torch.einsum('bhc,bgc->hg', fj, fj)
             model = self._module[-1]
             inv_batch = torch.tensor(1.0 / inp.shape[0], dtype=torch.float32)
             for it in range(schedule.iterations):
@@ -466,8 +483,8 @@ class Learner:
                 total = loss
                 if penalty:
                     jac = torch.matmul(model.weight, features) if features is not None \
-                        else input_jacobian(model, raw, self._state_cols, self._state_scale)
-                    total = loss + penalty * jac.square().sum(dim=(1, 2)).mean()
+                        else input_jacobian(model, raw, self._jac_cols, self._jac_scale)
+                    total = loss + jac.square().sum(dim=(1, 2)).mean()
                 optimizer.step(list(torch.autograd.grad(total, optimizer.params)))
             for p in self._module.parameters():
                 p.requires_grad_(True)

@@ -72,6 +72,8 @@ PARAMS = (
     ParamSpec('torch_threads', 1, 'torch intra-op threads', positive),
     ParamSpec('jacobian_penalty', 0.0, 'weight of the penalty on the residual\'s state Jacobian '
               '|dr/dx|^2 in every update\'s loss (0 = the loss alone)', non_negative),
+    ParamSpec('input_jacobian_penalty', 0.0, 'weight of the penalty on the residual\'s input '
+              'Jacobian |dr/du|^2 in every update\'s loss (0 = none)', non_negative),
     ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (weights, '
               'diagnostics) has this many subscribers (lockstep start-up handshake)', non_negative),
     ParamSpec('gap_timeout_s', 0.5, 'skip an incomplete sample after this long (wall s) once a '
@@ -153,7 +155,9 @@ class LearnerNode(ManagedNode):
         self.core = Learner(LearnerConfig(method=self.method, dt_s=self.dt_s,
                                           buffer_capacity=int(p['buffer_capacity']),
                                           seed=int(seed), torch_threads=int(p['torch_threads']),
-                                          jacobian_penalty=float(p['jacobian_penalty'])),
+                                          jacobian_penalty=float(p['jacobian_penalty']),
+                                          input_jacobian_penalty=float(
+                                              p['input_jacobian_penalty'])),
                             self.plant)
         for ws in self.core.initial_weight_sets(step=self.pairer.first_sample - 1):
             self._publish_weights(ws)
