@@ -48,10 +48,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--learner-state-source', choices=('sensor', 'estimate'), default=None,
                     help="the states the learner pairs (default: the plant's, 'sensor' without "
                          'the estimator)')
-    ap.add_argument('--jacobian-penalty', type=float, default=0.0,
-                    help="the learner's jacobian_penalty (0: the loss alone)")
-    ap.add_argument('--input-jacobian-penalty', type=float, default=0.0,
-                    help="the learner's input_jacobian_penalty (0: none)")
+    ap.add_argument('--jacobian-penalty', type=float, default=None,
+                    help="the learner's jacobian_penalty (default: the method's)")
+    ap.add_argument('--input-jacobian-penalty', type=float, default=None,
+                    help="the learner's input_jacobian_penalty (default: the method's)")
     ap.add_argument('--quiet', action='store_true', help='print the summary only')
     ap.add_argument('--json', action='store_true', help='also print the figures as one JSON line')
     args = ap.parse_args(argv)

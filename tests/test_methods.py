@@ -154,3 +154,19 @@ def test_recent_fraction_is_validated_and_only_for_uniform_batches():
     assert load_method('t2s', {'schedules': {'fast': {'every_steps': 10, 'iterations': 10},
                                              'slow': {'recent_fraction': 0.0}}}).schedules == (
         T2S_FAST_PAPER, T2S_SLOW_PAPER)
+
+
+def test_jacobian_penalties_are_method_settings_the_learner_follows():
+    from t2s_learner.learner import LearnerConfig
+
+    plain = load_method('t2s')
+    assert plain.jacobian_penalty == 0.0 and plain.input_jacobian_penalty == 0.0
+    method = load_method('t2s', {'jacobian_penalty': 10, 'input_jacobian_penalty': 0.01})
+    assert (method.jacobian_penalty, method.input_jacobian_penalty) == (10.0, 0.01)
+    config = LearnerConfig(method=method)
+    assert (config.jacobian_penalty, config.input_jacobian_penalty) == (10.0, 0.01)
+    # the learner's own setting (a node parameter) wins over the method's
+    assert LearnerConfig(method=method, jacobian_penalty=0.0).jacobian_penalty == 0.0
+    for bad in (-1.0, float('nan'), 'x', True):
+        with pytest.raises(ValueError, match='jacobian_penalty'):
+            load_method('t2s', {'jacobian_penalty': bad})

@@ -153,7 +153,7 @@ BAD_VALUES = {
         'torch_threads': 0, 'wait_output_subscribers': -1, 'version_offset': -1,
         'gap_timeout_s': 0.0, 'cpu_mask': -2, 'realtime_priority': 1000, 'nice': -100,
         'lock_memory': None, 'gc_freeze': None, 'autostart': None, 'state_source': 'gps',
-        'jacobian_penalty': -0.1, 'input_jacobian_penalty': float('nan'),
+        'jacobian_penalty': -0.1, 'input_jacobian_penalty': -1e-3,
     },
 }
 #: Parameters whose check accepts every number (listed with None above): documented, not forgotten.

@@ -26,6 +26,9 @@
 # oracle:           the MPC model gets the true deterministic disturbance (and mass); no learning
 # zero_output_init: zero the output layer so the initial residual is exactly 0 (the MPC starts as
 #                   nominal). Not fixed by the paper; our choice.
+# jacobian_penalty, input_jacobian_penalty: (optional, default 0) weights of the learner's penalty
+#                   on the residual's steepness, mean |dr/dx|^2 and |dr/du|^2 (raw units), in every
+#                   update's loss (docs/performance.md, "Conditioning of the learned 3D MPC").
 
 schedule_templates:  # shared by several methods below (YAML anchors); not methods themselves
   t2s_fast: &t2s_fast {sets: [fast], every_steps: 5, batch_size: 32, batch_mode: latest, lr: 1.0e-2, iterations: 20}

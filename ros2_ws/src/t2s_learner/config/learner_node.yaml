@@ -18,10 +18,10 @@ learner_node:
     buffer_capacity: 5000
     # torch intra-op threads
     torch_threads: 1
-    # weight of the penalty on the residual's state Jacobian |dr/dx|^2 in every update's loss (0 = the loss alone)
-    jacobian_penalty: 0.0
-    # weight of the penalty on the residual's input Jacobian |dr/du|^2 in every update's loss (0 = none)
-    input_jacobian_penalty: 0.0
+    # weight of the penalty on the residual's state Jacobian |dr/dx|^2 in every update's loss (0 = none); NaN = the method's
+    jacobian_penalty: .nan
+    # weight of the penalty on the residual's input Jacobian |dr/du|^2 in every update's loss (0 = none); NaN = the method's
+    input_jacobian_penalty: .nan
     # take states only once each output topic (weights, diagnostics) has this many subscribers (lockstep start-up handshake)
     wait_output_subscribers: 0
     # skip an incomplete sample after this long (wall s) once a later one is complete

@@ -124,17 +124,18 @@ class LearnerConfig:
     folded back into layer 1 (W1 / scale, b1 - W1 (offset / scale)), so they act on raw inputs
     exactly like the controller's network expects: the weight layout, arch hash and the controller
     are unchanged. False: train on raw inputs (the previous behaviour)."""
-    jacobian_penalty: float = 0.0
+    jacobian_penalty: float | None = None
     """Weight of a penalty on the residual's steepness in the state, ``mean over the batch of
     ||dr/dx||_F^2`` (raw state units, the Jacobian the MPC chains into its linearisation), added
-    to the loss of every update; 0: the loss alone. On closed-loop data the commands follow the
-    state, so the fit leaves dr/dx free along directions the flight never excites; a steep one
-    makes the MPC's linearised dynamics unstable (docs/performance.md, conditioning)."""
-    input_jacobian_penalty: float = 0.0
-    """Weight of the same penalty on the residual's steepness in the input, ``mean over the
-    batch of ||dr/du||_F^2`` (raw input units), added to the state's; 0: none. The fit leaves
-    dr/du as free as dr/dx (the commands follow the state), and a steep dr/du changes the MPC's
-    control authority."""
+    to the loss of every update; None: the method's
+    (:attr:`~t2s_common.core.methods.MethodConfig.jacobian_penalty`). On closed-loop data the
+    commands follow the state, so the fit leaves dr/dx free along directions the flight never
+    excites; a steep one makes the MPC's linearised dynamics unstable (docs/performance.md,
+    conditioning)."""
+    input_jacobian_penalty: float | None = None
+    """Weight of the same penalty on the residual's steepness in the input, ``||dr/du||_F^2``
+    (raw input units); None: the method's. The fit leaves dr/du as free as dr/dx, and a steep
+    dr/du changes the MPC's control authority."""
 
     def __post_init__(self) -> None:
         if self.method.network is None:
@@ -150,13 +151,12 @@ class LearnerConfig:
                 raise ValueError(f'schedule {schedule.key!r}: fifo_size {schedule.fifo_size} must be '
                                  f'smaller than the buffer capacity {self.buffer_capacity}')
         object.__setattr__(self, 'normalize_inputs', bool(self.normalize_inputs))
-        if not (math.isfinite(self.jacobian_penalty) and self.jacobian_penalty >= 0.0):
-            raise ValueError(f'LearnerConfig.jacobian_penalty must be >= 0, got {self.jacobian_penalty!r}')
-        object.__setattr__(self, 'jacobian_penalty', float(self.jacobian_penalty))
-        if not (math.isfinite(self.input_jacobian_penalty) and self.input_jacobian_penalty >= 0.0):
-            raise ValueError('LearnerConfig.input_jacobian_penalty must be >= 0, got '
-                             f'{self.input_jacobian_penalty!r}')
-        object.__setattr__(self, 'input_jacobian_penalty', float(self.input_jacobian_penalty))
+        for key in ('jacobian_penalty', 'input_jacobian_penalty'):
+            value = getattr(self, key)
+            value = getattr(self.method, key) if value is None else value
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f'LearnerConfig.{key} must be >= 0, got {value!r}')
+            object.__setattr__(self, key, float(value))
 
 
 @dataclass(frozen=True)

@@ -70,10 +70,12 @@ PARAMS = (
               'NaN = the episode\'s', lambda v: None if follows(v) else positive(v)),
     ParamSpec('buffer_capacity', 5000, 'samples kept (the latest)', positive),
     ParamSpec('torch_threads', 1, 'torch intra-op threads', positive),
-    ParamSpec('jacobian_penalty', 0.0, 'weight of the penalty on the residual\'s state Jacobian '
-              '|dr/dx|^2 in every update\'s loss (0 = the loss alone)', non_negative),
-    ParamSpec('input_jacobian_penalty', 0.0, 'weight of the penalty on the residual\'s input '
-              'Jacobian |dr/du|^2 in every update\'s loss (0 = none)', non_negative),
+    ParamSpec('jacobian_penalty', NAN, 'weight of the penalty on the residual\'s state Jacobian '
+              '|dr/dx|^2 in every update\'s loss (0 = none); NaN = the method\'s',
+              lambda v: None if follows(v) else non_negative(v)),
+    ParamSpec('input_jacobian_penalty', NAN, 'weight of the penalty on the residual\'s input '
+              'Jacobian |dr/du|^2 in every update\'s loss (0 = none); NaN = the method\'s',
+              lambda v: None if follows(v) else non_negative(v)),
     ParamSpec('wait_output_subscribers', 0, 'take states only once each output topic (weights, '
               'diagnostics) has this many subscribers (lockstep start-up handshake)', non_negative),
     ParamSpec('gap_timeout_s', 0.5, 'skip an incomplete sample after this long (wall s) once a '
@@ -84,6 +86,10 @@ PARAMS = (
     AUTOSTART,
 )
 
+
+def _or_none(value: float) -> float | None:
+    """A parameter that follows the method (NaN) as None, else the number."""
+    return None if follows(value) else float(value)
 
 class LearnerNode(ManagedNode):
     """Thin adapter around :class:`t2s_learner.learner.Learner`; one episode per lifecycle cycle.
@@ -155,8 +161,8 @@ class LearnerNode(ManagedNode):
         self.core = Learner(LearnerConfig(method=self.method, dt_s=self.dt_s,
                                           buffer_capacity=int(p['buffer_capacity']),
                                           seed=int(seed), torch_threads=int(p['torch_threads']),
-                                          jacobian_penalty=float(p['jacobian_penalty']),
-                                          input_jacobian_penalty=float(
+                                          jacobian_penalty=_or_none(p['jacobian_penalty']),
+                                          input_jacobian_penalty=_or_none(
                                               p['input_jacobian_penalty'])),
                             self.plant)
         for ws in self.core.initial_weight_sets(step=self.pairer.first_sample - 1):

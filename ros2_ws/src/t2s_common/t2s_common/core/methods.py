@@ -134,9 +134,20 @@ class MethodConfig:
     """The MPC model includes the true deterministic disturbance (and mass): the bound on what a residual can give."""
     zero_output_init: bool
     """Zero the output layer at initialisation (initial residual exactly 0)."""
+    jacobian_penalty: float = 0.0
+    """Weight of the learner's penalty on the residual's state Jacobian, ``mean ||dr/dx||_F^2``
+    (raw units) in every update's loss; 0: none (docs/performance.md, conditioning)."""
+    input_jacobian_penalty: float = 0.0
+    """Weight of the same penalty on the residual's input Jacobian ``||dr/du||_F^2``; 0: none."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'schedules', tuple(self.schedules))
+        for key in ('jacobian_penalty', 'input_jacobian_penalty'):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f'method {self.name!r}: {key} must be a number >= 0, got {value!r}')
+            object.__setattr__(self, key, float(value))
         object.__setattr__(self, 'oracle', bool(self.oracle))
         object.__setattr__(self, 'zero_output_init', bool(self.zero_output_init))
         if not isinstance(self.name, str) or not self.name:
@@ -225,7 +236,8 @@ def _check_keys(where: str, given: Mapping[str, Any], allowed: tuple[str, ...]) 
         raise ValueError(f'{where}: unknown key(s) {unknown}; allowed: {list(allowed)}')
 
 
-_METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init')
+_METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init', 'jacobian_penalty',
+                'input_jacobian_penalty')
 _NETWORK_KEYS = ('hidden', 'use_time', 'embed_dim', 'n_out')
 _SCHEDULE_KEYS = ('sets', 'every_steps', 'batch_size', 'batch_mode', 'lr', 'iterations')
 #: Schedule keys that may be omitted (the field's default applies).
@@ -239,7 +251,7 @@ def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any
     raw = copy.deepcopy(raw)
     ov = _expand_dotted(overrides)
     _check_keys(f'overrides of method {name!r}', ov, _METHOD_KEYS)
-    for key in ('oracle', 'zero_output_init'):
+    for key in ('oracle', 'zero_output_init', 'jacobian_penalty', 'input_jacobian_penalty'):
         if key in ov:
             raw[key] = ov[key]
     if 'network' in ov:
@@ -302,7 +314,9 @@ def method_from_dict(name: str, raw: Mapping[str, Any],
             raise ValueError(f'schedule {k} of method {name!r} misses {missing}')
         schedules.append(UpdateSchedule(**s))
     return MethodConfig(name=name, network=network, schedules=tuple(schedules),
-                        oracle=raw.get('oracle', False), zero_output_init=raw.get('zero_output_init', False))
+                        oracle=raw.get('oracle', False), zero_output_init=raw.get('zero_output_init', False),
+                        jacobian_penalty=raw.get('jacobian_penalty', 0.0),
+                        input_jacobian_penalty=raw.get('input_jacobian_penalty', 0.0))
 
 
 def _plant_sizes(plant: Plant) -> dict[str, int]:
