@@ -110,11 +110,12 @@ def _run_stack_in_process(argv: list[str]) -> dict:
 
 
 @pytest.mark.parametrize('method,estimator', [('nominal', 'ekf'), ('oracle', 'ekf'),
-                                              ('nominal', 'none')])
+                                              ('dob', 'ekf'), ('nominal', 'none')])
 def test_a_quad3d_lockstep_stack_episode_is_the_reference_loops(tmp_path, method, estimator):
     """The sim, estimator and controller nodes fly the reference loop's quad3d episode bit for bit
-    (the same mean error), the oracle with the wrench the nodes exchange; without the estimator
-    node the controller compensates the sensor's delay itself, in both."""
+    (the same mean error), the oracle with the wrench the nodes exchange, dob with the estimator's
+    disturbance wrench; without the estimator node the controller compensates the sensor's delay
+    itself, in both."""
     from t2s_common.core.methods import load_method
     from t2s_controller.estimator import estimator_config_for
     from t2s_tools.experiments.reference_loop import run_episode

@@ -1,4 +1,4 @@
-# Method parameter sets of the T2S-MPC stack (docs/design.md, "The six methods"). Loaded by
+# Method parameter sets of the T2S-MPC stack (docs/design.md, "The methods"). Loaded by
 # t2s_common.core.methods.load_method(name, overrides); every value can be overridden there.
 #
 # network:    null (no residual) or {hidden: [widths], use_time: bool, embed_dim: d}
@@ -24,6 +24,9 @@
 # Adam iterations (paper: 10), and a quarter of the slow batch is the newest samples (paper: all
 # uniform). The paper's schedule: t2s_fast {every_steps: 10, iterations: 10}, t2s_slow {recent_fraction: 0}.
 # oracle:           the MPC model gets the true deterministic disturbance (and mass); no learning
+# estimated_disturbance: (optional, default false) the MPC model holds the estimator's disturbance
+#                   estimate over its horizon, as the oracle holds the measured one (the quad3d
+#                   estimator's acceleration disturbances as a wrench); needs the estimator
 # zero_output_init: zero the output layer so the initial residual is exactly 0 (the MPC starts as
 #                   nominal). Not fixed by the paper; our choice.
 
@@ -65,6 +68,12 @@ methods:
     schedules: []
     oracle: true
     zero_output_init: false
+  dob:   # offset-free MPC on a disturbance observer: the oracle's model fed the estimate
+    network: null
+    schedules: []
+    oracle: false
+    zero_output_init: false
+    estimated_disturbance: true
 
 # Per-plant layers over the methods above (load_method(name, plant=...)), in the format of
 # load_method's overrides; the network's input and output sizes always come from the plant.

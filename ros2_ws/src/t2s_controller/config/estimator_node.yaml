@@ -22,6 +22,10 @@ estimator_node:
     initial_disturbance_std: ''
     # take measurements only once the estimate topic has this many subscribers (lockstep start-up handshake)
     wait_output_subscribers: 0
+    # also publish the disturbance estimate as a wrench (force N world frame, torque N m body frame) on /t2s/estimate/disturbance_wrench, stamped as the estimate (the dob controller's input)
+    publish_disturbance: false
+    # with publish_disturbance: take measurements only once the wrench topic has this many subscribers too (lockstep start-up handshake)
+    wait_disturbance_subscribers: 0
     # CPUs this process may run on, as a taskset bit mask (1 = CPU 0, 2 = CPU 1, 3 = both); 0 = any
     cpu_mask: 0
     # SCHED_FIFO priority 1-99 for this process; 0 = normal scheduling (needs CAP_SYS_NICE, else a warning)

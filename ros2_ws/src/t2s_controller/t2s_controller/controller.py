@@ -4,7 +4,8 @@ One :class:`Controller` per episode, used identically by the controller node and
 reference loop, for any plant (:mod:`t2s_common.plants`). It owns the
 :class:`~t2s_controller.mpc.Mpc` built for the method from the plant (no residual for ``nominal``;
 the true stage disturbance for ``oracle``, a known schedule or the measured disturbance held over
-the horizon; the method's network otherwise), compensates a known measurement delay, checks and
+the horizon; the estimator's disturbance estimate held over the horizon for ``dob``; the method's
+network otherwise), compensates a known measurement delay, checks and
 queues weight updates (:meth:`offer`), applies the queued ones before a solve (:meth:`solve`) and
 says whether the updates due at a control step have arrived (:meth:`ready`, lockstep semantics of
 Algorithm 1: see :func:`t2s_common.core.methods.required_versions`) and whether to wait for them
@@ -94,15 +95,19 @@ class Controller:
         self._schedule = None
         self._held: np.ndarray | None = None
         self._oracle_truth = oracle_disturbance
-        if method.oracle:
+        self._held_lag_steps = 0
+        if method.estimated_disturbance:   # ValueError for a plant whose model cannot hold it
+            plant.estimated_disturbance(np.zeros(len(plant.residual_idx)))
+        elif method.oracle:
             self._schedule = plant.oracle_schedule(oracle_disturbance)
-            if self._schedule is not None:
-                stage_params = self._schedule
-            else:
-                held = self._held = np.array(plant.nominal_stage_params(), dtype=float)
+            self._held_lag_steps = 1
+        if (method.oracle and self._schedule is None) or method.estimated_disturbance:
+            held = self._held = np.array(plant.nominal_stage_params(), dtype=float)
 
-                def stage_params(tau: np.ndarray) -> np.ndarray:
-                    return np.broadcast_to(held, (len(tau), held.size))
+            def stage_params(tau: np.ndarray) -> np.ndarray:
+                return np.broadcast_to(held, (len(tau), held.size))
+        elif self._schedule is not None:
+            stage_params = self._schedule
         model = mpc_model(plant)
         if spec is None:
             self.mpc = Mpc(mpc_config, model, self.reference.horizon,
@@ -182,7 +187,21 @@ class Controller:
         """Whether this is an oracle fed the measured disturbance (:meth:`solve`'s
         ``stage_params``), not a known schedule.
         """
-        return self._held is not None
+        return self._held is not None and self.method.oracle
+
+    @property
+    def holds_estimate(self) -> bool:
+        """Whether the MPC holds the estimator's disturbance estimate (``dob``: :meth:`solve`'s
+        ``stage_params`` are :meth:`Plant.estimated_disturbance` of the estimate).
+        """
+        return self._held is not None and self.method.estimated_disturbance
+
+    def held_disturbance_step(self, step: int) -> int | None:
+        """Control step of the disturbance a lockstep solve of ``step`` holds: the oracle's
+        measured wrench of the step before (it comes with the state of ``step``), the estimate of
+        ``step`` itself; None for a method that holds none.
+        """
+        return None if self._held is None else step - self._held_lag_steps
 
     # ------------------------------------------------------------------------------ weights
     @property
@@ -341,10 +360,12 @@ class Controller:
         """Apply queued weights, then one MPC step from the received state ``x`` (nx,) at time
         ``t_s``.
 
-        ``stage_params`` (n_stage_params,): the disturbance measured at this step (the quad3d
-        oracle holds it over the horizon; the last one given stays in use while none comes);
-        ignored by every other method. With a measurement delay of d steps, the MPC starts from
-        ``x`` predicted over the last d control steps (:meth:`predict_received`).
+        ``stage_params`` (n_stage_params,): the disturbance measured at the step before (the
+        quad3d oracle holds it over the horizon, with what its rotors' gains add) or
+        :meth:`Plant.estimated_disturbance` of the estimate of this step (``dob`` holds it as
+        given); the last one given stays in use while none comes; ignored by every other
+        method. With a measurement delay of d steps, the MPC starts from ``x`` predicted over the
+        last d control steps (:meth:`predict_received`).
         """
         applied = self.apply_queued()
         step = int(round(t_s / self._period_s))
@@ -355,9 +376,9 @@ class Controller:
             if held.shape != self._held.shape or not np.all(np.isfinite(held)):
                 raise ValueError(f'stage_params must be {self._held.size} finite values, got '
                                  f'{stage_params!r}')
-            # the disturbance of the step before this one, under the command answered there
-            self._held[:] = self.plant.oracle_held(self._oracle_truth, held, x,
-                                                   self._command_at(step - 1))
+            # oracle: the disturbance of the step before this one, under the command answered there
+            self._held[:] = held if self.holds_estimate else self.plant.oracle_held(
+                self._oracle_truth, held, x, self._command_at(step - 1))
         if not self.measurement_delay_steps:
             result = self.mpc.solve(x, t_s)
             self.failed_solves += result.status != 0

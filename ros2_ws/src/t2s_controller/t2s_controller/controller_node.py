@@ -22,7 +22,7 @@ from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
 from t2s_common.core.methods import load_method, required_versions
-from t2s_common.plants import Plant
+from t2s_common.plants import Plant, get_plant
 from t2s_common.ros import conversions as conv
 from t2s_common.ros import viz
 from t2s_common.ros.faultlog import FaultLog
@@ -61,7 +61,18 @@ class ControllerNode(ManagedNode):
         self.create_subscription(String, topics.EPISODE, self._on_episode, LATCHED)
 
     def configure(self, p: dict) -> None:
-        self.learns = load_method(p['method']).network is not None
+        method = load_method(p['method'])
+        self.learns = method.network is not None
+        if method.estimated_disturbance:
+            if p['state_source'] != 'estimate':
+                raise ParameterError(f"method {method.name} flies on the estimator: parameter "
+                                     f"'state_source' must be 'estimate', got {p['state_source']!r}")
+            if not follows(p['plant']):   # else checked when the episode's plant is known
+                try:
+                    get_plant(p['plant']).estimated_disturbance(
+                        np.zeros(len(get_plant(p['plant']).residual_idx)))
+                except ValueError as exc:
+                    raise ParameterError(str(exc)) from None
         lo, hi = p['thrust_min_n'], p['thrust_max_n']
         if not (follows(lo) or follows(hi) or lo < hi):
             raise ParameterError(f'parameter \'thrust_min_n\' = {lo!r} must be below parameter '
@@ -83,7 +94,7 @@ class ControllerNode(ManagedNode):
         self.pub_ref = self.create_publisher(PointStamped, topics.REFERENCE, STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.MPC_DIAGNOSTICS, STREAM)
         self.pub_config = self.create_publisher(String, topics.MPC_CONFIG, LATCHED)
-        self.wrench: np.ndarray | None = None   # newest measured wind wrench (quad3d oracle)
+        self.wrench: np.ndarray | None = None   # newest held wrench (quad3d oracle, dob)
         self.wrench_stamp_ns = -1
         # Viewer topics (t2s_common.ros.viz): the plan of every solve and its reference.
         self.pub_paths = ((self.create_publisher(Path, topics.PREDICTED_PATH, STREAM),
@@ -152,22 +163,24 @@ class ControllerNode(ManagedNode):
 
     def _disturbance_subscription(self) -> None:
         """The oracle of a plant without a disturbance schedule (quad3d) takes the measured
-        disturbance from the plant's disturbance topic (the wind wrench); every other controller
+        disturbance from the plant's disturbance topic (the wind wrench); ``dob`` the estimator's
+        disturbance estimate (``/t2s/estimate/disturbance_wrench``); every other controller
         takes none (and no controller ever takes the ground truth).
         """
-        topic = self.plant.disturbance_topic
-        if self.sub_disturbance is not None and (not self.core.oracle_measured
-                                            or self.sub_disturbance.topic_name != topic):
+        topic = (self.plant.disturbance_topic if self.core.oracle_measured else
+                 topics.DISTURBANCE_ESTIMATE if self.core.holds_estimate else None)
+        if self.sub_disturbance is not None and self.sub_disturbance.topic_name != topic:
             self.destroy_subscription(self.sub_disturbance)
             self.sub_disturbance = None
-        if self.core.oracle_measured and self.sub_disturbance is None:
+        if topic is not None and self.sub_disturbance is None:
             self.sub_disturbance = self.create_subscription(
                 conv.DISTURBANCE_TYPES[topic], topic, self._on_disturbance, STREAM)
+        self.disturbance_topic = topic
         self.wrench, self.wrench_stamp_ns = None, -1
 
     def _on_disturbance(self, msg) -> None:
         try:
-            w, stamp_ns = conv.msg_to_disturbance_vector(self.plant.disturbance_topic, msg)
+            w, stamp_ns = conv.msg_to_disturbance_vector(self.disturbance_topic, msg)
             if w.shape != (self.plant.n_stage_params,) or not np.all(np.isfinite(w)):
                 raise ValueError(f'{w.size} values, expected {self.plant.n_stage_params} finite')
         except ValueError as exc:
@@ -326,13 +339,16 @@ class ControllerNode(ManagedNode):
                 f'{self.p["weight_timeout_s"]} s: updates stopped (the learner may have died); flying '
                 f'on the last good weights {self.core.versions}, not waiting again until an update '
                 'arrives')
-        if self.lockstep and self.core.oracle_measured and step > 0 \
-                and self.wrench_stamp_ns < (step - 1) * self.period_ns:
-            # Lockstep: the wrench of the step before this state comes with it; wait for it.
+        held = self.core.held_disturbance_step(step)
+        if self.lockstep and held is not None and held >= 0 \
+                and self.wrench_stamp_ns < held * self.period_ns:
+            # Lockstep: the wrench a solve holds (the oracle's of the step before, the estimate's
+            # of this step) comes with the state; wait for it.
             if time.monotonic() - self.pending_since < self.p['weight_timeout_s']:
                 return
-            self.faults.report(f'step {step}: no disturbance wrench of step {step - 1} within '
-                               f'{self.p["weight_timeout_s"]} s; the oracle holds the newest one')
+            self.faults.report(f'step {step}: no disturbance wrench of step {held} within '
+                               f'{self.p["weight_timeout_s"]} s; the {self.core.method.name} '
+                               'holds the newest one')
         self.pending = None
         result, applied = self.core.solve(x, stamp_ns * 1e-9, self.wrench)
         solved_wall_ns = time.time_ns()  # bench_update.py: publish -> applied latency

@@ -3,7 +3,12 @@
 Subscribes to the sensor (``/t2s/state``, nav_msgs/Odometry) and to the commands the simulator
 applied (``/t2s/sim/applied_cmd``); publishes the estimate of the current state on
 ``/t2s/estimate`` (nav_msgs/Odometry with its pose and twist covariance), stamped with the control
-step of the measurement it was made from. The filter is :class:`t2s_controller.estimator.Estimator`
+step of the measurement it was made from. With ``publish_disturbance`` it also publishes the
+filter's acceleration disturbances as the wrench that causes them
+(:meth:`~t2s_common.plants.Plant.estimated_disturbance`: geometry_msgs/WrenchStamped, force N in
+the world frame, torque N m about the body axes, as the simulator's wind wrench) on
+``/t2s/estimate/disturbance_wrench``, stamped as the estimate: the input of the ``dob``
+controller. The filter is :class:`t2s_controller.estimator.Estimator`
 (an error-state EKF with the sensor's delay and correlated noise, docs/quad3d.md); the sensor
 model is this node's configuration (parameters below, '' / -1 / NaN: the plant's defaults), never
 read from the simulator.
@@ -13,7 +18,8 @@ publishes the applied command of step k - 1 just before state k, so a state that
 waits for it (``waits``). A state of the step already estimated (the lockstep simulator re-sends
 it while it waits for a command) re-publishes that estimate; an older or off-grid stamp is
 rejected with a log line (``rejected``); a stamp that goes back to an earlier step than the last
-(a restarted episode) restarts the filter from it (``restarts``).
+(a restarted episode) restarts the filter from it (``restarts``). The wrench of a step goes out
+just before its estimate, and with it again when the estimate is re-published.
 
 Lifecycle as the other nodes: configure (parameters; the filter once the episode is announced),
 activate (take inputs), deactivate, cleanup.
@@ -23,6 +29,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from geometry_msgs.msg import WrenchStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -63,6 +70,12 @@ PARAMS = (
               'plant\'s', number_list),
     ParamSpec('wait_output_subscribers', 0, 'take measurements only once the estimate topic has '
               'this many subscribers (lockstep start-up handshake)', non_negative),
+    ParamSpec('publish_disturbance', False, 'also publish the disturbance estimate as a wrench '
+              '(force N world frame, torque N m body frame) on ' + topics.DISTURBANCE_ESTIMATE
+              + ', stamped as the estimate (the dob controller\'s input)', None),
+    ParamSpec('wait_disturbance_subscribers', 0, 'with publish_disturbance: take measurements '
+              'only once the wrench topic has this many subscribers too (lockstep start-up '
+              'handshake)', non_negative),
     *SCHEDULING_PARAMS,
     AUTOSTART,
 )
@@ -82,7 +95,10 @@ class EstimatorNode(ManagedNode):
         self.faults = FaultLog(self.get_logger())
         self.counts = {'estimates': 0, 'waits': 0, 'rejected': 0, 'restarts': 0, 'resent': 0}
         self.pub = self.create_publisher(Odometry, topics.ESTIMATE, STREAM)
+        self.pub_wrench = (self.create_publisher(WrenchStamped, topics.DISTURBANCE_ESTIMATE, STREAM)
+                           if p['publish_disturbance'] else None)
         self.msg = None
+        self.msg_wrench: WrenchStamped | None = None
         self.pending: tuple[np.ndarray, int] | None = None
         self.last: tuple[int, Odometry] | None = None
         self.step_ms: list[float] = []
@@ -116,13 +132,15 @@ class EstimatorNode(ManagedNode):
             self.plant = get_plant(plant_name)
             self.period_ns = int(round(1e9 / rate))
             self.core = Estimator(self.plant, config_from_params(self.plant, 1.0 / rate, p))
+            if self.pub_wrench is not None:   # ValueError for a plant without the wrench
+                self.plant.estimated_disturbance(np.zeros(len(self.plant.residual_idx)))
         except ValueError as exc:
             self.core = None
             self.get_logger().error(f'cannot build the estimator for this episode: {exc}')
             return
         template = self.plant.reference(self.plant.tasks[0]).states(np.zeros(1))[0]
         self.msg = conv.state_to_msg(template, 0, plant=self.plant)
-        self.pending, self.last = None, None
+        self.pending, self.last, self.last_wrench = None, None, None
         c = self.core.config
         self.get_logger().info(f'estimator of the {plant_name} plant: delay {c.delay_steps} '
                                f'steps, noise correlation {c.measurement_time_constant_s} s, '
@@ -138,6 +156,9 @@ class EstimatorNode(ManagedNode):
         if self.core is None or any(s.topic_name == topics.STATE for s in self.subscriptions):
             return
         if self.pub.get_subscription_count() < self.p['wait_output_subscribers']:
+            return
+        if self.pub_wrench is not None and (self.pub_wrench.get_subscription_count()
+                                            < self.p['wait_disturbance_subscribers']):
             return
         self.startup_timer.cancel()
         self.inputs.append(self.create_subscription(Odometry, topics.STATE, self._on_state,
@@ -155,6 +176,9 @@ class EstimatorNode(ManagedNode):
         if getattr(self, 'pub', None) is not None:
             self.destroy_publisher(self.pub)
             self.pub = None
+        if getattr(self, 'pub_wrench', None) is not None:
+            self.destroy_publisher(self.pub_wrench)
+            self.pub_wrench = None
         self.core = self.built_for = None
         self.episode = None
 
@@ -175,6 +199,8 @@ class EstimatorNode(ManagedNode):
             return
         if self.last is not None and step == self.last[0]:
             self.counts['resent'] += 1
+            if self.last_wrench is not None:
+                self.pub_wrench.publish(self.last_wrench)
             self.pub.publish(self.last[1])
             return
         if self.last is not None and step < self.last[0]:
@@ -182,7 +208,7 @@ class EstimatorNode(ManagedNode):
             self.get_logger().warning(f'measurement of step {step} after step {self.last[0]}: '
                                       f'restarting the filter')
             self.core.reset()
-            self.last = None
+            self.last = self.last_wrench = None
         self.pending = (y, step)
         self._try_estimate()
 
@@ -214,6 +240,10 @@ class EstimatorNode(ManagedNode):
         t0 = time.perf_counter()
         est = self.core.step(y, step)
         stamp_ns = step * self.period_ns
+        if self.pub_wrench is not None:
+            self.msg_wrench = self.last_wrench = conv.wrench_to_msg(
+                self.plant.estimated_disturbance(est.disturbance), stamp_ns, self.msg_wrench)
+            self.pub_wrench.publish(self.msg_wrench)
         msg = conv.state_to_msg(est.x, stamp_ns, self.msg, self.plant)
         conv.set_odometry_covariance(msg, est.covariance, self.plant)
         self.pub.publish(msg)

@@ -37,7 +37,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
 
 from t2s_common.core import topics
-from t2s_common.core.methods import METHODS, load_method
+from t2s_common.core.methods import LEARNED_METHODS, load_method
 from t2s_common.core.weights import WeightSet
 from t2s_common.plants import PLANTS, get_plant
 from t2s_common.ros import conversions as conv
@@ -51,7 +51,7 @@ from t2s_learner.learner import Learner, LearnerConfig
 from t2s_learner.pairing import STATE_SOURCES, Gap, TransitionPairer, pairing_delay
 
 NAN = float('nan')
-LEARNED = tuple(m for m in METHODS if m not in ('nominal', 'oracle'))
+LEARNED = LEARNED_METHODS
 
 PARAMS = (
     ParamSpec('method', 't2s', 'learned method: ' + ', '.join(LEARNED), one_of(*LEARNED)),

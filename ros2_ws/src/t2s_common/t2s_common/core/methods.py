@@ -1,4 +1,4 @@
-"""The six methods (docs/design.md) as named parameter sets (``config/methods.yaml``), and the lockstep
+"""The methods (docs/design.md) as named parameter sets (``config/methods.yaml``), and the lockstep
 update timing of Algorithm 1.
 
 Lockstep semantics: sample i = (x_i, u_i, x_{i+1}) exists once state i+1 has been observed. After
@@ -26,8 +26,11 @@ import yaml
 from t2s_common.core.network import SET_NAMES, NetworkSpec
 from t2s_common.plants import Plant, as_plant, get_plant
 
-#: Method names: the five of the paper, then the oracle.
-METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
+#: Method names: the five of the paper, the oracle, then the disturbance observer.
+METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle',
+                            'dob')
+#: The methods that learn a residual online (the others: the bounds and the disturbance observer).
+LEARNED_METHODS: tuple[str, ...] = ('neural', 't2s_no_time', 't2s_one_scale', 't2s')
 #: Batch selection modes of an update.
 BATCH_MODES: tuple[str, ...] = ('latest', 'uniform', 'fifo_reservoir')
 METHODS_FILE = 'methods.yaml'
@@ -122,7 +125,9 @@ class UpdateSchedule:
 
 @dataclass(frozen=True)
 class MethodConfig:
-    """A named method: residual network (if any), update schedules, oracle flag."""
+    """A named method: residual network (if any), update schedules, the disturbance the MPC
+    holds (the truth, the estimate or none).
+    """
 
     name: str
     """Method name (a key of methods.yaml)."""
@@ -134,11 +139,18 @@ class MethodConfig:
     """The MPC model includes the true deterministic disturbance (and mass): the bound on what a residual can give."""
     zero_output_init: bool
     """Zero the output layer at initialisation (initial residual exactly 0)."""
+    estimated_disturbance: bool = False
+    """The MPC model holds the estimator's disturbance estimate over its horizon (offset-free
+    MPC on a disturbance observer): the oracle's model, fed the estimate instead of the truth."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'schedules', tuple(self.schedules))
         object.__setattr__(self, 'oracle', bool(self.oracle))
         object.__setattr__(self, 'zero_output_init', bool(self.zero_output_init))
+        object.__setattr__(self, 'estimated_disturbance', bool(self.estimated_disturbance))
+        if self.oracle and self.estimated_disturbance:
+            raise ValueError(f'method {self.name!r} holds either the true disturbance (oracle) or '
+                             'the estimated one (estimated_disturbance), not both')
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f'MethodConfig.name must be a non-empty string, got {self.name!r}')
         if self.schedules and self.network is None:
@@ -225,7 +237,7 @@ def _check_keys(where: str, given: Mapping[str, Any], allowed: tuple[str, ...]) 
         raise ValueError(f'{where}: unknown key(s) {unknown}; allowed: {list(allowed)}')
 
 
-_METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init')
+_METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init', 'estimated_disturbance')
 _NETWORK_KEYS = ('hidden', 'use_time', 'embed_dim', 'n_out')
 _SCHEDULE_KEYS = ('sets', 'every_steps', 'batch_size', 'batch_mode', 'lr', 'iterations')
 #: Schedule keys that may be omitted (the field's default applies).
@@ -239,7 +251,7 @@ def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any
     raw = copy.deepcopy(raw)
     ov = _expand_dotted(overrides)
     _check_keys(f'overrides of method {name!r}', ov, _METHOD_KEYS)
-    for key in ('oracle', 'zero_output_init'):
+    for key in ('oracle', 'zero_output_init', 'estimated_disturbance'):
         if key in ov:
             raw[key] = ov[key]
     if 'network' in ov:
@@ -302,7 +314,8 @@ def method_from_dict(name: str, raw: Mapping[str, Any],
             raise ValueError(f'schedule {k} of method {name!r} misses {missing}')
         schedules.append(UpdateSchedule(**s))
     return MethodConfig(name=name, network=network, schedules=tuple(schedules),
-                        oracle=raw.get('oracle', False), zero_output_init=raw.get('zero_output_init', False))
+                        oracle=raw.get('oracle', False), zero_output_init=raw.get('zero_output_init', False),
+                        estimated_disturbance=raw.get('estimated_disturbance', False))
 
 
 def _plant_sizes(plant: Plant) -> dict[str, int]:

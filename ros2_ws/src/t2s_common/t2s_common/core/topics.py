@@ -13,6 +13,7 @@ CMD = NAMESPACE + '/cmd'                           # sensor_msgs/msg/JointState 
 APPLIED_CMD = NAMESPACE + '/sim/applied_cmd'       # sensor_msgs/msg/JointState, as applied by the sim
 DISTURBANCE = NAMESPACE + '/disturbance'           # geometry_msgs/msg/Vector3Stamped (planar)
 DISTURBANCE_WRENCH = NAMESPACE + '/disturbance_wrench'  # geometry_msgs/msg/WrenchStamped (quad3d)
+DISTURBANCE_ESTIMATE = NAMESPACE + '/estimate/disturbance_wrench'  # geometry_msgs/msg/WrenchStamped
 GROUND_TRUTH = NAMESPACE + '/sim/ground_truth'     # nav_msgs/msg/Odometry, the true state
 SIM_STATUS = NAMESPACE + '/sim/status'             # diagnostic_msgs/msg/DiagnosticArray
 EPISODE = NAMESPACE + '/episode'                   # std_msgs/msg/String (JSON), transient-local

@@ -173,6 +173,15 @@ class Plant(Protocol):
         ``u`` answered at that step (None: none yet) and its :meth:`oracle_truth`.
         """
 
+    def estimated_disturbance(self, disturbance: np.ndarray) -> np.ndarray:
+        """Stage parameters (np,) equal in the model to the estimator's acceleration
+        disturbances ``disturbance`` (nr, at :attr:`residual_idx`): what the ``dob`` method holds
+        over its horizon, in the units of the disturbance topic.
+
+        Raises:
+            ValueError: the plant's stage parameters cannot carry them (no ``dob`` method).
+        """
+
     # --- tools: the ROS-free loop's episodes, the defaults of run_stack.py and the scripts -----
     default_disturbance: str
     """The disturbance ``run_stack.py`` flies when none is given (one of :attr:`disturbances`)."""

@@ -46,6 +46,9 @@ from t2s_common.plants.planar_model import (
 #: every task.
 INITIAL_STATE_LOW: np.ndarray = np.array([-1.0, -0.1, 0.5, -0.1, -0.2, -0.1])
 INITIAL_STATE_HIGH: np.ndarray = np.array([1.0, 0.1, 1.5, 0.1, 0.2, 0.1])
+#: Why the planar plant has no ``dob`` method (:meth:`PlanarPlant.estimated_disturbance`).
+DOB_UNSUPPORTED = ("dob needs the estimator's disturbance estimate; the planar plant has no "
+                   'estimator (its sensing is perfect) and its model cannot hold the estimate')
 
 
 def planar_shape(plant: PlantParams, scale: float = 1.0, arrow_m_per_n: float = 0.5) -> VehicleShape:
@@ -231,6 +234,12 @@ class PlanarPlant:
                     u: np.ndarray | None) -> np.ndarray:
         """``measured`` as it is (the planar oracle follows :meth:`oracle_schedule` instead)."""
         return np.array(measured, dtype=float)
+
+    def estimated_disturbance(self, disturbance: np.ndarray) -> np.ndarray:
+        """Not supported: the stage parameters (a deterministic wind acceleration and the mass)
+        cannot carry the estimator's three acceleration disturbances.
+        """
+        raise ValueError(DOB_UNSUPPORTED)
 
     def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
         """One RK4 interval of the nominal model (no disturbance, no residual) per row of ``x``

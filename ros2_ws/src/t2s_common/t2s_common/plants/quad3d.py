@@ -272,6 +272,19 @@ class Quad3dPlant:
         held[3:] += wrench[1:]
         return held
 
+    def estimated_disturbance(self, disturbance: np.ndarray) -> np.ndarray:
+        """The wrench ``[F (3, world, N), tau (3, body, N m)]`` of the estimator's acceleration
+        disturbances ``[a (3, world, m/s^2), alpha (3, body, rad/s^2)]`` (6,): ``F = m a``,
+        ``tau = J alpha`` (the model adds ``F / m`` and ``J^-1 tau``: the same accelerations),
+        in the units of the simulator's wind wrench, shape (6,).
+        """
+        b = np.asarray(disturbance, dtype=float).reshape(-1)
+        if b.shape != (len(RESIDUAL_IDX),) or not np.all(np.isfinite(b)):
+            raise ValueError(f'the disturbance estimate must be {len(RESIDUAL_IDX)} finite values, '
+                             f'got {disturbance!r}')
+        return np.concatenate([self.params.mass_kg * b[:3],
+                               np.asarray(self.params.inertia_diag, dtype=float) * b[3:]])
+
     def nominal_step(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
         """One RK4 interval (quaternion normalised) of the nominal model (no wind, no residual)
         per row of ``x`` (n, 13) and ``u`` (n, 4), shape (n, 13).

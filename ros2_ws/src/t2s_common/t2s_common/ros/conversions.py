@@ -233,15 +233,18 @@ def msg_to_disturbance_vector(topic: str, msg) -> tuple[np.ndarray, int]:
     if topic == topics.DISTURBANCE:
         v = msg.vector
         return np.array([v.x, v.y, v.z], dtype=float), time_to_ns(msg.header.stamp)
-    if topic == topics.DISTURBANCE_WRENCH:
+    if topic in (topics.DISTURBANCE_WRENCH, topics.DISTURBANCE_ESTIMATE):
         return msg_to_wrench(msg)
     raise ValueError(f'no disturbance message on topic {topic!r}')
 
 
-#: The message type of each disturbance topic (a topic keeps one type).
-DISTURBANCE_TYPES = {topics.DISTURBANCE: Vector3Stamped, topics.DISTURBANCE_WRENCH: WrenchStamped}
+#: The message type of each disturbance topic (a topic keeps one type; the estimator's estimate
+#: as the simulator's wind wrench).
+DISTURBANCE_TYPES = {topics.DISTURBANCE: Vector3Stamped, topics.DISTURBANCE_WRENCH: WrenchStamped,
+                     topics.DISTURBANCE_ESTIMATE: WrenchStamped}
 #: Length of the disturbance vector each disturbance topic carries.
-DISTURBANCE_SIZES = {topics.DISTURBANCE: 3, topics.DISTURBANCE_WRENCH: 6}
+DISTURBANCE_SIZES = {topics.DISTURBANCE: 3, topics.DISTURBANCE_WRENCH: 6,
+                     topics.DISTURBANCE_ESTIMATE: 6}
 
 
 def disturbance_to_msg(a_w: float, a_w_det: float, mass_kg: float, stamp_ns: int,

@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterable
 
+from t2s_common.core.methods import LEARNED_METHODS
 from t2s_tools.experiments.tables import (
     DEFAULT_PLANT,
     LEARNED_AND_NOMINAL,
@@ -77,7 +78,7 @@ def _with_fallback(claims: list[Claim], cells: list[Cell]) -> list[Claim]:
     """``claims`` with :attr:`Claim.fallback_steps` of the learned cells of their condition."""
     steps: dict[tuple[str, str], int | None] = {}
     for c in cells:
-        if c.method in ('nominal', 'oracle'):
+        if c.method not in LEARNED_METHODS:
             continue
         key = (c.protocol, c.condition)
         have = steps.get(key, 0)
@@ -123,7 +124,7 @@ def _planar_claims(table: str, cells: list[Cell]) -> list[Claim]:
                       f't2s {t2s:.5f}, neural {neural:.5f}, nominal {nom:.5f}; t2s share '
                       f'{share:.2f} ({gain_txt})')
         else:
-            learned = {k: v for k, v in m.items() if k not in ('nominal', 'oracle')}
+            learned = {k: v for k, v in m.items() if k in LEARNED_METHODS}
             worst = max(learned, key=lambda k: learned[k]) if learned else None
             harm = (learned[worst] - nom) / nom if worst else math.nan
             claim(f'no learned method > {MAX_HARM_FRACTION:.0%} worse than nominal',
@@ -134,7 +135,7 @@ def _planar_claims(table: str, cells: list[Cell]) -> list[Claim]:
 
 #: The 3D tables' claims: the methods that learn, and the share of the oracle's gain t2s must
 #: capture in the scenarios of :data:`SHARE_SCENARIOS`.
-LEARNED = ('neural', 't2s_no_time', 't2s_one_scale', 't2s')
+LEARNED = LEARNED_METHODS
 SHARE_SCENARIOS = ('mwi', 'combined')
 
 

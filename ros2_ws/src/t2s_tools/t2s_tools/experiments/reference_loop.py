@@ -12,7 +12,8 @@ What the controller receives is what the state topic carries: for ``quad3d`` the
 measurement (the controller compensates the delay it is told); the metrics use the true states.
 The ``quad3d`` oracle is given the true wind force and torque of the latest step (what the
 disturbance topic carries when the state of the next step arrives) and the rotors' gains (what the
-episode announcement carries).
+episode announcement carries); ``dob`` the wrench of the estimator's disturbance estimate of the
+step (what the estimator node publishes with its estimate, :meth:`Plant.estimated_disturbance`).
 
 :func:`run_episode` collects the arrays of an episode. The loop itself is :meth:`Episode.steps`
 (one :class:`LoopStep` per control step, weight sets offered through a hook), for the benchmarks
@@ -34,7 +35,7 @@ from t2s_common.plants import Plant, as_plant
 from t2s_common.plants.planar_disturbance import DisturbanceConfig
 from t2s_common.plants.planar_model import PlantParams
 from t2s_controller.controller import GATE_REFUSAL, AppliedUpdate, Controller
-from t2s_controller.estimator import Estimator, EstimatorConfig
+from t2s_controller.estimator import Estimator, EstimatorConfig, estimator_config_for
 from t2s_controller.factory import mpc_config_for
 from t2s_controller.mpc import MpcConfig, MpcResult
 from t2s_controller.safety import SafetyConfig
@@ -230,13 +231,24 @@ class Episode:
             raise ValueError('learner_state_source \'estimate\' needs the estimator')
         pairer = TransitionPairer(pairing_delay(self.learner_state_source, self.delay_steps),
                                   self.dt_s)
+        holds_estimate = controller.holds_estimate
+        if holds_estimate and filt is None:
+            raise ValueError(f'method {controller.method.name} needs the estimator')
+        estimated: dict[str, np.ndarray] = {}   # dob: the wrench of the latest estimate
         if learner is not None:
             for ws in learner.initial_weight_sets(step=pairer.first_sample - 1):
                 offer(controller, ws)
 
         def estimate(measured: np.ndarray, k: int) -> np.ndarray:
-            """What the controller solves on at step k (the estimator node's message)."""
-            return measured if filt is None else transmitted(plant, filt.step(measured, k).x)
+            """What the controller solves on at step k (the estimator node's message); for a
+            method that holds the estimate, the wrench of step k too (its other message).
+            """
+            if filt is None:
+                return measured
+            est = filt.step(measured, k)
+            if holds_estimate:
+                estimated['wrench'] = plant.estimated_disturbance(est.disturbance)
+            return transmitted(plant, est.x)
 
         measured = transmitted(plant, sim.measured_state())
         x_in = estimate(measured, 0)
@@ -246,7 +258,8 @@ class Episode:
             t_s = k * period_ns * 1e-9
             c0 = time.thread_time()
             t0 = time.perf_counter()
-            result, applied = controller.solve(x_in, t_s, wrench)
+            result, applied = controller.solve(
+                x_in, t_s, estimated['wrench'] if holds_estimate else wrench)
             wall_ms = (time.perf_counter() - t0) * 1e3
             cpu_ms = (time.thread_time() - c0) * 1e3
             outcome = sim.step(result.u)
@@ -297,10 +310,12 @@ def start_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfi
     (e.g. ``jacobian_penalty``).
     """
     plant = as_plant(plant)
-    source = learner_source(plant, estimator is not None, learner_state_source)
     sim_config = sim_config or protocol_sim_config(plant, duration_s)
     mpc_config = mpc_config or mpc_config_for(plant, control_period_s=sim_config.control_dt_s)
     dt_s = 1.0 / sim_config.control_rate_hz
+    if estimator is None and method.estimated_disturbance:   # dob: the plant's estimator
+        estimator = estimator_config_for(plant, dt_s)
+    source = learner_source(plant, estimator is not None, learner_state_source)
     if task not in plant.tasks:
         raise ValueError(f'task must be one of {plant.tasks} for the {plant.name} plant, got {task!r}')
     rng = np.random.default_rng(seed)
@@ -354,7 +369,9 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
         measurement_delay_steps: what the controller compensates; default: the sensor's delay.
         estimator: the estimator node's filter (:class:`~t2s_controller.estimator.Estimator`):
             the controller then flies on its estimate of the current state (no delay to
-            compensate); None: on the measurement, as without an estimator node.
+            compensate); None: on the measurement, as without an estimator node (a method that
+            holds the estimator's disturbance estimate, ``dob``: the plant's estimator,
+            :func:`~t2s_controller.estimator.estimator_config_for`).
         learner_state_source: what the learner's samples pair, 'sensor' or 'estimate' (needs
             ``estimator``); default :func:`learner_source` (the plant's choice with an estimator).
     """

@@ -138,7 +138,8 @@ def method_entry(method) -> dict:
                            **({'fifo_size': s.fifo_size, 'reservoir_size': s.reservoir_size}
                               if s.batch_mode == 'fifo_reservoir' else {})}
                           for s in method.schedules],
-            'oracle': method.oracle, 'zero_output_init': method.zero_output_init}
+            'oracle': method.oracle, 'zero_output_init': method.zero_output_init,
+            **({'estimated_disturbance': True} if method.estimated_disturbance else {})}
 
 
 def variant_methods_yaml(name: str, kept: dict[str, object], plant: str | None = None) -> str:

@@ -41,7 +41,9 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     The episode (mode, length, seed, task, disturbance) goes to the simulator only; the controller
     and learner follow its announcement. With the estimator node the controller flies on its
     estimate and the learner's samples are the plant's
-    :attr:`~t2s_common.plants.Plant.learner_state_source`. Raises :class:`ParameterError` naming a bad value.
+    :attr:`~t2s_common.plants.Plant.learner_state_source`; a method that holds the estimator's
+    disturbance estimate (``dob``) needs the estimator node, which then publishes it. Raises
+    :class:`ParameterError` naming a bad value.
     """
     from t2s_sim.sim_node import resolve_params  # a node module: see param_tables
 
@@ -65,6 +67,16 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     if estimates:   # the controller flies on the estimate; the learner takes the plant's choice
         ctrl['state_source'] = 'estimate'
         learner['state_source'] = get_plant(sim['plant']).learner_state_source
+    estimator = {}
+    try:
+        holds_estimate = method_estimated_disturbance(args.method, get_plant(sim['plant']))
+    except ValueError as exc:
+        raise ParameterError(str(exc)) from None
+    if holds_estimate:
+        if not estimates:
+            raise ParameterError(f'method {args.method} needs the estimator\'s disturbance '
+                                 'estimate: run it with the estimator (--estimator ekf)')
+        estimator['publish_disturbance'] = True
     tables = param_tables()
     extra = getattr(args, 'node_param', None) or {}
     for name, values in extra.items():
@@ -72,7 +84,7 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
         if unknown:
             raise ParameterError(f'--node-param: {name} has no parameter {", ".join(unknown)}')
     out = {'sim': sim, 'controller': ctrl, 'learner': learner,
-           **({'estimator': {}} if estimates else {})}
+           **({'estimator': estimator} if estimates else {})}
     for name, values in out.items():
         values.update(extra.get(name, {}))
         kinds = {spec.name: type(spec.default) for spec in tables[name]}
@@ -104,13 +116,25 @@ def method_oracle_measured(method: str, plant: Plant, sim_params: dict) -> bool:
             and plant.oracle_schedule(plant.oracle_truth(sim_params)) is None)
 
 
+def method_estimated_disturbance(method: str, plant: Plant) -> bool:
+    """Whether the controller of ``method`` holds the estimator's disturbance estimate (it takes
+    the estimator's wrench topic); ValueError if ``plant`` cannot
+    (:meth:`~t2s_common.plants.Plant.estimated_disturbance`).
+    """
+    if not load_method(method).estimated_disturbance:
+        return False
+    plant.estimated_disturbance([0.0] * len(plant.residual_idx))
+    return True
+
+
 def handshake_params(params: dict[str, dict], learns: bool, rec: int,
                      oracle_measured: bool = False) -> dict[str, dict]:
     """Each node's parameters with the start-up handshake counts: a node takes its inputs only once
     its outputs have all their subscribers (the monitor, the recorder if ``rec``, the next node),
     so each of them sees step 0. With an estimator node it takes the states in the controller's
     place and the applied commands too, and its estimate waits for the controller (and the
-    recorder, and a learner with ``state_source`` 'estimate', which then takes no sensor states).
+    recorder, and a learner with ``state_source`` 'estimate', which then takes no sensor states),
+    and its disturbance wrench, if it publishes one, for the controller and the recorder.
     ``oracle_measured``: the controller takes the disturbance topic (an oracle of a plant without
     a disturbance schedule).
     """
@@ -128,7 +152,9 @@ def handshake_params(params: dict[str, dict], learns: bool, rec: int,
     }
     if est:
         out['estimator'] = {**params['estimator'],
-                            'wait_output_subscribers': 1 + rec + on_estimate}
+                            'wait_output_subscribers': 1 + rec + on_estimate,
+                            **({'wait_disturbance_subscribers': 1 + rec}
+                               if params['estimator'].get('publish_disturbance') else {})}
     return out
 
 

@@ -59,7 +59,7 @@ from t2s_tools.stack.processes import REPO_ROOT, NodeFailure, Stack, private_dom
 #: The stack's topics: between two episodes none may have a publisher (or a subscriber other than
 #: the runner's monitor) left.
 STACK_TOPICS = ('CLOCK', 'STATE', 'GROUND_TRUTH', 'CMD', 'APPLIED_CMD', 'DISTURBANCE',
-                'DISTURBANCE_WRENCH', 'SIM_STATUS', 'REFERENCE',
+                'DISTURBANCE_WRENCH', 'DISTURBANCE_ESTIMATE', 'SIM_STATUS', 'REFERENCE',
                 'MPC_CONFIG', 'MPC_DIAGNOSTICS', 'WEIGHTS_FAST', 'WEIGHTS_SLOW',
                 'LEARNER_DIAGNOSTICS', 'EPISODE')
 #: Exit status of a single episode that ran to its end while a helper node had died (degraded).
