@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from t2s_common.core.methods import (
+    LEARNED_METHODS,
     METHODS,
     MethodConfig,
     UpdateSchedule,
@@ -37,13 +38,30 @@ EXPECTED_METHODS = {
     't2s_one_scale': (NetworkSpec((64, 64), use_time=True, **PLANAR_SIZES), (ALL_PARAMS,), False),
     't2s': (NetworkSpec((64, 64), use_time=True, **PLANAR_SIZES), (T2S_FAST, T2S_SLOW), False),
     'oracle': (None, (), True),
+    'dob': (None, (), False),
 }
 
 
 def test_method_names():
-    assert METHODS == ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
+    assert METHODS == ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle',
+                       'dob')
     doc = yaml.safe_load((config_dir() / 'methods.yaml').read_text())
     assert tuple(doc['methods']) == METHODS
+    assert LEARNED_METHODS == tuple(m for m in METHODS if load_method(m).learns)
+
+
+@pytest.mark.parametrize('plant', [None, 'quad3d'])
+def test_dob_is_the_oracles_model_fed_the_estimate(plant):
+    """dob: no network, no schedules, not the oracle, and holds the estimator's disturbance."""
+    dob = load_method('dob', plant=plant)
+    assert dob.estimated_disturbance and not dob.oracle and not dob.learns
+    assert dob.network is None and dob.schedules == ()
+    assert required_versions(dob, 100) == {}
+    assert not any(load_method(m).estimated_disturbance for m in METHODS if m != 'dob')
+    # an override turns it off, and a method cannot hold both the truth and the estimate
+    assert not load_method('dob', {'estimated_disturbance': False}).estimated_disturbance
+    with pytest.raises(ValueError, match='not both'):
+        load_method('dob', {'oracle': True})
 
 
 @pytest.mark.parametrize('name', METHODS)
