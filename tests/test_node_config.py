@@ -145,7 +145,8 @@ BAD_VALUES = {
         'plant': 'hexacopter', 'control_rate_hz': -50.0, 'delay_steps': -2,
         'measurement_std': '0.1,x', 'measurement_time_constant_s': -0.1, 'process_std': '-1',
         'disturbance_std': 'a', 'initial_std': '1,,2', 'initial_disturbance_std': '-0.5',
-        'wait_output_subscribers': -1, 'cpu_mask': -2, 'realtime_priority': 1000,
+        'wait_output_subscribers': -1, 'publish_disturbance': None,
+        'wait_disturbance_subscribers': -1, 'cpu_mask': -2, 'realtime_priority': 1000,
         'nice': 99, 'lock_memory': None, 'gc_freeze': None, 'autostart': None,
     },
     'learner_node': {
@@ -157,7 +158,7 @@ BAD_VALUES = {
     },
 }
 #: Parameters whose check accepts every number (listed with None above): documented, not forgotten.
-UNCHECKED = {'slope', 'lock_memory', 'gc_freeze', 'autostart', 'publish_paths'}
+UNCHECKED = {'slope', 'lock_memory', 'gc_freeze', 'autostart', 'publish_paths', 'publish_disturbance'}
 # the simulator's plant parameters: the quad3d effect switches are booleans
 UNCHECKED |= {'rotor_drag', 'motor_lag', 'motor_gain_error', 'thrust_noise', 'measurement_noise',
               'ground'}
