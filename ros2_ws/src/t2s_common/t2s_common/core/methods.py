@@ -1,4 +1,4 @@
-"""The six methods (docs/design.md) as named parameter sets (``config/methods.yaml``), and the lockstep
+"""The methods (docs/design.md) as named parameter sets (``config/methods.yaml``), and the lockstep
 update timing of Algorithm 1.
 
 Lockstep semantics: sample i = (x_i, u_i, x_{i+1}) exists once state i+1 has been observed. After
@@ -26,8 +26,11 @@ import yaml
 from t2s_common.core.network import SET_NAMES, NetworkSpec
 from t2s_common.plants import Plant, as_plant, get_plant
 
-#: Method names: the five of the paper, then the oracle.
-METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
+#: Method names: the five of the paper, the oracle, then the disturbance observer.
+METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle',
+                            'dob')
+#: The methods that learn a residual online (the others: the bounds and the disturbance observer).
+LEARNED_METHODS: tuple[str, ...] = ('neural', 't2s_no_time', 't2s_one_scale', 't2s')
 #: Batch selection modes of an update.
 BATCH_MODES: tuple[str, ...] = ('latest', 'uniform', 'fifo_reservoir')
 METHODS_FILE = 'methods.yaml'
@@ -122,7 +125,9 @@ class UpdateSchedule:
 
 @dataclass(frozen=True)
 class MethodConfig:
-    """A named method: residual network (if any), update schedules, oracle flag."""
+    """A named method: residual network (if any), update schedules, the disturbance the MPC
+    holds (the truth, the estimate or none).
+    """
 
     name: str
     """Method name (a key of methods.yaml)."""
@@ -139,6 +144,9 @@ class MethodConfig:
     (raw units) in every update's loss; 0: none (docs/performance.md, conditioning)."""
     input_jacobian_penalty: float = 0.0
     """Weight of the same penalty on the residual's input Jacobian ``||dr/du||_F^2``; 0: none."""
+    estimated_disturbance: bool = False
+    """The MPC model holds the estimator's disturbance estimate over its horizon (offset-free
+    MPC on a disturbance observer): the oracle's model, fed the estimate instead of the truth."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'schedules', tuple(self.schedules))
@@ -150,6 +158,10 @@ class MethodConfig:
             object.__setattr__(self, key, float(value))
         object.__setattr__(self, 'oracle', bool(self.oracle))
         object.__setattr__(self, 'zero_output_init', bool(self.zero_output_init))
+        object.__setattr__(self, 'estimated_disturbance', bool(self.estimated_disturbance))
+        if self.oracle and self.estimated_disturbance:
+            raise ValueError(f'method {self.name!r} holds either the true disturbance (oracle) or '
+                             'the estimated one (estimated_disturbance), not both')
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f'MethodConfig.name must be a non-empty string, got {self.name!r}')
         if self.schedules and self.network is None:
@@ -237,7 +249,7 @@ def _check_keys(where: str, given: Mapping[str, Any], allowed: tuple[str, ...]) 
 
 
 _METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init', 'jacobian_penalty',
-                'input_jacobian_penalty')
+                'input_jacobian_penalty', 'estimated_disturbance')
 _NETWORK_KEYS = ('hidden', 'use_time', 'embed_dim', 'n_out')
 _SCHEDULE_KEYS = ('sets', 'every_steps', 'batch_size', 'batch_mode', 'lr', 'iterations')
 #: Schedule keys that may be omitted (the field's default applies).
@@ -251,7 +263,8 @@ def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any
     raw = copy.deepcopy(raw)
     ov = _expand_dotted(overrides)
     _check_keys(f'overrides of method {name!r}', ov, _METHOD_KEYS)
-    for key in ('oracle', 'zero_output_init', 'jacobian_penalty', 'input_jacobian_penalty'):
+    for key in ('oracle', 'zero_output_init', 'jacobian_penalty', 'input_jacobian_penalty',
+                'estimated_disturbance'):
         if key in ov:
             raw[key] = ov[key]
     if 'network' in ov:
@@ -316,7 +329,8 @@ def method_from_dict(name: str, raw: Mapping[str, Any],
     return MethodConfig(name=name, network=network, schedules=tuple(schedules),
                         oracle=raw.get('oracle', False), zero_output_init=raw.get('zero_output_init', False),
                         jacobian_penalty=raw.get('jacobian_penalty', 0.0),
-                        input_jacobian_penalty=raw.get('input_jacobian_penalty', 0.0))
+                        input_jacobian_penalty=raw.get('input_jacobian_penalty', 0.0),
+                        estimated_disturbance=raw.get('estimated_disturbance', False))
 
 
 def _plant_sizes(plant: Plant) -> dict[str, int]:

@@ -140,7 +140,8 @@ def method_entry(method) -> dict:
                           for s in method.schedules],
             'oracle': method.oracle, 'zero_output_init': method.zero_output_init,
             'jacobian_penalty': method.jacobian_penalty,
-            'input_jacobian_penalty': method.input_jacobian_penalty}
+            'input_jacobian_penalty': method.input_jacobian_penalty,
+            **({'estimated_disturbance': True} if method.estimated_disturbance else {})}
 
 
 def variant_methods_yaml(name: str, kept: dict[str, object], plant: str | None = None) -> str:
