@@ -152,3 +152,20 @@ def test_short_quad3d_reference_sweep(tmp_path, capsys):
     table = json.loads((out / 'sweep.json').read_text())
     assert table['plant'] == 'quad3d' and table['protocol'] == ''
     assert 'Plant quad3d' in (out / 'sweep.md').read_text()
+
+
+def test_a_reference_sweep_flies_the_3d_plant_on_its_estimator_as_the_stack_does():
+    from t2s_common.plants import get_plant
+    from t2s_controller.estimator import estimator_config_for
+    from t2s_tools.experiments.reference_loop import run_episode
+
+    spec = sweep.EpisodeSpec('sweep', 'scaled', 'nominal', sweep.Condition('hover', 'mwi'), 100,
+                             plant='quad3d')
+    row = sweep.reference_episode(spec, {}, 0.5)
+    plant = get_plant('quad3d')
+    method = load_method('nominal', plant=plant)
+    disturbance = plant.disturbance_config('mwi', 'scaled')
+    on_estimate = run_episode(method, 'hover', disturbance, 100, 0.5, plant=plant,
+                              estimator=estimator_config_for(plant, 0.02))
+    on_sensor = run_episode(method, 'hover', disturbance, 100, 0.5, plant=plant)
+    assert row['mean_error'] == on_estimate.mean_error != on_sensor.mean_error

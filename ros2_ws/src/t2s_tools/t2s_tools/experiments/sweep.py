@@ -43,10 +43,11 @@ import yaml
 
 from t2s_common.core.methods import METHODS_FILE, PLANT_OVERRIDES, config_dir, load_method
 from t2s_common.plants import get_plant
+from t2s_controller.estimator import estimator_config_for
 from t2s_tools.experiments.cli import add_backend_args, backend_from_args, print_failures, settings_from_args
 from t2s_tools.experiments.cluster import run_tasks
 from t2s_tools.experiments.dispatch import run_specs
-from t2s_tools.experiments.reference_loop import run_episode
+from t2s_tools.experiments.reference_loop import protocol_sim_config, run_episode
 from t2s_tools.experiments.runner import Backend, Progress, failure, host_info
 from t2s_tools.experiments.tables import (
     DEFAULT_PLANT,
@@ -207,9 +208,13 @@ def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> 
     its result dict.
     """
     method = load_method(spec.method, overrides or None, plant=spec.plant)
-    disturbance = get_plant(spec.plant).disturbance_config(spec.condition.disturbance, spec.protocol)
+    plant = get_plant(spec.plant)
+    disturbance = plant.disturbance_config(spec.condition.disturbance, spec.protocol)
+    # as the stack flies it: on the plant's default estimator (run_stack.py's --estimator)
+    estimator = estimator_config_for(plant, protocol_sim_config(plant, duration_s).control_dt_s) \
+        if plant.default_estimator == 'ekf' else None
     result = run_episode(method, spec.condition.task, disturbance, spec.seed,
-                         duration_s=duration_s, plant=spec.plant)
+                         duration_s=duration_s, plant=spec.plant, estimator=estimator)
     attitude = result.mean_attitude_error_rad
     return {'key': spec.key, 'method': spec.method, 'variant': spec.variant, 'plant': spec.plant,
             'condition': f'{spec.condition.task}/{spec.condition.disturbance}',
