@@ -85,13 +85,24 @@ methods:
 # 64 samples, half from a FIFO of the 50 newest and half from a reservoir of 50 older ones (20 Adam
 # steps), learning rate 1e-3 for both - and a time embedding of 16 features, with one change chosen
 # by a screen (docs/quad3d.md, "Choosing the learning schedule"): the fast batch is the 16 newest
-# samples, not 4.
+# samples, not 4. Every learned method also has the Jacobian penalties of one screen with the same
+# budget for each (docs/quad3d.md, "The Jacobian penalty"): without them the residual turns the
+# MPC's linearisation unstable within seconds.
 plant_overrides:
   quad3d:
+    neural:
+      jacobian_penalty: 10.0
+      input_jacobian_penalty: 1.0e-2
     t2s_no_time:
       schedules: [*quad3d_fast, *quad3d_slow]
+      jacobian_penalty: 10.0
+      input_jacobian_penalty: 1.0e-2
     t2s_one_scale:
       network: {embed_dim: 16}
+      jacobian_penalty: 100.0
+      input_jacobian_penalty: 1.0e-1
     t2s:
       network: {embed_dim: 16}
       schedules: [*quad3d_fast, *quad3d_slow]
+      jacobian_penalty: 100.0
+      input_jacobian_penalty: 1.0e-1
