@@ -81,10 +81,12 @@ def test_adam_on_a_full_mlp_matches_torch_adam():
     assert not torch.equal(ours[0].weight, mlp()[0].weight)  # it did train
 
 
-def _replay(method_name: str, closed_form: bool, steps: int = 260) -> tuple[np.ndarray, list]:
+def _replay(method_name: str, closed_form: bool, steps: int = 260,
+            **config) -> tuple[np.ndarray, list]:
     """A learner fed a deterministic synthetic trajectory; its final theta and update losses."""
     method = load_method(method_name)
-    learner = Learner(LearnerConfig(method=method, dt_s=0.02, seed=7, torch_threads=1), PlantParams())
+    learner = Learner(LearnerConfig(method=method, dt_s=0.02, seed=7, torch_threads=1, **config),
+                      PlantParams())
     if not closed_form:
         learner._closed_form = [False] * len(learner._closed_form)
     rng = np.random.default_rng(3)
@@ -106,6 +108,16 @@ def test_learner_replay_is_bit_identical_with_and_without_the_closed_form(method
     assert len(fast_losses) >= 10  # t2s: 52 fast + 10 slow; neural: 11
     assert np.array_equal(fast, slow)
     assert fast_losses == slow_losses
+
+
+def test_the_closed_form_takes_the_jacobian_penalties_as_autograd_does():
+    penalties = {'jacobian_penalty': 1.0, 'input_jacobian_penalty': 1e-3}
+    fast, fast_losses = _replay('t2s', closed_form=True, **penalties)
+    slow, slow_losses = _replay('t2s', closed_form=False, **penalties)
+    plain, _ = _replay('t2s', closed_form=True)
+    np.testing.assert_allclose(fast, slow, rtol=1e-3, atol=1e-5)   # float32 Adam, 260 steps
+    np.testing.assert_allclose(fast_losses, slow_losses, rtol=1e-3, atol=1e-9)
+    assert np.max(np.abs(fast - plain)) > 1e-3   # the penalties changed the fit
 
 
 def test_closed_form_is_used_exactly_for_output_layer_schedules():

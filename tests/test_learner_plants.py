@@ -379,7 +379,9 @@ def test_quad3d_learner_reduces_its_loss_and_publishes_raw_coordinate_weights():
     extra = np.array([0.3, -0.2, 0.5, 0.0, 0.0, 1.0])
     xs, us = _rollout(101, extra, seed=2)
     method = load_method('t2s', plant='quad3d')
-    learner = Learner(LearnerConfig(method=method, dt_s=DT, seed=1), QUAD)
+    # the fit alone: the loss the updates report is the fit's, not that of the Jacobian penalties
+    learner = Learner(LearnerConfig(method=method, dt_s=DT, seed=1, jacobian_penalty=0.0,
+                                    input_jacobian_penalty=0.0), QUAD)
     ups = []
     for k in range(len(us)):
         i = learner.add_transition(xs[k], us[k], xs[k + 1], k * DT)
