@@ -225,13 +225,13 @@ def test_the_local_backend_reports_every_episode_once_even_when_a_group_crashes(
 
     monkeypatch.setattr(rx, 'run_group', crash)
     progress = run_specs(episodes(['1'], ['scaled'], [42, 43]), tmp_path, SETTINGS,
-                         rx.Backend('local', jobs=2), progress=rx.Progress(24, stream=open(
+                         rx.Backend('local', jobs=2), progress=rx.Progress(40, stream=open(
                              tmp_path / 'progress.txt', 'w')))
-    assert len(progress.results) == 24
+    assert len(progress.results) == (6 + 4) * 2 * 2          # 6 methods, 4 of them alone too
     failed = [r for r in progress.results.values() if not r['ok']]
     assert len(failed) == 4 and all('no such file' in r['error'] for r in failed)
     lines = (tmp_path / 'progress.txt').read_text().splitlines()
-    assert len(lines) == 24 and 'ETA' in lines[-1] and '24/24' in lines[-1]
+    assert len(lines) == 40 and 'ETA' in lines[-1] and '40/40' in lines[-1]
 
 
 def test_the_ray_driver_stores_returned_logs_before_results(tmp_path):

@@ -5,24 +5,25 @@ import math
 
 import pytest
 
+from t2s_tools.experiments.table_markdown import markdown_table
 from t2s_tools.experiments.tables import (
     TABLE_METHODS,
     EpisodeSpec,
     aggregate,
     conditions,
     episodes,
-    markdown_table,
     paper_value,
 )
 
 
 def test_episode_counts_per_table():
     seeds = list(range(42, 52))
-    assert len(episodes(['1'], ['scaled'], seeds)) == 6 * 2 * 10
-    assert len(episodes(['2'], ['paper'], seeds)) == 4 * 4 * 10
-    assert len(episodes(['3'], ['scaled'], seeds)) == 4 * 8 * 10
+    # every method behind the safety net, and the learned ones alone too (Tables 1-3)
+    assert len(episodes(['1'], ['scaled'], seeds)) == (6 + 4) * 2 * 10
+    assert len(episodes(['2'], ['paper'], seeds)) == (4 + 2) * 4 * 10
+    assert len(episodes(['3'], ['scaled'], seeds)) == (4 + 2) * 8 * 10
     assert len(episodes(['payload'], ['paper'], seeds)) == 0  # payload exists only under scaled
-    assert len(episodes(['payload'], ['scaled'], seeds)) == 6 * 2 * 10
+    assert len(episodes(['payload'], ['scaled'], seeds)) == 6 * 2 * 10   # no rows alone
 
 
 def test_table3_sweep_is_scaled_by_100_under_the_scaled_protocol():
@@ -52,7 +53,7 @@ def test_aggregate_mean_and_captured_share():
     values = {'nominal': 0.030, 'neural': 0.025, 't2s_no_time': 0.024, 't2s_one_scale': 0.023,
               't2s': 0.020, 'oracle': 0.010}
     cells = [c for c in aggregate('1', 'scaled', _results(values), [42, 43])
-             if c.condition == 'stabilization/linear']
+             if c.condition == 'stabilization/linear' and c.fallback]
     by = {c.method: c for c in cells}
     assert by['t2s'].mean == pytest.approx(0.0205)
     assert by['t2s'].captured_share == pytest.approx(0.5)
@@ -130,23 +131,32 @@ def test_fallback_steps_are_shown_per_cell_and_carried_by_the_claims():
     results[EpisodeSpec('1', 'scaled', 't2s', cond, 43).key]['fallback_steps'] = 120
     cells = [c for c in aggregate('1', 'scaled', results, [42, 43])
              if c.condition == 'stabilization/linear']
-    by = {c.method: c for c in cells}
+    by = {c.method: c for c in cells if c.fallback}
     assert by['t2s'].fallback_steps == [0, 120] and by['t2s'].fallback_steps_total == 120
     assert by['neural'].fallback_steps_total == 0
     text = markdown_table('1', cells)
     assert '[fallback: 120 steps in 1 episode(s)]' in text
     assert text.count('steps in ') == 1                           # only the cell that fell back
-    claims = check_claims('1', cells)
-    assert claims and all(c.fallback_steps == 120 for c in claims)
-    assert '| 120 |' in claims_markdown(claims)
+    by = {c.claim: c for c in check_claims('1', cells)}
+    # each claim carries the steps of its own learned methods, and says if it held without them
+    lowest, share = by['t2s lowest of the five'], by['t2s captures >= 50% of the gain']
+    no_time = by['t2s_no_time better than nominal']
+    assert lowest.holds and lowest.fallback_steps == 120 and lowest.without_fallback is False
+    assert share.fallback_steps == 120 and share.without_fallback is False
+    assert no_time.holds and no_time.fallback_steps == 0 and no_time.without_fallback is True
+    assert all(c.alone == 'not run' and c.holds_alone is None for c in by.values())
+    text = claims_markdown(list(by.values()))
+    assert '| holds | 120 | no (120 steps) | not run |' in text and '| holds | 0 | yes |' in text
     # a result without the count (an older run) is "not recorded", never a 0
     del results[EpisodeSpec('1', 'scaled', 'neural', cond, 42).key]['fallback_steps']
     cells = [c for c in aggregate('1', 'scaled', results, [42, 43])
              if c.condition == 'stabilization/linear']
-    assert {c.method: c for c in cells}['neural'].fallback_steps_total is None
-    claims = check_claims('1', cells)
-    assert all(c.fallback_steps is None for c in claims)
-    assert 'not recorded' in claims_markdown(claims)
+    assert {c.method: c for c in cells if c.fallback}['neural'].fallback_steps_total is None
+    by = {c.claim: c for c in check_claims('1', cells)}
+    assert by['t2s lowest of the five'].fallback_steps is None          # neural is one of them
+    assert by['t2s lowest of the five'].without_fallback is None
+    assert by['t2s_no_time better than nominal'].fallback_steps == 0
+    assert 'not recorded' in claims_markdown(list(by.values()))
 
 
 def test_safety_counts_of_the_diagnostics_never_guess_a_zero():

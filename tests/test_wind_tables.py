@@ -14,6 +14,7 @@ from t2s_common.plants import get_plant
 from t2s_tools.experiments import cli
 from t2s_tools.experiments.claims import check_claims, claims_markdown
 from t2s_tools.experiments.claims import main as check_claims_main
+from t2s_tools.experiments.table_markdown import markdown_table
 from t2s_tools.experiments.tables import (
     PLANT_TABLES,
     REALTIME_NODE_PARAMS,
@@ -22,7 +23,6 @@ from t2s_tools.experiments.tables import (
     aggregate,
     conditions,
     episodes,
-    markdown_table,
     parse_seeds,
 )
 
@@ -31,7 +31,8 @@ METHODS = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle')
 
 def test_the_wind_table_is_every_task_scenario_method_and_seed():
     specs = episodes(['wind'], ['scaled', 'paper'], range(42, 52))   # one protocol of its own
-    assert len(specs) == 3 * 3 * 6 * 10 == len({s.key for s in specs})
+    # 6 methods behind the safety net, the 4 learned ones alone too
+    assert len(specs) == 3 * 3 * (6 + 4) * 10 == len({s.key for s in specs})
     plant = get_plant('quad3d')
     assert {s.condition.task for s in specs} == set(plant.tasks) == {'hover', 'circle', 'figure8'}
     assert {s.condition.disturbance for s in specs} == {'mwi', 'tii', 'combined'}
@@ -48,11 +49,11 @@ def test_the_none_and_realtime_tables():
     none = episodes(['wind_none'], [], range(42, 52))
     assert {c.label for c in conditions('wind_none', '')} == {'hover/none', 'circle/none',
                                                              'figure8/none'}
-    assert len(none) == 3 * 6 * 10
+    assert len(none) == 3 * (6 + 4) * 10
     rt = episodes(['wind_realtime'], [], parse_seeds(TABLE_DEFS['wind_realtime'].seeds))
-    assert len(rt) == 6 * 3 and {s.seed for s in rt} == {42, 43, 44}
+    assert len(rt) == (6 + 4) * 3 and {s.seed for s in rt} == {42, 43, 44}
     assert {s.condition.label for s in rt} == {'circle/combined'}
-    spec = next(s for s in rt if s.method == 't2s' and s.seed == 42)
+    spec = next(s for s in rt if s.method == 't2s' and s.seed == 42 and s.fallback)
     assert spec.key == 'quad3d-circle-combined-t2s-realtime-s42'
     args = spec.run_stack_args()
     assert args[args.index('--mode') + 1] == 'realtime'
@@ -61,7 +62,7 @@ def test_the_none_and_realtime_tables():
     # the lockstep cell of the same condition is another episode
     lock = episodes(['wind'], [], [42])
     assert spec.key not in {s.key for s in lock}
-    assert spec.group != next(s for s in lock if s.method == 't2s' and
+    assert spec.group != next(s for s in lock if s.method == 't2s' and s.fallback and
                               s.condition.label == 'circle/combined').group
 
 
@@ -77,19 +78,25 @@ def test_the_planar_tables_keep_their_keys_and_arguments():
 
 
 def _wind_results(table: str, values: dict[tuple[str, str], float], seeds=(42, 43, 44),
-                  misses: dict[str, int] | None = None) -> dict[str, dict]:
+                  misses: dict[str, int] | None = None,
+                  alone: dict[tuple[str, str], float] | None = None) -> dict[str, dict]:
     """Per-episode results: ē = value + 0.001 (seed - 42) (the std over 42-44 is 0.001 with
-    ddof 1), attitude 10 ē, misses per method (default 0)."""
+    ddof 1), attitude 10 ē, misses per method (default 0); with ``alone``, the rows alone too
+    (their values, one degradation each, no fallback step)."""
     out = {}
     tdef = TABLE_DEFS[table]
     for cond in conditions(table, ''):
-        for method in tdef.methods:
+        for method, on in tdef.rows:
+            if not on and alone is None:
+                continue
             for s in seeds:
-                e = values.get((cond.label, method), values.get(('*', method)))
-                out[tdef.spec('', method, cond, s).key] = {
+                table_of = values if on else alone
+                e = table_of.get((cond.label, method), table_of.get(('*', method)))
+                out[tdef.spec('', method, cond, s, on).key] = {
                     'ok': True, 'mean_error': e + 0.001 * (s - 42),
                     'mean_attitude_error_rad': 10 * (e + 0.001 * (s - 42)),
-                    'deadline_misses': (misses or {}).get(method, 0)}
+                    'deadline_misses': (misses or {}).get(method, 0),
+                    'fallback_steps': 0, 'degradations': 0 if on else 1}
     return out
 
 
@@ -100,8 +107,8 @@ GOOD = {('*', 'nominal'): 0.040, ('*', 'neural'): 0.035, ('*', 't2s_no_time'): 0
 def test_aggregation_ddof_1_share_attitude_and_misses():
     results = _wind_results('wind', GOOD, misses={'t2s': 2})
     cells = aggregate('wind', '', results, [42, 43, 44])
-    assert len(cells) == 9 * 6
-    by = {(c.condition, c.method): c for c in cells}
+    assert len(cells) == 9 * (6 + 4)
+    by = {(c.condition, c.method): c for c in cells if c.fallback}
     t2s = by[('circle/combined', 't2s')]
     assert t2s.mean == pytest.approx(0.026)
     assert t2s.std == pytest.approx(0.001)                       # ddof 1 (ddof 0: 0.000816)
@@ -122,7 +129,8 @@ def test_a_missing_seed_or_miss_count_leaves_the_cell_incomplete():
     del results[spec.key]
     other = TABLE_DEFS['wind'].spec('', 'neural', conditions('wind', '')[0], 44)
     results[other.key]['deadline_misses'] = None     # a result without the simulator's count
-    by = {(c.condition, c.method): c for c in aggregate('wind', '', results, [42, 43, 44])}
+    by = {(c.condition, c.method): c for c in aggregate('wind', '', results, [42, 43, 44])
+          if c.fallback}
     cell = by[('hover/mwi', 't2s')]
     assert math.isnan(cell.mean) and cell.missing_seeds == [43] and cell.misses_total is None
     neural = by[('hover/mwi', 'neural')]

@@ -2,6 +2,11 @@
 paper's (:func:`check_claims`) and the 3D quadrotor's (:func:`wind_claims`), as one Markdown table
 (:func:`claims_markdown`).
 
+A claim about a learned method also says whether it holds with 0 fallback steps (behind the
+safety net, without the net having flown a step) and whether it holds for the method alone: decided
+again on the table's rows alone (:attr:`~t2s_tools.experiments.tables.TableDef.alone`, the nominal
+fallback disabled), 'not run' where those rows have no results.
+
 The command line of scripts/check_claims.py checks every table whose results exist: one section
 per plant in ``<out>/claims.md`` and all of them in ``<out>/claims.json``.
 """
@@ -11,7 +16,7 @@ import argparse
 import json
 import math
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Iterable
 
@@ -43,10 +48,26 @@ class Claim:
     holds: bool | None
     """None: not decidable (a cell is incomplete or missing)."""
     detail: str
+    methods: tuple[str, ...] = ()
+    """The methods whose cells decide it."""
     fallback_steps: int | None = None
-    """Control steps the learned methods of the condition flew on the nominal model by the safety
-    fallback, over their seeds (None: not recorded). A claim holds for the method alone only
-    where this is 0."""
+    """Control steps its learned methods flew on the nominal model by the safety fallback, over
+    their seeds (None: not recorded, or no learned method in :attr:`methods`)."""
+    without_fallback: bool | None = None
+    """Holds with 0 fallback steps: it holds and :attr:`fallback_steps` is 0 (False where it fails
+    or the fallback flew; None: undecided, not recorded or not about a learned method)."""
+    alone: str = 'n/a'
+    """Its outcome on the rows alone: 'holds', 'fails', 'incomplete', 'not run' (a learned method
+    of it has no results alone) or 'n/a' (not about a learned method)."""
+    holds_alone: bool | None = None
+    """:attr:`holds` on the rows alone (None: see :attr:`alone`)."""
+    alone_detail: str = ''
+    """:attr:`detail` on the rows alone."""
+
+    @property
+    def learned(self) -> tuple[str, ...]:
+        """The learned methods of :attr:`methods`."""
+        return tuple(m for m in self.methods if m in LEARNED_METHODS)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -68,24 +89,51 @@ def check_claims(table: str, cells: list[Cell]) -> list[Claim]:
     Scaled, Tables 2, 3, payload: t2s beats nominal and neural (captured share reported).
     Paper protocol, every table: no learned method more than MAX_HARM_FRACTION worse than nominal;
     the oracle's gain over nominal is reported.
+    A claim about a learned method gets its fallback steps and its outcome alone
+    (:func:`_with_fallback`, :func:`_alone`).
     """
-    if table_def(table).plant != DEFAULT_PLANT:
-        return _with_fallback(wind_claims(table, cells), cells)
-    return _with_fallback(_planar_claims(table, cells), cells)
+    decide = wind_claims if table_def(table).plant != DEFAULT_PLANT else _planar_claims
+    net = [c for c in cells if c.fallback]
+    claims = _with_fallback(decide(table, net), net)
+    return _alone(claims, decide, table, net, [c for c in cells if not c.fallback])
 
 
 def _with_fallback(claims: list[Claim], cells: list[Cell]) -> list[Claim]:
-    """``claims`` with :attr:`Claim.fallback_steps` of the learned cells of their condition."""
-    steps: dict[tuple[str, str], int | None] = {}
-    for c in cells:
-        if c.method not in LEARNED_METHODS:
-            continue
-        key = (c.protocol, c.condition)
-        have = steps.get(key, 0)
-        steps[key] = (None if have is None or c.fallback_steps_total is None
-                      else have + c.fallback_steps_total)
+    """``claims`` with :attr:`Claim.fallback_steps` and :attr:`Claim.without_fallback` from the
+    cells (behind the net) of their learned methods.
+    """
+    by = {(c.protocol, c.condition, c.method): c for c in cells}
     for claim in claims:
-        claim.fallback_steps = steps.get((claim.protocol, claim.condition))
+        steps = [getattr(by.get((claim.protocol, claim.condition, m)), 'fallback_steps_total', None)
+                 for m in claim.learned]
+        claim.fallback_steps = sum(steps) if steps and None not in steps else None
+        if claim.holds is False and claim.learned:
+            claim.without_fallback = False
+        elif claim.holds is True and claim.fallback_steps is not None:
+            claim.without_fallback = claim.fallback_steps == 0
+    return claims
+
+
+def _alone(claims: list[Claim], decide, table: str, net: list[Cell],
+           alone: list[Cell]) -> list[Claim]:
+    """``claims`` with their outcome alone: decided by ``decide`` again on ``net`` with the
+    learned cells replaced by those of ``alone`` (a learned method without them: not run).
+    """
+    by = {(c.protocol, c.condition, c.method): c for c in alone}
+    cells = [by.get((c.protocol, c.condition, c.method), replace(c, mean=math.nan, misses_total=None))
+             if c.method in LEARNED_METHODS else c for c in net]
+    outcome = {(c.claim, c.protocol, c.condition): c for c in decide(table, cells)} if by else {}
+    word = {True: 'holds', False: 'fails', None: 'incomplete'}
+    for claim in claims:
+        if not claim.learned:
+            continue
+        ran = all(by.get((claim.protocol, claim.condition, m)) is not None
+                  and by[(claim.protocol, claim.condition, m)].seeds for m in claim.learned)
+        other = outcome.get((claim.claim, claim.protocol, claim.condition))
+        if not ran or other is None:
+            claim.alone = 'not run'
+            continue
+        claim.holds_alone, claim.alone, claim.alone_detail = other.holds, word[other.holds], other.detail
     return claims
 
 
@@ -93,8 +141,8 @@ def _planar_claims(table: str, cells: list[Cell]) -> list[Claim]:
     """The planar tables' claims (:func:`check_claims`)."""
     out = []
     for (protocol, cond), m in _means(cells).items():
-        def claim(name: str, holds: bool | None, detail: str) -> None:
-            out.append(Claim(name, table, protocol, cond, holds, detail))
+        def claim(name: str, holds: bool | None, detail: str, methods: tuple[str, ...]) -> None:
+            out.append(Claim(name, table, protocol, cond, holds, detail, methods))
 
         def have(*names: str) -> bool:
             return all(math.isfinite(m.get(n, math.nan)) for n in names)
@@ -109,27 +157,29 @@ def _planar_claims(table: str, cells: list[Cell]) -> list[Claim]:
                 best_rival = min(rivals, key=rivals.get) if rivals else None
                 claim('t2s lowest of the five',
                       t2s < min(rivals.values()) if have('t2s', *rivals) and rivals else None,
-                      f't2s {t2s:.5f}, best other {best_rival} {rivals.get(best_rival, math.nan):.5f}')
+                      f't2s {t2s:.5f}, best other {best_rival} {rivals.get(best_rival, math.nan):.5f}',
+                      ('t2s', *rivals))
                 for name in ('t2s_no_time', 't2s_one_scale'):
                     v = m.get(name, math.nan)
                     claim(f'{name} better than nominal', v < nom if have(name, 'nominal') else None,
-                          f'{name} {v:.5f}, nominal {nom:.5f}')
+                          f'{name} {v:.5f}, nominal {nom:.5f}', (name, 'nominal'))
                 claim(f't2s captures >= {MIN_T2S_SHARE:.0%} of the gain',
                       share >= MIN_T2S_SHARE if have('nominal', 'oracle', 't2s') else None,
-                      f'share {share:.2f} ({gain_txt})')
+                      f'share {share:.2f} ({gain_txt})', ('t2s', 'nominal', 'oracle'))
             else:
                 neural = m.get('neural', math.nan)
                 claim('t2s beats nominal and neural',
                       t2s < min(nom, neural) if have('t2s', 'nominal', 'neural') else None,
                       f't2s {t2s:.5f}, neural {neural:.5f}, nominal {nom:.5f}; t2s share '
-                      f'{share:.2f} ({gain_txt})')
+                      f'{share:.2f} ({gain_txt})', ('t2s', 'neural', 'nominal', 'oracle'))
         else:
             learned = {k: v for k, v in m.items() if k in LEARNED_METHODS}
             worst = max(learned, key=lambda k: learned[k]) if learned else None
             harm = (learned[worst] - nom) / nom if worst else math.nan
             claim(f'no learned method > {MAX_HARM_FRACTION:.0%} worse than nominal',
                   harm <= MAX_HARM_FRACTION if have('nominal', *learned) and learned else None,
-                  f'worst {worst} {100 * harm:+.1f} % vs nominal {nom:.5f}; {gain_txt}')
+                  f'worst {worst} {100 * harm:+.1f} % vs nominal {nom:.5f}; {gain_txt}',
+                  ('nominal', *learned))
     return out
 
 
@@ -158,8 +208,8 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
         task, _, scenario = cond.partition('/')
         protocol = next(iter(m.values())).protocol
 
-        def claim(name: str, holds: bool | None, detail: str) -> None:
-            out.append(Claim(name, table, protocol, cond, holds, detail))
+        def claim(name: str, holds: bool | None, detail: str, methods: tuple[str, ...]) -> None:
+            out.append(Claim(name, table, protocol, cond, holds, detail, methods))
 
         def mean(name: str) -> float:
             return m[name].mean if name in m else math.nan
@@ -176,9 +226,11 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
                 best = min(rivals, key=rivals.get) if rivals else None
                 claim('t2s lowest of the learned methods',
                       t2s < min(rivals.values()) if rivals and have('t2s', *rivals) else None,
-                      f't2s {t2s:.5f}, best other {best} {rivals.get(best, math.nan):.5f}')
+                      f't2s {t2s:.5f}, best other {best} {rivals.get(best, math.nan):.5f}',
+                      ('t2s', *rivals))
             claim('t2s beats nominal', t2s < nom if have('t2s', 'nominal') else None,
-                  f't2s {t2s:.5f}, nominal {nom:.5f} ({100 * (t2s - nom) / nom:+.1f} %)')
+                  f't2s {t2s:.5f}, nominal {nom:.5f} ({100 * (t2s - nom) / nom:+.1f} %)',
+                  ('t2s', 'nominal'))
             if scenario in SHARE_SCENARIOS:
                 # (a share of a gain within seed noise says nothing, as in the tables)
                 ok = have('t2s', 'nominal', 'oracle') and nom - orc > MIN_GAIN_FRACTION * nom
@@ -186,37 +238,60 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
                 claim(f't2s captures >= {MIN_T2S_SHARE:.0%} of the oracle gain',
                       share >= MIN_T2S_SHARE if ok else None,
                       f'share {share:.2f} ({gain_txt})' if ok else
-                      f'not decidable: {gain_txt}; t2s {t2s:.5f}')
+                      f'not decidable: {gain_txt}; t2s {t2s:.5f}', ('t2s', 'nominal', 'oracle'))
         elif table == 'wind_none':
             learned = {k: mean(k) for k in LEARNED if k in m}
             worst = max(learned, key=learned.get) if learned else None
             harm = (learned[worst] - nom) / nom if worst else math.nan
             claim(f'no learned method > {MAX_HARM_FRACTION:.0%} worse than nominal',
                   harm <= MAX_HARM_FRACTION if learned and have('nominal', *learned) else None,
-                  f'worst {worst} {100 * harm:+.1f} % vs nominal {nom:.5f}; {gain_txt}')
+                  f'worst {worst} {100 * harm:+.1f} % vs nominal {nom:.5f}; {gain_txt}',
+                  ('nominal', *learned))
         elif table == 'wind_realtime':
             for name, c in m.items():
                 total = c.misses_total
                 claim(f'{name}: 0 deadline misses', None if total is None else total == 0,
                       f'{total} misses over seeds {c.seeds}' if total is not None
-                      else f'incomplete (missing seeds {c.missing_seeds})')
+                      else f'incomplete (missing seeds {c.missing_seeds})', (name,))
     return out
 
 
+def _without_fallback(c: Claim) -> str:
+    """The claim's 'with 0 fallback steps' cell."""
+    if not c.learned:
+        return 'n/a'
+    if c.holds is None:
+        return 'incomplete'
+    if c.holds is False:
+        return 'no (fails)'
+    if c.fallback_steps is None:
+        return 'not recorded'
+    return 'yes' if c.fallback_steps == 0 else f'no ({c.fallback_steps} steps)'
+
+
 def claims_markdown(claims: list[Claim]) -> str:
-    """One Markdown table of claim outcomes, with the fallback steps of the learned methods
-    behind each (a claim holds for the methods alone where they are 0).
+    """One Markdown table of claim outcomes behind the safety net, the fallback steps of the
+    learned methods behind each, whether it holds with 0 of them, and its outcome alone.
     """
     mark = {True: 'holds', False: '**fails**', None: 'incomplete'}
-    lines = ['| table | protocol | condition | claim | outcome | fallback steps | numbers |',
-             '|---|---|---|---|---|---|---|']
+    lines = ['| table | protocol | condition | claim | outcome | fallback steps | with 0 fallback '
+             'steps | alone | numbers | numbers alone |', '|---|---|---|---|---|---|---|---|---|---|']
     for c in claims:
-        fallback = 'not recorded' if c.fallback_steps is None else str(c.fallback_steps)
+        fallback = ('n/a' if not c.learned else
+                    'not recorded' if c.fallback_steps is None else str(c.fallback_steps))
+        alone = '**fails**' if c.alone == 'fails' else c.alone
         lines.append(f'| {c.table} | {c.protocol} | {c.condition} | {c.claim} | {mark[c.holds]} '
-                     f'| {fallback} | {c.detail} |')
+                     f'| {fallback} | {_without_fallback(c)} | {alone} | {c.detail} '
+                     f'| {c.alone_detail} |')
     held = sum(c.holds is True for c in claims)
     failed = sum(c.holds is False for c in claims)
-    return '\n'.join(lines) + f'\n\n{held} hold, {failed} fail, {len(claims) - held - failed} incomplete.\n'
+    learned = [c for c in claims if c.learned]
+    clean = sum(c.without_fallback is True for c in learned)
+    alone = sum(c.holds_alone is True for c in learned)
+    decided = sum(c.holds_alone is not None for c in learned)
+    return ('\n'.join(lines) + f'\n\n{held} hold, {failed} fail, {len(claims) - held - failed} '
+            f'incomplete. Of the {len(learned)} about learned methods: {clean} hold with 0 '
+            f'fallback steps; alone, {alone} of the {decided} decided hold.\n')
 
 
 def table_claims(out: Path) -> dict[str, list[Claim]]:

@@ -17,6 +17,7 @@ from t2s_tools.experiments.runner import (
     paths,
     stored_result,
 )
+from t2s_tools.experiments.table_markdown import markdown_table
 from t2s_tools.experiments.tables import (
     PLANT_TABLES,
     TABLE_DEFS,
@@ -24,7 +25,6 @@ from t2s_tools.experiments.tables import (
     EpisodeSpec,
     aggregate,
     episodes,
-    markdown_table,
     parse_seeds,
 )
 from t2s_tools.figures.experiment import make_figures, make_table_figures
@@ -49,6 +49,11 @@ combined}), wind_none (the same tasks without wind) and wind_realtime (circle un
 realtime mode, the 20 ms deadline enforced, the learner on its own CPU; its groups run one at a
 time after the lockstep ones, whatever ``--jobs`` says). Without ``--seeds`` each table runs its
 own default seeds (42-51; wind_realtime 42-44).
+
+The learned methods of Tables 1-3 and of the 3D tables also run alone, with the controller's
+nominal fallback disabled (``controller.fallback_enabled=false``), as rows ``<method> (alone)``
+beside those behind the safety net: twice the learned episodes. ``--fallback on`` runs (or checks)
+only the episodes behind the net, ``--fallback off`` only those alone.
 
 The episodes that differ only in their seed form a group; each group runs through one
 ``scripts/run_stack.py --seeds ...`` call on its own private ROS domain (``--jobs N``: N groups at
@@ -105,24 +110,27 @@ def print_failures(progress: Progress) -> None:
 
 
 def check_stored(specs: list[EpisodeSpec], out: Path, settings: RunSettings) -> int:
-    """``--check``: one line per stale or missing episode and a count; 1 if any, else 0."""
+    """``--check``: one line per stale or missing episode and a count (those of the methods alone,
+    :attr:`EpisodeSpec.fallback` False, also on their own); 1 if any, else 0.
+    """
     counts = {'current': 0, 'stale': 0, 'missing': 0}
+    alone = dict.fromkeys(counts, 0)
     for spec in {s.key: s for s in specs}.values():
         path = paths(out, spec)[1]
         try:
             stored = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError):
-            counts['missing'] += 1
-            print(f'missing  {spec.key}')
-            continue
-        why = provenance.stale_reason(stored, settings.provenance(spec))
-        if why:
-            counts['stale'] += 1
-            print(f'stale    {spec.key}: {why}')
+            state, why = 'missing', ''
         else:
-            counts['current'] += 1
+            why = provenance.stale_reason(stored, settings.provenance(spec))
+            state = 'stale' if why else 'current'
+        counts[state] += 1
+        alone[state] += not spec.fallback
+        if state != 'current':
+            print(f'{state:<8} {spec.key}' + (f': {why}' if why else ''))
     print(f'{counts["current"]} current, {counts["stale"]} stale, {counts["missing"]} missing '
-          f'(source {provenance.source_hash()}, commit {provenance.commit()})')
+          f'(alone: {alone["current"]} current, {alone["stale"]} stale, {alone["missing"]} '
+          f'missing; source {provenance.source_hash()}, commit {provenance.commit()})')
     return 1 if counts['stale'] or counts['missing'] else 0
 
 
@@ -140,6 +148,10 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
                     help='run only these methods of the tables (the other cells show incomplete)')
     ap.add_argument('--conditions', nargs='+', default=None, metavar='TASK/DISTURBANCE',
                     help='run only these columns of the tables, e.g. circle/combined')
+    ap.add_argument('--fallback', default='both', choices=('both', 'on', 'off'),
+                    help='which episodes to run: both (default), on (behind the nominal fallback, '
+                         'the bounds included) or off (the learned methods alone); the rows not '
+                         'run show incomplete')
     ap.add_argument('--check', action='store_true',
                     help='run nothing: list the stored episodes of the tables that are stale (made '
                          'by other source or configuration) or missing; exit status 1 if any')
@@ -163,9 +175,11 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
     todo = [spec for t in tables for spec in episodes([t], protocols, seeds_of[t])
             if (args.methods is None or spec.method in args.methods) and
             (args.conditions is None or
-             f'{spec.condition.task}/{spec.condition.disturbance}' in args.conditions)]
+             f'{spec.condition.task}/{spec.condition.disturbance}' in args.conditions) and
+            (args.fallback == 'both' or spec.fallback == (args.fallback == 'on'))]
     if not todo:
-        ap.error('no episode left: --methods / --conditions match none of the tables\' cells')
+        ap.error('no episode left: --methods / --conditions / --fallback match none of the '
+                 'tables\' cells')
     unique = {spec.key for spec in todo}  # a condition shared by two tables runs once
     if args.check:
         return check_stored(todo, out, settings_from_args(args))

@@ -355,7 +355,8 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
                 plant: Plant | PlantParams | str | None = None,
                 measurement_delay_steps: int | None = None,
                 estimator: EstimatorConfig | None = None,
-                learner_state_source: str | None = None) -> EpisodeResult:
+                learner_state_source: str | None = None,
+                safety: SafetyConfig | None = None) -> EpisodeResult:
     """Run one lockstep episode without ROS; same seed and settings -> same numbers as the nodes.
 
     Args:
@@ -374,10 +375,13 @@ def run_episode(method: MethodConfig, task: str, disturbance: DisturbanceConfig 
             :func:`~t2s_controller.estimator.estimator_config_for`).
         learner_state_source: what the learner's samples pair, 'sensor' or 'estimate' (needs
             ``estimator``); default :func:`learner_source` (the plant's choice with an estimator).
+        safety: the controller's update gate and nominal fallback (default
+            :class:`SafetyConfig`, as the controller node's defaults); ``fallback=False`` flies
+            the method alone.
     """
     t0 = time.perf_counter()
     with start_episode(method, task, disturbance, seed, duration_s, mpc_config, sim_config, plant,
-                       measurement_delay_steps, estimator,
+                       measurement_delay_steps, estimator, safety=safety,
                        learner_state_source=learner_state_source) as ep:
         plant, controller, dt_s = ep.plant, ep.controller, ep.dt_s
         states = [transmitted(plant, ep.sim.state())]

@@ -149,7 +149,7 @@ def episode_result(spec: EpisodeSpec, summary: dict, log: Path, attempt: int,
             'thrust_rate_rms': _finite_or_none(episode.thrust_rate_rms),
             # the 3D tables' figures: plant and mode of the episode, its time-mean attitude error
             # (from the log) and the simulator's deadline misses (None where it reports none)
-            'plant': spec.plant, 'mode': spec.mode,
+            'plant': spec.plant, 'mode': spec.mode, 'fallback_enabled': spec.fallback,
             'mean_attitude_error_rad': _finite_or_none(episode.mean_attitude_error),
             'deadline_misses': summary.get('sim_deadline_misses'),
             # the controller's safety counts (None: a controller that did not report them)

@@ -24,7 +24,8 @@ lockstep run of the stack, about a second per episode); ``--through stack`` runs
 through the stack exactly as run_experiment.py does (recorded, ē from the log; the variant's
 methods.yaml is written to ``<out>/variants/``), with the same backends. Writes ``<out>/sweep.json``
 and ``<out>/sweep.md``: one row per (variant, method), best first; a row with a failed episode is
-shown incomplete and ranked last, never averaged without it.
+shown incomplete and ranked last, never averaged without it. ``--alone`` flies the swept methods
+with the controller's nominal fallback disabled (the method alone), through either path.
 """
 from __future__ import annotations
 
@@ -44,6 +45,7 @@ import yaml
 from t2s_common.core.methods import METHODS_FILE, PLANT_OVERRIDES, config_dir, load_method
 from t2s_common.plants import get_plant
 from t2s_controller.estimator import estimator_config_for
+from t2s_controller.safety import SafetyConfig
 from t2s_tools.experiments.cli import add_backend_args, backend_from_args, print_failures, settings_from_args
 from t2s_tools.experiments.cluster import run_tasks
 from t2s_tools.experiments.dispatch import run_specs
@@ -189,15 +191,17 @@ def entries(methods: list[str], grid: dict[str, list], plant: str | None = None)
 
 
 def sweep_specs(items: list[Entry], conditions: list[Condition], seeds: list[int],
-                protocol: str, plant: str = DEFAULT_PLANT) -> list[EpisodeSpec]:
-    """The episodes of the sweep, the bounds included (duplicates once)."""
+                protocol: str, plant: str = DEFAULT_PLANT, fallback: bool = True) -> list[EpisodeSpec]:
+    """The episodes of the sweep, the bounds included (duplicates once); ``fallback`` False: the
+    swept methods alone (:attr:`EpisodeSpec.fallback`; the bounds learn nothing and fly as they are).
+    """
     specs: dict[str, EpisodeSpec] = {}
-    runs = {(e.method, e.variant) for e in items} | {(b, '') for b in BOUNDS}
-    for method, variant in sorted(runs):
+    runs = {(e.method, e.variant, fallback) for e in items} | {(b, '', True) for b in BOUNDS}
+    for method, variant, on in sorted(runs):
         for cond in conditions:
             for seed in seeds:
                 spec = EpisodeSpec('sweep', protocol, method, cond, seed, variant=variant,
-                                   plant=plant)
+                                   plant=plant, fallback=on)
                 specs.setdefault(spec.key, spec)
     return list(specs.values())
 
@@ -205,7 +209,8 @@ def sweep_specs(items: list[Entry], conditions: list[Condition], seeds: list[int
 # -- the reference loop -------------------------------------------------------------------------
 def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> dict:
     """One reference-loop episode of ``spec`` (its method, for its plant, with ``overrides``);
-    its result dict.
+    its result dict (an episode alone, :attr:`EpisodeSpec.fallback` False, with the controller's
+    nominal fallback disabled).
     """
     method = load_method(spec.method, overrides or None, plant=spec.plant)
     plant = get_plant(spec.plant)
@@ -214,11 +219,13 @@ def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> 
     estimator = estimator_config_for(plant, protocol_sim_config(plant, duration_s).control_dt_s) \
         if plant.default_estimator == 'ekf' else None
     result = run_episode(method, spec.condition.task, disturbance, spec.seed,
-                         duration_s=duration_s, plant=spec.plant, estimator=estimator)
+                         duration_s=duration_s, plant=spec.plant, estimator=estimator,
+                         safety=SafetyConfig(fallback=spec.fallback))
     attitude = result.mean_attitude_error_rad
     return {'key': spec.key, 'method': spec.method, 'variant': spec.variant, 'plant': spec.plant,
             'condition': f'{spec.condition.task}/{spec.condition.disturbance}',
-            'protocol': spec.protocol, 'seed': spec.seed, 'mean_error': result.mean_error,
+            'protocol': spec.protocol, 'seed': spec.seed, 'fallback_enabled': spec.fallback,
+            'mean_error': result.mean_error,
             'mean_attitude_error_rad': attitude if math.isfinite(attitude) else None,
             'updates': result.updates, 'steps': len(result.commands), 'wall_s': result.wall_s,
             'reason': result.reason, 'gate_refusals': result.gate_refusals,
@@ -255,26 +262,28 @@ def run_reference(specs: list[EpisodeSpec], overrides: dict[str, dict], duration
 
 # -- the table ----------------------------------------------------------------------------------
 def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], protocol: str,
-         results: dict[str, dict], plant: str = DEFAULT_PLANT) -> list[dict]:
+         results: dict[str, dict], plant: str = DEFAULT_PLANT, fallback: bool = True) -> list[dict]:
     """One row per entry: ē and captured share per condition, their means; best first, then the
-    bounds (nominal, oracle; ``bound`` True, not ranked).
+    bounds (nominal, oracle; ``bound`` True, not ranked). ``fallback``: that of the entries'
+    episodes (:func:`sweep_specs`).
     """
-    def mean_error(method: str, variant: str, cond: Condition) -> tuple[float, list[float]]:
+    def mean_error(method: str, variant: str, cond: Condition,
+                   on: bool = True) -> tuple[float, list[float]]:
         errs = []
         for seed in seeds:
             res = results.get(EpisodeSpec('sweep', protocol, method, cond, seed, variant=variant,
-                                          plant=plant).key)
+                                          plant=plant, fallback=on).key)
             errs.append(float(res['mean_error']) if res and res.get('ok') else math.nan)
         ok = errs and all(math.isfinite(e) for e in errs)
         return (sum(errs) / len(errs) if ok else math.nan), errs
 
     rows = []
     listed = items + [Entry('as defined', b, {}, '', False) for b in BOUNDS]
-    for entry in listed:
+    for i, entry in enumerate(listed):
         per = {}
         for cond in conditions:
             label = f'{cond.task}/{cond.disturbance}'
-            ours, errs = mean_error(entry.method, entry.variant, cond)
+            ours, errs = mean_error(entry.method, entry.variant, cond, fallback or i >= len(items))
             nom, _ = mean_error('nominal', '', cond)
             orc, _ = mean_error('oracle', '', cond)
             gain = nom - orc
@@ -283,7 +292,7 @@ def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], prot
             per[label] = {'mean_error': ours, 'errors': errs, 'captured_share': share}
         complete = all(math.isfinite(v['mean_error']) for v in per.values())
         shares = [v['captured_share'] for v in per.values() if v['captured_share'] is not None]
-        rows.append({**asdict(entry), 'bound': entry in listed[len(items):],
+        rows.append({**asdict(entry), 'bound': i >= len(items),
                      'conditions': per, 'complete': complete,
                      'mean_error': (sum(v['mean_error'] for v in per.values()) / len(per)
                                     if complete else math.nan),
@@ -295,8 +304,8 @@ def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], prot
 
 
 def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str,
-             plant: str = DEFAULT_PLANT) -> str:
-    """The ranked table as Markdown."""
+             plant: str = DEFAULT_PLANT, alone: bool = False) -> str:
+    """The ranked table as Markdown (``alone``: the swept methods flew with the fallback disabled)."""
     conds = list(rows[0]['conditions']) if rows else []
     head = '| rank | method | overrides | mean share | mean ē | ' + ' | '.join(conds) + ' |'
     lines = [head, '|' + '---|' * (5 + len(conds))]
@@ -318,7 +327,9 @@ def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str,
     where = f'{protocol} protocol' if protocol else f'the {plant} protocol'
     note = (f'\nPlant {plant}, seeds {seeds}, {where}, through the {through}. Cells: mean ē over seeds '
             '(captured share of the nominal→oracle gain, where the oracle gains > 2 %). Ranked by '
-            'the mean captured share over conditions.\n')
+            'the mean captured share over conditions.'
+            + (' The swept methods flew alone: the nominal fallback disabled.' if alone else '')
+            + '\n')
     return '### Sweep\n\n' + '\n'.join(lines) + '\n' + note
 
 
@@ -333,6 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--protocol', choices=('scaled', 'paper'), default='scaled',
                     help='the planar protocol (the 3D quadrotor has one)')
     ap.add_argument('--through', choices=('reference', 'stack'), default='reference')
+    ap.add_argument('--alone', action='store_true',
+                    help='fly the swept methods with the controller\'s nominal fallback disabled')
     ap.add_argument('--out', default='runs/sweep', help='where the table, variants and logs go')
     ap.add_argument('--json', action='store_true', help='print one JSON line per episode too')
     add_backend_args(ap)
@@ -349,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f'sweep.py: {exc}', file=sys.stderr)
         return 2
     protocol = plant_protocol(args.plant, args.protocol)
-    specs = sweep_specs(items, conditions, seeds, protocol, args.plant)
+    specs = sweep_specs(items, conditions, seeds, protocol, args.plant, fallback=not args.alone)
     overrides = {e.variant: e.overrides for e in items}
     backend = backend_from_args(args)
     out = Path(args.out)
@@ -365,13 +378,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         for spec in specs:
             print(json.dumps(progress.results[spec.key]))
-    rows = rank(items, conditions, seeds, protocol, progress.results, args.plant)
+    rows = rank(items, conditions, seeds, protocol, progress.results, args.plant,
+                fallback=not args.alone)
     out.mkdir(parents=True, exist_ok=True)
     (out / 'sweep.json').write_text(json.dumps({'plant': args.plant, 'seeds': seeds, 'protocol': protocol,
                                                 'through': args.through, 'duration_s': args.duration,
+                                                'fallback_enabled': not args.alone,
                                                 'rows': rows}, indent=1))
     text = markdown(rows, seeds, protocol,
-                    'reference loop' if args.through == 'reference' else 'stack', args.plant)
+                    'reference loop' if args.through == 'reference' else 'stack', args.plant,
+                    alone=args.alone)
     (out / 'sweep.md').write_text(text)
     print(text)
     print_failures(progress)

@@ -16,7 +16,10 @@ Tables:
   deadline enforced and the learner on its own CPU: deadline misses per method.
 
 Each table is a :class:`TableDef` (:data:`TABLE_DEFS`): its plant, methods, conditions, mode, default
-seeds and what its cells report; one runner runs them all.
+seeds and what its cells report; one runner runs them all. The learned methods a table lists in
+:attr:`TableDef.alone` run a second time with the controller's nominal fallback disabled (the
+method alone, :attr:`EpisodeSpec.fallback`) and get a second row, ``<method> (alone)``, beside the
+row behind the safety net. :mod:`t2s_tools.experiments.table_markdown` renders the cells.
 
 The oracle runs in every cell as the attainable bound; the captured share of the attainable gain is
 (ē_nominal − ē_method) / (ē_nominal − ē_oracle).
@@ -28,6 +31,8 @@ from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable
 
 import numpy as np
+
+from t2s_common.core.methods import LEARNED_METHODS
 
 LEARNED_AND_NOMINAL = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s')
 TABLE_METHODS = {
@@ -80,6 +85,9 @@ class EpisodeSpec:
     """The vehicle (``run_stack.py --plant``); part of the key except for the default plant."""
     mode: str = 'lockstep'
     """``lockstep`` or ``realtime`` (``run_stack.py --mode``); part of the key if realtime."""
+    fallback: bool = True
+    """The controller's nominal fallback (its ``fallback_enabled``); False: the method alone, a
+    degraded flight goes on with the learned weights. Part of the key (``-alone``) if False."""
 
     @property
     def key(self) -> str:
@@ -92,7 +100,7 @@ class EpisodeSpec:
         c = self.condition
         extra = '' if c.amplitude is None else f'-A{c.amplitude:g}-T{c.period_s:g}'
         parts = (self.variant, '' if self.plant == DEFAULT_PLANT else self.plant, self.protocol,
-                 c.task, f'{c.disturbance}{extra}', self.method,
+                 c.task, f'{c.disturbance}{extra}', self.method, '' if self.fallback else 'alone',
                  '' if self.mode == 'lockstep' else self.mode)
         return '-'.join(p for p in parts if p) + '-s{seed}'
 
@@ -101,12 +109,13 @@ class EpisodeSpec:
         """Everything but the seed: episodes with the same group can share one set of node
         processes (``run_stack.py --seeds``).
         """
-        return (self.variant, self.protocol, self.method, self.condition, self.plant, self.mode)
+        return (self.variant, self.protocol, self.method, self.condition, self.plant, self.mode,
+                self.fallback)
 
     def run_stack_args(self) -> list[str]:
         """Arguments of scripts/run_stack.py for this episode (the plant is the run's setting,
         :attr:`t2s_tools.experiments.runner.RunSettings.plant`; a realtime episode gets
-        :data:`REALTIME_NODE_PARAMS`).
+        :data:`REALTIME_NODE_PARAMS`, an episode of the method alone :data:`ALONE_NODE_PARAM`).
         """
         c = self.condition
         args = ['--method', self.method, '--task', c.task, '--disturbance', c.disturbance]
@@ -119,6 +128,8 @@ class EpisodeSpec:
             args += ['--mode', self.mode]
             for item in REALTIME_NODE_PARAMS:
                 args += ['--node-param', item]
+        if not self.fallback:
+            args += ['--node-param', ALONE_NODE_PARAM]
         return args
 
 
@@ -146,6 +157,8 @@ REALTIME_NODE_PARAMS = ('sim.cpu_mask=1', 'controller.cpu_mask=1', 'estimator.cp
                         'estimator.realtime_priority=49', 'controller.realtime_priority=49',
                         'sim.lock_memory=true', 'controller.lock_memory=true',
                         'estimator.lock_memory=true')
+#: Node parameter of an episode of the method alone (``run_stack.py --node-param``).
+ALONE_NODE_PARAM = 'controller.fallback_enabled=false'
 
 
 @dataclass(frozen=True)
@@ -171,15 +184,33 @@ class TableDef:
     columns: tuple[str, ...] = ('position',)
     """What the Markdown shows: ``position`` (ē), ``attitude`` (time-mean SO(3) error),
     ``misses`` (deadline misses)."""
+    alone: tuple[str, ...] = ()
+    """Learned methods of :attr:`methods` also reported alone, their episodes run again with the
+    nominal fallback disabled (a second row each; twice those methods' episodes)."""
+
+    def __post_init__(self) -> None:
+        wrong = [m for m in self.alone if m not in self.methods or m not in LEARNED_METHODS]
+        if wrong:
+            raise ValueError(f'TableDef {self.name}: alone {wrong} must be learned methods of the '
+                             f'table (learned: {LEARNED_METHODS})')
+
+    @property
+    def rows(self) -> tuple[tuple[str, bool], ...]:
+        """(method, fallback) of each row in order: a method of :attr:`alone` is followed by its
+        row alone (fallback False).
+        """
+        return tuple(row for m in self.methods
+                     for row in ((m, True),) + (((m, False),) if m in self.alone else ()))
 
     def protocols_for(self, asked: Iterable[str]) -> tuple[str, ...]:
         """The protocols this table runs under when ``asked`` are asked for."""
         return tuple(asked) if self.protocols is None else self.protocols
 
-    def spec(self, protocol: str, method: str, condition: Condition, seed: int) -> EpisodeSpec:
-        """The episode of this table in one cell for one seed."""
+    def spec(self, protocol: str, method: str, condition: Condition, seed: int,
+             fallback: bool = True) -> EpisodeSpec:
+        """The episode of this table in one cell for one seed (``fallback`` False: alone)."""
         return EpisodeSpec(self.name, protocol, method, condition, seed, plant=self.plant,
-                           mode=self.mode)
+                           mode=self.mode, fallback=fallback)
 
 
 def _planar_conditions(table: str) -> Callable[[str], list[Condition]]:
@@ -199,22 +230,34 @@ def _planar_conditions(table: str) -> Callable[[str], list[Condition]]:
 
 
 _ALL_METHODS = LEARNED_AND_NOMINAL + ('oracle',)
+#: The tables whose learned methods are also reported alone by default (payload is not).
+ALONE_TABLES = ('1', '2', '3', 'wind', 'wind_none', 'wind_realtime')
+
+
+def _learned(methods: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(m for m in methods if m in LEARNED_METHODS)
+
+
 TABLE_DEFS: dict[str, TableDef] = {
     **{t: TableDef(t, DEFAULT_PLANT, TABLE_METHODS[t], _planar_conditions(t), stem=f'table{t}',
-                   title=f'Table {t}') for t in TABLES},
+                   title=f'Table {t}',
+                   alone=_learned(TABLE_METHODS[t]) if t in ALONE_TABLES else ())
+       for t in TABLES},
     'wind': TableDef('wind', 'quad3d', _ALL_METHODS,
                      lambda _p: [Condition(t, d) for t in QUAD3D_TASKS for d in WIND_SCENARIOS],
                      protocols=('',), ddof=1, stem='quad3d_wind', title='3D quadrotor: wind',
-                     columns=('position', 'attitude', 'misses')),
+                     columns=('position', 'attitude', 'misses'), alone=_learned(_ALL_METHODS)),
     'wind_none': TableDef('wind_none', 'quad3d', _ALL_METHODS,
                           lambda _p: [Condition(t, 'none') for t in QUAD3D_TASKS],
                           protocols=('',), ddof=1, stem='quad3d_wind_none',
-                          title='3D quadrotor: no wind', columns=('position', 'attitude', 'misses')),
+                          title='3D quadrotor: no wind', columns=('position', 'attitude', 'misses'),
+                          alone=_learned(_ALL_METHODS)),
     'wind_realtime': TableDef('wind_realtime', 'quad3d', _ALL_METHODS,
                               lambda _p: [Condition('circle', 'combined')], protocols=('',),
                               mode='realtime', seeds='42-44', ddof=1, stem='quad3d_wind_realtime',
                               title='3D quadrotor: realtime (20 ms deadline)',
-                              columns=('position', 'attitude', 'misses')),
+                              columns=('position', 'attitude', 'misses'),
+                              alone=_learned(_ALL_METHODS)),
 }
 TABLE_METHODS.update({name: d.methods for name, d in TABLE_DEFS.items()})
 #: Every plant's tables (``run_experiment.py --table all`` runs those of ``--plant``).
@@ -246,8 +289,9 @@ def conditions(table: str, protocol: str) -> list[Condition]:
 
 
 def episodes(tables: Iterable[str], protocols: Iterable[str], seeds: Iterable[int]) -> list[EpisodeSpec]:
-    """Every episode the tables need (a condition shared by two tables runs once per table); a
-    table with its own protocols (:attr:`TableDef.protocols`) ignores ``protocols``.
+    """Every episode the tables need, the rows alone included (a condition shared by two tables
+    runs once per table); a table with its own protocols (:attr:`TableDef.protocols`) ignores
+    ``protocols``.
     """
     out = []
     seeds = list(seeds)
@@ -256,9 +300,9 @@ def episodes(tables: Iterable[str], protocols: Iterable[str], seeds: Iterable[in
         tdef = table_def(table)
         for protocol in tdef.protocols_for(protocols):
             for cond in tdef.conditions(protocol):
-                for method in tdef.methods:
+                for method, fallback in tdef.rows:
                     for seed in seeds:
-                        out.append(tdef.spec(protocol, method, cond, seed))
+                        out.append(tdef.spec(protocol, method, cond, seed, fallback))
     return out
 
 
@@ -322,6 +366,18 @@ class Cell:
     """Sum of :attr:`fallback_steps` (None: not recorded for every seed)."""
     ddof: int = 0
     """Delta degrees of freedom of :attr:`std` and :attr:`attitude_std`."""
+    fallback: bool = True
+    """The episodes flew with the nominal fallback enabled; False: the method alone."""
+    degradations: list[int] = field(default_factory=list)
+    """Per seed (of :attr:`seeds`): times the flight degraded with learned weights in use - each
+    a switch to the fallback, or, alone, a degradation flown through (empty: not recorded)."""
+    degradations_total: int | None = None
+    """Sum of :attr:`degradations` (None: not recorded for every seed)."""
+
+    @property
+    def row(self) -> str:
+        """Row label: the method, ``<method> (alone)`` with the fallback disabled."""
+        return self.method if self.fallback else f'{self.method} (alone)'
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -339,17 +395,19 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
     episode is never silently dropped from a mean. The attitude error and deadline misses are
     aggregated where every seed's result has them (``mean_attitude_error_rad``,
     ``deadline_misses``, ``thrust_rate_rms``). A crashed episode counts with its figures up to the
-    crash and is named in :attr:`Cell.crashed_seeds`.
+    crash and is named in :attr:`Cell.crashed_seeds`. A row alone (:attr:`TableDef.rows`) is a cell
+    of its own (:attr:`Cell.fallback` False); its captured share is against the same nominal and
+    oracle.
     """
     tdef = table_def(table)
     cells = []
     for col, cond in enumerate(tdef.conditions(protocol)):
         means = {}
-        for method in tdef.methods:
+        for method, on in tdef.rows:
             errs, atts, misses, have, missing = [], [], [], [], []
-            rates, crashed, fallback = [], [], []
+            rates, crashed, fallback, degraded = [], [], [], []
             for seed in seeds:
-                res = results.get(tdef.spec(protocol, method, cond, seed).key)
+                res = results.get(tdef.spec(protocol, method, cond, seed, on).key)
                 if res is None or not math.isfinite(res.get('mean_error', math.nan)):
                     missing.append(seed)
                     continue
@@ -365,6 +423,8 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
                     crashed.append(seed)
                 steps = res.get('fallback_steps')
                 fallback.append(-1 if steps is None else int(steps))
+                times = res.get('degradations')
+                degraded.append(-1 if times is None else int(times))
             complete = bool(errs) and not missing
             mean = float(np.mean(errs)) if complete else math.nan
             std = _std(errs, tdef.ddof) if complete else math.nan
@@ -372,7 +432,9 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
             miss_ok = complete and all(m >= 0 for m in misses)
             rate_ok = complete and all(math.isfinite(r) for r in rates)
             fallback_ok = complete and all(f >= 0 for f in fallback)
-            means[method] = mean
+            degraded_ok = complete and all(d >= 0 for d in degraded)
+            if on:
+                means[method] = mean
             paper = paper_value(table, col, method)
             cells.append(Cell(protocol, cond.label, method, errs, have, missing, mean, std,
                               paper[0] if paper else None, paper[1] if paper else None, None,
@@ -386,105 +448,13 @@ def aggregate(table: str, protocol: str, results: dict[str, dict], seeds: list[i
                               crashed_seeds=crashed,
                               fallback_steps=fallback if fallback_ok else [],
                               fallback_steps_total=int(sum(fallback)) if fallback_ok else None,
-                              ddof=tdef.ddof))
+                              ddof=tdef.ddof, fallback=on,
+                              degradations=degraded if degraded_ok else [],
+                              degradations_total=int(sum(degraded)) if degraded_ok else None))
         nom, orc = means.get('nominal', math.nan), means.get('oracle', math.nan)
         gain = nom - orc
-        for cell in cells[-len(tdef.methods):]:
+        for cell in cells[-len(tdef.rows):]:
             # A share of a gain within seed noise says nothing: only where the oracle gains > 2 %.
             if math.isfinite(cell.mean) and math.isfinite(gain) and gain > MIN_GAIN_FRACTION * nom:
                 cell.captured_share = (nom - cell.mean) / gain
     return cells
-
-
-def _pm(mean: float | None, std: float | None, digits: int = 4) -> str:
-    if std is None or not math.isfinite(std):
-        return f'{mean:.{digits}f} ± n/a'
-    return f'{mean:.{digits}f} ± {std:.{digits}f}'
-
-
-def markdown_table(table: str, cells: list[Cell]) -> str:
-    """Markdown: one row per method, one column per (protocol, condition); ours ± std | paper.
-    Tables whose :attr:`TableDef.columns` ask for them get an attitude and a deadline-miss table too.
-    """
-    tdef = TABLE_DEFS.get(table)
-    cols = []
-    for c in cells:
-        if (c.protocol, c.condition) not in cols:
-            cols.append((c.protocol, c.condition))
-    methods = []
-    for c in cells:
-        if c.method not in methods:
-            methods.append(c.method)
-    by = {(c.protocol, c.condition, c.method): c for c in cells}
-    head = '| method | ' + ' | '.join(f'{p}: {cond}' if p else cond for p, cond in cols) + ' |'
-
-    def section(fmt: Callable[[Cell], str]) -> list[str]:
-        lines = [head, '|' + '---|' * (len(cols) + 1)]
-        for m in methods:
-            row = [m]
-            for p, cond in cols:
-                c = by.get((p, cond, m))
-                row.append('' if c is None else fmt(c))
-            lines.append('| ' + ' | '.join(row) + ' |')
-        return lines
-
-    def position(c: Cell) -> str:
-        ours = (_pm(c.mean, c.std) if math.isfinite(c.mean)
-                else f'incomplete (missing seeds {c.missing_seeds})')
-        if c.captured_share is not None and c.method not in ('nominal', 'oracle'):
-            ours += f' ({100 * c.captured_share:.0f} %)'
-        if c.crashed_seeds:
-            ours += f' [{len(c.crashed_seeds)} crashed: seeds {c.crashed_seeds}]'
-        if c.fallback_steps_total:
-            behind = sum(1 for f in c.fallback_steps if f > 0)
-            ours += f' [fallback: {c.fallback_steps_total} steps in {behind} episode(s)]'
-        if c.paper_mean is not None:
-            paper = f'{c.paper_mean:.4f}' + (f' ± {c.paper_std:.4f}' if c.paper_std else '')
-            ours += f' / paper {paper}'
-        return ours
-
-    def attitude(c: Cell) -> str:
-        return _pm(c.attitude_mean, c.attitude_std) if c.attitude_mean is not None else 'incomplete'
-
-    def thrust(c: Cell) -> str:
-        return f'{c.thrust_rate_mean:.3f}' if c.thrust_rate_mean is not None else 'not recorded'
-
-    def fallback(c: Cell) -> str:
-        if c.fallback_steps_total is None:
-            return 'not recorded'
-        return f'{c.fallback_steps_total} (max {max(c.fallback_steps)} / episode)'
-
-    def misses(c: Cell) -> str:
-        if c.misses_total is None:
-            return 'incomplete'
-        return f'{c.misses_total} (max {max(c.deadline_misses)} / episode)'
-
-    columns = tdef.columns if tdef else ('position',)
-    title = tdef.title if tdef else f'Table {table}'
-    if columns == ('position',):   # the paper's tables, as published
-        note = ('\nCells: our ē mean ± std over seeds (share of the attainable gain, nominal→oracle, '
-                'captured; only where the oracle gains > 2 % over nominal) / the paper\'s value. '
-                'The paper reports its values at the paper protocol\'s magnitudes; they are shown '
-                'beside both protocols for reference. [fallback: N steps] marks a cell whose '
-                'episodes flew N control steps on the nominal model (the safety fallback).\n')
-        return f'### {title}\n\n' + '\n'.join(section(position)) + '\n' + note
-    seeds = sorted({s for c in cells for s in c.seeds + c.missing_seeds})
-    ddof = cells[0].ddof if cells else tdef.ddof
-    mode = tdef.mode if tdef else 'lockstep'
-    parts = [f'### {title}\n', f'Seeds {seeds}, {mode}; mean ± std over seeds (ddof {ddof}).\n',
-             '**Position error ē (m)**, time mean over the episode from the ground truth (share of '
-             'the nominal→oracle gain captured, where the oracle gains > 2 % over nominal):\n',
-             '\n'.join(section(position)) + '\n']
-    if 'attitude' in columns:
-        parts += ['**Attitude error (rad)**, time-mean SO(3) geodesic angle to the reference '
-                  'attitude:\n', '\n'.join(section(attitude)) + '\n']
-    if 'attitude' in columns:   # the 3D tables: how much the commands chatter
-        parts += ['**Command chatter** (`thrust_rate_rms`), RMS step-to-step change of the applied '
-                  'thrusts over hover thrust, mean over seeds:\n', '\n'.join(section(thrust)) + '\n']
-    parts += ['**Fallback steps**, control steps flown on the nominal model by the safety '
-              'fallback (the residual off), summed over seeds:\n',
-              '\n'.join(section(fallback)) + '\n']
-    if 'misses' in columns:
-        parts += ['**Deadline misses**, steps taken without the command that answered their '
-                  'state, summed over seeds:\n', '\n'.join(section(misses)) + '\n']
-    return '\n'.join(parts)
