@@ -28,17 +28,16 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
     for c in cells:
         if (c.protocol, c.condition) not in cols:
             cols.append((c.protocol, c.condition))
-    rows = []
+    rows: dict[tuple[str, bool], str] = {}
     for c in cells:
-        if (c.method, c.fallback) not in rows:
-            rows.append((c.method, c.fallback))
+        rows.setdefault((c.method, c.fallback), c.row)
     by = {(c.protocol, c.condition, c.method, c.fallback): c for c in cells}
     head = '| method | ' + ' | '.join(f'{p}: {cond}' if p else cond for p, cond in cols) + ' |'
 
     def section(fmt: Callable[[Cell], str]) -> list[str]:
         lines = [head, '|' + '---|' * (len(cols) + 1)]
-        for m, on in rows:
-            row = [m if on else f'{m} (alone)']
+        for (m, on), label in rows.items():
+            row = [label]
             for p, cond in cols:
                 c = by.get((p, cond, m, on))
                 row.append('' if c is None else fmt(c))
