@@ -1,5 +1,5 @@
 """Wind of the 3D quadrotor's real-time wind protocol (ROS-free): Dryden turbulence about a ramped
-mean, and its spatial gradient across the vehicle.
+mean, discrete gusts, and the wind's spatial gradient across the vehicle.
 
 Like every effect (:mod:`t2s_sim.quad3d_effects`) the wind is a seeded class with a frozen
 configuration; the scenario ``none`` switches it off.
@@ -22,6 +22,18 @@ their start to their end values along ``smoothstep(t / ramp_s) = 3 s^2 - 2 s^3``
     mwi       mean (0.75, 0.2, 0.1) -> (1.5, 0.4, 0.2) m/s,   sigma (0.175, 0.125, 0.075) m/s held
     tii       mean (0.75, 0.2, 0.1) m/s held,                 sigma (0.175, 0.125, 0.075) -> (0.35, 0.25, 0.15)
     combined  both ramps
+    strong    mean (2.5, 0.75, 0.25) -> (5.0, 1.5, 0.5) m/s, sigma (0.6, 0.4, 0.25) -> (1.2, 0.8, 0.5),
+              and four gusts
+
+Gusts (:class:`DiscreteGusts`, scenario ``strong`` only). ``gust_count`` "1 - cosine" gusts per
+episode, each along a horizontal direction of azimuth ``psi_k`` and adding to the wind::
+
+    g_k(t) = A_k / 2 (1 - cos(2 pi (t - t_k) / T))  for t_k <= t <= t_k + T, 0 otherwise
+
+with ``T = gust_duration_s`` (``strong``: 2 s), the peak ``A_k`` uniform in [``gust_peak_min_mps``,
+``gust_peak_max_mps``] (``strong``: 2 to 4 m/s), the start ``t_k`` uniform in [0, ``gust_window_s`` - T]
+(the 20 s episode) and ``psi_k`` uniform in [0, 2 pi). The gusts are drawn with the filters'
+start, from the wind's generator; a scenario without gusts draws nothing for them.
 
 Spatial gradient (:func:`rotor_winds`): rotor i, at world offset ``r_i`` from the centre of mass,
 sees the centre's wind scaled by ``max(0.25, 1 + r_i . g)`` with ``g = (4, -4, 0) 1/m``, so the two
@@ -47,6 +59,12 @@ _MEAN_END_MWI = (1.5, 0.4, 0.2)
 _SIGMA_START = (0.175, 0.125, 0.075)
 _SIGMA_END_TII = (0.35, 0.25, 0.15)
 _ZERO3 = (0.0, 0.0, 0.0)
+#: The ``strong`` scenario: mean and sigma ramps and gusts (module docstring).
+_STRONG: dict[str, Any] = {
+    'mean_start_mps': (2.5, 0.75, 0.25), 'mean_end_mps': (5.0, 1.5, 0.5),
+    'sigma_start_mps': (0.6, 0.4, 0.25), 'sigma_end_mps': (1.2, 0.8, 0.5),
+    'gust_count': 4, 'gust_duration_s': 2.0, 'gust_peak_min_mps': 2.0, 'gust_peak_max_mps': 4.0,
+}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -76,6 +94,16 @@ class WindConfig:
     """World-frame spatial gradient g of the wind's scale across the vehicle."""
     gradient_floor: float = 0.25
     """Lower bound of the per-rotor wind scale 1 + r_i . g."""
+    gust_count: int = 0
+    """Number of 1 - cosine gusts per episode (0: none)."""
+    gust_duration_s: float = 1.0
+    """Duration T of each gust, s."""
+    gust_peak_min_mps: float = 0.0
+    """Lower end of the uniform range of a gust's peak speed, m/s."""
+    gust_peak_max_mps: float = 0.0
+    """Upper end of that range, m/s."""
+    gust_window_s: float = 20.0
+    """The gusts start uniformly in [0, gust_window_s - gust_duration_s], s."""
 
     def __post_init__(self) -> None:
         if self.scenario not in WIND_SCENARIOS:
@@ -90,12 +118,31 @@ class WindConfig:
         check_scalar('WindConfig', 'ramp_s', self.ramp_s, positive=True)
         check_scalar('WindConfig', 'advection_speed_mps', self.advection_speed_mps, positive=True)
         check_scalar('WindConfig', 'gradient_floor', self.gradient_floor, non_negative=True)
+        if isinstance(self.gust_count, bool) or int(self.gust_count) != self.gust_count \
+                or self.gust_count < 0:
+            raise ValueError(f'WindConfig.gust_count must be an integer >= 0, got {self.gust_count!r}')
+        object.__setattr__(self, 'gust_count', int(self.gust_count))
+        check_scalar('WindConfig', 'gust_duration_s', self.gust_duration_s, positive=True)
+        check_scalar('WindConfig', 'gust_peak_min_mps', self.gust_peak_min_mps, non_negative=True)
+        check_scalar('WindConfig', 'gust_peak_max_mps', self.gust_peak_max_mps, non_negative=True)
+        if self.gust_peak_max_mps < self.gust_peak_min_mps:
+            raise ValueError('WindConfig.gust_peak_max_mps must be >= gust_peak_min_mps, got '
+                             f'{self.gust_peak_max_mps!r} < {self.gust_peak_min_mps!r}')
+        check_scalar('WindConfig', 'gust_window_s', self.gust_window_s, positive=True)
+        if self.gust_window_s < self.gust_duration_s:
+            raise ValueError('WindConfig.gust_window_s must be >= gust_duration_s, got '
+                             f'{self.gust_window_s!r} < {self.gust_duration_s!r}')
 
     @property
     def active(self) -> bool:
-        """Whether any mean or sigma is non-zero."""
-        return any(v != 0.0 for v in self.mean_start_mps + self.mean_end_mps
-                   + self.sigma_start_mps + self.sigma_end_mps)
+        """Whether any mean or sigma is non-zero, or there are gusts."""
+        return self.gusts_active or any(v != 0.0 for v in self.mean_start_mps + self.mean_end_mps
+                                        + self.sigma_start_mps + self.sigma_end_mps)
+
+    @property
+    def gusts_active(self) -> bool:
+        """Whether there are gusts of non-zero peak."""
+        return self.gust_count > 0 and self.gust_peak_max_mps > 0.0
 
 
 def make_wind_config(scenario: str, **overrides: Any) -> WindConfig:
@@ -112,7 +159,9 @@ def make_wind_config(scenario: str, **overrides: Any) -> WindConfig:
     if unknown:
         raise TypeError(f'make_wind_config: unknown override(s) {unknown}')
     values: dict[str, Any] = {}
-    if scenario != 'none':
+    if scenario == 'strong':
+        values = dict(_STRONG)
+    elif scenario != 'none':
         mwi = scenario in ('mwi', 'combined')
         tii = scenario in ('tii', 'combined')
         values = {'mean_start_mps': _MEAN_START,
@@ -129,13 +178,47 @@ def smoothstep(s: np.ndarray) -> np.ndarray:
     return c * c * (3.0 - 2.0 * c)
 
 
+class DiscreteGusts:
+    """The 1 - cosine gusts of one episode (module docstring), drawn at construction.
+
+    Args:
+        config: the wind parameters (``gust_*``).
+        rng: the wind's generator: draws ``3 gust_count`` uniforms (starts, peaks, azimuths, in
+            that order, one array each); nothing without gusts.
+    """
+
+    def __init__(self, config: WindConfig, rng: np.random.Generator) -> None:
+        k = config.gust_count if config.gusts_active else 0
+        span = config.gust_window_s - config.gust_duration_s
+        self.start_s: np.ndarray = rng.uniform(0.0, span, k) if k else np.zeros(0)
+        """Start time t_k of each gust, s, (k,)."""
+        self.peak_mps: np.ndarray = rng.uniform(config.gust_peak_min_mps, config.gust_peak_max_mps,
+                                                k) if k else np.zeros(0)
+        """Peak speed A_k of each gust, m/s, (k,)."""
+        azimuth = rng.uniform(0.0, 2.0 * math.pi, k) if k else np.zeros(0)
+        self.direction: np.ndarray = np.stack([np.cos(azimuth), np.sin(azimuth), np.zeros(k)], axis=1)
+        """Unit direction of each gust, world frame, (k, 3)."""
+        self._duration_s = config.gust_duration_s
+
+    def velocity(self, t_s: np.ndarray) -> np.ndarray:
+        """Sum of the gusts (m/s, world frame) at the times ``t_s``, shape ``t_s.shape + (3,)``."""
+        t = np.asarray(t_s, dtype=float)
+        if self.start_s.size == 0:
+            return np.zeros(t.shape + (3,))
+        phase = (t[..., None] - self.start_s) / self._duration_s          # (..., k)
+        inside = (phase >= 0.0) & (phase <= 1.0)
+        speed = np.where(inside, 0.5 * self.peak_mps * (1.0 - np.cos(2.0 * math.pi * phase)), 0.0)
+        return speed @ self.direction
+
+
 class DrydenWind:
     """The wind at the vehicle's centre, sampled every ``dt_s`` (see the module docstring).
 
     Args:
         config: the wind parameters.
         rng: this effect's generator; each :meth:`sample` draws 5 normals (the 1 + 2 + 2 filter
-            states' noise, x then y then z), the constructor and :meth:`reset` 5 more.
+            states' noise, x then y then z), the constructor and :meth:`reset` 5 more and then
+            the gusts' (:class:`DiscreteGusts`).
         dt_s: the sampling step (the physics step), s.
     """
 
@@ -154,6 +237,8 @@ class DrydenWind:
         self._sigma0 = np.asarray(config.sigma_start_mps)
         self._dsigma = np.asarray(config.sigma_end_mps) - self._sigma0
         self._states: list[np.ndarray] = []
+        self.gusts: DiscreteGusts = DiscreteGusts(WindConfig(), rng)
+        """This episode's gusts (none outside the ``strong`` scenario)."""
         self._block_cache: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]] = {}
         self.reset()
 
@@ -191,9 +276,10 @@ class DrydenWind:
         return self._config
 
     def reset(self) -> None:
-        """Draw the filters' states from their stationary distribution."""
+        """Draw the filters' states from their stationary distribution, then new gusts."""
         self._states = [chol_p @ self._rng.standard_normal(chol_p.shape[0])
                         for _, _, _, chol_p in self._channels]
+        self.gusts = DiscreteGusts(self._config, self._rng)
 
     def mean(self, t_s: np.ndarray) -> np.ndarray:
         """Mean wind (m/s) at the times ``t_s``, shape ``t_s.shape + (3,)``."""
@@ -235,7 +321,8 @@ class DrydenWind:
         """Winds (m/s, world frame) at ``t0_s + j dt_s``, j = 0 .. n-1, shape (n, 3); the filters
         then stand at ``t0_s + n dt_s``. Draws 5 normals per sample (x, then y's 2, then z's 2).
         """
-        s = smoothstep((t0_s + self._dt_s * np.arange(n)) / self._config.ramp_s)[:, None]
+        t = t0_s + self._dt_s * np.arange(n)
+        s = smoothstep(t / self._config.ramp_s)[:, None]
         xi = self._rng.standard_normal((n, 5))
         y = np.empty((n, 3))
         cols = ((0, 1), (1, 3), (3, 5))
@@ -244,7 +331,10 @@ class DrydenWind:
             z0 = self._states[axis]
             y[:, axis] = phi @ z0 + gamma @ noise
             self._states[axis] = a_n @ z0 + lam @ noise
-        return self._mean0 + s * self._dmean + (self._sigma0 + s * self._dsigma) * y
+        w = self._mean0 + s * self._dmean + (self._sigma0 + s * self._dsigma) * y
+        if self._config.gusts_active:
+            w += self.gusts.velocity(t)
+        return w
 
     def sample(self, t_s: float) -> np.ndarray:
         """Wind (m/s, world frame) at ``t_s``, shape (3,); then advance the filters by ``dt_s``.
@@ -282,6 +372,6 @@ def rotor_winds(wind_centre_mps: np.ndarray, rot: np.ndarray, rotor_positions_m:
 
 
 __all__ = [
-    'DrydenWind', 'WIND_SCENARIOS', 'WindConfig', 'make_wind_config', 'rotor_wind_scales', 'rotor_winds',
+    'DiscreteGusts', 'DrydenWind', 'WIND_SCENARIOS', 'WindConfig', 'make_wind_config', 'rotor_wind_scales', 'rotor_winds',
     'smoothstep',
 ]

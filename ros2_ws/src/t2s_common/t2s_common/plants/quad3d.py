@@ -43,7 +43,7 @@ from t2s_common.plants.quad3d_reference import TASKS, Quad3dReference
 #: touchdown speed, a tilt past the limit, leaving the geofence.
 CRASH_REASONS: tuple[str, ...] = ('ground_impact', 'flipped', 'geofence')
 #: Wind scenarios of the simulator's ``disturbance`` parameter (t2s_sim.quad3d_wind).
-DISTURBANCES: tuple[str, ...] = ('none', 'mwi', 'tii', 'combined')
+DISTURBANCES: tuple[str, ...] = ('none', 'mwi', 'tii', 'combined', 'strong')
 
 
 def hover_state(position_m: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
