@@ -16,7 +16,7 @@ times out fails the remaining episodes of the batch (a line each with ``"reason"
 every node is stopped and the exit status is 1.
 
 ``--plant quad3d`` flies the 3D quadrotor (tasks hover, circle, figure8; ``--disturbance`` is then
-the wind scenario none, mwi, tii or combined); every node follows the simulator's announcement.
+the wind scenario none, mwi, tii, combined or strong); every node follows the simulator's announcement.
 The JSON has ``mean_error`` (time-mean position error, m) and ``mean_attitude_error_rad``
 (time-mean SO(3) attitude error), both from the true states, as ``analyze.py`` computes them.
 

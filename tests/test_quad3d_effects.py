@@ -45,7 +45,7 @@ def test_scenarios() -> None:
         assert cfg.active and cfg.ramp_s == 20.0 and cfg.advection_speed_mps == 1.5
         assert cfg.length_scales_m == (1.0, 0.75, 0.5) and cfg.gradient_per_m == (4.0, -4.0, 0.0)
         assert cfg.gradient_floor == 0.25
-    assert WIND_SCENARIOS == ('none', 'mwi', 'tii', 'combined')
+    assert WIND_SCENARIOS == ('none', 'mwi', 'tii', 'combined', 'strong')
     assert make_wind_config('mwi', ramp_s=10.0, sigma_end_mps=None).ramp_s == 10.0
     with pytest.raises(ValueError, match='scenario'):
         make_wind_config('gusty')

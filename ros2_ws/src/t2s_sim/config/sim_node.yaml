@@ -16,7 +16,7 @@ sim_node:
     seed: 42
     # reference the controller tracks, per plant: planar: stabilization, circle, figure8; quad3d: hover, circle, figure8
     task: 'stabilization'
-    # disturbance kind (quad3d: the wind scenario), per plant: planar: none, linear, periodic, polynomial, linear_step, payload; quad3d: none, mwi, tii, combined
+    # disturbance kind (quad3d: the wind scenario), per plant: planar: none, linear, periodic, polynomial, linear_step, payload; quad3d: none, mwi, tii, combined, strong
     disturbance: 'periodic'
     # disturbance magnitudes: scaled (x100, default) or paper
     protocol: 'scaled'

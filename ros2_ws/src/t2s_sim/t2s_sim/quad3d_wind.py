@@ -372,6 +372,6 @@ def rotor_winds(wind_centre_mps: np.ndarray, rot: np.ndarray, rotor_positions_m:
 
 
 __all__ = [
-    'DiscreteGusts', 'DrydenWind', 'WIND_SCENARIOS', 'WindConfig', 'make_wind_config', 'rotor_wind_scales', 'rotor_winds',
-    'smoothstep',
+    'DiscreteGusts', 'DrydenWind', 'WIND_SCENARIOS', 'WindConfig', 'make_wind_config', 'rotor_wind_scales',
+    'rotor_winds', 'smoothstep',
 ]
