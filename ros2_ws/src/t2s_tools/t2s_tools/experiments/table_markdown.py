@@ -102,9 +102,9 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
              '\n'.join(section(position)) + '\n']
     if 'attitude' in columns:
         parts += ['**Attitude error (rad)**, time-mean SO(3) geodesic angle to the reference '
-                  'attitude:\n', '\n'.join(section(attitude)) + '\n']
-    if 'attitude' in columns:   # the 3D tables: how much the commands chatter
-        parts += ['**Command chatter** (`thrust_rate_rms`), RMS step-to-step change of the applied '
+                  'attitude:\n', '\n'.join(section(attitude)) + '\n',
+                  # the 3D tables: how much the commands chatter
+                  '**Command chatter** (`thrust_rate_rms`), RMS step-to-step change of the applied '
                   'thrusts over hover thrust, mean over seeds:\n', '\n'.join(section(thrust)) + '\n']
     parts += ['**Fallback steps**, control steps flown on the nominal model by the safety '
               'fallback (the residual off), summed over seeds; a row alone has the fallback '
