@@ -30,10 +30,11 @@ from t2s_tools.stack.processes import REPO_ROOT  # noqa: E402
 pytestmark = pytest.mark.nodes
 
 PY = sys.executable
-#: One column of Table 1 (every method of the table, one seed): one group, one task each.
+#: One column of Table 1 (every method of the table behind the fallback, one seed): one group,
+#: one task each. The learned rows alone are the same kind of episode and are left out here.
 CONDITION = 'stabilization/periodic'
 ARGS = ['--table', '1', '--protocol', 'scaled', '--seeds', '42', '--duration', '2',
-        '--conditions', CONDITION, '--no-figures', '--timeout', '240']
+        '--conditions', CONDITION, '--fallback', 'on', '--no-figures', '--timeout', '240']
 N_EPISODES = 6
 
 
@@ -140,8 +141,10 @@ def test_ray_episodes_are_bit_identical_to_local(runs):
         assert remote[key]['mean_error'] == res['mean_error'], key   # bit for bit
         assert (runs['base'] / 'ray' / 'logs' / f'{key}.mcap').stat().st_size > 0   # returned
     table = json.loads((runs['base'] / 'ray' / 'table1.json').read_text())
-    cells = [c for c in table['cells'] if c['condition'] == CONDITION]
+    cells = [c for c in table['cells'] if c['condition'] == CONDITION and c['fallback']]
     assert len(cells) == N_EPISODES and all(not c['missing_seeds'] for c in cells)
+    alone = [c for c in table['cells'] if c['condition'] == CONDITION and not c['fallback']]
+    assert alone and all(c['missing_seeds'] == [42] for c in alone)   # not run: incomplete
 
 
 def test_both_nodes_ran_episodes(runs):
