@@ -274,7 +274,15 @@ class EpisodeRunner:
                     f"{logged.n_steps}: the log's are counted")
             summary['steps_disagree'] = note
             print(f'run_stack.py: {note}', file=sys.stderr, flush=True)
-        summary.update(_recorder_losses(self.args, summary, log, self.n_steps))
+        # sequence gaps, and for a full episode the /clock messages published (one per step and
+        # the final one) against those recorded (a lost tail)
+        expected = ({topics.CLOCK: self.n_steps + 1}
+                    if summary.get('reason') == 'duration_reached' else {})
+        summary.update(loss_report(str(log), expected))
+        if summary['recorder_lost']:
+            print(f"run_stack.py: the recorder lost {summary['recorder_lost']} message(s): "
+                  f"{summary['recorder_lost_topics'] or summary.get('recorder_loss_error')}",
+                  file=sys.stderr, flush=True)
 
     def _wait_for_viewer(self, steps: int, stall_s: float = 10.0) -> None:
         """``--viz``: wait until the markers node, a plain low-priority node the lifecycle does
@@ -429,22 +437,6 @@ class EpisodeRunner:
             if time.monotonic() > deadline:
                 raise TimeoutError(f'the last episode\'s endpoints are still in the graph after '
                                    f'{timeout_s} s: {left()}')
-
-
-
-def _recorder_losses(args: argparse.Namespace, summary: dict, log: Path, n_steps: int) -> dict:
-    """The recorder's losses in ``log`` (t2s_tools.bag.recording.loss_report): sequence gaps, and
-    for an episode that ran its full duration, the /clock messages the simulator published (one per
-    step and the final one) against those recorded (a lost tail).
-    """
-    expected = ({topics.CLOCK: n_steps + 1}
-                if summary.get('reason') == 'duration_reached' else {})
-    report = loss_report(str(log), expected)
-    if report['recorder_lost']:
-        print(f"run_stack.py: the recorder lost {report['recorder_lost']} message(s): "
-              f"{report['recorder_lost_topics'] or report.get('recorder_loss_error')}",
-              file=sys.stderr, flush=True)
-    return report
 
 
 def run(args: argparse.Namespace) -> dict:
