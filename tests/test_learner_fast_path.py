@@ -1,8 +1,8 @@
 """The learner's fast path changes the cost of an update, never its numbers.
 
-* :class:`~t2s_learner.learner.Adam` (torch's functional Adam, fused kernel) gives parameters
+* :class:`~t2s_learner.optim.Adam` (torch's functional Adam, fused kernel) gives parameters
   bit-identical to ``torch.optim.Adam(fused=True)``, on a full MLP with autograd gradients.
-* :func:`~t2s_learner.learner._output_layer_grads` is bit-identical to autograd's gradient, and so
+* :func:`~t2s_learner.optim.output_layer_grads` is bit-identical to autograd's gradient, and so
   are the parameters after many Adam steps that keep the moment estimates.
 * A whole :class:`~t2s_learner.learner.Learner` replay is bit-identical with and without it (t2s:
   fast and slow schedules).
@@ -17,7 +17,10 @@ import torch
 
 from t2s_common.core.methods import load_method
 from t2s_common.plants.planar_model import PlantParams
-from t2s_learner.learner import Adam, Learner, LearnerConfig, _loss, _output_layer_grads
+from t2s_learner.learner import Learner, LearnerConfig
+from t2s_learner.optim import Adam
+from t2s_learner.optim import loss as _loss
+from t2s_learner.optim import output_layer_grads as _output_layer_grads
 
 
 @pytest.fixture(autouse=True)

@@ -4,6 +4,11 @@
 # network:    null (no residual) or {hidden: [widths], use_time: bool, embed_dim: d}
 #             input [x(nx), u(nu), psi(d) if use_time] -> ReLU hidden layers -> linear outputs, one
 #             per residual index of the plant (planar: x(6), u(2), 3 outputs; quad3d: x(13), u(4), 6)
+#   features:     (optional, default mlp) mlp | rff | rbf. rff and rbf: one fixed hidden layer of
+#                 hidden[0] features of the plant's feature inputs (normalised like the learner's
+#                 inputs), no time, a linear output layer without bias (the fast set); rff:
+#                 sqrt(2/D) cos(w.z + b), w ~ N(0, I/l^2), b ~ U(0, 2 pi); rbf: exp(-|z - c|^2/(2 l^2))
+#   length_scale: (optional, default 1) l of the features, in normalised input units
 # schedules:  applied in the listed order after every sample i with i % every_steps == 0
 #             (Algorithm 1: fast before slow); each trains on samples 0..i and is used by the
 #             controller from step i + 1 on.
@@ -12,7 +17,9 @@
 #   batch_size:  B; capped by the number of samples available
 #   batch_mode:  latest (the newest B samples) | uniform (B samples drawn uniformly without replacement)
 #   lr:          Adam learning rate (the paper's values; the reference code swapped fast/slow)
-#   iterations:  Adam steps per update on the same batch
+#   iterations:  optimizer steps per update on the same batch
+#   optimizer:   (optional, default adam) adam | sgd (plain gradient steps theta -= lr * grad of the
+#                loss: the sum over outputs of the squared errors, averaged over the batch)
 #   recent_fraction: (uniform only, optional, default 0) share of the batch that is the newest
 #                samples; the rest is drawn uniformly without replacement from the older ones
 #   fifo_size, reservoir_size: (fifo_reservoir only) the batch is drawn half from the newest
@@ -31,7 +38,10 @@
 #                   nominal). Not fixed by the paper; our choice.
 # jacobian_penalty, input_jacobian_penalty: (optional, default 0) weights of the learner's penalty
 #                   on the residual's steepness, mean |dr/dx|^2 and |dr/du|^2 (raw units), in every
-#                   update's loss (docs/performance.md, "Conditioning of the learned 3D MPC").
+#                   update's loss (docs/performance.md, "Conditioning of the learned 3D MPC"); MLP only.
+# target:           (optional, default rk4) the learner's residual target: rk4 (the one-step
+#                   prediction error of the nominal RK4 step with the applied command, divided by
+#                   the step) | finite_difference
 
 schedule_templates:  # shared by several methods below (YAML anchors); not methods themselves
   t2s_fast: &t2s_fast {sets: [fast], every_steps: 5, batch_size: 32, batch_mode: latest, lr: 1.0e-2, iterations: 20}
@@ -77,6 +87,13 @@ methods:
     oracle: false
     zero_output_init: false
     estimated_disturbance: true
+  ssi:   # residual = alpha . phi(z) on 50 fixed random Fourier features, one gradient step per sample
+    network: {features: rff, hidden: [50], length_scale: 1.0, use_time: false}
+    # alpha <- alpha - 2 eta e phi^T, eta = 0.25, e = the newest sample's one-step prediction error
+    schedules: [{sets: [fast], every_steps: 1, batch_size: 1, batch_mode: latest, lr: 0.25, iterations: 1, optimizer: sgd}]
+    oracle: false
+    zero_output_init: true
+    target: rk4
 
 # Per-plant layers over the methods above (load_method(name, plant=...)), in the format of
 # load_method's overrides; the network's input and output sizes always come from the plant.

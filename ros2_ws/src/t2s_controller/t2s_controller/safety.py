@@ -33,6 +33,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from t2s_common.core.features import feature_map
 from t2s_common.core.network import NetworkSpec, network_input
 from t2s_common.plants import Plant
 
@@ -136,9 +137,12 @@ def residual_plant(plant: Plant) -> ResidualPlant:
 # Evaluating a residual network on samples (numpy; the controller never imports torch)
 # ----------------------------------------------------------------------------------------------
 def hidden_features(spec: NetworkSpec, theta: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-    """Output of the last hidden layer of the MLP ``spec`` with weights ``theta`` (n_params,) at
-    the network input rows ``inputs`` (n, input_dim); shape (n, hidden[-1]).
+    """Output of the last hidden layer of the network ``spec`` with weights ``theta`` (n_params,)
+    at the network input rows ``inputs`` (n, input_dim); shape (n, hidden[-1]) (a feature model's
+    features, :func:`~t2s_common.core.features.feature_map`).
     """
+    if spec.is_feature_model:
+        return feature_map(spec, theta, inputs)
     z = np.asarray(inputs, dtype=float)
     offset = 0
     for n_in, n_out in spec.layer_dims[:-1]:
@@ -153,13 +157,15 @@ def hidden_features(spec: NetworkSpec, theta: np.ndarray, inputs: np.ndarray) ->
 def output_layer(spec: NetworkSpec, theta: np.ndarray, features: np.ndarray) -> np.ndarray:
     """The linear output layer of ``theta`` applied to :func:`hidden_features`; (n, n_out)."""
     n_in, n_out = spec.layer_dims[-1]
-    start = spec.n_params - n_in * n_out - n_out
+    start = spec.set_slices()['fast'].start
     w = theta[start:start + n_in * n_out].reshape(n_out, n_in)
+    if spec.is_feature_model:        # no output bias
+        return features @ w.T
     return features @ w.T + theta[start + n_in * n_out:]
 
 
 def residual_forward(spec: NetworkSpec, theta: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-    """Residual of the MLP ``spec`` with the flat weights ``theta`` (n_params,) at the network
+    """Residual of the network ``spec`` with the flat weights ``theta`` (n_params,) at the network
     input rows ``inputs`` (n, input_dim); shape (n, n_out).
     """
     return output_layer(spec, theta, hidden_features(spec, theta, inputs))
@@ -269,8 +275,7 @@ class UpdateGate:
             raise ValueError(f'the plant describes {self._envelope.size} residual outputs, the '
                              f'network has {spec.n_out}')
         self._probe = np.atleast_2d(np.asarray(probe_inputs, dtype=float))
-        n_in, n_out = spec.layer_dims[-1]
-        self._hidden_size = spec.n_params - n_in * n_out - n_out
+        self._hidden_size = spec.set_slices()['fast'].start
         self._feature_cache: tuple[int, np.ndarray, np.ndarray] | None = None
         self._error_cache: tuple[int, np.ndarray | None, float] | None = None
 

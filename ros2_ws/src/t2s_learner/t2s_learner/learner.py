@@ -19,17 +19,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch.optim.adam import adam as functional_adam
 
-from t2s_common.core.methods import MethodConfig, UpdateSchedule
+from t2s_common.core.methods import TARGET_MODES, MethodConfig, UpdateSchedule
 from t2s_common.core.network import SET_NAMES, NetworkSpec, network_input, time_embedding
+from t2s_common.core.network import input_normalisation as _input_normalisation
 from t2s_common.core.network_torch import flatten_params, input_jacobian, make_torch_module
 from t2s_common.core.weights import WeightSet
 from t2s_common.plants import Plant, PlantLike, as_plant
 from t2s_learner.buffers import Reservoir, SampleBuffer
-
-#: Residual target definitions (:attr:`LearnerConfig.target`).
-TARGET_MODES: tuple[str, str] = ('finite_difference', 'rk4')
+from t2s_learner.optim import loss as _loss
+from t2s_learner.optim import make_optimizer, output_layer_grads
 
 
 def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: float,
@@ -65,23 +64,10 @@ def sample_target(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, dt_s: fl
 def input_normalisation(plant: PlantLike,
                         input_dim: int) -> tuple[np.ndarray, np.ndarray]:
     """Fixed affine input map of :attr:`LearnerConfig.normalize_inputs`: ``(offset, scale)``, each
-    (input_dim,), normalised input = (input - offset) / scale.
-
-    The state is centred on the plant's :meth:`~t2s_common.plants.Plant.learner_state_offset` (the
-    hover state: z = 1 m, the hover height of every task, and for the 3D plant the level
-    quaternion), each input on the hover input and scaled by half its range, so that [x, u] reach
-    the first layer with magnitudes comparable to psi's (raw thrust varies by ~1e-3 N around
-    0.13 N and is invisible next to the 32 unit-size psi inputs). Everything else (and psi) is
-    left as is.
+    (input_dim,), normalised input = (input - offset) / scale
+    (:func:`t2s_common.core.network.input_normalisation`; the feature models apply it themselves).
     """
-    plant = as_plant(plant)
-    nx, nu = plant.nx, plant.nu
-    offset = np.zeros(input_dim)
-    scale = np.ones(input_dim)
-    offset[:nx] = plant.learner_state_offset()
-    offset[nx:nx + nu] = plant.u_hover
-    scale[nx:nx + nu] = 0.5 * (plant.u_max - plant.u_min)
-    return offset, scale
+    return _input_normalisation(as_plant(plant), input_dim)
 
 
 def make_sample(x_i: np.ndarray, u_i: np.ndarray, x_next: np.ndarray, t_i: float, dt_s: float,
@@ -116,14 +102,17 @@ class LearnerConfig:
     """Seed of the network initialisation and of the uniform batch draws."""
     torch_threads: int = 1
     """``torch.set_num_threads`` of the process."""
-    target: str = 'rk4'
-    """Residual target of :func:`sample_target`: 'rk4' (default; a deliberate deviation from the
-    the paper's literal finite difference, 'finite_difference', see docs/learning_investigation.md)."""
+    target: str | None = None
+    """Residual target of :func:`sample_target`; None: the method's
+    (:attr:`~t2s_common.core.methods.MethodConfig.target`, 'rk4' unless it says otherwise: a
+    deliberate deviation from the paper's literal finite difference, 'finite_difference', see
+    docs/learning_investigation.md)."""
     normalize_inputs: bool = True
     """Train on inputs mapped by :func:`input_normalisation` (default). The published weights are
     folded back into layer 1 (W1 / scale, b1 - W1 (offset / scale)), so they act on raw inputs
     exactly like the controller's network expects: the weight layout, arch hash and the controller
-    are unchanged. False: train on raw inputs (the previous behaviour)."""
+    are unchanged. False: train on raw inputs. A feature model normalises its own inputs (its
+    spec's ``input_offset`` and ``input_scale``) and ignores this."""
     jacobian_penalty: float | None = None
     """Weight of a penalty on the residual's steepness in the state, ``mean over the batch of
     ||dr/dx||_F^2`` (raw state units, the Jacobian the MPC chains into its linearisation), added
@@ -144,6 +133,8 @@ class LearnerConfig:
             raise ValueError(f'LearnerConfig.dt_s must be > 0, got {self.dt_s!r}')
         if int(self.torch_threads) != self.torch_threads or self.torch_threads < 1:
             raise ValueError(f'LearnerConfig.torch_threads must be an integer >= 1, got {self.torch_threads!r}')
+        if self.target is None:
+            object.__setattr__(self, 'target', self.method.target)
         if self.target not in TARGET_MODES:
             raise ValueError(f'LearnerConfig.target must be one of {TARGET_MODES}, got {self.target!r}')
         for schedule in self.method.schedules:
@@ -170,71 +161,21 @@ class WeightUpdate:
     weight_sets: tuple[WeightSet, ...]
     """New weight set of each parameter set the update touched (step = sample_index)."""
     loss_before: float
-    """Batch loss before the first Adam step (mean over samples of the squared error norm)."""
+    """Batch loss before the first optimizer step (mean over samples of the squared error norm)."""
     loss_after: float
-    """Batch loss after the last Adam step."""
+    """Batch loss after the last optimizer step."""
     compute_ms: float
     """Wall time of the update (batch, training, weight extraction), ms."""
     batch_size: int
     """Number of samples in the batch."""
 
 
-def _loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Paper eq. (loss): mean over the batch of the squared 2-norm of the residual error."""
-    return (pred - target).square().sum(dim=1).mean()
-
-
-class Adam:
-    """Adam with torch's defaults (betas (0.9, 0.999), eps 1e-8, no weight decay) through torch's
-    functional optimizer API (:func:`torch.optim.adam.adam`, fused CPU kernel), holding its state.
-
-    The same kernel on the same state as ``torch.optim.Adam(params, lr, fused=True)``, so the same
-    parameters bit for bit (tests/test_learner_fast_path.py), without that class's per-step Python
-    work (profiler record, parameter grouping, grad-mode switch): about 30 us a step against 86 us
-    here, which over the 20 steps of a fast update is most of its cost.
-    """
-
-    BETAS = (0.9, 0.999)
-    EPS = 1e-8
-
-    def __init__(self, params: list[torch.Tensor], lr: float) -> None:
-        self.params = list(params)
-        self.lr = float(lr)
-        self.exp_avg = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
-        self.exp_avg_sq = [torch.zeros_like(p, memory_format=torch.preserve_format)
-                           for p in self.params]
-        self.steps = [torch.zeros((), dtype=torch.float32) for _ in self.params]
-
-    def step(self, grads: list[torch.Tensor]) -> None:
-        """One Adam step with ``grads`` (one per parameter, same shapes), in place."""
-        with torch.no_grad():
-            functional_adam(self.params, grads, self.exp_avg, self.exp_avg_sq, [], self.steps,
-                            fused=True, amsgrad=False, beta1=self.BETAS[0], beta2=self.BETAS[1],
-                            lr=self.lr, weight_decay=0.0, eps=self.EPS, maximize=False)
-
-
-def _output_layer_grads(layer: torch.nn.Linear, h: torch.Tensor, target: torch.Tensor,
-                        inv_batch: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """Loss of :func:`_loss` for ``layer(h)`` and its gradients [d/dW (n_out, n_in), d/db (n_out,)]
-    in closed form, with exactly the operations (and so the rounding) of autograd's backward pass:
-    d loss / d pred = (1/B) * (2 * diff), dW = (d pred)^T h, db = sum over the batch.
-
-    Args:
-        h: (B, n_in) output of the frozen hidden layers; target: (B, n_out); inv_batch: 1/B as a
-            float32 scalar tensor.
-    """
-    with torch.no_grad():
-        diff = torch.nn.functional.linear(h, layer.weight, layer.bias) - target
-        loss = diff.square().sum(dim=1).mean()
-        g = inv_batch * (2.0 * diff)
-        return [torch.mm(g.t(), h), g.sum(0)], loss
-
-
 class Learner:
-    """Data buffer, residual network and the scheduled Adam updates of one method.
+    """Data buffer, residual network and the scheduled updates of one method.
 
-    Each schedule has its own Adam optimizer over exactly the parameters of its sets (fast = output
-    layer, slow = hidden layers), created once so its moment estimates persist across updates.
+    Each schedule has its own optimizer (:func:`~t2s_learner.optim.make_optimizer`: Adam or plain
+    gradient steps) over exactly the parameters of its sets (fast = output layer, slow = hidden
+    layers), created once so its moment estimates persist across updates.
     A ``fifo_reservoir`` schedule has its own :class:`Reservoir` (seeded from the learner's seed).
 
     Args:
@@ -271,20 +212,22 @@ class Learner:
                                          generator=self._torch_gen)
         named = dict(self._module.named_parameters())
         self._schedule_names: list[set[str]] = []
-        self._optimizers: list[Adam] = []
+        self._optimizers = []
         for schedule in self._method.schedules:
             names = [n for s in schedule.sets for n in self._spec.set_names(s)]
             self._schedule_names.append(set(names))
-            self._optimizers.append(Adam([named[n] for n in names], lr=schedule.lr))
-        last = f'layer{self._spec.n_layers}'
-        #: Per schedule: it trains exactly the output layer (weight, bias), so its gradient has a
-        #: closed form (:func:`_output_layer_grads`).
-        output_layer = [named[f'{last}.weight'], named[f'{last}.bias']]
-        self._closed_form = [len(opt.params) == 2
+            self._optimizers.append(make_optimizer(schedule, [named[n] for n in names]))
+        #: Per schedule: it trains exactly the output layer (weight and bias, if any), so its
+        #: gradient has a closed form (:func:`~t2s_learner.optim.output_layer_grads`).
+        output_layer = [named[n] for n in self._spec.fast_names()]
+        self._closed_form = [len(opt.params) == len(output_layer)
                              and all(a is b for a, b in zip(opt.params, output_layer))
                              for opt in self._optimizers]
         self._versions = {s: 0 for s in SET_NAMES}
-        if config.normalize_inputs:
+        if self._spec.is_feature_model and (config.jacobian_penalty or config.input_jacobian_penalty):
+            raise ValueError(f'method {self._method.name!r}: the Jacobian penalties apply to the '
+                             'MLP only, not to a feature model')
+        if config.normalize_inputs and not self._spec.is_feature_model:
             self._in_offset, self._in_scale = input_normalisation(self._plant, self._spec.input_dim)
         else:
             self._in_offset = self._in_scale = None
@@ -460,7 +403,7 @@ class Learner:
             model = self._module[-1]
             inv_batch = torch.tensor(1.0 / inp.shape[0], dtype=torch.float32)
             for it in range(schedule.iterations):
-                grads, loss = _output_layer_grads(model, inp, target, inv_batch)
+                grads, loss = output_layer_grads(model, inp, target, inv_batch)
                 if it == 0:
                     loss_before = float(loss)
                 if gram is not None:

@@ -23,16 +23,21 @@ from typing import Any, Mapping
 
 import yaml
 
-from t2s_common.core.network import SET_NAMES, NetworkSpec
+from t2s_common.core.network import SET_NAMES, NetworkSpec, feature_fields
 from t2s_common.plants import Plant, as_plant, get_plant
 
-#: Method names: the five of the paper, the oracle, then the disturbance observer.
+#: Method names: the five of the paper, the oracle, the disturbance observer, then the random
+#: Fourier feature model adapted every step (SSI-MPC).
 METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle',
-                            'dob')
+                            'dob', 'ssi')
 #: The methods that learn a residual online (the others: the bounds and the disturbance observer).
-LEARNED_METHODS: tuple[str, ...] = ('neural', 't2s_no_time', 't2s_one_scale', 't2s')
+LEARNED_METHODS: tuple[str, ...] = ('neural', 't2s_no_time', 't2s_one_scale', 't2s', 'ssi')
 #: Batch selection modes of an update.
 BATCH_MODES: tuple[str, ...] = ('latest', 'uniform', 'fifo_reservoir')
+#: Optimizers of an update (:func:`t2s_learner.optim.make_optimizer`).
+OPTIMIZERS: tuple[str, ...] = ('adam', 'sgd')
+#: Residual target definitions (:attr:`MethodConfig.target`, :func:`t2s_learner.learner.sample_target`).
+TARGET_MODES: tuple[str, str] = ('finite_difference', 'rk4')
 METHODS_FILE = 'methods.yaml'
 #: Environment variable naming a methods.yaml read instead of the package's (the episodes of a
 #: sweep's method variant; unset: the package's file).
@@ -55,9 +60,9 @@ class UpdateSchedule:
     reservoir of ``reservoir_size`` older ones kept by reservoir sampling; see
     :class:`t2s_learner.buffers.Reservoir`)."""
     lr: float
-    """Adam learning rate."""
+    """Learning rate of the optimizer."""
     iterations: int
-    """Adam steps per update, all on the same batch."""
+    """Optimizer steps per update, all on the same batch."""
     recent_fraction: float = 0.0
     """'uniform' only: share of the batch that is the newest samples, the rest drawn uniformly
     without replacement from the older ones (0: plain uniform; see docs/learning_investigation.md)."""
@@ -66,8 +71,13 @@ class UpdateSchedule:
     reservoir_size: int = 0
     """'fifo_reservoir' only: number of older samples (those that left the FIFO) kept in the
     reservoir, each of them equally likely."""
+    optimizer: str = 'adam'
+    """'adam' (torch's defaults) or 'sgd' (a plain gradient step ``theta <- theta - lr * grad`` of
+    the loss: on a batch of one, the sum over the outputs of the squared errors)."""
 
     def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f'UpdateSchedule.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}')
         sets = (self.sets,) if isinstance(self.sets, str) else tuple(self.sets)
         if not sets or len(set(sets)) != len(sets) or any(s not in SET_NAMES for s in sets):
             raise ValueError(f'UpdateSchedule.sets must be distinct names from {SET_NAMES}, got {self.sets!r}')
@@ -147,8 +157,15 @@ class MethodConfig:
     estimated_disturbance: bool = False
     """The MPC model holds the estimator's disturbance estimate over its horizon (offset-free
     MPC on a disturbance observer): the oracle's model, fed the estimate instead of the truth."""
+    target: str = 'rk4'
+    """Residual target of the learner's samples (:data:`TARGET_MODES`,
+    :func:`t2s_learner.learner.sample_target`): 'rk4' (the one-step prediction error of the nominal
+    RK4 step with the applied command, as an acceleration) or 'finite_difference'."""
 
     def __post_init__(self) -> None:
+        if self.target not in TARGET_MODES:
+            raise ValueError(f'method {self.name!r}: target must be one of {TARGET_MODES}, '
+                             f'got {self.target!r}')
         object.__setattr__(self, 'schedules', tuple(self.schedules))
         for key in ('jacobian_penalty', 'input_jacobian_penalty'):
             value = getattr(self, key)
@@ -169,6 +186,10 @@ class MethodConfig:
         keys = [s.key for s in self.schedules]
         if len(set(keys)) != len(keys):
             raise ValueError(f'method {self.name!r} has two schedules for the same sets: {keys}')
+        if self.network is not None and self.network.is_feature_model \
+                and any('slow' in s.sets for s in self.schedules):
+            raise ValueError(f'method {self.name!r}: the features of a {self.network.features} '
+                             'network are fixed; only the fast set (its output layer) is trained')
 
     @property
     def learns(self) -> bool:
@@ -249,11 +270,11 @@ def _check_keys(where: str, given: Mapping[str, Any], allowed: tuple[str, ...]) 
 
 
 _METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init', 'jacobian_penalty',
-                'input_jacobian_penalty', 'estimated_disturbance')
-_NETWORK_KEYS = ('hidden', 'use_time', 'embed_dim', 'n_out')
+                'input_jacobian_penalty', 'estimated_disturbance', 'target')
+_NETWORK_KEYS = ('hidden', 'use_time', 'embed_dim', 'n_out', 'features', 'length_scale')
 _SCHEDULE_KEYS = ('sets', 'every_steps', 'batch_size', 'batch_mode', 'lr', 'iterations')
 #: Schedule keys that may be omitted (the field's default applies).
-_OPTIONAL_SCHEDULE_KEYS = ('recent_fraction', 'fifo_size', 'reservoir_size')
+_OPTIONAL_SCHEDULE_KEYS = ('recent_fraction', 'fifo_size', 'reservoir_size', 'optimizer')
 #: Section of methods.yaml with per-plant overrides: ``plant_overrides: {<plant>: {<method>:
 #: overrides}}``, each in the format of :func:`load_method`'s ``overrides``.
 PLANT_OVERRIDES = 'plant_overrides'
@@ -264,7 +285,7 @@ def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any
     ov = _expand_dotted(overrides)
     _check_keys(f'overrides of method {name!r}', ov, _METHOD_KEYS)
     for key in ('oracle', 'zero_output_init', 'jacobian_penalty', 'input_jacobian_penalty',
-                'estimated_disturbance'):
+                'estimated_disturbance', 'target'):
         if key in ov:
             raw[key] = ov[key]
     if 'network' in ov:
@@ -313,8 +334,11 @@ def method_from_dict(name: str, raw: Mapping[str, Any],
         if not isinstance(net_raw, Mapping):
             raise ValueError(f'network of method {name!r} must be a mapping or null')
         _check_keys(f'network of method {name!r}', net_raw, _NETWORK_KEYS)
+        sizes = _plant_sizes(as_plant(plant))
+        if net_raw.get('features', 'mlp') != 'mlp':
+            sizes.update(feature_fields(as_plant(plant)))
         try:
-            network = NetworkSpec(**{**_plant_sizes(as_plant(plant)), **net_raw})
+            network = NetworkSpec(**{**sizes, **net_raw})
         except TypeError as err:
             raise ValueError(f'network of method {name!r}: {err}') from None
     schedules = []
@@ -330,7 +354,8 @@ def method_from_dict(name: str, raw: Mapping[str, Any],
                         oracle=raw.get('oracle', False), zero_output_init=raw.get('zero_output_init', False),
                         jacobian_penalty=raw.get('jacobian_penalty', 0.0),
                         input_jacobian_penalty=raw.get('input_jacobian_penalty', 0.0),
-                        estimated_disturbance=raw.get('estimated_disturbance', False))
+                        estimated_disturbance=raw.get('estimated_disturbance', False),
+                        target=raw.get('target', 'rk4'))
 
 
 def _plant_sizes(plant: Plant) -> dict[str, int]:

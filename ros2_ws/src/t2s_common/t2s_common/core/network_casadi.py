@@ -2,12 +2,14 @@
 
 The residual, its Jacobian dr/d[x, u] by the chain rule of the MLP, and both over all stages of a
 horizon with one shared weight vector. ``theta`` is always a runtime input, never a constant, so a
-weight update never rebuilds a solver.
+weight update never rebuilds a solver. The feature models ('rff', 'rbf') are built by
+:mod:`t2s_common.core.features_casadi` behind the same functions.
 """
 from __future__ import annotations
 
 import casadi as ca
 
+from t2s_common.core import features_casadi
 from t2s_common.core.network import NetworkSpec, embedding_frequencies
 
 _SYM = {'SX': ca.SX, 'MX': ca.MX}
@@ -93,7 +95,10 @@ def casadi_residual(spec: NetworkSpec, kind: str = DEFAULT_KIND) -> ca.Function:
     ``psi`` is always an input (ignored if ``spec.use_time`` is False) so that callers are uniform.
     """
     x, u, psi, theta, z0 = _inputs(spec, kind)
-    r, _ = _forward(_unpack_theta(spec, theta), z0)
+    if spec.is_feature_model:
+        r = features_casadi.residual(spec, x, u, theta)
+    else:
+        r, _ = _forward(_unpack_theta(spec, theta), z0)
     return ca.Function('t2s_residual', [x, u, psi, theta], [r], ['x', 'u', 'psi', 'theta'], ['r'])
 
 
@@ -102,9 +107,14 @@ def casadi_residual_jac(spec: NetworkSpec, kind: str = DEFAULT_KIND) -> ca.Funct
     with J = dr/d[x, u] (planar: r[3], J[3x8]).
 
     J is built by the chain rule of the MLP (``W_L D_{L-1} W_{L-1} ... D_1 W_1[:, :nx+nu]``, D = diag of
-    relu'(pre-activation), relu'(0) = 0), not by generic AD.
+    relu'(pre-activation), relu'(0) = 0), not by generic AD (a feature model's: see
+    :mod:`t2s_common.core.features_casadi`).
     """
     x, u, psi, theta, z0 = _inputs(spec, kind)
+    if spec.is_feature_model:
+        r, jac = features_casadi.residual_and_jacobian(spec, x, u, theta, 1)
+        return ca.Function('t2s_residual_jac', [x, u, psi, theta], [r, jac],
+                           ['x', 'u', 'psi', 'theta'], ['r', 'J'])
     layers = _unpack_theta(spec, theta)
     r, pre = _forward(layers, z0)
     jac = _jacobian_xu(layers, pre, spec.n_xu)
@@ -115,6 +125,10 @@ def casadi_residual_jac(spec: NetworkSpec, kind: str = DEFAULT_KIND) -> ca.Funct
 def _batched_jac(spec: NetworkSpec, kind: str, n: int) -> ca.Function:
     """All stages in matrix-matrix products: the stage Jacobians are stacked as (3n x h) blocks."""
     x, u, psi, theta, z0 = _inputs(spec, kind, n)
+    if spec.is_feature_model:
+        r, jac = features_casadi.residual_and_jacobian(spec, x, u, theta, n)
+        return ca.Function(f't2s_residual_jac_batched{n}', [x, u, psi, theta], [r, jac],
+                           ['X', 'U', 'PSI', 'theta'], ['R', 'J'])
     layers = _unpack_theta(spec, theta)
     r, pre = _forward(layers, z0, n)
     n_out, n_xu = spec.n_out, spec.n_xu

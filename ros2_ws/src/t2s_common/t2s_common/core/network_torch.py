@@ -20,7 +20,9 @@ def make_torch_module(spec: NetworkSpec, zero_output: bool = False,
     """Build the residual MLP as a float32 ``torch.nn.Sequential``.
 
     Parameter names are exactly those of :meth:`NetworkSpec.param_layout` (``layer1.weight``, ...);
-    the module maps input rows (n, input_dim) to residuals (n, n_out).
+    the module maps input rows (n, input_dim) to residuals (n, n_out). A feature model is
+    ``[FeatureLayer, Linear without bias]`` (:class:`FeatureLayer`; its raw inputs are normalised
+    inside it).
 
     Args:
         spec: network specification.
@@ -28,6 +30,8 @@ def make_torch_module(spec: NetworkSpec, zero_output: bool = False,
         generator: torch RNG for the initialisation (PyTorch's default ``nn.Linear`` scheme:
             kaiming-uniform weights, uniform(+-1/sqrt(fan_in)) biases). ``None`` uses the global RNG.
     """
+    if spec.is_feature_model:
+        return _feature_module(spec, zero_output, generator)
     modules: OrderedDict[str, torch.nn.Module] = OrderedDict()
     for k, (n_in, n_out) in enumerate(spec.layer_dims, start=1):
         layer = torch.nn.Linear(n_in, n_out, dtype=torch.float32)
@@ -44,6 +48,55 @@ def make_torch_module(spec: NetworkSpec, zero_output: bool = False,
             module[-1].weight.zero_()
             module[-1].bias.zero_()
     return module
+
+
+class FeatureLayer(torch.nn.Module):
+    """The fixed feature map of a feature model (:mod:`t2s_common.core.features`), float32.
+
+    Maps raw network input rows (B, input_dim) to the features (B, D) of their normalised feature
+    inputs. Initialised from ``generator``: 'rff' w ~ N(0, I / l^2), b ~ U(0, 2 pi); 'rbf' centres
+    ~ N(0, I) in normalised units (a caller with its own centres loads them into the slow set).
+    """
+
+    def __init__(self, spec: NetworkSpec, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.kind = spec.features
+        self.inv_two_l2 = 0.5 / spec.length_scale ** 2
+        self.scale = math.sqrt(2.0 / spec.hidden[0])
+        self.register_buffer('idx', torch.tensor(spec.feature_inputs, dtype=torch.long))
+        self.register_buffer('offset', torch.tensor(spec.input_offset, dtype=torch.float32))
+        self.register_buffer('in_scale', torch.tensor(spec.input_scale, dtype=torch.float32))
+        shape = (spec.hidden[0], spec.n_features)
+        first = torch.randn(shape, generator=generator, dtype=torch.float32)
+        if self.kind == 'rff':
+            self.weight = torch.nn.Parameter(first / spec.length_scale)
+            self.bias = torch.nn.Parameter(
+                torch.rand(shape[0], generator=generator, dtype=torch.float32) * (2.0 * math.pi))
+        else:
+            self.centres = torch.nn.Parameter(first)
+
+    def normalised(self, inp: torch.Tensor) -> torch.Tensor:
+        """z (B, n_z) of the input rows (B, input_dim)."""
+        return (inp[:, self.idx] - self.offset) / self.in_scale
+
+    def forward(self, inp: torch.Tensor) -> torch.Tensor:
+        z = self.normalised(inp)
+        if self.kind == 'rff':
+            return self.scale * torch.cos(torch.nn.functional.linear(z, self.weight, self.bias))
+        d2 = (z[:, None, :] - self.centres[None, :, :]).square().sum(dim=2)
+        return torch.exp(-self.inv_two_l2 * d2)
+
+
+def _feature_module(spec: NetworkSpec, zero_output: bool,
+                    generator: torch.Generator | None) -> torch.nn.Sequential:
+    features = FeatureLayer(spec, generator)
+    out = torch.nn.Linear(spec.hidden[0], spec.n_out, bias=False, dtype=torch.float32)
+    with torch.no_grad():
+        if zero_output:
+            out.weight.zero_()
+        else:
+            torch.nn.init.kaiming_uniform_(out.weight, a=math.sqrt(5.0), generator=generator)
+    return torch.nn.Sequential(OrderedDict([('layer1', features), ('layer2', out)]))
 
 
 def _torch_tensors(module: torch.nn.Module, spec: NetworkSpec,

@@ -58,6 +58,9 @@ class Plant(Protocol):
     """State indices whose derivatives the residual corrects (residual output order)."""
     position_idx: tuple[int, ...]
     """State indices of the position used by the tracking error."""
+    feature_inputs: tuple[int, ...]
+    """Indices into ``[x, u]`` of the inputs a feature model's features see
+    (:attr:`t2s_common.core.network.NetworkSpec.feature_inputs`)."""
     tasks: tuple[str, ...]
     """Names of the tasks of :meth:`reference`."""
     u_min: np.ndarray

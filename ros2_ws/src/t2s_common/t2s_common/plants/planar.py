@@ -87,6 +87,11 @@ class PlanarPlant:
     residual_idx: tuple[int, ...] = field(default=tuple(int(i) for i in VEL_IDX), init=False)
     position_idx: tuple[int, ...] = field(default=tuple(int(i) for i in POS_IDX), init=False)
     tasks: tuple[str, ...] = field(default=planar_reference.TASKS, init=False)
+    #: The feature models' inputs (indices into [x, u]): the velocities vx, vz, the attitude phi,
+    #: the rate vphi and both thrusts, no position.
+    feature_inputs: tuple[int, ...] = field(
+        default=(StateIdx.VX, StateIdx.VZ, StateIdx.PHI, StateIdx.VPHI) + tuple(NX + i for i in InputIdx),
+        init=False)
 
     @property
     def u_min(self) -> np.ndarray:

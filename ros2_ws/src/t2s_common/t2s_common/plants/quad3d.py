@@ -119,6 +119,11 @@ class Quad3dPlant:
     residual_idx: tuple[int, ...] = field(default=RESIDUAL_IDX, init=False)
     position_idx: tuple[int, ...] = field(default=POSITION_IDX, init=False)
     tasks: tuple[str, ...] = field(default=TASKS, init=False)
+    #: The feature models' inputs (indices into [x, u]): attitude quaternion, velocity, body
+    #: rates and the four rotor thrusts, no position.
+    feature_inputs: tuple[int, ...] = field(
+        default=tuple(range(StateIdx.QW, StateIdx.WZ + 1)) + tuple(NX + i for i in InputIdx),
+        init=False)
 
     @property
     def u_min(self) -> np.ndarray:

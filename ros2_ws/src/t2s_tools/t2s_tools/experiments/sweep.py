@@ -133,18 +133,23 @@ def variant_id(name: str, kept: dict[str, object]) -> str:
 def method_entry(method) -> dict:
     """A :class:`~t2s_common.core.methods.MethodConfig` as its methods.yaml entry."""
     net = method.network
+    features = {} if net is None or not net.is_feature_model else {
+        'features': net.features, 'length_scale': net.length_scale}
     return {'network': None if net is None else {'hidden': list(net.hidden), 'use_time': net.use_time,
-                                                 'embed_dim': net.embed_dim, 'n_out': net.n_out},
+                                                 'embed_dim': net.embed_dim, 'n_out': net.n_out,
+                                                 **features},
             'schedules': [{'sets': list(s.sets), 'every_steps': s.every_steps,
                            'batch_size': s.batch_size, 'batch_mode': s.batch_mode, 'lr': s.lr,
                            'iterations': s.iterations, 'recent_fraction': s.recent_fraction,
                            **({'fifo_size': s.fifo_size, 'reservoir_size': s.reservoir_size}
-                              if s.batch_mode == 'fifo_reservoir' else {})}
+                              if s.batch_mode == 'fifo_reservoir' else {}),
+                           **({'optimizer': s.optimizer} if s.optimizer != 'adam' else {})}
                           for s in method.schedules],
             'oracle': method.oracle, 'zero_output_init': method.zero_output_init,
             'jacobian_penalty': method.jacobian_penalty,
             'input_jacobian_penalty': method.input_jacobian_penalty,
-            **({'estimated_disturbance': True} if method.estimated_disturbance else {})}
+            **({'estimated_disturbance': True} if method.estimated_disturbance else {}),
+            **({'target': method.target} if method.target != 'rk4' else {})}
 
 
 def variant_methods_yaml(name: str, kept: dict[str, object], plant: str | None = None) -> str:
