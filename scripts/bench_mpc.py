@@ -1,12 +1,13 @@
 #!/usr/bin/env python3
-"""Benchmark of the MPC step: the real-time-iteration step with the t2s residual and with the
-nominal model in a closed loop, against the same problem built with do-mpc.
+"""Benchmark of the MPC step: the real-time-iteration step with a learned residual (``--method``,
+default t2s) and with the nominal model in a closed loop, against the same problem built with
+do-mpc.
 
 * Plant (``--plant``): ``planar`` (default; the stabilization task under the periodic
   disturbance) or ``quad3d`` (the circle under the ``combined`` wind, the protocol's motors and
   sensing, the one-step measurement delay compensated).
 * Closed loop: the plant's PyBullet simulator, the method's
-  :class:`~t2s_controller.controller.Controller` and, for t2s, the
+  :class:`~t2s_controller.controller.Controller` and, for the learned method, the
   :class:`~t2s_learner.learner.Learner` on its schedule, in the reference loop
   (:meth:`~t2s_tools.experiments.reference_loop.Episode.steps`). Timed per step:
   ``Controller.solve`` (apply the queued weights + one RTI step), wall clock.
@@ -39,7 +40,7 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
 import numpy as np  # noqa: E402
 
-from t2s_common.core.methods import MethodConfig, load_method  # noqa: E402
+from t2s_common.core.methods import LEARNED_METHODS, MethodConfig, load_method  # noqa: E402
 from t2s_common.core.network import time_embedding  # noqa: E402
 from t2s_common.core.network_casadi import casadi_residual  # noqa: E402
 from t2s_common.core.weights import WeightSet  # noqa: E402
@@ -228,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--steps', type=int, default=1000, help='closed-loop steps per method (>= 1000)')
     ap.add_argument('--plant', choices=PLANTS, default='planar', help='the vehicle (default planar)')
     ap.add_argument('--seed', type=int, default=42)
+    ap.add_argument('--method', choices=LEARNED_METHODS, default='t2s',
+                    help='the learned method of the residual loop (default t2s)')
     ap.add_argument('--no-do-mpc', action='store_true', help='skip the do-mpc comparison')
     ap.add_argument('--no-build', action='store_true', help='skip the empty-cache build timing')
     ap.add_argument('--json', action='store_true', help='print the figures as one JSON line')
@@ -235,14 +238,15 @@ def main(argv: list[str] | None = None) -> int:
 
     plant = get_plant(args.plant)
     out: dict = {'machine': machine_info(), 'steps': args.steps, 'plant': plant.name}
-    t2s, nominal = load_method('t2s', plant=plant), load_method('nominal', plant=plant)
+    learned, nominal = load_method(args.method, plant=plant), load_method('nominal', plant=plant)
+    out['method'] = args.method
     if not args.no_build:
-        out['build'] = {'t2s': build_times(t2s, plant), 'nominal': build_times(nominal, plant)}
+        out['build'] = {args.method: build_times(learned, plant), 'nominal': build_times(nominal, plant)}
 
     loops = {}
     snap = tuple(sorted({k for s_ in (0, 10, 50, args.steps // 2, args.steps - 2)
                          for k in (s_, s_ + 1) if 0 <= k < args.steps}))
-    for name, method in (('residual', t2s), ('nominal', nominal)):
+    for name, method in (('residual', learned), ('nominal', nominal)):
         loop = closed_loop(method, args.steps, args.seed, plant, snapshot_steps=snap)
         loops[name] = loop
         out[name] = {**stats_ms(loop['wall_ms']), 'cpu': stats_ms(loop['cpu_ms']),
@@ -264,14 +268,14 @@ def main(argv: list[str] | None = None) -> int:
         out['do_mpc'] = {'skipped': '--no-do-mpc'}
     if 'skipped' not in out['do_mpc']:
         out['speedup_vs_do_mpc'] = {}
-        for name, method in (('residual', t2s), ('nominal', nominal)):
+        for name, method in (('residual', learned), ('nominal', nominal)):
             ctrl = loops[name]['controller']
             d = time_do_mpc(method, loops[name], ctrl.mpc.config, ctrl.reference.horizon)
             out['do_mpc'][name] = d
             out['speedup_vs_do_mpc'][name] = d['warm']['median_ms'] / out[name]['median_ms']
 
     r, nm = out['residual'], out['nominal']
-    print(f"residual (t2s, {r['n']} steps, {r['updates_applied']} updates applied): median "
+    print(f"residual ({args.method}, {r['n']} steps, {r['updates_applied']} updates applied): median "
           f"{r['median_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, first call {r['first_call_ms']:.1f} ms")
     print(f"nominal: median {nm['median_ms']:.3f} ms, p99 {nm['p99_ms']:.3f} ms, first call "
           f"{nm['first_call_ms']:.1f} ms")

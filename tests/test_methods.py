@@ -16,7 +16,8 @@ from t2s_common.core.methods import (
     load_method,
     required_versions,
 )
-from t2s_common.core.network import NetworkSpec
+from t2s_common.core.network import NetworkSpec, feature_fields
+from t2s_common.plants import get_plant
 from t2s_common.plants.planar_model import NU, NX, VEL_IDX
 
 #: The planar network sizes, the default plant's.
@@ -39,12 +40,16 @@ EXPECTED_METHODS = {
     't2s': (NetworkSpec((64, 64), use_time=True, **PLANAR_SIZES), (T2S_FAST, T2S_SLOW), False),
     'oracle': (None, (), True),
     'dob': (None, (), False),
+    'ssi': (NetworkSpec((50,), use_time=False, **PLANAR_SIZES, features='rff', length_scale=1.0,
+                        **feature_fields(get_plant('planar'))),
+            (UpdateSchedule(sets=('fast',), every_steps=1, batch_size=1, batch_mode='latest',
+                            lr=0.25, iterations=1, optimizer='sgd'),), False),
 }
 
 
 def test_method_names():
     assert METHODS == ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle',
-                       'dob')
+                       'dob', 'ssi')
     doc = yaml.safe_load((config_dir() / 'methods.yaml').read_text())
     assert tuple(doc['methods']) == METHODS
     assert LEARNED_METHODS == tuple(m for m in METHODS if load_method(m).learns)
@@ -136,6 +141,7 @@ def test_required_version_counts():
     assert required_versions('neural', 1000) == {'fast': 40, 'slow': 40}
     assert required_versions('t2s_one_scale', 1000) == {'fast': 40, 'slow': 40}
     assert required_versions('nominal', 1000) == {} and required_versions('oracle', 1000) == {}
+    assert required_versions('ssi', 1000) == {'fast': 1000, 'slow': 0}      # every step
     assert required_versions('t2s', 0) == {'fast': 0, 'slow': 0}
     assert required_versions('t2s', 1) == {'fast': 1, 'slow': 1}     # the update after sample 0
     assert required_versions('t2s', 5) == {'fast': 1, 'slow': 1}
@@ -172,6 +178,22 @@ def test_recent_fraction_is_validated_and_only_for_uniform_batches():
     assert load_method('t2s', {'schedules': {'fast': {'every_steps': 10, 'iterations': 10},
                                              'slow': {'recent_fraction': 0.0}}}).schedules == (
         T2S_FAST_PAPER, T2S_SLOW_PAPER)
+
+
+def test_optimizer_and_target_are_schedule_and_method_settings():
+    from t2s_learner.learner import LearnerConfig
+
+    base = dict(sets=('fast',), every_steps=1, batch_size=1, batch_mode='latest', lr=0.1, iterations=1)
+    assert UpdateSchedule(**base).optimizer == 'adam'
+    with pytest.raises(ValueError, match='optimizer'):
+        UpdateSchedule(**base, optimizer='rmsprop')
+    assert all(s.optimizer == 'adam' for m in METHODS if m != 'ssi' for s in load_method(m).schedules)
+    assert {load_method(m).target for m in METHODS} == {'rk4'}
+    fd = load_method('t2s', {'target': 'finite_difference'})
+    assert fd.target == 'finite_difference' and LearnerConfig(method=fd).target == 'finite_difference'
+    assert LearnerConfig(method=fd, target='rk4').target == 'rk4'     # the learner's own wins
+    with pytest.raises(ValueError, match='target'):
+        load_method('t2s', {'target': 'euler'})
 
 
 def test_jacobian_penalties_are_method_settings_the_learner_follows():

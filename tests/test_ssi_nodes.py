@@ -1,0 +1,41 @@
+"""Integration: the ssi method through the real nodes (run_stack.run, lockstep, a short planar
+episode) is the reference loop's episode, with a fast update after every sample.
+"""
+from __future__ import annotations
+
+import pytest
+
+from t2s_common.core.methods import load_method, required_versions
+from t2s_common.plants.planar_disturbance import make_disturbance_config
+from t2s_tools.experiments.reference_loop import run_episode
+from t2s_tools.stack.cli import parse_args
+from t2s_tools.stack.runner import run
+
+pytestmark = pytest.mark.nodes
+
+SEED = 42
+DURATION_S = 1.0
+STEPS = 50
+
+
+def test_run_stack_ssi_matches_the_reference_loop(tmp_path):
+    with pytest.MonkeyPatch.context() as mp:
+        for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
+            mp.delenv(name, raising=False)  # run() sets them for its own rclpy context
+        summary = run(parse_args([
+            '--method', 'ssi', '--task', 'stabilization', '--disturbance', 'periodic',
+            '--protocol', 'scaled', '--seed', str(SEED), '--duration', str(DURATION_S),
+            '--mode', 'lockstep', '--no-record', '--log-dir', str(tmp_path / 'logs'),
+            '--timeout', '180']))
+    reference = run_episode(load_method('ssi'), 'stabilization',
+                            make_disturbance_config('periodic', 'scaled'), SEED,
+                            duration_s=DURATION_S)
+    assert summary['exit_codes'] == {'controller': 0, 'learner': 0, 'sim': 0}
+    assert summary['reason'] == 'duration_reached' and summary['steps'] == STEPS
+    for key in ('rejected_weights', 'weight_timeouts', 'safe_commands', 'rejected_states'):
+        assert summary[key] == 0, key
+    assert abs(summary['mean_error'] - reference.mean_error) <= 1e-6
+    due = required_versions(load_method('ssi'), STEPS - 1)
+    assert due == {'fast': STEPS - 1, 'slow': 0}                       # one update per sample
+    assert (summary['fast_updates'], summary['slow_updates']) == (due['fast'], 0)
+    assert reference.updates == due
