@@ -17,7 +17,7 @@ from t2s_common.core.network_casadi import (
     casadi_residual_jac,
     casadi_residual_jac_map,
 )
-from t2s_common.core.network_torch import flatten_params, make_torch_module
+from t2s_common.core.network_torch import flatten_params, input_jacobian, make_torch_module
 from t2s_common.plants import get_plant
 from t2s_common.plants.planar_disturbance import make_disturbance_config
 from t2s_controller.safety import SafetyConfig, UpdateGate, residual_forward, residual_plant
@@ -84,7 +84,8 @@ def test_a_feature_model_has_one_fixed_layer_and_no_time():
 @pytest.mark.parametrize('kind', KINDS)
 def test_torch_casadi_and_the_gate_give_the_same_features_and_jacobians(plant_name, kind):
     """Values: torch (float32) and the gate's NumPy forward pass agree with CasADi; Jacobians:
-    CasADi's hand-written one (per stage and batched over stages) equals CasADi's AD."""
+    CasADi's hand-written one (per stage and batched over stages) equals CasADi's AD, and torch's
+    (the learner's Jacobian penalty) agrees with them."""
     plant = get_plant(plant_name)
     spec = _spec(plant_name, kind)
     module, theta = _theta(spec)
@@ -98,6 +99,8 @@ def test_torch_casadi_and_the_gate_give_the_same_features_and_jacobians(plant_na
                                    gate, rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(module[0](torch.tensor(inputs, dtype=torch.float32)).numpy(),
                                    feature_map(spec, theta, inputs), rtol=1e-4, atol=1e-6)
+        jac_torch = input_jacobian(module, torch.tensor(inputs, dtype=torch.float32),
+                                   slice(0, spec.n_xu)).numpy()
     psi = np.zeros(spec.embed_dim)
     xs, us = ca.SX.sym('x', spec.nx), ca.SX.sym('u', spec.nu)
     r_sym = casadi_residual(spec, 'SX')(xs, us, psi, theta)
@@ -113,6 +116,8 @@ def test_torch_casadi_and_the_gate_give_the_same_features_and_jacobians(plant_na
         assert np.abs(expected).max() > 1e-2
         np.testing.assert_allclose(r.ravel(), gate[k], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(jac, expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(jac_torch[k], expected, rtol=1e-4,
+                                   atol=1e-5 * np.abs(expected).max())
         np.testing.assert_allclose(r_all[:, k], gate[k], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(j_all[:, m * k:m * (k + 1)], expected, rtol=1e-9, atol=1e-12)
         np.testing.assert_array_equal(j_map[:, m * k:m * (k + 1)], jac)

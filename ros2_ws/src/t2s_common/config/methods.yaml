@@ -38,7 +38,7 @@
 #                   nominal). Not fixed by the paper; our choice.
 # jacobian_penalty, input_jacobian_penalty: (optional, default 0) weights of the learner's penalty
 #                   on the residual's steepness, mean |dr/dx|^2 and |dr/du|^2 (raw units), in every
-#                   update's loss (docs/performance.md, "Conditioning of the learned 3D MPC"); MLP only.
+#                   update's loss (docs/performance.md, "Conditioning of the learned 3D MPC").
 # target:           (optional, default rk4) the learner's residual target: rk4 (the one-step
 #                   prediction error of the nominal RK4 step with the applied command, divided by
 #                   the step) | finite_difference

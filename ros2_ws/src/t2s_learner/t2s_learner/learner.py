@@ -224,9 +224,6 @@ class Learner:
                              and all(a is b for a, b in zip(opt.params, output_layer))
                              for opt in self._optimizers]
         self._versions = {s: 0 for s in SET_NAMES}
-        if self._spec.is_feature_model and (config.jacobian_penalty or config.input_jacobian_penalty):
-            raise ValueError(f'method {self._method.name!r}: the Jacobian penalties apply to the '
-                             'MLP only, not to a feature model')
         if config.normalize_inputs and not self._spec.is_feature_model:
             self._in_offset, self._in_scale = input_normalisation(self._plant, self._spec.input_dim)
         else:

@@ -86,6 +86,23 @@ class FeatureLayer(torch.nn.Module):
         d2 = (z[:, None, :] - self.centres[None, :, :]).square().sum(dim=2)
         return torch.exp(-self.inv_two_l2 * d2)
 
+    def input_jacobian(self, inp: torch.Tensor, cols: slice,
+                       col_scale: torch.Tensor | None = None) -> torch.Tensor:
+        """d phi / d inp[:, cols] per row of ``inp`` (B, input_dim): (B, D, c), each column
+        divided by ``col_scale`` (c,) if given; 0 in the columns the features do not see.
+        """
+        z = self.normalised(inp)
+        if self.kind == 'rff':
+            dz = (-self.scale * torch.sin(torch.nn.functional.linear(z, self.weight, self.bias)))
+            dz = dz.unsqueeze(-1) * self.weight                      # (B, D, n_z)
+        else:
+            phi = self.forward(inp)
+            dz = (-2.0 * self.inv_two_l2) * phi.unsqueeze(-1) * (z[:, None, :] - self.centres)
+        full = torch.zeros(inp.shape[0], dz.shape[1], inp.shape[1], dtype=dz.dtype)
+        full[:, :, self.idx] = dz / self.in_scale
+        jac = full[:, :, cols]
+        return jac if col_scale is None else jac / col_scale
+
 
 def _feature_module(spec: NetworkSpec, zero_output: bool,
                     generator: torch.Generator | None) -> torch.nn.Sequential:
@@ -151,8 +168,14 @@ def input_jacobian(module: torch.nn.Sequential, inp: torch.Tensor, cols: slice,
     The ReLU masks are those of ``inp``; the result is differentiable with respect to the layers'
     weights (a penalty on it trains them). ``col_scale`` (c,): the columns were divided by it
     before the module (the learner's input normalisation), so the Jacobian is divided by it too:
-    with respect to the raw inputs.
+    with respect to the raw inputs. A module that starts with a :class:`FeatureLayer` is its
+    features' Jacobian followed by the linear layers.
     """
+    if isinstance(module[0], FeatureLayer):
+        jac = module[0].input_jacobian(inp, cols, col_scale)
+        for layer in list(module)[1:]:
+            jac = torch.matmul(layer.weight, jac)
+        return jac
     first = next(m for m in module if isinstance(m, torch.nn.Linear))
     jac = first.weight[:, cols]
     if col_scale is not None:
