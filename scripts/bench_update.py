@@ -2,7 +2,7 @@
 """Benchmark of the weight updates: the learner's fast and slow updates
 and the latency from the learner publishing an update to the controller solving with it.
 
-* (a), (b) Update cost: the t2s :class:`~t2s_learner.learner.Learner` of ``--plant`` (torch, one
+* (a), (b) Update cost: the :class:`~t2s_learner.learner.Learner` of ``--method`` (t2s) and ``--plant`` (torch, one
   thread, seed 42) replays the transitions of a real closed-loop episode on its schedule (planar:
   200 fast and 40 slow updates per replay; quad3d: 500 and 20) and each update's ``compute_ms``
   (batch, Adam iterations, weight extraction) is collected. The episode: the plant's simulator
@@ -142,6 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     costs = update_costs(args.method, args.seed, args.replays, args.plant, args.task,
                          args.disturbance)
     for name in ('fast', 'slow'):
+        if not costs[name]:        # a method without this schedule (ssi: no slow update)
+            out[name] = None
+            print(f'{name} update: none')
+            continue
         out[name] = {**stats_ms(np.array(costs[name])),
                      'wall_alone': stats_ms(np.array(costs[f'wall_{name}']))
                      if costs[f'wall_{name}'] else None}

@@ -142,13 +142,15 @@ def test_rff_features_approximate_the_gaussian_kernel():
 @pytest.mark.parametrize('plant_name', PLANTS)
 def test_the_ssi_update_is_one_plain_gradient_step_and_the_features_stay(plant_name):
     """After each sample: alpha <- alpha - 2 eta e phi^T, e = alpha phi(z_i) - target_i (the rk4
-    target of the newest sample), eta = 0.25; the features' parameters never change."""
+    target of the newest sample), eta = 0.25 (quad3d: 0.05); the features' parameters never
+    change."""
     plant = get_plant(plant_name)
     method = load_method('ssi', plant=plant_name)
     (schedule,) = method.schedules
     assert (schedule.sets, schedule.every_steps, schedule.batch_size, schedule.batch_mode,
             schedule.optimizer, schedule.iterations, schedule.lr) == \
-        (('fast',), 1, 1, 'latest', 'sgd', 1, 0.25)
+        (('fast',), 1, 1, 'latest', 'sgd', 1, 0.25 if plant_name == 'planar' else 0.05)
+    eta = schedule.lr
     assert method.target == 'rk4' and method.zero_output_init
     assert method.jacobian_penalty == method.input_jacobian_penalty == 0.0
     assert required_versions(method, 10) == {'fast': 10, 'slow': 0}
@@ -168,7 +170,7 @@ def test_the_ssi_update_is_one_plain_gradient_step_and_the_features_stay(plant_n
         phi = feature_map(spec, theta, np.r_[x[i], u[i]][None])[0]
         alpha = theta[fast].reshape(spec.n_out, -1)
         err = alpha @ phi - sample_target(x[i], u[i], x_next, DT, plant, 'rk4')
-        theta[fast] = (alpha - 2 * 0.25 * np.outer(err, phi)).reshape(-1)
+        theta[fast] = (alpha - 2 * eta * np.outer(err, phi)).reshape(-1)
         after = learner.flat_params().astype(float)
         np.testing.assert_allclose(after[fast], theta[fast], rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(after[:fast.start], theta0[:fast.start])
@@ -205,3 +207,26 @@ def test_the_ssi_reference_loop_is_deterministic():
     assert runs[0].updates == {'fast': 99, 'slow': 0}              # after samples 0..98
     assert runs[0].mean_error == runs[1].mean_error
     np.testing.assert_array_equal(runs[0].commands, runs[1].commands)
+
+
+@pytest.mark.slow
+def test_ssi_beats_nominal_on_the_3d_circle_under_combined():
+    """Circle, `combined` wind, 10 s, seed 100: no crash, no fallback, below nominal's mean error
+    (0.0168 against 0.0184 measured)."""
+    plant = get_plant('quad3d')
+    runs = {m: run_episode(load_method(m, plant=plant), 'circle', 'combined', 100, duration_s=10.0,
+                           plant=plant) for m in ('nominal', 'ssi')}
+    ssi = runs['ssi']
+    assert ssi.reason == 'duration_reached' and ssi.fallback_steps == 0 and ssi.failed_solves == 0
+    assert ssi.updates == {'fast': 498, 'slow': 0}
+    assert ssi.mean_error < 0.95 * runs['nominal'].mean_error, \
+        (ssi.mean_error, runs['nominal'].mean_error)
+
+
+@pytest.mark.slow
+def test_ssi_beats_nominal_on_planar_stabilization_under_the_periodic_disturbance():
+    """20 s, seed 100 (0.0357 against nominal's 0.0452 measured)."""
+    disturbance = make_disturbance_config('periodic', 'scaled')
+    errors = {m: run_episode(load_method(m), 'stabilization', disturbance, 100).mean_error
+              for m in ('nominal', 'ssi')}
+    assert errors['ssi'] < 0.9 * errors['nominal'], errors

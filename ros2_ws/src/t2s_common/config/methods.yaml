@@ -104,7 +104,9 @@ methods:
 # by a screen (docs/quad3d.md, "Choosing the learning schedule"): the fast batch is the 16 newest
 # samples, not 4. Every learned method also has the Jacobian penalties of one screen with the same
 # budget for each (docs/quad3d.md, "The Jacobian penalty"): without them the residual turns the
-# MPC's linearisation unstable within seconds.
+# MPC's linearisation unstable within seconds. ssi: the gradient step 0.05 instead of 0.25, chosen
+# by a screen (docs/quad3d.md, "SSI-MPC"): at 0.25 the single-sample step chases the noise of the
+# angular-acceleration targets and every screened flight flipped.
 plant_overrides:
   quad3d:
     neural:
@@ -123,3 +125,5 @@ plant_overrides:
       schedules: [*quad3d_fast, *quad3d_slow]
       jacobian_penalty: 100.0
       input_jacobian_penalty: 1.0e-1
+    ssi:
+      schedules: {fast: {lr: 0.05}}
