@@ -142,8 +142,9 @@ def test_rff_features_approximate_the_gaussian_kernel():
 @pytest.mark.parametrize('plant_name', PLANTS)
 def test_the_ssi_update_is_one_plain_gradient_step_and_the_features_stay(plant_name):
     """After each sample: alpha <- alpha - 2 eta e phi^T, e = alpha phi(z_i) - target_i (the rk4
-    target of the newest sample), eta = 0.25 (quad3d: 0.05); the features' parameters never
-    change."""
+    target of the newest sample), eta = 0.25; quad3d: eta = 0.05 and the gradient of the Jacobian
+    penalty too, 2 alpha (l_x K_x K_x^T + l_u K_u K_u^T), K = d phi / d[x, u] in raw units. The
+    features' parameters never change."""
     plant = get_plant(plant_name)
     method = load_method('ssi', plant=plant_name)
     (schedule,) = method.schedules
@@ -152,7 +153,8 @@ def test_the_ssi_update_is_one_plain_gradient_step_and_the_features_stay(plant_n
         (('fast',), 1, 1, 'latest', 'sgd', 1, 0.25 if plant_name == 'planar' else 0.05)
     eta = schedule.lr
     assert method.target == 'rk4' and method.zero_output_init
-    assert method.jacobian_penalty == method.input_jacobian_penalty == 0.0
+    penalties = (method.jacobian_penalty, method.input_jacobian_penalty)
+    assert penalties == ((0.0, 0.0) if plant_name == 'planar' else (1.0, 1e-3))
     assert required_versions(method, 10) == {'fast': 10, 'slow': 0}
     learner = Learner(LearnerConfig(method=method, dt_s=DT, seed=7), plant)
     spec = learner.spec
@@ -170,13 +172,27 @@ def test_the_ssi_update_is_one_plain_gradient_step_and_the_features_stay(plant_n
         phi = feature_map(spec, theta, np.r_[x[i], u[i]][None])[0]
         alpha = theta[fast].reshape(spec.n_out, -1)
         err = alpha @ phi - sample_target(x[i], u[i], x_next, DT, plant, 'rk4')
-        theta[fast] = (alpha - 2 * eta * np.outer(err, phi)).reshape(-1)
+        k_x, k_u = np.split(_rff_jacobian(spec, theta, np.r_[x[i], u[i]]), [spec.nx], axis=1)
+        gram = penalties[0] * k_x @ k_x.T + penalties[1] * k_u @ k_u.T
+        theta[fast] = (alpha - eta * (2 * np.outer(err, phi) + 2 * alpha @ gram)).reshape(-1)
         after = learner.flat_params().astype(float)
         np.testing.assert_allclose(after[fast], theta[fast], rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(after[:fast.start], theta0[:fast.start])
         np.testing.assert_allclose(update.loss_before, err @ err, rtol=1e-4)
         theta = after
     assert learner.versions == {'fast': 5, 'slow': 0}
+
+
+def _rff_jacobian(spec: NetworkSpec, theta: np.ndarray, inp: np.ndarray) -> np.ndarray:
+    """d phi / d[x, u] (D, nx + nu) of the rff features at one raw input row."""
+    width, n_z = spec.hidden[0], spec.n_features
+    w = theta[:width * n_z].reshape(width, n_z)
+    b = theta[width * n_z:width * (n_z + 1)]
+    z = normalised_inputs(spec, inp[None])[0]
+    jac = np.zeros((width, spec.n_xu))
+    jac[:, list(spec.feature_inputs)] = (-np.sqrt(2 / width) * np.sin(w @ z + b))[:, None] * w \
+        / np.asarray(spec.input_scale)
+    return jac
 
 
 def test_the_gate_judges_a_feature_model_on_its_samples():

@@ -104,9 +104,11 @@ methods:
 # by a screen (docs/quad3d.md, "Choosing the learning schedule"): the fast batch is the 16 newest
 # samples, not 4. Every learned method also has the Jacobian penalties of one screen with the same
 # budget for each (docs/quad3d.md, "The Jacobian penalty"): without them the residual turns the
-# MPC's linearisation unstable within seconds. ssi: the gradient step 0.05 instead of 0.25, chosen
-# by a screen (docs/quad3d.md, "SSI-MPC"): at 0.25 the single-sample step chases the noise of the
-# angular-acceleration targets and every screened flight flipped.
+# MPC's linearisation unstable within seconds. ssi: the gradient step 0.05 instead of 0.25 and the
+# Jacobian penalties 1 and 1e-3, chosen by a screen (docs/quad3d.md, "SSI-MPC"): at 0.25 the
+# single-sample step chases the noise of the angular-acceleration targets and every screened
+# flight flipped; at 0.05 without the penalties the output weights drift and every 40 s flight
+# flipped after 18-26 s.
 plant_overrides:
   quad3d:
     neural:
@@ -127,3 +129,5 @@ plant_overrides:
       input_jacobian_penalty: 1.0e-1
     ssi:
       schedules: {fast: {lr: 0.05}}
+      jacobian_penalty: 1.0
+      input_jacobian_penalty: 1.0e-3
