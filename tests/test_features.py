@@ -228,7 +228,7 @@ def test_the_ssi_reference_loop_is_deterministic():
 @pytest.mark.slow
 def test_ssi_beats_nominal_on_the_3d_circle_under_combined():
     """Circle, `combined` wind, 10 s, seed 100: no crash, no fallback, below nominal's mean error
-    (0.0168 against 0.0184 measured)."""
+    (0.0167 against 0.0184 measured)."""
     plant = get_plant('quad3d')
     runs = {m: run_episode(load_method(m, plant=plant), 'circle', 'combined', 100, duration_s=10.0,
                            plant=plant) for m in ('nominal', 'ssi')}

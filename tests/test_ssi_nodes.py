@@ -1,5 +1,5 @@
 """Integration: the ssi method through the real nodes (run_stack.run, lockstep, a short planar
-episode) is the reference loop's episode, with a fast update after every sample.
+episode) is the reference loop's episode bit for bit, with a fast update after every sample.
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def test_run_stack_ssi_matches_the_reference_loop(tmp_path):
     assert summary['reason'] == 'duration_reached' and summary['steps'] == STEPS
     for key in ('rejected_weights', 'weight_timeouts', 'safe_commands', 'rejected_states'):
         assert summary[key] == 0, key
-    assert abs(summary['mean_error'] - reference.mean_error) <= 1e-6
+    assert summary['mean_error'] == reference.mean_error               # bit for bit
     due = required_versions(load_method('ssi'), STEPS - 1)
     assert due == {'fast': STEPS - 1, 'slow': 0}                       # one update per sample
     assert (summary['fast_updates'], summary['slow_updates']) == (due['fast'], 0)
