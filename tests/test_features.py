@@ -246,3 +246,15 @@ def test_ssi_beats_nominal_on_planar_stabilization_under_the_periodic_disturbanc
     errors = {m: run_episode(load_method(m), 'stabilization', disturbance, 100).mean_error
               for m in ('nominal', 'ssi')}
     assert errors['ssi'] < 0.9 * errors['nominal'], errors
+
+
+def test_the_gate_passes_ssis_own_updates_and_refuses_a_scaled_up_one():
+    """An update at every step, each judged by the gate on the recent samples: all of a genuine
+    flight pass; its newest output layer scaled up 1000 times does not."""
+    from safety_support import fly, forged, latest
+
+    flight = fly('ssi', steps=120)
+    assert [ws.version for ws in flight.genuine] == list(range(1, 121))
+    ws = latest(flight, 'fast')
+    reason = flight.controller.offer(forged(ws, ws.data * 1000.0, ws.version + 1))
+    assert reason is not None and ('envelope' in reason or 'worse' in reason), reason

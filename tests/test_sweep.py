@@ -169,3 +169,20 @@ def test_a_reference_sweep_flies_the_3d_plant_on_its_estimator_as_the_stack_does
                               estimator=estimator_config_for(plant, 0.02))
     on_sensor = run_episode(method, 'hover', disturbance, 100, 0.5, plant=plant)
     assert row['mean_error'] == on_estimate.mean_error != on_sensor.mean_error
+
+
+@pytest.mark.parametrize('plant', [None, 'quad3d'])
+def test_an_ssi_variant_file_holds_the_feature_model_and_its_sgd_schedule(tmp_path, monkeypatch,
+                                                                         plant):
+    from t2s_common.core.methods import METHODS_FILE_ENV
+
+    grid = {'schedules.fast.lr': [0.1], 'network.length_scale': [2.0]}
+    (entry,) = sweep.entries(['ssi'], grid, plant=plant)
+    path = tmp_path / 'methods.yaml'
+    path.write_text(sweep.variant_methods_yaml('ssi', entry.overrides, plant=plant))
+    monkeypatch.setenv(METHODS_FILE_ENV, str(path))
+    got = load_method('ssi', plant=plant)
+    monkeypatch.delenv(METHODS_FILE_ENV)
+    assert got == load_method('ssi', entry.overrides, plant=plant)
+    assert (got.network.features, got.network.length_scale) == ('rff', 2.0)
+    assert (got.schedules[0].optimizer, got.schedules[0].lr) == ('sgd', 0.1)
