@@ -258,3 +258,17 @@ def test_the_gate_passes_ssis_own_updates_and_refuses_a_scaled_up_one():
     ws = latest(flight, 'fast')
     reason = flight.controller.offer(forged(ws, ws.data * 1000.0, ws.version + 1))
     assert reason is not None and ('envelope' in reason or 'worse' in reason), reason
+
+
+@pytest.mark.parametrize('plant_name', PLANTS)
+def test_an_rbf_model_flies_through_the_learner_the_gate_and_the_mpc(plant_name):
+    """The rbf kind end to end (ssi's schedule on rbf features): every update passes the gate and
+    the MPC solves every step."""
+    plant = get_plant(plant_name)
+    method = load_method('ssi', {'network.features': 'rbf'}, plant=plant_name)
+    task, disturbance = (('stabilization', make_disturbance_config('periodic', 'scaled'))
+                         if plant_name == 'planar' else ('circle', 'combined'))
+    run = run_episode(method, task, disturbance, 100, duration_s=1.0, plant=plant)
+    assert run.reason == 'duration_reached' and run.failed_solves == 0 and run.gate_refusals == 0
+    delay = 0 if plant_name == 'planar' else 1          # the 3D sensor reports a step late
+    assert run.updates == {'fast': 49 - delay, 'slow': 0} and np.isfinite(run.mean_error)
