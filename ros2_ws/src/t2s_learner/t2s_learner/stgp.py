@@ -19,7 +19,7 @@ output:
   unit-variance RBF. There is no FITC-style diagonal correction in the noise.
 
 One transition costs a fixed O(M^2) per covariance group (block arithmetic on the 2 x 2 structure
-of A_t (x) I_M and a rank-one Joseph-form update), independent of how much data has been seen. The
+of A_t (x) I_M, then a symmetric rank-one downdate), independent of how much data has been seen. The
 Kalman covariance does not depend on the targets, so outputs with equal prior variance (and the
 shared noise variance) share one covariance: two groups on the 3D plant (translational, angular).
 
@@ -95,10 +95,8 @@ def sobol_grid(n: int, low: np.ndarray, high: np.ndarray, seed: int) -> np.ndarr
 
 def rbf(za: np.ndarray, zb: np.ndarray, length_scale: float) -> np.ndarray:
     """Unit-variance RBF exp(-|a - b|^2 / (2 l^2)) between the rows of za (n, d) and zb (m, d): (n, m)."""
-    za = np.atleast_2d(za)
-    zb = np.atleast_2d(zb)
-    sq = (np.sum(za * za, axis=1)[:, None] + np.sum(zb * zb, axis=1)[None, :] - 2.0 * za @ zb.T)
-    return np.exp(-np.maximum(sq, 0.0) / (2.0 * length_scale ** 2))
+    diff = np.atleast_2d(za)[:, None, :] - np.atleast_2d(zb)[None, :, :]
+    return np.exp(np.einsum('ijk,ijk->ij', diff, diff) / (-2.0 * length_scale ** 2))
 
 
 def matern32_transition(dt_s: float, length_scale_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -133,7 +131,11 @@ class SpatioTemporalGP:
         self._centres = sobol_grid(m, lo, hi, cfg.sobol_seed)
         r_uu = rbf(self._centres, self._centres, cfg.length_scale)
         self._r_uu = 0.5 * (r_uu + r_uu.T) + cfg.jitter * np.eye(m)
-        self._chol = torch.linalg.cholesky(torch.from_numpy(self._r_uu))
+        chol = torch.linalg.cholesky(torch.from_numpy(self._r_uu))
+        #: L^{-1}, L the Cholesky factor of R_UU + jitter I (by a triangular solve; cond(L) is the
+        #: square root of cond(R_UU)). (R_UU + jitter I)^{-1} b = L^{-T} (L^{-1} b).
+        self._chol_inv = torch.linalg.solve_triangular(
+            chol, torch.eye(m, dtype=chol.dtype), upper=False).numpy()
         variances = np.asarray(cfg.output_variances, dtype=float)
         unique = list(dict.fromkeys(variances.tolist()))
         #: Prior variance (G,) and output indices of each covariance group, in order of appearance.
@@ -141,7 +143,7 @@ class SpatioTemporalGP:
         self._group_idx = [np.flatnonzero(variances == v) for v in unique]
         self._cached_dt: float | None = None
         self._a_t = np.eye(2)
-        self._q_full = np.zeros((2 * m, 2 * m))
+        self._q_blocks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.reset()
 
     # ------------------------------------------------------------------------------------------
@@ -176,7 +178,7 @@ class SpatioTemporalGP:
 
     def _solve_r(self, b: np.ndarray) -> np.ndarray:
         """(R_UU + jitter I)^{-1} b for b (M, k), by the Cholesky factor's triangular solves."""
-        return torch.cholesky_solve(torch.from_numpy(np.ascontiguousarray(b)), self._chol).numpy()
+        return self._chol_inv.T @ (self._chol_inv @ b)
 
     def _projection(self, z: np.ndarray) -> np.ndarray:
         """h(z) = r(z, U) (R_UU + jitter I)^{-1}: (n, M)."""
@@ -194,23 +196,33 @@ class SpatioTemporalGP:
         m = self.config.n_inducing
         if self._cached_dt != dt_s:
             self._a_t, q_t = matern32_transition(dt_s, self.config.temporal_length_scale_s)
-            self._q_full = np.kron(q_t, self._r_uu)
+            scaled = self._group_var[:, None, None] * self._r_uu[None]
+            self._q_blocks = (q_t[0, 0] * scaled, q_t[0, 1] * scaled, q_t[1, 1] * scaled)
             self._cached_dt = dt_s
-        a = self._a_t
-        g = self._cov.shape[0]
-        self._mean = np.tensordot(a, self._mean.reshape(2, m, -1), axes=(1, 0)).reshape(2 * m, -1)
-        # (A_t (x) I) P (A_t (x) I)^T on the (2, M, 2, M) view: A_t acts on both block indices.
-        p4 = self._cov.reshape(g, 2, m, 2, m)
-        p4 = np.einsum('ik,gkalb->gialb', a, p4)
-        p4 = np.einsum('jl,gialb->giajb', a, p4)
-        cov = p4.reshape(g, 2 * m, 2 * m) + self._group_var[:, None, None] * self._q_full[None]
-        self._cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+        (a00, a01), (a10, a11) = self._a_t
+        q_ff, q_fd, q_dd = self._q_blocks
+        mean_f, mean_d = self._mean[:m], self._mean[m:]
+        self._mean = np.concatenate([a00 * mean_f + a01 * mean_d, a10 * mean_f + a11 * mean_d])
+        # Block (i, j) of (A_t (x) I) P (A_t (x) I)^T is sum_kl a_ik a_jl P_kl, P_df = P_fd^T; every
+        # diagonal block is a sum of symmetric terms, so P stays exactly symmetric.
+        p = self._cov
+        pff, pfd, pdd = p[:, :m, :m], p[:, :m, m:], p[:, m:, m:]
+        pdf = pfd.transpose(0, 2, 1)
+        sym = pfd + pdf
+        new_ff = a00 * a00 * pff + a00 * a01 * sym + a01 * a01 * pdd + q_ff
+        new_dd = a10 * a10 * pff + a10 * a11 * sym + a11 * a11 * pdd + q_dd
+        new_fd = a00 * a10 * pff + a00 * a11 * pfd + a01 * a10 * pdf + a01 * a11 * pdd + q_fd
+        p[:, :m, :m] = new_ff
+        p[:, m:, m:] = new_dd
+        p[:, :m, m:] = new_fd
+        p[:, m:, :m] = new_fd.transpose(0, 2, 1)
 
     def update(self, z: np.ndarray, y: np.ndarray) -> None:
         """Condition on one target y (n_out,) observed at the normalised input z (n_in,), now.
 
-        Each output's measurement is y_o = h(z) f_U,o + e (DTC); every group's covariance gets one
-        rank-one Joseph-form update, P <- (I - k h) P (I - k h)^T + noise k k^T, symmetrised.
+        Each output's measurement is y_o = h(z) f_U,o + e (DTC). Every group's covariance gets the
+        rank-one downdate P <- P - w w^T, w = P h^T / sqrt(S), S = h P h^T + noise: exactly
+        symmetric as computed (w_i w_j = w_j w_i), and S >= noise > 0 bounds the gain.
         """
         z = np.asarray(z, dtype=float).reshape(-1)
         y = np.asarray(y, dtype=float).reshape(-1)
@@ -218,19 +230,14 @@ class SpatioTemporalGP:
             raise ValueError(f'z must be ({self.config.n_inputs},) and y ({self.config.n_outputs},), '
                              f'got {z.shape} and {y.shape}')
         m = self.config.n_inducing
-        noise = self.config.noise_variance
         h = self._projection(z)[0]                               # (M,), acts on the f_U block
-        p = self._cov
-        ph = p[:, :, :m] @ h                                     # P h^T per group (G, 2M)
-        s = ph[:, :m] @ h + noise                                # innovation variance (G,)
-        gain = ph / s[:, None]
+        g = h @ self._cov[:, :m, :]                              # P h^T per group (G, 2M), P symmetric
+        s = g[:, :m] @ h + self.config.noise_variance            # innovation variance (G,)
         innovation = y - h @ self._mean[:m]                      # (n_out,)
-        for g, idx in enumerate(self._group_idx):
-            self._mean[:, idx] += np.outer(gain[g], innovation[idx])
-        x = p - gain[:, :, None] * ph[:, None, :]                # (I - k h) P
-        xh = x[:, :, :m] @ h
-        p = x - xh[:, :, None] * gain[:, None, :] + noise * (gain[:, :, None] * gain[:, None, :])
-        self._cov = 0.5 * (p + p.transpose(0, 2, 1))
+        for k, idx in enumerate(self._group_idx):
+            self._mean[:, idx] += np.outer(g[k] / s[k], innovation[idx])
+        w = g / np.sqrt(s)[:, None]                              # g g^T / S = w w^T
+        self._cov -= w[:, :, None] * w[:, None, :]
         self._n_updates += 1
 
     def step(self, dt_s: float, z: np.ndarray, y: np.ndarray) -> None:
