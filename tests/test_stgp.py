@@ -169,6 +169,10 @@ def test_mean_weights_are_the_rbf_network_output_layer():
     hidden = np.exp(-np.sum((z[:, None, :] - c[None, :, :]) ** 2, axis=2) / (2 * ell ** 2))
     np.testing.assert_allclose(hidden @ alpha, gp.mean(z), atol=1e-12, rtol=0)
     assert np.abs(gp.mean(z)).max() > 0.05
+    # Weights travel as float32: the network with float32 centres and alpha stays within 1e-5.
+    c32, a32 = c.astype(np.float32).astype(float), alpha.astype(np.float32).astype(float)
+    hidden32 = np.exp(-np.sum((z[:, None, :] - c32[None, :, :]) ** 2, axis=2) / (2 * ell ** 2))
+    np.testing.assert_allclose(hidden32 @ a32, gp.mean(z), atol=1e-5, rtol=0)
     # The Jacobian the MPC linearises with, against central differences of the RBF network.
     z0, eps = z[0], 1e-6
     fd = np.column_stack([(gp.mean(z0 + eps * e) - gp.mean(z0 - eps * e))[0] / (2 * eps) for e in np.eye(13)])
