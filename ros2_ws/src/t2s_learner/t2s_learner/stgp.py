@@ -177,7 +177,7 @@ class SpatioTemporalGP:
         return rbf(np.asarray(z, dtype=float), self._centres, self.config.length_scale)
 
     def _solve_r(self, b: np.ndarray) -> np.ndarray:
-        """(R_UU + jitter I)^{-1} b for b (M, k), by the Cholesky factor's triangular solves."""
+        """(R_UU + jitter I)^{-1} b = L^{-T} (L^{-1} b) for b (M, k) or (M,)."""
         return self._chol_inv.T @ (self._chol_inv @ b)
 
     def _projection(self, z: np.ndarray) -> np.ndarray:
