@@ -44,12 +44,16 @@ EXPECTED_METHODS = {
                         **feature_fields(get_plant('planar'))),
             (UpdateSchedule(sets=('fast',), every_steps=1, batch_size=1, batch_mode='latest',
                             lr=0.25, iterations=1, optimizer='sgd'),), False),
+    'stgp': (NetworkSpec((80,), use_time=False, **PLANAR_SIZES, features='rbf', length_scale=1.5,
+                         **feature_fields(get_plant('planar'))),
+             (UpdateSchedule(sets=('fast',), every_steps=1, batch_size=1, batch_mode='latest',
+                             lr=1.0, iterations=1),), False),
 }
 
 
 def test_method_names():
     assert METHODS == ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle',
-                       'dob', 'ssi')
+                       'dob', 'ssi', 'stgp')
     doc = yaml.safe_load((config_dir() / 'methods.yaml').read_text())
     assert tuple(doc['methods']) == METHODS
     assert LEARNED_METHODS == tuple(m for m in METHODS if load_method(m).learns)
@@ -210,3 +214,19 @@ def test_jacobian_penalties_are_method_settings_the_learner_follows():
     for bad in (-1.0, float('nan'), 'x', True):
         with pytest.raises(ValueError, match='jacobian_penalty'):
             load_method('t2s', {'jacobian_penalty': bad})
+
+
+@pytest.mark.parametrize('plant', [None, 'quad3d'])
+def test_stgp_is_the_gp_trainer_with_one_prior_variance_per_output(plant):
+    method = load_method('stgp', plant=plant)
+    assert method.trainer == 'stgp' and method.network.features == 'rbf'
+    gp = dict(method.gp)
+    n_out = len(get_plant(plant or 'planar').residual_idx)
+    assert gp['output_variances'] == ((1.0, 1.0, 4.0) if plant is None else (1.0,) * 3 + (4.0,) * 3)
+    assert len(gp['output_variances']) == n_out
+    assert (gp['temporal_length_scale_s'], gp['noise_variance']) == (5.0, 0.36)
+    assert all(load_method(m).trainer == 'gradient' for m in METHODS if m != 'stgp')
+    assert dict(load_method('stgp', {'gp.noise_variance': 0.25}).gp)['noise_variance'] == 0.25
+    for bad in ({'gp.length': 1.0}, {'trainer': 'kalman'}, {'trainer': 'stgp', 'network.features': 'rff'}):
+        with pytest.raises(ValueError):
+            load_method('stgp', bad)

@@ -39,6 +39,11 @@
 # jacobian_penalty, input_jacobian_penalty: (optional, default 0) weights of the learner's penalty
 #                   on the residual's steepness, mean |dr/dx|^2 and |dr/du|^2 (raw units), in every
 #                   update's loss (docs/performance.md, "Conditioning of the learned 3D MPC").
+# trainer:          (optional, default gradient) gradient (the schedules' optimizer steps) | stgp (a
+#                   sparse GP of the residual on the rbf network's centres, Kalman-updated every
+#                   sample; its posterior mean is the published output layer, t2s_learner/stgp.py)
+# gp:               (stgp only) temporal_length_scale_s, output_variances (one per residual output),
+#                   noise_variance, sobol_seed, input_low, input_high, jitter (t2s_learner.stgp.StgpConfig)
 # target:           (optional, default rk4) the learner's residual target: rk4 (the one-step
 #                   prediction error of the nominal RK4 step with the applied command, divided by
 #                   the step) | finite_difference
@@ -94,6 +99,16 @@ methods:
     oracle: false
     zero_output_init: true
     target: rk4
+  stgp:  # residual = the posterior mean of a sparse GP on 80 RBF centres, Kalman-updated every sample
+    network: {features: rbf, hidden: [80], length_scale: 1.5, use_time: false}
+    trainer: stgp
+    # output variances: translational outputs 1, angular 4 (planar: vx, vz, vphi)
+    gp: {temporal_length_scale_s: 5.0, output_variances: [1.0, 1.0, 4.0], noise_variance: 0.36, sobol_seed: 0}
+    # when the fast set (alpha) is published; the stgp trainer takes no optimizer steps (lr unused)
+    schedules: [{sets: [fast], every_steps: 1, batch_size: 1, batch_mode: latest, lr: 1.0, iterations: 1}]
+    oracle: false
+    zero_output_init: true
+    target: rk4
 
 # Per-plant layers over the methods above (load_method(name, plant=...)), in the format of
 # load_method's overrides; the network's input and output sizes always come from the plant.
@@ -131,3 +146,5 @@ plant_overrides:
       schedules: {fast: {lr: 0.05}}
       jacobian_penalty: 1.0
       input_jacobian_penalty: 1.0e-3
+    stgp:
+      gp: {output_variances: [1.0, 1.0, 1.0, 4.0, 4.0, 4.0]}

@@ -2,7 +2,7 @@
 # Generated from PARAMS in t2s_controller/controller_node_params.py by scripts/update_node_configs.py.
 controller_node:
   ros__parameters:
-    # method: nominal, neural, t2s_no_time, t2s_one_scale, t2s, oracle, dob, ssi
+    # method: nominal, neural, t2s_no_time, t2s_one_scale, t2s, oracle, dob, ssi, stgp
     method: 'nominal'
     # vehicle: planar, quad3d; empty = the episode's
     plant: ''

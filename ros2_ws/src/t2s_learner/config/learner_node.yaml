@@ -2,7 +2,7 @@
 # Generated from PARAMS in t2s_learner/learner_node.py by scripts/update_node_configs.py.
 learner_node:
   ros__parameters:
-    # learned method: neural, t2s_no_time, t2s_one_scale, t2s, ssi
+    # learned method: neural, t2s_no_time, t2s_one_scale, t2s, ssi, stgp
     method: 't2s'
     # vehicle: planar, quad3d; '' = the episode's
     plant: ''

@@ -168,6 +168,9 @@ class WeightUpdate:
     """Wall time of the update (batch, training, weight extraction), ms."""
     batch_size: int
     """Number of samples in the batch."""
+    variance: tuple[float, ...] | None = None
+    """Posterior variance of the residual (one per output) at the newest sample's input, for a
+    trainer that has one (stgp), else None."""
 
 
 class Learner:
@@ -437,3 +440,13 @@ class Learner:
             sets.append(WeightSet.from_params(self._spec, s, flat, self._versions[s], i, self._method.name))
         compute_ms = (time.perf_counter() - t0) * 1e3
         return WeightUpdate(schedule, i, tuple(sets), loss_before, loss_after, compute_ms, len(batch))
+
+
+def make_learner(config: LearnerConfig, plant: PlantLike = None):
+    """The learner core of ``config.method``: its trainer's (:attr:`MethodConfig.trainer`) -
+    :class:`Learner` or :class:`~t2s_learner.stgp_learner.StgpLearner`, the same verbs.
+    """
+    if config.method.trainer == 'stgp':
+        from t2s_learner.stgp_learner import StgpLearner  # imports this module
+        return StgpLearner(config, plant)
+    return Learner(config, plant)

@@ -47,7 +47,7 @@ from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import ParameterError, ParamSpec, non_negative, one_of, positive
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS
-from t2s_learner.learner import Learner, LearnerConfig
+from t2s_learner.learner import LearnerConfig, make_learner
 from t2s_learner.pairing import STATE_SOURCES, Gap, TransitionPairer, pairing_delay
 
 NAN = float('nan')
@@ -158,13 +158,13 @@ class LearnerNode(ManagedNode):
         self.dt_s = 1.0 / rate
         self.period_ns = int(round(1e9 / rate))
         self.pairer = TransitionPairer(delay, self.dt_s, self.gap_timeout_s)
-        self.core = Learner(LearnerConfig(method=self.method, dt_s=self.dt_s,
-                                          buffer_capacity=int(p['buffer_capacity']),
-                                          seed=int(seed), torch_threads=int(p['torch_threads']),
-                                          jacobian_penalty=_or_none(p['jacobian_penalty']),
-                                          input_jacobian_penalty=_or_none(
-                                              p['input_jacobian_penalty'])),
-                            self.plant)
+        self.core = make_learner(LearnerConfig(method=self.method, dt_s=self.dt_s,
+                                               buffer_capacity=int(p['buffer_capacity']),
+                                               seed=int(seed), torch_threads=int(p['torch_threads']),
+                                               jacobian_penalty=_or_none(p['jacobian_penalty']),
+                                               input_jacobian_penalty=_or_none(
+                                                   p['input_jacobian_penalty'])),
+                                 self.plant)
         for ws in self.core.initial_weight_sets(step=self.pairer.first_sample - 1):
             self._publish_weights(ws)
         method = self.method
@@ -262,6 +262,8 @@ class LearnerNode(ManagedNode):
                               'loss': upd.loss_after, 'loss_before': upd.loss_before,
                               'compute_ms': upd.compute_ms, 'batch': upd.batch_size,
                               'samples': len(self.core.buffer), **self.counts}
+                    if upd.variance is not None:  # the GP's, at the newest sample, per output
+                        values['variance'] = ' '.join(repr(v) for v in upd.variance)
                     self.pub_diag.publish(conv.diagnostics_to_msg(
                         't2s_learner', values, (k + 1) * self.period_ns))
 

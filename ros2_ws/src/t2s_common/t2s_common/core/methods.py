@@ -26,12 +26,19 @@ import yaml
 from t2s_common.core.network import SET_NAMES, NetworkSpec, feature_fields
 from t2s_common.plants import Plant, as_plant, get_plant
 
-#: Method names: the five of the paper, the oracle, the disturbance observer, then the random
-#: Fourier feature model adapted every step (SSI-MPC).
+#: Method names: the five of the paper, the oracle, the disturbance observer, the random
+#: Fourier feature model adapted every step (SSI-MPC), then the spatio-temporal sparse GP (STGP-MPC).
 METHODS: tuple[str, ...] = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s', 'oracle',
-                            'dob', 'ssi')
+                            'dob', 'ssi', 'stgp')
 #: The methods that learn a residual online (the others: the bounds and the disturbance observer).
-LEARNED_METHODS: tuple[str, ...] = ('neural', 't2s_no_time', 't2s_one_scale', 't2s', 'ssi')
+LEARNED_METHODS: tuple[str, ...] = ('neural', 't2s_no_time', 't2s_one_scale', 't2s', 'ssi', 'stgp')
+#: Trainers of a learned method (:attr:`MethodConfig.trainer`): the optimizer steps of the
+#: schedules, or the Kalman-updated spatio-temporal GP (:mod:`t2s_learner.stgp_learner`).
+TRAINERS: tuple[str, ...] = ('gradient', 'stgp')
+#: Keys of a method's ``gp`` settings (the stgp trainer's :class:`t2s_learner.stgp.StgpConfig`
+#: fields that the network does not give).
+GP_KEYS: tuple[str, ...] = ('temporal_length_scale_s', 'output_variances', 'noise_variance',
+                            'sobol_seed', 'input_low', 'input_high', 'jitter')
 #: Batch selection modes of an update.
 BATCH_MODES: tuple[str, ...] = ('latest', 'uniform', 'fifo_reservoir')
 #: Optimizers of an update (:func:`t2s_learner.optim.make_optimizer`).
@@ -162,7 +169,23 @@ class MethodConfig:
     :func:`t2s_learner.learner.sample_target`): 'rk4' (the one-step prediction error of the nominal
     RK4 step with the applied command, as an acceleration) or 'finite_difference'."""
 
+    trainer: str = 'gradient'
+    """How the learner trains the network (:data:`TRAINERS`): 'gradient' (the schedules' optimizer
+    steps on batches) or 'stgp' (a Kalman-updated sparse GP whose posterior mean is the rbf
+    network; the schedules only say when its weights are published)."""
+    gp: tuple[tuple[str, Any], ...] = ()
+    """The stgp trainer's settings as ``(key, value)`` pairs (keys: :data:`GP_KEYS`); lists are
+    stored as tuples."""
+
     def __post_init__(self) -> None:
+        if self.trainer not in TRAINERS:
+            raise ValueError(f'method {self.name!r}: trainer must be one of {TRAINERS}, got {self.trainer!r}')
+        gp = dict(self.gp)
+        _check_keys(f'gp of method {self.name!r}', gp, GP_KEYS)
+        object.__setattr__(self, 'gp', tuple(
+            (k, tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in sorted(gp.items())))
+        if self.trainer == 'stgp' and (self.network is None or self.network.features != 'rbf'):
+            raise ValueError(f'method {self.name!r}: the stgp trainer needs an rbf network')
         if self.target not in TARGET_MODES:
             raise ValueError(f'method {self.name!r}: target must be one of {TARGET_MODES}, '
                              f'got {self.target!r}')
@@ -270,7 +293,7 @@ def _check_keys(where: str, given: Mapping[str, Any], allowed: tuple[str, ...]) 
 
 
 _METHOD_KEYS = ('network', 'schedules', 'oracle', 'zero_output_init', 'jacobian_penalty',
-                'input_jacobian_penalty', 'estimated_disturbance', 'target')
+                'input_jacobian_penalty', 'estimated_disturbance', 'target', 'trainer', 'gp')
 _NETWORK_KEYS = ('hidden', 'use_time', 'embed_dim', 'n_out', 'features', 'length_scale')
 _SCHEDULE_KEYS = ('sets', 'every_steps', 'batch_size', 'batch_mode', 'lr', 'iterations')
 #: Schedule keys that may be omitted (the field's default applies).
@@ -285,9 +308,14 @@ def _apply_overrides(name: str, raw: dict[str, Any], overrides: Mapping[str, Any
     ov = _expand_dotted(overrides)
     _check_keys(f'overrides of method {name!r}', ov, _METHOD_KEYS)
     for key in ('oracle', 'zero_output_init', 'jacobian_penalty', 'input_jacobian_penalty',
-                'estimated_disturbance', 'target'):
+                'estimated_disturbance', 'target', 'trainer'):
         if key in ov:
             raw[key] = ov[key]
+    if 'gp' in ov:
+        if not isinstance(ov['gp'], Mapping):
+            raise ValueError(f'gp override of method {name!r} must be a mapping')
+        _check_keys(f'gp overrides of method {name!r}', ov['gp'], GP_KEYS)
+        raw['gp'] = {**(raw.get('gp') or {}), **ov['gp']}
     if 'network' in ov:
         if ov['network'] is None or raw.get('network') is None:
             raw['network'] = ov['network']
@@ -355,7 +383,8 @@ def method_from_dict(name: str, raw: Mapping[str, Any],
                         jacobian_penalty=raw.get('jacobian_penalty', 0.0),
                         input_jacobian_penalty=raw.get('input_jacobian_penalty', 0.0),
                         estimated_disturbance=raw.get('estimated_disturbance', False),
-                        target=raw.get('target', 'rk4'))
+                        target=raw.get('target', 'rk4'), trainer=raw.get('trainer', 'gradient'),
+                        gp=tuple((raw.get('gp') or {}).items()))
 
 
 def _plant_sizes(plant: Plant) -> dict[str, int]:

@@ -149,7 +149,10 @@ def method_entry(method) -> dict:
             'jacobian_penalty': method.jacobian_penalty,
             'input_jacobian_penalty': method.input_jacobian_penalty,
             **({'estimated_disturbance': True} if method.estimated_disturbance else {}),
-            **({'target': method.target} if method.target != 'rk4' else {})}
+            **({'target': method.target} if method.target != 'rk4' else {}),
+            **({'trainer': method.trainer} if method.trainer != 'gradient' else {}),
+            **({'gp': {k: list(v) if isinstance(v, tuple) else v for k, v in method.gp}}
+               if method.gp else {})}
 
 
 def variant_methods_yaml(name: str, kept: dict[str, object], plant: str | None = None) -> str:
