@@ -263,7 +263,7 @@ class LearnerNode(ManagedNode):
                               'compute_ms': upd.compute_ms, 'batch': upd.batch_size,
                               'samples': len(self.core.buffer), **self.counts}
                     if upd.variance is not None:  # the GP's, at the newest sample, per output
-                        values['variance'] = ' '.join(repr(v) for v in upd.variance)
+                        values.update({f'variance_{j}': v for j, v in enumerate(upd.variance)})
                     self.pub_diag.publish(conv.diagnostics_to_msg(
                         't2s_learner', values, (k + 1) * self.period_ns))
 
