@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -18,7 +17,12 @@ import time
 from pathlib import Path
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
-DOMAIN_ID = random.SystemRandom().randint(100, 200)
+from t2s_tools.stack.processes import private_domain  # noqa: E402
+
+#: A domain reserved for this test process (its lock is released when the process exits), so a
+#: node test running in another pytest worker never shares it.
+_DOMAIN = private_domain()
+DOMAIN_ID = _DOMAIN.__enter__()
 os.environ['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
 
 import pytest  # noqa: E402
@@ -285,6 +289,7 @@ def test_replay_into_listener_delivers_the_recorded_messages(recorded, tmp_path)
         node.destroy_node()
 
 
+@pytest.mark.wallclock
 @pytest.mark.nodes   # starts a process
 def test_sigterm_finishes_and_sigkill_loses_at_most_the_last_second(ros, tmp_path):
     # Last in the module: the killed recorder stays on the graph until its lease expires.
