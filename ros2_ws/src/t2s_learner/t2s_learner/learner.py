@@ -25,8 +25,9 @@ from t2s_common.core.network import SET_NAMES, NetworkSpec, network_input, time_
 from t2s_common.core.network import input_normalisation as _input_normalisation
 from t2s_common.core.network_torch import flatten_params, input_jacobian, make_torch_module
 from t2s_common.core.weights import WeightSet
-from t2s_common.plants import Plant, PlantLike, as_plant
+from t2s_common.plants import PlantLike, as_plant
 from t2s_learner.buffers import Reservoir, SampleBuffer
+from t2s_learner.learner_state import LearnerState
 from t2s_learner.optim import loss as _loss
 from t2s_learner.optim import make_optimizer, output_layer_grads
 
@@ -173,7 +174,7 @@ class WeightUpdate:
     trainer that has one (stgp), else None."""
 
 
-class Learner:
+class Learner(LearnerState):
     """Data buffer, residual network and the scheduled updates of one method.
 
     Each schedule has its own optimizer (:func:`~t2s_learner.optim.make_optimizer`: Adam or plain
@@ -257,19 +258,7 @@ class Learner:
             inp = (inp - self._in_offset) / self._in_scale
         return torch.from_numpy(np.ascontiguousarray(inp, dtype=np.float32))
 
-    # --- accessors ---------------------------------------------------------------------------
-    @property
-    def config(self) -> LearnerConfig:
-        return self._config
-
-    @property
-    def spec(self) -> NetworkSpec:
-        return self._spec
-
-    @property
-    def plant(self) -> Plant:
-        return self._plant
-
+    # --- accessors (config, spec, plant, buffer, n_samples, versions: LearnerState) ---------
     @property
     def module(self) -> torch.nn.Module:
         """The torch network (treat as read-only outside the learner). With
@@ -277,20 +266,6 @@ class Learner:
         are in raw input coordinates.
         """
         return self._module
-
-    @property
-    def buffer(self) -> SampleBuffer:
-        return self._buffer
-
-    @property
-    def n_samples(self) -> int:
-        """Number of samples added so far (the next sample's index)."""
-        return self._buffer.n_added
-
-    @property
-    def versions(self) -> dict[str, int]:
-        """Current version of each parameter set."""
-        return dict(self._versions)
 
     def flat_params(self) -> np.ndarray:
         """All parameters as the flat float32 vector theta (n_params,) of the network on raw inputs
@@ -387,7 +362,6 @@ class Learner:
         optimizer = self._optimizers[k]
         loss_before = math.nan
         model: torch.nn.Module = self._module
-        penalty = self._penalised
         raw = inp
         if self._closed_form[k]:
             # The hidden layers are frozen during this update: compute their output once, and the
@@ -397,7 +371,7 @@ class Learner:
                 # mean_b |W K_b|^2 (K_b: the hidden output's weighted Jacobian) has the
                 # gradient 2 W mean_b(K_b K_b^T) in the output weights W
                 gram = None
-                if penalty:
+                if self._penalised:
                     fj = self._feature_jacobian(raw)
                     gram = (2.0 / inp.shape[0]) * torch.einsum('bhc,bgc->hg', fj, fj)
             model = self._module[-1]
@@ -417,14 +391,14 @@ class Learner:
             if 'slow' not in schedule.sets:
                 with torch.no_grad():
                     inp = self._module[:-1](inp)
-                    features = self._feature_jacobian(raw) if penalty else None
+                    features = self._feature_jacobian(raw) if self._penalised else None
                 model = self._module[-1]
             for it in range(schedule.iterations):
                 loss = _loss(model(inp), target)
                 if it == 0:
                     loss_before = float(loss.detach())
                 total = loss
-                if penalty:
+                if self._penalised:
                     jac = torch.matmul(model.weight, features) if features is not None \
                         else input_jacobian(model, raw, self._jac_cols, self._jac_scale)
                     total = loss + jac.square().sum(dim=(1, 2)).mean()

@@ -20,13 +20,14 @@ import numpy as np
 from t2s_common.core.features import normalised_inputs
 from t2s_common.core.network import SET_NAMES, NetworkSpec, network_input
 from t2s_common.core.weights import WeightSet
-from t2s_common.plants import Plant, PlantLike, as_plant
+from t2s_common.plants import PlantLike, as_plant
 from t2s_learner.buffers import SampleBuffer
 from t2s_learner.learner import LearnerConfig, WeightUpdate, sample_target
+from t2s_learner.learner_state import LearnerState
 from t2s_learner.stgp import SpatioTemporalGP, StgpConfig
 
 
-class StgpLearner:
+class StgpLearner(LearnerState):
     """Samples, the spatio-temporal GP and its published RBF network of one stgp method.
 
     Args:
@@ -60,35 +61,11 @@ class StgpLearner:
         self._innovation = (math.nan, math.nan)
         self._step_ms = 0.0
 
-    # --- accessors ---------------------------------------------------------------------------
-    @property
-    def config(self) -> LearnerConfig:
-        return self._config
-
-    @property
-    def spec(self) -> NetworkSpec:
-        return self._spec
-
-    @property
-    def plant(self) -> Plant:
-        return self._plant
-
+    # --- accessors (config, spec, plant, buffer, n_samples, versions: LearnerState) ---------
     @property
     def gp(self) -> SpatioTemporalGP:
         """The GP (treat as read-only outside the learner)."""
         return self._gp
-
-    @property
-    def buffer(self) -> SampleBuffer:
-        return self._buffer
-
-    @property
-    def n_samples(self) -> int:
-        return self._buffer.n_added
-
-    @property
-    def versions(self) -> dict[str, int]:
-        return dict(self._versions)
 
     def flat_params(self) -> np.ndarray:
         """theta (n_params,) float32 of the rbf network: the centres (M, n_z), then alpha^T (n_out, M)."""
