@@ -46,6 +46,8 @@ def test_stream_histories_are_not_capped_by_a_resource_limit(profile):
                              text=True, timeout=60)
     text = out.stdout + out.stderr
     assert out.returncode == 0, text[-3000:]
+    # Fast DDS logs to stderr: a tool's stdout (run_stack.py --json) carries only its own lines
+    assert out.stdout.splitlines() == ['log level warning'], out.stdout[-3000:]
     assert 'log level warning' in text
     warnings = [ln for ln in text.splitlines() if 'Warning]' in ln]
     # The one warning the profiles keep: Fast DDS 2.14 announces the end of interfaceWhiteList.
@@ -107,3 +109,57 @@ def test_dead_ports_are_reserved_until_they_expire(tmp_path):
         assert expiring.reserve() == ['fastrtps_port7411']   # expired, and taken again
         expiring.release()
     assert clean_stale_shm(tmp_path, min_age_s=0.0) == ['fastrtps_port7411', 'fastrtps_port7413']
+
+
+def _port(domain: int, offset: int = 11) -> str:
+    from t2s_tools.stack.processes import DOMAIN_GAIN, PORT_BASE
+
+    return f'fastrtps_port{PORT_BASE + DOMAIN_GAIN * domain + offset}'
+
+
+def test_a_stack_cleans_and_reserves_only_its_own_domains_ports(tmp_path):
+    """Another stack's dead port is that stack's to hold while its writers let go: cleaning and
+    reserving by domain leave it alone; a participant's segment and the host-wide ports (no
+    domain) are any stack's.
+    """
+    from t2s_tools.stack.processes import DeadPorts, clean_stale_shm, in_domain
+
+    mine, other, last = _port(3), _port(4), _port(3, 249)
+    for name in (mine, other, last, 'fastrtps_0f1e2d3c', 'fastrtps_port7002'):
+        (tmp_path / name).write_bytes(b'x')
+        (tmp_path / f'{name}_el').touch()
+    assert in_domain(last, 3) and not in_domain(_port(3, 250), 3) and in_domain(other, None)
+    ports = DeadPorts(tmp_path, hold_s=3600.0, domain_id=4)
+    assert ports.reserve() == ['fastrtps_port7002', other]   # host-wide numbers: any stack's
+    ports.release()
+    ports = DeadPorts(tmp_path, hold_s=3600.0, domain_id=4)
+    (tmp_path / 'fastrtps_port7002_sl').touch()   # shared by readers: nobody's to reserve
+    assert ports.reserve() == [other]
+    assert clean_stale_shm(tmp_path, min_age_s=0.0, domain_id=3) == sorted(
+        ['fastrtps_0f1e2d3c', last, mine])
+    assert clean_stale_shm(tmp_path, min_age_s=0.0, domain_id=4) == []   # reserved by its stack
+    ports.release()
+    assert clean_stale_shm(tmp_path, min_age_s=0.0) == [other]
+
+
+def test_taking_a_domain_removes_the_ports_its_dead_participants_left(tmp_path, monkeypatch):
+    """A killed participant's port would be reset by the next participant of the domain with a
+    Fast DDS warning ("Port N Zombie"): :func:`private_domain` removes it when it takes the domain,
+    and leaves another domain's and a held one.
+    """
+    import fcntl
+
+    from t2s_tools.stack import processes
+
+    monkeypatch.setattr(processes, 'SHM_DIR', tmp_path)
+    monkeypatch.setattr(processes, '_LOCK_DIR', tmp_path / 'locks')
+    dead, held, other = _port(7), _port(7, 13), _port(8)
+    for name in (dead, held, other):
+        (tmp_path / name).write_bytes(b'x')
+        (tmp_path / f'{name}_el').touch()
+    with open(tmp_path / f'{held}_el', 'rb') as live:
+        fcntl.flock(live, fcntl.LOCK_EX)
+        with processes.private_domain(7) as domain:
+            assert domain == 7
+            assert not (tmp_path / dead).exists()
+            assert (tmp_path / held).exists() and (tmp_path / other).exists()

@@ -27,7 +27,9 @@ _LOCK_DIR = Path(os.environ.get('T2S_DOMAIN_LOCK_DIR', '/tmp/t2s_domains'))
 
 @contextmanager
 def private_domain(domain_id: int | None = None) -> Iterator[int]:
-    """Reserve a ROS domain id for this process (a lock file per id) for the ``with`` block."""
+    """Reserve a ROS domain id for this process (a lock file per id) for the ``with`` block; the
+    shared-memory ports of the domain that no process owns are removed when it is taken.
+    """
     _LOCK_DIR.mkdir(parents=True, exist_ok=True)
     candidates = [domain_id] if domain_id is not None else random.sample(
         range(DOMAIN_RANGE[0], DOMAIN_RANGE[1] + 1), DOMAIN_RANGE[1] - DOMAIN_RANGE[0] + 1)
@@ -41,6 +43,9 @@ def private_domain(domain_id: int | None = None) -> Iterator[int]:
                 yield domain_id
                 return
             continue
+        # A port a killed participant of this domain left behind: Fast DDS would reset it as a
+        # "zombie" (a warning) for the next participant to take that number; nobody owns it now.
+        clean_stale_shm(SHM_DIR, min_age_s=0.0, domain_id=cand)
         try:
             yield cand
         finally:
@@ -85,9 +90,32 @@ def _param_text(value: object) -> str:
 
 #: Where Fast DDS keeps its shared-memory segments and ports (``fastrtps_*``).
 SHM_DIR = Path('/dev/shm')
+#: RTPS port numbers (the shared-memory ports use them too): ``PORT_BASE + DOMAIN_GAIN * domain``
+#: plus an offset below ``DOMAIN_GAIN`` for each of the domain's ports.
+PORT_BASE = 7400
+DOMAIN_GAIN = 250
 
 
-def clean_stale_shm(shm_dir: Path = SHM_DIR, min_age_s: float = 5.0) -> list[str]:
+def _port_number(name: str) -> int | None:
+    """N of a port file ``fastrtps_port<N>`` (its ``_el`` lock file too); None for another file."""
+    stem = name[len('fastrtps_port'):] if name.startswith('fastrtps_port') else ''
+    stem = stem[:-3] if stem.endswith(('_el', '_sl')) else stem
+    return int(stem) if stem.isdigit() else None
+
+
+def in_domain(name: str, domain_id: int | None) -> bool:
+    """Whether the file ``name`` may belong to a participant of ``domain_id`` (None: any domain):
+    a port numbered in that domain's range, or a file numbered host-wide (a participant's segment,
+    named by its GUID; the ports of Fast DDS's default shared-memory transport, from 7000).
+    """
+    n = _port_number(name)
+    if domain_id is None or n is None or n < PORT_BASE:
+        return True
+    return 0 <= n - PORT_BASE - DOMAIN_GAIN * domain_id < DOMAIN_GAIN
+
+
+def clean_stale_shm(shm_dir: Path = SHM_DIR, min_age_s: float = 5.0,
+                    domain_id: int | None = None) -> list[str]:
     """Remove the Fast DDS shared-memory segments and ports no live process owns; returns their
     names.
 
@@ -99,12 +127,14 @@ def clean_stale_shm(shm_dir: Path = SHM_DIR, min_age_s: float = 5.0) -> list[str
     can be taken has no owner (what Fast DDS checks before it reuses a port); a port that readers
     share (``<name>_sl``) is left alone. A file younger than
     ``min_age_s`` may belong to a process that is creating it and is left for a later call.
+    ``domain_id``: of the ports only that domain's (another stack's dead port is its own to
+    clean once its writers have let go; a segment, named by its participant, is safe to remove).
     """
     removed = []
     now = time.time()
     for path in sorted(shm_dir.glob('fastrtps_*')):
         name = path.name
-        if name.endswith('_el') or name.endswith('_sl'):
+        if name.endswith('_el') or name.endswith('_sl') or not in_domain(name, domain_id):
             continue
         lock = shm_dir / f'{name}_el'
         if (shm_dir / f'{name}_sl').exists():   # a port shared by readers: not ours to judge
@@ -163,9 +193,13 @@ class DeadPorts:
     fresh N; :func:`clean_stale_shm` leaves a held port alone.
     """
 
-    def __init__(self, shm_dir: Path = SHM_DIR, hold_s: float = PORT_RESERVE_S) -> None:
+    def __init__(self, shm_dir: Path = SHM_DIR, hold_s: float = PORT_RESERVE_S,
+                 domain_id: int | None = None) -> None:
         self.shm_dir = shm_dir
         self.hold_s = hold_s
+        # Only this domain's ports (None: every domain's): another stack's dead port is that
+        # stack's to hold, and a reservation here would keep it from being cleaned.
+        self.domain_id = domain_id
         self._held: dict[str, tuple[float, Any]] = {}   # port name -> (until, open lock file)
 
     @property
@@ -185,8 +219,9 @@ class DeadPorts:
         reserved = []
         for lock in sorted(self.shm_dir.glob('fastrtps_port*_el')):
             name = lock.name[:-len('_el')]
-            if name in self._held or (self.shm_dir / f'{name}_sl').exists():
-                continue   # held already, or a port that readers share
+            if name in self._held or not in_domain(name, self.domain_id) \
+                    or (self.shm_dir / f'{name}_sl').exists():
+                continue   # held already, another domain's, or a port that readers share
             fh = _free_lock(lock)   # kept open while reserved
             if fh is None:   # a live participant owns it
                 continue
@@ -248,9 +283,14 @@ class Stack:
     domain_id: int
     log_dir: Path
     children: list[Child] = field(default_factory=list)
-    dead_ports: DeadPorts = field(default_factory=DeadPorts)
-    """Port numbers of participants that died, kept from a node started soon after."""
+    dead_ports: DeadPorts | None = None
+    """Port numbers of this domain's participants that died, kept from a node started soon after
+    (default: a :class:`DeadPorts` of :attr:`domain_id`)."""
     _crashed_seen: set[int] = field(default_factory=set, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.dead_ports is None:
+            self.dead_ports = DeadPorts(domain_id=self.domain_id)
 
     def start(self, name: str, script: str, args: list[str], log_name: str | None = None) -> Child:
         """Start ``scripts/<script>`` with ``args``; stdout and stderr go to
@@ -258,7 +298,8 @@ class Stack:
         """
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.dead_ports.reserve()   # a dead node's port number: not for the new participant
-        clean_stale_shm()   # a dead node's port would hold up the new participant (profile)
+        # a dead node's port would hold up the new participant (profile)
+        clean_stale_shm(domain_id=self.domain_id)
         log_path = self.log_dir / f'{log_name or name}.log'
         with open(log_path, 'w') as log:
             proc = subprocess.Popen([sys.executable, str(SCRIPTS / script), *args],
@@ -313,7 +354,8 @@ class Stack:
         codes = {c.name: c.proc.returncode for c in self.children}
         self.dead_ports.release()   # every node of the stack is gone, and every writer with it
         if any(code is not None and code < 0 for code in codes.values()):
-            clean_stale_shm()   # a killed node leaves its shared-memory files behind
+            # a killed node leaves its segment and its port behind
+            clean_stale_shm(domain_id=self.domain_id)
         return codes
 
     @staticmethod
