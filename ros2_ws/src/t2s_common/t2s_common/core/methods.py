@@ -469,3 +469,15 @@ def required_steps(method: MethodConfig | str, step: int) -> dict[str, int]:
         for s in schedule.sets:
             steps[s] = max(steps[s], schedule.last_before(int(step)))
     return steps
+
+
+def method_estimated_disturbance(method: str, plant: Plant | str) -> bool:
+    """Whether the controller of ``method`` holds the estimator's disturbance estimate (it takes
+    the estimator's wrench topic); ValueError if ``plant`` (or its registry name) cannot
+    (:meth:`~t2s_common.plants.Plant.estimated_disturbance`).
+    """
+    if not load_method(method).estimated_disturbance:
+        return False
+    plant = get_plant(plant) if isinstance(plant, str) else plant
+    plant.estimated_disturbance([0.0] * len(plant.residual_idx))
+    return True

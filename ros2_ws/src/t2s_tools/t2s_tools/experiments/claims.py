@@ -1,6 +1,6 @@
 """The claims, checked cell by cell on the aggregated tables (ROS-free, reads JSON only): the
-paper's (:func:`check_claims`) and the 3D quadrotor's (:func:`wind_claims`), as one Markdown table
-(:func:`claims_markdown`).
+paper's (:func:`check_claims`), the 3D quadrotor's (:func:`wind_claims`) and the methods table's
+(:func:`methods_claims`), as one Markdown table (:func:`claims_markdown`).
 
 A claim about a learned method also says whether it holds with 0 fallback steps (behind the
 safety net, without the net having flown a step) and whether it holds for the method alone: decided
@@ -25,8 +25,8 @@ from t2s_tools.experiments.tables import (
     DEFAULT_PLANT,
     LEARNED_AND_NOMINAL,
     MIN_GAIN_FRACTION,
-    PLANT_TABLES,
     TABLE_DEFS,
+    TABLE_GROUPS,
     Cell,
     table_def,
 )
@@ -92,7 +92,8 @@ def check_claims(table: str, cells: list[Cell]) -> list[Claim]:
     A claim about a learned method gets its fallback steps and its outcome alone
     (:func:`_with_fallback`, :func:`_alone`).
     """
-    decide = wind_claims if table_def(table).plant != DEFAULT_PLANT else _planar_claims
+    decide = (methods_claims if table in TABLE_GROUPS['methods'] else
+              wind_claims if table_def(table).plant != DEFAULT_PLANT else _planar_claims)
     net = [c for c in cells if c.fallback]
     claims = _with_fallback(decide(table, net), net)
     return _alone(claims, decide, table, net, [c for c in cells if not c.fallback])
@@ -201,10 +202,7 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
     An incomplete cell makes its claims undecidable (``holds`` None), never a pass.
     """
     out = []
-    by_cond: dict[str, dict[str, Cell]] = {}
-    for c in cells:
-        by_cond.setdefault(c.condition, {})[c.method] = c
-    for cond, m in by_cond.items():
+    for cond, m in _by_condition(cells).items():
         task, _, scenario = cond.partition('/')
         protocol = next(iter(m.values())).protocol
 
@@ -212,14 +210,12 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
             out.append(Claim(name, table, protocol, cond, holds, detail, methods))
 
         def mean(name: str) -> float:
-            return m[name].mean if name in m else math.nan
+            return _mean(m, name)
 
         def have(*names: str) -> bool:
             return all(math.isfinite(mean(n)) for n in names)
 
-        nom, orc, t2s = mean('nominal'), mean('oracle'), mean('t2s')
-        gain_txt = (f'oracle gains {100 * (nom - orc) / nom:.1f} % over nominal'
-                    if have('nominal', 'oracle') else 'oracle incomplete')
+        nom, t2s = mean('nominal'), mean('t2s')
         if table == 'wind':
             if task == 'circle':
                 rivals = {k: mean(k) for k in LEARNED if k != 't2s' and k in m}
@@ -228,32 +224,122 @@ def wind_claims(table: str, cells: list[Cell]) -> list[Claim]:
                       t2s < min(rivals.values()) if rivals and have('t2s', *rivals) else None,
                       f't2s {t2s:.5f}, best other {best} {rivals.get(best, math.nan):.5f}',
                       ('t2s', *rivals))
-            claim('t2s beats nominal', t2s < nom if have('t2s', 'nominal') else None,
-                  f't2s {t2s:.5f}, nominal {nom:.5f} ({100 * (t2s - nom) / nom:+.1f} %)',
-                  ('t2s', 'nominal'))
+            claim(*_beats_nominal(m, 't2s'))
             if scenario in SHARE_SCENARIOS:
-                # (a share of a gain within seed noise says nothing, as in the tables)
-                ok = have('t2s', 'nominal', 'oracle') and nom - orc > MIN_GAIN_FRACTION * nom
-                share = (nom - t2s) / (nom - orc) if ok else math.nan
-                claim(f't2s captures >= {MIN_T2S_SHARE:.0%} of the oracle gain',
-                      share >= MIN_T2S_SHARE if ok else None,
-                      f'share {share:.2f} ({gain_txt})' if ok else
-                      f'not decidable: {gain_txt}; t2s {t2s:.5f}', ('t2s', 'nominal', 'oracle'))
+                claim(*_captures(m, 't2s', MIN_T2S_SHARE))
         elif table == 'wind_none':
             learned = {k: mean(k) for k in LEARNED if k in m}
             worst = max(learned, key=learned.get) if learned else None
             harm = (learned[worst] - nom) / nom if worst else math.nan
             claim(f'no learned method > {MAX_HARM_FRACTION:.0%} worse than nominal',
                   harm <= MAX_HARM_FRACTION if learned and have('nominal', *learned) else None,
-                  f'worst {worst} {100 * harm:+.1f} % vs nominal {nom:.5f}; {gain_txt}',
+                  f'worst {worst} {100 * harm:+.1f} % vs nominal {nom:.5f}; {_gain_txt(m)}',
                   ('nominal', *learned))
         elif table == 'wind_realtime':
             for name, c in m.items():
-                total = c.misses_total
-                claim(f'{name}: 0 deadline misses', None if total is None else total == 0,
-                      f'{total} misses over seeds {c.seeds}' if total is not None
-                      else f'incomplete (missing seeds {c.missing_seeds})', (name,))
+                claim(*_no_misses(name, c))
     return out
+
+
+#: The methods table's claims: the share of the oracle's gain dob must capture under
+#: :data:`SHARE_SCENARIOS`, the methods that must beat nominal in every wind cell, and how much
+#: worse at least nominal must fly on the circle under ``strong`` than without wind.
+MIN_DOB_SHARE = 0.5
+BEAT_NOMINAL_METHODS = ('ssi', 'stgp')
+STRONG_WIND_FACTOR = 2.0
+
+
+def methods_claims(table: str, cells: list[Cell]) -> list[Claim]:
+    """The methods table's claims, cell by cell (its parts, :data:`TABLE_GROUPS` ``methods``).
+
+    methods_quad3d: under ``mwi`` and ``combined`` dob captures at least MIN_DOB_SHARE of the
+    nominal->oracle gain (undecidable where the oracle gains no more than MIN_GAIN_FRACTION); in
+    every wind cell (every scenario but ``none``) each of BEAT_NOMINAL_METHODS beats nominal; on
+    the circle nominal's ē under ``strong`` is at least STRONG_WIND_FACTOR times its ē without
+    wind (the claim sits in the ``strong`` cell). methods_realtime: 0 deadline misses, per
+    method. methods_planar: none. An incomplete cell makes its claims undecidable.
+    """
+    out = []
+    by_cond = _by_condition(cells)
+    for cond, m in by_cond.items():
+        task, _, scenario = cond.partition('/')
+        found = []
+        if table == 'methods_realtime':
+            found = [_no_misses(name, c) for name, c in m.items()]
+        elif table == 'methods_quad3d' and scenario != 'none':
+            if scenario in SHARE_SCENARIOS:
+                found.append(_captures(m, 'dob', MIN_DOB_SHARE))
+            found += [_beats_nominal(m, name) for name in BEAT_NOMINAL_METHODS]
+            if scenario == 'strong' and task == 'circle':
+                found.append(_strong_wind(m, by_cond.get(f'{task}/none', {})))
+        protocol = next(iter(m.values())).protocol
+        out += [Claim(name, table, protocol, cond, holds, detail, methods)
+                for name, holds, detail, methods in found]
+    return out
+
+
+def _by_condition(cells: Iterable[Cell]) -> dict[str, dict[str, Cell]]:
+    by_cond: dict[str, dict[str, Cell]] = {}
+    for c in cells:
+        by_cond.setdefault(c.condition, {})[c.method] = c
+    return by_cond
+
+
+def _mean(m: dict[str, Cell], name: str) -> float:
+    return m[name].mean if name in m else math.nan
+
+
+def _gain_txt(m: dict[str, Cell]) -> str:
+    nom, orc = _mean(m, 'nominal'), _mean(m, 'oracle')
+    if not (math.isfinite(nom) and math.isfinite(orc)):
+        return 'oracle incomplete'
+    return f'oracle gains {100 * (nom - orc) / nom:.1f} % over nominal'
+
+
+ClaimArgs = tuple[str, bool | None, str, tuple[str, ...]]
+"""A claim's name, outcome, numbers and methods (:class:`Claim`'s first fields but the place)."""
+
+
+def _beats_nominal(m: dict[str, Cell], method: str) -> ClaimArgs:
+    """``method`` has a lower ē than nominal in the cell ``m`` (method -> cell)."""
+    ours, nom = _mean(m, method), _mean(m, 'nominal')
+    ok = math.isfinite(ours) and math.isfinite(nom)
+    return (f'{method} beats nominal', ours < nom if ok else None,
+            f'{method} {ours:.5f}, nominal {nom:.5f} ({100 * (ours - nom) / nom:+.1f} %)',
+            (method, 'nominal'))
+
+
+def _captures(m: dict[str, Cell], method: str, share_min: float) -> ClaimArgs:
+    """``method`` captures at least ``share_min`` of the nominal->oracle gain in the cell ``m``
+    (undecidable where the oracle gains no more than MIN_GAIN_FRACTION over nominal: a share of
+    a gain within seed noise says nothing, as in the tables).
+    """
+    ours, nom, orc = _mean(m, method), _mean(m, 'nominal'), _mean(m, 'oracle')
+    ok = all(math.isfinite(v) for v in (ours, nom, orc)) and nom - orc > MIN_GAIN_FRACTION * nom
+    share = (nom - ours) / (nom - orc) if ok else math.nan
+    return (f'{method} captures >= {share_min:.0%} of the oracle gain',
+            share >= share_min if ok else None,
+            f'share {share:.2f} ({_gain_txt(m)})' if ok else
+            f'not decidable: {_gain_txt(m)}; {method} {ours:.5f}', (method, 'nominal', 'oracle'))
+
+
+def _no_misses(name: str, c: Cell) -> ClaimArgs:
+    """The cell ``c`` of method ``name`` has 0 deadline misses over its seeds."""
+    total = c.misses_total
+    return (f'{name}: 0 deadline misses', None if total is None else total == 0,
+            f'{total} misses over seeds {c.seeds}' if total is not None
+            else f'incomplete (missing seeds {c.missing_seeds})', (name,))
+
+
+def _strong_wind(strong: dict[str, Cell], calm: dict[str, Cell]) -> ClaimArgs:
+    """Nominal's ē under ``strong`` is at least STRONG_WIND_FACTOR times its ē without wind."""
+    windy, still = _mean(strong, 'nominal'), _mean(calm, 'nominal')
+    ok = math.isfinite(windy) and math.isfinite(still) and still > 0
+    ratio = windy / still if ok else math.nan
+    return (f'nominal: ē under strong >= {STRONG_WIND_FACTOR:g}x without wind',
+            ratio >= STRONG_WIND_FACTOR if ok else None,
+            f'nominal {windy:.5f} under strong, {still:.5f} without wind (x{ratio:.2f})',
+            ('nominal',))
 
 
 def _without_fallback(c: Claim) -> str:
@@ -295,14 +381,15 @@ def claims_markdown(claims: list[Claim]) -> str:
 
 
 def table_claims(out: Path) -> dict[str, list[Claim]]:
-    """plant -> the claims of its tables with results in ``out`` (``<stem>.json``), in table order."""
+    """plant -> the claims of its tables with results in ``out`` (``<stem>.json``), in table order
+    (the parts of a group, :data:`TABLE_GROUPS`, after the plant's own tables).
+    """
     found: dict[str, list[Claim]] = {}
-    for plant, tables in PLANT_TABLES.items():
-        for table in tables:
-            path = out / f'{TABLE_DEFS[table].stem}.json'
-            if path.exists():
-                cells = [Cell(**c) for c in json.loads(path.read_text())['cells']]
-                found.setdefault(plant, []).extend(check_claims(table, cells))
+    for table, tdef in TABLE_DEFS.items():
+        path = out / f'{tdef.stem}.json'
+        if path.exists():
+            cells = [Cell(**c) for c in json.loads(path.read_text())['cells']]
+            found.setdefault(tdef.plant, []).extend(check_claims(table, cells))
     return found
 
 

@@ -18,10 +18,11 @@ def _pm(mean: float | None, std: float | None, digits: int = 4) -> str:
     return f'{mean:.{digits}f} ± {std:.{digits}f}'
 
 
-def markdown_table(table: str, cells: list[Cell]) -> str:
+def markdown_table(table: str, cells: list[Cell], mode: str | None = None) -> str:
     """Markdown: one row per method (and per method alone), one column per (protocol,
     condition); ours ± std | paper. Tables whose :attr:`TableDef.columns` ask for them get an
-    attitude and a deadline-miss table too.
+    attitude, a deadline-miss and a crash table too. ``mode``: what the heading says the episodes
+    ran in (default: the table's mode).
     """
     tdef = TABLE_DEFS.get(table)
     cols = []
@@ -82,6 +83,10 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
             return 'incomplete'
         return f'{c.misses_total} (max {max(c.deadline_misses)} / episode)'
 
+    def crashes(c: Cell) -> str:
+        crashed = c.crashed_seeds
+        return f'{len(crashed)} of {len(c.seeds)}' + (f' (seeds {crashed})' if crashed else '')
+
     columns = tdef.columns if tdef else ('position',)
     title = tdef.title if tdef else f'Table {table}'
     if columns == ('position',):   # the paper's tables, as published
@@ -95,7 +100,7 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
         return f'### {title}\n\n' + '\n'.join(section(position)) + '\n' + note
     seeds = sorted({s for c in cells for s in c.seeds + c.missing_seeds})
     ddof = cells[0].ddof if cells else tdef.ddof
-    mode = tdef.mode if tdef else 'lockstep'
+    mode = mode or (tdef.mode if tdef else 'lockstep')
     parts = [f'### {title}\n', f'Seeds {seeds}, {mode}; mean ± std over seeds (ddof {ddof}).\n',
              '**Position error ē (m)**, time mean over the episode from the ground truth (share of '
              'the nominal→oracle gain captured, where the oracle gains > 2 % over nominal):\n',
@@ -113,4 +118,7 @@ def markdown_table(table: str, cells: list[Cell]) -> str:
     if 'misses' in columns:
         parts += ['**Deadline misses**, steps taken without the command that answered their '
                   'state, summed over seeds:\n', '\n'.join(section(misses)) + '\n']
+    if 'crashes' in columns:
+        parts += ['**Crashes**, episodes of the seeds run that ended in a crash (their figures '
+                  'count up to the crash):\n', '\n'.join(section(crashes)) + '\n']
     return '\n'.join(parts)

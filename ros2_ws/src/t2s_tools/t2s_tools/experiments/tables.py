@@ -14,9 +14,14 @@ Tables:
   protocol): whether learning does harm where there is little to learn.
 * wind_realtime (3D quadrotor) - all methods, circle under combined, realtime mode with the 20 ms
   deadline enforced and the learner on its own CPU: deadline misses per method.
+* methods (both vehicles, a group of three tables) - every method the plant can fly
+  (:func:`flown_methods`): ``methods_planar``, Table 1's conditions, scaled; ``methods_quad3d``,
+  {circle, figure8} x {none, mwi, combined, strong}, lockstep; ``methods_realtime``, circle under
+  combined, realtime, seeds 42-44 (:mod:`t2s_tools.experiments.methods_table` renders them).
 
 Each table is a :class:`TableDef` (:data:`TABLE_DEFS`): its plant, methods, conditions, mode, default
-seeds and what its cells report; one runner runs them all. The learned methods a table lists in
+seeds and what its cells report; one runner runs them all. A table over several plants or modes is
+a group of such tables (:data:`TABLE_GROUPS`). The learned methods a table lists in
 :attr:`TableDef.alone` run a second time with the controller's nominal fallback disabled (the
 method alone, :attr:`EpisodeSpec.fallback`) and get a second row, ``<method> (alone)``, beside the
 row behind the safety net. :mod:`t2s_tools.experiments.table_markdown` renders the cells.
@@ -32,7 +37,13 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from t2s_common.core.methods import LEARNED_METHODS
+from t2s_common.core.methods import (
+    LEARNED_METHODS,
+    METHODS,
+    load_method,
+    method_estimated_disturbance,
+)
+from t2s_tools.experiments.paper_values import paper_value
 
 LEARNED_AND_NOMINAL = ('nominal', 'neural', 't2s_no_time', 't2s_one_scale', 't2s')
 TABLE_METHODS = {
@@ -182,8 +193,8 @@ class TableDef:
     """File name stem of its results (``<out>/<stem>.json`` and ``.md``)."""
     title: str = ''
     columns: tuple[str, ...] = ('position',)
-    """What the Markdown shows: ``position`` (ē), ``attitude`` (time-mean SO(3) error),
-    ``misses`` (deadline misses)."""
+    """What the Markdown shows: ``position`` (ē), ``attitude`` (time-mean SO(3) error and the
+    commands' ``thrust_rate_rms``), ``misses`` (deadline misses), ``crashes`` (crashed episodes)."""
     alone: tuple[str, ...] = ()
     """Learned methods of :attr:`methods` also reported alone, their episodes run again with the
     nominal fallback disabled (a second row each; twice those methods' episodes)."""
@@ -238,6 +249,9 @@ def _learned(methods: tuple[str, ...]) -> tuple[str, ...]:
     return tuple(m for m in methods if m in LEARNED_METHODS)
 
 
+#: What the 3D tables share: the plant's one protocol, ddof 1, the 3D figures, the rows alone.
+_3D = dict(protocols=('',), ddof=1, columns=('position', 'attitude', 'misses'),
+           alone=_learned(_ALL_METHODS))
 TABLE_DEFS: dict[str, TableDef] = {
     **{t: TableDef(t, DEFAULT_PLANT, TABLE_METHODS[t], _planar_conditions(t), stem=f'table{t}',
                    title=f'Table {t}',
@@ -245,26 +259,73 @@ TABLE_DEFS: dict[str, TableDef] = {
        for t in TABLES},
     'wind': TableDef('wind', 'quad3d', _ALL_METHODS,
                      lambda _p: [Condition(t, d) for t in QUAD3D_TASKS for d in WIND_SCENARIOS],
-                     protocols=('',), ddof=1, stem='quad3d_wind', title='3D quadrotor: wind',
-                     columns=('position', 'attitude', 'misses'), alone=_learned(_ALL_METHODS)),
+                     stem='quad3d_wind', title='3D quadrotor: wind', **_3D),
     'wind_none': TableDef('wind_none', 'quad3d', _ALL_METHODS,
                           lambda _p: [Condition(t, 'none') for t in QUAD3D_TASKS],
-                          protocols=('',), ddof=1, stem='quad3d_wind_none',
-                          title='3D quadrotor: no wind', columns=('position', 'attitude', 'misses'),
-                          alone=_learned(_ALL_METHODS)),
+                          stem='quad3d_wind_none', title='3D quadrotor: no wind', **_3D),
     'wind_realtime': TableDef('wind_realtime', 'quad3d', _ALL_METHODS,
-                              lambda _p: [Condition('circle', 'combined')], protocols=('',),
-                              mode='realtime', seeds='42-44', ddof=1, stem='quad3d_wind_realtime',
-                              title='3D quadrotor: realtime (20 ms deadline)',
-                              columns=('position', 'attitude', 'misses'),
-                              alone=_learned(_ALL_METHODS)),
+                              lambda _p: [Condition('circle', 'combined')], mode='realtime',
+                              seeds='42-44', stem='quad3d_wind_realtime',
+                              title='3D quadrotor: realtime (20 ms deadline)', **_3D),
 }
+
+
+def flown_methods(plant: str, methods: Iterable[str] = METHODS) -> tuple[str, ...]:
+    """The methods of ``methods`` that ``plant`` can fly: one that holds the estimator's
+    disturbance estimate needs a plant whose model can hold it
+    (:func:`~t2s_common.core.methods.method_estimated_disturbance`; the planar plant's cannot).
+    """
+    def flies(method: str) -> bool:
+        if not load_method(method).estimated_disturbance:   # (an unknown method raises)
+            return True
+        try:
+            return method_estimated_disturbance(method, plant)
+        except ValueError:   # the plant's model cannot hold the estimate
+            return False
+    return tuple(m for m in methods if flies(m))
+
+
+#: The methods table's 3D wind scenarios: none, the protocol's mwi and combined, and strong.
+METHODS_WIND_SCENARIOS = ('none', 'mwi', 'combined', 'strong')
+_PLANAR_FLOWN, _QUAD3D_FLOWN = flown_methods(DEFAULT_PLANT), flown_methods('quad3d')
+_METHODS_3D = dict(_3D, columns=_3D['columns'] + ('crashes',), alone=_learned(_QUAD3D_FLOWN))
+TABLE_DEFS.update({
+    'methods_planar': TableDef('methods_planar', DEFAULT_PLANT, _PLANAR_FLOWN,
+                               _planar_conditions('1'), protocols=('scaled',), ddof=1,
+                               stem='methods_planar', title='Methods: planar (scaled protocol)',
+                               columns=('position', 'misses', 'crashes'),
+                               alone=_learned(_PLANAR_FLOWN)),
+    'methods_quad3d': TableDef('methods_quad3d', 'quad3d', _QUAD3D_FLOWN,
+                               lambda _p: [Condition(t, d) for t in ('circle', 'figure8')
+                                           for d in METHODS_WIND_SCENARIOS],
+                               stem='methods_quad3d', title='Methods: 3D quadrotor', **_METHODS_3D),
+    'methods_realtime': TableDef('methods_realtime', 'quad3d', _QUAD3D_FLOWN,
+                                 lambda _p: [Condition('circle', 'combined')], mode='realtime',
+                                 seeds='42-44', stem='methods_quad3d_realtime',
+                                 title='Methods: 3D quadrotor, realtime (20 ms deadline)',
+                                 **_METHODS_3D),
+})
+#: Tables run and shown together under one name (``run_experiment.py --table <name>``: those of
+#: ``--plant``); their parts are not among a plant's tables (``--table all``).
+TABLE_GROUPS: dict[str, tuple[str, ...]] = {
+    'methods': ('methods_planar', 'methods_quad3d', 'methods_realtime')}
 TABLE_METHODS.update({name: d.methods for name, d in TABLE_DEFS.items()})
 #: Every plant's tables (``run_experiment.py --table all`` runs those of ``--plant``).
 PLANT_TABLES: dict[str, tuple[str, ...]] = {}
 for _name, _def in TABLE_DEFS.items():
-    PLANT_TABLES.setdefault(_def.plant, ())
-    PLANT_TABLES[_def.plant] += (_name,)
+    if not any(_name in parts for parts in TABLE_GROUPS.values()):
+        PLANT_TABLES[_def.plant] = PLANT_TABLES.get(_def.plant, ()) + (_name,)
+
+
+def tables_of(name: str, plant: str) -> tuple[str, ...]:
+    """The tables ``name`` runs for ``plant``: ``all``, its tables (:data:`PLANT_TABLES`); a group,
+    its parts of that plant (:data:`TABLE_GROUPS`); a table, itself.
+    """
+    if name == 'all':
+        return PLANT_TABLES[plant]
+    if name in TABLE_GROUPS:
+        return tuple(t for t in TABLE_GROUPS[name] if TABLE_DEFS[t].plant == plant)
+    return (table_def(name).name,)
 
 
 def table_def(table: str) -> TableDef:
@@ -304,31 +365,6 @@ def episodes(tables: Iterable[str], protocols: Iterable[str], seeds: Iterable[in
                     for seed in seeds:
                         out.append(tdef.spec(protocol, method, cond, seed, fallback))
     return out
-
-
-# The paper's values, keyed by (table, condition label under the paper protocol, method).
-_P1 = {'nominal': (0.0261, 0.0376), 'neural': (0.0221, 0.0339), 't2s_no_time': (0.0161, 0.0324),
-       't2s_one_scale': (0.0229, 0.0274), 't2s': (0.0151, 0.0228)}
-_P1_STD = {'nominal': (0.0058, 0.0056), 'neural': (0.0069, 0.0077), 't2s_no_time': (0.0059, 0.0010),
-           't2s_one_scale': (0.0078, 0.0082), 't2s': (0.0059, 0.0066)}
-_P2 = {  # (linear circle, linear figure8, periodic circle, periodic figure8)
-    'nominal': (0.0264, 0.0263, 0.0408, 0.0377), 'neural': (0.0261, 0.0228, 0.0404, 0.0358),
-    't2s': (0.0216, 0.0199, 0.0348, 0.0280)}
-_P3 = {  # 6 periodic (A, T), polynomial, linear_step
-    'nominal': (0.0194, 0.0201, 0.0376, 0.0395, 0.0562, 0.0620, 0.0294, 0.0375),
-    'neural': (0.0209, 0.0210, 0.0339, 0.0405, 0.0418, 0.0653, 0.0231, 0.0266),
-    't2s': (0.0163, 0.0191, 0.0228, 0.0322, 0.0297, 0.0453, 0.0179, 0.0204)}
-
-
-def paper_value(table: str, column: int, method: str) -> tuple[float, float | None] | None:
-    """The paper's (mean, std or None) for column index ``column`` of ``table``, if it has one."""
-    if table == '1' and method in _P1:
-        return _P1[method][column], _P1_STD[method][column]
-    if table == '2' and method in _P2:
-        return _P2[method][column], None
-    if table == '3' and method in _P3:
-        return _P3[method][column], None
-    return None
 
 
 @dataclass

@@ -11,7 +11,7 @@ import argparse
 from pathlib import Path
 
 from t2s_common.core.config import config_dir
-from t2s_common.core.methods import load_method
+from t2s_common.core.methods import load_method, method_estimated_disturbance
 from t2s_common.plants import PLANTS, Plant, get_plant
 from t2s_common.ros.params import ParameterError, defaults, thrust_bounds, validate
 
@@ -114,17 +114,6 @@ def method_oracle_measured(method: str, plant: Plant, sim_params: dict) -> bool:
     """
     return (load_method(method).oracle
             and plant.oracle_schedule(plant.oracle_truth(sim_params)) is None)
-
-
-def method_estimated_disturbance(method: str, plant: Plant) -> bool:
-    """Whether the controller of ``method`` holds the estimator's disturbance estimate (it takes
-    the estimator's wrench topic); ValueError if ``plant`` cannot
-    (:meth:`~t2s_common.plants.Plant.estimated_disturbance`).
-    """
-    if not load_method(method).estimated_disturbance:
-        return False
-    plant.estimated_disturbance([0.0] * len(plant.residual_idx))
-    return True
 
 
 def handshake_params(params: dict[str, dict], learns: bool, rec: int,
