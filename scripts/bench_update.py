@@ -2,14 +2,16 @@
 """Benchmark of the weight updates: the learner's fast and slow updates
 and the latency from the learner publishing an update to the controller solving with it.
 
-* (a), (b) Update cost: the :class:`~t2s_learner.learner.Learner` of ``--method`` (t2s) and ``--plant`` (torch, one
-  thread, seed 42) replays the transitions of a real closed-loop episode on its schedule (planar:
-  200 fast and 40 slow updates per replay; quad3d: 500 and 20) and each update's ``compute_ms``
-  (batch, Adam iterations, weight extraction) is collected. The episode: the plant's simulator
-  (seed 42, ``--task``, ``--disturbance``, its sensing effects as the simulator node sets them) flown
-  by the nominal MPC in the reference loop (:class:`~t2s_tools.experiments.reference_loop.Episode`,
-  no ROS); the states as the controller receives them and the commands as applied, paired for the
-  measurement delay as the learner node pairs them.
+* (a), (b) Update cost: the learner core of ``--method`` (t2s) and ``--plant``
+  (:func:`~t2s_learner.learner.make_learner`: stgp's is its GP's; torch, one thread, seed 42)
+  replays the transitions of a real closed-loop episode on its schedule (planar: 200 fast and 40
+  slow updates per replay; quad3d: 500 and 20) and each update's ``compute_ms`` (batch, Adam
+  iterations, weight extraction; stgp: the GP's transition and the weights) is collected. The
+  episode: the plant's simulator (seed 42, ``--task``, ``--disturbance``, its sensing effects as
+  the simulator node sets them) flown by the nominal MPC in the reference loop
+  (:class:`~t2s_tools.experiments.reference_loop.Episode`, no ROS); the states as the controller
+  receives them and the commands as applied, paired for the measurement delay as the learner node
+  pairs them.
 * (c) Apply latency, from real runs of the three nodes (``run_stack.py --plant``, no recording): the
   learner's diagnostics carry ``publish_wall_ns`` (wall clock just before the weight message is
   published), the controller's carry ``applied`` and ``apply_wall_ns`` (wall clock when the first
@@ -38,7 +40,7 @@ from t2s_common.core.methods import load_method  # noqa: E402
 from t2s_common.plants import PLANTS, get_plant  # noqa: E402
 from t2s_controller.controller_node_params import PARAMS as CONTROLLER_PARAMS  # noqa: E402
 from t2s_controller.factory import controller_from_params  # noqa: E402
-from t2s_learner.learner import Learner, LearnerConfig  # noqa: E402
+from t2s_learner.learner import LearnerConfig, make_learner  # noqa: E402
 from t2s_sim.protocol import simulator_class  # noqa: E402
 from t2s_sim.sim_base import SimConfig  # noqa: E402
 from t2s_sim.sim_node import PARAMS as SIM_PARAMS  # noqa: E402
@@ -88,8 +90,8 @@ def update_costs(method_name: str, seed: int, replays: int, plant_name: str = 'p
     transitions, dt_s = nominal_episode(plant_name, task, disturbance, seed)
     costs: dict[str, list[float]] = {'fast': [], 'slow': [], 'wall_fast': [], 'wall_slow': []}
     for _ in range(replays):
-        learner = Learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed, torch_threads=1),
-                          plant)
+        learner = make_learner(LearnerConfig(method=method, dt_s=dt_s, seed=seed, torch_threads=1),
+                               plant)
         for tr in transitions:
             i = learner.add_transition(tr.x, tr.u, tr.x_next, tr.t_s)
             t0 = time.perf_counter()
