@@ -9,6 +9,8 @@ from pathlib import Path
 from t2s_common.plants import PLANTS
 from t2s_tools.experiments import provenance
 from t2s_tools.experiments.dispatch import run_specs
+from t2s_tools.experiments.methods_table import PARTS as METHODS_PARTS
+from t2s_tools.experiments.methods_table import write_document as write_methods_document
 from t2s_tools.experiments.runner import (
     Backend,
     Progress,
@@ -21,11 +23,13 @@ from t2s_tools.experiments.table_markdown import markdown_table
 from t2s_tools.experiments.tables import (
     PLANT_TABLES,
     TABLE_DEFS,
+    TABLE_GROUPS,
     TABLES,
     EpisodeSpec,
     aggregate,
     episodes,
     parse_seeds,
+    tables_of,
 )
 from t2s_tools.figures.experiment import make_figures, make_table_figures
 
@@ -42,6 +46,8 @@ RUN_EXPERIMENT_DOC = """Reproduce the paper's tables through the three-node stac
     python scripts/run_experiment.py --table all --backend ray --address auto   # on a Ray cluster
     python scripts/run_experiment.py --plant quad3d --table wind --jobs 2      # the 3D wind table
     python scripts/run_experiment.py --plant quad3d --table wind_none wind_realtime
+    python scripts/run_experiment.py --table methods --jobs 2                 # its planar part
+    python scripts/run_experiment.py --plant quad3d --table methods --jobs 2  # its 3D parts
 
 Tables (``--table``, several allowed; ``all``: every table of ``--plant``): planar 1, 2, 3,
 payload (the paper's, both protocols); quad3d wind ({hover, circle, figure8} x {mwi, tii,
@@ -49,6 +55,13 @@ combined}), wind_none (the same tasks without wind) and wind_realtime (circle un
 realtime mode, the 20 ms deadline enforced, the learner on its own CPU; its groups run one at a
 time after the lockstep ones, whatever ``--jobs`` says). Without ``--seeds`` each table runs its
 own default seeds (42-51; wind_realtime 42-44).
+
+``methods`` (not part of ``all``): every method the plant can fly, its parts of ``--plant`` -
+planar methods_planar (Table 1's conditions, scaled); quad3d methods_quad3d ({circle, figure8} x
+{none, mwi, combined, strong}) and methods_realtime (circle under combined, realtime, seeds
+42-44). Besides each part's files it writes ``<out>/methods.md``: every part with results, the
+realtime pass beside the same seeds' lockstep cells, and the per-method cost from the benchmark
+files in ``<out>/bench`` (t2s_tools/experiments/methods_table.py).
 
 The learned methods of Tables 1-3 and of the 3D tables also run alone, with the controller's
 nominal fallback disabled (``controller.fallback_enabled=false``), as rows ``<method> (alone)``
@@ -138,7 +151,7 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
     """scripts/run_experiment.py."""
     ap = argparse.ArgumentParser(description=RUN_EXPERIMENT_DOC,
                                  formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument('--table', nargs='+', default=['all'], choices=(*TABLE_DEFS, 'all'))
+    ap.add_argument('--table', nargs='+', default=['all'], choices=(*TABLE_DEFS, *TABLE_GROUPS, 'all'))
     ap.add_argument('--protocol', default='both', choices=('scaled', 'paper', 'both'),
                     help='the planar tables\' protocols (the 3D tables have one)')
     ap.add_argument('--seeds', default=None, help='e.g. 42-51 or 42,43 (default: each table\'s own)')
@@ -158,7 +171,9 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
     add_backend_args(ap)
     args = ap.parse_args(argv)
 
-    tables = PLANT_TABLES[args.plant] if 'all' in args.table else tuple(dict.fromkeys(args.table))
+    tables = tuple(dict.fromkeys(t for name in args.table for t in tables_of(name, args.plant)))
+    if not tables:
+        ap.error(f'--table {" ".join(args.table)}: no table of plant {args.plant}')
     wrong = [t for t in tables if TABLE_DEFS[t].plant != args.plant]
     if wrong:
         ap.error(f'--table {" ".join(wrong)}: not a table of plant {args.plant} '
@@ -217,6 +232,8 @@ def run_experiment_main(argv: list[str] | None = None) -> int:
              'cells': [c.to_dict() for c in cells]}, indent=1))
         (out / f'{tdef.stem}.md').write_text(markdown_table(table, cells))
         print(markdown_table(table, cells))
+    if set(tables) & set(METHODS_PARTS):   # the group's document, from every part with results
+        print(f'methods table: {write_methods_document(out)}')
     if not args.no_figures:
         paper = [t for t in tables if t in TABLES]
         if paper:   # the paper's figures
