@@ -5,6 +5,7 @@
     python scripts/run_experiment.py --table 1 --protocol scaled --seeds 42-44
     python scripts/run_experiment.py --table all --backend ray --address auto   # docs/cluster.md
     python scripts/run_experiment.py --plant quad3d --table wind --jobs 2      # the 3D wind table
+    python scripts/run_experiment.py --plant quad3d --table methods --jobs 2   # every method, 3D
 
 The runner is :mod:`t2s_tools.experiments.runner` (``--help`` for every option).
 """
