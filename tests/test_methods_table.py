@@ -22,6 +22,7 @@ from t2s_tools.experiments.methods_table import (
     lockstep_beside,
     methods_document,
 )
+from t2s_tools.experiments.runner import RunSettings, driver_env
 from t2s_tools.experiments.table_markdown import markdown_table
 from t2s_tools.experiments.tables import (
     PLANT_TABLES,
@@ -84,6 +85,12 @@ def test_the_parts_share_their_episodes_with_the_other_tables_and_stay_out_of_al
     assert wind < lock and len(lock - wind) == 600
     rt = {s.key for s in _specs('methods_realtime')}
     assert {s.key for s in episodes(['wind_realtime'], [], [42, 43, 44])} < rt
+    # a shared episode is the same episode to the runner: the same key and configuration hash
+    table1 = episodes(['1'], ['scaled'], [42])[0]
+    ours = next(s for s in _specs('methods_planar', '42') if s.key == table1.key)
+    settings = RunSettings(plant='planar', env=driver_env())
+    assert ours.table != table1.table
+    assert settings.provenance(ours) == settings.provenance(table1)
     # dob flies with the 3D plant's estimator (its default): the episode needs no extra argument
     from t2s_tools.stack.cli import parse_args
     from t2s_tools.stack.episode_params import node_params
