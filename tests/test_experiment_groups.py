@@ -274,3 +274,36 @@ def test_a_stored_result_of_other_source_or_configuration_is_stale(tmp_path, cap
     assert f'stale    {specs[1].key}: made by other source' in out
     assert f'missing  {specs[2].key}' in out and '1 current, 1 stale, 1 missing' in out
     assert check_stored(specs[:1], tmp_path, settings) == 0
+
+
+def test_the_source_hash_covers_what_flies_an_episode_and_not_what_reads_it(tmp_path):
+    """Every script the stack starts is hashed; a change of a claim check, the Markdown or a
+    bench script leaves the stored episodes current, a change of a node or a method file does not.
+    """
+    import re
+    import shutil
+
+    from t2s_tools.experiments import provenance
+    from t2s_tools.stack.processes import REPO_ROOT
+
+    runner = (REPO_ROOT / 'ros2_ws/src/t2s_tools/t2s_tools/stack/runner.py').read_text()
+    started = set(re.findall(r"'(\w+\.py)'", runner)) | {
+        p.name for p in (REPO_ROOT / 'scripts').glob('*_node.py')}
+    assert started <= set(provenance.FLYING_SCRIPTS), started - set(provenance.FLYING_SCRIPTS)
+    assert all((REPO_ROOT / 'scripts' / s).is_file() for s in provenance.FLYING_SCRIPTS)
+    for top in provenance.SOURCE_DIRS:
+        shutil.copytree(REPO_ROOT / top, tmp_path / top,
+                        ignore=shutil.ignore_patterns('__pycache__', '*.egg-info', 'build'))
+    before = provenance._digest(tmp_path)
+    assert before == provenance.source_hash()
+    tools = tmp_path / 'ros2_ws/src/t2s_tools/t2s_tools'
+    for path in (tools / 'experiments/claims.py', tools / 'experiments/table_markdown.py',
+                 tmp_path / 'scripts/bench_mpc.py', tmp_path / 'scripts/check_claims.py'):
+        path.write_text(path.read_text() + '\n# shown, not flown\n')
+        assert provenance._digest(tmp_path) == before, path
+    for path in (tmp_path / 'ros2_ws/src/t2s_common/config/methods.yaml',
+                 tmp_path / 'scripts/learner_node.py', tools / 'bag/metrics.py'):
+        text = path.read_text()
+        path.write_text(text + '\n# flown\n')
+        assert provenance._digest(tmp_path) != before, path
+        path.write_text(text)

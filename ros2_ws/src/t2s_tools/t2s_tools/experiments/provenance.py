@@ -1,12 +1,16 @@
 """Where a stored episode came from, and whether it is still this checkout's result.
 
-Each episode file records the commit it was run at, a hash of the source of the packages and
-scripts that flew it (every ``.py``, ``.yaml`` and ``.xml`` under ``ros2_ws/src`` and ``scripts``:
-the nodes, their parameter files, the methods, the plants and the simulator's effects) and a hash
-of its configuration (the run_stack arguments without file paths, the episode length, the numeric
-environment, a method variant's file). A stored episode whose source or configuration hash differs
-from this checkout's is stale: the runner runs it again, and ``run_experiment.py --check`` lists it.
-The commit is recorded for the reader, not compared: a change of the docs leaves results current.
+Each episode file records the commit it was run at, a hash of the source that flew it and of its
+configuration. The source is every ``.py``, ``.yaml`` and ``.xml`` under ``ros2_ws/src`` (the
+nodes, their parameter files, the methods, the plants, the simulator's effects, the recorder and
+the metrics read from the log, the runner that stores the episode) and the scripts a table run
+starts (:data:`FLYING_SCRIPTS`), except what only reads stored episodes (:data:`NOT_FLYING`: the
+claims, the Markdown, the figures, the sweep and the benches' helpers), so that a change of how a
+table is shown or checked does not make its episodes stale. The configuration hash covers the
+run_stack arguments without file paths, the episode length, the numeric environment and a method
+variant's file. A stored episode whose source or configuration hash differs from this checkout's
+is stale: the runner runs it again, and ``run_experiment.py --check`` lists it. The commit is
+recorded for the reader, not compared: a change of the docs leaves results current.
 """
 from __future__ import annotations
 
@@ -21,20 +25,47 @@ from t2s_tools.stack.processes import REPO_ROOT
 #: What is hashed as the source that flies an episode (relative to the repository root).
 SOURCE_DIRS = ('ros2_ws/src', 'scripts')
 SOURCE_SUFFIXES = ('.py', '.yaml', '.xml')
+#: The scripts of ``scripts/`` a table run starts: the experiment runner, the stack it calls and
+#: every node process the stack starts (``t2s_tools.stack.runner``).
+FLYING_SCRIPTS = ('run_experiment.py', 'run_stack.py', 'sim_node.py', 'estimator_node.py',
+                  'controller_node.py', 'learner_node.py', 'composed.py', 'record.py',
+                  'viz_node.py', 'live.py')
+#: Files and folders under ``ros2_ws/src`` that read stored episodes but fly none.
+NOT_FLYING = tuple(f'ros2_ws/src/t2s_tools/t2s_tools/{p}' for p in (
+    'experiments/claims.py', 'experiments/table_markdown.py', 'experiments/methods_table.py',
+    'experiments/paper_values.py', 'experiments/sweep.py', 'experiments/screen.py',
+    'experiments/conditioning.py', 'experiments/throughput.py', 'figures'))
+
+
+def source_files(root=REPO_ROOT) -> list:
+    """The files :func:`source_hash` covers, sorted (paths under ``root``)."""
+    out = []
+    for top in SOURCE_DIRS:
+        for path in sorted((root / top).rglob('*')):
+            rel = path.relative_to(root).as_posix()
+            if path.suffix not in SOURCE_SUFFIXES or not path.is_file() or any(
+                    part == '__pycache__' or part.endswith('.egg-info') for part in path.parts):
+                continue
+            if top == 'scripts' and rel[len('scripts/'):] not in FLYING_SCRIPTS:
+                continue
+            if any(rel == n or rel.startswith(n + '/') for n in NOT_FLYING):
+                continue
+            out.append(path)
+    return out
+
+
+def _digest(root) -> str:
+    digest = hashlib.sha256()
+    for path in source_files(root):
+        digest.update(path.relative_to(root).as_posix().encode() + b'\0')
+        digest.update(path.read_bytes() + b'\0')
+    return digest.hexdigest()[:16]
 
 
 @functools.lru_cache(maxsize=1)
 def source_hash() -> str:
-    """SHA-256 (hex, 16 digits) over the paths and contents of the source files."""
-    digest = hashlib.sha256()
-    for top in SOURCE_DIRS:
-        for path in sorted((REPO_ROOT / top).rglob('*')):
-            if path.suffix not in SOURCE_SUFFIXES or not path.is_file() or any(
-                    part == '__pycache__' or part.endswith('.egg-info') for part in path.parts):
-                continue
-            digest.update(str(path.relative_to(REPO_ROOT)).encode() + b'\0')
-            digest.update(path.read_bytes() + b'\0')
-    return digest.hexdigest()[:16]
+    """SHA-256 (hex, 16 digits) over the paths and contents of :func:`source_files`."""
+    return _digest(REPO_ROOT)
 
 
 @functools.lru_cache(maxsize=1)
