@@ -25,7 +25,20 @@ through the stack exactly as run_experiment.py does (recorded, ē from the log; 
 methods.yaml is written to ``<out>/variants/``), with the same backends. Writes ``<out>/sweep.json``
 and ``<out>/sweep.md``: one row per (variant, method), best first; a row with a failed episode is
 shown incomplete and ranked last, never averaged without it. ``--alone`` flies the swept methods
-with the controller's nominal fallback disabled (the method alone), through either path.
+with the controller's nominal fallback disabled (the method alone), through either path. Each row
+also sums its episodes' fallback steps, failed solves, gate refusals and crashes (an end other
+than ``duration_reached``) and averages their thrust_rate_rms. The reference loop stores each
+episode as it finishes and a rerun reuses those still current (``--force`` redoes them), so a
+sweep cut off resumes (:mod:`t2s_tools.experiments.sweep_reference`).
+
+The tuning screen: ``--candidates FILE`` instead of ``--set``: a fixed number of candidates per
+method (:mod:`t2s_tools.experiments.screen`), all on the same conditions and seeds; ``--rule
+clean_error`` chooses per method the clean row (0 fallback steps, 0 failed solves, no crash on
+every episode) of the lowest mean ē, or says "none clean" (docs/quad3d.md, "The tuning screen")::
+
+    python scripts/sweep.py --plant quad3d --candidates ros2_ws/src/t2s_tools/config/screen_quad3d.yaml \
+        --methods ssi stgp dob --conditions circle/combined --seeds 100-104 --duration 40 \
+        --rule clean_error --jobs 2 --out runs/screen
 """
 from __future__ import annotations
 
@@ -35,8 +48,7 @@ import itertools
 import json
 import math
 import sys
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -44,13 +56,12 @@ import yaml
 
 from t2s_common.core.methods import METHODS_FILE, PLANT_OVERRIDES, config_dir, load_method
 from t2s_common.plants import get_plant
-from t2s_controller.estimator import estimator_config_for
-from t2s_controller.safety import SafetyConfig
+from t2s_tools.experiments import provenance, screen
 from t2s_tools.experiments.cli import add_backend_args, backend_from_args, print_failures, settings_from_args
-from t2s_tools.experiments.cluster import run_tasks
 from t2s_tools.experiments.dispatch import run_specs
-from t2s_tools.experiments.reference_loop import protocol_sim_config, run_episode
-from t2s_tools.experiments.runner import Backend, Progress, failure, host_info
+from t2s_tools.experiments.reference_loop import protocol_sim_config
+from t2s_tools.experiments.runner import Progress
+from t2s_tools.experiments.sweep_reference import reference_episode, run_reference  # noqa: F401 - part of the sweep's API
 from t2s_tools.experiments.tables import (
     DEFAULT_PLANT,
     MIN_GAIN_FRACTION,
@@ -122,11 +133,14 @@ def method_overrides(name: str, overrides: dict[str, object],
     return kept
 
 
-def variant_id(name: str, kept: dict[str, object]) -> str:
-    """Stable id of method ``name`` with overrides ``kept`` ('' without overrides)."""
-    if not kept:
+def variant_id(name: str, kept: dict[str, object], estimator: dict | None = None) -> str:
+    """Stable id of method ``name`` with overrides ``kept`` and ``estimator`` overrides ('' without
+    either).
+    """
+    if not kept and not estimator:
         return ''
-    text = json.dumps({'method': name, 'overrides': kept}, sort_keys=True)
+    doc = {'method': name, 'overrides': kept, **({'estimator': estimator} if estimator else {})}
+    text = json.dumps(doc, sort_keys=True)
     return 'v' + hashlib.sha1(text.encode()).hexdigest()[:8]
 
 
@@ -183,6 +197,8 @@ class Entry:
     variant: str
     partial: bool
     """Part of the grid point did not apply to this method."""
+    estimator: dict = field(default_factory=dict)
+    """Estimator overrides (a screen's candidate, :mod:`t2s_tools.experiments.screen`)."""
 
 
 def entries(methods: list[str], grid: dict[str, list], plant: str | None = None) -> list[Entry]:
@@ -196,6 +212,19 @@ def entries(methods: list[str], grid: dict[str, list], plant: str | None = None)
             kept = method_overrides(name, point, plant)
             out.append(Entry(label, name, kept, variant_id(name, kept), len(kept) < len(point)))
     return out
+
+
+def candidate_entries(path: str | Path, plant: str, methods: list[str] | None = None) -> list[Entry]:
+    """The entries of a candidates file (:func:`t2s_tools.experiments.screen.read_candidates`),
+    of ``methods`` only if given (each must be in the file).
+    """
+    cands = screen.read_candidates(path, plant, BOUNDS,
+                                   protocol_sim_config(get_plant(plant), 1.0).control_dt_s)
+    missing = sorted(set(methods or ()) - {c.method for c in cands})
+    if missing:
+        raise ValueError(f'{path}: no candidates for {missing}')
+    return [Entry(c.name, c.method, c.overrides, variant_id(c.method, c.overrides, c.estimator),
+                  False, c.estimator) for c in cands if methods is None or c.method in methods]
 
 
 def sweep_specs(items: list[Entry], conditions: list[Condition], seeds: list[int],
@@ -214,109 +243,93 @@ def sweep_specs(items: list[Entry], conditions: list[Condition], seeds: list[int
     return list(specs.values())
 
 
-# -- the reference loop -------------------------------------------------------------------------
-def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float) -> dict:
-    """One reference-loop episode of ``spec`` (its method, for its plant, with ``overrides``);
-    its result dict (an episode alone, :attr:`EpisodeSpec.fallback` False, with the controller's
-    nominal fallback disabled).
-    """
-    method = load_method(spec.method, overrides or None, plant=spec.plant)
-    plant = get_plant(spec.plant)
-    disturbance = plant.disturbance_config(spec.condition.disturbance, spec.protocol)
-    # as the stack flies it: on the plant's default estimator (run_stack.py's --estimator)
-    estimator = estimator_config_for(plant, protocol_sim_config(plant, duration_s).control_dt_s) \
-        if plant.default_estimator == 'ekf' else None
-    result = run_episode(method, spec.condition.task, disturbance, spec.seed,
-                         duration_s=duration_s, plant=spec.plant, estimator=estimator,
-                         safety=SafetyConfig(fallback=spec.fallback))
-    attitude = result.mean_attitude_error_rad
-    return {'key': spec.key, 'method': spec.method, 'variant': spec.variant, 'plant': spec.plant,
-            'condition': f'{spec.condition.task}/{spec.condition.disturbance}',
-            'protocol': spec.protocol, 'seed': spec.seed, 'fallback_enabled': spec.fallback,
-            'mean_error': result.mean_error,
-            'mean_attitude_error_rad': attitude if math.isfinite(attitude) else None,
-            'updates': result.updates, 'steps': len(result.commands), 'wall_s': result.wall_s,
-            'reason': result.reason, 'gate_refusals': result.gate_refusals,
-            'fallbacks': result.fallbacks, 'fallback_steps': result.fallback_steps,
-            'degradations': result.degradations, 'failed_solves': result.failed_solves,
-            'host': host_info(), 'ok': math.isfinite(result.mean_error)}
-
-
-def _reference_job(job: tuple) -> dict:
-    spec, overrides, duration_s = job
-    try:
-        return reference_episode(spec, overrides, duration_s)
-    except Exception as exc:  # noqa: BLE001 - reported as a failed episode
-        return failure(spec, repr(exc))
-
-
-def run_reference(specs: list[EpisodeSpec], overrides: dict[str, dict], duration_s: float,
-                  backend: Backend, progress: Progress) -> None:
-    """Run the reference-loop episodes (``overrides``: variant id -> overrides) on ``backend``."""
-    jobs = [(s, overrides.get(s.variant, {}), duration_s) for s in specs]
-    by_key = {s.key: s for s in specs}
-    if backend.name == 'ray':
-        run_tasks(_reference_job, [(job[0], (job,)) for job in jobs], backend.address,
-                  backend.cpus_per_episode, progress.report,
-                  lambda spec, exc: progress.report(spec, failure(spec, f'Ray task failed: {exc!r}')))
-    elif backend.jobs <= 1:
-        for job in jobs:
-            progress.report(job[0], _reference_job(job))
-    else:
-        with ProcessPoolExecutor(max_workers=backend.jobs) as pool:
-            for res in pool.map(_reference_job, jobs):
-                progress.report(by_key[res['key']], res)
-
-
 # -- the table ----------------------------------------------------------------------------------
 def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], protocol: str,
-         results: dict[str, dict], plant: str = DEFAULT_PLANT, fallback: bool = True) -> list[dict]:
-    """One row per entry: ē and captured share per condition, their means; best first, then the
-    bounds (nominal, oracle; ``bound`` True, not ranked). ``fallback``: that of the entries'
-    episodes (:func:`sweep_specs`).
+         results: dict[str, dict], plant: str = DEFAULT_PLANT, fallback: bool = True,
+         rule: str = 'share') -> list[dict]:
+    """One row per entry: ē and captured share per condition, their means, and the safety figures
+    over its episodes (:func:`t2s_tools.experiments.screen.row_figures`; per episode in the
+    condition's ``episodes``); best first, then the bounds (nominal, oracle; ``bound`` True, not
+    ranked). ``fallback``: that of the entries' episodes (:func:`sweep_specs`). ``rule``: 'share'
+    (by the mean captured share) or 'clean_error' (:func:`~t2s_tools.experiments.screen.clean_error_rank`).
     """
     def mean_error(method: str, variant: str, cond: Condition,
-                   on: bool = True) -> tuple[float, list[float]]:
-        errs = []
+                   on: bool = True) -> tuple[float, list[float], list[dict | None]]:
+        errs, got = [], []
         for seed in seeds:
             res = results.get(EpisodeSpec('sweep', protocol, method, cond, seed, variant=variant,
                                           plant=plant, fallback=on).key)
             errs.append(float(res['mean_error']) if res and res.get('ok') else math.nan)
+            got.append(res)
         ok = errs and all(math.isfinite(e) for e in errs)
-        return (sum(errs) / len(errs) if ok else math.nan), errs
+        return (sum(errs) / len(errs) if ok else math.nan), errs, got
 
     rows = []
     listed = items + [Entry('as defined', b, {}, '', False) for b in BOUNDS]
     for i, entry in enumerate(listed):
-        per = {}
+        per, episodes = {}, []
         for cond in conditions:
             label = f'{cond.task}/{cond.disturbance}'
-            ours, errs = mean_error(entry.method, entry.variant, cond, fallback or i >= len(items))
-            nom, _ = mean_error('nominal', '', cond)
-            orc, _ = mean_error('oracle', '', cond)
+            ours, errs, got = mean_error(entry.method, entry.variant, cond,
+                                         fallback or i >= len(items))
+            nom, *_ = mean_error('nominal', '', cond)
+            orc, *_ = mean_error('oracle', '', cond)
             gain = nom - orc
             share = ((nom - ours) / gain if all(map(math.isfinite, (ours, gain)))
                      and gain > MIN_GAIN_FRACTION * nom else None)
-            per[label] = {'mean_error': ours, 'errors': errs, 'captured_share': share}
+            per[label] = {'mean_error': ours, 'errors': errs, 'captured_share': share,
+                          'episodes': [{'seed': s, **screen.episode_figures(r)}
+                                       for s, r in zip(seeds, got)]}
+            episodes += got
         complete = all(math.isfinite(v['mean_error']) for v in per.values())
         shares = [v['captured_share'] for v in per.values() if v['captured_share'] is not None]
         rows.append({**asdict(entry), 'bound': i >= len(items),
                      'conditions': per, 'complete': complete,
                      'mean_error': (sum(v['mean_error'] for v in per.values()) / len(per)
                                     if complete else math.nan),
-                     'mean_captured_share': sum(shares) / len(shares) if complete and shares else None})
+                     'mean_captured_share': sum(shares) / len(shares) if complete and shares else None,
+                     **screen.row_figures(episodes)})
+    if rule == 'clean_error':
+        return screen.clean_error_rank(rows[:len(items)])[0] + rows[len(items):]
+    if rule != 'share':
+        raise ValueError(f'rule must be one of {screen.RULES}, got {rule!r}')
     ranked = sorted(rows[:len(items)], key=lambda r: (
         not r['complete'], r['mean_captured_share'] is None, -(r['mean_captured_share'] or 0.0),
         r['mean_error']))
     return ranked + rows[len(items):]
 
 
+def choices(rows: list[dict]) -> dict[str, str | None]:
+    """Method -> the label of its chosen row (None: none clean), of rows ranked by 'clean_error'."""
+    out: dict[str, str | None] = {}
+    for r in rows:
+        if 'chosen' in r:
+            out.setdefault(r['method'], None)
+            if r['chosen']:
+                out[r['method']] = r['label']
+    return out
+
+
+#: The safety columns of the table: (row key, header).
+FIGURE_COLUMNS = (('fallback_steps', 'fallback steps'), ('failed_solves', 'failed solves'),
+                  ('gate_refusals', 'gate refusals'), ('crashes', 'crashes'),
+                  ('thrust_rate_rms', 'thrust rate rms'))
+
+
+def _figure(value) -> str:
+    return 'n/a' if value is None else (f'{value:.4f}' if isinstance(value, float) else str(value))
+
+
 def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str,
-             plant: str = DEFAULT_PLANT, alone: bool = False) -> str:
-    """The ranked table as Markdown (``alone``: the swept methods flew with the fallback disabled)."""
+             plant: str = DEFAULT_PLANT, alone: bool = False, rule: str = 'share') -> str:
+    """The ranked table as Markdown (``alone``: the swept methods flew with the fallback disabled;
+    ``rule``: the ranking of ``rows``, see :func:`rank`).
+    """
     conds = list(rows[0]['conditions']) if rows else []
-    head = '| rank | method | overrides | mean share | mean ē | ' + ' | '.join(conds) + ' |'
-    lines = [head, '|' + '---|' * (5 + len(conds))]
+    by_rule = rule == 'clean_error'
+    head = ('| rank | method | overrides | mean share | mean ē | ' + ' | '.join(conds) + ' | '
+            + ' | '.join(h for _, h in FIGURE_COLUMNS) + ' |' + (' clean_error |' if by_rule else ''))
+    lines = [head, '|' + '---|' * (5 + len(conds) + len(FIGURE_COLUMNS) + by_rule)]
     for i, r in enumerate(rows, 1):
         share = (f'{100 * r["mean_captured_share"]:.0f} %' if r['mean_captured_share'] is not None
                  else ('incomplete' if not r['complete'] else 'n/a'))
@@ -331,21 +344,34 @@ def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str,
                                                      if v['captured_share'] is not None else ''))
         mean = f'{r["mean_error"]:.5f}' if math.isfinite(r['mean_error']) else 'incomplete'
         place = '(bound)' if r['bound'] else str(i)
+        cells += [_figure(r.get(k)) for k, _ in FIGURE_COLUMNS]
+        if by_rule:
+            cells.append('' if r['bound'] else screen.rule_cell(r))
         lines.append(f'| {place} | {r["method"]} | {over} | {share} | {mean} | ' + ' | '.join(cells) + ' |')
     where = f'{protocol} protocol' if protocol else f'the {plant} protocol'
+    ranking = ('Ranked per method by the clean_error rule: the rows with 0 fallback steps, 0 failed '
+               'solves and no crash in every episode by the lowest mean ē, then the others.'
+               if by_rule else 'Ranked by the mean captured share over conditions.')
     note = (f'\nPlant {plant}, seeds {seeds}, {where}, through the {through}. Cells: mean ē over seeds '
-            '(captured share of the nominal→oracle gain, where the oracle gains > 2 %). Ranked by '
-            'the mean captured share over conditions.'
+            '(captured share of the nominal→oracle gain, where the oracle gains > 2 %); the counts '
+            'are summed over the episodes, thrust rate rms averaged. ' + ranking
             + (' The swept methods flew alone: the nominal fallback disabled.' if alone else '')
             + '\n')
-    return '### Sweep\n\n' + '\n'.join(lines) + '\n' + note
+    extra = screen.choices_markdown(choices(rows)) if by_rule else ''
+    return '### Sweep\n\n' + '\n'.join(lines) + '\n' + note + extra
 
 
 def main(argv: list[str] | None = None) -> int:
     """scripts/sweep.py."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--methods', nargs='+', default=['t2s'])
+    ap.add_argument('--methods', nargs='+', default=None,
+                    help="the swept methods (default: t2s; with --candidates: the file's)")
     ap.add_argument('--set', dest='grid', action='append', default=[], metavar='KEY=V1,V2,...')
+    ap.add_argument('--candidates', default=None, metavar='FILE',
+                    help='a screen: the candidates of each method (t2s_tools.experiments.screen)')
+    ap.add_argument('--rule', choices=screen.RULES, default='share',
+                    help='share: rank by the mean captured share; clean_error: per method, the '
+                         'clean rows by the lowest mean ē first, the chosen one marked')
     ap.add_argument('--conditions', nargs='+', default=None,
                     help='task/disturbance pairs (default: the plant\'s, Plant.sweep_conditions)')
     ap.add_argument('--seeds', default='42-44')
@@ -365,13 +391,21 @@ def main(argv: list[str] | None = None) -> int:
         if any(len(c) != 2 for c in conds):
             raise ValueError(f'conditions must be task/disturbance, got {given}')
         conditions = [Condition(t, d) for t, d in conds]
-        items = entries(args.methods, parse_grid(args.grid), args.plant)
+        if args.candidates is not None:
+            if args.grid:
+                raise ValueError('--candidates and --set exclude each other')
+            items = candidate_entries(args.candidates, args.plant, args.methods)
+            if args.through == 'stack' and any(e.estimator for e in items):
+                raise ValueError('estimator overrides of candidates run through the reference loop '
+                                 'only')
+        else:
+            items = entries(args.methods or ['t2s'], parse_grid(args.grid), args.plant)
     except ValueError as exc:
         print(f'sweep.py: {exc}', file=sys.stderr)
         return 2
     protocol = plant_protocol(args.plant, args.protocol)
     specs = sweep_specs(items, conditions, seeds, protocol, args.plant, fallback=not args.alone)
-    overrides = {e.variant: e.overrides for e in items}
+    overrides = {e.variant: (e.overrides, e.estimator) for e in items}
     backend = backend_from_args(args)
     out = Path(args.out)
     print(f'{len(items)} (variant, method) entries, {len(specs)} episodes through the {args.through}',
@@ -382,20 +416,24 @@ def main(argv: list[str] | None = None) -> int:
         progress = run_specs(specs, out, settings_from_args(args, variants), backend, force=args.force)
     else:
         progress = Progress(len(specs))
-        run_reference(specs, overrides, args.duration, backend, progress)
+        run_reference(specs, overrides, args.duration, backend, progress, out, args.force)
     if args.json:
         for spec in specs:
             print(json.dumps(progress.results[spec.key]))
     rows = rank(items, conditions, seeds, protocol, progress.results, args.plant,
-                fallback=not args.alone)
+                fallback=not args.alone, rule=args.rule)
     out.mkdir(parents=True, exist_ok=True)
     (out / 'sweep.json').write_text(json.dumps({'plant': args.plant, 'seeds': seeds, 'protocol': protocol,
                                                 'through': args.through, 'duration_s': args.duration,
                                                 'fallback_enabled': not args.alone,
+                                                'candidates': args.candidates, 'rule': args.rule,
+                                                'commit': provenance.commit(),
+                                                **({'choices': choices(rows)}
+                                                   if args.rule == 'clean_error' else {}),
                                                 'rows': rows}, indent=1))
     text = markdown(rows, seeds, protocol,
                     'reference loop' if args.through == 'reference' else 'stack', args.plant,
-                    alone=args.alone)
+                    alone=args.alone, rule=args.rule)
     (out / 'sweep.md').write_text(text)
     print(text)
     print_failures(progress)
