@@ -139,7 +139,7 @@ def test_the_clean_error_rule_never_chooses_a_dirty_candidate():
     assert [r['chosen'] for r in rows[:6]] == [True, False, False, False, False, False]
     assert rows[2]['dirty'] == ['30 fallback steps'] and rows[3]['dirty'] == ['1 crashes']
     assert rows[4]['dirty'] == ['1 failed solves'] and rows[5]['dirty'] == ['incomplete']
-    assert sweep.choices(rows) == {'ssi': 'mid', 'stgp': None}
+    assert screen.choices(rows) == {'ssi': 'mid', 'stgp': None}
     assert rows[0]['gate_refusals'] == 4 and rows[0]['crashes'] == 0
     text = sweep.markdown(rows, SEEDS, '', 'reference loop', 'quad3d', rule='clean_error')
     assert '| 1 | ssi | mid |' in text and text.splitlines()[4].endswith('| **chosen** |')

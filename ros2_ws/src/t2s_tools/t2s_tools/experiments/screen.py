@@ -23,7 +23,7 @@ from pathlib import Path
 
 import yaml
 
-from t2s_common.core.methods import load_method
+from t2s_common.core.methods import MethodConfig, load_method
 from t2s_common.plants import Plant, as_plant
 from t2s_controller.estimator import EstimatorConfig, estimator_config_for
 
@@ -51,11 +51,10 @@ class Candidate:
     """:class:`~t2s_controller.estimator.EstimatorConfig` fields over the plant's defaults."""
 
 
-def flies_on_estimator(plant: Plant, method_name: str, overrides: Mapping | None = None) -> bool:
-    """True if an episode of the method on ``plant`` runs the estimator (the plant's default
+def flies_on_estimator(plant: Plant, method: MethodConfig) -> bool:
+    """True if an episode of ``method`` on ``plant`` runs the estimator (the plant's default
     estimator, or a method that holds its disturbance estimate).
     """
-    method = load_method(method_name, overrides or None, plant=plant)
     return plant.default_estimator == 'ekf' or method.estimated_disturbance
 
 
@@ -105,7 +104,7 @@ def parse_candidates(doc: object, plant: Plant | str | None, bounds: Iterable[st
             try:
                 loaded = load_method(method, over or None, plant=plant)
                 if est:
-                    if not flies_on_estimator(plant, method, over):
+                    if not flies_on_estimator(plant, loaded):
                         raise ValueError(f'its episodes fly without an estimator on {plant.name}')
                     estimator_for(plant, dt_s, est)
             except ValueError as exc:
@@ -175,22 +174,31 @@ def dirty_reasons(row: dict) -> list[str]:
     return out
 
 
-def clean_error_rank(rows: list[dict]) -> tuple[list[dict], dict[str, str | None]]:
+def clean_error_rank(rows: list[dict]) -> list[dict]:
     """The swept rows (bounds excluded) by the ``clean_error`` rule: per method in their order of
     appearance, its clean rows by the lowest mean ē, then the others by mean ē; each row gets
-    ``dirty`` (its :func:`dirty_reasons`) and ``chosen``. Also method -> the chosen row's label
-    (None: no clean row).
+    ``dirty`` (its :func:`dirty_reasons`) and ``chosen`` (the first row of its method, if clean).
     """
-    methods = list(dict.fromkeys(r['method'] for r in rows))
-    ranked, choices = [], {}
-    for method in methods:
+    ranked = []
+    for method in dict.fromkeys(r['method'] for r in rows):
         own = [{**r, 'dirty': dirty_reasons(r)} for r in rows if r['method'] == method]
         own.sort(key=lambda r: (bool(r['dirty']), r['mean_error'] if math.isfinite(r['mean_error'])
                                 else math.inf))
-        best = own[0] if own and not own[0]['dirty'] else None
-        choices[method] = None if best is None else best['label']
-        ranked += [{**r, 'chosen': r is best} for r in own]
-    return ranked, choices
+        ranked += [{**r, 'chosen': i == 0 and not r['dirty']} for i, r in enumerate(own)]
+    return ranked
+
+
+def choices(rows: list[dict]) -> dict[str, str | None]:
+    """Method -> the label of its chosen row (None: none clean), of rows ranked by
+    :func:`clean_error_rank` (the bounds, without ``chosen``, are skipped).
+    """
+    out: dict[str, str | None] = {}
+    for r in rows:
+        if 'chosen' in r:
+            out.setdefault(r['method'], None)
+            if r['chosen']:
+                out[r['method']] = r['label']
+    return out
 
 
 def rule_cell(row: dict) -> str:

@@ -290,24 +290,13 @@ def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], prot
                      'mean_captured_share': sum(shares) / len(shares) if complete and shares else None,
                      **screen.row_figures(episodes)})
     if rule == 'clean_error':
-        return screen.clean_error_rank(rows[:len(items)])[0] + rows[len(items):]
+        return screen.clean_error_rank(rows[:len(items)]) + rows[len(items):]
     if rule != 'share':
         raise ValueError(f'rule must be one of {screen.RULES}, got {rule!r}')
     ranked = sorted(rows[:len(items)], key=lambda r: (
         not r['complete'], r['mean_captured_share'] is None, -(r['mean_captured_share'] or 0.0),
         r['mean_error']))
     return ranked + rows[len(items):]
-
-
-def choices(rows: list[dict]) -> dict[str, str | None]:
-    """Method -> the label of its chosen row (None: none clean), of rows ranked by 'clean_error'."""
-    out: dict[str, str | None] = {}
-    for r in rows:
-        if 'chosen' in r:
-            out.setdefault(r['method'], None)
-            if r['chosen']:
-                out[r['method']] = r['label']
-    return out
 
 
 #: The safety columns of the table: (row key, header).
@@ -357,7 +346,7 @@ def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str,
             'are summed over the episodes, thrust rate rms averaged. ' + ranking
             + (' The swept methods flew alone: the nominal fallback disabled.' if alone else '')
             + '\n')
-    extra = screen.choices_markdown(choices(rows)) if by_rule else ''
+    extra = screen.choices_markdown(screen.choices(rows)) if by_rule else ''
     return '### Sweep\n\n' + '\n'.join(lines) + '\n' + note + extra
 
 
@@ -428,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
                                                 'fallback_enabled': not args.alone,
                                                 'candidates': args.candidates, 'rule': args.rule,
                                                 'commit': provenance.commit(),
-                                                **({'choices': choices(rows)}
+                                                **({'choices': screen.choices(rows)}
                                                    if args.rule == 'clean_error' else {}),
                                                 'rows': rows}, indent=1))
     text = markdown(rows, seeds, protocol,

@@ -35,7 +35,7 @@ def reference_episode(spec: EpisodeSpec, overrides: dict, duration_s: float,
     disturbance = plant.disturbance_config(spec.condition.disturbance, spec.protocol)
     # as the stack flies it: on the plant's default estimator (run_stack.py's --estimator), or
     # the plant's estimator for a method that holds its estimate (dob)
-    on_estimator = screen.flies_on_estimator(plant, spec.method, overrides)
+    on_estimator = screen.flies_on_estimator(plant, method)
     if estimator_overrides and not on_estimator:
         raise ValueError(f'{spec.method} flies without an estimator on {plant.name}')
     estimator = screen.estimator_for(plant, protocol_sim_config(plant, duration_s).control_dt_s,
