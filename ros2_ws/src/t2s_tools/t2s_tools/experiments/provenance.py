@@ -33,8 +33,9 @@ FLYING_SCRIPTS = ('run_experiment.py', 'run_stack.py', 'sim_node.py', 'estimator
 #: Files and folders under ``ros2_ws/src`` that read stored episodes but fly none.
 NOT_FLYING = tuple(f'ros2_ws/src/t2s_tools/t2s_tools/{p}' for p in (
     'experiments/claims.py', 'experiments/table_markdown.py', 'experiments/methods_table.py',
-    'experiments/paper_values.py', 'experiments/sweep.py', 'experiments/screen.py',
-    'experiments/conditioning.py', 'experiments/throughput.py', 'figures'))
+    'experiments/paper_values.py', 'experiments/sweep.py', 'experiments/sweep_reference.py',
+    'experiments/screen.py', 'experiments/conditioning.py', 'experiments/throughput.py',
+    'figures'))
 
 
 def source_files(root=REPO_ROOT) -> list:
