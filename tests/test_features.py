@@ -142,7 +142,7 @@ def test_rff_features_approximate_the_gaussian_kernel():
 @pytest.mark.parametrize('plant_name', PLANTS)
 def test_the_ssi_update_is_one_plain_gradient_step_and_the_features_stay(plant_name):
     """After each sample: alpha <- alpha - 2 eta e phi^T, e = alpha phi(z_i) - target_i (the rk4
-    target of the newest sample), eta = 0.25; quad3d: eta = 0.05 and the gradient of the Jacobian
+    target of the newest sample), eta = 0.5; quad3d: eta = 0.05 and the gradient of the Jacobian
     penalty too, 2 alpha (l_x K_x K_x^T + l_u K_u K_u^T), K = d phi / d[x, u] in raw units. The
     features' parameters never change."""
     plant = get_plant(plant_name)
@@ -150,7 +150,7 @@ def test_the_ssi_update_is_one_plain_gradient_step_and_the_features_stay(plant_n
     (schedule,) = method.schedules
     assert (schedule.sets, schedule.every_steps, schedule.batch_size, schedule.batch_mode,
             schedule.optimizer, schedule.iterations, schedule.lr) == \
-        (('fast',), 1, 1, 'latest', 'sgd', 1, 0.25 if plant_name == 'planar' else 0.05)
+        (('fast',), 1, 1, 'latest', 'sgd', 1, 0.5 if plant_name == 'planar' else 0.05)
     eta = schedule.lr
     assert method.target == 'rk4' and method.zero_output_init
     penalties = (method.jacobian_penalty, method.input_jacobian_penalty)

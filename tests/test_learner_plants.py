@@ -54,7 +54,7 @@ def test_quad3d_schedule_is_the_plant_override():
     assert t2s.network.embed_dim == 16 and t2s.network.hidden == (64, 64)
     fast, slow = t2s.schedules
     assert (fast.sets, fast.every_steps, fast.batch_size, fast.batch_mode, fast.iterations,
-            fast.lr) == (('fast',), 2, 16, 'latest', 5, 1e-3)
+            fast.lr) == (('fast',), 2, 4, 'latest', 5, 1e-3)
     assert (slow.sets, slow.every_steps, slow.batch_size, slow.batch_mode, slow.fifo_size,
             slow.reservoir_size, slow.iterations, slow.lr) == (
         ('slow',), 50, 64, 'fifo_reservoir', 50, 50, 20, 1e-3)

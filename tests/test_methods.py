@@ -43,7 +43,7 @@ EXPECTED_METHODS = {
     'ssi': (NetworkSpec((50,), use_time=False, **PLANAR_SIZES, features='rff', length_scale=1.0,
                         **feature_fields(get_plant('planar'))),
             (UpdateSchedule(sets=('fast',), every_steps=1, batch_size=1, batch_mode='latest',
-                            lr=0.25, iterations=1, optimizer='sgd'),), False),
+                            lr=0.5, iterations=1, optimizer='sgd'),), False),
     'stgp': (NetworkSpec((80,), use_time=False, **PLANAR_SIZES, features='rbf', length_scale=1.5,
                          **feature_fields(get_plant('planar'))),
              (UpdateSchedule(sets=('fast',), every_steps=1, batch_size=1, batch_mode='latest',
@@ -224,7 +224,8 @@ def test_stgp_is_the_gp_trainer_with_one_prior_variance_per_output(plant):
     n_out = len(get_plant(plant or 'planar').residual_idx)
     assert gp['output_variances'] == ((1.0, 1.0, 4.0) if plant is None else (1.0,) * 3 + (4.0,) * 3)
     assert len(gp['output_variances']) == n_out
-    assert (gp['temporal_length_scale_s'], gp['noise_variance']) == (5.0, 0.36)
+    # the noise variance of each plant's tuning screen
+    assert (gp['temporal_length_scale_s'], gp['noise_variance']) == (5.0, 0.036 if plant is None else 40.0)
     assert all(load_method(m).trainer == 'gradient' for m in METHODS if m != 'stgp')
     assert dict(load_method('stgp', {'gp.noise_variance': 0.25}).gp)['noise_variance'] == 0.25
     for bad in ({'gp.length': 1.0}, {'trainer': 'kalman'}, {'trainer': 'stgp', 'network.features': 'rff'}):

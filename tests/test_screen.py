@@ -78,8 +78,13 @@ def test_the_3d_screen_has_three_candidates_per_method_around_the_current_ones()
     for (method, name), got in flown.items():   # every candidate keeps its Jacobian penalties
         assert (got.jacobian_penalty, got.input_jacobian_penalty) == (
             current[method].jacobian_penalty, current[method].input_jacobian_penalty), name
+    # the current configuration is the screen's choice (docs/quad3d.md, "The tuning screen")
+    for method, name in (('t2s', 'quad3d_fast_b4'), ('t2s_no_time', 'quad3d_fast_b4'),
+                         ('neural', 'all_params'), ('t2s_one_scale', 'all_params'),
+                         ('ssi', 'lr_0.05'), ('stgp', 'noise_40')):
+        assert loaded(method, name) == current[method], (method, name)
     for method in ('t2s', 't2s_no_time'):
-        assert loaded(method, 'quad3d') == current[method]                       # the current
+        assert loaded(method, 'quad3d').schedules[0].batch_size == 16
         assert loaded(method, 'planar').schedules == load_method(method).schedules
         b4 = loaded(method, 'quad3d_fast_b4').schedules
         assert b4[0].batch_size == 4 and b4[1] == loaded(method, 'quad3d').schedules[1]
@@ -92,7 +97,6 @@ def test_the_3d_screen_has_three_candidates_per_method_around_the_current_ones()
         assert fast.every_steps == 10 and (fast.batch_size, fast.iterations) == (16, 5)
     assert [loaded('ssi', n).schedules[0].lr for n in ('lr_0.02', 'lr_0.05', 'lr_0.1')] == [
         0.02, 0.05, 0.1]
-    assert loaded('ssi', 'lr_0.05') == current['ssi']
     assert [dict(loaded('stgp', n).gp)['noise_variance'] for n in (
         'noise_4', 'noise_40', 'noise_400')] == [4.0, 40.0, 400.0]
     plant_std = get_plant('quad3d').estimator_defaults['disturbance_std']
@@ -150,6 +154,25 @@ def test_the_clean_error_rule_never_chooses_a_dirty_candidate():
     assert [r['label'] for r in share[:2]] == ['low_dirty', 'crash'] and 'chosen' not in share[0]
     with pytest.raises(ValueError, match='rule must be one of'):
         sweep.rank(_items(), [COND], SEEDS, '', results, 'quad3d', rule='best')
+
+
+def test_a_bound_on_the_chatter_makes_a_smoother_candidate_the_choice():
+    """With ``max_thrust_rate_rms`` a candidate whose commands chatter more than the bound in a
+    condition (the mean over its seeds) is dirty, however low its ē; without it, it is chosen.
+    """
+    results = _screen_results({
+        ('ssi', 'vssilow_dirty'): (0.01, {'thrust_rate_rms': 0.2}),   # seeds: 0.1, 0.2 -> 0.15
+        ('ssi', 'vssimid'): (0.03, {}), ('ssi', 'vssihigh'): (0.04, {})})   # 0.1, 0.11 -> 0.105
+    items = _items()[:3]
+    assert screen.choices(sweep.rank(items, [COND], SEEDS, '', results, 'quad3d',
+                                     rule='clean_error')) == {'ssi': 'low_dirty'}
+    rows = sweep.rank(items, [COND], SEEDS, '', results, 'quad3d', rule='clean_error',
+                      max_thrust_rate_rms=0.12)
+    assert screen.choices(rows) == {'ssi': 'mid'}
+    assert rows[2]['dirty'] == ['thrust_rate_rms 0.1500 > 0.12 in circle/combined']
+    tight = sweep.rank(items, [COND], SEEDS, '', results, 'quad3d', rule='clean_error',
+                       max_thrust_rate_rms=0.1)
+    assert screen.choices(tight) == {'ssi': None}
 
 
 def test_a_row_whose_episodes_lack_the_counts_is_not_clean():

@@ -49,7 +49,8 @@ def test_method_is_an_rbf_network_of_the_plant(plant):
     assert spec.feature_inputs == tuple(p.feature_inputs)
     learner = _learner(plant)
     assert learner.gp.config.n_outputs == len(p.residual_idx)
-    assert learner.gp.config.temporal_length_scale_s == 5.0 and learner.gp.config.noise_variance == 0.36
+    assert learner.gp.config.temporal_length_scale_s == 5.0
+    assert learner.gp.config.noise_variance == {'planar': 0.036, 'quad3d': 40.0}[plant]
     fast, slow = learner.initial_weight_sets()
     assert (fast.version, slow.version) == (0, 0)
     np.testing.assert_array_equal(fast.data, 0.0)

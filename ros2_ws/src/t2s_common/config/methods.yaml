@@ -52,7 +52,7 @@ schedule_templates:  # shared by several methods below (YAML anchors); not metho
   t2s_fast: &t2s_fast {sets: [fast], every_steps: 5, batch_size: 32, batch_mode: latest, lr: 1.0e-2, iterations: 20}
   t2s_slow: &t2s_slow {sets: [slow], every_steps: 25, batch_size: 128, batch_mode: uniform, recent_fraction: 0.25, lr: 1.0e-3, iterations: 20}
   all_params: &all_params {sets: [fast, slow], every_steps: 25, batch_size: 32, batch_mode: latest, lr: 1.0e-3, iterations: 20}
-  quad3d_fast: &quad3d_fast {sets: [fast], every_steps: 2, batch_size: 16, batch_mode: latest, lr: 1.0e-3, iterations: 5}
+  quad3d_fast: &quad3d_fast {sets: [fast], every_steps: 2, batch_size: 4, batch_mode: latest, lr: 1.0e-3, iterations: 5}
   quad3d_slow: &quad3d_slow {sets: [slow], every_steps: 50, batch_size: 64, batch_mode: fifo_reservoir, fifo_size: 50, reservoir_size: 50, lr: 1.0e-3, iterations: 20}
 
 methods:
@@ -94,8 +94,9 @@ methods:
     estimated_disturbance: true
   ssi:   # residual = alpha . phi(z) on 50 fixed random Fourier features, one gradient step per sample
     network: {features: rff, hidden: [50], length_scale: 1.0, use_time: false}
-    # alpha <- alpha - 2 eta e phi^T, eta = 0.25, e = the newest sample's one-step prediction error
-    schedules: [{sets: [fast], every_steps: 1, batch_size: 1, batch_mode: latest, lr: 0.25, iterations: 1, optimizer: sgd}]
+    # alpha <- alpha - 2 eta e phi^T, eta = 0.5 (the tuning screen's), e = the newest sample's one-step
+    # prediction error
+    schedules: [{sets: [fast], every_steps: 1, batch_size: 1, batch_mode: latest, lr: 0.5, iterations: 1, optimizer: sgd}]
     oracle: false
     zero_output_init: true
     target: rk4
@@ -103,7 +104,8 @@ methods:
     network: {features: rbf, hidden: [80], length_scale: 1.5, use_time: false}
     trainer: stgp
     # output variances: translational outputs 1, angular 4 (planar: vx, vz, vphi)
-    gp: {temporal_length_scale_s: 5.0, output_variances: [1.0, 1.0, 4.0], noise_variance: 0.36, sobol_seed: 0}
+    # noise variance: the tuning screen's (docs/design.md)
+    gp: {temporal_length_scale_s: 5.0, output_variances: [1.0, 1.0, 4.0], noise_variance: 0.036, sobol_seed: 0}
     # when the fast set (alpha) is published; the stgp trainer takes no optimizer steps (lr unused)
     schedules: [{sets: [fast], every_steps: 1, batch_size: 1, batch_mode: latest, lr: 1.0, iterations: 1}]
     oracle: false
@@ -112,18 +114,15 @@ methods:
 
 # Per-plant layers over the methods above (load_method(name, plant=...)), in the format of
 # load_method's overrides; the network's input and output sizes always come from the plant.
-# planar: none (the methods above are its configuration). quad3d: the two-timescale schedule of
-# the authors' published 3D follow-up - fast every 2 steps (5 Adam steps), slow every 50 steps on
-# 64 samples, half from a FIFO of the 50 newest and half from a reservoir of 50 older ones (20 Adam
-# steps), learning rate 1e-3 for both - and a time embedding of 16 features, with one change chosen
-# by a screen (docs/quad3d.md, "Choosing the learning schedule"): the fast batch is the 16 newest
-# samples, not 4. Every learned method also has the Jacobian penalties of one screen with the same
-# budget for each (docs/quad3d.md, "The Jacobian penalty"): without them the residual turns the
-# MPC's linearisation unstable within seconds. ssi: the gradient step 0.05 instead of 0.25 and the
-# Jacobian penalties 1 and 1e-3, chosen by a screen (docs/quad3d.md, "SSI-MPC"): at 0.25 the
-# single-sample step chases the noise of the angular-acceleration targets and every screened
-# flight flipped; at 0.05 without the penalties the output weights drift and every 40 s flight
-# flipped after 18-26 s.
+# planar: none (the methods above are its configuration; ssi's step and stgp's noise variance
+# chosen by the planar tuning screen, docs/design.md). quad3d: the two-timescale schedule of the
+# authors' published 3D follow-up - fast every 2 steps on the 4 newest samples (5 Adam steps),
+# slow every 50 steps on 64 samples, half from a FIFO of the 50 newest and half from a reservoir
+# of 50 older ones (20 Adam steps), learning rate 1e-3 for both - and a time embedding of 16
+# features. Every learned method's schedule, ssi's step, stgp's noise variance and dob's
+# estimator were chosen by one tuning screen with the same budget for each (docs/quad3d.md, "The
+# tuning screen"); the Jacobian penalties by an earlier screen of the same budget ("The Jacobian
+# penalty"): without them the residual turns the MPC's linearisation unstable within seconds.
 plant_overrides:
   quad3d:
     neural:
@@ -147,4 +146,4 @@ plant_overrides:
       jacobian_penalty: 1.0
       input_jacobian_penalty: 1.0e-3
     stgp:
-      gp: {output_variances: [1.0, 1.0, 1.0, 4.0, 4.0, 4.0]}
+      gp: {output_variances: [1.0, 1.0, 1.0, 4.0, 4.0, 4.0], noise_variance: 40.0}

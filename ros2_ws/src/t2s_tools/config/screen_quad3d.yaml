@@ -1,12 +1,15 @@
 # The tuning screen of the 3D quadrotor (docs/quad3d.md, "The tuning screen"): three candidates per
 # method, each flown on the same conditions and seeds and chosen by one rule:
 #   python scripts/sweep.py --plant quad3d --candidates ros2_ws/src/t2s_tools/config/screen_quad3d.yaml \
-#       --conditions circle/combined --seeds 100-104 --duration 40 --rule clean_error --jobs 2
+#       --conditions circle/combined --seeds 100-104 --duration 40 --rule clean_error \
+#       --max-thrust-rate-rms 0.07 --jobs 2
 # Format (t2s_tools.experiments.screen): {method: {candidate: {method: {load_method overrides},
 # estimator: {EstimatorConfig fields}}}}, each over the method's plant_overrides.quad3d entry of
 # methods.yaml (the Jacobian penalties stay those of that entry). The schedules are written out in
-# full; planar, quad3d, all_params and the sets of the one-scale candidates are the
-# schedule_templates of methods.yaml (t2s_fast + t2s_slow, quad3d_fast + quad3d_slow, all_params).
+# full: planar is methods.yaml's t2s_fast + t2s_slow; quad3d_fast_b4 its quad3d_fast + quad3d_slow
+# (the follow-up's, the screen's choice); quad3d the same with a fast batch of 16; all_params is
+# its all_params; slow_all and fast_all_e10 put quad3d_slow's and the batch-16 fast update's
+# settings on every parameter.
 
 t2s:   # the two-timescale schedule
   planar:
@@ -17,18 +20,18 @@ t2s:   # the two-timescale schedule
   quad3d:
     method:
       schedules:
-        - &quad3d_fast {sets: [fast], every_steps: 2, batch_size: 16, batch_mode: latest, lr: 1.0e-3, iterations: 5}
+        - &fast_b16 {sets: [fast], every_steps: 2, batch_size: 16, batch_mode: latest, lr: 1.0e-3, iterations: 5}
         - &quad3d_slow {sets: [slow], every_steps: 50, batch_size: 64, batch_mode: fifo_reservoir, fifo_size: 50, reservoir_size: 50, lr: 1.0e-3, iterations: 20}
   quad3d_fast_b4:
     method:
       schedules:
-        - &quad3d_fast_b4 {<<: *quad3d_fast, batch_size: 4}
+        - &fast_b4 {<<: *fast_b16, batch_size: 4}
         - *quad3d_slow
 
 t2s_no_time:   # the same candidates as t2s
   planar: {method: {schedules: [*t2s_fast, *t2s_slow]}}
-  quad3d: {method: {schedules: [*quad3d_fast, *quad3d_slow]}}
-  quad3d_fast_b4: {method: {schedules: [*quad3d_fast_b4, *quad3d_slow]}}
+  quad3d: {method: {schedules: [*fast_b16, *quad3d_slow]}}
+  quad3d_fast_b4: {method: {schedules: [*fast_b4, *quad3d_slow]}}
 
 neural:   # one schedule over all parameters
   all_params:
@@ -39,10 +42,10 @@ neural:   # one schedule over all parameters
     method:
       schedules:
         - &slow_all {<<: *quad3d_slow, sets: [fast, slow]}
-  fast_all_e10:   # quad3d_fast's settings on every parameter, every 10 steps
+  fast_all_e10:   # the batch-16 fast update's settings on every parameter, every 10 steps
     method:
       schedules:
-        - &fast_all_e10 {<<: *quad3d_fast, sets: [fast, slow], every_steps: 10}
+        - &fast_all_e10 {<<: *fast_b16, sets: [fast, slow], every_steps: 10}
 
 t2s_one_scale:   # the same candidates as neural
   all_params: {method: {schedules: [*all_params]}}

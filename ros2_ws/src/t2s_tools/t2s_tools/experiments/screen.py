@@ -10,8 +10,10 @@ A candidates file (``sweep.py --candidates FILE``, e.g. ``t2s_tools/config/scree
 
 Every method has the same number of candidates (the same budget); two candidates of a method
 never coincide. The ``clean_error`` rule: a row is clean if each of its episodes finished
-(``duration_reached``) with 0 fallback steps and 0 failed solves; the chosen row of a method is its
-clean row of the lowest mean ē; a method without a clean row has none chosen.
+(``duration_reached``) with 0 fallback steps and 0 failed solves and, with a bound on the commands'
+chatter (``sweep.py --max-thrust-rate-rms``), its mean ``thrust_rate_rms`` in every condition is
+within it; the chosen row of a method is its clean row of the lowest mean ē; a method without a
+clean row has none chosen.
 """
 from __future__ import annotations
 
@@ -159,8 +161,10 @@ def row_figures(results: Iterable[dict | None]) -> dict:
             'thrust_rate_rms': sum(rates) / len(rates) if ok else None}
 
 
-def dirty_reasons(row: dict) -> list[str]:
-    """Why ``row`` is not clean under the ``clean_error`` rule ([] if it is)."""
+def dirty_reasons(row: dict, max_thrust_rate_rms: float | None = None) -> list[str]:
+    """Why ``row`` is not clean under the ``clean_error`` rule ([] if it is); ``max_thrust_rate_rms``:
+    the bound on each condition's mean ``thrust_rate_rms`` (None: none).
+    """
     if not row['complete']:
         return ['incomplete']
     out = []
@@ -171,17 +175,26 @@ def dirty_reasons(row: dict) -> list[str]:
             out.append(f'{label} unknown')
         elif value:
             out.append(f'{value} {label}')
+    if max_thrust_rate_rms is not None:
+        for label, cond in row.get('conditions', {}).items():
+            rates = [e.get('thrust_rate_rms') for e in cond.get('episodes', [])]
+            if not rates or any(r is None or not math.isfinite(r) for r in rates):
+                out.append(f'thrust_rate_rms unknown in {label}')
+            elif sum(rates) / len(rates) > max_thrust_rate_rms:
+                out.append(f'thrust_rate_rms {sum(rates) / len(rates):.4f} > {max_thrust_rate_rms} '
+                           f'in {label}')
     return out
 
 
-def clean_error_rank(rows: list[dict]) -> list[dict]:
+def clean_error_rank(rows: list[dict], max_thrust_rate_rms: float | None = None) -> list[dict]:
     """The swept rows (bounds excluded) by the ``clean_error`` rule: per method in their order of
     appearance, its clean rows by the lowest mean ē, then the others by mean ē; each row gets
     ``dirty`` (its :func:`dirty_reasons`) and ``chosen`` (the first row of its method, if clean).
     """
     ranked = []
     for method in dict.fromkeys(r['method'] for r in rows):
-        own = [{**r, 'dirty': dirty_reasons(r)} for r in rows if r['method'] == method]
+        own = [{**r, 'dirty': dirty_reasons(r, max_thrust_rate_rms)} for r in rows
+               if r['method'] == method]
         own.sort(key=lambda r: (bool(r['dirty']), r['mean_error'] if math.isfinite(r['mean_error'])
                                 else math.inf))
         ranked += [{**r, 'chosen': i == 0 and not r['dirty']} for i, r in enumerate(own)]

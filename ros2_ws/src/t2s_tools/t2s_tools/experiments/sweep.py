@@ -246,12 +246,13 @@ def sweep_specs(items: list[Entry], conditions: list[Condition], seeds: list[int
 # -- the table ----------------------------------------------------------------------------------
 def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], protocol: str,
          results: dict[str, dict], plant: str = DEFAULT_PLANT, fallback: bool = True,
-         rule: str = 'share') -> list[dict]:
+         rule: str = 'share', max_thrust_rate_rms: float | None = None) -> list[dict]:
     """One row per entry: ē and captured share per condition, their means, and the safety figures
     over its episodes (:func:`t2s_tools.experiments.screen.row_figures`; per episode in the
     condition's ``episodes``); best first, then the bounds (nominal, oracle; ``bound`` True, not
     ranked). ``fallback``: that of the entries' episodes (:func:`sweep_specs`). ``rule``: 'share'
-    (by the mean captured share) or 'clean_error' (:func:`~t2s_tools.experiments.screen.clean_error_rank`).
+    (by the mean captured share) or 'clean_error' (:func:`~t2s_tools.experiments.screen.clean_error_rank`,
+    with ``max_thrust_rate_rms``, its bound on the commands' chatter).
     """
     def mean_error(method: str, variant: str, cond: Condition,
                    on: bool = True) -> tuple[float, list[float], list[dict | None]]:
@@ -290,7 +291,7 @@ def rank(items: list[Entry], conditions: list[Condition], seeds: list[int], prot
                      'mean_captured_share': sum(shares) / len(shares) if complete and shares else None,
                      **screen.row_figures(episodes)})
     if rule == 'clean_error':
-        return screen.clean_error_rank(rows[:len(items)]) + rows[len(items):]
+        return screen.clean_error_rank(rows[:len(items)], max_thrust_rate_rms) + rows[len(items):]
     if rule != 'share':
         raise ValueError(f'rule must be one of {screen.RULES}, got {rule!r}')
     ranked = sorted(rows[:len(items)], key=lambda r: (
@@ -339,7 +340,8 @@ def markdown(rows: list[dict], seeds: list[int], protocol: str, through: str,
         lines.append(f'| {place} | {r["method"]} | {over} | {share} | {mean} | ' + ' | '.join(cells) + ' |')
     where = f'{protocol} protocol' if protocol else f'the {plant} protocol'
     ranking = ('Ranked per method by the clean_error rule: the rows with 0 fallback steps, 0 failed '
-               'solves and no crash in every episode by the lowest mean ē, then the others.'
+               'solves and no crash in every episode (with --max-thrust-rate-rms: each condition\'s mean '
+               'thrust_rate_rms within it) by the lowest mean ē, then the others.'
                if by_rule else 'Ranked by the mean captured share over conditions.')
     note = (f'\nPlant {plant}, seeds {seeds}, {where}, through the {through}. Cells: mean ē over seeds '
             '(captured share of the nominal→oracle gain, where the oracle gains > 2 %); the counts '
@@ -361,6 +363,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--rule', choices=screen.RULES, default='share',
                     help='share: rank by the mean captured share; clean_error: per method, the '
                          'clean rows by the lowest mean ē first, the chosen one marked')
+    ap.add_argument('--max-thrust-rate-rms', type=float, default=None, metavar='BOUND',
+                    help="clean_error: a row is clean only if each condition's mean "
+                         'thrust_rate_rms is within BOUND (the 3D commands\' smoothness target: 0.07)')
     ap.add_argument('--conditions', nargs='+', default=None,
                     help='task/disturbance pairs (default: the plant\'s, Plant.sweep_conditions)')
     ap.add_argument('--seeds', default='42-44')
@@ -410,12 +415,14 @@ def main(argv: list[str] | None = None) -> int:
         for spec in specs:
             print(json.dumps(progress.results[spec.key]))
     rows = rank(items, conditions, seeds, protocol, progress.results, args.plant,
-                fallback=not args.alone, rule=args.rule)
+                fallback=not args.alone, rule=args.rule,
+                max_thrust_rate_rms=args.max_thrust_rate_rms)
     out.mkdir(parents=True, exist_ok=True)
     (out / 'sweep.json').write_text(json.dumps({'plant': args.plant, 'seeds': seeds, 'protocol': protocol,
                                                 'through': args.through, 'duration_s': args.duration,
                                                 'fallback_enabled': not args.alone,
                                                 'candidates': args.candidates, 'rule': args.rule,
+                                                'max_thrust_rate_rms': args.max_thrust_rate_rms,
                                                 'commit': provenance.commit(),
                                                 **({'choices': screen.choices(rows)}
                                                    if args.rule == 'clean_error' else {}),
