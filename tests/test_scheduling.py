@@ -16,7 +16,8 @@ from t2s_common.ros.params import ParameterError, validate
 from t2s_common.ros.scheduling import SCHEDULING_PARAMS, cpus_of_mask
 
 CHILD = textwrap.dedent('''
-    import json, os, sys, threading, time
+    import json, os, resource, sys, threading, time
+    import numpy as np
     from t2s_common.ros.scheduling import apply_scheduling, proc_threads_scheduling
     stop = threading.Event()
     before = threading.Thread(target=stop.wait)  # a thread that exists before (like DDS's)
@@ -32,8 +33,12 @@ CHILD = textwrap.dedent('''
     nices = [os.getpriority(os.PRIO_PROCESS, tid) for tid, _, _ in proc_threads_scheduling(os.getpid())]
     stop.set()
     locked_kb = [int(line.split()[1]) for line in open('/proc/self/status') if line.startswith('VmLck')]
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    np.linalg.solve(np.eye(3), np.ones(3))   # the first linear algebra of an episode
+    solve_faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
     print(json.dumps({'state': state, 'logs': logs, 'threads': threads, 'after': after[0][:2],
-                      'after_nice': after[0][2], 'nices': nices, 'locked_kb': locked_kb[0]}))
+                      'after_nice': after[0][2], 'nices': nices, 'locked_kb': locked_kb[0],
+                      'solve_faults': solve_faults}))
 ''')
 
 
@@ -123,6 +128,9 @@ def test_lock_memory_locks_the_pages_or_warns():
     if out['state']['memory_locked']:
         assert out['locked_kb'] > 1000  # the interpreter and its libraries at least
         assert 'memory locked' in out['logs'][-1][1]
+        # the BLAS/LAPACK workspace was faulted in with the lock (8,192 page faults otherwise,
+        # 64-89 ms), not by the episode's first solve
+        assert out['solve_faults'] < 100, out['solve_faults']
     else:
         assert out['logs'][0][0] == 'warning' and 'lock_memory' in out['logs'][0][1]
         assert out['locked_kb'] == 0

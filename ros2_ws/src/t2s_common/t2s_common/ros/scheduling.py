@@ -19,6 +19,10 @@ Five parameters every node declares (:data:`SCHEDULING_PARAMS`):
 * ``lock_memory``: ``mlockall`` the process (current and future pages), so that no page it uses is
   reclaimed and faulted back in mid-loop. On this machine the kernel's proactive reclaim (DAMON)
   is active, and the simulator's resident size fell by 20 MB during a 5-minute realtime run.
+  Locked, every page a process maps is faulted in at once, so the first BLAS/LAPACK call, which
+  maps the library's workspace, took 64-89 ms (three to four control periods: the estimator's
+  first step, and with it the first steps of every realtime 3D episode, came late). The lock is
+  therefore followed by one small solve, which pays that cost while the node is configured.
 
 * ``gc_freeze``: ``true`` (default) freezes the Python heap once the node is built
   (:mod:`t2s_common.ros.gc_control`), so the cyclic collector's rare full collections do not
@@ -41,6 +45,8 @@ import ctypes.util
 import os
 from pathlib import Path
 from typing import Any, Callable
+
+import numpy as np
 
 from t2s_common.ros.params import ParamSpec, non_negative
 
@@ -78,6 +84,13 @@ def _mlockall() -> None:
     if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
         err = ctypes.get_errno()
         raise OSError(err, os.strerror(err))
+
+
+def _fault_in_linear_algebra() -> None:
+    """One 2x2 solve: with memory locked, the BLAS/LAPACK workspace is mapped and faulted in
+    now, not at the first linear algebra of the episode.
+    """
+    np.linalg.solve(np.eye(2), np.ones(2))
 
 
 def _threads() -> list[int]:
@@ -132,6 +145,7 @@ def apply_scheduling(values: dict[str, Any], log: Callable[[str, str], None]) ->
         try:
             _mlockall()
             state['memory_locked'] = True
+            _fault_in_linear_algebra()
         except (OSError, AttributeError) as exc:
             log('warning', f'lock_memory not applied ({exc}); pages may be reclaimed')
     if state['cpus'] is not None or state['policy'] == 'fifo' or state['memory_locked'] or state['nice']:
