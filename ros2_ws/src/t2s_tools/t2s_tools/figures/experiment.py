@@ -127,7 +127,8 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
 
     * ``<stem>_error.png``: the position error over time of every method, one panel per (task,
       disturbance);
-    * ``<stem>_paths.png``: the horizontal paths (the first two position components) of
+    * ``<stem>_paths.png``: the paths (the first two position components: the 3D vehicle's
+      horizontal x-y plane, the planar vehicle's x-z plane, :func:`path_axes`) of
       :data:`PATH_METHODS` against the reference, one panel per (task, disturbance).
 
     A panel without logs says so; returns the paths written (none if no log exists).
@@ -172,6 +173,7 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
     fig.suptitle(f'{tdef.title}: position error over time')
     written.append(_save(fig, fig_dir / f'{tdef.stem}_error.png'))
 
+    labels = path_axes(len(next(iter(episodes.values())).plant.position_idx))
     fig, axes = plt.subplots(*shape, figsize=size, squeeze=False)
     for (r, task), (c, dist) in ((rt, cd) for rt in enumerate(tasks) for cd in enumerate(dists)):
         ax = axes[r, c]
@@ -183,24 +185,30 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
             m = ep.paired
             pos = list(ep.plant.position_idx)
             if not ref_done:
-                ax.plot(ep.references[m, 0], ep.references[m, 1], 'k--', lw=1.0, marker='+',
-                        ms=12, markevery=[0], label='reference')
+                ax.plot(ep.references[m, pos[0]], ep.references[m, pos[1]], 'k--', lw=1.0,
+                        marker='+', ms=12, markevery=[0], label='reference')
                 ref_done = True
-                ref_box = (ep.references[m, 0], ep.references[m, 1])
+                ref_box = (ep.references[m, pos[0]], ep.references[m, pos[1]])
             ax.plot(ep.states[m, pos[0]], ep.states[m, pos[1]], lw=0.9,
                     ls='--' if method == 'oracle' else '-', label=f'{method} ({ep.mean_error:.4f})')
         ax.set_title(f'{task}, {dist}, seed {seed}')
-        ax.set_xlabel('x (m)')
-        ax.set_ylabel('y (m)')
+        ax.set_xlabel(f'{labels[0]} (m)')
+        ax.set_ylabel(f'{labels[1]} (m)')
         if ref_done:   # framed on the reference: a path that leaves it is seen leaving
             ax.set_xlim(ref_box[0].min() - PATH_MARGIN_M, ref_box[0].max() + PATH_MARGIN_M)
             ax.set_ylim(ref_box[1].min() - PATH_MARGIN_M, ref_box[1].max() + PATH_MARGIN_M)
         ax.set_aspect('equal', adjustable='box')
         _finish_panel(ax)
-    fig.suptitle(f'{tdef.title}: horizontal paths')
+    fig.suptitle(f'{tdef.title}: paths in the {labels[0]}-{labels[1]} plane')
     written.append(_save(fig, fig_dir / f'{tdef.stem}_paths.png'))
     return written
 
+
+def path_axes(n_position: int) -> tuple[str, str]:
+    """Names of the two position components a path panel draws: the planar vehicle's x-z plane
+    (two position components), the 3D vehicle's horizontal x-y plane (three).
+    """
+    return ('x', 'z') if n_position == 2 else ('x', 'y')
 
 
 def _finish_panel(ax) -> None:
