@@ -207,6 +207,8 @@ def test_a_stored_result_of_another_length_or_failed_is_not_reused(tmp_path):
     assert rx.stored_result(tmp_path, spec, RunSettings()) is None            # 1000 steps wanted
     assert rx.stored_result(tmp_path, spec, RunSettings(duration_s=2.0))['skipped']
     assert rx.stored_result(tmp_path, spec, RunSettings(duration_s=2.0), force=True) is None
+    log.unlink()   # the log stays on the machine that flew it; the result is the record
+    assert rx.stored_result(tmp_path, spec, RunSettings(duration_s=2.0))['mean_error'] == 0.5
 
 
 def test_groups_are_cut_to_max_size():

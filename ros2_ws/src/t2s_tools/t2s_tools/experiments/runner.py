@@ -94,11 +94,13 @@ def paths(out: Path, spec: EpisodeSpec) -> tuple[Path, Path]:
 
 
 def stored_result(out: Path, spec: EpisodeSpec, settings: RunSettings, force: bool = False) -> dict | None:
-    """The stored result of a finished episode - its log and a complete result of this length
-    exist - marked ``skipped`` (``None`` if there is none, or with ``force``).
+    """The stored result of a finished episode - a complete result of this length, made by this
+    source and configuration - marked ``skipped`` (``None`` if there is none, or with ``force``).
+    Its log need not exist: the logs stay on the machine that flew them (``results/logs`` is not
+    committed), the result files are the record.
     """
-    log, res_path = paths(out, spec)
-    if force or not (log.exists() and res_path.exists()):
+    res_path = paths(out, spec)[1]
+    if force or not res_path.exists():
         return None
     try:
         stored = json.loads(res_path.read_text())
