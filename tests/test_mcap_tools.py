@@ -44,6 +44,7 @@ from t2s_tools.bag.writer import (  # noqa: E402
     qos_profiles_yaml,
     recover,
 )
+from t2s_tools.figures.experiment import episode_series  # noqa: E402
 from t2s_tools.figures.run import plot_run  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -377,6 +378,29 @@ def test_recover_truncated_file_keeps_all_complete_chunks(tmp_path):
     out = tmp_path / 'copy.mcap'
     result = recover(broken, out)
     assert result['complete'] and result['messages'] == len(messages)
+
+
+def test_a_figure_series_outlives_its_log_while_its_episode_file_stands(tmp_path):
+    key = 'scaled-circle-linear-t2s-s42'
+    log = tmp_path / 'logs' / f'{key}.mcap'
+    log.parent.mkdir()
+    write_bag(log, synthetic_messages(30, np.random.default_rng(3)))
+    res = tmp_path / 'episodes' / f'{key}.json'
+    res.parent.mkdir()
+    res.write_text(json.dumps({'key': key, 'source_hash': 'a' * 16, 'config_hash': 'b' * 16}))
+    ep = episode_from_log(log)
+    from_log = episode_series(tmp_path, key)
+    assert from_log.positions.shape == (30, 2) and from_log.references.shape == (30, 2)
+    assert np.array_equal(from_log.positions[:, 1], ep.states[ep.paired][:, 2])   # planar z
+    assert from_log.mean_error == pytest.approx(ep.mean_error)
+    log.unlink()   # the log stays on the machine that flew it; the kept series is drawn
+    kept = episode_series(tmp_path, key)
+    assert np.allclose(kept.positions, from_log.positions, atol=1e-6)
+    assert np.array_equal(kept.stamps_s, from_log.stamps_s) and kept.mean_error == from_log.mean_error
+    # the episode flown again elsewhere: the kept series is not that flight's
+    res.write_text(json.dumps({'key': key, 'source_hash': 'c' * 16, 'config_hash': 'b' * 16}))
+    assert episode_series(tmp_path, key) is None
+    assert episode_series(tmp_path, 'scaled-circle-linear-t2s-s43') is None
 
 
 @pytest.mark.nodes

@@ -1,6 +1,13 @@
-"""Figures of the experiment (paper Fig. 3b, 4/5, 6) from recorded logs, headless matplotlib."""
+"""Figures of the experiment (paper Fig. 3b, 4/5, 6) from recorded logs, headless matplotlib.
+
+What a figure draws of an episode (:class:`Series`) is kept beside the figures
+(``<out>/figures/series/<key>.npz``, committed with them), so that a table flown over several
+machines - whose MCAP logs stay where they were flown - is drawn whole on any of them.
+"""
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -10,14 +17,63 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from t2s_common.plants.planar_disturbance import Disturbance, make_disturbance_config  # noqa: E402
-from t2s_common.plants.planar_model import StateIdx  # noqa: E402
 from t2s_tools.bag.reader import episode_from_log  # noqa: E402
 from t2s_tools.experiments.tables import LEARNED_AND_NOMINAL, table_def  # noqa: E402
 
+#: The provenance fields of an episode file (:mod:`t2s_tools.experiments.provenance`) a stored
+#: series must share with it to be drawn.
+SERIES_STAMP = ('source_hash', 'config_hash')
 
-def _log(out: Path, key: str) -> Path | None:
-    path = out / 'logs' / f'{key}.mcap'
-    return path if path.exists() else None
+
+@dataclass(frozen=True)
+class Series:
+    """What the figures draw of one episode: its paired steps (a state and a reference of the
+    same stamp), N of them.
+    """
+
+    stamps_s: np.ndarray
+    """(N,) time of each step (s)."""
+    errors: np.ndarray
+    """(N,) position error of each step (m)."""
+    positions: np.ndarray
+    """(N, P) the plant's position components (m; planar x, z; 3D x, y, z)."""
+    references: np.ndarray
+    """(N, P) the reference position (m)."""
+    mean_error: float
+    """The episode's ē (m)."""
+
+
+def episode_series(out: Path, key: str) -> Series | None:
+    """The series of episode ``key`` under ``out``: from its MCAP log if it is here (and then kept
+    in ``<out>/figures/series/<key>.npz`` with the episode file's source and configuration
+    hashes), else the kept one if those hashes are still the episode file's; ``None`` without
+    either.
+    """
+    log = out / 'logs' / f'{key}.mcap'
+    kept = out / 'figures' / 'series' / f'{key}.npz'
+    try:
+        stored = json.loads((out / 'episodes' / f'{key}.json').read_text())
+    except (OSError, json.JSONDecodeError):
+        stored = {}
+    stamp = {k: str(stored.get(k, '')) for k in SERIES_STAMP}
+    if log.exists():
+        ep = episode_from_log(log)
+        m = ep.paired
+        series = Series(ep.stamps_s[m], ep.errors[m], ep.states[m][:, list(ep.plant.position_idx)],
+                        ep.references[m], ep.mean_error)
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(kept, stamps_s=series.stamps_s, errors=series.errors.astype(np.float32),
+                            positions=series.positions.astype(np.float32),
+                            references=series.references.astype(np.float32),
+                            mean_error=series.mean_error, **stamp)
+        return series
+    if not kept.exists():
+        return None
+    with np.load(kept) as z:
+        if any(str(z[k]) != v for k, v in stamp.items()):
+            return None   # the episode was flown again since: its series is another one
+        return Series(z['stamps_s'], z['errors'].astype(float), z['positions'].astype(float),
+                      z['references'].astype(float), float(z['mean_error']))
 
 
 def make_figures(out: Path, results: dict[str, dict], seeds: list[int],
@@ -32,12 +88,10 @@ def make_figures(out: Path, results: dict[str, dict], seeds: list[int],
     drawn = False
     for ax, dist in zip(axes, ('linear', 'periodic')):
         for method in LEARNED_AND_NOMINAL + ('oracle',):
-            log = _log(out, f'{protocol}-stabilization-{dist}-{method}-s{seed}')
-            if log is None:
+            ep = episode_series(out, f'{protocol}-stabilization-{dist}-{method}-s{seed}')
+            if ep is None:
                 continue
-            ep = episode_from_log(log)
-            m = ep.paired
-            ax.plot(ep.stamps_s[m], ep.errors[m], lw=1.0,
+            ax.plot(ep.stamps_s, ep.errors, lw=1.0,
                     ls='--' if method == 'oracle' else '-', label=f'{method} ({ep.mean_error:.4f})')
             drawn = True
         ax.set_title(f'stabilization, {dist} ({protocol}), seed {seed}')
@@ -59,16 +113,14 @@ def make_figures(out: Path, results: dict[str, dict], seeds: list[int],
             ax = axes[row, col]
             ref_done = False
             for method in ('nominal', 'neural', 't2s'):
-                log = _log(out, f'{protocol}-{task}-{dist}-{method}-s{seed}')
-                if log is None:
+                ep = episode_series(out, f'{protocol}-{task}-{dist}-{method}-s{seed}')
+                if ep is None:
                     continue
-                ep = episode_from_log(log)
-                m = ep.paired
                 if not ref_done:
-                    ax.plot(ep.references[m, 0], ep.references[m, 1], 'k--', lw=1.0,
+                    ax.plot(ep.references[:, 0], ep.references[:, 1], 'k--', lw=1.0,
                             label='reference')
                     ref_done = True
-                ax.plot(ep.states[m, StateIdx.X], ep.states[m, StateIdx.Z], lw=1.0,
+                ax.plot(ep.positions[:, 0], ep.positions[:, 1], lw=1.0,
                         label=f'{method} ({ep.mean_error:.4f})')
                 drawn = True
             ax.set_title(f'{task}, {dist} ({protocol}), seed {seed}')
@@ -123,7 +175,8 @@ def _grid(conds) -> tuple[list[str], list[str]]:
 def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
     """Figures of ``table`` (a :class:`~t2s_tools.experiments.tables.TableDef` that reports more
     than the position error, i.e. the 3D tables; none for the paper's tables, see
-    :func:`make_figures`) from the logs under ``out``, seed ``seeds[0]``:
+    :func:`make_figures`) from the episodes under ``out`` (:func:`episode_series`), seed
+    ``seeds[0]``:
 
     * ``<stem>_error.png``: the position error over time of every method, one panel per (task,
       disturbance);
@@ -131,7 +184,7 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
       horizontal x-y plane, the planar vehicle's x-z plane, :func:`path_axes`) of
       :data:`PATH_METHODS` against the reference, one panel per (task, disturbance).
 
-    A panel without logs says so; returns the paths written (none if no log exists).
+    A panel without an episode says so; returns the paths written (none without any episode).
     """
     tdef = table_def(table)
     if tdef.columns == ('position',):
@@ -143,9 +196,9 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
     episodes = {}
     for cond in conds:
         for method in tdef.methods:
-            log = _log(out, tdef.spec(protocol, method, cond, seed).key)
-            if log is not None:
-                episodes[(cond.task, cond.disturbance, method)] = episode_from_log(log)
+            ep = episode_series(out, tdef.spec(protocol, method, cond, seed).key)
+            if ep is not None:
+                episodes[(cond.task, cond.disturbance, method)] = ep
     if not episodes:
         return []
     fig_dir = out / 'figures'
@@ -161,8 +214,7 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
             ep = episodes.get((task, dist, method))
             if ep is None:
                 continue
-            m = ep.paired
-            ax.plot(ep.stamps_s[m], ep.errors[m], lw=0.9, ls='--' if method == 'oracle' else '-',
+            ax.plot(ep.stamps_s, ep.errors, lw=0.9, ls='--' if method == 'oracle' else '-',
                     label=f'{method} ({ep.mean_error:.4f})')
         ax.set_title(f'{task}, {dist}, seed {seed}')
         ax.set_xlabel('t (s)')
@@ -173,7 +225,7 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
     fig.suptitle(f'{tdef.title}: position error over time')
     written.append(_save(fig, fig_dir / f'{tdef.stem}_error.png'))
 
-    labels = path_axes(len(next(iter(episodes.values())).plant.position_idx))
+    labels = path_axes(next(iter(episodes.values())).positions.shape[1])
     fig, axes = plt.subplots(*shape, figsize=size, squeeze=False)
     for (r, task), (c, dist) in ((rt, cd) for rt in enumerate(tasks) for cd in enumerate(dists)):
         ax = axes[r, c]
@@ -182,14 +234,12 @@ def make_table_figures(out: Path, table: str, seeds: list[int]) -> list[Path]:
             ep = episodes.get((task, dist, method))
             if ep is None:
                 continue
-            m = ep.paired
-            pos = list(ep.plant.position_idx)
             if not ref_done:
-                ax.plot(ep.references[m, pos[0]], ep.references[m, pos[1]], 'k--', lw=1.0,
+                ax.plot(ep.references[:, 0], ep.references[:, 1], 'k--', lw=1.0,
                         marker='+', ms=12, markevery=[0], label='reference')
                 ref_done = True
-                ref_box = (ep.references[m, pos[0]], ep.references[m, pos[1]])
-            ax.plot(ep.states[m, pos[0]], ep.states[m, pos[1]], lw=0.9,
+                ref_box = (ep.references[:, 0], ep.references[:, 1])
+            ax.plot(ep.positions[:, 0], ep.positions[:, 1], lw=0.9,
                     ls='--' if method == 'oracle' else '-', label=f'{method} ({ep.mean_error:.4f})')
         ax.set_title(f'{task}, {dist}, seed {seed}')
         ax.set_xlabel(f'{labels[0]} (m)')
@@ -212,12 +262,12 @@ def path_axes(n_position: int) -> tuple[str, str]:
 
 
 def _finish_panel(ax) -> None:
-    """Grid, and a legend, or 'no log' on a panel without a run."""
+    """Grid, and a legend, or 'no run' on a panel without an episode."""
     ax.grid(True, alpha=0.3)
     if ax.lines:
         ax.legend(fontsize=7)
     else:
-        ax.text(0.5, 0.5, 'no log', ha='center', va='center', transform=ax.transAxes)
+        ax.text(0.5, 0.5, 'no run', ha='center', va='center', transform=ax.transAxes)
 
 
 def _save(fig, path: Path) -> Path:
