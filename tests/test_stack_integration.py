@@ -118,16 +118,19 @@ def run_nominal_over_ros(log_dir: Path, duration_s: float, seed: int = SEED,
             stack.start('sim', 'sim_node.py', ros_args(
                 {'mode': 'lockstep', 'duration_s': duration_s, 'seed': seed,
                  'disturbance': 'periodic', 'protocol': 'scaled',
-                 'wait_subscribers': 3},  # controller, monitor, gate
+                 'wait_subscribers': 3,  # controller, monitor, gate
+                 'wait_truth_subscribers': 1},  # the monitor: paired() takes the ground truth
                 params_file('t2s_sim', 'sim_node')))
             wait_until(lambda: subs[topics.STATE].get_publisher_count() >= 1, 120.0, spin,
                        'the monitor to match the simulator', stack)
             monitor.create_subscription(Odometry, topics.STATE, lambda _: None, STREAM)  # gate
             wait_until(lambda: monitor.done, timeout_s, spin, 'the end of the episode', stack)
             wait_until(lambda: len(monitor.refs) >= n_steps and len(monitor.mpc) >= n_steps
-                       and len(monitor.states) > n_steps, 10.0, spin,
+                       and len(monitor.states) > n_steps and len(monitor.true_states) > n_steps,
+                       10.0, spin,
                        lambda: f'the last messages ({len(monitor.refs)} refs, {len(monitor.mpc)} '
-                       f'diagnostics, {len(monitor.states)} states)', stack)
+                       f'diagnostics, {len(monitor.states)} states, {len(monitor.true_states)} '
+                       'true states)', stack)
         finally:
             exit_codes = stack.stop()
             summary = monitor.summary()

@@ -14,10 +14,8 @@ start once with ``autostart:=false`` on a private ROS domain. Each episode then 
 5. ``deactivate``, the recorder stopped (its log finished), ``cleanup``, and a wait until no
    endpoint of the episode is left in the graph.
 
-A failed transition, a node that dies or an episode that times out raises (:func:`run`) or
-fails the rest of the batch (:func:`run_batch`: a ``batch_failed`` line per remaining episode,
-every node stopped, exit status 1). Ctrl-C (SIGINT) or SIGTERM stops every node - the recorder
-last, so its log is finished.
+A failed transition, a dead node or a timeout raises (:func:`run`) or fails the rest of the batch
+(:func:`run_batch`, exit status 1). Ctrl-C or SIGTERM stops every node, the recorder last.
 """
 from __future__ import annotations
 
@@ -64,15 +62,14 @@ STACK_TOPICS = ('CLOCK', 'STATE', 'GROUND_TRUTH', 'CMD', 'APPLIED_CMD', 'DISTURB
                 'LEARNER_DIAGNOSTICS', 'EPISODE')
 #: Exit status of a single episode that ran to its end while a helper node had died (degraded).
 EXIT_DEGRADED = 3
-#: Nodes a single episode flies on without: their death is reported and the episode goes on. In a
-#: batch (``--seeds``, the tables) it fails the episode as any other node's death does.
+#: Nodes a single episode flies on without (their death reported); in a batch it fails the episode.
 HELPERS = ('learner', 'recorder')
 #: Nodes on the vehicle's side whose death a single realtime episode flies on through: the
 #: simulated world does not stop, so the vehicle holds its last command, then the failsafe, until
 #: the episode's end or a crash; the run then fails (exit status 1) with the crash reason.
 VEHICLE_NODES = ('controller', 'estimator')
-#: Wall time without a new state or status after which the runner looks at its other end-of-episode
-#: signals (the last step's state, the simulator's lifecycle state), s.
+#: Wall time without a new state or status after which the runner looks at its other signals of
+#: the end (s).
 QUIET_S = 5.0
 #: Wall time the recorder may take to finish its file after SIGINT (s).
 RECORDER_STOP_S = 60.0
@@ -384,13 +381,18 @@ class EpisodeRunner:
         if signal != 'status':
             print(f'run_stack.py: the simulator\'s final status was not received; the episode '
                   f'ended by {signal}', file=sys.stderr, flush=True)
-        # The last reference/diagnostics may trail the end-of-episode status a little.
-        settle = time.monotonic() + 2.0
-        while time.monotonic() < settle and len(self.monitor.refs) < self.n_steps:
+        settle = time.monotonic() + 2.0   # the last references and true states may trail it
+        while time.monotonic() < settle and self._trailing():
             self.spin(0.02)
         for _ in range(20):
             self.spin(0.01)
         return signal
+
+    def _trailing(self) -> bool:
+        """Whether a true state of a state received, or a step's reference, is still to come."""
+        states = self.monitor.states
+        return (not set(states) <= set(self.monitor.true_states)
+                or len(self.monitor.refs) < min(self.n_steps, len(states) - 1))
 
     def _missing(self, sim_state: str, quiet_s: float) -> str:
         """What the runner was missing when it gave up waiting for the end of the episode."""
