@@ -30,14 +30,15 @@ $(RAY_STAMP): $(STAMP) requirements-ray.txt
 	$(PY) -m pip install -q -r requirements-ray.txt
 	touch $(RAY_STAMP)
 
-# The tests that start no node (unit and slow) in two workers, then the node tests one at a time:
-# they time the wall clock, and two node stacks at once would share the machine's cores.
+# Every test that does not time the wall clock in two workers (a test file per worker at a time:
+# its module fixtures are made once; every node stack on a private domain), then the tests marked
+# wallclock (realtime episodes, stalls, deadlines, the stress test's busy loops) one at a time.
 test: $(RAY_STAMP)
-	$(PY) -m pytest -q -n 2 -m 'not nodes' tests
-	$(PY) -m pytest -q --durations=30 -m nodes tests
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=30 -m 'not wallclock' tests
+	$(PY) -m pytest -q --durations=20 -m wallclock tests
 
 # The unit tests start no ROS node and share nothing on disk but the compile cache (atomic
-# renames), so they run in two worker processes (pytest-xdist); the node tests run one at a time.
+# renames), so they run in two worker processes (pytest-xdist).
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -n 2 -m unit tests
 

@@ -2,8 +2,11 @@
 
 Two tiers: a test (or module) that starts processes or ROS nodes carries ``pytest.mark.nodes``;
 every other test is marked ``unit`` here, and ``make test-fast`` runs those (``-m unit``). A long
-ROS-free closed loop carries ``pytest.mark.slow``: not a unit test either. ``make test`` runs
-everything not marked ``nodes`` in two workers (pytest-xdist), then the node tests one at a time.
+ROS-free closed loop carries ``pytest.mark.slow``: not a unit test either. A node test that times
+the wall clock (a realtime episode, a stall, a deadline it must meet) or loads the machine on
+purpose carries ``pytest.mark.wallclock`` as well. ``make test`` runs everything not marked
+``wallclock`` in two workers (pytest-xdist, one test file per worker at a time, each node stack on
+its own private domain), then the ``wallclock`` tests one at a time on an otherwise idle machine.
 """
 from __future__ import annotations
 
@@ -15,6 +18,8 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line('markers', 'unit: starts no process; set on every test not marked nodes '
                                        '(make test-fast)')
     config.addinivalue_line('markers', 'slow: a long closed loop that starts no process (make test)')
+    config.addinivalue_line('markers', 'wallclock: a node test that times the wall clock or loads the '
+                                       'machine on purpose (make test runs these one at a time)')
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.nodes
+pytestmark = [pytest.mark.nodes, pytest.mark.wallclock]
 
 SCRIPT = Path(__file__).resolve().parents[1] / 'scripts' / 'bench_stalls.py'
 

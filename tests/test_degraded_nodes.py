@@ -53,6 +53,7 @@ def _run_and_kill(tmp_path: Path, args: list[str], victim: str, after_s: float):
     return proc.returncode, summary, err
 
 
+@pytest.mark.wallclock
 def test_a_killed_learner_lets_a_realtime_episode_fly_to_its_end(tmp_path):
     # The simulator and the controller favoured over normal processes: a busy machine would
     # otherwise starve them into the failsafe this test asserts is never applied.
@@ -78,6 +79,7 @@ def test_a_killed_recorder_leaves_the_monitors_count_and_says_so(tmp_path):
     assert s['died']['recorder']['exit'] == -signal.SIGKILL
 
 
+@pytest.mark.wallclock
 def test_a_killed_controller_leaves_the_3d_vehicle_on_the_ground_with_a_crash_reason(tmp_path):
     """The world goes on without the controller: the simulator holds the last command, then the
     failsafe (hover thrust, which the rotors' gain errors turn into a tumble), until the vehicle

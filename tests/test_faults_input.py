@@ -190,6 +190,7 @@ def test_ready_by_data_after_a_missed_update_and_by_version_after_a_restart():
 
 
 # ------------------------------------------------------------------------------ bad states
+@pytest.mark.wallclock
 @pytest.mark.nodes
 def test_controller_does_not_solve_on_bad_states_and_recovers(harness):
     """NaN/Inf, wrong frame, off-grid, older, duplicated, jumping and out-of-episode stamps are
@@ -363,6 +364,7 @@ def test_controller_rejects_bad_weight_updates_and_keeps_the_last_good_ones(harn
     assert last['weight_timeouts'] == '0' and last['updates_stopped'] == 'false'
 
 
+@pytest.mark.wallclock
 @pytest.mark.nodes
 def test_realtime_controller_resolves_only_while_the_command_can_still_count(harness):
     """Realtime: an update that arrives soon after the state it follows re-solves that state (a
@@ -667,6 +669,7 @@ class Fuzzer:
 
 
 @pytest.mark.nodes
+@pytest.mark.wallclock
 def test_fuzz_every_subscribed_topic_during_a_lockstep_episode(harness, tmp_path):
     """Randomly corrupted states, commands, applied commands and weight sets on every topic a node
     subscribes to, all through a lockstep t2s episode with the recorder: no node dies, every node

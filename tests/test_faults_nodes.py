@@ -143,6 +143,7 @@ def test_controller_killed_lockstep_sim_fails_safe_and_a_restarted_controller_ta
     assert sorted(applied) == list(range(n_steps))
 
 
+@pytest.mark.wallclock
 def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_takes_over(harness):
     h = harness
     # The restarted controller must first discover the simulator and take its latched episode
@@ -201,6 +202,7 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
     assert int(watch.status['failsafe']) >= 10
 
 
+@pytest.mark.wallclock
 def test_a_stall_of_the_machine_restarts_the_realtime_period(harness):
     """SIGSTOP of the simulator and the controller together stands for a stall of their CPU (the
     hypervisor not running it). Each stall starts ``stop_after_s`` after a state arrives here and
@@ -301,6 +303,7 @@ def _stalled_sim_episode(h: Harness, grace_s: float, stall_steps: tuple[int, ...
     return watch.status, applied
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize('grace_s', [0.0, 0.03])
 def test_after_a_stall_of_the_simulator_it_waits_for_the_command_the_stall_delayed(harness, grace_s):
     """The stall hits between a state and its command, and covers the next tick: the controller

@@ -215,6 +215,7 @@ def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
 PINNED_FIFO = REALTIME_NODE_PARAMS
 
 
+@pytest.mark.wallclock
 def test_realtime_live_view_misses_nothing(client_dir, tmp_path):
     sched = [a for item in PINNED_FIFO for a in ('--node-param', item)]
     trace = tmp_path / 'trace'      # a miss is reported with what both nodes did around it

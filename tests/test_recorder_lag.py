@@ -23,7 +23,7 @@ from fault_support import pid_of, wait_episode_started
 
 REPO = Path(__file__).resolve().parents[1]
 
-pytestmark = pytest.mark.nodes
+pytestmark = [pytest.mark.nodes, pytest.mark.wallclock]
 
 
 def test_a_paused_recorder_loses_nothing(tmp_path):

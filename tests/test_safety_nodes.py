@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from fault_support import FAVOURED_ARGS
 
-pytestmark = pytest.mark.nodes
+pytestmark = [pytest.mark.nodes, pytest.mark.wallclock]
 
 REPO = Path(__file__).resolve().parents[1]
 SEED = 42

@@ -67,6 +67,7 @@ def test_parameters_are_checked():
 
 
 @pytest.mark.nodes
+@pytest.mark.wallclock
 def test_defaults_change_nothing():
     out = _child({'cpu_mask': 0, 'realtime_priority': 0})
     assert out['state'] == {'cpus': None, 'policy': 'other', 'priority': 0, 'nice': 0,
@@ -76,6 +77,7 @@ def test_defaults_change_nothing():
 
 
 @pytest.mark.nodes
+@pytest.mark.wallclock
 def test_pinning_applies_to_every_thread_and_is_inherited():
     cpu = min(os.sched_getaffinity(0))
     out = _child({'cpu_mask': 1 << cpu, 'realtime_priority': 0})
@@ -87,6 +89,7 @@ def test_pinning_applies_to_every_thread_and_is_inherited():
 
 
 @pytest.mark.nodes
+@pytest.mark.wallclock
 def test_unavailable_cpu_is_a_warning_not_a_failure():
     out = _child({'cpu_mask': 1 << 63, 'realtime_priority': 0})
     assert out['state']['cpus'] is None
@@ -95,6 +98,7 @@ def test_unavailable_cpu_is_a_warning_not_a_failure():
 
 
 @pytest.mark.nodes
+@pytest.mark.wallclock
 def test_realtime_priority_is_fifo_on_the_calling_thread_or_a_warning():
     out = _child({'cpu_mask': 0, 'realtime_priority': 1})
     if out['state']['policy'] == 'fifo':  # permitted here (root or CAP_SYS_NICE)
@@ -109,6 +113,7 @@ def test_realtime_priority_is_fifo_on_the_calling_thread_or_a_warning():
 
 
 @pytest.mark.nodes
+@pytest.mark.wallclock
 def test_nice_applies_to_every_thread_and_is_inherited_or_warns():
     out = _child({'cpu_mask': 0, 'realtime_priority': 0, 'nice': -5})
     if out['state']['nice'] == -5:   # permitted here (root or CAP_SYS_NICE)
@@ -123,6 +128,7 @@ def test_nice_applies_to_every_thread_and_is_inherited_or_warns():
 
 
 @pytest.mark.nodes
+@pytest.mark.wallclock
 def test_lock_memory_locks_the_pages_or_warns():
     out = _child({'cpu_mask': 0, 'realtime_priority': 0, 'lock_memory': True})
     if out['state']['memory_locked']:
@@ -164,6 +170,7 @@ HANDOVER = textwrap.dedent('''
 
 
 @pytest.mark.nodes
+@pytest.mark.wallclock
 @pytest.mark.parametrize('mode', ['yield', 'no-yield'])
 def test_hand_over_lets_an_equal_fifo_peer_run_first(mode):
     out = subprocess.run([sys.executable, '-c', HANDOVER, mode], capture_output=True, text=True,

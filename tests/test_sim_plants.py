@@ -281,6 +281,7 @@ def test_quad3d_lockstep_publishes_delayed_state_ground_truth_and_wrench_and_is_
     assert counts[topics.DISTURBANCE_WRENCH] == 50 and counts[topics.GROUND_TRUTH] >= 51
 
 
+@pytest.mark.wallclock
 @pytest.mark.nodes
 def test_quad3d_realtime_discards_a_late_command_and_counts_the_miss(harness):
     h = harness
@@ -402,6 +403,7 @@ def test_the_controller_and_the_learner_never_read_the_ground_truth(harness):
     h.wait_for(lambda: watch.done, 120.0, 'the end of the episode')
 
 
+@pytest.mark.wallclock
 @pytest.mark.nodes
 def test_lockstep_applies_the_failsafe_at_the_timeout_and_discards_the_late_command(harness):
     h = harness

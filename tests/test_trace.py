@@ -25,6 +25,7 @@ def _write(directory: Path, node: str, events: list) -> None:
     assert Path(trace.write()).exists()
 
 
+@pytest.mark.wallclock
 @pytest.mark.nodes
 def test_a_miss_after_a_stall_is_explained(tmp_path):
     # step 1 goes fine; state 2 is published at 41 ms, the controller only takes it at 75 ms:
