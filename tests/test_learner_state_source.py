@@ -12,7 +12,7 @@ from t2s_common.core.methods import load_method
 from t2s_common.plants import get_plant
 from t2s_common.ros.params import ParameterError, defaults, validate
 from t2s_controller.estimator import estimator_config_for
-from t2s_learner.learner_node import PARAMS as LEARNER_PARAMS
+from t2s_learner.learner_node_params import PARAMS as LEARNER_PARAMS
 from t2s_tools.experiments.reference_loop import learner_source, start_episode
 from t2s_tools.stack.cli import parse_args
 from t2s_tools.stack.episode_params import handshake_params, node_params

@@ -49,6 +49,8 @@ def test_stream_histories_are_not_capped_by_a_resource_limit(profile):
     # Fast DDS logs to stderr: a tool's stdout (run_stack.py --json) carries only its own lines
     assert out.stdout.splitlines() == ['log level warning'], out.stdout[-3000:]
     assert 'log level warning' in text
+    # a profile Fast DDS cannot parse is dropped whole, with an XMLPARSER error
+    assert not [ln for ln in text.splitlines() if 'Error]' in ln], text[-3000:]
     warnings = [ln for ln in text.splitlines() if 'Warning]' in ln]
     # The one warning the profiles keep: Fast DDS 2.14 announces the end of interfaceWhiteList.
     unexpected = [ln for ln in warnings if 'interfaceWhiteList' not in ln

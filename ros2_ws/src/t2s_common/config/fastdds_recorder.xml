@@ -9,7 +9,8 @@
        health check waits a minute: by default, writers declare a port broken when its listener
        has not run for 1 s (a loaded machine, a recorder stopped with SIGSTOP), and nothing sent to
        it after that arrives. The check exists to find a crashed reader's port: only the recorder,
-       which must survive a stall, waits longer; a restarted node keeps the quick check. -->
+       which must survive a stall, waits longer; a restarted node keeps the quick check.
+     * Discovery announcements every 250 ms, as in fastdds_host_only.xml (which says why). -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
     <transport_descriptors>
@@ -33,6 +34,11 @@
           <transport_id>t2s_loopback_udp</transport_id>
         </userTransports>
         <useBuiltinTransports>false</useBuiltinTransports>
+        <builtin>
+          <discovery_config>
+            <leaseAnnouncement><sec>0</sec><nanosec>250000000</nanosec></leaseAnnouncement>
+          </discovery_config>
+        </builtin>
       </rtps>
     </participant>
     <!-- Every writer and reader keeps as many samples as its history depth asks (the stack's

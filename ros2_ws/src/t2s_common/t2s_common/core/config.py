@@ -5,6 +5,15 @@ from pathlib import Path
 
 import yaml
 
+#: libyaml's parser where PyYAML has it (about ten times faster, the same objects): every node and
+#: every run reads methods.yaml once per method it loads.
+_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
+
+def load_yaml(stream):
+    """``yaml.safe_load`` of ``stream`` (text or a file), with libyaml where it is installed."""
+    return yaml.load(stream, Loader=_LOADER)  # noqa: S506 - a safe loader
+
 
 def config_dir(package: str, module_file: str) -> Path:
     """The ``config/`` directory of ``package``.
@@ -31,5 +40,5 @@ def node_parameters(package: str, module_file: str, node_name: str) -> dict:
     """The ``<node_name>: ros__parameters:`` mapping of ``config/<node_name>.yaml``."""
     path = config_dir(package, module_file) / f'{node_name}.yaml'
     with open(path, encoding='utf-8') as fh:
-        data = yaml.safe_load(fh) or {}
+        data = load_yaml(fh) or {}
     return dict(data.get(node_name, {}).get('ros__parameters', {}))

@@ -21,8 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-import yaml
-
+from t2s_common.core.config import load_yaml
 from t2s_common.core.network import SET_NAMES, NetworkSpec, feature_fields
 from t2s_common.plants import Plant, as_plant, get_plant
 
@@ -250,7 +249,7 @@ def _read_doc(path: str | Path | None) -> dict[str, Any]:
         path = os.environ[METHODS_FILE_ENV]
     path = Path(path) if path is not None else config_dir() / METHODS_FILE
     with open(path, encoding='utf-8') as f:
-        doc = yaml.safe_load(f)
+        doc = load_yaml(f)
     if not isinstance(doc, dict) or not isinstance(doc.get('methods'), dict):
         raise ValueError(f'{path}: expected a mapping with a "methods" mapping')
     plants = doc.get(PLANT_OVERRIDES)

@@ -14,6 +14,11 @@ from t2s_common.core.config import config_dir
 from t2s_common.core.methods import load_method, method_estimated_disturbance
 from t2s_common.plants import PLANTS, Plant, get_plant
 from t2s_common.ros.params import ParameterError, defaults, thrust_bounds, validate
+from t2s_controller.controller_node_params import PARAMS as CONTROLLER_PARAMS
+from t2s_controller.estimator_node import PARAMS as ESTIMATOR_PARAMS
+from t2s_learner.learner_node_params import PARAMS as LEARNER_PARAMS
+from t2s_sim.sim_node import PARAMS as SIM_PARAMS
+from t2s_sim.sim_node import resolve_params
 
 NAN = float('nan')
 #: Node processes, in start order, and their ROS node names.
@@ -26,11 +31,6 @@ ALL_DISTURBANCES = tuple(dict.fromkeys(d for n in PLANTS for d in get_plant(n).d
 
 def param_tables() -> dict[str, tuple]:
     """The nodes' parameter tables."""
-    # the node modules load torch, CasADi and PyBullet: only when parameters are checked
-    from t2s_controller.controller_node_params import PARAMS as CONTROLLER_PARAMS
-    from t2s_controller.estimator_node import PARAMS as ESTIMATOR_PARAMS
-    from t2s_learner.learner_node import PARAMS as LEARNER_PARAMS
-    from t2s_sim.sim_node import PARAMS as SIM_PARAMS
     return {'sim': SIM_PARAMS, 'controller': CONTROLLER_PARAMS, 'learner': LEARNER_PARAMS,
             'estimator': ESTIMATOR_PARAMS}
 
@@ -45,8 +45,6 @@ def node_params(args: argparse.Namespace) -> dict[str, dict]:
     disturbance estimate (``dob``) needs the estimator node, which then publishes it. Raises
     :class:`ParameterError` naming a bad value.
     """
-    from t2s_sim.sim_node import resolve_params  # a node module: see param_tables
-
     physics = getattr(args, 'physics_rate', None)
     sim = {'plant': getattr(args, 'plant', 'planar'), 'mode': args.mode,
            'duration_s': float(args.duration), 'seed': int(args.seed),
