@@ -143,16 +143,22 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
                                                                monkeypatch):
     from safety_support import forged
 
+    from t2s_common.core.methods import load_method
+    from t2s_common.plants.planar_disturbance import make_disturbance_config
     from t2s_common.ros.qos import PROFILES_ENV, profile_path
     from t2s_tools.bag.reader import episode_from_log
+    from t2s_tools.experiments.reference_loop import run_episode
     from t2s_tools.stack.processes import private_domain
 
     # the attacker joins like a node of the stack would (same host, same domain)
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.setenv(PROFILES_ENV, profile_path())
 
+    # The nominal controller on the same episode, in the ROS-free loop (the nodes' lockstep
+    # episode to the bit; a realtime one differs from it only by the timing of its commands).
+    nominal = run_episode(load_method('nominal'), 'stabilization',
+                          make_disturbance_config('periodic', 'scaled'), SEED)
     with private_domain() as domain:
-        nominal, nominal_log = run_stack('nominal', domain, tmp_path)
         attacker = Attacker(domain)
         attacks: list[str] = []
         try:
@@ -194,16 +200,17 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
         finally:
             attacker.close()
 
-    assert nominal['steps'] == attacked['steps'] == 1000
-    # a realtime run says what its recorder missed (the weights topics had two writers: unknown)
-    assert nominal['recorder_lost'] == 0, nominal['recorder_lost_topics']
+    assert attacked['steps'] == len(nominal.commands) == 1000
+    # a realtime run says what its recorder missed: nothing of a topic with one writer, and that
+    # it cannot tell for the weights topics, which had two
+    assert attacked['recorder_lost'] == 0, attacked['recorder_lost_topics']
     assert '/t2s/learner/weights/fast' in attacked['recorder_loss_unknown']
     assert attacked['reason'] == 'duration_reached', attacked
     episode = episode_from_log(attacked_log)
     after = episode.stamps_s >= 5.0
     assert float(np.nanmax(episode.errors[after])) < ENVELOPE_M, 'left the envelope'
     assert attacked['sim_failsafe'] == 0
-    assert attacked['mean_error'] <= 1.1 * nominal['mean_error'], (attacked, nominal)
+    assert attacked['mean_error'] <= 1.1 * nominal.mean_error, (attacked, nominal.mean_error)
 
     mpc = episode.mpc
     rejections = mpc['gate_refusals']
@@ -221,4 +228,4 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
     assert ('safety gate: it predicts' in controller_log             # judged on its numbers
             or 'safety gate: its residual' in controller_log)
     print(f'attacks: {attacks}; rejected {int(rejections[-1])}; mean error {attacked["mean_error"]:.4f}'
-          f' (nominal {nominal["mean_error"]:.4f}); fallbacks {int(mpc["fallbacks"][-1])}')
+          f' (nominal {nominal.mean_error:.4f}); fallbacks {int(mpc["fallbacks"][-1])}')
