@@ -390,6 +390,10 @@ def test_the_controller_and_the_learner_never_read_the_ground_truth(harness):
     watch = Watch.on(h.node)
     h.start('controller', 'controller_node.py', {'method': 't2s', 'mode': 'lockstep'})
     h.start('learner', 'learner_node.py', {'method': 't2s'})
+    # the watch hears both from step 0 on: the simulator starts once it has matched them
+    subs = {s.topic_name: s for s in h.node.subscriptions}
+    h.wait_matched(subs[topics.MPC_DIAGNOSTICS], timeout_s=120.0)
+    h.wait_matched(subs[topics.LEARNER_DIAGNOSTICS], timeout_s=120.0)
     h.start('sim', 'sim_node.py', {'mode': 'lockstep', 'duration_s': 2.0, 'wait_subscribers': 2,
                                    'wait_applied_subscribers': 1})
     h.wait_for(lambda: watch.mpc_step() >= 20 and watch.learner, 180.0, 'step 20 and an update')
@@ -397,9 +401,12 @@ def test_the_controller_and_the_learner_never_read_the_ground_truth(harness):
     def readers(topic: str) -> set[str]:
         return {info.node_name for info in h.node.get_subscriptions_info_by_topic(topic)}
 
-    assert {'controller_node', 'learner_node'} <= readers(topics.STATE)
+    # the graph as this node has discovered it: every node's endpoints are in once it sees both
+    # readers of the state and the simulator's publisher of the truth
+    h.wait_for(lambda: {'controller_node', 'learner_node'} <= readers(topics.STATE)
+               and h.node.count_publishers(topics.GROUND_TRUTH) == 1, 60.0,
+               'the state readers and the publisher of the truth in the graph')
     assert readers(topics.GROUND_TRUTH) == set()
-    assert h.node.count_publishers(topics.GROUND_TRUTH) == 1   # the simulator publishes it
     h.wait_for(lambda: watch.done, 120.0, 'the end of the episode')
 
 
