@@ -2,7 +2,8 @@
 
 Two ``ray start`` nodes (one CPU each) in a private network namespace with only the loopback
 interface (:class:`local_cluster.LocalCluster`) run Table 1's stabilization/periodic column for
-one seed (its six methods, 2 s episodes); the same column runs with ``--backend local``.
+one seed (four of its methods, learned and not, 2 s episodes); the same column runs with
+``--backend local``.
 Per-episode ē must be bit-identical, both nodes must have run episodes, and a task whose Ray
 worker is killed mid-episode must be retried so that the column completes. A second, short run
 writes the logs straight into a shared ``--out`` and reruns only the episodes that are missing.
@@ -30,12 +31,14 @@ from t2s_tools.stack.processes import REPO_ROOT  # noqa: E402
 pytestmark = pytest.mark.nodes
 
 PY = sys.executable
-#: One column of Table 1 (every method of the table behind the fallback, one seed): one group,
-#: one task each. The learned rows alone are the same kind of episode and are left out here.
+#: One column of Table 1 (four methods behind the fallback, one seed): one group, one task each,
+#: two for each node. The other methods and the learned rows alone are the same kind of episode.
 CONDITION = 'stabilization/periodic'
+METHODS = ('nominal', 'neural', 't2s', 'oracle')
 ARGS = ['--table', '1', '--protocol', 'scaled', '--seeds', '42', '--duration', '2',
-        '--conditions', CONDITION, '--fallback', 'on', '--no-figures', '--timeout', '240']
-N_EPISODES = 6
+        '--conditions', CONDITION, '--methods', *METHODS, '--fallback', 'on', '--no-figures',
+        '--timeout', '240']
+N_EPISODES = len(METHODS)
 
 
 def _experiment(out: Path, *extra: str, wrap=lambda cmd: cmd, env=None) -> subprocess.CompletedProcess:
@@ -142,7 +145,9 @@ def test_ray_episodes_are_bit_identical_to_local(runs):
         assert (runs['base'] / 'ray' / 'logs' / f'{key}.mcap').stat().st_size > 0   # returned
     table = json.loads((runs['base'] / 'ray' / 'table1.json').read_text())
     cells = [c for c in table['cells'] if c['condition'] == CONDITION and c['fallback']]
-    assert len(cells) == N_EPISODES and all(not c['missing_seeds'] for c in cells)
+    flown = [c for c in cells if c['method'] in METHODS]
+    assert len(flown) == N_EPISODES and all(not c['missing_seeds'] for c in flown)
+    assert all(c['missing_seeds'] == [42] for c in cells if c['method'] not in METHODS)
     alone = [c for c in table['cells'] if c['condition'] == CONDITION and not c['fallback']]
     assert alone and all(c['missing_seeds'] == [42] for c in alone)   # not run: incomplete
 

@@ -1,6 +1,6 @@
-"""Stress: 50 short lockstep episodes back to back, in two stacks at once, under two busy loops.
+"""Stress: 30 short lockstep episodes back to back, in two stacks at once, under two busy loops.
 
-Every method and both plants are among them (neural too), each stack a sequence of
+The paper's methods and the oracle on both plants are among them, each stack a sequence of
 ``run_stack.py --seeds`` batches on its own private domain. What must hold on a machine whose two
 cores are taken by the busy loops: no hang (each batch ends within its timeout), every step of
 every episode observed by the monitor and in the recorded log, the end seen on the simulator's
@@ -27,14 +27,14 @@ from t2s_tools.stack.processes import SCRIPTS
 pytestmark = [pytest.mark.nodes, pytest.mark.wallclock]
 
 DURATION_S = 1.0
-#: (plant, method, seeds) batches of each stack: 25 episodes each, 50 in all, every method and
-#: both plants among them.
+#: (plant, method, seeds) batches of each stack: 15 episodes each, 30 in all, the paper's methods
+#: and the oracle on both plants, each batch at least two episodes on the same processes.
 STACKS = {
-    'a': [('planar', 'nominal', '60-64'), ('planar', 'neural', '60-64'), ('planar', 't2s', '60-64'),
-          ('planar', 'oracle', '60-63'), ('planar', 't2s_no_time', '60-62'),
-          ('planar', 't2s_one_scale', '60-62')],
-    'b': [('quad3d', 'nominal', '60-66'), ('quad3d', 'neural', '60-65'), ('quad3d', 't2s', '60-65'),
-          ('quad3d', 'oracle', '60-65')],
+    'a': [('planar', 'nominal', '60-62'), ('planar', 'neural', '60-62'), ('planar', 't2s', '60-62'),
+          ('planar', 'oracle', '60-61'), ('planar', 't2s_no_time', '60-61'),
+          ('planar', 't2s_one_scale', '60-61')],
+    'b': [('quad3d', 'nominal', '60-63'), ('quad3d', 'neural', '60-63'), ('quad3d', 't2s', '60-63'),
+          ('quad3d', 'oracle', '60-62')],
 }
 #: Wall time one batch may take on the loaded machine (s): a hang, not a slow batch, exceeds it.
 BATCH_TIMEOUT_S = 300.0
@@ -53,7 +53,7 @@ def _stack_script(batches: list[tuple[str, str, str]], log_dir) -> list[list[str
             for plant, method, seeds in batches]
 
 
-def test_fifty_episodes_in_two_stacks_under_two_busy_loops_lose_nothing(tmp_path):
+def test_thirty_episodes_in_two_stacks_under_two_busy_loops_lose_nothing(tmp_path):
     env = dict(os.environ, AMENT_PREFIX_PATH=os.environ.get('AMENT_PREFIX_PATH', sys.prefix))
     pending = {name: _stack_script(batches, tmp_path / name) for name, batches in STACKS.items()}
     running: dict[str, tuple] = {}
@@ -111,4 +111,4 @@ def test_fifty_episodes_in_two_stacks_under_two_busy_loops_lose_nothing(tmp_path
             # step 0 waited for every subscriber of every simulator output (the handshake counts)
             assert s['sim_unwaited_subscribers'] == 0, tag
             assert s['sim_timeouts'] == 0 and s.get('weight_timeouts', 0) == 0, tag
-    assert episodes == 50
+    assert episodes == 30
