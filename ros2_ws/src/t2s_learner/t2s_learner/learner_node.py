@@ -50,8 +50,6 @@ from t2s_learner.learner import LearnerConfig, make_learner
 from t2s_learner.learner_node_params import PARAMS
 from t2s_learner.pairing import Gap, TransitionPairer, pairing_delay
 
-NAN = float('nan')
-
 
 def _or_none(value: float) -> float | None:
     """A parameter that follows the method (NaN) as None, else the number."""
