@@ -4,7 +4,8 @@
   updates stopped; a restarted learner (``version_offset``) is followed again;
 * controller killed -> lockstep: the simulator times out into its failsafe, reports it, and a
   restarted controller (transient-local weights) takes over; realtime: the simulator holds the last
-  command, then applies the failsafe, reports it, and a restarted controller takes over;
+  command, then applies the failsafe, reports it, and a restarted controller takes over (a stall
+  of it longer than the hold fails safe again, reported and counted, until it answers);
 * ``run_stack.py`` interrupted (SIGINT to it alone, twice) -> every child stops, the log is finished;
 * two stacks on one machine at once -> each flies its own episode (the ROS-free reference loop's
   mean error, bit for bit).
@@ -189,17 +190,58 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
 
     h.start('controller2', 'controller_node.py', params)
     h.wait_for_log('sim', 'commands resumed at step', timeout_s=60.0)
-    # The step the simulator names: this test's own view of the applied commands may lag it.
-    resumed = int(re.search(r'commands resumed at step (\d+)', h.log('sim')).group(1))
+    # The new controller stalls for 25 periods (SIGSTOP) while the simulator runs: it holds, fails
+    # safe and resumes again.
+    h.wait_for(lambda: max(commands) > max(applied) - 5 and max(commands) > failsafe_from + 10,
+               10.0, "the new controller's commands")
+    pid = h.child('controller2').proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(0.5)
+    finally:
+        os.kill(pid, signal.SIGCONT)
     # The simulator restarts its period after every stall of the machine, so a loaded machine
     # stretches the episode's wall time (721 of 1,500 periods restarted in one run at load 8).
     h.wait_for_log('sim', 'episode ended after', timeout_s=2 * duration_s)
     h.wait_for(lambda: watch.done, 30.0, 'the end of the episode in the sim status')
     assert watch.status['reason'] == 'duration_reached'
-    late = [k for k in range(resumed + 5, max(applied) + 1)
-            if np.array_equal(applied[k], [HOVER, HOVER])]
-    assert not late, late                                     # the new controller flies it
-    assert int(watch.status['failsafe']) >= 10
+    n_steps = int(duration_s * 50.0)
+    # The new controller answers every state to the last one (a deaf or dead one would stop).
+    h.wait_for(lambda: n_steps - 1 in commands, 10.0, "the new controller's last command")
+    h.wait_for(lambda: len(applied) == n_steps, 10.0, 'every applied command')
+
+    # The failsafe runs the simulator names, each ended by the step whose command resumed it: the
+    # kill's, the stall's and any other stall of the new controller longer than the hold (a loaded
+    # VM, 18 steps once). Each is reported, and the failsafe count is their length.
+    sim_log = h.log('sim')
+    starts = [int(m) for m in re.findall(r'applying the failsafe \(hover thrust\) from step (\d+)',
+                                         sim_log)]
+    ends = [int(m) for m in re.findall(r'commands resumed at step (\d+)', sim_log)]
+    runs = list(zip(starts, ends + [n_steps] * (len(starts) - len(ends))))
+    assert starts[0] == failsafe_from and len(starts) >= 2 and len(ends) >= len(starts) - 1, sim_log
+    assert all(f < r <= f_next for (f, r), (f_next, _) in zip(runs, runs[1:] + [(n_steps, 0)])), runs
+    assert int(watch.status['failsafe']) == sum(r - f for f, r in runs), (watch.status, runs)
+    resumed = runs[0][1]
+
+    def in_failsafe(k: int) -> bool:
+        return any(f <= k < r for f, r in runs)
+
+    for f, r in runs[1:]:   # a later run also starts after the hold of the new controller's command
+        assert not np.array_equal(applied[f - 1], [HOVER, HOVER]), (f, runs)
+        assert all(np.array_equal(applied[k], applied[f - hold]) for k in range(f - hold, f)), f
+    # This node may match the new controller's command writer after the simulator did: from the
+    # first of its commands seen here, it sees them all, and a hold later every applied command
+    # is one of them or the failsafe.
+    seen = min(j for j in commands if j >= resumed)
+    assert seen < n_steps // 2, (seen, resumed)
+    for k in range(seen + hold, n_steps):
+        if in_failsafe(k):
+            assert np.array_equal(applied[k], [HOVER, HOVER]), (k, runs)
+        else:   # the new controller flies: its command of this step, or the last one it held
+            assert any(np.array_equal(applied[k], commands[j]) for j in range(k, seen - 1, -1)
+                       if j in commands), (k, runs)
+    flown = sum(1 for k in range(resumed, n_steps) if not in_failsafe(k))
+    assert flown > 0.5 * (n_steps - resumed), (flown, runs)   # most of the rest, not a moment
 
 
 @pytest.mark.wallclock
