@@ -3,7 +3,7 @@
 and the latency from the learner publishing an update to the controller solving with it.
 
 * (a), (b) Update cost: the learner core of ``--method`` (t2s) and ``--plant``
-  (:func:`~t2s_learner.learner.make_learner`: stgp's is its GP's; torch, one thread, seed 42)
+  (:func:`~t2s_learner.factory.make_learner`: stgp's is its GP's; torch, one thread, seed 42)
   replays the transitions of a real closed-loop episode on its schedule (planar: 200 fast and 40
   slow updates per replay; quad3d: 500 and 20) and each update's ``compute_ms`` (batch, Adam
   iterations, weight extraction; stgp: the GP's transition and the weights) is collected. The
@@ -40,7 +40,8 @@ from t2s_common.core.methods import load_method  # noqa: E402
 from t2s_common.plants import PLANTS, get_plant  # noqa: E402
 from t2s_controller.controller_node_params import PARAMS as CONTROLLER_PARAMS  # noqa: E402
 from t2s_controller.factory import controller_from_params  # noqa: E402
-from t2s_learner.learner import LearnerConfig, make_learner  # noqa: E402
+from t2s_learner.factory import make_learner  # noqa: E402
+from t2s_learner.learner import LearnerConfig  # noqa: E402
 from t2s_sim.protocol import simulator_class  # noqa: E402
 from t2s_sim.sim_base import SimConfig  # noqa: E402
 from t2s_sim.sim_node import PARAMS as SIM_PARAMS  # noqa: E402

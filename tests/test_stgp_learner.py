@@ -10,7 +10,8 @@ from t2s_common.core.network_casadi import casadi_residual
 from t2s_common.plants import get_plant
 from t2s_common.plants.planar_disturbance import make_disturbance_config
 from t2s_common.plants.planar_model import PlantParams, StateIdx, rk4_step
-from t2s_learner.learner import LearnerConfig, make_learner
+from t2s_learner.factory import make_learner
+from t2s_learner.learner import LearnerConfig
 from t2s_learner.stgp_learner import StgpLearner
 from t2s_tools.experiments.reference_loop import run_episode
 

@@ -415,12 +415,3 @@ class Learner(LearnerState):
         compute_ms = (time.perf_counter() - t0) * 1e3
         return WeightUpdate(schedule, i, tuple(sets), loss_before, loss_after, compute_ms, len(batch))
 
-
-def make_learner(config: LearnerConfig, plant: PlantLike = None):
-    """The learner core of ``config.method``: its trainer's (:attr:`MethodConfig.trainer`) -
-    :class:`Learner` or :class:`~t2s_learner.stgp_learner.StgpLearner`, the same verbs.
-    """
-    if config.method.trainer == 'stgp':
-        from t2s_learner.stgp_learner import StgpLearner  # imports this module
-        return StgpLearner(config, plant)
-    return Learner(config, plant)

@@ -46,7 +46,8 @@ from t2s_common.ros.managed import ManagedNode, follows, msg_to_episode
 from t2s_common.ros.node_main import run_node
 from t2s_common.ros.params import ParameterError, positive
 from t2s_common.ros.qos import BUFFERED, LATCHED, STREAM
-from t2s_learner.learner import LearnerConfig, make_learner
+from t2s_learner.factory import make_learner
+from t2s_learner.learner import LearnerConfig
 from t2s_learner.learner_node_params import PARAMS
 from t2s_learner.pairing import Gap, TransitionPairer, pairing_delay
 

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import yaml
 
-#: libyaml's parser where PyYAML has it (about ten times faster, the same objects): every node and
-#: every run reads methods.yaml once per method it loads.
+#: libyaml's parser where PyYAML has it (the same objects, a ninth of the time: docs/performance.md):
+#: every node and every run reads methods.yaml once per method it loads.
 _LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
 
 

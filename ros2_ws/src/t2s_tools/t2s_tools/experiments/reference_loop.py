@@ -420,6 +420,7 @@ def make_learner(method: MethodConfig, dt_s: float, seed: int, plant: Plant, **o
     it (``method`` loaded for the plant: its network of the plant's sizes); ``overrides``: other
     :class:`~t2s_learner.learner.LearnerConfig` fields.
     """
-    from t2s_learner.learner import LearnerConfig  # torch: loaded for a learned method only
-    from t2s_learner.learner import make_learner as learner_core
+    # torch: loaded for a learned method only
+    from t2s_learner.factory import make_learner as learner_core
+    from t2s_learner.learner import LearnerConfig
     return learner_core(LearnerConfig(method=method, dt_s=dt_s, seed=seed, **overrides), plant)
