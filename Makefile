@@ -32,8 +32,8 @@ $(RAY_STAMP): $(STAMP) requirements-ray.txt
 
 # Every test that does not time the wall clock in two workers (a test file per worker at a time:
 # its module fixtures are made once; every node stack on a private domain) at nice 10, while the
-# tests marked wallclock (realtime episodes, stalls, deadlines) run one at a time beside them, their
-# nodes at nice -15; then the stress test's busy loops alone. The workers' output is printed once
+# tests marked wallclock (realtime episodes, stalls, deadlines) run one at a time beside them (the
+# nodes whose deadlines they assert at nice -15); then the stress test's busy loops alone. The workers' output is printed once
 # they are done.
 test: $(RAY_STAMP)
 	@mkdir -p .cache; rm -f .cache/test-workers.log

@@ -7,8 +7,9 @@ the wall clock (a realtime episode, a stall, a deadline it must meet) or loads t
 purpose carries ``pytest.mark.wallclock`` as well, and one that takes every core on purpose (the
 stress test's busy loops) also ``alone``. ``make test`` runs everything not marked ``wallclock`` in
 two workers at nice 10 (pytest-xdist, one test file per worker at a time, each node stack on its
-own private domain) while the ``wallclock`` tests run one at a time beside them, their timed nodes
-at nice -15 (:data:`fault_support.FAVOURED`); the ``alone`` tests run last, by themselves.
+own private domain) while the ``wallclock`` tests run one at a time beside them (the nodes whose
+deadlines they assert at nice -15, :data:`fault_support.FAVOURED`); the ``alone`` tests run last,
+by themselves.
 """
 from __future__ import annotations
 

@@ -205,7 +205,7 @@ def test_controller_killed_realtime_sim_holds_then_fails_safe_and_a_restart_take
     h.wait_for_log('sim', 'episode ended after', timeout_s=2 * duration_s)
     h.wait_for(lambda: watch.done, 30.0, 'the end of the episode in the sim status')
     assert watch.status['reason'] == 'duration_reached'
-    n_steps = int(duration_s * 50.0)
+    n_steps = int(duration_s * params['control_rate_hz'])
     # The new controller answers every state to the last one (a deaf or dead one would stop).
     h.wait_for(lambda: n_steps - 1 in commands, 10.0, "the new controller's last command")
     h.wait_for(lambda: len(applied) == n_steps, 10.0, 'every applied command')
