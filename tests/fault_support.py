@@ -20,7 +20,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
+from rclpy.node import Node, NodeNameNonExistentError
 from rclpy.signals import SignalHandlerOptions
 
 from t2s_common.core import topics
@@ -107,6 +107,25 @@ class Harness:
 
     def wait_for_log(self, name: str, text: str, timeout_s: float = 20.0) -> None:
         self.wait_for(lambda: text in self.log(name), timeout_s, f'{text!r} in the {name} log')
+
+    def subscriptions_of(self, node_name: str, among: set[str], timeout_s: float = 60.0) -> dict:
+        """The topics node ``node_name`` subscribes to (topic -> types), as this process's graph
+        has them once ``among`` are in it. The graph learns a node's name from the node's own
+        announcement, which may come after its endpoints matched this process's: reading it at
+        once can find no such node.
+        """
+        names: dict = {}
+
+        def known() -> bool:
+            nonlocal names
+            try:
+                names = dict(self.node.get_subscriber_names_and_types_by_node(node_name, '/'))
+            except NodeNameNonExistentError:
+                return False
+            return among <= set(names)
+
+        self.wait_for(known, timeout_s, f'the subscriptions {sorted(among)} of {node_name} in the graph')
+        return names
 
     def wait_matched(self, entity, timeout_s: float = 60.0, count: int = 1) -> None:
         """Wait until a publisher has ``count`` subscriptions, or a subscription ``count``

@@ -89,9 +89,9 @@ def test_quad3d_oracle_controller_node_follows_the_episode_and_matches_the_core(
         assert np.all(err < 0.1)
 
         # What the controller reads: states, the episode, the wrench; never the ground truth.
-        names = dict(node.get_subscriber_names_and_types_by_node('controller_node', '/'))
-        assert topics.STATE in names and topics.EPISODE in names
-        assert topics.DISTURBANCE_WRENCH in names and topics.GROUND_TRUTH not in names
+        names = h.subscriptions_of('controller_node',
+                                   {topics.STATE, topics.EPISODE, topics.DISTURBANCE_WRENCH})
+        assert topics.GROUND_TRUTH not in names
         log = h.log('controller')
         assert 'oracle MPC of the quad3d plant' in log
         assert 'measurement delay 1 steps compensated' in log

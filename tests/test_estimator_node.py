@@ -105,8 +105,7 @@ def test_the_estimator_node_publishes_the_cores_estimate_and_refuses_bad_input(t
         want = core.step(conv.msg_to_state(msg, QUAD)[0], n)
         np.testing.assert_allclose(conv.msg_to_state(got[-1], QUAD)[0], want.x, rtol=1e-9,
                                    atol=1e-12)
-        names = dict(node.get_subscriber_names_and_types_by_node('estimator_node', '/'))
-        assert topics.STATE in names and topics.APPLIED_CMD in names
+        names = h.subscriptions_of('estimator_node', {topics.STATE, topics.APPLIED_CMD})
         assert topics.GROUND_TRUTH not in names
     finally:
         h.close()

@@ -113,9 +113,8 @@ def test_quad3d_learner_node_follows_the_episode_aligns_for_the_delay_and_learns
         assert np.linalg.norm(r - EXTRA) < 0.3 * np.linalg.norm(EXTRA)
 
         # What the learner reads: the states and the applied commands, never the ground truth.
-        names = dict(node.get_subscriber_names_and_types_by_node('learner_node', '/'))
+        names = h.subscriptions_of('learner_node', {state_topic, topics.APPLIED_CMD, topics.EPISODE})
         other = topics.ESTIMATE if source == 'sensor' else topics.STATE
-        assert state_topic in names and topics.APPLIED_CMD in names and topics.EPISODE in names
         assert topics.GROUND_TRUTH not in names and other not in names
         assert f'plant quad3d, measurement delay 1 steps, samples of the ' \
                f'{"sensor" if source == "sensor" else "estimates"}' in h.log('learner')
