@@ -31,18 +31,11 @@ $(RAY_STAMP): $(STAMP) requirements-ray.txt
 	touch $(RAY_STAMP)
 
 # Every test that does not time the wall clock in two workers (a test file per worker at a time:
-# its module fixtures are made once; every node stack on a private domain) at nice 10, while the
-# tests marked wallclock (realtime episodes, stalls, deadlines) run one at a time beside them (the
-# nodes whose deadlines they assert at nice -15); then the stress test's busy loops alone. The workers' output is printed once
-# they are done.
+# its module fixtures are made once; every node stack on a private domain), then the tests marked
+# wallclock (realtime episodes, stalls, deadlines, the stress test's busy loops) one at a time.
 test: $(RAY_STAMP)
-	@mkdir -p .cache; rm -f .cache/test-workers.log
-	@nice -n 10 $(PY) -m pytest -q -n 2 --dist loadfile --durations=30 -m 'not wallclock' tests \
-		> .cache/test-workers.log 2>&1 & workers=$$!; \
-	$(PY) -m pytest -q --durations=20 -m 'wallclock and not alone' tests; serial=$$?; \
-	wait $$workers; parallel=$$?; \
-	echo '--- the tests not marked wallclock (two workers, nice 10):'; cat .cache/test-workers.log; \
-	[ $$parallel -eq 0 ] && [ $$serial -eq 0 ] && $(PY) -m pytest -q --durations=5 -m alone tests
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=30 -m 'not wallclock' tests
+	$(PY) -m pytest -q --durations=20 -m wallclock tests
 
 # The unit tests start no ROS node and share nothing on disk but the compile cache (atomic
 # renames), so they run in two worker processes (pytest-xdist).

@@ -4,12 +4,9 @@ Two tiers: a test (or module) that starts processes or ROS nodes carries ``pytes
 every other test is marked ``unit`` here, and ``make test-fast`` runs those (``-m unit``). A long
 ROS-free closed loop carries ``pytest.mark.slow``: not a unit test either. A node test that times
 the wall clock (a realtime episode, a stall, a deadline it must meet) or loads the machine on
-purpose carries ``pytest.mark.wallclock`` as well, and one that takes every core on purpose (the
-stress test's busy loops) also ``alone``. ``make test`` runs everything not marked ``wallclock`` in
-two workers at nice 10 (pytest-xdist, one test file per worker at a time, each node stack on its
-own private domain) while the ``wallclock`` tests run one at a time beside them (the nodes whose
-deadlines they assert at nice -15, :data:`fault_support.FAVOURED`); the ``alone`` tests run last,
-by themselves.
+purpose carries ``pytest.mark.wallclock`` as well. ``make test`` runs everything not marked
+``wallclock`` in two workers (pytest-xdist, one test file per worker at a time, each node stack on
+its own private domain), then the ``wallclock`` tests one at a time on an otherwise idle machine.
 """
 from __future__ import annotations
 
@@ -23,8 +20,6 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line('markers', 'slow: a long closed loop that starts no process (make test)')
     config.addinivalue_line('markers', 'wallclock: a node test that times the wall clock or loads the '
                                        'machine on purpose (make test runs these one at a time)')
-    config.addinivalue_line('markers', 'alone: a wallclock test that takes every core on purpose '
-                                       '(make test runs it last, by itself)')
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -24,7 +24,7 @@ import pytest
 from t2s_tools.experiments.tables import parse_seeds
 from t2s_tools.stack.processes import SCRIPTS
 
-pytestmark = [pytest.mark.nodes, pytest.mark.wallclock, pytest.mark.alone]
+pytestmark = [pytest.mark.nodes, pytest.mark.wallclock]
 
 DURATION_S = 1.0
 #: (plant, method, seeds) batches of each stack: 15 episodes each, 30 in all, the paper's methods
