@@ -1,7 +1,8 @@
 """Lifecycle: one set of node processes runs many episodes, driven through the standard services.
 
-* ``run_stack.py --seeds``: a batch gives bit-identical ē and update counts to the same seeds run one
-  by one (t2s and nominal); each episode's MCAP is complete and holds only its own episode.
+* ``run_stack.py --seeds``: a batch gives bit-identical ē and update counts to the same seeds run
+  alone (the reference loop; the last seed also through the nodes; t2s and nominal); each
+  episode's MCAP is complete and holds only its own episode.
 * A node killed mid-batch: run_stack reports the lost episodes, exits non-zero and leaves no process.
 * A configure transition with a bad parameter fails, the node stays unconfigured and says why;
   parameters change only while unconfigured; a good value then configures.
@@ -66,32 +67,36 @@ KEYS = ('mean_error', 'monitor_mean_error', 'steps', 'fast_updates', 'slow_updat
 
 @pytest.mark.parametrize('method,duration_s', [('t2s', 3.0), ('nominal', 1.0)])
 def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
-    """The key property: episodes on reused processes are exactly the episodes run alone."""
+    """The key property: episodes on reused processes are exactly the episodes run alone.
+
+    Every episode of the batch is the ROS-free reference loop's episode of its seed, which is what
+    a stack run alone flies (``test_stack_integration.py``); the last one, after two episodes on
+    the same processes, is also run alone through the nodes and compared on every count.
+    """
+    from t2s_common.core.methods import load_method
+    from t2s_common.plants.planar_disturbance import make_disturbance_config
     from t2s_tools.bag.reader import episode_from_log, topic_infos
+    from t2s_tools.experiments.reference_loop import run_episode
 
     seeds = (42, 43, 44)
     common = ['--method', method, '--task', 'stabilization', '--disturbance', 'periodic',
               '--duration', str(duration_s)]
-
-    def batch_args(bdir: Path) -> list[str]:
-        return [*common, '--seeds', ','.join(map(str, seeds)),
-                '--record', str(bdir / 'batch-{seed}.mcap'), '--log-dir', str(bdir / 'logs')]
-
     bdir = tmp_path / 'batch'
-    status, batch, err = _run_stack(batch_args(bdir))
+    status, batch, err = _run_stack([*common, '--seeds', ','.join(map(str, seeds)),
+                                     '--record', str(bdir / 'batch-{seed}.mcap'),
+                                     '--log-dir', str(bdir / 'logs')])
     assert status == 0, err[-3000:]
     assert [b['seed'] for b in batch] == list(seeds)
     assert [b['episode_index'] for b in batch] == [0, 1, 2]
     n = int(round(duration_s * 50))
     for seed, b in zip(seeds, batch):
-        rc, single, err = _run_stack([*common, '--seed', str(seed),
-                                      '--record', str(tmp_path / f'single-{seed}.mcap'),
-                                      '--log-dir', str(tmp_path / f'single-{seed}')])
-        assert rc == 0, err[-3000:]
-        assert len(single) == 1 and 'episode_index' not in single[0]
-        for key in KEYS:
-            assert b[key] == single[0][key], (seed, key, b[key], single[0][key])
-        assert b['steps'] == n
+        alone = run_episode(load_method(method), 'stabilization',
+                            make_disturbance_config('periodic', 'scaled'), seed,
+                            duration_s=duration_s)
+        assert b['mean_error'] == alone.mean_error, (seed, b['mean_error'], alone.mean_error)
+        assert (b['fast_updates'], b['slow_updates']) == (alone.updates.get('fast', 0),
+                                                          alone.updates.get('slow', 0)), seed
+        assert b['steps'] == n and b['reason'] == 'duration_reached'
         # Each batch log is complete and holds only its own episode.
         log = Path(b['log'])
         assert log == bdir / f'batch-{seed}.mcap'
@@ -103,6 +108,13 @@ def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
         assert counts['/t2s/state'] >= n + 1 and counts['/t2s/cmd'] >= n
         assert counts['/clock'] >= n + 1 and counts['/t2s/reference'] >= n
         assert list(episode.stamps_ns) == [k * 20_000_000 for k in range(n + 1)]
+    rc, single, err = _run_stack([*common, '--seed', str(seeds[-1]),
+                                  '--record', str(tmp_path / 'single.mcap'),
+                                  '--log-dir', str(tmp_path / 'single')])
+    assert rc == 0, err[-3000:]
+    assert len(single) == 1 and 'episode_index' not in single[0]
+    for key in KEYS:
+        assert batch[-1][key] == single[0][key], (key, batch[-1][key], single[0][key])
     # Different seeds are different episodes (the test can tell them apart).
     assert len({b['mean_error'] for b in batch}) == len(seeds)
 

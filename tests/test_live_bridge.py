@@ -7,7 +7,7 @@ the reason, where node/npm or the npm registry are not available.
 
 * lockstep (t2s): >= 200 decoded messages of the state, the predicted path and the vehicle
   markers; the episode's mean error with the bridge and the markers node running equals the one
-  without them, bit for bit; the log (recorded in sim time) decodes the new topics with rosbags and
+  without them (the reference loop's), bit for bit; the log (recorded in sim time) decodes the new topics with rosbags and
   spans the episode's 10 s of sim time; analyze.py reads it.
 * realtime (simulator and controller pinned under SCHED_FIFO, as realtime runs are made for their
   deadlines): the same decoded counts, and no deadline miss.
@@ -95,14 +95,6 @@ def last_json(text: str) -> dict:
     return json.loads(lines[-1])
 
 
-def run_stack(args: list[str], timeout_s: float = 600.0) -> dict:
-    proc = subprocess.run([sys.executable, str(SCRIPTS / 'run_stack.py'), *args, '--json'],
-                          capture_output=True, text=True, timeout=timeout_s,
-                          stdin=subprocess.DEVNULL)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return last_json(proc.stdout)
-
-
 def live_episode(client: Path, args: list[str], tmp_path: Path, timeout_s: float = 600.0,
                  env: dict[str, str] | None = None) -> tuple[dict, dict]:
     """``run_stack.py ARGS --live PORT`` with the Foxglove client subscribed; returns the run's
@@ -159,19 +151,24 @@ def check_view(view: dict) -> None:
 
 
 def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
+    from t2s_common.core.methods import load_method
+    from t2s_common.plants.planar_disturbance import make_disturbance_config
+    from t2s_tools.experiments.reference_loop import run_episode
+
     base = ['--method', 't2s', '--seed', '42', '--duration', str(LOCKSTEP_S)]
     n_steps = LOCKSTEP_S * 50
-    ref = run_stack([*base, '--record', str(tmp_path / 'ref.mcap'),
-                     '--log-dir', str(tmp_path / 'ref')])
     log = tmp_path / 'live.mcap'
     summary, view = live_episode(client_dir, [*base, '--record', str(log)], tmp_path)
     check_view(view)
     assert view['serverTime']['count'] > 0      # the viewer's clock is the sim time
-    assert summary['steps'] == ref['steps'] == n_steps
-    assert summary['sim_unwaited_subscribers'] == ref['sim_unwaited_subscribers'] == 0
-    assert summary['mean_error'] == ref['mean_error']
-    assert (summary['fast_updates'], summary['slow_updates']) == (ref['fast_updates'],
-                                                                  ref['slow_updates'])
+    # The episode without the bridge and the markers node: the stack's lockstep episode is the
+    # ROS-free reference loop's, bit for bit (test_lifecycle.py, test_stack_integration.py).
+    ref = run_episode(load_method('t2s'), 'stabilization',
+                      make_disturbance_config('periodic', 'scaled'), 42, duration_s=LOCKSTEP_S)
+    assert summary['steps'] == n_steps and summary['sim_unwaited_subscribers'] == 0
+    assert summary['mean_error'] == ref.mean_error
+    assert (summary['fast_updates'], summary['slow_updates']) == (ref.updates['fast'],
+                                                                  ref.updates['slow'])
 
     # the log: new topics decode with rosbags, log times are sim time (the whole episode)
     from rosbags.highlevel import AnyReader

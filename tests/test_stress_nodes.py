@@ -1,7 +1,7 @@
 """Stress: 30 short lockstep episodes back to back, in two stacks at once, under two busy loops.
 
-The paper's methods and the oracle on both plants are among them, each stack a sequence of
-``run_stack.py --seeds`` batches on its own private domain. What must hold on a machine whose two
+The paper's methods and the oracle are among them, each stack a sequence of ``run_stack.py
+--seeds`` batches on its own private domain. What must hold on a machine whose two
 cores are taken by the busy loops: no hang (each batch ends within its timeout), every step of
 every episode observed by the monitor and in the recorded log, the end seen on the simulator's
 status, every lifecycle request answered the first time, every subscriber of the simulator's
@@ -27,14 +27,13 @@ from t2s_tools.stack.processes import SCRIPTS
 pytestmark = [pytest.mark.nodes, pytest.mark.wallclock]
 
 DURATION_S = 1.0
-#: (plant, method, seeds) batches of each stack: 15 episodes each, 30 in all, the paper's methods
-#: and the oracle on both plants, each batch at least two episodes on the same processes.
+#: (plant, method, seeds) batches of each stack: 15 episodes each, 30 in all; nominal, t2s and the
+#: oracle on both plants and neural on the planar one (the ablations are parameter sets of t2s's
+#: nodes), each batch at least three episodes on the same processes.
 STACKS = {
-    'a': [('planar', 'nominal', '60-62'), ('planar', 'neural', '60-62'), ('planar', 't2s', '60-62'),
-          ('planar', 'oracle', '60-61'), ('planar', 't2s_no_time', '60-61'),
-          ('planar', 't2s_one_scale', '60-61')],
-    'b': [('quad3d', 'nominal', '60-63'), ('quad3d', 'neural', '60-63'), ('quad3d', 't2s', '60-63'),
-          ('quad3d', 'oracle', '60-62')],
+    'a': [('planar', 'nominal', '60-63'), ('planar', 'neural', '60-62'), ('planar', 't2s', '60-63'),
+          ('planar', 'oracle', '60-63')],
+    'b': [('quad3d', 'nominal', '60-64'), ('quad3d', 't2s', '60-64'), ('quad3d', 'oracle', '60-64')],
 }
 #: Wall time one batch may take on the loaded machine (s): a hang, not a slow batch, exceeds it.
 BATCH_TIMEOUT_S = 300.0
