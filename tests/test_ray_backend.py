@@ -2,9 +2,8 @@
 
 Two ``ray start`` nodes (one CPU each) in a private network namespace with only the loopback
 interface (:class:`local_cluster.LocalCluster`) run Table 1's stabilization/periodic column for
-one seed (four of its methods, learned and not, 2 s episodes); the same column runs with
-``--backend local``.
-Per-episode ē must be bit-identical, both nodes must have run episodes, and a task whose Ray
+one seed (four of its methods, learned and not, 2 s episodes). Per-episode ē must be
+bit-identical to the ROS-free reference loop's (what ``--backend local`` gives), both nodes must have run episodes, and a task whose Ray
 worker is killed mid-episode must be retried so that the column completes. A second, short run
 writes the logs straight into a shared ``--out`` and reruns only the episodes that are missing.
 """
@@ -103,13 +102,23 @@ class Killer(threading.Thread):
             time.sleep(0.2)
 
 
+def _reference() -> dict[str, float]:
+    """ē of each method's episode of the column in the reference loop (a lockstep stack episode's
+    to the bit)."""
+    from t2s_common.core.methods import load_method
+    from t2s_common.plants.planar_disturbance import make_disturbance_config
+    from t2s_tools.experiments.reference_loop import run_episode
+
+    task, disturbance = CONDITION.split('/')
+    return {m: run_episode(load_method(m), task, make_disturbance_config(disturbance, 'scaled'),
+                           42, duration_s=2.0).mean_error for m in METHODS}
+
+
 @pytest.fixture(scope='module')
 def runs(tmp_path_factory):
-    """Table 1's column (one seed, 2 s) locally and on the two-node cluster with one worker
-    killed."""
+    """Table 1's column (one seed, 2 s) in the reference loop and on the two-node cluster with
+    one worker killed."""
     base = tmp_path_factory.mktemp('ray_backend')
-    local = _experiment(base / 'local', '--jobs', '2')
-    assert local.returncode == 0, local.stderr[-3000:]
     cluster = LocalCluster(n_nodes=2, cpus=1, log_dir=base / 'ray_start_logs')
     cluster.start()
     try:
@@ -131,17 +140,18 @@ def runs(tmp_path_factory):
                             '--logs', 'shared', wrap=cluster.command, env=cluster.env)
     finally:
         cluster.stop()
-    return {'base': base, 'local': local, 'remote': remote, 'killed': killer.killed,
+    return {'base': base, 'reference': _reference(), 'remote': remote, 'killed': killer.killed,
             'bound': bound, 'rerun': rerun, 'dropped': dropped, 'left': cluster.namespace_pids()}
 
 
 def test_ray_episodes_are_bit_identical_to_local(runs):
     assert runs['remote'].returncode == 0, runs['remote'].stderr[-3000:]
-    local, remote = _results(runs['base'] / 'local'), _results(runs['base'] / 'ray')
-    assert len(local) == len(remote) == N_EPISODES
-    for key, res in local.items():
-        assert res['ok'] and remote[key]['ok'] and remote[key]['steps'] == 100
-        assert remote[key]['mean_error'] == res['mean_error'], key   # bit for bit
+    remote = _results(runs['base'] / 'ray')
+    assert len(remote) == N_EPISODES
+    assert sorted(res['method'] for res in remote.values()) == sorted(METHODS)
+    for key, res in remote.items():
+        assert res['ok'] and res['steps'] == 100
+        assert res['mean_error'] == runs['reference'][res['method']], key   # bit for bit
         assert (runs['base'] / 'ray' / 'logs' / f'{key}.mcap').stat().st_size > 0   # returned
     table = json.loads((runs['base'] / 'ray' / 'table1.json').read_text())
     cells = [c for c in table['cells'] if c['condition'] == CONDITION and c['fallback']]
@@ -179,8 +189,8 @@ def test_shared_logs_and_rerun_only_the_missing_episodes(runs):
     ran = [ln for ln in runs['rerun'].stderr.splitlines() if ' ok ē=' in ln]
     skipped = [ln for ln in runs['rerun'].stderr.splitlines() if ' skip ē=' in ln]
     assert len(ran) == 2 and len(skipped) == N_EPISODES - 2
-    local = _results(runs['base'] / 'local')
     for key in runs['dropped']:
         assert (shared / 'logs' / f'{key}.mcap').stat().st_size > 0
-        assert _results(shared)[key]['mean_error'] == local[key]['mean_error']
+        res = _results(shared)[key]
+        assert res['mean_error'] == runs['reference'][res['method']], key
     assert not list((shared / 'logs').glob('.*.part'))
