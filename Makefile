@@ -32,10 +32,12 @@ $(RAY_STAMP): $(STAMP) requirements-ray.txt
 
 # Every test that does not time the wall clock in two workers (a test file per worker at a time:
 # its module fixtures are made once; every node stack on a private domain), then the tests marked
-# wallclock (realtime episodes, stalls, deadlines, the stress test's busy loops) one at a time.
+# wallclock (realtime episodes, stalls, deadlines, the stress test's busy loops) one at a time,
+# collected from the files that mark any.
+WALLCLOCK_FILES = $(shell grep -l 'wallclock' tests/test_*.py)
 test: $(RAY_STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile --durations=30 -m 'not wallclock' tests
-	$(PY) -m pytest -q --durations=20 -m wallclock tests
+	$(PY) -m pytest -q --durations=20 -m wallclock $(WALLCLOCK_FILES)
 
 # The unit tests start no ROS node and share nothing on disk but the compile cache (atomic
 # renames), so they run in two worker processes (pytest-xdist).
