@@ -12,6 +12,7 @@ Every process spawned here runs on a private ROS domain.
 """
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
@@ -19,6 +20,12 @@ import pytest
 
 from t2s_common.ros.qos import FASTDDS_LOG_ENV, PROFILES_ENV, RECORDER_PROFILE, profile_path
 from t2s_tools.stack.processes import private_domain, ros_env
+
+#: What a participant logs when the port number it tries is one a stack keeps reserved
+#: (:class:`t2s_tools.stack.processes.DeadPorts` holds the lock file of a dead participant's port
+#: whose segment is gone; Fast DDS then fails to lock it as it creates the port, logs this error and
+#: takes the next number). Any stack on the host may hold one, so any participant may log it.
+RESERVED_PORT = re.compile(r'Failed init_port fastrtps_port\d+: open_and_lock_file failed')
 
 SCRIPT = r'''
 import rclpy
@@ -49,8 +56,10 @@ def test_stream_histories_are_not_capped_by_a_resource_limit(profile):
     # Fast DDS logs to stderr: a tool's stdout (run_stack.py --json) carries only its own lines
     assert out.stdout.splitlines() == ['log level warning'], out.stdout[-3000:]
     assert 'log level warning' in text
-    # a profile Fast DDS cannot parse is dropped whole, with an XMLPARSER error
-    assert not [ln for ln in text.splitlines() if 'Error]' in ln], text[-3000:]
+    # a profile Fast DDS cannot parse is dropped whole, with an XMLPARSER error; the one error
+    # line expected is a port number another stack keeps reserved (RESERVED_PORT)
+    assert not [ln for ln in text.splitlines() if 'Error]' in ln and not RESERVED_PORT.search(ln)], \
+        text[-3000:]
     warnings = [ln for ln in text.splitlines() if 'Warning]' in ln]
     # The one warning the profiles keep: Fast DDS 2.14 announces the end of interfaceWhiteList.
     unexpected = [ln for ln in warnings if 'interfaceWhiteList' not in ln
