@@ -7,8 +7,8 @@ the reason, where node/npm or the npm registry are not available.
 
 * lockstep (t2s): >= 200 decoded messages of the state, the predicted path and the vehicle
   markers; the episode's mean error with the bridge and the markers node running equals the one
-  without them (the reference loop's), bit for bit; the log (recorded in sim time) decodes the new topics with rosbags and
-  spans the episode's 10 s of sim time; analyze.py reads it.
+  without them (the reference loop's), bit for bit; the log (recorded in sim time) decodes the
+  new topics with rosbags and spans the episode's 10 s of sim time; analyze.py reads it.
 * realtime (simulator and controller pinned under SCHED_FIFO, as realtime runs are made for their
   deadlines): the same decoded counts, and no deadline miss.
 """

@@ -1,11 +1,12 @@
 """run_experiment.py --backend ray on a real two-node Ray cluster on this machine.
 
 Two ``ray start`` nodes (one CPU each) in a private network namespace with only the loopback
-interface (:class:`local_cluster.LocalCluster`) run Table 1's stabilization/periodic column for
-one seed (four of its methods, learned and not, 2 s episodes). Per-episode ē must be
-bit-identical to the ROS-free reference loop's (what ``--backend local`` gives), both nodes must have run episodes, and a task whose Ray
-worker is killed mid-episode must be retried so that the column completes. A second, short run
-writes the logs straight into a shared ``--out`` and reruns only the episodes that are missing.
+interface (:class:`local_cluster.LocalCluster`) run Table 1's stabilization/periodic column for one
+seed (four of its methods, learned and not, 2 s episodes). Per-episode ē must be bit-identical to
+the ROS-free reference loop's (what ``--backend local`` gives), both nodes must have run episodes,
+and a task whose Ray worker is killed mid-episode must be retried so that the column completes. A
+second, short run writes the logs straight into a shared ``--out`` and reruns only the episodes
+that are missing.
 """
 from __future__ import annotations
 
