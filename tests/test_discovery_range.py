@@ -93,25 +93,36 @@ def heard(listener: tuple[list[str], dict], talker: tuple[list[str], dict],
     """Run a listener and a talker (``(command prefix, environment)`` each) at once; the number
     of messages the listener heard in ``LISTEN_S`` (``first``: it stops at the first one, and the
     talker with it)."""
-    lp = subprocess.Popen([*listener[0], sys.executable, '-c', LISTENER, str(LISTEN_S),
-                           *(['first'] if first else [])],
-                          env=listener[1], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                          text=True)
-    tp = subprocess.Popen([*talker[0], sys.executable, '-c', TALKER, str(LISTEN_S)],
-                          env=talker[1], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                          stderr=subprocess.DEVNULL)
+    return heard_together([(listener, talker)], first)[0]
+
+
+def heard_together(pairs: list[tuple[tuple[list[str], dict], tuple[list[str], dict]]],
+                   first: bool = False) -> list[int]:
+    """:func:`heard` for several (listener, talker) pairs in the same ``LISTEN_S``: what each
+    listener heard of all the talkers (one window for claims that every count is 0)."""
+    listeners = [subprocess.Popen([*lst[0], sys.executable, '-c', LISTENER, str(LISTEN_S),
+                                   *(['first'] if first else [])],
+                                  env=lst[1], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  text=True) for lst, _ in pairs]
+    talkers = [subprocess.Popen([*tlk[0], sys.executable, '-c', TALKER, str(LISTEN_S)],
+                                env=tlk[1], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL) for _, tlk in pairs]
     try:
-        out, _ = lp.communicate(timeout=LISTEN_S + 60)
-        tp.stdin.close()   # the talker ends its loop and exits normally
-        tp.wait(timeout=30)
+        outs = [lp.communicate(timeout=LISTEN_S + 60)[0] for lp in listeners]
+        for tp in talkers:
+            tp.stdin.close()   # the talker ends its loop and exits normally
+            tp.wait(timeout=30)
     finally:
-        for p in (lp, tp):
+        for p in (*listeners, *talkers):
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    lines = [ln for ln in out.splitlines() if ln.startswith('heard ')]
-    assert lines, out
-    return int(lines[-1].split()[1])
+    counts = []
+    for out in outs:
+        lines = [ln for ln in out.splitlines() if ln.startswith('heard ')]
+        assert lines, out
+        counts.append(int(lines[-1].split()[1]))
+    return counts
 
 
 def _ip(*args: str) -> None:
@@ -162,8 +173,9 @@ def test_a_talker_on_another_host_is_not_heard_by_the_stack(two_hosts, domain):
     aimed = (host_b, _env(domain, 'SUBNET', ADDR_A))   # sends its announcements to host A
     assert heard((host_a, _env(domain, 'SUBNET', ADDR_B)), aimed, first=True) > 0
     assert heard((host_a, _env(domain, 'LOCALHOST')), aimed, first=True) > 0
-    assert heard((host_a, stack_env(domain)), aimed) == 0
-    assert heard((host_a, stack_env(domain)), (host_b, stack_env(domain))) == 0
+    # Neither a talker aimed at the stack nor one with the stack's settings is heard by it.
+    assert heard_together([((host_a, stack_env(domain)), aimed),
+                           ((host_a, stack_env(domain)), (host_b, stack_env(domain)))]) == [0, 0]
 
 
 def test_on_one_host_the_stack_hears_its_own_but_not_discovery_off(domain):
