@@ -73,10 +73,9 @@ def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
     a stack run alone flies (``test_stack_integration.py``); the last one, after two episodes on
     the same processes, is also run alone through the nodes and compared on every count.
     """
-    from t2s_common.core.methods import load_method
-    from t2s_common.plants.planar_disturbance import make_disturbance_config
+    from reference_support import reference_episode
+
     from t2s_tools.bag.reader import episode_from_log, topic_infos
-    from t2s_tools.experiments.reference_loop import run_episode
 
     seeds = (42, 43, 44)
     common = ['--method', method, '--task', 'stabilization', '--disturbance', 'periodic',
@@ -90,9 +89,7 @@ def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
     assert [b['episode_index'] for b in batch] == [0, 1, 2]
     n = int(round(duration_s * 50))
     for seed, b in zip(seeds, batch):
-        alone = run_episode(load_method(method), 'stabilization',
-                            make_disturbance_config('periodic', 'scaled'), seed,
-                            duration_s=duration_s)
+        alone = reference_episode(method, seed, duration_s)
         assert b['mean_error'] == alone.mean_error, (seed, b['mean_error'], alone.mean_error)
         assert (b['fast_updates'], b['slow_updates']) == (alone.updates.get('fast', 0),
                                                           alone.updates.get('slow', 0)), seed

@@ -151,9 +151,7 @@ def check_view(view: dict) -> None:
 
 
 def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
-    from t2s_common.core.methods import load_method
-    from t2s_common.plants.planar_disturbance import make_disturbance_config
-    from t2s_tools.experiments.reference_loop import run_episode
+    from reference_support import reference_episode
 
     base = ['--method', 't2s', '--seed', '42', '--duration', str(LOCKSTEP_S)]
     n_steps = LOCKSTEP_S * 50
@@ -163,8 +161,7 @@ def test_lockstep_live_view_changes_nothing(client_dir, tmp_path):
     assert view['serverTime']['count'] > 0      # the viewer's clock is the sim time
     # The episode without the bridge and the markers node: the stack's lockstep episode is the
     # ROS-free reference loop's, bit for bit (test_lifecycle.py, test_stack_integration.py).
-    ref = run_episode(load_method('t2s'), 'stabilization',
-                      make_disturbance_config('periodic', 'scaled'), 42, duration_s=LOCKSTEP_S)
+    ref = reference_episode('t2s', 42, LOCKSTEP_S)
     assert summary['steps'] == n_steps and summary['sim_unwaited_subscribers'] == 0
     assert summary['mean_error'] == ref.mean_error
     assert (summary['fast_updates'], summary['slow_updates']) == (ref.updates['fast'],

@@ -105,14 +105,10 @@ class Killer(threading.Thread):
 
 def _reference() -> dict[str, float]:
     """ē of each method's episode of the column in the reference loop (a lockstep stack episode's
-    to the bit)."""
-    from t2s_common.core.methods import load_method
-    from t2s_common.plants.planar_disturbance import make_disturbance_config
-    from t2s_tools.experiments.reference_loop import run_episode
+    to the bit; the column's condition is run_stack.py's default)."""
+    from reference_support import reference_episode
 
-    task, disturbance = CONDITION.split('/')
-    return {m: run_episode(load_method(m), task, make_disturbance_config(disturbance, 'scaled'),
-                           42, duration_s=2.0).mean_error for m in METHODS}
+    return {m: reference_episode(m, 42, 2.0).mean_error for m in METHODS}
 
 
 @pytest.fixture(scope='module')

@@ -141,13 +141,11 @@ def shuffled_sets():
 
 def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffled_sets,
                                                                monkeypatch):
+    from reference_support import reference_episode
     from safety_support import forged
 
-    from t2s_common.core.methods import load_method
-    from t2s_common.plants.planar_disturbance import make_disturbance_config
     from t2s_common.ros.qos import PROFILES_ENV, profile_path
     from t2s_tools.bag.reader import episode_from_log
-    from t2s_tools.experiments.reference_loop import run_episode
     from t2s_tools.stack.processes import private_domain
 
     # the attacker joins like a node of the stack would (same host, same domain)
@@ -156,8 +154,7 @@ def test_forged_updates_are_rejected_and_the_flight_stays_safe(tmp_path, shuffle
 
     # The nominal controller on the same episode, in the ROS-free loop (the nodes' lockstep
     # episode to the bit; a realtime one differs from it only by the timing of its commands).
-    nominal = run_episode(load_method('nominal'), 'stabilization',
-                          make_disturbance_config('periodic', 'scaled'), SEED)
+    nominal = reference_episode('nominal', SEED)
     with private_domain() as domain:
         attacker = Attacker(domain)
         attacks: list[str] = []

@@ -5,10 +5,9 @@ reference loop's episode bit for bit.
 from __future__ import annotations
 
 import pytest
+from reference_support import reference_episode
 
 from t2s_common.core.methods import load_method, required_versions
-from t2s_common.plants.planar_disturbance import make_disturbance_config
-from t2s_tools.experiments.reference_loop import run_episode
 from t2s_tools.stack.cli import parse_args
 from t2s_tools.stack.runner import run
 
@@ -29,9 +28,7 @@ def test_run_stack_matches_the_reference_loop(tmp_path, method):
             '--protocol', 'scaled', '--seed', str(SEED), '--duration', str(DURATION_S),
             '--mode', 'lockstep', '--no-record', '--log-dir', str(tmp_path / 'logs'),
             '--timeout', '180']))
-    reference = run_episode(load_method(method), 'stabilization',
-                            make_disturbance_config('periodic', 'scaled'), SEED,
-                            duration_s=DURATION_S)
+    reference = reference_episode(method, SEED, DURATION_S)
     assert summary['exit_codes'] == {'controller': 0, 'learner': 0, 'sim': 0}
     assert summary['reason'] == 'duration_reached' and summary['steps'] == STEPS
     for key in ('rejected_weights', 'weight_timeouts', 'safe_commands', 'rejected_states'):

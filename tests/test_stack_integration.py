@@ -17,14 +17,13 @@ import pytest
 import rclpy
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
+from reference_support import reference_episode
 
 from t2s_common.core import topics
 from t2s_common.core.config import config_dir
 from t2s_common.core.methods import load_method, required_versions
-from t2s_common.plants.planar_disturbance import make_disturbance_config
 from t2s_common.plants.planar_reference import tracking_error
 from t2s_common.ros.qos import STREAM
-from t2s_tools.experiments.reference_loop import run_episode
 from t2s_tools.nodes.monitor import EpisodeMonitor
 from t2s_tools.stack.cli import parse_args
 from t2s_tools.stack.episode_params import node_params
@@ -139,11 +138,6 @@ def run_nominal_over_ros(log_dir: Path, duration_s: float, seed: int = SEED,
     return Episode(monitor, summary, exit_codes)
 
 
-def reference_episode(method: str, duration_s: float):
-    return run_episode(load_method(method), 'stabilization',
-                       make_disturbance_config('periodic', 'scaled'), SEED, duration_s=duration_s)
-
-
 # ------------------------------------------------------------------------------ (a) nominal
 def test_sim_and_controller_lockstep_episode_converges(tmp_path):
     duration_s, n_steps = 2.0, 100
@@ -162,7 +156,7 @@ def test_sim_and_controller_lockstep_episode_converges(tmp_path):
     assert err[-10:].mean() < 0.5 * err[:10].mean()               # converging
     assert err[-1] < err[0]
     # ... and it is the reference loop's episode.
-    assert abs(episode.summary['mean_error'] - reference_episode('nominal', duration_s).mean_error) \
+    assert abs(episode.summary['mean_error'] - reference_episode('nominal', SEED, duration_s).mean_error) \
         <= 1e-6
 
 
@@ -182,7 +176,7 @@ def t2s_runs(tmp_path_factory):
 
 def test_three_node_t2s_run_matches_the_reference_loop(t2s_runs):
     summary = t2s_runs[0]
-    reference = reference_episode('t2s', T2S_DURATION_S)
+    reference = reference_episode('t2s', SEED, T2S_DURATION_S)
     assert summary['exit_codes'] == {'controller': 0, 'learner': 0, 'sim': 0}
     assert summary['reason'] == 'duration_reached'
     assert summary['steps'] == T2S_STEPS
