@@ -91,8 +91,8 @@ def test_batch_is_bit_identical_to_single_runs(tmp_path, method, duration_s):
     for seed, b in zip(seeds, batch):
         alone = reference_episode(method, seed, duration_s)
         assert b['mean_error'] == alone.mean_error, (seed, b['mean_error'], alone.mean_error)
-        assert (b['fast_updates'], b['slow_updates']) == (alone.updates.get('fast', 0),
-                                                          alone.updates.get('slow', 0)), seed
+        assert (b['fast_updates'], b['slow_updates']) == (alone.updates['fast'],
+                                                          alone.updates['slow']), seed
         assert b['steps'] == n and b['reason'] == 'duration_reached'
         # Each batch log is complete and holds only its own episode.
         log = Path(b['log'])

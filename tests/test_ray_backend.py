@@ -34,8 +34,9 @@ PY = sys.executable
 #: One column of Table 1 (four methods behind the fallback, one seed): one group, one task each,
 #: two for each node. The other methods and the learned rows alone are the same kind of episode.
 CONDITION = 'stabilization/periodic'
+SEED, DURATION_S = 42, 2.0
 METHODS = ('nominal', 'neural', 't2s', 'oracle')
-ARGS = ['--table', '1', '--protocol', 'scaled', '--seeds', '42', '--duration', '2',
+ARGS = ['--table', '1', '--protocol', 'scaled', '--seeds', str(SEED), '--duration', str(DURATION_S),
         '--conditions', CONDITION, '--methods', *METHODS, '--fallback', 'on', '--no-figures',
         '--timeout', '240']
 N_EPISODES = len(METHODS)
@@ -108,7 +109,7 @@ def _reference() -> dict[str, float]:
     to the bit; the column's condition is run_stack.py's default)."""
     from reference_support import reference_episode
 
-    return {m: reference_episode(m, 42, 2.0).mean_error for m in METHODS}
+    return {m: reference_episode(m, SEED, DURATION_S).mean_error for m in METHODS}
 
 
 @pytest.fixture(scope='module')
@@ -141,7 +142,7 @@ def runs(tmp_path_factory):
             'bound': bound, 'rerun': rerun, 'dropped': dropped, 'left': cluster.namespace_pids()}
 
 
-def test_ray_episodes_are_bit_identical_to_local(runs):
+def test_ray_episodes_are_bit_identical_to_the_reference_loop(runs):
     assert runs['remote'].returncode == 0, runs['remote'].stderr[-3000:]
     remote = _results(runs['base'] / 'ray')
     assert len(remote) == N_EPISODES
@@ -154,9 +155,9 @@ def test_ray_episodes_are_bit_identical_to_local(runs):
     cells = [c for c in table['cells'] if c['condition'] == CONDITION and c['fallback']]
     flown = [c for c in cells if c['method'] in METHODS]
     assert len(flown) == N_EPISODES and all(not c['missing_seeds'] for c in flown)
-    assert all(c['missing_seeds'] == [42] for c in cells if c['method'] not in METHODS)
+    assert all(c['missing_seeds'] == [SEED] for c in cells if c['method'] not in METHODS)
     alone = [c for c in table['cells'] if c['condition'] == CONDITION and not c['fallback']]
-    assert alone and all(c['missing_seeds'] == [42] for c in alone)   # not run: incomplete
+    assert alone and all(c['missing_seeds'] == [SEED] for c in alone)   # not run: incomplete
 
 
 def test_both_nodes_ran_episodes(runs):
